@@ -1,0 +1,1 @@
+"""Camera calibration: initial extrinsics (mocap file or ChArUco board) refined by ICP -> calib file."""

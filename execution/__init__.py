@@ -1,0 +1,1 @@
+"""The live map-and-plan loop, zenoh transport and robot adapters."""

@@ -1,0 +1,1 @@
+"""MCAP recording of everything the stack sees and decides, and offline replay."""

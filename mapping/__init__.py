@@ -1,0 +1,1 @@
+"""RGB-D frames -> world points -> voxel map -> OrthoMap; owns the workspace grid (mapping.workspace)."""

@@ -1,0 +1,1 @@
+"""The pybullet world: scenes, robot, ortho renderer, IRM + oracle, navigation cost, baselines, datagen."""

@@ -1,0 +1,71 @@
+"""Ground truth A_valid(s): base poses from which the cube is grasped and the robot collides with nothing.
+
+Fast mask (numpy, no pybullet): ``A_valid[k, v, u] = IRM(object in the frame of pose (k, v, u))
+AND footprint at (k, v, u) free of the table and obstacles AND footprint inside the workspace``, evaluated
+at cell centres and bin yaws. :meth:`sim.world.SimWorld.check_pose` is the full check of one pose; the
+two are compared by ``tests/test_oracle.py`` and ``vbm-eval oracle``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mapping.workspace import DEFAULT_WORKSPACE, Workspace
+from sim import robot as R
+from sim.geometry import world_to_body
+from sim.irm import IRM, load_irm
+from sim.scene import SceneState, footprint_collides
+
+_GRIDS: dict[Workspace, np.ndarray] = {}
+
+
+def pose_grid(ws: Workspace = DEFAULT_WORKSPACE) -> np.ndarray:
+    """(K, H, W, 3) float64 world poses (x, y, yaw) of every cell centre and yaw bin (cached, read-only)."""
+    if ws in _GRIDS:
+        return _GRIDS[ws]
+    xy = ws.cell_centres()
+    K = ws.n_rot
+    out = np.empty((K, *ws.shape, 3))
+    out[..., :2] = xy[None]
+    out[..., 2] = ws.yaws[:, None, None]
+    out.flags.writeable = False
+    _GRIDS[ws] = out
+    return out
+
+
+def footprint_inside(poses: np.ndarray, ws: Workspace = DEFAULT_WORKSPACE) -> np.ndarray:
+    """(..., 3) poses -> (...) bool, True where every footprint corner lies inside the workspace bounds."""
+    poses = np.asarray(poses, dtype=np.float64)
+    c, s = np.abs(np.cos(poses[..., 2])), np.abs(np.sin(poses[..., 2]))
+    ok = np.ones(poses.shape[:-1], dtype=bool)
+    for _, _, hx, hy in R.FOOTPRINT_PARTS:
+        ex = c * hx + s * hy
+        ey = s * hx + c * hy
+        ok &= (poses[..., 0] - ex >= ws.x_min) & (poses[..., 0] + ex <= ws.x_max)
+        ok &= (poses[..., 1] - ey >= ws.y_min) & (poses[..., 1] + ey <= ws.y_max)
+    return ok
+
+
+def free_mask(scene: SceneState, ws: Workspace = DEFAULT_WORKSPACE) -> np.ndarray:
+    """(K, H, W) bool: the base footprint at the pose touches no box and stays inside the workspace."""
+    poses = pose_grid(ws)
+    return footprint_inside(poses, ws) & ~footprint_collides(poses, scene.box_rects)
+
+
+def reach_mask(scene: SceneState, irm: IRM, ws: Workspace = DEFAULT_WORKSPACE) -> np.ndarray:
+    """(K, H, W) bool: the IRM, placed at the cube, says the grasp is reachable from the pose."""
+    poses = pose_grid(ws)
+    rel = world_to_body(poses, np.array(scene.cube[:2]))
+    return irm.lookup(rel)
+
+
+def a_valid(scene: SceneState, ws: Workspace = DEFAULT_WORKSPACE, irm: IRM | None = None) -> np.ndarray:
+    """(K, H, W) bool A_valid(s) (see module doc)."""
+    irm = irm if irm is not None else load_irm(scene.grasp_height)
+    poses = pose_grid(ws)
+    reach = irm.lookup(world_to_body(poses, np.array(scene.cube[:2])))
+    sub = poses[reach]  # the footprint test only where the arm reaches (a few % of the poses)
+    ok = footprint_inside(sub, ws) & ~footprint_collides(sub, scene.box_rects)
+    out = np.zeros(reach.shape, dtype=bool)
+    out[reach] = ok
+    return out

@@ -1,0 +1,48 @@
+import json
+
+import numpy as np
+from typer.testing import CliRunner
+
+from sim.config import SceneConfig
+from sim.datagen import load_dataset, make_sample, read_shard
+
+
+def test_datagen_cli_resumable(tmp_path, world):
+    from sim.cli import datagen_app
+
+    out = tmp_path / "d"
+    args = [
+        "--out",
+        str(out),
+        "--scenes",
+        "5",
+        "--seed",
+        "20",
+        "--workers",
+        "1",
+        "--shard-size",
+        "2",
+        "--quiet",
+    ]
+    res = CliRunner().invoke(datagen_app, args)
+    assert res.exit_code == 0, res.output
+    man, shards = load_dataset(out)
+    assert man["scenes"] == 5 and len(shards) == 3
+    samples = [s for p in shards for s in read_shard(p, SceneConfig().workspace)]
+    assert [s.seed for s in samples] == [20, 21, 22, 23, 24]
+    s = samples[1]
+    assert s.rgb.shape == (160, 160, 3) and s.a_valid.shape == (8, 160, 160) and s.costmap.dtype == bool
+    assert len(s.cand_kvu) == s.a_valid.sum()
+    # identical to a fresh computation of the same seed
+    ref = make_sample(world, SceneConfig(), 21)
+    assert (ref["a_valid"] == s.a_valid).all() and (ref["rgb"] == s.rgb).all()
+    np.testing.assert_allclose(ref["cand_cost"], s.cand_cost)
+    # resume: nothing new; a deleted shard is regenerated bit for bit
+    before = shards[1].read_bytes()
+    shards[1].unlink()
+    res = CliRunner().invoke(datagen_app, args)
+    assert res.exit_code == 0, res.output
+    assert json.loads((out / "manifest.json").read_text())["last_run"]["new_scenes"] == 2
+    assert np.load(shards[1])["a_valid"].tobytes() == np.load(__import__("io").BytesIO(before))["a_valid"].tobytes()
+    res = CliRunner().invoke(datagen_app, [*args[:-1], "--seed", "99", "--quiet"])
+    assert res.exit_code == 2 and "another config" in res.output

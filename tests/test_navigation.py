@@ -1,0 +1,54 @@
+import math
+
+import numpy as np
+import pytest
+
+from mapping.workspace import DEFAULT_WORKSPACE as WS
+from sim.config import SceneConfig
+from sim.navigation import NavGraph, costmap_from_occupancy, nav_graph, occupancy
+from sim.scene import sample_scene
+
+
+def test_free_grid_lengths_are_octile():
+    g = NavGraph.build(np.ones((20, 20), bool), 0.03)
+    d = g.dijkstra((0, 0))
+    assert d[0, 10] == pytest.approx(0.30)
+    assert d[10, 10] == pytest.approx(0.30 * math.sqrt(2))
+    assert d[5, 10] == pytest.approx(0.03 * (5 * math.sqrt(2) + 5))
+
+
+def test_no_corner_cutting_and_walls():
+    free = np.ones((10, 10), bool)
+    free[:, 5] = False
+    g = NavGraph.build(free, 1.0)
+    assert np.isinf(g.dijkstra((0, 0))[0, 9])
+    free[9, 5] = True  # a one-cell gap in the wall
+    g = NavGraph.build(free, 1.0)
+    assert np.isfinite(g.dijkstra((0, 0))[0, 9])
+    f2 = np.ones((3, 3), bool)
+    f2[0, 1] = f2[1, 0] = False  # diagonal squeeze
+    assert np.isinf(NavGraph.build(f2, 1.0).dijkstra((0, 0))[1, 1])
+
+
+def test_astar_equals_dijkstra():
+    sc = sample_scene(SceneConfig(), 7)
+    g = nav_graph(sc)
+    start = tuple(int(i) for i in WS.world_to_pix(np.array(sc.robot[:2])))
+    d = g.dijkstra(start)
+    rng = np.random.default_rng(0)
+    reach = np.argwhere(np.isfinite(d))
+    for v, u in reach[rng.integers(0, len(reach), 15)]:
+        assert g.astar(start, (int(v), int(u))) == pytest.approx(d[v, u], abs=1e-9)
+    blocked = np.argwhere(~g.free)[0]
+    assert math.isinf(g.astar(start, tuple(int(i) for i in blocked)))
+
+
+def test_costmap_inflation():
+    sc = sample_scene(SceneConfig(), 7)
+    occ = occupancy(sc)
+    v, u = WS.world_to_pix(np.array([sc.table.cx, sc.table.cy]))
+    assert occ[v, u]
+    free = costmap_from_occupancy(occ)
+    assert not (free & occ).any() and free.sum() < (~occ).sum()
+    rv, ru = WS.world_to_pix(np.array(sc.robot[:2]))
+    assert free[rv, ru]  # the start is always traversable
