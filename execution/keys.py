@@ -1,0 +1,110 @@
+"""The zenoh key layout: every key expression the stack uses is built here and nowhere else.
+
+=================================  ==========================  =============================================
+key expression                     direction                   payload (see :mod:`execution.messages`)
+=================================  ==========================  =============================================
+``<ns>/<robot>/goal``              planner -> robot            :class:`~execution.messages.Goal` (JSON)
+``<ns>/<robot>/status``            robot -> planner            :class:`~execution.messages.Status` (JSON)
+``<ns>/<robot>/pose``              robot -> planner            :class:`~execution.messages.RobotPose` (JSON)
+``<ns>/<robot>/alive``             robot (liveliness token)    none: present while the robot is online
+``<ns>/<robot>/sim/reset``         queryable on a sim robot    scene (JSON) -> the robot's pose (JSON)
+``<ns>/planner/plan``              queryable on the planner    plan request (JSON) -> plan (JSON)
+``<ns>/cams/<camera>/rgbd``        camera driver -> mapping    :mod:`execution.camframes` (binary)
+``goal_pose`` (``ros_goal_key``)   planner -> ROS 2            CDR ``geometry_msgs/msg/PoseStamped``
+=================================  ==========================  =============================================
+
+``<ns>`` is the namespace (default ``vbm``), ``<robot>`` the robot name (default ``sim``).
+The ROS 2 key has no namespace: zenoh-bridge-ros2dds maps the ROS 2 topic ``/goal_pose`` to the zenoh
+key ``goal_pose`` (leading slash stripped; a bridge started with ``namespace: /bot1`` maps
+``/bot1/goal_pose`` to the same key), which is what Nav2's ``bt_navigator`` listens to.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+_CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")
+_KEY = re.compile(r"^[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*$")
+
+
+class KeyError_(ValueError):  # noqa: N801 - not the builtin KeyError
+    """A robot, camera or namespace name is not a valid single zenoh key chunk."""
+
+
+def check_chunk(name: str, what: str) -> str:
+    """Return ``name`` if it is one key chunk (letters, digits, ``_ . -``), else raise :class:`KeyError_`."""
+    if not isinstance(name, str) or not _CHUNK.match(name):
+        raise KeyError_(f"{what} {name!r} must be one zenoh key chunk: letters, digits, '_', '.', '-' only")
+    return name
+
+
+def check_key(key: str, what: str) -> str:
+    """Return ``key`` if it is a plain key expression (chunks joined by ``/``, no wildcards)."""
+    if not isinstance(key, str) or not _KEY.match(key):
+        raise KeyError_(f"{what} {key!r} must be chunks of letters, digits, '_', '.', '-' joined by '/'")
+    return key
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions of one robot (and the shared planner / camera keys) in a namespace."""
+
+    robot: str = "sim"
+    namespace: str = "vbm"
+    ros_goal_key: str = "goal_pose"
+
+    def __post_init__(self) -> None:
+        check_chunk(self.robot, "robot name")
+        check_key(self.namespace, "namespace")
+        check_key(self.ros_goal_key, "ros_goal_key")
+
+    @property
+    def goal(self) -> str:
+        return f"{self.namespace}/{self.robot}/goal"
+
+    @property
+    def status(self) -> str:
+        return f"{self.namespace}/{self.robot}/status"
+
+    @property
+    def pose(self) -> str:
+        return f"{self.namespace}/{self.robot}/pose"
+
+    @property
+    def alive(self) -> str:
+        return f"{self.namespace}/{self.robot}/alive"
+
+    @property
+    def sim_reset(self) -> str:
+        return f"{self.namespace}/{self.robot}/sim/reset"
+
+    @property
+    def plan(self) -> str:
+        return f"{self.namespace}/planner/plan"
+
+    def camera(self, name: str) -> str:
+        return f"{self.namespace}/cams/{check_chunk(name, 'camera name')}/rgbd"
+
+    @property
+    def all_cameras(self) -> str:
+        return f"{self.namespace}/cams/*/rgbd"
+
+    def camera_name(self, key: str) -> str:
+        """The camera name in a ``<ns>/cams/<camera>/rgbd`` key."""
+        prefix, suffix = f"{self.namespace}/cams/", "/rgbd"
+        if not (key.startswith(prefix) and key.endswith(suffix)):
+            raise KeyError_(f"{key!r} is not a camera frame key under {prefix}")
+        return key[len(prefix) : -len(suffix)]
+
+    def as_dict(self) -> dict:
+        return {
+            "goal": self.goal,
+            "status": self.status,
+            "pose": self.pose,
+            "alive": self.alive,
+            "sim_reset": self.sim_reset,
+            "plan": self.plan,
+            "cameras": self.all_cameras,
+            "ros_goal": self.ros_goal_key,
+        }

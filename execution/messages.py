@@ -1,0 +1,223 @@
+"""Messages between the planner and the robot: UTF-8 JSON objects, zenoh encoding ``application/json``.
+
+Goal (planner -> robot, ``<ns>/<robot>/goal``)::
+
+    {"type": "goal", "v": 1, "id": "e3-a1", "stamp_ns": 1712..., "frame_id": "world",
+     "x": 1.23, "y": -0.45, "yaw": 1.5708, "episode": 3}
+
+Status (robot -> planner, ``<ns>/<robot>/status``): ``state`` is one of :data:`STATES`; ``accepted`` and
+``rejected`` are the ack of a goal, ``succeeded`` and ``failed`` its end; ``reason`` says why a goal was
+rejected or failed (one of :data:`REASONS` followed by ``: details``)::
+
+    {"type": "status", "v": 1, "goal_id": "e3-a1", "state": "failed", "reason": "ik_failed: ...",
+     "stamp_ns": 1712..., "detail": {"path_length_m": 2.1}}
+
+Pose (robot -> planner, ``<ns>/<robot>/pose``): the base pose in the world frame::
+
+    {"type": "pose", "v": 1, "x": 0.1, "y": 0.2, "yaw": 0.3, "stamp_ns": 1712..., "frame_id": "world"}
+
+World frame: metres, z up, yaw counter-clockwise from +x (see ``mapping/workspace.py``). ``stamp_ns`` is
+nanoseconds since the Unix epoch. Decoding is strict: :class:`MessageError` names what is wrong.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+
+VERSION = 1
+ENCODING = "application/json"
+
+ACCEPTED, REJECTED = "accepted", "rejected"
+NAVIGATING, GRASPING = "navigating", "grasping"
+SUCCEEDED, FAILED = "succeeded", "failed"
+STATES = (ACCEPTED, REJECTED, NAVIGATING, GRASPING, SUCCEEDED, FAILED)
+ACKS = frozenset({ACCEPTED, REJECTED})
+FINAL = frozenset({REJECTED, SUCCEEDED, FAILED})
+
+REASONS = {
+    "malformed": "the goal message could not be decoded",
+    "not_finite": "a coordinate is NaN or infinite",
+    "outside_workspace": "the base footprint at the goal leaves the workspace",
+    "in_collision": "the base footprint at the goal overlaps an obstacle",
+    "busy": "the robot is executing another goal",
+    "no_scene": "the simulated robot has no scene loaded",
+    "no_path": "no collision-free path to the goal",
+    "ik_failed": "no IK solution for the grasp from the goal",
+    "grasp_collision": "the arm or base collides while grasping",
+    "cancelled": "the robot shut down while executing",
+}
+
+
+class MessageError(ValueError):
+    """A message could not be decoded or holds invalid values; the text says what."""
+
+
+def now_ns() -> int:
+    return time.time_ns()
+
+
+def _load(data: bytes | str, kind: str) -> dict:
+    try:
+        obj = json.loads(data)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise MessageError(f"{kind}: not JSON ({exc.__class__.__name__}: {exc})") from None
+    if not isinstance(obj, dict):
+        raise MessageError(f"{kind}: expected a JSON object, got {type(obj).__name__}")
+    if obj.get("type") != kind:
+        raise MessageError(f"{kind}: field 'type' must be {kind!r}, got {obj.get('type')!r}")
+    if obj.get("v", VERSION) != VERSION:
+        raise MessageError(f"{kind}: unsupported version {obj.get('v')!r} (this build speaks {VERSION})")
+    return obj
+
+
+def _num(obj: dict, name: str, kind: str) -> float:
+    v = obj.get(name)
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise MessageError(f"{kind}: field {name!r} must be a number, got {v!r}")
+    return float(v)
+
+
+def _dump(obj: dict) -> bytes:
+    # NaN / inf are written as JSON's non-standard tokens so that a bad goal reaches the validator
+    return json.dumps(obj, separators=(",", ":")).encode()
+
+
+@dataclass(frozen=True)
+class Goal:
+    """A base pose goal in the world frame."""
+
+    id: str
+    x: float
+    y: float
+    yaw: float
+    stamp_ns: int = field(default_factory=now_ns)
+    frame_id: str = "world"
+    episode: int | None = None
+
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        return (self.x, self.y, self.yaw)
+
+    def encode(self) -> bytes:
+        return _dump({"type": "goal", "v": VERSION, **asdict(self)})
+
+    @staticmethod
+    def decode(data: bytes | str) -> Goal:
+        obj = _load(data, "goal")
+        gid = obj.get("id")
+        if not isinstance(gid, str) or not gid:
+            raise MessageError("goal: field 'id' must be a non-empty string")
+        frame = obj.get("frame_id", "world")
+        if frame != "world":
+            raise MessageError(f"goal: frame_id must be 'world', got {frame!r}")
+        ep = obj.get("episode")
+        if ep is not None and (isinstance(ep, bool) or not isinstance(ep, int)):
+            raise MessageError(f"goal: field 'episode' must be an integer or null, got {ep!r}")
+        stamp = obj.get("stamp_ns", 0)
+        if isinstance(stamp, bool) or not isinstance(stamp, int):
+            raise MessageError(f"goal: field 'stamp_ns' must be an integer, got {stamp!r}")
+        return Goal(
+            id=gid,
+            x=_num(obj, "x", "goal"),
+            y=_num(obj, "y", "goal"),
+            yaw=_num(obj, "yaw", "goal"),
+            stamp_ns=stamp,
+            frame_id=frame,
+            episode=ep,
+        )
+
+    @staticmethod
+    def peek_id(data: bytes | str) -> str | None:
+        """The goal id of a message that fails to decode, if one can be read (to address the rejection)."""
+        try:
+            obj = json.loads(data)
+            gid = obj.get("id") if isinstance(obj, dict) else None
+            return gid if isinstance(gid, str) and gid else None
+        except (UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+            return None
+
+
+@dataclass(frozen=True)
+class Status:
+    """The robot's state for one goal (``goal_id`` None: about no particular goal, e.g. undecodable)."""
+
+    goal_id: str | None
+    state: str
+    reason: str = ""
+    stamp_ns: int = field(default_factory=now_ns)
+    detail: dict = field(default_factory=dict)
+
+    @property
+    def is_ack(self) -> bool:
+        return self.state in ACKS
+
+    @property
+    def is_final(self) -> bool:
+        return self.state in FINAL
+
+    @property
+    def reason_code(self) -> str:
+        return self.reason.split(":", 1)[0].strip()
+
+    def encode(self) -> bytes:
+        return _dump({"type": "status", "v": VERSION, **asdict(self)})
+
+    @staticmethod
+    def decode(data: bytes | str) -> Status:
+        obj = _load(data, "status")
+        state = obj.get("state")
+        if state not in STATES:
+            raise MessageError(f"status: state must be one of {STATES}, got {state!r}")
+        gid = obj.get("goal_id")
+        if gid is not None and not isinstance(gid, str):
+            raise MessageError("status: goal_id must be a string or null")
+        detail = obj.get("detail", {})
+        if not isinstance(detail, dict):
+            raise MessageError("status: detail must be an object")
+        return Status(gid, state, str(obj.get("reason", "")), int(obj.get("stamp_ns", 0)), detail)
+
+
+@dataclass(frozen=True)
+class RobotPose:
+    """The robot base pose in the world frame."""
+
+    x: float
+    y: float
+    yaw: float
+    stamp_ns: int = field(default_factory=now_ns)
+    frame_id: str = "world"
+
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        return (self.x, self.y, self.yaw)
+
+    def encode(self) -> bytes:
+        return _dump({"type": "pose", "v": VERSION, **asdict(self)})
+
+    @staticmethod
+    def decode(data: bytes | str) -> RobotPose:
+        obj = _load(data, "pose")
+        p = RobotPose(
+            _num(obj, "x", "pose"), _num(obj, "y", "pose"), _num(obj, "yaw", "pose"), int(obj.get("stamp_ns", 0))
+        )
+        if not all(math.isfinite(v) for v in p.pose):
+            raise MessageError("pose: coordinates must be finite")
+        return p
+
+
+def dumps(obj: dict) -> bytes:
+    """JSON bytes of a plain dict (plan requests / replies, sim reset), compact and NaN-safe."""
+    return json.dumps(obj, separators=(",", ":"), default=float).encode()
+
+
+def loads(data: bytes | str, what: str) -> dict:
+    try:
+        obj = json.loads(data)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise MessageError(f"{what}: not JSON ({exc})") from None
+    if not isinstance(obj, dict):
+        raise MessageError(f"{what}: expected a JSON object")
+    return obj

@@ -1,0 +1,328 @@
+"""The two ends of the planner <-> robot link over zenoh (key layout: :mod:`execution.keys`).
+
+* :class:`PlannerLink` publishes goals (and the ROS 2 ``PoseStamped`` copy), listens to the robot's status,
+  pose and liveliness token, waits for the ack of a goal with a timeout and retries, then for its end;
+  it can also serve plans on the ``<ns>/planner/plan`` queryable.
+* :class:`RobotLink` subscribes to goals, publishes status and pose, declares the liveliness token and,
+  for a simulated robot, the ``sim/reset`` queryable.
+
+Zenoh calls the callbacks on its own threads: they only decode and hand over (queue / condition
+variable); all waiting is done by the caller with timeouts, so nothing here can hang.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+from execution.keys import Keys
+from execution.messages import ACKS, ENCODING, FINAL, Goal, MessageError, RobotPose, Status, dumps, loads
+
+log = logging.getLogger(__name__)
+
+
+class RobotOffline(RuntimeError):
+    """The robot's liveliness token went away."""
+
+
+@dataclass
+class _Received:
+    status: Status
+    t: float  # time.perf_counter() at reception
+
+
+class StatusBoard:
+    """Thread-safe store of the robot's statuses (per goal id), latest pose and liveliness."""
+
+    def __init__(self) -> None:
+        self._cv = threading.Condition()
+        self._by_goal: dict[str | None, list[_Received]] = defaultdict(list)
+        self.pose: RobotPose | None = None
+        self.pose_t = 0.0
+        self.alive: bool | None = None  # None: never heard of
+        self.alive_changes = 0
+        self.bad_messages = 0
+
+    def post(self, st: Status) -> None:
+        with self._cv:
+            self._by_goal[st.goal_id].append(_Received(st, time.perf_counter()))
+            self._cv.notify_all()
+
+    def set_pose(self, p: RobotPose) -> None:
+        with self._cv:
+            self.pose, self.pose_t = p, time.perf_counter()
+            self._cv.notify_all()
+
+    def set_alive(self, alive: bool) -> None:
+        with self._cv:
+            if alive != self.alive:
+                self.alive_changes += 1
+            self.alive = alive
+            self._cv.notify_all()
+
+    def history(self, goal_id: str | None) -> list[tuple[Status, float]]:
+        with self._cv:
+            return [(r.status, r.t) for r in self._by_goal.get(goal_id, [])]
+
+    def wait(self, goal_id: str | None, states: Iterable[str], timeout: float, fail_offline: bool = True):
+        """The first status of ``goal_id`` in ``states`` with its reception time, or None after ``timeout``.
+
+        Raises:
+            RobotOffline: if ``fail_offline`` and the robot's token is (or goes) away while waiting.
+        """
+        states = frozenset(states)
+        deadline = time.perf_counter() + max(0.0, timeout)
+        with self._cv:
+            while True:
+                for r in self._by_goal.get(goal_id, []):
+                    if r.status.state in states:
+                        return r.status, r.t
+                if fail_offline and self.alive is False:
+                    raise RobotOffline("robot liveliness token is gone")
+                left = deadline - time.perf_counter()
+                if left <= 0:
+                    return None
+                self._cv.wait(left)
+
+    def wait_alive(self, timeout: float) -> bool:
+        deadline = time.perf_counter() + timeout
+        with self._cv:
+            while not self.alive:
+                left = deadline - time.perf_counter()
+                if left <= 0:
+                    return False
+                self._cv.wait(left)
+            return True
+
+    def wait_pose(self, after: float, timeout: float) -> RobotPose | None:
+        """The latest pose received after ``after`` (perf_counter time), waiting up to ``timeout``."""
+        deadline = time.perf_counter() + timeout
+        with self._cv:
+            while self.pose is None or self.pose_t < after:
+                left = deadline - time.perf_counter()
+                if left <= 0:
+                    return None
+                self._cv.wait(left)
+            return self.pose
+
+
+@dataclass
+class AckResult:
+    """Outcome of :meth:`PlannerLink.send_goal`."""
+
+    status: Status | None  # accepted / rejected, None if no ack came
+    tries: int
+    ack_s: float | None  # from the (last) publication to the ack
+    reason: str = ""  # why there is no ack
+
+    @property
+    def accepted(self) -> bool:
+        return self.status is not None and self.status.state == "accepted"
+
+
+@dataclass
+class ResultWait:
+    status: Status | None  # the final status, None on timeout / robot gone
+    wait_s: float
+    reason: str = ""
+    progress: list[Status] = field(default_factory=list)
+
+
+class PlannerLink:
+    """Planner side of the link (see module doc). Close it (or use ``with``) before closing the session."""
+
+    def __init__(self, session, keys: Keys, publish_ros_goal: bool = True):
+        import zenoh
+
+        self.keys = keys
+        self.session = session
+        self.board = StatusBoard()
+        self._goal_pub = session.declare_publisher(keys.goal, encoding=zenoh.Encoding(ENCODING))
+        self._ros_pub = (
+            session.declare_publisher(keys.ros_goal_key, encoding=zenoh.Encoding.APPLICATION_CDR)
+            if publish_ros_goal
+            else None
+        )
+        self._subs = [
+            session.declare_subscriber(keys.status, self._on_status),
+            session.declare_subscriber(keys.pose, self._on_pose),
+            session.liveliness().declare_subscriber(keys.alive, self._on_alive, history=True),
+        ]
+        self._queryables: list = []
+        self.sent = 0
+
+    # ----------------------------------------------------------------------------- callbacks
+    def _on_status(self, sample) -> None:
+        try:
+            self.board.post(Status.decode(sample.payload.to_bytes()))
+        except MessageError as exc:
+            self.board.bad_messages += 1
+            log.warning("bad status message: %s", exc)
+
+    def _on_pose(self, sample) -> None:
+        try:
+            self.board.set_pose(RobotPose.decode(sample.payload.to_bytes()))
+        except MessageError as exc:
+            self.board.bad_messages += 1
+            log.warning("bad pose message: %s", exc)
+
+    def _on_alive(self, sample) -> None:
+        import zenoh
+
+        self.board.set_alive(sample.kind == zenoh.SampleKind.PUT)
+
+    # ----------------------------------------------------------------------------- robot
+    def wait_robot(self, timeout: float) -> bool:
+        """True once the robot's liveliness token is seen (within ``timeout`` s)."""
+        return self.board.wait_alive(timeout)
+
+    @property
+    def robot_alive(self) -> bool:
+        return bool(self.board.alive)
+
+    def publish_goal(self, goal: Goal) -> None:
+        self._goal_pub.put(goal.encode())
+        if self._ros_pub is not None:
+            from execution.ros2 import encode_pose_stamped
+
+            self._ros_pub.put(encode_pose_stamped(goal.pose, goal.stamp_ns))
+        self.sent += 1
+
+    def publish_raw_goal(self, payload: bytes) -> None:
+        """Publish bytes as they are on the goal key (tests: malformed goals)."""
+        self._goal_pub.put(payload)
+
+    def send_goal(self, goal: Goal, ack_timeout: float = 0.5, retries: int = 2) -> AckResult:
+        """Publish ``goal`` and wait for its ack (accepted / rejected); re-publish up to ``retries`` times.
+
+        The robot treats a repeated goal id as the same goal (it re-sends its ack), so retries are safe.
+        """
+        tries = 0
+        for _ in range(1 + max(0, retries)):
+            tries += 1
+            t0 = time.perf_counter()
+            self.publish_goal(goal)
+            try:
+                got = self.board.wait(goal.id, ACKS, ack_timeout)
+            except RobotOffline as exc:
+                return AckResult(None, tries, None, f"robot_offline: {exc}")
+            if got is not None:
+                st, t = got
+                return AckResult(st, tries, max(0.0, t - t0))
+        return AckResult(None, tries, None, f"ack_timeout: no ack in {tries} x {ack_timeout:.2f} s")
+
+    def wait_result(self, goal_id: str, timeout: float) -> ResultWait:
+        """Wait for the final status (succeeded / failed / rejected) of ``goal_id``."""
+        t0 = time.perf_counter()
+        try:
+            got = self.board.wait(goal_id, FINAL, timeout)
+            reason = "" if got else f"result_timeout: no final status in {timeout:.1f} s"
+        except RobotOffline as exc:
+            got, reason = None, f"robot_offline: {exc} while executing {goal_id}"
+        progress = [s for s, _ in self.board.history(goal_id)]
+        return ResultWait(got[0] if got else None, time.perf_counter() - t0, reason, progress)
+
+    # ----------------------------------------------------------------------------- plan service
+    def serve_plans(self, handler: Callable[[dict], dict]) -> None:
+        """Declare the ``<ns>/planner/plan`` queryable: request JSON -> ``handler`` -> reply JSON."""
+
+        def on_query(query) -> None:
+            try:
+                req = loads(query.payload.to_bytes(), "plan request") if query.payload else {}
+                query.reply(self.keys.plan, dumps(handler(req)))
+            except Exception as exc:  # noqa: BLE001 - any failure becomes an error reply, never a crash
+                query.reply_err(dumps({"error": f"{exc.__class__.__name__}: {exc}"}))
+
+        self._queryables.append(self.session.declare_queryable(self.keys.plan, on_query))
+
+    def close(self) -> None:
+        for ent in [*self._queryables, *self._subs, self._goal_pub, self._ros_pub]:
+            if ent is not None:
+                try:
+                    ent.undeclare()
+                except Exception:  # noqa: BLE001 - session may already be closed
+                    pass
+        self._queryables, self._subs = [], []
+
+    def __enter__(self) -> PlannerLink:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def query_json(session, key: str, request: dict, timeout: float = 2.0) -> dict:
+    """Send ``request`` to the queryable at ``key`` and return its first reply (JSON).
+
+    Raises:
+        TimeoutError: no reply within ``timeout``.
+        RuntimeError: the queryable replied with an error.
+    """
+    for reply in session.get(key, payload=dumps(request), timeout=timeout):
+        if reply.ok is not None:
+            return loads(reply.ok.payload.to_bytes(), f"reply from {key}")
+        err = reply.err.payload.to_bytes().decode(errors="replace")
+        raise RuntimeError(f"{key} replied with an error: {err}")
+    raise TimeoutError(f"no reply from {key} within {timeout:.1f} s")
+
+
+def request_plan(session, keys: Keys, request: dict | None = None, timeout: float = 5.0) -> dict:
+    """Ask the planner for a plan (``{"robot_pose": [x, y, yaw]}`` optional); returns the plan JSON."""
+    return query_json(session, keys.plan, request or {}, timeout)
+
+
+class RobotLink:
+    """Robot side of the link. ``on_goal(payload_bytes)`` and ``on_reset(query)`` run on zenoh threads."""
+
+    def __init__(
+        self,
+        session,
+        keys: Keys,
+        on_goal: Callable[[bytes], None],
+        on_reset: Callable[[object], None] | None = None,
+    ):
+        import zenoh
+
+        self.keys = keys
+        self.session = session
+        enc = zenoh.Encoding(ENCODING)
+        self._status_pub = session.declare_publisher(keys.status, encoding=enc)
+        self._pose_pub = session.declare_publisher(keys.pose, encoding=enc)
+        self._goal_sub = session.declare_subscriber(keys.goal, lambda s: on_goal(s.payload.to_bytes()))
+        self._reset_q = session.declare_queryable(keys.sim_reset, on_reset) if on_reset else None
+        # declared last: once the planner sees the token, the subscriber above is known too
+        self._token = session.liveliness().declare_token(keys.alive)
+        self._closed = False
+        self._lock = threading.Lock()
+
+    def publish_status(self, st: Status) -> None:
+        with self._lock:
+            if not self._closed:
+                self._status_pub.put(st.encode())
+
+    def publish_pose(self, p: RobotPose) -> None:
+        with self._lock:
+            if not self._closed:
+                self._pose_pub.put(p.encode())
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        for ent in (self._token, self._goal_sub, self._reset_q, self._status_pub, self._pose_pub):
+            if ent is not None:
+                try:
+                    ent.undeclare()
+                except Exception:  # noqa: BLE001
+                    pass
+
+    def __enter__(self) -> RobotLink:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
