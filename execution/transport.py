@@ -13,6 +13,7 @@ variable); all waiting is done by the caller with timeouts, so nothing here can 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import defaultdict
@@ -186,7 +187,7 @@ class PlannerLink:
 
     def publish_goal(self, goal: Goal) -> None:
         self._goal_pub.put(goal.encode())
-        if self._ros_pub is not None:
+        if self._ros_pub is not None and all(math.isfinite(v) for v in goal.pose):  # ROS gets sane goals only
             from execution.ros2 import encode_pose_stamped
 
             self._ros_pub.put(encode_pose_stamped(goal.pose, goal.stamp_ns))

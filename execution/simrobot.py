@@ -1,0 +1,223 @@
+"""The simulated robot behind the zenoh link: validates goals, drives (teleports), grasps with IK in pybullet.
+
+Per goal, in order (statuses on ``<ns>/<robot>/status``):
+
+1. decode (``rejected``, ``malformed: ...`` if it cannot be read; the goal id is kept when readable);
+2. a goal id seen before gets its earlier statuses again (the planner's retries are idempotent);
+3. validate against the loaded scene: finite, footprint inside the workspace, footprint clear of every
+   box (``rejected`` with ``not_finite`` / ``outside_workspace`` / ``in_collision`` / ``no_scene``);
+4. ``accepted`` (the ack), then ``navigating``: shortest collision-free path on the scene's costmap from the
+   current pose (``failed``, ``no_path`` if none), the base is teleported there (``drive_speed_m_s`` > 0:
+   it takes path / speed seconds, interruptible), the new pose is published;
+5. ``grasping``: :meth:`sim.world.SimWorld.check_pose` (top-down grasp IK + all contacts) ->
+   ``succeeded`` or ``failed`` (``ik_failed`` / ``grasp_collision``), with the path length, IK errors and
+   contacts in ``detail``.
+
+The scene comes over the ``<ns>/<robot>/sim/reset`` queryable (``{"scene": SceneState.to_dict()}``), which
+replies with the start pose. One worker thread does all of it, in arrival order; zenoh callbacks only
+enqueue. Start in-process with :class:`SimRobotServer` or as a process with ``vbm-robot --sim``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+
+import numpy as np
+
+from execution.keys import Keys
+from execution.messages import (
+    ACCEPTED,
+    FAILED,
+    GRASPING,
+    NAVIGATING,
+    REJECTED,
+    SUCCEEDED,
+    Goal,
+    MessageError,
+    RobotPose,
+    Status,
+    dumps,
+    loads,
+)
+from execution.transport import RobotLink
+from execution.validate import check_on_scene
+from mapping.workspace import DEFAULT_WORKSPACE, Workspace
+
+log = logging.getLogger(__name__)
+
+
+class SimRobotServer:
+    """The simulated robot (see module doc). ``start()`` it, ``stop()`` it (or use ``with``)."""
+
+    def __init__(
+        self,
+        session,
+        keys: Keys,
+        ws: Workspace = DEFAULT_WORKSPACE,
+        drive_speed_m_s: float = 0.0,
+        pose_period_s: float = 0.5,
+    ):
+        from sim.world import SimWorld
+
+        self.keys = keys
+        self.ws = ws
+        self.drive_speed = drive_speed_m_s
+        self.pose_period = pose_period_s
+        self.world = SimWorld()
+        self.scene = None
+        self.graph = None
+        self.pose: tuple[float, float, float] | None = None
+        self._seen: dict[str, list[Status]] = {}
+        self._q: queue.Queue = queue.Queue()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"sim-robot-{keys.robot}", daemon=True)
+        self.handled = 0
+        self.link = RobotLink(
+            session,
+            keys,
+            on_goal=lambda payload: self._q.put(("goal", payload)),
+            on_reset=lambda query: self._q.put(("reset", query)),
+        )
+
+    # ------------------------------------------------------------------------------ lifecycle
+    def start(self) -> SimRobotServer:
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop the worker, withdraw the liveliness token, close the pybullet world."""
+        self._stop.set()
+        self._q.put(("stop", None))
+        if self._thread.is_alive():
+            self._thread.join(timeout)
+        self.link.close()
+        if not self._thread.is_alive():
+            self.world.close()
+
+    def crash(self) -> None:
+        """Vanish without a word (as a killed process does): the token goes, no further status is sent."""
+        self.link.close()
+        self._stop.set()
+        self._q.put(("stop", None))
+
+    def __enter__(self) -> SimRobotServer:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------------------------ worker
+    def _run(self) -> None:
+        last_pose = 0.0
+        while not self._stop.is_set():
+            try:
+                kind, item = self._q.get(timeout=self.pose_period)
+            except queue.Empty:
+                kind, item = "tick", None
+            try:
+                if kind == "goal":
+                    self._goal(item)
+                    self.handled += 1
+                elif kind == "reset":
+                    self._reset(item)
+            except Exception:  # noqa: BLE001 - the robot must stay up; the planner times out on that goal
+                log.exception("sim robot: error while handling %s", kind)
+            if self.pose is not None and time.perf_counter() - last_pose >= self.pose_period:
+                self._publish_pose()
+                last_pose = time.perf_counter()
+
+    def _publish_pose(self) -> None:
+        if self.pose is not None:
+            self.link.publish_pose(RobotPose(*self.pose))
+
+    def _say(self, st: Status) -> None:
+        if st.goal_id is not None:
+            self._seen.setdefault(st.goal_id, []).append(st)
+        self.link.publish_status(st)
+
+    def _reset(self, query) -> None:
+        from sim.navigation import nav_graph
+        from sim.scene import SceneState
+
+        try:
+            req = loads(query.payload.to_bytes() if query.payload else b"", "sim reset")
+            scene = SceneState.from_dict(req["scene"])
+        except (MessageError, KeyError, TypeError, ValueError) as exc:
+            query.reply_err(dumps({"error": f"bad reset request: {exc}"}))
+            query.drop()
+            return
+        self.world.load(scene)
+        self.scene = scene
+        self.graph = nav_graph(scene, self.ws)
+        self.pose = tuple(float(v) for v in scene.robot)
+        self._seen.clear()
+        query.reply(self.keys.sim_reset, dumps({"ok": True, "pose": list(self.pose), "seed": scene.seed}))
+        query.drop()
+        self._publish_pose()
+
+    def _goal(self, payload: bytes) -> None:
+        try:
+            goal = Goal.decode(payload)
+        except MessageError as exc:
+            self._say(Status(Goal.peek_id(payload), REJECTED, f"malformed: {exc}"))
+            return
+        if goal.id in self._seen:  # a retry of a goal we know: say again what we said
+            for st in self._seen[goal.id]:
+                self.link.publish_status(st)
+            return
+        if self.scene is None:
+            self._say(Status(goal.id, REJECTED, "no_scene: reset the simulated robot with a scene first"))
+            return
+        reason = check_on_scene(goal.pose, self.scene, self.ws)
+        if reason:
+            self._say(Status(goal.id, REJECTED, reason))
+            return
+        self._say(Status(goal.id, ACCEPTED))
+        self._execute(goal)
+
+    def _execute(self, goal: Goal) -> None:
+        ws = self.ws
+        here = tuple(int(i) for i in ws.world_to_pix(np.array(self.pose[:2])))
+        there = tuple(int(i) for i in ws.world_to_pix(np.array(goal.pose[:2])))
+        length = float(self.graph.dijkstra(here)[there]) if ws.inside(np.array(there)) else math.inf
+        self._say(Status(goal.id, NAVIGATING, detail={"path_length_m": length}))
+        if not math.isfinite(length):
+            self._say(Status(goal.id, FAILED, "no_path: the goal cell is not reachable on the costmap"))
+            return
+        if self.drive_speed > 0 and self._stop.wait(length / self.drive_speed):
+            return  # stopped while driving: no final status (the planner times out / sees us go)
+        self.pose = tuple(float(v) for v in goal.pose)
+        self._publish_pose()
+        self._say(Status(goal.id, GRASPING, detail={"path_length_m": length}))
+        res = self.world.check_pose(goal.pose)
+        detail = {
+            "path_length_m": length,
+            "ik_ok": res["ik_ok"],
+            "collision_free": res["collision_free"],
+            "pos_err_m": res["pos_err_m"],
+            "orn_err_rad": res["orn_err_rad"],
+            "hits": res["hits"],
+        }
+        if res["ok"]:
+            self._say(Status(goal.id, SUCCEEDED, detail=detail))
+        elif not res["ik_ok"]:
+            self._say(Status(goal.id, FAILED, f"ik_failed: position error {res['pos_err_m']:.3f} m", detail=detail))
+        else:
+            self._say(Status(goal.id, FAILED, f"grasp_collision: contacts {res['hits']}", detail=detail))
+
+
+def reset_sim_robot(session, keys: Keys, scene, timeout: float = 5.0) -> tuple[float, float, float]:
+    """Load ``scene`` (a SceneState) into the simulated robot; returns its start pose.
+
+    Raises:
+        TimeoutError: no sim robot answered within ``timeout`` s.
+        RuntimeError: the robot refused the scene.
+    """
+    from execution.transport import query_json
+
+    reply = query_json(session, keys.sim_reset, {"scene": scene.to_dict()}, timeout)
+    return tuple(float(v) for v in reply["pose"])

@@ -1,0 +1,173 @@
+"""The simulated robot: goal validation with reasons, execution statuses, retries, and being killed mid-goal."""
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from execution.messages import ACCEPTED, FAILED, GRASPING, NAVIGATING, REJECTED, SUCCEEDED, Goal
+from execution.simrobot import SimRobotServer, reset_sim_robot
+from execution.testing import session_pair
+from execution.transport import PlannerLink
+from execution.zconfig import loopback_settings, open_session
+from sim.baselines import nbs
+from sim.config import SceneConfig
+from sim.scene import sample_scene
+
+SEED = 3
+
+
+@pytest.fixture(scope="module")
+def live():
+    """(scene, planner link, robot server, planner session) with the scene loaded into the robot."""
+    with session_pair() as (s, ps, rs):
+        robot = SimRobotServer(rs, s.keys).start()
+        pl = PlannerLink(ps, s.keys)
+        try:
+            assert pl.wait_robot(5.0)
+            scene = sample_scene(SceneConfig(), SEED)
+            for _ in range(50):  # the queryable declaration needs a moment to propagate
+                try:
+                    pose = reset_sim_robot(ps, s.keys, scene, timeout=0.5)
+                    break
+                except TimeoutError:
+                    time.sleep(0.05)
+            assert pose == scene.robot
+            yield scene, pl, robot, ps
+        finally:
+            pl.close()
+            robot.stop()
+
+
+def _states(pl, gid):
+    return [st.state for st, _ in pl.board.history(gid)]
+
+
+def test_valid_goal_runs_through_all_states(live):
+    scene, pl, robot, _ = live
+    choice = nbs(scene)
+    ack = pl.send_goal(Goal("ok-1", *choice.pose), ack_timeout=2.0)
+    assert ack.accepted
+    res = pl.wait_result("ok-1", 10.0)
+    assert res.status.state == SUCCEEDED, res.status
+    assert _states(pl, "ok-1") == [ACCEPTED, NAVIGATING, GRASPING, SUCCEEDED]
+    assert res.status.detail["path_length_m"] == pytest.approx(choice.path_length_m, abs=1e-9)
+    assert robot.pose == choice.pose
+    # a retry of the same id is answered from memory, not executed again
+    n = robot.handled
+    assert pl.send_goal(Goal("ok-1", *choice.pose), ack_timeout=2.0).accepted
+    assert robot.handled == n + 1 and robot.pose == choice.pose
+
+
+@pytest.mark.parametrize(
+    "gid, pose, code",
+    [
+        ("nan", (float("nan"), 0.0, 0.0), "not_finite"),
+        ("inf", (0.0, 0.0, float("inf")), "not_finite"),
+        ("out", (2.3, 0.0, 0.0), "outside_workspace"),
+        ("far", (50.0, -50.0, 0.0), "outside_workspace"),
+        ("table", None, "in_collision"),
+    ],
+)
+def test_bad_goals_are_rejected_with_a_reason(live, gid, pose, code):
+    scene, pl, _, _ = live
+    pose = pose or (scene.table.cx, scene.table.cy, 0.0)
+    ack = pl.send_goal(Goal(gid, *pose), ack_timeout=2.0)
+    assert ack.status.state == REJECTED and ack.status.reason_code == code, ack.status.reason
+
+
+def test_malformed_goals_are_rejected(live):
+    _, pl, _, _ = live
+    pl.publish_raw_goal(b'{"type": "goal", "id": "bad-x", "x": "one", "y": 0, "yaw": 0}')
+    got = pl.board.wait("bad-x", {REJECTED}, 2.0)
+    assert got and got[0].reason_code == "malformed" and "'x'" in got[0].reason
+    pl.publish_raw_goal(b"\x00\x01 not json")
+    got = pl.board.wait(None, {REJECTED}, 2.0)
+    assert got and got[0].reason.startswith("malformed: goal: not JSON")
+
+
+def test_unreachable_grasp_fails_after_driving(live):
+    scene, pl, _, _ = live
+    # a free, reachable pose far from the cube: accepted, driven to, then the IK fails
+    from execution.validate import check_on_scene
+    from mapping.workspace import DEFAULT_WORKSPACE as WS
+    from sim.navigation import cost_to_all
+
+    dist = cost_to_all(scene)
+    pose = next(
+        (float(x), float(y), 0.0)
+        for v in range(0, 160, 5)
+        for u in range(0, 160, 5)
+        for x, y in [WS.pix_to_world((v, u))]
+        if math.isfinite(dist[v, u])
+        and math.dist((x, y), scene.cube[:2]) > 2.0
+        and check_on_scene((x, y, 0.0), scene, WS) is None
+    )
+    ack = pl.send_goal(Goal("far-ik", *pose), ack_timeout=2.0)
+    assert ack.accepted, ack.status
+    res = pl.wait_result("far-ik", 10.0)
+    assert res.status.state == FAILED and res.status.reason_code == "ik_failed"
+    assert 0 < res.status.detail["path_length_m"] < math.inf
+
+
+def test_goal_before_any_scene_is_rejected():
+    with session_pair() as (s, ps, rs):
+        with SimRobotServer(rs, s.keys), PlannerLink(ps, s.keys) as pl:
+            assert pl.wait_robot(5.0)
+            ack = pl.send_goal(Goal("early", 0.0, 0.0, 0.0), ack_timeout=2.0)
+            assert ack.status.state == REJECTED and ack.status.reason_code == "no_scene"
+
+
+def test_robot_process_killed_mid_goal_planner_times_out():
+    """vbm-robot --sim as a process, driving slowly; SIGKILL while it drives: the planner returns quickly."""
+    s = loopback_settings()
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    with open_session(s, "planner") as ps, PlannerLink(ps, s.keys) as pl:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "execution.robot_cli", "--sim", "--endpoint", s.endpoint, "--drive-speed", "0.05"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            env=env,
+        )
+        try:
+            assert pl.wait_robot(30.0), "vbm-robot did not come online"
+            scene = sample_scene(SceneConfig(), SEED)
+            for _ in range(100):
+                try:
+                    reset_sim_robot(ps, s.keys, scene, timeout=0.5)
+                    break
+                except TimeoutError:
+                    time.sleep(0.05)
+            ack = pl.send_goal(Goal("doomed", *nbs(scene).pose), ack_timeout=2.0)
+            assert ack.accepted
+            assert pl.board.wait("doomed", {NAVIGATING}, 5.0)
+            os.kill(proc.pid, signal.SIGKILL)
+            t0 = time.perf_counter()
+            res = pl.wait_result("doomed", timeout=20.0)
+            assert res.status is None and res.reason.startswith("robot_offline"), res.reason
+            assert time.perf_counter() - t0 < 5.0
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            proc.wait(10)
+            proc.stderr.close()
+
+
+def test_robot_cli_errors_are_one_line(tmp_path):
+    from typer.testing import CliRunner
+
+    from execution.robot_cli import app
+
+    res = CliRunner().invoke(app, [])
+    assert res.exit_code == 2 and "only --sim" in res.output
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("zenoh:\n  endpoint: nowhere\n")
+    res = CliRunner().invoke(app, ["--sim", "--config", str(bad)])
+    assert res.exit_code == 2 and "error:" in res.output and "Traceback" not in res.output
+    bad.write_text("run:\n  ack_timeout_s: -1\n")
+    res = CliRunner().invoke(app, ["--sim", "--config", str(bad)])
+    assert res.exit_code == 2 and "ack_timeout_s" in res.output
