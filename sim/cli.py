@@ -83,7 +83,7 @@ def baselines_cmd(
     scenes: Annotated[int, typer.Option(min=1, help="number of scenes")] = 100,
     seed: Annotated[int, typer.Option(help="first scene seed")] = 0,
     json_out: Annotated[Path | None, typer.Option("--json", help="write the summary here")] = None,
-    plot: Annotated[Path | None, typer.Option(help="PNG of the first used scene with each method's choice")] = None,
+    plot: Annotated[Path | None, typer.Option(help="PNG of a scene with A_valid and each method's choice")] = None,
     no_astar: Annotated[bool, typer.Option("--no-astar", help="skip the (slow) A*-per-candidate NBS timing")] = False,
     config: ConfigOpt = None,
     quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
@@ -100,11 +100,13 @@ def baselines_cmd(
     typer.echo(format_table(summary))
     write_json(json_out, {**summary, "per_scene": records})
     if plot is not None and records:
-        _plot_first(plot, records[0], cfg)
+        # show the scene (of the first ten) where the methods differ most
+        rec = max(records[:10], key=lambda r: r["fbp"]["path_length_m"] - r["nbs"]["path_length_m"])
+        _plot_scene(plot, rec, cfg)
         typer.echo(f"wrote {plot}")
 
 
-def _plot_first(path: Path, rec: dict, cfg: SceneConfig) -> None:
+def _plot_scene(path: Path, rec: dict, cfg: SceneConfig) -> None:
     from sim.oracle import a_valid
     from sim.ortho import render_ortho
     from sim.plots import save_scene_plot
