@@ -185,13 +185,20 @@ class PlannerLink:
     def robot_alive(self) -> bool:
         return bool(self.board.alive)
 
-    def publish_goal(self, goal: Goal) -> None:
-        self._goal_pub.put(goal.encode())
+    def publish_goal(self, goal: Goal) -> float:
+        """Publish ``goal`` (and its ROS 2 copy); returns the ``perf_counter`` time of the goal's put."""
+        data = goal.encode()
+        ros = None
         if self._ros_pub is not None and all(math.isfinite(v) for v in goal.pose):  # ROS gets sane goals only
             from execution.ros2 import encode_pose_stamped
 
-            self._ros_pub.put(encode_pose_stamped(goal.pose, goal.stamp_ns))
+            ros = encode_pose_stamped(goal.pose, goal.stamp_ns)
+        t0 = time.perf_counter()
+        self._goal_pub.put(data)
+        if ros is not None:
+            self._ros_pub.put(ros)
         self.sent += 1
+        return t0
 
     def publish_raw_goal(self, payload: bytes) -> None:
         """Publish bytes as they are on the goal key (tests: malformed goals)."""
@@ -205,8 +212,7 @@ class PlannerLink:
         tries = 0
         for _ in range(1 + max(0, retries)):
             tries += 1
-            t0 = time.perf_counter()
-            self.publish_goal(goal)
+            t0 = self.publish_goal(goal)
             try:
                 got = self.board.wait(goal.id, ACKS, ack_timeout)
             except RobotOffline as exc:
@@ -267,6 +273,8 @@ def query_json(session, key: str, request: dict, timeout: float = 2.0) -> dict:
         if reply.ok is not None:
             return loads(reply.ok.payload.to_bytes(), f"reply from {key}")
         err = reply.err.payload.to_bytes().decode(errors="replace")
+        if err.strip().lower() == "timeout":  # zenoh's own reply when the query times out
+            break
         raise RuntimeError(f"{key} replied with an error: {err}")
     raise TimeoutError(f"no reply from {key} within {timeout:.1f} s")
 

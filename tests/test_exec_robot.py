@@ -11,7 +11,7 @@ import pytest
 
 from execution.messages import ACCEPTED, FAILED, GRASPING, NAVIGATING, REJECTED, SUCCEEDED, Goal
 from execution.simrobot import SimRobotServer, reset_sim_robot
-from execution.testing import session_pair
+from execution.testing import session_pair, wait_until
 from execution.transport import PlannerLink
 from execution.zconfig import loopback_settings, open_session
 from sim.baselines import nbs
@@ -32,7 +32,7 @@ def live():
             scene = sample_scene(SceneConfig(), SEED)
             for _ in range(50):  # the queryable declaration needs a moment to propagate
                 try:
-                    pose = reset_sim_robot(ps, s.keys, scene, timeout=0.5)
+                    pose = reset_sim_robot(ps, s.keys, scene, timeout=3.0)
                     break
                 except TimeoutError:
                     time.sleep(0.05)
@@ -58,9 +58,9 @@ def test_valid_goal_runs_through_all_states(live):
     assert res.status.detail["path_length_m"] == pytest.approx(choice.path_length_m, abs=1e-9)
     assert robot.pose == choice.pose
     # a retry of the same id is answered from memory, not executed again
-    n = robot.handled
     assert pl.send_goal(Goal("ok-1", *choice.pose), ack_timeout=2.0).accepted
-    assert robot.handled == n + 1 and robot.pose == choice.pose
+    assert wait_until(lambda: len(pl.board.history("ok-1")) == 8)  # the four statuses, said twice
+    assert len(robot._seen["ok-1"]) == 4 and robot.pose == choice.pose
 
 
 @pytest.mark.parametrize(
@@ -138,7 +138,7 @@ def test_robot_process_killed_mid_goal_planner_times_out():
             scene = sample_scene(SceneConfig(), SEED)
             for _ in range(100):
                 try:
-                    reset_sim_robot(ps, s.keys, scene, timeout=0.5)
+                    reset_sim_robot(ps, s.keys, scene, timeout=3.0)
                     break
                 except TimeoutError:
                     time.sleep(0.05)

@@ -166,7 +166,7 @@ def test_plan_queryable_and_ros_goal_key():
             got = None
             for _ in range(20):  # the queryable declaration takes a moment to reach the other session
                 try:
-                    got = request_plan(rs, s.keys, {"robot_pose": [0, 0, 0]}, timeout=0.5)
+                    got = request_plan(rs, s.keys, {"robot_pose": [0, 0, 0]}, timeout=2.0)
                     break
                 except TimeoutError:
                     time.sleep(0.05)

@@ -1,0 +1,299 @@
+"""MCAP recording of everything the live loop sees and decides, with the foxglove well-known schemas.
+
+Channels (protobuf, ``foxglove.*`` schemas, open in Foxglove; frames ``world``, ``base_link``, ``ortho``):
+
+======================================  =========================  ===========================================
+topic                                   schema                     what
+======================================  =========================  ===========================================
+``/ortho/rgb``                          foxglove.RawImage rgb8     the ortho colour image (row 0 = +y edge)
+``/ortho/height``                       foxglove.RawImage 32FC1    heights in metres (exact float32)
+``/ortho/known``                        foxglove.RawImage mono8    255 where observed
+``/ortho/grid``                         foxglove.Grid              the height map in 3D (``world`` frame)
+``/plan/candidates``                    foxglove.PosesInFrame      ranked candidates (best first)
+``/plan/chosen``                        foxglove.PoseInFrame       the first candidate
+``/robot/goal``                         foxglove.PoseInFrame       each goal sent
+``/robot/pose``                         foxglove.PoseInFrame       the robot's pose
+``/tf``                                 foxglove.FrameTransform    world -> base_link, world -> cameras
+``/cams/<name>/color``, ``.../depth``   foxglove.RawImage          camera frames (rgb8, 32FC1 metres)
+``/cams/<name>/calibration``            foxglove.CameraCalibration intrinsics (frame ``cam_<name>``)
+======================================  =========================  ===========================================
+
+JSON channels (``json`` encoding, jsonschema): ``/vbm/config`` (config and versions, also as MCAP metadata
+records ``config`` and ``versions``), ``/vbm/episode`` (episode start: seed, scene), ``/vbm/plan_inputs``
+(what the planner consumed besides the images: robot pose, scene, planner), ``/vbm/decision`` (the plan,
+exact), ``/vbm/goal``, ``/vbm/status``, ``/vbm/outcome``.
+
+Chunked (256 KiB) and zstd-compressed. Every episode ends with a flush (the open chunk is written out and
+the file flushed), so a crash loses at most the episode in progress: the file without its summary still
+reads sequentially (``vbm-replay`` says where it stopped).
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+FRAME_WORLD = "world"
+FRAME_BASE = "base_link"
+FRAME_ORTHO = "ortho"
+JSON_SCHEMA = json.dumps({"type": "object"}).encode()
+
+
+def versions() -> dict[str, str]:
+    """Versions of the stack and the libraries whose behaviour the recording depends on."""
+    import platform
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python": platform.python_version(), "machine": platform.machine()}
+    for pkg in ("vbm-stack", "numpy", "scipy", "pybullet", "eclipse-zenoh", "mcap", "foxglove-schemas-protobuf"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = "absent"
+    return out
+
+
+def _ts(t_ns: int, msg_ts) -> None:
+    msg_ts.seconds = int(t_ns // 1_000_000_000)
+    msg_ts.nanos = int(t_ns % 1_000_000_000)
+
+
+def _yaw_quat(q, yaw: float) -> None:
+    q.x, q.y, q.z, q.w = 0.0, 0.0, float(np.sin(yaw / 2)), float(np.cos(yaw / 2))
+
+
+class NullRecorder:
+    """Records nothing (the loop's default)."""
+
+    path = None
+
+    def __getattr__(self, name):
+        return lambda *a, **k: None
+
+
+class McapRecorder:
+    """Write an MCAP file (see module doc). Thread-safe; ``close()`` writes the summary and footer."""
+
+    def __init__(self, path: Path | str, config: dict, chunk_size: int = 256 * 1024):
+        from mcap.writer import CompressionType, Writer
+
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        self._w = Writer(self._f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._w.start(profile="", library="vbm-stack logs.recorder")
+        self._lock = threading.Lock()
+        self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        self._closed = False
+        self.messages = 0
+        vers = versions()
+        self._w.add_metadata("config", {"json": json.dumps(config, default=str)})
+        self._w.add_metadata("versions", vers)
+        self.json("/vbm/config", {"config": config, "versions": vers})
+        self.flush()
+
+    # ------------------------------------------------------------------------------ low level
+    def _channel(self, topic: str, kind: str, cls=None) -> int:
+        if topic in self._channels:
+            return self._channels[topic]
+        if kind == "json":
+            sid = self._schemas.get("json")
+            if sid is None:
+                sid = self._schemas["json"] = self._w.register_schema("vbm.Json", "jsonschema", JSON_SCHEMA)
+            cid = self._w.register_channel(topic, "json", sid)
+        else:
+            from mcap_protobuf.schema import register_schema
+
+            name = cls.DESCRIPTOR.full_name
+            sid = self._schemas.get(name)
+            if sid is None:
+                sid = self._schemas[name] = register_schema(self._w, cls)
+            cid = self._w.register_channel(topic, "protobuf", sid)
+        self._channels[topic] = cid
+        return cid
+
+    def _add(self, cid: int, data: bytes, t_ns: int | None) -> None:
+        t_ns = time.time_ns() if t_ns is None else int(t_ns)
+        self._w.add_message(cid, log_time=t_ns, data=data, publish_time=t_ns)
+        self.messages += 1
+
+    def proto(self, topic: str, msg, t_ns: int | None = None) -> None:
+        with self._lock:
+            if not self._closed:
+                self._add(self._channel(topic, "proto", type(msg)), msg.SerializeToString(), t_ns)
+
+    def json(self, topic: str, obj: dict, t_ns: int | None = None) -> None:
+        with self._lock:
+            if not self._closed:
+                data = json.dumps(obj, separators=(",", ":"), default=float).encode()
+                self._add(self._channel(topic, "json"), data, t_ns)
+
+    def flush(self) -> None:
+        """Write the open chunk out and flush the file (what a crash after this point keeps)."""
+        with self._lock:
+            if not self._closed:
+                self._w.flush()
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            try:
+                self._w.finish()
+            finally:
+                self._f.close()
+
+    def __enter__(self) -> McapRecorder:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------------------ foxglove builders
+    def image(self, topic: str, img: np.ndarray, encoding: str, frame_id: str, t_ns: int) -> None:
+        from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+
+        img = np.ascontiguousarray(img)
+        msg = RawImage(frame_id=frame_id, width=int(img.shape[1]), height=int(img.shape[0]), encoding=encoding)
+        _ts(t_ns, msg.timestamp)
+        msg.step = int(img.strides[0])
+        msg.data = img.astype(img.dtype.newbyteorder("<"), copy=False).tobytes()
+        self.proto(topic, msg, t_ns)
+
+    def pose(self, topic: str, pose, t_ns: int, frame_id: str = FRAME_WORLD) -> None:
+        from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+
+        msg = PoseInFrame(frame_id=frame_id)
+        _ts(t_ns, msg.timestamp)
+        msg.pose.position.x, msg.pose.position.y = float(pose[0]), float(pose[1])
+        _yaw_quat(msg.pose.orientation, float(pose[2]))
+        self.proto(topic, msg, t_ns)
+
+    def poses(self, topic: str, poses, t_ns: int, frame_id: str = FRAME_WORLD) -> None:
+        from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
+
+        msg = PosesInFrame(frame_id=frame_id)
+        _ts(t_ns, msg.timestamp)
+        for p in poses:
+            q = msg.poses.add()
+            q.position.x, q.position.y = float(p[0]), float(p[1])
+            _yaw_quat(q.orientation, float(p[2]))
+        self.proto(topic, msg, t_ns)
+
+    def transform(self, parent: str, child: str, T: np.ndarray, t_ns: int) -> None:
+        """4x4 ``T_parent_child`` on ``/tf``."""
+        from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+        from scipy.spatial.transform import Rotation
+
+        T = np.asarray(T, dtype=np.float64)
+        msg = FrameTransform(parent_frame_id=parent, child_frame_id=child)
+        _ts(t_ns, msg.timestamp)
+        msg.translation.x, msg.translation.y, msg.translation.z = (float(v) for v in T[:3, 3])
+        qx, qy, qz, qw = Rotation.from_matrix(T[:3, :3]).as_quat()
+        msg.rotation.x, msg.rotation.y, msg.rotation.z, msg.rotation.w = float(qx), float(qy), float(qz), float(qw)
+        self.proto("/tf", msg, t_ns)
+
+    def base_transform(self, pose, t_ns: int) -> None:
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        T = np.array([[c, -s, 0, pose[0]], [s, c, 0, pose[1]], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=np.float64)
+        self.transform(FRAME_WORLD, FRAME_BASE, T, t_ns)
+
+    def grid(self, om, t_ns: int) -> None:
+        from foxglove_schemas_protobuf.Grid_pb2 import Grid
+        from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
+
+        ws = om.workspace
+        h = np.ascontiguousarray(om.height[::-1], dtype="<f4")  # grid row 0 at y_min
+        msg = Grid(frame_id=FRAME_WORLD, column_count=ws.width, row_stride=4 * ws.width, cell_stride=4)
+        _ts(t_ns, msg.timestamp)
+        msg.pose.position.x, msg.pose.position.y = ws.x_min, ws.y_min
+        msg.pose.orientation.w = 1.0
+        msg.cell_size.x = msg.cell_size.y = ws.pixel
+        msg.fields.append(PackedElementField(name="height", offset=0, type=PackedElementField.FLOAT32))
+        msg.data = h.tobytes()
+        self.proto("/ortho/grid", msg, t_ns)
+
+    def camera_frame(self, frame: dict, t_ns: int) -> None:
+        """One RGB-D frame: ``{"camera", "rgb" (H,W,3 uint8), "depth" (H,W float32 m), "K" (3x3),
+        "T_world_camera" (4x4)}``."""
+        from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+
+        name = frame["camera"]
+        cam = f"cam_{name}"
+        stamp = int(frame.get("stamp_ns", t_ns))
+        self.image(f"/cams/{name}/color", frame["rgb"], "rgb8", cam, stamp)
+        self.image(f"/cams/{name}/depth", np.asarray(frame["depth"], dtype=np.float32), "32FC1", cam, stamp)
+        K = np.asarray(frame["K"], dtype=np.float64)
+        h, w = np.asarray(frame["depth"]).shape[:2]
+        cal = CameraCalibration(frame_id=cam, width=int(w), height=int(h), distortion_model="plumb_bob")
+        _ts(stamp, cal.timestamp)
+        cal.D.extend([0.0] * 5)
+        cal.K.extend(K.reshape(-1).tolist())
+        cal.R.extend(np.eye(3).reshape(-1).tolist())
+        P = np.zeros((3, 4))
+        P[:, :3] = K
+        cal.P.extend(P.reshape(-1).tolist())
+        self.proto(f"/cams/{name}/calibration", cal, stamp)
+        if "T_world_camera" in frame:
+            self.transform(FRAME_WORLD, cam, frame["T_world_camera"], stamp)
+
+    # ------------------------------------------------------------------------------ loop events
+    def episode_start(self, episode: int, seed: int | None, scene) -> None:
+        self.json(
+            "/vbm/episode",
+            {"episode": episode, "seed": seed, "scene": scene.to_dict() if scene is not None else None},
+        )
+
+    def map_frame(self, episode: int, frame, t_ns: int) -> None:
+        om = frame.ortho
+        for f in frame.frames:
+            self.camera_frame(f, t_ns)
+        self.image("/ortho/rgb", om.rgb, "rgb8", FRAME_ORTHO, t_ns)
+        self.image("/ortho/height", om.height.astype(np.float32), "32FC1", FRAME_ORTHO, t_ns)
+        self.image("/ortho/known", om.known.astype(np.uint8) * 255, "mono8", FRAME_ORTHO, t_ns)
+        self.grid(om, t_ns)
+
+    def plan(self, episode: int, inputs, plan, planner, n: int, ortho_t_ns: int, source: str) -> None:
+        t = time.time_ns()
+        self.json(
+            "/vbm/plan_inputs",
+            {
+                "episode": episode,
+                "ortho_stamp_ns": ortho_t_ns,
+                "map_source": source,
+                "workspace": inputs.ortho.workspace.model_dump(),
+                "robot_pose": [float(v) for v in inputs.robot_pose],
+                "scene": inputs.scene.to_dict() if inputs.scene is not None else None,
+                "planner": planner.name,
+                "planner_label": planner.label,
+                "n_candidates": n,
+            },
+            t,
+        )
+        self.json("/vbm/decision", {"episode": episode, **plan.decision(), "time_s": plan.time_s}, t)
+        self.poses("/plan/candidates", plan.poses, t)
+        if plan.chosen is not None:
+            self.pose("/plan/chosen", plan.chosen, t)
+
+    def goal(self, goal) -> None:
+        t = time.time_ns()
+        self.json("/vbm/goal", json.loads(goal.encode()), t)
+        self.pose("/robot/goal", goal.pose, t)
+
+    def status(self, st, t_ns: int | None = None) -> None:
+        self.json("/vbm/status", json.loads(st.encode()), t_ns)
+
+    def robot_pose(self, pose, t_ns: int | None = None) -> None:
+        t = time.time_ns() if t_ns is None else t_ns
+        self.pose("/robot/pose", pose, t)
+        self.base_transform(pose, t)
+
+    def outcome(self, record: dict) -> None:
+        self.json("/vbm/outcome", record)
+        self.flush()

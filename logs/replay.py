@@ -1,0 +1,227 @@
+"""Offline replay of an MCAP recording: re-run the planner on the recorded inputs, compare every decision.
+
+The file is read sequentially (no index needed), so a recording whose writer crashed (no summary, or a
+torn last chunk) is replayed up to the last whole chunk, and the report says where reading stopped.
+
+Inputs per decision (see :mod:`logs.recorder`): ``/vbm/plan_inputs`` (robot pose, scene, planner, workspace)
+and the ortho images with that stamp (``/ortho/rgb``, ``/ortho/height``, ``/ortho/known``, exact). For the
+``sim-ortho`` map source the recorded ortho map *is* the source's output, so replay starts at planning;
+a map source that records camera frames will re-run mapping from them here (via its registered replayer).
+A decision matches when the method, the candidate count and every candidate's pose, grid index and score
+are equal (exact float equality).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+MAGIC = b"\x89MCAP0\r\n"
+
+
+class ReplayError(RuntimeError):
+    """The file cannot be replayed at all (missing, not MCAP, nothing readable); the text says why."""
+
+
+@dataclass
+class Recording:
+    """What :func:`read_recording` found."""
+
+    path: Path
+    config: dict | None = None
+    versions: dict | None = None
+    inputs: dict[int, dict] = field(default_factory=dict)  # episode -> plan_inputs JSON
+    decisions: dict[int, dict] = field(default_factory=dict)  # episode -> decision JSON
+    outcomes: dict[int, dict] = field(default_factory=dict)
+    images: dict[tuple[str, int], np.ndarray] = field(default_factory=dict)  # (topic, stamp_ns) -> array
+    topics: dict[str, int] = field(default_factory=dict)  # message counts
+    messages: int = 0
+    complete: bool = False  # footer reached
+    stopped: str | None = None  # why reading stopped early
+
+
+def _decode_image(data: bytes) -> tuple[np.ndarray, int]:
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+
+    m = RawImage.FromString(data)
+    dtype, ch = {"rgb8": ("u1", 3), "mono8": ("u1", 1), "32FC1": ("<f4", 1)}[m.encoding]
+    arr = np.frombuffer(m.data, dtype=dtype)
+    row = m.step // np.dtype(dtype).itemsize
+    arr = arr.reshape(m.height, row)[:, : m.width * ch].reshape(
+        (m.height, m.width, ch) if ch > 1 else (m.height, m.width)
+    )
+    return arr.copy(), m.timestamp.seconds * 1_000_000_000 + m.timestamp.nanos
+
+
+IMAGE_TOPICS = ("/ortho/rgb", "/ortho/height", "/ortho/known")
+
+
+def read_recording(path: Path | str) -> Recording:
+    """Read a recording sequentially; never raises on a torn file (see :attr:`Recording.stopped`).
+
+    Raises:
+        ReplayError: the file is missing, empty, or not an MCAP file.
+    """
+    from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+
+    path = Path(path)
+    if not path.is_file():
+        raise ReplayError(f"{path}: no such file")
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(len(MAGIC))
+    if len(head) < len(MAGIC) or head != MAGIC:
+        raise ReplayError(f"{path}: not an MCAP file ({size} bytes, no MCAP magic at the start)")
+    rec = Recording(path)
+    channels: dict[int, Channel] = {}
+    schemas: dict[int, Schema] = {}
+    with open(path, "rb") as f:
+        reader = StreamReader(f, validate_crcs=True, record_size_limit=size + 1)
+        try:
+            for r in reader.records:
+                if isinstance(r, Schema):
+                    schemas[r.id] = r
+                elif isinstance(r, Channel):
+                    channels[r.id] = r
+                elif isinstance(r, Metadata):
+                    if r.name == "config":
+                        rec.config = json.loads(r.metadata.get("json", "null"))
+                    elif r.name == "versions":
+                        rec.versions = dict(r.metadata)
+                elif isinstance(r, Message):
+                    ch = channels.get(r.channel_id)
+                    if ch is None:
+                        continue
+                    rec.messages += 1
+                    rec.topics[ch.topic] = rec.topics.get(ch.topic, 0) + 1
+                    _take(rec, ch.topic, r.data)
+                elif isinstance(r, Footer):
+                    rec.complete = True
+                elif isinstance(r, Chunk):  # not emitted (emit_chunks=False); kept for clarity
+                    pass
+        except Exception as exc:  # noqa: BLE001 - a torn or corrupt file: keep what was read, say where
+            from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
+
+            where = f"after {rec.messages} messages (near byte {f.tell()} of {size})"
+            if isinstance(exc, EndOfFile):
+                rec.stopped = f"the file ends without a footer (recorder did not finish, or file cut), stopped {where}"
+            elif isinstance(exc, RecordLengthLimitExceeded):
+                rec.stopped = f"file truncated inside a record, stopped {where}"
+            else:
+                rec.stopped = f"corrupt data, stopped {where}: {exc.__class__.__name__}: {exc}"
+    if rec.messages == 0 and rec.stopped:
+        raise ReplayError(f"{path}: nothing readable ({rec.stopped})")
+    if not rec.complete and rec.stopped is None:
+        rec.stopped = "the file ends without a footer (the recorder did not finish)"
+    return rec
+
+
+def _take(rec: Recording, topic: str, data: bytes) -> None:
+    if topic in IMAGE_TOPICS:
+        arr, stamp = _decode_image(data)
+        rec.images[(topic, stamp)] = arr
+    elif topic == "/vbm/plan_inputs":
+        d = json.loads(data)
+        rec.inputs[int(d["episode"])] = d
+    elif topic == "/vbm/decision":
+        d = json.loads(data)
+        rec.decisions[int(d["episode"])] = d
+    elif topic == "/vbm/outcome":
+        d = json.loads(data)
+        rec.outcomes[int(d["episode"])] = d
+
+
+def plan_inputs(rec: Recording, episode: int):
+    """Rebuild the :class:`execution.pipeline.PlanInputs` of one recorded decision (exact)."""
+    from execution.pipeline import PlanInputs
+    from mapping.orthomap import OrthoMap
+    from mapping.workspace import Workspace
+    from sim.scene import SceneState
+
+    d = rec.inputs[episode]
+    stamp = int(d["ortho_stamp_ns"])
+    try:
+        rgb = rec.images[("/ortho/rgb", stamp)]
+        height = rec.images[("/ortho/height", stamp)]
+        known = rec.images[("/ortho/known", stamp)] > 0
+    except KeyError as exc:
+        raise ReplayError(f"episode {episode}: ortho image {exc.args[0][0]} at stamp {stamp} is missing") from None
+    om = OrthoMap(rgb=rgb, height=height, known=known, workspace=Workspace(**d["workspace"]))
+    scene = SceneState.from_dict(d["scene"]) if d.get("scene") else None
+    return PlanInputs(om, tuple(float(v) for v in d["robot_pose"]), scene)
+
+
+def compare(recorded: dict, replayed: dict) -> list[str]:
+    """Differences between two decisions (empty: identical)."""
+    diffs = []
+    for key in ("method", "n_valid"):
+        if recorded.get(key) != replayed.get(key):
+            diffs.append(f"{key}: recorded {recorded.get(key)!r}, replayed {replayed.get(key)!r}")
+    for key in ("poses", "kvu", "scores"):
+        a, b = recorded.get(key, []), replayed.get(key, [])
+        if len(a) != len(b):
+            diffs.append(f"{key}: recorded {len(a)} entries, replayed {len(b)}")
+            continue
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            if x != y:
+                diffs.append(f"{key}[{i}]: recorded {x}, replayed {y}")
+                break
+    return diffs
+
+
+def replay(path: Path | str, planners: dict | None = None) -> dict:
+    """Re-plan every recorded decision and compare (see module doc). Returns the report dict.
+
+    Args:
+        planners: name -> planner instance to use (default: :func:`execution.pipeline.make_planner`).
+    """
+    from execution.pipeline import make_planner
+
+    rec = read_recording(path)
+    planners = dict(planners or {})
+    results = []
+    for ep in sorted(rec.decisions):
+        recorded = rec.decisions[ep]
+        item = {"episode": ep, "match": False}
+        if ep not in rec.inputs:
+            item["error"] = "the decision's inputs are missing"
+            results.append(item)
+            continue
+        d = rec.inputs[ep]
+        try:
+            inputs = plan_inputs(rec, ep)
+            name = d["planner"]
+            if name not in planners:
+                from mapping.workspace import Workspace
+
+                planners[name] = make_planner(name, Workspace(**d["workspace"]))
+            plan = planners[name].plan(inputs, int(d["n_candidates"]))
+        except (ReplayError, ValueError, KeyError) as exc:
+            item["error"] = str(exc)
+            results.append(item)
+            continue
+        diffs = compare(recorded, plan.decision())
+        item.update(match=not diffs, diffs=diffs[:5], chosen=plan.chosen, planner=d.get("planner_label", name))
+        results.append(item)
+    n = len(results)
+    matched = sum(r["match"] for r in results)
+    incomplete = sorted(set(rec.inputs) - set(rec.decisions))
+    return {
+        "file": str(rec.path),
+        "complete": rec.complete,
+        "stopped": rec.stopped,
+        "messages": rec.messages,
+        "topics": rec.topics,
+        "decisions": n,
+        "matched": matched,
+        "reproduction_rate": matched / n if n else None,
+        "episodes_without_decision": incomplete,
+        "outcomes": {str(k): v.get("outcome") for k, v in sorted(rec.outcomes.items())},
+        "map_source": (rec.config or {}).get("map_source"),
+        "map_replay": "recorded ortho map (the sim-ortho source has no earlier stage to re-run)",
+        "results": results,
+    }

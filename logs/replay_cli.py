@@ -1,0 +1,64 @@
+"""``vbm-replay FILE.mcap [--check] [--json FILE]``: re-run planning from a recording and compare decisions."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+app = typer.Typer(add_completion=False)
+
+
+@app.command()
+def replay_cmd(
+    file: Annotated[Path, typer.Argument(help="an MCAP file written by vbm-run --record")],
+    check: Annotated[bool, typer.Option(help="exit 1 on any difference or unreadable part")] = False,
+    json_out: Annotated[Path | None, typer.Option("--json", help="write the report here")] = None,
+) -> None:
+    """Replay every decision of a recording with the recorded inputs; decisions must match exactly.
+
+    Example: vbm-replay out/demo.mcap --check
+    """
+    from logs.replay import ReplayError, replay
+
+    try:
+        rep = replay(file)
+    except ReplayError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    for r in rep["results"]:
+        if r["match"]:
+            typer.echo(f"episode {r['episode']:>3}: match ({r.get('planner')}, chosen {_fmt(r.get('chosen'))})")
+        else:
+            why = r.get("error") or "; ".join(r.get("diffs", []))
+            typer.echo(f"episode {r['episode']:>3}: DIFFERENT: {why}")
+    rate = rep["reproduction_rate"]
+    typer.echo(
+        f"{rep['matched']}/{rep['decisions']} decisions reproduced"
+        + ("" if rate is None else f" ({100 * rate:.1f} %)")
+        + f"; {rep['messages']} messages; map: {rep['map_replay']}"
+    )
+    if rep["stopped"]:
+        typer.echo(f"warning: {rep['stopped']}; replayed what was readable", err=True)
+    if rep["episodes_without_decision"]:
+        typer.echo(f"warning: episodes {rep['episodes_without_decision']} have inputs but no decision", err=True)
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(rep, indent=1, default=float))
+        typer.echo(f"wrote {json_out}")
+    if check and (rep["matched"] != rep["decisions"] or rep["decisions"] == 0 or rep["stopped"]):
+        raise typer.Exit(1)
+
+
+def _fmt(p) -> str:
+    return "-" if p is None else "(" + ", ".join(f"{v:.3f}" for v in p) + ")"
+
+
+def main() -> None:
+    app(prog_name="vbm-replay")
+
+
+if __name__ == "__main__":
+    main()

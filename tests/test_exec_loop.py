@@ -1,0 +1,138 @@
+"""The live loop: planner ranking, vbm-run end to end, faults (robot dies mid-goal, no robot), plan queryable."""
+
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from execution.loop import LiveLoop, LoopError
+from execution.pipeline import MapSource, NbsTruthPlanner, PlanInputs, Planner, SimOrthoSource, make_planner
+from execution.settings import RunSettings
+from execution.simrobot import SimRobotServer
+from execution.testing import session_pair
+from execution.transport import PlannerLink, request_plan
+from execution.zconfig import loopback_settings, open_session
+from logs.recorder import McapRecorder
+from logs.replay import read_recording
+from sim.baselines import nbs
+from sim.config import SceneConfig
+from sim.ortho import render_ortho
+from sim.scene import sample_scene
+
+
+def test_planner_ranking_starts_with_the_nbs_baseline(world):
+    planner = make_planner("nbs")
+    assert isinstance(planner, Planner) and planner.label == "nbs (true state)"
+    for seed in range(4):
+        sc = sample_scene(SceneConfig(), seed)
+        world.load(sc)
+        plan = planner.plan(PlanInputs(render_ortho(world), sc.robot, sc), 10)
+        ref = nbs(sc)
+        assert tuple(plan.kvu[0]) == ref.kvu and plan.chosen == ref.pose
+        assert plan.scores[0] == pytest.approx(ref.path_length_m, abs=1e-9)
+        assert (np.diff(plan.scores) >= -1e-9).all() and len(plan.poses) == 10
+        again = planner.plan(PlanInputs(render_ortho(world), sc.robot, sc), 10)
+        assert again.decision() == plan.decision()  # deterministic
+    with pytest.raises(ValueError, match="not available"):
+        make_planner("nope")
+
+
+def test_vbm_run_end_to_end(tmp_path):
+    from execution.run_cli import app
+
+    out = tmp_path / "r.json"
+    args = ["--episodes", "2", "--seed", "0", "--record", str(tmp_path / "r.mcap"), "--json", str(out)]
+    res = CliRunner().invoke(app, [*args, "--plot", str(tmp_path / "r.png")])
+    assert res.exit_code == 0, res.output
+    assert "planner: nbs (true state)" in res.output and "episode   1 seed    1" in res.output
+    data = json.loads(out.read_text())
+    assert {"episodes", "success_rate", "latency_s", "goals_acked", "planner", "map_source"} <= set(data)
+    assert len(data["episodes"]) == 2 and data["success_rate"] == 1.0 and data["goals_acked"] == 2
+    for stage in ("map", "plan", "e2e", "ack", "execute"):
+        assert data["latency_s"][stage]["n"] == 2
+    assert (tmp_path / "r.png").stat().st_size > 20_000
+    rec = read_recording(tmp_path / "r.mcap")
+    assert rec.complete and sorted(rec.decisions) == [0, 1]
+
+
+def test_vbm_run_config_errors_are_one_line(tmp_path):
+    from execution.run_cli import app
+
+    bad = tmp_path / "c.yaml"
+    bad.write_text("run:\n  planner: magic\n")
+    res = CliRunner().invoke(app, ["--config", str(bad), "--episodes", "1"])
+    assert res.exit_code == 2 and "planner 'magic' is not available" in res.output
+    bad.write_text("scene:\n  table_height: 9\n")
+    res = CliRunner().invoke(app, ["--config", str(bad)])
+    assert res.exit_code == 2 and "table_height" in res.output
+
+
+def test_no_robot_online_is_a_clear_error():
+    s = loopback_settings()
+    with open_session(s, "planner") as ps, PlannerLink(ps, s.keys) as pl:
+        src = SimOrthoSource()
+        try:
+            loop = LiveLoop(pl, src, NbsTruthPlanner(), RunSettings(robot_timeout_s=0.3), serve_plans=False)
+            t0 = time.perf_counter()
+            with pytest.raises(LoopError, match="no robot online"):
+                loop.wait_robot()
+            assert time.perf_counter() - t0 < 2.0
+        finally:
+            src.close()
+
+
+def test_robot_dies_mid_goal_episode_ends_and_recording_stays_readable(tmp_path):
+    path = tmp_path / "crash.mcap"
+    run = RunSettings(result_timeout_s=20.0)
+    with session_pair() as (s, ps, rs):
+        robot = SimRobotServer(rs, s.keys, drive_speed_m_s=0.02).start()  # drives slowly: time to die
+        src = SimOrthoSource()
+        assert isinstance(src, MapSource)
+        rec = McapRecorder(path, {"test": True})
+        try:
+            with PlannerLink(ps, s.keys) as pl:
+                loop = LiveLoop(pl, src, NbsTruthPlanner(), run, recorder=rec)
+                loop.wait_robot()
+                threading.Timer(0.8, robot.crash).start()
+                t0 = time.perf_counter()
+                r = loop.run_episode(0, 1)
+                assert time.perf_counter() - t0 < 8.0
+                assert not r["success"] and r["outcome"] == "robot_offline", r
+                assert r["attempts"][0]["ack"] == "accepted"
+        finally:
+            robot.stop()
+            src.close()
+        # the recorder was never closed (as after a crash of the planner): the file still reads
+        got = read_recording(path)
+        assert not got.complete and "footer" in got.stopped
+        assert got.outcomes[0]["outcome"] == "robot_offline" and 0 in got.decisions
+        rec.close()
+
+
+def test_plan_queryable_answers_with_the_loop_plan():
+    with session_pair() as (s, ps, rs):
+        robot = SimRobotServer(rs, s.keys).start()
+        src = SimOrthoSource()
+        try:
+            with PlannerLink(ps, s.keys) as pl:
+                loop = LiveLoop(pl, src, NbsTruthPlanner())
+                loop.wait_robot()
+                r = loop.run_episode(0, 2)
+                assert r["success"]
+                reply = None
+                for _ in range(40):
+                    try:
+                        reply = request_plan(rs, s.keys, {"n": 3}, timeout=1.0)
+                        break
+                    except TimeoutError:
+                        time.sleep(0.05)
+                assert reply["method"] == "nbs (true state)"
+                assert tuple(reply["pose"]) == loop.last_plan.chosen and len(reply["candidates"]) == 3
+                with pytest.raises(RuntimeError, match="not finite"):
+                    request_plan(rs, s.keys, {"robot_pose": [float("nan"), 0, 0]}, timeout=2.0)
+        finally:
+            robot.stop()
+            src.close()

@@ -1,0 +1,146 @@
+"""MCAP recording (foxglove schemas, chunked + compressed) and vbm-replay (exact, robust to torn files)."""
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from logs.replay import ReplayError, read_recording, replay
+from logs.replay_cli import app as replay_app
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    """A small recording made by vbm-run (3 episodes)."""
+    from execution.run_cli import app
+
+    path = tmp_path_factory.mktemp("rec") / "run.mcap"
+    res = CliRunner().invoke(app, ["--episodes", "3", "--seed", "5", "--record", str(path), "--quiet"])
+    assert res.exit_code == 0, res.output
+    return path
+
+
+def test_replay_reproduces_every_decision(recording, tmp_path):
+    rep = replay(recording)
+    assert rep["complete"] and rep["stopped"] is None
+    assert rep["decisions"] == 3 and rep["matched"] == 3 and rep["reproduction_rate"] == 1.0
+    res = CliRunner().invoke(replay_app, [str(recording), "--check", "--json", str(tmp_path / "rep.json")])
+    assert res.exit_code == 0, res.output
+    assert "3/3 decisions reproduced (100.0 %)" in res.output
+    assert json.loads((tmp_path / "rep.json").read_text())["matched"] == 3
+
+
+def test_recording_uses_foxglove_schemas_and_compressed_chunks(recording):
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    with open(recording, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        schemas = {summary.schemas[c.schema_id].name for c in summary.channels.values() if c.schema_id}
+        assert {
+            "foxglove.RawImage",
+            "foxglove.PoseInFrame",
+            "foxglove.PosesInFrame",
+            "foxglove.FrameTransform",
+        } <= schemas
+        assert "foxglove.Grid" in schemas
+        assert summary.chunk_indexes and all(ci.compression == "zstd" for ci in summary.chunk_indexes)
+        names = {m.name for m in reader.iter_metadata()}
+        assert {"config", "versions"} <= names
+        n = 0
+        for _, channel, _, msg in reader.iter_decoded_messages(topics=["/ortho/height", "/robot/pose"]):
+            n += 1
+            if channel.topic == "/ortho/height":
+                assert msg.encoding == "32FC1" and msg.width == 160 and msg.step == 640
+            else:
+                assert msg.frame_id == "world"
+        assert n >= 6
+
+
+def test_truncated_and_corrupt_files_replay_what_is_readable(recording, tmp_path):
+    data = recording.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    rep = replay(cut)
+    assert rep["stopped"] and not rep["complete"]
+    assert 1 <= rep["decisions"] <= 3 and rep["matched"] == rep["decisions"]
+    res = CliRunner().invoke(replay_app, [str(cut), "--check"])
+    assert res.exit_code == 1 and "warning:" in res.output and "Traceback" not in res.output
+
+    bad = bytearray(data)
+    mid = len(bad) // 2
+    bad[mid : mid + 64] = bytes(64)
+    (tmp_path / "bad.mcap").write_bytes(bytes(bad))
+    res = CliRunner().invoke(replay_app, [str(tmp_path / "bad.mcap"), "--check"])
+    assert res.exit_code == 1 and "Traceback" not in res.output and "stopped" in res.output
+
+    head = tmp_path / "head.mcap"
+    head.write_bytes(data[:20])
+    with pytest.raises(ReplayError, match="nothing readable"):
+        replay(head)
+    for name, content in (("empty.mcap", b""), ("text.mcap", b"not an mcap file at all")):
+        (tmp_path / name).write_bytes(content)
+        res = CliRunner().invoke(replay_app, [str(tmp_path / name)])
+        assert res.exit_code == 2 and "not an MCAP file" in res.output
+    res = CliRunner().invoke(replay_app, [str(tmp_path / "missing.mcap")])
+    assert res.exit_code == 2 and "no such file" in res.output
+
+
+def test_a_different_decision_is_caught(tmp_path, world):
+    """Record a plan that the planner would not make: replay must report it and --check must fail."""
+    from execution.pipeline import NbsTruthPlanner, PlanInputs
+    from logs.recorder import McapRecorder
+    from sim.config import SceneConfig
+    from sim.ortho import render_ortho
+    from sim.scene import sample_scene
+
+    sc = sample_scene(SceneConfig(), 7)
+    world.load(sc)
+    planner = NbsTruthPlanner()
+    inputs = PlanInputs(render_ortho(world), sc.robot, sc)
+    plan = planner.plan(inputs, 5)
+    plan.poses = plan.poses.copy()
+    plan.poses[2, 0] += 1e-12  # the smallest of changes
+    path = tmp_path / "tampered.mcap"
+    with McapRecorder(path, {"test": True}) as rec:
+        rec.episode_start(0, 7, sc)
+        from execution.pipeline import MapFrame
+
+        rec.map_frame(0, MapFrame(inputs.ortho, {}, "sim-ortho"), 123)
+        rec.plan(0, inputs, plan, planner, 5, 123, "sim-ortho")
+    rep = replay(path)
+    assert rep["decisions"] == 1 and rep["matched"] == 0
+    assert "poses[2]" in rep["results"][0]["diffs"][0]
+    res = CliRunner().invoke(replay_app, [str(path), "--check"])
+    assert res.exit_code == 1 and "DIFFERENT" in res.output
+
+
+def test_camera_frames_are_recorded_with_calibration_and_transform(tmp_path):
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    from logs.recorder import McapRecorder
+
+    T = np.eye(4)
+    T[:3, 3] = (1.0, 2.0, 2.5)
+    frame = {
+        "camera": "c0",
+        "rgb": np.full((48, 64, 3), 7, np.uint8),
+        "depth": np.linspace(0.5, 3.0, 48 * 64, dtype=np.float32).reshape(48, 64),
+        "K": [[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]],
+        "T_world_camera": T,
+        "stamp_ns": 99,
+    }
+    with McapRecorder(tmp_path / "cam.mcap", {}) as rec:
+        rec.camera_frame(frame, 99)
+    with open(tmp_path / "cam.mcap", "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        topics = ["/cams/c0/color", "/cams/c0/depth", "/cams/c0/calibration", "/tf"]
+        got = {ch.topic: m for _, ch, _, m in reader.iter_decoded_messages(topics=topics)}
+    depth = np.frombuffer(got["/cams/c0/depth"].data, "<f4").reshape(48, 64)
+    assert np.array_equal(depth, frame["depth"]) and got["/cams/c0/color"].encoding == "rgb8"
+    assert list(got["/cams/c0/calibration"].K) == [50.0, 0, 32, 0, 50.0, 24, 0, 0, 1]
+    assert got["/tf"].child_frame_id == "cam_c0" and got["/tf"].translation.z == 2.5
+    assert read_recording(tmp_path / "cam.mcap").complete
