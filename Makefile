@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 # Debian packages the stack needs at run time (installed when missing and we are root)
-APT_PKGS :=
+APT_PKGS := libusb-1.0-0 libgl1 libegl1 libgomp1
 OUT    ?= out
 
 .PHONY: demo test lint bench clean system

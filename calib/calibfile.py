@@ -1,0 +1,131 @@
+"""The calib file: intrinsics + extrinsics of every camera, YAML.
+
+```yaml
+format: vbm-calib/1
+frame: world                      # extrinsics are T_world_camera, OpenCV camera axes
+source: mocap                     # mocap | charuco | icp-kiss | icp-open3d | sim-truth ...
+cameras:
+  cam0:
+    intrinsics: {width: 640, height: 480, fx: 381.4, fy: 381.4, cx: 319.5, cy: 239.5}
+    T_world_camera: [[r00, r01, r02, tx], [r10, r11, r12, ty], [r20, r21, r22, tz], [0, 0, 0, 1]]
+    residual_m: 0.0042            # optional: ICP residual (RMS point distance after refinement)
+    note: ...                     # optional: e.g. "ICP did not converge; initial pose kept"
+```
+A mocap export holds the same keys (residual_m omitted). Rotations are re-orthonormalised on load.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mapping.camera import CameraError, Intrinsics
+
+FORMAT = "vbm-calib/1"
+
+
+class CalibError(ValueError):
+    """A calib file cannot be read or does not fit the cameras; the message names the file and camera."""
+
+
+@dataclass
+class CameraCalib:
+    """One camera's calibration."""
+
+    intrinsics: Intrinsics
+    T_world_camera: np.ndarray
+    residual_m: float | None = None
+    note: str = ""
+    extra: dict = field(default_factory=dict)
+
+
+def _orthonormalise(T: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        U[:, -1] *= -1
+        R = U @ Vt
+    out = np.eye(4)
+    out[:3, :3] = R
+    out[:3, 3] = T[:3, 3]
+    return out
+
+
+def save_calib(path: str | Path, cams: dict[str, CameraCalib], source: str = "") -> None:
+    import yaml
+
+    doc = {"format": FORMAT, "frame": "world", "source": source, "cameras": {}}
+    for cid, c in cams.items():
+        entry = {
+            "intrinsics": {
+                k: (float(v) if isinstance(v, float) else int(v)) for k, v in c.intrinsics.to_dict().items()
+            },
+            "T_world_camera": [[float(x) for x in row] for row in np.asarray(c.T_world_camera)],
+        }
+        if c.residual_m is not None:
+            entry["residual_m"] = float(c.residual_m)
+        if c.note:
+            entry["note"] = c.note
+        if c.extra:
+            entry.update(c.extra)
+        doc["cameras"][cid] = entry
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=160))
+
+
+def load_calib(path: str | Path, known_ids: list[str] | None = None) -> dict[str, CameraCalib]:
+    """Read a calib (or mocap) file.
+
+    Args:
+        known_ids: if given, every camera in the file must be one of these.
+    Raises:
+        CalibError: missing/unreadable file, bad YAML, bad matrix, unknown camera (one-line message).
+    """
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise CalibError(f"calib file {path} does not exist")
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise CalibError(f"calib file {path} is not valid YAML: {first}") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("cameras"), dict) or not doc["cameras"]:
+        raise CalibError(f"calib file {path} has no 'cameras' mapping (expected format {FORMAT})")
+    out: dict[str, CameraCalib] = {}
+    for cid, entry in doc["cameras"].items():
+        cid = str(cid)
+        if known_ids is not None and cid not in known_ids:
+            raise CalibError(
+                f"calib file {path} names camera {cid!r}, which is not in the rig ({', '.join(known_ids)})"
+            )
+        if not isinstance(entry, dict):
+            raise CalibError(f"calib file {path}: camera {cid} must be a mapping")
+        try:
+            intr = Intrinsics.from_dict(entry.get("intrinsics") or {})
+        except (CameraError, TypeError, ValueError) as exc:
+            raise CalibError(f"calib file {path}: camera {cid}: {exc}") from None
+        try:
+            T = np.asarray(entry["T_world_camera"], dtype=np.float64)
+        except KeyError:
+            raise CalibError(f"calib file {path}: camera {cid} has no T_world_camera") from None
+        except (TypeError, ValueError):
+            raise CalibError(
+                f"calib file {path}: camera {cid}: T_world_camera is not a 4 x 4 matrix of numbers"
+            ) from None
+        if T.shape == (3, 4):
+            T = np.vstack([T, [0, 0, 0, 1]])
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise CalibError(f"calib file {path}: camera {cid}: T_world_camera must be a finite 4 x 4 matrix")
+        if abs(np.linalg.det(T[:3, :3]) - 1.0) > 0.05:
+            raise CalibError(f"calib file {path}: camera {cid}: T_world_camera rotation is not a rotation (det != 1)")
+        res = entry.get("residual_m")
+        extra = {k: v for k, v in entry.items() if k not in ("intrinsics", "T_world_camera", "residual_m", "note")}
+        out[cid] = CameraCalib(
+            intr, _orthonormalise(T), None if res is None else float(res), str(entry.get("note", "")), extra
+        )
+    return out
