@@ -1,0 +1,163 @@
+"""Stage-1 commands: ``vbm-train stage1`` and ``vbm-eval stage1`` (registered into the vbm-eval app).
+
+Heavy imports (torch, e2cnn, pybullet) happen inside the commands so ``--help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from sim.cli import fail, friendly, machine, write_json
+
+train_app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Train the VBM-Net policies.\n\nExample:\n\n  vbm-train stage1 --data data/train15k --arch equivariant "
+    "--out out/stage1.pt --epochs 10",
+)
+
+
+@train_app.callback()
+def _group() -> None:
+    """Train the VBM-Net policies."""
+
+
+def _widths(text: str | None) -> list[int] | None:
+    if text is None:
+        return None
+    try:
+        vals = [int(v) for v in text.replace(",", " ").split()]
+    except ValueError:
+        raise ValueError(f"--widths must be integers like '4,8,16,32', got {text!r}") from None
+    return vals
+
+
+@train_app.command("stage1")
+@friendly
+def train_stage1(
+    data: Annotated[Path, typer.Option(help="datagen folder (vbm-datagen --out)")],
+    out: Annotated[Path, typer.Option(help="checkpoint to write (and resume from if it exists)")],
+    arch: Annotated[str, typer.Option(help="equivariant (C8 Transporter) or unet (plain ablation)")] = "equivariant",
+    epochs: Annotated[int, typer.Option(min=1)] = 10,
+    widths: Annotated[
+        str | None,
+        typer.Option(help="per-level widths, e.g. '16,32,64,128' (regular fields for equivariant, channels for unet)"),
+    ] = None,
+    dim: Annotated[int, typer.Option(min=1, help="feature channels correlated by the Transporter")] = 8,
+    crop: Annotated[int, typer.Option(min=3, help="query crop edge in model pixels (odd)")] = 25,
+    downsample: Annotated[int, typer.Option(min=1, help="scene pooling factor before the nets (1 = full res)")] = 2,
+    batch: Annotated[int, typer.Option(min=1)] = 32,
+    lr: Annotated[float, typer.Option(min=0.0)] = 1e-4,
+    loss: Annotated[str, typer.Option(help="mse (paper), bce, dice or bce+dice")] = "mse",
+    seed: Annotated[int, typer.Option()] = 0,
+    limit: Annotated[int | None, typer.Option(min=1, help="use only the first N scenes")] = None,
+    val: Annotated[int, typer.Option(min=0, help="hold out the last N scenes for a per-epoch IoU")] = 64,
+    max_minutes: Annotated[float | None, typer.Option(help="stop (and save) after this wall time")] = None,
+    ckpt_every: Annotated[int, typer.Option(min=0, help="save every N steps (0: per epoch only)")] = 50,
+    threads: Annotated[int | None, typer.Option(min=1, help="torch CPU threads")] = None,
+    device: Annotated[str, typer.Option(help="torch device: cpu, cuda, cuda:1, ...")] = "cpu",
+    resume: Annotated[bool, typer.Option(help="continue from --out if it exists")] = True,
+    quiet: Annotated[bool, typer.Option(help="no progress bars")] = False,
+) -> None:
+    """Train stage 1 on A_valid masks (paper: MSE, Adam 1e-4, batch 32; widths 16,32,64,128)."""
+    import numpy as np
+    import torch
+
+    from policy import data as D
+    from policy.model import Stage1Config
+    from policy.train import train
+
+    if threads:
+        torch.set_num_threads(threads)
+    w = _widths(widths)
+    if w is None:
+        w = [4, 8, 16, 32] if arch == "equivariant" else [12, 24, 48, 96]
+    cfg = Stage1Config(arch=arch, widths=w, dim=dim, crop=crop, downsample=downsample)
+    cfg.model_shape()
+    t0 = time.perf_counter()
+    ds = D.load(data, cfg, limit=limit, progress=not quiet)
+    typer.echo(f"loaded {len(ds)} scenes from {data} in {time.perf_counter() - t0:.1f} s")
+    n_val = min(val, len(ds) // 5)
+    if n_val:
+        train_set, val_set = ds.subset(np.arange(len(ds) - n_val)), ds.subset(np.arange(len(ds) - n_val, len(ds)))
+    else:
+        train_set, val_set = ds, None
+    command = "vbm-train " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    rec = train(
+        train_set,
+        cfg,
+        out,
+        epochs=epochs,
+        batch=batch,
+        lr=lr,
+        loss=loss,
+        seed=seed,
+        val=val_set,
+        resume=resume,
+        max_minutes=max_minutes,
+        ckpt_every=ckpt_every,
+        progress=not quiet,
+        command=command,
+        device=device,
+        log=typer.echo,
+    )
+    typer.echo(f"wrote {out}: {rec['steps']} steps, {rec['epochs']:.2f} epochs, {rec['seconds'] / 60:.1f} min")
+
+
+def stage1_eval(
+    ckpt: Annotated[Path | None, typer.Option(help="checkpoint (default: the shipped model)")] = None,
+    data: Annotated[Path | None, typer.Option(help="datagen folder to evaluate on")] = None,
+    scenes: Annotated[int | None, typer.Option(min=1, help="fresh scenes drawn through the oracle")] = None,
+    seed: Annotated[int, typer.Option(help="first fresh scene seed (use seeds never trained on)")] = 100000,
+    limit: Annotated[int | None, typer.Option(min=1, help="with --data: at most N scenes")] = None,
+    arch: Annotated[str | None, typer.Option(help="fail unless the checkpoint has this architecture")] = None,
+    threshold: Annotated[float, typer.Option(min=0.0, max=1.0)] = 0.5,
+    threads: Annotated[int | None, typer.Option(min=1, help="torch CPU threads")] = None,
+    json_out: Annotated[Path | None, typer.Option("--json", help="write the summary here")] = None,
+    plot: Annotated[Path | None, typer.Option(help="PNG: ortho image, ground truth and prediction per yaw")] = None,
+    quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
+) -> None:
+    """The paper's Table II for one stage-1 model: IoU, Dice, precision, recall (threshold 0.5) + time."""
+    import torch
+
+    from policy.evaluate import evaluate, folder_samples, format_table, fresh_samples, save_plot
+    from policy.model import SHIPPED, Stage1Policy
+
+    if (data is None) == (scenes is None):
+        fail("give exactly one of --data DIR or --scenes N (with --seed S)")
+    if threads:
+        torch.set_num_threads(threads)
+    policy = Stage1Policy.load(ckpt, arch=arch)
+    samples = folder_samples(data, policy.workspace, limit) if data is not None else fresh_samples(scenes, seed)
+    res, first = evaluate(policy, samples, threshold=threshold, progress=not quiet)
+    name = f"{policy.cfg.arch} {policy.cfg.widths}"
+    typer.echo(format_table(res, name))
+    summary = {
+        **res,
+        "checkpoint": str(ckpt or SHIPPED),
+        "arch": policy.cfg.arch,
+        "widths": policy.cfg.widths,
+        "source": str(data) if data is not None else {"scenes": scenes, "seed": seed},
+        "train": policy.meta.get("train"),
+        "threads": torch.get_num_threads(),
+        "machine": machine(),
+    }
+    write_json(json_out, summary)
+    if plot is not None and first is not None:
+        save_plot(plot, first, policy.workspace, f"{name}, scene {first['seed']}: ground truth (top), prediction")
+        typer.echo(f"wrote {plot}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``stage1`` to the vbm-eval app."""
+    app.command("stage1")(friendly(stage1_eval))
+
+
+def train_main() -> None:
+    train_app(prog_name="vbm-train")

@@ -1,0 +1,105 @@
+"""Training data for stage 1: datagen shards -> compact in-memory arrays (model-resolution scenes, packed masks)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mapping.workspace import Workspace
+
+
+@dataclass
+class Stage1Data:
+    """N scenes ready for training.
+
+    Attributes:
+        scene: (N, 4, h, w) float16 network input at the model's resolution.
+        robot: (N, 3) float32 start poses (x, y, yaw).
+        mask: (N, ceil(K*H*W/8)) uint8, np.packbits of the (K, H, W) A_valid target at full resolution.
+        seeds: (N,) int64 scene seeds.
+    """
+
+    scene: np.ndarray
+    robot: np.ndarray
+    mask: np.ndarray
+    seeds: np.ndarray
+    shape: tuple[int, int, int]  # (K, H, W)
+
+    def __len__(self) -> int:
+        return len(self.seeds)
+
+    def targets(self, idx: np.ndarray) -> np.ndarray:
+        K, H, W = self.shape
+        return np.unpackbits(self.mask[idx], axis=1, count=K * H * W).reshape(len(idx), K, H, W)
+
+    def subset(self, idx: np.ndarray) -> Stage1Data:
+        return Stage1Data(self.scene[idx], self.robot[idx], self.mask[idx], self.seeds[idx], self.shape)
+
+
+def shard_paths(folder: Path) -> list[Path]:
+    """Shards of a datagen folder: those in its manifest, or (a run still writing it) ``shard_*.npz``."""
+    from sim.datagen import load_dataset
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"data folder {folder} does not exist")
+    try:
+        _, paths = load_dataset(folder)
+    except FileNotFoundError:
+        paths = sorted(p for p in folder.glob("shard_*.npz") if not p.name.endswith(".tmp.npz"))
+    if not paths:
+        raise FileNotFoundError(f"{folder} holds no datagen shards (make some with vbm-datagen)")
+    return paths
+
+
+def check_grid(folder: Path, ws: Workspace) -> None:
+    man = Path(folder) / "manifest.json"
+    if man.exists():
+        cfg = json.loads(man.read_text()).get("config", {})
+        if "workspace" in cfg and Workspace(**cfg["workspace"]) != ws:
+            raise ValueError(
+                f"{folder} was generated on workspace {cfg['workspace']}, the model uses {ws.model_dump()}"
+            )
+
+
+def load(folder: Path, cfg, limit: int | None = None, progress: bool = True) -> Stage1Data:
+    """Read shards (in seed order) into a :class:`Stage1Data` at the resolution of ``cfg`` (a Stage1Config)."""
+    from tqdm import tqdm
+
+    from policy.model import pool, scene_tensor
+
+    ws = cfg.workspace
+    K, (H, W) = ws.n_rot, ws.shape
+    check_grid(folder, ws)
+    scenes, robots, masks, seeds = [], [], [], []
+    n = 0
+    for path in tqdm(shard_paths(folder), desc="loading shards", unit="shard", disable=not progress):
+        try:  # each array once (indexing an NpzFile per sample decompresses the whole array every time)
+            with np.load(path) as d:
+                arr = {k: d[k] for k in ("rgb", "height", "robot", "a_valid", "seeds")}
+        except Exception as exc:  # noqa: BLE001 - a shard still being written or torn
+            tqdm.write(f"skipping unreadable shard {path.name}: {exc}")
+            continue
+        take = len(arr["seeds"]) if limit is None else min(len(arr["seeds"]), limit - n)
+        if take <= 0:
+            break
+        if arr["a_valid"].shape[1] != (K * H * W + 7) // 8 or arr["rgb"].shape[1:3] != (H, W):
+            raise ValueError(f"{path} does not hold {K}x{H}x{W} masks / {H}x{W} images for the model's grid")
+        with torch.no_grad():
+            s = scene_tensor(arr["rgb"][:take], arr["height"][:take], ws)
+            scenes.append(pool(s, cfg).half().numpy())
+        robots.append(arr["robot"][:take].astype(np.float32))
+        masks.append(arr["a_valid"][:take])  # already np.packbits of each (K, H, W) mask
+        seeds.append(arr["seeds"][:take].astype(np.int64))
+        n += take
+        if limit is not None and n >= limit:
+            break
+    if not seeds:
+        raise ValueError(f"no readable scenes in {folder}")
+    return Stage1Data(
+        np.concatenate(scenes), np.concatenate(robots), np.concatenate(masks), np.concatenate(seeds), (K, H, W)
+    )

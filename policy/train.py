@@ -1,0 +1,210 @@
+"""Supervised training of stage 1 on A_valid masks (paper: MSE, Adam 1e-4, batch 32).
+
+Resumable: the checkpoint at ``out`` holds the config, the training weights, the optimiser, the epoch
+permutation and the position in it, and RNG states; running the same command again continues. Seeds are
+fixed (``seed``): the same command on the same data gives the same run (up to torch's CPU kernels).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from policy.data import Stage1Data
+from policy.model import Stage1Config, Stage1Error, build, model_inputs, read_checkpoint, save_checkpoint, upsample
+from policy.nets import n_params
+
+LOSSES = ("mse", "bce", "dice", "bce+dice")
+
+
+_CACHED = (".filter", ".expanded_bias")  # e2cnn R2Conv eval-mode caches, rebuilt from the weights
+
+
+def train_state(model) -> dict:
+    """The training weights without e2cnn's eval-mode filter caches (which depend on the module's mode)."""
+    return {k: v for k, v in model.state_dict().items() if not k.endswith(_CACHED)}
+
+
+def load_train_state(model, state: dict) -> None:
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    missing = [k for k in missing if not k.endswith(_CACHED)]
+    unexpected = [k for k in unexpected if not k.endswith(_CACHED)]
+    if missing or unexpected:
+        raise Stage1Error(f"training state does not fit the model: missing {missing[:3]}, unexpected {unexpected[:3]}")
+
+
+def loss_fn(logits: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
+    """Loss of (B, K, H, W) logits against {0, 1} targets. ``mse`` is on sigmoid probabilities (paper)."""
+    if kind == "mse":
+        return F.mse_loss(torch.sigmoid(logits), target)
+    if kind == "bce":
+        return F.binary_cross_entropy_with_logits(logits, target)
+    p = torch.sigmoid(logits).flatten(1)
+    t = target.flatten(1)
+    dice = 1 - (2 * (p * t).sum(1) + 1) / (p.sum(1) + t.sum(1) + 1)
+    if kind == "dice":
+        return dice.mean()
+    if kind == "bce+dice":
+        return F.binary_cross_entropy_with_logits(logits, target) + dice.mean()
+    raise ValueError(f"loss must be one of {LOSSES}, got {kind!r}")
+
+
+def counts(prob: np.ndarray, target: np.ndarray, thr: float = 0.5) -> np.ndarray:
+    """Per-scene (B, 3) true positives, predicted positives, target positives at ``thr``."""
+    pred = prob >= thr
+    t = target.astype(bool)
+    ax = tuple(range(1, pred.ndim))
+    return np.stack([(pred & t).sum(ax), pred.sum(ax), t.sum(ax)], axis=1)
+
+
+@torch.no_grad()
+def validate(model, cfg: Stage1Config, data: Stage1Data, batch: int = 16, device: str = "cpu") -> dict:
+    """Mean per-scene IoU / Dice on ``data`` (model put in eval mode and back)."""
+    from policy.evaluate import summarise
+
+    was = model.training
+    model.eval()
+    rows = []
+    for a in range(0, len(data), batch):
+        idx = np.arange(a, min(a + batch, len(data)))
+        s = torch.from_numpy(data.scene[idx]).to(device).float()
+        r = torch.from_numpy(data.robot[idx]).to(device)
+        logits = upsample(model(*model_inputs(s, r, cfg, pooled=True)), cfg)
+        rows.append(counts(torch.sigmoid(logits).cpu().numpy(), data.targets(idx)))
+    model.train(was)
+    return summarise(np.concatenate(rows))
+
+
+def train(
+    data: Stage1Data,
+    cfg: Stage1Config,
+    out: Path,
+    epochs: int = 10,
+    batch: int = 32,
+    lr: float = 1e-4,
+    loss: str = "mse",
+    seed: int = 0,
+    val: Stage1Data | None = None,
+    resume: bool = True,
+    max_minutes: float | None = None,
+    ckpt_every: int = 50,
+    progress: bool = True,
+    command: str = "",
+    device: str = "cpu",
+    log=print,
+) -> dict:
+    """Train (or continue training) and write the checkpoint to ``out``. Returns the training record."""
+    from tqdm import tqdm
+
+    if loss not in LOSSES:
+        raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
+    out = Path(out)
+    torch.manual_seed(seed)
+    model = build(cfg).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    state = {"epoch": 0, "pos": 0, "step": 0, "seconds": 0.0, "perm": None, "history": []}
+    if resume and out.exists():
+        ck = read_checkpoint(out)
+        old = Stage1Config(**ck["config"])
+        if old != cfg:
+            raise Stage1Error(
+                f"{out} holds a {old.arch} model {old.widths} (dim {old.dim}, crop {old.crop}, downsample "
+                f"{old.downsample}, grid {old.grid_text()}) but the command asks for {cfg.arch} {cfg.widths} (dim "
+                f"{cfg.dim}, crop {cfg.crop}, downsample {cfg.downsample}, grid {cfg.grid_text()}); use another --out"
+            )
+        if "train_state" in ck:
+            load_train_state(model, ck["train_state"])
+            opt.load_state_dict(ck["optimizer"])
+            for g in opt.param_groups:
+                g["lr"] = lr
+            state.update(ck["progress"])
+            torch.set_rng_state(ck["rng"]["torch"])
+            log(f"resuming {out}: epoch {state['epoch']}, step {state['step']}")
+    n = len(data)
+    if n < 1:
+        raise ValueError("no training scenes")
+    steps_per_epoch = math.ceil(n / batch)
+    log(f"{cfg.arch} {cfg.widths}: {n_params(model)} parameters, {n} scenes, {steps_per_epoch} steps/epoch")
+    t_start = time.perf_counter()
+    seconds0 = state["seconds"]
+    rng = np.random.default_rng(seed + 7919 * state["epoch"])
+
+    def save(final: bool = False):
+        state["seconds"] = seconds0 + time.perf_counter() - t_start
+        extra = {
+            "train_state": train_state(model),
+            "optimizer": opt.state_dict(),
+            "progress": dict(state),
+            "rng": {"torch": torch.get_rng_state()},
+            "train": {
+                "scenes": n,
+                "seeds": [int(data.seeds.min()), int(data.seeds.max())],
+                "epochs": state["epoch"] + state["pos"] / n,
+                "steps": state["step"],
+                "seconds": state["seconds"],
+                "batch": batch,
+                "lr": lr,
+                "loss": loss,
+                "seed": seed,
+                "parameters": n_params(model),
+                "threads": torch.get_num_threads(),
+                "device": str(device),
+            },
+            "history": state["history"],
+            "command": command,
+        }
+        save_checkpoint(out, cfg, model, extra)
+
+    stop = False
+    model.train()
+    while state["epoch"] < epochs and not stop:
+        if state["perm"] is None or len(state["perm"]) != n:
+            state["perm"] = rng.permutation(n)
+        perm = state["perm"]
+        bar = tqdm(
+            total=steps_per_epoch,
+            initial=state["pos"] // batch,
+            desc=f"epoch {state['epoch'] + 1}/{epochs}",
+            unit="batch",
+            disable=not progress,
+        )
+        while state["pos"] < n:
+            idx = np.sort(perm[state["pos"] : state["pos"] + batch])
+            s = torch.from_numpy(data.scene[idx]).to(device).float()
+            r = torch.from_numpy(data.robot[idx]).to(device)
+            target = torch.from_numpy(data.targets(idx)).to(device).float()
+            logits = upsample(model(*model_inputs(s, r, cfg, pooled=True)), cfg)
+            value = loss_fn(logits, target, loss)
+            opt.zero_grad(set_to_none=True)
+            value.backward()
+            opt.step()
+            state["pos"] += len(idx)
+            state["step"] += 1
+            bar.update(1)
+            bar.set_postfix(loss=f"{value.item():.4f}")
+            if state["step"] % 10 == 0:
+                state["history"].append({"step": state["step"], "loss": float(value.item())})
+            if ckpt_every and state["step"] % ckpt_every == 0:
+                save()
+            if max_minutes is not None and time.perf_counter() - t_start > 60 * max_minutes:
+                stop = True
+                break
+        bar.close()
+        if not stop:
+            state["epoch"] += 1
+            state["pos"] = 0
+            state["perm"] = None
+        if val is not None and len(val):
+            v = validate(model, cfg, val, device=device)
+            state["history"].append({"step": state["step"], "val_iou": v["iou"], "val_dice": v["dice"]})
+            log(f"epoch {state['epoch']} step {state['step']}: val IoU {v['iou']:.4f} Dice {v['dice']:.4f}")
+        save()
+    if stop:
+        log(f"stopped after {max_minutes} min at epoch {state['epoch']} + {state['pos']}/{n} scenes")
+    save(final=True)
+    return {"steps": state["step"], "epochs": state["epoch"] + state["pos"] / n, "seconds": state["seconds"]}

@@ -1,0 +1,98 @@
+"""vbm-train stage1 / vbm-eval stage1 on tiny generated data; metrics."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from policy.evaluate import summarise
+from sim.config import SceneConfig
+from sim.datagen import generate
+
+TINY = ["--widths", "2,2,2,2", "--dim", "2", "--crop", "9", "--batch", "2", "--val", "1", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("stage1data") / "d"
+    generate(out, scenes=5, seed=300, cfg=SceneConfig(), workers=1, shard_size=2, progress=False)
+    return out
+
+
+def _train(args):
+    from policy.cli import train_app
+
+    return CliRunner().invoke(train_app, ["stage1", *args])
+
+
+def _eval(args):
+    from execution.eval_cli import app
+
+    return CliRunner().invoke(app, ["stage1", *args])
+
+
+def test_train_resume_and_eval(data, tmp_path):
+    ck = tmp_path / "eq.pt"
+    res = _train(["--data", str(data), "--out", str(ck), "--epochs", "1", "--lr", "1e-3", *TINY])
+    assert res.exit_code == 0, res.output
+    assert "1 steps/epoch" not in res.output and "wrote" in res.output
+    first = torch.load(ck, weights_only=False)
+    assert first["train"]["scenes"] == 4 and first["progress"]["epoch"] == 1
+    # the same command with more epochs continues where it stopped
+    res = _train(["--data", str(data), "--out", str(ck), "--epochs", "2", "--lr", "1e-3", *TINY])
+    assert res.exit_code == 0, res.output
+    assert "resuming" in res.output
+    second = torch.load(ck, weights_only=False)
+    assert second["progress"]["epoch"] == 2 and second["progress"]["step"] == 2 * first["progress"]["step"]
+    # a different architecture into the same file names both
+    res = _train(["--data", str(data), "--out", str(ck), "--arch", "unet", *TINY])
+    assert res.exit_code == 2 and "equivariant" in res.output and "unet" in res.output
+
+    js, png = tmp_path / "ev.json", tmp_path / "ev.png"
+    res = _eval(["--ckpt", str(ck), "--data", str(data), "--json", str(js), "--plot", str(png), "--quiet"])
+    assert res.exit_code == 0, res.output
+    for word in ("IoU", "Dice", "Prec", "Recall", "ms/scene"):
+        assert word in res.output
+    out = json.loads(js.read_text())
+    for key in ("iou", "dice", "precision", "recall", "inference_time_s", "scenes"):
+        assert key in out
+    assert out["scenes"] == 5 and 0 <= out["iou"] <= 1 and png.stat().st_size > 1000
+
+    res = _eval(["--ckpt", str(ck), "--data", str(data), "--arch", "unet", "--quiet"])
+    assert res.exit_code == 2 and "'equivariant' but 'unet'" in res.output
+
+
+def test_unet_ablation_and_fresh_scenes(data, tmp_path):
+    ck = tmp_path / "unet.pt"
+    args = ["--data", str(data), "--out", str(ck), "--arch", "unet", "--epochs", "1", "--loss", "bce+dice"]
+    res = _train([*args, *TINY])
+    assert res.exit_code == 0, res.output
+    js = tmp_path / "f.json"
+    res = _eval(["--ckpt", str(ck), "--scenes", "1", "--seed", "100000", "--json", str(js), "--quiet"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(js.read_text())["scenes"] == 1
+
+
+def test_bad_cli_input(data, tmp_path):
+    res = _eval(["--ckpt", str(tmp_path / "nope.pt"), "--data", str(data)])
+    assert res.exit_code == 2 and "does not exist" in res.output
+    res = _eval(["--data", str(data), "--scenes", "3"])
+    assert res.exit_code == 2 and "exactly one" in res.output
+    res = _train(["--data", str(tmp_path / "none"), "--out", str(tmp_path / "x.pt"), *TINY])
+    assert res.exit_code == 2 and "does not exist" in res.output
+    res = _train(["--data", str(data), "--out", str(tmp_path / "x.pt"), "--crop", "8", "--quiet"])
+    assert res.exit_code == 2 and "odd" in res.output
+    res = _train(["--data", str(data), "--out", str(tmp_path / "x.pt"), "--loss", "hinge", *TINY])
+    assert res.exit_code == 2 and "loss" in res.output
+
+
+def test_summarise():
+    # scene 1: 2 of 4 predicted right out of 3 true; scene 2: both empty
+    r = summarise(np.array([[2, 4, 3], [0, 0, 0]]))
+    assert r["iou"] == pytest.approx((2 / 5 + 1) / 2)
+    assert r["dice"] == pytest.approx((4 / 7 + 1) / 2)
+    assert r["precision"] == pytest.approx((0.5 + 1) / 2)
+    assert r["recall"] == pytest.approx((2 / 3 + 1) / 2)
+    assert r["pooled"]["iou"] == pytest.approx(2 / 5)
