@@ -11,7 +11,7 @@ import importlib
 
 from sim.cli import eval_app as app
 
-PLUGINS = ("mapping.cli", "policy.cli")
+PLUGINS = ("mapping.cli", "policy.cli", "policy.stage2_cli")
 
 
 def _register() -> None:

@@ -30,6 +30,7 @@ FOOTPRINT_PARTS: tuple[tuple[float, float, float, float], ...] = (
     (0.0, 0.0, 0.505, 0.286),  # chassis: (cx, cy, hx, hy) in the base frame, metres
     (0.0, 0.0, 0.437, 0.346),  # wheel span
 )
+ARM_REST_PART = (0.391, 0.0, 0.372, 0.134)  # top view of the arm at PANDA_REST, (cx, cy, hx, hy), base frame
 INSCRIBED_RADIUS = 0.286
 CIRCUMSCRIBED_RADIUS = math.hypot(0.505, 0.286)
 ARM_MOUNT = (0.25, 0.0, 0.405)  # Panda base in the base frame, metres

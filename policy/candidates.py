@@ -1,0 +1,93 @@
+"""Stage-1 output -> stage-2 candidates.
+
+Stage 1 gives a (K, H, W) map in [0, 1]. Candidates are the poses at or above a threshold (0.5). For the
+graph network they are thinned: the grid is cut into ``block`` x ``block`` cells (default 4 = 12 cm) and in
+every block the best-scoring pose (any orientation) is kept; if more than ``max_candidates`` remain, the
+highest-scoring ones are kept. Each kept candidate remembers its block so that the chosen one can be refined
+to the exact pose in its block closest to the robot (:func:`refine`), which needs no object or map state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mapping.workspace import DEFAULT_WORKSPACE, Workspace
+
+THRESHOLD = 0.5
+BLOCK = 4
+MAX_CANDIDATES = 64
+
+
+@dataclass
+class Candidates:
+    """Thinned candidates of one scene.
+
+    Attributes:
+        kvu: (N, 3) int64 grid indices (k, v, u).
+        poses: (N, 3) float64 world poses (x, y, yaw).
+        scores: (N,) float32 stage-1 values.
+        block: (N, 2) int64 block index (v // block, u // block) of each candidate.
+        mask: (K, H, W) bool, every pose at or above the threshold (before thinning).
+    """
+
+    kvu: np.ndarray
+    poses: np.ndarray
+    scores: np.ndarray
+    block: np.ndarray
+    mask: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.kvu)
+
+
+def select_candidates(
+    prob: np.ndarray,
+    ws: Workspace = DEFAULT_WORKSPACE,
+    threshold: float = THRESHOLD,
+    block: int = BLOCK,
+    max_candidates: int = MAX_CANDIDATES,
+) -> Candidates:
+    """Threshold and thin a (K, H, W) stage-1 map (float in [0, 1] or bool) into :class:`Candidates`."""
+    prob = np.asarray(prob)
+    if prob.shape != (ws.n_rot, *ws.shape):
+        raise ValueError(f"stage-1 map must be {(ws.n_rot, *ws.shape)}, got {prob.shape}")
+    score = prob.astype(np.float32)
+    mask = score >= threshold
+    kvu = np.argwhere(mask)
+    if len(kvu) == 0:
+        e = np.zeros((0, 3), np.int64)
+        return Candidates(e, np.zeros((0, 3)), np.zeros(0, np.float32), np.zeros((0, 2), np.int64), mask)
+    s = score[mask]
+    blk = kvu[:, 1:] // block
+    # best per block: sort by (block, -score) and take the first of every block
+    key = blk[:, 0] * (ws.width // block + 1) + blk[:, 1]
+    order = np.lexsort((-s, key))
+    first = np.ones(len(order), bool)
+    first[1:] = key[order][1:] != key[order][:-1]
+    keep = order[first]
+    if len(keep) > max_candidates:
+        keep = keep[np.argsort(-s[keep], kind="stable")[:max_candidates]]
+    keep = np.sort(keep)
+    return Candidates(
+        kvu=kvu[keep].astype(np.int64),
+        poses=ws.index_to_pose(kvu[keep]),
+        scores=s[keep],
+        block=blk[keep].astype(np.int64),
+        mask=mask,
+    )
+
+
+def refine(
+    cands: Candidates, i: int, robot_xy: np.ndarray, ws: Workspace = DEFAULT_WORKSPACE, block: int = BLOCK
+) -> np.ndarray:
+    """The pose (k, v, u) in candidate ``i``'s block, at or above threshold, closest to the robot."""
+    bv, bu = cands.block[i]
+    sub = cands.mask[:, bv * block : (bv + 1) * block, bu * block : (bu + 1) * block]
+    kvu = np.argwhere(sub)
+    kvu[:, 1] += bv * block
+    kvu[:, 2] += bu * block
+    xy = ws.pix_to_world(kvu[:, 1:])
+    d = np.hypot(xy[:, 0] - robot_xy[0], xy[:, 1] - robot_xy[1])
+    return kvu[int(np.argmin(d))]

@@ -1,0 +1,254 @@
+"""The paper's Table I for every method on the same scenes: FBP, PBS, NBS (true state) and the visual
+methods VBM (stage 1 + GNN) and VBM-hybrid (stage 1 + map-made costmap), planning from the ortho map.
+
+Definitions (all on the same scenes, scenes without a reachable valid pose excluded and counted):
+
+* ``optimal``: the chosen pose is valid (in the oracle's A_valid) and its navigation cost is within
+  2 % or one diagonal cell (0.0425 m) of NBS's cost, the minimum over A_valid.
+* ``executes``: the full pybullet check passes at the chosen pose (IK for the cube + no contact).
+* ``success_rate``: for the visual methods, as in the paper, = optimal AND executes; for FBP/PBS/NBS (true
+  state), = executes, as in ``vbm-eval baselines``. ``optimal_rate`` and ``executes_rate`` are reported
+  for every method.
+* planning time: ortho map in, pose out (stage 1 + candidates + stage 2) for the visual methods.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from policy.stage2_train import is_success
+from sim.config import SceneConfig
+
+ALL_METHODS = ("fbp", "pbs", "nbs", "vbm", "vbm-hybrid")
+
+
+class OracleStage1:
+    """Stage-1 stand-in that returns the true A_valid (upper bound: measures stage 2 alone)."""
+
+    def __init__(self):
+        self.mask = None
+
+    def set_scene(self, scene, ws) -> None:
+        from sim.oracle import a_valid
+
+        self.mask = a_valid(scene, ws).astype(np.float32)
+
+    def predict(self, ortho, robot_pose) -> np.ndarray:
+        return self.mask
+
+
+def evaluate_plan(
+    scenes: int,
+    seed: int,
+    methods: list[str],
+    stage1=None,
+    stage2_path=None,
+    astar: bool = True,
+    cfg: SceneConfig | None = None,
+    progress: bool = True,
+    keep: int = 6,
+) -> tuple[dict, list[dict], list]:
+    """Returns (summary, per-scene records, up to ``keep`` scenes' plot data)."""
+    from tqdm import tqdm
+
+    from policy.plan import Planner
+    from sim.baselines import fbp, nbs, pbs
+    from sim.evaluate import _stats
+    from sim.irm import load_irm
+    from sim.navigation import nav_graph
+    from sim.oracle import a_valid
+    from sim.ortho import render_ortho
+    from sim.scene import sample_scene
+    from sim.world import SimWorld
+
+    bad = [m for m in methods if m not in ALL_METHODS]
+    if bad:
+        raise ValueError(f"unknown method(s) {bad}; choose from {','.join(ALL_METHODS)}")
+    cfg = cfg or SceneConfig()
+    ws = cfg.workspace
+    oracle = isinstance(stage1, OracleStage1)
+    planners = {}
+    if "vbm" in methods:
+        planners["vbm"] = Planner(stage1=stage1, stage2_path=stage2_path, selector="gnn")
+    if "vbm-hybrid" in methods:
+        s1 = planners["vbm"].stage1 if stage1 is None and "vbm" in planners else stage1
+        planners["vbm-hybrid"] = Planner(stage1=s1, selector="hybrid")
+    records, plots = [], []
+    excluded = {"no_valid_pose": 0, "no_reachable_pose": 0}
+    with SimWorld() as world:
+        for s in tqdm(range(seed, seed + scenes), desc="plan", disable=not progress, unit="scene"):
+            sc = sample_scene(cfg, s)
+            world.load(sc)
+            irm = load_irm(sc.grasp_height)
+            mask = a_valid(sc, ws, irm)
+            graph = nav_graph(sc, ws)
+            rv, ru = (int(i) for i in ws.world_to_pix(np.array(sc.robot[:2])))
+            dist = graph.dijkstra((rv, ru))
+            kvu_all = np.argwhere(mask)
+            if len(kvu_all) == 0:
+                excluded["no_valid_pose"] += 1
+                continue
+            nbs_cost = float(dist[kvu_all[:, 1], kvu_all[:, 2]].min())
+            if not math.isfinite(nbs_cost):
+                excluded["no_reachable_pose"] += 1
+                continue
+            om = render_ortho(world, ws)
+            if oracle:
+                stage1.set_scene(sc, ws)
+            rec: dict = {"seed": s, "nbs_cost_m": nbs_cost}
+            for m in methods:
+                if m in ("fbp", "pbs", "nbs"):
+                    if m == "fbp":
+                        ch = fbp(sc, world, ws)
+                    elif m == "pbs":
+                        ch = pbs(sc, ws, irm, graph)
+                    else:
+                        ch = nbs(sc, ws, irm)
+                    pose, t = ch.pose, ch.planning_time_s
+                    kvu = None if pose is None else tuple(int(i) for i in ws.pose_to_index(np.array(pose)))
+                    extra = {}
+                else:
+                    p = planners[m].plan(om, sc.robot, keep_map=len(plots) < keep)
+                    pose, t, kvu = p.pose, p.timings["total_s"], p.kvu
+                    extra = {"timings": p.timings, "candidates": int(len(p.candidates)), "reason": p.reason}
+                    if len(plots) < keep:
+                        rec.setdefault("_plan", {})[m] = p
+                if pose is None:
+                    rec[m] = {
+                        "pose": None,
+                        "planning_time_s": t,
+                        "path_length_m": math.inf,
+                        "optimal": False,
+                        "executes": False,
+                        **extra,
+                    }
+                    continue
+                cost = float(dist[kvu[1], kvu[2]]) if ws.inside(np.array(kvu[1:])) else math.inf
+                if m == "fbp":
+                    cost = ch.path_length_m  # the whole drive from pose to pose
+                valid = bool(mask[kvu]) if ws.inside(np.array(kvu[1:])) else False
+                executes = bool(world.check_pose(pose)["ok"]) and math.isfinite(cost)
+                rec[m] = {
+                    "pose": pose,
+                    "planning_time_s": t,
+                    "path_length_m": cost,
+                    "optimal": is_success(valid, float(dist[kvu[1], kvu[2]]) if valid else math.inf, nbs_cost),
+                    "executes": executes,
+                    **extra,
+                }
+            if astar and "nbs" in methods:
+                rec["nbs_astar_time_s"] = nbs(sc, ws, irm, use_astar=True).planning_time_s
+            if len(plots) < keep:
+                plots.append((sc, om, mask, rec.pop("_plan", {}), {m: rec[m]["pose"] for m in methods}))
+            rec.pop("_plan", None)
+            records.append(rec)
+    out: dict = {
+        "scenes_used": len(records),
+        "scenes_excluded": int(sum(excluded.values())),
+        "excluded_reasons": excluded,
+        "stage1": "oracle A_valid" if oracle else "stage-1 model",
+        "success_tolerance": "cost <= max(1.02 * NBS, NBS + 0.0425 m) and valid",
+    }
+    for m in methods:
+        rs = [r[m] for r in records]
+        visual = m.startswith("vbm")
+        succ = [(r["optimal"] and r["executes"]) if visual else r["executes"] for r in rs]
+        out[m] = {
+            "planning_time_s": _stats([r["planning_time_s"] for r in rs]),
+            "path_length_m": _stats([r["path_length_m"] for r in rs if r["executes"]]),
+            "success_rate": float(np.mean(succ)) if rs else None,
+            "optimal_rate": float(np.mean([r["optimal"] for r in rs])) if rs else None,
+            "executes_rate": float(np.mean([r["executes"] for r in rs])) if rs else None,
+        }
+        if visual and rs:
+            ratios = [
+                r["path_length_m"] / max(rec["nbs_cost_m"], 1e-9)
+                for r, rec in zip(rs, records, strict=True)
+                if math.isfinite(r["path_length_m"]) and rec["nbs_cost_m"] > 0
+            ]
+            out[m]["path_ratio_to_nbs_median"] = float(np.median(ratios)) if ratios else None
+            out[m]["path_ratio_to_nbs_mean"] = float(np.mean(ratios)) if ratios else None
+    if astar and "nbs" in methods and records:
+        t_a = np.array([r["nbs_astar_time_s"] for r in records])
+        out["nbs_astar"] = {"planning_time_s": _stats(list(t_a))}
+        for m in methods:
+            if m.startswith("vbm"):
+                t_m = np.array([r[m]["planning_time_s"] for r in records])
+                out[m]["speedup_vs_nbs_astar_median"] = float(np.median(t_a / t_m))
+    return out, records, plots
+
+
+def format_plan_table(summary: dict, methods: list[str]) -> str:
+    def ms(d: dict, f: str) -> str:
+        return "-" if d["mean"] is None else f"{d['mean']:{f}} +- {d['std']:{f}}"
+
+    rows = [("Method", "Planning time (s)", "Path length (m)", "Success (%)", "Optimal (%)", "Executes (%)")]
+    for m in methods:
+        d = summary[m]
+        pct = lambda v: "-" if v is None else f"{100 * v:.1f}"  # noqa: E731
+        rows.append(
+            (
+                m.upper() if not m.startswith("vbm") else m,
+                ms(d["planning_time_s"], ".3f"),
+                ms(d["path_length_m"], ".2f"),
+                pct(d["success_rate"]),
+                pct(d["optimal_rate"]),
+                pct(d["executes_rate"]),
+            )
+        )
+    if "nbs_astar" in summary:
+        rows.append(("NBS (A* per cand.)", ms(summary["nbs_astar"]["planning_time_s"], ".3f"), "", "", "", ""))
+    w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = ["  ".join(c.ljust(w[i]) for i, c in enumerate(r)) for r in rows]
+    lines.insert(1, "  ".join("-" * x for x in w))
+    lines.append(
+        f"scenes used {summary['scenes_used']}, excluded {summary['scenes_excluded']}; "
+        f"stage 1: {summary['stage1']}; success tolerance: {summary['success_tolerance']}"
+    )
+    for m in methods:
+        d = summary[m]
+        if "speedup_vs_nbs_astar_median" in d:
+            lines.append(
+                f"{m}: {d['speedup_vs_nbs_astar_median']:.1f}x faster than NBS with A* per candidate "
+                f"(median per scene); path / NBS path median {d['path_ratio_to_nbs_median']:.3f}"
+            )
+    return "\n".join(lines)
+
+
+def save_plan_plot(path, plots: list, ws) -> None:
+    """The paper's qualitative figure: ortho image, candidates (yellow arrows), choice (green), NBS (blue)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(plots)
+    cols = min(3, n)
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 5 * rows), dpi=90, squeeze=False)
+    ext = [ws.x_min, ws.x_max, ws.y_min, ws.y_max]
+    for ax, (sc, om, _mask, plans, poses) in zip(axes.ravel(), plots, strict=False):
+        ax.imshow(om.rgb, extent=ext, origin="upper", interpolation="nearest")
+        p = plans.get("vbm") or plans.get("vbm-hybrid")
+        if p is not None:
+            for x, y, yaw in p.candidates:
+                ax.arrow(x, y, 0.15 * np.cos(yaw), 0.15 * np.sin(yaw), color="gold", width=0.008, head_width=0.05)
+        for label, colour in (("vbm", "lime"), ("vbm-hybrid", "cyan"), ("nbs", "royalblue")):
+            if poses.get(label) is None:
+                continue
+            x, y, yaw = poses[label]
+            ax.arrow(
+                x, y, 0.35 * np.cos(yaw), 0.35 * np.sin(yaw), color=colour, width=0.025, head_width=0.1, label=label
+            )
+        ax.set_xlim(ws.x_min, ws.x_max)
+        ax.set_ylim(ws.y_min, ws.y_max)
+        ax.set_title(f"scene {sc.seed}", fontsize=9)
+        ax.legend(loc="lower left", fontsize=7)
+    for ax in axes.ravel()[n:]:
+        ax.axis("off")
+    fig.suptitle("candidates (yellow), VBM choice (green), hybrid (cyan), NBS (blue); arrow tail = base centre")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -1,0 +1,141 @@
+"""Stage 2 (pi_obp): graph attention network that scores stage-1 candidates.
+
+Per decision, one graph (paper, section IV-B): a robot node r, the candidates a_1..a_N. The context
+embedding of candidate i is
+
+    h_i = W_cbp a_i + W_r r + W_d mu(d) + sum_{j != i} alpha_ij W_bp a_j
+
+computed by three attention layers (torch_geometric ``GATConv`` on a bipartite graph: sources = the other
+candidates, destinations = the candidate under consideration, so W_bp and the attention use the source
+projection and W_cbp is a separate linear map of the destination), 64-d with ReLU. mu(d) is a small
+ResNet over the ortho height image (trained from scratch; an optional local weights file can initialise
+it), 64-d. An MLP (2 x 64, ReLU) gives one logit per candidate; softmax over candidates = the policy.
+
+Node features (world frame, metres scaled by 1/2.4): candidate (x, y, cos yaw, sin yaw, stage-1 score,
+dx, dy, distance to the robot); robot (x, y, cos yaw, sin yaw, 0, 0, 0, 0). The height image gets a
+second channel, a Gaussian blob at the robot's position, so the embedding knows where the robot is.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+from mapping.workspace import DEFAULT_WORKSPACE, Workspace
+
+NODE_DIM = 8
+HIDDEN = 64
+SCALE = 2.4
+
+
+class BasicBlock(nn.Module):
+    def __init__(self, cin: int, cout: int, stride: int):
+        super().__init__()
+        self.c1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
+        self.b1 = nn.BatchNorm2d(cout)
+        self.c2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
+        self.b2 = nn.BatchNorm2d(cout)
+        self.skip = (
+            nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+            if stride != 1 or cin != cout
+            else nn.Identity()
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = torch.relu(self.b1(self.c1(x)))
+        return torch.relu(self.b2(self.c2(y)) + self.skip(x))
+
+
+class CostmapEncoder(nn.Module):
+    """Small ResNet: (B, 2, H, W) height + robot blob -> (B, 64)."""
+
+    def __init__(self, width: int = 16, out: int = HIDDEN):
+        super().__init__()
+        self.stem = nn.Sequential(nn.Conv2d(2, width, 5, 2, 2, bias=False), nn.BatchNorm2d(width), nn.ReLU())
+        self.layers = nn.Sequential(
+            BasicBlock(width, width, 2), BasicBlock(width, 2 * width, 2), BasicBlock(2 * width, 4 * width, 2)
+        )
+        self.head = nn.Linear(4 * width, out)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.layers(self.stem(x))
+        return self.head(h.mean(dim=(-2, -1)))
+
+
+class Stage2Net(nn.Module):
+    """Scores N candidates of one scene (see module doc)."""
+
+    def __init__(self, hidden: int = HIDDEN, layers: int = 3, enc_width: int = 16):
+        super().__init__()
+        from torch_geometric.nn import GATConv
+
+        self.encoder = CostmapEncoder(enc_width, hidden)
+        self.inp_c = nn.Linear(NODE_DIM, hidden)
+        self.inp_r = nn.Linear(NODE_DIM, hidden)
+        self.gat = nn.ModuleList([GATConv((hidden, hidden), hidden, add_self_loops=False) for _ in range(layers)])
+        self.w_cbp = nn.ModuleList([nn.Linear(hidden, hidden) for _ in range(layers)])
+        self.w_r = nn.ModuleList([nn.Linear(hidden, hidden, bias=False) for _ in range(layers)])
+        self.w_d = nn.ModuleList([nn.Linear(hidden, hidden, bias=False) for _ in range(layers)])
+        self.mlp = nn.Sequential(nn.Linear(hidden, 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU(), nn.Linear(64, 1))
+
+    def forward(self, cand: torch.Tensor, robot: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+        """cand (N, 8), robot (8,), image (1, 2, H, W) -> (N,) logits."""
+        n = cand.shape[0]
+        mu = self.encoder(image)[0]
+        h = torch.relu(self.inp_c(cand))
+        r = torch.relu(self.inp_r(robot))
+        if n > 1:
+            src, dst = torch.meshgrid(torch.arange(n), torch.arange(n), indexing="ij")
+            keep = src != dst
+            edges = torch.stack([src[keep], dst[keep]])
+        else:
+            edges = torch.zeros((2, 0), dtype=torch.long)
+        for gat, wc, wr, wd in zip(self.gat, self.w_cbp, self.w_r, self.w_d, strict=True):
+            msg = gat((h, h), edges) if n > 1 else torch.zeros_like(h)
+            h = torch.relu(wc(h) + wr(r)[None] + wd(mu)[None] + msg)
+        return self.mlp(h)[:, 0]
+
+
+def node_features(poses: np.ndarray, scores: np.ndarray, robot_pose) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) candidate poses, (N,) scores, robot (x, y, yaw) -> ((N, 8), (8,)) float32 node features."""
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+    rx, ry, ryaw = (float(v) for v in robot_pose)
+    dx, dy = poses[:, 0] - rx, poses[:, 1] - ry
+    cand = np.stack(
+        [
+            poses[:, 0] / SCALE,
+            poses[:, 1] / SCALE,
+            np.cos(poses[:, 2]),
+            np.sin(poses[:, 2]),
+            scores,
+            dx / SCALE,
+            dy / SCALE,
+            np.hypot(dx, dy) / SCALE,
+        ],
+        axis=1,
+    )
+    rob = np.array([rx / SCALE, ry / SCALE, math.cos(ryaw), math.sin(ryaw), 0, 0, 0, 0])
+    return cand.astype(np.float32), rob.astype(np.float32)
+
+
+def image_features(
+    height: np.ndarray, robot_pose, ws: Workspace = DEFAULT_WORKSPACE, sigma: float = 0.15
+) -> np.ndarray:
+    """(H, W) height m + robot pose -> (2, H, W) float32: height / z_max and a Gaussian blob at the robot."""
+    xy = ws.cell_centres()
+    d2 = (xy[..., 0] - robot_pose[0]) ** 2 + (xy[..., 1] - robot_pose[1]) ** 2
+    blob = np.exp(-d2 / (2 * sigma**2))
+    return np.stack([np.asarray(height, np.float32) / ws.z_max, blob.astype(np.float32)])
+
+
+def load_encoder_weights(net: Stage2Net, path) -> None:
+    """Initialise the costmap encoder from a local state-dict file (no downloads)."""
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    missing, unexpected = net.encoder.load_state_dict(state, strict=False)
+    if len(missing) == len(list(net.encoder.state_dict())):
+        raise ValueError(
+            f"{path}: no encoder weights matched (expected keys like {next(iter(net.encoder.state_dict()))})"
+        )

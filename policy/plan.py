@@ -1,0 +1,147 @@
+"""The policy as one function: ``plan(ortho_map, robot_pose) -> Plan``.
+
+Stage 1 (the shipped equivariant Transporter by default) proposes a (K, H, W) feasibility map; candidates
+are thresholded and thinned (:mod:`policy.candidates`); stage 2 chooses one:
+
+* ``gnn``: the graph attention network trained with REINFORCE (:mod:`policy.gnn`), argmax of its
+  likelihoods, refined to the closest pose of the chosen block;
+* ``hybrid``: the cheapest candidate on a costmap made from the ortho map itself (:mod:`policy.hybrid`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mapping.orthomap import OrthoMap
+
+SHIPPED_STAGE2 = Path(__file__).parent / "models" / "stage2_gnn.pt"
+SELECTORS = ("gnn", "hybrid")
+
+
+class PlanError(ValueError):
+    """Bad input to the planner (message names the problem)."""
+
+
+@dataclass
+class Plan:
+    """A planning decision.
+
+    Attributes:
+        pose: chosen (x, y, yaw) world pose, or None with ``reason`` set.
+        kvu: its grid index (k, v, u) or None.
+        candidates: (N, 3) world poses of the (thinned) candidates.
+        scores: (N,) stage-1 values of the candidates; ``selection``: (N,) stage-2 scores (GNN likelihoods,
+            or minus the map-made nav cost for ``hybrid``).
+        timings: seconds per stage (stage1, candidates, stage2, total).
+        selector: "gnn" or "hybrid".
+    """
+
+    pose: tuple[float, float, float] | None
+    kvu: tuple[int, int, int] | None
+    candidates: np.ndarray
+    scores: np.ndarray
+    selection: np.ndarray
+    timings: dict = field(default_factory=dict)
+    selector: str = "gnn"
+    reason: str | None = None
+    stage1_map: np.ndarray | None = None
+
+
+class Planner:
+    """Holds the loaded models; :meth:`plan` is pure given its inputs (deterministic)."""
+
+    def __init__(self, stage1=None, stage2_path: Path | None = None, selector: str = "gnn"):
+        if selector not in SELECTORS:
+            raise PlanError(f"selector must be one of {SELECTORS}, got {selector!r}")
+        self.selector = selector
+        if stage1 is None:
+            from policy.model import Stage1Policy
+
+            stage1 = Stage1Policy.load()
+        self.stage1 = stage1
+        self.stage2 = None
+        if selector == "gnn":
+            from policy import stage2_train
+
+            path = Path(stage2_path) if stage2_path else SHIPPED_STAGE2
+            if not path.exists():
+                raise PlanError(
+                    f"no stage-2 checkpoint at {path}; train one (vbm-train stage2) or use --selector hybrid"
+                )
+            self.stage2, self.stage2_meta = stage2_train.load(path)
+
+    def plan(self, ortho: OrthoMap, robot_pose, keep_map: bool = False) -> Plan:
+        import torch
+
+        from policy.candidates import refine, select_candidates
+        from policy.gnn import image_features, node_features
+        from policy.hybrid import select_hybrid
+
+        if not isinstance(ortho, OrthoMap):
+            raise PlanError(f"expected an OrthoMap, got {type(ortho).__name__}")
+        robot = np.asarray(robot_pose, dtype=np.float64).reshape(-1)
+        if robot.shape != (3,) or not np.isfinite(robot).all():
+            raise PlanError(f"robot pose must be finite (x, y, yaw), got {robot.tolist()}")
+        ws = ortho.workspace
+        t0 = time.perf_counter()
+        prob = self.stage1.predict(ortho, robot)
+        t1 = time.perf_counter()
+        cands = select_candidates(prob, ws)
+        t2 = time.perf_counter()
+        empty = np.zeros(0)
+        if len(cands) == 0:
+            return Plan(
+                None,
+                None,
+                cands.poses,
+                cands.scores,
+                empty,
+                _timings(t0, t1, t2, t2),
+                self.selector,
+                reason="stage 1 proposes no feasible pose",
+                stage1_map=prob if keep_map else None,
+            )
+        if self.selector == "hybrid":
+            kvu, cost, dist = select_hybrid(cands.mask, ortho, robot)
+            sel = -dist[cands.kvu[:, 1], cands.kvu[:, 2]]
+            reason = None if kvu is not None else "no candidate is reachable on the map-made costmap"
+        else:
+            cf, rf = node_features(cands.poses, cands.scores, robot)
+            img = image_features(ortho.height * ortho.known, robot, ws)
+            with torch.no_grad():
+                logits = self.stage2(torch.from_numpy(cf), torch.from_numpy(rf), torch.from_numpy(img)[None])
+            sel = torch.softmax(logits, 0).numpy()
+            kvu = refine(cands, int(np.argmax(sel)), robot[:2], ws)
+            reason = None
+        t3 = time.perf_counter()
+        pose = None if kvu is None else tuple(float(v) for v in ws.index_to_pose(np.asarray(kvu)))
+        return Plan(
+            pose,
+            None if kvu is None else tuple(int(i) for i in kvu),
+            cands.poses,
+            cands.scores,
+            sel,
+            _timings(t0, t1, t2, t3),
+            self.selector,
+            reason,
+            prob if keep_map else None,
+        )
+
+
+def _timings(t0: float, t1: float, t2: float, t3: float) -> dict:
+    return {"stage1_s": t1 - t0, "candidates_s": t2 - t1, "stage2_s": t3 - t2, "total_s": t3 - t0}
+
+
+_PLANNERS: dict[tuple, Planner] = {}
+
+
+def plan(ortho_map: OrthoMap, robot_pose, selector: str = "gnn") -> Plan:
+    """Plan with the shipped checkpoints (loaded once per process)."""
+    key = (selector,)
+    if key not in _PLANNERS:
+        _PLANNERS[key] = Planner(selector=selector)
+    return _PLANNERS[key].plan(ortho_map, robot_pose)

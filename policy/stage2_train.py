@@ -1,0 +1,191 @@
+"""Training stage 2 with REINFORCE in the simulated world (one decision per episode, robot teleported).
+
+Episode: a scene from a datagen folder, candidates from stage 1 (or from the oracle's A_valid, for
+training before a stage-1 model exists), one candidate sampled from the policy's softmax, refined in its
+block (:func:`policy.candidates.refine`), and rewarded
+
+    r = 1 * [no collision] + 1 * [IK ok] - 1 * nav_cost     (nav_cost in m, capped at COST_CAP)
+
+where collision and IK come from the oracle's fast masks at the chosen pose (they agree with the full
+pybullet check on 99.85 % of poses, BENCHMARKS.md) and nav_cost from the simulator's planner (Dijkstra on
+the true costmap). Advantage variants:
+
+* ``paper``: greedy baseline (the candidate with the lowest nav cost), A' = log(1 + max(eps, r - r_b));
+* ``signed``: greedy baseline, A' = sign(d) * log(1 + |d|) with d = r - r_b (keeps the sign, so a worse
+  choice than greedy is pushed down);
+* ``none``: the ablation without a baseline, A' = sign(r) * log(1 + |r|).
+
+Loss = -A' * log pi(a), averaged over a batch of episodes, Adam (1e-4).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mapping.workspace import DEFAULT_WORKSPACE, Workspace
+from policy.candidates import select_candidates
+
+COST_CAP = 10.0  # m, the cost of an unreachable pose
+EPS = 1e-3
+SUCCESS_REL = 0.02  # success: cost within 2 % of NBS's ...
+SUCCESS_ABS = 0.0425  # ... or within one diagonal cell (m)
+ADVANTAGES = ("paper", "signed", "none")
+
+
+@dataclass
+class Episode:
+    """Everything one decision needs, precomputed from a scene."""
+
+    seed: int
+    cand: np.ndarray  # (N, 8) node features
+    robot: np.ndarray  # (8,)
+    image: np.ndarray  # (2, H, W)
+    reward: np.ndarray  # (N,) reward of each (refined) candidate
+    cost: np.ndarray  # (N,) nav cost of each refined candidate, m (inf unreachable)
+    valid: np.ndarray  # (N,) bool: IK ok and collision free
+    kvu: np.ndarray  # (N, 3) refined poses
+    nbs_cost: float  # min nav cost over all of A_valid
+
+
+def is_success(valid: bool, cost: float, nbs_cost: float) -> bool:
+    return bool(valid and math.isfinite(cost) and cost <= max(nbs_cost * (1 + SUCCESS_REL), nbs_cost + SUCCESS_ABS))
+
+
+def make_episode(sample, prob: np.ndarray, ws: Workspace = DEFAULT_WORKSPACE) -> Episode | None:
+    """Candidates + rewards for one datagen :class:`sim.datagen.Sample` and a (K, H, W) stage-1 map."""
+    from policy.candidates import refine
+    from policy.gnn import image_features, node_features
+    from sim.geometry import world_to_body
+    from sim.irm import load_irm
+    from sim.navigation import cost_to_all
+    from sim.oracle import footprint_inside
+    from sim.scene import SceneState, footprint_collides
+
+    scene = SceneState.from_dict(sample.scene)
+    cands = select_candidates(prob, ws)
+    if len(cands) == 0 or not sample.a_valid.any():
+        return None
+    robot = np.asarray(scene.robot)
+    kvu = np.stack([refine(cands, i, robot[:2], ws) for i in range(len(cands))])
+    poses = ws.index_to_pose(kvu)
+    free = footprint_inside(poses, ws) & ~footprint_collides(poses, scene.box_rects)
+    ik = load_irm(scene.grasp_height).lookup(world_to_body(poses, np.array(scene.cube[:2])))
+    dist = cost_to_all(scene, ws)
+    cost = dist[kvu[:, 1], kvu[:, 2]]
+    reward = free.astype(float) + ik.astype(float) - np.minimum(cost, COST_CAP)
+    av = np.argwhere(sample.a_valid)
+    nbs = float(dist[av[:, 1], av[:, 2]].min())
+    if not math.isfinite(nbs):
+        return None
+    cf, rf = node_features(poses, cands.scores, robot)
+    return Episode(sample.seed, cf, rf, image_features(sample.height, robot, ws), reward, cost, free & ik, kvu, nbs)
+
+
+def advantage(r: float, r_b: float, kind: str) -> float:
+    if kind == "paper":
+        return math.log(1.0 + max(EPS, r - r_b))
+    if kind == "signed":
+        d = r - r_b
+        return math.copysign(math.log1p(abs(d)), d)
+    if kind == "none":
+        return math.copysign(math.log1p(abs(r)), r)
+    raise ValueError(f"advantage must be one of {ADVANTAGES}, got {kind!r}")
+
+
+def train(
+    episodes: list[Episode],
+    interactions: int,
+    seed: int = 0,
+    advantage_kind: str = "paper",
+    lr: float = 1e-4,
+    batch: int = 8,
+    progress: bool = True,
+    init_state: dict | None = None,
+):
+    """REINFORCE over ``interactions`` sampled episodes. Returns (net, curve) with curve a list of per-
+    interaction success flags (1 if the sampled choice would count as a success)."""
+    import torch
+    from tqdm import tqdm
+
+    from policy.gnn import Stage2Net
+
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    net = Stage2Net()
+    if init_state:
+        net.load_state_dict(init_state)
+    opt = torch.optim.Adam(net.parameters(), lr=lr)
+    curve: list[int] = []
+    losses = []
+    bar = tqdm(range(interactions), desc=f"stage2 {advantage_kind} s{seed}", disable=not progress, mininterval=2)
+    for step in bar:
+        ep = episodes[int(rng.integers(len(episodes)))]
+        logits = net(torch.from_numpy(ep.cand), torch.from_numpy(ep.robot), torch.from_numpy(ep.image)[None])
+        logp = torch.log_softmax(logits, 0)
+        i = int(torch.multinomial(logp.exp().detach(), 1, generator=None).item())
+        greedy = int(np.argmin(np.where(np.isfinite(ep.cost), ep.cost, np.inf)))
+        a = advantage(float(ep.reward[i]), float(ep.reward[greedy]), advantage_kind)
+        losses.append(-a * logp[i])
+        curve.append(int(is_success(bool(ep.valid[i]), float(ep.cost[i]), ep.nbs_cost)))
+        if len(losses) == batch or step == interactions - 1:
+            opt.zero_grad()
+            torch.stack(losses).mean().backward()
+            opt.step()
+            losses = []
+        if progress and step % 100 == 99:
+            bar.set_postfix(success_last100=f"{np.mean(curve[-100:]):.2f}")
+    return net, curve
+
+
+def greedy_choice(net, ep: Episode) -> int:
+    import torch
+
+    with torch.no_grad():
+        logits = net(torch.from_numpy(ep.cand), torch.from_numpy(ep.robot), torch.from_numpy(ep.image)[None])
+    return int(torch.argmax(logits))
+
+
+def evaluate(net, episodes: list[Episode]) -> dict:
+    """Greedy (argmax) decisions on episodes: success rate, executes rate (valid), cost ratio to NBS."""
+    net.eval()
+    succ, valid, ratio = [], [], []
+    for ep in episodes:
+        i = greedy_choice(net, ep)
+        succ.append(is_success(bool(ep.valid[i]), float(ep.cost[i]), ep.nbs_cost))
+        valid.append(bool(ep.valid[i]))
+        if math.isfinite(ep.cost[i]) and ep.nbs_cost > 0:
+            ratio.append(ep.cost[i] / ep.nbs_cost)
+    net.train()
+    return {
+        "success_rate": float(np.mean(succ)),
+        "valid_rate": float(np.mean(valid)),
+        "cost_ratio_median": float(np.median(ratio)) if ratio else None,
+        "episodes": len(episodes),
+    }
+
+
+def save(path: Path, net, meta: dict) -> None:
+    import torch
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"kind": "vbm-stage2-gnn", "state_dict": net.state_dict(), "meta": meta}, path)
+
+
+def load(path: Path):
+    import torch
+
+    from policy.gnn import Stage2Net
+
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(ck, dict) or ck.get("kind") != "vbm-stage2-gnn":
+        kind = ck.get("kind") if isinstance(ck, dict) else type(ck).__name__
+        raise ValueError(f"{path} is not a stage-2 GNN checkpoint (found {kind!r})")
+    net = Stage2Net()
+    net.load_state_dict(ck["state_dict"])
+    net.eval()
+    return net, ck["meta"]

@@ -1,0 +1,172 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from mapping.workspace import DEFAULT_WORKSPACE as WS
+from policy.candidates import BLOCK, refine, select_candidates
+from sim.config import SceneConfig
+from sim.oracle import a_valid
+from sim.scene import sample_scene
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    from sim.datagen import generate
+
+    out = tmp_path_factory.mktemp("s2data")
+    generate(out, scenes=6, seed=300, cfg=SceneConfig(), workers=1, shard_size=3, progress=False)
+    return out
+
+
+def test_candidates_thinning_and_refine():
+    sc = sample_scene(SceneConfig(), 4)
+    mask = a_valid(sc)
+    c = select_candidates(mask.astype(np.float32), WS, max_candidates=30)
+    assert 0 < len(c) <= 30
+    assert len({tuple(b) for b in c.block}) == len(c)  # one per block
+    assert mask[tuple(c.kvu.T)].all()
+    for i in range(len(c)):
+        k, v, u = refine(c, i, np.array(sc.robot[:2]))
+        assert mask[k, v, u] and (v // BLOCK, u // BLOCK) == tuple(c.block[i])
+    with pytest.raises(ValueError, match="stage-1 map"):
+        select_candidates(np.zeros((8, 10, 10)))
+    assert len(select_candidates(np.zeros((8, 160, 160)))) == 0
+
+
+def test_hybrid_matches_nbs_on_true_candidates(world):
+    from policy.hybrid import occupancy_from_ortho, select_hybrid
+    from sim.navigation import cost_to_all
+    from sim.ortho import render_ortho
+
+    for seed in (1, 5, 9):
+        sc = sample_scene(SceneConfig(), seed)
+        world.load(sc)
+        om = render_ortho(world)
+        v, u = WS.world_to_pix(np.array(sc.robot[:2]))
+        assert om.height[v, u] > 0.3 and not occupancy_from_ortho(om, sc.robot)[v, u]  # the robot sees itself
+        mask = a_valid(sc)
+        kvu, _, _ = select_hybrid(mask, om, sc.robot)
+        true = cost_to_all(sc)
+        kv = np.argwhere(mask)
+        nbs = true[kv[:, 1], kv[:, 2]].min()
+        assert true[kvu[1], kvu[2]] <= max(1.02 * nbs, nbs + 0.0425)
+
+
+def test_gnn_is_permutation_equivariant():
+    from policy.gnn import Stage2Net, image_features, node_features
+
+    torch.manual_seed(0)
+    net = Stage2Net().eval()
+    rng = np.random.default_rng(0)
+    poses = np.c_[rng.uniform(-2, 2, (7, 2)), rng.uniform(0, 6, 7)]
+    cf, rf = node_features(poses, rng.uniform(0.5, 1, 7).astype(np.float32), (0.1, 0.2, 0.3))
+    img = torch.from_numpy(image_features(np.zeros(WS.shape, np.float32), (0.1, 0.2, 0.3)))[None]
+    with torch.no_grad():
+        a = net(torch.from_numpy(cf), torch.from_numpy(rf), img)
+        perm = rng.permutation(7)
+        b = net(torch.from_numpy(cf[perm]), torch.from_numpy(rf), img)
+        one = net(torch.from_numpy(cf[:1]), torch.from_numpy(rf), img)
+    assert a.shape == (7,) and one.shape == (1,)
+    torch.testing.assert_close(a[perm], b, atol=1e-5, rtol=1e-5)
+
+
+def test_advantages():
+    from policy.stage2_train import EPS, advantage
+
+    assert advantage(1.0, 2.0, "paper") == pytest.approx(np.log1p(EPS))  # never below log(1 + eps)
+    assert advantage(2.0, 1.0, "paper") == pytest.approx(np.log(2.0))
+    assert advantage(1.0, 2.0, "signed") == pytest.approx(-np.log(2.0))
+    assert advantage(-3.0, 0.0, "none") == pytest.approx(-np.log(4.0))
+    with pytest.raises(ValueError):
+        advantage(0, 0, "bogus")
+
+
+def test_reinforce_learns_on_a_few_scenes(tiny_data):
+    from policy.stage2_cli import _episodes
+    from policy.stage2_train import evaluate, train
+
+    torch.set_num_threads(1)
+    eps = _episodes(tiny_data, 6, "oracle", progress=False)
+    assert len(eps) >= 4
+    net0, _ = train(eps, 1, seed=0, advantage_kind="signed", progress=False)
+    before = evaluate(net0, eps)["success_rate"]
+    net, curve = train(eps, 600, seed=0, advantage_kind="signed", lr=1e-3, batch=4, progress=False)
+    after = evaluate(net, eps)["success_rate"]
+    assert len(curve) == 600 and after > before, (before, after)
+
+
+def test_cli_train_and_plan_end_to_end(tiny_data, tmp_path):
+    import typer
+
+    from execution.eval_cli import app as eval_app
+    from policy.stage2_cli import register_train
+
+    train_app = typer.Typer()
+    register_train(train_app)
+    train_app.callback()(lambda: None)
+    ck = tmp_path / "s2.pt"
+    res = CliRunner().invoke(
+        train_app,
+        [
+            "stage2",
+            "--data",
+            str(tiny_data),
+            "--out",
+            str(ck),
+            "--interactions",
+            "20",
+            "--scenes",
+            "4",
+            "--val",
+            "2",
+            "--quiet",
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    out, png = tmp_path / "p.json", tmp_path / "p.png"
+    res = CliRunner().invoke(
+        eval_app,
+        [
+            "plan",
+            "--scenes",
+            "2",
+            "--seed",
+            "900",
+            "--methods",
+            "nbs,vbm,vbm-hybrid",
+            "--stage1",
+            "oracle",
+            "--stage2",
+            str(ck),
+            "--no-astar",
+            "--json",
+            str(out),
+            "--plot",
+            str(png),
+            "--quiet",
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    d = json.loads(out.read_text())
+    for m in ("nbs", "vbm", "vbm-hybrid"):
+        assert {"planning_time_s", "path_length_m", "success_rate", "executes_rate"} <= set(d[m])
+    assert d["vbm-hybrid"]["optimal_rate"] == 1.0 and d["nbs"]["success_rate"] == 1.0
+    assert png.stat().st_size > 10_000
+    res = CliRunner().invoke(eval_app, ["plan", "--scenes", "1", "--methods", "nbs,foo", "--quiet"])
+    assert res.exit_code == 2 and "foo" in res.output
+
+
+def test_planner_bad_input(tmp_path):
+    from policy.evaluate_plan import OracleStage1
+    from policy.plan import PlanError, Planner
+
+    with pytest.raises(PlanError, match="selector"):
+        Planner(stage1=OracleStage1(), selector="magic")
+    with pytest.raises(PlanError, match="stage-2 checkpoint"):
+        Planner(stage1=OracleStage1(), stage2_path=tmp_path / "none.pt")
+    p = Planner(stage1=OracleStage1(), selector="hybrid")
+    with pytest.raises(PlanError, match="OrthoMap"):
+        p.plan(np.zeros((160, 160)), (0, 0, 0))
