@@ -15,6 +15,8 @@ Available today:
 * ``nbs``: the paper's NBS baseline on the simulator's **true state** (IRM A_valid + navigation cost;
   label ``nbs (true state)``). Candidates are ranked by (navigation cost rounded to 1e-9 m, turn from the
   robot's yaw, grid index), so the first one is :func:`sim.baselines.nbs`'s choice.
+* ``nbs-map``: the same selection computed from the ortho map alone (:mod:`execution.mapplan`; label
+  ``nbs (on the ortho map)``): works on any map source, the camera path's included.
 
 Plans must be deterministic functions of their inputs: ``vbm-replay`` re-runs them from the recording and
 compares every decision exactly.
@@ -203,8 +205,14 @@ class NbsTruthPlanner:
 
 
 # ------------------------------------------------------------------------------------------ registry
+def _nbs_map(ws: Workspace) -> Planner:
+    from execution.mapplan import NbsMapPlanner
+
+    return NbsMapPlanner(ws)
+
+
 MAP_SOURCES: dict[str, Callable[[Workspace], MapSource]] = {"sim-ortho": SimOrthoSource}
-PLANNERS: dict[str, Callable[[Workspace], Planner]] = {"nbs": NbsTruthPlanner}
+PLANNERS: dict[str, Callable[[Workspace], Planner]] = {"nbs": NbsTruthPlanner, "nbs-map": _nbs_map}
 
 
 def _register_plugins() -> None:

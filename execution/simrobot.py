@@ -177,6 +177,9 @@ class SimRobotServer:
             self._say(Status(goal.id, REJECTED, reason))
             return
         self._say(Status(goal.id, ACCEPTED))
+        # let the ack out before the pybullet work below holds the GIL (a planner in this process would
+        # otherwise get it only at the next GIL switch, 5 ms later)
+        time.sleep(0.002)
         self._execute(goal)
 
     def _execute(self, goal: Goal) -> None:
