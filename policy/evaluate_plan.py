@@ -55,12 +55,8 @@ def evaluate_plan(
 
     from policy.plan import Planner
     from sim.baselines import fbp, nbs, pbs
-    from sim.evaluate import _stats
-    from sim.irm import load_irm
-    from sim.navigation import nav_graph
-    from sim.oracle import a_valid
+    from sim.evaluate import _stats, prepare_scene
     from sim.ortho import render_ortho
-    from sim.scene import sample_scene
     from sim.world import SimWorld
 
     bad = [m for m in methods if m not in ALL_METHODS]
@@ -79,21 +75,18 @@ def evaluate_plan(
     excluded = {"no_valid_pose": 0, "no_reachable_pose": 0}
     with SimWorld() as world:
         for s in tqdm(range(seed, seed + scenes), desc="plan", disable=not progress, unit="scene"):
-            sc = sample_scene(cfg, s)
-            world.load(sc)
-            irm = load_irm(sc.grasp_height)
-            mask = a_valid(sc, ws, irm)
-            graph = nav_graph(sc, ws)
-            rv, ru = (int(i) for i in ws.world_to_pix(np.array(sc.robot[:2])))
-            dist = graph.dijkstra((rv, ru))
-            kvu_all = np.argwhere(mask)
-            if len(kvu_all) == 0:
-                excluded["no_valid_pose"] += 1
+            truth = prepare_scene(world, cfg, s)
+            if isinstance(truth, str):
+                excluded[truth] += 1
                 continue
-            nbs_cost = float(dist[kvu_all[:, 1], kvu_all[:, 2]].min())
-            if not math.isfinite(nbs_cost):
-                excluded["no_reachable_pose"] += 1
-                continue
+            sc, irm, mask, graph, dist, nbs_cost = (
+                truth.scene,
+                truth.irm,
+                truth.mask,
+                truth.graph,
+                truth.dist,
+                truth.nbs_cost,
+            )
             om = render_ortho(world, ws)
             if oracle:
                 stage1.set_scene(sc, ws)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -17,6 +18,43 @@ def _stats(values: list[float]) -> dict:
     if len(a) == 0:
         return {"mean": None, "std": None, "median": None, "n": 0}
     return {"mean": float(a.mean()), "std": float(a.std()), "median": float(np.median(a)), "n": int(len(a))}
+
+
+@dataclass
+class Truth:
+    """Ground truth of one scene loaded in a world: A_valid, navigation graph, costs from the start."""
+
+    scene: object  # SceneState
+    irm: object  # IRM
+    mask: np.ndarray  # (K, H, W) bool A_valid
+    graph: object  # NavGraph
+    dist: np.ndarray  # (H, W) path length from the robot, m
+    nbs_cost: float  # lowest cost over A_valid, m
+
+
+def prepare_scene(world, cfg: SceneConfig, seed: int) -> Truth | str:
+    """Draw scene ``seed``, load it into ``world`` and compute its ground truth; a scene without a valid
+    (or without a reachable valid) pose gives the reason ``"no_valid_pose"`` / ``"no_reachable_pose"``."""
+    from sim.irm import load_irm
+    from sim.navigation import nav_graph
+    from sim.oracle import a_valid
+    from sim.scene import sample_scene
+
+    ws = cfg.workspace
+    sc = sample_scene(cfg, seed)
+    world.load(sc)
+    irm = load_irm(sc.grasp_height)
+    mask = a_valid(sc, ws, irm)
+    if not mask.any():
+        return "no_valid_pose"
+    graph = nav_graph(sc, ws)
+    rv, ru = (int(i) for i in ws.world_to_pix(np.array(sc.robot[:2])))
+    dist = graph.dijkstra((rv, ru))
+    kvu = np.argwhere(mask)
+    cost = dist[kvu[:, 1], kvu[:, 2]]
+    if not np.isfinite(cost).any():
+        return "no_reachable_pose"
+    return Truth(sc, irm, mask, graph, dist, float(cost.min()))
 
 
 def evaluate_baselines(
@@ -34,10 +72,6 @@ def evaluate_baselines(
     from tqdm import tqdm
 
     from sim.baselines import fbp, nbs, pbs
-    from sim.irm import load_irm
-    from sim.navigation import nav_graph
-    from sim.oracle import a_valid
-    from sim.scene import sample_scene
     from sim.world import SimWorld
 
     cfg = cfg or SceneConfig()
@@ -46,25 +80,12 @@ def evaluate_baselines(
     excluded = {"no_valid_pose": 0, "no_reachable_pose": 0}
     with SimWorld() as world:
         for s in tqdm(range(seed, seed + scenes), desc="scenes", disable=not progress, unit="scene"):
-            sc = sample_scene(cfg, s)
-            world.load(sc)
-            irm = load_irm(sc.grasp_height)
-            mask = a_valid(sc, ws, irm)
-            if not mask.any():
-                excluded["no_valid_pose"] += 1
+            truth = prepare_scene(world, cfg, s)
+            if isinstance(truth, str):
+                excluded[truth] += 1
                 continue
-            graph = nav_graph(sc, ws)
-            rv, ru = (int(i) for i in ws.world_to_pix(np.array(sc.robot[:2])))
-            dist = graph.dijkstra((rv, ru))
-            kvu = np.argwhere(mask)
-            if not np.isfinite(dist[kvu[:, 1], kvu[:, 2]]).any():
-                excluded["no_reachable_pose"] += 1
-                continue
-            rec = {
-                "seed": s,
-                "candidates": int(len(kvu)),
-                "nbs_cost_m": float(dist[kvu[:, 1], kvu[:, 2]].min()),
-            }
+            sc, irm, mask, graph = truth.scene, truth.irm, truth.mask, truth.graph
+            rec = {"seed": s, "candidates": int(mask.sum()), "nbs_cost_m": truth.nbs_cost}
             choices = {
                 "fbp": fbp(sc, world, ws),
                 "pbs": pbs(sc, ws, irm, graph),
