@@ -17,6 +17,8 @@ Available today:
   robot's yaw, grid index), so the first one is :func:`sim.baselines.nbs`'s choice.
 * ``nbs-map``: the same selection computed from the ortho map alone (:mod:`execution.mapplan`; label
   ``nbs (on the ortho map)``): works on any map source, the camera path's included.
+* ``vbm`` / ``vbm-hybrid``: the learned policy (:mod:`execution.policy_planner` over :mod:`policy.plan`),
+  available once its checkpoints ship.
 
 Plans must be deterministic functions of their inputs: ``vbm-replay`` re-runs them from the recording and
 compares every decision exactly.
@@ -211,8 +213,22 @@ def _nbs_map(ws: Workspace) -> Planner:
     return NbsMapPlanner(ws)
 
 
+def _policy(selector: str) -> Callable[[Workspace], Planner]:
+    def make(ws: Workspace) -> Planner:
+        from execution.policy_planner import PolicyPlanner
+
+        return PolicyPlanner(ws, selector)
+
+    return make
+
+
 MAP_SOURCES: dict[str, Callable[[Workspace], MapSource]] = {"sim-ortho": SimOrthoSource}
-PLANNERS: dict[str, Callable[[Workspace], Planner]] = {"nbs": NbsTruthPlanner, "nbs-map": _nbs_map}
+PLANNERS: dict[str, Callable[[Workspace], Planner]] = {
+    "nbs": NbsTruthPlanner,
+    "nbs-map": _nbs_map,
+    "vbm": _policy("gnn"),  # the learned policy (issue 3), once its checkpoints ship
+    "vbm-hybrid": _policy("hybrid"),
+}
 
 
 def _register_plugins() -> None:
