@@ -2,8 +2,9 @@
 
 ``vbm`` = stage 1 (equivariant Transporter) + stage 2 GNN; ``vbm-hybrid`` = stage 1 + the cheapest
 candidate on a costmap made from the map. Both need only the ortho map and the robot pose. The ranked
-list is the policy's choice first, then the other candidates by stage-2 score (ties: stage-1 order), so
-a rejected or failed goal falls back to the policy's next best. Needs the shipped checkpoints; without
+list is the policy's own (``Plan.ranking``: its choice first, then the next ones to try), or where the
+policy gives none, its choice then the other reachable candidates by stage-2 score; a rejected or failed
+goal falls back to the next. Needs the shipped checkpoints; without
 them the planner is "not available" with the reason.
 """
 
@@ -40,24 +41,40 @@ class PolicyPlanner:
     def plan(self, inputs: PlanInputs, n: int) -> Plan:
         ws = inputs.ortho.workspace
         with self._lock:
-            r = self.policy.plan(inputs.ortho, inputs.robot_pose, keep_map=True)
+            try:
+                r = self.policy.plan(inputs.ortho, inputs.robot_pose, keep_map=True, rank=n)
+            except TypeError:  # a policy without ranking: rank its candidates here
+                r = self.policy.plan(inputs.ortho, inputs.robot_pose, keep_map=True)
         t = float(r.timings.get("total_s", 0.0))
         mask = None if r.stage1_map is None else np.asarray(r.stage1_map) >= 0.5
+        empty = Plan(self.label, np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0), 0, mask, t)
         if r.pose is None or len(r.candidates) == 0:
-            return Plan(
-                self.label, np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0), 0, mask, t, {"reason": r.reason}
-            )
-        cands = np.asarray(r.candidates, dtype=np.float64).reshape(-1, 3)
-        sel = np.asarray(r.selection, dtype=np.float64).reshape(-1)
-        kvu = ws.pose_to_index(cands)
-        chosen_kvu = np.asarray(r.kvu, dtype=np.int64)
-        order = np.lexsort((np.arange(len(cands)), -sel))
-        rest = [i for i in order if not np.array_equal(kvu[i], chosen_kvu)][: max(0, n - 1)]
-        poses = np.vstack([np.asarray(r.pose, dtype=np.float64)[None], cands[rest]])
-        kvus = np.vstack([chosen_kvu[None], kvu[rest]]).astype(np.int64)
-        best = float(sel[order[0]]) if len(order) else 0.0
-        scores = np.concatenate([[best], sel[rest]])
-        return Plan(self.label, poses, kvus, scores, int(len(cands)), mask, t, dict(r.timings))
+            empty.extra = {"reason": r.reason}
+            return empty
+        ranking = getattr(r, "ranking", None)
+        if ranking is not None and len(ranking):
+            kvus = np.asarray(ranking, dtype=np.int64).reshape(-1, 3)[:n]
+        else:
+            cands = np.asarray(r.candidates, dtype=np.float64).reshape(-1, 3)
+            sel = np.asarray(r.selection, dtype=np.float64).reshape(-1)
+            kvu = ws.pose_to_index(cands)
+            chosen = np.asarray(r.kvu, dtype=np.int64)
+            order = [i for i in np.lexsort((np.arange(len(cands)), -sel)) if np.isfinite(sel[i])]
+            rest = [kvu[i] for i in order if not np.array_equal(kvu[i], chosen)][: max(0, n - 1)]
+            kvus = np.array([chosen, *rest], dtype=np.int64).reshape(-1, 3)
+        poses = ws.index_to_pose(kvus)
+        poses[0] = np.asarray(r.pose, dtype=np.float64)
+        # the score is the rank (finite, exact): the policy's own scores live in different units per selector
+        return Plan(
+            self.label,
+            poses,
+            kvus,
+            np.arange(len(kvus), dtype=np.float64),
+            int(len(r.candidates)),
+            mask,
+            t,
+            dict(r.timings),
+        )
 
 
 def register(table: dict) -> None:
