@@ -160,4 +160,7 @@ def register(app: typer.Typer) -> None:
 
 
 def train_main() -> None:
+    from policy.stage2_cli import register_train
+
+    register_train(train_app)  # vbm-train stage2 (issue 4)
     train_app(prog_name="vbm-train")

@@ -49,6 +49,8 @@ class Plan:
     selector: str = "gnn"
     reason: str | None = None
     stage1_map: np.ndarray | None = None
+    ranking: np.ndarray | None = None  # (M, 3) kvu, best first (the choice, then the next ones to try)
+    ranking_scores: np.ndarray | None = None  # (M,) GNN likelihood (higher better) or map cost in m (lower better)
 
 
 class Planner:
@@ -74,7 +76,8 @@ class Planner:
                 )
             self.stage2, self.stage2_meta = stage2_train.load(path)
 
-    def plan(self, ortho: OrthoMap, robot_pose, keep_map: bool = False) -> Plan:
+    def plan(self, ortho: OrthoMap, robot_pose, keep_map: bool = False, rank: int = 1) -> Plan:
+        """Plan one decision; ``rank`` > 1 also returns the next best poses (for re-planning on failure)."""
         import torch
 
         from policy.candidates import refine, select_candidates
@@ -109,13 +112,21 @@ class Planner:
             kvu, cost, dist = select_hybrid(cands.mask, ortho, robot)
             sel = -dist[cands.kvu[:, 1], cands.kvu[:, 2]]
             reason = None if kvu is not None else "no candidate is reachable on the map-made costmap"
+            order = [i for i in np.argsort(-sel, kind="stable") if np.isfinite(sel[i])]
+            nxt = [i for i in order if kvu is None or tuple(cands.kvu[i]) != tuple(kvu)][: rank - (kvu is not None)]
+            first = [kvu] if kvu is not None else []
+            ranking = np.array(first + [cands.kvu[i] for i in nxt], dtype=np.int64).reshape(-1, 3)
+            rank_scores = np.array(([cost] if kvu is not None else []) + [-sel[i] for i in nxt], dtype=np.float64)
         else:
             cf, rf = node_features(cands.poses, cands.scores, robot)
             img = image_features(ortho.height * ortho.known, robot, ws)
             with torch.no_grad():
                 logits = self.stage2(torch.from_numpy(cf), torch.from_numpy(rf), torch.from_numpy(img)[None])
             sel = torch.softmax(logits, 0).numpy()
-            kvu = refine(cands, int(np.argmax(sel)), robot[:2], ws)
+            order = np.argsort(-sel, kind="stable")[:rank]
+            ranking = np.stack([refine(cands, int(i), robot[:2], ws) for i in order]).astype(np.int64)
+            rank_scores = sel[order].astype(np.float64)
+            kvu = ranking[0]
             reason = None
         t3 = time.perf_counter()
         pose = None if kvu is None else tuple(float(v) for v in ws.index_to_pose(np.asarray(kvu)))
@@ -129,6 +140,8 @@ class Planner:
             self.selector,
             reason,
             prob if keep_map else None,
+            ranking,
+            rank_scores,
         )
 
 
