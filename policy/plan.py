@@ -56,7 +56,15 @@ class Plan:
 class Planner:
     """Holds the loaded models; :meth:`plan` is pure given its inputs (deterministic)."""
 
-    def __init__(self, stage1=None, stage2_path: Path | None = None, selector: str = "gnn"):
+    def __init__(
+        self, stage1=None, stage2_path: Path | None = None, selector: str = "gnn", torch_threads: int | None = 1
+    ):
+        """``torch_threads``: intra-op threads for inference (process-wide; None leaves torch's default).
+        One thread is fastest for these small models on a busy 2-core machine (GNN: 9 ms vs 80 ms median)."""
+        if torch_threads is not None:
+            import torch
+
+            torch.set_num_threads(torch_threads)
         if selector not in SELECTORS:
             raise PlanError(f"selector must be one of {SELECTORS}, got {selector!r}")
         self.selector = selector
