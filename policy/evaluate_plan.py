@@ -228,12 +228,20 @@ def save_plan_plot(path, plots: list, ws) -> None:
         if p is not None:
             for x, y, yaw in p.candidates:
                 ax.arrow(x, y, 0.15 * np.cos(yaw), 0.15 * np.sin(yaw), color="gold", width=0.008, head_width=0.05)
-        for label, colour in (("vbm", "lime"), ("vbm-hybrid", "cyan"), ("nbs", "royalblue")):
+        # NBS widest and underneath, so an identical VBM choice stays visible on top of it
+        for label, colour, width in (("nbs", "royalblue", 0.045), ("vbm-hybrid", "cyan", 0.03), ("vbm", "lime", 0.016)):
             if poses.get(label) is None:
                 continue
             x, y, yaw = poses[label]
             ax.arrow(
-                x, y, 0.35 * np.cos(yaw), 0.35 * np.sin(yaw), color=colour, width=0.025, head_width=0.1, label=label
+                x,
+                y,
+                0.35 * np.cos(yaw),
+                0.35 * np.sin(yaw),
+                color=colour,
+                width=width,
+                head_width=3 * width + 0.03,
+                label=label,
             )
         ax.set_xlim(ws.x_min, ws.x_max)
         ax.set_ylim(ws.y_min, ws.y_max)
