@@ -12,7 +12,8 @@ One episode (simulated room):
    no end in time -> the episode ends with that reason (nothing hangs);
 5. log everything (MCAP recorder) and flush.
 
-``e2e`` is the end-to-end latency from the last map input (end of capture) to the first goal sent.
+``e2e`` is the end-to-end latency from the last map input (``MapFrame.t_last_input``, the last camera
+frame; for sources without one, the end of capture) to the first goal sent.
 The loop also serves ``<ns>/planner/plan``: any process can ask for a plan on the current map.
 """
 
@@ -117,7 +118,7 @@ class LiveLoop:
         self.rec.robot_pose(robot_pose)
 
         frame = self.source.capture()
-        t_frame = time.perf_counter()
+        t_frame = frame.t_last_input if frame.t_last_input is not None else time.perf_counter()
         ortho_ns = time.time_ns()
         lat.update(frame.timings)
         inputs = PlanInputs(frame.ortho, robot_pose, scene if self.planner.needs_true_state else None)
@@ -126,7 +127,7 @@ class LiveLoop:
         lat["plan"] = plan.time_s
         self.last_plan = plan
         self.rec.map_frame(episode, frame, ortho_ns)
-        self.rec.plan(episode, inputs, plan, self.planner, run.n_candidates, ortho_ns, frame.source)
+        self.rec.plan(episode, inputs, plan, self.planner, run.n_candidates, ortho_ns, frame.source, self.source.name)
         rec.update(
             method=plan.method,
             map_source=frame.source,

@@ -51,12 +51,15 @@ class MapFrame:
         source: the source's label (written to logs and JSON).
         frames: optional raw inputs (camera frames) for the recorder, ``[{"camera", "rgb", "depth", "K",
             "T_world_camera", "stamp_ns"}]``.
+        t_last_input: ``time.perf_counter()`` when the last raw input (camera frame) came in; the loop's
+            end-to-end latency counts from it (None: from the end of :meth:`MapSource.capture`).
     """
 
     ortho: OrthoMap
     timings: dict[str, float]
     source: str
     frames: list[dict] = field(default_factory=list)
+    t_last_input: float | None = None
 
 
 @runtime_checkable
@@ -223,6 +226,9 @@ def _policy(selector: str) -> Callable[[Workspace], Planner]:
 
 
 MAP_SOURCES: dict[str, Callable[[Workspace], MapSource]] = {"sim-ortho": SimOrthoSource}
+# map source name -> function(frames, workspace) -> OrthoMap that re-makes the map from recorded camera
+# frames (``MapFrame.frames``); ``vbm-replay`` uses it to re-run mapping, then planning, and compares both
+MAP_REPLAYERS: dict[str, Callable[[list[dict], Workspace], OrthoMap]] = {}
 PLANNERS: dict[str, Callable[[Workspace], Planner]] = {
     "nbs": NbsTruthPlanner,
     "nbs-map": _nbs_map,
@@ -232,18 +238,18 @@ PLANNERS: dict[str, Callable[[Workspace], Planner]] = {
 
 
 def _register_plugins() -> None:
-    """Stages that land later register themselves: ``mapping.live.register(MAP_SOURCES)``,
+    """Stages that land later register themselves: ``mapping.live.register(MAP_SOURCES, MAP_REPLAYERS)``,
     ``policy.live.register(PLANNERS)`` (each optional)."""
     import importlib
 
-    for mod_name, table in (("mapping.live", MAP_SOURCES), ("policy.live", PLANNERS)):
+    for mod_name, tables in (("mapping.live", (MAP_SOURCES, MAP_REPLAYERS)), ("policy.live", (PLANNERS,))):
         try:
             mod = importlib.import_module(mod_name)
         except ModuleNotFoundError as exc:
             if exc.name == mod_name:
                 continue
             raise
-        mod.register(table)
+        mod.register(*tables)
 
 
 def make_source(name: str, ws: Workspace = DEFAULT_WORKSPACE) -> MapSource:

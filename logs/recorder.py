@@ -18,7 +18,8 @@ topic                                   schema                     what
 ``/cams/<name>/calibration``            foxglove.CameraCalibration intrinsics (frame ``cam_<name>``)
 ======================================  =========================  ===========================================
 
-JSON channels (``json`` encoding, jsonschema): ``/vbm/config`` (config and versions, also as MCAP metadata
+JSON channels (``json`` encoding, jsonschema): ``/vbm/cams/<name>`` (exact camera pose per frame),
+``/vbm/config`` (config and versions, also as MCAP metadata
 records ``config`` and ``versions``), ``/vbm/episode`` (episode start: seed, scene), ``/vbm/plan_inputs``
 (what the planner consumed besides the images: robot pose, scene, planner), ``/vbm/decision`` (the plan,
 exact), ``/vbm/goal``, ``/vbm/status``, ``/vbm/outcome``.
@@ -241,7 +242,10 @@ class McapRecorder:
         cal.P.extend(P.reshape(-1).tolist())
         self.proto(f"/cams/{name}/calibration", cal, stamp)
         if "T_world_camera" in frame:
-            self.transform(FRAME_WORLD, cam, frame["T_world_camera"], stamp)
+            T = np.asarray(frame["T_world_camera"], dtype=np.float64)
+            self.transform(FRAME_WORLD, cam, T, stamp)
+            # exact copy for replay (the quaternion of /tf does not round-trip bit for bit)
+            self.json(f"/vbm/cams/{name}", {"stamp_ns": stamp, "T_world_camera": T.tolist()}, stamp)
 
     # ------------------------------------------------------------------------------ loop events
     def episode_start(self, episode: int, seed: int | None, scene) -> None:
@@ -259,7 +263,9 @@ class McapRecorder:
         self.image("/ortho/known", om.known.astype(np.uint8) * 255, "mono8", FRAME_ORTHO, t_ns)
         self.grid(om, t_ns)
 
-    def plan(self, episode: int, inputs, plan, planner, n: int, ortho_t_ns: int, source: str) -> None:
+    def plan(
+        self, episode: int, inputs, plan, planner, n: int, ortho_t_ns: int, source: str, source_name: str | None = None
+    ) -> None:
         t = time.time_ns()
         self.json(
             "/vbm/plan_inputs",
@@ -267,6 +273,7 @@ class McapRecorder:
                 "episode": episode,
                 "ortho_stamp_ns": ortho_t_ns,
                 "map_source": source,
+                "map_source_name": source_name,
                 "workspace": inputs.ortho.workspace.model_dump(),
                 "robot_pose": [float(v) for v in inputs.robot_pose],
                 "scene": inputs.scene.to_dict() if inputs.scene is not None else None,

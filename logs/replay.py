@@ -5,8 +5,10 @@ torn last chunk) is replayed up to the last whole chunk, and the report says whe
 
 Inputs per decision (see :mod:`logs.recorder`): ``/vbm/plan_inputs`` (robot pose, scene, planner, workspace)
 and the ortho images with that stamp (``/ortho/rgb``, ``/ortho/height``, ``/ortho/known``, exact). For the
-``sim-ortho`` map source the recorded ortho map *is* the source's output, so replay starts at planning;
-a map source that records camera frames will re-run mapping from them here (via its registered replayer).
+``sim-ortho`` map source the recorded ortho map *is* the source's output, so replay starts at planning.
+A map source that records camera frames (``MapFrame.frames``) and registers a replayer in
+:data:`execution.pipeline.MAP_REPLAYERS` gets its mapping re-run from the recorded frames: the re-made map
+is compared with the recorded one (exactly) and planning runs on the re-made map.
 A decision matches when the method, the candidate count and every candidate's pose, grid index and score
 are equal (exact float equality).
 """
@@ -37,6 +39,9 @@ class Recording:
     decisions: dict[int, dict] = field(default_factory=dict)  # episode -> decision JSON
     outcomes: dict[int, dict] = field(default_factory=dict)
     images: dict[tuple[str, int], np.ndarray] = field(default_factory=dict)  # (topic, stamp_ns) -> array
+    frames: dict[int, list[dict]] = field(default_factory=dict)  # episode -> camera frames, recorded order
+    _open: dict[tuple[int, str], dict] = field(default_factory=dict)  # (episode, camera) -> frame being read
+    episode: int | None = None  # the episode being read
     topics: dict[str, int] = field(default_factory=dict)  # message counts
     messages: int = 0
     complete: bool = False  # footer reached
@@ -120,8 +125,39 @@ def read_recording(path: Path | str) -> Recording:
     return rec
 
 
+def _camera(rec: Recording, name: str, new: bool = False) -> dict:
+    """The frame of camera ``name`` being read (``new``: a colour image starts the next frame)."""
+    ep = -1 if rec.episode is None else rec.episode
+    key = (ep, name)
+    if new or key not in rec._open:
+        rec._open[key] = {"camera": name}
+        rec.frames.setdefault(ep, []).append(rec._open[key])
+    return rec._open[key]
+
+
+def _take_camera(rec: Recording, topic: str, data: bytes) -> None:
+    """``/cams/<name>/{color,depth,calibration}`` -> the episode's frames (pose: ``/vbm/cams/<name>``)."""
+    _, _, name, kind = topic.split("/", 3)
+    f = _camera(rec, name, new=kind == "color")
+    if kind == "calibration":
+        from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+
+        f["K"] = np.asarray(CameraCalibration.FromString(data).K, dtype=np.float64).reshape(3, 3)
+    elif kind in ("color", "depth"):
+        arr, stamp = _decode_image(data)
+        f["rgb" if kind == "color" else "depth"] = arr
+        f["stamp_ns"] = stamp
+
+
 def _take(rec: Recording, topic: str, data: bytes) -> None:
-    if topic in IMAGE_TOPICS:
+    if topic.startswith("/cams/"):
+        _take_camera(rec, topic, data)
+    elif topic.startswith("/vbm/cams/"):
+        d = json.loads(data)
+        _camera(rec, topic.split("/")[3])["T_world_camera"] = np.asarray(d["T_world_camera"], dtype=np.float64)
+    elif topic == "/vbm/episode":
+        rec.episode = int(json.loads(data)["episode"])
+    elif topic in IMAGE_TOPICS:
         arr, stamp = _decode_image(data)
         rec.images[(topic, stamp)] = arr
     elif topic == "/vbm/plan_inputs":
@@ -153,6 +189,22 @@ def plan_inputs(rec: Recording, episode: int):
     om = OrthoMap(rgb=rgb, height=height, known=known, workspace=Workspace(**d["workspace"]))
     scene = SceneState.from_dict(d["scene"]) if d.get("scene") else None
     return PlanInputs(om, tuple(float(v) for v in d["robot_pose"]), scene)
+
+
+def _remake_map(rec: Recording, episode: int, d: dict):
+    """The ortho map re-made from the episode's recorded camera frames, if its map source can (else None)."""
+    from execution.pipeline import MAP_REPLAYERS, _register_plugins
+    from mapping.workspace import Workspace
+
+    _register_plugins()
+    fn = MAP_REPLAYERS.get(d.get("map_source_name") or "")
+    frames = rec.frames.get(episode, [])
+    if fn is None or not frames:
+        return None
+    missing = [f["camera"] for f in frames if not {"rgb", "depth", "K"} <= set(f)]
+    if missing:
+        raise ReplayError(f"episode {episode}: camera frames of {missing} are incomplete in the recording")
+    return fn(frames, Workspace(**d["workspace"]))
 
 
 def compare(recorded: dict, replayed: dict) -> list[str]:
@@ -194,6 +246,13 @@ def replay(path: Path | str, planners: dict | None = None) -> dict:
         d = rec.inputs[ep]
         try:
             inputs = plan_inputs(rec, ep)
+            remade = _remake_map(rec, ep, d)
+            if remade is not None:
+                same = all(
+                    np.array_equal(getattr(remade, a), getattr(inputs.ortho, a)) for a in ("rgb", "height", "known")
+                )
+                item["map_match"] = bool(same)
+                inputs.ortho = remade  # plan from the re-made map: the whole pipeline is replayed
             name = d["planner"]
             if name not in planners:
                 from mapping.workspace import Workspace
@@ -205,10 +264,13 @@ def replay(path: Path | str, planners: dict | None = None) -> dict:
             results.append(item)
             continue
         diffs = compare(recorded, plan.decision())
+        if item.get("map_match") is False:
+            diffs.insert(0, "ortho map: the map re-made from the recorded camera frames differs from the recorded one")
         item.update(match=not diffs, diffs=diffs[:5], chosen=plan.chosen, planner=d.get("planner_label", name))
         results.append(item)
     n = len(results)
     matched = sum(r["match"] for r in results)
+    remapped = [r for r in results if "map_match" in r]
     incomplete = sorted(set(rec.inputs) - set(rec.decisions))
     return {
         "file": str(rec.path),
@@ -222,6 +284,13 @@ def replay(path: Path | str, planners: dict | None = None) -> dict:
         "episodes_without_decision": incomplete,
         "outcomes": {str(k): v.get("outcome") for k, v in sorted(rec.outcomes.items())},
         "map_source": (rec.config or {}).get("map_source"),
-        "map_replay": "recorded ortho map (the sim-ortho source has no earlier stage to re-run)",
+        "maps_remade": len(remapped),
+        "maps_matched": sum(r["map_match"] for r in remapped),
+        "map_replay": (
+            f"re-made from the recorded camera frames ({sum(r['map_match'] for r in remapped)}/{len(remapped)} "
+            "identical to the recorded maps)"
+            if remapped
+            else "recorded ortho map (the map source records no frames to re-run mapping from)"
+        ),
         "results": results,
     }

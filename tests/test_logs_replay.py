@@ -144,3 +144,74 @@ def test_camera_frames_are_recorded_with_calibration_and_transform(tmp_path):
     assert list(got["/cams/c0/calibration"].K) == [50.0, 0, 32, 0, 50.0, 24, 0, 0, 1]
     assert got["/tf"].child_frame_id == "cam_c0" and got["/tf"].translation.z == 2.5
     assert read_recording(tmp_path / "cam.mcap").complete
+
+
+def test_replay_remakes_the_map_from_recorded_camera_frames(tmp_path, monkeypatch):
+    """A map source that records its camera frames gets its mapping re-run by vbm-replay."""
+    import time
+
+    from scipy.spatial.transform import Rotation
+
+    from execution.loop import LiveLoop
+    from execution.mapplan import NbsMapPlanner
+    from execution.pipeline import MAP_REPLAYERS, MapFrame, SimOrthoSource
+    from execution.simrobot import SimRobotServer
+    from execution.testing import session_pair
+    from execution.transport import PlannerLink
+    from logs.recorder import McapRecorder
+    from mapping.orthomap import OrthoMap
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", [2.1, 0.3, -0.7]).as_matrix()
+    T[:3, 3] = (0.1, -0.2, 2.6)
+
+    class ToyRig:
+        """'Camera' frames that are the ortho map itself (rgb, depth = height)."""
+
+        name, label = "toy-rig", "toy rig (test)"
+
+        def __init__(self):
+            self.inner = SimOrthoSource()
+
+        def load(self, scene):
+            self.inner.load(scene)
+
+        def capture(self):
+            om = self.inner.capture().ortho
+            frames = [{"camera": "top", "rgb": om.rgb, "depth": om.height, "K": np.eye(3), "T_world_camera": T}]
+            return MapFrame(om, {"capture": 0.0}, self.label, frames, t_last_input=time.perf_counter())
+
+        def close(self):
+            self.inner.close()
+
+    def remake(frames, ws):
+        (f,) = frames
+        assert np.array_equal(f["T_world_camera"], T)  # the camera pose comes back bit for bit
+        return OrthoMap(rgb=f["rgb"], height=f["depth"], workspace=ws)
+
+    path = tmp_path / "rig.mcap"
+    with session_pair() as (s, ps, rs):
+        robot = SimRobotServer(rs, s.keys).start()
+        src = ToyRig()
+        try:
+            with PlannerLink(ps, s.keys) as pl, McapRecorder(path, {"map_source": src.label}) as rec:
+                loop = LiveLoop(pl, src, NbsMapPlanner(), recorder=rec)
+                loop.wait_robot()
+                for ep in range(2):
+                    assert loop.run_episode(ep, 10 + ep)["success"]
+        finally:
+            robot.stop()
+            src.close()
+    monkeypatch.setitem(MAP_REPLAYERS, "toy-rig", remake)
+    rep = replay(path)
+    assert rep["maps_remade"] == 2 and rep["maps_matched"] == 2 and rep["matched"] == 2, rep["results"]
+    assert "re-made from the recorded camera frames" in rep["map_replay"]
+
+    def remake_wrong(frames, ws):
+        om = remake(frames, ws)
+        om.height = om.height + np.float32(0.001)
+        return om
+
+    monkeypatch.setitem(MAP_REPLAYERS, "toy-rig", remake_wrong)
+    rep = replay(path)
+    assert rep["maps_matched"] == 0 and "ortho map" in rep["results"][0]["diffs"][0]
