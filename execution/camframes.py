@@ -96,7 +96,21 @@ class CameraPublisher:
         import zenoh
 
         self.camera = camera
-        self._pub = session.declare_publisher(keys.camera(camera), encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM)
+        # BLOCK: a burst of frames (the averaging stage wants N of them) must not be dropped on a full queue
+        self._pub = session.declare_publisher(
+            keys.camera(camera),
+            encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
+
+    def wait_subscribers(self, timeout: float = 2.0) -> bool:
+        """True once a subscriber matches this camera's key (frames put before that are not delivered)."""
+        deadline = time.perf_counter() + timeout
+        while not self._pub.matching_status.matching:
+            if time.perf_counter() > deadline:
+                return False
+            time.sleep(0.005)
+        return True
 
     def publish(self, rgb, depth, K, T_world_camera, stamp_ns: int | None = None) -> None:
         self._pub.put(encode_frame(self.camera, rgb, depth, K, T_world_camera, stamp_ns))

@@ -142,7 +142,10 @@ class PlannerLink:
         self.keys = keys
         self.session = session
         self.board = StatusBoard()
-        self._goal_pub = session.declare_publisher(keys.goal, encoding=zenoh.Encoding(ENCODING))
+        block = zenoh.CongestionControl.BLOCK  # control messages are never dropped on a full queue
+        self._goal_pub = session.declare_publisher(
+            keys.goal, encoding=zenoh.Encoding(ENCODING), congestion_control=block
+        )
         self._ros_pub = (
             session.declare_publisher(keys.ros_goal_key, encoding=zenoh.Encoding.APPLICATION_CDR)
             if publish_ros_goal
@@ -299,7 +302,9 @@ class RobotLink:
         self.keys = keys
         self.session = session
         enc = zenoh.Encoding(ENCODING)
-        self._status_pub = session.declare_publisher(keys.status, encoding=enc)
+        self._status_pub = session.declare_publisher(
+            keys.status, encoding=enc, congestion_control=zenoh.CongestionControl.BLOCK
+        )
         self._pose_pub = session.declare_publisher(keys.pose, encoding=enc)
         self._goal_sub = session.declare_subscriber(keys.goal, lambda s: on_goal(s.payload.to_bytes()))
         self._reset_q = session.declare_queryable(keys.sim_reset, on_reset) if on_reset else None

@@ -1,7 +1,5 @@
 """RGB-D frames over zenoh: exact round trip (float32 m and uint16 mm), malformed frames, collection timeout."""
 
-import time
-
 import numpy as np
 import pytest
 
@@ -37,7 +35,7 @@ def test_frames_over_zenoh_between_two_sessions():
     with session_pair() as (s, ps, rs):
         col = FrameCollector(ps, s.keys)
         pubs = [CameraPublisher(rs, s.keys, name) for name in ("cam0", "cam1")]
-        time.sleep(0.2)
+        assert all(p.wait_subscribers(5.0) for p in pubs)
         sent = {}
         for i in range(3):
             for p in pubs:
