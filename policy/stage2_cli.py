@@ -171,6 +171,7 @@ def register(app: typer.Typer) -> None:
         scenes: Annotated[int, typer.Option(min=2)] = 1000,
         variants: Annotated[str, typer.Option(help="comma list of paper,signed,none")] = "paper,signed,none",
         stage1: str = "oracle",
+        lr: Annotated[float, typer.Option(min=0.0)] = 1e-3,
         json_out: Annotated[Path | None, typer.Option("--json")] = None,
         quiet: bool = False,
     ) -> None:
@@ -193,7 +194,7 @@ def register(app: typer.Typer) -> None:
         for v in [x.strip() for x in variants.split(",") if x.strip()]:
             curves = []
             for s in range(seeds):
-                _, c = S.train(eps, interactions, s, v, progress=not quiet)
+                _, c = S.train(eps, interactions, s, v, lr=lr, progress=not quiet)
                 c = np.asarray(c, float)
                 curves.append(np.convolve(c, np.ones(100) / 100, mode="valid"))
             a = np.stack(curves)
