@@ -229,6 +229,7 @@ def register(app: typer.Typer) -> None:
                 "interactions": interactions,
                 "scenes": len(eps),
                 "stage1": stage1,
+                "lr": lr,
                 "machine": machine(),
             },
         )
