@@ -228,7 +228,12 @@ class SimCamera:
             drop |= (d < nz.min_range) | (d > nz.max_range)
             d[drop] = 0.0
             if nz.colour_sigma > 0:
-                c = v.rgb + (nz.colour_sigma * rng.standard_normal(v.rgb.shape, dtype=np.float32))
+                # colour noise: a bank of 4 Gaussian images drawn once, picked and rolled per frame (cheap;
+                # colour is averaged over only a few frames anyway); depth noise above is drawn fresh
+                bank = self._colour_bank()
+                j = int(rng.integers(len(bank)))
+                shift = int(rng.integers(bank[0].size // 3))
+                c = v.rgb.astype(np.int16) + np.roll(bank[j], shift).reshape(v.rgb.shape)
                 rgb = np.clip(c, 0, 255).astype(np.uint8)
             else:
                 rgb = v.rgb.copy()
@@ -236,6 +241,16 @@ class SimCamera:
 
     def close(self) -> None:
         pass
+
+    def _colour_bank(self) -> list[np.ndarray]:
+        if getattr(self, "_bank", None) is None:
+            rng = np.random.default_rng([self._seed, self._index, 10**9])
+            sig = self.noise.colour_sigma
+            self._bank = [
+                np.rint(sig * rng.standard_normal(self._view.rgb.size, dtype=np.float32)).astype(np.int16)
+                for _ in range(4)
+            ]
+        return self._bank
 
 
 def _drop_probability(rgb: np.ndarray, depth: np.ndarray, nz: NoiseModel) -> np.ndarray:

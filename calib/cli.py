@@ -1,0 +1,261 @@
+"""``vbm-calibrate``: initial extrinsics (mocap file or ChArUco board) refined by ICP -> calib file.
+
+Examples::
+
+    vbm-calibrate --source sim --seed 0 --perturb 0.05,3 --init mocap --out out/calib.yaml \\
+        --json out/calib.json --plot out/calib.png
+    vbm-calibrate --source sim --init mocap --mocap out/mocap.yaml --out out/calib.yaml
+    vbm-calibrate --source sim --init charuco --out out/calib.yaml
+    vbm-calibrate --source sim --compare --json out/icp_compare.json     # kiss-icp vs open3d on the same views
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+
+app = typer.Typer(add_completion=False, help=__doc__.split("\n\n")[0])
+
+
+def fail(msg: str, code: int = 2) -> None:
+    typer.echo(f"error: {msg}", err=True)
+    raise typer.Exit(code)
+
+
+def friendly(fn):
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        from calib.calibfile import CalibError
+        from mapping.camera import CameraError
+        from mapping.pipeline import MappingError
+
+        try:
+            return fn(*args, **kwargs)
+        except (CalibError, CameraError, MappingError, FileNotFoundError, ValueError) as exc:
+            fail(str(exc))
+
+    return wrapper
+
+
+def parse_perturb(text: str) -> tuple[float, float]:
+    try:
+        a, b = (float(x) for x in text.split(","))
+    except ValueError:
+        raise ValueError(f"--perturb must be 'metres,degrees' like 0.05,3; got {text!r}") from None
+    if a < 0 or b < 0:
+        raise ValueError("--perturb values must be >= 0")
+    return a, b
+
+
+def error_summary(ext: dict[str, np.ndarray], truth: dict[str, np.ndarray]) -> dict:
+    from calib.icp import pose_error
+
+    per = {c: pose_error(ext[c], truth[c]) for c in ext if c in truth}
+    t = np.array([v[0] for v in per.values()])
+    r = np.array([v[1] for v in per.values()])
+    return {
+        "translation_error_m": {"max": float(t.max()), "mean": float(t.mean())},
+        "rotation_error_deg": {"max": float(r.max()), "mean": float(r.mean())},
+        "per_camera": {c: {"translation_error_m": v[0], "rotation_error_deg": v[1]} for c, v in per.items()},
+    }
+
+
+def overlay_plot(path: Path, views, before: dict, after: dict, ws, title: str = "") -> None:
+    """Top view of every camera's points (one colour per camera), before and after refinement."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mapping.fusion import backproject
+
+    fig, axes = plt.subplots(1, 2, figsize=(13, 6.5), sharex=True, sharey=True)
+    cmap = plt.get_cmap("tab10")
+    for ax, ext, name in ((axes[0], before, "before (initial)"), (axes[1], after, "after ICP")):
+        for i, v in enumerate(views):
+            if v.camera_id not in ext:
+                continue
+            P, _ = backproject(v.depth, v.intrinsics, ext[v.camera_id], stride=3)
+            ok = (P[:, 2] > 0.08) & ws.contains_xy(P[:, :2])  # structures: misalignment shows at their edges
+            ax.scatter(P[ok, 0], P[ok, 1], s=0.3, color=cmap(i % 10), alpha=0.5, label=v.camera_id, rasterized=True)
+        ax.set_title(name)
+        ax.set_aspect("equal")
+        ax.set_xlim(ws.x_min, ws.x_max)
+        ax.set_ylim(ws.y_min, ws.y_max)
+        ax.set_xlabel("x (m)")
+    axes[0].set_ylabel("y (m)")
+    axes[1].legend(markerscale=20, fontsize=7, loc="upper right")
+    fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_sim_calibration(
+    seed: int,
+    perturb: tuple[float, float],
+    init: str,
+    mocap: Path | None,
+    method: str,
+    frames: int,
+    rounds: int | None = None,
+    sim=None,
+):
+    """Simulated views + initial poses + ICP. Returns (sim views, init poses, RefineResult, timings)."""
+    from calib.calibfile import load_calib
+    from calib.icp import ICPParams, refine_extrinsics
+    from mapping.pipeline import usable_views
+    from mapping.simrun import simulate_views
+
+    times: dict[str, float] = {}
+    if sim is None:
+        sim = simulate_views(seed, frames)
+    times.update(sim.time_s)
+    views, msgs = usable_views(sim.views)
+    t0 = time.perf_counter()
+    if init == "mocap":
+        if mocap is not None:
+            cams = load_calib(mocap, known_ids=sim.rig.ids)
+            init_poses = {c: k.T_world_camera for c, k in cams.items()}
+        else:
+            init_poses = sim.rig.mocap_poses(*perturb, seed=seed)
+    elif init == "charuco":
+        from calib.charuco import charuco_init_sim
+
+        init_poses, cmsgs = charuco_init_sim(sim, seed)
+        msgs += cmsgs
+    else:
+        raise ValueError(f"--init must be 'mocap' or 'charuco', got {init!r}")
+    times["init"] = time.perf_counter() - t0
+    missing = [v.camera_id for v in views if v.camera_id not in init_poses]
+    if missing:
+        msgs.append(f"no initial pose for camera(s) {', '.join(missing)}; left out")
+    params = ICPParams(method=method) if rounds is None else ICPParams(method=method, rounds=rounds)
+    res = refine_extrinsics([v for v in views if v.camera_id in init_poses], init_poses, params=params)
+    res.warnings[:0] = msgs
+    times["icp"] = res.time_s
+    return sim, init_poses, res, times
+
+
+@app.command()
+@friendly
+def calibrate(
+    source: Annotated[str, typer.Option(help="sim (the simulated rig) or mcap (a recording; see README)")] = "sim",
+    seed: Annotated[int, typer.Option(help="scene and noise seed (sim)")] = 0,
+    perturb: Annotated[str, typer.Option(help="simulated mocap error: metres,degrees per camera")] = "0.05,3",
+    init: Annotated[str, typer.Option(help="initial extrinsics: mocap or charuco")] = "mocap",
+    mocap: Annotated[
+        Path | None, typer.Option(help="mocap calib file (default with sim: true poses perturbed)")
+    ] = None,
+    method: Annotated[str, typer.Option(help="ICP back end: kiss or open3d")] = "open3d",
+    compare: Annotated[bool, typer.Option(help="run both ICP back ends on the same views and report both")] = False,
+    frames: Annotated[int, typer.Option(min=1, help="frames averaged per view")] = 50,
+    rounds: Annotated[int | None, typer.Option(min=1, help="ICP rounds over all cameras")] = None,
+    out: Annotated[Path | None, typer.Option(help="write the calib file here")] = None,
+    json_out: Annotated[Path | None, typer.Option("--json", help="write the summary here")] = None,
+    plot: Annotated[Path | None, typer.Option(help="PNG: every camera's points before and after refinement")] = None,
+    mcap_file: Annotated[Path | None, typer.Argument(help="the recording (with --source mcap)")] = None,
+) -> None:
+    """Calibrate the rig's extrinsics; with the simulated rig also report the error against the true poses."""
+    from calib.calibfile import CameraCalib, save_calib
+
+    logging.basicConfig(level=logging.ERROR)
+    if source == "mcap":
+        raise ValueError(
+            "--source mcap: reading camera frames from a recording is not supported yet; record with the live loop "
+            "and calibrate with --source sim, or pass a mocap file with --init mocap --mocap FILE"
+        )
+    if source != "sim":
+        raise ValueError(f"--source must be sim or mcap, got {source!r}")
+    if method not in ("kiss", "open3d"):
+        raise ValueError(f"--method must be kiss or open3d, got {method!r}")
+    pert = parse_perturb(perturb)
+    t_start = time.perf_counter()
+    methods = ["open3d", "kiss"] if compare else [method]
+    sim = None
+    reports = {}
+    results = {}
+    for m in methods:
+        sim, init_poses, res, times = run_sim_calibration(seed, pert, init, mocap, m, frames, rounds, sim)
+        truth = sim.rig.true_poses
+        resid = {c: r.residual_m for c, r in res.cameras.items()}
+        rep = {
+            "method": m,
+            **error_summary(res.extrinsics, truth),
+            "initial": {k: v for k, v in error_summary(init_poses, truth).items() if k != "per_camera"},
+            "residual_m": {
+                "max": float(np.nanmax(list(resid.values()))),
+                "mean": float(np.nanmean(list(resid.values()))),
+                "per_camera": resid,
+            },
+            "converged": {c: r.converged for c, r in res.cameras.items()},
+            "history": res.history,
+            "warnings": res.warnings,
+            "time_s": {"calibration": times["init"] + times["icp"], **times},
+        }
+        reports[m] = rep
+        results[m] = res
+    best = methods[0] if not compare else min(methods, key=lambda k: reports[k]["translation_error_m"]["max"])
+    rep = reports[method if not compare else best]
+    res = results[method if not compare else best]
+    rep["time_s"]["total"] = time.perf_counter() - t_start
+    for w in rep["warnings"]:
+        typer.echo(f"warning: {w}", err=True)
+    typer.echo(
+        f"{'method':8s} {'trans max/mean (cm)':>20s} {'rot max/mean (deg)':>20s} {'residual (mm)':>14s} {'ICP s':>7s}"
+    )
+    ini = rep["initial"]
+    typer.echo(
+        f"{'initial':8s} {ini['translation_error_m']['max'] * 100:9.2f} /"
+        f"{ini['translation_error_m']['mean'] * 100:6.2f}"
+        f"     {ini['rotation_error_deg']['max']:9.3f} /{ini['rotation_error_deg']['mean']:6.3f}"
+    )
+    for m, r in reports.items():
+        typer.echo(
+            f"{m:8s} {r['translation_error_m']['max'] * 100:9.2f} /{r['translation_error_m']['mean'] * 100:6.2f}"
+            f"     {r['rotation_error_deg']['max']:9.3f} /{r['rotation_error_deg']['mean']:6.3f}"
+            f" {r['residual_m']['mean'] * 1000:14.1f} {r['time_s']['icp']:7.1f}"
+        )
+    if out is not None:
+        intr = sim.rig.intrinsics
+        cams = {c: CameraCalib(intr, r.T, r.residual_m, r.note) for c, r in res.cameras.items()}
+        save_calib(out, cams, source=f"icp-{rep['method']}")
+        typer.echo(f"wrote {out}")
+    summary = dict(rep)
+    if compare:
+        summary["comparison"] = {
+            m: {k: r[k] for k in ("translation_error_m", "rotation_error_deg", "residual_m", "time_s")}
+            for m, r in reports.items()
+        }
+        summary["default"] = best
+    summary.update({"seed": seed, "perturb": list(pert), "init": init, "frames": frames, "source": source})
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(summary, indent=1, default=float))
+        typer.echo(f"wrote {json_out}")
+    if plot is not None:
+        from mapping.workspace import DEFAULT_WORKSPACE
+
+        overlay_plot(
+            plot,
+            sim.views,
+            init_poses,
+            res.extrinsics,
+            DEFAULT_WORKSPACE,
+            f"seed {seed}: {rep['method']} ICP, max error {rep['translation_error_m']['max'] * 100:.1f} cm / "
+            f"{rep['rotation_error_deg']['max']:.2f} deg (initial {ini['translation_error_m']['max'] * 100:.1f} cm / "
+            f"{ini['rotation_error_deg']['max']:.1f} deg)",
+        )
+        typer.echo(f"wrote {plot}")
+
+
+def main() -> None:
+    app(prog_name="vbm-calibrate")

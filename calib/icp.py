@@ -1,0 +1,345 @@
+"""ICP refinement of all camera extrinsics against each other.
+
+Each camera's averaged depth is back-projected (camera frame), cropped to the workspace box and voxel
+down-sampled once. Then, for ``rounds`` rounds, every camera in turn is aligned to the map made of all the
+*other* cameras' points (with their current poses; Gauss-Seidel: a refined pose is used at once), with a
+correspondence distance that shrinks from round to round (``max_corr``).
+
+Two registration back ends, measured against each other by ``vbm-calibrate --compare``:
+
+* ``kiss``: kiss-icp's robust point-to-point ICP (``kiss_icp.registration.Registration.align_points_to_map``
+  against a ``kiss_icp.mapping.VoxelHashMap``, Geman-McClure kernel);
+* ``open3d``: open3d's point-to-plane ICP (tensor pipeline) with a Tukey robust kernel; normals are
+  estimated once per camera in its own frame and move with it.
+
+Gauge. ICP between cameras fixes their poses relative to each other, not the rig as a whole. After the
+rounds the whole rig is moved (one rigid transform for all cameras) so that (1) the floor points
+(z < ``floor_band``) fit the plane z = 0 (fixes height, roll, pitch) and (2) the camera centres agree best
+with the initial (mocap / ChArUco) centres in x, y and yaw (2-D Procrustes). The common x/y/yaw error left
+is the mean of the initial errors, which no camera-to-camera ICP can observe.
+
+A camera whose alignment diverges (fitness too low, or a correction larger than ``max_step``) keeps its
+initial pose and its result says so.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mapping.fusion import backproject
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ICPParams:
+    method: str = "open3d"  # "kiss" | "open3d"
+    rounds: int = 4
+    max_corr: tuple[float, ...] = (0.30, 0.12, 0.05, 0.03)  # per round (last value repeats), m
+    voxel: float = 0.03  # down-sampling of every camera's cloud, m
+    stride: int = 2  # back-project every n-th pixel
+    crop_margin: float = 0.3  # keep points within the workspace box + this margin (initial poses), m
+    max_iterations: int = 60
+    min_fitness: float = 0.5  # fraction of the points above the floor with a neighbour within 10 cm
+    max_step: tuple[float, float] = (0.25, 8.0)  # largest accepted correction per round: m, deg
+    floor_band: float = 0.06  # points below this (after refinement) fit the floor plane, m
+    level_each: bool = True  # level every camera on its own floor points before ICP
+    floor_start_band: float = 0.3  # first floor selection (initial poses): points below this height, m
+    fix_gauge: bool = True
+
+
+@dataclass
+class CameraResult:
+    camera_id: str
+    T_init: np.ndarray
+    T: np.ndarray
+    residual_m: float = float("nan")  # RMS distance to the nearest point of the others' map (inliers)
+    fitness: float = float("nan")
+    converged: bool = True
+    note: str = ""
+
+
+@dataclass
+class RefineResult:
+    cameras: dict[str, CameraResult]
+    time_s: float
+    method: str
+    rounds: int
+    history: list[dict] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def extrinsics(self) -> dict[str, np.ndarray]:
+        return {cid: c.T for cid, c in self.cameras.items()}
+
+
+def pose_error(T: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    """(translation error m, rotation error deg) of ``T`` against ``T_true``."""
+    dt = float(np.linalg.norm(T[:3, 3] - T_true[:3, 3]))
+    R = T[:3, :3].T @ T_true[:3, :3]
+    c = (np.trace(R) - 1.0) / 2.0
+    return dt, math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def _rot_deg(T: np.ndarray) -> float:
+    c = (np.trace(T[:3, :3]) - 1.0) / 2.0
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def _transform(T: np.ndarray, P: np.ndarray) -> np.ndarray:
+    return P @ T[:3, :3].T + T[:3, 3]
+
+
+def _voxel_down(P: np.ndarray, voxel: float) -> np.ndarray:
+    """One point (the centroid) per occupied voxel."""
+    if len(P) == 0:
+        return P
+    key = np.floor(P / voxel).astype(np.int64)
+    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    out = np.zeros((len(cnt), 3))
+    np.add.at(out, inv.reshape(-1), P)
+    return out / cnt[:, None]
+
+
+def camera_clouds(views, init: dict[str, np.ndarray], ws, p: ICPParams) -> dict[str, np.ndarray]:
+    """Camera-frame, workspace-cropped, voxel-down-sampled points per camera."""
+    out = {}
+    for v in views:
+        T = init[v.camera_id]
+        P, _ = backproject(v.depth, v.intrinsics, None, p.stride)
+        W = _transform(T, P)
+        m = p.crop_margin
+        ok = (
+            (W[:, 0] > ws.x_min - m)
+            & (W[:, 0] < ws.x_max + m)
+            & (W[:, 1] > ws.y_min - m)
+            & (W[:, 1] < ws.y_max + m)
+            & (W[:, 2] > -m)
+            & (W[:, 2] < ws.z_max + m)
+        )
+        out[v.camera_id] = _voxel_down(P[ok], p.voxel)
+    return out
+
+
+class _Open3D:
+    def __init__(self, clouds: dict[str, np.ndarray], p: ICPParams):
+        import open3d as o3d
+
+        self.o3d = o3d
+        self.p = p
+        self.pts, self.nrm = {}, {}
+        for cid, P in clouds.items():
+            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+            pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * p.voxel, max_nn=20))
+            pc.orient_normals_towards_camera_location(np.zeros(3))  # the camera is the origin of its frame
+            self.pts[cid], self.nrm[cid] = P, np.asarray(pc.normals).copy()
+
+    def align(self, cid: str, others: list[str], poses: dict, max_corr: float) -> tuple[np.ndarray, float, float]:
+        o3d = self.o3d
+        reg = o3d.pipelines.registration
+        target = o3d.geometry.PointCloud(
+            o3d.utility.Vector3dVector(np.concatenate([_transform(poses[o], self.pts[o]) for o in others]))
+        )
+        target.normals = o3d.utility.Vector3dVector(np.concatenate([self.nrm[o] @ poses[o][:3, :3].T for o in others]))
+        source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.pts[cid]))
+        est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=max_corr / 2))
+        crit = reg.ICPConvergenceCriteria(
+            relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=self.p.max_iterations
+        )
+        res = reg.registration_icp(source, target, max_corr, poses[cid].copy(), est, crit)
+        return np.asarray(res.transformation).copy(), float(res.fitness), float(res.inlier_rmse)
+
+
+class _Kiss:
+    def __init__(self, clouds: dict[str, np.ndarray], p: ICPParams):
+        from kiss_icp.registration import Registration
+
+        self.clouds = clouds
+        self.p = p
+        self.reg = Registration(max_num_iterations=p.max_iterations, convergence_criterion=1e-5, max_num_threads=0)
+
+    def align(self, cid: str, others: list[str], poses: dict, max_corr: float) -> tuple[np.ndarray, float, float]:
+        from kiss_icp.mapping import VoxelHashMap
+
+        vmap = VoxelHashMap(voxel_size=self.p.voxel, max_distance=1e4, max_points_per_voxel=8)
+        vmap.add_points(np.concatenate([_transform(poses[o], self.clouds[o]) for o in others]))
+        T = self.reg.align_points_to_map(
+            points=self.clouds[cid],
+            voxel_map=vmap,
+            initial_guess=poses[cid].copy(),
+            max_correspondance_distance=max_corr,
+            kernel=max_corr / 3,
+        )
+        return np.asarray(T), 1.0, float("nan")  # fitness is checked once, after the rounds
+
+
+def _fitness(src: np.ndarray, tgt: np.ndarray, max_corr: float) -> tuple[float, float]:
+    from scipy.spatial import cKDTree
+
+    if len(src) == 0 or len(tgt) == 0:
+        return 0.0, float("nan")
+    d, _ = cKDTree(tgt).query(src, distance_upper_bound=max_corr)
+    ok = np.isfinite(d)
+    return float(ok.mean()), float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else float("nan")
+
+
+def _structure_fitness(clouds, cid: str, others: list[str], T: np.ndarray, poses: dict, max_corr: float) -> float:
+    """Fraction of ``cid``'s points above the floor that have a neighbour among the others' within max_corr."""
+    src = _transform(T, clouds[cid])
+    src = src[src[:, 2] > 0.1]
+    tgt = np.concatenate([_transform(poses[o], clouds[o]) for o in others])
+    tgt = tgt[tgt[:, 2] > 0.05]
+    if len(src) < 20:
+        return 1.0  # nothing but floor in view: nothing to judge by
+    return _fitness(src, tgt, max_corr)[0]
+
+
+def _floor_fix(clouds: dict[str, np.ndarray], poses: dict[str, np.ndarray], band: float) -> np.ndarray | None:
+    """Rigid transform that puts the floor points of these clouds on z = 0, level (None if too few).
+
+    The rotation pivots about the mean camera centre (a camera's orientation error turns it about its own
+    centre), so levelling does not move the cameras sideways.
+    """
+    P = np.concatenate([_transform(poses[c], clouds[c]) for c in clouds])
+    F = P[P[:, 2] < band]
+    if len(F) < 100:
+        return None
+    # robust plane fit: shrink the inlier band around the current plane
+    n, c = np.array([0.0, 0.0, 1.0]), np.zeros(3)
+    for tol in (band, 0.1, 0.04, 0.02):
+        d = (F - c) @ n
+        G = F[np.abs(d) < tol]
+        if len(G) < 50:
+            return None
+        c = G.mean(0)
+        _, _, Vt = np.linalg.svd(G - c, full_matrices=False)
+        n = Vt[2] if Vt[2, 2] > 0 else -Vt[2]
+    from scipy.spatial.transform import Rotation
+
+    z = np.array([0.0, 0.0, 1.0])
+    ax = np.cross(n, z)
+    s = np.linalg.norm(ax)
+    R = np.eye(3) if s < 1e-12 else Rotation.from_rotvec(ax / s * math.atan2(s, float(n @ z))).as_matrix()
+    pivot = np.mean([poses[k][:3, 3] for k in clouds], axis=0)
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = pivot - R @ pivot
+    T[2, 3] -= (R @ c + T[:3, 3])[2]
+    return T
+
+
+def _planar_procrustes(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Rigid x/y/yaw transform (4 x 4) taking 2-D points ``src`` onto ``dst`` in the least-squares sense."""
+    a, b = src[:, :2], dst[:, :2]
+    ca, cb = a.mean(0), b.mean(0)
+    H = (a - ca).T @ (b - cb)
+    yaw = math.atan2(H[0, 1] - H[1, 0], H[0, 0] + H[1, 1])
+    c, s = math.cos(yaw), math.sin(yaw)
+    R = np.array([[c, -s], [s, c]])
+    T = np.eye(4)
+    T[:2, :2] = R
+    T[:2, 3] = cb - R @ ca
+    return T
+
+
+def refine_extrinsics(views, init: dict[str, np.ndarray], ws=None, params: ICPParams | None = None) -> RefineResult:
+    """Refine every camera's T_world_camera against the others (see module doc)."""
+    from mapping.workspace import DEFAULT_WORKSPACE
+
+    ws = ws or DEFAULT_WORKSPACE
+    p = params or ICPParams()
+    t0 = time.perf_counter()
+    warnings: list[str] = []
+    views = [v for v in views if v.camera_id in init]
+    clouds = camera_clouds(views, init, ws, p)
+    ids = [c for c in clouds if len(clouds[c]) >= 50]
+    for c in clouds:
+        if c not in ids:
+            warnings.append(
+                f"camera {c}: too few points in the workspace for ICP ({len(clouds[c])}); initial pose kept"
+            )
+    results = {c: CameraResult(c, init[c].copy(), init[c].copy()) for c in clouds}
+    if len(ids) < 2:
+        warnings.append("ICP needs at least two cameras with points; initial poses kept")
+        return RefineResult(results, time.perf_counter() - t0, p.method, 0, [], warnings)
+    if p.method == "open3d":
+        backend = _Open3D({c: clouds[c] for c in ids}, p)
+    elif p.method == "kiss":
+        backend = _Kiss({c: clouds[c] for c in ids}, p)
+    else:
+        raise ValueError(f"ICP method must be 'kiss' or 'open3d', got {p.method!r}")
+    poses = {c: init[c].copy() for c in ids}
+    if p.level_each:
+        # the floor is z = 0 by definition: level every camera on its own floor points first (absolute
+        # height, roll and pitch per camera; this removes most of the far-field error of a tilted start)
+        for c in ids:
+            F = _floor_fix({c: clouds[c]}, poses, p.floor_start_band)
+            if F is not None and _rot_deg(F) <= p.max_step[1] and abs(F[2, 3]) <= p.max_step[0]:
+                poses[c] = F @ poses[c]
+            else:
+                warnings.append(f"camera {c}: no floor plane found; not levelled")
+    failed: set[str] = set()
+    history = []
+    for r in range(p.rounds):
+        mc = p.max_corr[min(r, len(p.max_corr) - 1)]
+        moved = []
+        for cid in ids:
+            if cid in failed:
+                continue
+            others = [o for o in ids if o != cid]
+            T, fit, rmse = backend.align(cid, others, poses, mc)
+            # the floor matches anywhere: judge convergence on the structures (points above the floor)
+            fit = _structure_fitness(clouds, cid, others, T, poses, 0.1)
+            step = np.linalg.inv(poses[cid]) @ T
+            dt, dr = float(np.linalg.norm(step[:3, 3])), _rot_deg(step)
+            ok = np.isfinite(T).all() and fit >= p.min_fitness and dt <= p.max_step[0] and dr <= p.max_step[1]
+            if not ok:
+                why = (
+                    f"fitness {fit:.2f} < {p.min_fitness}"
+                    if fit < p.min_fitness
+                    else f"correction {dt * 100:.1f} cm / {dr:.1f} deg exceeds {p.max_step[0] * 100:.0f} cm / "
+                    f"{p.max_step[1]:.0f} deg"
+                )
+                msg = f"camera {cid}: ICP did not converge in round {r + 1} ({why}); initial pose kept"
+                warnings.append(msg)
+                log.warning(msg)
+                failed.add(cid)
+                poses[cid] = init[cid].copy()
+                results[cid].converged = False
+                results[cid].note = "ICP did not converge; initial pose kept"
+                continue
+            poses[cid] = T
+            results[cid].fitness, results[cid].residual_m = fit, rmse
+            moved.append((dt, dr))
+        history.append(
+            {
+                "round": r + 1,
+                "max_corr_m": mc,
+                "max_step_m": max((m[0] for m in moved), default=0.0),
+                "max_step_deg": max((m[1] for m in moved), default=0.0),
+            }
+        )
+    good = [c for c in ids if c not in failed]
+    if p.fix_gauge and len(good) >= 2:
+        F = _floor_fix({c: clouds[c] for c in good}, poses, p.floor_band)
+        if F is not None:
+            for c in good:
+                poses[c] = F @ poses[c]
+        else:
+            warnings.append("too few floor points to level the rig; floor fix skipped")
+        G = _planar_procrustes(np.array([poses[c][:3, 3] for c in good]), np.array([init[c][:3, 3] for c in good]))
+        for c in good:
+            poses[c] = G @ poses[c]
+    # final residuals against the refined map of the others
+    for cid in ids:
+        results[cid].T = poses[cid]
+        others = [o for o in ids if o != cid]
+        tgt = np.concatenate([_transform(poses[o], clouds[o]) for o in others])
+        fit, rmse = _fitness(_transform(poses[cid], clouds[cid]), tgt, p.max_corr[-1])
+        results[cid].fitness, results[cid].residual_m = fit, rmse
+    return RefineResult(results, time.perf_counter() - t0, p.method, p.rounds, history, warnings)

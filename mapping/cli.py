@@ -1,0 +1,171 @@
+"""``vbm-eval mapping``: the camera path on the simulated rig against the simulator's analytic ortho image."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    app.command("mapping")(mapping_cmd)
+
+
+def _fmt(r: dict) -> str:
+    return (
+        f"height RMSE {r['height_rmse_m'] * 100:5.2f} cm"
+        f" (truth-occupied {r['height_rmse_truth_occupied_m'] * 100:5.2f})"
+        f"  IoU {r['occupancy_iou']:.3f}  colour err {r['colour_error']:5.1f}  known {r['known_fraction']:.3f}"
+    )
+
+
+def mapping_cmd(
+    seed: Annotated[int, typer.Option(help="first scene seed (also the noise seed)")] = 0,
+    scenes: Annotated[int, typer.Option(min=1, help="number of scenes (seeds seed, seed+1, ...)")] = 1,
+    frames: Annotated[int, typer.Option(min=1, help="frames averaged per view")] = 50,
+    extrinsics: Annotated[str, typer.Option(help="refined (mocap + ICP), mocap, or truth")] = "refined",
+    perturb: Annotated[str, typer.Option(help="simulated mocap error: metres,degrees")] = "0.05,3",
+    method: Annotated[str, typer.Option(help="ICP back end: kiss or open3d")] = "open3d",
+    json_out: Annotated[Path | None, typer.Option("--json", help="write the summary here")] = None,
+    plot: Annotated[Path | None, typer.Option(help="PNG: truth vs map (RGB, height, error) of the first scene")] = None,
+) -> None:
+    """Build the ortho map from the simulated 8-camera rig and compare it with the analytic truth."""
+    from calib.cli import error_summary, fail, parse_perturb
+    from calib.icp import ICPParams, refine_extrinsics
+    from mapping.evaluate import compare_maps
+    from mapping.pipeline import MappingError, build_map, usable_views
+    from mapping.simrun import robot_mask, simulate_views
+    from sim.world import SimWorld
+
+    if extrinsics not in ("refined", "mocap", "truth"):
+        fail(f"--extrinsics must be refined, mocap or truth, got {extrinsics!r}")
+    try:
+        pert = parse_perturb(perturb)
+    except ValueError as exc:
+        fail(str(exc))
+    records = []
+    with SimWorld() as world:
+        for s in range(seed, seed + scenes):
+            t0 = time.perf_counter()
+            sim = simulate_views(s, frames, world=world)
+            times = dict(sim.time_s)
+            try:
+                views, warns = usable_views(sim.views)
+            except MappingError as exc:
+                fail(str(exc))
+            truth_poses = sim.rig.true_poses
+            calib_err = None
+            if extrinsics == "truth":
+                ext = truth_poses
+            else:
+                ext = sim.rig.mocap_poses(*pert, seed=s)
+                if extrinsics == "refined":
+                    res = refine_extrinsics(views, ext, params=ICPParams(method=method))
+                    ext = res.extrinsics
+                    times["calibrate"] = res.time_s
+                    warns += res.warnings
+                calib_err = error_summary(ext, truth_poses)
+                calib_err.pop("per_camera")
+            mr = build_map(views, ext, sim.truth.workspace)
+            times.update(mr.time_s)
+            times["map_from_views"] = mr.time_s["map_total"]
+            times["total"] = time.perf_counter() - t0
+            ws = sim.truth.workspace
+            rob = robot_mask(ws, sim.scene.robot, 0.9)
+            full = compare_maps(mr.ortho, sim.truth)
+            static = compare_maps(mr.ortho, sim.truth, region=~rob)
+            robot = compare_maps(mr.ortho, sim.truth, region=rob)
+            rec = {
+                "seed": s,
+                **{k: full[k] for k in ("height_rmse_m", "occupancy_iou", "colour_error")},
+                "full": full,
+                "static": static,
+                "robot": robot,
+                "calibration_error": calib_err,
+                "time_s": times,
+                "info": {k: v for k, v in mr.info.items()},
+                "warnings": warns,
+            }
+            records.append(rec)
+            for w in warns:
+                typer.echo(f"warning: seed {s}: {w}", err=True)
+            typer.echo(f"seed {s}  full:   {_fmt(full)}")
+            typer.echo(f"seed {s}  static: {_fmt(static)}   (robot disc excluded)")
+            typer.echo(
+                "        time: "
+                + "  ".join(
+                    f"{k} {times[k]:.2f}s"
+                    for k in ("render", "frames_sim", "average", "calibrate", "fuse", "project", "map_from_views")
+                    if k in times
+                )
+                + f"  (average per view {times['average_per_view'] * 1000:.0f} ms)"
+            )
+            if plot is not None and s == seed:
+                _plot(plot, mr.ortho, sim.truth, f"seed {s}, extrinsics {extrinsics}: " + _fmt(full))
+                typer.echo(f"wrote {plot}")
+
+    def med(path):
+        vals = [r for r in records]
+        for k in path:
+            vals = [v[k] for v in vals]
+        return float(np.median(vals))
+
+    summary = {
+        "scenes": scenes,
+        "seed": seed,
+        "frames": frames,
+        "extrinsics": extrinsics,
+        "method": method if extrinsics == "refined" else None,
+        "height_rmse_m": med(["height_rmse_m"]),
+        "occupancy_iou": med(["occupancy_iou"]),
+        "colour_error": med(["colour_error"]),
+        "static": {k: med(["static", k]) for k in ("height_rmse_m", "occupancy_iou", "colour_error")},
+        "time_s": {k: med(["time_s", k]) for k in records[0]["time_s"]},
+        "per_scene": records,
+    }
+    if scenes > 1:
+        typer.echo(
+            f"median over {scenes} scenes: height RMSE {summary['height_rmse_m'] * 100:.2f} cm, IoU "
+            f"{summary['occupancy_iou']:.3f}; static: {summary['static']['height_rmse_m'] * 100:.2f} cm, "
+            f"{summary['static']['occupancy_iou']:.3f}; map from views {summary['time_s']['map_from_views']:.2f} s"
+        )
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(summary, indent=1, default=float))
+        typer.echo(f"wrote {json_out}")
+
+
+def _plot(path: Path, est, truth, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ws = truth.workspace
+    ext = [ws.x_min, ws.x_max, ws.y_min, ws.y_max]
+    fig, ax = plt.subplots(2, 3, figsize=(15, 10))
+    ax[0, 0].imshow(truth.rgb, extent=ext)
+    ax[0, 0].set_title("truth (analytic) RGB")
+    ax[0, 1].imshow(est.rgb, extent=ext)
+    ax[0, 1].set_title("camera path RGB (unknown: black)")
+    ax[0, 2].imshow(est.known, extent=ext, cmap="gray")
+    ax[0, 2].set_title("known cells")
+    vmax = max(float(truth.height.max()), 0.1)
+    ax[1, 0].imshow(truth.height, extent=ext, vmin=0, vmax=vmax)
+    ax[1, 0].set_title("truth height")
+    im = ax[1, 1].imshow(est.height, extent=ext, vmin=0, vmax=vmax)
+    ax[1, 1].set_title("map height")
+    fig.colorbar(im, ax=ax[1, 1], fraction=0.046, label="m")
+    err = np.where(est.known, est.height - truth.height, 0.0)
+    im = ax[1, 2].imshow(err, extent=ext, cmap="bwr", vmin=-0.1, vmax=0.1)
+    ax[1, 2].set_title("map - truth")
+    fig.colorbar(im, ax=ax[1, 2], fraction=0.046, label="m")
+    fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=80)
+    plt.close(fig)

@@ -1,0 +1,95 @@
+"""The camera path end to end: sources -> averaged views -> TSDF -> clutter removal -> OrthoMap.
+
+Bad input is handled here, once, for every caller:
+
+* a camera that delivers no frames, or whose averaged depth has no valid pixel, is left out with a warning
+  naming it; if no camera is left, :class:`MappingError`;
+* frames of the wrong size or dtype raise :class:`mapping.camera.CameraError` naming the camera;
+  NaN/inf depth is masked (NaN is the contract's "invalid"; inf and negative values are counted in a warning);
+* a camera without extrinsics raises :class:`MappingError` naming it.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mapping.average import AveragedView, AverageParams, average_source
+from mapping.fusion import FusionParams, fuse_views
+from mapping.orthomap import OrthoMap
+from mapping.project import ProjectParams, project_fused
+from mapping.workspace import DEFAULT_WORKSPACE, Workspace
+
+log = logging.getLogger(__name__)
+
+
+class MappingError(RuntimeError):
+    """The camera path cannot produce a map; the message says why (and names the camera)."""
+
+
+@dataclass
+class MapResult:
+    ortho: OrthoMap
+    time_s: dict[str, float]
+    info: dict = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    fused: object = None
+
+
+def usable_views(views: list[AveragedView]) -> tuple[list[AveragedView], list[str]]:
+    """Drop views with no frames or no valid depth; warnings name each dropped camera.
+
+    Raises:
+        MappingError: if none is left.
+    """
+    keep, msgs = [], []
+    for v in views:
+        msgs.extend(v.warnings)
+        if v.n_frames == 0:
+            msgs.append(f"camera {v.camera_id}: no frames received; left out")
+        elif not (v.depth > 0).any():
+            msgs.append(f"camera {v.camera_id}: no valid depth in {v.n_frames} frames; left out")
+        else:
+            keep.append(v)
+    for m in msgs:
+        log.warning(m)
+    if not keep:
+        names = ", ".join(v.camera_id for v in views) or "none given"
+        raise MappingError(f"no usable camera: every camera delivered no frames or no valid depth ({names})")
+    return keep, msgs
+
+
+def average_sources(
+    sources, n_frames: int = 50, params: AverageParams | None = None
+) -> tuple[list[AveragedView], float]:
+    """Average ``n_frames`` of every source. Returns the views and the estimator time (s, summed)."""
+    views = [average_source(s, n_frames, params) for s in sources]
+    return views, float(sum(v.time_s for v in views))
+
+
+def build_map(
+    views: list[AveragedView],
+    extrinsics: dict[str, np.ndarray],
+    ws: Workspace = DEFAULT_WORKSPACE,
+    fusion: FusionParams | None = None,
+    project: ProjectParams | None = None,
+) -> MapResult:
+    """Averaged views + T_world_camera per camera -> OrthoMap (timed per stage)."""
+    views, msgs = usable_views(views)
+    missing = [v.camera_id for v in views if v.camera_id not in extrinsics]
+    if missing:
+        raise MappingError(f"no extrinsics for camera(s) {', '.join(missing)}; calibrate them or leave them out")
+    for cid, T in extrinsics.items():
+        T = np.asarray(T)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise MappingError(f"camera {cid}: extrinsics must be a finite 4 x 4 T_world_camera")
+    t0 = time.perf_counter()
+    fused = fuse_views(views, extrinsics, ws, fusion)
+    t1 = time.perf_counter()
+    om, info = project_fused(fused, project)
+    t2 = time.perf_counter()
+    info["cameras_used"] = [v.camera_id for v in views]
+    return MapResult(om, {"fuse": t1 - t0, "project": t2 - t1, "map_total": t2 - t0}, info, msgs, fused)

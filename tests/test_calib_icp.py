@@ -1,0 +1,107 @@
+"""ICP refinement of the rig, the calib file's error messages, and vbm-calibrate."""
+
+import json
+
+import numpy as np
+import pytest
+
+from calib.calibfile import CalibError, CameraCalib, load_calib, save_calib
+from calib.icp import ICPParams, pose_error, refine_extrinsics
+from mapping.camera import Intrinsics
+from mapping.simrun import simulate_views
+from sim.rig import RigConfig
+
+
+@pytest.fixture(scope="module")
+def small_sim(world):
+    return simulate_views(5, n_frames=8, rig_cfg=RigConfig(width=320, height=240), world=world)
+
+
+def _errors(ext, truth):
+    e = [pose_error(ext[c], truth[c]) for c in truth]
+    return max(x[0] for x in e), max(x[1] for x in e)
+
+
+def test_icp_improves_a_mocap_start(small_sim):
+    sim = small_sim
+    init = sim.rig.mocap_poses(0.05, 3.0, seed=1)
+    t0, r0 = _errors(init, sim.rig.true_poses)
+    res = refine_extrinsics(sim.views, init, params=ICPParams(method="open3d", rounds=3))
+    t1, r1 = _errors(res.extrinsics, sim.rig.true_poses)
+    assert (t0, r0) == pytest.approx((0.05, 3.0), abs=1e-6)
+    assert r1 < 1.5 and t1 < 0.1, (t1, r1)  # quarter-size images, 8 frames; full-size numbers in BENCHMARKS.md
+    assert all(c.converged for c in res.cameras.values())
+    assert all(np.isfinite(c.residual_m) and c.residual_m < 0.03 for c in res.cameras.values())
+    # the gauge: the floor is z = 0 and level for every camera
+    for c in res.cameras.values():
+        assert abs(c.T[2, 3] - sim.rig.true_poses[c.camera_id][2, 3]) < 0.03
+
+
+def test_kiss_backend_runs(small_sim):
+    sim = small_sim
+    init = sim.rig.mocap_poses(0.02, 1.0, seed=2)
+    res = refine_extrinsics(
+        sim.views[:4], {c: init[c] for c in sim.rig.ids[:4]}, params=ICPParams(method="kiss", rounds=1)
+    )
+    assert res.method == "kiss" and len(res.cameras) == 4
+    assert all(np.isfinite(c.T).all() for c in res.cameras.values())
+
+
+def test_icp_that_does_not_converge_keeps_the_initial_pose(small_sim):
+    sim = small_sim
+    init = dict(sim.rig.true_poses)
+    bad = init["cam0"].copy()
+    bad[:3, 3] += [1.5, -1.0, 0.0]  # 1.8 m off: no overlap within the correspondence distance
+    init["cam0"] = bad
+    res = refine_extrinsics(sim.views, init, params=ICPParams(rounds=1, level_each=False, fix_gauge=False))
+    c0 = res.cameras["cam0"]
+    assert not c0.converged and "initial pose kept" in c0.note
+    assert np.allclose(c0.T, bad)
+    assert any("cam0" in w and "did not converge" in w for w in res.warnings)
+
+
+def test_calib_file_errors(tmp_path):
+    intr = Intrinsics.from_fov(64, 48, 80)
+    good = tmp_path / "c.yaml"
+    save_calib(good, {"cam0": CameraCalib(intr, np.eye(4), 0.004)}, source="test")
+    cams = load_calib(good)
+    assert cams["cam0"].residual_m == pytest.approx(0.004) and cams["cam0"].intrinsics == intr
+    with pytest.raises(CalibError, match="does not exist"):
+        load_calib(tmp_path / "nope.yaml")
+    (tmp_path / "bad.yaml").write_text("cameras: [1, 2\n")
+    with pytest.raises(CalibError, match="not valid YAML"):
+        load_calib(tmp_path / "bad.yaml")
+    (tmp_path / "bin.yaml").write_bytes(b"\xff\xfe\x00garbage")
+    with pytest.raises(CalibError, match="bin.yaml"):
+        load_calib(tmp_path / "bin.yaml")
+    with pytest.raises(CalibError, match="'cam0'.*not in the rig"):
+        load_calib(good, known_ids=["cam1", "cam2"])
+    (tmp_path / "m.yaml").write_text(
+        "cameras:\n  cam0:\n    intrinsics: {width: 4, height: 3, fx: 1, fy: 1, cx: 0, cy: 0}\n"
+        "    T_world_camera: [[1, 2], [3, 4]]\n"
+    )
+    with pytest.raises(CalibError, match="cam0.*4 x 4"):
+        load_calib(tmp_path / "m.yaml")
+    (tmp_path / "k.yaml").write_text(
+        "cameras:\n  cam0:\n    T_world_camera: [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]\n"
+    )
+    with pytest.raises(CalibError, match="cam0.*width"):
+        load_calib(tmp_path / "k.yaml")
+
+
+def test_vbm_calibrate_cli_errors(tmp_path):
+    from typer.testing import CliRunner
+
+    from calib.cli import app
+
+    r = CliRunner().invoke(app, ["--perturb", "abc"])
+    assert r.exit_code == 2 and "--perturb" in r.output
+    r = CliRunner().invoke(app, ["--source", "mcap"])
+    assert r.exit_code == 2 and "not supported" in r.output
+    (tmp_path / "mocap.yaml").write_text(
+        "cameras:\n  camZ:\n    intrinsics: {width: 4, height: 3, fx: 1, fy: 1, cx: 0, cy: 0}\n"
+        "    T_world_camera: [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]\n"
+    )
+    r = CliRunner().invoke(app, ["--mocap", str(tmp_path / "mocap.yaml"), "--frames", "1"])
+    assert r.exit_code == 2 and "camZ" in r.output and "not in the rig" in r.output
+    assert json  # (json output is covered by the benchmark runs)

@@ -1,0 +1,78 @@
+"""The camera path end to end on a small rig, and its bad-input handling."""
+
+import logging
+
+import numpy as np
+import pytest
+
+from mapping.average import AveragedView
+from mapping.camera import Intrinsics
+from mapping.evaluate import compare_maps
+from mapping.fusion import FusionParams
+from mapping.pipeline import MappingError, build_map, usable_views
+from mapping.simrun import robot_mask, simulate_views
+from sim.rig import RigConfig
+
+SMALL = RigConfig(width=320, height=240)
+
+
+@pytest.fixture(scope="module")
+def small_sim(world):
+    return simulate_views(3, n_frames=8, rig_cfg=SMALL, world=world)
+
+
+def test_map_from_true_extrinsics_matches_truth(small_sim):
+    sim = small_sim
+    mr = build_map(sim.views, sim.rig.true_poses, fusion=FusionParams(depth_stride=1))
+    om = mr.ortho
+    assert om.rgb.shape == (160, 160, 3) and om.height.dtype == np.float32
+    assert om.known.mean() > 0.9 and not np.isnan(om.height).any()
+    assert (om.height[~om.known] == 0).all() and (om.rgb[~om.known] == 0).all()
+    static = compare_maps(om, sim.truth, region=~robot_mask(om.workspace, sim.scene.robot, 0.9))
+    # quarter-resolution images and 8 frames: looser than the 640 x 480 / 50-frame goals in BENCHMARKS.md
+    assert static["height_rmse_m"] < 0.03, static
+    assert static["occupancy_iou"] > 0.85, static
+    assert static["colour_error"] < 15
+    # the cube (7.5 cm on the table) is in the map at about the right height
+    sc = sim.scene
+    v, u = om.workspace.world_to_pix(np.array(sc.cube[:2]))
+    assert abs(om.height[v, u] - (sc.table.h + sc.cube_size)) < 0.03
+    assert set(mr.time_s) >= {"fuse", "project", "map_total"}
+
+
+def _empty_view(cid, intr, n_frames):
+    z = np.zeros(intr.shape, np.float32)
+    return AveragedView(cid, intr, z, np.zeros((*intr.shape, 3), np.uint8), z.astype(np.int32), z, n_frames)
+
+
+def test_cameras_without_frames_or_depth_are_left_out(small_sim, caplog):
+    sim = small_sim
+    intr = sim.views[0].intrinsics
+    views = [*sim.views[:3], _empty_view("camX", intr, 0), _empty_view("camY", intr, 8)]
+    with caplog.at_level(logging.WARNING):
+        keep, msgs = usable_views(views)
+    assert [v.camera_id for v in keep] == [v.camera_id for v in sim.views[:3]]
+    assert any("camX" in m and "no frames" in m for m in msgs)
+    assert any("camY" in m and "no valid depth" in m for m in msgs)
+    assert "camX" in caplog.text
+    with pytest.raises(MappingError, match="no usable camera.*camX"):
+        usable_views([_empty_view("camX", intr, 0)])
+
+
+def test_missing_or_bad_extrinsics_are_clear_errors(small_sim):
+    sim = small_sim
+    ext = dict(sim.rig.true_poses)
+    ext.pop("cam2")
+    with pytest.raises(MappingError, match="cam2"):
+        build_map(sim.views, ext)
+    ext = dict(sim.rig.true_poses)
+    ext["cam1"] = np.full((4, 4), np.nan)
+    with pytest.raises(MappingError, match="cam1"):
+        build_map(sim.views, ext)
+
+
+def test_intrinsics_mismatch_in_backprojection():
+    from mapping.fusion import backproject
+
+    with pytest.raises(ValueError, match="intrinsics"):
+        backproject(np.ones((4, 5), np.float32), Intrinsics.from_fov(8, 6, 60))
