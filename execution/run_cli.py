@@ -123,6 +123,7 @@ def run(
         raise typer.Exit(2)
     t_start = time.perf_counter()
     opened: list = []
+    stopped = None
     try:
         cfg = load_file(config)
         zs, rs = cfg.zenoh, cfg.run
@@ -163,12 +164,17 @@ def run(
         loop = LiveLoop(link, source, the_planner, rs, cfg.scene, recorder)
         typer.echo(f"planner: {the_planner.label}; map: {source.label}; zenoh {zs.endpoint}, robot '{zs.robot}'")
         loop.wait_robot()
-        records = []
-        for i in range(episodes):
-            r = loop.run_episode(i, seed + i)
-            records.append(r)
-            if not quiet:
-                typer.echo(_line(r))
+        records: list[dict] = []
+        try:
+            for i in range(episodes):
+                r = loop.run_episode(i, seed + i)
+                records.append(r)
+                if not quiet:
+                    typer.echo(_line(r))
+        except LoopError as exc:  # e.g. the robot went away between episodes: keep what was done
+            stopped = f"stopped after {len(records)} of {episodes} episodes: {str(exc).splitlines()[0]}"
+        except KeyboardInterrupt:
+            stopped = f"interrupted after {len(records)} of {episodes} episodes"
     except (ConfigError, SessionError, SceneError, LoopError, ValueError) as exc:
         typer.echo(f"error: {str(exc).splitlines()[0]}", err=True)
         raise typer.Exit(2) from None
@@ -180,6 +186,7 @@ def run(
                 pass
     summary = summarise(records, the_planner.label, source.label)
     summary.update(seed=seed, wall_s=time.perf_counter() - t_start, robot=robot, endpoint=zs.endpoint)
+    summary["stopped"] = stopped
     from sim.cli import machine
 
     summary["machine"] = machine()
@@ -190,7 +197,7 @@ def run(
         typer.echo(f"wrote {json_out}")
     if record is not None:
         typer.echo(f"wrote {record}")
-    if plot is not None:
+    if plot is not None and loop.frames:
         sr = summary["success_rate"]
         save_plot(
             plot,
@@ -199,6 +206,9 @@ def run(
             f"failed red; success {'-' if sr is None else f'{100 * sr:.0f} %'}",
         )
         typer.echo(f"wrote {plot}")
+    if stopped:
+        typer.echo(f"error: {stopped}", err=True)
+        raise typer.Exit(1)
 
 
 def main() -> None:

@@ -136,3 +136,35 @@ def test_plan_queryable_answers_with_the_loop_plan():
         finally:
             robot.stop()
             src.close()
+
+
+def test_vbm_run_keeps_its_results_when_the_external_robot_goes_away(tmp_path):
+    """An external robot that dies after the first goal: vbm-run stops, still writes JSON, exits 1."""
+    from execution.run_cli import app
+    from execution.testing import wait_until
+
+    s = loopback_settings()
+    rs = open_session(s, "robot")  # connects (with retries) once vbm-run listens
+    robot = SimRobotServer(rs, s.keys).start()
+    done = threading.Event()
+
+    def kill_after_first_goal():
+        if wait_until(lambda: robot.handled >= 1, 30.0):
+            time.sleep(0.2)
+            robot.crash()
+        done.set()
+
+    threading.Thread(target=kill_after_first_goal, daemon=True).start()
+    try:
+        out = tmp_path / "r.json"
+        args = ["--robot", "external", "--endpoint", s.endpoint, "--episodes", "4", "--json", str(out)]
+        res = CliRunner().invoke(app, [*args, "--record", str(tmp_path / "r.mcap")])
+        assert res.exit_code == 1, res.output
+        assert "stopped after" in res.output and "Traceback" not in res.output
+        data = json.loads(out.read_text())
+        assert data["episodes"][0]["success"] and data["stopped"].startswith("stopped after")
+        assert read_recording(tmp_path / "r.mcap").complete
+    finally:
+        done.wait(35)
+        robot.stop()
+        rs.close()
