@@ -149,15 +149,14 @@ def test_vbm_run_keeps_its_results_when_the_external_robot_goes_away(tmp_path):
     done = threading.Event()
 
     def kill_after_first_goal():
-        if wait_until(lambda: robot.handled >= 1, 30.0):
-            time.sleep(0.2)
+        if wait_until(lambda: robot.handled >= 1, 30.0, period=0.001):
             robot.crash()
         done.set()
 
     threading.Thread(target=kill_after_first_goal, daemon=True).start()
     try:
         out = tmp_path / "r.json"
-        args = ["--robot", "external", "--endpoint", s.endpoint, "--episodes", "4", "--json", str(out)]
+        args = ["--robot", "external", "--endpoint", s.endpoint, "--episodes", "20", "--json", str(out)]
         res = CliRunner().invoke(app, [*args, "--record", str(tmp_path / "r.mcap")])
         assert res.exit_code == 1, res.output
         assert "stopped after" in res.output and "Traceback" not in res.output
