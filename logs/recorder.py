@@ -14,6 +14,7 @@ topic                                   schema                     what
 ``/robot/goal``                         foxglove.PoseInFrame       each goal sent
 ``/robot/pose``                         foxglove.PoseInFrame       the robot's pose
 ``/tf``                                 foxglove.FrameTransform    world -> base_link, world -> cameras
+``/robot/log``, ``/vbm/log``            foxglove.Log               robot statuses; episode outcomes
 ``/cams/<name>/color``, ``.../depth``   foxglove.RawImage          camera frames (rgb8, 32FC1 metres)
 ``/cams/<name>/calibration``            foxglove.CameraCalibration intrinsics (frame ``cam_<name>``)
 ======================================  =========================  ===========================================
@@ -294,7 +295,26 @@ class McapRecorder:
         self.pose("/robot/goal", goal.pose, t)
 
     def status(self, st, t_ns: int | None = None) -> None:
-        self.json("/vbm/status", json.loads(st.encode()), t_ns)
+        from foxglove_schemas_protobuf.Log_pb2 import Log
+
+        t = st.stamp_ns if t_ns is None else t_ns
+        self.json("/vbm/status", json.loads(st.encode()), t)
+        level = {"rejected": Log.WARNING, "failed": Log.ERROR}.get(st.state, Log.INFO)
+        msg = Log(
+            level=level, name="robot", message=f"{st.goal_id}: {st.state}" + (f" ({st.reason})" if st.reason else "")
+        )
+        _ts(t, msg.timestamp)
+        self.proto("/robot/log", msg, t)
+
+    def log(self, text: str, level: str = "info", t_ns: int | None = None) -> None:
+        """A line in Foxglove's Log panel (``/vbm/log``)."""
+        from foxglove_schemas_protobuf.Log_pb2 import Log
+
+        t = time.time_ns() if t_ns is None else t_ns
+        lv = {"info": Log.INFO, "warning": Log.WARNING, "error": Log.ERROR}.get(level, Log.INFO)
+        msg = Log(level=lv, name="vbm-run", message=text)
+        _ts(t, msg.timestamp)
+        self.proto("/vbm/log", msg, t)
 
     def robot_pose(self, pose, t_ns: int | None = None) -> None:
         t = time.time_ns() if t_ns is None else t_ns
@@ -303,4 +323,10 @@ class McapRecorder:
 
     def outcome(self, record: dict) -> None:
         self.json("/vbm/outcome", record)
+        ok = record.get("success")
+        self.log(
+            f"episode {record.get('episode')} (seed {record.get('seed')}): {record.get('outcome')}"
+            + (f" ({record.get('reason')})" if record.get("reason") else ""),
+            "info" if ok else "warning",
+        )
         self.flush()

@@ -45,7 +45,7 @@ def test_recording_uses_foxglove_schemas_and_compressed_chunks(recording):
             "foxglove.PosesInFrame",
             "foxglove.FrameTransform",
         } <= schemas
-        assert "foxglove.Grid" in schemas
+        assert {"foxglove.Grid", "foxglove.Log"} <= schemas
         assert summary.chunk_indexes and all(ci.compression == "zstd" for ci in summary.chunk_indexes)
         names = {m.name for m in reader.iter_metadata()}
         assert {"config", "versions"} <= names
