@@ -141,8 +141,8 @@ class LiveLoop:
 
         t_val = 0.0
         for i, cand in enumerate(plan.poses):
-            if len(rec["attempts"]) >= run.max_attempts:
-                break
+            if sum("goal_id" in a for a in rec["attempts"]) >= run.max_attempts:
+                break  # candidates the map check skipped do not count: only goals sent do
             tv = time.perf_counter()
             why = check_on_map(cand, frame.ortho, robot_pose)
             t_val += time.perf_counter() - tv
