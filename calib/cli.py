@@ -33,12 +33,13 @@ def friendly(fn):
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         from calib.calibfile import CalibError
+        from calib.charuco import CharucoError
         from mapping.camera import CameraError
         from mapping.pipeline import MappingError
 
         try:
             return fn(*args, **kwargs)
-        except (CalibError, CameraError, MappingError, FileNotFoundError, ValueError) as exc:
+        except (CalibError, CameraError, MappingError, CharucoError, FileNotFoundError, ValueError) as exc:
             fail(str(exc))
 
     return wrapper
@@ -130,7 +131,7 @@ def run_sim_calibration(
     elif init == "charuco":
         from calib.charuco import charuco_init_sim
 
-        init_poses, cmsgs = charuco_init_sim(sim, seed)
+        init_poses, cmsgs, _, _ = charuco_init_sim(sim, seed)
         msgs += cmsgs
     else:
         raise ValueError(f"--init must be 'mocap' or 'charuco', got {init!r}")

@@ -39,9 +39,11 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class ICPParams:
     method: str = "open3d"  # "kiss" | "open3d"
-    rounds: int = 4
-    max_corr: tuple[float, ...] = (0.30, 0.12, 0.05, 0.03)  # per round (last value repeats), m
+    rounds: int = 12
+    # correspondence distance per round (last value repeats), m: coarse to fine
+    max_corr: tuple[float, ...] = (0.5, 0.4, 0.3, 0.2, 0.15, 0.1, 0.08, 0.06, 0.05, 0.04, 0.03, 0.03)
     voxel: float = 0.03  # down-sampling of every camera's cloud, m
+    edge_jump: float = 0.03  # drop pixels next to depth jumps larger than this (+1 % of depth), m; 0 = keep
     stride: int = 2  # back-project every n-th pixel
     crop_margin: float = 0.3  # keep points within the workspace box + this margin (initial poses), m
     max_iterations: int = 60
@@ -49,8 +51,18 @@ class ICPParams:
     max_step: tuple[float, float] = (0.25, 8.0)  # largest accepted correction per round: m, deg
     floor_band: float = 0.06  # points below this (after refinement) fit the floor plane, m
     level_each: bool = True  # level every camera on its own floor points before ICP
+    coarse: bool = False  # global x/y/yaw search on height images before ICP (experimental: off)
+    coarse_cell: float = 0.04  # m
+    coarse_yaw_deg: float = 5.0
+    coarse_yaw_step_deg: float = 0.5
+    coarse_shift: float = 0.2  # m
     floor_start_band: float = 0.3  # first floor selection (initial poses): points below this height, m
     fix_gauge: bool = True
+    restart: bool = (
+        False  # re-register each camera from its levelled start once the others converged (off: no gain measured)
+    )
+    restart_corr: tuple[float, ...] = (0.3, 0.15, 0.08, 0.04, 0.03)
+    polish_rounds: int = 2
 
 
 @dataclass
@@ -106,12 +118,36 @@ def _voxel_down(P: np.ndarray, voxel: float) -> np.ndarray:
     return out / cnt[:, None]
 
 
+def drop_depth_edges(depth: np.ndarray, jump: float) -> np.ndarray:
+    """Depth with pixels next to a depth discontinuity (> ``jump`` + 1 % of the depth) set to 0.
+
+    Silhouette pixels are the least reliable (flying pixels, mixed foreground/background); as ICP points
+    they pull each camera towards its own edge bias.
+    """
+    from scipy.ndimage import binary_dilation
+
+    d = depth
+    thr = jump + 0.01 * d
+    e = np.zeros(d.shape, bool)
+    dx = np.abs(np.diff(d, axis=1)) > thr[:, 1:]
+    dy = np.abs(np.diff(d, axis=0)) > thr[1:, :]
+    e[:, 1:] |= dx
+    e[:, :-1] |= dx
+    e[1:, :] |= dy
+    e[:-1, :] |= dy
+    e = binary_dilation(e, iterations=1)
+    return np.where(e, np.float32(0), d)
+
+
 def camera_clouds(views, init: dict[str, np.ndarray], ws, p: ICPParams) -> dict[str, np.ndarray]:
     """Camera-frame, workspace-cropped, voxel-down-sampled points per camera."""
     out = {}
     for v in views:
         T = init[v.camera_id]
-        P, _ = backproject(v.depth, v.intrinsics, None, p.stride)
+        depth = v.depth
+        if p.edge_jump > 0:
+            depth = drop_depth_edges(depth, p.edge_jump)
+        P, _ = backproject(depth, v.intrinsics, None, p.stride)
         W = _transform(T, P)
         m = p.crop_margin
         ok = (
@@ -199,6 +235,17 @@ def _structure_fitness(clouds, cid: str, others: list[str], T: np.ndarray, poses
     return _fitness(src, tgt, max_corr)[0]
 
 
+def _structure_score(clouds, cid: str, others: list[str], T: np.ndarray, poses: dict, tol: float = 0.02) -> float:
+    """Fraction of ``cid``'s points above the floor within ``tol`` of the others' points above the floor."""
+    src = _transform(T, clouds[cid])
+    src = src[src[:, 2] > 0.1]
+    tgt = np.concatenate([_transform(poses[o], clouds[o]) for o in others])
+    tgt = tgt[tgt[:, 2] > 0.05]
+    if len(src) < 20:
+        return 0.0
+    return _fitness(src, tgt, tol)[0]
+
+
 def _floor_fix(clouds: dict[str, np.ndarray], poses: dict[str, np.ndarray], band: float) -> np.ndarray | None:
     """Rigid transform that puts the floor points of these clouds on z = 0, level (None if too few).
 
@@ -231,6 +278,61 @@ def _floor_fix(clouds: dict[str, np.ndarray], poses: dict[str, np.ndarray], band
     T[:3, 3] = pivot - R @ pivot
     T[2, 3] -= (R @ c + T[:3, 3])[2]
     return T
+
+
+def _height_image(W: np.ndarray, ws, cell: float, margin: float) -> np.ndarray:
+    """Max height per cell (0 where only floor was seen or nothing), over the workspace + margin."""
+    n = int(np.ceil((ws.x_max - ws.x_min + 2 * margin) / cell))
+    u = np.floor((W[:, 0] - ws.x_min + margin) / cell).astype(np.int64)
+    v = np.floor((ws.y_max + margin - W[:, 1]) / cell).astype(np.int64)
+    ok = (u >= 0) & (u < n) & (v >= 0) & (v < n)
+    img = np.zeros(n * n)
+    np.maximum.at(img, v[ok] * n + u[ok], np.clip(W[ok, 2], 0.0, 2.0))
+    return img.reshape(n, n)
+
+
+def _yaw_about(T: np.ndarray, yaw: float, shift_xy=(0.0, 0.0)) -> np.ndarray:
+    """``T`` turned by ``yaw`` about the vertical through its own centre, then moved by ``shift_xy``."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    out = T.copy()
+    out[:3, :3] = R @ T[:3, :3]
+    out[:2, 3] += shift_xy
+    return out
+
+
+def coarse_planar_search(clouds: dict, poses: dict, ws, p: ICPParams) -> dict[str, np.ndarray]:
+    """Global search of every camera's x, y, yaw against the others' height image (one Jacobi pass).
+
+    After levelling, what is left of a mocap error is mostly x, y and yaw; a yaw error turns far points
+    tens of centimetres aside, beyond what ICP's local correspondences fix reliably. For each camera and
+    each yaw in +-``coarse_yaw_deg`` (step ``coarse_yaw_step_deg``) its max-height image is
+    cross-correlated (FFT) with the mean of the others'; the best (yaw, shift within +-``coarse_shift``)
+    wins.
+    """
+    cell, margin = p.coarse_cell, 0.5
+    imgs = {c: _height_image(_transform(poses[c], clouds[c]), ws, cell, margin) for c in clouds}
+    n = next(iter(imgs.values())).shape[0]
+    r = int(round(p.coarse_shift / cell))
+    yaws = np.deg2rad(np.arange(-p.coarse_yaw_deg, p.coarse_yaw_deg + 1e-9, p.coarse_yaw_step_deg))
+    out = {}
+    for c in clouds:
+        ref = np.mean([imgs[o] for o in clouds if o != c], axis=0)
+        F_ref = np.conj(np.fft.rfft2(ref))
+        best = (-np.inf, 0.0, 0, 0)
+        for yaw in yaws:
+            img = _height_image(_transform(_yaw_about(poses[c], yaw), clouds[c]), ws, cell, margin)
+            X = np.fft.rfft2(img) * F_ref
+            cc = np.fft.irfft2(X / (np.abs(X) + 1e-9), s=(n, n))  # phase correlation: sharp, level-free
+            win = np.roll(np.roll(cc, r, 0), r, 1)[: 2 * r + 1, : 2 * r + 1]  # shifts -r..r
+            k = int(np.argmax(win))
+            dv, du = divmod(k, 2 * r + 1)
+            if win.flat[k] > best[0]:
+                best = (float(win.flat[k]), float(yaw), dv - r, du - r)
+        _, yaw, dv, du = best
+        # image shift (dv rows down, du columns right) of this camera relative to the reference: undo it
+        out[c] = _yaw_about(poses[c], yaw, (-du * cell, dv * cell))
+    return out
 
 
 def _planar_procrustes(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -283,6 +385,9 @@ def refine_extrinsics(views, init: dict[str, np.ndarray], ws=None, params: ICPPa
                 poses[c] = F @ poses[c]
             else:
                 warnings.append(f"camera {c}: no floor plane found; not levelled")
+    if p.coarse:
+        poses = coarse_planar_search({c: clouds[c] for c in ids}, poses, ws, p)
+    start = {c: poses[c].copy() for c in ids}
     failed: set[str] = set()
     history = []
     for r in range(p.rounds):
@@ -325,6 +430,30 @@ def refine_extrinsics(views, init: dict[str, np.ndarray], ws=None, params: ICPPa
             }
         )
     good = [c for c in ids if c not in failed]
+    if p.restart and len(good) >= 3:
+        # a camera can settle in a local minimum (sliding along a table edge) while the others converge:
+        # re-register each camera from its levelled start against the now consistent others, keep the pose
+        # whose structure points (above the floor) agree better, then polish all together
+        n_restart = 0
+        for cid in good:
+            others = [o for o in good if o != cid]
+            T = start[cid]
+            for mc in p.restart_corr:
+                cur = dict(poses)
+                cur[cid] = T
+                T, _, _ = backend.align(cid, others, cur, mc)
+            a = _structure_score(clouds, cid, others, poses[cid], poses)
+            b = _structure_score(clouds, cid, others, T, poses)
+            if b > a + 0.02:
+                poses[cid] = T
+                n_restart += 1
+        for _ in range(p.polish_rounds):
+            for cid in good:
+                T, _, _ = backend.align(cid, [o for o in good if o != cid], poses, p.max_corr[-1])
+                step = np.linalg.inv(poses[cid]) @ T
+                if np.linalg.norm(step[:3, 3]) <= 0.05 and _rot_deg(step) <= 1.0:
+                    poses[cid] = T
+        history.append({"restarts_kept": n_restart})
     if p.fix_gauge and len(good) >= 2:
         F = _floor_fix({c: clouds[c] for c in good}, poses, p.floor_band)
         if F is not None:

@@ -1,0 +1,151 @@
+"""Initial extrinsics without mocap: a ChArUco board on the floor at a known world pose (OpenCV aruco).
+
+The board (default 5 x 5 squares of 0.4 m, 0.3 m markers, ``DICT_4X4_50``: a 2 m calibration mat) lies
+flat on the floor, centred at ``centre`` with its image x axis along world +x and its image y axis along
+world -y (printed side up). Each camera detects the board corners (``cv2.aruco.CharucoDetector``), solves
+PnP for ``T_camera_board`` and so gets ``T_world_camera = T_world_board @ inv(T_camera_board)``.
+
+In the simulator the board images are rendered by warping the board image onto the floor plane with
+each camera's true homography (2x supersampled, with blur and noise), as a calibration session on the
+empty floor before the scene is set up.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mapping.camera import Intrinsics
+
+
+class CharucoError(RuntimeError):
+    """No camera could locate the board (the message names the cameras)."""
+
+
+@dataclass(frozen=True)
+class BoardSpec:
+    squares: tuple[int, int] = (5, 5)
+    square: float = 0.4  # m
+    marker: float = 0.3  # m
+    dictionary: str = "DICT_4X4_50"
+    centre: tuple[float, float] = (0.0, 0.0)  # world x, y of the board centre on the floor
+    px_per_square: int = 120  # resolution of the board image used for rendering
+
+    def board(self):
+        import cv2
+
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
+        return cv2.aruco.CharucoBoard(self.squares, self.square, self.marker, d)
+
+    @property
+    def size(self) -> tuple[float, float]:
+        return self.squares[0] * self.square, self.squares[1] * self.square
+
+    def T_world_board(self) -> np.ndarray:
+        """Board frame (origin at the board image's top-left corner, x right, y down, z into the floor)."""
+        w, h = self.size
+        T = np.eye(4)
+        T[:3, :3] = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+        T[:3, 3] = [self.centre[0] - w / 2, self.centre[1] + h / 2, 0.0]
+        return T
+
+
+def render_board_view(
+    spec: BoardSpec,
+    intr: Intrinsics,
+    T_world_camera: np.ndarray,
+    background: np.ndarray | None = None,
+    rng: np.random.Generator | None = None,
+    noise: float = 2.0,
+) -> np.ndarray:
+    """Grey (H, W) uint8 image of the board on the floor seen by a camera (over ``background`` if given)."""
+    import cv2
+
+    nx, ny = spec.squares
+    px = spec.px_per_square
+    img = spec.board().generateImage((nx * px, ny * px), marginSize=0, borderBits=1)
+    s = spec.square / px
+    S = np.array([[s, 0, 0.5 * s], [0, s, 0.5 * s], [0, 0, 1.0]])  # board pixel -> board metres
+    T_cb = np.linalg.inv(T_world_camera) @ spec.T_world_board()
+    ss = 2  # supersampling
+    K = intr.K.copy()
+    K[:2] *= ss
+    K[0, 2] = (intr.cx + 0.5) * ss - 0.5
+    K[1, 2] = (intr.cy + 0.5) * ss - 0.5
+    Hm = K @ np.column_stack([T_cb[:3, 0], T_cb[:3, 1], T_cb[:3, 3]]) @ S
+    size = (intr.width * ss, intr.height * ss)
+    warped = cv2.warpPerspective(img, Hm, size, flags=cv2.INTER_AREA, borderValue=0)
+    mask = cv2.warpPerspective(np.full(img.shape, 255, np.uint8), Hm, size, flags=cv2.INTER_LINEAR, borderValue=0)
+    # only where the board is in front of the camera (the homography also maps points behind it)
+    if background is None:
+        base = np.full((intr.height * ss, intr.width * ss), 200, np.uint8)
+    else:
+        g = cv2.cvtColor(background, cv2.COLOR_RGB2GRAY) if background.ndim == 3 else background
+        base = cv2.resize(g, size, interpolation=cv2.INTER_NEAREST)
+    a = mask.astype(np.float32) / 255.0
+    out = base * (1 - a) + warped * a
+    out = cv2.resize(out, (intr.width, intr.height), interpolation=cv2.INTER_AREA)
+    out = cv2.GaussianBlur(out, (3, 3), 0.6)
+    if noise > 0:
+        rng = rng or np.random.default_rng(0)
+        out = out + rng.normal(0, noise, out.shape)
+    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+
+
+def locate_camera(spec: BoardSpec, gray: np.ndarray, intr: Intrinsics, min_corners: int = 6):
+    """Board pose in one image -> (T_world_camera or None, number of corners, reprojection RMS px)."""
+    import cv2
+
+    board = spec.board()
+    det = cv2.aruco.CharucoDetector(board)
+    corners, ids, _, _ = det.detectBoard(gray)
+    n = 0 if ids is None else len(ids)
+    if n < min_corners:
+        return None, n, float("nan")
+    obj, imgp = board.matchImagePoints(corners, ids)
+    ok, rvec, tvec = cv2.solvePnP(obj, imgp, intr.K, None, flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok:
+        return None, n, float("nan")
+    proj, _ = cv2.projectPoints(obj, rvec, tvec, intr.K, None)
+    rms = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - imgp.reshape(-1, 2)) ** 2, axis=1))))
+    R, _ = cv2.Rodrigues(rvec)
+    T_cb = np.eye(4)
+    T_cb[:3, :3] = R
+    T_cb[:3, 3] = tvec.reshape(3)
+    return spec.T_world_board() @ np.linalg.inv(T_cb), n, rms
+
+
+def charuco_init(images: dict[str, np.ndarray], intrinsics: dict[str, Intrinsics], spec: BoardSpec | None = None):
+    """Initial T_world_camera for every camera that sees the board.
+
+    Returns:
+        poses {camera: T_world_camera}, report {camera: {"corners", "rms_px"}}, warnings (cameras left out).
+    Raises:
+        CharucoError: if no camera locates the board.
+    """
+    spec = spec or BoardSpec()
+    poses, report, msgs = {}, {}, []
+    for cid, img in images.items():
+        T, n, rms = locate_camera(spec, img, intrinsics[cid])
+        report[cid] = {"corners": n, "rms_px": rms}
+        if T is None:
+            msgs.append(f"camera {cid}: ChArUco board not found ({n} corners); no initial pose")
+        else:
+            poses[cid] = T
+    if not poses:
+        raise CharucoError(f"no camera located the ChArUco board ({', '.join(images)})")
+    return poses, report, msgs
+
+
+def charuco_init_sim(sim, seed: int = 0, spec: BoardSpec | None = None):
+    """ChArUco initialisation in the simulated rig: render the board views, detect, solve PnP."""
+    spec = spec or BoardSpec()
+    rng = np.random.default_rng([4242, seed])
+    images, intr = {}, {}
+    for cam in sim.rig.cameras:
+        T = sim.rig.true_poses[cam.id]
+        images[cam.id] = render_board_view(spec, cam.intrinsics, T, rng=rng)
+        intr[cam.id] = cam.intrinsics
+    poses, report, msgs = charuco_init(images, intr, spec)
+    return poses, msgs, report, images
