@@ -71,7 +71,7 @@ def evaluate(policy, samples, threshold: float = 0.5, progress: bool = True, kee
     from tqdm import tqdm
 
     ws = policy.workspace
-    rows, times, first = [], [], None
+    rows, times, seeds, first = [], [], [], None
     blank = OrthoMap(np.zeros((*ws.shape, 3), np.uint8), np.zeros(ws.shape, np.float32), workspace=ws)
     policy.predict(blank, (0, 0, 0))  # warm-up
     for s in tqdm(samples, desc="stage1 eval", unit="scene", disable=not progress):
@@ -82,6 +82,7 @@ def evaluate(policy, samples, threshold: float = 0.5, progress: bool = True, kee
         pred = prob >= threshold
         t = s.a_valid.astype(bool)
         rows.append([(pred & t).sum(), pred.sum(), t.sum()])
+        seeds.append(s.seed)
         if first is None and keep_first:
             first = {"rgb": s.rgb, "robot": s.robot, "gt": t, "prob": prob, "seed": s.seed}
     if not rows:
@@ -90,7 +91,10 @@ def evaluate(policy, samples, threshold: float = 0.5, progress: bool = True, kee
     out["inference_time_s"] = float(np.median(times))
     out["scenes"] = len(rows)
     out["threshold"] = threshold
-    out["per_scene"] = [{"tp": int(a), "pred": int(b), "gt": int(c)} for a, b, c in rows]
+    out["per_scene"] = [
+        {"seed": int(seed), "tp": int(a), "pred": int(b), "gt": int(c), "time_s": t}
+        for seed, (a, b, c), t in zip(seeds, rows, times, strict=True)
+    ]
     return out, first
 
 
@@ -111,7 +115,7 @@ def save_plot(path: Path, first: dict, ws, title: str = "") -> None:
     import matplotlib.pyplot as plt
 
     K = first["gt"].shape[0]
-    fig, ax = plt.subplots(2, K + 1, figsize=(2.2 * (K + 1), 4.8))
+    fig, ax = plt.subplots(2, K + 1, figsize=(2.0 * (K + 1), 4.6))
     ext = (ws.x_min, ws.x_max, ws.y_min, ws.y_max)
     for r in range(2):
         ax[r, 0].imshow(first["rgb"], extent=ext)

@@ -214,11 +214,25 @@ def check_compatible(cfg: Stage1Config, path: Path, arch: str | None, workspace:
 # ------------------------------------------------------------------------------------ the policy
 
 
+def fuse_bn(model: torch.nn.Module) -> torch.nn.Module:
+    """Fold every eval-mode Conv2d + BatchNorm2d pair of the U-Net blocks into one Conv2d (in place)."""
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    for mod in model.modules():
+        if isinstance(mod, torch.nn.Sequential):
+            for i in range(len(mod) - 1):
+                conv, bn = mod[i], mod[i + 1]
+                if isinstance(conv, torch.nn.Conv2d) and isinstance(bn, torch.nn.BatchNorm2d):
+                    mod[i] = fuse_conv_bn_eval(conv, bn)
+                    mod[i + 1] = torch.nn.Identity()
+    return model
+
+
 class Stage1Policy:
     """Inference wrapper around an exported stage-1 model (plain torch, eval mode, no e2cnn)."""
 
     def __init__(self, model: torch.nn.Module, cfg: Stage1Config, meta: dict | None = None):
-        self.model = model.eval()
+        self.model = fuse_bn(model.eval())
         self.cfg = cfg
         self.meta = meta or {}
 

@@ -186,9 +186,37 @@ class Transporter(nn.Module):
         psi = self.query(query) * self.mask  # (B, C, n, n)
         B, C, h, w = phi.shape
         kern = query_rotations(psi, self.n_rot)  # (B, K, C, n, n)
-        kern = kern.reshape(B * self.n_rot, C, self.crop, self.crop) / math.sqrt(C * float(self.mask.sum()))
-        out = F.conv2d(phi.reshape(1, B * C, h, w), kern, padding=self.crop // 2, groups=B)
-        return out.reshape(B, self.n_rot, h, w) + self.bias
+        kern = kern / math.sqrt(C * float(self.mask.sum()))
+        return correlate(phi, kern) + self.bias
+
+
+def correlate(phi: torch.Tensor, kern: torch.Tensor) -> torch.Tensor:
+    """Dense cross-correlation, zero padded, 'same' size, summed over channels, via FFT.
+
+    ``out[b, k, y, x] = sum_{c, i, j} kern[b, k, c, i, j] * phi[b, c, y + i - r, x + j - r]`` with
+    ``r = n // 2`` (odd n): what ``F.conv2d(phi, kern[b], padding=r)`` gives per sample, at a cost nearly
+    independent of the kernel size (large query crops are cheap).
+
+    Args:
+        phi: (B, C, h, w) key features. kern: (B, K, C, n, n) query features per orientation.
+    Returns:
+        (B, K, h, w).
+    """
+    B, C, h, w = phi.shape
+    n = kern.shape[-1]
+    r = n // 2
+    ph, pw = _fft_size(h + n - 1), _fft_size(w + n - 1)
+    fp = torch.fft.rfft2(phi, s=(ph, pw))  # (B, C, ph, pw/2+1)
+    fk = torch.fft.rfft2(kern.flip(-2, -1), s=(ph, pw))  # convolution with the flipped kernel
+    out = torch.fft.irfft2((fp.unsqueeze(1) * fk).sum(2), s=(ph, pw))
+    return out[..., r : r + h, r : r + w]
+
+
+def _fft_size(n: int) -> int:
+    """Smallest 2^a or 3 * 2^a >= n (the FFT lengths that run fastest here; 128 beats 125 by 1.6x)."""
+    best = 1 << max(n - 1, 0).bit_length()
+    three = 3 * (1 << max((n + 2) // 3 - 1, 0).bit_length())
+    return min(best, three)
 
 
 class PlainStage1(nn.Module):

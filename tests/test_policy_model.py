@@ -163,6 +163,17 @@ def _ortho():
 def test_policy_predicts_world_poses(tiny_ckpt):
     pol = Stage1Policy.load(tiny_ckpt)
     prob = pol.predict(_ortho(), (0.2, -0.3, 1.0))
+    # the BN-folded inference model gives what the exported model gives
+    cfg = pol.cfg
+    ex = build(cfg, exported=True)
+    ex.load_state_dict(torch.load(tiny_ckpt, weights_only=False)["exported"])
+    from policy.model import scene_tensor
+
+    om = _ortho()
+    scene = scene_tensor(om.rgb[None], om.height[None], cfg.workspace)
+    with torch.no_grad():
+        ref = torch.sigmoid(forward_full(ex.eval(), scene, torch.tensor([[0.2, -0.3, 1.0]]), cfg))[0].numpy()
+    assert np.abs(prob - ref).max() < 1e-5
     assert prob.shape == (8, 160, 160) and prob.dtype == np.float32
     assert 0 <= prob.min() and prob.max() <= 1
     thr = float(np.quantile(prob, 0.999))
@@ -222,3 +233,14 @@ def test_config_validation():
         Stage1Config(arch="resnet")
     with pytest.raises(ValueError, match="divisible"):
         Stage1Config(widths=[1, 1, 1, 1, 1, 1, 1], downsample=2).model_shape()
+
+
+def test_fft_correlation_equals_direct_conv():
+    from policy.nets import correlate
+
+    g = torch.Generator().manual_seed(3)
+    phi, kern = torch.randn(2, 3, 20, 24, generator=g), torch.randn(2, 4, 3, 7, 7, generator=g)
+    out = correlate(phi, kern)
+    ref = torch.stack([torch.nn.functional.conv2d(phi[b : b + 1], kern[b], padding=3)[0] for b in range(2)])
+    assert out.shape == (2, 4, 20, 24)
+    assert (out - ref).abs().max() < 1e-4
