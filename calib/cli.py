@@ -55,13 +55,41 @@ def parse_perturb(text: str) -> tuple[float, float]:
     return a, b
 
 
+def rigid_fit(ext: dict[str, np.ndarray], truth: dict[str, np.ndarray]) -> np.ndarray:
+    """The one rigid transform G that best maps every estimated camera frame onto its true one."""
+    src, dst = [], []
+    for c in ext:
+        if c in truth:
+            for v in (np.zeros(3), np.eye(3)[0], np.eye(3)[1], np.eye(3)[2]):
+                src.append(ext[c][:3, :3] @ v + ext[c][:3, 3])
+                dst.append(truth[c][:3, :3] @ v + truth[c][:3, 3])
+    a, b = np.array(src), np.array(dst)
+    ca, cb = a.mean(0), b.mean(0)
+    U, _, Vt = np.linalg.svd((a - ca).T @ (b - cb))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    G = np.eye(4)
+    G[:3, :3] = R
+    G[:3, 3] = cb - R @ ca
+    return G
+
+
 def error_summary(ext: dict[str, np.ndarray], truth: dict[str, np.ndarray]) -> dict:
+    """Errors against the true poses; ``relative_*``: after removing the best common rigid transform
+    (what camera-to-camera ICP can observe; the rest is where the rig as a whole sits)."""
     from calib.icp import pose_error
 
     per = {c: pose_error(ext[c], truth[c]) for c in ext if c in truth}
     t = np.array([v[0] for v in per.values()])
     r = np.array([v[1] for v in per.values()])
+    G = rigid_fit(ext, truth)
+    rel = [pose_error(G @ ext[c], truth[c]) for c in per]
+    rt, rr = np.array([v[0] for v in rel]), np.array([v[1] for v in rel])
+    gt, gr = pose_error(G, np.eye(4))
     return {
+        "relative_translation_error_m": {"max": float(rt.max()), "mean": float(rt.mean())},
+        "relative_rotation_error_deg": {"max": float(rr.max()), "mean": float(rr.mean())},
+        "common_offset": {"translation_m": gt, "rotation_deg": gr},
         "translation_error_m": {"max": float(t.max()), "mean": float(t.mean())},
         "rotation_error_deg": {"max": float(r.max()), "mean": float(r.mean())},
         "per_camera": {c: {"translation_error_m": v[0], "rotation_error_deg": v[1]} for c, v in per.items()},

@@ -47,6 +47,9 @@ class ICPParams:
     stride: int = 2  # back-project every n-th pixel
     crop_margin: float = 0.3  # keep points within the workspace box + this margin (initial poses), m
     max_iterations: int = 60
+    # robust kernel scale, at least this (m): a kernel as tight as the last correspondence distance
+    # ignores the centimetre misfits on box walls that fix x/y/yaw, and the floor alone cannot
+    kernel_min: float = 0.05
     min_fitness: float = 0.5  # fraction of the points above the floor with a neighbour within 10 cm
     max_step: tuple[float, float] = (0.25, 8.0)  # largest accepted correction per round: m, deg
     floor_band: float = 0.06  # points below this (after refinement) fit the floor plane, m
@@ -58,9 +61,9 @@ class ICPParams:
     coarse_shift: float = 0.2  # m
     floor_start_band: float = 0.3  # first floor selection (initial poses): points below this height, m
     fix_gauge: bool = True
-    restart: bool = (
-        False  # re-register each camera from its levelled start once the others converged (off: no gain measured)
-    )
+    update: str = "gauss-seidel"  # or "jacobi": every camera against the previous round's poses
+    # re-register each camera from its levelled start once the others converged (off: no gain measured)
+    restart: bool = False
     restart_corr: tuple[float, ...] = (0.3, 0.15, 0.08, 0.04, 0.03)
     polish_rounds: int = 2
 
@@ -183,7 +186,7 @@ class _Open3D:
         )
         target.normals = o3d.utility.Vector3dVector(np.concatenate([self.nrm[o] @ poses[o][:3, :3].T for o in others]))
         source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.pts[cid]))
-        est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=max_corr / 2))
+        est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=max(max_corr, self.p.kernel_min)))
         crit = reg.ICPConvergenceCriteria(
             relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=self.p.max_iterations
         )
@@ -209,7 +212,7 @@ class _Kiss:
             voxel_map=vmap,
             initial_guess=poses[cid].copy(),
             max_correspondance_distance=max_corr,
-            kernel=max_corr / 3,
+            kernel=max(max_corr / 3, self.p.kernel_min / 3),
         )
         return np.asarray(T), 1.0, float("nan")  # fitness is checked once, after the rounds
 
@@ -393,13 +396,14 @@ def refine_extrinsics(views, init: dict[str, np.ndarray], ws=None, params: ICPPa
     for r in range(p.rounds):
         mc = p.max_corr[min(r, len(p.max_corr) - 1)]
         moved = []
+        ref = dict(poses) if p.update == "jacobi" else poses  # Jacobi: everyone against last round's poses
         for cid in ids:
             if cid in failed:
                 continue
             others = [o for o in ids if o != cid]
-            T, fit, rmse = backend.align(cid, others, poses, mc)
+            T, fit, rmse = backend.align(cid, others, ref, mc)
             # the floor matches anywhere: judge convergence on the structures (points above the floor)
-            fit = _structure_fitness(clouds, cid, others, T, poses, 0.1)
+            fit = _structure_fitness(clouds, cid, others, T, ref, 0.1)
             step = np.linalg.inv(poses[cid]) @ T
             dt, dr = float(np.linalg.norm(step[:3, 3])), _rot_deg(step)
             ok = np.isfinite(T).all() and fit >= p.min_fitness and dt <= p.max_step[0] and dr <= p.max_step[1]

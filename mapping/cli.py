@@ -27,7 +27,9 @@ def mapping_cmd(
     seed: Annotated[int, typer.Option(help="first scene seed (also the noise seed)")] = 0,
     scenes: Annotated[int, typer.Option(min=1, help="number of scenes (seeds seed, seed+1, ...)")] = 1,
     frames: Annotated[int, typer.Option(min=1, help="frames averaged per view")] = 50,
-    extrinsics: Annotated[str, typer.Option(help="refined (mocap + ICP), mocap, or truth")] = "refined",
+    extrinsics: Annotated[
+        str, typer.Option(help="refined (mocap + ICP), charuco (ChArUco + ICP), mocap, or truth")
+    ] = "refined",
     perturb: Annotated[str, typer.Option(help="simulated mocap error: metres,degrees")] = "0.05,3",
     method: Annotated[str, typer.Option(help="ICP back end: kiss or open3d")] = "open3d",
     json_out: Annotated[Path | None, typer.Option("--json", help="write the summary here")] = None,
@@ -41,8 +43,8 @@ def mapping_cmd(
     from mapping.simrun import robot_mask, simulate_views
     from sim.world import SimWorld
 
-    if extrinsics not in ("refined", "mocap", "truth"):
-        fail(f"--extrinsics must be refined, mocap or truth, got {extrinsics!r}")
+    if extrinsics not in ("refined", "charuco", "mocap", "truth"):
+        fail(f"--extrinsics must be refined, charuco, mocap or truth, got {extrinsics!r}")
     try:
         pert = parse_perturb(perturb)
     except ValueError as exc:
@@ -62,8 +64,14 @@ def mapping_cmd(
             if extrinsics == "truth":
                 ext = truth_poses
             else:
-                ext = sim.rig.mocap_poses(*pert, seed=s)
-                if extrinsics == "refined":
+                if extrinsics == "charuco":
+                    from calib.charuco import charuco_init_sim
+
+                    ext, cmsgs, _, _ = charuco_init_sim(sim, s)
+                    warns += cmsgs
+                else:
+                    ext = sim.rig.mocap_poses(*pert, seed=s)
+                if extrinsics in ("refined", "charuco"):
                     res = refine_extrinsics(views, ext, params=ICPParams(method=method))
                     ext = res.extrinsics
                     times["calibrate"] = res.time_s
@@ -119,7 +127,7 @@ def mapping_cmd(
         "seed": seed,
         "frames": frames,
         "extrinsics": extrinsics,
-        "method": method if extrinsics == "refined" else None,
+        "method": method if extrinsics in ("refined", "charuco") else None,
         "height_rmse_m": med(["height_rmse_m"]),
         "occupancy_iou": med(["occupancy_iou"]),
         "colour_error": med(["colour_error"]),

@@ -36,7 +36,7 @@ from mapping.orthomap import OrthoMap
 class ProjectParams:
     floor_tol: float = 0.03  # m
     min_views: float = 1.0  # TSDF weight needed on both voxels of a crossing
-    max_step: float = 0.9  # largest TSDF step between neighbouring voxels that is a real crossing
+    max_step: float = 2.0  # largest TSDF step between neighbouring voxels that is a real crossing (2: any)
     speck_height: float = 0.06  # m
     speck_support: int = 2  # neighbours within speck_height needed to keep a raised surface
     fill_min_neighbours: int = 6

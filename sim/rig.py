@@ -10,7 +10,8 @@ seeded generator:
   far the luminance is below ``dark_luminance``), at random (``random_dropout``), outside
   [``min_range``, ``max_range``];
 * quantisation to ``quantum`` metres (1 mm: the 16UC1 millimetre format of real devices);
-* colour noise, Gaussian with ``colour_sigma`` (uint8 levels).
+* colour noise, Gaussian with ``colour_sigma`` (uint8 levels; a bank of 4 noise images drawn once per camera,
+  picked and rolled per frame -- colour is averaged over only a few frames).
 
 "Mocap" extrinsics are the true poses perturbed by a fixed-magnitude error in a random direction
 (default 5 cm and 3 deg per camera), written in the calib file format (:mod:`calib.calibfile`).
