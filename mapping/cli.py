@@ -34,6 +34,10 @@ def mapping_cmd(
     method: Annotated[str, typer.Option(help="ICP back end: kiss or open3d")] = "open3d",
     json_out: Annotated[Path | None, typer.Option("--json", help="write the summary here")] = None,
     plot: Annotated[Path | None, typer.Option(help="PNG: truth vs map (RGB, height, error) of the first scene")] = None,
+    stage1: Annotated[
+        str | None,
+        typer.Option(help="also run stage 1 on both maps: 'shipped' or a checkpoint path; reports the IoU drop"),
+    ] = None,
 ) -> None:
     """Build the ortho map from the simulated 8-camera rig and compare it with the analytic truth."""
     from calib.cli import error_summary, fail, parse_perturb
@@ -49,6 +53,14 @@ def mapping_cmd(
         pert = parse_perturb(perturb)
     except ValueError as exc:
         fail(str(exc))
+    pol = None
+    if stage1 is not None:
+        from policy.model import Stage1Policy
+
+        try:
+            pol = Stage1Policy.load(None if stage1 == "shipped" else Path(stage1))
+        except (FileNotFoundError, ValueError, RuntimeError) as exc:
+            fail(f"--stage1: {exc}")
     records = []
     with SimWorld() as world:
         for s in range(seed, seed + scenes):
@@ -98,6 +110,12 @@ def mapping_cmd(
                 "info": {k: v for k, v in mr.info.items()},
                 "warnings": warns,
             }
+            if pol is not None:
+                rec["stage1"] = _stage1_drop(pol, sim, mr.ortho)
+                typer.echo(
+                    f"seed {s}  stage 1 IoU vs A_valid: analytic map {rec['stage1']['iou_analytic']:.3f}, camera map "
+                    f"{rec['stage1']['iou_camera']:.3f} (drop {rec['stage1']['iou_drop']:+.3f})"
+                )
             records.append(rec)
             for w in warns:
                 typer.echo(f"warning: seed {s}: {w}", err=True)
@@ -135,6 +153,9 @@ def mapping_cmd(
         "time_s": {k: med(["time_s", k]) for k in records[0]["time_s"]},
         "per_scene": records,
     }
+    if pol is not None:
+        summary["stage1"] = {k: med(["stage1", k]) for k in ("iou_analytic", "iou_camera", "iou_drop")}
+        summary["stage1"]["checkpoint"] = stage1
     if scenes > 1:
         typer.echo(
             f"median over {scenes} scenes: height RMSE {summary['height_rmse_m'] * 100:.2f} cm, IoU "
@@ -145,6 +166,22 @@ def mapping_cmd(
         json_out.parent.mkdir(parents=True, exist_ok=True)
         json_out.write_text(json.dumps(summary, indent=1, default=float))
         typer.echo(f"wrote {json_out}")
+
+
+def _stage1_drop(pol, sim, est) -> dict:
+    """Stage 1 IoU (threshold 0.5) against A_valid on the analytic map and on the camera-path map."""
+    from sim.oracle import a_valid
+
+    target = a_valid(sim.scene, sim.truth.workspace)
+
+    def iou(prob):
+        pred = prob >= 0.5
+        union = (pred | target).sum()
+        return float((pred & target).sum() / union) if union else 1.0
+
+    a = iou(pol.predict(sim.truth, sim.scene.robot))
+    c = iou(pol.predict(est, sim.scene.robot))
+    return {"iou_analytic": a, "iou_camera": c, "iou_drop": a - c}
 
 
 def _plot(path: Path, est, truth, title: str) -> None:

@@ -62,7 +62,7 @@ class FusionParams:
     depth_max: float = 8.0  # m; farther depth is ignored
     block_resolution: int = 8
     block_count: int = 8000
-    depth_stride: int = 2  # integrate every n-th pixel (2: 640 x 480 -> 320 x 240)
+    depth_stride: int | None = None  # integrate every n-th pixel; None: width // 320 (640 x 480 -> 320 x 240)
     crop_margin: float = 0.1  # depth pixels whose point falls this far outside the workspace are dropped
     z_min: float = -0.10  # lowest height kept (below: noise / reflections), m
 
@@ -215,9 +215,9 @@ def fuse_views(views, extrinsics: dict[str, np.ndarray], ws=None, params: Fusion
         block_count=p.block_count,
         device=o3c.Device("CPU:0"),
     )
-    s = p.depth_stride
     views = list(views)
     for v in views:
+        s = p.depth_stride or max(1, v.intrinsics.width // 320)
         T = extrinsics[v.camera_id]
         d = crop_depth(v.depth, v.intrinsics, T, ws, p.crop_margin, p.z_min, s)
         if not (d > 0).any():

@@ -74,3 +74,103 @@ def robot_mask(ws, robot_pose, radius: float = 0.8) -> np.ndarray:
     """(H, W) bool: cells within ``radius`` m of the robot's base centre."""
     xy = ws.cell_centres()
     return np.hypot(xy[..., 0] - robot_pose[0], xy[..., 1] - robot_pose[1]) <= radius
+
+
+class SimRigMapper:
+    """The camera path as a live map source over a simulated room.
+
+    ``execution`` wraps it into its ``MapSource`` (``load(scene)``, ``capture()``, ``close()``); mapping does
+    not import execution. The rig does not move between scenes, so it is calibrated once (on the first
+    capture) and the extrinsics are reused.
+
+    Args:
+        extrinsics: ``refined`` (mocap + ICP), ``charuco`` (ChArUco + ICP), ``mocap`` or ``truth``.
+    """
+
+    def __init__(
+        self,
+        ws=None,
+        n_frames: int = 50,
+        extrinsics: str = "refined",
+        rig_cfg=None,
+        seed: int = 0,
+        perturb: tuple[float, float] = (0.05, 3.0),
+    ):
+        from mapping.workspace import DEFAULT_WORKSPACE
+        from sim.world import SimWorld
+
+        if extrinsics not in ("refined", "charuco", "mocap", "truth"):
+            raise ValueError(f"extrinsics must be refined, charuco, mocap or truth, got {extrinsics!r}")
+        self.ws = ws or DEFAULT_WORKSPACE
+        self.n_frames = n_frames
+        self.mode = extrinsics
+        self.rig_cfg = rig_cfg
+        self.seed = seed
+        self.perturb = perturb
+        self.world = SimWorld()
+        self.scene = None
+        self.extrinsics: dict[str, np.ndarray] | None = None
+        self.calibration_s = 0.0
+        self.n_captures = 0
+        self.warnings: list[str] = []
+
+    def load(self, scene) -> None:
+        self.world.load(scene)
+        self.scene = scene
+
+    def _calibrate(self, sim) -> dict[str, np.ndarray]:
+        from calib.icp import refine_extrinsics
+
+        if self.mode == "truth":
+            return sim.rig.true_poses
+        if self.mode == "charuco":
+            from calib.charuco import charuco_init_sim
+
+            init, msgs, _, _ = charuco_init_sim(sim, self.seed)
+            self.warnings += msgs
+        else:
+            init = sim.rig.mocap_poses(*self.perturb, seed=self.seed)
+        if self.mode == "mocap":
+            return init
+        res = refine_extrinsics(sim.views, init, self.ws)
+        self.warnings += res.warnings
+        return res.extrinsics
+
+    def capture(self):
+        """-> (OrthoMap, timings {render, average, calibrate?, fuse, project}, frames for a recorder)."""
+        from mapping.pipeline import build_map
+        from sim.rig import RigConfig, SimRig
+
+        if self.scene is None:
+            raise RuntimeError("sim-rig: load a scene first")
+        t0 = time.perf_counter()
+        rig = SimRig(self.world, self.rig_cfg or RigConfig(), seed=self.seed * 1000 + self.n_captures)
+        t1 = time.perf_counter()
+        views = [average_source(c, self.n_frames) for c in rig.cameras]
+        t2 = time.perf_counter()
+        timings = {"render": t1 - t0, "capture_average": t2 - t1}
+        if self.extrinsics is None:
+            sim = SimViews(self.scene, rig, views, None)
+            tc = time.perf_counter()
+            self.extrinsics = self._calibrate(sim)
+            self.calibration_s = time.perf_counter() - tc
+            timings["calibrate"] = self.calibration_s
+        mr = build_map(views, self.extrinsics, self.ws)
+        timings.update({"fuse": mr.time_s["fuse"], "project": mr.time_s["project"]})
+        self.n_captures += 1
+        frames = [
+            {
+                "camera": v.camera_id,
+                "rgb": v.rgb,
+                "depth": v.depth,
+                "K": v.intrinsics.K,
+                "T_world_camera": self.extrinsics[v.camera_id],
+                "stamp_ns": int(v.stamp * 1e9),
+            }
+            for v in views
+            if v.camera_id in self.extrinsics
+        ]
+        return mr.ortho, timings, frames
+
+    def close(self) -> None:
+        self.world.close()

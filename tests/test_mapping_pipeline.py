@@ -76,3 +76,25 @@ def test_intrinsics_mismatch_in_backprojection():
 
     with pytest.raises(ValueError, match="intrinsics"):
         backproject(np.ones((4, 5), np.float32), Intrinsics.from_fov(8, 6, 60))
+
+
+def test_sim_rig_mapper_for_the_live_loop():
+    from mapping.simrun import SimRigMapper
+    from sim.config import SceneConfig
+    from sim.scene import sample_scene
+
+    m = SimRigMapper(n_frames=4, extrinsics="truth", rig_cfg=RigConfig(width=160, height=120))
+    try:
+        with pytest.raises(RuntimeError, match="load a scene"):
+            m.capture()
+        m.load(sample_scene(SceneConfig(), 1))
+        om, timings, frames = m.capture()
+        assert om.height.shape == (160, 160) and om.known.mean() > 0.5
+        assert {"render", "capture_average", "calibrate", "fuse", "project"} <= set(timings)
+        assert len(frames) == 8 and frames[0]["depth"].shape == (120, 160)
+        _, timings2, _ = m.capture()
+        assert "calibrate" not in timings2  # the rig is calibrated once
+    finally:
+        m.close()
+    with pytest.raises(ValueError, match="extrinsics"):
+        SimRigMapper(extrinsics="guess")
