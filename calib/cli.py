@@ -120,7 +120,7 @@ def overlay_plot(path: Path, views, before: dict, after: dict, ws, title: str = 
         ax.set_ylim(ws.y_min, ws.y_max)
         ax.set_xlabel("x (m)")
     axes[0].set_ylabel("y (m)")
-    axes[1].legend(markerscale=20, fontsize=7, loc="upper right")
+    axes[1].legend(markerscale=20, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.suptitle(title)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
