@@ -198,10 +198,8 @@ def calibrate(
 
     logging.basicConfig(level=logging.ERROR)
     if source == "mcap":
-        raise ValueError(
-            "--source mcap: reading camera frames from a recording is not supported yet; record with the live loop "
-            "and calibrate with --source sim, or pass a mocap file with --init mocap --mocap FILE"
-        )
+        _calibrate_recording(mcap_file, init, mocap, method, frames, rounds, out, json_out, plot)
+        return
     if source != "sim":
         raise ValueError(f"--source must be sim or mcap, got {source!r}")
     if method not in ("kiss", "open3d"):
@@ -283,6 +281,74 @@ def calibrate(
             f"{rep['rotation_error_deg']['max']:.2f} deg (initial {ini['translation_error_m']['max'] * 100:.1f} cm / "
             f"{ini['rotation_error_deg']['max']:.1f} deg)",
         )
+        typer.echo(f"wrote {plot}")
+
+
+def _calibrate_recording(path, init, mocap, method, frames, rounds, out, json_out, plot) -> None:
+    """``--source mcap FILE``: the recorded frames, the recorded (or mocap) poses as the start, ICP."""
+    from calib.calibfile import CameraCalib, load_calib, save_calib
+    from calib.icp import ICPParams, refine_extrinsics
+    from calib.mcapsource import views_from_recording
+    from mapping.pipeline import usable_views
+    from mapping.workspace import DEFAULT_WORKSPACE
+
+    if path is None:
+        raise ValueError("--source mcap needs the recording: vbm-calibrate --source mcap FILE.mcap ...")
+    if init == "charuco":
+        raise ValueError("--init charuco needs board images, which a recording does not hold; use --init mocap")
+    t0 = time.perf_counter()
+    views, rec_poses, msgs = views_from_recording(path, frames)
+    views, more = usable_views(views)
+    msgs += more
+    ids = [v.camera_id for v in views]
+    if mocap is not None:
+        start = {c: k.T_world_camera for c, k in load_calib(mocap, known_ids=ids).items()}
+    else:
+        start = rec_poses
+    missing = [c for c in ids if c not in start]
+    if missing:
+        msgs.append(f"no initial pose for camera(s) {', '.join(missing)}; left out")
+    views = [v for v in views if v.camera_id in start]
+    if not views:
+        raise ValueError(f"--source mcap: no camera of {path} has an initial pose (record T_world_camera or --mocap)")
+    t1 = time.perf_counter()
+    params = ICPParams(method=method) if rounds is None else ICPParams(method=method, rounds=rounds)
+    res = refine_extrinsics(views, start, params=params)
+    msgs += res.warnings
+    for w in msgs:
+        typer.echo(f"warning: {w}", err=True)
+    resid = {c: r.residual_m for c, r in res.cameras.items()}
+    for c, r in res.cameras.items():
+        moved = np.linalg.norm(r.T[:3, 3] - r.T_init[:3, 3])
+        typer.echo(
+            f"{c}: residual {r.residual_m * 1000:6.1f} mm, moved {moved * 100:5.2f} cm{'  ' + r.note if r.note else ''}"
+        )
+    intr = {v.camera_id: v.intrinsics for v in views}
+    if out is not None:
+        save_calib(
+            out, {c: CameraCalib(intr[c], r.T, r.residual_m, r.note) for c, r in res.cameras.items()}, f"icp-{method}"
+        )
+        typer.echo(f"wrote {out}")
+    summary = {
+        "source": "mcap",
+        "recording": str(path),
+        "method": method,
+        "residual_m": {
+            "max": float(np.nanmax(list(resid.values()))),
+            "mean": float(np.nanmean(list(resid.values()))),
+            "per_camera": resid,
+        },
+        "converged": {c: r.converged for c, r in res.cameras.items()},
+        "history": res.history,
+        "warnings": msgs,
+        "time_s": {"read_average": t1 - t0, "icp": res.time_s, "total": time.perf_counter() - t0},
+    }
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(summary, indent=1, default=float))
+        typer.echo(f"wrote {json_out}")
+    if plot is not None:
+        overlay_plot(plot, views, start, res.extrinsics, DEFAULT_WORKSPACE, f"{Path(path).name}: {method} ICP")
         typer.echo(f"wrote {plot}")
 
 

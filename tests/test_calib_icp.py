@@ -106,11 +106,46 @@ def test_vbm_calibrate_cli_errors(tmp_path):
     r = CliRunner().invoke(app, ["--perturb", "abc"])
     assert r.exit_code == 2 and "--perturb" in r.output
     r = CliRunner().invoke(app, ["--source", "mcap"])
-    assert r.exit_code == 2 and "not supported" in r.output
+    assert r.exit_code == 2 and "needs the recording" in r.output
+    r = CliRunner().invoke(app, ["--source", "mcap", str(tmp_path / "none.mcap")])
+    assert r.exit_code == 2 and "none.mcap" in r.output
     (tmp_path / "mocap.yaml").write_text(
         "cameras:\n  camZ:\n    intrinsics: {width: 4, height: 3, fx: 1, fy: 1, cx: 0, cy: 0}\n"
         "    T_world_camera: [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]\n"
     )
     r = CliRunner().invoke(app, ["--mocap", str(tmp_path / "mocap.yaml"), "--frames", "1"])
     assert r.exit_code == 2 and "camZ" in r.output and "not in the rig" in r.output
-    assert json  # (json output is covered by the benchmark runs)
+
+
+def test_calibrate_from_a_recording(tmp_path, small_sim):
+    from typer.testing import CliRunner
+
+    from calib.cli import app
+    from logs.recorder import McapRecorder
+
+    sim = small_sim
+    start = sim.rig.mocap_poses(0.01, 0.5, seed=4)
+    path = tmp_path / "cams.mcap"
+    rec = McapRecorder(path, {"test": True})
+    rec.episode_start(0, 5, None)
+    for k, cam in enumerate(sim.rig.cameras):
+        for j, f in enumerate(cam.frames(2)):
+            rec.camera_frame(
+                {
+                    "camera": cam.id,
+                    "rgb": f.rgb,
+                    "depth": f.depth,
+                    "K": cam.intrinsics.K,
+                    "T_world_camera": start[cam.id],
+                    "stamp_ns": 1000 * j + k,
+                },
+                1000 * j + k,
+            )
+    rec.close()
+    out, js = tmp_path / "calib.yaml", tmp_path / "calib.json"
+    r = CliRunner().invoke(app, ["--source", "mcap", str(path), "--rounds", "2", "--out", str(out), "--json", str(js)])
+    assert r.exit_code == 0, r.output
+    cams = load_calib(out, known_ids=sim.rig.ids)
+    assert set(cams) == set(sim.rig.ids) and cams["cam0"].intrinsics == sim.rig.intrinsics
+    d = json.loads(js.read_text())
+    assert d["source"] == "mcap" and d["residual_m"]["max"] < 0.05 and set(d["time_s"]) >= {"icp", "total"}
