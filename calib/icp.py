@@ -39,9 +39,27 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class ICPParams:
     method: str = "open3d"  # "kiss" | "open3d"
-    rounds: int = 12
-    # correspondence distance per round (last value repeats), m: coarse to fine
-    max_corr: tuple[float, ...] = (0.5, 0.4, 0.3, 0.2, 0.15, 0.1, 0.08, 0.06, 0.05, 0.04, 0.03, 0.03)
+    rounds: int = 20
+    # correspondence distance per round (last value repeats), m: coarse to fine, slowly
+    max_corr: tuple[float, ...] = (
+        0.5,
+        0.45,
+        0.4,
+        0.35,
+        0.3,
+        0.25,
+        0.2,
+        0.17,
+        0.14,
+        0.12,
+        0.1,
+        0.08,
+        0.07,
+        0.06,
+        0.05,
+        0.04,
+        0.03,
+    )
     voxel: float = 0.03  # down-sampling of every camera's cloud, m
     edge_jump: float = 0.03  # drop pixels next to depth jumps larger than this (+1 % of depth), m; 0 = keep
     stride: int = 2  # back-project every n-th pixel
