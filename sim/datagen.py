@@ -127,8 +127,9 @@ def write_shard(path: Path, samples: list[dict]) -> None:
 
 
 def read_shard(path: Path, workspace: Workspace) -> list[Sample]:
-    """Unpack a shard into :class:`Sample` objects."""
-    d = np.load(path)
+    """Unpack a shard into :class:`Sample` objects (each array is decompressed once)."""
+    with np.load(path) as f:
+        d = {k: f[k] for k in f.files}
     K, (H, W) = workspace.n_rot, workspace.shape
     out = []
     for i, seed in enumerate(d["seeds"]):
