@@ -24,7 +24,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/vbm-run --episodes 5 --seed 0 --record $(OUT)/demo.mcap --json $(OUT)/demo.json --plot $(OUT)/demo.png
+	$(BIN)/vbm-run --planner vbm --episodes 5 --seed 0 --record $(OUT)/demo.mcap --json $(OUT)/demo.json --plot $(OUT)/demo.png
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
