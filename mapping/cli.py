@@ -34,6 +34,9 @@ def mapping_cmd(
     method: Annotated[str, typer.Option(help="ICP back end: kiss or open3d")] = "open3d",
     json_out: Annotated[Path | None, typer.Option("--json", help="write the summary here")] = None,
     plot: Annotated[Path | None, typer.Option(help="PNG: truth vs map (RGB, height, error) of the first scene")] = None,
+    robot_stamp: Annotated[
+        bool, typer.Option(help="draw the robot's own model into the map at its known pose (see README)")
+    ] = False,
     stage1: Annotated[
         str | None,
         typer.Option(help="also run stage 1 on both maps: 'shipped' or a checkpoint path; reports the IoU drop"),
@@ -91,6 +94,12 @@ def mapping_cmd(
                 calib_err = error_summary(ext, truth_poses)
                 calib_err.pop("per_camera")
             mr = build_map(views, ext, sim.truth.workspace)
+            if robot_stamp:
+                from mapping.simrun import stamp_robot
+
+                ts = time.perf_counter()
+                mr.ortho, mr.info["robot_cells_stamped"] = stamp_robot(mr.ortho, world)
+                mr.time_s["robot_stamp"] = time.perf_counter() - ts
             times.update(mr.time_s)
             times["map_from_views"] = mr.time_s["map_total"]
             times["total"] = time.perf_counter() - t0
@@ -145,6 +154,7 @@ def mapping_cmd(
         "seed": seed,
         "frames": frames,
         "extrinsics": extrinsics,
+        "robot_stamp": robot_stamp,
         "method": method if extrinsics in ("refined", "charuco") else None,
         "height_rmse_m": med(["height_rmse_m"]),
         "occupancy_iou": med(["occupancy_iou"]),

@@ -98,3 +98,19 @@ def test_sim_rig_mapper_for_the_live_loop():
         m.close()
     with pytest.raises(ValueError, match="extrinsics"):
         SimRigMapper(extrinsics="guess")
+
+
+def test_robot_stamp_draws_the_model_at_its_pose(small_sim, world):
+    from mapping.simrun import stamp_robot
+    from sim.ortho import render_ortho
+
+    sim = small_sim
+    world.load(sim.scene)
+    truth = render_ortho(world)
+    om = build_map(sim.views, sim.rig.true_poses, fusion=FusionParams(depth_stride=1)).ortho
+    st, n = stamp_robot(om, world)
+    assert n > 100
+    rob = robot_mask(om.workspace, sim.scene.robot, 1.25)
+    robot_cells = rob & (truth.height > 0.05) & (st.height == truth.height)
+    assert robot_cells.sum() >= n * 0.95  # stamped cells carry the model's height
+    assert (st.height[~rob] == om.height[~rob]).all()  # nothing else changes
