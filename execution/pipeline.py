@@ -225,7 +225,13 @@ def _policy(selector: str) -> Callable[[Workspace], Planner]:
     return make
 
 
-MAP_SOURCES: dict[str, Callable[[Workspace], MapSource]] = {"sim-ortho": SimOrthoSource}
+def _sim_rig(ws: Workspace) -> MapSource:
+    from execution.rig_source import SimRigSource
+
+    return SimRigSource(ws)
+
+
+MAP_SOURCES: dict[str, Callable[[Workspace], MapSource]] = {"sim-ortho": SimOrthoSource, "sim-rig": _sim_rig}
 # map source name -> function(frames, workspace) -> OrthoMap that re-makes the map from recorded camera
 # frames (``MapFrame.frames``); ``vbm-replay`` uses it to re-run mapping, then planning, and compares both
 MAP_REPLAYERS: dict[str, Callable[[list[dict], Workspace], OrthoMap]] = {}

@@ -102,6 +102,9 @@ def run(
         str | None, typer.Option(help="zenoh endpoint to listen on (default: free loopback port)")
     ] = None,
     planner: Annotated[str | None, typer.Option(help="planner name (default from config: nbs)")] = None,
+    map_source: Annotated[
+        str | None, typer.Option("--map", help="map source: sim-ortho (default from config) | sim-rig (camera path)")
+    ] = None,
     quiet: Annotated[bool, typer.Option(help="only the summary")] = False,
 ) -> None:
     """Map, plan, send the goal over zenoh, wait for the robot, log; per-stage latency and outcome per episode.
@@ -129,6 +132,8 @@ def run(
         zs, rs = cfg.zenoh, cfg.run
         if planner:
             rs = rs.model_copy(update={"planner": planner})
+        if map_source:
+            rs = rs.model_copy(update={"map_source": map_source})
         if endpoint:
             zs = type(zs).model_validate({**zs.model_dump(), "endpoint": endpoint})
         elif robot == "embedded" and (config is None or "endpoint" not in (cfg.zenoh.model_fields_set)):

@@ -1,0 +1,35 @@
+import numpy as np
+
+from execution.pipeline import MAP_SOURCES, make_source
+from mapping.workspace import DEFAULT_WORKSPACE as WS
+from sim.config import SceneConfig
+from sim.scene import sample_scene
+
+
+def test_sim_rig_source_maps_the_room_from_cameras():
+    from execution.rig_source import SimRigSource
+    from sim.rig import RigConfig
+
+    assert "sim-rig" in MAP_SOURCES
+    src = SimRigSource(WS, n_frames=3, extrinsics="truth", rig_cfg=RigConfig(width=160, height=120))
+    try:
+        sc = sample_scene(SceneConfig(), 2)
+        src.load(sc)
+        frame = src.capture()
+        om = frame.ortho
+        assert om.rgb.shape == (160, 160, 3) and len(frame.frames) == 8
+        assert {"fuse", "project", "robot_stamp"} <= set(frame.timings)
+        # the table top is seen at its height, the robot (self-stamped) at its own
+        v, u = WS.world_to_pix(np.array([sc.table.cx, sc.table.cy]))
+        assert om.known[v, u] and abs(om.height[v, u] - sc.table.h) < 0.05
+        rv, ru = WS.world_to_pix(np.array(sc.robot[:2]))
+        assert om.height[rv, ru] > 0.3
+    finally:
+        src.close()
+
+
+def test_unknown_map_source_is_a_clear_error():
+    import pytest
+
+    with pytest.raises(ValueError, match="sim-rig"):
+        make_source("kinect-9000", WS)
