@@ -18,7 +18,7 @@ from pathlib import Path
 from pydantic import BaseModel, ConfigDict, Field
 
 from execution.zconfig import ZenohSettings
-from sim.config import ConfigError, SceneConfig, load_config
+from sim.config import SceneConfig, load_config, read_yaml_mapping
 
 
 class RunSettings(BaseModel):
@@ -50,15 +50,5 @@ def load_file(path: Path | None) -> FileConfig:
     """Read a config file (None: all defaults)."""
     if path is None:
         return FileConfig()
-    import yaml
-
-    path = Path(path)
-    if not path.exists():
-        raise ConfigError(f"config file {path} does not exist")
-    try:
-        values = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"config file {path} is not valid YAML: {str(exc).splitlines()[0]}") from None
-    if not isinstance(values, dict):
-        raise ConfigError(f"config file {path} must hold a mapping with sections zenoh / run / scene")
+    values = read_yaml_mapping(path, "sections zenoh / run / scene")
     return load_config(FileConfig, values)

@@ -12,7 +12,7 @@ from typing import Annotated
 
 import typer
 
-from sim.config import ConfigError, SceneConfig, load_config
+from sim.config import ConfigError, SceneConfig, load_config, read_yaml_mapping
 
 eval_app = typer.Typer(
     add_completion=False,
@@ -32,7 +32,7 @@ def fail(msg: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
-def friendly(fn):
+def friendly(fn, extra_errors: tuple[type[BaseException], ...] = ()):
     """Turn known user errors into one-line messages and exit code 2 instead of tracebacks."""
 
     @functools.wraps(fn)
@@ -41,7 +41,7 @@ def friendly(fn):
 
         try:
             return fn(*args, **kwargs)
-        except (ConfigError, SceneError, FileNotFoundError, ValueError) as exc:
+        except (ConfigError, SceneError, FileNotFoundError, ValueError, *extra_errors) as exc:
             fail(str(exc))
 
     return wrapper
@@ -50,17 +50,7 @@ def friendly(fn):
 def scene_config(path: Path | None) -> SceneConfig:
     if path is None:
         return SceneConfig()
-    import yaml
-
-    if not path.exists():
-        raise ConfigError(f"config file {path} does not exist")
-    try:
-        values = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"config file {path} is not valid YAML: {str(exc).splitlines()[0]}") from None
-    if not isinstance(values, dict):
-        raise ConfigError(f"config file {path} must hold a mapping of SceneConfig fields")
-    return load_config(SceneConfig, values)
+    return load_config(SceneConfig, read_yaml_mapping(path, "SceneConfig fields"))
 
 
 def machine() -> str:
