@@ -24,7 +24,8 @@ from functools import lru_cache
 import numpy as np
 
 from execution.pipeline import Plan, PlanInputs
-from execution.validate import OBSTACLE_HEIGHT, self_mask
+from execution.validate import self_mask
+from mapping.orthomap import OBSTACLE_HEIGHT
 from mapping.workspace import DEFAULT_WORKSPACE, Workspace
 
 

@@ -17,14 +17,13 @@ import math
 
 import numpy as np
 
-from mapping.orthomap import OrthoMap
+from mapping.orthomap import OBSTACLE_HEIGHT, OrthoMap
 from mapping.workspace import Workspace
 from sim import robot as R
 from sim.geometry import points_in_rect, wrap_angle
 from sim.oracle import footprint_inside
 from sim.scene import SceneState, footprint_collides
 
-OBSTACLE_HEIGHT = 0.10  # m: map cells taller than this are obstacles for the base
 # the robot as the ortho map shows it (base, wheels, arm at rest), in its base frame, with 5 cm margin:
 # x in [-0.55, 0.76], y in [-0.39, 0.39] m (measured on rendered maps: x -0.504..0.71, y +-0.344)
 SELF_BOX = (0.105, 0.0, 0.655, 0.39)  # (cx, cy, hx, hy) in the base frame

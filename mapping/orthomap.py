@@ -8,6 +8,8 @@ import numpy as np
 
 from mapping.workspace import DEFAULT_WORKSPACE, Workspace
 
+OBSTACLE_HEIGHT = 0.10  # m: map cells higher than this are obstacles for the base (floor clutter is lower)
+
 
 class OrthoMapError(ValueError):
     """An ortho map has the wrong shape, dtype or values."""

@@ -180,34 +180,29 @@ def stamp_robot(om, world, radius: float = 1.25):
     """Draw the robot's own model into an ortho map at its known pose (robot self-stamping).
 
     The planner knows where its robot is and what it looks like; the cameras see its visual meshes, while
-    the policy was trained on maps that show its collision model. Cells where a vertical ray through the
-    robot model (pybullet ``rayTestBatch`` on the robot bodies of ``world``, placed at the scene's start
-    pose) hits the robot get the model's height and colour; every other cell keeps the camera data.
+    the policy was trained on maps that show its collision model. Cells where a vertical ray
+    (:func:`sim.ortho.cast_rays` in ``world``, the robot placed at the scene's start pose) hits the robot
+    get the model's height and colour; every other cell keeps the camera data.
 
     Returns:
         a new OrthoMap and the number of stamped cells.
     """
     from mapping.orthomap import OrthoMap
+    from sim.ortho import cast_rays
 
     ws = om.workspace
     sc = world.scene
     xy = ws.cell_centres().reshape(-1, 2)
     near = np.flatnonzero(np.hypot(xy[:, 0] - sc.robot[0], xy[:, 1] - sc.robot[1]) <= radius)
-    top = np.column_stack([xy[near], np.full(len(near), ws.z_max + 0.5)])
-    bot = np.column_stack([xy[near], np.full(len(near), -0.01)])
-    robot_ids = {world.robot.base, world.robot.arm}
+    h_hit, c_hit, body = cast_rays(world, xy[near], ws.z_max + 0.5)
+    own = np.isin(body, [world.robot.base, world.robot.arm])
     rgb = om.rgb.reshape(-1, 3).copy()
     height = om.height.reshape(-1).copy()
     known = om.known.reshape(-1).copy()
-    n = 0
-    for s in range(0, len(near), 8192):
-        res = world.p.rayTestBatch(top[s : s + 8192].tolist(), bot[s : s + 8192].tolist(), physicsClientId=world.cid)
-        for i, r in enumerate(res):
-            if r[0] in robot_ids:
-                j = near[s + i]
-                height[j] = min(r[3][2], ws.z_max)
-                rgb[j] = world.colours.get((r[0], r[1]), (255, 0, 255))
-                known[j] = True
-                n += 1
+    j = near[own]
+    height[j] = np.minimum(h_hit[own], ws.z_max)
+    rgb[j] = c_hit[own]
+    known[j] = True
+    n = int(own.sum())
     H, W = ws.shape
     return OrthoMap(rgb.reshape(H, W, 3), height.reshape(H, W).astype(np.float32), known.reshape(H, W), ws), n

@@ -13,12 +13,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from mapping.orthomap import OrthoMap
+from mapping.orthomap import OBSTACLE_HEIGHT, OrthoMap
 from sim import robot as R
 from sim.geometry import wrap_angle
 from sim.navigation import NavGraph, costmap_from_occupancy
 
-OBSTACLE_HEIGHT = 0.10  # m
 SELF_MARGIN = 0.15  # m
 
 

@@ -20,8 +20,13 @@ RAY_BATCH = 8192  # pybullet caps one batch below 16384 rays
 ROBOT_RAY_RADIUS = 1.25  # m around the base centre that holds every robot part (arm at rest included)
 
 
-def _cast(world: SimWorld, xy: np.ndarray, z_top: float) -> tuple[np.ndarray, np.ndarray]:
-    """Vertical rays at (N, 2) positions -> (N,) float32 hit height (0 if none), (N, 3) uint8 colour."""
+def cast_rays(world: SimWorld, xy: np.ndarray, z_top: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vertical rays at (N, 2) world positions (m) from ``z_top`` down to the floor.
+
+    Returns:
+        (N,) float32 hit height (0 if none), (N, 3) uint8 colour of the body hit (floor grey if none),
+        (N,) int64 body id hit (-1 if none).
+    """
     p, cid = world.p, world.cid
     n = len(xy)
     top = np.concatenate([xy, np.full((n, 1), z_top)], axis=1)
@@ -29,13 +34,15 @@ def _cast(world: SimWorld, xy: np.ndarray, z_top: float) -> tuple[np.ndarray, np
     height = np.zeros(n, dtype=np.float32)
     rgb = np.empty((n, 3), dtype=np.uint8)
     rgb[:] = COLOUR_FLOOR
+    body = np.full(n, -1, dtype=np.int64)
     for s in range(0, n, RAY_BATCH):
         res = p.rayTestBatch(top[s : s + RAY_BATCH].tolist(), bot[s : s + RAY_BATCH].tolist(), physicsClientId=cid)
         for i, r in enumerate(res):
             if r[0] >= 0:
                 height[s + i] = r[3][2]
                 rgb[s + i] = world.colours.get((r[0], r[1]), (255, 0, 255))
-    return height, rgb
+                body[s + i] = r[0]
+    return height, rgb, body
 
 
 def render_ortho(world: SimWorld, workspace: Workspace = DEFAULT_WORKSPACE, method: str = "fast") -> OrthoMap:
@@ -49,7 +56,7 @@ def render_ortho(world: SimWorld, workspace: Workspace = DEFAULT_WORKSPACE, meth
     xy = workspace.cell_centres().reshape(-1, 2)
     z_top = workspace.z_max + 0.5
     if method == "rays":
-        height, rgb = _cast(world, xy, z_top)
+        height, rgb, _ = cast_rays(world, xy, z_top)
     elif method == "fast":
         sc = world.scene
         assert sc is not None, "load a scene first"
@@ -65,7 +72,7 @@ def render_ortho(world: SimWorld, workspace: Workspace = DEFAULT_WORKSPACE, meth
             height[inside] = h
             rgb[inside] = colour
         near = np.flatnonzero(np.hypot(xy[:, 0] - sc.robot[0], xy[:, 1] - sc.robot[1]) <= ROBOT_RAY_RADIUS)
-        h_r, c_r = _cast(world, xy[near], z_top)
+        h_r, c_r, _ = cast_rays(world, xy[near], z_top)
         height[near] = h_r
         rgb[near] = c_r
     else:
