@@ -193,7 +193,10 @@ def calibrate(
     plot: Annotated[Path | None, typer.Option(help="PNG: every camera's points before and after refinement")] = None,
     mcap_file: Annotated[Path | None, typer.Argument(help="the recording (with --source mcap)")] = None,
 ) -> None:
-    """Calibrate the rig's extrinsics; with the simulated rig also report the error against the true poses."""
+    """Calibrate the rig's extrinsics; with the simulated rig also report the error against the true poses.
+
+    Example: vbm-calibrate --source sim --seed 0 --perturb 0.05,3 --init mocap --out out/calib.yaml
+    """
     from calib.calibfile import CameraCalib, save_calib
 
     logging.basicConfig(level=logging.ERROR)

@@ -42,7 +42,10 @@ def mapping_cmd(
         typer.Option(help="also run stage 1 on both maps: 'shipped' or a checkpoint path; reports the IoU drop"),
     ] = None,
 ) -> None:
-    """Build the ortho map from the simulated 8-camera rig and compare it with the analytic truth."""
+    """Build the ortho map from the simulated 8-camera rig and compare it with the analytic truth.
+
+    Example: vbm-eval mapping --seed 0 --json out/mapping.json --plot out/mapping.png
+    """
     from calib.cli import error_summary, fail, parse_perturb
     from calib.icp import ICPParams, refine_extrinsics
     from mapping.evaluate import compare_maps

@@ -65,7 +65,10 @@ def train_stage1(
     resume: Annotated[bool, typer.Option(help="continue from --out if it exists")] = True,
     quiet: Annotated[bool, typer.Option(help="no progress bars")] = False,
 ) -> None:
-    """Train stage 1 on A_valid masks (paper: MSE, Adam 1e-4, batch 32; widths 16,32,64,128)."""
+    """Train stage 1 on A_valid masks (paper: MSE, Adam 1e-4, batch 32; widths 16,32,64,128).
+
+    Example: vbm-train stage1 --data data/train15k --arch equivariant --out out/stage1.pt --epochs 3
+    """
     import numpy as np
     import torch
 
@@ -123,7 +126,10 @@ def stage1_eval(
     plot: Annotated[Path | None, typer.Option(help="PNG: ortho image, ground truth and prediction per yaw")] = None,
     quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
 ) -> None:
-    """The paper's Table II for one stage-1 model: IoU, Dice, precision, recall (threshold 0.5) + time."""
+    """The paper's Table II for one stage-1 model: IoU, Dice, precision, recall (threshold 0.5) + time.
+
+    Example: vbm-eval stage1 --scenes 50 --seed 100000 --json out/stage1.json --plot out/stage1.png
+    """
     import torch
 
     from policy.evaluate import evaluate, folder_samples, format_table, fresh_samples, save_plot

@@ -78,7 +78,10 @@ def baselines_cmd(
     config: ConfigOpt = None,
     quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
 ) -> None:
-    """The paper's Table I for FBP, PBS and NBS on the same scenes (true simulator state)."""
+    """The paper's Table I for FBP, PBS and NBS on the same scenes (true simulator state).
+
+    Example: vbm-eval baselines --scenes 100 --seed 0 --json out/baselines.json --plot out/baselines.png
+    """
     from sim.evaluate import evaluate_baselines, format_table
 
     cfg = scene_config(config)
@@ -128,7 +131,10 @@ def oracle_cmd(
     config: ConfigOpt = None,
     quiet: bool = False,
 ) -> None:
-    """Agreement of the fast A_valid mask with the full pybullet check (IK + contacts) of sampled poses."""
+    """Agreement of the fast A_valid mask with the full pybullet check (IK + contacts) of sampled poses.
+
+    Example: vbm-eval oracle --scenes 50 --seed 1000 --json out/oracle.json
+    """
     from sim.evaluate import evaluate_oracle
 
     res = evaluate_oracle(scenes, seed, poses, scene_config(config), progress=not quiet)
@@ -185,20 +191,23 @@ irm_app = typer.Typer(add_completion=False)
 def irm_cmd(
     table_height: Annotated[float, typer.Option(help="table top height, m")] = 0.6,
     cube_size: Annotated[float, typer.Option(help="cube edge, m")] = 0.075,
+    res: Annotated[float, typer.Option(min=0.002, help="grid step of the base-frame map, m")] = 0.01,
+    out: Annotated[Path | None, typer.Option(help="file to write (default: the cache in sim/data/)")] = None,
     force: Annotated[bool, typer.Option(help="recompute even if cached")] = False,
+    quiet: bool = False,
 ) -> None:
     """Compute the robot's inverse reachability map for a top-down grasp and cache it in sim/data/.
 
-    Example: vbm-irm --table-height 0.6
+    Example: vbm-irm --table-height 0.6 --force
     """
     from sim.irm import compute_irm, irm_path, save_irm
 
     h = table_height + cube_size / 2
-    path = irm_path(h)
+    path = out if out is not None else irm_path(h)
     if path.exists() and not force:
         typer.echo(f"{path} exists (use --force to recompute)")
         return
-    irm, info = compute_irm(h)
+    irm, info = compute_irm(h, res=res, progress=not quiet)
     save_irm(irm, path, info)
     typer.echo(f"wrote {path}: {info['reachable']} of {info['points']} points reachable, {info['time_s']:.1f} s")
 

@@ -1,0 +1,83 @@
+"""End-to-end runs of the commands not covered elsewhere: vbm-eval oracle / stage2-curve / mapping, vbm-irm."""
+
+import json
+
+import numpy as np
+from typer.testing import CliRunner
+
+
+def test_vbm_eval_oracle(tmp_path):
+    from execution.eval_cli import app
+
+    out = tmp_path / "o.json"
+    res = CliRunner().invoke(
+        app, ["oracle", "--scenes", "1", "--seed", "7", "--poses", "6", "--json", str(out), "--quiet"]
+    )
+    assert res.exit_code == 0, res.output
+    assert "oracle agreement" in res.output
+    d = json.loads(out.read_text())
+    assert d["poses"] == 6 and 0.0 <= d["agreement"] <= 1.0
+
+
+def test_vbm_irm_coarse(tmp_path):
+    from sim.cli import irm_app
+    from sim.irm import IRM, erode
+
+    out = tmp_path / "irm.npz"
+    args = ["--res", "0.1", "--out", str(out), "--quiet"]
+    res = CliRunner().invoke(irm_app, args)
+    assert res.exit_code == 0, res.output
+    d = np.load(out)
+    shape = tuple(int(v) for v in d["shape"])
+    reach = np.unpackbits(d["reach"], count=shape[0] * shape[1]).reshape(shape).astype(bool)
+    irm = IRM(erode(reach, 0), float(d["x0"]), float(d["y0"]), float(d["res"]), float(d["grasp_height"]))
+    assert irm.lookup(np.array([0.75, 0.0])) and not irm.lookup(np.array([2.0, 0.0]))
+    res = CliRunner().invoke(irm_app, args)
+    assert res.exit_code == 0 and "exists" in res.output
+
+
+def test_vbm_eval_stage2_curve(tmp_path):
+    from execution.eval_cli import app
+    from sim.config import SceneConfig
+    from sim.datagen import generate
+
+    data = tmp_path / "d"
+    generate(data, scenes=3, seed=40, cfg=SceneConfig(), workers=1, shard_size=3, progress=False)
+    png, out = tmp_path / "c.png", tmp_path / "c.json"
+    res = CliRunner().invoke(
+        app,
+        [
+            "stage2-curve",
+            "--data",
+            str(data),
+            "--png",
+            str(png),
+            "--seeds",
+            "2",
+            "--interactions",
+            "120",
+            "--scenes",
+            "3",
+            "--variants",
+            "signed,none",
+            "--json",
+            str(out),
+            "--quiet",
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    d = json.loads(out.read_text())
+    assert set(d["variants"]) == {"signed", "none"} and d["seeds"] == 2
+    assert png.stat().st_size > 5_000
+
+
+def test_vbm_eval_mapping(tmp_path):
+    from execution.eval_cli import app
+
+    out = tmp_path / "m.json"
+    res = CliRunner().invoke(
+        app, ["mapping", "--seed", "3", "--frames", "2", "--extrinsics", "truth", "--json", str(out)]
+    )
+    assert res.exit_code == 0, res.output
+    d = json.loads(out.read_text())
+    assert "height_rmse_m" in json.dumps(d) and "occupancy_iou" in json.dumps(d)
