@@ -45,6 +45,12 @@ def friendly(fn):
     return wrapper
 
 
+def residual_summary(resid: dict[str, float]) -> dict:
+    """Per-camera ICP residuals (m) -> {max, mean, per_camera} (NaN-aware)."""
+    vals = list(resid.values())
+    return {"max": float(np.nanmax(vals)), "mean": float(np.nanmean(vals)), "per_camera": resid}
+
+
 def parse_perturb(text: str) -> tuple[float, float]:
     try:
         a, b = (float(x) for x in text.split(","))
@@ -221,11 +227,7 @@ def calibrate(
             "method": m,
             **error_summary(res.extrinsics, truth),
             "initial": {k: v for k, v in error_summary(init_poses, truth).items() if k != "per_camera"},
-            "residual_m": {
-                "max": float(np.nanmax(list(resid.values()))),
-                "mean": float(np.nanmean(list(resid.values()))),
-                "per_camera": resid,
-            },
+            "residual_m": residual_summary(resid),
             "converged": {c: r.converged for c, r in res.cameras.items()},
             "history": res.history,
             "warnings": res.warnings,
@@ -336,11 +338,7 @@ def _calibrate_recording(path, init, mocap, method, frames, rounds, out, json_ou
         "source": "mcap",
         "recording": str(path),
         "method": method,
-        "residual_m": {
-            "max": float(np.nanmax(list(resid.values()))),
-            "mean": float(np.nanmean(list(resid.values()))),
-            "per_camera": resid,
-        },
+        "residual_m": residual_summary(resid),
         "converged": {c: r.converged for c, r in res.cameras.items()},
         "history": res.history,
         "warnings": msgs,

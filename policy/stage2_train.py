@@ -127,7 +127,7 @@ def train(
         logits = net(torch.from_numpy(ep.cand), torch.from_numpy(ep.robot), torch.from_numpy(ep.image)[None])
         logp = torch.log_softmax(logits, 0)
         i = int(torch.multinomial(logp.exp().detach(), 1, generator=None).item())
-        greedy = int(np.argmin(np.where(np.isfinite(ep.cost), ep.cost, np.inf)))
+        greedy = int(np.argmin(ep.cost))  # the cheapest candidate (inf = unreachable)
         a = advantage(float(ep.reward[i]), float(ep.reward[greedy]), advantage_kind)
         losses.append(-a * logp[i])
         curve.append(int(is_success(bool(ep.valid[i]), float(ep.cost[i]), ep.nbs_cost)))
