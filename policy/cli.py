@@ -28,13 +28,13 @@ def _group() -> None:
     """Train the VBM-Net policies."""
 
 
-def _widths(text: str | None) -> list[int] | None:
+def _widths(text: str | None, name: str = "--widths") -> list[int] | None:
     if text is None:
         return None
     try:
         vals = [int(v) for v in text.replace(",", " ").split()]
     except ValueError:
-        raise ValueError(f"--widths must be integers like '4,8,16,32', got {text!r}") from None
+        raise ValueError(f"{name} must be integers like '4,8,16,32', got {text!r}") from None
     return vals
 
 
@@ -160,9 +160,78 @@ def stage1_eval(
         typer.echo(f"wrote {plot}")
 
 
+def stage1_samples(
+    data: Annotated[Path, typer.Option(help="datagen folder; runs train on its first N scenes")],
+    out: Annotated[Path, typer.Option(help="folder for the run checkpoints (the study resumes from them)")],
+    sizes: Annotated[str, typer.Option(help="training-set sizes")] = "250,1000,4000",
+    archs: Annotated[str, typer.Option(help="architectures to compare")] = "equivariant,unet",
+    samples: Annotated[int, typer.Option(min=1, help="training samples seen per run (steps x batch)")] = 8000,
+    batch: Annotated[int, typer.Option(min=1)] = 16,
+    lr: Annotated[float, typer.Option(min=0.0)] = 1e-3,
+    loss: Annotated[str, typer.Option(help="mse (paper), bce, dice or bce+dice")] = "bce+dice",
+    eq_widths: Annotated[str, typer.Option(help="equivariant widths (regular C8 fields)")] = "2,4,8,16",
+    unet_widths: Annotated[str, typer.Option(help="U-Net widths (channels; about the same parameters)")] = "7,13,26,52",
+    dim: Annotated[int, typer.Option(min=1)] = 4,
+    crop: Annotated[int, typer.Option(min=3)] = 45,
+    downsample: Annotated[int, typer.Option(min=1)] = 2,
+    eval_scenes: Annotated[int, typer.Option(min=1, help="fresh scenes each model is scored on")] = 100,
+    eval_seed: Annotated[int, typer.Option(help="first fresh scene seed (never trained on)")] = 100000,
+    seed: Annotated[int, typer.Option()] = 0,
+    threads: Annotated[int | None, typer.Option(min=1, help="torch CPU threads")] = None,
+    json_out: Annotated[Path | None, typer.Option("--json", help="write the runs here")] = None,
+    plot: Annotated[Path | None, typer.Option(help="PNG: IoU against training scenes per architecture")] = None,
+    quiet: Annotated[bool, typer.Option(help="no progress bars")] = False,
+) -> None:
+    """Sample efficiency: IoU of each architecture after training on N scenes (equal samples seen per run).
+
+    Example: vbm-eval stage1-samples --data data/train15k --out out/samples --json out/samples.json
+    --plot out/samples.png
+    """
+    import torch
+
+    from policy.evaluate import fresh_samples
+    from policy.sample_study import StudyConfig, format_table, run_study, save_plot
+
+    if threads:
+        torch.set_num_threads(threads)
+    cfg = StudyConfig(
+        sizes=_widths(sizes, "--sizes"),
+        archs=[a.strip() for a in archs.split(",") if a.strip()],
+        samples=samples,
+        batch=batch,
+        lr=lr,
+        loss=loss,
+        eq_widths=_widths(eq_widths, "--eq-widths"),
+        unet_widths=_widths(unet_widths, "--unet-widths"),
+        dim=dim,
+        crop=crop,
+        downsample=downsample,
+        seed=seed,
+    )
+    for arch in cfg.archs:
+        cfg.model(arch).model_shape()
+    typer.echo(f"drawing {eval_scenes} fresh scenes (seeds {eval_seed}..{eval_seed + eval_scenes - 1})")
+    ev = list(fresh_samples(eval_scenes, eval_seed))
+    res = run_study(data, out, cfg, ev, progress=not quiet, log=typer.echo)
+    typer.echo(format_table(res["runs"]))
+    summary = {
+        **res,
+        "config": cfg.model_dump(),
+        "data": str(data),
+        "eval": {"scenes": eval_scenes, "seed": eval_seed, "threshold": 0.5},
+        "threads": torch.get_num_threads(),
+        "machine": machine(),
+    }
+    write_json(json_out, summary)
+    if plot is not None:
+        save_plot(plot, res["runs"], f"{cfg.samples} samples seen per run, {eval_scenes} fresh scenes")
+        typer.echo(f"wrote {plot}")
+
+
 def register(app: typer.Typer) -> None:
-    """Add ``stage1`` to the vbm-eval app."""
+    """Add ``stage1`` and ``stage1-samples`` to the vbm-eval app."""
     app.command("stage1")(friendly(stage1_eval))
+    app.command("stage1-samples")(friendly(stage1_samples))
 
 
 def train_main() -> None:

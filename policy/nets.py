@@ -225,6 +225,8 @@ class PlainStage1(nn.Module):
     def __init__(self, net: nn.Module):
         super().__init__()
         self.net = net
+        with torch.no_grad():  # the Transporter's prior (p = 0.02), so both start from the same answer
+            net.head.bias.fill_(-4.0)
 
     def forward(self, scene: torch.Tensor, query: torch.Tensor | None = None) -> torch.Tensor:
         return self.net(scene)

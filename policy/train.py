@@ -92,6 +92,7 @@ def train(
     val: Stage1Data | None = None,
     resume: bool = True,
     max_minutes: float | None = None,
+    max_steps: int | None = None,
     ckpt_every: int = 50,
     progress: bool = True,
     command: str = "",
@@ -160,7 +161,7 @@ def train(
         }
         save_checkpoint(out, cfg, model, extra)
 
-    stop = False
+    stop = max_steps is not None and state["step"] >= max_steps
     model.train()
     while state["epoch"] < epochs and not stop:
         if state["perm"] is None or len(state["perm"]) != n:
@@ -194,6 +195,9 @@ def train(
             if max_minutes is not None and time.perf_counter() - t_start > 60 * max_minutes:
                 stop = True
                 break
+            if max_steps is not None and state["step"] >= max_steps:
+                stop = True
+                break
         bar.close()
         if not stop:
             state["epoch"] += 1
@@ -204,7 +208,9 @@ def train(
             state["history"].append({"step": state["step"], "val_iou": v["iou"], "val_dice": v["dice"]})
             log(f"epoch {state['epoch']} step {state['step']}: val IoU {v['iou']:.4f} Dice {v['dice']:.4f}")
         save()
-    if stop:
+    if stop and max_steps is not None and state["step"] >= max_steps:
+        log(f"stopped at step {state['step']} (max_steps)")
+    elif stop:
         log(f"stopped after {max_minutes} min at epoch {state['epoch']} + {state['pos']}/{n} scenes")
     save(final=True)
     return {"steps": state["step"], "epochs": state["epoch"] + state["pos"] / n, "seconds": state["seconds"]}
