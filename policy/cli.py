@@ -52,6 +52,12 @@ def train_stage1(
     dim: Annotated[int, typer.Option(min=1, help="feature channels correlated by the Transporter")] = 8,
     crop: Annotated[int, typer.Option(min=3, help="query crop edge in model pixels (odd)")] = 25,
     downsample: Annotated[int, typer.Option(min=1, help="scene pooling factor before the nets (1 = full res)")] = 2,
+    refine: Annotated[
+        int, typer.Option(min=0, help="width of a full-resolution refinement head (regular fields; 0 = none)")
+    ] = 0,
+    init: Annotated[
+        Path | None, typer.Option(help="start from this training checkpoint's weights (new modules: fresh)")
+    ] = None,
     batch: Annotated[int, typer.Option(min=1)] = 32,
     lr: Annotated[float, typer.Option(min=0.0)] = 1e-4,
     loss: Annotated[str, typer.Option(help="mse (paper), bce, dice or bce+dice")] = "mse",
@@ -81,7 +87,7 @@ def train_stage1(
     w = _widths(widths)
     if w is None:
         w = [4, 8, 16, 32] if arch == "equivariant" else [12, 24, 48, 96]
-    cfg = Stage1Config(arch=arch, widths=w, dim=dim, crop=crop, downsample=downsample)
+    cfg = Stage1Config(arch=arch, widths=w, dim=dim, crop=crop, downsample=downsample, refine=refine)
     cfg.model_shape()
     t0 = time.perf_counter()
     ds = D.load(data, cfg, limit=limit, progress=not quiet)
@@ -105,6 +111,7 @@ def train_stage1(
         resume=resume,
         max_minutes=max_minutes,
         ckpt_every=ckpt_every,
+        init=init,
         progress=not quiet,
         command=command,
         device=device,

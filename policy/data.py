@@ -17,7 +17,8 @@ class Stage1Data:
     """N scenes ready for training.
 
     Attributes:
-        scene: (N, 4, h, w) float16 network input at the model's resolution.
+        scene: (N, 4, h, w) float16 network input: at the model's resolution (``pooled``), or at the workspace's
+            (models with a refinement head, which also look at the full-resolution scene).
         robot: (N, 3) float32 start poses (x, y, yaw).
         mask: (N, ceil(K*H*W/8)) uint8, np.packbits of the (K, H, W) A_valid target at full resolution.
         seeds: (N,) int64 scene seeds.
@@ -28,6 +29,7 @@ class Stage1Data:
     mask: np.ndarray
     seeds: np.ndarray
     shape: tuple[int, int, int]  # (K, H, W)
+    pooled: bool = True
 
     def __len__(self) -> int:
         return len(self.seeds)
@@ -37,7 +39,7 @@ class Stage1Data:
         return np.unpackbits(self.mask[idx], axis=1, count=K * H * W).reshape(len(idx), K, H, W)
 
     def subset(self, idx: np.ndarray) -> Stage1Data:
-        return Stage1Data(self.scene[idx], self.robot[idx], self.mask[idx], self.seeds[idx], self.shape)
+        return Stage1Data(self.scene[idx], self.robot[idx], self.mask[idx], self.seeds[idx], self.shape, self.pooled)
 
 
 def shard_paths(folder: Path) -> list[Path]:
@@ -91,7 +93,7 @@ def load(folder: Path, cfg, limit: int | None = None, progress: bool = True) -> 
             raise ValueError(f"{path} does not hold {K}x{H}x{W} masks / {H}x{W} images for the model's grid")
         with torch.no_grad():
             s = scene_tensor(arr["rgb"][:take], arr["height"][:take], ws)
-            scenes.append(pool(s, cfg).half().numpy())
+            scenes.append((s if cfg.refine else pool(s, cfg)).half().numpy())
         robots.append(arr["robot"][:take].astype(np.float32))
         masks.append(arr["a_valid"][:take])  # already np.packbits of each (K, H, W) mask
         seeds.append(arr["seeds"][:take].astype(np.int64))
@@ -101,5 +103,10 @@ def load(folder: Path, cfg, limit: int | None = None, progress: bool = True) -> 
     if not seeds:
         raise ValueError(f"no readable scenes in {folder}")
     return Stage1Data(
-        np.concatenate(scenes), np.concatenate(robots), np.concatenate(masks), np.concatenate(seeds), (K, H, W)
+        np.concatenate(scenes),
+        np.concatenate(robots),
+        np.concatenate(masks),
+        np.concatenate(seeds),
+        (K, H, W),
+        pooled=not cfg.refine,
     )

@@ -74,6 +74,39 @@ def equivariant_unet(cin: int, widths: list[int], cout: int) -> UNet:
     return UNet(enc, dec, head)
 
 
+def equivariant_refine(n_rot: int, cin: int, fields: int) -> EqBlock:
+    """C8-equivariant full-resolution refinement head (see :func:`policy.nets.refined`).
+
+    Input: the K = 8 upsampled logit maps as one regular field (rotating the room by 45 deg moves channel k
+    to k + 1, which is how C8 acts on a regular field) plus ``cin`` trivial scene channels; two
+    Conv-BN-ReLU at ``fields`` regular fields; output one regular field (K corrections), last conv zero so
+    training starts from the coarse logits.
+    """
+    from e2cnn import nn as enn
+
+    if n_rot != N_GROUP:
+        raise ValueError(f"the equivariant refinement head needs K = {N_GROUP} orientations, got {n_rot}")
+    g = _gspace()
+    t_in = enn.FieldType(g, [g.regular_repr] + cin * [g.trivial_repr])
+    t_mid = enn.FieldType(g, fields * [g.regular_repr])
+    t_out = enn.FieldType(g, [g.regular_repr])
+    last = enn.R2Conv(t_mid, t_out, 3, padding=1)
+    with torch.no_grad():
+        last.weights.zero_()
+        if last.bias is not None:
+            last.bias.zero_()
+    seq = enn.SequentialModule(
+        enn.R2Conv(t_in, t_mid, 3, padding=1),
+        enn.InnerBatchNorm(t_mid),
+        enn.ReLU(t_mid),
+        enn.R2Conv(t_mid, t_mid, 3, padding=1),
+        enn.InnerBatchNorm(t_mid),
+        enn.ReLU(t_mid),
+        last,
+    )
+    return EqBlock(seq, t_in)
+
+
 def export_unet(net: UNet) -> UNet:
     """Plain-torch copy of an equivariant U-Net (eval-mode numerics; same state-dict layout as plain_unet)."""
     was = net.training
@@ -86,6 +119,16 @@ def export_unet(net: UNet) -> UNet:
     out = UNet(enc, dec, head)
     out.eval()
     return out
+
+
+def export_head(head: EqBlock) -> nn.Module:
+    """Plain-torch copy (eval mode) of an equivariant refinement head."""
+    was = head.training
+    head.eval()
+    with torch.no_grad():
+        out = head.export()
+    head.train(was)
+    return out.eval()
 
 
 def channels(widths: list[int]) -> list[int]:

@@ -20,7 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from mapping.orthomap import OrthoMap
 from mapping.workspace import DEFAULT_WORKSPACE, Workspace
-from policy.nets import PlainStage1, Transporter, plain_unet, robot_crop
+from policy.nets import PlainStage1, Transporter, plain_refine, plain_unet, refined, robot_crop
 
 CKPT_FORMAT = 1
 ARCHS = ("equivariant", "unet")
@@ -42,6 +42,8 @@ class Stage1Config(BaseModel):
         crop: query crop edge in model pixels (odd), centred on the robot.
         downsample: the scene is average-pooled by this factor before the nets; the logits are upsampled
             back (bilinear) to the workspace grid.
+        refine: width of a full-resolution refinement head on the upsampled logits and the full-resolution
+            scene (regular C8 fields for equivariant, channels for unet; 0 = none).
         workspace: the grid the model was trained on.
     """
 
@@ -52,6 +54,7 @@ class Stage1Config(BaseModel):
     dim: int = Field(8, ge=1)
     crop: int = Field(25, ge=3)
     downsample: int = Field(2, ge=1)
+    refine: int = Field(0, ge=0)
     workspace: Workspace = DEFAULT_WORKSPACE
 
     @field_validator("arch")
@@ -98,17 +101,19 @@ def build(cfg: Stage1Config, exported: bool = False) -> torch.nn.Module:
     K = cfg.workspace.n_rot
     cfg.model_shape()
     if cfg.arch == "unet":
-        return PlainStage1(plain_unet(IN_CH, cfg.widths, K))
+        return PlainStage1(plain_unet(IN_CH, cfg.widths, K), plain_refine(K, IN_CH, cfg.refine) if cfg.refine else None)
     if exported:
-        from policy.equivariant import channels
+        from policy.equivariant import N_GROUP, channels
 
         ch = channels(cfg.widths)
-        return Transporter(plain_unet(IN_CH, ch, cfg.dim), plain_unet(IN_CH, ch, cfg.dim), cfg.crop, K)
-    from policy.equivariant import equivariant_unet
+        head = plain_refine(K, IN_CH, N_GROUP * cfg.refine) if cfg.refine else None
+        return Transporter(plain_unet(IN_CH, ch, cfg.dim), plain_unet(IN_CH, ch, cfg.dim), cfg.crop, K, head)
+    from policy.equivariant import equivariant_refine, equivariant_unet
 
     key = equivariant_unet(IN_CH, cfg.widths, cfg.dim)
     query = equivariant_unet(IN_CH, cfg.widths, cfg.dim)
-    return Transporter(key, query, cfg.crop, K)
+    head = equivariant_refine(K, IN_CH, cfg.refine) if cfg.refine else None
+    return Transporter(key, query, cfg.crop, K, head)
 
 
 def export_model(model: torch.nn.Module, cfg: Stage1Config) -> torch.nn.Module:
@@ -117,9 +122,10 @@ def export_model(model: torch.nn.Module, cfg: Stage1Config) -> torch.nn.Module:
         out = build(cfg, exported=True)
         out.load_state_dict(model.state_dict())
         return out.eval()
-    from policy.equivariant import export_unet
+    from policy.equivariant import export_head, export_unet
 
-    out = Transporter(export_unet(model.key), export_unet(model.query), cfg.crop, cfg.workspace.n_rot)
+    head = export_head(model.refine) if cfg.refine else None
+    out = Transporter(export_unet(model.key), export_unet(model.query), cfg.crop, cfg.workspace.n_rot, head)
     with torch.no_grad():
         out.bias.copy_(model.bias)
     return out.eval()
@@ -164,10 +170,16 @@ def upsample(logits: torch.Tensor, cfg: Stage1Config) -> torch.Tensor:
     return logits
 
 
-def forward_full(model: torch.nn.Module, scene: torch.Tensor, robot: torch.Tensor, cfg: Stage1Config) -> torch.Tensor:
-    """(B, 4, H, W) full-res scene + (B, 3) poses -> (B, K, H, W) logits on the workspace grid."""
-    s, q = model_inputs(scene, robot, cfg)
-    return upsample(model(s, q), cfg)
+def forward_full(
+    model: torch.nn.Module, scene: torch.Tensor, robot: torch.Tensor, cfg: Stage1Config, pooled: bool = False
+) -> torch.Tensor:
+    """(B, 4, H, W) full-res scene (or, without a refinement head, the :func:`pool`-ed one) + (B, 3) poses ->
+    (B, K, H, W) logits on the workspace grid."""
+    if pooled and cfg.refine:
+        raise ValueError("a model with a refinement head needs the full-resolution scene")
+    s, q = model_inputs(scene, robot, cfg, pooled=pooled)
+    logits = upsample(model(s, q), cfg)
+    return refined(model, logits, scene) if cfg.refine else logits
 
 
 # --------------------------------------------------------------------------------- checkpoints

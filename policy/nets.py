@@ -174,10 +174,11 @@ class Transporter(nn.Module):
     so rotating the query's feature map is all it takes to rotate the query.
     """
 
-    def __init__(self, key: nn.Module, query: nn.Module, crop: int, n_rot: int = 8):
+    def __init__(self, key: nn.Module, query: nn.Module, crop: int, n_rot: int = 8, refine: nn.Module | None = None):
         super().__init__()
         self.key, self.query = key, query
         self.crop, self.n_rot = crop, n_rot
+        self.refine = refine  # optional full-resolution head, see :func:`refined`
         self.register_buffer("mask", disc_mask(crop), persistent=False)
         self.bias = nn.Parameter(torch.tensor(-4.0))  # sparse targets: start near p = 0.02
 
@@ -219,12 +220,34 @@ def _fft_size(n: int) -> int:
     return min(best, three)
 
 
+def plain_refine(n_rot: int, cin: int, chans: int) -> nn.Sequential:
+    """Full-resolution refinement head: (K upsampled logits + ``cin`` scene channels) -> K logit corrections.
+
+    Conv3x3-BN-ReLU twice at ``chans`` channels, then a Conv3x3 to K (the layout of an exported
+    :func:`policy.equivariant.equivariant_refine`).
+    """
+    return nn.Sequential(*conv_block(n_rot + cin, chans), nn.Conv2d(chans, n_rot, 3, padding=1))
+
+
+def refined(model: nn.Module, logits: torch.Tensor, scene: torch.Tensor) -> torch.Tensor:
+    """(B, K, H, W) upsampled logits + (B, C, H, W) full-resolution scene -> refined logits.
+
+    The head adds a correction computed from both, so a model whose last layer is zero gives the coarse logits
+    unchanged (how a refinement head starts). Models without a head return ``logits``.
+    """
+    head = getattr(model, "refine", None)
+    if head is None:
+        return logits
+    return logits + head(torch.cat([logits, scene], dim=1))
+
+
 class PlainStage1(nn.Module):
     """The ablation: a U-Net from the scene straight to K logit maps (same call signature)."""
 
-    def __init__(self, net: nn.Module):
+    def __init__(self, net: nn.Module, refine: nn.Module | None = None):
         super().__init__()
         self.net = net
+        self.refine = refine
         with torch.no_grad():  # the Transporter's prior (p = 0.02), so both start from the same answer
             net.head.bias.fill_(-4.0)
 

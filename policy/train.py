@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 
 from policy.data import Stage1Data
-from policy.model import Stage1Config, Stage1Error, build, model_inputs, read_checkpoint, save_checkpoint, upsample
+from policy.model import Stage1Config, Stage1Error, build, forward_full, read_checkpoint, save_checkpoint
 from policy.nets import n_params
 
 LOSSES = ("mse", "bce", "dice", "bce+dice")
@@ -36,6 +36,25 @@ def load_train_state(model, state: dict) -> None:
     unexpected = [k for k in unexpected if not k.endswith(_CACHED)]
     if missing or unexpected:
         raise Stage1Error(f"training state does not fit the model: missing {missing[:3]}, unexpected {unexpected[:3]}")
+
+
+def init_from(model, cfg: Stage1Config, path: Path, log=print) -> None:
+    """Start from another training checkpoint's weights: same architecture, modules it lacks (a new refinement
+    head) keep their initial values."""
+    ck = read_checkpoint(path)
+    if "train_state" not in ck:
+        raise Stage1Error(f"{path} has no training weights (a shipped checkpoint?); give a vbm-train checkpoint")
+    old = Stage1Config(**ck["config"])
+    if old.model_copy(update={"refine": cfg.refine}) != cfg:
+        raise Stage1Error(
+            f"{path} holds {old.arch} {old.widths} (downsample {old.downsample}), not {cfg.arch} {cfg.widths}"
+        )
+    missing, unexpected = model.load_state_dict(ck["train_state"], strict=False)
+    missing = sorted({k.split(".")[0] for k in missing if not k.endswith(_CACHED)})
+    unexpected = [k for k in unexpected if not k.endswith(_CACHED)]
+    if unexpected:
+        raise Stage1Error(f"{path}: weights the model does not have: {unexpected[:3]}")
+    log(f"initialised from {path} (new modules: {', '.join(missing) or 'none'})")
 
 
 def loss_fn(logits: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
@@ -74,7 +93,7 @@ def validate(model, cfg: Stage1Config, data: Stage1Data, batch: int = 16, device
         idx = np.arange(a, min(a + batch, len(data)))
         s = torch.from_numpy(data.scene[idx]).to(device).float()
         r = torch.from_numpy(data.robot[idx]).to(device)
-        logits = upsample(model(*model_inputs(s, r, cfg, pooled=True)), cfg)
+        logits = forward_full(model, s, r, cfg, pooled=data.pooled)
         rows.append(counts(torch.sigmoid(logits).cpu().numpy(), data.targets(idx)))
     model.train(was)
     return summarise(np.concatenate(rows))
@@ -94,6 +113,7 @@ def train(
     max_minutes: float | None = None,
     max_steps: int | None = None,
     ckpt_every: int = 50,
+    init: Path | None = None,
     progress: bool = True,
     command: str = "",
     device: str = "cpu",
@@ -115,8 +135,9 @@ def train(
         if old != cfg:
             raise Stage1Error(
                 f"{out} holds a {old.arch} model {old.widths} (dim {old.dim}, crop {old.crop}, downsample "
-                f"{old.downsample}, grid {old.grid_text()}) but the command asks for {cfg.arch} {cfg.widths} (dim "
-                f"{cfg.dim}, crop {cfg.crop}, downsample {cfg.downsample}, grid {cfg.grid_text()}); use another --out"
+                f"{old.downsample}, refine {old.refine}, grid {old.grid_text()}) but the command asks for {cfg.arch} "
+                f"{cfg.widths} (dim {cfg.dim}, crop {cfg.crop}, downsample {cfg.downsample}, refine {cfg.refine}, "
+                f"grid {cfg.grid_text()}); use another --out"
             )
         if "train_state" in ck:
             load_train_state(model, ck["train_state"])
@@ -126,6 +147,8 @@ def train(
             state.update(ck["progress"])
             torch.set_rng_state(ck["rng"]["torch"])
             log(f"resuming {out}: epoch {state['epoch']}, step {state['step']}")
+    if init is not None and state["step"] == 0:
+        init_from(model, cfg, Path(init), log)
     n = len(data)
     if n < 1:
         raise ValueError("no training scenes")
@@ -179,7 +202,7 @@ def train(
             s = torch.from_numpy(data.scene[idx]).to(device).float()
             r = torch.from_numpy(data.robot[idx]).to(device)
             target = torch.from_numpy(data.targets(idx)).to(device).float()
-            logits = upsample(model(*model_inputs(s, r, cfg, pooled=True)), cfg)
+            logits = forward_full(model, s, r, cfg, pooled=data.pooled)
             value = loss_fn(logits, target, loss)
             opt.zero_grad(set_to_none=True)
             value.backward()

@@ -64,6 +64,22 @@ def test_train_resume_and_eval(data, tmp_path):
     assert res.exit_code == 2 and "'equivariant' but 'unet'" in res.output
 
 
+def test_refinement_head_from_a_trained_model(data, tmp_path):
+    base, ref = tmp_path / "base.pt", tmp_path / "ref.pt"
+    assert _train(["--data", str(data), "--out", str(base), "--epochs", "1", *TINY]).exit_code == 0
+    res = _train(["--data", str(data), "--out", str(ref), "--epochs", "1", "--refine", "1", "--init", str(base), *TINY])
+    assert res.exit_code == 0, res.output
+    assert "new modules: refine" in res.output
+    ck = torch.load(ref, weights_only=False)
+    assert ck["config"]["refine"] == 1 and any(k.startswith("refine.") for k in ck["exported"])
+    res = _eval(["--ckpt", str(ref), "--data", str(data), "--quiet"])
+    assert res.exit_code == 0, res.output
+    # the init must be the same architecture
+    bad = ["--data", str(data), "--out", str(tmp_path / "u.pt"), "--arch", "unet", "--init", str(base), *TINY]
+    res = _train(bad)
+    assert res.exit_code == 2 and "equivariant" in res.output and "unet" in res.output
+
+
 def test_unet_ablation_and_fresh_scenes(data, tmp_path):
     ck = tmp_path / "unet.pt"
     args = ["--data", str(data), "--out", str(ck), "--arch", "unet", "--epochs", "1", "--loss", "bce+dice"]

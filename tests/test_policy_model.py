@@ -63,9 +63,9 @@ def test_rotate_is_ccw_and_composes():
         assert torch.equal(rots[:, (k + 2) % 8], torch.rot90(rots[:, k], 1, dims=(-2, -1)))
 
 
-@pytest.mark.parametrize("downsample", [1, 2])
-def test_export_equals_training_model(downsample):
-    cfg = Stage1Config(**{**TINY, "downsample": downsample})
+@pytest.mark.parametrize(("downsample", "refine"), [(1, 0), (2, 0), (2, 1)])
+def test_export_equals_training_model(downsample, refine):
+    cfg = Stage1Config(**{**TINY, "downsample": downsample, "refine": refine})
     m = _trained(cfg)
     ex = export_model(m, cfg)
     assert not any("e2cnn" in type(mod).__module__ for mod in ex.modules())
@@ -76,11 +76,16 @@ def test_export_equals_training_model(downsample):
     assert a.shape == (3, 8, 160, 160)
     assert a.std() > 1e-3  # a non-trivial output
     assert (a - b).abs().max() < 1e-4
+    if refine:  # the trained head moved away from its zero start, and the BN-folded policy gives the same
+        assert ex.refine(torch.cat([b, scene], 1)).abs().max() > 1e-3
+        with torch.no_grad():
+            c = forward_full(Stage1Policy(export_model(m, cfg), cfg).model, scene, robot, cfg)
+        assert (a - c).abs().max() < 1e-4
 
 
-@pytest.mark.parametrize("downsample", [1, 2])
-def test_rot90_rotates_maps_and_shifts_channels_by_two(downsample):
-    cfg = Stage1Config(**{**TINY, "downsample": downsample})
+@pytest.mark.parametrize(("downsample", "refine"), [(1, 0), (2, 0), (2, 1)])
+def test_rot90_rotates_maps_and_shifts_channels_by_two(downsample, refine):
+    cfg = Stage1Config(**{**TINY, "downsample": downsample, "refine": refine})
     m = _trained(cfg)
     ex = export_model(m, cfg)
     scene, robot = _inputs(3, seed=2)
@@ -120,6 +125,8 @@ def test_rot45_equivariance_error_small_against_plain_unet():
     # a plain U-Net with about the same number of (learnable) parameters
     cfg_u = Stage1Config(arch="unet", widths=[4, 8, 12, 16], downsample=2)
     un = export_model(build(cfg_u), cfg_u)
+    with torch.no_grad():  # a constant output offset is trivially equivariant: compare without it (as for eq)
+        un.net.head.bias.zero_()
     assert 0.8 < n_params(un) / n_params(eq_train) < 1.25
     scene = _smooth_scene()
     robot = torch.tensor([[-1.0, 0.8, 0.7]])
