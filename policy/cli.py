@@ -172,7 +172,9 @@ def stage1_samples(
     out: Annotated[Path, typer.Option(help="folder for the run checkpoints (the study resumes from them)")],
     sizes: Annotated[str, typer.Option(help="training-set sizes")] = "250,1000,4000",
     archs: Annotated[str, typer.Option(help="architectures to compare")] = "equivariant,unet",
-    samples: Annotated[int, typer.Option(min=1, help="training samples seen per run (steps x batch)")] = 8000,
+    samples: Annotated[
+        str, typer.Option(help="budgets: training samples seen per run (steps x batch), scored at each")
+    ] = "8000,16000",
     batch: Annotated[int, typer.Option(min=1)] = 16,
     lr: Annotated[float, typer.Option(min=0.0)] = 1e-3,
     loss: Annotated[str, typer.Option(help="mse (paper), bce, dice or bce+dice")] = "bce+dice",
@@ -204,7 +206,7 @@ def stage1_samples(
     cfg = StudyConfig(
         sizes=_widths(sizes, "--sizes"),
         archs=[a.strip() for a in archs.split(",") if a.strip()],
-        samples=samples,
+        samples=_widths(samples, "--samples"),
         batch=batch,
         lr=lr,
         loss=loss,
@@ -231,7 +233,7 @@ def stage1_samples(
     }
     write_json(json_out, summary)
     if plot is not None:
-        save_plot(plot, res["runs"], f"{cfg.samples} samples seen per run, {eval_scenes} fresh scenes")
+        save_plot(plot, res["runs"], f"IoU on {eval_scenes} fresh scenes after a budget of training samples")
         typer.echo(f"wrote {plot}")
 
 

@@ -1,14 +1,17 @@
 """Sample efficiency of stage 1 (the paper's motivation): IoU of each architecture after training on N scenes.
 
-Every run sees the same number of training samples (``samples`` = gradient steps x batch) from the first
-``N`` scenes of a datagen folder (nested subsets: the 250 scenes are among the 1000), so a smaller training
-set is seen for more epochs; every model is then scored on the same fresh scenes. The checkpoints are kept
-in ``out`` and the study resumes: running the same command again skips finished runs.
+Every run sees the same number of training samples (a budget: gradient steps x batch) from the first ``N``
+scenes of a datagen folder (nested subsets: the 250 scenes are among the 1000), so a smaller training set is
+seen for more epochs; every model is then scored on the same fresh scenes. With several budgets a run is
+scored at each (it trains to the first, is scored, trains on to the next). The checkpoints are kept in
+``out`` (``ARCH_N.pt`` trains, ``ARCH_N_sB.pt`` is the copy at budget B) and the study resumes: running the
+same command again, or with a larger budget added, skips what is done.
 """
 
 from __future__ import annotations
 
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +26,7 @@ class StudyConfig(BaseModel):
     Attributes:
         sizes: training-set sizes (scenes).
         archs: architectures to compare.
-        samples: training samples seen per run (steps = ceil(samples / batch)).
+        samples: budgets, training samples seen per run (steps = ceil(samples / batch)), scored at each.
         eq_widths / unet_widths: per-level widths (regular C8 fields / channels; about equal parameters).
     """
 
@@ -31,7 +34,7 @@ class StudyConfig(BaseModel):
 
     sizes: list[int] = Field(default_factory=lambda: [250, 1000, 4000])
     archs: list[str] = Field(default_factory=lambda: ["equivariant", "unet"])
-    samples: int = Field(8000, ge=1)
+    samples: list[int] = Field(default_factory=lambda: [8000, 16000])
     batch: int = Field(16, ge=1)
     lr: float = Field(1e-3, gt=0)
     loss: str = "bce+dice"
@@ -49,6 +52,13 @@ class StudyConfig(BaseModel):
             raise ValueError(f"sizes must be positive scene counts, got {v}")
         return sorted(set(v))
 
+    @field_validator("samples")
+    @classmethod
+    def _samples(cls, v: list[int]) -> list[int]:
+        if not v or any(n < 1 for n in v):
+            raise ValueError(f"samples must be positive budgets, got {v}")
+        return sorted(set(v))
+
     @field_validator("archs")
     @classmethod
     def _archs(cls, v: list[str]) -> list[str]:
@@ -61,9 +71,8 @@ class StudyConfig(BaseModel):
         widths = self.eq_widths if arch == "equivariant" else self.unet_widths
         return Stage1Config(arch=arch, widths=widths, dim=self.dim, crop=self.crop, downsample=self.downsample)
 
-    @property
-    def steps(self) -> int:
-        return math.ceil(self.samples / self.batch)
+    def steps(self, samples: int) -> int:
+        return math.ceil(samples / self.batch)
 
 
 def run_study(
@@ -85,45 +94,58 @@ def run_study(
         mcfg = cfg.model(arch)
         for n in cfg.sizes:
             ck = out / f"{arch}_{n}.pt"
-            log(f"--- {arch} on {n} scenes: {cfg.steps} steps of {cfg.batch} ({cfg.steps * cfg.batch / n:.1f} epochs)")
-            rec = train(
-                ds.subset(np.arange(n)),
-                mcfg,
-                ck,
-                epochs=math.ceil(cfg.steps * cfg.batch / n) + 1,
-                batch=cfg.batch,
-                lr=cfg.lr,
-                loss=cfg.loss,
-                seed=cfg.seed,
-                max_steps=cfg.steps,
-                ckpt_every=100,
-                progress=progress,
-                command=f"sample study {cfg.model_dump_json()}",
-                log=log,
-            )
-            policy = Stage1Policy.load(ck)
-            res, _ = evaluate(policy, eval_samples, progress=False, keep_first=False)
-            row = {
-                "arch": arch,
-                "widths": mcfg.widths,
-                "parameters": policy.meta["train"]["parameters"],
-                "scenes": n,
-                "steps": rec["steps"],
-                "epochs": rec["epochs"],
-                "train_seconds": rec["seconds"],
-                **{k: res[k] for k in ("iou", "dice", "precision", "recall", "pooled", "inference_time_s", "scenes")},
-            }
-            row["eval_scenes"] = row.pop("scenes")
-            row["scenes"] = n
-            runs.append(row)
-            log(f"{arch} {n} scenes: IoU {res['iou']:.4f} ({rec['seconds'] / 60:.1f} min)")
+            for budget in cfg.samples:
+                steps = cfg.steps(budget)
+                snap = out / f"{arch}_{n}_s{budget}.pt"
+                epochs = steps / math.ceil(n / cfg.batch)
+                log(f"--- {arch} on {n} scenes, {steps} steps of {cfg.batch} ({epochs:.1f} epochs)")
+                if not snap.exists():
+                    train(
+                        ds.subset(np.arange(n)),
+                        mcfg,
+                        ck,
+                        epochs=math.ceil(steps * cfg.batch / n) + 1,
+                        batch=cfg.batch,
+                        lr=cfg.lr,
+                        loss=cfg.loss,
+                        seed=cfg.seed,
+                        max_steps=steps,
+                        ckpt_every=100,
+                        progress=progress,
+                        command=f"sample study {cfg.model_dump_json()}",
+                        log=log,
+                    )
+                    shutil.copyfile(ck, snap)
+                policy = Stage1Policy.load(snap)
+                rec = policy.meta["train"]
+                res, _ = evaluate(policy, eval_samples, progress=False, keep_first=False)
+                metrics = ("iou", "dice", "precision", "recall", "pooled", "inference_time_s")
+                runs.append(
+                    {
+                        "arch": arch,
+                        "widths": mcfg.widths,
+                        "parameters": rec["parameters"],
+                        "scenes": n,
+                        "samples": budget,
+                        "steps": rec["steps"],
+                        "epochs": rec["epochs"],
+                        "train_seconds": rec["seconds"],
+                        "eval_scenes": res["scenes"],
+                        **{k: res[k] for k in metrics},
+                    }
+                )
+                log(f"{arch} {n} scenes, {budget} samples: IoU {res['iou']:.4f} ({rec['seconds'] / 60:.1f} min)")
     return {"runs": runs}
 
 
 def format_table(runs: list[dict]) -> str:
-    head = f"{'arch':<12} {'scenes':>6} {'epochs':>7} {'min':>6} {'IoU':>7} {'Dice':>7} {'Prec':>7} {'Recall':>7}"
+    head = (
+        f"{'arch':<12} {'scenes':>6} {'samples':>7} {'epochs':>7} {'min':>6} {'IoU':>7} {'Dice':>7} {'Prec':>7} "
+        f"{'Recall':>7}"
+    )
     rows = [
-        f"{r['arch']:<12} {r['scenes']:6d} {r['epochs']:7.1f} {r['train_seconds'] / 60:6.1f} {r['iou']:7.4f} "
+        f"{r['arch']:<12} {r['scenes']:6d} {r['samples']:7d} {r['epochs']:7.1f} {r['train_seconds'] / 60:6.1f} "
+        f"{r['iou']:7.4f} "
         f"{r['dice']:7.4f} {r['precision']:7.4f} {r['recall']:7.4f}"
         for r in runs
     ]
@@ -131,20 +153,30 @@ def format_table(runs: list[dict]) -> str:
 
 
 def save_plot(path: Path, runs: list[dict], title: str = "") -> None:
-    """IoU (fresh scenes) against training scenes, one line per architecture."""
+    """IoU (fresh scenes) against training scenes: a colour per architecture, a line per budget (the largest
+    solid)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
-    for arch in dict.fromkeys(r["arch"] for r in runs):
-        rs = sorted((r for r in runs if r["arch"] == arch), key=lambda r: r["scenes"])
-        label = f"{arch} {rs[0]['widths']} ({rs[0]['parameters'] / 1000:.1f}k params)"
-        ax.plot([r["scenes"] for r in rs], [r["iou"] for r in rs], "o-", label=label)
-        for r in rs:
-            ax.annotate(f"{r['iou']:.2f}", (r["scenes"], r["iou"]), textcoords="offset points", xytext=(4, 4))
+    budgets = sorted({r["samples"] for r in runs})
+    for i, arch in enumerate(dict.fromkeys(r["arch"] for r in runs)):
+        for b in budgets:
+            rs = sorted((r for r in runs if r["arch"] == arch and r["samples"] == b), key=lambda r: r["scenes"])
+            if not rs:
+                continue
+            label = f"{arch} {rs[0]['widths']} ({rs[0]['parameters'] / 1000:.1f}k params), {b} samples"
+            style = "-" if b == budgets[-1] else ":"
+            x, y = [r["scenes"] for r in rs], [r["iou"] for r in rs]
+            ax.plot(x, y, "o" + style, color=f"C{i}", label=label, alpha=1.0 if b == budgets[-1] else 0.6)
+            for r in rs:
+                ax.annotate(f"{r['iou']:.2f}", (r["scenes"], r["iou"]), textcoords="offset points", xytext=(4, 4))
     ax.set_xscale("log")
+    sizes = sorted({r["scenes"] for r in runs})
+    ax.set_xticks(sizes, [str(n) for n in sizes])
+    ax.minorticks_off()
     ax.set_xlabel("training scenes")
     ax.set_ylabel("IoU on fresh scenes (threshold 0.5)")
     ax.set_ylim(0, 1)

@@ -122,21 +122,20 @@ def _study(args):
 
 def test_sample_study(data, tmp_path):
     js, png = tmp_path / "s.json", tmp_path / "s.png"
-    args = ["--data", str(data), "--out", str(tmp_path / "runs"), "--sizes", "2,4", "--samples", "4", "--batch", "2"]
+    args = ["--data", str(data), "--out", str(tmp_path / "runs"), "--sizes", "2,4", "--samples", "2,4", "--batch", "2"]
     tiny = ["--eq-widths", "2,2,2,2", "--unet-widths", "2,2,2,2", "--dim", "2", "--crop", "9", "--eval-scenes", "1"]
     res = _study([*args, *tiny, "--json", str(js), "--plot", str(png), "--quiet"])
     assert res.exit_code == 0, res.output
     runs = json.loads(js.read_text())["runs"]
-    assert [(r["arch"], r["scenes"], r["steps"]) for r in runs] == [
-        ("equivariant", 2, 2),
-        ("equivariant", 4, 2),
-        ("unet", 2, 2),
-        ("unet", 4, 2),
+    # each run is scored at both budgets (1 then 2 steps of 2 samples), training on from the first
+    assert [(r["arch"], r["scenes"], r["samples"], r["steps"]) for r in runs] == [
+        (a, n, b, b // 2) for a in ("equivariant", "unet") for n in (2, 4) for b in (2, 4)
     ]
-    assert runs[0]["epochs"] == 2 and runs[1]["epochs"] == 1 and 0 <= runs[0]["iou"] <= 1
+    assert [r["epochs"] for r in runs[:4]] == [1, 2, 0.5, 1] and 0 <= runs[0]["iou"] <= 1
     assert "IoU" in res.output and png.stat().st_size > 1000
-    # a second call resumes: every run is already finished
-    res = _study([*args, *tiny, "--quiet"])
-    assert res.exit_code == 0 and res.output.count("resuming") == 4
+    # a second call with a larger budget added trains on from the saved runs only
+    res = _study([*args[:-4], "--samples", "2,4,6", "--batch", "2", *tiny, "--quiet"])
+    assert res.exit_code == 0, res.output
+    assert res.output.count("resuming") == 4 and res.output.count("IoU") >= 12
     res = _study([*args[:4], "--sizes", "2,50", *tiny, "--quiet"])
     assert res.exit_code == 2 and "needs 50" in res.output
