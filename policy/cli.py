@@ -75,7 +75,6 @@ def train_stage1(
 
     Example: vbm-train stage1 --data data/train15k --arch equivariant --out out/stage1.pt --epochs 3
     """
-    import numpy as np
     import torch
 
     from policy import data as D
@@ -94,7 +93,7 @@ def train_stage1(
     typer.echo(f"loaded {len(ds)} scenes from {data} in {time.perf_counter() - t0:.1f} s")
     n_val = min(val, len(ds) // 5)
     if n_val:
-        train_set, val_set = ds.subset(np.arange(len(ds) - n_val)), ds.subset(np.arange(len(ds) - n_val, len(ds)))
+        train_set, val_set = ds.subset(slice(0, len(ds) - n_val)), ds.subset(slice(len(ds) - n_val, len(ds)))
     else:
         train_set, val_set = ds, None
     command = "vbm-train " + " ".join(shlex.quote(a) for a in sys.argv[1:])

@@ -38,7 +38,8 @@ class Stage1Data:
         K, H, W = self.shape
         return np.unpackbits(self.mask[idx], axis=1, count=K * H * W).reshape(len(idx), K, H, W)
 
-    def subset(self, idx: np.ndarray) -> Stage1Data:
+    def subset(self, idx: np.ndarray | slice) -> Stage1Data:
+        """The scenes at ``idx`` (a slice gives views, not copies: the full-resolution scenes are GBs)."""
         return Stage1Data(self.scene[idx], self.robot[idx], self.mask[idx], self.seeds[idx], self.shape, self.pooled)
 
 

@@ -14,7 +14,6 @@ import math
 import shutil
 from pathlib import Path
 
-import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from policy.model import ARCHS, Stage1Config
@@ -101,7 +100,7 @@ def run_study(
                 log(f"--- {arch} on {n} scenes, {steps} steps of {cfg.batch} ({epochs:.1f} epochs)")
                 if not snap.exists():
                     train(
-                        ds.subset(np.arange(n)),
+                        ds.subset(slice(0, n)),
                         mcfg,
                         ck,
                         epochs=math.ceil(steps * cfg.batch / n) + 1,
