@@ -170,7 +170,7 @@ def save_plot(path: Path, runs: list[dict], title: str = "") -> None:
             style = "-" if b == budgets[-1] else ":"
             x, y = [r["scenes"] for r in rs], [r["iou"] for r in rs]
             ax.plot(x, y, "o" + style, color=f"C{i}", label=label, alpha=1.0 if b == budgets[-1] else 0.6)
-            for r in rs:
+            for r in rs if b == budgets[-1] else ():
                 ax.annotate(f"{r['iou']:.2f}", (r["scenes"], r["iou"]), textcoords="offset points", xytext=(4, 4))
     ax.set_xscale("log")
     sizes = sorted({r["scenes"] for r in runs})
