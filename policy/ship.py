@@ -1,7 +1,8 @@
 """Slim a training checkpoint to what inference needs: ``python -m policy.ship TRAIN.pt SHIPPED.pt``.
 
 Keeps the config, the exported plain-torch weights and the training record (data, epochs, time, command,
-loss history); drops the e2cnn training weights and the optimiser.
+loss history, and ``init``: the record of the checkpoint it was started from); drops the e2cnn training
+weights and the optimiser.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import torch
 
 from policy.model import read_checkpoint
 
-KEEP = ("format", "config", "exported", "train", "history", "command")
+KEEP = ("format", "config", "exported", "train", "history", "command", "init")
 
 
 def ship(src: Path, dst: Path) -> dict:

@@ -38,9 +38,10 @@ def load_train_state(model, state: dict) -> None:
         raise Stage1Error(f"training state does not fit the model: missing {missing[:3]}, unexpected {unexpected[:3]}")
 
 
-def init_from(model, cfg: Stage1Config, path: Path, log=print) -> None:
+def init_from(model, cfg: Stage1Config, path: Path, log=print) -> dict:
     """Start from another training checkpoint's weights: same architecture, modules it lacks (a new refinement
-    head) keep their initial values."""
+    head) keep their initial values. Returns that checkpoint's training record (kept in the new checkpoint's
+    ``init`` field, so a shipped model lists every phase that made it)."""
     ck = read_checkpoint(path)
     if "train_state" not in ck:
         raise Stage1Error(f"{path} has no training weights (a shipped checkpoint?); give a vbm-train checkpoint")
@@ -55,6 +56,7 @@ def init_from(model, cfg: Stage1Config, path: Path, log=print) -> None:
     if unexpected:
         raise Stage1Error(f"{path}: weights the model does not have: {unexpected[:3]}")
     log(f"initialised from {path} (new modules: {', '.join(missing) or 'none'})")
+    return {"checkpoint": str(path), "command": ck.get("command"), "train": ck.get("train"), "init": ck.get("init")}
 
 
 def loss_fn(logits: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
@@ -148,7 +150,7 @@ def train(
             torch.set_rng_state(ck["rng"]["torch"])
             log(f"resuming {out}: epoch {state['epoch']}, step {state['step']}")
     if init is not None and state["step"] == 0:
-        init_from(model, cfg, Path(init), log)
+        state["init"] = init_from(model, cfg, Path(init), log)
     n = len(data)
     if n < 1:
         raise ValueError("no training scenes")
@@ -181,6 +183,7 @@ def train(
             },
             "history": state["history"],
             "command": command,
+            "init": state.get("init"),
         }
         save_checkpoint(out, cfg, model, extra)
 

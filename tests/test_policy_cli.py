@@ -72,6 +72,7 @@ def test_refinement_head_from_a_trained_model(data, tmp_path):
     assert "new modules: refine" in res.output
     ck = torch.load(ref, weights_only=False)
     assert ck["config"]["refine"] == 1 and any(k.startswith("refine.") for k in ck["exported"])
+    assert ck["init"]["checkpoint"] == str(base) and ck["init"]["train"]["scenes"] == 4  # the phase it came from
     res = _eval(["--ckpt", str(ref), "--data", str(data), "--quiet"])
     assert res.exit_code == 0, res.output
     # the init must be the same architecture
