@@ -28,7 +28,7 @@ def _group() -> None:
     """Train the VBM-Net policies."""
 
 
-def _widths(text: str | None, name: str = "--widths") -> list[int] | None:
+def _ints(text: str | None, name: str = "--widths") -> list[int] | None:
     if text is None:
         return None
     try:
@@ -83,7 +83,7 @@ def train_stage1(
 
     if threads:
         torch.set_num_threads(threads)
-    w = _widths(widths)
+    w = _ints(widths)
     if w is None:
         w = [4, 8, 16, 32] if arch == "equivariant" else [12, 24, 48, 96]
     cfg = Stage1Config(arch=arch, widths=w, dim=dim, crop=crop, downsample=downsample, refine=refine)
@@ -203,14 +203,14 @@ def stage1_samples(
     if threads:
         torch.set_num_threads(threads)
     cfg = StudyConfig(
-        sizes=_widths(sizes, "--sizes"),
+        sizes=_ints(sizes, "--sizes"),
         archs=[a.strip() for a in archs.split(",") if a.strip()],
-        samples=_widths(samples, "--samples"),
+        samples=_ints(samples, "--samples"),
         batch=batch,
         lr=lr,
         loss=loss,
-        eq_widths=_widths(eq_widths, "--eq-widths"),
-        unet_widths=_widths(unet_widths, "--unet-widths"),
+        eq_widths=_ints(eq_widths, "--eq-widths"),
+        unet_widths=_ints(unet_widths, "--unet-widths"),
         dim=dim,
         crop=crop,
         downsample=downsample,

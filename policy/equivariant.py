@@ -45,20 +45,24 @@ class EqBlock(nn.Module):
         return self.module.export()
 
 
+def _conv_bn_relu2(tin, tout) -> list:
+    """Conv3x3-BN-ReLU twice (e2cnn modules; exports to :func:`policy.nets.conv_block`'s layout)."""
+    from e2cnn import nn as enn
+
+    return [
+        enn.R2Conv(tin, tout, 3, padding=1),
+        enn.InnerBatchNorm(tout),
+        enn.ReLU(tout),
+        enn.R2Conv(tout, tout, 3, padding=1),
+        enn.InnerBatchNorm(tout),
+        enn.ReLU(tout),
+    ]
+
+
 def _block(tin, tout):
     from e2cnn import nn as enn
 
-    return EqBlock(
-        enn.SequentialModule(
-            enn.R2Conv(tin, tout, 3, padding=1),
-            enn.InnerBatchNorm(tout),
-            enn.ReLU(tout),
-            enn.R2Conv(tout, tout, 3, padding=1),
-            enn.InnerBatchNorm(tout),
-            enn.ReLU(tout),
-        ),
-        tin,
-    )
+    return EqBlock(enn.SequentialModule(*_conv_bn_relu2(tin, tout)), tin)
 
 
 def equivariant_unet(cin: int, widths: list[int], cout: int) -> UNet:
@@ -95,16 +99,7 @@ def equivariant_refine(n_rot: int, cin: int, fields: int) -> EqBlock:
         last.weights.zero_()
         if last.bias is not None:
             last.bias.zero_()
-    seq = enn.SequentialModule(
-        enn.R2Conv(t_in, t_mid, 3, padding=1),
-        enn.InnerBatchNorm(t_mid),
-        enn.ReLU(t_mid),
-        enn.R2Conv(t_mid, t_mid, 3, padding=1),
-        enn.InnerBatchNorm(t_mid),
-        enn.ReLU(t_mid),
-        last,
-    )
-    return EqBlock(seq, t_in)
+    return EqBlock(enn.SequentialModule(*_conv_bn_relu2(t_in, t_mid), last), t_in)
 
 
 def export_unet(net: UNet) -> UNet:

@@ -85,6 +85,13 @@ class Stage1Config(BaseModel):
             raise ValueError(f"grid {H}x{W} is not divisible by downsample*2^(levels-1) = {div}")
         return H // self.downsample, W // self.downsample
 
+    def describe(self) -> str:
+        """One line naming the architecture and the grid (for errors that compare two configs)."""
+        return (
+            f"{self.arch} model {self.widths} (dim {self.dim}, crop {self.crop}, downsample {self.downsample}, "
+            f"refine {self.refine}, grid {self.grid_text()})"
+        )
+
     def grid_text(self) -> str:
         ws = self.workspace
         return (
@@ -179,7 +186,7 @@ def forward_full(
         raise ValueError("a model with a refinement head needs the full-resolution scene")
     s, q = model_inputs(scene, robot, cfg, pooled=pooled)
     logits = upsample(model(s, q), cfg)
-    return refined(model, logits, scene) if cfg.refine else logits
+    return refined(model, logits, scene)
 
 
 # --------------------------------------------------------------------------------- checkpoints

@@ -44,18 +44,11 @@ class StudyConfig(BaseModel):
     downsample: int = Field(2, ge=1)
     seed: int = 0
 
-    @field_validator("sizes")
+    @field_validator("sizes", "samples")
     @classmethod
-    def _sizes(cls, v: list[int]) -> list[int]:
+    def _counts(cls, v: list[int], info) -> list[int]:
         if not v or any(n < 1 for n in v):
-            raise ValueError(f"sizes must be positive scene counts, got {v}")
-        return sorted(set(v))
-
-    @field_validator("samples")
-    @classmethod
-    def _samples(cls, v: list[int]) -> list[int]:
-        if not v or any(n < 1 for n in v):
-            raise ValueError(f"samples must be positive budgets, got {v}")
+            raise ValueError(f"{info.field_name} must be positive counts, got {v}")
         return sorted(set(v))
 
     @field_validator("archs")
@@ -144,8 +137,7 @@ def format_table(runs: list[dict]) -> str:
     )
     rows = [
         f"{r['arch']:<12} {r['scenes']:6d} {r['samples']:7d} {r['epochs']:7.1f} {r['train_seconds'] / 60:6.1f} "
-        f"{r['iou']:7.4f} "
-        f"{r['dice']:7.4f} {r['precision']:7.4f} {r['recall']:7.4f}"
+        f"{r['iou']:7.4f} {r['dice']:7.4f} {r['precision']:7.4f} {r['recall']:7.4f}"
         for r in runs
     ]
     return "\n".join([head, *rows])

@@ -30,12 +30,14 @@ def train_state(model) -> dict:
     return {k: v for k, v in model.state_dict().items() if not k.endswith(_CACHED)}
 
 
-def load_train_state(model, state: dict) -> None:
+def load_train_state(model, state: dict, new_ok: bool = False) -> list[str]:
+    """Load training weights; with ``new_ok`` the model may have modules the state lacks (returned by name)."""
     missing, unexpected = model.load_state_dict(state, strict=False)
     missing = [k for k in missing if not k.endswith(_CACHED)]
     unexpected = [k for k in unexpected if not k.endswith(_CACHED)]
-    if missing or unexpected:
+    if (missing and not new_ok) or unexpected:
         raise Stage1Error(f"training state does not fit the model: missing {missing[:3]}, unexpected {unexpected[:3]}")
+    return sorted({k.split(".")[0] for k in missing})
 
 
 def init_from(model, cfg: Stage1Config, path: Path, log=print) -> dict:
@@ -47,14 +49,8 @@ def init_from(model, cfg: Stage1Config, path: Path, log=print) -> dict:
         raise Stage1Error(f"{path} has no training weights (a shipped checkpoint?); give a vbm-train checkpoint")
     old = Stage1Config(**ck["config"])
     if old.model_copy(update={"refine": cfg.refine}) != cfg:
-        raise Stage1Error(
-            f"{path} holds {old.arch} {old.widths} (downsample {old.downsample}), not {cfg.arch} {cfg.widths}"
-        )
-    missing, unexpected = model.load_state_dict(ck["train_state"], strict=False)
-    missing = sorted({k.split(".")[0] for k in missing if not k.endswith(_CACHED)})
-    unexpected = [k for k in unexpected if not k.endswith(_CACHED)]
-    if unexpected:
-        raise Stage1Error(f"{path}: weights the model does not have: {unexpected[:3]}")
+        raise Stage1Error(f"{path} holds a {old.describe()} but the command asks for a {cfg.describe()}")
+    missing = load_train_state(model, ck["train_state"], new_ok=True)
     log(f"initialised from {path} (new modules: {', '.join(missing) or 'none'})")
     return {"checkpoint": str(path), "command": ck.get("command"), "train": ck.get("train"), "init": ck.get("init")}
 
@@ -136,10 +132,7 @@ def train(
         old = Stage1Config(**ck["config"])
         if old != cfg:
             raise Stage1Error(
-                f"{out} holds a {old.arch} model {old.widths} (dim {old.dim}, crop {old.crop}, downsample "
-                f"{old.downsample}, refine {old.refine}, grid {old.grid_text()}) but the command asks for {cfg.arch} "
-                f"{cfg.widths} (dim {cfg.dim}, crop {cfg.crop}, downsample {cfg.downsample}, refine {cfg.refine}, "
-                f"grid {cfg.grid_text()}); use another --out"
+                f"{out} holds a {old.describe()} but the command asks for a {cfg.describe()}; use another --out"
             )
         if "train_state" in ck:
             load_train_state(model, ck["train_state"])
