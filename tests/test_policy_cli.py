@@ -75,6 +75,14 @@ def test_refinement_head_from_a_trained_model(data, tmp_path):
     assert ck["init"]["checkpoint"] == str(base) and ck["init"]["train"]["scenes"] == 4  # the phase it came from
     res = _eval(["--ckpt", str(ref), "--data", str(data), "--quiet"])
     assert res.exit_code == 0, res.output
+    # shipping keeps the inference weights and the record of both phases, drops the training state
+    from policy.ship import main as ship_main
+
+    slim = tmp_path / "slim.pt"
+    ship_main([str(ref), str(slim)])
+    sk = torch.load(slim, weights_only=False)
+    assert "train_state" not in sk and "optimizer" not in sk and sk["init"]["checkpoint"] == str(base)
+    assert _eval(["--ckpt", str(slim), "--data", str(data), "--quiet"]).exit_code == 0
     # the init must be the same architecture
     bad = ["--data", str(data), "--out", str(tmp_path / "u.pt"), "--arch", "unet", "--init", str(base), *TINY]
     res = _train(bad)
