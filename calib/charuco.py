@@ -15,8 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from mapping.camera import Intrinsics
+from vbm.mapping.camera import Intrinsics
 
 
 class CharucoError(RuntimeError):

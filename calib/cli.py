@@ -32,10 +32,10 @@ def fail(msg: str, code: int = 2) -> None:
 def friendly(fn):
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        from calib.calibfile import CalibError
-        from calib.charuco import CharucoError
-        from mapping.camera import CameraError
-        from mapping.pipeline import MappingError
+        from vbm.calib.calibfile import CalibError
+        from vbm.calib.charuco import CharucoError
+        from vbm.mapping.camera import CameraError
+        from vbm.mapping.pipeline import MappingError
 
         try:
             return fn(*args, **kwargs)
@@ -83,7 +83,7 @@ def rigid_fit(ext: dict[str, np.ndarray], truth: dict[str, np.ndarray]) -> np.nd
 def error_summary(ext: dict[str, np.ndarray], truth: dict[str, np.ndarray]) -> dict:
     """Errors against the true poses; ``relative_*``: after removing the best common rigid transform
     (what camera-to-camera ICP can observe; the rest is where the rig as a whole sits)."""
-    from calib.icp import pose_error
+    from vbm.calib.icp import pose_error
 
     per = {c: pose_error(ext[c], truth[c]) for c in ext if c in truth}
     t = np.array([v[0] for v in per.values()])
@@ -108,8 +108,7 @@ def overlay_plot(path: Path, views, before: dict, after: dict, ws, title: str = 
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from mapping.fusion import backproject
+    from vbm.mapping.fusion import backproject
 
     fig, axes = plt.subplots(1, 2, figsize=(13, 6.5), sharex=True, sharey=True)
     cmap = plt.get_cmap("tab10")
@@ -145,10 +144,10 @@ def run_sim_calibration(
     sim=None,
 ):
     """Simulated views + initial poses + ICP. Returns (sim views, init poses, RefineResult, timings)."""
-    from calib.calibfile import load_calib
-    from calib.icp import ICPParams, refine_extrinsics
-    from mapping.pipeline import usable_views
-    from mapping.simrun import simulate_views
+    from vbm.calib.calibfile import load_calib
+    from vbm.calib.icp import ICPParams, refine_extrinsics
+    from vbm.mapping.pipeline import usable_views
+    from vbm.mapping.simrun import simulate_views
 
     times: dict[str, float] = {}
     if sim is None:
@@ -163,7 +162,7 @@ def run_sim_calibration(
         else:
             init_poses = sim.rig.mocap_poses(*perturb, seed=seed)
     elif init == "charuco":
-        from calib.charuco import charuco_init_sim
+        from vbm.calib.charuco import charuco_init_sim
 
         init_poses, cmsgs, _, _ = charuco_init_sim(sim, seed)
         msgs += cmsgs
@@ -203,7 +202,7 @@ def calibrate(
 
     Example: vbm-calibrate --source sim --seed 0 --perturb 0.05,3 --init mocap --out out/calib.yaml
     """
-    from calib.calibfile import CameraCalib, save_calib
+    from vbm.calib.calibfile import CameraCalib, save_calib
 
     logging.basicConfig(level=logging.ERROR)
     if source == "mcap":
@@ -274,7 +273,7 @@ def calibrate(
         json_out.write_text(json.dumps(summary, indent=1, default=float))
         typer.echo(f"wrote {json_out}")
     if plot is not None:
-        from mapping.workspace import DEFAULT_WORKSPACE
+        from vbm.mapping.workspace import DEFAULT_WORKSPACE
 
         overlay_plot(
             plot,
@@ -291,11 +290,11 @@ def calibrate(
 
 def _calibrate_recording(path, init, mocap, method, frames, rounds, out, json_out, plot) -> None:
     """``--source mcap FILE``: the recorded frames, the recorded (or mocap) poses as the start, ICP."""
-    from calib.calibfile import CameraCalib, load_calib, save_calib
-    from calib.icp import ICPParams, refine_extrinsics
-    from calib.mcapsource import views_from_recording
-    from mapping.pipeline import usable_views
-    from mapping.workspace import DEFAULT_WORKSPACE
+    from vbm.calib.calibfile import CameraCalib, load_calib, save_calib
+    from vbm.calib.icp import ICPParams, refine_extrinsics
+    from vbm.calib.mcapsource import views_from_recording
+    from vbm.mapping.pipeline import usable_views
+    from vbm.mapping.workspace import DEFAULT_WORKSPACE
 
     if path is None:
         raise ValueError("--source mcap needs the recording: vbm-calibrate --source mcap FILE.mcap ...")

@@ -11,9 +11,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-
-from mapping.average import AveragedView, ViewAverager
-from mapping.camera import CameraError, Intrinsics, RGBDFrame
+from vbm.mapping.average import AveragedView, ViewAverager
+from vbm.mapping.camera import CameraError, Intrinsics, RGBDFrame
 
 
 def views_from_recording(
@@ -24,7 +23,7 @@ def views_from_recording(
     Raises:
         ValueError: the file cannot be read or holds no camera frames (one line, names the file).
     """
-    from logs.replay import ReplayError, read_recording
+    from vbm.logs.replay import ReplayError, read_recording
 
     try:
         rec = read_recording(path)

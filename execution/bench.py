@@ -6,7 +6,7 @@ Two robots, each in its own zenoh session (same process, so the clocks agree):
 * ``sim``: the simulated robot (:mod:`execution.simrobot`): its worker thread decodes, validates the goal
   against the scene and acks, then executes (IK check) before the next goal is sent.
 
-    python -m execution.bench --goals 200 --json out/bench_ack.json
+    python -m vbm.execution.bench --goals 200 --json out/bench_ack.json
 """
 
 from __future__ import annotations
@@ -18,10 +18,9 @@ from typing import Annotated
 
 import numpy as np
 import typer
-
-from execution.messages import ACCEPTED, Goal, Status
-from execution.testing import session_pair
-from execution.transport import PlannerLink, RobotLink
+from vbm.execution.messages import ACCEPTED, Goal, Status
+from vbm.execution.testing import session_pair
+from vbm.execution.transport import PlannerLink, RobotLink
 
 app = typer.Typer(add_completion=False)
 
@@ -58,11 +57,11 @@ def bench_echo(n: int) -> dict:
 
 
 def bench_sim(n: int, seed: int = 0) -> dict:
-    from execution.pipeline import NbsTruthPlanner, PlanInputs
-    from execution.simrobot import SimRobotServer, reset_sim_robot
-    from sim.config import SceneConfig
-    from sim.ortho import render_ortho
-    from sim.scene import sample_scene
+    from vbm.execution.pipeline import NbsTruthPlanner, PlanInputs
+    from vbm.execution.simrobot import SimRobotServer, reset_sim_robot
+    from vbm.sim.config import SceneConfig
+    from vbm.sim.ortho import render_ortho
+    from vbm.sim.scene import sample_scene
 
     sc = sample_scene(SceneConfig(), seed)
     with session_pair() as (s, ps, rs):
@@ -95,7 +94,7 @@ def main(
     json_out: Annotated[Path | None, typer.Option("--json")] = None,
 ) -> None:
     """Median goal -> ack latency over zenoh on loopback (echo robot and simulated robot)."""
-    from sim.cli import machine
+    from vbm.sim.cli import machine
 
     out = {"goals": goals, "echo": bench_echo(goals), "sim": bench_sim(goals), "machine": machine()}
     for name in ("echo", "sim"):

@@ -20,8 +20,7 @@ import threading
 import time
 
 import numpy as np
-
-from execution.keys import Keys
+from vbm.execution.keys import Keys
 
 MAGIC = b"VBMF"
 

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import importlib
 
-from sim.cli import eval_app as app
+from vbm.sim.cli import eval_app as app
 
-PLUGINS = ("mapping.cli", "policy.cli", "policy.stage2_cli")
+PLUGINS = ("vbm.mapping.cli", "vbm.policy.cli", "vbm.policy.stage2_cli")
 
 
 def _register() -> None:

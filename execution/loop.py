@@ -23,14 +23,13 @@ import dataclasses
 import time
 
 import numpy as np
-
-from execution.messages import SUCCEEDED, Goal
-from execution.pipeline import MapSource, PlanInputs, Planner, pose_tuple
-from execution.settings import RunSettings
-from execution.transport import PlannerLink
-from execution.validate import check_on_map
-from logs.recorder import NullRecorder
-from sim.config import SceneConfig
+from vbm.execution.messages import SUCCEEDED, Goal
+from vbm.execution.pipeline import MapSource, PlanInputs, Planner, pose_tuple
+from vbm.execution.settings import RunSettings
+from vbm.execution.transport import PlannerLink
+from vbm.execution.validate import check_on_map
+from vbm.logs.recorder import NullRecorder
+from vbm.sim.config import SceneConfig
 
 STAGES = ("reset", "map", "capture", "average", "fuse", "project", "plan", "validate", "e2e", "ack", "execute")
 
@@ -89,7 +88,7 @@ class LiveLoop:
             )
 
     def _reset(self, scene) -> tuple[float, float, float]:
-        from execution.simrobot import reset_sim_robot
+        from vbm.execution.simrobot import reset_sim_robot
 
         deadline = time.perf_counter() + self.run.reset_timeout_s
         while True:  # the robot's queryable may still be propagating right after it came online
@@ -105,7 +104,7 @@ class LiveLoop:
                     raise LoopError("the robot went offline") from None
 
     def run_episode(self, episode: int, seed: int) -> dict:
-        from sim.scene import sample_scene
+        from vbm.sim.scene import sample_scene
 
         run, lat = self.run, {}
         rec: dict = {"episode": episode, "seed": seed, "success": False, "attempts": [], "latency_s": lat}

@@ -22,11 +22,10 @@ import time
 from functools import lru_cache
 
 import numpy as np
-
-from execution.pipeline import Plan, PlanInputs
-from execution.validate import self_mask
-from mapping.orthomap import OBSTACLE_HEIGHT
-from mapping.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.execution.pipeline import Plan, PlanInputs
+from vbm.execution.validate import self_mask
+from vbm.mapping.orthomap import OBSTACLE_HEIGHT
+from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 
 
 class MapPlanError(ValueError):
@@ -37,8 +36,8 @@ class MapPlanError(ValueError):
 def _footprint_kernel(ws: Workspace, k: int) -> np.ndarray:
     """(2R+1, 2R+1) float: 1 at cell offsets (dv, du) (centre = 0) whose centres fall under the footprint
     of a base at a cell centre with yaw bin ``k``."""
-    from sim import robot as R
-    from sim.geometry import points_in_rect
+    from vbm.sim import robot as R
+    from vbm.sim.geometry import points_in_rect
 
     yaw = float(ws.bin_to_yaw(k))
     reach = math.ceil(R.CIRCUMSCRIBED_RADIUS / ws.pixel) + 1
@@ -80,7 +79,7 @@ _SHRUNK: dict = {}
 
 
 def _shrunk(irm, cells: int):
-    from sim.irm import IRM, erode
+    from vbm.sim.irm import IRM, erode
 
     key = (irm.grasp_height, cells)
     if key not in _SHRUNK:
@@ -91,7 +90,7 @@ def _shrunk(irm, cells: int):
 def snap_irm(grasp_height: float, tol: float = 0.03, margin_m: float = 0.0):
     """The shipped IRM nearest to ``grasp_height`` (no IK is run here), shrunk by ``margin_m`` (the object's
     position on a 3 cm map is uncertain by about a centimetre)."""
-    from sim.irm import DATA_DIR, load_irm
+    from vbm.sim.irm import DATA_DIR, load_irm
 
     heights = sorted(int(p.stem[5:]) / 1000.0 for p in DATA_DIR.glob("irm_h*.npz"))
     if not heights:
@@ -134,9 +133,9 @@ class NbsMapPlanner:
         return occ
 
     def plan(self, inputs: PlanInputs, n: int) -> Plan:
-        from sim.geometry import world_to_body, wrap_angle
-        from sim.navigation import NavGraph, costmap_from_occupancy
-        from sim.oracle import footprint_inside, pose_grid
+        from vbm.sim.geometry import world_to_body, wrap_angle
+        from vbm.sim.navigation import NavGraph, costmap_from_occupancy
+        from vbm.sim.oracle import footprint_inside, pose_grid
 
         with self._lock:
             t0 = time.perf_counter()

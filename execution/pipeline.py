@@ -35,9 +35,8 @@ from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import numpy as np
-
-from mapping.orthomap import OrthoMap
-from mapping.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.mapping.orthomap import OrthoMap
+from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 
 
 @dataclass
@@ -139,7 +138,7 @@ class SimOrthoSource:
     label = "sim-ortho (rendered from the simulator state)"
 
     def __init__(self, ws: Workspace = DEFAULT_WORKSPACE):
-        from sim.world import SimWorld
+        from vbm.sim.world import SimWorld
 
         self.ws = ws
         self.world = SimWorld()
@@ -150,7 +149,7 @@ class SimOrthoSource:
         self.loaded = True
 
     def capture(self) -> MapFrame:
-        from sim.ortho import render_ortho
+        from vbm.sim.ortho import render_ortho
 
         if not self.loaded:
             raise RuntimeError("sim-ortho: load a scene first")
@@ -175,10 +174,10 @@ class NbsTruthPlanner:
         self._lock = threading.Lock()  # the plan queryable may call in from a zenoh thread
 
     def plan(self, inputs: PlanInputs, n: int) -> Plan:
-        from sim.geometry import wrap_angle
-        from sim.irm import load_irm
-        from sim.navigation import nav_graph
-        from sim.oracle import a_valid
+        from vbm.sim.geometry import wrap_angle
+        from vbm.sim.irm import load_irm
+        from vbm.sim.navigation import nav_graph
+        from vbm.sim.oracle import a_valid
 
         if inputs.scene is None:
             raise ValueError("nbs (true state) needs the simulator's scene in PlanInputs.scene")
@@ -211,14 +210,14 @@ class NbsTruthPlanner:
 
 # ------------------------------------------------------------------------------------------ registry
 def _nbs_map(ws: Workspace) -> Planner:
-    from execution.mapplan import NbsMapPlanner
+    from vbm.execution.mapplan import NbsMapPlanner
 
     return NbsMapPlanner(ws)
 
 
 def _policy(selector: str) -> Callable[[Workspace], Planner]:
     def make(ws: Workspace) -> Planner:
-        from execution.policy_planner import PolicyPlanner
+        from vbm.execution.policy_planner import PolicyPlanner
 
         return PolicyPlanner(ws, selector)
 
@@ -226,7 +225,7 @@ def _policy(selector: str) -> Callable[[Workspace], Planner]:
 
 
 def _sim_rig(ws: Workspace) -> MapSource:
-    from execution.rig_source import SimRigSource
+    from vbm.execution.rig_source import SimRigSource
 
     return SimRigSource(ws)
 

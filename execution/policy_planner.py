@@ -13,9 +13,8 @@ from __future__ import annotations
 import threading
 
 import numpy as np
-
-from execution.pipeline import Plan, PlanInputs
-from mapping.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.execution.pipeline import Plan, PlanInputs
+from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 
 LABELS = {
     "gnn": "vbm-net (stage 1 equivariant Transporter + stage 2 GNN)",
@@ -31,7 +30,7 @@ class PolicyPlanner:
         self.name = "vbm" if selector == "gnn" else f"vbm-{selector}"
         self.label = LABELS.get(selector, f"vbm-net ({selector})")
         try:
-            from policy.plan import Planner
+            from vbm.policy.plan import Planner
 
             self.policy = Planner(stage1=stage1, stage2_path=stage2_path, selector=selector)
         except (ImportError, OSError, ValueError, KeyError, RuntimeError) as exc:

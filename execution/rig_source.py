@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import time
 
-from execution.pipeline import MapFrame
-from mapping.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.execution.pipeline import MapFrame
+from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 
 
 class SimRigSource:
@@ -27,7 +27,7 @@ class SimRigSource:
         rig_cfg=None,
         seed: int = 0,
     ):
-        from mapping.simrun import SimRigMapper
+        from vbm.mapping.simrun import SimRigMapper
 
         self.ws = ws
         self.mapper = SimRigMapper(ws, n_frames=n_frames, extrinsics=extrinsics, rig_cfg=rig_cfg, seed=seed)
@@ -40,7 +40,7 @@ class SimRigSource:
         self.mapper.load(scene)
 
     def capture(self) -> MapFrame:
-        from mapping.simrun import stamp_robot
+        from vbm.mapping.simrun import stamp_robot
 
         om, timings, frames = self.mapper.capture()
         t_last = time.perf_counter() - timings.get("fuse", 0.0) - timings.get("project", 0.0)

@@ -28,10 +28,10 @@ def robot(
 
     Example: vbm-robot --sim   (then, in another shell: vbm-run --robot external)
     """
-    from execution.settings import load_file
-    from execution.simrobot import SimRobotServer
-    from execution.zconfig import SessionError, open_session
-    from sim.config import ConfigError
+    from vbm.execution.settings import load_file
+    from vbm.execution.simrobot import SimRobotServer
+    from vbm.execution.zconfig import SessionError, open_session
+    from vbm.sim.config import ConfigError
 
     if not sim:
         typer.echo(

@@ -56,8 +56,7 @@ def save_plot(path: Path, frames: list, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
-
-    from sim.plots import draw_scene
+    from vbm.sim.plots import draw_scene
 
     frames = frames[:6]
     n = len(frames)
@@ -111,15 +110,15 @@ def run(
 
     Example: vbm-run --episodes 5 --seed 0 --record out/demo.mcap --json out/demo.json --plot out/demo.png
     """
-    from execution.loop import LiveLoop, LoopError, summarise
-    from execution.pipeline import make_planner, make_source
-    from execution.settings import load_file
-    from execution.simrobot import SimRobotServer
-    from execution.transport import PlannerLink
-    from execution.zconfig import SessionError, free_port, open_session
-    from logs.recorder import McapRecorder
-    from sim.config import ConfigError
-    from sim.scene import SceneError
+    from vbm.execution.loop import LiveLoop, LoopError, summarise
+    from vbm.execution.pipeline import make_planner, make_source
+    from vbm.execution.settings import load_file
+    from vbm.execution.simrobot import SimRobotServer
+    from vbm.execution.transport import PlannerLink
+    from vbm.execution.zconfig import SessionError, free_port, open_session
+    from vbm.logs.recorder import McapRecorder
+    from vbm.sim.config import ConfigError
+    from vbm.sim.scene import SceneError
 
     if robot not in ("embedded", "external"):
         typer.echo(f"error: --robot must be embedded or external, got {robot!r}", err=True)
@@ -192,7 +191,7 @@ def run(
     summary = summarise(records, the_planner.label, source.label)
     summary.update(seed=seed, wall_s=time.perf_counter() - t_start, robot=robot, endpoint=zs.endpoint)
     summary["stopped"] = stopped
-    from sim.cli import machine
+    from vbm.sim.cli import machine
 
     summary["machine"] = machine()
     typer.echo(_table(summary))

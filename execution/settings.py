@@ -16,9 +16,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field
-
-from execution.zconfig import ZenohSettings
-from sim.config import SceneConfig, load_config, read_yaml_mapping
+from vbm.execution.zconfig import ZenohSettings
+from vbm.sim.config import SceneConfig, load_config, read_yaml_mapping
 
 
 class RunSettings(BaseModel):

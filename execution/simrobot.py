@@ -27,9 +27,8 @@ import threading
 import time
 
 import numpy as np
-
-from execution.keys import Keys
-from execution.messages import (
+from vbm.execution.keys import Keys
+from vbm.execution.messages import (
     ACCEPTED,
     FAILED,
     GRASPING,
@@ -43,9 +42,9 @@ from execution.messages import (
     dumps,
     loads,
 )
-from execution.transport import RobotLink
-from execution.validate import check_on_scene
-from mapping.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.execution.transport import RobotLink
+from vbm.execution.validate import check_on_scene
+from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 
 log = logging.getLogger(__name__)
 
@@ -61,7 +60,7 @@ class SimRobotServer:
         drive_speed_m_s: float = 0.0,
         pose_period_s: float = 0.5,
     ):
-        from sim.world import SimWorld
+        from vbm.sim.world import SimWorld
 
         self.keys = keys
         self.ws = ws
@@ -140,8 +139,8 @@ class SimRobotServer:
         self.link.publish_status(st)
 
     def _reset(self, query) -> None:
-        from sim.navigation import nav_graph
-        from sim.scene import SceneState
+        from vbm.sim.navigation import nav_graph
+        from vbm.sim.scene import SceneState
 
         try:
             req = loads(query.payload.to_bytes() if query.payload else b"", "sim reset")
@@ -220,7 +219,7 @@ def reset_sim_robot(session, keys: Keys, scene, timeout: float = 5.0) -> tuple[f
         TimeoutError: no sim robot answered within ``timeout`` s.
         RuntimeError: the robot refused the scene.
     """
-    from execution.transport import query_json
+    from vbm.execution.transport import query_json
 
     reply = query_json(session, keys.sim_reset, {"scene": scene.to_dict()}, timeout)
     return tuple(float(v) for v in reply["pose"])

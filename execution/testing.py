@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import time
 
-from execution.zconfig import ZenohSettings, loopback_settings, open_session
+from vbm.execution.zconfig import ZenohSettings, loopback_settings, open_session
 
 
 @contextlib.contextmanager

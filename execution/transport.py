@@ -20,8 +20,8 @@ from collections import defaultdict
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
-from execution.keys import Keys
-from execution.messages import ACKS, ENCODING, FINAL, Goal, MessageError, RobotPose, Status, dumps, loads
+from vbm.execution.keys import Keys
+from vbm.execution.messages import ACKS, ENCODING, FINAL, Goal, MessageError, RobotPose, Status, dumps, loads
 
 log = logging.getLogger(__name__)
 
@@ -193,7 +193,7 @@ class PlannerLink:
         data = goal.encode()
         ros = None
         if self._ros_pub is not None and all(math.isfinite(v) for v in goal.pose):  # ROS gets sane goals only
-            from execution.ros2 import encode_pose_stamped
+            from vbm.execution.ros2 import encode_pose_stamped
 
             ros = encode_pose_stamped(goal.pose, goal.stamp_ns)
         t0 = time.perf_counter()

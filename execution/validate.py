@@ -16,13 +16,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
-from mapping.orthomap import OBSTACLE_HEIGHT, OrthoMap
-from mapping.workspace import Workspace
-from sim import robot as R
-from sim.geometry import points_in_rect, wrap_angle
-from sim.oracle import footprint_inside
-from sim.scene import SceneState, footprint_collides
+from vbm.mapping.orthomap import OBSTACLE_HEIGHT, OrthoMap
+from vbm.mapping.workspace import Workspace
+from vbm.sim import robot as R
+from vbm.sim.geometry import points_in_rect, wrap_angle
+from vbm.sim.oracle import footprint_inside
+from vbm.sim.scene import SceneState, footprint_collides
 
 # the robot as the ortho map shows it (base, wheels, arm at rest), in its base frame, with 5 cm margin:
 # x in [-0.55, 0.76], y in [-0.39, 0.39] m (measured on rendered maps: x -0.504..0.71, y +-0.344)

@@ -173,10 +173,10 @@ def _take(rec: Recording, topic: str, data: bytes) -> None:
 
 def plan_inputs(rec: Recording, episode: int):
     """Rebuild the :class:`execution.pipeline.PlanInputs` of one recorded decision (exact)."""
-    from execution.pipeline import PlanInputs
-    from mapping.orthomap import OrthoMap
-    from mapping.workspace import Workspace
-    from sim.scene import SceneState
+    from vbm.execution.pipeline import PlanInputs
+    from vbm.mapping.orthomap import OrthoMap
+    from vbm.mapping.workspace import Workspace
+    from vbm.sim.scene import SceneState
 
     d = rec.inputs[episode]
     stamp = int(d["ortho_stamp_ns"])
@@ -193,8 +193,8 @@ def plan_inputs(rec: Recording, episode: int):
 
 def _remake_map(rec: Recording, episode: int, d: dict):
     """The ortho map re-made from the episode's recorded camera frames, if its map source can (else None)."""
-    from execution.pipeline import MAP_REPLAYERS, _register_plugins
-    from mapping.workspace import Workspace
+    from vbm.execution.pipeline import MAP_REPLAYERS, _register_plugins
+    from vbm.mapping.workspace import Workspace
 
     _register_plugins()
     fn = MAP_REPLAYERS.get(d.get("map_source_name") or "")
@@ -231,7 +231,7 @@ def replay(path: Path | str, planners: dict | None = None) -> dict:
     Args:
         planners: name -> planner instance to use (default: :func:`execution.pipeline.make_planner`).
     """
-    from execution.pipeline import make_planner
+    from vbm.execution.pipeline import make_planner
 
     rec = read_recording(path)
     planners = dict(planners or {})
@@ -255,7 +255,7 @@ def replay(path: Path | str, planners: dict | None = None) -> dict:
                 inputs.ortho = remade  # plan from the re-made map: the whole pipeline is replayed
             name = d["planner"]
             if name not in planners:
-                from mapping.workspace import Workspace
+                from vbm.mapping.workspace import Workspace
 
                 planners[name] = make_planner(name, Workspace(**d["workspace"]))
             plan = planners[name].plan(inputs, int(d["n_candidates"]))

@@ -21,7 +21,7 @@ def replay_cmd(
 
     Example: vbm-replay out/demo.mcap --check
     """
-    from logs.replay import ReplayError, replay
+    from vbm.logs.replay import ReplayError, replay
 
     try:
         rep = replay(file)

@@ -25,8 +25,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
-
-from mapping.camera import CameraError, Intrinsics, RGBDFrame, check_frame
+from vbm.mapping.camera import CameraError, Intrinsics, RGBDFrame, check_frame
 
 log = logging.getLogger(__name__)
 

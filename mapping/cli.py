@@ -46,12 +46,12 @@ def mapping_cmd(
 
     Example: vbm-eval mapping --seed 0 --json out/mapping.json --plot out/mapping.png
     """
-    from calib.cli import error_summary, fail, parse_perturb
-    from calib.icp import ICPParams, refine_extrinsics
-    from mapping.evaluate import compare_maps
-    from mapping.pipeline import MappingError, build_map, usable_views
-    from mapping.simrun import robot_mask, simulate_views
-    from sim.world import SimWorld
+    from vbm.calib.cli import error_summary, fail, parse_perturb
+    from vbm.calib.icp import ICPParams, refine_extrinsics
+    from vbm.mapping.evaluate import compare_maps
+    from vbm.mapping.pipeline import MappingError, build_map, usable_views
+    from vbm.mapping.simrun import robot_mask, simulate_views
+    from vbm.sim.world import SimWorld
 
     if extrinsics not in ("refined", "charuco", "mocap", "truth"):
         fail(f"--extrinsics must be refined, charuco, mocap or truth, got {extrinsics!r}")
@@ -61,7 +61,7 @@ def mapping_cmd(
         fail(str(exc))
     pol = None
     if stage1 is not None:
-        from policy.model import Stage1Policy
+        from vbm.policy.model import Stage1Policy
 
         try:
             pol = Stage1Policy.load(None if stage1 == "shipped" else Path(stage1))
@@ -83,7 +83,7 @@ def mapping_cmd(
                 ext = truth_poses
             else:
                 if extrinsics == "charuco":
-                    from calib.charuco import charuco_init_sim
+                    from vbm.calib.charuco import charuco_init_sim
 
                     ext, cmsgs, _, _ = charuco_init_sim(sim, s)
                     warns += cmsgs
@@ -98,7 +98,7 @@ def mapping_cmd(
                 calib_err.pop("per_camera")
             mr = build_map(views, ext, sim.truth.workspace)
             if robot_stamp:
-                from mapping.simrun import stamp_robot
+                from vbm.mapping.simrun import stamp_robot
 
                 ts = time.perf_counter()
                 mr.ortho, mr.info["robot_cells_stamped"] = stamp_robot(mr.ortho, world)
@@ -183,7 +183,7 @@ def mapping_cmd(
 
 def _stage1_drop(pol, sim, est) -> dict:
     """Stage 1 IoU (threshold 0.5) against A_valid on the analytic map and on the camera-path map."""
-    from sim.oracle import a_valid
+    from vbm.sim.oracle import a_valid
 
     target = a_valid(sim.scene, sim.truth.workspace)
 

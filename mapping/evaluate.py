@@ -13,8 +13,7 @@ Metrics (``occ`` = height above ``occ_threshold``):
 from __future__ import annotations
 
 import numpy as np
-
-from mapping.orthomap import OrthoMap
+from vbm.mapping.orthomap import OrthoMap
 
 OCC_THRESHOLD = 0.05  # m
 

@@ -10,8 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from mapping.camera import Intrinsics
+from vbm.mapping.camera import Intrinsics
 
 
 def pixel_rays(intr: Intrinsics) -> np.ndarray:
@@ -194,8 +193,7 @@ def fuse_views(views, extrinsics: dict[str, np.ndarray], ws=None, params: Fusion
     """
     import open3d as o3d
     import open3d.core as o3c
-
-    from mapping.workspace import DEFAULT_WORKSPACE
+    from vbm.mapping.workspace import DEFAULT_WORKSPACE
 
     ws = ws or DEFAULT_WORKSPACE
     p = params or FusionParams()

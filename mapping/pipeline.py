@@ -16,12 +16,11 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-
-from mapping.average import AveragedView, AverageParams, average_source
-from mapping.fusion import FusionParams, fuse_views
-from mapping.orthomap import OrthoMap
-from mapping.project import ProjectParams, project_fused
-from mapping.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.mapping.average import AveragedView, AverageParams, average_source
+from vbm.mapping.fusion import FusionParams, fuse_views
+from vbm.mapping.orthomap import OrthoMap
+from vbm.mapping.project import ProjectParams, project_fused
+from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 
 log = logging.getLogger(__name__)
 

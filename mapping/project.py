@@ -28,8 +28,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from mapping.orthomap import OrthoMap
+from vbm.mapping.orthomap import OrthoMap
 
 
 @dataclass(frozen=True)

@@ -10,8 +10,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-
-from mapping.average import AveragedView, AverageParams, average_source
+from vbm.mapping.average import AveragedView, AverageParams, average_source
 
 
 @dataclass
@@ -36,11 +35,11 @@ def simulate_views(
     Args:
         world: an existing SimWorld to reuse (a new one is made and closed otherwise).
     """
-    from sim.config import SceneConfig
-    from sim.ortho import render_ortho
-    from sim.rig import RigConfig, SimRig
-    from sim.scene import sample_scene
-    from sim.world import SimWorld
+    from vbm.sim.config import SceneConfig
+    from vbm.sim.ortho import render_ortho
+    from vbm.sim.rig import RigConfig, SimRig
+    from vbm.sim.scene import sample_scene
+    from vbm.sim.world import SimWorld
 
     own = world is None
     world = world or SimWorld()
@@ -96,8 +95,8 @@ class SimRigMapper:
         seed: int = 0,
         perturb: tuple[float, float] = (0.05, 3.0),
     ):
-        from mapping.workspace import DEFAULT_WORKSPACE
-        from sim.world import SimWorld
+        from vbm.mapping.workspace import DEFAULT_WORKSPACE
+        from vbm.sim.world import SimWorld
 
         if extrinsics not in ("refined", "charuco", "mocap", "truth"):
             raise ValueError(f"extrinsics must be refined, charuco, mocap or truth, got {extrinsics!r}")
@@ -119,12 +118,12 @@ class SimRigMapper:
         self.scene = scene
 
     def _calibrate(self, sim) -> dict[str, np.ndarray]:
-        from calib.icp import refine_extrinsics
+        from vbm.calib.icp import refine_extrinsics
 
         if self.mode == "truth":
             return sim.rig.true_poses
         if self.mode == "charuco":
-            from calib.charuco import charuco_init_sim
+            from vbm.calib.charuco import charuco_init_sim
 
             init, msgs, _, _ = charuco_init_sim(sim, self.seed)
             self.warnings += msgs
@@ -138,8 +137,8 @@ class SimRigMapper:
 
     def capture(self):
         """-> (OrthoMap, timings {render, average, calibrate?, fuse, project}, frames for a recorder)."""
-        from mapping.pipeline import build_map
-        from sim.rig import RigConfig, SimRig
+        from vbm.mapping.pipeline import build_map
+        from vbm.sim.rig import RigConfig, SimRig
 
         if self.scene is None:
             raise RuntimeError("sim-rig: load a scene first")
@@ -187,8 +186,8 @@ def stamp_robot(om, world, radius: float = 1.25):
     Returns:
         a new OrthoMap and the number of stamped cells.
     """
-    from mapping.orthomap import OrthoMap
-    from sim.ortho import cast_rays
+    from vbm.mapping.orthomap import OrthoMap
+    from vbm.sim.ortho import cast_rays
 
     ws = om.workspace
     sc = world.scene

@@ -12,8 +12,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-
-from sim.cli import fail, friendly, machine, write_json
+from vbm.sim.cli import fail, friendly, machine, write_json
 
 train_app = typer.Typer(
     add_completion=False,
@@ -76,10 +75,9 @@ def train_stage1(
     Example: vbm-train stage1 --data data/train15k --arch equivariant --out out/stage1.pt --epochs 3
     """
     import torch
-
-    from policy import data as D
-    from policy.model import Stage1Config
-    from policy.train import train
+    from vbm.policy import data as D
+    from vbm.policy.model import Stage1Config
+    from vbm.policy.train import train
 
     if threads:
         torch.set_num_threads(threads)
@@ -137,9 +135,8 @@ def stage1_eval(
     Example: vbm-eval stage1 --scenes 50 --seed 100000 --json out/stage1.json --plot out/stage1.png
     """
     import torch
-
-    from policy.evaluate import evaluate, folder_samples, format_table, fresh_samples, save_plot
-    from policy.model import SHIPPED, Stage1Policy
+    from vbm.policy.evaluate import evaluate, folder_samples, format_table, fresh_samples, save_plot
+    from vbm.policy.model import SHIPPED, Stage1Policy
 
     if (data is None) == (scenes is None):
         fail("give exactly one of --data DIR or --scenes N (with --seed S)")
@@ -196,9 +193,8 @@ def stage1_samples(
     --plot out/samples.png
     """
     import torch
-
-    from policy.evaluate import fresh_samples
-    from policy.sample_study import StudyConfig, format_table, run_study, save_plot
+    from vbm.policy.evaluate import fresh_samples
+    from vbm.policy.sample_study import StudyConfig, format_table, run_study, save_plot
 
     if threads:
         torch.set_num_threads(threads)
@@ -243,7 +239,7 @@ def register(app: typer.Typer) -> None:
 
 
 def train_main() -> None:
-    from policy.stage2_cli import register_train
+    from vbm.policy.stage2_cli import register_train
 
     register_train(train_app)  # vbm-train stage2 (issue 4)
     train_app(prog_name="vbm-train")

@@ -8,8 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
-from mapping.workspace import Workspace
+from vbm.mapping.workspace import Workspace
 
 
 @dataclass
@@ -45,7 +44,7 @@ class Stage1Data:
 
 def shard_paths(folder: Path) -> list[Path]:
     """Shards of a datagen folder: those in its manifest, or (a run still writing it) ``shard_*.npz``."""
-    from sim.datagen import load_dataset
+    from vbm.sim.datagen import load_dataset
 
     folder = Path(folder)
     if not folder.is_dir():
@@ -72,8 +71,7 @@ def check_grid(folder: Path, ws: Workspace) -> None:
 def load(folder: Path, cfg, limit: int | None = None, progress: bool = True) -> Stage1Data:
     """Read shards (in seed order) into a :class:`Stage1Data` at the resolution of ``cfg`` (a Stage1Config)."""
     from tqdm import tqdm
-
-    from policy.model import pool, scene_tensor
+    from vbm.policy.model import pool, scene_tensor
 
     ws = cfg.workspace
     K, (H, W) = ws.n_rot, ws.shape

@@ -14,8 +14,7 @@ import warnings
 
 import torch
 from torch import nn
-
-from policy.nets import UNet
+from vbm.policy.nets import UNet
 
 warnings.filterwarnings("ignore", message="indexing with dtype torch.uint8", category=UserWarning)
 

@@ -7,8 +7,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
-
-from mapping.orthomap import OrthoMap
+from vbm.mapping.orthomap import OrthoMap
 
 
 def summarise(c: np.ndarray) -> dict:
@@ -42,9 +41,9 @@ def summarise(c: np.ndarray) -> dict:
 
 def fresh_samples(scenes: int, seed: int, cfg=None) -> Iterator:
     """Scenes ``seed .. seed+scenes-1`` drawn and labelled by the oracle now (sim.datagen.make_sample)."""
-    from sim.config import SceneConfig
-    from sim.datagen import Sample, make_sample
-    from sim.world import SimWorld
+    from vbm.sim.config import SceneConfig
+    from vbm.sim.datagen import Sample, make_sample
+    from vbm.sim.world import SimWorld
 
     cfg = cfg or SceneConfig()
     with SimWorld() as world:
@@ -54,8 +53,8 @@ def fresh_samples(scenes: int, seed: int, cfg=None) -> Iterator:
 
 
 def folder_samples(folder: Path, ws, limit: int | None = None) -> Iterator:
-    from policy.data import shard_paths
-    from sim.datagen import read_shard
+    from vbm.policy.data import shard_paths
+    from vbm.sim.datagen import read_shard
 
     n = 0
     for path in shard_paths(folder):

@@ -17,9 +17,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
-from policy.stage2_train import is_success
-from sim.config import SceneConfig
+from vbm.policy.stage2_train import is_success
+from vbm.sim.config import SceneConfig
 
 ALL_METHODS = ("fbp", "pbs", "nbs", "vbm", "vbm-hybrid")
 
@@ -31,7 +30,7 @@ class OracleStage1:
         self.mask = None
 
     def set_scene(self, scene, ws) -> None:
-        from sim.oracle import a_valid
+        from vbm.sim.oracle import a_valid
 
         self.mask = a_valid(scene, ws).astype(np.float32)
 
@@ -52,12 +51,11 @@ def evaluate_plan(
 ) -> tuple[dict, list[dict], list]:
     """Returns (summary, per-scene records, up to ``keep`` scenes' plot data)."""
     from tqdm import tqdm
-
-    from policy.plan import Planner
-    from sim.baselines import fbp, nbs, pbs
-    from sim.evaluate import _stats, prepare_scene
-    from sim.ortho import render_ortho
-    from sim.world import SimWorld
+    from vbm.policy.plan import Planner
+    from vbm.sim.baselines import fbp, nbs, pbs
+    from vbm.sim.evaluate import _stats, prepare_scene
+    from vbm.sim.ortho import render_ortho
+    from vbm.sim.world import SimWorld
 
     bad = [m for m in methods if m not in ALL_METHODS]
     if bad:

@@ -23,8 +23,7 @@ import math
 import numpy as np
 import torch
 from torch import nn
-
-from mapping.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 
 NODE_DIM = 8
 HIDDEN = 64

@@ -12,11 +12,10 @@ No learning and no object state: the costmap comes from the ortho height image a
 from __future__ import annotations
 
 import numpy as np
-
-from mapping.orthomap import OBSTACLE_HEIGHT, OrthoMap
-from sim import robot as R
-from sim.geometry import wrap_angle
-from sim.navigation import NavGraph, costmap_from_occupancy
+from vbm.mapping.orthomap import OBSTACLE_HEIGHT, OrthoMap
+from vbm.sim import robot as R
+from vbm.sim.geometry import wrap_angle
+from vbm.sim.navigation import NavGraph, costmap_from_occupancy
 
 SELF_MARGIN = 0.15  # m
 
@@ -42,7 +41,7 @@ def occupancy_from_ortho(om: OrthoMap, robot_pose, unknown_is_occupied: bool = T
 
 def _own_cells(cells: np.ndarray, robot_pose) -> np.ndarray:
     """(N, 5) cell squares -> (N,) bool: the cell overlaps the robot footprint grown by SELF_MARGIN."""
-    from sim.geometry import rects_overlap
+    from vbm.sim.geometry import rects_overlap
 
     x, y, yaw = (float(v) for v in robot_pose)
     c, s = np.cos(yaw), np.sin(yaw)

@@ -17,10 +17,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field, field_validator
-
-from mapping.orthomap import OrthoMap
-from mapping.workspace import DEFAULT_WORKSPACE, Workspace
-from policy.nets import PlainStage1, Transporter, plain_refine, plain_unet, refined, robot_crop
+from vbm.mapping.orthomap import OrthoMap
+from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.policy.nets import PlainStage1, Transporter, plain_refine, plain_unet, refined, robot_crop
 
 CKPT_FORMAT = 1
 ARCHS = ("equivariant", "unet")
@@ -110,12 +109,12 @@ def build(cfg: Stage1Config, exported: bool = False) -> torch.nn.Module:
     if cfg.arch == "unet":
         return PlainStage1(plain_unet(IN_CH, cfg.widths, K), plain_refine(K, IN_CH, cfg.refine) if cfg.refine else None)
     if exported:
-        from policy.equivariant import N_GROUP, channels
+        from vbm.policy.equivariant import N_GROUP, channels
 
         ch = channels(cfg.widths)
         head = plain_refine(K, IN_CH, N_GROUP * cfg.refine) if cfg.refine else None
         return Transporter(plain_unet(IN_CH, ch, cfg.dim), plain_unet(IN_CH, ch, cfg.dim), cfg.crop, K, head)
-    from policy.equivariant import equivariant_refine, equivariant_unet
+    from vbm.policy.equivariant import equivariant_refine, equivariant_unet
 
     key = equivariant_unet(IN_CH, cfg.widths, cfg.dim)
     query = equivariant_unet(IN_CH, cfg.widths, cfg.dim)
@@ -129,7 +128,7 @@ def export_model(model: torch.nn.Module, cfg: Stage1Config) -> torch.nn.Module:
         out = build(cfg, exported=True)
         out.load_state_dict(model.state_dict())
         return out.eval()
-    from policy.equivariant import export_head, export_unet
+    from vbm.policy.equivariant import export_head, export_unet
 
     head = export_head(model.refine) if cfg.refine else None
     out = Transporter(export_unet(model.key), export_unet(model.query), cfg.crop, cfg.workspace.n_rot, head)

@@ -15,8 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-
-from mapping.orthomap import OrthoMap
+from vbm.mapping.orthomap import OrthoMap
 
 SHIPPED_STAGE2 = Path(__file__).parent / "models" / "stage2_gnn.pt"
 SELECTORS = ("gnn", "hybrid")
@@ -69,13 +68,13 @@ class Planner:
             raise PlanError(f"selector must be one of {SELECTORS}, got {selector!r}")
         self.selector = selector
         if stage1 is None:
-            from policy.model import Stage1Policy
+            from vbm.policy.model import Stage1Policy
 
             stage1 = Stage1Policy.load()
         self.stage1 = stage1
         self.stage2 = None
         if selector == "gnn":
-            from policy import stage2_train
+            from vbm.policy import stage2_train
 
             path = Path(stage2_path) if stage2_path else SHIPPED_STAGE2
             if not path.exists():
@@ -87,10 +86,9 @@ class Planner:
     def plan(self, ortho: OrthoMap, robot_pose, keep_map: bool = False, rank: int = 1) -> Plan:
         """Plan one decision; ``rank`` > 1 also returns the next best poses (for re-planning on failure)."""
         import torch
-
-        from policy.candidates import refine, select_candidates
-        from policy.gnn import image_features, node_features
-        from policy.hybrid import select_hybrid
+        from vbm.policy.candidates import refine, select_candidates
+        from vbm.policy.gnn import image_features, node_features
+        from vbm.policy.hybrid import select_hybrid
 
         if not isinstance(ortho, OrthoMap):
             raise PlanError(f"expected an OrthoMap, got {type(ortho).__name__}")

@@ -15,8 +15,7 @@ import shutil
 from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
-
-from policy.model import ARCHS, Stage1Config
+from vbm.policy.model import ARCHS, Stage1Config
 
 
 class StudyConfig(BaseModel):
@@ -71,10 +70,10 @@ def run_study(
     data_dir: Path, out: Path, cfg: StudyConfig, eval_samples: list, progress: bool = True, log=print
 ) -> dict:
     """Train and score every (arch, size) pair; returns ``{"runs": [...]}`` (one row per run, in order)."""
-    from policy import data as D
-    from policy.evaluate import evaluate
-    from policy.model import Stage1Policy
-    from policy.train import train
+    from vbm.policy import data as D
+    from vbm.policy.evaluate import evaluate
+    from vbm.policy.model import Stage1Policy
+    from vbm.policy.train import train
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -1,4 +1,4 @@
-"""Slim a training checkpoint to what inference needs: ``python -m policy.ship TRAIN.pt SHIPPED.pt``.
+"""Slim a training checkpoint to what inference needs: ``python -m vbm.policy.ship TRAIN.pt SHIPPED.pt``.
 
 Keeps the config, the exported plain-torch weights and the training record (data, epochs, time, command,
 loss history, and ``init``: the record of the checkpoint it was started from); drops the e2cnn training
@@ -11,8 +11,7 @@ import sys
 from pathlib import Path
 
 import torch
-
-from policy.model import read_checkpoint
+from vbm.policy.model import read_checkpoint
 
 KEEP = ("format", "config", "exported", "train", "history", "command", "init")
 
@@ -29,7 +28,7 @@ def ship(src: Path, dst: Path) -> dict:
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) != 2:
-        print("usage: python -m policy.ship TRAIN.pt SHIPPED.pt", file=sys.stderr)
+        print("usage: python -m vbm.policy.ship TRAIN.pt SHIPPED.pt", file=sys.stderr)
         raise SystemExit(2)
     ship(Path(argv[0]), Path(argv[1]))
     print(f"wrote {argv[1]} ({Path(argv[1]).stat().st_size / 1e6:.2f} MB)")

@@ -13,17 +13,16 @@ from typing import Annotated
 
 import numpy as np
 import typer
-
-from sim.cli import friendly, machine, write_json
+from vbm.sim.cli import friendly, machine, write_json
 
 
 def _stage1(spec: str):
     """'oracle' -> OracleStage1 (true A_valid); 'shipped' -> the shipped model; else a checkpoint path."""
     if spec == "oracle":
-        from policy.evaluate_plan import OracleStage1
+        from vbm.policy.evaluate_plan import OracleStage1
 
         return OracleStage1()
-    from policy.model import Stage1Policy
+    from vbm.policy.model import Stage1Policy
 
     return Stage1Policy.load(None if spec == "shipped" else Path(spec))
 
@@ -31,11 +30,10 @@ def _stage1(spec: str):
 def _episodes(data: Path, scenes: int, stage1: str, progress: bool, skip: int = 0) -> list:
     """Episodes from the first ``scenes`` samples (after ``skip``) of a datagen folder."""
     from tqdm import tqdm
-
-    from policy.evaluate_plan import OracleStage1
-    from policy.stage2_train import make_episode
-    from sim.config import SceneConfig
-    from sim.datagen import load_dataset, read_shard
+    from vbm.policy.evaluate_plan import OracleStage1
+    from vbm.policy.stage2_train import make_episode
+    from vbm.sim.config import SceneConfig
+    from vbm.sim.datagen import load_dataset, read_shard
 
     man, shards = load_dataset(data)
     ws = SceneConfig(**man["config"]).workspace
@@ -50,7 +48,7 @@ def _episodes(data: Path, scenes: int, stage1: str, progress: bool, skip: int = 
             if isinstance(s1, OracleStage1):
                 prob = smp.a_valid.astype(np.float32)
             else:
-                from mapping.orthomap import OrthoMap
+                from vbm.mapping.orthomap import OrthoMap
 
                 prob = s1.predict(OrthoMap(rgb=smp.rgb, height=smp.height, workspace=ws), smp.robot)
             ep = make_episode(smp, prob, ws)
@@ -86,8 +84,7 @@ def register_train(app: typer.Typer) -> None:
         Example: vbm-train stage2 --data data/train15k --out policy/models/stage2_gnn.pt --interactions 20000
         """
         import torch
-
-        from policy import stage2_train as S
+        from vbm.policy import stage2_train as S
 
         if advantage not in S.ADVANTAGES:
             raise ValueError(f"--advantage must be one of {S.ADVANTAGES}, got {advantage!r}")
@@ -146,8 +143,8 @@ def register(app: typer.Typer) -> None:
 
         Example: vbm-eval plan --scenes 100 --seed 100000 --json out/plan.json --plot out/plan.png
         """
-        from policy.evaluate_plan import evaluate_plan, format_plan_table, save_plan_plot
-        from sim.config import SceneConfig
+        from vbm.policy.evaluate_plan import evaluate_plan, format_plan_table, save_plan_plot
+        from vbm.sim.config import SceneConfig
 
         ms = [m.strip() for m in methods.split(",") if m.strip()]
         s1 = _stage1(stage1) if any(m.startswith("vbm") for m in ms) else None
@@ -184,8 +181,7 @@ def register(app: typer.Typer) -> None:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
         import torch
-
-        from policy import stage2_train as S
+        from vbm.policy import stage2_train as S
 
         torch.set_num_threads(1)
         eps = _episodes(data, scenes, stage1, not quiet)

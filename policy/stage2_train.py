@@ -25,9 +25,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-from mapping.workspace import DEFAULT_WORKSPACE, Workspace
-from policy.candidates import select_candidates
+from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.policy.candidates import select_candidates
 
 COST_CAP = 10.0  # m, the cost of an unreachable pose
 EPS = 1e-3
@@ -57,13 +56,13 @@ def is_success(valid: bool, cost: float, nbs_cost: float) -> bool:
 
 def make_episode(sample, prob: np.ndarray, ws: Workspace = DEFAULT_WORKSPACE) -> Episode | None:
     """Candidates + rewards for one datagen :class:`sim.datagen.Sample` and a (K, H, W) stage-1 map."""
-    from policy.candidates import refine
-    from policy.gnn import image_features, node_features
-    from sim.geometry import world_to_body
-    from sim.irm import load_irm
-    from sim.navigation import cost_to_all
-    from sim.oracle import footprint_inside
-    from sim.scene import SceneState, footprint_collides
+    from vbm.policy.candidates import refine
+    from vbm.policy.gnn import image_features, node_features
+    from vbm.sim.geometry import world_to_body
+    from vbm.sim.irm import load_irm
+    from vbm.sim.navigation import cost_to_all
+    from vbm.sim.oracle import footprint_inside
+    from vbm.sim.scene import SceneState, footprint_collides
 
     scene = SceneState.from_dict(sample.scene)
     cands = select_candidates(prob, ws)
@@ -110,8 +109,7 @@ def train(
     interaction success flags (1 if the sampled choice would count as a success)."""
     import torch
     from tqdm import tqdm
-
-    from policy.gnn import Stage2Net
+    from vbm.policy.gnn import Stage2Net
 
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -178,8 +176,7 @@ def save(path: Path, net, meta: dict) -> None:
 
 def load(path: Path):
     import torch
-
-    from policy.gnn import Stage2Net
+    from vbm.policy.gnn import Stage2Net
 
     ck = torch.load(path, map_location="cpu", weights_only=False)
     if not isinstance(ck, dict) or ck.get("kind") != "vbm-stage2-gnn":

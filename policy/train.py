@@ -14,10 +14,9 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-
-from policy.data import Stage1Data
-from policy.model import Stage1Config, Stage1Error, build, forward_full, read_checkpoint, save_checkpoint
-from policy.nets import n_params
+from vbm.policy.data import Stage1Data
+from vbm.policy.model import Stage1Config, Stage1Error, build, forward_full, read_checkpoint, save_checkpoint
+from vbm.policy.nets import n_params
 
 LOSSES = ("mse", "bce", "dice", "bce+dice")
 
@@ -82,7 +81,7 @@ def counts(prob: np.ndarray, target: np.ndarray, thr: float = 0.5) -> np.ndarray
 @torch.no_grad()
 def validate(model, cfg: Stage1Config, data: Stage1Data, batch: int = 16, device: str = "cpu") -> dict:
     """Mean per-scene IoU / Dice on ``data`` (model put in eval mode and back)."""
-    from policy.evaluate import summarise
+    from vbm.policy.evaluate import summarise
 
     was = model.training
     model.eval()

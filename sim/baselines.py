@@ -16,14 +16,13 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-
-from mapping.workspace import DEFAULT_WORKSPACE, Workspace
-from sim import robot as R
-from sim.geometry import wrap_angle
-from sim.irm import IRM
-from sim.navigation import NavGraph, nav_graph
-from sim.oracle import a_valid
-from sim.scene import SceneState
+from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.sim import robot as R
+from vbm.sim.geometry import wrap_angle
+from vbm.sim.irm import IRM
+from vbm.sim.navigation import NavGraph, nav_graph
+from vbm.sim.oracle import a_valid
+from vbm.sim.scene import SceneState
 
 FBP_GAP = 0.05  # m between the front bumper and the table edge
 FBP_LONG = (-0.6, -0.3, 0.0, 0.3, 0.6)  # offsets along the long sides, m

@@ -11,8 +11,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-
-from sim.config import ConfigError, SceneConfig, load_config, read_yaml_mapping
+from vbm.sim.config import ConfigError, SceneConfig, load_config, read_yaml_mapping
 
 eval_app = typer.Typer(
     add_completion=False,
@@ -37,7 +36,7 @@ def friendly(fn, extra_errors: tuple[type[BaseException], ...] = ()):
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        from sim.scene import SceneError
+        from vbm.sim.scene import SceneError
 
         try:
             return fn(*args, **kwargs)
@@ -82,7 +81,7 @@ def baselines_cmd(
 
     Example: vbm-eval baselines --scenes 100 --seed 0 --json out/baselines.json --plot out/baselines.png
     """
-    from sim.evaluate import evaluate_baselines, format_table
+    from vbm.sim.evaluate import evaluate_baselines, format_table
 
     cfg = scene_config(config)
     t0 = time.perf_counter()
@@ -100,11 +99,11 @@ def baselines_cmd(
 
 
 def _plot_scene(path: Path, rec: dict, cfg: SceneConfig) -> None:
-    from sim.oracle import a_valid
-    from sim.ortho import render_ortho
-    from sim.plots import save_scene_plot
-    from sim.scene import sample_scene
-    from sim.world import SimWorld
+    from vbm.sim.oracle import a_valid
+    from vbm.sim.ortho import render_ortho
+    from vbm.sim.plots import save_scene_plot
+    from vbm.sim.scene import sample_scene
+    from vbm.sim.world import SimWorld
 
     sc = sample_scene(cfg, rec["seed"])
     with SimWorld() as world:
@@ -135,7 +134,7 @@ def oracle_cmd(
 
     Example: vbm-eval oracle --scenes 50 --seed 1000 --json out/oracle.json
     """
-    from sim.evaluate import evaluate_oracle
+    from vbm.sim.evaluate import evaluate_oracle
 
     res = evaluate_oracle(scenes, seed, poses, scene_config(config), progress=not quiet)
     typer.echo(
@@ -166,7 +165,7 @@ def datagen_cmd(
 
     Example: vbm-datagen --scenes 15000 --seed 0 --out data/train --workers 2
     """
-    from sim.datagen import generate
+    from vbm.sim.datagen import generate
 
     man = generate(out, scenes, seed, scene_config(config), workers, shard_size, progress=not quiet)
     run = man["last_run"]
@@ -200,7 +199,7 @@ def irm_cmd(
 
     Example: vbm-irm --table-height 0.6 --force
     """
-    from sim.irm import compute_irm, irm_path, save_irm
+    from vbm.sim.irm import compute_irm, irm_path, save_irm
 
     h = table_height + cube_size / 2
     path = out if out is not None else irm_path(h)

@@ -9,8 +9,7 @@ from __future__ import annotations
 import math
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
-
-from mapping.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 
 
 class ConfigError(ValueError):

@@ -32,9 +32,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-from mapping.workspace import Workspace
-from sim.config import SceneConfig
+from vbm.mapping.workspace import Workspace
+from vbm.sim.config import SceneConfig
 
 MANIFEST = "manifest.json"
 FORMAT_VERSION = 1
@@ -61,17 +60,17 @@ class _Worker:
 
     @classmethod
     def init(cls) -> None:
-        from sim.world import SimWorld
+        from vbm.sim.world import SimWorld
 
         cls.world = SimWorld()
 
 
 def make_sample(world, cfg: SceneConfig, seed: int) -> dict:
     """Draw scene ``seed``, load it into ``world`` and compute every label (arrays unpacked)."""
-    from sim.navigation import NavGraph, cost_to_all, costmap_from_occupancy, occupancy
-    from sim.oracle import a_valid
-    from sim.ortho import render_ortho
-    from sim.scene import sample_scene
+    from vbm.sim.navigation import NavGraph, cost_to_all, costmap_from_occupancy, occupancy
+    from vbm.sim.oracle import a_valid
+    from vbm.sim.ortho import render_ortho
+    from vbm.sim.scene import sample_scene
 
     ws = cfg.workspace
     sc = sample_scene(cfg, seed)

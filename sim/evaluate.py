@@ -7,8 +7,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-
-from sim.config import SceneConfig
+from vbm.sim.config import SceneConfig
 
 METHODS = ("fbp", "pbs", "nbs")
 
@@ -35,10 +34,10 @@ class Truth:
 def prepare_scene(world, cfg: SceneConfig, seed: int) -> Truth | str:
     """Draw scene ``seed``, load it into ``world`` and compute its ground truth; a scene without a valid
     (or without a reachable valid) pose gives the reason ``"no_valid_pose"`` / ``"no_reachable_pose"``."""
-    from sim.irm import load_irm
-    from sim.navigation import nav_graph
-    from sim.oracle import a_valid
-    from sim.scene import sample_scene
+    from vbm.sim.irm import load_irm
+    from vbm.sim.navigation import nav_graph
+    from vbm.sim.oracle import a_valid
+    from vbm.sim.scene import sample_scene
 
     ws = cfg.workspace
     sc = sample_scene(cfg, seed)
@@ -70,9 +69,8 @@ def evaluate_baselines(
         (summary dict as written by ``--json``, per-scene records).
     """
     from tqdm import tqdm
-
-    from sim.baselines import fbp, nbs, pbs
-    from sim.world import SimWorld
+    from vbm.sim.baselines import fbp, nbs, pbs
+    from vbm.sim.world import SimWorld
 
     cfg = cfg or SceneConfig()
     ws = cfg.workspace
@@ -178,11 +176,10 @@ def evaluate_oracle(
     the cube (mostly invalid), so both kinds of error are measured.
     """
     from tqdm import tqdm
-
-    from sim.irm import load_irm
-    from sim.oracle import a_valid
-    from sim.scene import sample_scene
-    from sim.world import SimWorld
+    from vbm.sim.irm import load_irm
+    from vbm.sim.oracle import a_valid
+    from vbm.sim.scene import sample_scene
+    from vbm.sim.world import SimWorld
 
     cfg = cfg or SceneConfig()
     ws = cfg.workspace

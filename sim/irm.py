@@ -17,8 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-from sim import robot as R
+from vbm.sim import robot as R
 
 DATA_DIR = Path(__file__).parent / "data"
 IRM_RES = 0.01  # m

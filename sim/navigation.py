@@ -16,11 +16,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-
-from mapping.workspace import DEFAULT_WORKSPACE, Workspace
-from sim import robot as R
-from sim.geometry import rects_overlap
-from sim.scene import SceneState
+from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.sim import robot as R
+from vbm.sim.geometry import rects_overlap
+from vbm.sim.scene import SceneState
 
 
 def occupancy(scene: SceneState, ws: Workspace = DEFAULT_WORKSPACE) -> np.ndarray:

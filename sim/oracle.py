@@ -9,12 +9,11 @@ two are compared by ``tests/test_oracle.py`` and ``vbm-eval oracle``.
 from __future__ import annotations
 
 import numpy as np
-
-from mapping.workspace import DEFAULT_WORKSPACE, Workspace
-from sim import robot as R
-from sim.geometry import world_to_body
-from sim.irm import IRM, load_irm
-from sim.scene import SceneState, footprint_collides
+from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.sim import robot as R
+from vbm.sim.geometry import world_to_body
+from vbm.sim.irm import IRM, load_irm
+from vbm.sim.scene import SceneState, footprint_collides
 
 _GRIDS: dict[Workspace, np.ndarray] = {}
 

@@ -10,11 +10,10 @@ Two renderers that give the same image (``tests/test_sim.py`` checks it):
 from __future__ import annotations
 
 import numpy as np
-
-from mapping.orthomap import OrthoMap
-from mapping.workspace import DEFAULT_WORKSPACE, Workspace
-from sim.geometry import points_in_rect
-from sim.world import COLOUR_CUBE, COLOUR_FLOOR, COLOUR_OBSTACLE, COLOUR_TABLE, SimWorld
+from vbm.mapping.orthomap import OrthoMap
+from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.sim.geometry import points_in_rect
+from vbm.sim.world import COLOUR_CUBE, COLOUR_FLOOR, COLOUR_OBSTACLE, COLOUR_TABLE, SimWorld
 
 RAY_BATCH = 8192  # pybullet caps one batch below 16384 rays
 ROBOT_RAY_RADIUS = 1.25  # m around the base centre that holds every robot part (arm at rest included)

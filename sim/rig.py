@@ -27,10 +27,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
-
-from mapping.camera import Intrinsics, RGBDFrame
-from mapping.fusion import pixel_rays
-from sim.world import COLOUR_FLOOR, SimWorld
+from vbm.mapping.camera import Intrinsics, RGBDFrame
+from vbm.mapping.fusion import pixel_rays
+from vbm.sim.world import COLOUR_FLOOR, SimWorld
 
 CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV camera axes -> OpenGL camera axes (and back)
 
@@ -315,7 +314,7 @@ class SimRig:
 
     def write_mocap(self, path, trans_m: float = 0.05, rot_deg: float = 3.0, seed: int | None = None) -> dict:
         """Write the perturbed poses as a calib file (source ``mocap``); returns them."""
-        from calib.calibfile import CameraCalib, save_calib
+        from vbm.calib.calibfile import CameraCalib, save_calib
 
         poses = self.mocap_poses(trans_m, rot_deg, seed)
         save_calib(path, {cid: CameraCalib(self.intrinsics, T) for cid, T in poses.items()}, source="mocap")

@@ -9,10 +9,9 @@ import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-
-from sim import robot as R
-from sim.config import SceneConfig
-from sim.geometry import rect_corners, rects_overlap
+from vbm.sim import robot as R
+from vbm.sim.config import SceneConfig
+from vbm.sim.geometry import rect_corners, rects_overlap
 
 
 class SceneError(RuntimeError):

@@ -9,9 +9,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
-from sim import robot as R
-from sim.scene import Box, SceneState
+from vbm.sim import robot as R
+from vbm.sim.scene import Box, SceneState
 
 COLOUR_TABLE = (150, 110, 70)
 COLOUR_CUBE = (30, 200, 40)

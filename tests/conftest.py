@@ -3,7 +3,7 @@ import pytest
 
 @pytest.fixture(scope="session")
 def world():
-    from sim.world import SimWorld
+    from vbm.sim.world import SimWorld
 
     w = SimWorld()
     yield w

@@ -2,11 +2,10 @@ import json
 
 import numpy as np
 from typer.testing import CliRunner
-
-from sim.baselines import fbp_poses
-from sim.config import SceneConfig
-from sim.evaluate import evaluate_baselines
-from sim.scene import footprint_collides, sample_scene
+from vbm.sim.baselines import fbp_poses
+from vbm.sim.config import SceneConfig
+from vbm.sim.evaluate import evaluate_baselines
+from vbm.sim.scene import footprint_collides, sample_scene
 
 
 def test_fbp_poses_face_the_table():
@@ -31,7 +30,7 @@ def test_baselines_order_and_success():
 
 
 def test_cli_baselines_end_to_end(tmp_path):
-    from sim.cli import eval_app
+    from vbm.sim.cli import eval_app
 
     out, png = tmp_path / "b.json", tmp_path / "b.png"
     res = CliRunner().invoke(

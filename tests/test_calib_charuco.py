@@ -2,10 +2,9 @@
 
 import numpy as np
 import pytest
-
-from calib.charuco import BoardSpec, CharucoError, charuco_init, locate_camera, render_board_view
-from calib.icp import pose_error
-from sim.rig import RigConfig, rig_poses
+from vbm.calib.charuco import BoardSpec, CharucoError, charuco_init, locate_camera, render_board_view
+from vbm.calib.icp import pose_error
+from vbm.sim.rig import RigConfig, rig_poses
 
 
 def test_board_pose_from_rendered_views():

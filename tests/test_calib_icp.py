@@ -4,12 +4,11 @@ import json
 
 import numpy as np
 import pytest
-
-from calib.calibfile import CalibError, CameraCalib, load_calib, save_calib
-from calib.icp import ICPParams, pose_error, refine_extrinsics
-from mapping.camera import Intrinsics
-from mapping.simrun import simulate_views
-from sim.rig import RigConfig
+from vbm.calib.calibfile import CalibError, CameraCalib, load_calib, save_calib
+from vbm.calib.icp import ICPParams, pose_error, refine_extrinsics
+from vbm.mapping.camera import Intrinsics
+from vbm.mapping.simrun import simulate_views
+from vbm.sim.rig import RigConfig
 
 
 @pytest.fixture(scope="module")
@@ -100,8 +99,7 @@ def test_calib_file_errors(tmp_path):
 
 def test_vbm_calibrate_cli_errors(tmp_path):
     from typer.testing import CliRunner
-
-    from calib.cli import app
+    from vbm.calib.cli import app
 
     r = CliRunner().invoke(app, ["--perturb", "abc"])
     assert r.exit_code == 2 and "--perturb" in r.output
@@ -119,9 +117,8 @@ def test_vbm_calibrate_cli_errors(tmp_path):
 
 def test_calibrate_from_a_recording(tmp_path, small_sim):
     from typer.testing import CliRunner
-
-    from calib.cli import app
-    from logs.recorder import McapRecorder
+    from vbm.calib.cli import app
+    from vbm.logs.recorder import McapRecorder
 
     sim = small_sim
     start = sim.rig.mocap_poses(0.01, 0.5, seed=4)

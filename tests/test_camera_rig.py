@@ -4,13 +4,12 @@ import math
 
 import numpy as np
 import pytest
-
-from mapping.camera import CameraError, CameraSource, Intrinsics, RGBDFrame, check_frame
-from mapping.fusion import backproject
-from mapping.workspace import DEFAULT_WORKSPACE as WS
-from sim.config import SceneConfig
-from sim.rig import RigConfig, SimRig, look_at
-from sim.scene import sample_scene
+from vbm.mapping.camera import CameraError, CameraSource, Intrinsics, RGBDFrame, check_frame
+from vbm.mapping.fusion import backproject
+from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
+from vbm.sim.config import SceneConfig
+from vbm.sim.rig import RigConfig, SimRig, look_at
+from vbm.sim.scene import sample_scene
 
 SMALL = RigConfig(width=160, height=120)
 
@@ -53,7 +52,7 @@ def test_sim_camera_fits_the_contract(rig):
 
 
 def test_rendered_depth_matches_the_analytic_scene(world, rig):
-    from sim.ortho import render_ortho
+    from vbm.sim.ortho import render_ortho
 
     truth = render_ortho(world)
     sc = world.scene
@@ -92,7 +91,7 @@ def test_noise_model_grows_with_depth_and_drops_dark_pixels(rig):
 
 
 def test_mocap_file_round_trip(tmp_path, rig):
-    from calib.calibfile import load_calib
+    from vbm.calib.calibfile import load_calib
 
     path = tmp_path / "mocap.yaml"
     poses = rig.write_mocap(path, 0.05, 3.0)

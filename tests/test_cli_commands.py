@@ -7,7 +7,7 @@ from typer.testing import CliRunner
 
 
 def test_vbm_eval_oracle(tmp_path):
-    from execution.eval_cli import app
+    from vbm.execution.eval_cli import app
 
     out = tmp_path / "o.json"
     res = CliRunner().invoke(
@@ -20,8 +20,8 @@ def test_vbm_eval_oracle(tmp_path):
 
 
 def test_vbm_irm_coarse(tmp_path):
-    from sim.cli import irm_app
-    from sim.irm import IRM, erode
+    from vbm.sim.cli import irm_app
+    from vbm.sim.irm import IRM, erode
 
     out = tmp_path / "irm.npz"
     args = ["--res", "0.1", "--out", str(out), "--quiet"]
@@ -37,9 +37,9 @@ def test_vbm_irm_coarse(tmp_path):
 
 
 def test_vbm_eval_stage2_curve(tmp_path):
-    from execution.eval_cli import app
-    from sim.config import SceneConfig
-    from sim.datagen import generate
+    from vbm.execution.eval_cli import app
+    from vbm.sim.config import SceneConfig
+    from vbm.sim.datagen import generate
 
     data = tmp_path / "d"
     generate(data, scenes=3, seed=40, cfg=SceneConfig(), workers=1, shard_size=3, progress=False)
@@ -72,7 +72,7 @@ def test_vbm_eval_stage2_curve(tmp_path):
 
 
 def test_vbm_eval_mapping(tmp_path):
-    from execution.eval_cli import app
+    from vbm.execution.eval_cli import app
 
     out = tmp_path / "m.json"
     res = CliRunner().invoke(

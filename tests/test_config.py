@@ -1,7 +1,6 @@
 import pytest
 from typer.testing import CliRunner
-
-from sim.config import ConfigError, SceneConfig, load_config
+from vbm.sim.config import ConfigError, SceneConfig, load_config
 
 
 @pytest.mark.parametrize(
@@ -28,7 +27,7 @@ def test_unknown_field():
 
 
 def test_cli_bad_config_is_one_line(tmp_path):
-    from sim.cli import eval_app
+    from vbm.sim.cli import eval_app
 
     bad = tmp_path / "bad.yaml"
     bad.write_text("table_length: -2\n")

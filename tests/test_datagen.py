@@ -2,13 +2,12 @@ import json
 
 import numpy as np
 from typer.testing import CliRunner
-
-from sim.config import SceneConfig
-from sim.datagen import load_dataset, make_sample, read_shard
+from vbm.sim.config import SceneConfig
+from vbm.sim.datagen import load_dataset, make_sample, read_shard
 
 
 def test_datagen_cli_resumable(tmp_path, world):
-    from sim.cli import datagen_app
+    from vbm.sim.cli import datagen_app
 
     out = tmp_path / "d"
     args = [

@@ -2,9 +2,8 @@
 
 import numpy as np
 import pytest
-
-from execution.camframes import CameraPublisher, FrameCollector, FrameError, decode_frame, encode_frame
-from execution.testing import session_pair
+from vbm.execution.camframes import CameraPublisher, FrameCollector, FrameError, decode_frame, encode_frame
+from vbm.execution.testing import session_pair
 
 K = [[500.0, 0, 32], [0, 500.0, 24], [0, 0, 1]]
 

@@ -7,20 +7,19 @@ import time
 import numpy as np
 import pytest
 from typer.testing import CliRunner
-
-from execution.loop import LiveLoop, LoopError
-from execution.pipeline import MapSource, NbsTruthPlanner, PlanInputs, Planner, SimOrthoSource, make_planner
-from execution.settings import RunSettings
-from execution.simrobot import SimRobotServer
-from execution.testing import session_pair
-from execution.transport import PlannerLink, request_plan
-from execution.zconfig import loopback_settings, open_session
-from logs.recorder import McapRecorder
-from logs.replay import read_recording
-from sim.baselines import nbs
-from sim.config import SceneConfig
-from sim.ortho import render_ortho
-from sim.scene import sample_scene
+from vbm.execution.loop import LiveLoop, LoopError
+from vbm.execution.pipeline import MapSource, NbsTruthPlanner, PlanInputs, Planner, SimOrthoSource, make_planner
+from vbm.execution.settings import RunSettings
+from vbm.execution.simrobot import SimRobotServer
+from vbm.execution.testing import session_pair
+from vbm.execution.transport import PlannerLink, request_plan
+from vbm.execution.zconfig import loopback_settings, open_session
+from vbm.logs.recorder import McapRecorder
+from vbm.logs.replay import read_recording
+from vbm.sim.baselines import nbs
+from vbm.sim.config import SceneConfig
+from vbm.sim.ortho import render_ortho
+from vbm.sim.scene import sample_scene
 
 
 def test_planner_ranking_starts_with_the_nbs_baseline(world):
@@ -41,7 +40,7 @@ def test_planner_ranking_starts_with_the_nbs_baseline(world):
 
 
 def test_vbm_run_end_to_end(tmp_path):
-    from execution.run_cli import app
+    from vbm.execution.run_cli import app
 
     out = tmp_path / "r.json"
     args = ["--episodes", "2", "--seed", "0", "--record", str(tmp_path / "r.mcap"), "--json", str(out)]
@@ -59,7 +58,7 @@ def test_vbm_run_end_to_end(tmp_path):
 
 
 def test_vbm_run_config_errors_are_one_line(tmp_path):
-    from execution.run_cli import app
+    from vbm.execution.run_cli import app
 
     bad = tmp_path / "c.yaml"
     bad.write_text("run:\n  planner: magic\n")
@@ -140,8 +139,8 @@ def test_plan_queryable_answers_with_the_loop_plan():
 
 def test_vbm_run_keeps_its_results_when_the_external_robot_goes_away(tmp_path):
     """An external robot that dies after the first goal: vbm-run stops, still writes JSON, exits 1."""
-    from execution.run_cli import app
-    from execution.testing import wait_until
+    from vbm.execution.run_cli import app
+    from vbm.execution.testing import wait_until
 
     s = loopback_settings()
     rs = open_session(s, "robot")  # connects (with retries) once vbm-run listens

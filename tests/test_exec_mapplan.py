@@ -4,16 +4,15 @@ import math
 
 import numpy as np
 import pytest
-
-from execution.mapplan import MapPlanError, NbsMapPlanner, find_cube
-from execution.pipeline import PlanInputs, make_planner
-from execution.validate import check_on_scene
-from mapping.orthomap import OrthoMap
-from mapping.workspace import DEFAULT_WORKSPACE as WS
-from sim.config import SceneConfig
-from sim.oracle import a_valid
-from sim.ortho import render_ortho
-from sim.scene import sample_scene
+from vbm.execution.mapplan import MapPlanError, NbsMapPlanner, find_cube
+from vbm.execution.pipeline import PlanInputs, make_planner
+from vbm.execution.validate import check_on_scene
+from vbm.mapping.orthomap import OrthoMap
+from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
+from vbm.sim.config import SceneConfig
+from vbm.sim.oracle import a_valid
+from vbm.sim.ortho import render_ortho
+from vbm.sim.scene import sample_scene
 
 
 def test_map_planner_choices_are_valid_in_the_simulator(world):
@@ -41,13 +40,13 @@ def test_map_without_object_is_a_clear_error():
 
 
 def test_loop_with_map_planner_records_and_replays(tmp_path):
-    from execution.loop import LiveLoop
-    from execution.pipeline import SimOrthoSource
-    from execution.simrobot import SimRobotServer
-    from execution.testing import session_pair
-    from execution.transport import PlannerLink
-    from logs.recorder import McapRecorder
-    from logs.replay import replay
+    from vbm.execution.loop import LiveLoop
+    from vbm.execution.pipeline import SimOrthoSource
+    from vbm.execution.simrobot import SimRobotServer
+    from vbm.execution.testing import session_pair
+    from vbm.execution.transport import PlannerLink
+    from vbm.logs.recorder import McapRecorder
+    from vbm.logs.replay import replay
 
     path = tmp_path / "map.mcap"
     with session_pair() as (s, ps, rs):

@@ -7,13 +7,13 @@ pytest.importorskip("torch")
 
 
 def test_policy_adapter_ranks_the_policy_choice_first(world):
-    from execution.pipeline import PlanInputs
-    from execution.policy_planner import PolicyPlanner
-    from mapping.workspace import DEFAULT_WORKSPACE as WS
-    from policy.evaluate_plan import OracleStage1
-    from sim.config import SceneConfig
-    from sim.ortho import render_ortho
-    from sim.scene import sample_scene
+    from vbm.execution.pipeline import PlanInputs
+    from vbm.execution.policy_planner import PolicyPlanner
+    from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
+    from vbm.policy.evaluate_plan import OracleStage1
+    from vbm.sim.config import SceneConfig
+    from vbm.sim.ortho import render_ortho
+    from vbm.sim.scene import sample_scene
 
     stage1 = OracleStage1()
     planner = PolicyPlanner(WS, "hybrid", stage1=stage1)
@@ -31,7 +31,7 @@ def test_policy_adapter_ranks_the_policy_choice_first(world):
 
 
 def test_missing_checkpoint_is_not_available(tmp_path):
-    from execution.policy_planner import PolicyPlanner
+    from vbm.execution.policy_planner import PolicyPlanner
 
     with pytest.raises(ValueError, match="not available"):
         PolicyPlanner(selector="gnn", stage1=object(), stage2_path=tmp_path / "none.pt")

@@ -1,14 +1,13 @@
 import numpy as np
-
-from execution.pipeline import MAP_SOURCES, make_source
-from mapping.workspace import DEFAULT_WORKSPACE as WS
-from sim.config import SceneConfig
-from sim.scene import sample_scene
+from vbm.execution.pipeline import MAP_SOURCES, make_source
+from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
+from vbm.sim.config import SceneConfig
+from vbm.sim.scene import sample_scene
 
 
 def test_sim_rig_source_maps_the_room_from_cameras():
-    from execution.rig_source import SimRigSource
-    from sim.rig import RigConfig
+    from vbm.execution.rig_source import SimRigSource
+    from vbm.sim.rig import RigConfig
 
     assert "sim-rig" in MAP_SOURCES
     src = SimRigSource(WS, n_frames=3, extrinsics="truth", rig_cfg=RigConfig(width=160, height=120))

@@ -8,15 +8,14 @@ import sys
 import time
 
 import pytest
-
-from execution.messages import ACCEPTED, FAILED, GRASPING, NAVIGATING, REJECTED, SUCCEEDED, Goal
-from execution.simrobot import SimRobotServer, reset_sim_robot
-from execution.testing import session_pair, wait_until
-from execution.transport import PlannerLink
-from execution.zconfig import loopback_settings, open_session
-from sim.baselines import nbs
-from sim.config import SceneConfig
-from sim.scene import sample_scene
+from vbm.execution.messages import ACCEPTED, FAILED, GRASPING, NAVIGATING, REJECTED, SUCCEEDED, Goal
+from vbm.execution.simrobot import SimRobotServer, reset_sim_robot
+from vbm.execution.testing import session_pair, wait_until
+from vbm.execution.transport import PlannerLink
+from vbm.execution.zconfig import loopback_settings, open_session
+from vbm.sim.baselines import nbs
+from vbm.sim.config import SceneConfig
+from vbm.sim.scene import sample_scene
 
 SEED = 3
 
@@ -93,9 +92,9 @@ def test_malformed_goals_are_rejected(live):
 def test_unreachable_grasp_fails_after_driving(live):
     scene, pl, _, _ = live
     # a free, reachable pose far from the cube: accepted, driven to, then the IK fails
-    from execution.validate import check_on_scene
-    from mapping.workspace import DEFAULT_WORKSPACE as WS
-    from sim.navigation import cost_to_all
+    from vbm.execution.validate import check_on_scene
+    from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
+    from vbm.sim.navigation import cost_to_all
 
     dist = cost_to_all(scene)
     pose = next(
@@ -128,7 +127,16 @@ def test_robot_process_killed_mid_goal_planner_times_out():
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     with open_session(s, "planner") as ps, PlannerLink(ps, s.keys) as pl:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "execution.robot_cli", "--sim", "--endpoint", s.endpoint, "--drive-speed", "0.05"],
+            [
+                sys.executable,
+                "-m",
+                "vbm.execution.robot_cli",
+                "--sim",
+                "--endpoint",
+                s.endpoint,
+                "--drive-speed",
+                "0.05",
+            ],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             env=env,
@@ -159,8 +167,7 @@ def test_robot_process_killed_mid_goal_planner_times_out():
 
 def test_robot_cli_errors_are_one_line(tmp_path):
     from typer.testing import CliRunner
-
-    from execution.robot_cli import app
+    from vbm.execution.robot_cli import app
 
     res = CliRunner().invoke(app, [])
     assert res.exit_code == 2 and "only --sim" in res.output

@@ -6,13 +6,12 @@ import threading
 import time
 
 import pytest
-
-from execution.keys import KeyError_, Keys
-from execution.messages import ACCEPTED, FAILED, SUCCEEDED, Goal, MessageError, RobotPose, Status
-from execution.ros2 import decode_pose_stamped, encode_pose_stamped
-from execution.testing import session_pair, wait_until
-from execution.transport import PlannerLink, RobotLink, request_plan
-from execution.zconfig import SessionError, ZenohSettings, loopback_settings, open_session
+from vbm.execution.keys import KeyError_, Keys
+from vbm.execution.messages import ACCEPTED, FAILED, SUCCEEDED, Goal, MessageError, RobotPose, Status
+from vbm.execution.ros2 import decode_pose_stamped, encode_pose_stamped
+from vbm.execution.testing import session_pair, wait_until
+from vbm.execution.transport import PlannerLink, RobotLink, request_plan
+from vbm.execution.zconfig import SessionError, ZenohSettings, loopback_settings, open_session
 
 
 # ------------------------------------------------------------------------------------------ pure

@@ -5,15 +5,14 @@ import json
 import numpy as np
 import pytest
 from typer.testing import CliRunner
-
-from logs.replay import ReplayError, read_recording, replay
-from logs.replay_cli import app as replay_app
+from vbm.logs.replay import ReplayError, read_recording, replay
+from vbm.logs.replay_cli import app as replay_app
 
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
     """A small recording made by vbm-run (3 episodes)."""
-    from execution.run_cli import app
+    from vbm.execution.run_cli import app
 
     path = tmp_path_factory.mktemp("rec") / "run.mcap"
     res = CliRunner().invoke(app, ["--episodes", "3", "--seed", "5", "--record", str(path), "--quiet"])
@@ -90,11 +89,11 @@ def test_truncated_and_corrupt_files_replay_what_is_readable(recording, tmp_path
 
 def test_a_different_decision_is_caught(tmp_path, world):
     """Record a plan that the planner would not make: replay must report it and --check must fail."""
-    from execution.pipeline import NbsTruthPlanner, PlanInputs
-    from logs.recorder import McapRecorder
-    from sim.config import SceneConfig
-    from sim.ortho import render_ortho
-    from sim.scene import sample_scene
+    from vbm.execution.pipeline import NbsTruthPlanner, PlanInputs
+    from vbm.logs.recorder import McapRecorder
+    from vbm.sim.config import SceneConfig
+    from vbm.sim.ortho import render_ortho
+    from vbm.sim.scene import sample_scene
 
     sc = sample_scene(SceneConfig(), 7)
     world.load(sc)
@@ -106,7 +105,7 @@ def test_a_different_decision_is_caught(tmp_path, world):
     path = tmp_path / "tampered.mcap"
     with McapRecorder(path, {"test": True}) as rec:
         rec.episode_start(0, 7, sc)
-        from execution.pipeline import MapFrame
+        from vbm.execution.pipeline import MapFrame
 
         rec.map_frame(0, MapFrame(inputs.ortho, {}, "sim-ortho"), 123)
         rec.plan(0, inputs, plan, planner, 5, 123, "sim-ortho")
@@ -120,8 +119,7 @@ def test_a_different_decision_is_caught(tmp_path, world):
 def test_camera_frames_are_recorded_with_calibration_and_transform(tmp_path):
     from mcap.reader import make_reader
     from mcap_protobuf.decoder import DecoderFactory
-
-    from logs.recorder import McapRecorder
+    from vbm.logs.recorder import McapRecorder
 
     T = np.eye(4)
     T[:3, 3] = (1.0, 2.0, 2.5)
@@ -151,15 +149,14 @@ def test_replay_remakes_the_map_from_recorded_camera_frames(tmp_path, monkeypatc
     import time
 
     from scipy.spatial.transform import Rotation
-
-    from execution.loop import LiveLoop
-    from execution.mapplan import NbsMapPlanner
-    from execution.pipeline import MAP_REPLAYERS, MapFrame, SimOrthoSource
-    from execution.simrobot import SimRobotServer
-    from execution.testing import session_pair
-    from execution.transport import PlannerLink
-    from logs.recorder import McapRecorder
-    from mapping.orthomap import OrthoMap
+    from vbm.execution.loop import LiveLoop
+    from vbm.execution.mapplan import NbsMapPlanner
+    from vbm.execution.pipeline import MAP_REPLAYERS, MapFrame, SimOrthoSource
+    from vbm.execution.simrobot import SimRobotServer
+    from vbm.execution.testing import session_pair
+    from vbm.execution.transport import PlannerLink
+    from vbm.logs.recorder import McapRecorder
+    from vbm.mapping.orthomap import OrthoMap
 
     T = np.eye(4)
     T[:3, :3] = Rotation.from_euler("xyz", [2.1, 0.3, -0.7]).as_matrix()

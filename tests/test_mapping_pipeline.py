@@ -4,14 +4,13 @@ import logging
 
 import numpy as np
 import pytest
-
-from mapping.average import AveragedView
-from mapping.camera import Intrinsics
-from mapping.evaluate import compare_maps
-from mapping.fusion import FusionParams
-from mapping.pipeline import MappingError, build_map, usable_views
-from mapping.simrun import robot_mask, simulate_views
-from sim.rig import RigConfig
+from vbm.mapping.average import AveragedView
+from vbm.mapping.camera import Intrinsics
+from vbm.mapping.evaluate import compare_maps
+from vbm.mapping.fusion import FusionParams
+from vbm.mapping.pipeline import MappingError, build_map, usable_views
+from vbm.mapping.simrun import robot_mask, simulate_views
+from vbm.sim.rig import RigConfig
 
 SMALL = RigConfig(width=320, height=240)
 
@@ -72,16 +71,16 @@ def test_missing_or_bad_extrinsics_are_clear_errors(small_sim):
 
 
 def test_intrinsics_mismatch_in_backprojection():
-    from mapping.fusion import backproject
+    from vbm.mapping.fusion import backproject
 
     with pytest.raises(ValueError, match="intrinsics"):
         backproject(np.ones((4, 5), np.float32), Intrinsics.from_fov(8, 6, 60))
 
 
 def test_sim_rig_mapper_for_the_live_loop():
-    from mapping.simrun import SimRigMapper
-    from sim.config import SceneConfig
-    from sim.scene import sample_scene
+    from vbm.mapping.simrun import SimRigMapper
+    from vbm.sim.config import SceneConfig
+    from vbm.sim.scene import sample_scene
 
     m = SimRigMapper(n_frames=4, extrinsics="truth", rig_cfg=RigConfig(width=160, height=120))
     try:
@@ -101,8 +100,8 @@ def test_sim_rig_mapper_for_the_live_loop():
 
 
 def test_robot_stamp_draws_the_model_at_its_pose(small_sim, world):
-    from mapping.simrun import stamp_robot
-    from sim.ortho import render_ortho
+    from vbm.mapping.simrun import stamp_robot
+    from vbm.sim.ortho import render_ortho
 
     sim = small_sim
     world.load(sim.scene)

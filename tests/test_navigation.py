@@ -2,11 +2,10 @@ import math
 
 import numpy as np
 import pytest
-
-from mapping.workspace import DEFAULT_WORKSPACE as WS
-from sim.config import SceneConfig
-from sim.navigation import NavGraph, costmap_from_occupancy, nav_graph, occupancy
-from sim.scene import sample_scene
+from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
+from vbm.sim.config import SceneConfig
+from vbm.sim.navigation import NavGraph, costmap_from_occupancy, nav_graph, occupancy
+from vbm.sim.scene import sample_scene
 
 
 def test_free_grid_lengths_are_octile():

@@ -1,10 +1,9 @@
 import numpy as np
-
-from mapping.workspace import DEFAULT_WORKSPACE as WS
-from sim.config import SceneConfig
-from sim.irm import load_irm
-from sim.oracle import a_valid, free_mask, reach_mask
-from sim.scene import Box, SceneState, sample_scene
+from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
+from vbm.sim.config import SceneConfig
+from vbm.sim.irm import load_irm
+from vbm.sim.oracle import a_valid, free_mask, reach_mask
+from vbm.sim.scene import Box, SceneState, sample_scene
 
 
 def test_irm_is_shipped_and_sane():
@@ -24,7 +23,7 @@ def test_a_valid_is_reach_and_free():
 
 
 def test_fast_mask_agrees_with_full_check():
-    from sim.evaluate import evaluate_oracle
+    from vbm.sim.evaluate import evaluate_oracle
 
     res = evaluate_oracle(scenes=4, seed=500, poses_per_scene=30, progress=False)
     assert res["poses"] == 120 and res["true_pos"] > 20 and res["true_neg"] > 20
@@ -36,7 +35,7 @@ def test_unreachable_object_gives_empty_mask_not_crash():
     table = Box(0.0, 0.0, 0.0, 2.4, 2.4, 0.6)
     sc = SceneState(table=table, cube=(0.0, 0.0, 0.0), cube_size=0.075, robot=(-2.0, -2.0, 0.0))
     assert not a_valid(sc).any()
-    from sim.baselines import nbs, pbs
+    from vbm.sim.baselines import nbs, pbs
 
     assert nbs(sc).pose is None and pbs(sc).pose is None
 

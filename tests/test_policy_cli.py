@@ -6,10 +6,9 @@ import numpy as np
 import pytest
 import torch
 from typer.testing import CliRunner
-
-from policy.evaluate import summarise
-from sim.config import SceneConfig
-from sim.datagen import generate
+from vbm.policy.evaluate import summarise
+from vbm.sim.config import SceneConfig
+from vbm.sim.datagen import generate
 
 TINY = ["--widths", "2,2,2,2", "--dim", "2", "--crop", "9", "--batch", "2", "--val", "1", "--quiet"]
 
@@ -22,13 +21,13 @@ def data(tmp_path_factory):
 
 
 def _train(args):
-    from policy.cli import train_app
+    from vbm.policy.cli import train_app
 
     return CliRunner().invoke(train_app, ["stage1", *args])
 
 
 def _eval(args):
-    from execution.eval_cli import app
+    from vbm.execution.eval_cli import app
 
     return CliRunner().invoke(app, ["stage1", *args])
 
@@ -76,7 +75,7 @@ def test_refinement_head_from_a_trained_model(data, tmp_path):
     res = _eval(["--ckpt", str(ref), "--data", str(data), "--quiet"])
     assert res.exit_code == 0, res.output
     # shipping keeps the inference weights and the record of both phases, drops the training state
-    from policy.ship import main as ship_main
+    from vbm.policy.ship import main as ship_main
 
     slim = tmp_path / "slim.pt"
     ship_main([str(ref), str(slim)])
@@ -124,7 +123,7 @@ def test_summarise():
 
 
 def _study(args):
-    from execution.eval_cli import app
+    from vbm.execution.eval_cli import app
 
     return CliRunner().invoke(app, ["stage1-samples", *args])
 

@@ -7,10 +7,9 @@ import sys
 import numpy as np
 import pytest
 import torch
-
-from mapping.orthomap import OrthoMap
-from mapping.workspace import DEFAULT_WORKSPACE, Workspace
-from policy.model import (
+from vbm.mapping.orthomap import OrthoMap
+from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.policy.model import (
     Stage1Config,
     Stage1Error,
     Stage1Policy,
@@ -19,7 +18,7 @@ from policy.model import (
     forward_full,
     save_checkpoint,
 )
-from policy.nets import n_params, query_rotations, rotate
+from vbm.policy.nets import n_params, query_rotations, rotate
 
 TINY = dict(widths=[2, 2, 3, 3], dim=3, crop=9, downsample=2)
 
@@ -174,7 +173,7 @@ def test_policy_predicts_world_poses(tiny_ckpt):
     cfg = pol.cfg
     ex = build(cfg, exported=True)
     ex.load_state_dict(torch.load(tiny_ckpt, weights_only=False)["exported"])
-    from policy.model import scene_tensor
+    from vbm.policy.model import scene_tensor
 
     om = _ortho()
     scene = scene_tensor(om.rgb[None], om.height[None], cfg.workspace)
@@ -193,7 +192,7 @@ def test_policy_predicts_world_poses(tiny_ckpt):
 
 def test_inference_does_not_import_e2cnn(tiny_ckpt):
     code = (
-        "import sys, numpy as np; from policy.model import Stage1Policy; from mapping.orthomap import OrthoMap;"
+        "import sys, numpy as np; from vbm.policy.model import Stage1Policy; from vbm.mapping.orthomap import OrthoMap;"
         f"p = Stage1Policy.load({str(tiny_ckpt)!r});"
         "p.predict(OrthoMap(np.zeros((160, 160, 3), np.uint8), np.zeros((160, 160), np.float32)), (0, 0, 0));"
         "assert 'e2cnn' not in sys.modules, 'e2cnn imported'"
@@ -243,7 +242,7 @@ def test_config_validation():
 
 
 def test_fft_correlation_equals_direct_conv():
-    from policy.nets import correlate
+    from vbm.policy.nets import correlate
 
     g = torch.Generator().manual_seed(3)
     phi, kern = torch.randn(2, 3, 20, 24, generator=g), torch.randn(2, 4, 3, 7, 7, generator=g)

@@ -6,17 +6,16 @@ import sys
 
 import numpy as np
 import torch
-
-from mapping.orthomap import OrthoMap
-from mapping.workspace import DEFAULT_WORKSPACE
-from policy.model import SHIPPED, Stage1Policy, forward_full
+from vbm.mapping.orthomap import OrthoMap
+from vbm.mapping.workspace import DEFAULT_WORKSPACE
+from vbm.policy.model import SHIPPED, Stage1Policy, forward_full
 
 
 def test_shipped_checkpoint_is_small_and_loads_without_e2cnn():
     assert SHIPPED.exists(), f"{SHIPPED} missing"
     assert SHIPPED.stat().st_size < 5e6
     code = (
-        "import sys; from policy.model import Stage1Policy; p = Stage1Policy.load();"
+        "import sys; from vbm.policy.model import Stage1Policy; p = Stage1Policy.load();"
         "assert p.cfg.arch == 'equivariant' and 'e2cnn' not in sys.modules"
     )
     subprocess.run([sys.executable, "-c", code], check=True)

@@ -2,12 +2,11 @@ import math
 
 import numpy as np
 import pytest
-
-from mapping.workspace import DEFAULT_WORKSPACE as WS
-from sim import robot as R
-from sim.config import SceneConfig
-from sim.geometry import rects_overlap
-from sim.scene import SceneError, footprint_collides, sample_scene
+from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
+from vbm.sim import robot as R
+from vbm.sim.config import SceneConfig
+from vbm.sim.geometry import rects_overlap
+from vbm.sim.scene import SceneError, footprint_collides, sample_scene
 
 
 def test_scenes_are_deterministic_and_valid():
@@ -41,8 +40,8 @@ def test_too_many_obstacles_is_a_scene_error():
 
 
 def test_ortho_fast_matches_rays_and_shows_robot(world):
-    from sim.ortho import render_ortho
-    from sim.world import COLOUR_CUBE
+    from vbm.sim.ortho import render_ortho
+    from vbm.sim.world import COLOUR_CUBE
 
     for seed in (0, 3):
         sc = sample_scene(SceneConfig(), seed)

@@ -4,17 +4,16 @@ import numpy as np
 import pytest
 import torch
 from typer.testing import CliRunner
-
-from mapping.workspace import DEFAULT_WORKSPACE as WS
-from policy.candidates import BLOCK, refine, select_candidates
-from sim.config import SceneConfig
-from sim.oracle import a_valid
-from sim.scene import sample_scene
+from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
+from vbm.policy.candidates import BLOCK, refine, select_candidates
+from vbm.sim.config import SceneConfig
+from vbm.sim.oracle import a_valid
+from vbm.sim.scene import sample_scene
 
 
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
-    from sim.datagen import generate
+    from vbm.sim.datagen import generate
 
     out = tmp_path_factory.mktemp("s2data")
     generate(out, scenes=6, seed=300, cfg=SceneConfig(), workers=1, shard_size=3, progress=False)
@@ -37,9 +36,9 @@ def test_candidates_thinning_and_refine():
 
 
 def test_hybrid_matches_nbs_on_true_candidates(world):
-    from policy.hybrid import occupancy_from_ortho, select_hybrid
-    from sim.navigation import cost_to_all
-    from sim.ortho import render_ortho
+    from vbm.policy.hybrid import occupancy_from_ortho, select_hybrid
+    from vbm.sim.navigation import cost_to_all
+    from vbm.sim.ortho import render_ortho
 
     for seed in (1, 5, 9):
         sc = sample_scene(SceneConfig(), seed)
@@ -56,7 +55,7 @@ def test_hybrid_matches_nbs_on_true_candidates(world):
 
 
 def test_gnn_is_permutation_equivariant():
-    from policy.gnn import Stage2Net, image_features, node_features
+    from vbm.policy.gnn import Stage2Net, image_features, node_features
 
     torch.manual_seed(0)
     net = Stage2Net().eval()
@@ -74,7 +73,7 @@ def test_gnn_is_permutation_equivariant():
 
 
 def test_advantages():
-    from policy.stage2_train import EPS, advantage
+    from vbm.policy.stage2_train import EPS, advantage
 
     assert advantage(1.0, 2.0, "paper") == pytest.approx(np.log1p(EPS))  # never below log(1 + eps)
     assert advantage(2.0, 1.0, "paper") == pytest.approx(np.log(2.0))
@@ -85,8 +84,8 @@ def test_advantages():
 
 
 def test_reinforce_learns_on_a_few_scenes(tiny_data):
-    from policy.stage2_cli import _episodes
-    from policy.stage2_train import evaluate, train
+    from vbm.policy.stage2_cli import _episodes
+    from vbm.policy.stage2_train import evaluate, train
 
     torch.set_num_threads(1)
     eps = _episodes(tiny_data, 6, "oracle", progress=False)
@@ -100,9 +99,8 @@ def test_reinforce_learns_on_a_few_scenes(tiny_data):
 
 def test_cli_train_and_plan_end_to_end(tiny_data, tmp_path):
     import typer
-
-    from execution.eval_cli import app as eval_app
-    from policy.stage2_cli import register_train
+    from vbm.execution.eval_cli import app as eval_app
+    from vbm.policy.stage2_cli import register_train
 
     train_app = typer.Typer()
     register_train(train_app)
@@ -160,8 +158,8 @@ def test_cli_train_and_plan_end_to_end(tiny_data, tmp_path):
 
 
 def test_planner_bad_input(tmp_path):
-    from policy.evaluate_plan import OracleStage1
-    from policy.plan import PlanError, Planner
+    from vbm.policy.evaluate_plan import OracleStage1
+    from vbm.policy.plan import PlanError, Planner
 
     with pytest.raises(PlanError, match="selector"):
         Planner(stage1=OracleStage1(), selector="magic")

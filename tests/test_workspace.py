@@ -1,9 +1,8 @@
 import numpy as np
 import pytest
 from pydantic import ValidationError
-
-from mapping.workspace import DEFAULT_WORKSPACE as WS
-from mapping.workspace import Workspace
+from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
+from vbm.mapping.workspace import Workspace
 
 
 def test_defaults():
