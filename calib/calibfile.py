@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
 from vbm.mapping.camera import CameraError, Intrinsics
 
 FORMAT = "vbm-calib/1"

@@ -108,6 +108,7 @@ def overlay_plot(path: Path, views, before: dict, after: dict, ws, title: str = 
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     from vbm.mapping.fusion import backproject
 
     fig, axes = plt.subplots(1, 2, figsize=(13, 6.5), sharex=True, sharey=True)

@@ -30,6 +30,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from vbm.mapping.fusion import backproject
 
 log = logging.getLogger(__name__)

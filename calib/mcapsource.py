@@ -11,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+
 from vbm.mapping.average import AveragedView, ViewAverager
 from vbm.mapping.camera import CameraError, Intrinsics, RGBDFrame
 

@@ -18,6 +18,7 @@ from typing import Annotated
 
 import numpy as np
 import typer
+
 from vbm.execution.messages import ACCEPTED, Goal, Status
 from vbm.execution.testing import session_pair
 from vbm.execution.transport import PlannerLink, RobotLink
@@ -94,7 +95,7 @@ def main(
     json_out: Annotated[Path | None, typer.Option("--json")] = None,
 ) -> None:
     """Median goal -> ack latency over zenoh on loopback (echo robot and simulated robot)."""
-    from vbm.sim.cli import machine
+    from vbm.mapping.cli_common import machine
 
     out = {"goals": goals, "echo": bench_echo(goals), "sim": bench_sim(goals), "machine": machine()}
     for name in ("echo", "sim"):

@@ -20,6 +20,7 @@ import threading
 import time
 
 import numpy as np
+
 from vbm.execution.keys import Keys
 
 MAGIC = b"VBMF"

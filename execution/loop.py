@@ -23,6 +23,7 @@ import dataclasses
 import time
 
 import numpy as np
+
 from vbm.execution.messages import SUCCEEDED, Goal
 from vbm.execution.pipeline import MapSource, PlanInputs, Planner, pose_tuple
 from vbm.execution.settings import RunSettings

@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import numpy as np
+
 from vbm.mapping.orthomap import OrthoMap
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 
@@ -174,7 +175,7 @@ class NbsTruthPlanner:
         self._lock = threading.Lock()  # the plan queryable may call in from a zenoh thread
 
     def plan(self, inputs: PlanInputs, n: int) -> Plan:
-        from vbm.sim.geometry import wrap_angle
+        from vbm.mapping.geometry import wrap_angle
         from vbm.sim.irm import load_irm
         from vbm.sim.navigation import nav_graph
         from vbm.sim.oracle import a_valid

@@ -31,7 +31,7 @@ def robot(
     from vbm.execution.settings import load_file
     from vbm.execution.simrobot import SimRobotServer
     from vbm.execution.zconfig import SessionError, open_session
-    from vbm.sim.config import ConfigError
+    from vbm.mapping.config import ConfigError
 
     if not sim:
         typer.echo(

@@ -56,6 +56,7 @@ def save_plot(path: Path, frames: list, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
+
     from vbm.sim.plots import draw_scene
 
     frames = frames[:6]
@@ -117,7 +118,7 @@ def run(
     from vbm.execution.transport import PlannerLink
     from vbm.execution.zconfig import SessionError, free_port, open_session
     from vbm.logs.recorder import McapRecorder
-    from vbm.sim.config import ConfigError
+    from vbm.mapping.config import ConfigError
     from vbm.sim.scene import SceneError
 
     if robot not in ("embedded", "external"):
@@ -191,7 +192,7 @@ def run(
     summary = summarise(records, the_planner.label, source.label)
     summary.update(seed=seed, wall_s=time.perf_counter() - t_start, robot=robot, endpoint=zs.endpoint)
     summary["stopped"] = stopped
-    from vbm.sim.cli import machine
+    from vbm.mapping.cli_common import machine
 
     summary["machine"] = machine()
     typer.echo(_table(summary))

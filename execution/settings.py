@@ -16,8 +16,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field
+
 from vbm.execution.zconfig import ZenohSettings
-from vbm.sim.config import SceneConfig, load_config, read_yaml_mapping
+from vbm.mapping.config import load_config, read_yaml_mapping
+from vbm.sim.config import SceneConfig
 
 
 class RunSettings(BaseModel):

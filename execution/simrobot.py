@@ -27,6 +27,7 @@ import threading
 import time
 
 import numpy as np
+
 from vbm.execution.keys import Keys
 from vbm.execution.messages import (
     ACCEPTED,

@@ -5,10 +5,11 @@ of :data:`execution.messages.REASONS`.
 
 * :func:`check_basic`: finite coordinates and the whole base footprint inside the workspace.
 * :func:`check_on_map`: no map cell under the footprint is taller than ``obstacle_height`` (cells the
-  robot itself covers at its current pose are ignored: the ortho map shows the robot too). Cells are
-  judged at their centres, the same convention as the ground-truth A_valid mask.
-* :func:`check_on_scene`: the footprint does not overlap a box of the simulated scene (the sim robot's
-  own "costmap").
+  robot itself covers at its current pose, :func:`vbm.policy.robot.self_mask`, are ignored: the ortho map
+  shows the robot too). Cells are judged at their centres, the same convention as the ground-truth A_valid
+  mask.
+
+A robot adds its own check on what it knows (the simulated robot: its scene's boxes).
 """
 
 from __future__ import annotations
@@ -16,16 +17,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
 from vbm.mapping.orthomap import OBSTACLE_HEIGHT, OrthoMap
 from vbm.mapping.workspace import Workspace
-from vbm.sim import robot as R
-from vbm.sim.geometry import points_in_rect, wrap_angle
-from vbm.sim.oracle import footprint_inside
-from vbm.sim.scene import SceneState, footprint_collides
-
-# the robot as the ortho map shows it (base, wheels, arm at rest), in its base frame, with 5 cm margin:
-# x in [-0.55, 0.76], y in [-0.39, 0.39] m (measured on rendered maps: x -0.504..0.71, y +-0.344)
-SELF_BOX = (0.105, 0.0, 0.655, 0.39)  # (cx, cy, hx, hy) in the base frame
+from vbm.policy.robot import footprint_cells, footprint_inside, self_mask
 
 
 def check_basic(pose, ws: Workspace) -> str | None:
@@ -45,26 +40,6 @@ def check_basic(pose, ws: Workspace) -> str | None:
     return None
 
 
-def _footprint_cells(pose: np.ndarray, ws: Workspace) -> np.ndarray:
-    """(H, W) bool: cell centres under the footprint at ``pose``."""
-    xy = ws.cell_centres()
-    inside = np.zeros(ws.shape, dtype=bool)
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    for cx, cy, hx, hy in R.FOOTPRINT_PARTS:
-        rect = np.array([pose[0] + c * cx - s * cy, pose[1] + s * cx + c * cy, pose[2], hx, hy])
-        inside |= points_in_rect(xy, rect)
-    return inside
-
-
-def self_mask(robot_pose, ws: Workspace) -> np.ndarray:
-    """(H, W) bool: cells the robot covers in the ortho map at ``robot_pose`` (see :data:`SELF_BOX`)."""
-    x, y, yaw = (float(v) for v in robot_pose)
-    c, s = math.cos(yaw), math.sin(yaw)
-    cx, cy, hx, hy = SELF_BOX
-    rect = np.array([x + c * cx - s * cy, y + s * cx + c * cy, yaw, hx, hy])
-    return points_in_rect(ws.cell_centres(), rect)
-
-
 def check_on_map(
     pose, om: OrthoMap, robot_pose=None, obstacle_height: float = OBSTACLE_HEIGHT, unknown_is_obstacle: bool = True
 ) -> str | None:
@@ -74,7 +49,7 @@ def check_on_map(
     if basic:
         return basic
     p = np.array([float(v) for v in pose])
-    under = _footprint_cells(p, ws)
+    under = footprint_cells(p, ws)
     if robot_pose is not None:
         under &= ~self_mask(robot_pose, ws)
     blocked = under & (om.height > obstacle_height)
@@ -86,15 +61,4 @@ def check_on_map(
             f"in_collision: {int(blocked.sum())} map cells under the footprint are obstacles "
             f"(e.g. row {v} col {u}, height {om.height[v, u]:.2f} m)"
         )
-    return None
-
-
-def check_on_scene(pose, scene: SceneState, ws: Workspace) -> str | None:
-    """Footprint of ``pose`` inside the workspace and clear of every box of ``scene``."""
-    basic = check_basic(pose, ws)
-    if basic:
-        return basic
-    p = np.array([float(v) for v in pose])
-    if bool(footprint_collides(p, scene.box_rects)):
-        return f"in_collision: footprint at ({p[0]:.3f}, {p[1]:.3f}, {wrap_angle(p[2]):.3f}) overlaps a box"
     return None

@@ -25,6 +25,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from vbm.mapping.camera import CameraError, Intrinsics, RGBDFrame, check_frame
 
 log = logging.getLogger(__name__)

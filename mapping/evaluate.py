@@ -13,6 +13,7 @@ Metrics (``occ`` = height above ``occ_threshold``):
 from __future__ import annotations
 
 import numpy as np
+
 from vbm.mapping.orthomap import OrthoMap
 
 OCC_THRESHOLD = 0.05  # m

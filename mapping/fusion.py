@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from vbm.mapping.camera import Intrinsics
 
 
@@ -193,6 +194,7 @@ def fuse_views(views, extrinsics: dict[str, np.ndarray], ws=None, params: Fusion
     """
     import open3d as o3d
     import open3d.core as o3c
+
     from vbm.mapping.workspace import DEFAULT_WORKSPACE
 
     ws = ws or DEFAULT_WORKSPACE

@@ -16,6 +16,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from vbm.mapping.average import AveragedView, AverageParams, average_source
 from vbm.mapping.fusion import FusionParams, fuse_views
 from vbm.mapping.orthomap import OrthoMap

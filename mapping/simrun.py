@@ -10,6 +10,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from vbm.mapping.average import AveragedView, AverageParams, average_source
 
 

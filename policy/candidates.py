@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 
 THRESHOLD = 0.5

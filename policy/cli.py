@@ -12,7 +12,8 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from vbm.sim.cli import fail, friendly, machine, write_json
+
+from vbm.mapping.cli_common import fail, friendly, machine, write_json
 
 train_app = typer.Typer(
     add_completion=False,
@@ -75,6 +76,7 @@ def train_stage1(
     Example: vbm-train stage1 --data data/train15k --arch equivariant --out out/stage1.pt --epochs 3
     """
     import torch
+
     from vbm.policy import data as D
     from vbm.policy.model import Stage1Config
     from vbm.policy.train import train
@@ -135,6 +137,7 @@ def stage1_eval(
     Example: vbm-eval stage1 --scenes 50 --seed 100000 --json out/stage1.json --plot out/stage1.png
     """
     import torch
+
     from vbm.policy.evaluate import evaluate, folder_samples, format_table, fresh_samples, save_plot
     from vbm.policy.model import SHIPPED, Stage1Policy
 
@@ -193,6 +196,7 @@ def stage1_samples(
     --plot out/samples.png
     """
     import torch
+
     from vbm.policy.evaluate import fresh_samples
     from vbm.policy.sample_study import StudyConfig, format_table, run_study, save_plot
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
 from vbm.mapping.workspace import Workspace
 
 
@@ -71,6 +72,7 @@ def check_grid(folder: Path, ws: Workspace) -> None:
 def load(folder: Path, cfg, limit: int | None = None, progress: bool = True) -> Stage1Data:
     """Read shards (in seed order) into a :class:`Stage1Data` at the resolution of ``cfg`` (a Stage1Config)."""
     from tqdm import tqdm
+
     from vbm.policy.model import pool, scene_tensor
 
     ws = cfg.workspace

@@ -14,6 +14,7 @@ import warnings
 
 import torch
 from torch import nn
+
 from vbm.policy.nets import UNet
 
 warnings.filterwarnings("ignore", message="indexing with dtype torch.uint8", category=UserWarning)

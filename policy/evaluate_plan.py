@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
 from vbm.policy.stage2_train import is_success
 from vbm.sim.config import SceneConfig
 
@@ -51,7 +52,8 @@ def evaluate_plan(
 ) -> tuple[dict, list[dict], list]:
     """Returns (summary, per-scene records, up to ``keep`` scenes' plot data)."""
     from tqdm import tqdm
-    from vbm.policy.plan import Planner
+
+    from vbm.policy.plan import Policy
     from vbm.sim.baselines import fbp, nbs, pbs
     from vbm.sim.evaluate import _stats, prepare_scene
     from vbm.sim.ortho import render_ortho
@@ -65,10 +67,10 @@ def evaluate_plan(
     oracle = isinstance(stage1, OracleStage1)
     planners = {}
     if "vbm" in methods:
-        planners["vbm"] = Planner(stage1=stage1, stage2_path=stage2_path, selector="gnn")
+        planners["vbm"] = Policy(stage1=stage1, stage2_path=stage2_path, selector="gnn")
     if "vbm-hybrid" in methods:
         s1 = planners["vbm"].stage1 if stage1 is None and "vbm" in planners else stage1
-        planners["vbm-hybrid"] = Planner(stage1=s1, selector="hybrid")
+        planners["vbm-hybrid"] = Policy(stage1=s1, selector="hybrid")
     records, plots = [], []
     excluded = {"no_valid_pose": 0, "no_reachable_pose": 0}
     with SimWorld() as world:

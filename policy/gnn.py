@@ -23,6 +23,7 @@ import math
 import numpy as np
 import torch
 from torch import nn
+
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 
 NODE_DIM = 8
@@ -130,11 +131,25 @@ def image_features(
     return np.stack([np.asarray(height, np.float32) / ws.z_max, blob.astype(np.float32)])
 
 
-def load_encoder_weights(net: Stage2Net, path) -> None:
-    """Initialise the costmap encoder from a local state-dict file (no downloads)."""
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    missing, unexpected = net.encoder.load_state_dict(state, strict=False)
-    if len(missing) == len(list(net.encoder.state_dict())):
-        raise ValueError(
-            f"{path}: no encoder weights matched (expected keys like {next(iter(net.encoder.state_dict()))})"
-        )
+CHECKPOINT_KIND = "vbm-stage2-gnn"
+
+
+def save_checkpoint(path, net: Stage2Net, meta: dict) -> None:
+    """Write a stage-2 checkpoint: ``{"kind", "state_dict", "meta"}`` (meta: how it was trained)."""
+    from pathlib import Path
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"kind": CHECKPOINT_KIND, "state_dict": net.state_dict(), "meta": meta}, path)
+
+
+def load_checkpoint(path) -> tuple[Stage2Net, dict]:
+    """Read a stage-2 checkpoint (:func:`save_checkpoint`) -> (network in eval mode, meta)."""
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(ck, dict) or ck.get("kind") != CHECKPOINT_KIND:
+        kind = ck.get("kind") if isinstance(ck, dict) else type(ck).__name__
+        raise ValueError(f"{path} is not a stage-2 GNN checkpoint (found {kind!r})")
+    net = Stage2Net()
+    net.load_state_dict(ck["state_dict"])
+    net.eval()
+    return net, ck["meta"]

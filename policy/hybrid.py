@@ -4,52 +4,31 @@ No learning and no object state: the costmap comes from the ortho height image a
 
 * Occupied: known cells higher than ``OBSTACLE_HEIGHT`` (0.10 m), and unknown cells (conservative).
 * The robot sees itself in the map: cells under its own footprint at the current pose and under its arm
-  at rest (which overhangs the front bumper by 0.26 m), grown by ``SELF_MARGIN``, are cleared.
-* Then as for the simulator's planner (:mod:`sim.navigation`): inflate by the inscribed radius, one
+  at rest (which overhangs the front bumper by 0.26 m), grown by ``SELF_MARGIN`` (0.15 m), are cleared
+  (:func:`vbm.policy.robot.own_cells`).
+* Then the planner's navigation cost (:mod:`vbm.policy.navigation`): inflate by the inscribed radius, one
   8-connected Dijkstra pass from the robot's cell, and the cheapest candidate wins (ties: smaller turn).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from vbm.mapping.orthomap import OBSTACLE_HEIGHT, OrthoMap
-from vbm.sim import robot as R
-from vbm.sim.geometry import wrap_angle
-from vbm.sim.navigation import NavGraph, costmap_from_occupancy
 
-SELF_MARGIN = 0.15  # m
+from vbm.mapping.geometry import wrap_angle
+from vbm.mapping.orthomap import OBSTACLE_HEIGHT, OrthoMap
+from vbm.policy.navigation import NavGraph, costmap_from_occupancy
+from vbm.policy.robot import own_cells
 
 
 def occupancy_from_ortho(om: OrthoMap, robot_pose, unknown_is_occupied: bool = True) -> np.ndarray:
-    """(H, W) bool occupancy from the ortho map, with the robot's own cells cleared."""
-    ws = om.workspace
+    """(H, W) bool occupancy from the ortho map, with the robot's own cells
+    (:func:`vbm.policy.robot.own_cells`) cleared."""
     occ = om.height > OBSTACLE_HEIGHT
     if unknown_is_occupied:
         occ |= ~om.known
     else:
         occ &= om.known
-    # cells covered by the robot's footprint grown by SELF_MARGIN belong to the robot, not to the room
-    xy = ws.cell_centres()
-    cells = np.concatenate([xy, np.zeros((*ws.shape, 1)), np.full((*ws.shape, 2), ws.pixel / 2)], axis=-1)
-    reach = 0.8 + SELF_MARGIN + ws.pixel  # farthest robot part from the base centre
-    near = np.hypot(xy[..., 0] - robot_pose[0], xy[..., 1] - robot_pose[1]) < reach
-    own = np.zeros(ws.shape, bool)
-    if near.any():
-        own[near] = _own_cells(cells[near], robot_pose)
-    return occ & ~own
-
-
-def _own_cells(cells: np.ndarray, robot_pose) -> np.ndarray:
-    """(N, 5) cell squares -> (N,) bool: the cell overlaps the robot footprint grown by SELF_MARGIN."""
-    from vbm.sim.geometry import rects_overlap
-
-    x, y, yaw = (float(v) for v in robot_pose)
-    c, s = np.cos(yaw), np.sin(yaw)
-    out = np.zeros(len(cells), bool)
-    for cx, cy, hx, hy in (*R.FOOTPRINT_PARTS, R.ARM_REST_PART):
-        rect = np.array([x + c * cx - s * cy, y + s * cx + c * cy, yaw, hx + SELF_MARGIN, hy + SELF_MARGIN])
-        out |= rects_overlap(cells, rect)
-    return out
+    return occ & ~own_cells(robot_pose, om.workspace)
 
 
 def cost_map_from_ortho(om: OrthoMap, robot_pose) -> np.ndarray:

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field, field_validator
+
 from vbm.mapping.orthomap import OrthoMap
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.policy.nets import PlainStage1, Transporter, plain_refine, plain_unet, refined, robot_crop

@@ -1,4 +1,4 @@
-"""The policy as one function: ``plan(ortho_map, robot_pose) -> Plan``.
+"""The policy as one function: ``plan(ortho_map, robot_pose) -> Decision``.
 
 Stage 1 (the shipped equivariant Transporter by default) proposes a (K, H, W) feasibility map; candidates
 are thresholded and thinned (:mod:`policy.candidates`); stage 2 chooses one:
@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
 from vbm.mapping.orthomap import OrthoMap
 
 SHIPPED_STAGE2 = Path(__file__).parent / "models" / "stage2_gnn.pt"
@@ -26,7 +27,7 @@ class PlanError(ValueError):
 
 
 @dataclass
-class Plan:
+class Decision:
     """A planning decision.
 
     Attributes:
@@ -52,7 +53,7 @@ class Plan:
     ranking_scores: np.ndarray | None = None  # (M,) GNN likelihood (higher better) or map cost in m (lower better)
 
 
-class Planner:
+class Policy:
     """Holds the loaded models; :meth:`plan` is pure given its inputs (deterministic)."""
 
     def __init__(
@@ -74,18 +75,19 @@ class Planner:
         self.stage1 = stage1
         self.stage2 = None
         if selector == "gnn":
-            from vbm.policy import stage2_train
+            from vbm.policy.gnn import load_checkpoint
 
             path = Path(stage2_path) if stage2_path else SHIPPED_STAGE2
             if not path.exists():
                 raise PlanError(
                     f"no stage-2 checkpoint at {path}; train one (vbm-train stage2) or use --selector hybrid"
                 )
-            self.stage2, self.stage2_meta = stage2_train.load(path)
+            self.stage2, self.stage2_meta = load_checkpoint(path)
 
-    def plan(self, ortho: OrthoMap, robot_pose, keep_map: bool = False, rank: int = 1) -> Plan:
+    def plan(self, ortho: OrthoMap, robot_pose, keep_map: bool = False, rank: int = 1) -> Decision:
         """Plan one decision; ``rank`` > 1 also returns the next best poses (for re-planning on failure)."""
         import torch
+
         from vbm.policy.candidates import refine, select_candidates
         from vbm.policy.gnn import image_features, node_features
         from vbm.policy.hybrid import select_hybrid
@@ -103,7 +105,7 @@ class Planner:
         t2 = time.perf_counter()
         empty = np.zeros(0)
         if len(cands) == 0:
-            return Plan(
+            return Decision(
                 None,
                 None,
                 cands.poses,
@@ -136,7 +138,7 @@ class Planner:
             reason = None
         t3 = time.perf_counter()
         pose = None if kvu is None else tuple(float(v) for v in ws.index_to_pose(np.asarray(kvu)))
-        return Plan(
+        return Decision(
             pose,
             None if kvu is None else tuple(int(i) for i in kvu),
             cands.poses,
@@ -155,12 +157,12 @@ def _timings(t0: float, t1: float, t2: float, t3: float) -> dict:
     return {"stage1_s": t1 - t0, "candidates_s": t2 - t1, "stage2_s": t3 - t2, "total_s": t3 - t0}
 
 
-_PLANNERS: dict[tuple, Planner] = {}
+_POLICIES: dict[tuple, Policy] = {}
 
 
-def plan(ortho_map: OrthoMap, robot_pose, selector: str = "gnn") -> Plan:
+def plan(ortho_map: OrthoMap, robot_pose, selector: str = "gnn") -> Decision:
     """Plan with the shipped checkpoints (loaded once per process)."""
     key = (selector,)
-    if key not in _PLANNERS:
-        _PLANNERS[key] = Planner(selector=selector)
-    return _PLANNERS[key].plan(ortho_map, robot_pose)
+    if key not in _POLICIES:
+        _POLICIES[key] = Policy(selector=selector)
+    return _POLICIES[key].plan(ortho_map, robot_pose)

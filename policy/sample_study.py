@@ -15,6 +15,7 @@ import shutil
 from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
+
 from vbm.policy.model import ARCHS, Stage1Config
 
 

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import torch
+
 from vbm.policy.model import read_checkpoint
 
 KEEP = ("format", "config", "exported", "train", "history", "command", "init")

@@ -13,7 +13,8 @@ from typing import Annotated
 
 import numpy as np
 import typer
-from vbm.sim.cli import friendly, machine, write_json
+
+from vbm.mapping.cli_common import friendly, machine, write_json
 
 
 def _stage1(spec: str):
@@ -30,6 +31,7 @@ def _stage1(spec: str):
 def _episodes(data: Path, scenes: int, stage1: str, progress: bool, skip: int = 0) -> list:
     """Episodes from the first ``scenes`` samples (after ``skip``) of a datagen folder."""
     from tqdm import tqdm
+
     from vbm.policy.evaluate_plan import OracleStage1
     from vbm.policy.stage2_train import make_episode
     from vbm.sim.config import SceneConfig
@@ -84,7 +86,9 @@ def register_train(app: typer.Typer) -> None:
         Example: vbm-train stage2 --data data/train15k --out policy/models/stage2_gnn.pt --interactions 20000
         """
         import torch
+
         from vbm.policy import stage2_train as S
+        from vbm.policy.gnn import save_checkpoint
 
         if advantage not in S.ADVANTAGES:
             raise ValueError(f"--advantage must be one of {S.ADVANTAGES}, got {advantage!r}")
@@ -114,7 +118,7 @@ def register_train(app: typer.Typer) -> None:
             "success_last100": float(np.mean(curve[-100:])),
             "val": report,
         }
-        S.save(out, net, meta)
+        save_checkpoint(out, net, meta)
         typer.echo(
             f"wrote {out}: {interactions} interactions in {t2 - t1:.0f} s; held-out greedy success "
             f"{100 * report['success_rate']:.1f} %, valid {100 * report['valid_rate']:.1f} %, "
@@ -181,6 +185,7 @@ def register(app: typer.Typer) -> None:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
         import torch
+
         from vbm.policy import stage2_train as S
 
         torch.set_num_threads(1)

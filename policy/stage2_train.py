@@ -22,9 +22,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
+
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.policy.candidates import select_candidates
 
@@ -56,13 +56,13 @@ def is_success(valid: bool, cost: float, nbs_cost: float) -> bool:
 
 def make_episode(sample, prob: np.ndarray, ws: Workspace = DEFAULT_WORKSPACE) -> Episode | None:
     """Candidates + rewards for one datagen :class:`sim.datagen.Sample` and a (K, H, W) stage-1 map."""
+    from vbm.mapping.geometry import world_to_body
     from vbm.policy.candidates import refine
     from vbm.policy.gnn import image_features, node_features
-    from vbm.sim.geometry import world_to_body
-    from vbm.sim.irm import load_irm
+    from vbm.policy.robot import footprint_collides, footprint_inside
+    from vbm.sim.irm import irm_for
     from vbm.sim.navigation import cost_to_all
-    from vbm.sim.oracle import footprint_inside
-    from vbm.sim.scene import SceneState, footprint_collides
+    from vbm.sim.scene import SceneState
 
     scene = SceneState.from_dict(sample.scene)
     cands = select_candidates(prob, ws)
@@ -72,7 +72,7 @@ def make_episode(sample, prob: np.ndarray, ws: Workspace = DEFAULT_WORKSPACE) ->
     kvu = np.stack([refine(cands, i, robot[:2], ws) for i in range(len(cands))])
     poses = ws.index_to_pose(kvu)
     free = footprint_inside(poses, ws) & ~footprint_collides(poses, scene.box_rects)
-    ik = load_irm(scene.grasp_height).lookup(world_to_body(poses, np.array(scene.cube[:2])))
+    ik = irm_for(scene.grasp_height).lookup(world_to_body(poses, np.array(scene.cube[:2])))
     dist = cost_to_all(scene, ws)
     cost = dist[kvu[:, 1], kvu[:, 2]]
     reward = free.astype(float) + ik.astype(float) - np.minimum(cost, COST_CAP)
@@ -109,6 +109,7 @@ def train(
     interaction success flags (1 if the sampled choice would count as a success)."""
     import torch
     from tqdm import tqdm
+
     from vbm.policy.gnn import Stage2Net
 
     torch.manual_seed(seed)
@@ -164,25 +165,3 @@ def evaluate(net, episodes: list[Episode]) -> dict:
         "cost_ratio_median": float(np.median(ratio)) if ratio else None,
         "episodes": len(episodes),
     }
-
-
-def save(path: Path, net, meta: dict) -> None:
-    import torch
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"kind": "vbm-stage2-gnn", "state_dict": net.state_dict(), "meta": meta}, path)
-
-
-def load(path: Path):
-    import torch
-    from vbm.policy.gnn import Stage2Net
-
-    ck = torch.load(path, map_location="cpu", weights_only=False)
-    if not isinstance(ck, dict) or ck.get("kind") != "vbm-stage2-gnn":
-        kind = ck.get("kind") if isinstance(ck, dict) else type(ck).__name__
-        raise ValueError(f"{path} is not a stage-2 GNN checkpoint (found {kind!r})")
-    net = Stage2Net()
-    net.load_state_dict(ck["state_dict"])
-    net.eval()
-    return net, ck["meta"]

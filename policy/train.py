@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+
 from vbm.policy.data import Stage1Data
 from vbm.policy.model import Stage1Config, Stage1Error, build, forward_full, read_checkpoint, save_checkpoint
 from vbm.policy.nets import n_params

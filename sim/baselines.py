@@ -16,11 +16,13 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from vbm.mapping.geometry import wrap_angle
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
-from vbm.sim import robot as R
-from vbm.sim.geometry import wrap_angle
-from vbm.sim.irm import IRM
-from vbm.sim.navigation import NavGraph, nav_graph
+from vbm.policy.irm import IRM
+from vbm.policy.navigation import NavGraph
+from vbm.policy.robot import FOOTPRINT_PARTS
+from vbm.sim.navigation import nav_graph
 from vbm.sim.oracle import a_valid
 from vbm.sim.scene import SceneState
 
@@ -53,7 +55,7 @@ def fbp_poses(scene: SceneState) -> np.ndarray:
     """(14, 3) fixed poses (x, y, yaw) around the table, each facing the table centre line."""
     t = scene.table
     hx, hy = t.lx / 2, t.ly / 2
-    stand = R.FOOTPRINT_PARTS[0][2] + FBP_GAP
+    stand = FOOTPRINT_PARTS[0][2] + FBP_GAP
     local = []
     for ox in FBP_LONG:
         local.append((ox, hy + stand, -math.pi / 2))  # +y side, facing -y

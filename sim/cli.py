@@ -2,16 +2,16 @@
 
 from __future__ import annotations
 
-import functools
-import json
-import platform
 import sys
 import time
 from pathlib import Path
 from typing import Annotated
 
 import typer
-from vbm.sim.config import ConfigError, SceneConfig, load_config, read_yaml_mapping
+
+from vbm.mapping.cli_common import friendly, machine, write_json
+from vbm.mapping.config import load_config, read_yaml_mapping
+from vbm.sim.config import SceneConfig
 
 eval_app = typer.Typer(
     add_completion=False,
@@ -26,44 +26,10 @@ ConfigOpt = Annotated[
 ]
 
 
-def fail(msg: str, code: int = 2) -> None:
-    typer.echo(f"error: {msg}", err=True)
-    raise typer.Exit(code)
-
-
-def friendly(fn, extra_errors: tuple[type[BaseException], ...] = ()):
-    """Turn known user errors into one-line messages and exit code 2 instead of tracebacks."""
-
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        from vbm.sim.scene import SceneError
-
-        try:
-            return fn(*args, **kwargs)
-        except (ConfigError, SceneError, FileNotFoundError, ValueError, *extra_errors) as exc:
-            fail(str(exc))
-
-    return wrapper
-
-
 def scene_config(path: Path | None) -> SceneConfig:
     if path is None:
         return SceneConfig()
     return load_config(SceneConfig, read_yaml_mapping(path, "SceneConfig fields"))
-
-
-def machine() -> str:
-    import os
-
-    return f"{platform.machine()} {os.cpu_count()} cores, Python {platform.python_version()}"
-
-
-def write_json(path: Path | None, data: dict) -> None:
-    if path is None:
-        return
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=1, default=float))
-    typer.echo(f"wrote {path}")
 
 
 @eval_app.command("baselines")
@@ -191,15 +157,16 @@ def irm_cmd(
     table_height: Annotated[float, typer.Option(help="table top height, m")] = 0.6,
     cube_size: Annotated[float, typer.Option(help="cube edge, m")] = 0.075,
     res: Annotated[float, typer.Option(min=0.002, help="grid step of the base-frame map, m")] = 0.01,
-    out: Annotated[Path | None, typer.Option(help="file to write (default: the cache in sim/data/)")] = None,
+    out: Annotated[Path | None, typer.Option(help="file to write (default: the shipped set in policy/data/)")] = None,
     force: Annotated[bool, typer.Option(help="recompute even if cached")] = False,
     quiet: bool = False,
 ) -> None:
-    """Compute the robot's inverse reachability map for a top-down grasp and cache it in sim/data/.
+    """Compute the robot's inverse reachability map for a top-down grasp and add it to the shipped set in policy/data/.
 
     Example: vbm-irm --table-height 0.6 --force
     """
-    from vbm.sim.irm import compute_irm, irm_path, save_irm
+    from vbm.policy.irm import irm_path
+    from vbm.sim.irm import compute_irm, save_computed
 
     h = table_height + cube_size / 2
     path = out if out is not None else irm_path(h)
@@ -207,7 +174,7 @@ def irm_cmd(
         typer.echo(f"{path} exists (use --force to recompute)")
         return
     irm, info = compute_irm(h, res=res, progress=not quiet)
-    save_irm(irm, path, info)
+    save_computed(irm, path, info)
     typer.echo(f"wrote {path}: {info['reachable']} of {info['points']} points reachable, {info['time_s']:.1f} s")
 
 

@@ -1,19 +1,16 @@
 """Typed, validated configuration of the simulated world (defaults in code).
 
 All lengths in metres, angles in degrees in the config (radians inside the code).
-Bad values raise :class:`ConfigError` with a one-line message that names the field.
+Bad values raise :class:`vbm.mapping.config.ConfigError` (through :func:`vbm.mapping.config.load_config`).
 """
 
 from __future__ import annotations
 
 import math
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
-
-
-class ConfigError(ValueError):
-    """A configuration value is invalid; the message is one line and names the field."""
 
 
 class SceneConfig(BaseModel):
@@ -72,37 +69,3 @@ class SceneConfig(BaseModel):
                 f"(table + obstacles would cover {need:.1f} of {ws_area:.1f} m^2; limit 35 %)"
             )
         return self
-
-
-def load_config(cls: type[BaseModel], values: dict | None = None) -> BaseModel:
-    """Build a config, turning pydantic's multi-line report into a one-line :class:`ConfigError`."""
-    try:
-        return cls(**(values or {}))
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        field = ".".join(str(p) for p in err.get("loc", ()))
-        msg = err.get("msg", "invalid value").removeprefix("Value error, ")
-        where = f"{cls.__name__}.{field}" if field else cls.__name__
-        raise ConfigError(f"invalid {where}: {msg}") from None
-
-
-def read_yaml_mapping(path, what: str) -> dict:
-    r"""Read a YAML file that must hold a mapping; errors are one-line :class:`ConfigError`\ s.
-
-    Args:
-        what: what the mapping should hold, for the message (e.g. "SceneConfig fields").
-    """
-    from pathlib import Path
-
-    import yaml
-
-    path = Path(path)
-    if not path.exists():
-        raise ConfigError(f"config file {path} does not exist")
-    try:
-        values = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"config file {path} is not valid YAML: {str(exc).splitlines()[0]}") from None
-    if not isinstance(values, dict):
-        raise ConfigError(f"config file {path} must hold a mapping of {what}")
-    return values

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
 from vbm.mapping.workspace import Workspace
 from vbm.sim.config import SceneConfig
 
@@ -67,7 +68,8 @@ class _Worker:
 
 def make_sample(world, cfg: SceneConfig, seed: int) -> dict:
     """Draw scene ``seed``, load it into ``world`` and compute every label (arrays unpacked)."""
-    from vbm.sim.navigation import NavGraph, cost_to_all, costmap_from_occupancy, occupancy
+    from vbm.policy.navigation import NavGraph, costmap_from_occupancy
+    from vbm.sim.navigation import cost_to_all, occupancy
     from vbm.sim.oracle import a_valid
     from vbm.sim.ortho import render_ortho
     from vbm.sim.scene import sample_scene

@@ -7,6 +7,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+
 from vbm.sim.config import SceneConfig
 
 METHODS = ("fbp", "pbs", "nbs")
@@ -34,7 +35,7 @@ class Truth:
 def prepare_scene(world, cfg: SceneConfig, seed: int) -> Truth | str:
     """Draw scene ``seed``, load it into ``world`` and compute its ground truth; a scene without a valid
     (or without a reachable valid) pose gives the reason ``"no_valid_pose"`` / ``"no_reachable_pose"``."""
-    from vbm.sim.irm import load_irm
+    from vbm.sim.irm import irm_for
     from vbm.sim.navigation import nav_graph
     from vbm.sim.oracle import a_valid
     from vbm.sim.scene import sample_scene
@@ -42,7 +43,7 @@ def prepare_scene(world, cfg: SceneConfig, seed: int) -> Truth | str:
     ws = cfg.workspace
     sc = sample_scene(cfg, seed)
     world.load(sc)
-    irm = load_irm(sc.grasp_height)
+    irm = irm_for(sc.grasp_height)
     mask = a_valid(sc, ws, irm)
     if not mask.any():
         return "no_valid_pose"
@@ -69,6 +70,7 @@ def evaluate_baselines(
         (summary dict as written by ``--json``, per-scene records).
     """
     from tqdm import tqdm
+
     from vbm.sim.baselines import fbp, nbs, pbs
     from vbm.sim.world import SimWorld
 
@@ -176,7 +178,8 @@ def evaluate_oracle(
     the cube (mostly invalid), so both kinds of error are measured.
     """
     from tqdm import tqdm
-    from vbm.sim.irm import load_irm
+
+    from vbm.sim.irm import irm_for
     from vbm.sim.oracle import a_valid
     from vbm.sim.scene import sample_scene
     from vbm.sim.world import SimWorld
@@ -191,7 +194,7 @@ def evaluate_oracle(
         for s in tqdm(range(seed, seed + scenes), desc="oracle", disable=not progress, unit="scene"):
             sc = sample_scene(cfg, s)
             world.load(sc)
-            mask = a_valid(sc, ws, load_irm(sc.grasp_height))
+            mask = a_valid(sc, ws, irm_for(sc.grasp_height))
             pos = np.argwhere(mask)
             picks = []
             if len(pos):

@@ -1,24 +1,16 @@
-"""Navigation cost on the workspace grid: occupancy -> inflated costmap -> 8-connected shortest paths.
+"""Navigation cost on the simulator's true state: box footprints -> occupancy -> the planner's costmap
+and graph (:mod:`vbm.policy.navigation`).
 
 * Occupancy: a cell is occupied if its square overlaps a box footprint (conservative rasterisation).
-* Costmap: free cells whose centre is closer than ``INSCRIBED_RADIUS - pixel`` to an occupied cell centre
-  are lethal (the robot's centre cannot be there: its inscribed circle would overlap a box; one pixel of
-  slack absorbs the rasterisation). Cells outside the grid are not traversable.
-* Paths: 8-connected, edge lengths ``pixel`` and ``pixel * sqrt(2)``, a diagonal step only where both
-  side cells are free (no corner cutting). Path length in metres, orientation ignored.
-* One Dijkstra pass (scipy.sparse.csgraph) gives the cost from the robot to every cell at once;
-  A* (networkx, octile heuristic) gives the same number for one goal at a time (the paper's way).
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
-
 import numpy as np
+
+from vbm.mapping.geometry import rects_overlap
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
-from vbm.sim import robot as R
-from vbm.sim.geometry import rects_overlap
+from vbm.policy.navigation import NavGraph, costmap_from_occupancy
 from vbm.sim.scene import SceneState
 
 
@@ -32,102 +24,6 @@ def occupancy(scene: SceneState, ws: Workspace = DEFAULT_WORKSPACE) -> np.ndarra
     for rect in scene.box_rects:
         occ |= rects_overlap(cells, rect)
     return occ
-
-
-def costmap_from_occupancy(
-    occ: np.ndarray, ws: Workspace = DEFAULT_WORKSPACE, radius: float = R.INSCRIBED_RADIUS
-) -> np.ndarray:
-    """(H, W) bool occupancy -> (H, W) bool traversable (free and at least ``radius - pixel`` from obstacles)."""
-    from scipy.ndimage import distance_transform_edt
-
-    if not occ.any():
-        return np.ones_like(occ, dtype=bool)
-    dist = distance_transform_edt(~occ, sampling=ws.pixel)
-    return dist >= radius - ws.pixel
-
-
-@dataclass
-class NavGraph:
-    """8-connected grid graph of the traversable cells."""
-
-    free: np.ndarray  # (H, W) bool
-    pixel: float
-    matrix: object  # scipy.sparse.csr_matrix (H*W, H*W)
-
-    @staticmethod
-    def build(free: np.ndarray, pixel: float) -> NavGraph:
-        from scipy.sparse import coo_matrix
-
-        H, W = free.shape
-        idx = np.arange(H * W).reshape(H, W)
-        rows, cols, wts = [], [], []
-        for dv, du in ((0, 1), (1, 0), (1, 1), (1, -1)):
-            a = free[max(0, -dv) : H - max(0, dv), max(0, -du) : W - max(0, du)]
-            src = idx[max(0, -dv) : H - max(0, dv), max(0, -du) : W - max(0, du)]
-            dst = idx[max(0, dv) : H + min(0, dv), max(0, du) : W + min(0, du)]
-            b = free[max(0, dv) : H + min(0, dv), max(0, du) : W + min(0, du)]
-            ok = a & b
-            if dv and du:  # diagonal: both side cells must be free
-                side1 = free[max(0, dv) : H + min(0, dv), max(0, -du) : W - max(0, du)]
-                side2 = free[max(0, -dv) : H - max(0, dv), max(0, du) : W + min(0, du)]
-                ok &= side1 & side2
-            w = pixel * (math.sqrt(2.0) if dv and du else 1.0)
-            rows.append(src[ok])
-            cols.append(dst[ok])
-            wts.append(np.full(int(ok.sum()), w))
-        r = np.concatenate(rows)
-        c = np.concatenate(cols)
-        w = np.concatenate(wts)
-        m = coo_matrix(
-            (np.concatenate([w, w]), (np.concatenate([r, c]), np.concatenate([c, r]))), shape=(H * W, H * W)
-        ).tocsr()
-        return NavGraph(free=free, pixel=pixel, matrix=m)
-
-    def dijkstra(self, start_vu: tuple[int, int]) -> np.ndarray:
-        """(H, W) float64 path length in m from ``start_vu`` to every cell (inf where unreachable)."""
-        from scipy.sparse.csgraph import dijkstra
-
-        H, W = self.free.shape
-        v, u = start_vu
-        if not (0 <= v < H and 0 <= u < W) or not self.free[v, u]:
-            return np.full((H, W), np.inf)
-        d = dijkstra(self.matrix, directed=False, indices=v * W + u)
-        return d.reshape(H, W)
-
-    def nx_graph(self):
-        """The same graph as a networkx.Graph (built lazily, for A*)."""
-        if getattr(self, "_nx", None) is None:
-            import networkx as nx
-
-            coo = self.matrix.tocoo()
-            keep = coo.row < coo.col
-            g = nx.Graph()
-            g.add_weighted_edges_from(
-                zip(coo.row[keep].tolist(), coo.col[keep].tolist(), coo.data[keep].tolist(), strict=True)
-            )
-            self._nx = g
-        return self._nx
-
-    def astar(self, start_vu: tuple[int, int], goal_vu: tuple[int, int]) -> float:
-        """A* path length in m (inf if no path), octile-distance heuristic (admissible, consistent)."""
-        import networkx as nx
-
-        H, W = self.free.shape
-        s = start_vu[0] * W + start_vu[1]
-        g = goal_vu[0] * W + goal_vu[1]
-        if not self.free[start_vu] or not self.free[goal_vu]:
-            return math.inf
-        px = self.pixel
-        r2 = math.sqrt(2.0) - 1.0
-
-        def h(a: int, b: int) -> float:
-            dv, du = abs(a // W - b // W), abs(a % W - b % W)
-            return px * (max(dv, du) + r2 * min(dv, du))
-
-        try:
-            return float(nx.astar_path_length(self.nx_graph(), s, g, heuristic=h, weight="weight"))
-        except (nx.NetworkXNoPath, nx.NodeNotFound):
-            return math.inf
 
 
 def nav_graph(scene: SceneState, ws: Workspace = DEFAULT_WORKSPACE) -> NavGraph:

@@ -9,40 +9,13 @@ two are compared by ``tests/test_oracle.py`` and ``vbm-eval oracle``.
 from __future__ import annotations
 
 import numpy as np
+
+from vbm.mapping.geometry import world_to_body
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
-from vbm.sim import robot as R
-from vbm.sim.geometry import world_to_body
-from vbm.sim.irm import IRM, load_irm
-from vbm.sim.scene import SceneState, footprint_collides
-
-_GRIDS: dict[Workspace, np.ndarray] = {}
-
-
-def pose_grid(ws: Workspace = DEFAULT_WORKSPACE) -> np.ndarray:
-    """(K, H, W, 3) float64 world poses (x, y, yaw) of every cell centre and yaw bin (cached, read-only)."""
-    if ws in _GRIDS:
-        return _GRIDS[ws]
-    xy = ws.cell_centres()
-    K = ws.n_rot
-    out = np.empty((K, *ws.shape, 3))
-    out[..., :2] = xy[None]
-    out[..., 2] = ws.yaws[:, None, None]
-    out.flags.writeable = False
-    _GRIDS[ws] = out
-    return out
-
-
-def footprint_inside(poses: np.ndarray, ws: Workspace = DEFAULT_WORKSPACE) -> np.ndarray:
-    """(..., 3) poses -> (...) bool, True where every footprint corner lies inside the workspace bounds."""
-    poses = np.asarray(poses, dtype=np.float64)
-    c, s = np.abs(np.cos(poses[..., 2])), np.abs(np.sin(poses[..., 2]))
-    ok = np.ones(poses.shape[:-1], dtype=bool)
-    for _, _, hx, hy in R.FOOTPRINT_PARTS:
-        ex = c * hx + s * hy
-        ey = s * hx + c * hy
-        ok &= (poses[..., 0] - ex >= ws.x_min) & (poses[..., 0] + ex <= ws.x_max)
-        ok &= (poses[..., 1] - ey >= ws.y_min) & (poses[..., 1] + ey <= ws.y_max)
-    return ok
+from vbm.policy.irm import IRM
+from vbm.policy.robot import footprint_collides, footprint_inside, pose_grid
+from vbm.sim.irm import irm_for
+from vbm.sim.scene import SceneState
 
 
 def free_mask(scene: SceneState, ws: Workspace = DEFAULT_WORKSPACE) -> np.ndarray:
@@ -60,7 +33,7 @@ def reach_mask(scene: SceneState, irm: IRM, ws: Workspace = DEFAULT_WORKSPACE) -
 
 def a_valid(scene: SceneState, ws: Workspace = DEFAULT_WORKSPACE, irm: IRM | None = None) -> np.ndarray:
     """(K, H, W) bool A_valid(s) (see module doc)."""
-    irm = irm if irm is not None else load_irm(scene.grasp_height)
+    irm = irm if irm is not None else irm_for(scene.grasp_height)
     poses = pose_grid(ws)
     reach = irm.lookup(world_to_body(poses, np.array(scene.cube[:2])))
     sub = poses[reach]  # the footprint test only where the arm reaches (a few % of the poses)

@@ -10,9 +10,10 @@ Two renderers that give the same image (``tests/test_sim.py`` checks it):
 from __future__ import annotations
 
 import numpy as np
+
+from vbm.mapping.geometry import points_in_rect
 from vbm.mapping.orthomap import OrthoMap
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
-from vbm.sim.geometry import points_in_rect
 from vbm.sim.world import COLOUR_CUBE, COLOUR_FLOOR, COLOUR_OBSTACLE, COLOUR_TABLE, SimWorld
 
 RAY_BATCH = 8192  # pybullet caps one batch below 16384 rays

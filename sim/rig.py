@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+
 from vbm.mapping.camera import Intrinsics, RGBDFrame
 from vbm.mapping.fusion import pixel_rays
 from vbm.sim.world import COLOUR_FLOOR, SimWorld

@@ -7,9 +7,8 @@ front bumper and ~0.45 m past the side wheels.
 Base frame: origin on the floor under the base centre, x forward, y left, z up; the base pose in the
 world is (x, y, yaw).
 
-Footprint (top view, from the collision model): chassis box 1.010 x 0.572 m plus the wheels, which span
-0.874 x 0.692 m; modelled as the union of two centred rectangles (``FOOTPRINT_PARTS``).
-Inscribed radius 0.286 m (half the chassis width), circumscribed radius 0.580 m.
+The footprint, arm mount and radii are the planner's robot description (:mod:`vbm.policy.robot`); this
+module builds the pybullet model on them.
 
 The grasp is top-down at the cube centre: gripper z pointing down, the closing direction aligned with a
 cube face. IK is pybullet's damped-least-squares solver from a fixed rest configuration (deterministic),
@@ -25,15 +24,9 @@ import os
 
 import numpy as np
 
-# --------------------------------------------------------------------------- geometry constants
-FOOTPRINT_PARTS: tuple[tuple[float, float, float, float], ...] = (
-    (0.0, 0.0, 0.505, 0.286),  # chassis: (cx, cy, hx, hy) in the base frame, metres
-    (0.0, 0.0, 0.437, 0.346),  # wheel span
-)
-ARM_REST_PART = (0.391, 0.0, 0.372, 0.134)  # top view of the arm at PANDA_REST, (cx, cy, hx, hy), base frame
-INSCRIBED_RADIUS = 0.286
-CIRCUMSCRIBED_RADIUS = math.hypot(0.505, 0.286)
-ARM_MOUNT = (0.25, 0.0, 0.405)  # Panda base in the base frame, metres
+from vbm.policy.robot import ARM_MOUNT
+
+# --------------------------------------------------------------------------- geometry (footprint: vbm.policy.robot)
 START_CLEARANCE = 0.05  # start poses keep this much from every box, m
 
 # --------------------------------------------------------------------------- IK constants

@@ -9,12 +9,14 @@ import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from vbm.sim import robot as R
+
+from vbm.mapping.geometry import rect_corners, rects_overlap
+from vbm.policy.robot import CIRCUMSCRIBED_RADIUS, footprint_collides
 from vbm.sim.config import SceneConfig
-from vbm.sim.geometry import rect_corners, rects_overlap
+from vbm.sim.robot import START_CLEARANCE
 
 
-class SceneError(RuntimeError):
+class SceneError(ValueError):
     """A scene could not be drawn with the given config; the message names the field to change."""
 
 
@@ -87,34 +89,6 @@ class SceneState:
         )
 
 
-def footprint_collides(poses: np.ndarray, rects: np.ndarray, clearance: float = 0.0) -> np.ndarray:
-    """Does the robot footprint at each pose overlap any of the rectangles?
-
-    Args:
-        poses: (..., 3) base poses (x, y, yaw), world frame.
-        rects: (N, 5) obstacle rectangles.
-        clearance: extra margin in m around the footprint.
-    Returns:
-        (...) bool.
-    """
-    poses = np.asarray(poses, dtype=np.float64)
-    out = np.zeros(poses.shape[:-1], dtype=bool)
-    for part in R.FOOTPRINT_PARTS:  # (cx, cy, hx, hy) in the base frame
-        c, s = np.cos(poses[..., 2]), np.sin(poses[..., 2])
-        px = poses[..., 0] + c * part[0] - s * part[1]
-        py = poses[..., 1] + s * part[0] + c * part[1]
-        fr = np.stack([px, py, poses[..., 2], np.full_like(px, part[2]), np.full_like(px, part[3])], axis=-1)
-        for rect in rects:
-            # cheap bounding-circle prefilter
-            reach = math.hypot(part[2], part[3]) + math.hypot(rect[3], rect[4]) + clearance
-            near = np.hypot(px - rect[0], py - rect[1]) < reach
-            if not near.any():
-                continue
-            hit = rects_overlap(fr[near], rect, clearance=clearance)
-            out[near] |= hit
-    return out
-
-
 def _inside_ws(rect: np.ndarray, cfg: SceneConfig, margin: float = 0.0) -> bool:
     ws = cfg.workspace
     cs = rect_corners(rect)
@@ -182,9 +156,9 @@ def sample_scene(cfg: SceneConfig, seed: int) -> SceneState:
         rad = cfg.robot_max_dist * math.sqrt(rng.uniform())
         ang = rng.uniform(-math.pi, math.pi)
         pose = np.array([table.cx + rad * math.cos(ang), table.cy + rad * math.sin(ang), rng.uniform(0, 2 * math.pi)])
-        if not ws.contains_xy(pose[:2], margin=R.CIRCUMSCRIBED_RADIUS):
+        if not ws.contains_xy(pose[:2], margin=CIRCUMSCRIBED_RADIUS):
             continue
-        if footprint_collides(pose, rects, clearance=R.START_CLEARANCE):
+        if footprint_collides(pose, rects, clearance=START_CLEARANCE):
             continue
         break
     else:

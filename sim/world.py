@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
 from vbm.sim import robot as R
 from vbm.sim.scene import Box, SceneState
 

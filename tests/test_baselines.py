@@ -2,10 +2,12 @@ import json
 
 import numpy as np
 from typer.testing import CliRunner
+
+from vbm.policy.robot import footprint_collides
 from vbm.sim.baselines import fbp_poses
 from vbm.sim.config import SceneConfig
 from vbm.sim.evaluate import evaluate_baselines
-from vbm.sim.scene import footprint_collides, sample_scene
+from vbm.sim.scene import sample_scene
 
 
 def test_fbp_poses_face_the_table():

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from vbm.calib.charuco import BoardSpec, CharucoError, charuco_init, locate_camera, render_board_view
 from vbm.calib.icp import pose_error
 from vbm.sim.rig import RigConfig, rig_poses

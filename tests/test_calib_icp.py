@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+
 from vbm.calib.calibfile import CalibError, CameraCalib, load_calib, save_calib
 from vbm.calib.icp import ICPParams, pose_error, refine_extrinsics
 from vbm.mapping.camera import Intrinsics
@@ -99,6 +100,7 @@ def test_calib_file_errors(tmp_path):
 
 def test_vbm_calibrate_cli_errors(tmp_path):
     from typer.testing import CliRunner
+
     from vbm.calib.cli import app
 
     r = CliRunner().invoke(app, ["--perturb", "abc"])
@@ -117,6 +119,7 @@ def test_vbm_calibrate_cli_errors(tmp_path):
 
 def test_calibrate_from_a_recording(tmp_path, small_sim):
     from typer.testing import CliRunner
+
     from vbm.calib.cli import app
     from vbm.logs.recorder import McapRecorder
 

@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+
 from vbm.mapping.camera import CameraError, CameraSource, Intrinsics, RGBDFrame, check_frame
 from vbm.mapping.fusion import backproject
 from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS

@@ -20,8 +20,8 @@ def test_vbm_eval_oracle(tmp_path):
 
 
 def test_vbm_irm_coarse(tmp_path):
+    from vbm.policy.irm import IRM, erode
     from vbm.sim.cli import irm_app
-    from vbm.sim.irm import IRM, erode
 
     out = tmp_path / "irm.npz"
     args = ["--res", "0.1", "--out", str(out), "--quiet"]

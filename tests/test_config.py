@@ -1,6 +1,8 @@
 import pytest
 from typer.testing import CliRunner
-from vbm.sim.config import ConfigError, SceneConfig, load_config
+
+from vbm.mapping.config import ConfigError, load_config
+from vbm.sim.config import SceneConfig
 
 
 @pytest.mark.parametrize(

@@ -2,6 +2,7 @@ import json
 
 import numpy as np
 from typer.testing import CliRunner
+
 from vbm.sim.config import SceneConfig
 from vbm.sim.datagen import load_dataset, make_sample, read_shard
 

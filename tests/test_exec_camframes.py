@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from vbm.execution.camframes import CameraPublisher, FrameCollector, FrameError, decode_frame, encode_frame
 from vbm.execution.testing import session_pair
 

@@ -7,6 +7,7 @@ import time
 import numpy as np
 import pytest
 from typer.testing import CliRunner
+
 from vbm.execution.loop import LiveLoop, LoopError
 from vbm.execution.pipeline import MapSource, NbsTruthPlanner, PlanInputs, Planner, SimOrthoSource, make_planner
 from vbm.execution.settings import RunSettings

@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+
 from vbm.execution.mapplan import MapPlanError, NbsMapPlanner, find_cube
 from vbm.execution.pipeline import PlanInputs, make_planner
 from vbm.execution.validate import check_on_scene

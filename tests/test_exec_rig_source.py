@@ -1,4 +1,5 @@
 import numpy as np
+
 from vbm.execution.pipeline import MAP_SOURCES, make_source
 from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
 from vbm.sim.config import SceneConfig

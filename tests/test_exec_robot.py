@@ -8,6 +8,7 @@ import sys
 import time
 
 import pytest
+
 from vbm.execution.messages import ACCEPTED, FAILED, GRASPING, NAVIGATING, REJECTED, SUCCEEDED, Goal
 from vbm.execution.simrobot import SimRobotServer, reset_sim_robot
 from vbm.execution.testing import session_pair, wait_until
@@ -167,6 +168,7 @@ def test_robot_process_killed_mid_goal_planner_times_out():
 
 def test_robot_cli_errors_are_one_line(tmp_path):
     from typer.testing import CliRunner
+
     from vbm.execution.robot_cli import app
 
     res = CliRunner().invoke(app, [])

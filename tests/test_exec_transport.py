@@ -6,6 +6,7 @@ import threading
 import time
 
 import pytest
+
 from vbm.execution.keys import KeyError_, Keys
 from vbm.execution.messages import ACCEPTED, FAILED, SUCCEEDED, Goal, MessageError, RobotPose, Status
 from vbm.execution.ros2 import decode_pose_stamped, encode_pose_stamped

@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 from typer.testing import CliRunner
+
 from vbm.logs.replay import ReplayError, read_recording, replay
 from vbm.logs.replay_cli import app as replay_app
 
@@ -119,6 +120,7 @@ def test_a_different_decision_is_caught(tmp_path, world):
 def test_camera_frames_are_recorded_with_calibration_and_transform(tmp_path):
     from mcap.reader import make_reader
     from mcap_protobuf.decoder import DecoderFactory
+
     from vbm.logs.recorder import McapRecorder
 
     T = np.eye(4)
@@ -149,6 +151,7 @@ def test_replay_remakes_the_map_from_recorded_camera_frames(tmp_path, monkeypatc
     import time
 
     from scipy.spatial.transform import Rotation
+
     from vbm.execution.loop import LiveLoop
     from vbm.execution.mapplan import NbsMapPlanner
     from vbm.execution.pipeline import MAP_REPLAYERS, MapFrame, SimOrthoSource

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from vbm.mapping.average import AverageParams, ViewAverager, average_source, clip_mean, clip_mean_numpy
 from vbm.mapping.camera import CameraError, Intrinsics, RGBDFrame
 from vbm.sim.config import SceneConfig

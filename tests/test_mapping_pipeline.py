@@ -4,6 +4,7 @@ import logging
 
 import numpy as np
 import pytest
+
 from vbm.mapping.average import AveragedView
 from vbm.mapping.camera import Intrinsics
 from vbm.mapping.evaluate import compare_maps

@@ -2,9 +2,11 @@ import math
 
 import numpy as np
 import pytest
+
 from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
+from vbm.policy.navigation import NavGraph, costmap_from_occupancy
 from vbm.sim.config import SceneConfig
-from vbm.sim.navigation import NavGraph, costmap_from_occupancy, nav_graph, occupancy
+from vbm.sim.navigation import nav_graph, occupancy
 from vbm.sim.scene import sample_scene
 
 

@@ -1,13 +1,15 @@
 import numpy as np
+
 from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
+from vbm.policy.irm import load_irm
 from vbm.sim.config import SceneConfig
-from vbm.sim.irm import load_irm
+from vbm.sim.irm import irm_for
 from vbm.sim.oracle import a_valid, free_mask, reach_mask
 from vbm.sim.scene import Box, SceneState, sample_scene
 
 
 def test_irm_is_shipped_and_sane():
-    irm = load_irm(0.6375, compute_if_missing=False)
+    irm = load_irm(0.6375)
     # reachable in front of the base, not far away
     assert irm.lookup(np.array([0.75, 0.0])) and irm.lookup(np.array([0.25, 0.6]))
     assert not irm.lookup(np.array([2.0, 0.0])) and not irm.lookup(np.array([-1.5, 0.0]))
@@ -16,7 +18,7 @@ def test_irm_is_shipped_and_sane():
 
 def test_a_valid_is_reach_and_free():
     sc = sample_scene(SceneConfig(), 4)
-    irm = load_irm(sc.grasp_height)
+    irm = irm_for(sc.grasp_height)
     m = a_valid(sc)
     assert m.shape == (8, 160, 160) and m.dtype == bool and m.any()
     assert (m == (reach_mask(sc, irm) & free_mask(sc))).all()

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 from typer.testing import CliRunner
+
 from vbm.policy.evaluate import summarise
 from vbm.sim.config import SceneConfig
 from vbm.sim.datagen import generate

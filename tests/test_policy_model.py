@@ -7,6 +7,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+
 from vbm.mapping.orthomap import OrthoMap
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.policy.model import (

@@ -6,6 +6,7 @@ import sys
 
 import numpy as np
 import torch
+
 from vbm.mapping.orthomap import OrthoMap
 from vbm.mapping.workspace import DEFAULT_WORKSPACE
 from vbm.policy.model import SHIPPED, Stage1Policy, forward_full

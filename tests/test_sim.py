@@ -2,11 +2,13 @@ import math
 
 import numpy as np
 import pytest
+
+from vbm.mapping.geometry import rects_overlap
 from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
+from vbm.policy.robot import CIRCUMSCRIBED_RADIUS, footprint_collides
 from vbm.sim import robot as R
 from vbm.sim.config import SceneConfig
-from vbm.sim.geometry import rects_overlap
-from vbm.sim.scene import SceneError, footprint_collides, sample_scene
+from vbm.sim.scene import SceneError, sample_scene
 
 
 def test_scenes_are_deterministic_and_valid():
@@ -19,7 +21,7 @@ def test_scenes_are_deterministic_and_valid():
         # robot: within 3 m of the table, collision free, footprint inside the workspace
         assert math.hypot(a.robot[0] - t.cx, a.robot[1] - t.cy) <= 3.0
         assert not footprint_collides(np.array(a.robot), a.box_rects)
-        assert WS.contains_xy(np.array(a.robot[:2]), margin=R.CIRCUMSCRIBED_RADIUS)
+        assert WS.contains_xy(np.array(a.robot[:2]), margin=CIRCUMSCRIBED_RADIUS)
         # cube on the table, obstacles off the table
         assert rects_overlap(np.array([a.cube[0], a.cube[1], 0, 0.01, 0.01]), t.rect)
         for o in a.obstacles:

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 from typer.testing import CliRunner
+
 from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
 from vbm.policy.candidates import BLOCK, refine, select_candidates
 from vbm.sim.config import SceneConfig
@@ -99,6 +100,7 @@ def test_reinforce_learns_on_a_few_scenes(tiny_data):
 
 def test_cli_train_and_plan_end_to_end(tiny_data, tmp_path):
     import typer
+
     from vbm.execution.eval_cli import app as eval_app
     from vbm.policy.stage2_cli import register_train
 
@@ -159,12 +161,12 @@ def test_cli_train_and_plan_end_to_end(tiny_data, tmp_path):
 
 def test_planner_bad_input(tmp_path):
     from vbm.policy.evaluate_plan import OracleStage1
-    from vbm.policy.plan import PlanError, Planner
+    from vbm.policy.plan import PlanError, Policy
 
     with pytest.raises(PlanError, match="selector"):
-        Planner(stage1=OracleStage1(), selector="magic")
+        Policy(stage1=OracleStage1(), selector="magic")
     with pytest.raises(PlanError, match="stage-2 checkpoint"):
-        Planner(stage1=OracleStage1(), stage2_path=tmp_path / "none.pt")
-    p = Planner(stage1=OracleStage1(), selector="hybrid")
+        Policy(stage1=OracleStage1(), stage2_path=tmp_path / "none.pt")
+    p = Policy(stage1=OracleStage1(), selector="hybrid")
     with pytest.raises(PlanError, match="OrthoMap"):
         p.plan(np.zeros((160, 160)), (0, 0, 0))

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 from pydantic import ValidationError
+
 from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
 from vbm.mapping.workspace import Workspace
 

@@ -1,0 +1,47 @@
+"""What every command shares: one-line errors instead of tracebacks, the machine line, JSON output."""
+
+from __future__ import annotations
+
+import functools
+import json
+import platform
+from pathlib import Path
+
+import typer
+
+from vbm.mapping.config import ConfigError
+
+
+def fail(msg: str, code: int = 2) -> None:
+    """Print ``error: msg`` (first line only) to stderr and exit with ``code``."""
+    typer.echo(f"error: {str(msg).splitlines()[0] if str(msg) else msg}", err=True)
+    raise typer.Exit(code)
+
+
+def friendly(fn, extra_errors: tuple[type[BaseException], ...] = ()):
+    """Turn known user errors (bad config, missing file, bad value) into one-line messages and exit code 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except (ConfigError, FileNotFoundError, ValueError, *extra_errors) as exc:
+            fail(str(exc))
+
+    return wrapper
+
+
+def machine() -> str:
+    """The machine line written into every benchmark's JSON."""
+    import os
+
+    return f"{platform.machine()} {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
+def write_json(path: Path | None, data: dict) -> None:
+    """Write ``data`` as indented JSON (floats for numpy scalars) and say so; None: do nothing."""
+    if path is None:
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=1, default=float))
+    typer.echo(f"wrote {path}")

@@ -1,0 +1,141 @@
+"""Inverse reachability map (IRM) lookup: from which base poses is an object at a given height reached?
+
+Stored in the base frame: ``reach[i, j]`` is True if the grasp point at base-frame position
+``(x0 + j * res, y0 + i * res)`` (metres; x forward, y left) and height ``grasp_height`` above the floor is
+reached by a top-down grasp. Placing it at an object gives, for any base pose (x, y, yaw), whether the
+object is reachable: look the object up in the base frame.
+
+The maps are computed with the robot's IK by the simulator (``vbm-irm``, about a minute per height) and
+shipped in ``policy/data/irm_h<mm>.npz``; the planner only reads them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+DATA_DIR = Path(__file__).parent / "data"
+IRM_ERODE = 2  # cells (2 cm) taken off the border of the solved region: a safety margin so that the fast
+# mask stays inside what the full check reaches (the IK there starts from a cube-aligned hand yaw)
+
+
+class IRMError(FileNotFoundError):
+    """No IRM is shipped for what was asked; the message says which heights are."""
+
+
+@dataclass(frozen=True)
+class IRM:
+    """Base-frame reachability grid (see module doc)."""
+
+    reach: np.ndarray  # (Ny, Nx) bool
+    x0: float
+    y0: float
+    res: float
+    grasp_height: float
+
+    def lookup(self, rel_xy: np.ndarray) -> np.ndarray:
+        """(..., 2) object positions in the base frame (m) -> (...) bool reachable (nearest cell)."""
+        rel_xy = np.asarray(rel_xy, dtype=np.float64)
+        j = np.round((rel_xy[..., 0] - self.x0) / self.res).astype(np.int64)
+        i = np.round((rel_xy[..., 1] - self.y0) / self.res).astype(np.int64)
+        ny, nx = self.reach.shape
+        ok = (i >= 0) & (i < ny) & (j >= 0) & (j < nx)
+        out = np.zeros(rel_xy.shape[:-1], dtype=bool)
+        out[ok] = self.reach[i[ok], j[ok]]
+        return out
+
+    @property
+    def fraction(self) -> float:
+        return float(self.reach.mean())
+
+    def eroded(self, cells: int) -> IRM:
+        """The same map with its reachable region shrunk by ``cells`` in every direction."""
+        return IRM(erode(self.reach, cells), self.x0, self.y0, self.res, self.grasp_height)
+
+
+def irm_path(grasp_height: float) -> Path:
+    """Where the shipped IRM for a grasp height (m) lives."""
+    return DATA_DIR / f"irm_h{int(round(grasp_height * 1000)):04d}.npz"
+
+
+def shipped_heights() -> list[float]:
+    """Grasp heights (m) with a shipped IRM, ascending."""
+    return sorted(int(p.stem[5:]) / 1000.0 for p in DATA_DIR.glob("irm_h*.npz"))
+
+
+def save_irm(irm: IRM, path: Path, meta: dict | None = None) -> None:
+    """Write an IRM (bit-packed) with optional scalar/array metadata (IK tolerances, arm mount, timing)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(
+        path,
+        reach=np.packbits(irm.reach, axis=None),
+        shape=np.array(irm.reach.shape),
+        x0=irm.x0,
+        y0=irm.y0,
+        res=irm.res,
+        grasp_height=irm.grasp_height,
+        **(meta or {}),
+    )
+
+
+def erode(reach: np.ndarray, cells: int = IRM_ERODE) -> np.ndarray:
+    """Shrink the reachable region by ``cells`` in every direction (square structuring element)."""
+    from scipy.ndimage import binary_erosion
+
+    if cells <= 0:
+        return reach
+    return binary_erosion(reach, structure=np.ones((2 * cells + 1, 2 * cells + 1), bool), border_value=0)
+
+
+_CACHE: dict[float, IRM] = {}
+
+
+def load_irm(grasp_height: float) -> IRM:
+    """The shipped IRM for a grasp height (m), eroded by ``IRM_ERODE`` cells (cached per process).
+
+    Raises:
+        IRMError: none shipped for that height (``vbm-irm --height H`` computes one).
+    """
+    key = round(grasp_height, 3)
+    if key in _CACHE:
+        return _CACHE[key]
+    path = irm_path(grasp_height)
+    if not path.exists():
+        raise IRMError(
+            f"no IRM for grasp height {grasp_height} m at {path} (shipped: {shipped_heights()}); "
+            "compute it with vbm-irm"
+        )
+    d = np.load(path)
+    shape = tuple(int(s) for s in d["shape"])
+    reach = np.unpackbits(d["reach"], count=shape[0] * shape[1]).reshape(shape).astype(bool)
+    irm = IRM(erode(reach), float(d["x0"]), float(d["y0"]), float(d["res"]), float(d["grasp_height"]))
+    _CACHE[key] = irm
+    return irm
+
+
+def snap_irm(grasp_height: float, tol: float = 0.03, margin_m: float = 0.0) -> IRM:
+    """The shipped IRM nearest to ``grasp_height`` (m, within ``tol``), shrunk by ``margin_m`` (an object's
+    position on a 3 cm map is uncertain by about a centimetre).
+
+    Raises:
+        IRMError: no shipped IRM within ``tol``.
+    """
+    heights = shipped_heights()
+    if not heights:
+        raise IRMError(f"no IRM shipped in {DATA_DIR} (run vbm-irm)")
+    best = min(heights, key=lambda h: abs(h - grasp_height))
+    if abs(best - grasp_height) > tol:
+        raise IRMError(f"no IRM within {tol} m of grasp height {grasp_height:.3f} m (have {heights})")
+    irm = load_irm(best)
+    cells = int(round(margin_m / irm.res))
+    if cells <= 0:
+        return irm
+    key = (irm.grasp_height, cells)
+    if key not in _SHRUNK:
+        _SHRUNK[key] = irm.eroded(cells)
+    return _SHRUNK[key]
+
+
+_SHRUNK: dict[tuple[float, int], IRM] = {}

@@ -1,0 +1,91 @@
+"""The one registry of the pipeline's pluggable stages: map sources, map replayers, planners, worlds.
+
+Each kind is a Python entry-point group, so a package adds a stage by declaring it in its
+``pyproject.toml`` and the core never names (nor imports) the package that provides it::
+
+    [project.entry-points."vbm.planners"]
+    my-planner = "my_pkg.planner:MyPlanner"          # called as factory(workspace) -> Planner
+
+The groups and what their entries are called with:
+
+* ``vbm.map_sources``: ``factory(workspace) -> MapSource`` (:mod:`vbm.mapping.source`)
+* ``vbm.map_replayers``: ``factory(workspace) -> callable(frames, workspace) -> OrthoMap`` (re-mapping
+  recorded camera frames offline, keyed by the map source's name)
+* ``vbm.planners``: ``factory(workspace) -> Planner`` (:mod:`vbm.policy.planner`)
+* ``vbm.worlds``: ``factory() -> World``: a driver that sets up a room before each decision (the
+  simulator's episodes); see :mod:`vbm.execution.world`
+
+This distribution's own entries (the core's and the simulator's) are in its ``pyproject.toml``.
+:func:`register` adds an entry at run time (tests, notebooks); it wins over an entry point of that name.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from importlib.metadata import entry_points
+
+KINDS = {
+    "map_source": "vbm.map_sources",
+    "map_replayer": "vbm.map_replayers",
+    "planner": "vbm.planners",
+    "world": "vbm.worlds",
+}
+_EXTRA: dict[str, dict[str, Callable]] = {k: {} for k in KINDS}
+
+
+class RegistryError(ValueError):
+    """An unknown kind or name, or a stage that cannot load here (the message says why and what exists)."""
+
+
+def _group(kind: str) -> str:
+    if kind not in KINDS:
+        raise RegistryError(f"unknown stage kind {kind!r}; kinds: {sorted(KINDS)}")
+    return KINDS[kind]
+
+
+def names(kind: str) -> list[str]:
+    """Registered names of a kind (entry points and run-time additions), sorted."""
+    group = _group(kind)
+    return sorted({ep.name for ep in entry_points(group=group)} | set(_EXTRA[kind]))
+
+
+def register(kind: str, name: str, factory: Callable) -> None:
+    """Add (or replace) a stage at run time."""
+    _group(kind)
+    _EXTRA[kind][name] = factory
+
+
+def unregister(kind: str, name: str) -> None:
+    """Remove a run-time addition (entry points stay)."""
+    _EXTRA[_group(kind)].pop(name, None)
+
+
+def factory(kind: str, name: str) -> Callable:
+    """The factory registered under ``name``.
+
+    Raises:
+        RegistryError: unknown name (lists the known ones), or its module cannot be imported here (for
+            example the simulator's stages without the ``sim`` extra installed).
+    """
+    group = _group(kind)
+    if name in _EXTRA[kind]:
+        return _EXTRA[kind][name]
+    eps = [ep for ep in entry_points(group=group) if ep.name == name]
+    if not eps:
+        raise RegistryError(f"{kind.replace('_', ' ')} {name!r} is not available; choose one of {names(kind)}")
+    try:
+        return eps[0].load()
+    except ImportError as exc:
+        raise RegistryError(
+            f"{kind.replace('_', ' ')} {name!r} ({eps[0].value}) cannot load here: {exc}"
+            + (" (install the extra: pip install 'vbm-stack[sim]')" if ".sim." in eps[0].value else "")
+        ) from None
+
+
+def has(kind: str, name: str) -> bool:
+    return name in _EXTRA[_group(kind)] or any(ep.name == name for ep in entry_points(group=KINDS[kind]))
+
+
+def make(kind: str, name: str, *args):
+    """``factory(kind, name)(*args)``: e.g. ``make("planner", "nbs-map", workspace)``."""
+    return factory(kind, name)(*args)

@@ -1,0 +1,177 @@
+"""The robot as the planner knows it: a Clearpath Husky base with a Franka Panda arm, seen from above.
+
+The one home of the robot's description and of everything derived from it on the workspace grid: the
+footprint (collision with boxes, inside the workspace, its cells on the grid), the robot's own cells in an
+ortho map, the grid of candidate poses. The simulator (``vbm.sim.robot``) builds its pybullet model on
+these numbers; the planner, the goal validation and the baselines use them without a simulator.
+
+Base frame: origin on the floor under the base centre, x forward, y left, z up; the base pose in the
+world is (x, y, yaw), metres and radians (yaw CCW from +x).
+
+Footprint (top view, from the collision model): chassis box 1.010 x 0.572 m plus the wheels, which span
+0.874 x 0.692 m; modelled as the union of two centred rectangles (``FOOTPRINT_PARTS``).
+Inscribed radius 0.286 m (half the chassis width), circumscribed radius 0.580 m. The Panda is mounted on the
+top plate 0.25 m ahead of the base centre (``ARM_MOUNT``).
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import numpy as np
+
+from vbm.mapping.geometry import points_in_rect, rects_overlap
+from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
+
+FOOTPRINT_PARTS: tuple[tuple[float, float, float, float], ...] = (
+    (0.0, 0.0, 0.505, 0.286),  # chassis: (cx, cy, hx, hy) in the base frame, metres
+    (0.0, 0.0, 0.437, 0.346),  # wheel span
+)
+ARM_REST_PART = (0.391, 0.0, 0.372, 0.134)  # top view of the arm at rest, (cx, cy, hx, hy), base frame
+INSCRIBED_RADIUS = 0.286
+CIRCUMSCRIBED_RADIUS = math.hypot(0.505, 0.286)
+ARM_MOUNT = (0.25, 0.0, 0.405)  # Panda base in the base frame, metres
+# the robot as the ortho map shows it (base, wheels, arm at rest), in its base frame, with 5 cm margin:
+# x in [-0.55, 0.76], y in [-0.39, 0.39] m (measured on rendered maps: x -0.504..0.71, y +-0.344)
+SELF_BOX = (0.105, 0.0, 0.655, 0.39)  # (cx, cy, hx, hy) in the base frame
+SELF_MARGIN = 0.15  # m, margin of the costmap's own cells (:func:`own_cells`)
+
+
+def _part_rects(poses: np.ndarray, parts, pad: float = 0.0, scalar_trig: bool = False) -> list[np.ndarray]:
+    """(..., 3) poses -> one (..., 5) world rectangle array per base-frame part (cx, cy, hx, hy), grown by pad.
+
+    ``scalar_trig``: one pose, cos/sin from :mod:`math` (numpy's vectorised cos may differ in the last bit)."""
+    if scalar_trig:
+        c, s = math.cos(poses[2]), math.sin(poses[2])
+    else:
+        c, s = np.cos(poses[..., 2]), np.sin(poses[..., 2])
+    out = []
+    for cx, cy, hx, hy in parts:
+        px = poses[..., 0] + c * cx - s * cy
+        py = poses[..., 1] + s * cx + c * cy
+        out.append(
+            np.stack([px, py, poses[..., 2], np.full_like(px, hx + pad), np.full_like(px, hy + pad)], axis=-1)
+        )
+    return out
+
+
+def footprint_collides(poses: np.ndarray, rects: np.ndarray, clearance: float = 0.0) -> np.ndarray:
+    """Does the robot footprint at each pose overlap any of the rectangles?
+
+    Args:
+        poses: (..., 3) base poses (x, y, yaw), world frame.
+        rects: (N, 5) obstacle rectangles (cx, cy, yaw, hx, hy), metres / radians.
+        clearance: extra margin in m around the footprint.
+    Returns:
+        (...) bool.
+    """
+    poses = np.asarray(poses, dtype=np.float64)
+    out = np.zeros(poses.shape[:-1], dtype=bool)
+    for part, fr in zip(FOOTPRINT_PARTS, _part_rects(poses, FOOTPRINT_PARTS), strict=True):
+        px, py = fr[..., 0], fr[..., 1]
+        for rect in rects:
+            # cheap bounding-circle prefilter
+            reach = math.hypot(part[2], part[3]) + math.hypot(rect[3], rect[4]) + clearance
+            near = np.hypot(px - rect[0], py - rect[1]) < reach
+            if not near.any():
+                continue
+            out[near] |= rects_overlap(fr[near], rect, clearance=clearance)
+    return out
+
+
+def footprint_inside(poses: np.ndarray, ws: Workspace = DEFAULT_WORKSPACE) -> np.ndarray:
+    """(..., 3) poses -> (...) bool, True where every footprint corner lies inside the workspace bounds."""
+    poses = np.asarray(poses, dtype=np.float64)
+    c, s = np.abs(np.cos(poses[..., 2])), np.abs(np.sin(poses[..., 2]))
+    ok = np.ones(poses.shape[:-1], dtype=bool)
+    for _, _, hx, hy in FOOTPRINT_PARTS:
+        ex = c * hx + s * hy
+        ey = s * hx + c * hy
+        ok &= (poses[..., 0] - ex >= ws.x_min) & (poses[..., 0] + ex <= ws.x_max)
+        ok &= (poses[..., 1] - ey >= ws.y_min) & (poses[..., 1] + ey <= ws.y_max)
+    return ok
+
+
+def footprint_cells(pose, ws: Workspace) -> np.ndarray:
+    """(H, W) bool: the cells whose centres lie under the footprint at one (3,) world pose."""
+    p = np.asarray(pose, dtype=np.float64)
+    xy = ws.cell_centres()
+    inside = np.zeros(ws.shape, dtype=bool)
+    for rect in _part_rects(p, FOOTPRINT_PARTS, scalar_trig=True):
+        inside |= points_in_rect(xy, rect)
+    return inside
+
+
+@lru_cache(maxsize=16)
+def footprint_kernel(ws: Workspace, k: int) -> np.ndarray:
+    """(2R+1, 2R+1) float64: 1 at cell offsets (dv, du) (centre = 0) whose centres fall under the footprint
+    of a base at a cell centre with yaw bin ``k``: :func:`footprint_cells` as a correlation kernel."""
+    yaw = float(ws.bin_to_yaw(k))
+    reach = math.ceil(CIRCUMSCRIBED_RADIUS / ws.pixel) + 1
+    dv, du = np.meshgrid(np.arange(-reach, reach + 1), np.arange(-reach, reach + 1), indexing="ij")
+    xy = np.stack([du * ws.pixel, -dv * ws.pixel], axis=-1)  # cell offsets in metres (row down = -y)
+    inside = np.zeros(dv.shape, dtype=bool)
+    for rect in _part_rects(np.array([0.0, 0.0, yaw]), FOOTPRINT_PARTS, scalar_trig=True):
+        inside |= points_in_rect(xy, rect)
+    return inside.astype(np.float64)
+
+
+def footprint_hits(occ: np.ndarray, ws: Workspace) -> np.ndarray:
+    """(H, W) bool occupancy -> (K, H, W) bool: the footprint at (k, v, u) covers an occupied cell centre
+    (cells off the grid are free; the workspace bound is :func:`footprint_inside`). One FFT correlation
+    per yaw bin."""
+    from scipy.signal import fftconvolve
+
+    occ_f = occ.astype(np.float64)
+    out = np.empty((ws.n_rot, *occ.shape), dtype=bool)
+    for k in range(ws.n_rot):
+        kern = footprint_kernel(ws, k)
+        out[k] = fftconvolve(occ_f, kern[::-1, ::-1], mode="same") > 0.5  # integer counts: robust threshold
+    return out
+
+
+def self_mask(robot_pose, ws: Workspace) -> np.ndarray:
+    """(H, W) bool: cell centres inside the robot's box in the ortho map at ``robot_pose`` (:data:`SELF_BOX`).
+
+    Used where a map cell under a goal's footprint must not count as an obstacle just because the robot
+    itself stands there now (goal validation, the map-only NBS)."""
+    p = np.array([float(v) for v in robot_pose])
+    return points_in_rect(ws.cell_centres(), _part_rects(p, (SELF_BOX,), scalar_trig=True)[0])
+
+
+def own_cells(robot_pose, ws: Workspace, margin: float = SELF_MARGIN) -> np.ndarray:
+    """(H, W) bool: cells whose square overlaps the footprint or the arm at rest, each grown by ``margin`` m.
+
+    A more generous outline than :func:`self_mask`, for costmaps: the navigation graph must not see the
+    robot as an obstacle around its own start cell."""
+    p = np.array([float(v) for v in robot_pose])
+    xy = ws.cell_centres()
+    reach = 0.8 + margin + ws.pixel  # farthest robot part from the base centre
+    near = np.hypot(xy[..., 0] - p[0], xy[..., 1] - p[1]) < reach
+    own = np.zeros(ws.shape, bool)
+    if near.any():
+        cells = np.concatenate(
+            [xy[near], np.zeros((int(near.sum()), 1)), np.full((int(near.sum()), 2), ws.pixel / 2)], axis=-1
+        )  # (N, 5) cell squares
+        hit = np.zeros(len(cells), bool)
+        for rect in _part_rects(p, (*FOOTPRINT_PARTS, ARM_REST_PART), pad=margin):
+            hit |= rects_overlap(cells, rect)
+        own[near] = hit
+    return own
+
+
+_GRIDS: dict[Workspace, np.ndarray] = {}
+
+
+def pose_grid(ws: Workspace = DEFAULT_WORKSPACE) -> np.ndarray:
+    """(K, H, W, 3) float64 world poses (x, y, yaw) of every cell centre and yaw bin (cached, read-only)."""
+    if ws in _GRIDS:
+        return _GRIDS[ws]
+    xy = ws.cell_centres()
+    out = np.empty((ws.n_rot, *ws.shape, 3))
+    out[..., :2] = xy[None]
+    out[..., 2] = ws.yaws[:, None, None]
+    out.flags.writeable = False
+    _GRIDS[ws] = out
+    return out
