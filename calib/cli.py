@@ -7,12 +7,14 @@ Examples::
     vbm-calibrate --source sim --init mocap --mocap out/mocap.yaml --out out/calib.yaml
     vbm-calibrate --source sim --init charuco --out out/calib.yaml
     vbm-calibrate --source sim --compare --json out/icp_compare.json     # kiss-icp vs open3d on the same views
+
+``--source sim`` is the simulated rig. The core does not import the simulator: a rig that ``--source`` can
+name is a registered ``calib_source`` (the simulator's: ``sim``).
 """
 
 from __future__ import annotations
 
 import functools
-import json
 import logging
 import time
 from pathlib import Path
@@ -21,28 +23,30 @@ from typing import Annotated
 import numpy as np
 import typer
 
+from vbm.calib.charuco import CharucoError
+from vbm.mapping.cli_common import friendly, write_json
+from vbm.mapping.pipeline import MappingError
+
 app = typer.Typer(add_completion=False, help=__doc__.split("\n\n")[0])
 
+# A rig that ``--source`` can name besides ``mcap`` is a ``calib_source`` of :mod:`vbm.policy.registry`:
+# called as ``factory(seed, frames)``, it returns the rig's averaged views (the simulator's ``SimViews``):
+# ``views``, ``time_s`` and ``rig`` (``ids``, ``intrinsics``, ``cameras``, ``true_poses``,
+# ``mocap_poses(metres, degrees, seed=)``).
 
-def fail(msg: str, code: int = 2) -> None:
-    typer.echo(f"error: {msg}", err=True)
-    raise typer.Exit(code)
 
+def calib_source(name: str):
+    """The factory of the rig ``--source name`` (kind ``calib_source`` of :mod:`vbm.policy.registry`).
 
-def friendly(fn):
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        from vbm.calib.calibfile import CalibError
-        from vbm.calib.charuco import CharucoError
-        from vbm.mapping.camera import CameraError
-        from vbm.mapping.pipeline import MappingError
+    Raises:
+        ValueError: no such source, or its module cannot be imported here.
+    """
+    from vbm.policy import registry
 
-        try:
-            return fn(*args, **kwargs)
-        except (CalibError, CameraError, MappingError, CharucoError, FileNotFoundError, ValueError) as exc:
-            fail(str(exc))
-
-    return wrapper
+    if not registry.has("calib_source", name):
+        known = ", ".join(sorted({*registry.names("calib_source"), "mcap"}))
+        raise ValueError(f"--source must be one of {known}, got {name!r}")
+    return registry.factory("calib_source", name)
 
 
 def residual_summary(resid: dict[str, float]) -> dict:
@@ -135,24 +139,24 @@ def overlay_plot(path: Path, views, before: dict, after: dict, ws, title: str = 
 
 
 def run_sim_calibration(
+    sim,
     seed: int,
     perturb: tuple[float, float],
     init: str,
     mocap: Path | None,
     method: str,
-    frames: int,
     rounds: int | None = None,
-    sim=None,
 ):
-    """Simulated views + initial poses + ICP. Returns (sim views, init poses, RefineResult, timings)."""
+    """Initial poses + ICP on a simulated rig's views (a ``calib_source`` factory's result).
+
+    Returns:
+        (init poses, RefineResult, timings).
+    """
     from vbm.calib.calibfile import load_calib
     from vbm.calib.icp import ICPParams, refine_extrinsics
     from vbm.mapping.pipeline import usable_views
-    from vbm.mapping.simrun import simulate_views
 
     times: dict[str, float] = {}
-    if sim is None:
-        sim = simulate_views(seed, frames)
     times.update(sim.time_s)
     views, msgs = usable_views(sim.views)
     t0 = time.perf_counter()
@@ -177,11 +181,11 @@ def run_sim_calibration(
     res = refine_extrinsics([v for v in views if v.camera_id in init_poses], init_poses, params=params)
     res.warnings[:0] = msgs
     times["icp"] = res.time_s
-    return sim, init_poses, res, times
+    return init_poses, res, times
 
 
 @app.command()
-@friendly
+@functools.partial(friendly, extra_errors=(MappingError, CharucoError))
 def calibrate(
     source: Annotated[str, typer.Option(help="sim (the simulated rig) or mcap (a recording; see README)")] = "sim",
     seed: Annotated[int, typer.Option(help="scene and noise seed (sim)")] = 0,
@@ -209,18 +213,17 @@ def calibrate(
     if source == "mcap":
         _calibrate_recording(mcap_file, init, mocap, method, frames, rounds, out, json_out, plot)
         return
-    if source != "sim":
-        raise ValueError(f"--source must be sim or mcap, got {source!r}")
     if method not in ("kiss", "open3d"):
         raise ValueError(f"--method must be kiss or open3d, got {method!r}")
     pert = parse_perturb(perturb)
+    simulate = calib_source(source)
     t_start = time.perf_counter()
     methods = ["open3d", "kiss"] if compare else [method]
-    sim = None
+    sim = simulate(seed, frames)
     reports = {}
     results = {}
     for m in methods:
-        sim, init_poses, res, times = run_sim_calibration(seed, pert, init, mocap, m, frames, rounds, sim)
+        init_poses, res, times = run_sim_calibration(sim, seed, pert, init, mocap, m, rounds)
         truth = sim.rig.true_poses
         resid = {c: r.residual_m for c, r in res.cameras.items()}
         rep = {
@@ -269,10 +272,7 @@ def calibrate(
         }
         summary["default"] = best
     summary.update({"seed": seed, "perturb": list(pert), "init": init, "frames": frames, "source": source})
-    if json_out is not None:
-        json_out.parent.mkdir(parents=True, exist_ok=True)
-        json_out.write_text(json.dumps(summary, indent=1, default=float))
-        typer.echo(f"wrote {json_out}")
+    write_json(json_out, summary)
     if plot is not None:
         from vbm.mapping.workspace import DEFAULT_WORKSPACE
 
@@ -344,10 +344,7 @@ def _calibrate_recording(path, init, mocap, method, frames, rounds, out, json_ou
         "warnings": msgs,
         "time_s": {"read_average": t1 - t0, "icp": res.time_s, "total": time.perf_counter() - t0},
     }
-    if json_out is not None:
-        json_out.parent.mkdir(parents=True, exist_ok=True)
-        json_out.write_text(json.dumps(summary, indent=1, default=float))
-        typer.echo(f"wrote {json_out}")
+    write_json(json_out, summary)
     if plot is not None:
         overlay_plot(plot, views, start, res.extrinsics, DEFAULT_WORKSPACE, f"{Path(path).name}: {method} ICP")
         typer.echo(f"wrote {plot}")

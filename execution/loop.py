@@ -1,19 +1,22 @@
-"""The live map-and-plan loop: per episode, map -> plan -> validate -> send -> wait for the robot -> log.
+"""The live map-and-plan loop: per decision, map -> plan -> validate -> send -> follow status -> re-plan.
 
-One episode (simulated room):
+It needs no simulator: any robot that speaks the key layout (:mod:`vbm.execution.keys`) works. One decision
+(:meth:`LiveLoop.decide`):
 
-1. ``reset``: draw the scene for the episode's seed, load it into the map source and into the simulated
-   robot (``sim/reset`` queryable; the reply is the robot's start pose);
+1. robot pose: the latest on ``<ns>/<robot>/pose`` (waited for up to ``pose_timeout_s``), unless a world
+   driver gives it (the simulator's episodes reset the robot and know its start pose);
 2. map: :meth:`MapSource.capture` (per-stage timings of the source, e.g. ``map`` for ``sim-ortho``);
 3. ``plan``: :meth:`Planner.plan` -> ranked candidates;
 4. for each candidate, best first, up to ``max_attempts`` goals: ``validate`` on the map (finite, inside
    the workspace, no obstacle under the footprint), send, wait for the ack (``ack``, with timeout and
    retries), wait for the end (``execute``); rejected or failed -> next candidate; no ack, robot gone or
-   no end in time -> the episode ends with that reason (nothing hangs);
-5. log everything (MCAP recorder) and flush.
+   no end in time -> the decision ends with that reason (nothing hangs);
+5. log everything (recorder) and flush.
 
 ``e2e`` is the end-to-end latency from the last map input (``MapFrame.t_last_input``, the last camera
 frame; for sources without one, the end of capture) to the first goal sent.
+A **world** (:mod:`vbm.execution.world`) may set up the room before each decision (the simulator's
+episodes: draw a scene, load it into the map source and the robot); the loop does not know what it does.
 The loop also serves ``<ns>/planner/plan``: any process can ask for a plan on the current map.
 """
 
@@ -25,22 +28,30 @@ import time
 import numpy as np
 
 from vbm.execution.messages import SUCCEEDED, Goal
-from vbm.execution.pipeline import MapSource, PlanInputs, Planner, pose_tuple
 from vbm.execution.settings import RunSettings
 from vbm.execution.transport import PlannerLink
 from vbm.execution.validate import check_on_map
-from vbm.logs.recorder import NullRecorder
-from vbm.sim.config import SceneConfig
+from vbm.mapping.source import MapSource
+from vbm.policy.planner import PlanInputs, Planner, pose_tuple
 
 STAGES = ("reset", "map", "capture", "average", "fuse", "project", "plan", "validate", "e2e", "ack", "execute")
 
 
 class LoopError(RuntimeError):
-    """The loop cannot run (robot not online, sim robot not answering)."""
+    """The loop cannot go on (robot not online, no robot pose, the world could not set up the room)."""
+
+
+class NullRecorder:
+    """Records nothing (the recorder interface of :class:`vbm.logs.recorder.McapRecorder`)."""
+
+    path = None
+
+    def __getattr__(self, name):
+        return lambda *a, **k: None
 
 
 class LiveLoop:
-    """Runs episodes against a robot on a :class:`PlannerLink` (see module doc)."""
+    """Runs decisions against a robot on a :class:`PlannerLink` (see module doc)."""
 
     def __init__(
         self,
@@ -48,7 +59,6 @@ class LiveLoop:
         source: MapSource,
         planner: Planner,
         run: RunSettings | None = None,
-        scene_cfg: SceneConfig | None = None,
         recorder=None,
         serve_plans: bool = True,
     ):
@@ -56,11 +66,10 @@ class LiveLoop:
         self.source = source
         self.planner = planner
         self.run = run or RunSettings()
-        self.scene_cfg = scene_cfg or SceneConfig()
         self.rec = recorder or NullRecorder()
         self.latest: PlanInputs | None = None
         self.last_plan = None
-        self.frames: list[tuple] = []  # (episode record, ortho, plan) for pictures
+        self.frames: list[tuple] = []  # (decision record, ortho, plan) for pictures
         if serve_plans:
             link.serve_plans(self._serve_plan)
 
@@ -80,7 +89,7 @@ class LiveLoop:
             "time_s": plan.time_s,
         }
 
-    # ----------------------------------------------------------------------------- episodes
+    # ----------------------------------------------------------------------------- decisions
     def wait_robot(self) -> None:
         if not self.link.wait_robot(self.run.robot_timeout_s):
             raise LoopError(
@@ -88,46 +97,61 @@ class LiveLoop:
                 f"(start one with `vbm-robot --sim`, or run with --robot embedded)"
             )
 
-    def _reset(self, scene) -> tuple[float, float, float]:
-        from vbm.execution.simrobot import reset_sim_robot
+    def current_pose(self) -> tuple[float, float, float]:
+        """The robot's latest pose from ``<ns>/<robot>/pose`` (waits up to ``pose_timeout_s``)."""
+        deadline = time.perf_counter() + self.run.pose_timeout_s
+        while self.link.board.pose is None:
+            if self.link.board.alive is False:
+                raise LoopError("the robot went offline")
+            if time.perf_counter() > deadline:
+                raise LoopError(
+                    f"no robot pose on {self.link.keys.pose} within {self.run.pose_timeout_s:.0f} s "
+                    "(the robot must publish its localisation there)"
+                )
+            time.sleep(0.01)
+        return tuple(float(v) for v in self.link.board.pose.pose)
 
-        deadline = time.perf_counter() + self.run.reset_timeout_s
-        while True:  # the robot's queryable may still be propagating right after it came online
-            try:
-                return reset_sim_robot(self.link.session, self.link.keys, scene, timeout=2.0)
-            except TimeoutError:
-                if time.perf_counter() > deadline:
-                    raise LoopError(
-                        f"the simulated robot did not answer {self.link.keys.sim_reset} "
-                        f"within {self.run.reset_timeout_s:.0f} s"
-                    ) from None
-                if self.link.board.alive is False:
-                    raise LoopError("the robot went offline") from None
+    def decide(
+        self,
+        index: int,
+        robot_pose=None,
+        scene: dict | None = None,
+        seed: int | None = None,
+        prep_s: float | None = None,
+    ) -> dict:
+        """One decision (see module doc); returns its record.
 
-    def run_episode(self, episode: int, seed: int) -> dict:
-        from vbm.sim.scene import sample_scene
-
+        Args:
+            index: the decision's number (the episode, in the simulator's runs).
+            robot_pose: (x, y, yaw) where the robot is, if the caller knows; else read from the pose key.
+            scene: the world's true state (a dict) for planners that read it (``needs_true_state``).
+            seed: the world's seed for the record, if any.
+            prep_s: seconds the world took to set up the room (recorded as the ``reset`` stage).
+        """
         run, lat = self.run, {}
-        rec: dict = {"episode": episode, "seed": seed, "success": False, "attempts": [], "latency_s": lat}
+        rec: dict = {"episode": index, "seed": seed, "success": False, "attempts": [], "latency_s": lat}
         t0 = time.perf_counter()
-        scene = sample_scene(self.scene_cfg, seed)
-        self.rec.episode_start(episode, seed, scene)
-        self.source.load(scene)
-        robot_pose = self._reset(scene)
-        lat["reset"] = time.perf_counter() - t0
+        if prep_s is not None:
+            lat["reset"] = prep_s
+        self.rec.episode_start(index, seed, scene)
+        if robot_pose is None:
+            robot_pose = self.current_pose()
+        robot_pose = pose_tuple(robot_pose)
         self.rec.robot_pose(robot_pose)
 
         frame = self.source.capture()
         t_frame = frame.t_last_input if frame.t_last_input is not None else time.perf_counter()
         ortho_ns = time.time_ns()
         lat.update(frame.timings)
+        if self.planner.needs_true_state and scene is None:
+            raise LoopError(f"planner {self.planner.name!r} needs the true state of a simulated world (--world sim)")
         inputs = PlanInputs(frame.ortho, robot_pose, scene if self.planner.needs_true_state else None)
         self.latest = inputs
         plan = self.planner.plan(inputs, run.n_candidates)
         lat["plan"] = plan.time_s
         self.last_plan = plan
-        self.rec.map_frame(episode, frame, ortho_ns)
-        self.rec.plan(episode, inputs, plan, self.planner, run.n_candidates, ortho_ns, frame.source, self.source.name)
+        self.rec.map_frame(index, frame, ortho_ns)
+        self.rec.plan(index, inputs, plan, self.planner, run.n_candidates, ortho_ns, frame.source, self.source.name)
         rec.update(
             method=plan.method,
             map_source=frame.source,
@@ -149,7 +173,7 @@ class LiveLoop:
             if why:
                 rec["attempts"].append({"candidate": i, "pose": cand.tolist(), "skipped": why})
                 continue
-            goal = Goal(f"e{episode}-c{i}", *(float(v) for v in cand), episode=episode)
+            goal = Goal(f"e{index}-c{i}", *(float(v) for v in cand), episode=index)
             if "e2e" not in lat:
                 lat["validate"] = t_val
                 lat["e2e"] = time.perf_counter() - t_frame
@@ -190,7 +214,7 @@ class LiveLoop:
             last = rec["attempts"][-1] if rec["attempts"] else {}
             rec.update(outcome="failed", reason=last.get("reason") or last.get("skipped", "no attempt left"))
         rec["goals_acked"] = sum(1 for a in rec["attempts"] if a.get("ack"))
-        rec["wall_s"] = time.perf_counter() - t0
+        rec["wall_s"] = time.perf_counter() - t0 + (prep_s or 0.0)
         return self._finish(rec, frame, plan)
 
     def _log_statuses(self, goal_id: str) -> None:

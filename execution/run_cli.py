@@ -1,8 +1,10 @@
-"""``vbm-run``: the live map-and-plan loop over zenoh (the README's demo).
+"""``vbm-run``: the live map-and-plan loop over zenoh.
 
-By default everything runs in this process on 127.0.0.1: the planner's zenoh session listens on a free
-loopback port and an embedded simulated robot connects to it (its own zenoh session and pybullet world).
-``--robot external`` waits for a robot started elsewhere (``vbm-robot --sim``) at the configured endpoint.
+``--robot external`` (a real robot, or ``vbm-robot --sim``, at the configured endpoint): one decision after
+another, each on the robot's latest pose from ``<ns>/<robot>/pose``; no simulator is needed. ``--world sim``
+makes every decision an episode of the simulator (a new room per seed, the robot reset into it);
+``--robot embedded`` runs the world's robot in this process (the planner's zenoh session listens on a
+free loopback port and the robot connects to it), which is the README's demo.
 """
 
 from __future__ import annotations
@@ -28,8 +30,9 @@ def _line(r: dict) -> str:
     stages = "  ".join(f"{s} {_ms(lat.get(s))}" for s in STAGE_COLS)
     extra = f" path {r['path_length_m']:.2f} m" if r.get("path_length_m") is not None else ""
     why = f" ({r['reason'][:70]})" if r.get("reason") else ""
+    seed = "-" if r.get("seed") is None else r["seed"]
     return (
-        f"episode {r['episode']:>3} seed {r['seed']:>4}: {r['outcome']:<14} goals {len(r['attempts'])}"
+        f"episode {r['episode']:>3} seed {seed:>4}: {r['outcome']:<14} goals {len(r['attempts'])}"
         f"{extra}{why} | ms: {stages}"
     )
 
@@ -57,7 +60,7 @@ def save_plot(path: Path, frames: list, title: str) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from vbm.sim.plots import draw_scene
+    from vbm.mapping.plots import draw_scene
 
     frames = frames[:6]
     n = len(frames)
@@ -81,7 +84,8 @@ def save_plot(path: Path, frames: list, title: str) -> None:
                 arrowprops={"arrowstyle": "-|>", "color": colour, "lw": 2.5},
             )
             ax.plot([x], [y], "o", color=colour, ms=5)
-        ax.set_title(f"ep {rec['episode']} (seed {rec['seed']}): {rec['outcome']}", fontsize=9)
+        seed = "" if rec.get("seed") is None else f" (seed {rec['seed']})"
+        ax.set_title(f"ep {rec['episode']}{seed}: {rec['outcome']}", fontsize=9)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -91,13 +95,24 @@ def save_plot(path: Path, frames: list, title: str) -> None:
 
 @app.command()
 def run(
-    config: Annotated[Path | None, typer.Option(help="YAML with zenoh / run / scene sections")] = None,
-    episodes: Annotated[int, typer.Option(min=1, help="number of episodes (scenes)")] = 5,
-    seed: Annotated[int, typer.Option(help="scene seed of the first episode (then +1 each)")] = 0,
+    config: Annotated[
+        Path | None, typer.Option(help="YAML with zenoh / run / workspace / scene / sim sections")
+    ] = None,
+    episodes: Annotated[int, typer.Option(min=1, help="decisions to make (with a world: episodes, one room each)")] = 5,
+    seed: Annotated[int, typer.Option(help="world: room seed of the first episode (then +1 each)")] = 0,
     record: Annotated[Path | None, typer.Option(help="write an MCAP recording here")] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="write the summary JSON here")] = None,
-    plot: Annotated[Path | None, typer.Option(help="PNG: ortho map, candidates and choice per episode")] = None,
-    robot: Annotated[str, typer.Option(help="embedded (sim robot in this process) | external")] = "embedded",
+    plot: Annotated[Path | None, typer.Option(help="PNG: ortho map, candidates and choice per decision")] = None,
+    robot: Annotated[
+        str, typer.Option(help="external (a robot on the network) | embedded (the world's robot here)")
+    ] = ("embedded"),
+    world: Annotated[
+        str | None,
+        typer.Option(
+            help="world driver that sets up the room before each decision: sim | none (default: sim "
+            "with --robot embedded, none with --robot external)"
+        ),
+    ] = None,
     endpoint: Annotated[
         str | None, typer.Option(help="zenoh endpoint to listen on (default: free loopback port)")
     ] = None,
@@ -107,26 +122,34 @@ def run(
     ] = None,
     quiet: Annotated[bool, typer.Option(help="only the summary")] = False,
 ) -> None:
-    """Map, plan, send the goal over zenoh, wait for the robot, log; per-stage latency and outcome per episode.
+    """Map, plan, send the goal over zenoh, wait for the robot, log; per-stage latency and outcome per decision.
 
-    Example: vbm-run --episodes 5 --seed 0 --record out/demo.mcap --json out/demo.json --plot out/demo.png
+    Examples:
+
+      vbm-run --episodes 5 --seed 0 --record out/demo.mcap --json out/demo.json --plot out/demo.png
+
+      vbm-run --robot external --endpoint tcp/192.168.1.10:7447 --map MY_SOURCE --planner vbm --episodes 1
     """
     from vbm.execution.loop import LiveLoop, LoopError, summarise
-    from vbm.execution.pipeline import make_planner, make_source
     from vbm.execution.settings import load_file
-    from vbm.execution.simrobot import SimRobotServer
     from vbm.execution.transport import PlannerLink
     from vbm.execution.zconfig import SessionError, free_port, open_session
     from vbm.logs.recorder import McapRecorder
+    from vbm.mapping.cli_common import machine
     from vbm.mapping.config import ConfigError
-    from vbm.sim.scene import SceneError
+    from vbm.policy import registry
 
     if robot not in ("embedded", "external"):
         typer.echo(f"error: --robot must be embedded or external, got {robot!r}", err=True)
         raise typer.Exit(2)
+    world_name = world if world is not None else ("sim" if robot == "embedded" else "none")
+    if world_name == "none" and robot == "embedded":
+        typer.echo("error: --robot embedded needs a world that provides the robot (--world sim)", err=True)
+        raise typer.Exit(2)
     t_start = time.perf_counter()
     opened: list = []
     stopped = None
+    records: list[dict] = []
     try:
         cfg = load_file(config)
         zs, rs = cfg.zenoh, cfg.run
@@ -138,16 +161,21 @@ def run(
             zs = type(zs).model_validate({**zs.model_dump(), "endpoint": endpoint})
         elif robot == "embedded" and (config is None or "endpoint" not in (cfg.zenoh.model_fields_set)):
             zs = zs.with_endpoint(f"tcp/127.0.0.1:{free_port()}")
-        ws = cfg.scene.workspace
-        the_planner = make_planner(rs.planner, ws)
-        source = make_source(rs.map_source, ws)
+        cfg = cfg.model_copy(update={"zenoh": zs, "run": rs})
+        ws = cfg.workspace
+        the_world = None
+        if world_name != "none":
+            the_world = registry.make("world", world_name)
+            the_world.configure(cfg)
+        the_planner = registry.make("planner", rs.planner, ws)
+        source = registry.make("map_source", rs.map_source, ws)
         opened.append(source)
         ps = open_session(zs, "planner")
         opened.append(ps)
         if robot == "embedded":
             rsess = open_session(zs, "robot")
             opened.append(rsess)
-            opened.append(SimRobotServer(rsess, zs.keys, ws, drive_speed_m_s=rs.drive_speed_m_s).start())
+            opened.append(the_world.embedded_robot(rsess, cfg))
         link = PlannerLink(ps, zs.keys, publish_ros_goal=zs.publish_ros_goal)
         opened.append(link)
         recorder = None
@@ -157,7 +185,9 @@ def run(
                 {
                     "zenoh": zs.model_dump(),
                     "run": rs.model_dump(),
-                    "scene": cfg.scene.model_dump(),
+                    "workspace": ws.model_dump(),
+                    "scene": dict(cfg.scene),
+                    "world": world_name,
                     "episodes": episodes,
                     "seed": seed,
                     "robot": robot,
@@ -166,21 +196,27 @@ def run(
                 },
             )
             opened.append(recorder)
-        loop = LiveLoop(link, source, the_planner, rs, cfg.scene, recorder)
-        typer.echo(f"planner: {the_planner.label}; map: {source.label}; zenoh {zs.endpoint}, robot '{zs.robot}'")
+        loop = LiveLoop(link, source, the_planner, rs, recorder)
+        typer.echo(
+            f"planner: {the_planner.label}; map: {source.label}; world: {world_name}; zenoh {zs.endpoint}, "
+            f"robot '{zs.robot}'"
+        )
         loop.wait_robot()
-        records: list[dict] = []
         try:
             for i in range(episodes):
-                r = loop.run_episode(i, seed + i)
+                if the_world is not None:
+                    setup = the_world.prepare(loop, i, seed + i)
+                    r = loop.decide(i, setup.robot_pose, setup.scene, setup.seed, setup.prep_s)
+                else:
+                    r = loop.decide(i)
                 records.append(r)
                 if not quiet:
                     typer.echo(_line(r))
-        except LoopError as exc:  # e.g. the robot went away between episodes: keep what was done
-            stopped = f"stopped after {len(records)} of {episodes} episodes: {str(exc).splitlines()[0]}"
+        except LoopError as exc:  # e.g. the robot went away between decisions: keep what was done
+            stopped = f"stopped after {len(records)} of {episodes} decisions: {str(exc).splitlines()[0]}"
         except KeyboardInterrupt:
-            stopped = f"interrupted after {len(records)} of {episodes} episodes"
-    except (ConfigError, SessionError, SceneError, LoopError, ValueError) as exc:
+            stopped = f"interrupted after {len(records)} of {episodes} decisions"
+    except (ConfigError, SessionError, LoopError, ValueError) as exc:
         typer.echo(f"error: {str(exc).splitlines()[0]}", err=True)
         raise typer.Exit(2) from None
     finally:
@@ -191,9 +227,8 @@ def run(
                 pass
     summary = summarise(records, the_planner.label, source.label)
     summary.update(seed=seed, wall_s=time.perf_counter() - t_start, robot=robot, endpoint=zs.endpoint)
+    summary["world"] = world_name
     summary["stopped"] = stopped
-    from vbm.mapping.cli_common import machine
-
     summary["machine"] = machine()
     typer.echo(_table(summary))
     if json_out is not None:

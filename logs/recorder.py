@@ -59,6 +59,11 @@ def versions() -> dict[str, str]:
     return out
 
 
+def _scene_dict(scene) -> dict | None:
+    """A world's scene as JSON: a plain dict, or an object with ``to_dict()`` (the simulator's SceneState)."""
+    return scene.to_dict() if hasattr(scene, "to_dict") else scene
+
+
 def _ts(t_ns: int, msg_ts) -> None:
     msg_ts.seconds = int(t_ns // 1_000_000_000)
     msg_ts.nanos = int(t_ns % 1_000_000_000)
@@ -66,15 +71,6 @@ def _ts(t_ns: int, msg_ts) -> None:
 
 def _yaw_quat(q, yaw: float) -> None:
     q.x, q.y, q.z, q.w = 0.0, 0.0, float(np.sin(yaw / 2)), float(np.cos(yaw / 2))
-
-
-class NullRecorder:
-    """Records nothing (the loop's default)."""
-
-    path = None
-
-    def __getattr__(self, name):
-        return lambda *a, **k: None
 
 
 class McapRecorder:
@@ -252,7 +248,7 @@ class McapRecorder:
     def episode_start(self, episode: int, seed: int | None, scene) -> None:
         self.json(
             "/vbm/episode",
-            {"episode": episode, "seed": seed, "scene": scene.to_dict() if scene is not None else None},
+            {"episode": episode, "seed": seed, "scene": _scene_dict(scene)},
         )
 
     def map_frame(self, episode: int, frame, t_ns: int) -> None:
@@ -277,7 +273,7 @@ class McapRecorder:
                 "map_source_name": source_name,
                 "workspace": inputs.ortho.workspace.model_dump(),
                 "robot_pose": [float(v) for v in inputs.robot_pose],
-                "scene": inputs.scene.to_dict() if inputs.scene is not None else None,
+                "scene": _scene_dict(inputs.scene),
                 "planner": planner.name,
                 "planner_label": planner.label,
                 "n_candidates": n,

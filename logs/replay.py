@@ -3,12 +3,12 @@
 The file is read sequentially (no index needed), so a recording whose writer crashed (no summary, or a
 torn last chunk) is replayed up to the last whole chunk, and the report says where reading stopped.
 
-Inputs per decision (see :mod:`logs.recorder`): ``/vbm/plan_inputs`` (robot pose, scene, planner, workspace)
+Inputs per decision (see :mod:`vbm.logs.recorder`): ``/vbm/plan_inputs`` (robot pose, scene, planner, workspace)
 and the ortho images with that stamp (``/ortho/rgb``, ``/ortho/height``, ``/ortho/known``, exact). For the
 ``sim-ortho`` map source the recorded ortho map *is* the source's output, so replay starts at planning.
-A map source that records camera frames (``MapFrame.frames``) and registers a replayer in
-:data:`execution.pipeline.MAP_REPLAYERS` gets its mapping re-run from the recorded frames: the re-made map
-is compared with the recorded one (exactly) and planning runs on the re-made map.
+A map source that records camera frames (``MapFrame.frames``) and has a map replayer of its name in
+:mod:`vbm.policy.registry` gets its mapping re-run from the recorded frames: the re-made map is compared
+with the recorded one (exactly) and planning runs on the re-made map.
 A decision matches when the method, the candidate count and every candidate's pose, grid index and score
 are equal (exact float equality).
 """
@@ -172,11 +172,10 @@ def _take(rec: Recording, topic: str, data: bytes) -> None:
 
 
 def plan_inputs(rec: Recording, episode: int):
-    """Rebuild the :class:`execution.pipeline.PlanInputs` of one recorded decision (exact)."""
-    from vbm.execution.pipeline import PlanInputs
+    """Rebuild the :class:`vbm.policy.planner.PlanInputs` of one recorded decision (exact)."""
     from vbm.mapping.orthomap import OrthoMap
     from vbm.mapping.workspace import Workspace
-    from vbm.sim.scene import SceneState
+    from vbm.policy.planner import PlanInputs
 
     d = rec.inputs[episode]
     stamp = int(d["ortho_stamp_ns"])
@@ -187,24 +186,24 @@ def plan_inputs(rec: Recording, episode: int):
     except KeyError as exc:
         raise ReplayError(f"episode {episode}: ortho image {exc.args[0][0]} at stamp {stamp} is missing") from None
     om = OrthoMap(rgb=rgb, height=height, known=known, workspace=Workspace(**d["workspace"]))
-    scene = SceneState.from_dict(d["scene"]) if d.get("scene") else None
-    return PlanInputs(om, tuple(float(v) for v in d["robot_pose"]), scene)
+    return PlanInputs(om, tuple(float(v) for v in d["robot_pose"]), d.get("scene") or None)
 
 
 def _remake_map(rec: Recording, episode: int, d: dict):
     """The ortho map re-made from the episode's recorded camera frames, if its map source can (else None)."""
-    from vbm.execution.pipeline import MAP_REPLAYERS, _register_plugins
     from vbm.mapping.workspace import Workspace
+    from vbm.policy import registry
 
-    _register_plugins()
-    fn = MAP_REPLAYERS.get(d.get("map_source_name") or "")
+    name = d.get("map_source_name") or ""
     frames = rec.frames.get(episode, [])
-    if fn is None or not frames:
+    if not frames or not registry.has("map_replayer", name):
         return None
+    ws = Workspace(**d["workspace"])
+    fn = registry.make("map_replayer", name, ws)
     missing = [f["camera"] for f in frames if not {"rgb", "depth", "K"} <= set(f)]
     if missing:
         raise ReplayError(f"episode {episode}: camera frames of {missing} are incomplete in the recording")
-    return fn(frames, Workspace(**d["workspace"]))
+    return fn(frames, ws)
 
 
 def compare(recorded: dict, replayed: dict) -> list[str]:
@@ -229,9 +228,10 @@ def replay(path: Path | str, planners: dict | None = None) -> dict:
     """Re-plan every recorded decision and compare (see module doc). Returns the report dict.
 
     Args:
-        planners: name -> planner instance to use (default: :func:`execution.pipeline.make_planner`).
+        planners: name -> planner instance to use (default: the registered planner of the recorded name,
+            :mod:`vbm.policy.registry`).
     """
-    from vbm.execution.pipeline import make_planner
+    from vbm.policy import registry
 
     rec = read_recording(path)
     planners = dict(planners or {})
@@ -257,7 +257,7 @@ def replay(path: Path | str, planners: dict | None = None) -> dict:
             if name not in planners:
                 from vbm.mapping.workspace import Workspace
 
-                planners[name] = make_planner(name, Workspace(**d["workspace"]))
+                planners[name] = registry.make("planner", name, Workspace(**d["workspace"]))
             plan = planners[name].plan(inputs, int(d["n_candidates"]))
         except (ReplayError, ValueError, KeyError) as exc:
             item["error"] = str(exc)

@@ -13,8 +13,8 @@ from vbm.mapping.config import ConfigError
 
 
 def fail(msg: str, code: int = 2) -> None:
-    """Print ``error: msg`` (first line only) to stderr and exit with ``code``."""
-    typer.echo(f"error: {str(msg).splitlines()[0] if str(msg) else msg}", err=True)
+    """Print ``error: msg`` to stderr and exit with ``code``."""
+    typer.echo(f"error: {msg}", err=True)
     raise typer.Exit(code)
 
 

@@ -43,23 +43,8 @@ class Stage1Data:
         return Stage1Data(self.scene[idx], self.robot[idx], self.mask[idx], self.seeds[idx], self.shape, self.pooled)
 
 
-def shard_paths(folder: Path) -> list[Path]:
-    """Shards of a datagen folder: those in its manifest, or (a run still writing it) ``shard_*.npz``."""
-    from vbm.sim.datagen import load_dataset
-
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise FileNotFoundError(f"data folder {folder} does not exist")
-    try:
-        _, paths = load_dataset(folder)
-    except FileNotFoundError:
-        paths = sorted(p for p in folder.glob("shard_*.npz") if not p.name.endswith(".tmp.npz"))
-    if not paths:
-        raise FileNotFoundError(f"{folder} holds no datagen shards (make some with vbm-datagen)")
-    return paths
-
-
 def check_grid(folder: Path, ws: Workspace) -> None:
+    """Fail if the datagen folder's manifest names another workspace than the model's."""
     man = Path(folder) / "manifest.json"
     if man.exists():
         cfg = json.loads(man.read_text()).get("config", {})
@@ -69,8 +54,9 @@ def check_grid(folder: Path, ws: Workspace) -> None:
             )
 
 
-def load(folder: Path, cfg, limit: int | None = None, progress: bool = True) -> Stage1Data:
-    """Read shards (in seed order) into a :class:`Stage1Data` at the resolution of ``cfg`` (a Stage1Config)."""
+def load(folder: Path, shards: list[Path], cfg, limit: int | None = None, progress: bool = True) -> Stage1Data:
+    """Read the ``shards`` of datagen ``folder`` (in seed order) into a :class:`Stage1Data` at the resolution
+    of ``cfg`` (a Stage1Config). The datagen side lists a folder's shards (it owns the folder's layout)."""
     from tqdm import tqdm
 
     from vbm.policy.model import pool, scene_tensor
@@ -80,7 +66,7 @@ def load(folder: Path, cfg, limit: int | None = None, progress: bool = True) -> 
     check_grid(folder, ws)
     scenes, robots, masks, seeds = [], [], [], []
     n = 0
-    for path in tqdm(shard_paths(folder), desc="loading shards", unit="shard", disable=not progress):
+    for path in tqdm(shards, desc="loading shards", unit="shard", disable=not progress):
         try:  # each array once (indexing an NpzFile per sample decompresses the whole array every time)
             with np.load(path) as d:
                 arr = {k: d[k] for k in ("rgb", "height", "robot", "a_valid", "seeds")}

@@ -1,14 +1,8 @@
-"""Stage-1 evaluation: the paper's Table II metrics (IoU, Dice, precision, recall at 0.5) on unseen scenes."""
+"""Stage-1 segmentation metrics: the paper's Table II (IoU, Dice, precision, recall) from per-scene counts."""
 
 from __future__ import annotations
 
-import time
-from collections.abc import Iterator
-from pathlib import Path
-
 import numpy as np
-
-from vbm.mapping.orthomap import OrthoMap
 
 
 def summarise(c: np.ndarray) -> dict:
@@ -38,101 +32,3 @@ def summarise(c: np.ndarray) -> dict:
             "recall": float(T / max(G, 1)),
         },
     }
-
-
-def fresh_samples(scenes: int, seed: int, cfg=None) -> Iterator:
-    """Scenes ``seed .. seed+scenes-1`` drawn and labelled by the oracle now (sim.datagen.make_sample)."""
-    from vbm.sim.config import SceneConfig
-    from vbm.sim.datagen import Sample, make_sample
-    from vbm.sim.world import SimWorld
-
-    cfg = cfg or SceneConfig()
-    with SimWorld() as world:
-        for s in range(seed, seed + scenes):
-            d = make_sample(world, cfg, s)
-            yield Sample(**{**d, "scene": {}})
-
-
-def folder_samples(folder: Path, ws, limit: int | None = None) -> Iterator:
-    from vbm.policy.data import shard_paths
-    from vbm.sim.datagen import read_shard
-
-    n = 0
-    for path in shard_paths(folder):
-        for s in read_shard(path, ws):
-            if limit is not None and n >= limit:
-                return
-            n += 1
-            yield s
-
-
-def evaluate(policy, samples, threshold: float = 0.5, progress: bool = True, keep_first: bool = True) -> dict:
-    """Run ``policy`` (a Stage1Policy) on samples; metrics, median inference time, and the first example."""
-    from tqdm import tqdm
-
-    ws = policy.workspace
-    rows, times, seeds, first = [], [], [], None
-    blank = OrthoMap(np.zeros((*ws.shape, 3), np.uint8), np.zeros(ws.shape, np.float32), workspace=ws)
-    policy.predict(blank, (0, 0, 0))  # warm-up
-    for s in tqdm(samples, desc="stage1 eval", unit="scene", disable=not progress):
-        om = OrthoMap(s.rgb, s.height, workspace=ws)
-        t0 = time.perf_counter()
-        prob = policy.predict(om, s.robot)
-        times.append(time.perf_counter() - t0)
-        pred = prob >= threshold
-        t = s.a_valid.astype(bool)
-        rows.append([(pred & t).sum(), pred.sum(), t.sum()])
-        seeds.append(s.seed)
-        if first is None and keep_first:
-            first = {"rgb": s.rgb, "robot": s.robot, "gt": t, "prob": prob, "seed": s.seed}
-    if not rows:
-        raise ValueError("no scenes to evaluate")
-    out = summarise(np.array(rows))
-    out["inference_time_s"] = float(np.median(times))
-    out["scenes"] = len(rows)
-    out["threshold"] = threshold
-    out["per_scene"] = [
-        {"seed": int(seed), "tp": int(a), "pred": int(b), "gt": int(c), "time_s": t}
-        for seed, (a, b, c), t in zip(seeds, rows, times, strict=True)
-    ]
-    return out, first
-
-
-def format_table(res: dict, name: str) -> str:
-    head = f"{'model':<28} {'IoU':>7} {'Dice':>7} {'Prec':>7} {'Recall':>7} {'ms/scene':>9} {'scenes':>6}"
-    row = (
-        f"{name:<28} {res['iou']:7.4f} {res['dice']:7.4f} {res['precision']:7.4f} {res['recall']:7.4f} "
-        f"{1000 * res['inference_time_s']:9.1f} {res['scenes']:6d}"
-    )
-    return head + "\n" + row
-
-
-def save_plot(path: Path, first: dict, ws, title: str = "") -> None:
-    """Ortho image; ground truth and prediction per orientation (world yaw of each channel in the title)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    K = first["gt"].shape[0]
-    fig, ax = plt.subplots(2, K + 1, figsize=(2.0 * (K + 1), 4.6))
-    ext = (ws.x_min, ws.x_max, ws.y_min, ws.y_max)
-    for r in range(2):
-        ax[r, 0].imshow(first["rgb"], extent=ext)
-        x, y, yaw = first["robot"]
-        ax[r, 0].arrow(x, y, 0.4 * np.cos(yaw), 0.4 * np.sin(yaw), color="r", width=0.04)
-        ax[r, 0].set_title("ortho + robot" if r == 0 else "")
-    ax[0, 0].set_ylabel("ground truth")
-    ax[1, 0].set_ylabel("prediction")
-    for k in range(K):
-        ax[0, k + 1].imshow(first["gt"][k], extent=ext, vmin=0, vmax=1)
-        ax[1, k + 1].imshow(first["prob"][k], extent=ext, vmin=0, vmax=1)
-        ax[0, k + 1].set_title(f"yaw {360 * k / K:.0f} deg")
-    for a in ax.flat:
-        a.set_xticks([])
-        a.set_yticks([])
-    fig.suptitle(title or f"scene {first['seed']}")
-    fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=80)
-    plt.close(fig)

@@ -14,6 +14,8 @@ The groups and what their entries are called with:
 * ``vbm.planners``: ``factory(workspace) -> Planner`` (:mod:`vbm.policy.planner`)
 * ``vbm.worlds``: ``factory() -> World``: a driver that sets up a room before each decision (the
   simulator's episodes); see :mod:`vbm.execution.world`
+* ``vbm.calib_sources``: ``factory(seed, frames) -> views`` of a rig to calibrate (``vbm-calibrate
+  --source NAME``; the contract is in :mod:`vbm.calib.cli`)
 
 This distribution's own entries (the core's and the simulator's) are in its ``pyproject.toml``.
 :func:`register` adds an entry at run time (tests, notebooks); it wins over an entry point of that name.
@@ -29,6 +31,7 @@ KINDS = {
     "map_replayer": "vbm.map_replayers",
     "planner": "vbm.planners",
     "world": "vbm.worlds",
+    "calib_source": "vbm.calib_sources",
 }
 _EXTRA: dict[str, dict[str, Callable]] = {k: {} for k in KINDS}
 
@@ -57,7 +60,8 @@ def register(kind: str, name: str, factory: Callable) -> None:
 
 def unregister(kind: str, name: str) -> None:
     """Remove a run-time addition (entry points stay)."""
-    _EXTRA[_group(kind)].pop(name, None)
+    _group(kind)
+    _EXTRA[kind].pop(name, None)
 
 
 def factory(kind: str, name: str) -> Callable:
@@ -83,7 +87,8 @@ def factory(kind: str, name: str) -> Callable:
 
 
 def has(kind: str, name: str) -> bool:
-    return name in _EXTRA[_group(kind)] or any(ep.name == name for ep in entry_points(group=KINDS[kind]))
+    """Is ``name`` registered (without loading it)?"""
+    return name in _EXTRA.get(kind, {}) or any(ep.name == name for ep in entry_points(group=_group(kind)))
 
 
 def make(kind: str, name: str, *args):

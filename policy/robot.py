@@ -50,9 +50,7 @@ def _part_rects(poses: np.ndarray, parts, pad: float = 0.0, scalar_trig: bool = 
     for cx, cy, hx, hy in parts:
         px = poses[..., 0] + c * cx - s * cy
         py = poses[..., 1] + s * cx + c * cy
-        out.append(
-            np.stack([px, py, poses[..., 2], np.full_like(px, hx + pad), np.full_like(px, hy + pad)], axis=-1)
-        )
+        out.append(np.stack([px, py, poses[..., 2], np.full_like(px, hx + pad), np.full_like(px, hy + pad)], axis=-1))
     return out
 
 

@@ -1,14 +1,11 @@
-"""Training stage 2 with REINFORCE in the simulated world (one decision per episode, robot teleported).
+"""Training stage 2 with REINFORCE (one decision per episode, robot teleported).
 
-Episode: a scene from a datagen folder, candidates from stage 1 (or from the oracle's A_valid, for
-training before a stage-1 model exists), one candidate sampled from the policy's softmax, refined in its
-block (:func:`policy.candidates.refine`), and rewarded
+Episode: a scene's candidates with a precomputed reward for each (built in the simulator, see
+``sim/stage2_episodes.py``); one candidate is sampled from the policy's softmax and rewarded
 
-    r = 1 * [no collision] + 1 * [IK ok] - 1 * nav_cost     (nav_cost in m, capped at COST_CAP)
+    r = 1 * [no collision] + 1 * [IK ok] - 1 * nav_cost     (nav_cost in m, capped)
 
-where collision and IK come from the oracle's fast masks at the chosen pose (they agree with the full
-pybullet check on 99.85 % of poses, BENCHMARKS.md) and nav_cost from the simulator's planner (Dijkstra on
-the true costmap). Advantage variants:
+Advantage variants:
 
 * ``paper``: greedy baseline (the candidate with the lowest nav cost), A' = log(1 + max(eps, r - r_b));
 * ``signed``: greedy baseline, A' = sign(d) * log(1 + |d|) with d = r - r_b (keeps the sign, so a worse
@@ -25,10 +22,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
-from vbm.policy.candidates import select_candidates
-
-COST_CAP = 10.0  # m, the cost of an unreachable pose
 EPS = 1e-3
 SUCCESS_REL = 0.02  # success: cost within 2 % of NBS's ...
 SUCCESS_ABS = 0.0425  # ... or within one diagonal cell (m)
@@ -52,36 +45,6 @@ class Episode:
 
 def is_success(valid: bool, cost: float, nbs_cost: float) -> bool:
     return bool(valid and math.isfinite(cost) and cost <= max(nbs_cost * (1 + SUCCESS_REL), nbs_cost + SUCCESS_ABS))
-
-
-def make_episode(sample, prob: np.ndarray, ws: Workspace = DEFAULT_WORKSPACE) -> Episode | None:
-    """Candidates + rewards for one datagen :class:`sim.datagen.Sample` and a (K, H, W) stage-1 map."""
-    from vbm.mapping.geometry import world_to_body
-    from vbm.policy.candidates import refine
-    from vbm.policy.gnn import image_features, node_features
-    from vbm.policy.robot import footprint_collides, footprint_inside
-    from vbm.sim.irm import irm_for
-    from vbm.sim.navigation import cost_to_all
-    from vbm.sim.scene import SceneState
-
-    scene = SceneState.from_dict(sample.scene)
-    cands = select_candidates(prob, ws)
-    if len(cands) == 0 or not sample.a_valid.any():
-        return None
-    robot = np.asarray(scene.robot)
-    kvu = np.stack([refine(cands, i, robot[:2], ws) for i in range(len(cands))])
-    poses = ws.index_to_pose(kvu)
-    free = footprint_inside(poses, ws) & ~footprint_collides(poses, scene.box_rects)
-    ik = irm_for(scene.grasp_height).lookup(world_to_body(poses, np.array(scene.cube[:2])))
-    dist = cost_to_all(scene, ws)
-    cost = dist[kvu[:, 1], kvu[:, 2]]
-    reward = free.astype(float) + ik.astype(float) - np.minimum(cost, COST_CAP)
-    av = np.argwhere(sample.a_valid)
-    nbs = float(dist[av[:, 1], av[:, 2]].min())
-    if not math.isfinite(nbs):
-        return None
-    cf, rf = node_features(poses, cands.scores, robot)
-    return Episode(sample.seed, cf, rf, image_features(sample.height, robot, ws), reward, cost, free & ik, kvu, nbs)
 
 
 def advantage(r: float, r_b: float, kind: str) -> float:

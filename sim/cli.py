@@ -65,9 +65,9 @@ def baselines_cmd(
 
 
 def _plot_scene(path: Path, rec: dict, cfg: SceneConfig) -> None:
+    from vbm.mapping.plots import save_scene_plot
     from vbm.sim.oracle import a_valid
     from vbm.sim.ortho import render_ortho
-    from vbm.sim.plots import save_scene_plot
     from vbm.sim.scene import sample_scene
     from vbm.sim.world import SimWorld
 

@@ -8,8 +8,8 @@ import pytest
 from vbm.calib.calibfile import CalibError, CameraCalib, load_calib, save_calib
 from vbm.calib.icp import ICPParams, pose_error, refine_extrinsics
 from vbm.mapping.camera import Intrinsics
-from vbm.mapping.simrun import simulate_views
 from vbm.sim.rig import RigConfig
+from vbm.sim.rig_mapper import simulate_views
 
 
 @pytest.fixture(scope="module")

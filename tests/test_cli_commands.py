@@ -7,7 +7,7 @@ from typer.testing import CliRunner
 
 
 def test_vbm_eval_oracle(tmp_path):
-    from vbm.execution.eval_cli import app
+    from vbm.sim.eval_cli import app
 
     out = tmp_path / "o.json"
     res = CliRunner().invoke(
@@ -37,9 +37,9 @@ def test_vbm_irm_coarse(tmp_path):
 
 
 def test_vbm_eval_stage2_curve(tmp_path):
-    from vbm.execution.eval_cli import app
     from vbm.sim.config import SceneConfig
     from vbm.sim.datagen import generate
+    from vbm.sim.eval_cli import app
 
     data = tmp_path / "d"
     generate(data, scenes=3, seed=40, cfg=SceneConfig(), workers=1, shard_size=3, progress=False)
@@ -72,7 +72,7 @@ def test_vbm_eval_stage2_curve(tmp_path):
 
 
 def test_vbm_eval_mapping(tmp_path):
-    from vbm.execution.eval_cli import app
+    from vbm.sim.eval_cli import app
 
     out = tmp_path / "m.json"
     res = CliRunner().invoke(

@@ -9,22 +9,28 @@ import pytest
 from typer.testing import CliRunner
 
 from vbm.execution.loop import LiveLoop, LoopError
-from vbm.execution.pipeline import MapSource, NbsTruthPlanner, PlanInputs, Planner, SimOrthoSource, make_planner
 from vbm.execution.settings import RunSettings
-from vbm.execution.simrobot import SimRobotServer
 from vbm.execution.testing import session_pair
 from vbm.execution.transport import PlannerLink, request_plan
 from vbm.execution.zconfig import loopback_settings, open_session
 from vbm.logs.recorder import McapRecorder
 from vbm.logs.replay import read_recording
+from vbm.mapping.source import MapSource
+from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
+from vbm.policy import registry
+from vbm.policy.planner import PlanInputs, Planner
 from vbm.sim.baselines import nbs
 from vbm.sim.config import SceneConfig
+from vbm.sim.episodes import SimEpisodes
 from vbm.sim.ortho import render_ortho
+from vbm.sim.planners import NbsTruthPlanner
+from vbm.sim.robot_server import SimRobotServer
 from vbm.sim.scene import sample_scene
+from vbm.sim.sources import SimOrthoSource
 
 
 def test_planner_ranking_starts_with_the_nbs_baseline(world):
-    planner = make_planner("nbs")
+    planner = registry.make("planner", "nbs", WS)
     assert isinstance(planner, Planner) and planner.label == "nbs (true state)"
     for seed in range(4):
         sc = sample_scene(SceneConfig(), seed)
@@ -37,7 +43,7 @@ def test_planner_ranking_starts_with_the_nbs_baseline(world):
         again = planner.plan(PlanInputs(render_ortho(world), sc.robot, sc), 10)
         assert again.decision() == plan.decision()  # deterministic
     with pytest.raises(ValueError, match="not available"):
-        make_planner("nope")
+        registry.make("planner", "nope", WS)
 
 
 def test_vbm_run_end_to_end(tmp_path):
@@ -98,7 +104,7 @@ def test_robot_dies_mid_goal_episode_ends_and_recording_stays_readable(tmp_path)
                 loop.wait_robot()
                 threading.Timer(0.8, robot.crash).start()
                 t0 = time.perf_counter()
-                r = loop.run_episode(0, 1)
+                r = SimEpisodes().episode(loop, 0, 1)
                 assert time.perf_counter() - t0 < 8.0
                 assert not r["success"] and r["outcome"] == "robot_offline", r
                 assert r["attempts"][0]["ack"] == "accepted"
@@ -120,7 +126,7 @@ def test_plan_queryable_answers_with_the_loop_plan():
             with PlannerLink(ps, s.keys) as pl:
                 loop = LiveLoop(pl, src, NbsTruthPlanner())
                 loop.wait_robot()
-                r = loop.run_episode(0, 2)
+                r = SimEpisodes().episode(loop, 0, 2)
                 assert r["success"]
                 reply = None
                 for _ in range(40):
@@ -139,7 +145,7 @@ def test_plan_queryable_answers_with_the_loop_plan():
 
 
 def test_vbm_run_keeps_its_results_when_the_external_robot_goes_away(tmp_path):
-    """An external robot that dies after the first goal: vbm-run stops, still writes JSON, exits 1."""
+    """An external robot that dies after its first success: vbm-run stops, still writes JSON, exits 1."""
     from vbm.execution.run_cli import app
     from vbm.execution.testing import wait_until
 
@@ -148,15 +154,20 @@ def test_vbm_run_keeps_its_results_when_the_external_robot_goes_away(tmp_path):
     robot = SimRobotServer(rs, s.keys).start()
     done = threading.Event()
 
-    def kill_after_first_goal():
-        if wait_until(lambda: robot.handled >= 1, 30.0, period=0.001):
+    def succeeded() -> bool:  # the robot has said "succeeded" (not merely handled a goal)
+        return any(st.state == "succeeded" for sts in list(robot._seen.values()) for st in sts)
+
+    def kill_after_first_success():
+        if wait_until(succeeded, 30.0, period=0.001):
+            time.sleep(0.3)  # the planner receives that status before the robot vanishes
             robot.crash()
         done.set()
 
-    threading.Thread(target=kill_after_first_goal, daemon=True).start()
+    threading.Thread(target=kill_after_first_success, daemon=True).start()
     try:
         out = tmp_path / "r.json"
-        args = ["--robot", "external", "--endpoint", s.endpoint, "--episodes", "20", "--json", str(out)]
+        args = ["--robot", "external", "--world", "sim", "--endpoint", s.endpoint, "--episodes", "20"]
+        args += ["--json", str(out)]
         res = CliRunner().invoke(app, [*args, "--record", str(tmp_path / "r.mcap")])
         assert res.exit_code == 1, res.output
         assert "stopped after" in res.output and "Traceback" not in res.output
@@ -166,4 +177,68 @@ def test_vbm_run_keeps_its_results_when_the_external_robot_goes_away(tmp_path):
     finally:
         done.wait(35)
         robot.stop()
+        rs.close()
+
+
+def test_vbm_run_against_a_robot_that_is_not_the_simulator(tmp_path, world):
+    """A robot that only speaks the key layout (pose, goal, status, liveliness; no sim/reset queryable) and a
+    map source that is not the simulator's: each decision reads the pose key, plans on the map, sends a goal."""
+    from vbm.execution.messages import ACCEPTED, SUCCEEDED, Goal, RobotPose, Status
+    from vbm.execution.run_cli import app
+    from vbm.execution.transport import RobotLink
+    from vbm.mapping.source import MapFrame
+
+    sc = sample_scene(SceneConfig(), 3)
+    world.load(sc)
+    om = render_ortho(world)
+
+    class StaticMap:  # e.g. a map made elsewhere
+        name, label = "static", "static map"
+
+        def __init__(self, ws):
+            pass
+
+        def capture(self):
+            return MapFrame(om, {"map": 0.0}, self.label)
+
+        def close(self):
+            pass
+
+    s = loopback_settings()
+    rs = open_session(s, "robot")
+    goals: list[Goal] = []
+    pose = [RobotPose(*sc.robot)]
+
+    def on_goal(payload: bytes) -> None:
+        g = Goal.decode(payload)
+        goals.append(g)
+        link.publish_status(Status(g.id, ACCEPTED))
+        pose[0] = RobotPose(*g.pose)
+        link.publish_pose(pose[0])
+        link.publish_status(Status(g.id, SUCCEEDED, detail={"path_length_m": 1.0}))
+
+    link = RobotLink(rs, s.keys, on_goal=on_goal)
+    stop = threading.Event()
+
+    def publish_pose():
+        while not stop.wait(0.05):
+            link.publish_pose(pose[0])
+
+    threading.Thread(target=publish_pose, daemon=True).start()
+    registry.register("map_source", "static", StaticMap)
+    try:
+        out = tmp_path / "r.json"
+        args = ["--robot", "external", "--endpoint", s.endpoint, "--map", "static", "--planner", "nbs-map"]
+        res = CliRunner().invoke(app, [*args, "--episodes", "2", "--json", str(out)])
+        assert res.exit_code == 0, res.output
+        assert "world: none" in res.output
+        data = json.loads(out.read_text())
+        assert data["success_rate"] == 1.0 and len(goals) == 2
+        assert data["episodes"][0]["start"] == list(sc.robot)  # the pose came from the pose key
+        assert data["episodes"][1]["start"] == list(goals[0].pose)  # ... and follows the robot
+        assert data["episodes"][0]["seed"] is None
+    finally:
+        registry.unregister("map_source", "static")
+        stop.set()
+        link.close()
         rs.close()

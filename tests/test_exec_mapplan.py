@@ -5,14 +5,15 @@ import math
 import numpy as np
 import pytest
 
-from vbm.execution.mapplan import MapPlanError, NbsMapPlanner, find_cube
-from vbm.execution.pipeline import PlanInputs, make_planner
-from vbm.execution.validate import check_on_scene
+from vbm.execution.pipeline import make_planner
 from vbm.mapping.orthomap import OrthoMap
 from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
+from vbm.policy.nbs_map import MapPlanError, NbsMapPlanner, find_cube
+from vbm.policy.planner import PlanInputs
 from vbm.sim.config import SceneConfig
 from vbm.sim.oracle import a_valid
 from vbm.sim.ortho import render_ortho
+from vbm.sim.robot_server import check_on_scene
 from vbm.sim.scene import sample_scene
 
 
@@ -42,12 +43,12 @@ def test_map_without_object_is_a_clear_error():
 
 def test_loop_with_map_planner_records_and_replays(tmp_path):
     from vbm.execution.loop import LiveLoop
-    from vbm.execution.pipeline import SimOrthoSource
-    from vbm.execution.simrobot import SimRobotServer
     from vbm.execution.testing import session_pair
     from vbm.execution.transport import PlannerLink
     from vbm.logs.recorder import McapRecorder
     from vbm.logs.replay import replay
+    from vbm.sim.robot_server import SimRobotServer
+    from vbm.sim.sources import SimOrthoSource
 
     path = tmp_path / "map.mcap"
     with session_pair() as (s, ps, rs):

@@ -7,10 +7,10 @@ pytest.importorskip("torch")
 
 
 def test_policy_adapter_ranks_the_policy_choice_first(world):
-    from vbm.execution.pipeline import PlanInputs
-    from vbm.execution.policy_planner import PolicyPlanner
     from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
     from vbm.policy.evaluate_plan import OracleStage1
+    from vbm.policy.planner import PlanInputs
+    from vbm.policy.vbm_planner import PolicyPlanner
     from vbm.sim.config import SceneConfig
     from vbm.sim.ortho import render_ortho
     from vbm.sim.scene import sample_scene
@@ -31,7 +31,7 @@ def test_policy_adapter_ranks_the_policy_choice_first(world):
 
 
 def test_missing_checkpoint_is_not_available(tmp_path):
-    from vbm.execution.policy_planner import PolicyPlanner
+    from vbm.policy.vbm_planner import PolicyPlanner
 
     with pytest.raises(ValueError, match="not available"):
         PolicyPlanner(selector="gnn", stage1=object(), stage2_path=tmp_path / "none.pt")

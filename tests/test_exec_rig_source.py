@@ -7,8 +7,8 @@ from vbm.sim.scene import sample_scene
 
 
 def test_sim_rig_source_maps_the_room_from_cameras():
-    from vbm.execution.rig_source import SimRigSource
     from vbm.sim.rig import RigConfig
+    from vbm.sim.sources import SimRigSource
 
     assert "sim-rig" in MAP_SOURCES
     src = SimRigSource(WS, n_frames=3, extrinsics="truth", rig_cfg=RigConfig(width=160, height=120))

@@ -10,12 +10,12 @@ import time
 import pytest
 
 from vbm.execution.messages import ACCEPTED, FAILED, GRASPING, NAVIGATING, REJECTED, SUCCEEDED, Goal
-from vbm.execution.simrobot import SimRobotServer, reset_sim_robot
 from vbm.execution.testing import session_pair, wait_until
 from vbm.execution.transport import PlannerLink
 from vbm.execution.zconfig import loopback_settings, open_session
 from vbm.sim.baselines import nbs
 from vbm.sim.config import SceneConfig
+from vbm.sim.robot_server import SimRobotServer, reset_sim_robot
 from vbm.sim.scene import sample_scene
 
 SEED = 3
@@ -93,9 +93,9 @@ def test_malformed_goals_are_rejected(live):
 def test_unreachable_grasp_fails_after_driving(live):
     scene, pl, _, _ = live
     # a free, reachable pose far from the cube: accepted, driven to, then the IK fails
-    from vbm.execution.validate import check_on_scene
     from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
     from vbm.sim.navigation import cost_to_all
+    from vbm.sim.robot_server import check_on_scene
 
     dist = cost_to_all(scene)
     pose = next(
@@ -131,7 +131,7 @@ def test_robot_process_killed_mid_goal_planner_times_out():
             [
                 sys.executable,
                 "-m",
-                "vbm.execution.robot_cli",
+                "vbm.sim.robot_cli",
                 "--sim",
                 "--endpoint",
                 s.endpoint,
@@ -169,7 +169,7 @@ def test_robot_process_killed_mid_goal_planner_times_out():
 def test_robot_cli_errors_are_one_line(tmp_path):
     from typer.testing import CliRunner
 
-    from vbm.execution.robot_cli import app
+    from vbm.sim.robot_cli import app
 
     res = CliRunner().invoke(app, [])
     assert res.exit_code == 2 and "only --sim" in res.output

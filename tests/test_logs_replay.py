@@ -90,10 +90,11 @@ def test_truncated_and_corrupt_files_replay_what_is_readable(recording, tmp_path
 
 def test_a_different_decision_is_caught(tmp_path, world):
     """Record a plan that the planner would not make: replay must report it and --check must fail."""
-    from vbm.execution.pipeline import NbsTruthPlanner, PlanInputs
     from vbm.logs.recorder import McapRecorder
+    from vbm.policy.planner import PlanInputs
     from vbm.sim.config import SceneConfig
     from vbm.sim.ortho import render_ortho
+    from vbm.sim.planners import NbsTruthPlanner
     from vbm.sim.scene import sample_scene
 
     sc = sample_scene(SceneConfig(), 7)
@@ -106,7 +107,7 @@ def test_a_different_decision_is_caught(tmp_path, world):
     path = tmp_path / "tampered.mcap"
     with McapRecorder(path, {"test": True}) as rec:
         rec.episode_start(0, 7, sc)
-        from vbm.execution.pipeline import MapFrame
+        from vbm.mapping.source import MapFrame
 
         rec.map_frame(0, MapFrame(inputs.ortho, {}, "sim-ortho"), 123)
         rec.plan(0, inputs, plan, planner, 5, 123, "sim-ortho")
@@ -153,13 +154,15 @@ def test_replay_remakes_the_map_from_recorded_camera_frames(tmp_path, monkeypatc
     from scipy.spatial.transform import Rotation
 
     from vbm.execution.loop import LiveLoop
-    from vbm.execution.mapplan import NbsMapPlanner
-    from vbm.execution.pipeline import MAP_REPLAYERS, MapFrame, SimOrthoSource
-    from vbm.execution.simrobot import SimRobotServer
+    from vbm.execution.pipeline import MAP_REPLAYERS
     from vbm.execution.testing import session_pair
     from vbm.execution.transport import PlannerLink
     from vbm.logs.recorder import McapRecorder
     from vbm.mapping.orthomap import OrthoMap
+    from vbm.mapping.source import MapFrame
+    from vbm.policy.nbs_map import NbsMapPlanner
+    from vbm.sim.robot_server import SimRobotServer
+    from vbm.sim.sources import SimOrthoSource
 
     T = np.eye(4)
     T[:3, :3] = Rotation.from_euler("xyz", [2.1, 0.3, -0.7]).as_matrix()

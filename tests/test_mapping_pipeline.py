@@ -10,8 +10,8 @@ from vbm.mapping.camera import Intrinsics
 from vbm.mapping.evaluate import compare_maps
 from vbm.mapping.fusion import FusionParams
 from vbm.mapping.pipeline import MappingError, build_map, usable_views
-from vbm.mapping.simrun import robot_mask, simulate_views
 from vbm.sim.rig import RigConfig
+from vbm.sim.rig_mapper import robot_mask, simulate_views
 
 SMALL = RigConfig(width=320, height=240)
 
@@ -79,8 +79,8 @@ def test_intrinsics_mismatch_in_backprojection():
 
 
 def test_sim_rig_mapper_for_the_live_loop():
-    from vbm.mapping.simrun import SimRigMapper
     from vbm.sim.config import SceneConfig
+    from vbm.sim.rig_mapper import SimRigMapper
     from vbm.sim.scene import sample_scene
 
     m = SimRigMapper(n_frames=4, extrinsics="truth", rig_cfg=RigConfig(width=160, height=120))
@@ -101,8 +101,8 @@ def test_sim_rig_mapper_for_the_live_loop():
 
 
 def test_robot_stamp_draws_the_model_at_its_pose(small_sim, world):
-    from vbm.mapping.simrun import stamp_robot
     from vbm.sim.ortho import render_ortho
+    from vbm.sim.rig_mapper import stamp_robot
 
     sim = small_sim
     world.load(sim.scene)

@@ -22,13 +22,13 @@ def data(tmp_path_factory):
 
 
 def _train(args):
-    from vbm.policy.cli import train_app
+    from vbm.sim.train_cli import app
 
-    return CliRunner().invoke(train_app, ["stage1", *args])
+    return CliRunner().invoke(app, ["stage1", *args])
 
 
 def _eval(args):
-    from vbm.execution.eval_cli import app
+    from vbm.sim.eval_cli import app
 
     return CliRunner().invoke(app, ["stage1", *args])
 
@@ -124,7 +124,7 @@ def test_summarise():
 
 
 def _study(args):
-    from vbm.execution.eval_cli import app
+    from vbm.sim.eval_cli import app
 
     return CliRunner().invoke(app, ["stage1-samples", *args])
 

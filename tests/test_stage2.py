@@ -85,11 +85,11 @@ def test_advantages():
 
 
 def test_reinforce_learns_on_a_few_scenes(tiny_data):
-    from vbm.policy.stage2_cli import _episodes
     from vbm.policy.stage2_train import evaluate, train
+    from vbm.sim.stage2_episodes import folder_episodes
 
     torch.set_num_threads(1)
-    eps = _episodes(tiny_data, 6, "oracle", progress=False)
+    eps = folder_episodes(tiny_data, 6, "oracle", progress=False)
     assert len(eps) >= 4
     net0, _ = train(eps, 1, seed=0, advantage_kind="signed", progress=False)
     before = evaluate(net0, eps)["success_rate"]
@@ -99,14 +99,9 @@ def test_reinforce_learns_on_a_few_scenes(tiny_data):
 
 
 def test_cli_train_and_plan_end_to_end(tiny_data, tmp_path):
-    import typer
+    from vbm.sim.eval_cli import app as eval_app
+    from vbm.sim.train_cli import app as train_app
 
-    from vbm.execution.eval_cli import app as eval_app
-    from vbm.policy.stage2_cli import register_train
-
-    train_app = typer.Typer()
-    register_train(train_app)
-    train_app.callback()(lambda: None)
     ck = tmp_path / "s2.pt"
     res = CliRunner().invoke(
         train_app,
@@ -160,8 +155,8 @@ def test_cli_train_and_plan_end_to_end(tiny_data, tmp_path):
 
 
 def test_planner_bad_input(tmp_path):
-    from vbm.policy.evaluate_plan import OracleStage1
     from vbm.policy.plan import PlanError, Policy
+    from vbm.sim.plan_eval import OracleStage1
 
     with pytest.raises(PlanError, match="selector"):
         Policy(stage1=OracleStage1(), selector="magic")

@@ -72,13 +72,13 @@ def run_study(
 ) -> dict:
     """Train and score every (arch, size) pair; returns ``{"runs": [...]}`` (one row per run, in order)."""
     from vbm.policy import data as D
-    from vbm.policy.evaluate import evaluate
     from vbm.policy.model import Stage1Policy
     from vbm.policy.train import train
+    from vbm.sim.stage1_eval import evaluate, shard_paths
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    ds = D.load(data_dir, cfg.model(cfg.archs[0]), limit=max(cfg.sizes), progress=progress)
+    ds = D.load(data_dir, shard_paths(data_dir), cfg.model(cfg.archs[0]), limit=max(cfg.sizes), progress=progress)
     if len(ds) < max(cfg.sizes):
         raise ValueError(f"{data_dir} holds {len(ds)} scenes, the study needs {max(cfg.sizes)}")
     runs = []

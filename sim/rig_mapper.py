@@ -1,7 +1,8 @@
-"""The simulated camera path used by ``vbm-eval mapping`` and ``vbm-calibrate --source sim``.
+"""The camera path on the simulated rig (``vbm-eval mapping``, ``vbm-calibrate --source sim``, ``sim-rig``).
 
-One scene (``sim.scene.sample_scene``) in a ``sim.world.SimWorld`` (robot included), the 8-camera rig of
-``sim.rig``, ``n_frames`` noisy frames per camera averaged per view. Timings per stage.
+One scene (:func:`vbm.sim.scene.sample_scene`) in a :class:`vbm.sim.world.SimWorld` (robot included), the
+8-camera rig of :mod:`vbm.sim.rig`, ``n_frames`` noisy frames per camera averaged per view
+(:mod:`vbm.mapping.average`), then the core's mapping pipeline. Timings per stage.
 """
 
 from __future__ import annotations
@@ -12,6 +13,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vbm.mapping.average import AveragedView, AverageParams, average_source
+from vbm.mapping.orthomap import OrthoMap
+from vbm.mapping.pipeline import build_map
+from vbm.mapping.workspace import DEFAULT_WORKSPACE
+from vbm.sim.config import SceneConfig
+from vbm.sim.ortho import cast_rays, render_ortho
+from vbm.sim.rig import RigConfig, SimRig
+from vbm.sim.scene import sample_scene
+from vbm.sim.world import SimWorld
 
 
 @dataclass
@@ -19,7 +28,7 @@ class SimViews:
     scene: object
     rig: object
     views: list[AveragedView]
-    truth: object  # OrthoMap from sim.ortho.render_ortho
+    truth: OrthoMap | None  # vbm.sim.ortho.render_ortho; None in SimRigMapper's calibration views
     time_s: dict[str, float] = field(default_factory=dict)
 
 
@@ -36,12 +45,6 @@ def simulate_views(
     Args:
         world: an existing SimWorld to reuse (a new one is made and closed otherwise).
     """
-    from vbm.sim.config import SceneConfig
-    from vbm.sim.ortho import render_ortho
-    from vbm.sim.rig import RigConfig, SimRig
-    from vbm.sim.scene import sample_scene
-    from vbm.sim.world import SimWorld
-
     own = world is None
     world = world or SimWorld()
     try:
@@ -79,8 +82,8 @@ def robot_mask(ws, robot_pose, radius: float = 0.8) -> np.ndarray:
 class SimRigMapper:
     """The camera path as a live map source over a simulated room.
 
-    ``execution`` wraps it into its ``MapSource`` (``load(scene)``, ``capture()``, ``close()``); mapping does
-    not import execution. The rig does not move between scenes, so it is calibrated once (on the first
+    :class:`vbm.sim.sources.SimRigSource` wraps it into the ``sim-rig`` map source (``load(scene)``,
+    ``capture()``, ``close()``). The rig does not move between scenes, so it is calibrated once (on the first
     capture) and the extrinsics are reused.
 
     Args:
@@ -96,9 +99,6 @@ class SimRigMapper:
         seed: int = 0,
         perturb: tuple[float, float] = (0.05, 3.0),
     ):
-        from vbm.mapping.workspace import DEFAULT_WORKSPACE
-        from vbm.sim.world import SimWorld
-
         if extrinsics not in ("refined", "charuco", "mocap", "truth"):
             raise ValueError(f"extrinsics must be refined, charuco, mocap or truth, got {extrinsics!r}")
         self.ws = ws or DEFAULT_WORKSPACE
@@ -138,9 +138,6 @@ class SimRigMapper:
 
     def capture(self):
         """-> (OrthoMap, timings {render, average, calibrate?, fuse, project}, frames for a recorder)."""
-        from vbm.mapping.pipeline import build_map
-        from vbm.sim.rig import RigConfig, SimRig
-
         if self.scene is None:
             raise RuntimeError("sim-rig: load a scene first")
         t0 = time.perf_counter()
@@ -181,15 +178,12 @@ def stamp_robot(om, world, radius: float = 1.25):
 
     The planner knows where its robot is and what it looks like; the cameras see its visual meshes, while
     the policy was trained on maps that show its collision model. Cells where a vertical ray
-    (:func:`sim.ortho.cast_rays` in ``world``, the robot placed at the scene's start pose) hits the robot
+    (:func:`vbm.sim.ortho.cast_rays` in ``world``, the robot placed at the scene's start pose) hits the robot
     get the model's height and colour; every other cell keeps the camera data.
 
     Returns:
         a new OrthoMap and the number of stamped cells.
     """
-    from vbm.mapping.orthomap import OrthoMap
-    from vbm.sim.ortho import cast_rays
-
     ws = om.workspace
     sc = world.scene
     xy = ws.cell_centres().reshape(-1, 2)

@@ -58,10 +58,11 @@ def bench_echo(n: int) -> dict:
 
 
 def bench_sim(n: int, seed: int = 0) -> dict:
-    from vbm.execution.pipeline import NbsTruthPlanner, PlanInputs
-    from vbm.execution.simrobot import SimRobotServer, reset_sim_robot
+    from vbm.policy.planner import PlanInputs
     from vbm.sim.config import SceneConfig
     from vbm.sim.ortho import render_ortho
+    from vbm.sim.planners import NbsTruthPlanner
+    from vbm.sim.robot_server import SimRobotServer, reset_sim_robot
     from vbm.sim.scene import sample_scene
 
     sc = sample_scene(SceneConfig(), seed)

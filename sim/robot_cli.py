@@ -1,4 +1,4 @@
-"""``vbm-robot --sim``: the simulated robot as a process, on the zenoh link of :mod:`execution.transport`."""
+"""``vbm-robot --sim``: the simulated robot as a process, on the zenoh link of :mod:`vbm.execution.transport`."""
 
 from __future__ import annotations
 
@@ -26,12 +26,13 @@ def robot(
 ) -> None:
     """Serve goals on vbm/<robot>/goal and report status, pose and liveliness.
 
-    Example: vbm-robot --sim   (then, in another shell: vbm-run --robot external)
+    Example: vbm-robot --sim   (then, in another shell: vbm-run --robot external --world sim)
     """
     from vbm.execution.settings import load_file
-    from vbm.execution.simrobot import SimRobotServer
     from vbm.execution.zconfig import SessionError, open_session
     from vbm.mapping.config import ConfigError
+    from vbm.sim.episodes import sim_settings
+    from vbm.sim.robot_server import SimRobotServer
 
     if not sim:
         typer.echo(
@@ -48,6 +49,7 @@ def robot(
         if name:
             zs = zs.model_copy(update={"robot": name})
         zs = type(zs).model_validate(zs.model_dump())
+        settings = sim_settings(cfg)
         session = open_session(zs, "robot")
     except (ConfigError, SessionError, ValueError) as exc:
         typer.echo(f"error: {str(exc).splitlines()[0]}", err=True)
@@ -55,8 +57,8 @@ def robot(
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    speed = cfg.run.drive_speed_m_s if drive_speed is None else drive_speed
-    server = SimRobotServer(session, zs.keys, cfg.scene.workspace, drive_speed_m_s=speed).start()
+    speed = settings.drive_speed_m_s if drive_speed is None else drive_speed
+    server = SimRobotServer(session, zs.keys, cfg.workspace, drive_speed_m_s=speed).start()
     typer.echo(f"sim robot '{zs.robot}' online: goals on {zs.keys.goal}, connecting to {zs.endpoint}", err=True)
     t0 = time.monotonic()
     try:

@@ -1,4 +1,4 @@
-"""Pictures of simulated scenes: ortho image, A_valid overlay and chosen base poses as arrows."""
+"""Pictures of ortho maps: the image in world axes, a candidate mask overlay and base poses as arrows."""
 
 from __future__ import annotations
 

@@ -15,11 +15,13 @@ Definitions (all on the same scenes, scenes without a reachable valid pose exclu
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 
 from vbm.policy.stage2_train import is_success
 from vbm.sim.config import SceneConfig
+from vbm.sim.oracle import a_valid
 
 ALL_METHODS = ("fbp", "pbs", "nbs", "vbm", "vbm-hybrid")
 
@@ -31,12 +33,19 @@ class OracleStage1:
         self.mask = None
 
     def set_scene(self, scene, ws) -> None:
-        from vbm.sim.oracle import a_valid
-
         self.mask = a_valid(scene, ws).astype(np.float32)
 
     def predict(self, ortho, robot_pose) -> np.ndarray:
         return self.mask
+
+
+def stage1_from_spec(spec: str):
+    """'oracle' -> OracleStage1 (true A_valid); 'shipped' -> the shipped model; else a checkpoint path."""
+    if spec == "oracle":
+        return OracleStage1()
+    from vbm.policy.model import Stage1Policy
+
+    return Stage1Policy.load(None if spec == "shipped" else Path(spec))
 
 
 def evaluate_plan(

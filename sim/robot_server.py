@@ -9,7 +9,7 @@ Per goal, in order (statuses on ``<ns>/<robot>/status``):
 4. ``accepted`` (the ack), then ``navigating``: shortest collision-free path on the scene's costmap from the
    current pose (``failed``, ``no_path`` if none), the base is teleported there (``drive_speed_m_s`` > 0:
    it takes path / speed seconds, interruptible), the new pose is published;
-5. ``grasping``: :meth:`sim.world.SimWorld.check_pose` (top-down grasp IK + all contacts) ->
+5. ``grasping``: :meth:`vbm.sim.world.SimWorld.check_pose` (top-down grasp IK + all contacts) ->
    ``succeeded`` or ``failed`` (``ik_failed`` / ``grasp_collision``), with the path length, IK errors and
    contacts in ``detail``.
 
@@ -44,10 +44,26 @@ from vbm.execution.messages import (
     loads,
 )
 from vbm.execution.transport import RobotLink
-from vbm.execution.validate import check_on_scene
+from vbm.execution.validate import check_basic
+from vbm.mapping.geometry import wrap_angle
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.policy.robot import footprint_collides
+from vbm.sim.navigation import nav_graph
+from vbm.sim.scene import SceneState
+from vbm.sim.world import SimWorld
 
 log = logging.getLogger(__name__)
+
+
+def check_on_scene(pose, scene: SceneState, ws: Workspace) -> str | None:
+    """Footprint of ``pose`` inside the workspace and clear of every box of ``scene``."""
+    basic = check_basic(pose, ws)
+    if basic:
+        return basic
+    p = np.array([float(v) for v in pose])
+    if bool(footprint_collides(p, scene.box_rects)):
+        return f"in_collision: footprint at ({p[0]:.3f}, {p[1]:.3f}, {wrap_angle(p[2]):.3f}) overlaps a box"
+    return None
 
 
 class SimRobotServer:
@@ -61,8 +77,6 @@ class SimRobotServer:
         drive_speed_m_s: float = 0.0,
         pose_period_s: float = 0.5,
     ):
-        from vbm.sim.world import SimWorld
-
         self.keys = keys
         self.ws = ws
         self.drive_speed = drive_speed_m_s
@@ -140,9 +154,6 @@ class SimRobotServer:
         self.link.publish_status(st)
 
     def _reset(self, query) -> None:
-        from vbm.sim.navigation import nav_graph
-        from vbm.sim.scene import SceneState
-
         try:
             req = loads(query.payload.to_bytes() if query.payload else b"", "sim reset")
             scene = SceneState.from_dict(req["scene"])

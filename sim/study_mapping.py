@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Annotated
 
 import numpy as np
 import typer
+
+from vbm.mapping.cli_common import fail, write_json
 
 
 def register(app: typer.Typer) -> None:
@@ -46,11 +47,11 @@ def mapping_cmd(
 
     Example: vbm-eval mapping --seed 0 --json out/mapping.json --plot out/mapping.png
     """
-    from vbm.calib.cli import error_summary, fail, parse_perturb
+    from vbm.calib.cli import error_summary, parse_perturb
     from vbm.calib.icp import ICPParams, refine_extrinsics
     from vbm.mapping.evaluate import compare_maps
     from vbm.mapping.pipeline import MappingError, build_map, usable_views
-    from vbm.mapping.simrun import robot_mask, simulate_views
+    from vbm.sim.rig_mapper import robot_mask, simulate_views
     from vbm.sim.world import SimWorld
 
     if extrinsics not in ("refined", "charuco", "mocap", "truth"):
@@ -98,7 +99,7 @@ def mapping_cmd(
                 calib_err.pop("per_camera")
             mr = build_map(views, ext, sim.truth.workspace)
             if robot_stamp:
-                from vbm.mapping.simrun import stamp_robot
+                from vbm.sim.rig_mapper import stamp_robot
 
                 ts = time.perf_counter()
                 mr.ortho, mr.info["robot_cells_stamped"] = stamp_robot(mr.ortho, world)
@@ -175,10 +176,7 @@ def mapping_cmd(
             f"{summary['occupancy_iou']:.3f}; static: {summary['static']['height_rmse_m'] * 100:.2f} cm, "
             f"{summary['static']['occupancy_iou']:.3f}; map from views {summary['time_s']['map_from_views']:.2f} s"
         )
-    if json_out is not None:
-        json_out.parent.mkdir(parents=True, exist_ok=True)
-        json_out.write_text(json.dumps(summary, indent=1, default=float))
-        typer.echo(f"wrote {json_out}")
+    write_json(json_out, summary)
 
 
 def _stage1_drop(pol, sim, est) -> dict:

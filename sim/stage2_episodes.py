@@ -1,0 +1,89 @@
+"""Stage-2 training episodes from the simulator: one decision per datagen scene, rewarded by the oracle.
+
+Candidates come from stage 1 (or from the oracle's A_valid, for training before a stage-1 model exists);
+each is refined in its block (:func:`vbm.policy.candidates.refine`) and rewarded
+
+    r = 1 * [no collision] + 1 * [IK ok] - 1 * nav_cost     (nav_cost in m, capped at COST_CAP)
+
+where collision and IK come from the oracle's fast masks at the chosen pose (they agree with the full
+pybullet check on 99.85 % of poses, BENCHMARKS.md) and nav_cost from the simulator's planner (Dijkstra on
+the true costmap). The REINFORCE loop that learns from them is :mod:`vbm.policy.stage2_train`.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from vbm.mapping.geometry import world_to_body
+from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.policy.candidates import refine, select_candidates
+from vbm.policy.robot import footprint_collides, footprint_inside
+from vbm.policy.stage2_train import Episode
+from vbm.sim.irm import irm_for
+from vbm.sim.navigation import cost_to_all
+from vbm.sim.scene import SceneState
+
+COST_CAP = 10.0  # m, the cost of an unreachable pose
+
+
+def make_episode(sample, prob: np.ndarray, ws: Workspace = DEFAULT_WORKSPACE) -> Episode | None:
+    """Candidates + rewards for one datagen :class:`vbm.sim.datagen.Sample` and a (K, H, W) stage-1 map."""
+    from vbm.policy.gnn import image_features, node_features
+
+    scene = SceneState.from_dict(sample.scene)
+    cands = select_candidates(prob, ws)
+    if len(cands) == 0 or not sample.a_valid.any():
+        return None
+    robot = np.asarray(scene.robot)
+    kvu = np.stack([refine(cands, i, robot[:2], ws) for i in range(len(cands))])
+    poses = ws.index_to_pose(kvu)
+    free = footprint_inside(poses, ws) & ~footprint_collides(poses, scene.box_rects)
+    ik = irm_for(scene.grasp_height).lookup(world_to_body(poses, np.array(scene.cube[:2])))
+    dist = cost_to_all(scene, ws)
+    cost = dist[kvu[:, 1], kvu[:, 2]]
+    reward = free.astype(float) + ik.astype(float) - np.minimum(cost, COST_CAP)
+    av = np.argwhere(sample.a_valid)
+    nbs = float(dist[av[:, 1], av[:, 2]].min())
+    if not math.isfinite(nbs):
+        return None
+    cf, rf = node_features(poses, cands.scores, robot)
+    return Episode(sample.seed, cf, rf, image_features(sample.height, robot, ws), reward, cost, free & ik, kvu, nbs)
+
+
+def folder_episodes(data: Path, scenes: int, stage1: str, progress: bool, skip: int = 0) -> list[Episode]:
+    """Episodes from the first ``scenes`` samples (after ``skip``) of a datagen folder; ``stage1`` is a
+    :func:`vbm.sim.plan_eval.stage1_from_spec` spec (oracle | shipped | checkpoint path)."""
+    from tqdm import tqdm
+
+    from vbm.sim.config import SceneConfig
+    from vbm.sim.datagen import load_dataset, read_shard
+    from vbm.sim.plan_eval import OracleStage1, stage1_from_spec
+
+    man, shards = load_dataset(data)
+    ws = SceneConfig(**man["config"]).workspace
+    s1 = stage1_from_spec(stage1)
+    out, seen = [], 0
+    bar = tqdm(total=scenes, desc="episodes", disable=not progress)
+    for path in shards:
+        for smp in read_shard(path, ws):
+            seen += 1
+            if seen <= skip:
+                continue
+            if isinstance(s1, OracleStage1):
+                prob = smp.a_valid.astype(np.float32)
+            else:
+                from vbm.mapping.orthomap import OrthoMap
+
+                prob = s1.predict(OrthoMap(rgb=smp.rgb, height=smp.height, workspace=ws), smp.robot)
+            ep = make_episode(smp, prob, ws)
+            if ep is not None:
+                out.append(ep)
+            bar.update(1)
+            if seen - skip >= scenes:
+                bar.close()
+                return out
+    bar.close()
+    return out
