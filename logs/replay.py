@@ -199,7 +199,7 @@ def _remake_map(rec: Recording, episode: int, d: dict):
     if not frames or not registry.has("map_replayer", name):
         return None
     ws = Workspace(**d["workspace"])
-    fn = registry.make("map_replayer", name, ws)
+    fn = registry.factory("map_replayer", name)
     missing = [f["camera"] for f in frames if not {"rgb", "depth", "K"} <= set(f)]
     if missing:
         raise ReplayError(f"episode {episode}: camera frames of {missing} are incomplete in the recording")

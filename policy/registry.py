@@ -9,8 +9,8 @@ Each kind is a Python entry-point group, so a package adds a stage by declaring 
 The groups and what their entries are called with:
 
 * ``vbm.map_sources``: ``factory(workspace) -> MapSource`` (:mod:`vbm.mapping.source`)
-* ``vbm.map_replayers``: ``factory(workspace) -> callable(frames, workspace) -> OrthoMap`` (re-mapping
-  recorded camera frames offline, keyed by the map source's name)
+* ``vbm.map_replayers``: ``replayer(frames, workspace) -> OrthoMap``: re-maps recorded camera frames
+  offline (``vbm-replay``), registered under the name of the map source that recorded them
 * ``vbm.planners``: ``factory(workspace) -> Planner`` (:mod:`vbm.policy.planner`)
 * ``vbm.worlds``: ``factory() -> World``: a driver that sets up a room before each decision (the
   simulator's episodes); see :mod:`vbm.execution.world`

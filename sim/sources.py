@@ -1,11 +1,14 @@
 """The simulator's map sources for the live loop (:class:`vbm.mapping.source.MapSource`).
 
 * ``sim-ortho``: the ortho map rendered from the simulator's state (analytic, exact).
-* ``sim-rig``: the camera path. Per episode: the simulated 8-camera RGB-D rig renders the room,
-``n_frames`` noisy frames per camera are averaged, the views are fused into the voxel map and projected (:class:`vbm.sim.rig_mapper.SimRigMapper`; the
-rig is calibrated once, on the first capture: mocap start + ICP by default). With ``robot_stamp`` (default)
-the robot's own model is drawn into the map at its known pose (:func:`vbm.sim.rig_mapper.stamp_robot`): the
-policy was trained on maps that show the robot's collision model, while the cameras see its meshes.
+* ``sim-rig``: the camera path. Per episode: the simulated 8-camera RGB-D rig renders the room, ``n_frames``
+  noisy frames per camera are averaged, the views are fused into the voxel map and projected
+  (:class:`vbm.sim.rig_mapper.SimRigMapper`; the rig is calibrated once, on the first capture: mocap start +
+  ICP by default). With ``robot_stamp`` (default) the robot's own model is drawn into the map at its known
+  pose (:func:`vbm.sim.rig_mapper.stamp_robot`): the policy was trained on maps that show the robot's
+  collision model, while the cameras see its meshes.
+
+Both have ``load(scene)``: the world driver (:mod:`vbm.sim.episodes`) loads each episode's room into them.
 """
 
 from __future__ import annotations

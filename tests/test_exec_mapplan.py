@@ -5,12 +5,13 @@ import math
 import numpy as np
 import pytest
 
-from vbm.execution.pipeline import make_planner
 from vbm.mapping.orthomap import OrthoMap
 from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
+from vbm.policy import registry
 from vbm.policy.nbs_map import MapPlanError, NbsMapPlanner, find_cube
 from vbm.policy.planner import PlanInputs
 from vbm.sim.config import SceneConfig
+from vbm.sim.episodes import SimEpisodes
 from vbm.sim.oracle import a_valid
 from vbm.sim.ortho import render_ortho
 from vbm.sim.robot_server import check_on_scene
@@ -18,7 +19,7 @@ from vbm.sim.scene import sample_scene
 
 
 def test_map_planner_choices_are_valid_in_the_simulator(world):
-    planner = make_planner("nbs-map")
+    planner = registry.make("planner", "nbs-map", WS)
     assert planner.label == "nbs (on the ortho map)" and not planner.needs_true_state
     for seed in (0, 3, 8, 21):
         sc = sample_scene(SceneConfig(), seed)
@@ -58,7 +59,7 @@ def test_loop_with_map_planner_records_and_replays(tmp_path):
             with PlannerLink(ps, s.keys) as pl, McapRecorder(path, {"planner": "nbs-map"}) as rec:
                 loop = LiveLoop(pl, src, NbsMapPlanner(), recorder=rec)
                 loop.wait_robot()
-                r = loop.run_episode(0, 4)
+                r = SimEpisodes().episode(loop, 0, 4)
                 assert r["success"] and r["method"] == "nbs (on the ortho map)"
         finally:
             robot.stop()

@@ -8,7 +8,7 @@ pytest.importorskip("torch")
 
 def test_policy_adapter_ranks_the_policy_choice_first(world):
     from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
-    from vbm.policy.evaluate_plan import OracleStage1
+    from vbm.sim.plan_eval import OracleStage1
     from vbm.policy.planner import PlanInputs
     from vbm.policy.vbm_planner import PolicyPlanner
     from vbm.sim.config import SceneConfig

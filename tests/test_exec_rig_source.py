@@ -1,7 +1,7 @@
 import numpy as np
 
-from vbm.execution.pipeline import MAP_SOURCES, make_source
 from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
+from vbm.policy import registry
 from vbm.sim.config import SceneConfig
 from vbm.sim.scene import sample_scene
 
@@ -10,7 +10,7 @@ def test_sim_rig_source_maps_the_room_from_cameras():
     from vbm.sim.rig import RigConfig
     from vbm.sim.sources import SimRigSource
 
-    assert "sim-rig" in MAP_SOURCES
+    assert "sim-rig" in registry.names("map_source")
     src = SimRigSource(WS, n_frames=3, extrinsics="truth", rig_cfg=RigConfig(width=160, height=120))
     try:
         sc = sample_scene(SceneConfig(), 2)
@@ -32,4 +32,4 @@ def test_unknown_map_source_is_a_clear_error():
     import pytest
 
     with pytest.raises(ValueError, match="sim-rig"):
-        make_source("kinect-9000", WS)
+        registry.make("map_source", "kinect-9000", WS)

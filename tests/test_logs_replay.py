@@ -154,13 +154,14 @@ def test_replay_remakes_the_map_from_recorded_camera_frames(tmp_path, monkeypatc
     from scipy.spatial.transform import Rotation
 
     from vbm.execution.loop import LiveLoop
-    from vbm.execution.pipeline import MAP_REPLAYERS
     from vbm.execution.testing import session_pair
     from vbm.execution.transport import PlannerLink
     from vbm.logs.recorder import McapRecorder
     from vbm.mapping.orthomap import OrthoMap
     from vbm.mapping.source import MapFrame
+    from vbm.policy import registry
     from vbm.policy.nbs_map import NbsMapPlanner
+    from vbm.sim.episodes import SimEpisodes
     from vbm.sim.robot_server import SimRobotServer
     from vbm.sim.sources import SimOrthoSource
 
@@ -201,11 +202,11 @@ def test_replay_remakes_the_map_from_recorded_camera_frames(tmp_path, monkeypatc
                 loop = LiveLoop(pl, src, NbsMapPlanner(), recorder=rec)
                 loop.wait_robot()
                 for ep in range(2):
-                    assert loop.run_episode(ep, 10 + ep)["success"]
+                    assert SimEpisodes().episode(loop, ep, 10 + ep)["success"]
         finally:
             robot.stop()
             src.close()
-    monkeypatch.setitem(MAP_REPLAYERS, "toy-rig", remake)
+    monkeypatch.setitem(registry._EXTRA["map_replayer"], "toy-rig", remake)
     rep = replay(path)
     assert rep["maps_remade"] == 2 and rep["maps_matched"] == 2 and rep["matched"] == 2, rep["results"]
     assert "re-made from the recorded camera frames" in rep["map_replay"]
@@ -215,6 +216,6 @@ def test_replay_remakes_the_map_from_recorded_camera_frames(tmp_path, monkeypatc
         om.height = om.height + np.float32(0.001)
         return om
 
-    monkeypatch.setitem(MAP_REPLAYERS, "toy-rig", remake_wrong)
+    monkeypatch.setitem(registry._EXTRA["map_replayer"], "toy-rig", remake_wrong)
     rep = replay(path)
     assert rep["maps_matched"] == 0 and "ortho map" in rep["results"][0]["diffs"][0]
