@@ -63,9 +63,7 @@ def test_project_imports_use_the_vbm_namespace():
     for d in files:
         for f in sorted(d.glob("*.py")):
             hits += [
-                f"{f.relative_to(ROOT)}:{line} imports {m}"
-                for m, line, _ in _imports(f)
-                if m.split(".")[0] in PACKAGES
+                f"{f.relative_to(ROOT)}:{line} imports {m}" for m, line, _ in _imports(f) if m.split(".")[0] in PACKAGES
             ]
     assert hits == [], "\n".join(hits)
 
