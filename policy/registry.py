@@ -80,10 +80,16 @@ def factory(kind: str, name: str) -> Callable:
     try:
         return eps[0].load()
     except ImportError as exc:
-        raise RegistryError(
-            f"{kind.replace('_', ' ')} {name!r} ({eps[0].value}) cannot load here: {exc}"
-            + (" (install the extra: pip install 'vbm-stack[sim]')" if ".sim." in eps[0].value else "")
-        ) from None
+        raise RegistryError(_missing(kind, name, exc)) from None
+
+
+_EXTRAS = {"pybullet": "sim", "e2cnn": "train"}
+
+
+def _missing(kind: str, name: str, exc: ImportError) -> str:
+    extra = _EXTRAS.get((exc.name or "").split(".")[0])
+    hint = f" (install the extra: pip install 'vbm-stack[{extra}]')" if extra and "pip install" not in str(exc) else ""
+    return f"{kind.replace('_', ' ')} {name!r} cannot run here: {exc}{hint}"
 
 
 def has(kind: str, name: str) -> bool:
@@ -92,5 +98,13 @@ def has(kind: str, name: str) -> bool:
 
 
 def make(kind: str, name: str, *args):
-    """``factory(kind, name)(*args)``: e.g. ``make("planner", "nbs-map", workspace)``."""
-    return factory(kind, name)(*args)
+    """``factory(kind, name)(*args)``: e.g. ``make("planner", "nbs-map", workspace)``.
+
+    Raises:
+        RegistryError: as :func:`factory`, or the stage needs a package that is not installed.
+    """
+    fn = factory(kind, name)
+    try:
+        return fn(*args)
+    except ModuleNotFoundError as exc:
+        raise RegistryError(_missing(kind, name, exc)) from None

@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from vbm.execution.loop import LiveLoop, LoopError
 from vbm.execution.settings import RunSettings
-from vbm.execution.testing import session_pair
+from vbm.execution.testing import session_pair, wait_until
 from vbm.execution.transport import PlannerLink, request_plan
 from vbm.execution.zconfig import loopback_settings, open_session
 from vbm.logs.recorder import McapRecorder
@@ -27,6 +27,11 @@ from vbm.sim.planners import NbsTruthPlanner
 from vbm.sim.robot_server import SimRobotServer
 from vbm.sim.scene import sample_scene
 from vbm.sim.sources import SimOrthoSource
+
+
+def _said(robot: SimRobotServer, state: str) -> bool:
+    """Has the simulated robot published a status of this state (for any goal)?"""
+    return any(st.state == state for sts in list(robot._seen.values()) for st in sts)
 
 
 def test_planner_ranking_starts_with_the_nbs_baseline(world):
@@ -102,7 +107,12 @@ def test_robot_dies_mid_goal_episode_ends_and_recording_stays_readable(tmp_path)
             with PlannerLink(ps, s.keys) as pl:
                 loop = LiveLoop(pl, src, NbsTruthPlanner(), run, recorder=rec)
                 loop.wait_robot()
-                threading.Timer(0.8, robot.crash).start()
+
+                def crash_while_driving():  # not on a timer: under load the goal may not be out yet
+                    if wait_until(lambda: _said(robot, "navigating"), 30.0, period=0.001):
+                        robot.crash()
+
+                threading.Thread(target=crash_while_driving, daemon=True).start()
                 t0 = time.perf_counter()
                 r = SimEpisodes().episode(loop, 0, 1)
                 assert time.perf_counter() - t0 < 8.0
@@ -147,18 +157,14 @@ def test_plan_queryable_answers_with_the_loop_plan():
 def test_vbm_run_keeps_its_results_when_the_external_robot_goes_away(tmp_path):
     """An external robot that dies after its first success: vbm-run stops, still writes JSON, exits 1."""
     from vbm.execution.run_cli import app
-    from vbm.execution.testing import wait_until
 
     s = loopback_settings()
     rs = open_session(s, "robot")  # connects (with retries) once vbm-run listens
     robot = SimRobotServer(rs, s.keys).start()
     done = threading.Event()
 
-    def succeeded() -> bool:  # the robot has said "succeeded" (not merely handled a goal)
-        return any(st.state == "succeeded" for sts in list(robot._seen.values()) for st in sts)
-
-    def kill_after_first_success():
-        if wait_until(succeeded, 30.0, period=0.001):
+    def kill_after_first_success():  # after it said "succeeded", not merely handled a goal
+        if wait_until(lambda: _said(robot, "succeeded"), 30.0, period=0.001):
             time.sleep(0.3)  # the planner receives that status before the robot vanishes
             robot.crash()
         done.set()
