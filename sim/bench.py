@@ -6,7 +6,7 @@ Two robots, each in its own zenoh session (same process, so the clocks agree):
 * ``sim``: the simulated robot (:mod:`execution.simrobot`): its worker thread decodes, validates the goal
   against the scene and acks, then executes (IK check) before the next goal is sent.
 
-    python -m vbm.execution.bench --goals 200 --json out/bench_ack.json
+    python -m vbm.sim.bench --goals 200 --json out/bench_ack.json
 """
 
 from __future__ import annotations
