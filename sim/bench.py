@@ -3,7 +3,7 @@
 Two robots, each in its own zenoh session (same process, so the clocks agree):
 
 * ``echo``: acks straight from the zenoh callback (transport only);
-* ``sim``: the simulated robot (:mod:`execution.simrobot`): its worker thread decodes, validates the goal
+* ``sim``: the simulated robot (:mod:`vbm.sim.robot_server`): its worker thread decodes, validates the goal
   against the scene and acks, then executes (IK check) before the next goal is sent.
 
     python -m vbm.sim.bench --goals 200 --json out/bench_ack.json
