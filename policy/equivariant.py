@@ -15,11 +15,9 @@ import warnings
 import torch
 from torch import nn
 
-from vbm.policy.nets import UNet
+from vbm.policy.nets import N_GROUP, UNet
 
 warnings.filterwarnings("ignore", message="indexing with dtype torch.uint8", category=UserWarning)
-
-N_GROUP = 8
 
 
 def _gspace():
@@ -124,8 +122,3 @@ def export_head(head: EqBlock) -> nn.Module:
         out = head.export()
     head.train(was)
     return out.eval()
-
-
-def channels(widths: list[int]) -> list[int]:
-    """Plain channel counts of an equivariant U-Net's levels (8 per regular field)."""
-    return [N_GROUP * w for w in widths]

@@ -20,7 +20,16 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from vbm.mapping.orthomap import OrthoMap
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
-from vbm.policy.nets import PlainStage1, Transporter, plain_refine, plain_unet, refined, robot_crop
+from vbm.policy.nets import (
+    N_GROUP,
+    PlainStage1,
+    Transporter,
+    channels,
+    plain_refine,
+    plain_unet,
+    refined,
+    robot_crop,
+)
 
 CKPT_FORMAT = 1
 ARCHS = ("equivariant", "unet")
@@ -110,8 +119,6 @@ def build(cfg: Stage1Config, exported: bool = False) -> torch.nn.Module:
     if cfg.arch == "unet":
         return PlainStage1(plain_unet(IN_CH, cfg.widths, K), plain_refine(K, IN_CH, cfg.refine) if cfg.refine else None)
     if exported:
-        from vbm.policy.equivariant import N_GROUP, channels
-
         ch = channels(cfg.widths)
         head = plain_refine(K, IN_CH, N_GROUP * cfg.refine) if cfg.refine else None
         return Transporter(plain_unet(IN_CH, ch, cfg.dim), plain_unet(IN_CH, ch, cfg.dim), cfg.crop, K, head)

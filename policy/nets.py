@@ -24,6 +24,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+N_GROUP = 8  # C8: the rotation group of the equivariant model; one regular field is N_GROUP channels
+
+
+def channels(widths: list[int]) -> list[int]:
+    """Plain channel counts of an equivariant U-Net's levels (N_GROUP per regular field), for its export."""
+    return [N_GROUP * w for w in widths]
+
+
 # ------------------------------------------------------------------------------------------ U-Net
 
 

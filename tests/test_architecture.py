@@ -125,3 +125,26 @@ def test_function_local_project_imports_are_few(pkg):
         if is_local and m.startswith("vbm.")
     ]
     assert len(local) <= budget[pkg], "\n".join(local)
+
+
+def test_inference_and_the_live_loop_load_no_training_or_simulator_code():
+    """Planning with the shipped policy, and importing the live loop, the replay and the registry, load neither
+    the simulator nor the training code (stage-1 training, REINFORCE, data loaders, e2cnn)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, numpy as np\n"
+        "import vbm.execution.run_cli, vbm.execution.loop, vbm.logs.replay, vbm.policy.registry, vbm.calib.cli\n"
+        "from vbm.mapping.orthomap import OrthoMap\n"
+        "from vbm.policy.plan import Policy\n"
+        "m = np.load('tests/data/ortho_seed0.npz')\n"
+        "om = OrthoMap(m['rgb'], m['height'], m['known'])\n"
+        "for sel in ('gnn', 'hybrid'):\n"
+        "    assert Policy(selector=sel).plan(om, tuple(m['robot_pose'])).pose is not None\n"
+        "bad = [n for n in sys.modules if n.startswith('vbm.sim') or n in ('pybullet', 'e2cnn') or n in\n"
+        "       ('vbm.policy.train', 'vbm.policy.stage2_train', 'vbm.policy.data', 'vbm.policy.equivariant')]\n"
+        "assert not bad, bad\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
