@@ -83,6 +83,10 @@ class Keys:
     def plan(self) -> str:
         return f"{self.namespace}/planner/plan"
 
+    @property
+    def trigger(self) -> str:
+        return f"{self.namespace}/planner/trigger"
+
     def camera(self, name: str) -> str:
         return f"{self.namespace}/cams/{check_chunk(name, 'camera name')}/rgbd"
 
@@ -105,6 +109,7 @@ class Keys:
             "alive": self.alive,
             "sim_reset": self.sim_reset,
             "plan": self.plan,
+            "trigger": self.trigger,
             "cameras": self.all_cameras,
             "ros_goal": self.ros_goal_key,
         }

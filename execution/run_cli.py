@@ -10,6 +10,7 @@ free loopback port and the robot connects to it), which is the README's demo.
 from __future__ import annotations
 
 import json
+import threading
 import time
 from pathlib import Path
 from typing import Annotated
@@ -120,6 +121,9 @@ def run(
     map_source: Annotated[
         str | None, typer.Option("--map", help="map source: sim-ortho (default from config) | sim-rig (camera path)")
     ] = None,
+    trigger: Annotated[
+        bool, typer.Option(help="make each decision when a message arrives on <ns>/planner/trigger (any payload)")
+    ] = False,
     quiet: Annotated[bool, typer.Option(help="only the summary")] = False,
 ) -> None:
     """Map, plan, send the goal over zenoh, wait for the robot, log; per-stage latency and outcome per decision.
@@ -129,6 +133,8 @@ def run(
       vbm-run --episodes 5 --seed 0 --record out/demo.mcap --json out/demo.json --plot out/demo.png
 
       vbm-run --robot external --endpoint tcp/192.168.1.10:7447 --map MY_SOURCE --planner vbm --episodes 1
+
+      vbm-run --robot external --map MY_SOURCE --planner vbm --trigger --episodes 100   # on request
     """
     from vbm.execution.loop import LiveLoop, LoopError, summarise
     from vbm.execution.settings import load_file
@@ -202,8 +208,15 @@ def run(
             f"robot '{zs.robot}'"
         )
         loop.wait_robot()
+        requests = threading.Semaphore(0)
+        if trigger:
+            link.on_trigger(lambda _payload: requests.release())
+            typer.echo(f"waiting for a message on {zs.keys.trigger} before each decision")
         try:
             for i in range(episodes):
+                while trigger and not requests.acquire(timeout=0.2):
+                    if link.board.alive is False:
+                        raise LoopError("the robot went offline")
                 if the_world is not None:
                     setup = the_world.prepare(loop, i, seed + i)
                     r = loop.decide(i, setup.robot_pose, setup.scene, setup.seed, setup.prep_s)

@@ -249,6 +249,10 @@ class PlannerLink:
 
         self._queryables.append(self.session.declare_queryable(self.keys.plan, on_query))
 
+    def on_trigger(self, callback: Callable[[bytes], None]) -> None:
+        """Subscribe to ``<ns>/planner/trigger``: ``callback(payload)`` on a zenoh thread for every put."""
+        self._subs.append(self.session.declare_subscriber(self.keys.trigger, lambda s: callback(s.payload.to_bytes())))
+
     def close(self) -> None:
         for ent in [*self._queryables, *self._subs, self._goal_pub, self._ros_pub]:
             if ent is not None:

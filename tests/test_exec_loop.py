@@ -186,12 +186,45 @@ def test_vbm_run_keeps_its_results_when_the_external_robot_goes_away(tmp_path):
         rs.close()
 
 
-def test_vbm_run_against_a_robot_that_is_not_the_simulator(tmp_path, world):
-    """A robot that only speaks the key layout (pose, goal, status, liveliness; no sim/reset queryable) and a
-    map source that is not the simulator's: each decision reads the pose key, plans on the map, sends a goal."""
-    from vbm.execution.messages import ACCEPTED, SUCCEEDED, Goal, RobotPose, Status
-    from vbm.execution.run_cli import app
-    from vbm.execution.transport import RobotLink
+class KeyLayoutRobot:
+    """A robot that only speaks the key layout (pose, goal, status, liveliness; no sim/reset queryable): it
+    publishes its pose, accepts every goal, 'drives' there and reports success."""
+
+    def __init__(self, settings, start):
+        from vbm.execution.transport import RobotLink
+
+        self.session = open_session(settings, "robot")
+        self.goals = []
+        self.pose = start
+        self.link = RobotLink(self.session, settings.keys, on_goal=self._goal)
+        self._stop = threading.Event()
+        threading.Thread(target=self._publish, daemon=True).start()
+
+    def _goal(self, payload: bytes) -> None:
+        from vbm.execution.messages import ACCEPTED, SUCCEEDED, Goal, RobotPose, Status
+
+        g = Goal.decode(payload)
+        self.goals.append(g)
+        self.link.publish_status(Status(g.id, ACCEPTED))
+        self.pose = g.pose
+        self.link.publish_pose(RobotPose(*g.pose))
+        self.link.publish_status(Status(g.id, SUCCEEDED, detail={"path_length_m": 1.0}))
+
+    def _publish(self) -> None:
+        from vbm.execution.messages import RobotPose
+
+        while not self._stop.wait(0.05):
+            self.link.publish_pose(RobotPose(*self.pose))
+
+    def close(self) -> None:
+        self._stop.set()
+        self.link.close()
+        self.session.close()
+
+
+@pytest.fixture
+def static_map(world):
+    """A registered map source ``static`` that is not the simulator's: one fixed ortho map (seed 3)."""
     from vbm.mapping.source import MapFrame
 
     sc = sample_scene(SceneConfig(), 3)
@@ -210,28 +243,17 @@ def test_vbm_run_against_a_robot_that_is_not_the_simulator(tmp_path, world):
         def close(self):
             pass
 
-    s = loopback_settings()
-    rs = open_session(s, "robot")
-    goals: list[Goal] = []
-    pose = [RobotPose(*sc.robot)]
-
-    def on_goal(payload: bytes) -> None:
-        g = Goal.decode(payload)
-        goals.append(g)
-        link.publish_status(Status(g.id, ACCEPTED))
-        pose[0] = RobotPose(*g.pose)
-        link.publish_pose(pose[0])
-        link.publish_status(Status(g.id, SUCCEEDED, detail={"path_length_m": 1.0}))
-
-    link = RobotLink(rs, s.keys, on_goal=on_goal)
-    stop = threading.Event()
-
-    def publish_pose():
-        while not stop.wait(0.05):
-            link.publish_pose(pose[0])
-
-    threading.Thread(target=publish_pose, daemon=True).start()
     registry.register("map_source", "static", StaticMap)
+    yield sc
+    registry.unregister("map_source", "static")
+
+
+def test_vbm_run_against_a_robot_that_is_not_the_simulator(tmp_path, static_map):
+    """Each decision reads the pose key, plans on the map, sends a goal; no world, no sim/reset."""
+    from vbm.execution.run_cli import app
+
+    s = loopback_settings()
+    robot = KeyLayoutRobot(s, static_map.robot)
     try:
         out = tmp_path / "r.json"
         args = ["--robot", "external", "--endpoint", s.endpoint, "--map", "static", "--planner", "nbs-map"]
@@ -239,12 +261,39 @@ def test_vbm_run_against_a_robot_that_is_not_the_simulator(tmp_path, world):
         assert res.exit_code == 0, res.output
         assert "world: none" in res.output
         data = json.loads(out.read_text())
-        assert data["success_rate"] == 1.0 and len(goals) == 2
-        assert data["episodes"][0]["start"] == list(sc.robot)  # the pose came from the pose key
-        assert data["episodes"][1]["start"] == list(goals[0].pose)  # ... and follows the robot
+        assert data["success_rate"] == 1.0 and len(robot.goals) == 2
+        assert data["episodes"][0]["start"] == list(static_map.robot)  # the pose came from the pose key
+        assert data["episodes"][1]["start"] == list(robot.goals[0].pose)  # ... and follows the robot
         assert data["episodes"][0]["seed"] is None
     finally:
-        registry.unregister("map_source", "static")
-        stop.set()
-        link.close()
-        rs.close()
+        robot.close()
+
+
+def test_vbm_run_decides_on_trigger(tmp_path, static_map):
+    """--trigger: no goal before a message on <ns>/planner/trigger, then one decision per message."""
+    from vbm.execution.run_cli import app
+
+    s = loopback_settings()
+    robot = KeyLayoutRobot(s, static_map.robot)
+    out = tmp_path / "r.json"
+    args = ["--robot", "external", "--endpoint", s.endpoint, "--map", "static", "--planner", "nbs-map"]
+    result = {}
+    th = threading.Thread(
+        target=lambda: result.update(
+            res=CliRunner().invoke(app, [*args, "--trigger", "--episodes", "2", "--json", str(out)])
+        )
+    )
+    th.start()
+    try:
+        assert wait_until(lambda: robot.session.info.peers_zid(), 10.0)
+        time.sleep(1.0)
+        assert robot.goals == []  # nothing asked for yet
+        for n in (1, 2):
+            robot.session.put(s.keys.trigger, b"{}")
+            assert wait_until(lambda n=n: len(robot.goals) >= n, 20.0), f"no goal after trigger {n}"
+        th.join(30)
+        assert result["res"].exit_code == 0, result["res"].output
+        assert json.loads(out.read_text())["success_rate"] == 1.0 and len(robot.goals) == 2
+    finally:
+        th.join(30)
+        robot.close()
