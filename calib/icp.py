@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vbm.mapping.fusion import backproject
+from vbm.mapping.workspace import DEFAULT_WORKSPACE
 
 log = logging.getLogger(__name__)
 
@@ -372,7 +373,6 @@ def _planar_procrustes(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 
 def refine_extrinsics(views, init: dict[str, np.ndarray], ws=None, params: ICPParams | None = None) -> RefineResult:
     """Refine every camera's T_world_camera against the others (see module doc)."""
-    from vbm.mapping.workspace import DEFAULT_WORKSPACE
 
     ws = ws or DEFAULT_WORKSPACE
     p = params or ICPParams()

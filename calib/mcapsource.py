@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vbm.logs.replay import ReplayError, read_recording
 from vbm.mapping.average import AveragedView, ViewAverager
 from vbm.mapping.camera import CameraError, Intrinsics, RGBDFrame
 
@@ -24,7 +25,6 @@ def views_from_recording(
     Raises:
         ValueError: the file cannot be read or holds no camera frames (one line, names the file).
     """
-    from vbm.logs.replay import ReplayError, read_recording
 
     try:
         rec = read_recording(path)

@@ -21,6 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
+from vbm.mapping.orthomap import OrthoMap
+from vbm.mapping.workspace import Workspace
+from vbm.policy import registry
+from vbm.policy.planner import PlanInputs
+
 MAGIC = b"\x89MCAP0\r\n"
 
 
@@ -173,9 +178,6 @@ def _take(rec: Recording, topic: str, data: bytes) -> None:
 
 def plan_inputs(rec: Recording, episode: int):
     """Rebuild the :class:`vbm.policy.planner.PlanInputs` of one recorded decision (exact)."""
-    from vbm.mapping.orthomap import OrthoMap
-    from vbm.mapping.workspace import Workspace
-    from vbm.policy.planner import PlanInputs
 
     d = rec.inputs[episode]
     stamp = int(d["ortho_stamp_ns"])
@@ -191,8 +193,6 @@ def plan_inputs(rec: Recording, episode: int):
 
 def _remake_map(rec: Recording, episode: int, d: dict):
     """The ortho map re-made from the episode's recorded camera frames, if its map source can (else None)."""
-    from vbm.mapping.workspace import Workspace
-    from vbm.policy import registry
 
     name = d.get("map_source_name") or ""
     frames = rec.frames.get(episode, [])
@@ -231,7 +231,6 @@ def replay(path: Path | str, planners: dict | None = None) -> dict:
         planners: name -> planner instance to use (default: the registered planner of the recorded name,
             :mod:`vbm.policy.registry`).
     """
-    from vbm.policy import registry
 
     rec = read_recording(path)
     planners = dict(planners or {})
@@ -255,8 +254,6 @@ def replay(path: Path | str, planners: dict | None = None) -> dict:
                 inputs.ortho = remade  # plan from the re-made map: the whole pipeline is replayed
             name = d["planner"]
             if name not in planners:
-                from vbm.mapping.workspace import Workspace
-
                 planners[name] = registry.make("planner", name, Workspace(**d["workspace"]))
             plan = planners[name].plan(inputs, int(d["n_candidates"]))
         except (ReplayError, ValueError, KeyError) as exc:

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vbm.mapping.camera import Intrinsics
+from vbm.mapping.workspace import DEFAULT_WORKSPACE
 
 
 def pixel_rays(intr: Intrinsics) -> np.ndarray:
@@ -194,8 +195,6 @@ def fuse_views(views, extrinsics: dict[str, np.ndarray], ws=None, params: Fusion
     """
     import open3d as o3d
     import open3d.core as o3c
-
-    from vbm.mapping.workspace import DEFAULT_WORKSPACE
 
     ws = ws or DEFAULT_WORKSPACE
     p = params or FusionParams()

@@ -16,6 +16,7 @@ import torch
 import torch.nn.functional as F
 
 from vbm.policy.data import Stage1Data
+from vbm.policy.evaluate import summarise
 from vbm.policy.model import Stage1Config, Stage1Error, build, forward_full, read_checkpoint, save_checkpoint
 from vbm.policy.nets import n_params
 
@@ -82,7 +83,6 @@ def counts(prob: np.ndarray, target: np.ndarray, thr: float = 0.5) -> np.ndarray
 @torch.no_grad()
 def validate(model, cfg: Stage1Config, data: Stage1Data, batch: int = 16, device: str = "cpu") -> dict:
     """Mean per-scene IoU / Dice on ``data`` (model put in eval mode and back)."""
-    from vbm.policy.evaluate import summarise
 
     was = model.training
     model.eval()

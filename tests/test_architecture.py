@@ -116,7 +116,7 @@ def test_no_module_cycle_even_through_function_local_imports():
 def test_function_local_project_imports_are_few(pkg):
     """Function-local imports are for deferring heavy dependencies; count the project-internal ones (a
     budget that may only shrink: each one left is a module that pulls torch, open3d, e2cnn, zenoh or mcap)."""
-    budget = {"calib": 16, "mapping": 1, "policy": 12, "execution": 10, "logs": 8}
+    budget = {"calib": 14, "mapping": 0, "policy": 10, "execution": 10, "logs": 1}
     local = [
         f"{f.relative_to(ROOT)}:{line} {m}"
         for mod, imps in GRAPH.items()
