@@ -174,6 +174,8 @@ def run(
             the_world = registry.make("world", world_name)
             the_world.configure(cfg)
         the_planner = registry.make("planner", rs.planner, ws)
+        if the_planner.needs_true_state and the_world is None:
+            raise ValueError(f"planner {rs.planner!r} reads the true state of a simulated room: add --world sim")
         source = registry.make("map_source", rs.map_source, ws)
         opened.append(source)
         ps = open_session(zs, "planner")
