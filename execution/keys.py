@@ -9,11 +9,18 @@ key expression                     direction                   payload (see :mod
 ``<ns>/<robot>/alive``             robot (liveliness token)    none: present while the robot is online
 ``<ns>/<robot>/sim/reset``         queryable on a sim robot    scene (JSON) -> the robot's pose (JSON)
 ``<ns>/planner/plan``              queryable on the planner    plan request (JSON) -> plan (JSON)
-``<ns>/cams/<camera>/rgbd``        camera driver -> mapping    :mod:`execution.camframes` (binary)
+``<ns>/planner/trigger``           anyone -> ``vbm-run``       any payload: make the next decision
+``<camera>/color/image_raw``       camera -> viewers           CDR ``sensor_msgs/Image`` rgb8 (preview)
+``<camera>/depth/image_raw``       camera -> viewers           CDR ``sensor_msgs/Image`` 32FC1 / 16UC1
+``<camera>/color/camera_info``     camera -> viewers           CDR ``sensor_msgs/CameraInfo``
+``<ns>/cams/<camera>/view``        queryable on a camera       ``?n=50`` -> averaged view (:mod:`execution.camlink`)
+``<ns>/cams/<camera>/alive``       camera (liveliness token)   none: present while the camera runs
 ``goal_pose`` (``ros_goal_key``)   planner -> ROS 2            CDR ``geometry_msgs/msg/PoseStamped``
 =================================  ==========================  =============================================
 
-``<ns>`` is the namespace (default ``vbm``), ``<robot>`` the robot name (default ``sim``).
+``<ns>`` is the namespace (default ``vbm``), ``<robot>`` the robot name (default ``sim``). The camera
+preview keys have no namespace either: they are the keys zenoh-bridge-ros2dds gives the ROS 2 camera
+drivers' topics, so a bridged ``realsense2_camera`` looks like one of ours.
 The ROS 2 key has no namespace: zenoh-bridge-ros2dds maps the ROS 2 topic ``/goal_pose`` to the zenoh
 key ``goal_pose`` (leading slash stripped; a bridge started with ``namespace: /bot1`` maps
 ``/bot1/goal_pose`` to the same key), which is what Nav2's ``bt_navigator`` listens to.
@@ -87,19 +94,30 @@ class Keys:
     def trigger(self) -> str:
         return f"{self.namespace}/planner/trigger"
 
-    def camera(self, name: str) -> str:
-        return f"{self.namespace}/cams/{check_chunk(name, 'camera name')}/rgbd"
+    def check_camera(self, name: str) -> str:
+        """A camera name (one key chunk, e.g. ``cam0``), checked."""
+        return check_chunk(name, "camera name")
+
+    def cam_topic(self, name: str, topic: str) -> str:
+        """Preview key of a camera, as zenoh-bridge-ros2dds names the ROS 2 topic ``/NAME/...``:
+        ``color`` -> ``NAME/color/image_raw``, ``depth`` -> ``NAME/depth/image_raw``,
+        ``info`` -> ``NAME/color/camera_info``."""
+        suffix = {"color": "color/image_raw", "depth": "depth/image_raw", "info": "color/camera_info"}
+        if topic not in suffix:
+            raise KeyError_(f"camera topic must be one of {sorted(suffix)}, got {topic!r}")
+        return f"{self.check_camera(name)}/{suffix[topic]}"
+
+    def cam_view(self, name: str) -> str:
+        """Queryable of a camera's averaged view."""
+        return f"{self.namespace}/cams/{self.check_camera(name)}/view"
+
+    def cam_alive(self, name: str) -> str:
+        """Liveliness token of a camera process."""
+        return f"{self.namespace}/cams/{self.check_camera(name)}/alive"
 
     @property
-    def all_cameras(self) -> str:
-        return f"{self.namespace}/cams/*/rgbd"
-
-    def camera_name(self, key: str) -> str:
-        """The camera name in a ``<ns>/cams/<camera>/rgbd`` key."""
-        prefix, suffix = f"{self.namespace}/cams/", "/rgbd"
-        if not (key.startswith(prefix) and key.endswith(suffix)):
-            raise KeyError_(f"{key!r} is not a camera frame key under {prefix}")
-        return key[len(prefix) : -len(suffix)]
+    def all_cams_alive(self) -> str:
+        return f"{self.namespace}/cams/*/alive"
 
     def as_dict(self) -> dict:
         return {
@@ -110,6 +128,6 @@ class Keys:
             "sim_reset": self.sim_reset,
             "plan": self.plan,
             "trigger": self.trigger,
-            "cameras": self.all_cameras,
+            "cameras_alive": self.all_cams_alive,
             "ros_goal": self.ros_goal_key,
         }

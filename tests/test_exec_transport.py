@@ -19,8 +19,12 @@ from vbm.execution.zconfig import SessionError, ZenohSettings, loopback_settings
 def test_key_layout():
     k = Keys(robot="r1")
     assert (k.goal, k.status, k.pose, k.alive) == ("vbm/r1/goal", "vbm/r1/status", "vbm/r1/pose", "vbm/r1/alive")
-    assert k.plan == "vbm/planner/plan" and k.camera("cam0") == "vbm/cams/cam0/rgbd"
-    assert k.camera_name("vbm/cams/cam0/rgbd") == "cam0"
+    assert k.plan == "vbm/planner/plan" and k.trigger == "vbm/planner/trigger"
+    assert (k.cam_view("cam0"), k.cam_alive("cam0")) == ("vbm/cams/cam0/view", "vbm/cams/cam0/alive")
+    assert k.cam_topic("cam0", "color") == "cam0/color/image_raw"  # the bridged ROS 2 topic /cam0/color/image_raw
+    assert k.cam_topic("cam0", "info") == "cam0/color/camera_info"
+    with pytest.raises(KeyError_):
+        k.cam_view("cam/0")
     assert k.ros_goal_key == "goal_pose"
     for bad in ("a/b", "*", "", "x y"):
         with pytest.raises(KeyError_):

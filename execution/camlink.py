@@ -1,0 +1,245 @@
+"""Cameras on zenoh: a camera process serves its frames and averaged views; the planner asks for views.
+
+Keys (:class:`vbm.execution.keys.Keys`), for a camera ``NAME``:
+
+* ``NAME/color/image_raw``, ``NAME/depth/image_raw`` (``sensor_msgs/Image``, rgb8 and 32FC1 m or 16UC1 mm),
+  ``NAME/color/camera_info`` (``sensor_msgs/CameraInfo``): the preview stream, CDR (:mod:`rosimage`), on
+  the keys zenoh-bridge-ros2dds gives the ROS 2 topics ``/NAME/color/image_raw`` etc.;
+* ``vbm/cams/NAME/view`` (queryable, ``?n=50``): **one averaged view of n frames**, computed next to the
+  camera (:func:`vbm.mapping.average.average_source`). The reply is four samples on the same key, told apart
+  by their attachment: ``color`` (rgb8), ``depth`` (32FC1 m, 0 invalid), ``count`` (mono16 samples kept per
+  pixel) and ``camera_info``. Averaging next to the camera is what makes 8 cameras fit a gigabit link
+  (raw 30 fps streams would need ~370 MB/s);
+* ``vbm/cams/NAME/alive``: liveliness token while the camera process runs.
+
+:class:`CameraServer` serves any :class:`vbm.mapping.camera.CameraSource` (a RealSense, an Orbbec, a
+simulated camera). :func:`request_views` asks many cameras at once and waits for all of them in parallel.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from vbm.execution.keys import Keys
+from vbm.execution.rosimage import (
+    WireError,
+    decode_camera_info,
+    decode_image,
+    encode_camera_info,
+    encode_image,
+)
+from vbm.mapping.average import AveragedView, average_source
+from vbm.mapping.camera import CameraError
+
+log = logging.getLogger(__name__)
+PARTS = ("color", "depth", "count", "camera_info")
+MAX_VIEW_FRAMES = 600  # 20 s of a 30 fps camera: a request for more is refused
+
+
+def parse_n(parameters: str, default: int) -> int:
+    """``n`` of a view query's parameters (``"n=50"``), checked: 1 <= n <= MAX_VIEW_FRAMES."""
+    for part in str(parameters or "").split(";"):
+        key, _, value = part.partition("=")
+        if key.strip() == "n":
+            try:
+                n = int(value)
+            except ValueError:
+                raise ValueError(f"view query: n={value!r} is not an integer") from None
+            if not 1 <= n <= MAX_VIEW_FRAMES:
+                raise ValueError(f"view query: n must be in 1..{MAX_VIEW_FRAMES}, got {n}")
+            return n
+    return default
+
+
+class CameraServer:
+    """Serves one camera on zenoh (see module doc). ``start()`` / ``stop()`` (or ``with``).
+
+    Args:
+        session: an open zenoh session.
+        keys: the key layout (namespace).
+        source: the camera (``id``, ``intrinsics``, ``frames(n)``, ``close()``).
+        preview_hz: rate of the preview stream (0: none).
+        default_n: frames per view when the query gives no ``n``.
+        depth_encoding: ``32FC1`` (metres) or ``16UC1`` (millimetres) for the preview's depth.
+    """
+
+    def __init__(
+        self,
+        session,
+        keys: Keys,
+        source,
+        preview_hz: float = 2.0,
+        default_n: int = 50,
+        depth_encoding: str = "32FC1",
+    ):
+        self.session, self.keys, self.source = session, keys, source
+        self.name = keys.check_camera(source.id)
+        self.preview_hz, self.default_n, self.depth_encoding = preview_hz, default_n, depth_encoding
+        self.frame_id = f"{self.name}_color_optical_frame"
+        self._lock = threading.Lock()  # one reader of the device at a time: views and preview
+        self._q: queue.Queue = queue.Queue()
+        self._stop = threading.Event()
+        self._threads = [threading.Thread(target=self._serve, name=f"cam-{self.name}", daemon=True)]
+        if preview_hz > 0:
+            self._threads.append(threading.Thread(target=self._preview, name=f"cam-{self.name}-pv", daemon=True))
+        self._pubs = {t: session.declare_publisher(keys.cam_topic(self.name, t)) for t in ("color", "depth", "info")}
+        self._token = None
+        self._queryable = None
+        self.views_served = 0
+
+    def start(self) -> CameraServer:
+        for t in self._threads:
+            t.start()
+        self._queryable = self.session.declare_queryable(self.keys.cam_view(self.name), self._q.put)
+        self._token = self.session.liveliness().declare_token(self.keys.cam_alive(self.name))
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._q.put(None)
+        for ent in (self._token, self._queryable, *self._pubs.values()):
+            if ent is not None:
+                try:
+                    ent.undeclare()
+                except Exception:  # noqa: BLE001 - the session may be closed already
+                    pass
+        for t in self._threads:
+            t.join(5.0)
+
+    def __enter__(self) -> CameraServer:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------------------------ views
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            query = self._q.get()
+            if query is None:
+                return
+            try:
+                n = parse_n(query.parameters, self.default_n)
+                with self._lock:
+                    view = average_source(self.source, n)
+                stamp, fid = int(view.stamp * 1e9), self.frame_id
+                key = self.keys.cam_view(self.name)
+                count = np.minimum(view.count, 65535).astype(np.uint16)
+                parts = {
+                    "color": encode_image(view.rgb, "rgb8", stamp, fid),
+                    "depth": encode_image(view.depth, "32FC1", stamp, fid),
+                    "count": encode_image(count, "mono16", stamp, fid),
+                    "camera_info": encode_camera_info(view.intrinsics, stamp, fid),
+                }
+                for part, payload in parts.items():
+                    query.reply(key, payload, attachment=part.encode())
+                self.views_served += 1
+            except (ValueError, CameraError, WireError) as exc:
+                query.reply_err(str(exc).encode())
+            except Exception as exc:  # noqa: BLE001 - the camera process must stay up
+                log.exception("camera %s: view failed", self.name)
+                query.reply_err(f"{exc.__class__.__name__}: {exc}".encode())
+            finally:
+                query.drop()
+
+    # ------------------------------------------------------------------------------ preview
+    def _preview(self) -> None:
+        period = 1.0 / self.preview_hz
+        while not self._stop.wait(period):
+            try:
+                with self._lock:
+                    frame = next(iter(self.source.frames(1)))
+                stamp = int(frame.stamp * 1e9)
+                depth = frame.depth
+                if self.depth_encoding == "16UC1":
+                    depth = np.round(np.nan_to_num(depth) * 1000.0).clip(0, 65535).astype(np.uint16)
+                self._pubs["color"].put(encode_image(frame.rgb, "rgb8", stamp, self.frame_id))
+                self._pubs["depth"].put(encode_image(depth, self.depth_encoding, stamp, self.frame_id))
+                self._pubs["info"].put(encode_camera_info(self.source.intrinsics, stamp, self.frame_id))
+            except StopIteration:
+                return
+            except Exception:  # noqa: BLE001 - a bad frame must not end the preview
+                log.exception("camera %s: preview frame failed", self.name)
+
+
+# ---------------------------------------------------------------------------------- client side
+@dataclass
+class ViewReply:
+    """What one camera answered: a view, or why not."""
+
+    camera: str
+    view: AveragedView | None
+    error: str | None
+    wait_s: float
+
+
+def _decode_view(camera: str, parts: dict[str, bytes]) -> AveragedView:
+    missing = [p for p in PARTS if p not in parts]
+    if missing:
+        raise WireError(f"{camera}: the view reply lacks {', '.join(missing)}")
+    intr = decode_camera_info(parts["camera_info"], camera)
+    rgb, _, stamp = decode_image(parts["color"], camera)
+    depth, enc, _ = decode_image(parts["depth"], camera)
+    count, _, _ = decode_image(parts["count"], camera)
+    if enc == "16UC1":
+        depth = depth.astype(np.float32) / np.float32(1000.0)
+    for what, a in (("color", rgb), ("depth", depth), ("count", count)):
+        if a.shape[:2] != intr.shape:
+            raise WireError(
+                f"{camera}: {what} image is {a.shape[1]} x {a.shape[0]}, camera_info says {intr.width} x {intr.height}"
+            )
+    if depth.dtype != np.float32 or rgb.ndim != 3:
+        raise WireError(f"{camera}: the view must be rgb8 colour and 32FC1 or 16UC1 depth")
+    depth = np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(0.0)).astype(np.float32)
+    n = int(count.max()) if count.size else 0
+    return AveragedView(
+        camera, intr, depth, rgb, count.astype(np.int32), np.zeros_like(depth), n_frames=n, stamp=stamp / 1e9
+    )
+
+
+def request_views(session, keys: Keys, cameras: list[str], n: int = 50, timeout: float = 10.0) -> dict[str, ViewReply]:
+    """Ask every camera for one averaged view of ``n`` frames, all at once; wait up to ``timeout`` s in all.
+
+    Returns:
+        camera -> :class:`ViewReply` (``view`` None and ``error`` set for a camera that did not answer in
+        time, answered with an error, or sent a malformed view).
+    """
+    import zenoh
+
+    t0 = time.perf_counter()
+    pending = {
+        cam: session.get(
+            f"{keys.cam_view(cam)}?n={int(n)}",
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=timeout,
+        )
+        for cam in cameras
+    }
+    out: dict[str, ViewReply] = {}
+    for cam, replies in pending.items():  # each get runs on its own; collecting them in turn waits for the slowest
+        parts: dict[str, bytes] = {}
+        error = None
+        for reply in replies:
+            if reply.ok is None:
+                error = f"{cam}: {reply.err.payload.to_bytes().decode(errors='replace')}"
+                continue
+            part = reply.ok.attachment.to_bytes().decode(errors="replace") if reply.ok.attachment else ""
+            if part in PARTS:
+                parts[part] = reply.ok.payload.to_bytes()
+        wait = time.perf_counter() - t0
+        if error is None and not parts:
+            error = f"{cam}: no answer on {keys.cam_view(cam)} within {timeout:.1f} s (camera offline?)"
+        view = None
+        if error is None:
+            try:
+                view = _decode_view(cam, parts)
+            except WireError as exc:
+                error = str(exc)
+        out[cam] = ViewReply(cam, view, error, wait)
+    return out

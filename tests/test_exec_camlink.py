@@ -1,0 +1,204 @@
+"""Cameras on the wire: CDR sensor_msgs images (rosbags), the averaged-view queryable, parallel requests."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from vbm.execution.camlink import CameraServer, parse_n, request_views
+from vbm.execution.rosimage import (
+    WireError,
+    decode_camera_info,
+    decode_image,
+    encode_camera_info,
+    encode_image,
+)
+from vbm.execution.testing import session_pair, wait_until
+from vbm.mapping.camera import Intrinsics, RGBDFrame
+
+INTR = Intrinsics(64, 48, 60.0, 61.0, 31.5, 23.5)
+
+
+class ToyCamera:
+    """A camera that sees a flat wall at 2 m (+ noise; one NaN pixel) at ``fps`` frames per second."""
+
+    def __init__(self, name="cam0", fps=30.0, shape=None, seed=0):
+        self._id, self.fps, self.shape = name, fps, shape or INTR.shape
+        self.rng = np.random.default_rng(seed)
+        self.k = 0
+
+    @property
+    def id(self):
+        return self._id
+
+    @property
+    def intrinsics(self):
+        return INTR
+
+    def frames(self, n):
+        for _ in range(n):
+            if self.fps:
+                time.sleep(1.0 / self.fps)  # a real camera delivers at its frame rate
+            d = (2.0 + 0.005 * self.rng.standard_normal(self.shape)).astype(np.float32)
+            d[0, 0] = np.nan
+            rgb = np.full((*self.shape, 3), (200, 40, 10), np.uint8)
+            self.k += 1
+            yield RGBDFrame(self._id, self.k / 30.0, rgb, d)
+
+    def close(self):
+        pass
+
+
+# ------------------------------------------------------------------------------------------ messages
+def test_images_round_trip_exactly_in_every_encoding():
+    rng = np.random.default_rng(1)
+    cases = {
+        "rgb8": rng.integers(0, 256, (48, 64, 3), dtype=np.uint8),
+        "32FC1": rng.random((48, 64)).astype(np.float32),
+        "16UC1": rng.integers(0, 65536, (48, 64), dtype=np.uint16),
+        "mono16": rng.integers(0, 65536, (48, 64), dtype=np.uint16),
+    }
+    for enc, img in cases.items():
+        data = encode_image(img, enc, 1_700_000_000_123_456_789, "cam3_color_optical_frame")
+        back, got_enc, stamp = decode_image(data, "cam3")
+        assert got_enc == enc and stamp == 1_700_000_000_123_456_789 and back.dtype == img.dtype
+        assert np.array_equal(back, img)
+    bgr = decode_image(encode_image(cases["rgb8"], "bgr8", 0, "cam3"), "cam3")[0]
+    assert np.array_equal(bgr, cases["rgb8"][..., ::-1])  # bgr8 comes back in rgb order
+    assert decode_camera_info(encode_camera_info(INTR, 5, "cam3"), "cam3") == INTR
+
+
+def test_bad_messages_are_one_line_errors_that_name_the_camera():
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    T = ts.types
+    good = encode_image(np.zeros((4, 5), np.float32), "32FC1", 0, "cam7")
+    with pytest.raises(WireError, match="cam0: message says it is from 'cam7'"):
+        decode_image(good, "cam0")  # another camera's frame on cam0's key
+    with pytest.raises(WireError, match="not a CDR"):
+        decode_image(b"garbage", "cam0")
+    with pytest.raises(WireError, match="over the limit"):
+        decode_image(good, "cam7", max_bytes=40)
+    with pytest.raises(WireError, match="exceeds the"):
+        decode_image(good + bytes(2000), "cam7", max_bytes=40)
+
+    def image(**kw):
+        hdr = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=0, nanosec=0), frame_id="cam0")
+        fields = {"header": hdr, "height": 4, "width": 5, "encoding": "32FC1", "is_bigendian": 0, "step": 20}
+        fields["data"] = np.zeros(80, np.uint8)
+        fields.update(kw)
+        return bytes(ts.serialize_cdr(T["sensor_msgs/msg/Image"](**fields), "sensor_msgs/msg/Image"))
+
+    with pytest.raises(WireError, match="needs step 20 and 80 bytes"):
+        decode_image(image(data=np.zeros(79, np.uint8)), "cam0")  # wrong size
+    with pytest.raises(WireError, match="needs step"):
+        decode_image(image(step=16), "cam0")
+    with pytest.raises(WireError, match="empty or over the limit"):
+        decode_image(image(height=0, data=np.zeros(0, np.uint8)), "cam0")
+    with pytest.raises(WireError, match="unsupported image encoding"):
+        decode_image(image(encoding="yuv422"), "cam0")
+    big_endian = image(is_bigendian=1, data=np.frombuffer(np.full(20, 1.5, ">f4").tobytes(), np.uint8))
+    assert (decode_image(big_endian, "cam0")[0] == 1.5).all()
+    with pytest.raises(WireError, match="not a pinhole"):
+        info = encode_camera_info(INTR, 0, "cam0")
+        msg = ts.deserialize_cdr(info, "sensor_msgs/msg/CameraInfo")
+        msg.k = msg.k.copy()
+        msg.k[1] = 3.0
+        decode_camera_info(bytes(ts.serialize_cdr(msg, "sensor_msgs/msg/CameraInfo")), "cam0")
+    with pytest.raises(WireError, match="must be"):
+        encode_image(np.zeros((4, 5, 3), np.uint8), "32FC1", 0, "cam0")
+
+
+def test_view_query_parameters():
+    assert parse_n("", 50) == 50 and parse_n("n=7", 50) == 7
+    for bad in ("n=0", "n=-3", "n=abc", "n=1000000"):
+        with pytest.raises(ValueError, match="view query"):
+            parse_n(bad, 50)
+
+
+# ------------------------------------------------------------------------------------------ over zenoh
+def test_averaged_views_are_served_next_to_the_camera_and_requested_in_parallel():
+    with session_pair() as (s, ps, rs):
+        cams = [CameraServer(rs, s.keys, ToyCamera(f"cam{i}", seed=i), preview_hz=0).start() for i in range(3)]
+        try:
+            for _ in range(50):  # the queryables take a moment to reach the planner's session
+                if all(
+                    r.view is not None for r in request_views(ps, s.keys, ["cam0", "cam1", "cam2"], 1, 1.0).values()
+                ):
+                    break
+                time.sleep(0.05)
+            t0 = time.perf_counter()
+            got = request_views(ps, s.keys, ["cam0", "cam1", "cam2", "cam9"], n=15, timeout=3.0)
+            wall = time.perf_counter() - t0
+        finally:
+            for c in cams:
+                c.stop()
+    for i in range(3):
+        v = got[f"cam{i}"].view
+        assert v is not None, got[f"cam{i}"].error
+        assert v.intrinsics == INTR and v.depth.shape == (48, 64) and v.rgb[5, 5].tolist() == [200, 40, 10]
+        assert abs(float(np.median(v.depth[v.depth > 0])) - 2.0) < 0.002  # 15 frames averaged
+        assert v.depth[0, 0] == 0.0 and int(v.count[10, 10]) == 15 and v.n_frames == 15
+    assert got["cam9"].view is None and "cam9: no answer" in got["cam9"].error
+    # three cameras x 15 frames at 30 fps: 0.5 s each; in parallel the wait is the slowest, plus cam9's timeout
+    assert got["cam2"].wait_s < 1.2, [r.wait_s for r in got.values()]
+    assert wall < 3.0 + 1.0
+
+
+def test_a_bad_request_or_a_broken_camera_gets_an_error_reply_and_the_server_stays_up():
+    with session_pair() as (s, ps, rs):
+        broken = CameraServer(rs, s.keys, ToyCamera("cam1", fps=0, shape=(10, 10)), preview_hz=0).start()
+        good = CameraServer(rs, s.keys, ToyCamera("cam0", fps=0), preview_hz=0).start()
+        try:
+            assert wait_until(lambda: request_views(ps, s.keys, ["cam0"], 1, 0.5)["cam0"].view is not None, 10.0)
+            got = request_views(ps, s.keys, ["cam0", "cam1"], n=3, timeout=3.0)
+            assert got["cam0"].view is not None
+            assert got["cam1"].view is None and "cam1" in got["cam1"].error and "10" in got["cam1"].error
+            bad = list(ps.get(f"{s.keys.cam_view('cam0')}?n=0", timeout=3.0))
+            assert bad and bad[0].ok is None and "n must be" in bad[0].err.payload.to_bytes().decode()
+            assert request_views(ps, s.keys, ["cam0"], n=2, timeout=3.0)["cam0"].view is not None  # still up
+        finally:
+            broken.stop()
+            good.stop()
+
+
+def test_preview_stream_and_liveliness_on_the_bridge_keys():
+    with session_pair() as (s, ps, rs):
+        got: dict[str, list] = {"color": [], "depth": [], "info": []}
+        subs = [
+            ps.declare_subscriber(s.keys.cam_topic("cam0", t), lambda smp, t=t: got[t].append(smp.payload.to_bytes()))
+            for t in got
+        ]
+        alive = []
+        tok_sub = ps.liveliness().declare_subscriber(
+            s.keys.all_cams_alive, lambda smp: alive.append(str(smp.key_expr)), history=True
+        )
+        cam = CameraServer(rs, s.keys, ToyCamera("cam0", fps=0), preview_hz=20.0, depth_encoding="16UC1").start()
+        try:
+            assert wait_until(lambda: all(len(v) >= 2 for v in got.values()), 5.0), {k: len(v) for k, v in got.items()}
+            assert wait_until(lambda: "vbm/cams/cam0/alive" in alive, 3.0)
+        finally:
+            cam.stop()
+            for sub in (*subs, tok_sub):
+                sub.undeclare()
+    depth, enc, _ = decode_image(got["depth"][-1], "cam0")
+    assert enc == "16UC1" and abs(int(depth[5, 5]) - 2000) < 30 and depth[0, 0] == 0
+    assert decode_image(got["color"][-1], "cam0")[0].shape == (48, 64, 3)
+    assert decode_camera_info(got["info"][-1], "cam0") == INTR
+
+
+def test_server_survives_a_request_flood():
+    with session_pair() as (s, ps, rs):
+        cam = CameraServer(rs, s.keys, ToyCamera("cam0", fps=0), preview_hz=0).start()
+        try:
+            assert wait_until(lambda: request_views(ps, s.keys, ["cam0"], 1, 0.5)["cam0"].view is not None, 10.0)
+            threads = [threading.Thread(target=request_views, args=(ps, s.keys, ["cam0"], 2, 5.0)) for _ in range(10)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join(10)
+            assert cam.views_served >= 11
+        finally:
+            cam.stop()
