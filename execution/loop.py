@@ -5,8 +5,10 @@ It needs no simulator: any robot that speaks the key layout (:mod:`vbm.execution
 
 1. robot pose: the latest on ``<ns>/<robot>/pose`` (waited for up to ``pose_timeout_s``), unless a world
    driver gives it (the simulator's episodes reset the robot and know its start pose);
-2. map: :meth:`MapSource.capture` (per-stage timings of the source, e.g. ``map`` for ``sim-ortho``);
-3. ``plan``: :meth:`Planner.plan` -> ranked candidates;
+2. map: :meth:`MapSource.capture` (per-stage timings of the source, e.g. ``map`` for ``sim-ortho``); a
+   source that cannot make a map this time ends the decision as ``no_map`` (the loop goes on);
+3. ``plan``: :meth:`Planner.plan` -> ranked candidates (a :class:`PlanningError`, e.g. no object on the
+   map, ends the decision as ``no_plan``);
 4. for each candidate, best first, up to ``max_attempts`` goals: ``validate`` on the map (finite, inside
    the workspace, no obstacle under the footprint), send, wait for the ack (``ack``, with timeout and
    retries), wait for the end (``execute``); rejected or failed -> next candidate; no ack, robot gone or
@@ -31,10 +33,10 @@ from vbm.execution.messages import SUCCEEDED, Goal
 from vbm.execution.settings import RunSettings
 from vbm.execution.transport import PlannerLink
 from vbm.execution.validate import check_on_map
-from vbm.mapping.source import MapSource
-from vbm.policy.planner import PlanInputs, Planner, pose_tuple
+from vbm.mapping.source import MapSource, MapSourceError
+from vbm.policy.planner import PlanInputs, Planner, PlanningError, pose_tuple
 
-STAGES = ("reset", "map", "capture", "average", "fuse", "project", "plan", "validate", "e2e", "ack", "execute")
+STAGES = ("reset", "map", "query", "capture", "average", "fuse", "project", "plan", "validate", "e2e", "ack", "execute")
 
 
 class LoopError(RuntimeError):
@@ -139,7 +141,13 @@ class LiveLoop:
         robot_pose = pose_tuple(robot_pose)
         self.rec.robot_pose(robot_pose)
 
-        frame = self.source.capture()
+        try:
+            frame = self.source.capture()
+        except MapSourceError as exc:
+            rec.update(outcome="no_map", reason=str(exc).splitlines()[0], goals_acked=0)
+            rec["wall_s"] = time.perf_counter() - t0 + (prep_s or 0.0)
+            self.rec.outcome(rec)
+            return rec
         t_frame = frame.t_last_input if frame.t_last_input is not None else time.perf_counter()
         ortho_ns = time.time_ns()
         lat.update(frame.timings)
@@ -147,10 +155,16 @@ class LiveLoop:
             raise LoopError(f"planner {self.planner.name!r} needs the true state of a simulated world (--world sim)")
         inputs = PlanInputs(frame.ortho, robot_pose, scene if self.planner.needs_true_state else None)
         self.latest = inputs
-        plan = self.planner.plan(inputs, run.n_candidates)
+        self.rec.map_frame(index, frame, ortho_ns)
+        try:
+            plan = self.planner.plan(inputs, run.n_candidates)
+        except PlanningError as exc:
+            rec.update(outcome="no_plan", reason=str(exc).splitlines()[0], goals_acked=0, map_source=frame.source)
+            rec["wall_s"] = time.perf_counter() - t0 + (prep_s or 0.0)
+            self.rec.outcome(rec)
+            return rec
         lat["plan"] = plan.time_s
         self.last_plan = plan
-        self.rec.map_frame(index, frame, ortho_ns)
         self.rec.plan(index, inputs, plan, self.planner, run.n_candidates, ortho_ns, frame.source, self.source.name)
         rec.update(
             method=plan.method,

@@ -19,7 +19,7 @@ import typer
 
 app = typer.Typer(add_completion=False)
 
-STAGE_COLS = ("reset", "map", "plan", "e2e", "ack", "execute")
+STAGE_COLS = ("reset", "map", "query", "plan", "e2e", "ack", "execute")
 
 
 def _ms(v) -> str:
@@ -119,8 +119,10 @@ def run(
     ] = None,
     planner: Annotated[str | None, typer.Option(help="planner name (default from config: nbs)")] = None,
     map_source: Annotated[
-        str | None, typer.Option("--map", help="map source: sim-ortho (default from config) | sim-rig (camera path)")
+        str | None,
+        typer.Option("--map", help="map source: sim-ortho (default from config) | sim-rig | cameras (over zenoh)"),
     ] = None,
+    calib: Annotated[Path | None, typer.Option(help="calib file of the cameras (--map cameras)")] = None,
     trigger: Annotated[
         bool, typer.Option(help="make each decision when a message arrives on <ns>/planner/trigger (any payload)")
     ] = False,
@@ -135,6 +137,8 @@ def run(
       vbm-run --robot external --endpoint tcp/192.168.1.10:7447 --map MY_SOURCE --planner vbm --episodes 1
 
       vbm-run --robot external --map MY_SOURCE --planner vbm --trigger --episodes 100   # on request
+
+      vbm-run --robot external --map cameras --calib calib.yaml --planner vbm --episodes 1
     """
     from vbm.execution.loop import LiveLoop, LoopError, summarise
     from vbm.execution.settings import load_file
@@ -163,6 +167,8 @@ def run(
             rs = rs.model_copy(update={"planner": planner})
         if map_source:
             rs = rs.model_copy(update={"map_source": map_source})
+        if calib:
+            rs = rs.model_copy(update={"calib": calib})
         if endpoint:
             zs = type(zs).model_validate({**zs.model_dump(), "endpoint": endpoint})
         elif robot == "embedded" and (config is None or "endpoint" not in (cfg.zenoh.model_fields_set)):
@@ -186,13 +192,15 @@ def run(
             opened.append(the_world.embedded_robot(rsess, cfg))
         link = PlannerLink(ps, zs.keys, publish_ros_goal=zs.publish_ros_goal)
         opened.append(link)
+        if hasattr(source, "attach"):
+            source.attach(ps, zs.keys, rs)
         recorder = None
         if record is not None:
             recorder = McapRecorder(
                 record,
                 {
-                    "zenoh": zs.model_dump(),
-                    "run": rs.model_dump(),
+                    "zenoh": zs.model_dump(mode="json"),
+                    "run": rs.model_dump(mode="json"),
                     "workspace": ws.model_dump(),
                     "scene": dict(cfg.scene),
                     "world": world_name,

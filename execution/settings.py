@@ -43,6 +43,10 @@ class RunSettings(BaseModel):
     result_timeout_s: float = Field(30.0, gt=0.0, description="wait for the end of a goal after its ack")
     robot_timeout_s: float = Field(10.0, gt=0.0, description="wait for the robot to come online")
     pose_timeout_s: float = Field(5.0, gt=0.0, description="wait for the robot's pose on <ns>/<robot>/pose")
+    calib: Path | None = Field(None, description="calib file of the cameras (map source 'cameras')")
+    n_frames: int = Field(50, ge=1, le=600, description="frames averaged per camera view (map source 'cameras')")
+    view_timeout_s: float = Field(10.0, gt=0.0, description="wait for the cameras' views (map source 'cameras')")
+    view_retries: int = Field(2, ge=0, description="retries when no camera gave a view (map source 'cameras')")
 
 
 class FileConfig(BaseModel):

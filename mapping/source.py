@@ -14,6 +14,11 @@ from typing import Protocol, runtime_checkable
 from vbm.mapping.orthomap import OrthoMap
 
 
+class MapSourceError(RuntimeError):
+    """The source could not make a map this time (no camera answered, nothing usable): the loop records the
+    decision as ``no_map`` and goes on."""
+
+
 @dataclass
 class MapFrame:
     """What a map source delivers for one decision.
@@ -41,6 +46,10 @@ class MapSource(Protocol):
     name: str
     label: str
 
-    def capture(self) -> MapFrame: ...
+    def capture(self) -> MapFrame:
+        """The map of now (raises :class:`MapSourceError` when none can be made this time).
+
+        A source that talks to devices over the network may also have ``attach(session, keys, run)``,
+        called by ``vbm-run`` with the planner's zenoh session, the key layout and the run settings."""
 
     def close(self) -> None: ...

@@ -26,11 +26,11 @@ from vbm.mapping.orthomap import OBSTACLE_HEIGHT
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.policy.irm import IRMError, snap_irm
 from vbm.policy.navigation import NavGraph, costmap_from_occupancy
-from vbm.policy.planner import Plan, PlanInputs
+from vbm.policy.planner import Plan, PlanInputs, PlanningError
 from vbm.policy.robot import footprint_hits, footprint_inside, pose_grid, self_mask
 
 
-class MapPlanError(ValueError):
+class MapPlanError(PlanningError):
     """The map does not show what the planner needs (no object found, no IRM for its height)."""
 
 

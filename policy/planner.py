@@ -15,6 +15,11 @@ import numpy as np
 from vbm.mapping.orthomap import OrthoMap
 
 
+class PlanningError(ValueError):
+    """This map does not let the planner decide (e.g. no object on it): the loop records the decision as
+    ``no_plan`` with the message and goes on."""
+
+
 @dataclass
 class PlanInputs:
     """Everything a planner may use (and so everything the recording holds to replay the decision)."""

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 from typing import Annotated
 
+import numpy as np
 import typer
 
 app = typer.Typer(add_completion=False)
@@ -23,10 +24,25 @@ def robot(
     name: Annotated[str | None, typer.Option("--robot", help="robot name (zenoh key chunk)")] = None,
     drive_speed: Annotated[float | None, typer.Option(help="m/s; 0 teleports")] = None,
     duration: Annotated[float, typer.Option(help="exit after this many seconds (0: run until Ctrl-C)")] = 0.0,
+    cameras: Annotated[
+        int, typer.Option(min=0, max=32, help="also serve this many simulated cameras of the room (cam0, cam1, ...)")
+    ] = 0,
+    preview_hz: Annotated[float, typer.Option(min=0.0, help="camera preview rate (0: none)")] = 2.0,
+    mocap_out: Annotated[
+        Path | None, typer.Option(help="write the cameras' perturbed 'mocap' poses here (a calib file)")
+    ] = None,
+    calib_out: Annotated[Path | None, typer.Option(help="write the cameras' true poses here (a calib file)")] = None,
+    perturb: Annotated[str, typer.Option(help="mocap error: metres,degrees per camera")] = "0.05,3",
 ) -> None:
-    """Serve goals on vbm/<robot>/goal and report status, pose and liveliness.
+    """Serve goals on vbm/<robot>/goal and report status, pose and liveliness; with --cameras, also the
+    simulated cameras of the room, on the keys and queryables of real camera processes.
 
-    Example: vbm-robot --sim   (then, in another shell: vbm-run --robot external --world sim)
+    Examples:
+
+      vbm-robot --sim   (then, in another shell: vbm-run --robot external --world sim)
+
+      vbm-robot --sim --cameras 8 --mocap-out m.yaml   (then: vbm-run --robot external --world sim --map
+      cameras --calib CALIB.yaml)
     """
     from vbm.execution.settings import load_file
     from vbm.execution.zconfig import SessionError, open_session
@@ -59,6 +75,23 @@ def robot(
         signal.signal(sig, lambda *_: stop.set())
     speed = settings.drive_speed_m_s if drive_speed is None else drive_speed
     server = SimRobotServer(session, zs.keys, cfg.workspace, drive_speed_m_s=speed).start()
+    cams = []
+    if cameras:
+        from vbm.calib.calibfile import CameraCalib, save_calib
+        from vbm.sim.cameras import serve_rig
+        from vbm.sim.rig import RigConfig, perturb_pose, rig_poses
+
+        rig = RigConfig(n_cameras=max(cameras, RigConfig().n_cameras))
+        cams = serve_rig(session, zs.keys, server, cameras, rig, preview_hz=preview_hz)
+        true = dict(list(rig_poses(rig).items())[:cameras])
+        if calib_out:
+            save_calib(calib_out, {c: CameraCalib(rig.intrinsics, T) for c, T in true.items()}, source="truth")
+        if mocap_out:
+            m, deg = _perturb(perturb)
+            rng = np.random.default_rng([7919, 0])
+            poses = {c: perturb_pose(T, m, deg, rng) for c, T in true.items()}
+            save_calib(mocap_out, {c: CameraCalib(rig.intrinsics, T) for c, T in poses.items()}, source="mocap")
+        typer.echo(f"serving {cameras} simulated cameras: {', '.join(true)}", err=True)
     typer.echo(f"sim robot '{zs.robot}' online: goals on {zs.keys.goal}, connecting to {zs.endpoint}", err=True)
     t0 = time.monotonic()
     try:
@@ -66,9 +99,19 @@ def robot(
             if duration and time.monotonic() - t0 > duration:
                 break
     finally:
+        for c in cams:
+            c.stop()
         server.stop()
         session.close()
     typer.echo(f"sim robot '{zs.robot}' stopped after {server.handled} goals", err=True)
+
+
+def _perturb(text: str) -> tuple[float, float]:
+    try:
+        m, deg = (float(v) for v in text.split(","))
+    except ValueError:
+        raise typer.BadParameter(f"--perturb must be 'metres,degrees', got {text!r}") from None
+    return m, deg
 
 
 def main() -> None:

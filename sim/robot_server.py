@@ -82,6 +82,10 @@ class SimRobotServer:
         self.drive_speed = drive_speed_m_s
         self.pose_period = pose_period_s
         self.world = SimWorld()
+        # the pybullet world is shared with the simulated cameras (vbm.sim.cameras): one user at a time;
+        # ``version`` counts changes of what they would see (a new scene, the robot moved)
+        self.world_lock = threading.RLock()
+        self.version = 0
         self.scene = None
         self.graph = None
         self.pose: tuple[float, float, float] | None = None
@@ -161,7 +165,9 @@ class SimRobotServer:
             query.reply_err(dumps({"error": f"bad reset request: {exc}"}))
             query.drop()
             return
-        self.world.load(scene)
+        with self.world_lock:
+            self.world.load(scene)
+            self.version += 1
         self.scene = scene
         self.graph = nav_graph(scene, self.ws)
         self.pose = tuple(float(v) for v in scene.robot)
@@ -207,7 +213,9 @@ class SimRobotServer:
         self.pose = tuple(float(v) for v in goal.pose)
         self._publish_pose()
         self._say(Status(goal.id, GRASPING, detail={"path_length_m": length}))
-        res = self.world.check_pose(goal.pose)
+        with self.world_lock:
+            res = self.world.check_pose(goal.pose)
+            self.version += 1
         detail = {
             "path_length_m": length,
             "ik_ok": res["ik_ok"],

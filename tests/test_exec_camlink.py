@@ -1,5 +1,6 @@
 """Cameras on the wire: CDR sensor_msgs images (rosbags), the averaged-view queryable, parallel requests."""
 
+import json
 import threading
 import time
 
@@ -202,3 +203,75 @@ def test_server_survives_a_request_flood():
             assert cam.views_served >= 11
         finally:
             cam.stop()
+
+
+def test_live_loop_on_simulated_cameras_over_zenoh_and_replay_remaps(tmp_path):
+    """The real-world path on the wire: 8 simulated cameras served beside the sim robot, the planner asks
+    them for averaged views, fuses with the calib file, plans, sends; vbm-replay re-maps from the views."""
+    from typer.testing import CliRunner
+
+    from vbm.calib.calibfile import CameraCalib, save_calib
+    from vbm.execution.run_cli import app
+    from vbm.execution.zconfig import loopback_settings, open_session
+    from vbm.logs.replay import replay
+    from vbm.sim.cameras import serve_rig
+    from vbm.sim.rig import RigConfig, rig_poses
+    from vbm.sim.robot_server import SimRobotServer
+
+    rig = RigConfig(width=320, height=240)
+    calib = tmp_path / "calib.yaml"
+    save_calib(calib, {c: CameraCalib(rig.intrinsics, T) for c, T in rig_poses(rig).items()}, source="truth")
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text(f"run:\n  n_frames: 4\n  view_timeout_s: 20\n  calib: {calib}\n")
+    s = loopback_settings()
+    rs = open_session(s, "robot")
+    robot = SimRobotServer(rs, s.keys).start()
+    cams = serve_rig(rs, s.keys, robot, 8, rig, preview_hz=0)
+    try:
+        out, rec = tmp_path / "r.json", tmp_path / "r.mcap"
+        args = ["--config", str(cfg), "--robot", "external", "--world", "sim", "--endpoint", s.endpoint]
+        args += ["--map", "cameras", "--planner", "nbs-map", "--episodes", "2", "--seed", "3"]
+        res = CliRunner().invoke(app, [*args, "--json", str(out), "--record", str(rec)])
+        assert res.exit_code == 0, res.output
+        data = json.loads(out.read_text())
+        assert data["success_rate"] == 1.0, [e.get("reason") for e in data["episodes"]]
+        assert data["latency_s"]["query"]["n"] == 2 and data["map_source"].startswith("cameras (8 over zenoh")
+    finally:
+        for c in cams:
+            c.stop()
+        robot.stop()
+        rs.close()
+    rep = replay(rec)
+    assert rep["maps_remade"] == 2 and rep["maps_matched"] == 2 and rep["matched"] == 2, rep["results"]
+
+
+def test_cameras_offline_give_no_map_decisions_and_the_loop_goes_on(tmp_path):
+    """A calib file naming cameras that are not online: each decision ends as no_map, named; no crash."""
+    from typer.testing import CliRunner
+
+    from vbm.calib.calibfile import CameraCalib, save_calib
+    from vbm.execution.run_cli import app
+    from vbm.execution.zconfig import loopback_settings, open_session
+    from vbm.sim.robot_server import SimRobotServer
+
+    calib = tmp_path / "calib.yaml"
+    save_calib(calib, {"ghost0": CameraCalib(INTR, np.eye(4)), "ghost1": CameraCalib(INTR, np.eye(4))})
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text("run:\n  view_timeout_s: 0.5\n  view_retries: 1\n")
+    s = loopback_settings()
+    rs = open_session(s, "robot")
+    robot = SimRobotServer(rs, s.keys).start()
+    try:
+        out = tmp_path / "r.json"
+        args = ["--config", str(cfg), "--robot", "external", "--world", "sim", "--endpoint", s.endpoint]
+        args += ["--map", "cameras", "--calib", str(calib), "--planner", "nbs-map", "--episodes", "2"]
+        res = CliRunner().invoke(app, [*args, "--json", str(out)])
+        assert res.exit_code == 0, res.output
+        eps = json.loads(out.read_text())["episodes"]
+        assert [e["outcome"] for e in eps] == ["no_map", "no_map"]
+        assert "ghost0: no answer" in eps[0]["reason"] and "ghost1" in eps[0]["reason"]
+        bad = CliRunner().invoke(app, [*args[:-2], "--episodes", "1", "--calib", str(tmp_path / "none.yaml")])
+        assert bad.exit_code == 2 and "none.yaml" in bad.output and "Traceback" not in bad.output
+    finally:
+        robot.stop()
+        rs.close()
