@@ -92,6 +92,7 @@ class CameraServer:
         self._token = None
         self._queryable = None
         self.views_served = 0
+        self._preview_failed = False
 
     def start(self) -> CameraServer:
         for t in self._threads:
@@ -164,8 +165,12 @@ class CameraServer:
                 self._pubs["info"].put(encode_camera_info(self.source.intrinsics, stamp, self.frame_id))
             except StopIteration:
                 return
+            except (ValueError, CameraError) as exc:  # not ready (e.g. nothing to see yet): try again next tick
+                log.debug("camera %s: no preview frame: %s", self.name, exc)
             except Exception:  # noqa: BLE001 - a bad frame must not end the preview
-                log.exception("camera %s: preview frame failed", self.name)
+                if not self._preview_failed:
+                    log.exception("camera %s: preview frame failed (logged once)", self.name)
+                self._preview_failed = True
 
 
 # ---------------------------------------------------------------------------------- client side
