@@ -20,7 +20,7 @@ $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) (pybullet ships wheels up to CPython 3.11)"; exit 1; }
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e ".[sim,train,dev]"
+	$(BIN)/pip install -q -e ".[sim,train,realsense,dev]"
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -16,6 +16,8 @@ The groups and what their entries are called with:
   simulator's episodes); see :mod:`vbm.execution.world`
 * ``vbm.calib_sources``: ``factory(seed, frames) -> views`` of a rig to calibrate (``vbm-calibrate
   --source NAME``; the contract is in :mod:`vbm.calib.cli`)
+* ``vbm.camera_drivers``: ``factory(name, serial=, file=, width=, height=, fps=) -> CameraSource``
+  (``vbm-camera DRIVER``, :mod:`vbm.mapping.camera`)
 
 This distribution's own entries (the core's and the simulator's) are in its ``pyproject.toml``.
 :func:`register` adds an entry at run time (tests, notebooks); it wins over an entry point of that name.
@@ -32,6 +34,7 @@ KINDS = {
     "planner": "vbm.planners",
     "world": "vbm.worlds",
     "calib_source": "vbm.calib_sources",
+    "camera_driver": "vbm.camera_drivers",
 }
 _EXTRA: dict[str, dict[str, Callable]] = {k: {} for k in KINDS}
 

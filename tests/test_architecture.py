@@ -113,16 +113,17 @@ def test_no_module_cycle_even_through_function_local_imports():
 
 
 @pytest.mark.parametrize("pkg", CORE)
-def test_function_local_project_imports_are_few(pkg):
-    """Function-local imports are for deferring heavy dependencies; count the project-internal ones (a
-    budget that may only shrink: each one left is a module that pulls torch, open3d, e2cnn, zenoh or mcap)."""
-    budget = {"calib": 14, "mapping": 0, "policy": 10, "execution": 10, "logs": 1}
+def test_function_local_project_imports_only_defer_heavy_dependencies(pkg):
+    """Outside the command modules (``cli.py``, ``*_cli.py``: they import late so that ``--help`` is fast),
+    function-local project imports are for modules that pull torch, e2cnn or rosbags. A budget per package
+    that may only shrink."""
+    budget = {"calib": 0, "mapping": 0, "policy": 10, "execution": 1, "logs": 0}
     local = [
         f"{f.relative_to(ROOT)}:{line} {m}"
         for mod, imps in GRAPH.items()
         if mod.split(".")[1] == pkg
         for m, line, is_local, f in imps
-        if is_local and m.startswith("vbm.")
+        if is_local and m.startswith("vbm.") and not (f.stem == "cli" or f.stem.endswith("_cli"))
     ]
     assert len(local) <= budget[pkg], "\n".join(local)
 
