@@ -14,6 +14,8 @@ Keys (:class:`vbm.execution.keys.Keys`), for a camera ``NAME``:
 
 :class:`CameraServer` serves any :class:`vbm.mapping.camera.CameraSource` (a RealSense, an Orbbec, a
 simulated camera). :func:`request_views` asks many cameras at once and waits for all of them in parallel.
+A camera that offers only the topics (an official ROS 2 driver behind zenoh-bridge-ros2dds: no liveliness
+token, no view queryable) is averaged on the planner's side from its topics (:func:`average_topics`).
 """
 
 from __future__ import annotations
@@ -208,8 +210,92 @@ def _decode_view(camera: str, parts: dict[str, bytes]) -> AveragedView:
     )
 
 
-def request_views(session, keys: Keys, cameras: list[str], n: int = 50, timeout: float = 10.0) -> dict[str, ViewReply]:
+def cameras_alive(session, keys: Keys, timeout: float = 1.0) -> set[str]:
+    """Names of the camera processes whose liveliness token ``<ns>/cams/NAME/alive`` is up (ours serve the
+    view queryable; a bridged ROS 2 driver has no token)."""
+    prefix = f"{keys.namespace}/cams/"
+    out = set()
+    for reply in session.liveliness().get(keys.all_cams_alive, timeout=timeout):
+        if reply.ok is not None:
+            key = str(reply.ok.key_expr)
+            if key.startswith(prefix) and key.endswith("/alive"):
+                out.add(key[len(prefix) : -len("/alive")])
+    return out
+
+
+def average_topics(session, keys: Keys, camera: str, n: int, timeout: float) -> AveragedView:
+    """One averaged view of ``n`` frames from a camera that offers only its ROS 2 topics (a driver behind
+    zenoh-bridge-ros2dds): subscribe to ``NAME/color/image_raw``, ``NAME/depth/image_raw`` (registered to
+    colour: ``align_depth`` in the ROS 2 drivers) and ``NAME/color/camera_info``, pair each depth image with
+    the latest colour image, average here.
+
+    Raises:
+        WireError: no camera info or fewer than one frame within ``timeout`` s, or malformed messages.
+    """
+    from vbm.mapping.average import ViewAverager
+    from vbm.mapping.camera import RGBDFrame
+
+    state: dict = {"info": None, "rgb": None, "depth": queue.Queue(maxsize=4 * n), "error": None}
+
+    def on_info(smp) -> None:
+        if state["info"] is None:
+            try:
+                state["info"] = decode_camera_info(smp.payload.to_bytes(), camera)
+            except WireError as exc:
+                state["error"] = str(exc)
+
+    def on_color(smp) -> None:
+        try:
+            state["rgb"] = decode_image(smp.payload.to_bytes(), camera)[0]
+        except WireError as exc:
+            state["error"] = str(exc)
+
+    def on_depth(smp) -> None:
+        try:
+            d, enc, stamp = decode_image(smp.payload.to_bytes(), camera)
+            state["depth"].put_nowait((d.astype(np.float32) / np.float32(1000.0) if enc == "16UC1" else d, stamp))
+        except WireError as exc:
+            state["error"] = str(exc)
+        except queue.Full:
+            pass
+
+    subs = [
+        session.declare_subscriber(keys.cam_topic(camera, "info"), on_info),
+        session.declare_subscriber(keys.cam_topic(camera, "color"), on_color),
+        session.declare_subscriber(keys.cam_topic(camera, "depth"), on_depth),
+    ]
+    deadline = time.perf_counter() + timeout
+    acc = None
+    try:
+        while acc is None or acc.n < n:
+            left = deadline - time.perf_counter()
+            if left <= 0:
+                break
+            try:
+                depth, stamp = state["depth"].get(timeout=min(left, 0.1))
+            except queue.Empty:
+                continue
+            if state["info"] is None or state["rgb"] is None:
+                continue
+            if acc is None:
+                acc = ViewAverager(camera, state["info"], n)
+            acc.add(RGBDFrame(camera, stamp / 1e9, state["rgb"], depth))
+    finally:
+        for s in subs:
+            s.undeclare()
+    if acc is None or acc.n == 0:
+        why = state["error"] or f"no camera_info + colour + depth on {keys.cam_topic(camera, 'depth')} etc."
+        raise WireError(f"{camera}: {why} within {timeout:.1f} s")
+    return acc.result()
+
+
+def request_views(
+    session, keys: Keys, cameras: list[str], n: int = 50, timeout: float = 10.0, topics: bool = True
+) -> dict[str, ViewReply]:
     """Ask every camera for one averaged view of ``n`` frames, all at once; wait up to ``timeout`` s in all.
+
+    Cameras with a liveliness token get the view query; with ``topics``, the others (a bridged ROS 2 driver,
+    or a camera that is offline) are averaged here from their topics (:func:`average_topics`), in parallel.
 
     Returns:
         camera -> :class:`ViewReply` (``view`` None and ``error`` set for a camera that did not answer in
@@ -218,15 +304,26 @@ def request_views(session, keys: Keys, cameras: list[str], n: int = 50, timeout:
     import zenoh
 
     t0 = time.perf_counter()
+    alive = cameras_alive(session, keys, min(timeout, 1.0)) if topics else set(cameras)
+    out: dict[str, ViewReply] = {}
+
+    def from_topics(cam: str) -> None:
+        try:
+            view, error = average_topics(session, keys, cam, n, timeout), None
+        except WireError as exc:
+            view, error = None, f"{exc} (no view queryable either: camera offline?)"
+        out[cam] = ViewReply(cam, view, error, time.perf_counter() - t0)
+
+    threads = [threading.Thread(target=from_topics, args=(c,), daemon=True) for c in cameras if c not in alive]
+    for th in threads:
+        th.start()
     pending = {
         cam: session.get(
-            f"{keys.cam_view(cam)}?n={int(n)}",
-            consolidation=zenoh.ConsolidationMode.NONE,
-            timeout=timeout,
+            f"{keys.cam_view(cam)}?n={int(n)}", consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout
         )
         for cam in cameras
+        if cam in alive
     }
-    out: dict[str, ViewReply] = {}
     for cam, replies in pending.items():  # each get runs on its own; collecting them in turn waits for the slowest
         parts: dict[str, bytes] = {}
         error = None
@@ -247,4 +344,6 @@ def request_views(session, keys: Keys, cameras: list[str], n: int = 50, timeout:
             except WireError as exc:
                 error = str(exc)
         out[cam] = ViewReply(cam, view, error, wait)
-    return out
+    for th in threads:
+        th.join(timeout + 1.0)
+    return {c: out.get(c, ViewReply(c, None, f"{c}: no view within {timeout:.1f} s", timeout)) for c in cameras}

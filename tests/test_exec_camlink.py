@@ -142,7 +142,7 @@ def test_averaged_views_are_served_next_to_the_camera_and_requested_in_parallel(
         assert v.intrinsics == INTR and v.depth.shape == (48, 64) and v.rgb[5, 5].tolist() == [200, 40, 10]
         assert abs(float(np.median(v.depth[v.depth > 0])) - 2.0) < 0.002  # 15 frames averaged
         assert v.depth[0, 0] == 0.0 and int(v.count[10, 10]) == 15 and v.n_frames == 15
-    assert got["cam9"].view is None and "cam9: no answer" in got["cam9"].error
+    assert got["cam9"].view is None and "cam9: no camera_info" in got["cam9"].error  # not online at all
     # three cameras x 15 frames at 30 fps: 0.5 s each; in parallel the wait is the slowest, plus cam9's timeout
     assert got["cam2"].wait_s < 1.2, [r.wait_s for r in got.values()]
     assert wall < 3.0 + 1.0
@@ -269,9 +269,42 @@ def test_cameras_offline_give_no_map_decisions_and_the_loop_goes_on(tmp_path):
         assert res.exit_code == 0, res.output
         eps = json.loads(out.read_text())["episodes"]
         assert [e["outcome"] for e in eps] == ["no_map", "no_map"]
-        assert "ghost0: no answer" in eps[0]["reason"] and "ghost1" in eps[0]["reason"]
+        assert "ghost0: no camera_info" in eps[0]["reason"] and "ghost1" in eps[0]["reason"]
         bad = CliRunner().invoke(app, [*args[:-2], "--episodes", "1", "--calib", str(tmp_path / "none.yaml")])
         assert bad.exit_code == 2 and "none.yaml" in bad.output and "Traceback" not in bad.output
     finally:
         robot.stop()
         rs.close()
+
+
+def test_a_camera_that_offers_only_ros2_topics_is_averaged_on_the_planner_side():
+    """An official ROS 2 driver behind zenoh-bridge-ros2dds: CDR images on NAME/color/image_raw,
+    NAME/depth/image_raw (16UC1 mm, registered to colour) and NAME/color/camera_info; no token, no queryable."""
+    with session_pair() as (s, ps, rs):
+        stop = threading.Event()
+
+        def ros_driver():
+            k = 0
+            while not stop.wait(1 / 30):
+                k += 1
+                stamp, fid = k * 33_333_333, "cam5_color_optical_frame"
+                depth = np.full(INTR.shape, 1800, np.uint16)
+                depth[1, 1] = 0
+                rs.put(s.keys.cam_topic("cam5", "info"), encode_camera_info(INTR, stamp, fid))
+                rs.put(
+                    s.keys.cam_topic("cam5", "color"),
+                    encode_image(np.full((*INTR.shape, 3), 7, np.uint8), "rgb8", stamp, fid),
+                )
+                rs.put(s.keys.cam_topic("cam5", "depth"), encode_image(depth, "16UC1", stamp, fid))
+
+        th = threading.Thread(target=ros_driver, daemon=True)
+        th.start()
+        try:
+            got = request_views(ps, s.keys, ["cam5"], n=10, timeout=5.0)["cam5"]
+        finally:
+            stop.set()
+            th.join(2)
+    assert got.view is not None, got.error
+    v = got.view
+    assert v.n_frames == 10 and v.intrinsics == INTR and v.depth[1, 1] == 0 and abs(float(v.depth[5, 5]) - 1.8) < 1e-6
+    assert v.rgb[3, 3].tolist() == [7, 7, 7]
