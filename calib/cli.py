@@ -202,6 +202,9 @@ def calibrate(
     json_out: Annotated[Path | None, typer.Option("--json", help="write the summary here")] = None,
     plot: Annotated[Path | None, typer.Option(help="PNG: every camera's points before and after refinement")] = None,
     mcap_file: Annotated[Path | None, typer.Argument(help="the recording (with --source mcap)")] = None,
+    episode: Annotated[
+        int | None, typer.Option(help="--source mcap: the episode whose frames to use (default: the first)")
+    ] = None,
 ) -> None:
     """Calibrate the rig's extrinsics; with the simulated rig also report the error against the true poses.
 
@@ -211,7 +214,7 @@ def calibrate(
 
     logging.basicConfig(level=logging.ERROR)
     if source == "mcap":
-        _calibrate_recording(mcap_file, init, mocap, method, frames, rounds, out, json_out, plot)
+        _calibrate_recording(mcap_file, init, mocap, method, frames, rounds, out, json_out, plot, episode)
         return
     if method not in ("kiss", "open3d"):
         raise ValueError(f"--method must be kiss or open3d, got {method!r}")
@@ -289,7 +292,7 @@ def calibrate(
         typer.echo(f"wrote {plot}")
 
 
-def _calibrate_recording(path, init, mocap, method, frames, rounds, out, json_out, plot) -> None:
+def _calibrate_recording(path, init, mocap, method, frames, rounds, out, json_out, plot, episode=None) -> None:
     """``--source mcap FILE``: the recorded frames, the recorded (or mocap) poses as the start, ICP."""
     from vbm.calib.calibfile import CameraCalib, load_calib, save_calib
     from vbm.calib.icp import ICPParams, refine_extrinsics
@@ -302,7 +305,7 @@ def _calibrate_recording(path, init, mocap, method, frames, rounds, out, json_ou
     if init == "charuco":
         raise ValueError("--init charuco needs board images, which a recording does not hold; use --init mocap")
     t0 = time.perf_counter()
-    views, rec_poses, msgs = views_from_recording(path, frames)
+    views, rec_poses, msgs = views_from_recording(path, frames, episode)
     views, more = usable_views(views)
     msgs += more
     ids = [v.camera_id for v in views]

@@ -1,7 +1,8 @@
 """Camera views from an MCAP recording (``logs.recorder`` format) for ``vbm-calibrate --source mcap``.
 
-Every camera's recorded RGB-D frames (``/cams/<name>/{color,depth,calibration}``; all episodes, in
-recorded order) are averaged per camera (:mod:`mapping.average`); the intrinsics come from the recorded
+Every camera's recorded RGB-D frames (``/cams/<name>/{color,depth,calibration}``) of **one** episode (the
+first by default: frames of different rooms, or of the robot at different poses, must not be averaged
+together) are averaged per camera (:mod:`vbm.mapping.average`); the intrinsics come from the recorded
 ``K`` and image size, the initial extrinsics from the last recorded ``T_world_camera`` of each camera
 (``/vbm/cams/<name>``) unless a mocap file is given.
 """
@@ -18,12 +19,13 @@ from vbm.mapping.camera import CameraError, Intrinsics, RGBDFrame
 
 
 def views_from_recording(
-    path: Path | str, n_frames: int = 50
+    path: Path | str, n_frames: int = 50, episode: int | None = None
 ) -> tuple[list[AveragedView], dict[str, np.ndarray], list[str]]:
-    """-> averaged views, recorded T_world_camera per camera (where recorded), warnings.
+    """-> averaged views of one episode (``None``: the first with frames), recorded T_world_camera per camera
+    (where recorded), warnings.
 
     Raises:
-        ValueError: the file cannot be read or holds no camera frames (one line, names the file).
+        ValueError: the file cannot be read, holds no camera frames, or not for that episode (one line).
     """
 
     try:
@@ -33,12 +35,18 @@ def views_from_recording(
     msgs = []
     if rec.stopped:
         msgs.append(f"{path}: recording ends early ({rec.stopped}); using the frames before that")
-    by_cam: dict[str, list[dict]] = {}
-    for ep in sorted(rec.frames):
-        for f in rec.frames[ep]:
-            by_cam.setdefault(f["camera"], []).append(f)
-    if not by_cam:
+    with_frames = sorted(ep for ep, fs in rec.frames.items() if fs)
+    if not with_frames:
         raise ValueError(f"--source mcap: {path} holds no camera frames (/cams/<name>/color, depth)")
+    if episode is None:
+        episode = with_frames[0]
+        if len(with_frames) > 1:
+            msgs.append(f"{path}: {len(with_frames)} episodes with frames; using episode {episode} (--episode K)")
+    elif episode not in rec.frames or not rec.frames[episode]:
+        raise ValueError(f"--source mcap: {path} has no camera frames for episode {episode} (have {with_frames})")
+    by_cam: dict[str, list[dict]] = {}
+    for f in rec.frames[episode]:
+        by_cam.setdefault(f["camera"], []).append(f)
     views, poses = [], {}
     for cid, frames in sorted(by_cam.items()):
         full = [f for f in frames if {"rgb", "depth", "K"} <= set(f)]

@@ -149,3 +149,26 @@ def test_calibrate_from_a_recording(tmp_path, small_sim):
     assert set(cams) == set(sim.rig.ids) and cams["cam0"].intrinsics == sim.rig.intrinsics
     d = json.loads(js.read_text())
     assert d["source"] == "mcap" and d["residual_m"]["max"] < 0.05 and set(d["time_s"]) >= {"icp", "total"}
+
+
+def test_recorded_views_come_from_one_episode(tmp_path, small_sim):
+    """Frames of different episodes (other rooms, the robot elsewhere) are never averaged together."""
+    from vbm.calib.mcapsource import views_from_recording
+    from vbm.logs.recorder import McapRecorder
+
+    cam = small_sim.rig.cameras[0]
+    path = tmp_path / "two.mcap"
+    rec = McapRecorder(path, {"test": True})
+    for ep, scale in ((0, 1.0), (1, 2.0)):
+        rec.episode_start(ep, ep, None)
+        for j, f in enumerate(cam.frames(3)):
+            frame = {"camera": cam.id, "rgb": f.rgb, "depth": f.depth * np.float32(scale), "K": cam.intrinsics.K}
+            rec.camera_frame({**frame, "stamp_ns": 10 * ep + j}, 10 * ep + j)
+    rec.close()
+    views, _, msgs = views_from_recording(path, 50)
+    assert views[0].n_frames == 3 and any("using episode 0" in m for m in msgs)
+    far, _, _ = views_from_recording(path, 50, episode=1)
+    ok = (views[0].depth > 0) & (far[0].depth > 0)
+    assert far[0].n_frames == 3 and abs(float(np.median(far[0].depth[ok] / views[0].depth[ok])) - 2.0) < 0.01
+    with pytest.raises(ValueError, match="no camera frames for episode 7"):
+        views_from_recording(path, 50, episode=7)
