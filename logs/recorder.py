@@ -116,8 +116,10 @@ class McapRecorder:
         return cid
 
     def _add(self, cid: int, data: bytes, t_ns: int | None) -> None:
-        t_ns = time.time_ns() if t_ns is None else int(t_ns)
-        self._w.add_message(cid, log_time=t_ns, data=data, publish_time=t_ns)
+        """One clock for the file: the log time is the wall-clock time of recording; a device's or the
+        simulator's own stamp (``t_ns``) is the publish time and sits in the message's header."""
+        now = time.time_ns()
+        self._w.add_message(cid, log_time=now, data=data, publish_time=now if t_ns is None else int(t_ns))
         self.messages += 1
 
     def proto(self, topic: str, msg, t_ns: int | None = None) -> None:

@@ -227,6 +227,7 @@ def test_live_loop_on_simulated_cameras_over_zenoh_and_replay_remaps(tmp_path):
     rs = open_session(s, "robot")
     robot = SimRobotServer(rs, s.keys).start()
     cams = serve_rig(rs, s.keys, robot, 8, rig, preview_hz=0)
+    t_start = time.time_ns()
     try:
         out, rec = tmp_path / "r.json", tmp_path / "r.mcap"
         args = ["--config", str(cfg), "--robot", "external", "--world", "sim", "--endpoint", s.endpoint]
@@ -243,6 +244,11 @@ def test_live_loop_on_simulated_cameras_over_zenoh_and_replay_remaps(tmp_path):
         rs.close()
     rep = replay(rec)
     assert rep["maps_remade"] == 2 and rep["maps_matched"] == 2 and rep["matched"] == 2, rep["results"]
+    from mcap.reader import make_reader
+
+    with open(rec, "rb") as f:  # one clock: every log time is wall clock (camera stamps are the sim's own)
+        times = [m.log_time for _, _, m in make_reader(f).iter_messages(log_time_order=False)]
+    assert min(times) >= t_start and max(times) <= time.time_ns() and len(times) > 100
 
 
 def test_cameras_offline_give_no_map_decisions_and_the_loop_goes_on(tmp_path):
