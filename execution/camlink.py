@@ -36,8 +36,8 @@ from vbm.execution.rosimage import (
     encode_camera_info,
     encode_image,
 )
-from vbm.mapping.average import AveragedView, average_source
-from vbm.mapping.camera import CameraError
+from vbm.mapping.average import AveragedView, ViewAverager, average_source
+from vbm.mapping.camera import CameraError, RGBDFrame
 
 log = logging.getLogger(__name__)
 PARTS = ("color", "depth", "count", "camera_info")
@@ -106,7 +106,7 @@ class CameraServer:
     def stop(self) -> None:
         self._stop.set()
         self._q.put(None)
-        for ent in (self._token, self._queryable, *self._pubs.values()):
+        for ent in (self._token, self._queryable):  # no new requests, and no longer announced
             if ent is not None:
                 try:
                     ent.undeclare()
@@ -114,6 +114,11 @@ class CameraServer:
                     pass
         for t in self._threads:
             t.join(5.0)
+        for pub in self._pubs.values():  # after the preview thread has stopped using them
+            try:
+                pub.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
 
     def __enter__(self) -> CameraServer:
         return self.start()
@@ -232,9 +237,6 @@ def average_topics(session, keys: Keys, camera: str, n: int, timeout: float) -> 
     Raises:
         WireError: no camera info or fewer than one frame within ``timeout`` s, or malformed messages.
     """
-    from vbm.mapping.average import ViewAverager
-    from vbm.mapping.camera import RGBDFrame
-
     state: dict = {"info": None, "rgb": None, "depth": queue.Queue(maxsize=4 * n), "error": None}
 
     def on_info(smp) -> None:

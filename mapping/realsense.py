@@ -4,8 +4,9 @@ A live device (``serial``; the first one found if None) or a recording (``file``
 librealsense 2.59 records, or a ROS 1 ``.bag``) played through the same pipeline. Colour and depth are
 aligned to the colour camera with librealsense's own ``align`` filter, so the intrinsics are the colour
 stream's; depth comes as z16 in the device's depth units and is turned into float32 metres (0 invalid).
-Frames are stamped with the device timestamp (seconds). A recording loops (``repeat``), played at its
-recorded rate (``realtime``) as the device would deliver it.
+Frames are stamped with the device timestamp (seconds). A recording loops (``repeat``), paced at its
+stream's frame rate (``realtime``) as the device would deliver it. The first ``warmup`` framesets after
+start are dropped: their depth is not yet registered to colour (and a device's exposure is settling).
 
 Needs the ``realsense`` extra (``pip install 'vbm-stack[realsense]'``).
 """
@@ -34,6 +35,7 @@ class RealSenseCamera:
         timeout_s: float = 5.0,
         realtime: bool = True,
         repeat: bool = True,
+        warmup: int = 5,
     ):
         try:
             import pyrealsense2 as rs
@@ -62,13 +64,23 @@ class RealSenseCamera:
             what = f"recording {file}" if file is not None else f"device {serial or '(first found)'}"
             raise CameraError(f"{name}: librealsense cannot open {what}: {exc}") from None
         device = profile.get_device()
+        # a recording is played as fast as it is read (librealsense's real-time playback drops framesets
+        # when the reader falls behind) and paced here at the stream's rate when ``realtime``
+        self.period = 0.0
         if file is not None:
-            device.as_playback().set_real_time(realtime)
+            device.as_playback().set_real_time(False)
+            if realtime:
+                self.period = 1.0 / max(1, profile.get_stream(rs.stream.color).fps())
         self.depth_scale = float(device.first_depth_sensor().get_depth_scale())
         ci = profile.get_stream(rs.stream.color).as_video_stream_profile().get_intrinsics()
         self._intr = Intrinsics(int(ci.width), int(ci.height), float(ci.fx), float(ci.fy), float(ci.ppx), float(ci.ppy))
         self.align = rs.align(rs.stream.color)
         self.serial = device.get_info(rs.camera_info.serial_number) if file is None else None
+        for _ in range(warmup):  # the first framesets after start are not yet registered (nor exposed)
+            try:
+                self.align.process(self.pipe.wait_for_frames(self.timeout_ms))
+            except RuntimeError:
+                break
 
     @property
     def id(self) -> str:
@@ -80,15 +92,26 @@ class RealSenseCamera:
 
     def frames(self, n: int) -> Iterator[RGBDFrame]:
         """Up to ``n`` aligned frames; fewer if the device or a non-repeating recording stops delivering."""
+        import time
+
         rs = self._rs
-        for _ in range(n):
+        delivered, last = 0, time.monotonic()
+        t_next = last
+        while delivered < n:
+            if self.period:
+                t_next += self.period
+                time.sleep(max(0.0, t_next - time.monotonic()))
+            if time.monotonic() - last > self.timeout_ms / 1000:
+                return  # nothing for a whole timeout: the device stopped or the recording ended
             try:
                 fs = self.align.process(self.pipe.wait_for_frames(self.timeout_ms))
-            except RuntimeError:  # no frame within the timeout: the device stopped or the recording ended
-                return
-            depth, color = fs.get_depth_frame(), fs.get_color_frame()
-            if not depth or not color:
+            except RuntimeError:  # a looping recording may miss a frameset at its loop point: try again
                 continue
+            depth, color = fs.get_depth_frame(), fs.get_color_frame()
+            if not depth or not color:  # a frameset without both: not a frame
+                continue
+            delivered += 1
+            last = time.monotonic()
             d = np.asanyarray(depth.get_data()).astype(np.float32) * np.float32(self.depth_scale)
             rgb = np.asanyarray(color.get_data())
             if color.get_profile().format() == rs.format.bgr8:
