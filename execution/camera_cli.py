@@ -8,9 +8,6 @@ view queryable and a liveliness token until Ctrl-C or ``--duration``.
 
 from __future__ import annotations
 
-import signal
-import threading
-import time
 from pathlib import Path
 from typing import Annotated
 
@@ -46,6 +43,7 @@ def camera(
     from vbm.execution.settings import load_file
     from vbm.execution.zconfig import SessionError, open_session
     from vbm.mapping.camera import CameraError
+    from vbm.mapping.cli_common import serve_until
     from vbm.mapping.config import ConfigError
     from vbm.policy import registry
 
@@ -65,9 +63,6 @@ def camera(
             source.close()
         typer.echo(f"error: {str(exc).splitlines()[0]}", err=True)
         raise typer.Exit(2) from None
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
     server = CameraServer(session, zs.keys, source, preview_hz=preview_hz, depth_encoding=depth_encoding).start()
     intr = source.intrinsics
     typer.echo(
@@ -75,11 +70,8 @@ def camera(
         f"connecting to {zs.endpoint}",
         err=True,
     )
-    t0 = time.monotonic()
     try:
-        while not stop.wait(0.2):
-            if duration and time.monotonic() - t0 > duration:
-                break
+        serve_until(duration)
     finally:
         server.stop()
         source.close()

@@ -45,3 +45,18 @@ def write_json(path: Path | None, data: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(data, indent=1, default=float))
     typer.echo(f"wrote {path}")
+
+
+def serve_until(duration: float = 0.0) -> None:
+    """Block a serving process until Ctrl-C / SIGTERM or, with ``duration`` > 0, that many seconds."""
+    import signal
+    import threading
+    import time
+
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    t0 = time.monotonic()
+    while not stop.wait(0.2):
+        if duration and time.monotonic() - t0 > duration:
+            return

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import signal
-import threading
-import time
 from pathlib import Path
 from typing import Annotated
 
@@ -46,6 +43,7 @@ def robot(
     """
     from vbm.execution.settings import load_file
     from vbm.execution.zconfig import SessionError, open_session
+    from vbm.mapping.cli_common import serve_until
     from vbm.mapping.config import ConfigError
     from vbm.sim.episodes import sim_settings
     from vbm.sim.robot_server import SimRobotServer
@@ -70,9 +68,6 @@ def robot(
     except (ConfigError, SessionError, ValueError) as exc:
         typer.echo(f"error: {str(exc).splitlines()[0]}", err=True)
         raise typer.Exit(2) from None
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
     speed = settings.drive_speed_m_s if drive_speed is None else drive_speed
     server = SimRobotServer(session, zs.keys, cfg.workspace, drive_speed_m_s=speed).start()
     cams = []
@@ -93,11 +88,8 @@ def robot(
             save_calib(mocap_out, {c: CameraCalib(rig.intrinsics, T) for c, T in poses.items()}, source="mocap")
         typer.echo(f"serving {cameras} simulated cameras: {', '.join(true)}", err=True)
     typer.echo(f"sim robot '{zs.robot}' online: goals on {zs.keys.goal}, connecting to {zs.endpoint}", err=True)
-    t0 = time.monotonic()
     try:
-        while not stop.wait(0.2):
-            if duration and time.monotonic() - t0 > duration:
-                break
+        serve_until(duration)
     finally:
         for c in cams:
             c.stop()
