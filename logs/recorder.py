@@ -13,7 +13,8 @@ topic                                   schema                     what
 ``/plan/chosen``                        foxglove.PoseInFrame       the first candidate
 ``/robot/goal``                         foxglove.PoseInFrame       each goal sent
 ``/robot/pose``                         foxglove.PoseInFrame       the robot's pose
-``/tf``                                 foxglove.FrameTransform    world -> base_link, world -> cameras
+``/tf``                                 foxglove.FrameTransform    world -> base_link (the robot moves)
+``/tf_static``                          foxglove.FrameTransform    world -> cameras, world -> ortho
 ``/robot/log``, ``/vbm/log``            foxglove.Log               robot statuses; episode outcomes
 ``/cams/<name>/color``, ``.../depth``   foxglove.RawImage          camera frames (rgb8, 32FC1 metres)
 ``/cams/<name>/calibration``            foxglove.CameraCalibration intrinsics (frame ``cam_<name>``)
@@ -87,6 +88,7 @@ class McapRecorder:
         self._lock = threading.Lock()
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
+        self._static: dict[tuple[str, str], np.ndarray] = {}  # what /tf_static holds
         self._closed = False
         self.messages = 0
         vers = versions()
@@ -186,8 +188,8 @@ class McapRecorder:
             _yaw_quat(q.orientation, float(p[2]))
         self.proto(topic, msg, t_ns)
 
-    def transform(self, parent: str, child: str, T: np.ndarray, t_ns: int) -> None:
-        """4x4 ``T_parent_child`` on ``/tf``."""
+    def transform(self, parent: str, child: str, T: np.ndarray, t_ns: int, topic: str = "/tf") -> None:
+        """4x4 ``T_parent_child`` on ``/tf`` (or ``/tf_static`` for frames that do not move)."""
         from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
         from scipy.spatial.transform import Rotation
 
@@ -197,7 +199,16 @@ class McapRecorder:
         msg.translation.x, msg.translation.y, msg.translation.z = (float(v) for v in T[:3, 3])
         qx, qy, qz, qw = Rotation.from_matrix(T[:3, :3]).as_quat()
         msg.rotation.x, msg.rotation.y, msg.rotation.z, msg.rotation.w = float(qx), float(qy), float(qz), float(qw)
-        self.proto("/tf", msg, t_ns)
+        self.proto(topic, msg, t_ns)
+
+    def static_transform(self, parent: str, child: str, T: np.ndarray, t_ns: int) -> None:
+        """``T_parent_child`` on ``/tf_static``, written again only when it changes (cameras, the ortho frame)."""
+        T = np.asarray(T, dtype=np.float64)
+        key = (parent, child)
+        if key in self._static and np.array_equal(self._static[key], T):
+            return
+        self._static[key] = T.copy()
+        self.transform(parent, child, T, t_ns, topic="/tf_static")
 
     def base_transform(self, pose, t_ns: int) -> None:
         c, s = np.cos(pose[2]), np.sin(pose[2])
@@ -242,7 +253,7 @@ class McapRecorder:
         self.proto(f"/cams/{name}/calibration", cal, stamp)
         if "T_world_camera" in frame:
             T = np.asarray(frame["T_world_camera"], dtype=np.float64)
-            self.transform(FRAME_WORLD, cam, T, stamp)
+            self.static_transform(FRAME_WORLD, cam, T, stamp)
             # exact copy for replay (the quaternion of /tf does not round-trip bit for bit)
             self.json(f"/vbm/cams/{name}", {"stamp_ns": stamp, "T_world_camera": T.tolist()}, stamp)
 
@@ -255,6 +266,11 @@ class McapRecorder:
 
     def map_frame(self, episode: int, frame, t_ns: int) -> None:
         om = frame.ortho
+        ws = om.workspace
+        # the ortho images' frame: origin at the top-left cell corner, x along columns (+x), y along rows
+        # (-y), z down, so the image lies on the room seen from above
+        T = np.array([[1, 0, 0, ws.x_min], [0, -1, 0, ws.y_max], [0, 0, -1, ws.z_max], [0, 0, 0, 1]], np.float64)
+        self.static_transform(FRAME_WORLD, FRAME_ORTHO, T, t_ns)
         for f in frame.frames:
             self.camera_frame(f, t_ns)
         self.image("/ortho/rgb", om.rgb, "rgb8", FRAME_ORTHO, t_ns)

@@ -247,8 +247,12 @@ def test_live_loop_on_simulated_cameras_over_zenoh_and_replay_remaps(tmp_path):
     from mcap.reader import make_reader
 
     with open(rec, "rb") as f:  # one clock: every log time is wall clock (camera stamps are the sim's own)
-        times = [m.log_time for _, _, m in make_reader(f).iter_messages(log_time_order=False)]
+        msgs = [(c.topic, m) for _, c, m in make_reader(f).iter_messages(log_time_order=False)]
+    times = [m.log_time for _, m in msgs]
     assert min(times) >= t_start and max(times) <= time.time_ns() and len(times) > 100
+    static = [m for topic, m in msgs if topic == "/tf_static"]
+    assert len(static) == 9  # 8 cameras that do not move (once each, not per episode) and the ortho frame
+    assert not any(topic == "/tf" and b"cam_" in m.data for topic, m in msgs)
 
 
 def test_cameras_offline_give_no_map_decisions_and_the_loop_goes_on(tmp_path):

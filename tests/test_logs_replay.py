@@ -138,12 +138,12 @@ def test_camera_frames_are_recorded_with_calibration_and_transform(tmp_path):
         rec.camera_frame(frame, 99)
     with open(tmp_path / "cam.mcap", "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        topics = ["/cams/c0/color", "/cams/c0/depth", "/cams/c0/calibration", "/tf"]
+        topics = ["/cams/c0/color", "/cams/c0/depth", "/cams/c0/calibration", "/tf_static"]
         got = {ch.topic: m for _, ch, _, m in reader.iter_decoded_messages(topics=topics)}
     depth = np.frombuffer(got["/cams/c0/depth"].data, "<f4").reshape(48, 64)
     assert np.array_equal(depth, frame["depth"]) and got["/cams/c0/color"].encoding == "rgb8"
     assert list(got["/cams/c0/calibration"].K) == [50.0, 0, 32, 0, 50.0, 24, 0, 0, 1]
-    assert got["/tf"].child_frame_id == "cam_c0" and got["/tf"].translation.z == 2.5
+    assert got["/tf_static"].child_frame_id == "cam_c0" and got["/tf_static"].translation.z == 2.5  # fixed camera
     assert read_recording(tmp_path / "cam.mcap").complete
 
 
