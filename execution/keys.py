@@ -31,6 +31,8 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from vbm.mapping.workspace import WORLD_FRAME
+
 _CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")
 _KEY = re.compile(r"^[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*$")
 
@@ -60,6 +62,7 @@ class Keys:
     robot: str = "sim"
     namespace: str = "vbm"
     ros_goal_key: str = "goal_pose"
+    world_frame: str = WORLD_FRAME  # one name for the world frame: goals, poses, the ROS 2 goal, recordings
 
     def __post_init__(self) -> None:
         check_chunk(self.robot, "robot name")

@@ -187,7 +187,7 @@ class LiveLoop:
             if why:
                 rec["attempts"].append({"candidate": i, "pose": cand.tolist(), "skipped": why})
                 continue
-            goal = Goal(f"e{index}-c{i}", *(float(v) for v in cand), episode=index)
+            goal = Goal(f"e{index}-c{i}", *(float(v) for v in cand), frame_id=self.link.keys.world_frame, episode=index)
             if "e2e" not in lat:
                 lat["validate"] = t_val
                 lat["e2e"] = time.perf_counter() - t_frame

@@ -2,7 +2,7 @@
 
 Goal (planner -> robot, ``<ns>/<robot>/goal``)::
 
-    {"type": "goal", "v": 1, "id": "e3-a1", "stamp_ns": 1712..., "frame_id": "world",
+    {"type": "goal", "v": 1, "id": "e3-a1", "stamp_ns": 1712..., "frame_id": "map",
      "x": 1.23, "y": -0.45, "yaw": 1.5708, "episode": 3}
 
 Status (robot -> planner, ``<ns>/<robot>/status``): ``state`` is one of :data:`STATES`; ``accepted`` and
@@ -14,7 +14,7 @@ rejected or failed (one of :data:`REASONS` followed by ``: details``)::
 
 Pose (robot -> planner, ``<ns>/<robot>/pose``): the base pose in the world frame::
 
-    {"type": "pose", "v": 1, "x": 0.1, "y": 0.2, "yaw": 0.3, "stamp_ns": 1712..., "frame_id": "world"}
+    {"type": "pose", "v": 1, "x": 0.1, "y": 0.2, "yaw": 0.3, "stamp_ns": 1712..., "frame_id": "map"}
 
 World frame: metres, z up, yaw counter-clockwise from +x (see ``mapping/workspace.py``). ``stamp_ns`` is
 nanoseconds since the Unix epoch. Decoding is strict: :class:`MessageError` names what is wrong.
@@ -26,6 +26,8 @@ import json
 import math
 import time
 from dataclasses import asdict, dataclass, field
+
+from vbm.mapping.workspace import WORLD_FRAME
 
 VERSION = 1
 ENCODING = "application/json"
@@ -94,7 +96,7 @@ class Goal:
     y: float
     yaw: float
     stamp_ns: int = field(default_factory=now_ns)
-    frame_id: str = "world"
+    frame_id: str = WORLD_FRAME
     episode: int | None = None
 
     @property
@@ -105,14 +107,15 @@ class Goal:
         return _dump({"type": "goal", "v": VERSION, **asdict(self)})
 
     @staticmethod
-    def decode(data: bytes | str) -> Goal:
+    def decode(data: bytes | str, frame: str = WORLD_FRAME) -> Goal:
+        """Parse and check a goal; ``frame``: the world frame's name it must be in."""
         obj = _load(data, "goal")
         gid = obj.get("id")
         if not isinstance(gid, str) or not gid:
             raise MessageError("goal: field 'id' must be a non-empty string")
-        frame = obj.get("frame_id", "world")
-        if frame != "world":
-            raise MessageError(f"goal: frame_id must be 'world', got {frame!r}")
+        got = obj.get("frame_id", frame)
+        if got != frame:
+            raise MessageError(f"goal: frame_id must be {frame!r} (the world frame), got {got!r}")
         ep = obj.get("episode")
         if ep is not None and (isinstance(ep, bool) or not isinstance(ep, int)):
             raise MessageError(f"goal: field 'episode' must be an integer or null, got {ep!r}")
@@ -125,7 +128,7 @@ class Goal:
             y=_num(obj, "y", "goal"),
             yaw=_num(obj, "yaw", "goal"),
             stamp_ns=stamp,
-            frame_id=frame,
+            frame_id=got,
             episode=ep,
         )
 
@@ -188,7 +191,7 @@ class RobotPose:
     y: float
     yaw: float
     stamp_ns: int = field(default_factory=now_ns)
-    frame_id: str = "world"
+    frame_id: str = WORLD_FRAME
 
     @property
     def pose(self) -> tuple[float, float, float]:

@@ -11,6 +11,8 @@ from __future__ import annotations
 import math
 from functools import lru_cache
 
+from vbm.mapping.workspace import WORLD_FRAME
+
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 
 
@@ -21,7 +23,7 @@ def _typestore():
     return get_typestore(Stores.ROS2_HUMBLE)
 
 
-def encode_pose_stamped(pose, stamp_ns: int, frame_id: str = "map") -> bytes:
+def encode_pose_stamped(pose, stamp_ns: int, frame_id: str = WORLD_FRAME) -> bytes:
     """(x, y, yaw) world pose -> CDR bytes of a PoseStamped (little-endian, with encapsulation header)."""
     ts = _typestore()
     T = ts.types

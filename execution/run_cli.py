@@ -198,7 +198,8 @@ def run(
         if record is not None:
             recorder = McapRecorder(
                 record,
-                {
+                world_frame=zs.world_frame,
+                config={
                     "zenoh": zs.model_dump(mode="json"),
                     "run": rs.model_dump(mode="json"),
                     "workspace": ws.model_dump(),

@@ -195,7 +195,7 @@ class PlannerLink:
         if self._ros_pub is not None and all(math.isfinite(v) for v in goal.pose):  # ROS gets sane goals only
             from vbm.execution.ros2 import encode_pose_stamped
 
-            ros = encode_pose_stamped(goal.pose, goal.stamp_ns)
+            ros = encode_pose_stamped(goal.pose, goal.stamp_ns, goal.frame_id)
         t0 = time.perf_counter()
         self._goal_pub.put(data)
         if ros is not None:

@@ -51,6 +51,7 @@ class ZenohSettings(BaseModel):
     robot: str = "sim"
     ros_goal_key: str = "goal_pose"
     publish_ros_goal: bool = True
+    world_frame: str = Field("map", description="the world frame's name in goals, poses, the ROS 2 goal and MCAP")
     options: dict[str, Any] = Field(default_factory=dict)
 
     @field_validator("endpoint", "listen", "connect")
@@ -67,6 +68,11 @@ class ZenohSettings(BaseModel):
     def _robot(cls, v: str) -> str:
         return check_chunk(v, "robot name")
 
+    @field_validator("world_frame")
+    @classmethod
+    def _frame(cls, v: str) -> str:
+        return check_chunk(v, "world frame name")
+
     @field_validator("namespace", "ros_goal_key")
     @classmethod
     def _ns(cls, v: str) -> str:
@@ -74,7 +80,9 @@ class ZenohSettings(BaseModel):
 
     @property
     def keys(self) -> Keys:
-        return Keys(robot=self.robot, namespace=self.namespace, ros_goal_key=self.ros_goal_key)
+        return Keys(
+            robot=self.robot, namespace=self.namespace, ros_goal_key=self.ros_goal_key, world_frame=self.world_frame
+        )
 
     def with_endpoint(self, endpoint: str) -> ZenohSettings:
         return self.model_copy(update={"endpoint": endpoint})

@@ -1,6 +1,7 @@
 """MCAP recording of everything the live loop sees and decides, with the foxglove well-known schemas.
 
-Channels (protobuf, ``foxglove.*`` schemas, open in Foxglove; frames ``world``, ``base_link``, ``ortho``):
+Channels (protobuf, ``foxglove.*`` schemas, open in Foxglove; frames: the world frame (``map`` unless
+configured), ``base_link``, ``ortho``, ``cam_<name>``):
 
 ======================================  =========================  ===========================================
 topic                                   schema                     what
@@ -8,7 +9,7 @@ topic                                   schema                     what
 ``/ortho/rgb``                          foxglove.RawImage rgb8     the ortho colour image (row 0 = +y edge)
 ``/ortho/height``                       foxglove.RawImage 32FC1    heights in metres (exact float32)
 ``/ortho/known``                        foxglove.RawImage mono8    255 where observed
-``/ortho/grid``                         foxglove.Grid              the height map in 3D (``world`` frame)
+``/ortho/grid``                         foxglove.Grid              the height map in 3D (world frame)
 ``/plan/candidates``                    foxglove.PosesInFrame      ranked candidates (best first)
 ``/plan/chosen``                        foxglove.PoseInFrame       the first candidate
 ``/robot/goal``                         foxglove.PoseInFrame       each goal sent
@@ -40,7 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
-FRAME_WORLD = "world"
+from vbm.mapping.workspace import WORLD_FRAME
+
 FRAME_BASE = "base_link"
 FRAME_ORTHO = "ortho"
 JSON_SCHEMA = json.dumps({"type": "object"}).encode()
@@ -77,7 +79,7 @@ def _yaw_quat(q, yaw: float) -> None:
 class McapRecorder:
     """Write an MCAP file (see module doc). Thread-safe; ``close()`` writes the summary and footer."""
 
-    def __init__(self, path: Path | str, config: dict, chunk_size: int = 256 * 1024):
+    def __init__(self, path: Path | str, config: dict, chunk_size: int = 256 * 1024, world_frame: str = WORLD_FRAME):
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
@@ -89,6 +91,7 @@ class McapRecorder:
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
         self._static: dict[tuple[str, str], np.ndarray] = {}  # what /tf_static holds
+        self.world_frame = world_frame
         self._closed = False
         self.messages = 0
         vers = versions()
@@ -168,19 +171,19 @@ class McapRecorder:
         msg.data = img.astype(img.dtype.newbyteorder("<"), copy=False).tobytes()
         self.proto(topic, msg, t_ns)
 
-    def pose(self, topic: str, pose, t_ns: int, frame_id: str = FRAME_WORLD) -> None:
+    def pose(self, topic: str, pose, t_ns: int, frame_id: str | None = None) -> None:
         from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 
-        msg = PoseInFrame(frame_id=frame_id)
+        msg = PoseInFrame(frame_id=frame_id or self.world_frame)
         _ts(t_ns, msg.timestamp)
         msg.pose.position.x, msg.pose.position.y = float(pose[0]), float(pose[1])
         _yaw_quat(msg.pose.orientation, float(pose[2]))
         self.proto(topic, msg, t_ns)
 
-    def poses(self, topic: str, poses, t_ns: int, frame_id: str = FRAME_WORLD) -> None:
+    def poses(self, topic: str, poses, t_ns: int, frame_id: str | None = None) -> None:
         from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 
-        msg = PosesInFrame(frame_id=frame_id)
+        msg = PosesInFrame(frame_id=frame_id or self.world_frame)
         _ts(t_ns, msg.timestamp)
         for p in poses:
             q = msg.poses.add()
@@ -213,7 +216,7 @@ class McapRecorder:
     def base_transform(self, pose, t_ns: int) -> None:
         c, s = np.cos(pose[2]), np.sin(pose[2])
         T = np.array([[c, -s, 0, pose[0]], [s, c, 0, pose[1]], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=np.float64)
-        self.transform(FRAME_WORLD, FRAME_BASE, T, t_ns)
+        self.transform(self.world_frame, FRAME_BASE, T, t_ns)
 
     def grid(self, om, t_ns: int) -> None:
         from foxglove_schemas_protobuf.Grid_pb2 import Grid
@@ -221,7 +224,7 @@ class McapRecorder:
 
         ws = om.workspace
         h = np.ascontiguousarray(om.height[::-1], dtype="<f4")  # grid row 0 at y_min
-        msg = Grid(frame_id=FRAME_WORLD, column_count=ws.width, row_stride=4 * ws.width, cell_stride=4)
+        msg = Grid(frame_id=self.world_frame, column_count=ws.width, row_stride=4 * ws.width, cell_stride=4)
         _ts(t_ns, msg.timestamp)
         msg.pose.position.x, msg.pose.position.y = ws.x_min, ws.y_min
         msg.pose.orientation.w = 1.0
@@ -253,7 +256,7 @@ class McapRecorder:
         self.proto(f"/cams/{name}/calibration", cal, stamp)
         if "T_world_camera" in frame:
             T = np.asarray(frame["T_world_camera"], dtype=np.float64)
-            self.static_transform(FRAME_WORLD, cam, T, stamp)
+            self.static_transform(self.world_frame, cam, T, stamp)
             # exact copy for replay (the quaternion of /tf does not round-trip bit for bit)
             self.json(f"/vbm/cams/{name}", {"stamp_ns": stamp, "T_world_camera": T.tolist()}, stamp)
 
@@ -270,7 +273,7 @@ class McapRecorder:
         # the ortho images' frame: origin at the top-left cell corner, x along columns (+x), y along rows
         # (-y), z down, so the image lies on the room seen from above
         T = np.array([[1, 0, 0, ws.x_min], [0, -1, 0, ws.y_max], [0, 0, -1, ws.z_max], [0, 0, 0, 1]], np.float64)
-        self.static_transform(FRAME_WORLD, FRAME_ORTHO, T, t_ns)
+        self.static_transform(self.world_frame, FRAME_ORTHO, T, t_ns)
         for f in frame.frames:
             self.camera_frame(f, t_ns)
         self.image("/ortho/rgb", om.rgb, "rgb8", FRAME_ORTHO, t_ns)

@@ -18,6 +18,8 @@ import math
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+WORLD_FRAME = "map"  # the world frame's default name (Nav2's global frame): goals, poses, ROS 2 goal, MCAP
+
 
 class Workspace(BaseModel):
     """Square-pixel top-down grid over the room.

@@ -150,7 +150,7 @@ class SimRobotServer:
 
     def _publish_pose(self) -> None:
         if self.pose is not None:
-            self.link.publish_pose(RobotPose(*self.pose))
+            self.link.publish_pose(RobotPose(*self.pose, frame_id=self.keys.world_frame))
 
     def _say(self, st: Status) -> None:
         if st.goal_id is not None:
@@ -178,7 +178,7 @@ class SimRobotServer:
 
     def _goal(self, payload: bytes) -> None:
         try:
-            goal = Goal.decode(payload)
+            goal = Goal.decode(payload, self.keys.world_frame)
         except MessageError as exc:
             self._say(Status(Goal.peek_id(payload), REJECTED, f"malformed: {exc}"))
             return

@@ -55,7 +55,7 @@ def test_recording_uses_foxglove_schemas_and_compressed_chunks(recording):
             if channel.topic == "/ortho/height":
                 assert msg.encoding == "32FC1" and msg.width == 160 and msg.step == 640
             else:
-                assert msg.frame_id == "world"
+                assert msg.frame_id == "map"  # the one world frame name (Nav2's)
         assert n >= 6
 
 
