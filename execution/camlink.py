@@ -3,7 +3,7 @@
 Keys (:class:`vbm.execution.keys.Keys`), for a camera ``NAME``:
 
 * ``NAME/color/image_raw``, ``NAME/depth/image_raw`` (``sensor_msgs/Image``, rgb8 and 32FC1 m or 16UC1 mm),
-  ``NAME/color/camera_info`` (``sensor_msgs/CameraInfo``): the preview stream, CDR (:mod:`rosimage`), on
+  ``NAME/color/camera_info`` (``sensor_msgs/CameraInfo``): the preview stream, CDR (:mod:`vbm.mapping.rosmsg`), on
   the keys zenoh-bridge-ros2dds gives the ROS 2 topics ``/NAME/color/image_raw`` etc.;
 * ``vbm/cams/NAME/view`` (queryable, ``?n=50``): **one averaged view of n frames**, computed next to the
   camera (:func:`vbm.mapping.average.average_source`). The reply is four samples on the same key, told apart
@@ -29,15 +29,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from vbm.execution.keys import Keys
-from vbm.execution.rosimage import (
+from vbm.mapping.average import AveragedView, ViewAverager, average_source
+from vbm.mapping.camera import CameraError, RGBDFrame
+from vbm.mapping.rosmsg import (
     WireError,
     decode_camera_info,
     decode_image,
     encode_camera_info,
     encode_image,
 )
-from vbm.mapping.average import AveragedView, ViewAverager, average_source
-from vbm.mapping.camera import CameraError, RGBDFrame
 
 log = logging.getLogger(__name__)
 PARTS = ("color", "depth", "count", "camera_info")

@@ -193,7 +193,7 @@ class PlannerLink:
         data = goal.encode()
         ros = None
         if self._ros_pub is not None and all(math.isfinite(v) for v in goal.pose):  # ROS gets sane goals only
-            from vbm.execution.ros2 import encode_pose_stamped
+            from vbm.mapping.rosmsg import encode_pose_stamped
 
             ros = encode_pose_stamped(goal.pose, goal.stamp_ns, goal.frame_id)
         t0 = time.perf_counter()

@@ -16,12 +16,36 @@ def replay_cmd(
     file: Annotated[Path, typer.Argument(help="an MCAP file written by vbm-run --record")],
     check: Annotated[bool, typer.Option(help="exit 1 on any difference or unreadable part")] = False,
     json_out: Annotated[Path | None, typer.Option("--json", help="write the report here")] = None,
+    export_ros2: Annotated[
+        Path | None, typer.Option(help="instead: write the recording as a ROS 2 bag (rosbag2, MCAP) in this new folder")
+    ] = None,
 ) -> None:
     """Replay every decision of a recording with the recorded inputs; decisions must match exactly.
 
-    Example: vbm-replay out/demo.mcap --check
+    Examples:
+
+      vbm-replay out/demo.mcap --check
+
+      vbm-replay out/demo.mcap --export-ros2 out/demo_ros2   (then: ros2 bag play out/demo_ros2)
     """
     from vbm.logs.replay import ReplayError, replay
+
+    if export_ros2 is not None:
+        from vbm.logs.export_ros2 import export_ros2 as export
+
+        if not file.is_file():
+            typer.echo(f"error: {file} does not exist", err=True)
+            raise typer.Exit(2)
+        try:
+            rep = export(file, export_ros2)
+        except ValueError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2) from None
+        skipped = sum(rep["skipped"].values())
+        typer.echo(
+            f"wrote {export_ros2}: {rep['messages']} messages on {len(rep['topics'])} topics ({skipped} skipped)"
+        )
+        return
 
     try:
         rep = replay(file)

@@ -8,15 +8,15 @@ import numpy as np
 import pytest
 
 from vbm.execution.camlink import CameraServer, parse_n, request_views
-from vbm.execution.rosimage import (
+from vbm.execution.testing import session_pair, wait_until
+from vbm.mapping.camera import Intrinsics, RGBDFrame
+from vbm.mapping.rosmsg import (
     WireError,
     decode_camera_info,
     decode_image,
     encode_camera_info,
     encode_image,
 )
-from vbm.execution.testing import session_pair, wait_until
-from vbm.mapping.camera import Intrinsics, RGBDFrame
 
 INTR = Intrinsics(64, 48, 60.0, 61.0, 31.5, 23.5)
 

@@ -9,10 +9,10 @@ import pytest
 
 from vbm.execution.keys import KeyError_, Keys
 from vbm.execution.messages import ACCEPTED, FAILED, SUCCEEDED, Goal, MessageError, RobotPose, Status
-from vbm.execution.ros2 import decode_pose_stamped, encode_pose_stamped
 from vbm.execution.testing import session_pair, wait_until
 from vbm.execution.transport import PlannerLink, RobotLink, request_plan
 from vbm.execution.zconfig import SessionError, ZenohSettings, loopback_settings, open_session
+from vbm.mapping.rosmsg import decode_pose_stamped, encode_pose_stamped
 
 
 # ------------------------------------------------------------------------------------------ pure

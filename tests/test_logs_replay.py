@@ -219,3 +219,31 @@ def test_replay_remakes_the_map_from_recorded_camera_frames(tmp_path, monkeypatc
     monkeypatch.setitem(registry._EXTRA["map_replayer"], "toy-rig", remake_wrong)
     rep = replay(path)
     assert rep["maps_matched"] == 0 and "ortho map" in rep["results"][0]["diffs"][0]
+
+
+def test_export_to_a_ros2_bag_that_rosbags_reads(recording, tmp_path):
+    """vbm-replay --export-ros2: a rosbag2 (MCAP storage) of ROS 2 types, read back with rosbags' AnyReader."""
+    from rosbags.highlevel import AnyReader
+    from typer.testing import CliRunner
+
+    from vbm.logs.replay_cli import app
+
+    out = tmp_path / "bag"
+    res = CliRunner().invoke(app, [str(recording), "--export-ros2", str(out)])
+    assert res.exit_code == 0, res.output
+    types, heights = {}, []
+    with AnyReader([out]) as reader:
+        for conn, _, raw in reader.messages():
+            msg = reader.deserialize(raw, conn.msgtype)
+            types[conn.topic] = conn.msgtype
+            if conn.topic == "/ortho/height":
+                heights.append(msg)
+    assert types["/ortho/rgb"] == "sensor_msgs/msg/Image" and types["/tf"] == "tf2_msgs/msg/TFMessage"
+    assert types["/robot/pose"] == "geometry_msgs/msg/PoseStamped" and types["/vbm/decision"] == "std_msgs/msg/String"
+    assert heights and heights[0].encoding == "32FC1" and (heights[0].width, heights[0].height) == (160, 160)
+    again = CliRunner().invoke(app, [str(recording), "--export-ros2", str(out)])
+    assert again.exit_code == 2 and "exists" in again.output  # never overwrites
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(recording.read_bytes()[:5000])
+    res = CliRunner().invoke(app, [str(bad), "--export-ros2", str(tmp_path / "bag2")])
+    assert res.exit_code == 2 and "cannot be read to the end" in res.output and not (tmp_path / "bag2").exists()

@@ -113,9 +113,9 @@ def test_bad_driver_input_is_a_clear_error(tmp_path):
 def test_vbm_camera_process_serves_the_recording_as_a_ros2_camera(recording):
     """vbm-camera realsense --file as its own process; what arrives over zenoh is decoded with rosbags."""
     from vbm.execution.camlink import request_views
-    from vbm.execution.rosimage import decode_camera_info, decode_image
     from vbm.execution.testing import wait_until
     from vbm.execution.zconfig import loopback_settings, open_session
+    from vbm.mapping.rosmsg import decode_camera_info, decode_image
 
     s = loopback_settings()
     with open_session(s, "planner") as ps:
