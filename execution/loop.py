@@ -82,7 +82,10 @@ class LiveLoop:
             raise RuntimeError("no map yet: the loop has not captured one")
         if "robot_pose" in req:
             inp = dataclasses.replace(inp, robot_pose=pose_tuple(req["robot_pose"]))
-        plan = self.planner.plan(inp, int(req.get("n", self.run.n_candidates)))
+        n = req.get("n", self.run.n_candidates)
+        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= 1000:
+            raise ValueError(f"plan request: n must be an integer in 1..1000, got {n!r}")
+        plan = self.planner.plan(inp, n)
         return {
             "method": plan.method,
             "pose": plan.chosen,

@@ -61,11 +61,19 @@ def now_ns() -> int:
     return time.time_ns()
 
 
+MAX_MESSAGE_BYTES = 64 * 1024  # a goal, status or pose is a few hundred bytes
+MAX_ID_CHARS = 128
+
+
 def _load(data: bytes | str, kind: str) -> dict:
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise MessageError(f"{kind}: message of {len(data)} bytes exceeds the {MAX_MESSAGE_BYTES}-byte limit")
     try:
         obj = json.loads(data)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise MessageError(f"{kind}: not JSON ({exc.__class__.__name__}: {exc})") from None
+    except (RecursionError, ValueError) as exc:  # 100k-deep nesting; an integer of thousands of digits
+        raise MessageError(f"{kind}: unreadable JSON ({exc.__class__.__name__})") from None
     if not isinstance(obj, dict):
         raise MessageError(f"{kind}: expected a JSON object, got {type(obj).__name__}")
     if obj.get("type") != kind:
@@ -111,8 +119,8 @@ class Goal:
         """Parse and check a goal; ``frame``: the world frame's name it must be in."""
         obj = _load(data, "goal")
         gid = obj.get("id")
-        if not isinstance(gid, str) or not gid:
-            raise MessageError("goal: field 'id' must be a non-empty string")
+        if not isinstance(gid, str) or not gid or len(gid) > MAX_ID_CHARS:
+            raise MessageError(f"goal: field 'id' must be a non-empty string of at most {MAX_ID_CHARS} characters")
         got = obj.get("frame_id", frame)
         if got != frame:
             raise MessageError(f"goal: frame_id must be {frame!r} (the world frame), got {got!r}")
@@ -135,11 +143,13 @@ class Goal:
     @staticmethod
     def peek_id(data: bytes | str) -> str | None:
         """The goal id of a message that fails to decode, if one can be read (to address the rejection)."""
+        if len(data) > MAX_MESSAGE_BYTES:
+            return None
         try:
             obj = json.loads(data)
             gid = obj.get("id") if isinstance(obj, dict) else None
-            return gid if isinstance(gid, str) and gid else None
-        except (UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+            return gid if isinstance(gid, str) and 0 < len(gid) <= MAX_ID_CHARS else None
+        except (UnicodeDecodeError, json.JSONDecodeError, AttributeError, RecursionError, ValueError):
             return None
 
 

@@ -43,6 +43,7 @@ class Recording:
     inputs: dict[int, dict] = field(default_factory=dict)  # episode -> plan_inputs JSON
     decisions: dict[int, dict] = field(default_factory=dict)  # episode -> decision JSON
     outcomes: dict[int, dict] = field(default_factory=dict)
+    started: set[int] = field(default_factory=set)  # episodes whose start was recorded
     images: dict[tuple[str, int], np.ndarray] = field(default_factory=dict)  # (topic, stamp_ns) -> array
     frames: dict[int, list[dict]] = field(default_factory=dict)  # episode -> camera frames, recorded order
     _open: dict[tuple[int, str], dict] = field(default_factory=dict)  # (episode, camera) -> frame being read
@@ -162,6 +163,7 @@ def _take(rec: Recording, topic: str, data: bytes) -> None:
         _camera(rec, topic.split("/")[3])["T_world_camera"] = np.asarray(d["T_world_camera"], dtype=np.float64)
     elif topic == "/vbm/episode":
         rec.episode = int(json.loads(data)["episode"])
+        rec.started.add(rec.episode)
     elif topic in IMAGE_TOPICS:
         arr, stamp = _decode_image(data)
         rec.images[(topic, stamp)] = arr
@@ -268,7 +270,10 @@ def replay(path: Path | str, planners: dict | None = None) -> dict:
     n = len(results)
     matched = sum(r["match"] for r in results)
     remapped = [r for r in results if "map_match" in r]
-    incomplete = sorted(set(rec.inputs) - set(rec.decisions))
+    # an episode that started (or has inputs) but has no decision is missing one, unless the loop recorded
+    # that there was nothing to decide on (no map, or no plan possible on it)
+    undecidable = {ep for ep, o in rec.outcomes.items() if o.get("outcome") in ("no_map", "no_plan")}
+    incomplete = sorted((set(rec.inputs) | rec.started) - set(rec.decisions) - undecidable)
     return {
         "file": str(rec.path),
         "complete": rec.complete,

@@ -72,7 +72,8 @@ def replay_cmd(
         json_out.parent.mkdir(parents=True, exist_ok=True)
         json_out.write_text(json.dumps(rep, indent=1, default=float))
         typer.echo(f"wrote {json_out}")
-    if check and (rep["matched"] != rep["decisions"] or rep["decisions"] == 0 or rep["stopped"]):
+    missing = rep["episodes_without_decision"]
+    if check and (rep["matched"] != rep["decisions"] or rep["decisions"] == 0 or rep["stopped"] or missing):
         raise typer.Exit(1)
 
 

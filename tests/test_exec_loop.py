@@ -149,6 +149,9 @@ def test_plan_queryable_answers_with_the_loop_plan():
                 assert tuple(reply["pose"]) == loop.last_plan.chosen and len(reply["candidates"]) == 3
                 with pytest.raises(RuntimeError, match="not finite"):
                     request_plan(rs, s.keys, {"robot_pose": [float("nan"), 0, 0]}, timeout=2.0)
+                for bad in (-1, 10**9, "3", True):
+                    with pytest.raises(RuntimeError, match="n must be an integer in 1..1000"):
+                        request_plan(rs, s.keys, {"n": bad}, timeout=2.0)
         finally:
             robot.stop()
             src.close()

@@ -62,11 +62,17 @@ def test_messages_round_trip_and_strict_decoding():
         (b'{"type": "goal", "id": "", "x": 1, "y": 0, "yaw": 0}', "'id'"),
         (b'{"type": "goal", "v": 9, "id": "a", "x": 1, "y": 0, "yaw": 0}', "version"),
         (b'{"type": "goal", "id": "a", "x": 1, "y": 0, "yaw": 0, "frame_id": "odom"}', "frame_id"),
+        (b'{"type": "goal", "id": "a", "x": ' + b"9" * 5000 + b', "y": 0, "yaw": 0}', "unreadable"),  # huge int
+        (b"[" * 20000 + b"]" * 20000, "unreadable|exceeds"),  # deep nesting
+        (b"[" * 3000 + b"]" * 3000, "unreadable"),
+        (b'{"type": "goal", "id": "' + b"x" * 200 + b'", "x": 1, "y": 0, "yaw": 0}', "at most 128"),
+        (b'{"type": "goal", "id": "' + b"x" * 100_000 + b'"}', "exceeds"),  # a 100 kB message
     ]:
         with pytest.raises(MessageError, match=match):
             Goal.decode(bad)
     assert Goal.peek_id(b'{"type": "goal", "id": "abc", "x": "oops"}') == "abc"
     assert Goal.peek_id(b"garbage") is None
+    assert Goal.peek_id(b"[" * 3000 + b"]" * 3000) is None and Goal.peek_id(b'{"id": "' + b"x" * 200 + b'"}') is None
 
 
 def test_ros2_pose_stamped_cdr_round_trip():

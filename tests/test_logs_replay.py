@@ -247,3 +247,32 @@ def test_export_to_a_ros2_bag_that_rosbags_reads(recording, tmp_path):
     bad.write_bytes(recording.read_bytes()[:5000])
     res = CliRunner().invoke(app, [str(bad), "--export-ros2", str(tmp_path / "bag2")])
     assert res.exit_code == 2 and "cannot be read to the end" in res.output and not (tmp_path / "bag2").exists()
+
+
+def test_check_fails_when_a_started_episode_has_no_decision(recording, tmp_path):
+    """An episode whose start (and inputs) were recorded but whose decision is missing makes --check fail."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+    from typer.testing import CliRunner
+
+    from vbm.logs.replay_cli import app
+
+    cut = tmp_path / "cut.mcap"
+    with open(recording, "rb") as f, open(cut, "wb") as g:
+        reader = make_reader(f)
+        w = Writer(g)
+        w.start()
+        ids = {}
+        dropped = False
+        for schema, channel, msg in reader.iter_messages(log_time_order=False):
+            if channel.topic == "/vbm/decision" and not dropped:
+                dropped = True  # the first episode's decision is lost
+                continue
+            if channel.id not in ids:
+                sid = w.register_schema(schema.name, schema.encoding, schema.data) if schema else 0
+                ids[channel.id] = w.register_channel(channel.topic, channel.message_encoding, sid)
+            w.add_message(ids[channel.id], msg.log_time, msg.data, msg.publish_time)
+        w.finish()
+    res = CliRunner().invoke(app, [str(cut), "--check"])
+    assert res.exit_code == 1 and "have inputs but no decision" in res.output
+    assert CliRunner().invoke(app, [str(recording), "--check"]).exit_code == 0
