@@ -145,7 +145,7 @@ def run(
     from vbm.execution.transport import PlannerLink
     from vbm.execution.zconfig import SessionError, free_port, open_session
     from vbm.logs.recorder import McapRecorder
-    from vbm.mapping.cli_common import machine
+    from vbm.mapping.cli_common import check_writable, machine
     from vbm.mapping.config import ConfigError
     from vbm.policy import registry
 
@@ -161,6 +161,8 @@ def run(
     stopped = None
     records: list[dict] = []
     try:
+        for path, what in ((record, "--record"), (json_out, "--json"), (plot, "--plot")):
+            check_writable(path, what)
         cfg = load_file(config)
         zs, rs = cfg.zenoh, cfg.run
         if planner:

@@ -29,7 +29,13 @@ def replay_cmd(
       vbm-replay out/demo.mcap --export-ros2 out/demo_ros2   (then: ros2 bag play out/demo_ros2)
     """
     from vbm.logs.replay import ReplayError, replay
+    from vbm.mapping.cli_common import check_writable
 
+    try:
+        check_writable(json_out, "--json")
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
     if export_ros2 is not None:
         from vbm.logs.export_ros2 import export_ros2 as export
 

@@ -60,3 +60,26 @@ def serve_until(duration: float = 0.0) -> None:
     while not stop.wait(0.2):
         if duration and time.monotonic() - t0 > duration:
             return
+
+
+def check_writable(path: Path | None, what: str = "output") -> None:
+    """Fail early, with one line, if ``path`` cannot be written (before minutes of work are spent).
+
+    Creates the parent folder if needed; leaves no file behind.
+    Raises:
+        ValueError: the path is a folder, or its folder cannot be created or written.
+    """
+    if path is None:
+        return
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{what} {path} is a folder, not a file")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        existed = path.exists()
+        with open(path, "ab"):
+            pass
+        if not existed:
+            path.unlink()
+    except OSError as exc:
+        raise ValueError(f"cannot write {what} {path}: {exc.strerror or exc}") from None

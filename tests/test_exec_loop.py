@@ -79,6 +79,9 @@ def test_vbm_run_config_errors_are_one_line(tmp_path):
     bad.write_text("scene:\n  table_height: 9\n")
     res = CliRunner().invoke(app, ["--config", str(bad)])
     assert res.exit_code == 2 and "table_height" in res.output
+    for opt, path in (("--record", "/proc/x/y.mcap"), ("--json", str(tmp_path)), ("--plot", "/proc/p.png")):
+        res = CliRunner().invoke(app, ["--episodes", "1", opt, path])  # refused before any work, one line
+        assert res.exit_code == 2 and f"{opt} " in res.output and "Traceback" not in res.output, res.output
 
 
 def test_no_robot_online_is_a_clear_error():
