@@ -25,6 +25,7 @@ The loop also serves ``<ns>/planner/plan``: any process can ask for a plan on th
 from __future__ import annotations
 
 import dataclasses
+import secrets
 import time
 
 import numpy as np
@@ -190,7 +191,14 @@ class LiveLoop:
             if why:
                 rec["attempts"].append({"candidate": i, "pose": cand.tolist(), "skipped": why})
                 continue
-            goal = Goal(f"e{index}-c{i}", *(float(v) for v in cand), frame_id=self.link.keys.world_frame, episode=index)
+            wait_ns = int(1e9 * run.ack_timeout_s * (run.ack_retries + 1))  # how long the planner waits for the ack
+            goal = Goal(
+                f"e{index}-c{i}-{secrets.token_hex(4)}",  # not guessable: statuses are trusted only for goals sent
+                *(float(v) for v in cand),
+                frame_id=self.link.keys.world_frame,
+                episode=index,
+                deadline_ns=time.time_ns() + wait_ns,
+            )
             if "e2e" not in lat:
                 lat["validate"] = t_val
                 lat["e2e"] = time.perf_counter() - t_frame

@@ -50,6 +50,7 @@ REASONS = {
     "ik_failed": "no IK solution for the grasp from the goal",
     "grasp_collision": "the arm or base collides while grasping",
     "cancelled": "the robot shut down while executing",
+    "stale": "the goal's deadline passed before the robot got to it (the planner has given up on it)",
 }
 
 
@@ -106,6 +107,7 @@ class Goal:
     stamp_ns: int = field(default_factory=now_ns)
     frame_id: str = WORLD_FRAME
     episode: int | None = None
+    deadline_ns: int | None = None  # the planner waits for an ack until then (Unix ns); later: reject as stale
 
     @property
     def pose(self) -> tuple[float, float, float]:
@@ -130,6 +132,9 @@ class Goal:
         stamp = obj.get("stamp_ns", 0)
         if isinstance(stamp, bool) or not isinstance(stamp, int):
             raise MessageError(f"goal: field 'stamp_ns' must be an integer, got {stamp!r}")
+        deadline = obj.get("deadline_ns")
+        if deadline is not None and (isinstance(deadline, bool) or not isinstance(deadline, int)):
+            raise MessageError(f"goal: field 'deadline_ns' must be an integer or null, got {deadline!r}")
         return Goal(
             id=gid,
             x=_num(obj, "x", "goal"),
@@ -138,6 +143,7 @@ class Goal:
             stamp_ns=stamp,
             frame_id=got,
             episode=ep,
+            deadline_ns=deadline,
         )
 
     @staticmethod

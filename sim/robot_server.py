@@ -186,6 +186,10 @@ class SimRobotServer:
             for st in self._seen[goal.id]:
                 self.link.publish_status(st)
             return
+        if goal.deadline_ns is not None and time.time_ns() > goal.deadline_ns:
+            late = (time.time_ns() - goal.deadline_ns) / 1e6
+            self._say(Status(goal.id, REJECTED, f"stale: deadline passed {late:.0f} ms before the robot got to it"))
+            return
         if self.scene is None:
             self._say(Status(goal.id, REJECTED, "no_scene: reset the simulated robot with a scene first"))
             return

@@ -180,3 +180,16 @@ def test_robot_cli_errors_are_one_line(tmp_path):
     bad.write_text("run:\n  ack_timeout_s: -1\n")
     res = CliRunner().invoke(app, ["--sim", "--config", str(bad)])
     assert res.exit_code == 2 and "ack_timeout_s" in res.output
+
+
+def test_a_goal_past_its_deadline_is_rejected_as_stale():
+    """A goal the planner has given up on (its deadline passed, e.g. behind a flood) is not executed."""
+    import time
+
+    with session_pair() as (s, ps, rs):
+        with SimRobotServer(rs, s.keys), PlannerLink(ps, s.keys) as pl:
+            assert pl.wait_robot(5.0)
+            old = Goal("late", 0.0, 0.0, 0.0, stamp_ns=0, deadline_ns=time.time_ns() - 1_000_000_000)
+            ack = pl.send_goal(old, ack_timeout=2.0)
+            assert ack.status.state == REJECTED and ack.status.reason_code == "stale", ack.status
+            assert "deadline passed" in ack.status.reason
