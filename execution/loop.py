@@ -73,6 +73,7 @@ class LiveLoop:
         self.latest: PlanInputs | None = None
         self.last_plan = None
         self.frames: list[tuple] = []  # (decision record, ortho, plan) for pictures
+        self._pose_after = 0.0  # perf_counter time of the last goal's end: the next pose must be newer
         if serve_plans:
             link.serve_plans(self._serve_plan)
 
@@ -104,9 +105,13 @@ class LiveLoop:
             )
 
     def current_pose(self) -> tuple[float, float, float]:
-        """The robot's latest pose from ``<ns>/<robot>/pose`` (waits up to ``pose_timeout_s``)."""
+        """The robot's pose from ``<ns>/<robot>/pose``: one received after its last goal ended (a pose sent
+        before the final status may arrive after it), waiting up to ``pose_timeout_s``."""
         deadline = time.perf_counter() + self.run.pose_timeout_s
-        while self.link.board.pose is None:
+        while True:
+            p = self.link.board.wait_pose(self._pose_after, min(0.1, self.run.pose_timeout_s))
+            if p is not None:
+                return tuple(float(v) for v in p.pose)
             if self.link.board.alive is False:
                 raise LoopError("the robot went offline")
             if time.perf_counter() > deadline:
@@ -114,8 +119,6 @@ class LiveLoop:
                     f"no robot pose on {self.link.keys.pose} within {self.run.pose_timeout_s:.0f} s "
                     "(the robot must publish its localisation there)"
                 )
-            time.sleep(0.01)
-        return tuple(float(v) for v in self.link.board.pose.pose)
 
     def decide(
         self,
@@ -217,6 +220,7 @@ class LiveLoop:
                 self._log_statuses(goal.id)
                 continue
             res = self.link.wait_result(goal.id, run.result_timeout_s)
+            self._pose_after = time.perf_counter()
             lat.setdefault("execute", res.wait_s)
             self._log_statuses(goal.id)
             if self.link.board.pose is not None:

@@ -2,14 +2,18 @@
 
 Goal (planner -> robot, ``<ns>/<robot>/goal``)::
 
-    {"type": "goal", "v": 1, "id": "e3-a1", "stamp_ns": 1712..., "frame_id": "map",
-     "x": 1.23, "y": -0.45, "yaw": 1.5708, "episode": 3}
+    {"type": "goal", "v": 1, "id": "e3-c0-9f2c41d7", "stamp_ns": 1712..., "frame_id": "map",
+     "x": 1.23, "y": -0.45, "yaw": 1.5708, "episode": 3, "deadline_ns": 1712...}
+
+``deadline_ns`` (optional): the planner waits for the ack until then; a robot that gets to the goal later
+rejects it as ``stale`` (clocks of planner and robot must agree to well under a second: NTP on a LAN).
+Messages over 64 kB and ids over 128 characters are rejected.
 
 Status (robot -> planner, ``<ns>/<robot>/status``): ``state`` is one of :data:`STATES`; ``accepted`` and
 ``rejected`` are the ack of a goal, ``succeeded`` and ``failed`` its end; ``reason`` says why a goal was
 rejected or failed (one of :data:`REASONS` followed by ``: details``)::
 
-    {"type": "status", "v": 1, "goal_id": "e3-a1", "state": "failed", "reason": "ik_failed: ...",
+    {"type": "status", "v": 1, "goal_id": "e3-c0-9f2c41d7", "state": "failed", "reason": "ik_failed: ...",
      "stamp_ns": 1712..., "detail": {"path_length_m": 2.1}}
 
 Pose (robot -> planner, ``<ns>/<robot>/pose``): the base pose in the world frame::

@@ -203,6 +203,7 @@ class KeyLayoutRobot:
         self.goals = []
         self.pose = start
         self.link = RobotLink(self.session, settings.keys, on_goal=self._goal)
+        self._lock = threading.Lock()  # one pose publisher at a time: the latest pose is the one published last
         self._stop = threading.Event()
         threading.Thread(target=self._publish, daemon=True).start()
 
@@ -212,15 +213,17 @@ class KeyLayoutRobot:
         g = Goal.decode(payload)
         self.goals.append(g)
         self.link.publish_status(Status(g.id, ACCEPTED))
-        self.pose = g.pose
-        self.link.publish_pose(RobotPose(*g.pose))
+        with self._lock:
+            self.pose = g.pose
+            self.link.publish_pose(RobotPose(*g.pose))
         self.link.publish_status(Status(g.id, SUCCEEDED, detail={"path_length_m": 1.0}))
 
     def _publish(self) -> None:
         from vbm.execution.messages import RobotPose
 
         while not self._stop.wait(0.05):
-            self.link.publish_pose(RobotPose(*self.pose))
+            with self._lock:
+                self.link.publish_pose(RobotPose(*self.pose))
 
     def close(self) -> None:
         self._stop.set()
