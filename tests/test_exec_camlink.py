@@ -318,3 +318,17 @@ def test_a_camera_that_offers_only_ros2_topics_is_averaged_on_the_planner_side()
     v = got.view
     assert v.n_frames == 10 and v.intrinsics == INTR and v.depth[1, 1] == 0 and abs(float(v.depth[5, 5]) - 1.8) < 1e-6
     assert v.rgb[3, 3].tolist() == [7, 7, 7]
+
+
+def test_capture_benchmark_command_runs_and_writes_json(tmp_path):
+    """python -m vbm.sim.bench_cameras on a tiny setting: the table and the JSON with both modes."""
+    from typer.testing import CliRunner
+
+    from vbm.sim.bench_cameras import app
+
+    out = tmp_path / "b.json"
+    res = CliRunner().invoke(app, ["--cameras", "2", "--frames", "3", "--repeats", "1", "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    d = json.loads(out.read_text())
+    assert d["cameras"] == 2 and len(d["parallel_s"]) == 1 and d["speedup"] > 0 and "parallel is" in res.output
+    assert d["sequential_median_s"] >= 2 * 3 / 30  # two cameras one after another cannot beat their frame rate
