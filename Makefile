@@ -35,6 +35,7 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/vbm-eval baselines --scenes 100 --seed 0 --json $(OUT)/baselines.json --plot $(OUT)/baselines.png
 	$(BIN)/vbm-eval oracle --scenes 50 --seed 1000 --json $(OUT)/oracle.json
+	$(BIN)/python -m vbm.sim.bench_cameras --frames 50 --repeats 3 --json $(OUT)/bench_cameras.json
 
 clean:
 	rm -rf $(VENV) $(OUT) *.egg-info
