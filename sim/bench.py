@@ -71,12 +71,7 @@ def bench_sim(n: int, seed: int = 0) -> dict:
         try:
             with PlannerLink(ps, s.keys) as pl:
                 assert pl.wait_robot(5.0)
-                for _ in range(50):
-                    try:
-                        reset_sim_robot(ps, s.keys, sc, timeout=3.0)
-                        break
-                    except TimeoutError:
-                        time.sleep(0.05)
+                reset_sim_robot(ps, s.keys, sc, timeout=3.0, retry_s=10.0)
                 plan = NbsTruthPlanner().plan(PlanInputs(render_ortho(robot.world), sc.robot, sc), n)
                 lat, results = [], []
                 for i in range(n):

@@ -47,12 +47,7 @@ def main(
         robot = SimRobotServer(rs, s.keys).start()
         cams = serve_rig(rs, s.keys, robot, cameras, rig, preview_hz=0)
         try:
-            for _ in range(100):
-                try:
-                    reset_sim_robot(ps, s.keys, sample_scene(SceneConfig(), seed), timeout=3.0)
-                    break
-                except TimeoutError:
-                    time.sleep(0.05)
+            reset_sim_robot(ps, s.keys, sample_scene(SceneConfig(), seed), timeout=3.0, retry_s=10.0)
             t0 = time.perf_counter()
             first = request_views(ps, s.keys, names, frames, timeout=120.0)
             t_first = time.perf_counter() - t0

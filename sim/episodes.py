@@ -68,19 +68,17 @@ class SimEpisodes:
         if hasattr(loop.source, "load"):
             loop.source.load(scene)
         link = loop.link
-        deadline = time.perf_counter() + self.settings.reset_timeout_s
-        while True:  # the robot's queryable may still be propagating right after it came online
-            try:
-                pose = reset_sim_robot(link.session, link.keys, scene, timeout=2.0)
-                break
-            except TimeoutError:
-                if time.perf_counter() > deadline:
-                    raise LoopError(
-                        f"the simulated robot did not answer {link.keys.sim_reset} "
-                        f"within {self.settings.reset_timeout_s:.0f} s"
-                    ) from None
-                if link.board.alive is False:
-                    raise LoopError("the robot went offline") from None
+        gone = lambda: link.board.alive is False  # noqa: E731
+        try:
+            pose = reset_sim_robot(
+                link.session, link.keys, scene, timeout=2.0, retry_s=self.settings.reset_timeout_s, offline=gone
+            )
+        except TimeoutError:
+            if gone():
+                raise LoopError("the robot went offline") from None
+            raise LoopError(
+                f"the simulated robot did not answer {link.keys.sim_reset} within {self.settings.reset_timeout_s:.0f} s"
+            ) from None
         return Setup(seed=seed, scene=scene.to_dict(), robot_pose=pose, prep_s=time.perf_counter() - t0)
 
     def episode(self, loop, index: int, seed: int) -> dict:

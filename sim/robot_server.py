@@ -236,14 +236,28 @@ class SimRobotServer:
             self._say(Status(goal.id, FAILED, f"grasp_collision: contacts {res['hits']}", detail=detail))
 
 
-def reset_sim_robot(session, keys: Keys, scene, timeout: float = 5.0) -> tuple[float, float, float]:
+def reset_sim_robot(
+    session, keys: Keys, scene, timeout: float = 5.0, retry_s: float = 0.0, offline=None
+) -> tuple[float, float, float]:
     """Load ``scene`` (a SceneState) into the simulated robot; returns its start pose.
 
+    Args:
+        timeout: wait for one answer, s.
+        retry_s: ask again for this long when no answer came (the robot's queryable takes a moment to reach
+            a session that has just connected).
+        offline: ``offline()`` True ends the retries at once (e.g. the robot's liveliness token went away).
     Raises:
-        TimeoutError: no sim robot answered within ``timeout`` s.
+        TimeoutError: no sim robot answered.
         RuntimeError: the robot refused the scene.
     """
     from vbm.execution.transport import query_json
 
-    reply = query_json(session, keys.sim_reset, {"scene": scene.to_dict()}, timeout)
-    return tuple(float(v) for v in reply["pose"])
+    deadline = time.perf_counter() + retry_s
+    while True:
+        try:
+            reply = query_json(session, keys.sim_reset, {"scene": scene.to_dict()}, timeout)
+            return tuple(float(v) for v in reply["pose"])
+        except TimeoutError:
+            if time.perf_counter() > deadline or (offline is not None and offline()):
+                raise
+            time.sleep(0.05)

@@ -30,12 +30,7 @@ def live():
         try:
             assert pl.wait_robot(5.0)
             scene = sample_scene(SceneConfig(), SEED)
-            for _ in range(50):  # the queryable declaration needs a moment to propagate
-                try:
-                    pose = reset_sim_robot(ps, s.keys, scene, timeout=3.0)
-                    break
-                except TimeoutError:
-                    time.sleep(0.05)
+            pose = reset_sim_robot(ps, s.keys, scene, timeout=3.0, retry_s=10.0)  # the queryable propagates
             assert pose == scene.robot
             yield scene, pl, robot, ps
         finally:
@@ -145,12 +140,7 @@ def test_robot_process_killed_mid_goal_planner_times_out():
         try:
             assert pl.wait_robot(30.0), "vbm-robot did not come online"
             scene = sample_scene(SceneConfig(), SEED)
-            for _ in range(100):
-                try:
-                    reset_sim_robot(ps, s.keys, scene, timeout=3.0)
-                    break
-                except TimeoutError:
-                    time.sleep(0.05)
+            reset_sim_robot(ps, s.keys, scene, timeout=3.0, retry_s=20.0)
             ack = pl.send_goal(Goal("doomed", *nbs(scene).pose), ack_timeout=2.0)
             assert ack.accepted
             assert pl.board.wait("doomed", {NAVIGATING}, 5.0)
