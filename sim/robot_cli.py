@@ -64,6 +64,7 @@ def robot(
             zs = zs.model_copy(update={"robot": name})
         zs = type(zs).model_validate(zs.model_dump())
         settings = sim_settings(cfg)
+        pert = _perturb(perturb)  # checked before anything starts
         session = open_session(zs, "robot")
     except (ConfigError, SessionError, ValueError) as exc:
         typer.echo(f"error: {str(exc).splitlines()[0]}", err=True)
@@ -82,7 +83,7 @@ def robot(
         if calib_out:
             save_calib(calib_out, {c: CameraCalib(rig.intrinsics, T) for c, T in true.items()}, source="truth")
         if mocap_out:
-            m, deg = _perturb(perturb)
+            m, deg = pert
             rng = np.random.default_rng([7919, 0])
             poses = {c: perturb_pose(T, m, deg, rng) for c, T in true.items()}
             save_calib(mocap_out, {c: CameraCalib(rig.intrinsics, T) for c, T in poses.items()}, source="mocap")
@@ -102,7 +103,7 @@ def _perturb(text: str) -> tuple[float, float]:
     try:
         m, deg = (float(v) for v in text.split(","))
     except ValueError:
-        raise typer.BadParameter(f"--perturb must be 'metres,degrees', got {text!r}") from None
+        raise ValueError(f"--perturb must be 'metres,degrees', got {text!r}") from None
     return m, deg
 
 

@@ -183,3 +183,24 @@ def test_a_goal_past_its_deadline_is_rejected_as_stale():
             ack = pl.send_goal(old, ack_timeout=2.0)
             assert ack.status.state == REJECTED and ack.status.reason_code == "stale", ack.status
             assert "deadline passed" in ack.status.reason
+
+
+def test_robot_cli_serves_cameras_and_writes_their_truth_and_mocap_files(tmp_path):
+    """vbm-robot --sim --cameras N --calib-out --mocap-out: both calib files, the mocap one perturbed."""
+    import numpy as np
+    from typer.testing import CliRunner
+
+    from vbm.calib.calibfile import load_calib
+    from vbm.execution.zconfig import free_port
+    from vbm.sim.robot_cli import app
+
+    truth, mocap = tmp_path / "truth.yaml", tmp_path / "mocap.yaml"
+    args = ["--sim", "--cameras", "2", "--calib-out", str(truth), "--mocap-out", str(mocap), "--perturb", "0.05,3"]
+    res = CliRunner().invoke(app, [*args, "--duration", "0.3", "--endpoint", f"tcp/127.0.0.1:{free_port()}"])
+    assert res.exit_code == 0, res.output
+    t, m = load_calib(truth), load_calib(mocap)
+    assert sorted(t) == sorted(m) == ["cam0", "cam1"]
+    d = [np.linalg.norm(t[c].T_world_camera[:3, 3] - m[c].T_world_camera[:3, 3]) for c in t]
+    assert all(abs(x - 0.05) < 1e-6 for x in d), d  # 5 cm each, as asked
+    bad = CliRunner().invoke(app, ["--sim", "--cameras", "1", "--mocap-out", str(mocap), "--perturb", "x"])
+    assert bad.exit_code != 0 and "--perturb" in bad.output
