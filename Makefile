@@ -21,6 +21,8 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e ".[sim,train,realsense,dev]"
+	# the Orbbec SDK without its declared deps: it pins open3d==0.18 and numpy<2 for its examples only
+	$(BIN)/pip install -q --no-deps pyorbbecsdk2==2.1.2
 	touch $(STAMP)
 
 demo: $(STAMP)

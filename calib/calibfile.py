@@ -34,7 +34,7 @@ class CalibError(ValueError):
 class CameraCalib:
     """One camera's calibration."""
 
-    intrinsics: Intrinsics
+    intrinsics: Intrinsics | None  # None: an initial-pose file that leaves intrinsics to the camera
     T_world_camera: np.ndarray
     residual_m: float | None = None
     note: str = ""
@@ -58,12 +58,12 @@ def save_calib(path: str | Path, cams: dict[str, CameraCalib], source: str = "")
 
     doc = {"format": FORMAT, "frame": "world", "source": source, "cameras": {}}
     for cid, c in cams.items():
-        entry = {
-            "intrinsics": {
+        entry = {}
+        if c.intrinsics is not None:
+            entry["intrinsics"] = {
                 k: (float(v) if isinstance(v, float) else int(v)) for k, v in c.intrinsics.to_dict().items()
-            },
-            "T_world_camera": [[float(x) for x in row] for row in np.asarray(c.T_world_camera)],
-        }
+            }
+        entry["T_world_camera"] = [[float(x) for x in row] for row in np.asarray(c.T_world_camera)]
         if c.residual_m is not None:
             entry["residual_m"] = float(c.residual_m)
         if c.note:
@@ -76,11 +76,15 @@ def save_calib(path: str | Path, cams: dict[str, CameraCalib], source: str = "")
     path.write_text(yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=160))
 
 
-def load_calib(path: str | Path, known_ids: list[str] | None = None) -> dict[str, CameraCalib]:
+def load_calib(
+    path: str | Path, known_ids: list[str] | None = None, need_intrinsics: bool = True
+) -> dict[str, CameraCalib]:
     """Read a calib (or mocap) file.
 
     Args:
         known_ids: if given, every camera in the file must be one of these.
+        need_intrinsics: False for an initial-pose file (``vbm-calibrate --calib-init``): a camera without an
+            ``intrinsics`` entry gets ``None`` (the live camera reports its own).
     Raises:
         CalibError: missing/unreadable file, bad YAML, bad matrix, unknown camera (one-line message).
     """
@@ -106,7 +110,11 @@ def load_calib(path: str | Path, known_ids: list[str] | None = None) -> dict[str
         if not isinstance(entry, dict):
             raise CalibError(f"calib file {path}: camera {cid} must be a mapping")
         try:
-            intr = Intrinsics.from_dict(entry.get("intrinsics") or {})
+            intr = (
+                None
+                if not need_intrinsics and not entry.get("intrinsics")
+                else Intrinsics.from_dict(entry.get("intrinsics") or {})
+            )
         except (CameraError, TypeError, ValueError) as exc:
             raise CalibError(f"calib file {path}: camera {cid}: {exc}") from None
         try:

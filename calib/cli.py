@@ -7,9 +7,13 @@ Examples::
     vbm-calibrate --source sim --init mocap --mocap out/mocap.yaml --out out/calib.yaml
     vbm-calibrate --source sim --init charuco --out out/calib.yaml
     vbm-calibrate --source sim --compare --json out/icp_compare.json     # kiss-icp vs open3d on the same views
+    vbm-calibrate --source cameras --calib-init out/mocap.yaml --out out/calib.yaml   # live cameras (zenoh)
+    vbm-calibrate --source mcap run.mcap --episode 0 --out out/calib.yaml             # a recording's frames
 
 ``--source sim`` is the simulated rig. The core does not import the simulator: a rig that ``--source`` can
-name is a registered ``calib_source`` (the simulator's: ``sim``).
+name is a registered ``calib_source`` (the simulator's: ``sim``). ``--source cameras`` asks the camera
+processes on the network (``vbm-camera``, or ``vbm-robot --sim --cameras 8``) for one averaged view each, in
+parallel (kind ``live_views``: the transport lives in :mod:`vbm.execution`, above this package).
 """
 
 from __future__ import annotations
@@ -44,7 +48,7 @@ def calib_source(name: str):
     from vbm.policy import registry
 
     if not registry.has("calib_source", name):
-        known = ", ".join(sorted({*registry.names("calib_source"), "mcap"}))
+        known = ", ".join(sorted({*registry.names("calib_source"), "mcap", "cameras"}))
         raise ValueError(f"--source must be one of {known}, got {name!r}")
     return registry.factory("calib_source", name)
 
@@ -187,12 +191,20 @@ def run_sim_calibration(
 @app.command()
 @functools.partial(friendly, extra_errors=(MappingError, CharucoError))
 def calibrate(
-    source: Annotated[str, typer.Option(help="sim (the simulated rig) or mcap (a recording; see README)")] = "sim",
+    source: Annotated[
+        str, typer.Option(help="sim (the simulated rig), cameras (live, over zenoh) or mcap (a recording)")
+    ] = "sim",
     seed: Annotated[int, typer.Option(help="scene and noise seed (sim)")] = 0,
     perturb: Annotated[str, typer.Option(help="simulated mocap error: metres,degrees per camera")] = "0.05,3",
     init: Annotated[str, typer.Option(help="initial extrinsics: mocap or charuco")] = "mocap",
     mocap: Annotated[
-        Path | None, typer.Option(help="mocap calib file (default with sim: true poses perturbed)")
+        Path | None,
+        typer.Option(
+            "--calib-init",
+            "--mocap",
+            help="initial poses (a calib file from mocap, a tape measure or a board; intrinsics optional). "
+            "Default with sim: the true poses perturbed by --perturb",
+        ),
     ] = None,
     method: Annotated[str, typer.Option(help="ICP back end: kiss or open3d")] = "open3d",
     compare: Annotated[bool, typer.Option(help="run both ICP back ends on the same views and report both")] = False,
@@ -205,6 +217,10 @@ def calibrate(
     episode: Annotated[
         int | None, typer.Option(help="--source mcap: the episode whose frames to use (default: the first)")
     ] = None,
+    config: Annotated[Path | None, typer.Option(help="--source cameras: YAML with a zenoh section")] = None,
+    endpoint: Annotated[str | None, typer.Option(help="--source cameras: listen here (cameras connect)")] = None,
+    timeout: Annotated[float, typer.Option(min=0.1, help="--source cameras: seconds to wait for the views")] = 20.0,
+    truth: Annotated[Path | None, typer.Option(help="a calib file of known poses: report the error against it")] = None,
 ) -> None:
     """Calibrate the rig's extrinsics; with the simulated rig also report the error against the true poses.
 
@@ -215,6 +231,11 @@ def calibrate(
     logging.basicConfig(level=logging.ERROR)
     if source == "mcap":
         _calibrate_recording(mcap_file, init, mocap, method, frames, rounds, out, json_out, plot, episode)
+        return
+    if source == "cameras":
+        if init != "mocap":
+            raise ValueError("--source cameras starts from --calib-init; --init charuco needs the simulated rig")
+        _calibrate_cameras(mocap, method, frames, rounds, out, json_out, plot, config, endpoint, timeout, truth)
         return
     if method not in ("kiss", "open3d"):
         raise ValueError(f"--method must be kiss or open3d, got {method!r}")
@@ -294,11 +315,9 @@ def calibrate(
 
 def _calibrate_recording(path, init, mocap, method, frames, rounds, out, json_out, plot, episode=None) -> None:
     """``--source mcap FILE``: the recorded frames, the recorded (or mocap) poses as the start, ICP."""
-    from vbm.calib.calibfile import CameraCalib, load_calib, save_calib
-    from vbm.calib.icp import ICPParams, refine_extrinsics
+    from vbm.calib.calibfile import load_calib
     from vbm.calib.mcapsource import views_from_recording
     from vbm.mapping.pipeline import usable_views
-    from vbm.mapping.workspace import DEFAULT_WORKSPACE
 
     if path is None:
         raise ValueError("--source mcap needs the recording: vbm-calibrate --source mcap FILE.mcap ...")
@@ -310,16 +329,63 @@ def _calibrate_recording(path, init, mocap, method, frames, rounds, out, json_ou
     msgs += more
     ids = [v.camera_id for v in views]
     if mocap is not None:
-        start = {c: k.T_world_camera for c, k in load_calib(mocap, known_ids=ids).items()}
+        start = {c: k.T_world_camera for c, k in load_calib(mocap, known_ids=ids, need_intrinsics=False).items()}
     else:
         start = rec_poses
-    missing = [c for c in ids if c not in start]
+    summary = {"source": "mcap", "recording": str(path)}
+    times = {"read_average": time.perf_counter() - t0}
+    _refine_and_write(views, start, msgs, method, rounds, out, json_out, plot, summary, times, Path(path).name)
+
+
+def _calibrate_cameras(
+    calib_init, method, frames, rounds, out, json_out, plot, config, endpoint, timeout, truth_file
+) -> None:
+    """``--source cameras``: averaged views of the cameras on the network, the initial poses of
+    ``--calib-init``, ICP; errors against ``--truth`` when given (the simulated rig writes it)."""
+    from vbm.calib.calibfile import load_calib
+    from vbm.mapping.pipeline import usable_views
+    from vbm.policy import registry
+
+    if calib_init is None:
+        raise ValueError(
+            "--source cameras needs the initial poses: --calib-init INIT.yaml (mocap, tape measure or board; "
+            "intrinsics optional)"
+        )
+    init = load_calib(calib_init, need_intrinsics=False)
+    truth = None if truth_file is None else {c: k.T_world_camera for c, k in load_calib(truth_file).items()}
+    capture = registry.factory("live_views", "cameras")
+    got = capture(list(init), frames, config=config, endpoint=endpoint, timeout_s=timeout)
+    views, msgs = usable_views(got.views)
+    msgs = list(got.warnings) + msgs
+    for v in views:
+        given = init[v.camera_id].intrinsics
+        if given is not None and given != v.intrinsics:
+            msgs.append(
+                f"{v.camera_id}: the camera reports intrinsics {v.intrinsics.to_dict()}, --calib-init says "
+                f"{given.to_dict()}; using the camera's"
+            )
+    start = {c: k.T_world_camera for c, k in init.items()}
+    summary = {"source": "cameras", "calib_init": str(calib_init), "cameras": list(init)}
+    _refine_and_write(
+        views, start, msgs, method, rounds, out, json_out, plot, summary, dict(got.time_s), "cameras", truth
+    )
+
+
+def _refine_and_write(views, start, msgs, method, rounds, out, json_out, plot, summary, times, title, truth=None):
+    """ICP from ``start`` on ``views``; print a line per camera, write the calib file, JSON and plot."""
+    from vbm.calib.calibfile import CameraCalib, save_calib
+    from vbm.calib.icp import ICPParams, pose_error, refine_extrinsics
+    from vbm.mapping.workspace import DEFAULT_WORKSPACE
+
+    if method not in ("kiss", "open3d"):
+        raise ValueError(f"--method must be kiss or open3d, got {method!r}")
+    missing = [v.camera_id for v in views if v.camera_id not in start]
     if missing:
         msgs.append(f"no initial pose for camera(s) {', '.join(missing)}; left out")
     views = [v for v in views if v.camera_id in start]
     if not views:
-        raise ValueError(f"--source mcap: no camera of {path} has an initial pose (record T_world_camera or --mocap)")
-    t1 = time.perf_counter()
+        raise ValueError(f"{title}: no camera with a view has an initial pose (record T_world_camera or --calib-init)")
+    t0 = time.perf_counter()
     params = ICPParams(method=method) if rounds is None else ICPParams(method=method, rounds=rounds)
     res = refine_extrinsics(views, start, params=params)
     msgs += res.warnings
@@ -328,8 +394,13 @@ def _calibrate_recording(path, init, mocap, method, frames, rounds, out, json_ou
     resid = {c: r.residual_m for c, r in res.cameras.items()}
     for c, r in res.cameras.items():
         moved = np.linalg.norm(r.T[:3, 3] - r.T_init[:3, 3])
+        err = ""
+        if truth is not None and c in truth:
+            e_t, e_r = pose_error(r.T, truth[c])
+            err = f", error {e_t * 100:5.2f} cm / {e_r:5.2f} deg"
         typer.echo(
-            f"{c}: residual {r.residual_m * 1000:6.1f} mm, moved {moved * 100:5.2f} cm{'  ' + r.note if r.note else ''}"
+            f"{c}: residual {r.residual_m * 1000:6.1f} mm, moved {moved * 100:5.2f} cm{err}"
+            f"{'  ' + r.note if r.note else ''}"
         )
     intr = {v.camera_id: v.intrinsics for v in views}
     if out is not None:
@@ -337,21 +408,41 @@ def _calibrate_recording(path, init, mocap, method, frames, rounds, out, json_ou
             out, {c: CameraCalib(intr[c], r.T, r.residual_m, r.note) for c, r in res.cameras.items()}, f"icp-{method}"
         )
         typer.echo(f"wrote {out}")
-    summary = {
-        "source": "mcap",
-        "recording": str(path),
-        "method": method,
-        "residual_m": residual_summary(resid),
-        "converged": {c: r.converged for c, r in res.cameras.items()},
-        "history": res.history,
-        "warnings": msgs,
-        "time_s": {"read_average": t1 - t0, "icp": res.time_s, "total": time.perf_counter() - t0},
-    }
+    times.update({"icp": res.time_s, "refine": time.perf_counter() - t0})
+    times["total"] = sum(v for k, v in times.items() if k != "refine")
+    summary.update(
+        {
+            "method": method,
+            "frames_kept": {v.camera_id: int(v.n_frames) for v in views},
+            "residual_m": residual_summary(resid),
+            "converged": {c: r.converged for c, r in res.cameras.items()},
+            "history": res.history,
+            "warnings": msgs,
+            "time_s": times,
+        }
+    )
+    if truth is not None:
+        known = {c: T for c, T in truth.items() if c in res.extrinsics}
+        if known:
+            summary.update(error_summary({c: res.extrinsics[c] for c in known}, known))
+            summary["initial"] = {
+                k: v for k, v in error_summary({c: start[c] for c in known}, known).items() if k != "per_camera"
+            }
+            typer.echo(
+                f"error against the truth: {summary['translation_error_m']['max'] * 100:.2f} cm / "
+                f"{summary['rotation_error_deg']['max']:.2f} deg max (initial "
+                f"{summary['initial']['translation_error_m']['max'] * 100:.2f} cm / "
+                f"{summary['initial']['rotation_error_deg']['max']:.2f} deg)"
+            )
     write_json(json_out, summary)
     if plot is not None:
-        overlay_plot(plot, views, start, res.extrinsics, DEFAULT_WORKSPACE, f"{Path(path).name}: {method} ICP")
+        overlay_plot(plot, views, start, res.extrinsics, DEFAULT_WORKSPACE, f"{title}: {method} ICP")
         typer.echo(f"wrote {plot}")
 
 
 def main() -> None:
     app(prog_name="vbm-calibrate")
+
+
+if __name__ == "__main__":
+    main()

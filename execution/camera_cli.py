@@ -2,7 +2,9 @@
 
 Drivers are registered camera sources (kind ``camera_driver`` of :mod:`vbm.policy.registry`, called as
 ``factory(name, serial=..., file=..., width=..., height=..., fps=...)``): ``realsense`` (librealsense: a
-device by ``--serial`` or a recording by ``--file``). The process serves the preview topics, the averaged
+device by ``--serial`` or a recording by ``--file``), ``orbbec`` (Orbbec SDK v2: a device by ``--serial`` or
+an SDK ``.bag`` recording by ``--file``), ``sim`` (one camera of the simulated room; needs the ``sim``
+extra). The process serves the preview topics, the averaged
 view queryable and a liveliness token until Ctrl-C or ``--duration``.
 """
 
@@ -18,7 +20,7 @@ app = typer.Typer(add_completion=False)
 
 @app.command()
 def camera(
-    driver: Annotated[str, typer.Argument(help="camera driver: realsense")],
+    driver: Annotated[str, typer.Argument(help="camera driver: realsense, orbbec or sim")],
     name: Annotated[str, typer.Option("--camera", help="camera name (the calib file's id, a key chunk)")],
     config: Annotated[Path | None, typer.Option(help="YAML with a zenoh section (endpoint, ...)")] = None,
     endpoint: Annotated[str | None, typer.Option(help="planner endpoint to connect to")] = None,
@@ -30,6 +32,9 @@ def camera(
     preview_hz: Annotated[float, typer.Option(min=0.0, help="preview rate of the image topics (0: none)")] = 2.0,
     depth_encoding: Annotated[str, typer.Option(help="preview depth: 32FC1 (m) or 16UC1 (mm)")] = "32FC1",
     duration: Annotated[float, typer.Option(min=0.0, help="exit after this many seconds (0: until Ctrl-C)")] = 0.0,
+    option: Annotated[
+        list[str] | None, typer.Option(help="driver option KEY=VALUE (repeatable), e.g. sim: seed=4")
+    ] = None,
 ) -> None:
     """Serve one camera: preview topics, the averaged-view queryable vbm/cams/NAME/view, liveliness.
 
@@ -38,6 +43,10 @@ def camera(
       vbm-camera realsense --camera cam0 --serial 123456789012 --endpoint tcp/192.168.1.10:7447
 
       vbm-camera realsense --camera cam0 --file cam0.db3   (a librealsense recording, looped)
+
+      vbm-camera orbbec --camera cam3 --serial AY3A1320012 --endpoint tcp/192.168.1.10:7447
+
+      vbm-camera sim --camera cam2 --option seed=4   (camera 2 of the simulated room of scene seed 4)
     """
     from vbm.execution.camlink import CameraServer
     from vbm.execution.settings import load_file
@@ -56,7 +65,19 @@ def camera(
         zs = cfg.zenoh.with_endpoint(endpoint) if endpoint else cfg.zenoh
         zs.keys.check_camera(name)
         make = registry.factory("camera_driver", driver)
-        source = make(name, serial=serial, file=file, width=width, height=height, fps=fps)
+        opts = {}
+        for item in option or []:
+            key, sep, value = item.partition("=")
+            if not sep or not key.strip():
+                raise ValueError(f"--option must be KEY=VALUE, got {item!r}")
+            opts[key.strip()] = value.strip()
+        kw = {"options": opts} if opts else {}
+        try:
+            source = make(name, serial=serial, file=file, width=width, height=height, fps=fps, **kw)
+        except TypeError:
+            if not opts:
+                raise
+            raise ValueError(f"camera driver {driver!r} takes no --option") from None
         session = open_session(zs, "camera")
     except (ConfigError, SessionError, CameraError, ValueError) as exc:
         if source is not None:

@@ -8,18 +8,22 @@ out with a warning that names it; with none left the source retries ``view_retri
 :class:`~vbm.mapping.source.MapSourceError` (the loop records that decision as ``no_map`` and goes on).
 
 The views are handed to the recorder (``MapFrame.frames``), and :func:`remap` re-makes the map from them
-offline (the ``cameras`` map replayer of ``vbm-replay``).
+offline (the ``cameras`` map replayer of ``vbm-replay``). :func:`live_views` is the same capture for
+``vbm-calibrate --source cameras`` (kind ``live_views`` of :mod:`vbm.policy.registry`).
 """
 
 from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
 from vbm.calib.calibfile import load_calib
-from vbm.execution.camlink import request_views
+from vbm.execution.camlink import cameras_alive, request_views
+from vbm.execution.settings import load_file
+from vbm.execution.zconfig import SessionError, open_session
 from vbm.mapping.average import AveragedView
 from vbm.mapping.camera import Intrinsics
 from vbm.mapping.pipeline import MappingError, build_map
@@ -107,3 +111,82 @@ def remap(frames: list[dict], ws: Workspace):
         views.append(AveragedView(f["camera"], intr, depth, np.asarray(f["rgb"]), count, np.zeros_like(depth), 1))
         extr[f["camera"]] = np.asarray(f["T_world_camera"], dtype=np.float64)
     return build_map(views, extr, ws).ortho
+
+
+@dataclass
+class LiveViews:
+    """Averaged views of the cameras on the network (what ``vbm-calibrate --source cameras`` refines)."""
+
+    views: list[AveragedView]
+    warnings: list[str]
+    time_s: dict[str, float]
+
+
+def wait_for_cameras(session, keys, cameras: list[str], wait_s: float) -> set[str]:
+    """Poll the cameras' liveliness tokens until all of ``cameras`` are up or ``wait_s`` s have passed
+    (camera processes reconnect to a new listener within about a second); -> the ones that are up."""
+    deadline = time.perf_counter() + wait_s
+    alive: set[str] = set()
+    while True:
+        alive = cameras_alive(session, keys, timeout=0.5)
+        if set(cameras) <= alive or time.perf_counter() >= deadline:
+            return alive
+        time.sleep(0.2)
+
+
+def live_views(
+    cameras: list[str],
+    n_frames: int = 50,
+    config=None,
+    endpoint: str | None = None,
+    timeout_s: float = 10.0,
+    wait_s: float = 5.0,
+    progress: bool = True,
+) -> LiveViews:
+    """One averaged view of ``n_frames`` from every camera in ``cameras``, all in parallel, over zenoh.
+
+    This process takes the planner's place on the network (it listens on the configured endpoint; camera
+    processes connect to it), waits up to ``wait_s`` for every camera's liveliness token, then asks them all
+    at once (:func:`vbm.execution.camlink.request_views`). A camera that does not answer within
+    ``timeout_s``, or sends a malformed view, is left out with a warning naming it.
+
+    Args:
+        config: YAML with a ``zenoh`` section (``vbm-run --config``); None: the defaults.
+        endpoint: overrides the config's endpoint.
+    Raises:
+        ValueError: bad config, a camera name that is not a key chunk, the session cannot be opened, or no
+            camera gave a view (the message names every camera and why).
+    """
+    from tqdm import tqdm
+
+    cfg = load_file(config)
+    zs = cfg.zenoh.with_endpoint(endpoint) if endpoint else cfg.zenoh
+    for cid in cameras:
+        zs.keys.check_camera(cid)
+    try:
+        session = open_session(zs, "planner")
+    except SessionError as exc:
+        raise ValueError(str(exc)) from None
+    warnings: list[str] = []
+    t0 = time.perf_counter()
+    try:
+        alive = wait_for_cameras(session, zs.keys, cameras, wait_s)
+        t1 = time.perf_counter()
+        absent = [c for c in cameras if c not in alive]
+        if absent:
+            warnings.append(
+                f"camera(s) {', '.join(absent)} have no liveliness token on {zs.endpoint} after {wait_s:.0f} s; "
+                "trying their ROS 2 topics"
+            )
+        with tqdm(total=len(cameras), desc=f"capture {n_frames} frames/view", unit="cam", disable=not progress) as bar:
+            replies = request_views(
+                session, zs.keys, list(cameras), n_frames, timeout_s, on_reply=lambda r: bar.update(1)
+            )
+        t2 = time.perf_counter()
+    finally:
+        session.close()
+    views = [r.view for r in replies.values() if r.view is not None]
+    warnings += [f"{r.error}; left out" for r in replies.values() if r.error]
+    if not views:
+        raise ValueError(f"no camera gave a view: {'; '.join(warnings)}")
+    return LiveViews(views, warnings, {"wait_cameras": t1 - t0, "capture": t2 - t1})

@@ -292,12 +292,19 @@ def average_topics(session, keys: Keys, camera: str, n: int, timeout: float) -> 
 
 
 def request_views(
-    session, keys: Keys, cameras: list[str], n: int = 50, timeout: float = 10.0, topics: bool = True
+    session,
+    keys: Keys,
+    cameras: list[str],
+    n: int = 50,
+    timeout: float = 10.0,
+    topics: bool = True,
+    on_reply=None,
 ) -> dict[str, ViewReply]:
     """Ask every camera for one averaged view of ``n`` frames, all at once; wait up to ``timeout`` s in all.
 
     Cameras with a liveliness token get the view query; with ``topics``, the others (a bridged ROS 2 driver,
     or a camera that is offline) are averaged here from their topics (:func:`average_topics`), in parallel.
+    ``on_reply(reply)`` is called as each camera's reply is in (a progress bar).
 
     Returns:
         camera -> :class:`ViewReply` (``view`` None and ``error`` set for a camera that did not answer in
@@ -315,6 +322,8 @@ def request_views(
         except WireError as exc:
             view, error = None, f"{exc} (no view queryable either: camera offline?)"
         out[cam] = ViewReply(cam, view, error, time.perf_counter() - t0)
+        if on_reply is not None:
+            on_reply(out[cam])
 
     threads = [threading.Thread(target=from_topics, args=(c,), daemon=True) for c in cameras if c not in alive]
     for th in threads:
@@ -331,7 +340,8 @@ def request_views(
         error = None
         for reply in replies:
             if reply.ok is None:
-                error = f"{cam}: {reply.err.payload.to_bytes().decode(errors='replace')}"
+                why = reply.err.payload.to_bytes().decode(errors="replace")
+                error = why if why.startswith(f"{cam}: ") else f"{cam}: {why}"
                 continue
             part = reply.ok.attachment.to_bytes().decode(errors="replace") if reply.ok.attachment else ""
             if part in PARTS:
@@ -346,6 +356,8 @@ def request_views(
             except WireError as exc:
                 error = str(exc)
         out[cam] = ViewReply(cam, view, error, wait)
+        if on_reply is not None:
+            on_reply(out[cam])
     for th in threads:
         th.join(timeout + 1.0)
     return {c: out.get(c, ViewReply(c, None, f"{c}: no view within {timeout:.1f} s", timeout)) for c in cameras}

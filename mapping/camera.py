@@ -155,6 +155,8 @@ def check_frame(frame: RGBDFrame, intr: Intrinsics) -> int:
         if frame.depth.dtype == np.uint16:
             raise CameraError(f"camera {cid}: depth is uint16; convert millimetres with mapping.camera.depth_from_mm")
         frame.depth = frame.depth.astype(np.float32)
+    if frame.depth.size and frame.depth.min() >= 0 and frame.depth.max() < np.inf:  # NaN fails both: the slow path
+        return 0
     bad = ~np.isfinite(frame.depth)
     bad |= frame.depth < 0
     # NaN is a legal "invalid" marker; count only the others as suspicious

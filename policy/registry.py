@@ -16,6 +16,9 @@ The groups and what their entries are called with:
   simulator's episodes); see :mod:`vbm.execution.world`
 * ``vbm.calib_sources``: ``factory(seed, frames) -> views`` of a rig to calibrate (``vbm-calibrate
   --source NAME``; the contract is in :mod:`vbm.calib.cli`)
+* ``vbm.live_views``: ``factory(cameras, n_frames, config=, endpoint=, timeout_s=, wait_s=, progress=)
+  -> LiveViews`` (``views``, ``warnings``, ``time_s``): averaged views of cameras on the network
+  (``vbm-calibrate --source cameras``; the core's: :func:`vbm.execution.cameras.live_views`)
 * ``vbm.camera_drivers``: ``factory(name, serial=, file=, width=, height=, fps=) -> CameraSource``
   (``vbm-camera DRIVER``, :mod:`vbm.mapping.camera`)
 
@@ -35,6 +38,7 @@ KINDS = {
     "world": "vbm.worlds",
     "calib_source": "vbm.calib_sources",
     "camera_driver": "vbm.camera_drivers",
+    "live_views": "vbm.live_views",
 }
 _EXTRA: dict[str, dict[str, Callable]] = {k: {} for k in KINDS}
 

@@ -42,7 +42,10 @@ class LiveSimCamera:
                 intr, nz = self.cfg.intrinsics, self.cfg.noise
                 rgb, depth = render_view(self.robot.world, intr, self.T, self.cfg.near, self.cfg.far)
                 view = _View(rgb, depth, nz.sigma(depth).astype("float32"), _drop_probability(rgb, depth, nz))
+                old = self._cam
                 self._cam = SimCamera(self._id, intr, view, nz, self.seed, self.index, self.cfg.fps)
+                if old is not None:  # the noise banks depend on the camera, not on the scene: keep them
+                    self._cam._bank = getattr(old, "_bank", None)
                 self._cam._n_sent = self._k  # frame numbers (and noise draws) go on across re-renders
                 self._version = self.robot.version
             return self._cam
@@ -71,3 +74,48 @@ def serve_rig(session, keys, robot, n_cameras: int = 8, cfg: RigConfig | None = 
         CameraServer(session, keys, LiveSimCamera(robot, cid, i, T, cfg, seed), **server_kw).start()
         for i, (cid, T) in enumerate(poses)
     ]
+
+
+class _Room:
+    """A pybullet world holding one scene, in the shape :class:`LiveSimCamera` reads (the robot server's)."""
+
+    def __init__(self, scene):
+        import threading
+
+        from vbm.sim.world import SimWorld
+
+        self.world_lock = threading.RLock()
+        self.world = SimWorld()
+        self.world.load(scene)
+        self.scene, self.version = scene, 0
+
+
+class RoomCamera(LiveSimCamera):
+    """``vbm-camera sim``: one camera of the simulated rig over its own copy of a scene's room (the robot at
+    its start pose), as a standalone camera process. Driver options (``--option``): ``seed`` (the scene,
+    default 0), ``noise_seed`` (default 0). ``name`` must be a rig camera (``cam0`` .. ``cam7``)."""
+
+    def __init__(self, name, serial=None, file=None, width=640, height=480, fps=30, options=None):
+        from vbm.mapping.camera import CameraError
+        from vbm.sim.config import SceneConfig
+        from vbm.sim.scene import sample_scene
+
+        opts = dict(options or {})
+        unknown = set(opts) - {"seed", "noise_seed"}
+        if unknown or serial or file:
+            what = ", ".join(sorted(unknown)) or ("--serial" if serial else "--file")
+            raise CameraError(f"{name}: the sim driver takes --option seed=N / noise_seed=N only, not {what}")
+        try:
+            seed, noise_seed = int(opts.get("seed", 0)), int(opts.get("noise_seed", 0))
+        except ValueError:
+            raise CameraError(f"{name}: --option seed / noise_seed must be integers, got {opts}") from None
+        cfg = RigConfig(width=width, height=height, fps=fps)
+        poses = rig_poses(cfg)
+        if name not in poses:
+            raise CameraError(f"{name}: the simulated rig has cameras {', '.join(poses)}")
+        index = list(poses).index(name)
+        self._room = _Room(sample_scene(SceneConfig(), seed))
+        super().__init__(self._room, name, index, poses[name], cfg, noise_seed)
+
+    def close(self) -> None:
+        self._room.world.close()

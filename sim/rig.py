@@ -215,43 +215,101 @@ class SimCamera:
         return self._view.rgb
 
     def frames(self, n: int) -> Iterator[RGBDFrame]:
+        """``n`` noisy frames of the clean render.
+
+        Noise comes from banks drawn once per camera (:meth:`_banks`: standard normals, uniforms, colour
+        noise, each 4 images long), read at a random offset per frame; so a pixel's samples across frames are
+        independent draws, a frame costs one compiled pass (:func:`_noisy_frame`, no GIL: cameras on threads
+        synthesise in parallel), and a camera's k-th frame is the same in every run (offsets seeded by
+        (seed, camera index, k)).
+        """
         nz = self.noise
         v = self._view
-        valid = v.depth > 0
+        kernel = _frame_kernel()
+        depth, sigma, p_drop = (a.reshape(-1) for a in (v.depth, v.sigma, v.p_drop))
+        rgb_flat = v.rgb.reshape(-1)
+        normal, uniform, colour = self._banks()
         for _ in range(n):
             k = self._n_sent
             self._n_sent += 1
-            rng = np.random.default_rng([self._seed, self._index, k])
-            d = v.depth + v.sigma * rng.standard_normal(v.depth.shape, dtype=np.float32)
-            if nz.quantum > 0:
-                d = np.round(d * np.float32(1.0 / nz.quantum)) * np.float32(nz.quantum)
-            drop = (rng.random(v.depth.shape, dtype=np.float32) < v.p_drop) | ~valid
-            drop |= (d < nz.min_range) | (d > nz.max_range)
-            d[drop] = 0.0
-            if nz.colour_sigma > 0:
-                # colour noise: a bank of 4 Gaussian images drawn once, picked and rolled per frame (cheap;
-                # colour is averaged over only a few frames anyway); depth noise above is drawn fresh
-                bank = self._colour_bank()
-                j = int(rng.integers(len(bank)))
-                shift = int(rng.integers(bank[0].size // 3))
-                c = v.rgb.astype(np.int16) + np.roll(bank[j], shift).reshape(v.rgb.shape)
-                rgb = np.clip(c, 0, 255).astype(np.uint8)
-            else:
-                rgb = v.rgb.copy()
-            yield RGBDFrame(self._id, k / self._fps, rgb, d.astype(np.float32, copy=False))
+            s_n, s_u, s_c = (int(x) for x in np.random.SeedSequence([self._seed, self._index, k]).generate_state(3))
+            d = np.empty(depth.shape, np.float32)
+            rgb = np.empty(rgb_flat.shape, np.uint8)
+            kernel(depth, sigma, p_drop, rgb_flat, normal, uniform, colour, s_n % normal.size, s_u % uniform.size,
+                   s_c % colour.size, nz.quantum, nz.min_range, nz.max_range, d, rgb)  # fmt: skip
+            yield RGBDFrame(self._id, k / self._fps, rgb.reshape(v.rgb.shape), d.reshape(v.depth.shape))
 
     def close(self) -> None:
         pass
 
-    def _colour_bank(self) -> list[np.ndarray]:
+    def _banks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(normal (4P,) float32, uniform (4P,) float32, colour (12P,) int16 levels), P pixels; drawn once."""
         if getattr(self, "_bank", None) is None:
             rng = np.random.default_rng([self._seed, self._index, 10**9])
-            sig = self.noise.colour_sigma
-            self._bank = [
-                np.rint(sig * rng.standard_normal(self._view.rgb.size, dtype=np.float32)).astype(np.int16)
-                for _ in range(4)
-            ]
+            P = self._view.depth.size
+            colour = np.rint(self.noise.colour_sigma * rng.standard_normal(12 * P, dtype=np.float32))
+            self._bank = (
+                rng.standard_normal(4 * P, dtype=np.float32),
+                rng.random(4 * P, dtype=np.float32),
+                colour.astype(np.int16),
+            )
         return self._bank
+
+
+_KERNEL = None
+
+
+def _frame_kernel():
+    """The numba-compiled :func:`_noisy_frame` (compiled on first use, cached on disk)."""
+    global _KERNEL
+    if _KERNEL is None:
+        import numba
+
+        _KERNEL = numba.njit(cache=True, nogil=True)(_noisy_frame)
+    return _KERNEL
+
+
+def _noisy_frame(
+    depth, sigma, p_drop, rgb, normal, uniform, colour, s_n, s_u, s_c, quantum, min_range, max_range, out_depth, out_rgb
+):
+    """One noisy frame of a clean render, in one pass (run compiled: :func:`_frame_kernel`).
+
+    Args:
+        depth, sigma, p_drop: (P,) float32: clean depth (m, 0 = no surface), axial noise sigma (m), dropout
+            probability per pixel.
+        rgb: (3P,) uint8 clean colour.
+        normal, uniform: float32 banks of standard normals and U[0, 1) draws, read from offsets ``s_n``,
+            ``s_u`` (wrapping); colour: int16 bank of colour noise (levels), read from ``s_c``.
+        quantum: depth step (m, 0 none); min_range, max_range: valid depth band (m).
+        out_depth: (P,) float32 noisy depth, 0 dropped; out_rgb: (3P,) uint8.
+    """
+    inv_q = 1.0 / quantum if quantum > 0 else 0.0
+    jn, ju, ln, lu = s_n, s_u, normal.size, uniform.size
+    for i in range(depth.size):
+        z = depth[i]
+        e, u = normal[jn], uniform[ju]
+        jn += 1
+        ju += 1
+        if jn == ln:
+            jn = 0
+        if ju == lu:
+            ju = 0
+        if z <= 0.0:
+            out_depth[i] = 0.0
+            continue
+        d = z + sigma[i] * e
+        if quantum > 0:
+            d = np.round(d * inv_q) * quantum
+        if u < p_drop[i] or d < min_range or d > max_range:
+            d = 0.0
+        out_depth[i] = d
+    jc, lc = s_c, colour.size
+    for i in range(rgb.size):
+        c = np.int32(rgb[i]) + np.int32(colour[jc])
+        jc += 1
+        if jc == lc:
+            jc = 0
+        out_rgb[i] = 0 if c < 0 else (255 if c > 255 else c)
 
 
 def _drop_probability(rgb: np.ndarray, depth: np.ndarray, nz: NoiseModel) -> np.ndarray:

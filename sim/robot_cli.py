@@ -30,6 +30,10 @@ def robot(
     ] = None,
     calib_out: Annotated[Path | None, typer.Option(help="write the cameras' true poses here (a calib file)")] = None,
     perturb: Annotated[str, typer.Option(help="mocap error: metres,degrees per camera")] = "0.05,3",
+    seed: Annotated[
+        int | None,
+        typer.Option(help="load this seed's scene at start (a room for vbm-calibrate; default: empty until reset)"),
+    ] = None,
 ) -> None:
     """Serve goals on vbm/<robot>/goal and report status, pose and liveliness; with --cameras, also the
     simulated cameras of the room, on the keys and queryables of real camera processes.
@@ -38,14 +42,14 @@ def robot(
 
       vbm-robot --sim   (then, in another shell: vbm-run --robot external --world sim)
 
-      vbm-robot --sim --cameras 8 --mocap-out m.yaml   (then: vbm-run --robot external --world sim --map
-      cameras --calib CALIB.yaml)
+      vbm-robot --sim --cameras 8 --seed 0 --mocap-out m.yaml   (then: vbm-calibrate --source cameras
+      --calib-init m.yaml --out c.yaml; vbm-run --robot external --world sim --map cameras --calib c.yaml)
     """
     from vbm.execution.settings import load_file
     from vbm.execution.zconfig import SessionError, open_session
     from vbm.mapping.cli_common import serve_until
     from vbm.mapping.config import ConfigError
-    from vbm.sim.episodes import sim_settings
+    from vbm.sim.episodes import scene_config, sim_settings
     from vbm.sim.robot_server import SimRobotServer
 
     if not sim:
@@ -65,12 +69,20 @@ def robot(
         zs = type(zs).model_validate(zs.model_dump())
         settings = sim_settings(cfg)
         pert = _perturb(perturb)  # checked before anything starts
+        scene = None
+        if seed is not None:
+            from vbm.sim.scene import sample_scene
+
+            scene = sample_scene(scene_config(cfg), seed)
         session = open_session(zs, "robot")
     except (ConfigError, SessionError, ValueError) as exc:
         typer.echo(f"error: {str(exc).splitlines()[0]}", err=True)
         raise typer.Exit(2) from None
     speed = settings.drive_speed_m_s if drive_speed is None else drive_speed
-    server = SimRobotServer(session, zs.keys, cfg.workspace, drive_speed_m_s=speed).start()
+    server = SimRobotServer(session, zs.keys, cfg.workspace, drive_speed_m_s=speed)
+    if scene is not None:
+        server.load(scene)
+    server.start()
     cams = []
     if cameras:
         from vbm.calib.calibfile import CameraCalib, save_calib

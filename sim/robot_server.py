@@ -165,6 +165,13 @@ class SimRobotServer:
             query.reply_err(dumps({"error": f"bad reset request: {exc}"}))
             query.drop()
             return
+        self.load(scene)
+        query.reply(self.keys.sim_reset, dumps({"ok": True, "pose": list(self.pose), "seed": scene.seed}))
+        query.drop()
+        self._publish_pose()
+
+    def load(self, scene: SceneState) -> None:
+        """Put ``scene`` into the world (the robot at its start pose); what a reset request does."""
         with self.world_lock:
             self.world.load(scene)
             self.version += 1
@@ -172,9 +179,6 @@ class SimRobotServer:
         self.graph = nav_graph(scene, self.ws)
         self.pose = tuple(float(v) for v in scene.robot)
         self._seen.clear()
-        query.reply(self.keys.sim_reset, dumps({"ok": True, "pose": list(self.pose), "seed": scene.seed}))
-        query.drop()
-        self._publish_pose()
 
     def _goal(self, payload: bytes) -> None:
         try:
