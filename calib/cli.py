@@ -441,7 +441,9 @@ def _refine_and_write(views, start, msgs, method, rounds, out, json_out, plot, s
 
 
 def main() -> None:
-    app(prog_name="vbm-calibrate")
+    from vbm.mapping.cli_common import run_app
+
+    run_app(app, "vbm-calibrate")
 
 
 if __name__ == "__main__":

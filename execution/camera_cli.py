@@ -101,7 +101,9 @@ def camera(
 
 
 def main() -> None:
-    app(prog_name="vbm-camera")
+    from vbm.mapping.cli_common import run_app
+
+    run_app(app, "vbm-camera")
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ Goal (planner -> robot, ``<ns>/<robot>/goal``)::
 
 ``deadline_ns`` (optional): the planner waits for the ack until then; a robot that gets to the goal later
 rejects it as ``stale`` (clocks of planner and robot must agree to well under a second: NTP on a LAN).
-Messages over 64 kB and ids over 128 characters are rejected.
+Messages over 64 kB and ids over 128 characters are rejected; ``yaw`` is normalised to (-pi, pi] on decode.
 
 Status (robot -> planner, ``<ns>/<robot>/status``): ``state`` is one of :data:`STATES`; ``accepted`` and
 ``rejected`` are the ack of a goal, ``succeeded`` and ``failed`` its end; ``reason`` says why a goal was
@@ -55,6 +55,7 @@ REASONS = {
     "grasp_collision": "the arm or base collides while grasping",
     "cancelled": "the robot shut down while executing",
     "stale": "the goal's deadline passed before the robot got to it (the planner has given up on it)",
+    "conflict": "the goal id was used before for another pose",
 }
 
 
@@ -91,8 +92,19 @@ def _load(data: bytes | str, kind: str) -> dict:
 def _num(obj: dict, name: str, kind: str) -> float:
     v = obj.get(name)
     if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise MessageError(f"{kind}: field {name!r} must be a number, got {v!r}")
-    return float(v)
+        raise MessageError(f"{kind}: field {name!r} must be a number, got {str(v)[:40]!r}")
+    try:
+        return float(v)
+    except OverflowError:
+        raise MessageError(f"{kind}: field {name!r} is an integer too large for a float") from None
+
+
+def normalise_yaw(yaw: float) -> float:
+    """An angle (rad) as the same angle in (-pi, pi] (exact for any finite float; NaN and inf pass through)."""
+    if not math.isfinite(yaw):
+        return yaw
+    r = math.remainder(yaw, 2.0 * math.pi)
+    return math.pi if r <= -math.pi else r
 
 
 def _dump(obj: dict) -> bytes:
@@ -143,7 +155,7 @@ class Goal:
             id=gid,
             x=_num(obj, "x", "goal"),
             y=_num(obj, "y", "goal"),
-            yaw=_num(obj, "yaw", "goal"),
+            yaw=normalise_yaw(_num(obj, "yaw", "goal")),
             stamp_ns=stamp,
             frame_id=got,
             episode=ep,

@@ -278,7 +278,9 @@ def run(
 
 
 def main() -> None:
-    app(prog_name="vbm-run")
+    from vbm.mapping.cli_common import run_app
+
+    run_app(app, "vbm-run")
 
 
 if __name__ == "__main__":

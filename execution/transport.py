@@ -2,7 +2,9 @@
 
 * :class:`PlannerLink` publishes goals (and the ROS 2 ``PoseStamped`` copy), listens to the robot's status,
   pose and liveliness token, waits for the ack of a goal with a timeout and retries, then for its end;
-  it can also serve plans on the ``<ns>/planner/plan`` queryable.
+  it can also serve plans on the ``<ns>/planner/plan`` queryable. It believes only statuses of goals it
+  sent, in a legal order (:meth:`StatusBoard.post`): a forged ``succeeded`` for a goal it never sent, or
+  one before the ack, is logged and ignored.
 * :class:`RobotLink` subscribes to goals, publishes status and pose, declares the liveliness token and,
   for a simulated robot, the ``sim/reset`` queryable.
 
@@ -39,7 +41,7 @@ class _Received:
 class StatusBoard:
     """Thread-safe store of the robot's statuses (per goal id), latest pose and liveliness."""
 
-    def __init__(self) -> None:
+    def __init__(self, expect_all: bool = False) -> None:
         self._cv = threading.Condition()
         self._by_goal: dict[str | None, list[_Received]] = defaultdict(list)
         self.pose: RobotPose | None = None
@@ -47,11 +49,49 @@ class StatusBoard:
         self.alive: bool | None = None  # None: never heard of
         self.alive_changes = 0
         self.bad_messages = 0
+        self.ignored = 0  # statuses not believed (see post)
+        self.expect_all = expect_all
+        self._expected: set[str] = set()
+        self._warned: set[str] = set()
 
-    def post(self, st: Status) -> None:
+    def expect(self, goal_id: str) -> None:
+        """Register a goal this planner sends: only its statuses are believed (:meth:`post`)."""
         with self._cv:
+            self._expected.add(goal_id)
+
+    def post(self, st: Status) -> bool:
+        """Store a status if it is believable; -> whether it was stored.
+
+        Believed: statuses of a goal this planner sent (:meth:`expect`; ``expect_all`` boards take every
+        goal), in a legal order: the ack (accepted / rejected) first, nothing after a final state except
+        repeats of what was said (the robot re-sends on retries), ``rejected`` only as the ack. Others
+        are counted in ``ignored`` and logged once per goal.
+        """
+        with self._cv:
+            if st.goal_id is None:
+                self._by_goal[None].append(_Received(st, time.perf_counter()))
+                self._cv.notify_all()
+                return True
+            why = None
+            if not self.expect_all and st.goal_id not in self._expected:
+                why = "a goal this planner did not send"
+            else:
+                said = [r.status.state for r in self._by_goal.get(st.goal_id, [])]
+                if st.state in said:
+                    return False  # a repeat (the robot answers retries with what it said): nothing new
+                if not said and st.state not in ACKS:
+                    why = f"{st.state!r} before the goal's ack"
+                elif said and (st.state in ACKS or said[-1] in FINAL):
+                    why = f"{st.state!r} after {said[-1]!r}"
+            if why is not None:
+                self.ignored += 1
+                if st.goal_id not in self._warned:
+                    self._warned.add(st.goal_id)
+                    log.warning("ignored a status for goal %.40r: %s", st.goal_id, why)
+                return False
             self._by_goal[st.goal_id].append(_Received(st, time.perf_counter()))
             self._cv.notify_all()
+            return True
 
     def set_pose(self, p: RobotPose) -> None:
         with self._cv:
@@ -196,6 +236,7 @@ class PlannerLink:
             from vbm.mapping.rosmsg import encode_pose_stamped
 
             ros = encode_pose_stamped(goal.pose, goal.stamp_ns, goal.frame_id)
+        self.board.expect(goal.id)
         t0 = time.perf_counter()
         self._goal_pub.put(data)
         if ros is not None:
@@ -204,7 +245,11 @@ class PlannerLink:
         return t0
 
     def publish_raw_goal(self, payload: bytes) -> None:
-        """Publish bytes as they are on the goal key (tests: malformed goals)."""
+        """Publish bytes as they are on the goal key (tests: malformed goals); their id, if readable, counts
+        as sent by this planner."""
+        gid = Goal.peek_id(payload)
+        if gid is not None:
+            self.board.expect(gid)
         self._goal_pub.put(payload)
 
     def send_goal(self, goal: Goal, ack_timeout: float = 0.5, retries: int = 2) -> AckResult:

@@ -51,6 +51,7 @@ class Recording:
     topics: dict[str, int] = field(default_factory=dict)  # message counts
     messages: int = 0
     complete: bool = False  # footer reached
+    skipped: list[str] = field(default_factory=list)  # messages (and metadata) that could not be read
     stopped: str | None = None  # why reading stopped early
 
 
@@ -100,7 +101,12 @@ def read_recording(path: Path | str) -> Recording:
                     channels[r.id] = r
                 elif isinstance(r, Metadata):
                     if r.name == "config":
-                        rec.config = json.loads(r.metadata.get("json", "null"))
+                        try:
+                            rec.config = json.loads(r.metadata.get("json", "null"))
+                        except (ValueError, RecursionError) as exc:
+                            rec.skipped.append(
+                                f"metadata 'config' is not valid JSON ({exc.__class__.__name__}); ignored"
+                            )
                     elif r.name == "versions":
                         rec.versions = dict(r.metadata)
                 elif isinstance(r, Message):
@@ -109,7 +115,13 @@ def read_recording(path: Path | str) -> Recording:
                         continue
                     rec.messages += 1
                     rec.topics[ch.topic] = rec.topics.get(ch.topic, 0) + 1
-                    _take(rec, ch.topic, r.data)
+                    try:
+                        _take(rec, ch.topic, r.data)
+                    except Exception as exc:  # noqa: BLE001 - one bad message is skipped, never ends the read
+                        rec.skipped.append(
+                            f"message on {ch.topic} at log time {r.log_time} ns skipped: "
+                            f"{exc.__class__.__name__}: {str(exc).splitlines()[0][:120] if str(exc) else ''}"
+                        )
                 elif isinstance(r, Footer):
                     rec.complete = True
                 elif isinstance(r, Chunk):  # not emitted (emit_chunks=False); kept for clarity
@@ -126,6 +138,10 @@ def read_recording(path: Path | str) -> Recording:
                 rec.stopped = f"corrupt data, stopped {where}: {exc.__class__.__name__}: {exc}"
     if rec.messages == 0 and rec.stopped:
         raise ReplayError(f"{path}: nothing readable ({rec.stopped})")
+    ours = rec.config is not None or any(t.startswith("/vbm/") for t in rec.topics)
+    if not ours:
+        what = ", ".join(sorted(rec.topics)[:5]) or "no messages"
+        raise ReplayError(f"{path}: not a recording of this stack (no vbm config and no /vbm/ topics; has {what})")
     if not rec.complete and rec.stopped is None:
         rec.stopped = "the file ends without a footer (the recorder did not finish)"
     return rec
@@ -258,8 +274,10 @@ def replay(path: Path | str, planners: dict | None = None) -> dict:
             if name not in planners:
                 planners[name] = registry.make("planner", name, Workspace(**d["workspace"]))
             plan = planners[name].plan(inputs, int(d["n_candidates"]))
-        except (ReplayError, ValueError, KeyError) as exc:
-            item["error"] = str(exc)
+        except (ReplayError, ValueError, KeyError, TypeError, AttributeError, IndexError) as exc:
+            item["error"] = (
+                f"{exc.__class__.__name__}: {str(exc)[:200]}" if not isinstance(exc, ReplayError) else str(exc)
+            )
             results.append(item)
             continue
         diffs = compare(recorded, plan.decision())
@@ -278,6 +296,7 @@ def replay(path: Path | str, planners: dict | None = None) -> dict:
         "file": str(rec.path),
         "complete": rec.complete,
         "stopped": rec.stopped,
+        "skipped": rec.skipped,
         "messages": rec.messages,
         "topics": rec.topics,
         "decisions": n,

@@ -19,6 +19,9 @@ def replay_cmd(
     export_ros2: Annotated[
         Path | None, typer.Option(help="instead: write the recording as a ROS 2 bag (rosbag2, MCAP) in this new folder")
     ] = None,
+    repair: Annotated[
+        Path | None, typer.Option(help="instead: write every readable record of a torn recording to this valid MCAP")
+    ] = None,
 ) -> None:
     """Replay every decision of a recording with the recorded inputs; decisions must match exactly.
 
@@ -27,6 +30,8 @@ def replay_cmd(
       vbm-replay out/demo.mcap --check
 
       vbm-replay out/demo.mcap --export-ros2 out/demo_ros2   (then: ros2 bag play out/demo_ros2)
+
+      vbm-replay torn.mcap --repair fixed.mcap   (a recording whose writer was killed, for Foxglove / mcap)
     """
     from vbm.logs.replay import ReplayError, replay
     from vbm.mapping.cli_common import check_writable
@@ -36,6 +41,18 @@ def replay_cmd(
     except ValueError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
+    if repair is not None:
+        from vbm.logs.repair import repair_recording
+
+        try:
+            check_writable(repair, "--repair")
+            rep = repair_recording(file, repair)
+        except ValueError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2) from None
+        state = "was complete" if rep["complete"] else f"was torn ({rep['stopped']})"
+        typer.echo(f"wrote {repair}: {rep['messages']} messages on {rep['channels']} channels; {file} {state}")
+        return
     if export_ros2 is not None:
         from vbm.logs.export_ros2 import export_ros2 as export
 
@@ -70,6 +87,10 @@ def replay_cmd(
         + ("" if rate is None else f" ({100 * rate:.1f} %)")
         + f"; {rep['messages']} messages; map: {rep['map_replay']}"
     )
+    for why in rep["skipped"][:10]:
+        typer.echo(f"warning: {why}", err=True)
+    if len(rep["skipped"]) > 10:
+        typer.echo(f"warning: ... and {len(rep['skipped']) - 10} more unreadable messages", err=True)
     if rep["stopped"]:
         typer.echo(f"warning: {rep['stopped']}; replayed what was readable", err=True)
     if rep["episodes_without_decision"]:
@@ -79,7 +100,8 @@ def replay_cmd(
         json_out.write_text(json.dumps(rep, indent=1, default=float))
         typer.echo(f"wrote {json_out}")
     missing = rep["episodes_without_decision"]
-    if check and (rep["matched"] != rep["decisions"] or rep["decisions"] == 0 or rep["stopped"] or missing):
+    bad = rep["skipped"] or rep["stopped"]
+    if check and (rep["matched"] != rep["decisions"] or rep["decisions"] == 0 or bad or missing):
         raise typer.Exit(1)
 
 
@@ -88,7 +110,9 @@ def _fmt(p) -> str:
 
 
 def main() -> None:
-    app(prog_name="vbm-replay")
+    from vbm.mapping.cli_common import run_app
+
+    run_app(app, "vbm-replay")
 
 
 if __name__ == "__main__":

@@ -83,3 +83,27 @@ def check_writable(path: Path | None, what: str = "output") -> None:
             path.unlink()
     except OSError as exc:
         raise ValueError(f"cannot write {what} {path}: {exc.strerror or exc}") from None
+
+
+def run_app(app: typer.Typer, prog_name: str) -> None:
+    """Run a typer app as a command: typer's own usage errors (a bad option value, an out-of-range number,
+    an unknown option) become one line on stderr, ``PROG: error: ... (see PROG --help)``, exit code 2,
+    instead of a multi-line box."""
+    import sys
+
+    # click's exception classes as typer has them (typer >= 0.2x vendors click; older typer re-exports it)
+    usage_error = typer.BadParameter.__base__
+    click_exception = usage_error.__base__
+    try:
+        rv = app(prog_name=prog_name, standalone_mode=False)
+    except usage_error as exc:
+        msg = " ".join(exc.format_message().split())
+        typer.echo(f"{prog_name}: error: {msg} (see {prog_name} --help)", err=True)
+        sys.exit(2)
+    except typer.Abort:
+        typer.echo(f"{prog_name}: interrupted", err=True)
+        sys.exit(130)
+    except click_exception as exc:
+        typer.echo(f"{prog_name}: error: {' '.join(exc.format_message().split())}", err=True)
+        sys.exit(exc.exit_code)
+    sys.exit(rv if isinstance(rv, int) else 0)

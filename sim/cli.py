@@ -9,7 +9,7 @@ from typing import Annotated
 
 import typer
 
-from vbm.mapping.cli_common import friendly, machine, write_json
+from vbm.mapping.cli_common import check_writable, friendly, machine, write_json
 from vbm.mapping.config import load_config, read_yaml_mapping
 from vbm.sim.config import SceneConfig
 
@@ -133,6 +133,8 @@ def datagen_cmd(
     """
     from vbm.sim.datagen import generate
 
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file; it must be a folder (new, or one to resume)")
     man = generate(out, scenes, seed, scene_config(config), workers, shard_size, progress=not quiet)
     run = man["last_run"]
     rate = run["scenes_per_s"]
@@ -144,7 +146,9 @@ def datagen_cmd(
 
 
 def datagen_main() -> None:
-    datagen_app(prog_name="vbm-datagen")
+    from vbm.mapping.cli_common import run_app
+
+    run_app(datagen_app, "vbm-datagen")
 
 
 # ------------------------------------------------------------------------------------------ irm
@@ -154,8 +158,8 @@ irm_app = typer.Typer(add_completion=False)
 @irm_app.command()
 @friendly
 def irm_cmd(
-    table_height: Annotated[float, typer.Option(help="table top height, m")] = 0.6,
-    cube_size: Annotated[float, typer.Option(help="cube edge, m")] = 0.075,
+    table_height: Annotated[float, typer.Option(min=0.05, max=1.5, help="table top height, m")] = 0.6,
+    cube_size: Annotated[float, typer.Option(min=0.005, max=0.3, help="cube edge, m")] = 0.075,
     res: Annotated[float, typer.Option(min=0.002, help="grid step of the base-frame map, m")] = 0.01,
     out: Annotated[Path | None, typer.Option(help="file to write (default: the shipped set in policy/data/)")] = None,
     force: Annotated[bool, typer.Option(help="recompute even if cached")] = False,
@@ -170,6 +174,7 @@ def irm_cmd(
 
     h = table_height + cube_size / 2
     path = out if out is not None else irm_path(h)
+    check_writable(path, "--out")  # before minutes of IK
     if path.exists() and not force:
         typer.echo(f"{path} exists (use --force to recompute)")
         return
@@ -179,7 +184,9 @@ def irm_cmd(
 
 
 def irm_main() -> None:
-    irm_app(prog_name="vbm-irm")
+    from vbm.mapping.cli_common import run_app
+
+    run_app(irm_app, "vbm-irm")
 
 
 if __name__ == "__main__":  # pragma: no cover

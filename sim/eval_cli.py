@@ -22,4 +22,6 @@ for _name in STUDIES:
 
 
 def main() -> None:
-    app(prog_name="vbm-eval")
+    from vbm.mapping.cli_common import run_app
+
+    run_app(app, "vbm-eval")

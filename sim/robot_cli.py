@@ -120,7 +120,9 @@ def _perturb(text: str) -> tuple[float, float]:
 
 
 def main() -> None:
-    app(prog_name="vbm-robot")
+    from vbm.mapping.cli_common import run_app
+
+    run_app(app, "vbm-robot")
 
 
 if __name__ == "__main__":

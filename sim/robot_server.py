@@ -2,8 +2,11 @@
 
 Per goal, in order (statuses on ``<ns>/<robot>/status``):
 
-1. decode (``rejected``, ``malformed: ...`` if it cannot be read; the goal id is kept when readable);
-2. a goal id seen before gets its earlier statuses again (the planner's retries are idempotent);
+1. decode (``rejected``, ``malformed: ...`` if it cannot be read, whatever it holds; the goal id is kept
+   when readable; yaw comes normalised to (-pi, pi]);
+2. a goal id seen before gets its earlier statuses again (the planner's retries are idempotent), unless it
+   comes with another pose (``rejected``, ``conflict``); a new goal while one runs, or with
+   ``max_waiting`` goals queued, is answered at once with ``rejected``, ``busy`` (a flood stays bounded);
 3. validate against the loaded scene: finite, footprint inside the workspace, footprint clear of every
    box (``rejected`` with ``not_finite`` / ``outside_workspace`` / ``in_collision`` / ``no_scene``);
 4. ``accepted`` (the ack), then ``navigating``: shortest collision-free path on the scene's costmap from the
@@ -76,6 +79,7 @@ class SimRobotServer:
         ws: Workspace = DEFAULT_WORKSPACE,
         drive_speed_m_s: float = 0.0,
         pose_period_s: float = 0.5,
+        max_waiting: int = 16,
     ):
         self.keys = keys
         self.ws = ws
@@ -90,14 +94,17 @@ class SimRobotServer:
         self.graph = None
         self.pose: tuple[float, float, float] | None = None
         self._seen: dict[str, list[Status]] = {}
+        self._poses: dict[str, tuple[float, float, float]] = {}
         self._q: queue.Queue = queue.Queue()
+        self.max_waiting = max_waiting
+        self.running: str | None = None  # the id of the goal being executed
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"sim-robot-{keys.robot}", daemon=True)
         self.handled = 0
         self.link = RobotLink(
             session,
             keys,
-            on_goal=lambda payload: self._q.put(("goal", payload)),
+            on_goal=self._on_goal,
             on_reset=lambda query: self._q.put(("reset", query)),
         )
 
@@ -148,11 +155,27 @@ class SimRobotServer:
                 self._publish_pose()
                 last_pose = time.perf_counter()
 
+    def _on_goal(self, payload: bytes) -> None:
+        """On zenoh's thread: queue the goal, or answer ``busy`` at once (a goal runs, or too many wait)."""
+        waiting = self._q.qsize()
+        if self.running is not None or waiting >= self.max_waiting:
+            gid = Goal.peek_id(payload)
+            if gid is not None and (gid == self.running or gid in self._seen):
+                self._q.put(("goal", payload))  # a retry: the worker answers it from what it said before
+                return
+            if waiting >= self.max_waiting or self.running is not None:
+                why = f"executing goal {self.running}" if self.running else f"{waiting} goals waiting"
+                self.link.publish_status(Status(gid, REJECTED, f"busy: {why}"))
+                return
+        self._q.put(("goal", payload))
+
     def _publish_pose(self) -> None:
         if self.pose is not None:
             self.link.publish_pose(RobotPose(*self.pose, frame_id=self.keys.world_frame))
 
     def _say(self, st: Status) -> None:
+        if st.is_final and st.goal_id == self.running:
+            self.running = None  # before the planner hears it: its next goal must not find us busy
         if st.goal_id is not None:
             self._seen.setdefault(st.goal_id, []).append(st)
         self.link.publish_status(st)
@@ -179,6 +202,7 @@ class SimRobotServer:
         self.graph = nav_graph(scene, self.ws)
         self.pose = tuple(float(v) for v in scene.robot)
         self._seen.clear()
+        self._poses.clear()
 
     def _goal(self, payload: bytes) -> None:
         try:
@@ -186,10 +210,21 @@ class SimRobotServer:
         except MessageError as exc:
             self._say(Status(Goal.peek_id(payload), REJECTED, f"malformed: {exc}"))
             return
-        if goal.id in self._seen:  # a retry of a goal we know: say again what we said
-            for st in self._seen[goal.id]:
+        except Exception as exc:  # noqa: BLE001 - every message on the goal key gets a status
+            self._say(Status(Goal.peek_id(payload), REJECTED, f"malformed: {type(exc).__name__}"))
+            return
+        if goal.id in self._seen:
+            known = self._poses.get(goal.id)
+            if known is not None and max(abs(a - b) for a, b in zip(known, goal.pose, strict=True)) > 1e-9:
+                # statuses go on the robot's key, not the sender's: say it once, without replaying the old ones
+                self.link.publish_status(
+                    Status(goal.id, REJECTED, f"conflict: goal id {goal.id!r} was used for pose {known}")
+                )
+                return
+            for st in self._seen[goal.id]:  # a retry of a goal we know: say again what we said
                 self.link.publish_status(st)
             return
+        self._poses[goal.id] = goal.pose
         if goal.deadline_ns is not None and time.time_ns() > goal.deadline_ns:
             late = (time.time_ns() - goal.deadline_ns) / 1e6
             self._say(Status(goal.id, REJECTED, f"stale: deadline passed {late:.0f} ms before the robot got to it"))
@@ -201,11 +236,15 @@ class SimRobotServer:
         if reason:
             self._say(Status(goal.id, REJECTED, reason))
             return
-        self._say(Status(goal.id, ACCEPTED))
-        # let the ack out before the pybullet work below holds the GIL (a planner in this process would
-        # otherwise get it only at the next GIL switch, 5 ms later)
-        time.sleep(0.002)
-        self._execute(goal)
+        self.running = goal.id
+        try:
+            self._say(Status(goal.id, ACCEPTED))
+            # let the ack out before the pybullet work below holds the GIL (a planner in this process would
+            # otherwise get it only at the next GIL switch, 5 ms later)
+            time.sleep(0.002)
+            self._execute(goal)
+        finally:
+            self.running = None
 
     def _execute(self, goal: Goal) -> None:
         ws = self.ws

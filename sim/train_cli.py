@@ -189,4 +189,6 @@ def train_stage2(
 
 
 def main() -> None:
-    app(prog_name="vbm-train")
+    from vbm.mapping.cli_common import run_app
+
+    run_app(app, "vbm-train")

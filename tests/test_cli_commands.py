@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 
@@ -81,3 +82,37 @@ def test_vbm_eval_mapping(tmp_path):
     assert res.exit_code == 0, res.output
     d = json.loads(out.read_text())
     assert "height_rmse_m" in json.dumps(d) and "occupancy_iou" in json.dumps(d)
+
+
+@pytest.mark.parametrize(
+    "module, args, says",
+    [
+        ("vbm.execution.run_cli", ["--episodes", "-1"], "Invalid value for '--episodes'"),
+        ("vbm.execution.run_cli", ["--bogus"], "No such option: --bogus"),
+        ("vbm.logs.replay_cli", [], "Missing argument"),
+        ("vbm.calib.cli", ["--frames", "zero"], "Invalid value for '--frames'"),
+    ],
+)
+def test_usage_errors_are_one_line(module, args, says):
+    """typer's own usage errors: one line on stderr naming the command and the option, exit 2, no box."""
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2, res.stderr
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and says in lines[0] and "--help" in lines[0], res.stderr
+    assert "╭" not in res.stderr and "Traceback" not in res.stderr
+
+
+def test_bad_outputs_and_values_are_refused_before_any_work(tmp_path):
+    from vbm.sim.cli import datagen_app, irm_app
+
+    afile = tmp_path / "a-file"
+    afile.write_text("")
+    res = CliRunner().invoke(datagen_app, ["--out", str(afile), "--scenes", "1"])
+    assert res.exit_code == 2 and "must be a folder" in res.output
+    res = CliRunner().invoke(irm_app, ["--table-height", "-1"])
+    assert res.exit_code == 2 and "--table-height" in res.output
+    res = CliRunner().invoke(irm_app, ["--out", str(afile / "x.npz"), "--table-height", "0.5"])
+    assert res.exit_code == 2 and "cannot write --out" in res.output

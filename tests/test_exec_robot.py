@@ -54,7 +54,8 @@ def test_valid_goal_runs_through_all_states(live):
     assert robot.pose == choice.pose
     # a retry of the same id is answered from memory, not executed again
     assert pl.send_goal(Goal("ok-1", *choice.pose), ack_timeout=2.0).accepted
-    assert wait_until(lambda: len(pl.board.history("ok-1")) == 8)  # the four statuses, said twice
+    time.sleep(0.3)  # the robot says the four statuses again: repeats, not new states
+    assert _states(pl, "ok-1") == [ACCEPTED, NAVIGATING, GRASPING, SUCCEEDED]
     assert len(robot._seen["ok-1"]) == 4 and robot.pose == choice.pose
 
 
@@ -204,3 +205,82 @@ def test_robot_cli_serves_cameras_and_writes_their_truth_and_mocap_files(tmp_pat
     assert all(abs(x - 0.05) < 1e-6 for x in d), d  # 5 cm each, as asked
     bad = CliRunner().invoke(app, ["--sim", "--cameras", "1", "--mocap-out", str(mocap), "--perturb", "x"])
     assert bad.exit_code != 0 and "--perturb" in bad.output
+
+
+def _status_listener(session, keys):
+    """Every status on the robot's key, decoded, as a list that fills up (what any listener sees)."""
+    from vbm.execution.messages import Status
+
+    got = []
+    sub = session.declare_subscriber(keys.status, lambda smp: got.append(Status.decode(smp.payload.to_bytes())))
+    return got, sub
+
+
+def test_forged_statuses_are_not_believed(live):
+    """A third party puts statuses on the robot's key: for a goal the planner never sent, or out of order."""
+    from vbm.execution.messages import Status
+
+    scene, pl, _, ps = live
+    forger = ps.declare_publisher(pl.keys.status)
+    before = pl.board.ignored
+    forger.put(Status("never-sent", ACCEPTED).encode())
+    forger.put(Status("never-sent", SUCCEEDED).encode())
+    pl.board.expect("mine")  # as send_goal does, before the goal is out
+    forger.put(Status("mine", SUCCEEDED).encode())  # an end before any ack
+    assert wait_until(lambda: pl.board.ignored == before + 3)
+    assert pl.board.history("never-sent") == [] and pl.board.history("mine") == []
+    assert pl.board.wait("never-sent", {SUCCEEDED}, 0.2) is None
+    forger.undeclare()
+    ack = pl.send_goal(Goal("after-forgery", *nbs(scene).pose), ack_timeout=2.0)  # the real robot still works
+    assert ack.accepted and pl.wait_result("after-forgery", 10.0).status.state == SUCCEEDED
+
+
+def test_a_reused_id_with_another_pose_is_a_conflict_and_yaw_is_normalised(live):
+    scene, pl, robot, ps = live
+    got, sub = _status_listener(ps, pl.keys)
+    try:
+        x, y, yaw = nbs(scene).pose
+        ack = pl.send_goal(Goal("reuse", x, y, yaw + 6 * math.pi), ack_timeout=2.0)  # three turns more
+        assert ack.accepted and pl.wait_result("reuse", 10.0).status.state == SUCCEEDED
+        assert abs(math.remainder(robot.pose[2] - yaw, 2 * math.pi)) < 1e-9 and -math.pi < robot.pose[2] <= math.pi
+        pl.publish_goal(Goal("reuse", x + 0.3, y, yaw))
+        assert wait_until(lambda: any(st.reason_code == "conflict" for st in got if st.goal_id == "reuse"))
+        assert robot.pose[:2] == (x, y)  # the new pose was not driven to
+    finally:
+        sub.undeclare()
+
+
+def test_goals_that_crash_a_decoder_still_get_a_status(live):
+    _, pl, _, _ = live
+    pl.publish_raw_goal(b'{"type": "goal", "v": 1, "id": "huge", "x": 1' + b"0" * 400 + b', "y": 0, "yaw": 0}')
+    got = pl.board.wait("huge", {REJECTED}, 2.0)
+    assert got and got[0].reason_code == "malformed" and "too large" in got[0].reason
+
+
+def test_a_busy_robot_answers_busy_and_a_flood_stays_bounded():
+    """While a goal runs (driving at 0.5 m/s), another goal is answered ``busy`` at once; a flood of 300
+    goals leaves at most ``max_waiting`` queued, and the running goal still ends."""
+    with session_pair() as (s, ps, rs):
+        robot = SimRobotServer(rs, s.keys, drive_speed_m_s=0.5, max_waiting=4).start()
+        try:
+            with PlannerLink(ps, s.keys) as pl:
+                assert pl.wait_robot(5.0)
+                scene = sample_scene(SceneConfig(), SEED)
+                reset_sim_robot(ps, s.keys, scene, timeout=3.0, retry_s=10.0)
+                choice = nbs(scene)
+                assert choice.path_length_m > 0.5
+                assert pl.send_goal(Goal("long", *choice.pose), ack_timeout=2.0).accepted
+                ack = pl.send_goal(Goal("second", *choice.pose), ack_timeout=2.0)
+                assert ack.status.state == REJECTED and ack.status.reason_code == "busy", ack.status
+                assert "long" in ack.status.reason
+                t0 = time.perf_counter()
+                for i in range(300):
+                    pl.publish_goal(Goal(f"flood-{i}", *choice.pose))
+                flood_s = time.perf_counter() - t0
+                assert robot._q.qsize() <= 4
+                assert wait_until(lambda: len(pl.board.history("flood-299")) == 1, timeout=5.0)
+                assert all(pl.board.history(f"flood-{i}")[0][0].reason_code == "busy" for i in range(0, 300, 37))
+                res = pl.wait_result("long", 30.0)
+                assert res.status is not None and res.status.state == SUCCEEDED, (res.reason, flood_s)
+        finally:
+            robot.stop()

@@ -276,3 +276,89 @@ def test_check_fails_when_a_started_episode_has_no_decision(recording, tmp_path)
     res = CliRunner().invoke(app, [str(cut), "--check"])
     assert res.exit_code == 1 and "have inputs but no decision" in res.output
     assert CliRunner().invoke(app, [str(recording), "--check"]).exit_code == 0
+
+
+def _rewrite(src, dst, edit_message=None, config_json=None):
+    """Copy a recording with the mcap library's writer, editing messages (``edit_message(topic, data, i)``
+    -> bytes) and the config metadata on the way: damaged files made the way a bug or a disk would."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    counts: dict[str, int] = {}
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        r = make_reader(f)
+        w = Writer(g)
+        w.start()
+        summary = r.get_summary()
+        sids = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
+        cids = {
+            cid: w.register_channel(c.topic, c.message_encoding, sids.get(c.schema_id, 0), dict(c.metadata))
+            for cid, c in summary.channels.items()
+        }
+        for m in r.iter_metadata():
+            meta = dict(m.metadata)
+            if m.name == "config" and config_json is not None:
+                meta["json"] = config_json
+            w.add_metadata(m.name, meta)
+        for _, channel, msg in r.iter_messages(log_time_order=False):
+            i = counts[channel.topic] = counts.get(channel.topic, -1) + 1
+            data = edit_message(channel.topic, msg.data, i) if edit_message else msg.data
+            w.add_message(cids[channel.id], msg.log_time, data, msg.publish_time)
+        w.finish()
+
+
+def test_a_malformed_message_or_broken_config_is_skipped_and_the_rest_is_read(recording, tmp_path):
+    bad = tmp_path / "bad.mcap"
+    _rewrite(
+        recording,
+        bad,
+        lambda topic, data, i: b'{"episode": ' if topic == "/vbm/decision" and i == 1 else data,
+        config_json="{not json",
+    )
+    rep = replay(bad)
+    assert rep["decisions"] == 2 and rep["matched"] == 2  # the other two decisions still replay
+    assert len(rep["skipped"]) == 2
+    assert any("/vbm/decision" in w and "log time" in w for w in rep["skipped"])
+    assert any("config" in w for w in rep["skipped"])
+    res = CliRunner().invoke(replay_app, [str(bad), "--check"])
+    assert res.exit_code == 1 and "skipped" in res.output and "Traceback" not in res.output
+    # wrong field types: one line per episode, no traceback
+    typed = tmp_path / "typed.mcap"
+    _rewrite(recording, typed, lambda t, d, i: b'{"episode": 0, "workspace": 5}' if t == "/vbm/plan_inputs" else d)
+    res = CliRunner().invoke(replay_app, [str(typed), "--check"])
+    assert res.exit_code == 1 and "DIFFERENT" in res.output and "Traceback" not in res.output, res.output
+
+
+def test_an_mcap_of_another_program_is_not_a_recording_of_this_stack(tmp_path):
+    from mcap.writer import Writer
+
+    other = tmp_path / "other.mcap"
+    with open(other, "wb") as f:
+        w = Writer(f)
+        w.start()
+        cid = w.register_channel("/chatter", "json", 0)
+        w.add_message(cid, 1, b'{"data": "hello"}', 1)
+        w.finish()
+    with pytest.raises(ReplayError, match="not a recording of this stack"):
+        read_recording(other)
+    res = CliRunner().invoke(replay_app, [str(other)])
+    assert res.exit_code == 2 and "not a recording of this stack" in res.output
+
+
+def test_repair_makes_a_torn_recording_readable_by_the_mcap_library(recording, tmp_path):
+    from mcap.reader import make_reader
+
+    data = recording.read_bytes()
+    torn = tmp_path / "torn.mcap"
+    torn.write_bytes(data[: int(len(data) * 0.8)])  # the writer killed: no summary, no footer
+    with open(torn, "rb") as f, pytest.raises(Exception):  # noqa: B017 - what the library says varies
+        list(make_reader(f).iter_messages())
+    fixed = tmp_path / "fixed.mcap"
+    res = CliRunner().invoke(replay_app, [str(torn), "--repair", str(fixed)])
+    assert res.exit_code == 0 and "was torn" in res.output, res.output
+    with open(fixed, "rb") as f:
+        n = sum(1 for _ in make_reader(f).iter_messages())
+    assert n == read_recording(torn).messages > 0  # every message read before the tear is kept
+    assert replay(fixed)["matched"] >= 1
+    res = CliRunner().invoke(replay_app, [str(torn), "--repair", str(torn)])
+    assert res.exit_code == 2 and "another output file" in res.output
