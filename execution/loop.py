@@ -33,7 +33,7 @@ import numpy as np
 from vbm.execution.messages import SUCCEEDED, Goal
 from vbm.execution.settings import RunSettings
 from vbm.execution.transport import PlannerLink
-from vbm.execution.validate import check_on_map
+from vbm.execution.validate import check_basic, check_on_map
 from vbm.mapping.source import MapSource, MapSourceError
 from vbm.policy.planner import PlanInputs, Planner, PlanningError, pose_tuple
 
@@ -83,11 +83,18 @@ class LiveLoop:
         if inp is None:
             raise RuntimeError("no map yet: the loop has not captured one")
         if "robot_pose" in req:
+            why = check_basic(req["robot_pose"], inp.ortho.workspace)
+            if why:
+                raise ValueError(f"plan request: robot_pose: {why}")
             inp = dataclasses.replace(inp, robot_pose=pose_tuple(req["robot_pose"]))
         n = req.get("n", self.run.n_candidates)
         if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= 1000:
             raise ValueError(f"plan request: n must be an integer in 1..1000, got {n!r}")
         plan = self.planner.plan(inp, n)
+        if plan.chosen is None:
+            raise ValueError(
+                f"plan request: no valid, reachable base pose from robot_pose {inp.robot_pose} on the current map"
+            )
         return {
             "method": plan.method,
             "pose": plan.chosen,

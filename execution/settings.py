@@ -64,4 +64,15 @@ def load_file(path: Path | None) -> FileConfig:
     if path is None:
         return FileConfig()
     values = read_yaml_mapping(path, "sections zenoh / run / workspace / scene / sim")
+    z = values.get("zenoh")
+    if isinstance(z, dict) and isinstance(z.get("options"), dict):
+        # certificate and key files named relative to the config file (as vbm-certs writes them)
+        base = Path(path).resolve().parent
+        z["options"] = {
+            k: str(base / v) if k.endswith(TLS_FILE_KEYS) and isinstance(v, str) and not Path(v).is_absolute() else v
+            for k, v in z["options"].items()
+        }
     return load_config(FileConfig, values)
+
+
+TLS_FILE_KEYS = ("_certificate", "_private_key")

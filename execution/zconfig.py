@@ -25,8 +25,11 @@ Key layout: :mod:`execution.keys`.
 
 from __future__ import annotations
 
+import ipaddress
 import json
+import logging
 import socket
+import sys
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -34,6 +37,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from vbm.execution.keys import Keys, check_chunk, check_key
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+log = logging.getLogger(__name__)
 Role = Literal["planner", "robot", "camera", "client"]
 
 
@@ -84,6 +88,22 @@ class ZenohSettings(BaseModel):
             robot=self.robot, namespace=self.namespace, ros_goal_key=self.ros_goal_key, world_frame=self.world_frame
         )
 
+    def insecure_warning(self, role: Role) -> str | None:
+        """The risk of this session, if the planner's endpoint is off loopback without mutual TLS."""
+        proto, _, rest = self.endpoint.partition("/")
+        host = rest.rpartition(":")[0].strip("[]")
+        try:
+            loopback = ipaddress.ip_address(host).is_loopback
+        except ValueError:
+            loopback = host == "localhost"
+        mtls = proto in ("tls", "quic") and bool(self.options.get("transport/link/tls/enable_mtls"))
+        if loopback or mtls or role not in ("planner", "robot"):
+            return None
+        return (
+            f"the {role} is on {self.endpoint} without secure mode: anyone who reaches it can command the robot "
+            "and forge its statuses (vbm-certs init DIR --endpoint tls/HOST:PORT, then --config DIR/ROLE.yaml)"
+        )
+
     def with_endpoint(self, endpoint: str) -> ZenohSettings:
         return self.model_copy(update={"endpoint": endpoint})
 
@@ -127,6 +147,10 @@ def open_session(settings: ZenohSettings, role: Role):
     """
     import zenoh
 
+    risk = settings.insecure_warning(role)
+    if risk:
+        log.warning(risk)
+        print(f"warning: {risk}", file=sys.stderr)
     try:
         return zenoh.open(settings.zenoh_config(role))
     except zenoh.ZError as exc:

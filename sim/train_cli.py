@@ -17,7 +17,7 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from vbm.mapping.cli_common import friendly, machine, write_json
+from vbm.mapping.cli_common import check_writable, friendly, machine, write_json
 
 app = typer.Typer(
     add_completion=False,
@@ -87,6 +87,7 @@ def train_stage1(
     from vbm.policy.train import train
     from vbm.sim.stage1_eval import shard_paths
 
+    check_writable(out, "--out")  # before the data is loaded and the budget spent
     if threads:
         torch.set_num_threads(threads)
     w = parse_ints(widths)
@@ -153,6 +154,8 @@ def train_stage2(
 
     if advantage not in S.ADVANTAGES:
         raise ValueError(f"--advantage must be one of {S.ADVANTAGES}, got {advantage!r}")
+    check_writable(out, "--out")
+    check_writable(json_out, "--json")
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     eps = folder_episodes(data, scenes + val, stage1, not quiet)

@@ -116,3 +116,8 @@ def test_bad_outputs_and_values_are_refused_before_any_work(tmp_path):
     assert res.exit_code == 2 and "--table-height" in res.output
     res = CliRunner().invoke(irm_app, ["--out", str(afile / "x.npz"), "--table-height", "0.5"])
     assert res.exit_code == 2 and "cannot write --out" in res.output
+    from vbm.sim.train_cli import app as train_app
+
+    for cmd in ("stage1", "stage2"):  # refused before any data is read or any budget spent
+        res = CliRunner().invoke(train_app, [cmd, "--data", str(tmp_path / "none"), "--out", str(afile / "m.pt")])
+        assert res.exit_code == 2 and "cannot write --out" in res.output, res.output

@@ -150,8 +150,12 @@ def test_plan_queryable_answers_with_the_loop_plan():
                         time.sleep(0.05)
                 assert reply["method"] == "nbs (true state)"
                 assert tuple(reply["pose"]) == loop.last_plan.chosen and len(reply["candidates"]) == 3
-                with pytest.raises(RuntimeError, match="not finite"):
+                with pytest.raises(RuntimeError, match="robot_pose: not_finite"):
                     request_plan(rs, s.keys, {"robot_pose": [float("nan"), 0, 0]}, timeout=2.0)
+                with pytest.raises(RuntimeError, match="robot_pose: outside_workspace"):
+                    request_plan(rs, s.keys, {"robot_pose": [9.0, 0, 0]}, timeout=2.0)
+                with pytest.raises(RuntimeError, match="robot_pose: malformed"):
+                    request_plan(rs, s.keys, {"robot_pose": [1, 2]}, timeout=2.0)
                 for bad in (-1, 10**9, "3", True):
                     with pytest.raises(RuntimeError, match="n must be an integer in 1..1000"):
                         request_plan(rs, s.keys, {"n": bad}, timeout=2.0)

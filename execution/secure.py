@@ -1,0 +1,264 @@
+"""Secure mode: a private CA, one certificate per role, and zenoh configs with mTLS and access control.
+
+``vbm-certs init DIR --robot NAME --cameras N --endpoint tls/HOST:PORT`` writes::
+
+    DIR/ca.pem, DIR/ca.key              the CA (keep ca.key off the robots; it signs new certificates)
+    DIR/<role>.pem, DIR/<role>.key      one certificate per role: planner, robot-NAME, cam0..camN-1, viewer
+    DIR/planner.yaml, DIR/robot.yaml, DIR/camK.yaml, DIR/viewer.yaml   the config file for each role
+
+Every config file has a ``zenoh`` section with the TLS endpoint and zenoh's own TLS settings (mutual
+authentication: each side shows a certificate signed by the CA; plain TCP, no certificate and a
+certificate of another CA are refused at the handshake). The planner's file also holds zenoh's access
+control policy, enforced by the planner (every robot and camera connects only to it), keyed by the
+certificate's common name, default deny:
+
+* only the planner itself may put goals, the ROS 2 goal and reset requests (no remote subject may);
+* only ``robot-NAME`` may put that robot's status and pose, hold its liveliness token and answer its
+  reset queryable;
+* only ``camK`` may publish camera K's preview topics, hold its token and answer its view queryable;
+* ``robot-NAME`` may also ask the planner for a plan and put the trigger of the next decision;
+* ``viewer`` may only subscribe (to what the planner publishes or routes to it); it may put nothing and
+  query nothing;
+* a certificate of this CA with any other name gets nothing.
+
+Cryptography is the ``cryptography`` library's (X.509, EC P-256 keys); the transport's is zenoh's (rustls).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import ipaddress
+from pathlib import Path
+
+from vbm.execution.keys import Keys, check_chunk
+from vbm.execution.zconfig import ZenohSettings
+
+PLANNER, VIEWER = "planner", "viewer"
+VALID_DAYS = 825  # the longest leaf validity browsers accept; renew with `vbm-certs init --force`
+
+
+def robot_cn(robot: str) -> str:
+    return f"robot-{check_chunk(robot, 'robot name')}"
+
+
+def _name(cn: str):
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    return x509.Name(
+        [x509.NameAttribute(NameOID.COMMON_NAME, cn), x509.NameAttribute(NameOID.ORGANIZATION_NAME, "vbm")]
+    )
+
+
+def _write_key(path: Path, key) -> None:
+    from cryptography.hazmat.primitives import serialization
+
+    path.write_bytes(
+        key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
+    )
+    path.chmod(0o600)
+
+
+def _write_cert(path: Path, cert) -> None:
+    from cryptography.hazmat.primitives import serialization
+
+    path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+
+
+def make_ca(out: Path, days: int = 3650):
+    """A self-signed CA -> (certificate, key); written to ``out/ca.pem`` and ``out/ca.key`` (mode 600)."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes
+    from cryptography.hazmat.primitives.asymmetric import ec
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    now = dt.datetime.now(dt.UTC)
+    name = _name("vbm-ca")
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(name)
+        .issuer_name(name)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(minutes=5))
+        .not_valid_after(now + dt.timedelta(days=days))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(x509.KeyUsage(False, False, False, False, False, True, True, False, False), critical=True)
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
+        .sign(key, hashes.SHA256())
+    )
+    _write_cert(out / "ca.pem", cert)
+    _write_key(out / "ca.key", key)
+    return cert, key
+
+
+def make_leaf(out: Path, cn: str, ca_cert, ca_key, hosts: list[str], days: int = VALID_DAYS) -> tuple[Path, Path]:
+    """A certificate for common name ``cn`` signed by the CA, usable as TLS server and client; ``hosts``
+    (names or IP addresses) go into its subject alternative names. -> (cert path, key path)."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    now = dt.datetime.now(dt.UTC)
+    sans = []
+    for h in dict.fromkeys([*hosts, cn]):
+        try:
+            sans.append(x509.IPAddress(ipaddress.ip_address(h)))
+        except ValueError:
+            sans.append(x509.DNSName(h))
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(_name(cn))
+        .issuer_name(ca_cert.subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(minutes=5))
+        .not_valid_after(now + dt.timedelta(days=days))
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(x509.KeyUsage(True, False, False, False, False, False, False, False, False), critical=True)
+        .add_extension(
+            x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False
+        )
+        .add_extension(x509.SubjectAlternativeName(sans), critical=False)
+        .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
+        .sign(ca_key, hashes.SHA256())
+    )
+    crt, k = out / f"{cn}.pem", out / f"{cn}.key"
+    _write_cert(crt, cert)
+    _write_key(k, key)
+    return crt, k
+
+
+def tls_options(cn: str, listen: bool) -> dict:
+    """zenoh config paths -> values for mutual TLS as ``cn`` (``listen``: the planner's listener side); file
+    names relative to the folder of the config file that holds them."""
+    base = "transport/link/tls"
+    cert, key = f"{cn}.pem", f"{cn}.key"  # relative to the config file (execution.settings.load_file)
+    opts = {
+        f"{base}/root_ca_certificate": "ca.pem",
+        f"{base}/enable_mtls": True,
+        f"{base}/connect_certificate": cert,
+        f"{base}/connect_private_key": key,
+        f"{base}/verify_name_on_connect": True,
+    }
+    if listen:
+        opts[f"{base}/listen_certificate"] = cert
+        opts[f"{base}/listen_private_key"] = key
+    return opts
+
+
+def _rule(rid: str, messages: list[str], flows: list[str], keys: list[str]) -> dict:
+    return {"id": rid, "permission": "allow", "messages": messages, "flows": flows, "key_exprs": keys}
+
+
+def access_policy(keys: Keys, robot: str, cameras: list[str]) -> dict:
+    """zenoh's ``access_control`` section for the planner (see module doc): default deny; per remote role
+    (by certificate common name) the messages it may send (ingress) and receive (egress)."""
+    ns, rb = keys.namespace, robot_cn(robot)
+    rules, subjects, policies = [], [], []
+
+    def grant(subject: str, cn: str, rule_list: list[dict]) -> None:
+        rules.extend(rule_list)
+        subjects.append({"id": subject, "cert_common_names": [cn]})
+        policies.append({"id": f"{subject}-policy", "rules": [r["id"] for r in rule_list], "subjects": [subject]})
+
+    robot_out = [keys.status, keys.pose]
+    robot_in = [keys.goal, keys.ros_goal_key]
+    grant(
+        "robot",
+        rb,
+        [
+            _rule("robot-puts", ["put"], ["ingress"], robot_out),
+            _rule("robot-gets-goals", ["put"], ["egress"], robot_in),
+            _rule("robot-subscribes", ["declare_subscriber"], ["ingress"], robot_in),
+            _rule("robot-is-subscribed", ["declare_subscriber"], ["egress"], robot_out),
+            _rule("robot-token", ["liveliness_token"], ["ingress"], [keys.alive]),
+            _rule(
+                "robot-token-watched", ["declare_liveliness_subscriber", "liveliness_query"], ["egress"], [keys.alive]
+            ),
+            _rule("robot-reset-queryable", ["declare_queryable", "reply"], ["ingress"], [keys.sim_reset]),
+            _rule("robot-reset-query", ["query"], ["egress"], [keys.sim_reset]),
+            # a robot may ask for a plan or the next decision (vbm-run --trigger)
+            _rule("robot-asks", ["query"], ["ingress"], [keys.plan]),
+            _rule("robot-gets-plans", ["reply"], ["egress"], [keys.plan]),
+            _rule("robot-triggers", ["put"], ["ingress"], [keys.trigger]),
+        ],
+    )
+    for cam in cameras:
+        topics = [keys.cam_topic(cam, t) for t in ("color", "depth", "info")]
+        view, alive = keys.cam_view(cam), keys.cam_alive(cam)
+        grant(
+            f"camera-{cam}",
+            cam,
+            [
+                _rule(f"{cam}-puts", ["put"], ["ingress"], topics),
+                _rule(f"{cam}-is-subscribed", ["declare_subscriber"], ["egress"], topics),
+                _rule(f"{cam}-token", ["liveliness_token"], ["ingress"], [alive]),
+                _rule(
+                    f"{cam}-token-watched",
+                    ["declare_liveliness_subscriber", "liveliness_query"],
+                    ["egress"],
+                    [alive, keys.all_cams_alive],
+                ),
+                _rule(f"{cam}-view-queryable", ["declare_queryable", "reply"], ["ingress"], [view]),
+                _rule(f"{cam}-view-query", ["query"], ["egress"], [view]),
+            ],
+        )
+    everything = [f"{ns}/**", keys.ros_goal_key, *[f"{c}/**" for c in cameras]]
+    grant(
+        "viewer",
+        VIEWER,
+        [
+            _rule(
+                "viewer-subscribes", ["declare_subscriber", "declare_liveliness_subscriber"], ["ingress"], everything
+            ),
+            _rule("viewer-receives", ["put", "liveliness_token"], ["egress"], everything),
+        ],
+    )
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def role_files(
+    out: Path, robot: str, cameras: int, endpoint: str, namespace: str = "vbm", force: bool = False
+) -> dict[str, Path]:
+    """Make the CA, a certificate per role and a config file per role in ``out`` (see module doc).
+
+    Returns:
+        role -> config file (``planner``, ``robot``, ``cam0`` .., ``viewer``).
+    Raises:
+        ValueError: the endpoint is not ``tls/HOST:PORT``, a name is not a key chunk, or ``out`` already holds
+            a CA (``force`` replaces it: every role then needs its new files).
+    """
+    import yaml
+
+    proto, _, rest = endpoint.partition("/")
+    host, _, port = rest.rpartition(":")
+    if proto != "tls" or not host or not port.isdigit():
+        raise ValueError(f"--endpoint must be tls/HOST:PORT (the planner's address), got {endpoint!r}")
+    host = host.strip("[]")
+    if cameras < 0 or cameras > 64:
+        raise ValueError(f"--cameras must be in 0..64, got {cameras}")
+    zs = ZenohSettings(endpoint=endpoint, robot=robot, namespace=namespace)  # validates the names
+    out = Path(out)
+    if (out / "ca.key").exists() and not force:
+        raise ValueError(f"{out} already holds a CA (ca.key); use --force to replace every certificate in it")
+    out.mkdir(parents=True, exist_ok=True)
+    ca, ca_key = make_ca(out)
+    cams = [f"cam{i}" for i in range(cameras)]
+    roles = {PLANNER: PLANNER, "robot": robot_cn(robot), **{c: c for c in cams}, VIEWER: VIEWER}
+    for cn in roles.values():
+        make_leaf(out, cn, ca, ca_key, [host, "localhost", "127.0.0.1"] if cn == PLANNER else [])
+    files = {}
+    for role, cn in roles.items():
+        options = tls_options(cn, listen=role == PLANNER)
+        if role == PLANNER:
+            options["access_control"] = access_policy(zs.keys, robot, cams)
+        section = {"endpoint": endpoint, "robot": robot, "namespace": namespace, "options": options}
+        if role == VIEWER:
+            section["mode"] = "client"  # the planner routes to its clients
+        files[role] = out / f"{role}.yaml"
+        header = f"# vbm secure mode: the {role} role (certificate common name {cn}); made by vbm-certs init\n"
+        files[role].write_text(header + yaml.safe_dump({"zenoh": section}, sort_keys=False, width=200))
+    return files

@@ -1,0 +1,148 @@
+"""Secure mode (vbm-certs): mutual TLS + access control by certificate name, over loopback, real zenoh.
+
+The planner, the robot and a camera use the role files ``vbm-certs init`` writes; intruders hold a
+certificate of the same CA under another role (viewer) or another name, no certificate, a certificate of
+another CA, or plain TCP.
+"""
+
+import time
+
+import pytest
+from typer.testing import CliRunner
+
+from vbm.execution.certs_cli import app as certs_app
+from vbm.execution.messages import REJECTED, SUCCEEDED, Goal, Status
+from vbm.execution.secure import make_ca, make_leaf, tls_options
+from vbm.execution.settings import load_file
+from vbm.execution.testing import wait_until
+from vbm.execution.transport import PlannerLink
+from vbm.execution.zconfig import SessionError, ZenohSettings, free_port, open_session
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("certs")
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    res = CliRunner().invoke(certs_app, ["init", str(d), "--robot", "sim", "--cameras", "2", "--endpoint", endpoint])
+    assert res.exit_code == 0, res.output
+    return d
+
+
+def _session(settings, role):
+    s = open_session(settings, role)
+    time.sleep(0.3)
+    return s
+
+
+def test_certs_init_writes_a_ca_certificates_and_role_files_and_refuses_bad_input(certs, tmp_path):
+    names = {p.name for p in certs.iterdir()}
+    assert {"ca.pem", "ca.key", "planner.pem", "robot-sim.pem", "cam0.key", "viewer.pem"} <= names
+    assert {"planner.yaml", "robot.yaml", "cam0.yaml", "cam1.yaml", "viewer.yaml"} <= names
+    assert (certs / "ca.key").stat().st_mode & 0o077 == 0  # private keys: owner only
+    z = load_file(certs / "robot.yaml").zenoh  # certificate paths resolve next to the config file
+    assert z.options["transport/link/tls/connect_certificate"] == str(certs / "robot-sim.pem")
+    assert "access_control" in load_file(certs / "planner.yaml").zenoh.options
+    assert z.insecure_warning("robot") is None
+    again = CliRunner().invoke(certs_app, ["init", str(certs), "--endpoint", z.endpoint])
+    assert again.exit_code == 2 and "already holds a CA" in again.output
+    bad = CliRunner().invoke(certs_app, ["init", str(tmp_path / "x"), "--endpoint", "tcp/10.0.0.1:7447"])
+    assert bad.exit_code == 2 and "tls/HOST:PORT" in bad.output
+    assert ZenohSettings(endpoint="tcp/192.0.2.7:7447").insecure_warning("planner").startswith("the planner is on")
+
+
+def test_only_the_planner_commands_and_only_the_robot_reports(certs, tmp_path):
+    from vbm.sim.baselines import nbs
+    from vbm.sim.config import SceneConfig
+    from vbm.sim.robot_server import SimRobotServer, reset_sim_robot
+    from vbm.sim.scene import sample_scene
+
+    planner_z = load_file(certs / "planner.yaml").zenoh
+    ps = _session(planner_z, "planner")
+    rs = _session(load_file(certs / "robot.yaml").zenoh, "robot")
+    robot = SimRobotServer(rs, planner_z.keys).start()
+    pl = PlannerLink(ps, planner_z.keys)
+    intruders = []
+    try:
+        assert pl.wait_robot(5.0)
+        scene = sample_scene(SceneConfig(), 3)
+        reset_sim_robot(ps, planner_z.keys, scene, timeout=3.0, retry_s=10.0)
+        pose = nbs(scene).pose
+        for i in range(5):  # planner and robot: every goal delivered, over TLS
+            assert pl.send_goal(Goal(f"ok-{i}", *pose), ack_timeout=2.0).accepted
+            assert pl.wait_result(f"ok-{i}", 10.0).status.state == SUCCEEDED
+        # a certificate of the same CA: the viewer's, and one made for another name
+        ca_pem, ca_key = make_ca(tmp_path)  # a rogue CA, for later
+        from cryptography import x509
+        from cryptography.hazmat.primitives import serialization
+
+        real_ca = x509.load_pem_x509_certificate((certs / "ca.pem").read_bytes())
+        real_key = serialization.load_pem_private_key((certs / "ca.key").read_bytes(), None)
+        make_leaf(certs, "someone", real_ca, real_key, [])
+        keys = planner_z.keys
+        for cn in ("viewer", "someone"):
+            z = ZenohSettings(mode="client", endpoint=planner_z.endpoint, options=tls_options(cn, False))
+            z = z.model_copy(
+                update={"options": {k: str(certs / v) if isinstance(v, str) else v for k, v in z.options.items()}}
+            )
+            s = _session(z, "client")
+            intruders.append(s)
+            before = robot.handled
+            s.put(keys.goal, Goal(f"evil-{cn}", *pose).encode())
+            pl.board.expect(f"mine-{cn}")
+            s.put(keys.status, Status(f"mine-{cn}", REJECTED, "in_collision: forged").encode())
+            replies = list(s.get(keys.sim_reset, payload=b"{}", timeout=1.0))
+            time.sleep(0.5)
+            assert robot.handled == before, cn  # no goal executed
+            assert pl.board.history(f"mine-{cn}") == [], cn  # no status believed
+            assert not [r for r in replies if r.ok is not None], cn  # no reset answered
+        # no certificate, a rogue CA's certificate, plain TCP: refused at the handshake
+        make_leaf(tmp_path, "planner", ca_pem, ca_key, [])
+        rogue = {k: (str(tmp_path / v) if isinstance(v, str) else v) for k, v in tls_options("planner", False).items()}
+        nocert = {k: v for k, v in rogue.items() if "connect_" not in k}
+        nocert["transport/link/tls/root_ca_certificate"] = str(certs / "ca.pem")
+        for opts in (rogue, nocert):
+            with pytest.raises(SessionError):
+                open_session(ZenohSettings(mode="client", endpoint=planner_z.endpoint, options=opts), "client")
+        with pytest.raises(SessionError):
+            open_session(ZenohSettings(mode="client", endpoint=planner_z.endpoint.replace("tls/", "tcp/")), "client")
+        assert pl.send_goal(Goal("still-ok", *pose), ack_timeout=2.0).accepted  # the real pair still works
+    finally:
+        for s in intruders:
+            s.close()
+        pl.close()
+        robot.stop()
+        rs.close()
+        ps.close()
+
+
+def test_only_camera_k_serves_camera_k(certs):
+    from test_exec_camlink import ToyCamera
+
+    from vbm.execution.camlink import CameraServer, cameras_alive, request_views
+
+    planner_z = load_file(certs / "planner.yaml").zenoh
+    keys = planner_z.keys
+    ps = _session(planner_z, "planner")
+    cs = _session(load_file(certs / "cam0.yaml").zenoh, "camera")
+    viewer = _session(load_file(certs / "viewer.yaml").zenoh, "client")
+    cam = CameraServer(cs, keys, ToyCamera("cam0", fps=0), preview_hz=0).start()
+    try:
+        assert wait_until(lambda: "cam0" in cameras_alive(ps, keys, 0.5), timeout=5.0)
+        got = request_views(ps, keys, ["cam0"], 3, 5.0)
+        assert got["cam0"].view is not None, got["cam0"].error
+        # the viewer pretends to be cam1: its token and its view queryable do not reach the planner
+        token = viewer.liveliness().declare_token(keys.cam_alive("cam1"))
+        fake = viewer.declare_queryable(keys.cam_view("cam1"), lambda q: q.reply(q.key_expr, b"fake"))
+        time.sleep(0.5)
+        assert "cam1" not in cameras_alive(ps, keys, 0.5)
+        got = request_views(ps, keys, ["cam1"], 3, 1.5, topics=False)
+        assert got["cam1"].view is None
+        # and it may not ask cam0 for a view
+        assert [r for r in viewer.get(f"{keys.cam_view('cam0')}?n=2", timeout=1.5) if r.ok is not None] == []
+        token.undeclare()
+        fake.undeclare()
+    finally:
+        cam.stop()
+        viewer.close()
+        cs.close()
+        ps.close()
