@@ -6,6 +6,7 @@ key expression                     direction                   payload (see :mod
 ``<ns>/<robot>/goal``              planner -> robot            :class:`~execution.messages.Goal` (JSON)
 ``<ns>/<robot>/status``            robot -> planner            :class:`~execution.messages.Status` (JSON)
 ``<ns>/<robot>/pose``              robot -> planner            :class:`~execution.messages.RobotPose` (JSON)
+``<ns>/<robot>/cancel``            planner -> robot            ``{"type": "cancel", "goal_id": ...}`` (JSON)
 ``<ns>/<robot>/alive``             robot (liveliness token)    none: present while the robot is online
 ``<ns>/<robot>/sim/reset``         queryable on a sim robot    scene (JSON) -> the robot's pose (JSON)
 ``<ns>/planner/plan``              queryable on the planner    plan request (JSON) -> plan (JSON)
@@ -82,6 +83,10 @@ class Keys:
         return f"{self.namespace}/{self.robot}/pose"
 
     @property
+    def cancel(self) -> str:
+        return f"{self.namespace}/{self.robot}/cancel"
+
+    @property
     def alive(self) -> str:
         return f"{self.namespace}/{self.robot}/alive"
 
@@ -127,6 +132,7 @@ class Keys:
             "goal": self.goal,
             "status": self.status,
             "pose": self.pose,
+            "cancel": self.cancel,
             "alive": self.alive,
             "sim_reset": self.sim_reset,
             "plan": self.plan,

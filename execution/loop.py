@@ -77,6 +77,14 @@ class LiveLoop:
         if serve_plans:
             link.serve_plans(self._serve_plan)
 
+    def _give_up(self, goal_id: str) -> None:
+        """The planner stops waiting for a goal: tell the robot to cancel it (a robot that is gone, or never
+        got it, loses nothing)."""
+        try:
+            self.link.cancel(goal_id)
+        except Exception:  # noqa: BLE001 - a closed session must not end the episode's bookkeeping
+            pass
+
     # ----------------------------------------------------------------------------- plan service
     def _serve_plan(self, req: dict) -> dict:
         inp = self.latest
@@ -217,6 +225,7 @@ class LiveLoop:
             att = {"candidate": i, "goal_id": goal.id, "pose": list(goal.pose), "tries": ack.tries}
             rec["attempts"].append(att)
             if ack.status is None:
+                self._give_up(goal.id)
                 att.update(ack=None, reason=ack.reason)
                 rec.update(outcome=ack.reason.split(":")[0], reason=ack.reason)
                 break
@@ -233,6 +242,7 @@ class LiveLoop:
             if self.link.board.pose is not None:
                 self.rec.robot_pose(self.link.board.pose.pose)
             if res.status is None:
+                self._give_up(goal.id)
                 att.update(final=None, reason=res.reason)
                 rec.update(outcome=res.reason.split(":")[0], reason=res.reason)
                 break

@@ -53,7 +53,7 @@ REASONS = {
     "no_path": "no collision-free path to the goal",
     "ik_failed": "no IK solution for the grasp from the goal",
     "grasp_collision": "the arm or base collides while grasping",
-    "cancelled": "the robot shut down while executing",
+    "cancelled": "the planner cancelled the goal, a newer goal preempted it, or the robot shut down",
     "stale": "the goal's deadline passed before the robot got to it (the planner has given up on it)",
     "conflict": "the goal id was used before for another pose",
 }
@@ -124,6 +124,7 @@ class Goal:
     frame_id: str = WORLD_FRAME
     episode: int | None = None
     deadline_ns: int | None = None  # the planner waits for an ack until then (Unix ns); later: reject as stale
+    preempt: bool = False  # replace the goal the robot is executing (else: rejected as busy)
 
     @property
     def pose(self) -> tuple[float, float, float]:
@@ -151,7 +152,11 @@ class Goal:
         deadline = obj.get("deadline_ns")
         if deadline is not None and (isinstance(deadline, bool) or not isinstance(deadline, int)):
             raise MessageError(f"goal: field 'deadline_ns' must be an integer or null, got {deadline!r}")
+        preempt = obj.get("preempt", False)
+        if not isinstance(preempt, bool):
+            raise MessageError(f"goal: field 'preempt' must be true or false, got {str(preempt)[:40]!r}")
         return Goal(
+            preempt=preempt,
             id=gid,
             x=_num(obj, "x", "goal"),
             y=_num(obj, "y", "goal"),
@@ -256,3 +261,17 @@ def loads(data: bytes | str, what: str) -> dict:
     if not isinstance(obj, dict):
         raise MessageError(f"{what}: expected a JSON object")
     return obj
+
+
+def encode_cancel(goal_id: str) -> bytes:
+    """The planner's request to stop (or drop, if queued) goal ``goal_id``."""
+    return _dump({"type": "cancel", "v": VERSION, "goal_id": goal_id, "stamp_ns": now_ns()})
+
+
+def decode_cancel(data: bytes | str) -> str:
+    """-> the goal id of a cancel request (:class:`MessageError` if malformed)."""
+    obj = _load(data, "cancel")
+    gid = obj.get("goal_id")
+    if not isinstance(gid, str) or not gid or len(gid) > MAX_ID_CHARS:
+        raise MessageError(f"cancel: field 'goal_id' must be a non-empty string of at most {MAX_ID_CHARS} characters")
+    return gid

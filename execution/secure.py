@@ -12,7 +12,8 @@ certificate of another CA are refused at the handshake). The planner's file also
 control policy, enforced by the planner (every robot and camera connects only to it), keyed by the
 certificate's common name, default deny:
 
-* only the planner itself may put goals, the ROS 2 goal and reset requests (no remote subject may);
+* only the planner itself may put goals, cancel requests, the ROS 2 goal and reset requests (no remote
+  subject may);
 * only ``robot-NAME`` may put that robot's status and pose, hold its liveliness token and answer its
   reset queryable;
 * only ``camK`` may publish camera K's preview topics, hold its token and answer its view queryable;
@@ -165,7 +166,7 @@ def access_policy(keys: Keys, robot: str, cameras: list[str]) -> dict:
         policies.append({"id": f"{subject}-policy", "rules": [r["id"] for r in rule_list], "subjects": [subject]})
 
     robot_out = [keys.status, keys.pose]
-    robot_in = [keys.goal, keys.ros_goal_key]
+    robot_in = [keys.goal, keys.ros_goal_key, keys.cancel]
     grant(
         "robot",
         rb,

@@ -23,7 +23,18 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 from vbm.execution.keys import Keys
-from vbm.execution.messages import ACKS, ENCODING, FINAL, Goal, MessageError, RobotPose, Status, dumps, loads
+from vbm.execution.messages import (
+    ACKS,
+    ENCODING,
+    FINAL,
+    Goal,
+    MessageError,
+    RobotPose,
+    Status,
+    dumps,
+    encode_cancel,
+    loads,
+)
 
 log = logging.getLogger(__name__)
 
@@ -244,6 +255,10 @@ class PlannerLink:
         self.sent += 1
         return t0
 
+    def cancel(self, goal_id: str) -> None:
+        """Ask the robot to stop goal ``goal_id`` (it ends ``failed``, ``cancelled``) or drop it if queued."""
+        self.session.put(self.keys.cancel, encode_cancel(goal_id))
+
     def publish_raw_goal(self, payload: bytes) -> None:
         """Publish bytes as they are on the goal key (tests: malformed goals); their id, if readable, counts
         as sent by this planner."""
@@ -345,6 +360,7 @@ class RobotLink:
         keys: Keys,
         on_goal: Callable[[bytes], None],
         on_reset: Callable[[object], None] | None = None,
+        on_cancel: Callable[[bytes], None] | None = None,
     ):
         import zenoh
 
@@ -357,6 +373,9 @@ class RobotLink:
         self._pose_pub = session.declare_publisher(keys.pose, encoding=enc)
         self._goal_sub = session.declare_subscriber(keys.goal, lambda s: on_goal(s.payload.to_bytes()))
         self._reset_q = session.declare_queryable(keys.sim_reset, on_reset) if on_reset else None
+        self._cancel_sub = (
+            session.declare_subscriber(keys.cancel, lambda s: on_cancel(s.payload.to_bytes())) if on_cancel else None
+        )
         # declared last: once the planner sees the token, the subscriber above is known too
         self._token = session.liveliness().declare_token(keys.alive)
         self._closed = False
@@ -377,7 +396,7 @@ class RobotLink:
             if self._closed:
                 return
             self._closed = True
-        for ent in (self._token, self._goal_sub, self._reset_q, self._status_pub, self._pose_pub):
+        for ent in (self._token, self._goal_sub, self._reset_q, self._cancel_sub, self._status_pub, self._pose_pub):
             if ent is not None:
                 try:
                     ent.undeclare()

@@ -6,7 +6,9 @@ Per goal, in order (statuses on ``<ns>/<robot>/status``):
    when readable; yaw comes normalised to (-pi, pi]);
 2. a goal id seen before gets its earlier statuses again (the planner's retries are idempotent), unless it
    comes with another pose (``rejected``, ``conflict``); a new goal while one runs, or with
-   ``max_waiting`` goals queued, is answered at once with ``rejected``, ``busy`` (a flood stays bounded);
+   ``max_waiting`` goals queued, is answered at once with ``rejected``, ``busy`` (a flood stays bounded),
+   unless it says ``preempt``: then the running goal ends ``failed``, ``cancelled`` and the new one runs;
+   a cancel request on ``<ns>/<robot>/cancel`` ends the running goal the same way, or drops a queued one;
 3. validate against the loaded scene: finite, footprint inside the workspace, footprint clear of every
    box (``rejected`` with ``not_finite`` / ``outside_workspace`` / ``in_collision`` / ``no_scene``);
 4. ``accepted`` (the ack), then ``navigating``: shortest collision-free path on the scene's costmap from the
@@ -43,6 +45,7 @@ from vbm.execution.messages import (
     MessageError,
     RobotPose,
     Status,
+    decode_cancel,
     dumps,
     loads,
 )
@@ -98,6 +101,9 @@ class SimRobotServer:
         self._q: queue.Queue = queue.Queue()
         self.max_waiting = max_waiting
         self.running: str | None = None  # the id of the goal being executed
+        self._interrupt = threading.Event()  # ends the running goal's drive (cancel, preempt, stop)
+        self._why = ""
+        self._cancelled: set[str] = set()  # queued goals cancelled before they started
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"sim-robot-{keys.robot}", daemon=True)
         self.handled = 0
@@ -105,6 +111,7 @@ class SimRobotServer:
             session,
             keys,
             on_goal=self._on_goal,
+            on_cancel=self._on_cancel,
             on_reset=lambda query: self._q.put(("reset", query)),
         )
 
@@ -116,6 +123,7 @@ class SimRobotServer:
     def stop(self, timeout: float = 5.0) -> None:
         """Stop the worker, withdraw the liveliness token, close the pybullet world."""
         self._stop.set()
+        self._interrupt.set()
         self._q.put(("stop", None))
         if self._thread.is_alive():
             self._thread.join(timeout)
@@ -155,9 +163,33 @@ class SimRobotServer:
                 self._publish_pose()
                 last_pose = time.perf_counter()
 
+    def _on_cancel(self, payload: bytes) -> None:
+        """On zenoh's thread: stop the running goal if it is the one, else drop it when it is dequeued."""
+        try:
+            gid = decode_cancel(payload)
+        except MessageError as exc:
+            log.warning("sim robot: bad cancel request: %s", exc)
+            return
+        if gid == self.running:
+            self._why = "cancelled: by the planner while driving"
+            self._interrupt.set()
+        elif gid not in self._seen:
+            self._cancelled.add(gid)
+
     def _on_goal(self, payload: bytes) -> None:
-        """On zenoh's thread: queue the goal, or answer ``busy`` at once (a goal runs, or too many wait)."""
+        """On zenoh's thread: queue the goal, or answer ``busy`` at once (a goal runs, or too many wait);
+        a goal with ``preempt`` ends the running one (``failed``, ``cancelled``) and is queued."""
         waiting = self._q.qsize()
+        if self.running is not None and waiting < self.max_waiting and b'"preempt":true' in payload.replace(b" ", b""):
+            try:
+                goal = Goal.decode(payload, self.keys.world_frame)
+            except Exception:  # noqa: BLE001 - the worker answers it as malformed
+                goal = None
+            if goal is not None and goal.preempt and goal.id != self.running:
+                self._why = f"cancelled: preempted by goal {goal.id}"
+                self._interrupt.set()
+                self._q.put(("goal", payload))
+                return
         if self.running is not None or waiting >= self.max_waiting:
             gid = Goal.peek_id(payload)
             if gid is not None and (gid == self.running or gid in self._seen):
@@ -225,6 +257,10 @@ class SimRobotServer:
                 self.link.publish_status(st)
             return
         self._poses[goal.id] = goal.pose
+        if goal.id in self._cancelled:
+            self._cancelled.discard(goal.id)
+            self._say(Status(goal.id, REJECTED, "cancelled: by the planner before it started"))
+            return
         if goal.deadline_ns is not None and time.time_ns() > goal.deadline_ns:
             late = (time.time_ns() - goal.deadline_ns) / 1e6
             self._say(Status(goal.id, REJECTED, f"stale: deadline passed {late:.0f} ms before the robot got to it"))
@@ -237,6 +273,7 @@ class SimRobotServer:
             self._say(Status(goal.id, REJECTED, reason))
             return
         self.running = goal.id
+        self._interrupt.clear()
         try:
             self._say(Status(goal.id, ACCEPTED))
             # let the ack out before the pybullet work below holds the GIL (a planner in this process would
@@ -255,8 +292,12 @@ class SimRobotServer:
         if not math.isfinite(length):
             self._say(Status(goal.id, FAILED, "no_path: the goal cell is not reachable on the costmap"))
             return
-        if self.drive_speed > 0 and self._stop.wait(length / self.drive_speed):
-            return  # stopped while driving: no final status (the planner times out / sees us go)
+        if self.drive_speed > 0 and self._interrupt.wait(length / self.drive_speed):
+            if self._stop.is_set():
+                return  # stopped while driving: no final status (the planner times out / sees us go)
+            self._interrupt.clear()
+            self._say(Status(goal.id, FAILED, self._why or "cancelled"))  # it stopped where it was
+            return
         self.pose = tuple(float(v) for v in goal.pose)
         self._publish_pose()
         self._say(Status(goal.id, GRASPING, detail={"path_length_m": length}))

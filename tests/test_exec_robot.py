@@ -284,3 +284,31 @@ def test_a_busy_robot_answers_busy_and_a_flood_stays_bounded():
                 assert res.status is not None and res.status.state == SUCCEEDED, (res.reason, flood_s)
         finally:
             robot.stop()
+
+
+def test_cancel_and_preempt_end_the_running_goal():
+    """A cancel request stops the driving robot (failed, cancelled) or drops a queued goal; a goal with
+    preempt replaces the running one; the robot stays where it stopped."""
+    with session_pair() as (s, ps, rs):
+        robot = SimRobotServer(rs, s.keys, drive_speed_m_s=0.5).start()
+        try:
+            with PlannerLink(ps, s.keys) as pl:
+                assert pl.wait_robot(5.0)
+                scene = sample_scene(SceneConfig(), SEED)
+                start = reset_sim_robot(ps, s.keys, scene, timeout=3.0, retry_s=10.0)
+                pose = nbs(scene).pose
+                assert pl.send_goal(Goal("c-1", *pose), ack_timeout=2.0).accepted
+                assert wait_until(lambda: NAVIGATING in _states(pl, "c-1"))
+                pl.cancel("c-1")
+                res = pl.wait_result("c-1", 5.0)
+                assert res.status.state == FAILED and res.status.reason_code == "cancelled", res.status
+                assert robot.pose == start and robot.running is None
+                assert pl.send_goal(Goal("p-1", *pose), ack_timeout=2.0).accepted
+                assert wait_until(lambda: NAVIGATING in _states(pl, "p-1"))
+                ack = pl.send_goal(Goal("p-2", *pose, preempt=True), ack_timeout=2.0)
+                assert ack.accepted, ack.status
+                first = pl.wait_result("p-1", 5.0).status
+                assert first.state == FAILED and "preempted by goal p-2" in first.reason
+                assert pl.wait_result("p-2", 30.0).status.state == SUCCEEDED
+        finally:
+            robot.stop()
