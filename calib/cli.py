@@ -219,7 +219,9 @@ def calibrate(
     ] = None,
     config: Annotated[Path | None, typer.Option(help="--source cameras: YAML with a zenoh section")] = None,
     endpoint: Annotated[str | None, typer.Option(help="--source cameras: listen here (cameras connect)")] = None,
-    timeout: Annotated[float, typer.Option(min=0.1, help="--source cameras: seconds to wait for the views")] = 20.0,
+    timeout: Annotated[
+        float, typer.Option(min=0.1, max=3600.0, help="--source cameras: seconds to wait for the views")
+    ] = 20.0,
     truth: Annotated[Path | None, typer.Option(help="a calib file of known poses: report the error against it")] = None,
 ) -> None:
     """Calibrate the rig's extrinsics; with the simulated rig also report the error against the true poses.

@@ -38,6 +38,9 @@ def init(
 
     try:
         files = role_files(out, robot, cameras, endpoint, namespace, force)
+    except OSError as exc:
+        typer.echo(f"error: cannot write to {out}: {exc.strerror or exc}", err=True)
+        raise typer.Exit(2) from None
     except ValueError as exc:
         typer.echo(f"error: {str(exc).splitlines()[0]}", err=True)
         raise typer.Exit(2) from None

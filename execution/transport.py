@@ -96,9 +96,11 @@ class StatusBoard:
                     why = f"{st.state!r} after {said[-1]!r}"
             if why is not None:
                 self.ignored += 1
-                if st.goal_id not in self._warned:
+                if st.goal_id not in self._warned and len(self._warned) < 20:  # a flood must not flood the log
                     self._warned.add(st.goal_id)
-                    log.warning("ignored a status for goal %.40r: %s", st.goal_id, why)
+                    log.warning(
+                        "ignored a status for goal %.40r: %s (%d ignored so far)", st.goal_id, why, self.ignored
+                    )
                 return False
             self._by_goal[st.goal_id].append(_Received(st, time.perf_counter()))
             self._cv.notify_all()

@@ -15,6 +15,7 @@ STUDIES = (
     "vbm.sim.study_mapping",  # vbm-eval mapping
     "vbm.sim.study_stage1",  # vbm-eval stage1, stage1-samples
     "vbm.sim.study_plan",  # vbm-eval plan, stage2-curve
+    "vbm.sim.study_faults",  # vbm-eval faults
 )
 
 for _name in STUDIES:
@@ -25,3 +26,7 @@ def main() -> None:
     from vbm.mapping.cli_common import run_app
 
     run_app(app, "vbm-eval")
+
+
+if __name__ == "__main__":
+    main()

@@ -195,3 +195,7 @@ def main() -> None:
     from vbm.mapping.cli_common import run_app
 
     run_app(app, "vbm-train")
+
+
+if __name__ == "__main__":
+    main()

@@ -278,38 +278,11 @@ def test_check_fails_when_a_started_episode_has_no_decision(recording, tmp_path)
     assert CliRunner().invoke(app, [str(recording), "--check"]).exit_code == 0
 
 
-def _rewrite(src, dst, edit_message=None, config_json=None):
-    """Copy a recording with the mcap library's writer, editing messages (``edit_message(topic, data, i)``
-    -> bytes) and the config metadata on the way: damaged files made the way a bug or a disk would."""
-    from mcap.reader import make_reader
-    from mcap.writer import Writer
-
-    counts: dict[str, int] = {}
-    with open(src, "rb") as f, open(dst, "wb") as g:
-        r = make_reader(f)
-        w = Writer(g)
-        w.start()
-        summary = r.get_summary()
-        sids = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
-        cids = {
-            cid: w.register_channel(c.topic, c.message_encoding, sids.get(c.schema_id, 0), dict(c.metadata))
-            for cid, c in summary.channels.items()
-        }
-        for m in r.iter_metadata():
-            meta = dict(m.metadata)
-            if m.name == "config" and config_json is not None:
-                meta["json"] = config_json
-            w.add_metadata(m.name, meta)
-        for _, channel, msg in r.iter_messages(log_time_order=False):
-            i = counts[channel.topic] = counts.get(channel.topic, -1) + 1
-            data = edit_message(channel.topic, msg.data, i) if edit_message else msg.data
-            w.add_message(cids[channel.id], msg.log_time, data, msg.publish_time)
-        w.finish()
-
-
 def test_a_malformed_message_or_broken_config_is_skipped_and_the_rest_is_read(recording, tmp_path):
     bad = tmp_path / "bad.mcap"
-    _rewrite(
+    from vbm.sim.faults import rewrite_messages
+
+    rewrite_messages(
         recording,
         bad,
         lambda topic, data, i: b'{"episode": ' if topic == "/vbm/decision" and i == 1 else data,
@@ -324,7 +297,9 @@ def test_a_malformed_message_or_broken_config_is_skipped_and_the_rest_is_read(re
     assert res.exit_code == 1 and "skipped" in res.output and "Traceback" not in res.output
     # wrong field types: one line per episode, no traceback
     typed = tmp_path / "typed.mcap"
-    _rewrite(recording, typed, lambda t, d, i: b'{"episode": 0, "workspace": 5}' if t == "/vbm/plan_inputs" else d)
+    rewrite_messages(
+        recording, typed, lambda t, d, i: b'{"episode": 0, "workspace": 5}' if t == "/vbm/plan_inputs" else d
+    )
     res = CliRunner().invoke(replay_app, [str(typed), "--check"])
     assert res.exit_code == 1 and "DIFFERENT" in res.output and "Traceback" not in res.output, res.output
 
