@@ -91,7 +91,9 @@ class LiveLoop:
         if inp is None:
             raise RuntimeError("no map yet: the loop has not captured one")
         if "robot_pose" in req:
-            why = check_basic(req["robot_pose"], inp.ortho.workspace)
+            why = check_basic(req["robot_pose"], inp.ortho.workspace) or check_on_map(
+                req["robot_pose"], inp.ortho, inp.robot_pose  # the robot's own cells (where it is now) cleared
+            )
             if why:
                 raise ValueError(f"plan request: robot_pose: {why}")
             inp = dataclasses.replace(inp, robot_pose=pose_tuple(req["robot_pose"]))
@@ -211,7 +213,7 @@ class LiveLoop:
                 continue
             wait_ns = int(1e9 * run.ack_timeout_s * (run.ack_retries + 1))  # how long the planner waits for the ack
             goal = Goal(
-                f"e{index}-c{i}-{secrets.token_hex(4)}",  # not guessable: statuses are trusted only for goals sent
+                f"e{index}-c{i}-{secrets.token_hex(16)}",  # 128 random bits: statuses are trusted only for goals sent
                 *(float(v) for v in cand),
                 frame_id=self.link.keys.world_frame,
                 episode=index,

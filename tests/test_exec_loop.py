@@ -156,6 +156,9 @@ def test_plan_queryable_answers_with_the_loop_plan():
                     request_plan(rs, s.keys, {"robot_pose": [9.0, 0, 0]}, timeout=2.0)
                 with pytest.raises(RuntimeError, match="robot_pose: malformed"):
                     request_plan(rs, s.keys, {"robot_pose": [1, 2]}, timeout=2.0)
+                table = sample_scene(SceneConfig(), 2).table  # the robot asked to stand in the table
+                with pytest.raises(RuntimeError, match="robot_pose: in_collision"):
+                    request_plan(rs, s.keys, {"robot_pose": [table.cx, table.cy, 0.0]}, timeout=2.0)
                 for bad in (-1, 10**9, "3", True):
                     with pytest.raises(RuntimeError, match="n must be an integer in 1..1000"):
                         request_plan(rs, s.keys, {"n": bad}, timeout=2.0)
