@@ -22,12 +22,11 @@ import time
 import numpy as np
 
 from vbm.mapping.geometry import world_to_body, wrap_angle
-from vbm.mapping.orthomap import OBSTACLE_HEIGHT
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.policy.irm import IRMError, snap_irm
 from vbm.policy.navigation import NavGraph, costmap_from_occupancy
 from vbm.policy.planner import Plan, PlanInputs, PlanningError
-from vbm.policy.robot import footprint_hits, footprint_inside, pose_grid, self_mask
+from vbm.policy.robot import clear_poses, map_occupancy, pose_grid
 
 
 class MapPlanError(PlanningError):
@@ -74,13 +73,7 @@ class NbsMapPlanner:
         self._lock = threading.Lock()
 
     def occupancy(self, om, robot_pose) -> np.ndarray:
-        from scipy.ndimage import binary_dilation
-
-        occ = (om.height > OBSTACLE_HEIGHT) | ~om.known
-        occ &= ~self_mask(robot_pose, om.workspace)
-        if self.margin_cells > 0:
-            occ = binary_dilation(occ, structure=np.ones((3, 3), bool), iterations=self.margin_cells)
-        return occ
+        return map_occupancy(om, robot_pose, self.margin_cells)
 
     def plan(self, inputs: PlanInputs, n: int) -> Plan:
         with self._lock:
@@ -91,9 +84,7 @@ class NbsMapPlanner:
             irm = _snap(top - self.cube_size / 2, self.reach_margin_m)
             occ = self.occupancy(om, robot)
             poses = pose_grid(ws)
-            reach = irm.lookup(world_to_body(poses, cube_xy))
-            ok = reach & ~footprint_hits(occ, ws)
-            ok &= footprint_inside(poses, ws)
+            ok = irm.lookup(world_to_body(poses, cube_xy)) & clear_poses(occ, ws)
             cands = np.argwhere(ok)
             graph = NavGraph.build(costmap_from_occupancy(occ, ws), ws.pixel)
             rv, ru = (int(i) for i in ws.world_to_pix(np.array(robot[:2])))

@@ -1,7 +1,8 @@
 """The policy as one function: ``plan(ortho_map, robot_pose) -> Decision``.
 
 Stage 1 (the shipped equivariant Transporter by default) proposes a (K, H, W) feasibility map; candidates
-are thresholded and thinned (:mod:`policy.candidates`); stage 2 chooses one:
+are kept only where the base footprint is clear on the map (occupied and unknown cells, the robot's own
+cells cleared), thresholded and thinned (:mod:`policy.candidates`); stage 2 chooses one:
 
 * ``gnn``: the graph attention network trained with REINFORCE (:mod:`policy.gnn`), argmax of its
   likelihoods, refined to the closest pose of the chosen block;
@@ -17,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from vbm.mapping.orthomap import OrthoMap
+from vbm.policy.robot import clear_poses, map_occupancy
 
 SHIPPED_STAGE2 = Path(__file__).parent / "models" / "stage2_gnn.pt"
 SELECTORS = ("gnn", "hybrid")
@@ -57,10 +59,18 @@ class Policy:
     """Holds the loaded models; :meth:`plan` is pure given its inputs (deterministic)."""
 
     def __init__(
-        self, stage1=None, stage2_path: Path | None = None, selector: str = "gnn", torch_threads: int | None = 1
+        self,
+        stage1=None,
+        stage2_path: Path | None = None,
+        selector: str = "gnn",
+        torch_threads: int | None = 1,
+        check_footprint: bool = True,
     ):
         """``torch_threads``: intra-op threads for inference (process-wide; None leaves torch's default).
-        One thread is fastest for these small models on a busy 2-core machine (GNN: 9 ms vs 80 ms median)."""
+        One thread is fastest for these small models on a busy 2-core machine (GNN: 9 ms vs 80 ms median).
+        ``check_footprint``: keep only stage-1 poses whose base footprint is clear on the map (occupied and
+        unknown cells, the robot's own cells cleared: :func:`vbm.policy.robot.clear_poses`)."""
+        self.check_footprint = check_footprint
         if torch_threads is not None:
             import torch
 
@@ -101,10 +111,19 @@ class Policy:
         t0 = time.perf_counter()
         prob = self.stage1.predict(ortho, robot)
         t1 = time.perf_counter()
+        proposed = int((prob >= 0.5).sum())
+        if self.check_footprint:  # no confident pose into obstacles: the map must show the footprint clear
+            prob = np.where(clear_poses(map_occupancy(ortho, robot), ws), prob, np.float32(0.0)).astype(prob.dtype)
         cands = select_candidates(prob, ws)
         t2 = time.perf_counter()
         empty = np.zeros(0)
         if len(cands) == 0:
+            why = "stage 1 proposes no feasible pose"
+            if proposed:
+                why = (
+                    f"no feasible pose: all {proposed} poses stage 1 proposes put the base footprint on obstacles, "
+                    "unknown cells or outside the workspace on this map"
+                )
             return Decision(
                 None,
                 None,
@@ -113,7 +132,7 @@ class Policy:
                 empty,
                 _timings(t0, t1, t2, t2),
                 self.selector,
-                reason="stage 1 proposes no feasible pose",
+                reason=why,
                 stage1_map=prob if keep_map else None,
             )
         if self.selector == "hybrid":

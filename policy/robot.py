@@ -22,6 +22,7 @@ from functools import lru_cache
 import numpy as np
 
 from vbm.mapping.geometry import points_in_rect, rects_overlap
+from vbm.mapping.orthomap import OBSTACLE_HEIGHT
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 
 FOOTPRINT_PARTS: tuple[tuple[float, float, float, float], ...] = (
@@ -173,3 +174,22 @@ def pose_grid(ws: Workspace = DEFAULT_WORKSPACE) -> np.ndarray:
     out.flags.writeable = False
     _GRIDS[ws] = out
     return out
+
+
+def map_occupancy(om, robot_pose, margin_cells: int = 0) -> np.ndarray:
+    """(H, W) bool: cells of an :class:`~vbm.mapping.orthomap.OrthoMap` a base footprint must not cover:
+    taller than ``OBSTACLE_HEIGHT`` (0.10 m) or unknown, minus the robot itself at ``robot_pose``
+    (:func:`self_mask`), dilated by ``margin_cells`` (3 x 3) for safety."""
+    from scipy.ndimage import binary_dilation
+
+    occ = (om.height > OBSTACLE_HEIGHT) | ~om.known
+    occ &= ~self_mask(robot_pose, om.workspace)
+    if margin_cells > 0:
+        occ = binary_dilation(occ, structure=np.ones((3, 3), bool), iterations=margin_cells)
+    return occ
+
+
+def clear_poses(occ: np.ndarray, ws: Workspace) -> np.ndarray:
+    """(H, W) bool occupancy -> (K, H, W) bool: base poses whose footprint covers no occupied cell and stays
+    inside the workspace (the map-side check every proposed pose must pass)."""
+    return ~footprint_hits(occ, ws) & footprint_inside(pose_grid(ws), ws)

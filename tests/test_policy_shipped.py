@@ -46,3 +46,37 @@ def test_shipped_model_predicts_and_is_equivariant():
         b = forward_full(pol.model, torch.rot90(scene, 1, dims=(-2, -1)), r90, pol.cfg)
     expect = torch.rot90(torch.roll(a, 2, dims=1), 1, dims=(-2, -1))
     assert (b - expect).abs().max() < 1e-3 * max(1.0, float(a.abs().max()))
+
+
+def test_no_pose_is_proposed_whose_footprint_the_map_shows_blocked(world):
+    """The policy's own map check: a pose stage 1 likes is dropped once the map shows an obstacle under its
+    footprint; with every pose blocked the answer is "no feasible pose" with the reason."""
+    from vbm.policy.plan import Policy
+    from vbm.policy.robot import clear_poses, map_occupancy
+    from vbm.sim.config import SceneConfig
+    from vbm.sim.ortho import render_ortho
+    from vbm.sim.scene import sample_scene
+
+    ws = DEFAULT_WORKSPACE
+    scene = sample_scene(SceneConfig(), 3)
+    world.load(scene)
+    om = render_ortho(world, ws)
+    robot = np.array(scene.robot)
+    stage1 = Stage1Policy.load()
+    on, off = Policy(stage1=stage1, selector="hybrid"), Policy(stage1=stage1, selector="hybrid", check_footprint=False)
+    first = off.plan(om, robot)
+    assert first.pose is not None
+    # a box appears where that pose's base would stand
+    v, u = (int(i) for i in ws.world_to_pix(np.array(first.pose[:2])))
+    near = np.abs(np.arange(ws.shape[0])[:, None] - v) + np.abs(np.arange(ws.shape[1])[None] - u) < 6
+    blocked = OrthoMap(om.rgb, np.where(near, np.float32(0.5), om.height), om.known, ws)
+    d = on.plan(blocked, robot)
+    assert d.pose is not None and d.pose != first.pose
+    assert clear_poses(map_occupancy(blocked, robot), ws)[d.kvu]  # the chosen footprint is clear on the map
+    # every floor cell becomes unknown (a camera saw nothing there): nothing is proposed, and it says why
+    blind = OrthoMap(om.rgb, om.height, om.height > 0.3, ws)
+    d = on.plan(blind, robot)
+    assert d.pose is None and d.reason.startswith("no feasible pose"), d.reason
+    gnn_off = Policy(stage1=stage1, selector="gnn", check_footprint=False)
+    assert gnn_off.plan(blind, robot).pose is not None  # without the check the GNN would have proposed one
+    assert Policy(stage1=stage1, selector="gnn").plan(blind, robot).pose is None
