@@ -28,7 +28,7 @@ import numpy as np
 import typer
 
 from vbm.calib.charuco import CharucoError
-from vbm.mapping.cli_common import friendly, write_json
+from vbm.mapping.cli_common import check_writable, friendly, write_json
 from vbm.mapping.pipeline import MappingError
 
 app = typer.Typer(add_completion=False, help=__doc__.split("\n\n")[0])
@@ -231,6 +231,7 @@ def calibrate(
     from vbm.calib.calibfile import CameraCalib, save_calib
 
     logging.basicConfig(level=logging.ERROR)
+    check_writable(out, "--out")  # before any capture or ICP
     if source == "mcap":
         _calibrate_recording(mcap_file, init, mocap, method, frames, rounds, out, json_out, plot, episode)
         return

@@ -18,12 +18,19 @@ def fail(msg: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
+OUTPUT_FILES = {"json_out": "--json", "plot": "--plot"}  # file outputs of every command, checked before work
+
+
 def friendly(fn, extra_errors: tuple[type[BaseException], ...] = ()):
-    """Turn known user errors (bad config, missing file, bad value) into one-line messages and exit code 2."""
+    """Turn known user errors (bad config, missing file, bad value) into one-line messages and exit code 2;
+    the output files a command takes (:data:`OUTPUT_FILES`) are checked writable before it starts."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
+            for name, flag in OUTPUT_FILES.items():
+                if isinstance(kwargs.get(name), Path):
+                    check_writable(kwargs[name], flag)
             return fn(*args, **kwargs)
         except (ConfigError, FileNotFoundError, ValueError, *extra_errors) as exc:
             fail(str(exc))
