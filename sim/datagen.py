@@ -210,7 +210,9 @@ def generate(
     bar = tqdm(total=scenes, initial=skipped, desc="datagen", unit="scene", disable=not progress)
     made = []
     if jobs:
-        ctx = get_context("fork")
+        # spawn, not fork: the parent may hold threads (zenoh, numba, tqdm) whose locks a forked child
+        # inherits locked (a test process hung exactly so); a fresh interpreter per worker is safe
+        ctx = get_context("spawn")
         with ctx.Pool(workers, initializer=_Worker.init) as pool:
             for index, n, _dt in pool.imap_unordered(_shard_job, jobs):
                 made.append({"file": f"shard_{index:05d}.npz", "first_seed": seed + index * shard_size, "scenes": n})
