@@ -3,15 +3,26 @@
 ```yaml
 format: vbm-calib/1
 frame: world                      # extrinsics are T_world_camera, OpenCV camera axes
-source: mocap                     # mocap | charuco | icp-kiss | icp-open3d | sim-truth ...
+source: mocap                     # mocap | charuco | icp-kiss | icp-open3d | posegraph | sim-truth ...
 cameras:
   cam0:
     intrinsics: {width: 640, height: 480, fx: 381.4, fy: 381.4, cx: 319.5, cy: 239.5}
     T_world_camera: [[r00, r01, r02, tx], [r10, r11, r12, ty], [r20, r21, r22, tz], [0, 0, 0, 1]]
     residual_m: 0.0042            # optional: ICP residual (RMS point distance after refinement)
     note: ...                     # optional: e.g. "ICP did not converge; initial pose kept"
+    quality:                      # optional (vbm-calibrate --method posegraph): the stated uncertainty
+      sigma_translation_cm: {x: 1.1, y: 1.4, z: 0.2}        # 1-sigma, world frame
+      sigma_rotation_deg: {roll: 0.05, pitch: 0.05, yaw: 0.6}   # about the world axes through the camera
+      sigma_translation_max_cm: 1.5                          # along the worst direction
+      relative_sigma_translation_cm: {x: 0.3, y: 0.5, z: 0.2}   # relative to the rest of the rig
+      relative_sigma_rotation_deg: {roll: 0.02, pitch: 0.02, yaw: 0.1}
+      constrained: true           # false: a direction the scene does not pin (a warning names it)
+      inlier_rmse_mm: 3.4         # point-to-plane RMS of its registered pairs
+      pairs: 3
+      correspondences: 41000
 ```
-A mocap export holds the same keys (residual_m omitted). Rotations are re-orthonormalised on load.
+A mocap export holds the same keys (residual_m omitted). Rotations are re-orthonormalised on load. Other keys
+of a camera (``quality``) come back in ``CameraCalib.extra``.
 """
 
 from __future__ import annotations

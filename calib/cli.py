@@ -6,7 +6,8 @@ Examples::
         --json out/calib.json --plot out/calib.png
     vbm-calibrate --source sim --init mocap --mocap out/mocap.yaml --out out/calib.yaml
     vbm-calibrate --source sim --init charuco --out out/calib.yaml
-    vbm-calibrate --source sim --compare --json out/icp_compare.json     # kiss-icp vs open3d on the same views
+    vbm-calibrate --source sim --compare --json out/icp_compare.json     # kiss-icp, open3d, posegraph: same views
+    vbm-calibrate --source sim --method posegraph --prior-sigma 0.05,3 --out out/calib.yaml   # joint + error bars
     vbm-calibrate --source cameras --calib-init out/mocap.yaml --out out/calib.yaml   # live cameras (zenoh)
     vbm-calibrate --source mcap run.mcap --episode 0 --out out/calib.yaml             # a recording's frames
 
@@ -14,6 +15,13 @@ Examples::
 name is a registered ``calib_source`` (the simulator's: ``sim``). ``--source cameras`` asks the camera
 processes on the network (``vbm-camera``, or ``vbm-robot --sim --cameras 8``) for one averaged view each, in
 parallel (kind ``live_views``: the transport lives in :mod:`vbm.execution`, above this package).
+
+``--method``: ``open3d`` / ``kiss`` refine one camera at a time against the others (:mod:`vbm.calib.icp`);
+``posegraph`` registers overlapping pairs and solves one pose graph with the start poses as priors
+(``--prior-sigma``: how good the start is, metres,degrees) and the floor, and states every camera's 1-sigma
+per axis (:mod:`vbm.calib.posegraph`; a ``quality`` block per camera in the calib file and the JSON). A
+table per camera shows the error against the truth where it is known, the 1-sigma and the inlier RMSE.
+Inputs that cannot give a calibration (one camera, no overlapping views) are refused (exit code 2).
 """
 
 from __future__ import annotations
@@ -28,6 +36,7 @@ import numpy as np
 import typer
 
 from vbm.calib.charuco import CharucoError
+from vbm.calib.posegraph import CalibrationError
 from vbm.mapping.cli_common import check_writable, friendly, write_json
 from vbm.mapping.pipeline import MappingError
 
@@ -67,6 +76,129 @@ def parse_perturb(text: str) -> tuple[float, float]:
     if a < 0 or b < 0:
         raise ValueError("--perturb values must be >= 0")
     return a, b
+
+
+METHODS = ("kiss", "open3d", "posegraph")
+MIN_VALID_FRACTION = 0.005  # a view with less valid depth than this is left out (named warning)
+
+
+def parse_prior_sigma(text: str) -> tuple[float, float]:
+    try:
+        a, b = (float(x) for x in text.split(","))
+    except ValueError:
+        raise ValueError(
+            f"--prior-sigma must be 'metres,degrees' like 0.05,3 (a tape measure: 0.01,1); got {text!r}"
+        ) from None
+    if a <= 0 or b <= 0:
+        raise ValueError("--prior-sigma values must be > 0")
+    return a, b
+
+
+def check_method(method: str) -> None:
+    if method not in METHODS:
+        raise ValueError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
+
+
+def screen_views(views, start: dict, msgs: list[str]) -> list:
+    """The views that can take part: with an initial pose and enough valid depth (a named warning in
+    ``msgs`` for each other one).
+
+    Raises:
+        CalibrationError: fewer than two are left (one camera cannot be calibrated against anything).
+    """
+    keep = []
+    for v in views:
+        if v.camera_id not in start:
+            msgs.append(f"no initial pose for camera {v.camera_id}; left out")
+            continue
+        frac = float((v.depth > 0).mean())
+        if frac < MIN_VALID_FRACTION:
+            msgs.append(
+                f"camera {v.camera_id}: only {int((v.depth > 0).sum())} valid depth pixels ({frac * 100:.2f} % < "
+                f"{MIN_VALID_FRACTION * 100:.1f} %); left out"
+            )
+            continue
+        keep.append(v)
+    if len(keep) < 2:
+        names = ", ".join(v.camera_id for v in keep) or "none"
+        raise CalibrationError(
+            "calibration needs at least two cameras with overlapping depth views and initial poses; got "
+            f"{len(keep)} ({names})"
+        )
+    return keep
+
+
+def refine(views, start: dict, method: str, rounds: int | None, prior_sigma: tuple[float, float] = (0.05, 3.0)):
+    """``views`` refined from ``start`` by ``method`` (see the module doc) -> RefineResult.
+
+    ``rounds``: ICP rounds (open3d, kiss) or the pose graph's coarse-start rounds (posegraph).
+
+    Raises:
+        CalibrationError: fewer than two usable cameras, no overlapping pair, or fewer than two refined.
+    """
+    from vbm.calib.icp import ICPParams, refine_extrinsics
+    from vbm.calib.posegraph import PoseGraphParams, refine_posegraph
+
+    check_method(method)
+    if method == "posegraph":
+        p = PoseGraphParams(prior_sigma=prior_sigma)
+        if rounds is not None:
+            p = PoseGraphParams(prior_sigma=prior_sigma, init_rounds=rounds)
+        return refine_posegraph(views, start, params=p)
+    params = ICPParams(method=method) if rounds is None else ICPParams(method=method, rounds=rounds)
+    res = refine_extrinsics(views, start, params=params)
+    refined = [c for c, r in res.cameras.items() if r.converged and np.isfinite(r.residual_m)]
+    if len(refined) < 2:
+        raise CalibrationError(
+            f"{method} ICP refined {len(refined)} camera(s) ({', '.join(refined) or 'none'}): no trustworthy "
+            "calibration; " + ("; ".join(res.warnings) or "check the initial poses")
+        )
+    return res
+
+
+def camera_table(res, start: dict, truth: dict | None = None) -> list[str]:
+    """One line per camera: error against the truth before and after (where known), the stated 1-sigma
+    (translation x/y/z cm and the largest rotation axis, posegraph only) and the inlier RMSE (posegraph: of
+    its pairs' point-to-plane residuals; ICP: nearest-point RMS against the others)."""
+    from vbm.calib.icp import pose_error
+
+    lines = [
+        f"{'camera':8s} {'initial error':>16s} {'final error':>16s} {'1-sigma x/y/z cm':>17s} {'1-sig deg':>9s}"
+        f" {'inlier RMSE':>11s}"
+    ]
+    for c, r in res.cameras.items():
+        e0 = e1 = f"{'-':>16s}"
+        if truth is not None and c in truth:
+            a, b = pose_error(start[c], truth[c])
+            e0 = f"{a * 100:6.2f} cm {b:5.2f} d"
+            a, b = pose_error(r.T, truth[c])
+            e1 = f"{a * 100:6.2f} cm {b:5.2f} d"
+        if r.sigma_t_m is not None:
+            sig = "/".join(f"{v * 100:.1f}" for v in r.sigma_t_m)
+            sr = f"{max(r.sigma_r_deg):9.2f}"
+        else:
+            sig, sr = "-", f"{'-':>9s}"
+        rm = r.quality.get("inlier_rmse_mm") if r.quality else None
+        rmse = f"{rm:8.1f} mm" if rm is not None else f"{r.residual_m * 1000:8.1f} mm"
+        lines.append(f"{c:8s} {e0} {e1} {sig:>17s} {sr} {rmse}{'  ' + r.note if r.note else ''}")
+    return lines
+
+
+def calib_cameras(res, intr) -> dict:
+    """CameraCalib per camera of a RefineResult (``intr``: one Intrinsics, or a dict of them per camera);
+    the pose graph's quality block goes into ``extra`` (the calib file's ``quality`` entry)."""
+    from vbm.calib.calibfile import CameraCalib
+
+    out = {}
+    for c, r in res.cameras.items():
+        k = intr[c] if isinstance(intr, dict) else intr
+        extra = {"quality": r.quality} if r.quality else {}
+        out[c] = CameraCalib(k, r.T, r.residual_m if np.isfinite(r.residual_m) else None, r.note, extra)
+    return out
+
+
+def calib_file_source(method: str) -> str:
+    return "posegraph" if method == "posegraph" else f"icp-{method}"
 
 
 def rigid_fit(ext: dict[str, np.ndarray], truth: dict[str, np.ndarray]) -> np.ndarray:
@@ -150,14 +282,16 @@ def run_sim_calibration(
     mocap: Path | None,
     method: str,
     rounds: int | None = None,
+    prior_sigma: tuple[float, float] = (0.05, 3.0),
 ):
-    """Initial poses + ICP on a simulated rig's views (a ``calib_source`` factory's result).
+    """Initial poses + refinement on a simulated rig's views (a ``calib_source`` factory's result).
 
     Returns:
         (init poses, RefineResult, timings).
+    Raises:
+        CalibrationError: fewer than two usable cameras, or no trustworthy result.
     """
     from vbm.calib.calibfile import load_calib
-    from vbm.calib.icp import ICPParams, refine_extrinsics
     from vbm.mapping.pipeline import usable_views
 
     times: dict[str, float] = {}
@@ -178,11 +312,8 @@ def run_sim_calibration(
     else:
         raise ValueError(f"--init must be 'mocap' or 'charuco', got {init!r}")
     times["init"] = time.perf_counter() - t0
-    missing = [v.camera_id for v in views if v.camera_id not in init_poses]
-    if missing:
-        msgs.append(f"no initial pose for camera(s) {', '.join(missing)}; left out")
-    params = ICPParams(method=method) if rounds is None else ICPParams(method=method, rounds=rounds)
-    res = refine_extrinsics([v for v in views if v.camera_id in init_poses], init_poses, params=params)
+    views = screen_views(views, init_poses, msgs)
+    res = refine(views, init_poses, method, rounds, prior_sigma)
     res.warnings[:0] = msgs
     times["icp"] = res.time_s
     return init_poses, res, times
@@ -206,8 +337,18 @@ def calibrate(
             "Default with sim: the true poses perturbed by --perturb",
         ),
     ] = None,
-    method: Annotated[str, typer.Option(help="ICP back end: kiss or open3d")] = "open3d",
-    compare: Annotated[bool, typer.Option(help="run both ICP back ends on the same views and report both")] = False,
+    method: Annotated[
+        str, typer.Option(help="open3d or kiss (ICP, one camera at a time) or posegraph (joint, with 1-sigma)")
+    ] = "open3d",
+    compare: Annotated[
+        bool, typer.Option(help="run open3d, kiss and posegraph on the same views and report each")
+    ] = False,
+    prior_sigma: Annotated[
+        str,
+        typer.Option(
+            help="posegraph: how good the initial poses are, metres,degrees (RMS error; mocap 0.05,3, tape 0.01,1)"
+        ),
+    ] = "0.05,3",
     frames: Annotated[int, typer.Option(min=1, help="frames averaged per view")] = 50,
     rounds: Annotated[int | None, typer.Option(min=1, help="ICP rounds over all cameras")] = None,
     out: Annotated[Path | None, typer.Option(help="write the calib file here")] = None,
@@ -228,29 +369,29 @@ def calibrate(
 
     Example: vbm-calibrate --source sim --seed 0 --perturb 0.05,3 --init mocap --out out/calib.yaml
     """
-    from vbm.calib.calibfile import CameraCalib, save_calib
+    from vbm.calib.calibfile import save_calib
 
     logging.basicConfig(level=logging.ERROR)
     check_writable(out, "--out")  # before any capture or ICP
+    check_method(method)
+    psig = parse_prior_sigma(prior_sigma)
     if source == "mcap":
-        _calibrate_recording(mcap_file, init, mocap, method, frames, rounds, out, json_out, plot, episode)
+        _calibrate_recording(mcap_file, init, mocap, method, frames, rounds, out, json_out, plot, episode, psig)
         return
     if source == "cameras":
         if init != "mocap":
             raise ValueError("--source cameras starts from --calib-init; --init charuco needs the simulated rig")
-        _calibrate_cameras(mocap, method, frames, rounds, out, json_out, plot, config, endpoint, timeout, truth)
+        _calibrate_cameras(mocap, method, frames, rounds, out, json_out, plot, config, endpoint, timeout, truth, psig)
         return
-    if method not in ("kiss", "open3d"):
-        raise ValueError(f"--method must be kiss or open3d, got {method!r}")
     pert = parse_perturb(perturb)
     simulate = calib_source(source)
     t_start = time.perf_counter()
-    methods = ["open3d", "kiss"] if compare else [method]
+    methods = ["open3d", "kiss", "posegraph"] if compare else [method]
     sim = simulate(seed, frames)
     reports = {}
     results = {}
     for m in methods:
-        init_poses, res, times = run_sim_calibration(sim, seed, pert, init, mocap, m, rounds)
+        init_poses, res, times = run_sim_calibration(sim, seed, pert, init, mocap, m, rounds, psig)
         truth = sim.rig.true_poses
         resid = {c: r.residual_m for c, r in res.cameras.items()}
         rep = {
@@ -263,6 +404,8 @@ def calibrate(
             "warnings": res.warnings,
             "time_s": {"calibration": times["init"] + times["icp"], **times},
         }
+        if res.quality:
+            rep["quality"] = res.quality
         reports[m] = rep
         results[m] = res
     best = methods[0] if not compare else min(methods, key=lambda k: reports[k]["translation_error_m"]["max"])
@@ -271,34 +414,51 @@ def calibrate(
     rep["time_s"]["total"] = time.perf_counter() - t_start
     for w in rep["warnings"]:
         typer.echo(f"warning: {w}", err=True)
+    for m in methods:
+        typer.echo(f"{m}, per camera:")
+        for line in camera_table(results[m], init_poses, sim.rig.true_poses):
+            typer.echo("  " + line)
     typer.echo(
-        f"{'method':8s} {'trans max/mean (cm)':>20s} {'rot max/mean (deg)':>20s} {'residual (mm)':>14s} {'ICP s':>7s}"
+        f"{'method':9s} {'trans max/mean (cm)':>20s} {'rot max/mean (deg)':>20s} {'residual (mm)':>14s} {'ICP s':>7s}"
+        f" {'1-sigma max (cm)':>16s}"
     )
     ini = rep["initial"]
     typer.echo(
-        f"{'initial':8s} {ini['translation_error_m']['max'] * 100:9.2f} /"
+        f"{'initial':9s} {ini['translation_error_m']['max'] * 100:9.2f} /"
         f"{ini['translation_error_m']['mean'] * 100:6.2f}"
         f"     {ini['rotation_error_deg']['max']:9.3f} /{ini['rotation_error_deg']['mean']:6.3f}"
     )
     for m, r in reports.items():
+        sig = f"{r['quality']['sigma_translation_max_cm']:16.2f}" if "quality" in r else f"{'-':>16s}"
         typer.echo(
-            f"{m:8s} {r['translation_error_m']['max'] * 100:9.2f} /{r['translation_error_m']['mean'] * 100:6.2f}"
+            f"{m:9s} {r['translation_error_m']['max'] * 100:9.2f} /{r['translation_error_m']['mean'] * 100:6.2f}"
             f"     {r['rotation_error_deg']['max']:9.3f} /{r['rotation_error_deg']['mean']:6.3f}"
-            f" {r['residual_m']['mean'] * 1000:14.1f} {r['time_s']['icp']:7.1f}"
+            f" {r['residual_m']['mean'] * 1000:14.1f} {r['time_s']['icp']:7.1f} {sig}"
         )
     if out is not None:
-        intr = sim.rig.intrinsics
-        cams = {c: CameraCalib(intr, r.T, r.residual_m, r.note) for c, r in res.cameras.items()}
-        save_calib(out, cams, source=f"icp-{rep['method']}")
+        save_calib(out, calib_cameras(res, sim.rig.intrinsics), source=calib_file_source(rep["method"]))
         typer.echo(f"wrote {out}")
     summary = dict(rep)
     if compare:
         summary["comparison"] = {
-            m: {k: r[k] for k in ("translation_error_m", "rotation_error_deg", "residual_m", "time_s")}
+            m: {
+                k: r[k]
+                for k in ("translation_error_m", "rotation_error_deg", "residual_m", "time_s", "quality")
+                if k in r
+            }
             for m, r in reports.items()
         }
         summary["default"] = best
-    summary.update({"seed": seed, "perturb": list(pert), "init": init, "frames": frames, "source": source})
+    summary.update(
+        {
+            "seed": seed,
+            "perturb": list(pert),
+            "prior_sigma": list(psig),
+            "init": init,
+            "frames": frames,
+            "source": source,
+        }
+    )
     write_json(json_out, summary)
     if plot is not None:
         from vbm.mapping.workspace import DEFAULT_WORKSPACE
@@ -309,14 +469,16 @@ def calibrate(
             init_poses,
             res.extrinsics,
             DEFAULT_WORKSPACE,
-            f"seed {seed}: {rep['method']} ICP, max error {rep['translation_error_m']['max'] * 100:.1f} cm / "
+            f"seed {seed}: {rep['method']}, max error {rep['translation_error_m']['max'] * 100:.1f} cm / "
             f"{rep['rotation_error_deg']['max']:.2f} deg (initial {ini['translation_error_m']['max'] * 100:.1f} cm / "
             f"{ini['rotation_error_deg']['max']:.1f} deg)",
         )
         typer.echo(f"wrote {plot}")
 
 
-def _calibrate_recording(path, init, mocap, method, frames, rounds, out, json_out, plot, episode=None) -> None:
+def _calibrate_recording(
+    path, init, mocap, method, frames, rounds, out, json_out, plot, episode=None, prior_sigma=(0.05, 3.0)
+) -> None:
     """``--source mcap FILE``: the recorded frames, the recorded (or mocap) poses as the start, ICP."""
     from vbm.calib.calibfile import load_calib
     from vbm.calib.mcapsource import views_from_recording
@@ -337,11 +499,24 @@ def _calibrate_recording(path, init, mocap, method, frames, rounds, out, json_ou
         start = rec_poses
     summary = {"source": "mcap", "recording": str(path)}
     times = {"read_average": time.perf_counter() - t0}
-    _refine_and_write(views, start, msgs, method, rounds, out, json_out, plot, summary, times, Path(path).name)
+    _refine_and_write(
+        views, start, msgs, method, rounds, out, json_out, plot, summary, times, Path(path).name, None, prior_sigma
+    )
 
 
 def _calibrate_cameras(
-    calib_init, method, frames, rounds, out, json_out, plot, config, endpoint, timeout, truth_file
+    calib_init,
+    method,
+    frames,
+    rounds,
+    out,
+    json_out,
+    plot,
+    config,
+    endpoint,
+    timeout,
+    truth_file,
+    prior_sigma=(0.05, 3.0),
 ) -> None:
     """``--source cameras``: averaged views of the cameras on the network, the initial poses of
     ``--calib-init``, ICP; errors against ``--truth`` when given (the simulated rig writes it)."""
@@ -370,46 +545,44 @@ def _calibrate_cameras(
     start = {c: k.T_world_camera for c, k in init.items()}
     summary = {"source": "cameras", "calib_init": str(calib_init), "cameras": list(init)}
     _refine_and_write(
-        views, start, msgs, method, rounds, out, json_out, plot, summary, dict(got.time_s), "cameras", truth
+        views,
+        start,
+        msgs,
+        method,
+        rounds,
+        out,
+        json_out,
+        plot,
+        summary,
+        dict(got.time_s),
+        "cameras",
+        truth,
+        prior_sigma,
     )
 
 
-def _refine_and_write(views, start, msgs, method, rounds, out, json_out, plot, summary, times, title, truth=None):
-    """ICP from ``start`` on ``views``; print a line per camera, write the calib file, JSON and plot."""
-    from vbm.calib.calibfile import CameraCalib, save_calib
-    from vbm.calib.icp import ICPParams, pose_error, refine_extrinsics
+def _refine_and_write(
+    views, start, msgs, method, rounds, out, json_out, plot, summary, times, title, truth=None, prior_sigma=(0.05, 3.0)
+):
+    """Refine ``views`` from ``start``; print a table per camera, write the calib file, JSON and plot."""
+    from vbm.calib.calibfile import save_calib
     from vbm.mapping.workspace import DEFAULT_WORKSPACE
 
-    if method not in ("kiss", "open3d"):
-        raise ValueError(f"--method must be kiss or open3d, got {method!r}")
-    missing = [v.camera_id for v in views if v.camera_id not in start]
-    if missing:
-        msgs.append(f"no initial pose for camera(s) {', '.join(missing)}; left out")
-    views = [v for v in views if v.camera_id in start]
-    if not views:
+    check_method(method)
+    if not any(v.camera_id in start for v in views):
         raise ValueError(f"{title}: no camera with a view has an initial pose (record T_world_camera or --calib-init)")
+    views = screen_views(views, start, msgs)
     t0 = time.perf_counter()
-    params = ICPParams(method=method) if rounds is None else ICPParams(method=method, rounds=rounds)
-    res = refine_extrinsics(views, start, params=params)
+    res = refine(views, start, method, rounds, prior_sigma)
     msgs += res.warnings
     for w in msgs:
         typer.echo(f"warning: {w}", err=True)
     resid = {c: r.residual_m for c, r in res.cameras.items()}
-    for c, r in res.cameras.items():
-        moved = np.linalg.norm(r.T[:3, 3] - r.T_init[:3, 3])
-        err = ""
-        if truth is not None and c in truth:
-            e_t, e_r = pose_error(r.T, truth[c])
-            err = f", error {e_t * 100:5.2f} cm / {e_r:5.2f} deg"
-        typer.echo(
-            f"{c}: residual {r.residual_m * 1000:6.1f} mm, moved {moved * 100:5.2f} cm{err}"
-            f"{'  ' + r.note if r.note else ''}"
-        )
+    for line in camera_table(res, start, truth):
+        typer.echo(line)
     intr = {v.camera_id: v.intrinsics for v in views}
     if out is not None:
-        save_calib(
-            out, {c: CameraCalib(intr[c], r.T, r.residual_m, r.note) for c, r in res.cameras.items()}, f"icp-{method}"
-        )
+        save_calib(out, calib_cameras(res, intr), calib_file_source(method))
         typer.echo(f"wrote {out}")
     times.update({"icp": res.time_s, "refine": time.perf_counter() - t0})
     times["total"] = sum(v for k, v in times.items() if k != "refine")
@@ -424,6 +597,8 @@ def _refine_and_write(views, start, msgs, method, rounds, out, json_out, plot, s
             "time_s": times,
         }
     )
+    if res.quality:
+        summary["quality"] = res.quality
     if truth is not None:
         known = {c: T for c, T in truth.items() if c in res.extrinsics}
         if known:
@@ -439,7 +614,7 @@ def _refine_and_write(views, start, msgs, method, rounds, out, json_out, plot, s
             )
     write_json(json_out, summary)
     if plot is not None:
-        overlay_plot(plot, views, start, res.extrinsics, DEFAULT_WORKSPACE, f"{title}: {method} ICP")
+        overlay_plot(plot, views, start, res.extrinsics, DEFAULT_WORKSPACE, f"{title}: {method}")
         typer.echo(f"wrote {plot}")
 
 

@@ -96,6 +96,12 @@ class CameraResult:
     fitness: float = float("nan")
     converged: bool = True
     note: str = ""
+    # joint registration (vbm.calib.posegraph) only: the pose's 6 x 6 covariance ([roll, pitch, yaw] rad about
+    # the world axes through the camera, [x, y, z] m in the world frame), its 1-sigma per axis, quality block
+    cov: np.ndarray | None = None
+    sigma_t_m: np.ndarray | None = None
+    sigma_r_deg: np.ndarray | None = None
+    quality: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -106,6 +112,8 @@ class RefineResult:
     rounds: int
     history: list[dict] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    quality: dict = field(default_factory=dict)  # posegraph: the rig's uncertainty summary
+    graph: list | None = None  # posegraph: the optimised graph's edges (vbm.calib.posegraph.Edge)
 
     @property
     def extrinsics(self) -> dict[str, np.ndarray]:
@@ -184,6 +192,31 @@ def camera_clouds(views, init: dict[str, np.ndarray], ws, p: ICPParams) -> dict[
     return out
 
 
+def estimate_normals(
+    P: np.ndarray, radius: float, max_nn: int, min_planarity: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Normals of camera-frame points (open3d, oriented towards the camera at the origin) and which points
+    have a well-defined one.
+
+    ``min_planarity`` > 0: a point whose neighbourhood is a line, not a patch (middle eigenvalue of its
+    covariance below this times the largest: a single scan line of the floor far away, where rows of
+    pixels lie further apart than the voxel) has a normal that can turn freely about that line; it is
+    marked False.
+    """
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    prm = o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn)
+    pc.estimate_normals(prm)
+    pc.orient_normals_towards_camera_location(np.zeros(3))  # the camera is the origin of its frame
+    ok = np.ones(len(P), bool)
+    if min_planarity > 0 and len(P):
+        pc.estimate_covariances(prm)
+        w = np.linalg.eigvalsh(np.asarray(pc.covariances))
+        ok = w[:, 1] > min_planarity * np.maximum(w[:, 2], 1e-12)
+    return np.asarray(pc.normals).copy(), ok
+
+
 class _Open3D:
     def __init__(self, clouds: dict[str, np.ndarray], p: ICPParams):
         import open3d as o3d
@@ -192,10 +225,7 @@ class _Open3D:
         self.p = p
         self.pts, self.nrm = {}, {}
         for cid, P in clouds.items():
-            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
-            pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * p.voxel, max_nn=20))
-            pc.orient_normals_towards_camera_location(np.zeros(3))  # the camera is the origin of its frame
-            self.pts[cid], self.nrm[cid] = P, np.asarray(pc.normals).copy()
+            self.pts[cid], self.nrm[cid] = P, estimate_normals(P, 3 * p.voxel, 20)[0]
 
     def align(self, cid: str, others: list[str], poses: dict, max_corr: float) -> tuple[np.ndarray, float, float]:
         o3d = self.o3d
