@@ -31,13 +31,15 @@ point-to-point constraint in all three directions: a plane seen by both cameras 
 directions along it, and a floor-only scene would look fully constrained. Here every correspondence is a
 point-to-plane constraint, ``J = [p x n, n]`` for a source point ``p`` and the target's normal ``n`` (both in
 the source frame, the frame of open3d's edge residual ``X^-1 Tt^-1 Ts``), over the measured variance of the
-pair's point-to-plane residuals. Neighbouring points' errors are correlated (voxel grid, averaged depth,
-surface shape), so N points carry less than N independent measurements: the information is divided by
-``info_corr`` to weight the graph and the pairs' noise is taken as ``cov_corr`` times that of independent
-points for the stated covariance (the sandwich H^-1 M H^-1 when the two differ). Both are fitted on
-training seeds (``python -m vbm.sim.bench_calib --seeds 0:5 --fit``): ``info_corr`` for the smallest error,
-``cov_corr`` for >= 95 % coverage of the 2-sigma bounds. (``information="open3d"`` uses open3d's matrix
-instead, moved into the source frame, for comparison.)
+pair's point-to-plane residuals; only correspondences whose two normals agree count, and normals within
+``level_snap_deg`` of the vertical count as vertical (the scatter of estimated normals on the floor would
+otherwise pose as information along it). Neighbouring points' errors are correlated (voxel grid, averaged
+depth, normals, surface shape), so N points carry less than N independent measurements: the information is
+divided by the correlation factor ``info_corr``, fitted on training seeds (``python -m vbm.sim.bench_calib
+--seeds 0:5 --fit``: the smallest factor whose 2-sigma bounds hold >= 95 % of the true errors there).
+(``cov_corr`` states the covariance with another factor than the weights: the sandwich H^-1 M H^-1.
+``information="open3d"`` uses open3d's matrix instead, moved into the source frame, for comparison: it
+states millimetres along planes.)
 
 Priors. ``prior_sigma`` (m, deg) is the RMS size of the start error (the length of the translation error,
 the rotation angle), as a mocap system or a tape measure is specified; per axis that is ``sigma / sqrt(3)``.
@@ -591,6 +593,8 @@ def refine_posegraph(
     """
     ws = ws or DEFAULT_WORKSPACE
     p = params or PoseGraphParams()
+    if p.information not in ("point-to-plane", "open3d"):
+        raise ValueError(f"information must be 'point-to-plane' or 'open3d', got {p.information!r}")
     ip = p.icp
     t0 = time.perf_counter()
     warnings: list[str] = []
