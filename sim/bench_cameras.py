@@ -9,7 +9,6 @@ scene change also renders the views (pybullet, about 0.4 s per 640 x 480 camera)
 
 from __future__ import annotations
 
-import json
 import statistics
 import time
 from pathlib import Path
@@ -34,7 +33,7 @@ def main(
     """
     from vbm.execution.camlink import request_views
     from vbm.execution.testing import session_pair
-    from vbm.mapping.cli_common import machine
+    from vbm.mapping.cli_common import machine, write_json
     from vbm.sim.cameras import serve_rig
     from vbm.sim.config import SceneConfig
     from vbm.sim.rig import RigConfig
@@ -87,10 +86,7 @@ def main(
     typer.echo(f"  parallel   median {out['parallel_median_s']:.2f} s  {[round(v, 2) for v in par]}")
     typer.echo(f"  sequential median {out['sequential_median_s']:.2f} s  {[round(v, 2) for v in seq]}")
     typer.echo(f"  parallel is {out['speedup']:.2f}x faster (same run)")
-    if json_out is not None:
-        json_out.parent.mkdir(parents=True, exist_ok=True)
-        json_out.write_text(json.dumps(out, indent=1))
-        typer.echo(f"wrote {json_out}")
+    write_json(json_out, out)
 
 
 if __name__ == "__main__":

@@ -14,7 +14,6 @@ Two scene sets, analytic ortho maps, the shipped stage 1, both selectors (``gnn`
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Annotated
@@ -45,7 +44,7 @@ def main(
     """
     from tqdm import tqdm
 
-    from vbm.mapping.cli_common import check_writable, machine
+    from vbm.mapping.cli_common import check_writable, machine, write_json
     from vbm.policy.model import Stage1Policy
     from vbm.policy.plan import Policy
     from vbm.sim.config import SceneConfig
@@ -132,10 +131,7 @@ def main(
         "time_s": time.perf_counter() - t0,
         "machine": machine(),
     }
-    if json_out is not None:
-        json_out.parent.mkdir(parents=True, exist_ok=True)
-        json_out.write_text(json.dumps(out, indent=1))
-        typer.echo(f"wrote {json_out}")
+    write_json(json_out, out)
 
 
 if __name__ == "__main__":
