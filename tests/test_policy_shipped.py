@@ -80,3 +80,17 @@ def test_no_pose_is_proposed_whose_footprint_the_map_shows_blocked(world):
     gnn_off = Policy(stage1=stage1, selector="gnn", check_footprint=False)
     assert gnn_off.plan(blind, robot).pose is not None  # without the check the GNN would have proposed one
     assert Policy(stage1=stage1, selector="gnn").plan(blind, robot).pose is None
+
+
+def test_footprint_benchmark_command_runs_and_writes_json(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from vbm.sim.bench_footprint import app
+
+    out = tmp_path / "fp.json"
+    res = CliRunner().invoke(app, ["--feasible", "2", "--infeasible", "1", "--quiet", "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    d = json.loads(out.read_text())
+    assert d["infeasible_scenes"] == 1 and len(d["rows"]) == 4 and "vbm check on" in res.output
