@@ -36,7 +36,9 @@ import numpy as np
 import typer
 
 from vbm.calib.charuco import CharucoError
+from vbm.calib.mcapsource import MIN_FRAMES
 from vbm.calib.posegraph import CalibrationError
+from vbm.calib.refine import DEFAULT_METHOD, METHODS, PRIOR_SIGMA, check_method, refine, screen_views
 from vbm.mapping.cli_common import check_writable, friendly, write_json
 from vbm.mapping.pipeline import MappingError
 
@@ -78,10 +80,6 @@ def parse_perturb(text: str) -> tuple[float, float]:
     return a, b
 
 
-METHODS = ("kiss", "open3d", "posegraph")
-MIN_VALID_FRACTION = 0.005  # a view with less valid depth than this is left out (named warning)
-
-
 def parse_prior_sigma(text: str) -> tuple[float, float]:
     try:
         a, b = (float(x) for x in text.split(","))
@@ -92,68 +90,6 @@ def parse_prior_sigma(text: str) -> tuple[float, float]:
     if a <= 0 or b <= 0:
         raise ValueError("--prior-sigma values must be > 0")
     return a, b
-
-
-def check_method(method: str) -> None:
-    if method not in METHODS:
-        raise ValueError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
-
-
-def screen_views(views, start: dict, msgs: list[str]) -> list:
-    """The views that can take part: with an initial pose and enough valid depth (a named warning in
-    ``msgs`` for each other one).
-
-    Raises:
-        CalibrationError: fewer than two are left (one camera cannot be calibrated against anything).
-    """
-    keep = []
-    for v in views:
-        if v.camera_id not in start:
-            msgs.append(f"no initial pose for camera {v.camera_id}; left out")
-            continue
-        frac = float((v.depth > 0).mean())
-        if frac < MIN_VALID_FRACTION:
-            msgs.append(
-                f"camera {v.camera_id}: only {int((v.depth > 0).sum())} valid depth pixels ({frac * 100:.2f} % < "
-                f"{MIN_VALID_FRACTION * 100:.1f} %); left out"
-            )
-            continue
-        keep.append(v)
-    if len(keep) < 2:
-        names = ", ".join(v.camera_id for v in keep) or "none"
-        raise CalibrationError(
-            "calibration needs at least two cameras with overlapping depth views and initial poses; got "
-            f"{len(keep)} ({names})"
-        )
-    return keep
-
-
-def refine(views, start: dict, method: str, rounds: int | None, prior_sigma: tuple[float, float] = (0.05, 3.0)):
-    """``views`` refined from ``start`` by ``method`` (see the module doc) -> RefineResult.
-
-    ``rounds``: ICP rounds (open3d, kiss) or the pose graph's coarse-start rounds (posegraph).
-
-    Raises:
-        CalibrationError: fewer than two usable cameras, no overlapping pair, or fewer than two refined.
-    """
-    from vbm.calib.icp import ICPParams, refine_extrinsics
-    from vbm.calib.posegraph import PoseGraphParams, refine_posegraph
-
-    check_method(method)
-    if method == "posegraph":
-        p = PoseGraphParams(prior_sigma=prior_sigma)
-        if rounds is not None:
-            p = PoseGraphParams(prior_sigma=prior_sigma, init_rounds=rounds)
-        return refine_posegraph(views, start, params=p)
-    params = ICPParams(method=method) if rounds is None else ICPParams(method=method, rounds=rounds)
-    res = refine_extrinsics(views, start, params=params)
-    refined = [c for c, r in res.cameras.items() if r.converged and np.isfinite(r.residual_m)]
-    if len(refined) < 2:
-        raise CalibrationError(
-            f"{method} ICP refined {len(refined)} camera(s) ({', '.join(refined) or 'none'}): no trustworthy "
-            "calibration; " + ("; ".join(res.warnings) or "check the initial poses")
-        )
-    return res
 
 
 def camera_table(res, start: dict, truth: dict | None = None) -> list[str]:
@@ -282,7 +218,7 @@ def run_sim_calibration(
     mocap: Path | None,
     method: str,
     rounds: int | None = None,
-    prior_sigma: tuple[float, float] = (0.05, 3.0),
+    prior_sigma: tuple[float, float] = PRIOR_SIGMA["mocap"],
 ):
     """Initial poses + refinement on a simulated rig's views (a ``calib_source`` factory's result).
 
@@ -338,17 +274,18 @@ def calibrate(
         ),
     ] = None,
     method: Annotated[
-        str, typer.Option(help="open3d or kiss (ICP, one camera at a time) or posegraph (joint, with 1-sigma)")
-    ] = "open3d",
+        str, typer.Option(help="posegraph (joint, with 1-sigma) or open3d / kiss (ICP, one camera at a time)")
+    ] = DEFAULT_METHOD,
     compare: Annotated[
         bool, typer.Option(help="run open3d, kiss and posegraph on the same views and report each")
     ] = False,
     prior_sigma: Annotated[
-        str,
+        str | None,
         typer.Option(
-            help="posegraph: how good the initial poses are, metres,degrees (RMS error; mocap 0.05,3, tape 0.01,1)"
+            help="how good the initial poses are, metres,degrees (RMS error per axis; tape 0.01,1). "
+            "Default: 0.05,3 from --calib-init / mocap, 0.005,0.1 from the board"
         ),
-    ] = "0.05,3",
+    ] = None,
     frames: Annotated[int, typer.Option(min=1, help="frames averaged per view")] = 50,
     rounds: Annotated[int | None, typer.Option(min=1, help="ICP rounds over all cameras")] = None,
     out: Annotated[Path | None, typer.Option(help="write the calib file here")] = None,
@@ -358,6 +295,9 @@ def calibrate(
     episode: Annotated[
         int | None, typer.Option(help="--source mcap: the episode whose frames to use (default: the first)")
     ] = None,
+    min_frames: Annotated[
+        int, typer.Option(min=1, help="--source mcap: raw frames a camera's view needs (else it is left out)")
+    ] = MIN_FRAMES,
     config: Annotated[Path | None, typer.Option(help="--source cameras: YAML with a zenoh section")] = None,
     endpoint: Annotated[str | None, typer.Option(help="--source cameras: listen here (cameras connect)")] = None,
     timeout: Annotated[
@@ -374,9 +314,11 @@ def calibrate(
     logging.basicConfig(level=logging.ERROR)
     check_writable(out, "--out")  # before any capture or ICP
     check_method(method)
-    psig = parse_prior_sigma(prior_sigma)
+    psig = parse_prior_sigma(prior_sigma) if prior_sigma is not None else PRIOR_SIGMA.get(init, PRIOR_SIGMA["mocap"])
     if source == "mcap":
-        _calibrate_recording(mcap_file, init, mocap, method, frames, rounds, out, json_out, plot, episode, psig)
+        _calibrate_recording(
+            mcap_file, init, mocap, method, frames, rounds, out, json_out, plot, episode, psig, min_frames
+        )
         return
     if source == "cameras":
         if init != "mocap":
@@ -386,7 +328,7 @@ def calibrate(
     pert = parse_perturb(perturb)
     simulate = calib_source(source)
     t_start = time.perf_counter()
-    methods = ["open3d", "kiss", "posegraph"] if compare else [method]
+    methods = list(METHODS) if compare else [method]
     sim = simulate(seed, frames)
     reports = {}
     results = {}
@@ -477,7 +419,18 @@ def calibrate(
 
 
 def _calibrate_recording(
-    path, init, mocap, method, frames, rounds, out, json_out, plot, episode=None, prior_sigma=(0.05, 3.0)
+    path,
+    init,
+    mocap,
+    method,
+    frames,
+    rounds,
+    out,
+    json_out,
+    plot,
+    episode=None,
+    prior_sigma=PRIOR_SIGMA["mocap"],
+    min_frames=MIN_FRAMES,
 ) -> None:
     """``--source mcap FILE``: the recorded frames, the recorded (or mocap) poses as the start, ICP."""
     from vbm.calib.calibfile import load_calib
@@ -489,15 +442,21 @@ def _calibrate_recording(
     if init == "charuco":
         raise ValueError("--init charuco needs board images, which a recording does not hold; use --init mocap")
     t0 = time.perf_counter()
-    views, rec_poses, msgs = views_from_recording(path, frames, episode)
+    given = None
+    if mocap is not None:
+        given = {c: k.T_world_camera for c, k in load_calib(mocap, need_intrinsics=False).items()}
+    missing: list[str] = []
+    views, rec_poses, msgs = views_from_recording(
+        path, frames, episode, list(given or ()), min_frames=min_frames, missing=missing
+    )
+    if len(views) < 2:
+        raise CalibrationError(
+            f"{path}: {len(views)} camera(s) with a trustworthy view, calibration needs two: " + "; ".join(msgs)
+        )
     views, more = usable_views(views)
     msgs += more
-    ids = [v.camera_id for v in views]
-    if mocap is not None:
-        start = {c: k.T_world_camera for c, k in load_calib(mocap, known_ids=ids, need_intrinsics=False).items()}
-    else:
-        start = rec_poses
-    summary = {"source": "mcap", "recording": str(path)}
+    start = rec_poses if given is None else {c: T for c, T in given.items() if c not in missing}
+    summary = {"source": "mcap", "recording": str(path), "missing_cameras": missing}
     times = {"read_average": time.perf_counter() - t0}
     _refine_and_write(
         views, start, msgs, method, rounds, out, json_out, plot, summary, times, Path(path).name, None, prior_sigma
@@ -516,7 +475,7 @@ def _calibrate_cameras(
     endpoint,
     timeout,
     truth_file,
-    prior_sigma=(0.05, 3.0),
+    prior_sigma=PRIOR_SIGMA["mocap"],
 ) -> None:
     """``--source cameras``: averaged views of the cameras on the network, the initial poses of
     ``--calib-init``, ICP; errors against ``--truth`` when given (the simulated rig writes it)."""
@@ -562,7 +521,19 @@ def _calibrate_cameras(
 
 
 def _refine_and_write(
-    views, start, msgs, method, rounds, out, json_out, plot, summary, times, title, truth=None, prior_sigma=(0.05, 3.0)
+    views,
+    start,
+    msgs,
+    method,
+    rounds,
+    out,
+    json_out,
+    plot,
+    summary,
+    times,
+    title,
+    truth=None,
+    prior_sigma=PRIOR_SIGMA["mocap"],
 ):
     """Refine ``views`` from ``start``; print a table per camera, write the calib file, JSON and plot."""
     from vbm.calib.calibfile import save_calib
@@ -571,11 +542,15 @@ def _refine_and_write(
     check_method(method)
     if not any(v.camera_id in start for v in views):
         raise ValueError(f"{title}: no camera with a view has an initial pose (record T_world_camera or --calib-init)")
-    views = screen_views(views, start, msgs)
+    try:  # the reasons cameras were left out come before any refusal
+        views = screen_views(views, start, msgs)
+    finally:
+        for w in msgs:
+            typer.echo(f"warning: {w}", err=True)
     t0 = time.perf_counter()
     res = refine(views, start, method, rounds, prior_sigma)
     msgs += res.warnings
-    for w in msgs:
+    for w in res.warnings:
         typer.echo(f"warning: {w}", err=True)
     resid = {c: r.residual_m for c, r in res.cameras.items()}
     for line in camera_table(res, start, truth):

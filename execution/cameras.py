@@ -88,6 +88,7 @@ class CamerasSource:
                 "K": v.intrinsics.K,
                 "T_world_camera": np.asarray(extr[v.camera_id], dtype=np.float64),
                 "stamp_ns": int(v.stamp * 1e9),
+                "n_frames": int(v.n_frames),
             }
             for v in views
             if v.camera_id in res.info.get("cameras_used", [])

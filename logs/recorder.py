@@ -235,7 +235,7 @@ class McapRecorder:
 
     def camera_frame(self, frame: dict, t_ns: int) -> None:
         """One RGB-D frame: ``{"camera", "rgb" (H,W,3 uint8), "depth" (H,W float32 m), "K" (3x3),
-        "T_world_camera" (4x4)}``."""
+        "T_world_camera" (4x4)}``, optionally ``"n_frames"``: the raw frames an averaged view holds."""
         from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 
         name = frame["camera"]
@@ -254,11 +254,16 @@ class McapRecorder:
         P[:, :3] = K
         cal.P.extend(P.reshape(-1).tolist())
         self.proto(f"/cams/{name}/calibration", cal, stamp)
+        extra = {}
         if "T_world_camera" in frame:
             T = np.asarray(frame["T_world_camera"], dtype=np.float64)
             self.static_transform(self.world_frame, cam, T, stamp)
             # exact copy for replay (the quaternion of /tf does not round-trip bit for bit)
-            self.json(f"/vbm/cams/{name}", {"stamp_ns": stamp, "T_world_camera": T.tolist()}, stamp)
+            extra["T_world_camera"] = T.tolist()
+        if "n_frames" in frame:  # the frame is the average of this many raw frames
+            extra["n_frames"] = int(frame["n_frames"])
+        if extra:
+            self.json(f"/vbm/cams/{name}", {"stamp_ns": stamp, **extra}, stamp)
 
     # ------------------------------------------------------------------------------ loop events
     def episode_start(self, episode: int, seed: int | None, scene) -> None:

@@ -176,7 +176,16 @@ def _take(rec: Recording, topic: str, data: bytes) -> None:
         _take_camera(rec, topic, data)
     elif topic.startswith("/vbm/cams/"):
         d = json.loads(data)
-        _camera(rec, topic.split("/")[3])["T_world_camera"] = np.asarray(d["T_world_camera"], dtype=np.float64)
+        f = _camera(rec, topic.split("/")[3])
+        if "T_world_camera" in d:
+            T = np.asarray(d["T_world_camera"], dtype=np.float64)
+            if T.shape != (4, 4):
+                raise ValueError(f"T_world_camera must be 4 x 4, got shape {T.shape}")
+            f["T_world_camera"] = T
+        if "n_frames" in d:
+            if not isinstance(d["n_frames"], int) or d["n_frames"] < 1:
+                raise ValueError(f"n_frames must be a positive integer, got {d['n_frames']!r}")
+            f["n_frames"] = d["n_frames"]
     elif topic == "/vbm/episode":
         rec.episode = int(json.loads(data)["episode"])
         rec.started.add(rec.episode)

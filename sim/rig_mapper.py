@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from vbm.calib.refine import DEFAULT_METHOD, PRIOR_SIGMA, refine
 from vbm.mapping.average import AveragedView, AverageParams, average_source
 from vbm.mapping.orthomap import OrthoMap
 from vbm.mapping.pipeline import build_map
@@ -87,7 +88,8 @@ class SimRigMapper:
     capture) and the extrinsics are reused.
 
     Args:
-        extrinsics: ``refined`` (mocap + ICP), ``charuco`` (ChArUco + ICP), ``mocap`` or ``truth``.
+        extrinsics: ``refined`` (mocap + refinement), ``charuco`` (ChArUco + refinement), ``mocap`` or ``truth``.
+        method: the refinement (:mod:`vbm.calib.refine`; default the joint pose graph).
     """
 
     def __init__(
@@ -98,6 +100,7 @@ class SimRigMapper:
         rig_cfg=None,
         seed: int = 0,
         perturb: tuple[float, float] = (0.05, 3.0),
+        method: str = DEFAULT_METHOD,
     ):
         if extrinsics not in ("refined", "charuco", "mocap", "truth"):
             raise ValueError(f"extrinsics must be refined, charuco, mocap or truth, got {extrinsics!r}")
@@ -107,6 +110,7 @@ class SimRigMapper:
         self.rig_cfg = rig_cfg
         self.seed = seed
         self.perturb = perturb
+        self.method = method
         self.world = SimWorld()
         self.scene = None
         self.extrinsics: dict[str, np.ndarray] | None = None
@@ -119,8 +123,6 @@ class SimRigMapper:
         self.scene = scene
 
     def _calibrate(self, sim) -> dict[str, np.ndarray]:
-        from vbm.calib.icp import refine_extrinsics
-
         if self.mode == "truth":
             return sim.rig.true_poses
         if self.mode == "charuco":
@@ -132,7 +134,8 @@ class SimRigMapper:
             init = sim.rig.mocap_poses(*self.perturb, seed=self.seed)
         if self.mode == "mocap":
             return init
-        res = refine_extrinsics(sim.views, init, self.ws)
+        prior = PRIOR_SIGMA["charuco" if self.mode == "charuco" else "mocap"]
+        res = refine(sim.views, init, self.method, prior_sigma=prior, ws=self.ws)
         self.warnings += res.warnings
         return res.extrinsics
 
@@ -163,6 +166,7 @@ class SimRigMapper:
                 "K": v.intrinsics.K,
                 "T_world_camera": self.extrinsics[v.camera_id],
                 "stamp_ns": int(v.stamp * 1e9),
+                "n_frames": int(v.n_frames),
             }
             for v in views
             if v.camera_id in self.extrinsics

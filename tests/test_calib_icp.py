@@ -134,7 +134,7 @@ def test_calibrate_from_a_recording(tmp_path, small_sim):
     rec = McapRecorder(path, {"test": True})
     rec.episode_start(0, 5, None)
     for k, cam in enumerate(sim.rig.cameras):
-        for j, f in enumerate(cam.frames(2)):
+        for j, f in enumerate(cam.frames(5)):
             rec.camera_frame(
                 {
                     "camera": cam.id,
@@ -170,9 +170,9 @@ def test_recorded_views_come_from_one_episode(tmp_path, small_sim):
             frame = {"camera": cam.id, "rgb": f.rgb, "depth": f.depth * np.float32(scale), "K": cam.intrinsics.K}
             rec.camera_frame({**frame, "stamp_ns": 10 * ep + j}, 10 * ep + j)
     rec.close()
-    views, _, msgs = views_from_recording(path, 50)
+    views, _, msgs = views_from_recording(path, 50, min_frames=3)
     assert views[0].n_frames == 3 and any("using episode 0" in m for m in msgs)
-    far, _, _ = views_from_recording(path, 50, episode=1)
+    far, _, _ = views_from_recording(path, 50, episode=1, min_frames=3)
     ok = (views[0].depth > 0) & (far[0].depth > 0)
     assert far[0].n_frames == 3 and abs(float(np.median(far[0].depth[ok] / views[0].depth[ok])) - 2.0) < 0.01
     with pytest.raises(ValueError, match="no camera frames for episode 7"):

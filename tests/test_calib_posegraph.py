@@ -150,7 +150,7 @@ def test_one_camera_or_no_depth_is_refused(small_sim, start, tmp_path):
 
 
 def test_views_without_enough_depth_are_left_out_by_name(small_sim):
-    from vbm.calib.cli import screen_views
+    from vbm.calib.refine import screen_views
 
     v0, v1, v2 = small_sim.views[:3]
     sparse = np.zeros_like(v2.depth)
