@@ -37,6 +37,7 @@ import typer
 
 from vbm.calib.charuco import CharucoError
 from vbm.calib.mcapsource import MIN_FRAMES
+from vbm.calib.objects import CalibObjectError, load_objects
 from vbm.calib.posegraph import CalibrationError
 from vbm.calib.refine import DEFAULT_METHOD, METHODS, PRIOR_SIGMA, check_method, refine, screen_views
 from vbm.mapping.cli_common import check_writable, friendly, write_json
@@ -45,7 +46,8 @@ from vbm.mapping.pipeline import MappingError
 app = typer.Typer(add_completion=False, help=__doc__.split("\n\n")[0])
 
 # A rig that ``--source`` can name besides ``mcap`` is a ``calib_source`` of :mod:`vbm.policy.registry`:
-# called as ``factory(seed, frames)``, it returns the rig's averaged views (the simulator's ``SimViews``):
+# called as ``factory(seed, frames, calib_objects=, progress=)``, it returns the rig's averaged
+# views (the simulator's ``SimViews``):
 # ``views``, ``time_s`` and ``rig`` (``ids``, ``intrinsics``, ``cameras``, ``true_poses``,
 # ``mocap_poses(metres, degrees, seed=)``).
 
@@ -219,6 +221,7 @@ def run_sim_calibration(
     method: str,
     rounds: int | None = None,
     prior_sigma: tuple[float, float] = PRIOR_SIGMA["mocap"],
+    objects=None,
 ):
     """Initial poses + refinement on a simulated rig's views (a ``calib_source`` factory's result).
 
@@ -249,14 +252,14 @@ def run_sim_calibration(
         raise ValueError(f"--init must be 'mocap' or 'charuco', got {init!r}")
     times["init"] = time.perf_counter() - t0
     views = screen_views(views, init_poses, msgs)
-    res = refine(views, init_poses, method, rounds, prior_sigma)
+    res = refine(views, init_poses, method, rounds, prior_sigma, objects=objects, progress=True)
     res.warnings[:0] = msgs
     times["icp"] = res.time_s
     return init_poses, res, times
 
 
 @app.command()
-@functools.partial(friendly, extra_errors=(MappingError, CharucoError))
+@functools.partial(friendly, extra_errors=(MappingError, CharucoError, CalibObjectError))
 def calibrate(
     source: Annotated[
         str, typer.Option(help="sim (the simulated rig), cameras (live, over zenoh) or mcap (a recording)")
@@ -295,6 +298,13 @@ def calibrate(
     episode: Annotated[
         int | None, typer.Option(help="--source mcap: the episode whose frames to use (default: the first)")
     ] = None,
+    calib_objects: Annotated[
+        Path | None,
+        typer.Option(
+            help="YAML of boxes of known size and pose (vbm.calib.objects): they fix where the rig sits; "
+            "with --source sim they are also placed in the simulated room"
+        ),
+    ] = None,
     min_frames: Annotated[
         int, typer.Option(min=1, help="--source mcap: raw frames a camera's view needs (else it is left out)")
     ] = MIN_FRAMES,
@@ -314,26 +324,33 @@ def calibrate(
     logging.basicConfig(level=logging.ERROR)
     check_writable(out, "--out")  # before any capture or ICP
     check_method(method)
+    objects = load_objects(calib_objects) if calib_objects is not None else None
+    if objects and method != "posegraph" and not compare:
+        raise ValueError(f"--calib-objects needs --method posegraph (got {method})")
     psig = parse_prior_sigma(prior_sigma) if prior_sigma is not None else PRIOR_SIGMA.get(init, PRIOR_SIGMA["mocap"])
     if source == "mcap":
         _calibrate_recording(
-            mcap_file, init, mocap, method, frames, rounds, out, json_out, plot, episode, psig, min_frames
+            mcap_file, init, mocap, method, frames, rounds, out, json_out, plot, episode, psig, min_frames, objects
         )
         return
     if source == "cameras":
         if init != "mocap":
             raise ValueError("--source cameras starts from --calib-init; --init charuco needs the simulated rig")
-        _calibrate_cameras(mocap, method, frames, rounds, out, json_out, plot, config, endpoint, timeout, truth, psig)
+        _calibrate_cameras(
+            mocap, method, frames, rounds, out, json_out, plot, config, endpoint, timeout, truth, psig, objects
+        )
         return
     pert = parse_perturb(perturb)
     simulate = calib_source(source)
     t_start = time.perf_counter()
     methods = list(METHODS) if compare else [method]
-    sim = simulate(seed, frames)
+    sim = simulate(seed, frames, calib_objects=objects, progress=True)
     reports = {}
     results = {}
     for m in methods:
-        init_poses, res, times = run_sim_calibration(sim, seed, pert, init, mocap, m, rounds, psig)
+        init_poses, res, times = run_sim_calibration(
+            sim, seed, pert, init, mocap, m, rounds, psig, objects if m == "posegraph" else None
+        )
         truth = sim.rig.true_poses
         resid = {c: r.residual_m for c, r in res.cameras.items()}
         rep = {
@@ -431,6 +448,7 @@ def _calibrate_recording(
     episode=None,
     prior_sigma=PRIOR_SIGMA["mocap"],
     min_frames=MIN_FRAMES,
+    objects=None,
 ) -> None:
     """``--source mcap FILE``: the recorded frames, the recorded (or mocap) poses as the start, ICP."""
     from vbm.calib.calibfile import load_calib
@@ -459,7 +477,20 @@ def _calibrate_recording(
     summary = {"source": "mcap", "recording": str(path), "missing_cameras": missing}
     times = {"read_average": time.perf_counter() - t0}
     _refine_and_write(
-        views, start, msgs, method, rounds, out, json_out, plot, summary, times, Path(path).name, None, prior_sigma
+        views,
+        start,
+        msgs,
+        method,
+        rounds,
+        out,
+        json_out,
+        plot,
+        summary,
+        times,
+        Path(path).name,
+        None,
+        prior_sigma,
+        objects=objects,
     )
 
 
@@ -476,6 +507,7 @@ def _calibrate_cameras(
     timeout,
     truth_file,
     prior_sigma=PRIOR_SIGMA["mocap"],
+    objects=None,
 ) -> None:
     """``--source cameras``: averaged views of the cameras on the network, the initial poses of
     ``--calib-init``, ICP; errors against ``--truth`` when given (the simulated rig writes it)."""
@@ -517,6 +549,7 @@ def _calibrate_cameras(
         "cameras",
         truth,
         prior_sigma,
+        objects=objects,
     )
 
 
@@ -534,6 +567,7 @@ def _refine_and_write(
     title,
     truth=None,
     prior_sigma=PRIOR_SIGMA["mocap"],
+    objects=None,
 ):
     """Refine ``views`` from ``start``; print a table per camera, write the calib file, JSON and plot."""
     from vbm.calib.calibfile import save_calib
@@ -548,7 +582,7 @@ def _refine_and_write(
         for w in msgs:
             typer.echo(f"warning: {w}", err=True)
     t0 = time.perf_counter()
-    res = refine(views, start, method, rounds, prior_sigma)
+    res = refine(views, start, method, rounds, prior_sigma, objects=objects, progress=True)
     msgs += res.warnings
     for w in res.warnings:
         typer.echo(f"warning: {w}", err=True)

@@ -115,6 +115,12 @@ class PoseGraphParams:
     degenerate_length: float = 1.0  # m per rad: rotations and translations on one scale for that test
     min_pair_points: int = 300  # correspondences a pair needs to become an edge
     min_pair_fitness: float = 0.2  # fraction of the source's points with a correspondence
+    min_object_points: int = 200  # correspondences on the calibration objects a camera needs for an object edge
+    # how well the objects' poses are known (m, deg; RMS per axis): one error shared by every camera
+    object_sigma: tuple[float, float] = (0.005, 0.1)
+    # each camera's own error in registering onto the objects beyond what its points say (the boxes' real
+    # shape, depth bias at their edges; m, deg per axis), added to the object edge's covariance
+    object_edge_floor: tuple[float, float] = (0.003, 0.15)
     max_pair_step: tuple[float, float] = (0.25, 8.0)  # pair correction beyond this from the start: dropped
     line_process_chi2: float = 50.0  # robust kernel scale (Mahalanobis^2 of an edge; larger ones are cut)
     edge_prune_threshold: float = 0.25
@@ -124,6 +130,10 @@ class PoseGraphParams:
     unconstrained: float = 0.5
 
 
+MEASURED = ("pair", "object")  # edges from registrations: weighted by info_corr, pruned by the line process
+MODEL = "__objects__"  # the calibration objects' points among the clouds of _Pairs
+
+
 @dataclass
 class Edge:
     source: int  # node index (0: world)
@@ -131,7 +141,7 @@ class Edge:
     X: np.ndarray  # T_target^-1 T_source measured
     info: np.ndarray  # 6 x 6, open3d's order [rx, ry, rz, tx, ty, tz], source frame
     uncertain: bool
-    kind: str  # pair | prior | floor
+    kind: str  # pair | object (measured: camera to the known calibration objects) | prior | floor
     confidence: float = 1.0
     rmse: float = float("nan")  # pair: inlier point-to-plane RMS, m
     n: int = 0  # pair: correspondences
@@ -216,7 +226,7 @@ def pose_covariance(edges: list[Edge], poses: list[np.ndarray], pair_noise: floa
                 Jn[:, k] = (rp - rm) / (2 * h)
             J[node] = Jn
         W = e.confidence * e.info
-        f = pair_noise * e.confidence if e.kind == "pair" else 1.0
+        f = pair_noise * e.confidence if e.kind in MEASURED else 1.0
         for a, Ja in J.items():
             for b, Jb in J.items():
                 term = Ja.T @ W @ Jb
@@ -225,7 +235,7 @@ def pose_covariance(edges: list[Edge], poses: list[np.ndarray], pair_noise: floa
     # a direction no edge reaches at all: tiny regularisation, so it reads as (very) unconstrained
     reg = np.eye(6 * n) * 1e-9 * max(float(np.trace(H)) / (6 * n), 1.0)
     Hi = np.linalg.inv(H + reg)
-    if pair_noise == 1.0 and all(e.confidence in (0.0, 1.0) for e in edges if e.kind == "pair"):
+    if pair_noise == 1.0 and all(e.confidence in (0.0, 1.0) for e in edges if e.kind in MEASURED):
         return Hi
     C = Hi @ (M + reg) @ Hi
     return 0.5 * (C + C.T)
@@ -260,6 +270,14 @@ class _Pairs:
             pc.normals = o3d.utility.Vector3dVector(self.nrm[c])
             self.pc[c] = pc
         self.tree = {c: cKDTree(P) for c, P in self.pts.items()}
+
+    def add_model(self, P: np.ndarray, N: np.ndarray) -> None:
+        """The calibration objects' (N, 3) points and outward normals (world frame) as the cloud ``MODEL``."""
+        from scipy.spatial import cKDTree
+
+        pc = self.o3d.geometry.PointCloud(self.o3d.utility.Vector3dVector(P))
+        pc.normals = self.o3d.utility.Vector3dVector(N)
+        self.pts[MODEL], self.nrm[MODEL], self.pc[MODEL], self.tree[MODEL] = P, N, pc, cKDTree(P)
 
     def _compatible(self, s: str, t: str, X: np.ndarray, radius: float) -> np.ndarray:
         """Source points whose nearest target point (within ``radius``, at X) has a normal that agrees."""
@@ -471,7 +489,7 @@ def quality_of(
     worst = float(np.sqrt(max(w[-1], 0.0)))
     wr, Vr = np.linalg.eigh(C_rel[3:, 3:])
     worst_rel = float(np.sqrt(max(wr[-1], 0.0)))
-    advice = "add a calibration object or use the board"
+    advice = "add a calibration object (--calib-objects) or use the board"
     if worst_rel > p.unconstrained * prior_sigma_axis[0]:
         warns.append(
             f"{cid}: translation along {_direction_name(Vr[:, -1])} unconstrained by this scene (1-sigma "
@@ -508,12 +526,18 @@ class Graph:
     info_corr: float  # the pairs' information was divided by this to weight the graph
     prior_sigma_axis: tuple[float, float]  # m, deg
     cov_corr: float | None = None  # ... and their noise is this much larger than one point each: the covariance
+    objects: np.ndarray | None = None  # the calibration objects' node (T_world_objects), after the cameras
+
+    def all_poses(self) -> list[np.ndarray]:
+        """Node poses in graph order: the world, the cameras, the objects' node (if any)."""
+        return [np.eye(4)] + [self.poses[c] for c in self.ids] + ([] if self.objects is None else [self.objects])
 
 
 def graph_covariance(g: Graph) -> np.ndarray:
     """The joint (6 n, 6 n) covariance of all cameras (order ``g.ids``)."""
     noise = 1.0 if g.cov_corr is None else g.cov_corr / g.info_corr
-    return pose_covariance(g.edges, [np.eye(4)] + [g.poses[c] for c in g.ids], noise)
+    n = 6 * len(g.ids)
+    return pose_covariance(g.edges, g.all_poses(), noise)[:n, :n]
 
 
 def graph_covariances(g: Graph) -> dict[str, np.ndarray]:
@@ -553,18 +577,22 @@ def reweight(g: Graph, info_corr: float, params: PoseGraphParams | None = None) 
     fitting the correlation factor on training data without registering the pairs again)."""
     p = replace(params or PoseGraphParams(), info_corr=info_corr)
     f = g.info_corr / info_corr
-    edges = [replace(e, info=e.info * f, confidence=1.0) if e.kind == "pair" else e for e in g.edges]
-    out, edges = _optimise(edges, [np.eye(4)] + [g.poses[c] for c in g.ids], p)
+    edges = [replace(e, info=e.info * f, confidence=1.0) if e.kind in MEASURED else e for e in g.edges]
+    out, edges = _optimise(edges, g.all_poses(), p)
     for e in edges:
-        if e.kind == "pair" and e.confidence <= p.edge_prune_threshold:
+        if e.kind in MEASURED and e.confidence <= p.edge_prune_threshold:
             e.confidence = 0.0
     poses = {c: out[k + 1] for k, c in enumerate(g.ids)}
-    return Graph(g.ids, edges, poses, info_corr, g.prior_sigma_axis, g.cov_corr)
+    objects = None if g.objects is None else out[len(g.ids) + 1]
+    return Graph(g.ids, edges, poses, info_corr, g.prior_sigma_axis, g.cov_corr, objects)
 
 
-def _pair_edges(pairs, use, poses, node, schedule, p) -> list[Edge]:
+def _pair_edges(pairs, use, poses, node, schedule, p, desc: str | None = None) -> list[Edge]:
+    """Registered pairs as edges; ``desc``: show a progress bar (stderr) with this label."""
+    from tqdm import tqdm
+
     edges = []
-    for a, b in sorted(use):
+    for a, b in tqdm(sorted(use), desc=desc, unit="pair", disable=desc is None, leave=False):
         X0 = _inv(poses[b]) @ poses[a]
         X = pairs.register(a, b, X0, schedule)
         JtJ, rmse, n, fit = pairs.information(a, b, X, poses[b][:3, :3])
@@ -578,8 +606,34 @@ def _pair_edges(pairs, use, poses, node, schedule, p) -> list[Edge]:
     return edges
 
 
+def _object_edges(pairs, ids, poses, T_obj, node, obj_node, schedule, p) -> list[Edge]:
+    """Camera-to-objects edges from registering each camera's cloud onto the calibration objects' model (in
+    the objects' frame, which sits at ``T_obj`` in the world)."""
+    edges = []
+    for c in ids:
+        X0 = _inv(T_obj) @ poses[c]
+        X = pairs.register(c, MODEL, X0, schedule)
+        JtJ, rmse, n, _ = pairs.information(c, MODEL, X, T_obj[:3, :3])
+        if not np.isfinite(X).all() or n < p.min_object_points:
+            continue
+        X, info = _degeneracy(X0, X, JtJ, rmse, p)
+        step = _inv(X0) @ X
+        if np.linalg.norm(step[:3, 3]) > p.max_pair_step[0] or _rot_deg(step) > p.max_pair_step[1]:
+            continue
+        # covariance info^-1 + S with S the floor, written so that directions without information stay so
+        S = np.diag([math.radians(p.object_edge_floor[1]) ** 2] * 3 + [p.object_edge_floor[0] ** 2] * 3)
+        info = info @ np.linalg.inv(np.eye(6) + S @ info)
+        edges.append(Edge(node[c], obj_node, X, 0.5 * (info + info.T), True, "object", rmse=rmse, n=n))
+    return edges
+
+
 def refine_posegraph(
-    views, init: dict[str, np.ndarray], ws=None, params: PoseGraphParams | None = None
+    views,
+    init: dict[str, np.ndarray],
+    ws=None,
+    params: PoseGraphParams | None = None,
+    objects: tuple[np.ndarray, np.ndarray] | None = None,
+    progress: bool = False,
 ) -> RefineResult:
     """Refine every camera's T_world_camera jointly (see module doc) and estimate its uncertainty.
 
@@ -588,6 +642,11 @@ def refine_posegraph(
         [roll, pitch, yaw rad, x, y, z m] about/along the world axes), ``sigma_t_m``, ``sigma_r_deg`` and
         ``quality``; ``RefineResult.quality`` holds the rig's summary, ``RefineResult.graph`` the
         :class:`Graph`.
+    Args:
+        objects: the calibration objects' model, (N, 3) points and outward normals in the world frame
+            (:func:`vbm.calib.objects.model_points`): every camera that sees enough of it gets a measured
+            camera-to-world edge, which fixes where the rig sits (otherwise only the start poses say).
+        progress: a progress bar per pass of pairwise registration (stderr).
     Raises:
         CalibrationError: fewer than two cameras with enough points, or no two views that overlap.
     """
@@ -621,6 +680,14 @@ def refine_posegraph(
     prior_info = np.diag([1 / sig_r**2] * 3 + [1 / sig_t**2] * 3)
     node = {c: k + 1 for k, c in enumerate(ids)}
     pairs = _Pairs({c: clouds[c] for c in ids}, p)
+    # the calibration objects: one node (where they really are), tied to the world by how well their poses
+    # are known; every camera that sees them gets an edge to that node
+    T_obj, obj_node = None, len(ids) + 1
+    if objects is not None:
+        pairs.add_model(*objects)
+        T_obj = np.eye(4)
+        s_t, s_r = p.object_sigma[0], math.radians(p.object_sigma[1])
+        obj_info = np.diag([1 / s_r**2] * 3 + [1 / s_t**2] * 3)
     # the start: every camera levelled on its own floor points (height, roll, pitch), then a few rounds of
     # one-camera-against-the-rest ICP (robust to the start's rotation errors, which move far points by
     # decimetres); its translations along the floor are not trusted: the priors stay at ``init``
@@ -657,8 +724,13 @@ def refine_posegraph(
             use |= {
                 pr for pr in pair_list if pairs.structure_overlap(*pr, poses[pr[0]], poses[pr[1]]) >= p.min_structure
             }
-        edges = _pair_edges(pairs, use, poses, node, p.pair_corr if it == 0 else p.refine_corr, p)
+        schedule = p.pair_corr if it == 0 else p.refine_corr
+        desc = f"pose graph pass {it + 1}/{p.outer}: pairwise ICP" if progress else None
+        edges = _pair_edges(pairs, use, poses, node, schedule, p, desc)
         n_pairs = len(edges)
+        if objects is not None:
+            edges += _object_edges(pairs, ids, poses, T_obj, node, obj_node, schedule, p)
+            edges.append(Edge(obj_node, 0, np.eye(4), obj_info.copy(), False, "objects-prior"))
         for c in ids:
             edges.append(Edge(node[c], 0, init[c].copy(), prior_info.copy(), False, "prior"))
             if p.use_floor:
@@ -675,21 +747,25 @@ def refine_posegraph(
                 "calibration; check the initial poses and that the cameras see the same floor and objects"
             )
         before = dict(poses)
-        out, edges = _optimise(edges, [np.eye(4)] + [poses[c] for c in ids], p)
+        extra = [] if T_obj is None else [T_obj]
+        out, edges = _optimise(edges, [np.eye(4)] + [poses[c] for c in ids] + extra, p)
         poses = {c: out[node[c]] for c in ids}
+        if T_obj is not None:
+            T_obj = out[obj_node]
         history.append(
             {
                 "outer": it + 1,
                 "pairs_registered": len(use),
                 "pair_edges": n_pairs,
+                "object_edges": sum(e.kind == "object" for e in edges),
                 "pruned": sum(e.kind == "pair" and e.confidence <= p.edge_prune_threshold for e in edges),
                 "max_step_m": float(max(np.linalg.norm(poses[c][:3, 3] - before[c][:3, 3]) for c in ids)),
             }
         )
     for e in edges:
-        if e.kind == "pair" and e.confidence <= p.edge_prune_threshold:
+        if e.kind in MEASURED and e.confidence <= p.edge_prune_threshold:
             e.confidence = 0.0
-    graph = Graph(ids, edges, poses, p.info_corr, (sig_t, math.degrees(sig_r)), p.cov_corr)
+    graph = Graph(ids, edges, poses, p.info_corr, (sig_t, math.degrees(sig_r)), p.cov_corr, T_obj)
     C_all = graph_covariance(graph)
     covs = {c: C_all[6 * k : 6 * k + 6, 6 * k : 6 * k + 6] for k, c in enumerate(ids)}
     rel = relative_covariances(graph, C_all)
@@ -707,6 +783,9 @@ def refine_posegraph(
         rms = float(np.sqrt(np.average([e.rmse**2 for e in mine], weights=n_corr))) if mine else float("nan")
         q["inlier_rmse_mm"] = round(rms * 1000, 2) if mine else None
         q["pairs"] = len(mine)
+        if objects is not None:
+            obj = [e for e in edges if e.kind == "object" and e.source == node[c] and e.confidence > 0]
+            q["object_points"] = int(sum(e.n for e in obj))
         q["correspondences"] = int(sum(n_corr))
         tgt = np.concatenate([_transform(poses[o], clouds[o]) for o in ids if o != c])
         r = results[c]
@@ -725,6 +804,11 @@ def refine_posegraph(
     quality["sigma_translation_max_cm"] = max(q["sigma_translation_max_cm"] for q in quality["cameras"].values())
     quality["pair_edges"] = sum(e.kind == "pair" and e.confidence > 0 for e in edges)
     quality["pairs_tried"] = len(pair_list)
+    if objects is not None:
+        quality["object_edges"] = sum(e.kind == "object" and e.confidence > 0 for e in edges)
+        if quality["object_edges"] == 0:
+            warnings.append("no camera sees enough of the calibration objects (--calib-objects): check their poses")
+            log.warning(warnings[-1])
     quality["constrained"] = all(q["constrained"] for q in quality["cameras"].values())
     res = RefineResult(results, time.perf_counter() - t0, "posegraph", p.outer, history, warnings)
     res.quality = quality

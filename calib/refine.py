@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from vbm.calib.icp import ICPParams, RefineResult, refine_extrinsics
+from vbm.calib.objects import CalibBox, model_points
 from vbm.calib.posegraph import CalibrationError, PoseGraphParams, refine_posegraph
 from vbm.mapping.workspace import Workspace
 
@@ -99,22 +100,29 @@ def refine(
     rounds: int | None = None,
     prior_sigma: tuple[float, float] = PRIOR_SIGMA["mocap"],
     ws: Workspace | None = None,
+    objects: list[CalibBox] | None = None,
+    progress: bool = False,
 ) -> RefineResult:
     """``views`` (AveragedView list) refined from ``start`` ({camera: 4 x 4 T_world_camera, m}) by ``method``
     -> RefineResult.
 
     ``rounds``: ICP rounds (open3d, kiss) or the pose graph's coarse-start rounds (posegraph).
+    ``objects``: known calibration objects (:mod:`vbm.calib.objects`; posegraph only). ``progress``: bars
+    on stderr (posegraph).
 
     Raises:
         CalibrationError: fewer than two usable cameras, no overlapping pair, fewer than two refined, or a
             camera moved implausibly far (:func:`check_moves`).
     """
     check_method(method)
+    if objects and method != "posegraph":
+        raise ValueError(f"--calib-objects needs --method posegraph (got {method})")
     if method == "posegraph":
         p = PoseGraphParams(prior_sigma=prior_sigma)
         if rounds is not None:
             p = PoseGraphParams(prior_sigma=prior_sigma, init_rounds=rounds)
-        res = refine_posegraph(views, start, ws, params=p)
+        model = model_points(objects) if objects else None
+        res = refine_posegraph(views, start, ws, params=p, objects=model, progress=progress)
     else:
         params = ICPParams(method=method) if rounds is None else ICPParams(method=method, rounds=rounds)
         res = refine_extrinsics(views, start, ws, params=params)

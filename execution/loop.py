@@ -92,7 +92,9 @@ class LiveLoop:
             raise RuntimeError("no map yet: the loop has not captured one")
         if "robot_pose" in req:
             why = check_basic(req["robot_pose"], inp.ortho.workspace) or check_on_map(
-                req["robot_pose"], inp.ortho, inp.robot_pose  # the robot's own cells (where it is now) cleared
+                req["robot_pose"],
+                inp.ortho,
+                inp.robot_pose,  # the robot's own cells (where it is now) cleared
             )
             if why:
                 raise ValueError(f"plan request: robot_pose: {why}")

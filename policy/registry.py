@@ -14,8 +14,8 @@ The groups and what their entries are called with:
 * ``vbm.planners``: ``factory(workspace) -> Planner`` (:mod:`vbm.policy.planner`)
 * ``vbm.worlds``: ``factory() -> World``: a driver that sets up a room before each decision (the
   simulator's episodes); see :mod:`vbm.execution.world`
-* ``vbm.calib_sources``: ``factory(seed, frames) -> views`` of a rig to calibrate (``vbm-calibrate
-  --source NAME``; the contract is in :mod:`vbm.calib.cli`)
+* ``vbm.calib_sources``: ``factory(seed, frames, **options) -> views`` of a rig to calibrate (options:
+  ``calib_objects``, ``progress``; ``vbm-calibrate --source NAME``; the contract is in :mod:`vbm.calib.cli`)
 * ``vbm.live_views``: ``factory(cameras, n_frames, config=, endpoint=, timeout_s=, wait_s=, progress=)
   -> LiveViews`` (``views``, ``warnings``, ``time_s``): averaged views of cameras on the network
   (``vbm-calibrate --source cameras``; the core's: :func:`vbm.execution.cameras.live_views`)

@@ -3,12 +3,20 @@ on the same simulated views, and how often the pose graph's stated 2-sigma bound
 
     python -m vbm.sim.bench_calib --seeds 9000:9020 --frames 20 --json out/bench_calib.json
     python -m vbm.sim.bench_calib --seeds 0:5 --frames 20 --fit       # fit info_corr on training seeds
+    python -m vbm.sim.bench_calib --calib-objects --no-baseline       # the room with 4 known boxes in it
+    python -m vbm.sim.bench_calib --init charuco --no-baseline        # from the board's start
 
 Every seed: a scene, the 8-camera rig, ``--frames`` frames averaged per view, mocap start poses (the true
 poses moved by ``--perturb``: 5 cm in a random direction, 3 deg about a random axis, per camera). Both
 methods run on the same views from the same start. Per seed the table shows the start error, each method's
 final translation error (max / mean over the cameras), the pose graph's largest stated 1-sigma, its
 coverage and the times.
+
+``--calib-objects`` places the simulator's four calibration boxes (``vbm.sim.rig_mapper.SIM_CALIB_OBJECTS``)
+in every room and anchors the graph on them (``vbm-calibrate --calib-objects``). ``--map`` (default) also
+builds the static-scene map (robot disc excluded) from the refined extrinsics and compares it with the
+analytic truth. The last line checks the goals: every camera within 1 cm / 0.3 deg, within 2 cm, within
+0.5 cm / 0.15 deg; cameras the refinement made worse than their start; map IoU and height RMSE.
 
 Coverage: per camera and per axis, the true error (translation x, y, z in the world frame; rotation about
 the world x, y, z axes) lies within twice the stated 1-sigma. ``xy`` is the coverage of the two translation
@@ -35,6 +43,7 @@ import typer
 app = typer.Typer(add_completion=False)
 
 CHI2_3_95 = 7.815
+MAP_FRAMES = 50  # frames per view of the map check (as vbm-run averages)
 COVERAGE_KEYS = (
     "translation",
     "xy",
@@ -108,7 +117,19 @@ def main(
     seeds: Annotated[str, typer.Option(help="scene seeds: A:B (B excluded) or a comma list")] = "9000:9020",
     frames: Annotated[int, typer.Option(min=1, help="frames averaged per view")] = 20,
     perturb: Annotated[str, typer.Option(help="mocap error per camera: metres,degrees")] = "0.05,3",
-    prior_sigma: Annotated[str, typer.Option(help="the pose graph's start uncertainty: metres,degrees")] = "0.05,3",
+    prior_sigma: Annotated[
+        str | None,
+        typer.Option(help="the pose graph's start uncertainty: metres,degrees (default: that of --init)"),
+    ] = None,
+    init: Annotated[
+        str, typer.Option(help="start poses: mocap (the truth perturbed by --perturb) or charuco")
+    ] = "mocap",
+    calib_objects: Annotated[
+        bool, typer.Option(help="place the simulator's calibration boxes in the room and anchor the graph on them")
+    ] = False,
+    map_check: Annotated[
+        bool, typer.Option("--map/--no-map", help="also build the static-scene map from the refined extrinsics")
+    ] = True,
     info_corr: Annotated[float | None, typer.Option(help="weighting correlation factor (default: fitted)")] = None,
     cov_corr: Annotated[float | None, typer.Option(help="noise correlation factor (default: fitted)")] = None,
     baseline: Annotated[bool, typer.Option(help="also run one-camera-at-a-time ICP (open3d)")] = True,
@@ -121,17 +142,25 @@ def main(
     """
     from dataclasses import replace
 
+    from vbm.calib.charuco import charuco_init_sim
     from vbm.calib.cli import parse_perturb
     from vbm.calib.icp import ICPParams, refine_extrinsics
+    from vbm.calib.objects import model_points
     from vbm.calib.posegraph import PoseGraphParams, refine_posegraph
+    from vbm.calib.refine import PRIOR_SIGMA
     from vbm.mapping.cli_common import machine, write_json
-    from vbm.mapping.pipeline import usable_views
-    from vbm.sim.rig_mapper import simulate_views
+    from vbm.mapping.evaluate import compare_maps
+    from vbm.mapping.pipeline import build_map, usable_views
+    from vbm.sim.rig_mapper import SIM_CALIB_OBJECTS, robot_mask, simulate_views
     from vbm.sim.world import SimWorld
 
+    if init not in PRIOR_SIGMA:
+        raise typer.BadParameter(f"--init must be one of {', '.join(PRIOR_SIGMA)}, got {init!r}")
     seed_list = parse_seeds(seeds)
     pert = parse_perturb(perturb)
-    psig = parse_perturb(prior_sigma)
+    psig = parse_perturb(prior_sigma) if prior_sigma is not None else PRIOR_SIGMA[init]
+    objects = SIM_CALIB_OBJECTS if calib_objects else None
+    model = model_points(list(objects)) if objects else None
     params = PoseGraphParams(prior_sigma=psig)
     if info_corr is not None:
         params = replace(params, info_corr=info_corr)
@@ -147,21 +176,34 @@ def main(
     with SimWorld() as world:
         for seed in seed_list:
             t0 = time.perf_counter()
-            sim = simulate_views(seed, frames, world=world)
+            sim = simulate_views(seed, frames, world=world, calib_objects=objects)
             t_sim = time.perf_counter() - t0
             views, _ = usable_views(sim.views)
             truth = sim.rig.true_poses
-            init = sim.rig.mocap_poses(*pert, seed=seed)
-            row = {"seed": seed, "initial": _errors(init, truth), "time_s": {"simulate": t_sim}}
+            if init == "charuco":
+                start, _, _, _ = charuco_init_sim(sim, seed)
+            else:
+                start = sim.rig.mocap_poses(*pert, seed=seed)
+            row = {"seed": seed, "initial": _errors(start, truth), "time_s": {"simulate": t_sim}}
             if baseline:
                 t0 = time.perf_counter()
-                ro = refine_extrinsics(views, init, params=ICPParams(method="open3d"))
+                ro = refine_extrinsics(views, start, params=ICPParams(method="open3d"))
                 row["time_s"]["open3d"] = time.perf_counter() - t0
                 row["open3d"] = _errors(ro.extrinsics, truth)
             t0 = time.perf_counter()
-            rp = refine_posegraph(views, init, params=params)
+            rp = refine_posegraph(views, start, params=params, objects=model)
             row["time_s"]["posegraph"] = time.perf_counter() - t0
             row["posegraph"] = _errors(rp.extrinsics, truth)
+            row["posegraph_cameras"] = _per_camera(rp.extrinsics, start, truth)
+            if map_check:  # the room as the robot will work in it: calibration boxes taken away, 50 frames
+                t0 = time.perf_counter()
+                room = simulate_views(seed, MAP_FRAMES, world=world)
+                mr = build_map(usable_views(room.views)[0], rp.extrinsics, room.truth.workspace)
+                static = compare_maps(
+                    mr.ortho, room.truth, region=~robot_mask(room.truth.workspace, room.scene.robot, 0.9)
+                )
+                row["time_s"]["map"] = time.perf_counter() - t0
+                row["map_static"] = {k: static[k] for k in ("occupancy_iou", "height_rmse_m")}
             row["coverage"] = coverage_stats(rp.graph, truth)
             row["sigma_translation_max_cm"] = rp.quality["sigma_translation_max_cm"]
             row["pair_edges"] = rp.quality["pair_edges"]
@@ -193,8 +235,23 @@ def main(
         f" {summary['coverage']['3d']:.3f}; relative to the rig: translation"
         f" {summary['coverage']['relative_translation']:.3f}, rotation {summary['coverage']['relative_rotation']:.3f}"
     )
+    g = summary["goals"]
+    typer.echo(
+        f"goals: every camera within 1 cm / 0.3 deg on {g['seeds_within_1cm_0.3deg'] * 100:.0f} % of seeds, within"
+        f" 2 cm on {g['seeds_within_2cm'] * 100:.0f} %, within 0.5 cm / 0.15 deg on"
+        f" {g['seeds_within_0.5cm_0.15deg'] * 100:.0f} %; cameras worse than their start"
+        f" {g['cameras_worse_than_start'] * 100:.1f} % (seeds with one: {g['seeds_with_a_camera_worse'] * 100:.0f} %)"
+        + (
+            f"; static map IoU min {g['map_iou_min']:.3f} (mean {g['map_iou_mean']:.3f}), height RMSE max"
+            f" {g['map_height_rmse_cm_max']:.2f} cm; maps meeting both: {g['seeds_map_ok'] * 100:.0f} %"
+            if "map_iou_min" in g
+            else ""
+        )
+    )
     out = {
         "machine": machine(),
+        "init": init,
+        "calib_objects": [o.model_dump() for o in objects] if objects else None,
         "frames": frames,
         "perturb": list(pert),
         "prior_sigma": list(psig),
@@ -250,6 +307,61 @@ def _fit(graphs: list, params) -> dict:
     return {"grid": table, "info_corr": best}
 
 
+def _per_camera(ext: dict, start: dict, truth: dict) -> dict:
+    """Per camera: error against the truth after and at the start (cm, deg)."""
+    from vbm.calib.icp import pose_error
+
+    out = {}
+    for c in truth:
+        if c in ext:
+            (t1, r1), (t0, r0) = pose_error(ext[c], truth[c]), pose_error(start[c], truth[c])
+            out[c] = {"cm": t1 * 100, "deg": r1, "start_cm": t0 * 100, "start_deg": r0}
+    return out
+
+
+def goals(rows: list[dict]) -> dict:
+    """The issue's goals over the seeds: share of seeds whose every camera is within 1 cm / 0.3 deg, within
+    2 cm, within 0.5 cm / 0.15 deg (a board's start), share of cameras made worse than their start (more
+    than 1 mm or 0.01 deg), and the static map's IoU / height RMSE."""
+
+    def all_within(r, cm, deg):
+        return all(v["cm"] <= cm and v["deg"] <= deg for v in r["posegraph_cameras"].values())
+
+    cams = [v for r in rows for v in r["posegraph_cameras"].values()]
+    out = {
+        "seeds_within_1cm_0.3deg": float(np.mean([all_within(r, 1.0, 0.3) for r in rows])),
+        "seeds_within_2cm": float(np.mean([all_within(r, 2.0, 180.0) for r in rows])),
+        "seeds_within_0.5cm_0.15deg": float(np.mean([all_within(r, 0.5, 0.15) for r in rows])),
+        "cameras_worse_than_start": float(
+            np.mean([v["cm"] > v["start_cm"] + 0.1 or v["deg"] > v["start_deg"] + 0.01 for v in cams])
+        ),
+        "seeds_with_a_camera_worse": float(
+            np.mean(
+                [
+                    any(
+                        v["cm"] > v["start_cm"] + 0.1 or v["deg"] > v["start_deg"] + 0.01
+                        for v in r["posegraph_cameras"].values()
+                    )
+                    for r in rows
+                ]
+            )
+        ),
+    }
+    if all("map_static" in r for r in rows):
+        iou = [r["map_static"]["occupancy_iou"] for r in rows]
+        rmse = [r["map_static"]["height_rmse_m"] * 100 for r in rows]
+        out.update(
+            {
+                "map_iou_min": float(np.min(iou)),
+                "map_iou_mean": float(np.mean(iou)),
+                "map_height_rmse_cm_max": float(np.max(rmse)),
+                "map_height_rmse_cm_mean": float(np.mean(rmse)),
+                "seeds_map_ok": float(np.mean([a >= 0.95 and b <= 1.0 for a, b in zip(iou, rmse, strict=True)])),
+            }
+        )
+    return out
+
+
 def _summary(rows: list[dict]) -> dict:
     def stat(vals):
         return {"max": float(np.max(vals)), "median": float(np.median(vals)), "mean": float(np.mean(vals))}
@@ -263,6 +375,7 @@ def _summary(rows: list[dict]) -> dict:
         "posegraph_rot_max_deg": stat([r["posegraph"]["rot_max_deg"] for r in rows]),
         "coverage": {k: float(np.average([r["coverage"][k] for r in rows], weights=n)) for k in COVERAGE_KEYS},
         "time_s": {"posegraph": stat([r["time_s"]["posegraph"] for r in rows])},
+        "goals": goals(rows),
     }
     if all("open3d" in r for r in rows):
         out["open3d_max_cm"] = stat([r["open3d"]["max_cm"] for r in rows])

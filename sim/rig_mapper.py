@@ -7,11 +7,13 @@ One scene (:func:`vbm.sim.scene.sample_scene`) in a :class:`vbm.sim.world.SimWor
 
 from __future__ import annotations
 
+import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from vbm.calib.objects import CalibBox
 from vbm.calib.refine import DEFAULT_METHOD, PRIOR_SIGMA, refine
 from vbm.mapping.average import AveragedView, AverageParams, average_source
 from vbm.mapping.orthomap import OrthoMap
@@ -20,8 +22,23 @@ from vbm.mapping.workspace import DEFAULT_WORKSPACE
 from vbm.sim.config import SceneConfig
 from vbm.sim.ortho import cast_rays, render_ortho
 from vbm.sim.rig import RigConfig, SimRig
-from vbm.sim.scene import sample_scene
+from vbm.sim.scene import Box, sample_scene
 from vbm.sim.world import SimWorld
+
+# calibration boxes for the simulated room (``python -m vbm.sim.bench_calib --calib-objects``): turned, near the
+# corners of the workspace, where the cameras of the far side see two faces of each
+SIM_CALIB_OBJECTS = (
+    CalibBox(name="box_ne", size=(0.50, 0.40, 0.60), pose=(1.55, 1.50, 25.0)),
+    CalibBox(name="box_nw", size=(0.45, 0.45, 0.50), pose=(-1.55, 1.45, -35.0)),
+    CalibBox(name="box_sw", size=(0.60, 0.35, 0.45), pose=(-1.50, -1.55, 60.0)),
+    CalibBox(name="box_se", size=(0.40, 0.55, 0.55), pose=(1.50, -1.50, -15.0)),
+)
+
+
+def with_calib_objects(scene, objects):
+    """The scene with the calibration boxes standing in it as extra obstacles."""
+    boxes = tuple(Box(o.pose[0], o.pose[1], math.radians(o.pose[2]), *o.size) for o in objects)
+    return replace(scene, obstacles=tuple(scene.obstacles) + boxes)
 
 
 @dataclass
@@ -40,23 +57,31 @@ def simulate_views(
     scene_cfg=None,
     average: AverageParams | None = None,
     world=None,
+    calib_objects=None,
+    progress: bool = False,
 ) -> SimViews:
     """Render the rig over scene ``seed`` and average ``n_frames`` frames per camera.
 
     Args:
         world: an existing SimWorld to reuse (a new one is made and closed otherwise).
+        calib_objects: calibration boxes (:class:`vbm.calib.objects.CalibBox`) placed in the room too.
+        progress: a progress bar over the cameras (stderr).
     """
     own = world is None
     world = world or SimWorld()
     try:
         sc = sample_scene(scene_cfg or SceneConfig(), seed)
+        if calib_objects:
+            sc = with_calib_objects(sc, calib_objects)
         world.load(sc)
         t0 = time.perf_counter()
         rig = SimRig(world, rig_cfg or RigConfig(), seed=seed)
         t1 = time.perf_counter()
         truth = render_ortho(world, (scene_cfg or SceneConfig()).workspace)
         views, t_frames, t_avg = [], 0.0, 0.0
-        for cam in rig.cameras:
+        from tqdm import tqdm
+
+        for cam in tqdm(rig.cameras, desc=f"capture {n_frames} frames/view", unit="cam", disable=not progress):
             ta = time.perf_counter()
             v = average_source(cam, n_frames, average)
             t_frames += time.perf_counter() - ta - v.time_s

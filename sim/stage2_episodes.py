@@ -18,9 +18,10 @@ from pathlib import Path
 import numpy as np
 
 from vbm.mapping.geometry import world_to_body
+from vbm.mapping.orthomap import OrthoMap
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.policy.candidates import refine, select_candidates
-from vbm.policy.robot import footprint_collides, footprint_inside
+from vbm.policy.robot import clear_poses, footprint_collides, footprint_inside, map_occupancy
 from vbm.policy.stage2_train import Episode
 from vbm.sim.irm import irm_for
 from vbm.sim.navigation import cost_to_all
@@ -53,9 +54,13 @@ def make_episode(sample, prob: np.ndarray, ws: Workspace = DEFAULT_WORKSPACE) ->
     return Episode(sample.seed, cf, rf, image_features(sample.height, robot, ws), reward, cost, free & ik, kvu, nbs)
 
 
-def folder_episodes(data: Path, scenes: int, stage1: str, progress: bool, skip: int = 0) -> list[Episode]:
+def folder_episodes(
+    data: Path, scenes: int, stage1: str, progress: bool, skip: int = 0, footprint: bool = True
+) -> list[Episode]:
     """Episodes from the first ``scenes`` samples (after ``skip``) of a datagen folder; ``stage1`` is a
-    :func:`vbm.sim.plan_eval.stage1_from_spec` spec (oracle | shipped | checkpoint path)."""
+    :func:`vbm.sim.plan_eval.stage1_from_spec` spec (oracle | shipped | checkpoint path). With a learned
+    stage 1 and ``footprint`` the candidates pass the planner's footprint check first
+    (:class:`vbm.policy.plan.Policy` ``check_footprint``), so stage 2 learns on what it will be given."""
     from tqdm import tqdm
 
     from vbm.sim.config import SceneConfig
@@ -74,10 +79,11 @@ def folder_episodes(data: Path, scenes: int, stage1: str, progress: bool, skip: 
                 continue
             if isinstance(s1, OracleStage1):
                 prob = smp.a_valid.astype(np.float32)
-            else:
-                from vbm.mapping.orthomap import OrthoMap
-
-                prob = s1.predict(OrthoMap(rgb=smp.rgb, height=smp.height, workspace=ws), smp.robot)
+            else:  # as the planner sees them: stage 1, then the footprint check on the map
+                om = OrthoMap(rgb=smp.rgb, height=smp.height, workspace=ws)
+                prob = s1.predict(om, smp.robot)
+                if footprint:
+                    prob = np.where(clear_poses(map_occupancy(om, smp.robot), ws), prob, np.float32(0.0))
             ep = make_episode(smp, prob, ws)
             if ep is not None:
                 out.append(ep)

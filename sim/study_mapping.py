@@ -29,10 +29,12 @@ def mapping_cmd(
     scenes: Annotated[int, typer.Option(min=1, help="number of scenes (seeds seed, seed+1, ...)")] = 1,
     frames: Annotated[int, typer.Option(min=1, help="frames averaged per view")] = 50,
     extrinsics: Annotated[
-        str, typer.Option(help="refined (mocap + ICP), charuco (ChArUco + ICP), mocap, or truth")
+        str, typer.Option(help="refined (mocap + --method), charuco (ChArUco + --method), mocap, or truth")
     ] = "refined",
     perturb: Annotated[str, typer.Option(help="simulated mocap error: metres,degrees")] = "0.05,3",
-    method: Annotated[str, typer.Option(help="ICP back end: kiss or open3d")] = "open3d",
+    method: Annotated[
+        str, typer.Option(help="refinement: posegraph (joint), open3d or kiss (one camera at a time)")
+    ] = "posegraph",
     json_out: Annotated[Path | None, typer.Option("--json", help="write the summary here")] = None,
     plot: Annotated[Path | None, typer.Option(help="PNG: truth vs map (RGB, height, error) of the first scene")] = None,
     robot_stamp: Annotated[
@@ -48,7 +50,8 @@ def mapping_cmd(
     Example: vbm-eval mapping --seed 0 --json out/mapping.json --plot out/mapping.png
     """
     from vbm.calib.cli import error_summary, parse_perturb
-    from vbm.calib.icp import ICPParams, refine_extrinsics
+    from vbm.calib.posegraph import CalibrationError
+    from vbm.calib.refine import PRIOR_SIGMA, check_method, refine
     from vbm.mapping.evaluate import compare_maps
     from vbm.mapping.pipeline import MappingError, build_map, usable_views
     from vbm.sim.rig_mapper import robot_mask, simulate_views
@@ -58,6 +61,7 @@ def mapping_cmd(
         fail(f"--extrinsics must be refined, charuco, mocap or truth, got {extrinsics!r}")
     try:
         pert = parse_perturb(perturb)
+        check_method(method)
     except ValueError as exc:
         fail(str(exc))
     pol = None
@@ -91,10 +95,15 @@ def mapping_cmd(
                 else:
                     ext = sim.rig.mocap_poses(*pert, seed=s)
                 if extrinsics in ("refined", "charuco"):
-                    res = refine_extrinsics(views, ext, params=ICPParams(method=method))
-                    ext = res.extrinsics
-                    times["calibrate"] = res.time_s
-                    warns += res.warnings
+                    prior = PRIOR_SIGMA["charuco" if extrinsics == "charuco" else "mocap"]
+                    try:
+                        res = refine(views, ext, method, prior_sigma=prior)
+                    except CalibrationError as exc:  # the map is then made from the start poses, and says so
+                        warns.append(f"calibration refused, map from the start poses: {exc}")
+                    else:
+                        ext = res.extrinsics
+                        times["calibrate"] = res.time_s
+                        warns += res.warnings
                 calib_err = error_summary(ext, truth_poses)
                 calib_err.pop("per_camera")
             mr = build_map(views, ext, sim.truth.workspace)

@@ -174,7 +174,7 @@ def test_vbm_calibrate_refuses_a_single_camera(small_sim, tmp_path):
     from vbm.sim.rig_mapper import SimViews
 
     one = SimViews(small_sim.scene, small_sim.rig, small_sim.views[:1], None, dict(small_sim.time_s))
-    registry.register("calib_source", "one-camera", lambda seed, frames: one)
+    registry.register("calib_source", "one-camera", lambda seed, frames, **options: one)
     try:
         for method in ("posegraph", "open3d"):
             r = CliRunner().invoke(
@@ -210,7 +210,7 @@ def test_vbm_calibrate_posegraph_end_to_end(tmp_path, small_sim):
     from vbm.calib.cli import app
     from vbm.policy import registry
 
-    registry.register("calib_source", "sim-small", lambda seed, frames: small_sim)
+    registry.register("calib_source", "sim-small", lambda seed, frames, **options: small_sim)
     try:
         out, js = tmp_path / "calib.yaml", tmp_path / "calib.json"
         r = CliRunner().invoke(
