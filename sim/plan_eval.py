@@ -58,8 +58,14 @@ def evaluate_plan(
     cfg: SceneConfig | None = None,
     progress: bool = True,
     keep: int = 6,
+    infeasible: bool = False,
 ) -> tuple[dict, list[dict], list]:
-    """Returns (summary, per-scene records, up to ``keep`` scenes' plot data)."""
+    """Returns (summary, per-scene records, up to ``keep`` scenes' plot data).
+
+    ``infeasible``: the scenes without a valid pose are planned on too; the summary's ``infeasible`` holds, per
+    visual method, ``scenes``, ``proposed`` (a pose came out) and ``proposed_failing`` (it fails the full
+    pybullet check), and ``failing_seeds``.
+    """
     from tqdm import tqdm
 
     from vbm.policy.plan import Policy
@@ -82,11 +88,25 @@ def evaluate_plan(
         planners["vbm-hybrid"] = Policy(stage1=s1, selector="hybrid")
     records, plots = [], []
     excluded = {"no_valid_pose": 0, "no_reachable_pose": 0}
+    visual = [m for m in methods if m.startswith("vbm")]
+    infe = {m: {"scenes": 0, "proposed": 0, "proposed_failing": 0, "failing_seeds": []} for m in visual}
     with SimWorld() as world:
         for s in tqdm(range(seed, seed + scenes), desc="plan", disable=not progress, unit="scene"):
             truth = prepare_scene(world, cfg, s)
             if isinstance(truth, str):
                 excluded[truth] += 1
+                if infeasible and truth == "no_valid_pose":
+                    om = render_ortho(world, ws)
+                    for m in visual:
+                        if oracle:
+                            stage1.set_scene(world.scene, ws)
+                        p = planners[m].plan(om, world.scene.robot)
+                        infe[m]["scenes"] += 1
+                        if p.pose is not None:
+                            infe[m]["proposed"] += 1
+                            if not world.check_pose(p.pose)["ok"]:
+                                infe[m]["proposed_failing"] += 1
+                                infe[m]["failing_seeds"].append(s)
                 continue
             sc, irm, mask, graph, dist, nbs_cost = (
                 truth.scene,
@@ -153,6 +173,8 @@ def evaluate_plan(
         "stage1": "oracle A_valid" if oracle else "stage-1 model",
         "success_tolerance": "cost <= max(1.02 * NBS, NBS + 0.0425 m) and valid",
     }
+    if infeasible:
+        out["infeasible"] = infe
     for m in methods:
         rs = [r[m] for r in records]
         visual = m.startswith("vbm")
@@ -209,6 +231,11 @@ def format_plan_table(summary: dict, methods: list[str]) -> str:
         f"scenes used {summary['scenes_used']}, excluded {summary['scenes_excluded']}; "
         f"stage 1: {summary['stage1']}; success tolerance: {summary['success_tolerance']}"
     )
+    for m, d in summary.get("infeasible", {}).items():
+        lines.append(
+            f"{m} on {d['scenes']} scenes without a valid pose: proposed {d['proposed']}, failing the full check "
+            f"{d['proposed_failing']}"
+        )
     for m in methods:
         d = summary[m]
         if "speedup_vs_nbs_astar_median" in d:

@@ -14,6 +14,7 @@ import numpy as np
 import typer
 
 from vbm.mapping.cli_common import friendly, machine, write_json
+from vbm.sim.cli import ConfigOpt, scene_config
 
 
 def register(app: typer.Typer) -> None:
@@ -30,6 +31,14 @@ def register(app: typer.Typer) -> None:
         stage1: Annotated[str, typer.Option(help="shipped | oracle (true A_valid: stage 2 alone) | CKPT")] = "shipped",
         stage2: Annotated[Path | None, typer.Option(help="stage-2 checkpoint (default: the shipped one)")] = None,
         no_astar: Annotated[bool, typer.Option("--no-astar", help="skip timing NBS with A* per candidate")] = False,
+        config: ConfigOpt = None,
+        infeasible: Annotated[
+            bool,
+            typer.Option(
+                help="also score scenes without a valid pose: proposals of each visual method, and how many fail "
+                "the full pybullet check"
+            ),
+        ] = False,
         json_out: Annotated[Path | None, typer.Option("--json")] = None,
         plot: Annotated[Path | None, typer.Option(help="PNG: six scenes, candidates and choices")] = None,
         quiet: bool = False,
@@ -37,20 +46,27 @@ def register(app: typer.Typer) -> None:
         """The paper's Table I for every method on the same scenes, with executes and optimal rates.
 
         Example: vbm-eval plan --scenes 100 --seed 100000 --json out/plan.json --plot out/plan.png
+
+        Any scene family: --config YAML with SceneConfig fields (as vbm-datagen --config); with --infeasible
+        the scenes without a valid pose are scored too (JSON ``infeasible``: scenes, proposed,
+        proposed_failing per visual method).
         """
-        from vbm.sim.config import SceneConfig
         from vbm.sim.plan_eval import evaluate_plan, format_plan_table, save_plan_plot, stage1_from_spec
 
         ms = [m.strip() for m in methods.split(",") if m.strip()]
         s1 = stage1_from_spec(stage1) if any(m.startswith("vbm") for m in ms) else None
         t0 = time.perf_counter()
-        summary, records, plots = evaluate_plan(scenes, seed, ms, s1, stage2, not no_astar, progress=not quiet)
+        cfg = scene_config(config)
+        summary, records, plots = evaluate_plan(
+            scenes, seed, ms, s1, stage2, not no_astar, cfg=cfg, progress=not quiet, infeasible=infeasible
+        )
+        summary["config"] = cfg.model_dump()
         summary.update({"seed": seed, "wall_s": time.perf_counter() - t0, "machine": machine(), "methods": ms})
         typer.echo(format_plan_table(summary, ms))
         write_json(json_out, {**summary, "per_scene": records})
         if plot is not None and plots:
             plot.parent.mkdir(parents=True, exist_ok=True)
-            save_plan_plot(plot, plots, SceneConfig().workspace)
+            save_plan_plot(plot, plots, cfg.workspace)
             typer.echo(f"wrote {plot}")
 
     @app.command("stage2-curve")

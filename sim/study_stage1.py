@@ -13,6 +13,7 @@ from typing import Annotated
 import typer
 
 from vbm.mapping.cli_common import fail, friendly, machine, write_json
+from vbm.sim.cli import ConfigOpt, scene_config
 from vbm.sim.train_cli import parse_ints
 
 
@@ -22,6 +23,7 @@ def stage1_eval(
     scenes: Annotated[int | None, typer.Option(min=1, help="fresh scenes drawn through the oracle")] = None,
     seed: Annotated[int, typer.Option(help="first fresh scene seed (use seeds never trained on)")] = 100000,
     limit: Annotated[int | None, typer.Option(min=1, help="with --data: at most N scenes")] = None,
+    config: ConfigOpt = None,
     arch: Annotated[str | None, typer.Option(help="fail unless the checkpoint has this architecture")] = None,
     threshold: Annotated[float, typer.Option(min=0.0, max=1.0)] = 0.5,
     threads: Annotated[int | None, typer.Option(min=1, help="torch CPU threads")] = None,
@@ -32,6 +34,8 @@ def stage1_eval(
     """The paper's Table II for one stage-1 model: IoU, Dice, precision, recall (threshold 0.5) + time.
 
     Example: vbm-eval stage1 --scenes 50 --seed 100000 --json out/stage1.json --plot out/stage1.png
+
+    Any scene family: --config YAML with SceneConfig fields (as vbm-datagen --config), e.g. dense clutter.
     """
     import torch
 
@@ -40,10 +44,15 @@ def stage1_eval(
 
     if (data is None) == (scenes is None):
         fail("give exactly one of --data DIR or --scenes N (with --seed S)")
+    if config is not None and data is not None:
+        fail("--config sets the scenes drawn with --scenes; a --data folder has its own (its manifest)")
+    cfg = scene_config(config)
     if threads:
         torch.set_num_threads(threads)
     policy = Stage1Policy.load(ckpt, arch=arch)
-    samples = folder_samples(data, policy.workspace, limit) if data is not None else fresh_samples(scenes, seed)
+    if cfg.workspace != policy.workspace:
+        fail(f"--config: its workspace {cfg.workspace} is not the model's {policy.workspace}")
+    samples = folder_samples(data, policy.workspace, limit) if data is not None else fresh_samples(scenes, seed, cfg)
     res, first = evaluate(policy, samples, threshold=threshold, progress=not quiet)
     name = f"{policy.cfg.arch} {policy.cfg.widths}"
     typer.echo(format_table(res, name))
@@ -52,7 +61,7 @@ def stage1_eval(
         "checkpoint": str(ckpt or SHIPPED),
         "arch": policy.cfg.arch,
         "widths": policy.cfg.widths,
-        "source": str(data) if data is not None else {"scenes": scenes, "seed": seed},
+        "source": str(data) if data is not None else {"scenes": scenes, "seed": seed, "config": cfg.model_dump()},
         "train": policy.meta.get("train"),
         "threads": torch.get_num_threads(),
         "machine": machine(),

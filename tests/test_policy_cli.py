@@ -62,6 +62,16 @@ def test_train_resume_and_eval(data, tmp_path):
 
     res = _eval(["--ckpt", str(ck), "--data", str(data), "--arch", "unet", "--quiet"])
     assert res.exit_code == 2 and "'equivariant' but 'unet'" in res.output
+    # fresh scenes of another family (--config, as vbm-datagen takes it)
+    fam = tmp_path / "family.yaml"
+    fam.write_text("n_obstacles: [5, 6]\ntable_yaw_deg: [0, 0]\n")
+    res = _eval(
+        ["--ckpt", str(ck), "--scenes", "2", "--seed", "777", "--config", str(fam), "--json", str(js), "--quiet"]
+    )
+    assert res.exit_code == 0, res.output
+    assert json.loads(js.read_text())["source"]["config"]["n_obstacles"] == [5, 6]
+    res = _eval(["--ckpt", str(ck), "--data", str(data), "--config", str(fam), "--quiet"])
+    assert res.exit_code == 2 and "--config" in res.output
 
 
 def test_refinement_head_from_a_trained_model(data, tmp_path):

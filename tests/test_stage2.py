@@ -165,3 +165,24 @@ def test_planner_bad_input(tmp_path):
     p = Policy(stage1=OracleStage1(), selector="hybrid")
     with pytest.raises(PlanError, match="OrthoMap"):
         p.plan(np.zeros((160, 160)), (0, 0, 0))
+
+
+def test_plan_eval_on_a_scene_family_with_infeasible_scenes(tmp_path):
+    """``vbm-eval plan --config YAML --infeasible``: any scene family, and scenes without a valid pose scored."""
+    from vbm.sim.eval_cli import app as eval_app
+
+    cfg, out = tmp_path / "dense.yaml", tmp_path / "dense.json"
+    cfg.write_text("n_obstacles: [9, 14]\n")
+    # dense clutter from seed 600000: of the first scenes some have no valid pose
+    args = ["plan", "--scenes", "3", "--seed", "600000", "--methods", "nbs,vbm-hybrid", "--no-astar", "--quiet"]
+    res = CliRunner().invoke(eval_app, [*args, "--config", str(cfg), "--infeasible", "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    d = json.loads(out.read_text())
+    assert d["config"]["n_obstacles"] == [9, 14]
+    inf = d["infeasible"]["vbm-hybrid"]
+    assert inf["scenes"] == d["excluded_reasons"]["no_valid_pose"] >= 1
+    assert 0 <= inf["proposed_failing"] <= inf["proposed"] <= inf["scenes"]
+    assert "without a valid pose" in res.output
+    cfg.write_text("n_obstacles: [-1, 3]\n")
+    res = CliRunner().invoke(eval_app, [*args, "--config", str(cfg)])
+    assert res.exit_code == 2 and "n_obstacles" in res.output and "Traceback" not in res.output
