@@ -23,6 +23,10 @@ def init(
     cameras: Annotated[int, typer.Option(min=0, max=64, help="camera certificates cam0 .. camN-1")] = 8,
     namespace: Annotated[str, typer.Option(help="key namespace")] = "vbm",
     force: Annotated[bool, typer.Option(help="replace an existing CA and every certificate")] = False,
+    robot_hosts_cameras: Annotated[
+        bool,
+        typer.Option(help="the robot's certificate may also serve the cameras (vbm-robot --sim --cameras N)"),
+    ] = False,
 ) -> None:
     """Make the CA, one certificate per role and DIR/planner.yaml, robot.yaml, camK.yaml, viewer.yaml.
 
@@ -33,11 +37,13 @@ def init(
 
       vbm-run --config certs/planner.yaml ... ; vbm-robot --sim --config certs/robot.yaml ;
       vbm-camera realsense --camera cam0 --config certs/cam0.yaml ...
+
+    The simulated rig, where the robot process serves the 8 cameras: add --robot-hosts-cameras.
     """
     from vbm.execution.secure import role_files
 
     try:
-        files = role_files(out, robot, cameras, endpoint, namespace, force)
+        files = role_files(out, robot, cameras, endpoint, namespace, force, robot_hosts_cameras)
     except OSError as exc:
         typer.echo(f"error: cannot write to {out}: {exc.strerror or exc}", err=True)
         raise typer.Exit(2) from None

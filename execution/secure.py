@@ -16,7 +16,8 @@ certificate's common name, default deny:
   subject may);
 * only ``robot-NAME`` may put that robot's status and pose, hold its liveliness token and answer its
   reset queryable;
-* only ``camK`` may publish camera K's preview topics, hold its token and answer its view queryable;
+* only ``camK`` may publish camera K's preview topics, hold its token and answer its view queryable (and,
+  with ``--robot-hosts-cameras``, ``robot-NAME``: the simulated robot serves the rig from its process);
 * ``robot-NAME`` may also ask the planner for a plan and put the trigger of the next decision;
 * ``viewer`` may only subscribe (to what the planner publishes or routes to it); it may put nothing and
   query nothing;
@@ -154,15 +155,18 @@ def _rule(rid: str, messages: list[str], flows: list[str], keys: list[str]) -> d
     return {"id": rid, "permission": "allow", "messages": messages, "flows": flows, "key_exprs": keys}
 
 
-def access_policy(keys: Keys, robot: str, cameras: list[str]) -> dict:
+def access_policy(keys: Keys, robot: str, cameras: list[str], robot_hosts_cameras: bool = False) -> dict:
     """zenoh's ``access_control`` section for the planner (see module doc): default deny; per remote role
-    (by certificate common name) the messages it may send (ingress) and receive (egress)."""
+    (by certificate common name) the messages it may send (ingress) and receive (egress).
+
+    ``robot_hosts_cameras``: the robot's certificate may also serve every camera (the simulated robot,
+    ``vbm-robot --sim --cameras N``, renders the rig in its own process); off, only camK serves camK."""
     ns, rb = keys.namespace, robot_cn(robot)
     rules, subjects, policies = [], [], []
 
-    def grant(subject: str, cn: str, rule_list: list[dict]) -> None:
+    def grant(subject: str, cn: str | list[str], rule_list: list[dict]) -> None:
         rules.extend(rule_list)
-        subjects.append({"id": subject, "cert_common_names": [cn]})
+        subjects.append({"id": subject, "cert_common_names": [cn] if isinstance(cn, str) else cn})
         policies.append({"id": f"{subject}-policy", "rules": [r["id"] for r in rule_list], "subjects": [subject]})
 
     robot_out = [keys.status, keys.pose]
@@ -192,7 +196,7 @@ def access_policy(keys: Keys, robot: str, cameras: list[str]) -> dict:
         view, alive = keys.cam_view(cam), keys.cam_alive(cam)
         grant(
             f"camera-{cam}",
-            cam,
+            [cam, rb] if robot_hosts_cameras else cam,
             [
                 _rule(f"{cam}-puts", ["put"], ["ingress"], topics),
                 _rule(f"{cam}-is-subscribed", ["declare_subscriber"], ["egress"], topics),
@@ -222,7 +226,13 @@ def access_policy(keys: Keys, robot: str, cameras: list[str]) -> dict:
 
 
 def role_files(
-    out: Path, robot: str, cameras: int, endpoint: str, namespace: str = "vbm", force: bool = False
+    out: Path,
+    robot: str,
+    cameras: int,
+    endpoint: str,
+    namespace: str = "vbm",
+    force: bool = False,
+    robot_hosts_cameras: bool = False,
 ) -> dict[str, Path]:
     """Make the CA, a certificate per role and a config file per role in ``out`` (see module doc).
 
@@ -255,7 +265,7 @@ def role_files(
     for role, cn in roles.items():
         options = tls_options(cn, listen=role == PLANNER)
         if role == PLANNER:
-            options["access_control"] = access_policy(zs.keys, robot, cams)
+            options["access_control"] = access_policy(zs.keys, robot, cams, robot_hosts_cameras)
         section = {"endpoint": endpoint, "robot": robot, "namespace": namespace, "options": options}
         if role == VIEWER:
             section["mode"] = "client"  # the planner routes to its clients

@@ -146,3 +146,33 @@ def test_only_camera_k_serves_camera_k(certs):
         viewer.close()
         cs.close()
         ps.close()
+
+
+def _robot_serves_cam0(d) -> bool:
+    """Does a camera server under the robot's certificate reach the planner (token seen, view answered)?"""
+    from test_exec_camlink import ToyCamera
+
+    from vbm.execution.camlink import CameraServer, cameras_alive, request_views
+
+    planner_z = load_file(d / "planner.yaml").zenoh
+    keys = planner_z.keys
+    ps = _session(planner_z, "planner")
+    rs = _session(load_file(d / "robot.yaml").zenoh, "robot")
+    cam = CameraServer(rs, keys, ToyCamera("cam0", fps=0), preview_hz=0).start()
+    try:
+        seen = wait_until(lambda: "cam0" in cameras_alive(ps, keys, 0.5), timeout=3.0)
+        got = request_views(ps, keys, ["cam0"], 2, 2.0, topics=False)
+        return bool(seen) and got["cam0"].view is not None
+    finally:
+        cam.stop()
+        rs.close()
+        ps.close()
+
+
+def test_the_robot_serves_the_cameras_only_with_robot_hosts_cameras(certs, tmp_path):
+    assert not _robot_serves_cam0(certs)
+    d = tmp_path / "hosted"
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    args = ["init", str(d), "--robot", "sim", "--cameras", "2", "--endpoint", endpoint, "--robot-hosts-cameras"]
+    assert CliRunner().invoke(certs_app, args).exit_code == 0
+    assert _robot_serves_cam0(d)
