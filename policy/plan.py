@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from vbm.mapping.orthomap import OrthoMap
-from vbm.policy.robot import clear_poses, map_occupancy
+from vbm.policy.robot import clear_poses, map_occupancy, stamp_self
 
 SHIPPED_STAGE2 = Path(__file__).parent / "models" / "stage2_gnn.pt"
 SELECTORS = ("gnn", "hybrid")
@@ -65,12 +65,16 @@ class Policy:
         selector: str = "gnn",
         torch_threads: int | None = 1,
         check_footprint: bool = True,
+        stamp_self: bool = True,
     ):
         """``torch_threads``: intra-op threads for inference (process-wide; None leaves torch's default).
         One thread is fastest for these small models on a busy 2-core machine (GNN: 9 ms vs 80 ms median).
         ``check_footprint``: keep only stage-1 poses whose base footprint is clear on the map (occupied and
-        unknown cells, the robot's own cells cleared: :func:`vbm.policy.robot.clear_poses`)."""
+        unknown cells, the robot's own cells cleared: :func:`vbm.policy.robot.clear_poses`).
+        ``stamp_self``: draw the robot into the map at its pose as the training maps show it
+        (:func:`vbm.policy.robot.stamp_self`; camera maps show its meshes, on which stage 1 fails)."""
         self.check_footprint = check_footprint
+        self.stamp_self = stamp_self
         if torch_threads is not None:
             import torch
 
@@ -109,6 +113,8 @@ class Policy:
             raise PlanError(f"robot pose must be finite (x, y, yaw), got {robot.tolist()}")
         ws = ortho.workspace
         t0 = time.perf_counter()
+        if self.stamp_self:
+            ortho = stamp_self(ortho, robot)
         prob = self.stage1.predict(ortho, robot)
         t1 = time.perf_counter()
         proposed = int((prob >= 0.5).sum())

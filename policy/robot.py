@@ -2,8 +2,9 @@
 
 The one home of the robot's description and of everything derived from it on the workspace grid: the
 footprint (collision with boxes, inside the workspace, its cells on the grid), the robot's own cells in an
-ortho map, the grid of candidate poses. The simulator (``vbm.sim.robot``) builds its pybullet model on
-these numbers; the planner, the goal validation and the baselines use them without a simulator.
+ortho map and its top view as the training maps draw it (:func:`stamp_self`), the grid of candidate poses.
+The simulator (``vbm.sim.robot``) builds its pybullet model on these numbers; the planner, the goal
+validation and the baselines use them without a simulator.
 
 Base frame: origin on the floor under the base centre, x forward, y left, z up; the base pose in the
 world is (x, y, yaw), metres and radians (yaw CCW from +x).
@@ -18,11 +19,12 @@ from __future__ import annotations
 
 import math
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 
-from vbm.mapping.geometry import points_in_rect, rects_overlap
-from vbm.mapping.orthomap import OBSTACLE_HEIGHT
+from vbm.mapping.geometry import points_in_rect, rects_overlap, world_to_body
+from vbm.mapping.orthomap import OBSTACLE_HEIGHT, OrthoMap
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 
 FOOTPRINT_PARTS: tuple[tuple[float, float, float, float], ...] = (
@@ -193,3 +195,44 @@ def clear_poses(occ: np.ndarray, ws: Workspace) -> np.ndarray:
     """(H, W) bool occupancy -> (K, H, W) bool: base poses whose footprint covers no occupied cell and stays
     inside the workspace (the map-side check every proposed pose must pass)."""
     return ~footprint_hits(occ, ws) & footprint_inside(pose_grid(ws), ws)
+
+
+ROBOT_TOP = Path(__file__).parent / "data" / "robot_top.npz"  # made by python -m vbm.sim.robot_template
+
+
+@lru_cache(maxsize=1)
+def _robot_top() -> dict[str, np.ndarray]:
+    with np.load(ROBOT_TOP) as d:
+        return {k: d[k] for k in ("height", "rgb", "origin", "step")}
+
+
+def stamp_self(om, robot_pose):
+    """The map with the robot drawn at ``robot_pose`` as the analytic ortho map draws it (its collision model
+    from above, :data:`ROBOT_TOP`), over the cells of :func:`self_mask`.
+
+    Cameras see the robot's visual meshes, which the training maps never showed; on such maps stage 1 fails
+    around the robot (BENCHMARKS.md). The planner knows its own body and where it stands, so every map it
+    plans on shows the robot the way training did. Cells of the robot's box that its model leaves free get the
+    floor (height 0, floor colour) and count as known.
+
+    Args:
+        om: OrthoMap (rgb (H, W, 3) uint8, height (H, W) float32 m, known (H, W) bool), world frame.
+        robot_pose: (x, y, yaw) of the base, m / rad.
+    Returns:
+        a new OrthoMap (the input is not changed).
+    """
+    t = _robot_top()
+    ws = om.workspace
+    m = self_mask(robot_pose, ws)
+    if not m.any():
+        return om
+    body = world_to_body(np.asarray([float(v) for v in robot_pose]), ws.cell_centres()[m])
+    step = float(t["step"])
+    ny, nx = t["height"].shape
+    i = np.clip(np.rint((body[:, 0] - t["origin"][0]) / step).astype(int), 0, nx - 1)
+    j = np.clip(np.rint((body[:, 1] - t["origin"][1]) / step).astype(int), 0, ny - 1)
+    rgb, height, known = om.rgb.copy(), om.height.copy(), om.known.copy()
+    height[m] = np.minimum(t["height"][j, i], ws.z_max)
+    rgb[m] = t["rgb"][j, i]
+    known[m] = True
+    return OrthoMap(rgb=rgb, height=height, known=known, workspace=ws)

@@ -4,9 +4,10 @@
 * ``sim-rig``: the camera path. Per episode: the simulated 8-camera RGB-D rig renders the room, ``n_frames``
   noisy frames per camera are averaged, the views are fused into the voxel map and projected
   (:class:`vbm.sim.rig_mapper.SimRigMapper`; the rig is calibrated once, on the first capture: mocap start +
-  ICP by default). With ``robot_stamp`` (default) the robot's own model is drawn into the map at its known
-  pose (:func:`vbm.sim.rig_mapper.stamp_robot`): the policy was trained on maps that show the robot's
-  collision model, while the cameras see its meshes.
+  the pose graph by default). The map shows what the cameras see, the robot's meshes included, like the
+  real ``cameras`` source; the planner draws its own robot over them (:func:`vbm.policy.robot.stamp_self`).
+  ``robot_stamp`` (off by default) draws it already here, from the simulator's model by ray casting
+  (:func:`vbm.sim.rig_mapper.stamp_robot`), for studies of the map alone.
 
 Both have ``load(scene)``: the world driver (:mod:`vbm.sim.episodes`) loads each episode's room into them.
 """
@@ -57,7 +58,7 @@ class SimRigSource:
         ws: Workspace = DEFAULT_WORKSPACE,
         n_frames: int = 50,
         extrinsics: str = "refined",
-        robot_stamp: bool = True,
+        robot_stamp: bool = False,
         rig_cfg=None,
         seed: int = 0,
     ):

@@ -11,7 +11,7 @@ def test_sim_rig_source_maps_the_room_from_cameras():
     from vbm.sim.sources import SimRigSource
 
     assert "sim-rig" in registry.names("map_source")
-    src = SimRigSource(WS, n_frames=3, extrinsics="truth", rig_cfg=RigConfig(width=160, height=120))
+    src = SimRigSource(WS, n_frames=3, extrinsics="truth", rig_cfg=RigConfig(width=160, height=120), robot_stamp=True)
     try:
         sc = sample_scene(SceneConfig(), 2)
         src.load(sc)

@@ -93,6 +93,21 @@ def test_refinement_head_from_a_trained_model(data, tmp_path):
     sk = torch.load(slim, weights_only=False)
     assert "train_state" not in sk and "optimizer" not in sk and sk["init"]["checkpoint"] == str(base)
     assert _eval(["--ckpt", str(slim), "--data", str(data), "--quiet"]).exit_code == 0
+    # a shipped model's training state is recovered exactly (the expansion is linear) and trains on
+    from vbm.policy.unship import main as unship_main
+    from vbm.policy.unship import unship
+
+    rec, err = unship(slim)
+    assert err < 1e-5 and set(rec["exported"]) == set(sk["exported"])
+    back = tmp_path / "back.pt"
+    unship_main([str(slim), str(back)])
+    tuned = tmp_path / "tuned.pt"
+    res = _train(
+        ["--data", str(data), "--out", str(tuned), "--epochs", "1", "--refine", "1", "--init", str(back), *TINY]
+    )
+    assert res.exit_code == 0, res.output
+    with pytest.raises(SystemExit):
+        unship_main([str(tmp_path / "missing.pt"), str(back)])
     # the init must be the same architecture
     bad = ["--data", str(data), "--out", str(tmp_path / "u.pt"), "--arch", "unet", "--init", str(base), *TINY]
     res = _train(bad)

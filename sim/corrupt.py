@@ -1,0 +1,217 @@
+"""What the camera path does to an ortho map, measured and replayed: training maps that look like camera maps.
+
+Fitting (``python -m vbm.sim.corrupt --scenes 20 --seed 700000 --out sim/data/corruption.json``): for each
+scene, the analytic map (:func:`vbm.sim.ortho.render_ortho`) and the camera-path map of the same room (the
+8-camera rig, ``--frames`` averaged per view, the true extrinsics plus a small calibration error) are compared
+cell by cell, in three classes of the analytic map:
+
+* ``edge``: within ``EDGE_CELLS`` of a height step of more than ``STEP_M`` (box and table sides, where the
+  cameras see mixed pixels and occlusion shadows);
+* ``robot``: the robot's own cells and their edge band (the cameras see its meshes, the analytic map its
+  collision boxes);
+* ``flat``: everything else.
+
+Per class: the share of cells the camera map leaves unknown, the share of known cells whose height is off by
+more than ``OUTLIER_M`` (taken, in the replay, from a neighbour within ``EDGE_CELLS``: the mixed-pixel
+bleeding seen at edges), the standard deviation of the other cells' height error, and of the colour error.
+
+Replay (:func:`corrupt`, used by ``vbm-datagen --corrupt FILE``): each analytic training map gets unknown
+cells, edge bleeding and noise drawn with those statistics (unknown cells: height 0, black, as the camera
+path writes them).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+from pydantic import BaseModel, ConfigDict
+
+STEP_M = 0.05
+EDGE_CELLS = 2
+OUTLIER_M = 0.05
+CLASSES = ("flat", "edge", "robot")
+
+
+class ClassStats(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    cells: int = 0
+    unknown: float = 0.0  # share of the class's cells unknown in the camera map
+    outlier: float = 0.0  # share of known cells with |height error| > OUTLIER_M
+    height_std_m: float = 0.0  # std of the other known cells' height error
+    colour_std: float = 0.0  # std of the colour error (0..255) of known cells
+
+
+class CorruptionModel(BaseModel):
+    """Per-class statistics of camera-path maps against analytic maps of the same scenes."""
+
+    model_config = ConfigDict(extra="forbid")
+    classes: dict[str, ClassStats]
+    scenes: int = 0
+    frames: int = 0
+    calib_error: tuple[float, float] = (0.0, 0.0)
+
+    @classmethod
+    def load(cls, path: Path | str) -> CorruptionModel:
+        return cls.model_validate_json(Path(path).read_text())
+
+
+def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
+    out = mask.copy()
+    for dv in range(-r, r + 1):
+        for du in range(-r, r + 1):
+            out |= np.roll(np.roll(mask, dv, 0), du, 1)
+    return out
+
+
+def cell_classes(height: np.ndarray, robot_cells: np.ndarray) -> np.ndarray:
+    """(H, W) int8 class of every cell (index into ``CLASSES``) of an analytic height map (m)."""
+    step = np.zeros(height.shape, dtype=bool)
+    step[:, 1:] |= np.abs(np.diff(height, axis=1)) > STEP_M
+    step[:, :-1] |= np.abs(np.diff(height, axis=1)) > STEP_M
+    step[1:] |= np.abs(np.diff(height, axis=0)) > STEP_M
+    step[:-1] |= np.abs(np.diff(height, axis=0)) > STEP_M
+    cls = np.zeros(height.shape, dtype=np.int8)
+    cls[_dilate(step, EDGE_CELLS)] = 1
+    cls[_dilate(robot_cells, EDGE_CELLS)] = 2
+    return cls
+
+
+def pair_stats(truth, camera, robot_cells: np.ndarray) -> dict[str, np.ndarray]:
+    """Per class: (unknown count, cells, outliers, known, sum err^2 of inliers, inliers, sum colour err^2)."""
+    cls = cell_classes(truth.height, robot_cells)
+    out = {}
+    for k, name in enumerate(CLASSES):
+        m = cls == k
+        kn = m & camera.known
+        err = camera.height[kn] - truth.height[kn]
+        out_ = np.abs(err) > OUTLIER_M
+        cerr = camera.rgb[kn].astype(np.float64) - truth.rgb[kn].astype(np.float64)
+        out[name] = np.array(
+            [
+                (m & ~camera.known).sum(),
+                m.sum(),
+                out_.sum(),
+                kn.sum(),
+                float((err[~out_] ** 2).sum()),
+                (~out_).sum(),
+                float((cerr**2).sum() / 3),
+            ],
+            dtype=np.float64,
+        )
+    return out
+
+
+def summarise(acc: dict[str, np.ndarray], scenes: int, frames: int, calib: tuple[float, float]) -> CorruptionModel:
+    classes = {}
+    for name, a in acc.items():
+        unk, cells, outl, known, se2, inl, ce2 = a
+        classes[name] = ClassStats(
+            cells=int(cells),
+            unknown=float(unk / max(cells, 1)),
+            outlier=float(outl / max(known, 1)),
+            height_std_m=float(np.sqrt(se2 / max(inl, 1))),
+            colour_std=float(np.sqrt(ce2 / max(known, 1))),
+        )
+    return CorruptionModel(classes=classes, scenes=scenes, frames=frames, calib_error=calib)
+
+
+def corrupt(
+    rgb: np.ndarray, height: np.ndarray, robot_cells: np.ndarray, model: CorruptionModel, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """An analytic map made to look like a camera map.
+
+    Args:
+        rgb: (H, W, 3) uint8; height: (H, W) float32 m; robot_cells: (H, W) bool, the robot's own cells.
+    Returns:
+        (rgb uint8, height float32, known bool), unknown cells height 0 and black.
+    """
+    H, W = height.shape
+    cls = cell_classes(height, robot_cells)
+    p_unk = np.array([model.classes[c].unknown for c in CLASSES])[cls]
+    p_out = np.array([model.classes[c].outlier for c in CLASSES])[cls]
+    sd_h = np.array([model.classes[c].height_std_m for c in CLASSES])[cls]
+    sd_c = np.array([model.classes[c].colour_std for c in CLASSES])[cls]
+    h = height.astype(np.float32).copy()
+    c = rgb.astype(np.float32).copy()
+    bleed = rng.random((H, W)) < p_out
+    if bleed.any():  # take a neighbour's height and colour (mixed pixels at edges)
+        v, u = np.nonzero(bleed)
+        dv = rng.integers(-EDGE_CELLS, EDGE_CELLS + 1, len(v))
+        du = rng.integers(-EDGE_CELLS, EDGE_CELLS + 1, len(v))
+        vv, uu = np.clip(v + dv, 0, H - 1), np.clip(u + du, 0, W - 1)
+        h[v, u] = height[vv, uu]
+        c[v, u] = rgb[vv, uu]
+    h += (rng.standard_normal((H, W)) * sd_h).astype(np.float32)
+    c += rng.standard_normal((H, W, 1)).astype(np.float32) * sd_c[..., None].astype(np.float32)
+    known = rng.random((H, W)) >= p_unk
+    h = np.where(known, np.clip(h, 0.0, None), 0.0).astype(np.float32)
+    c = np.where(known[..., None], np.clip(c, 0, 255), 0).astype(np.uint8)
+    return c, h, known
+
+
+def robot_cells_of(world, ws) -> np.ndarray:
+    """(H, W) bool: cells where a vertical ray hits the robot (its collision model, as the analytic map)."""
+    from vbm.sim.ortho import cast_rays
+
+    sc = world.scene
+    xy = ws.cell_centres().reshape(-1, 2)
+    near = np.flatnonzero(np.hypot(xy[:, 0] - sc.robot[0], xy[:, 1] - sc.robot[1]) <= 1.25)
+    _, _, body = cast_rays(world, xy[near], ws.z_max + 0.5)
+    out = np.zeros(len(xy), dtype=bool)
+    out[near[np.isin(body, [world.robot.base, world.robot.arm])]] = True
+    return out.reshape(ws.shape)
+
+
+app = typer.Typer(add_completion=False)
+
+
+@app.command()
+def fit(
+    scenes: Annotated[int, typer.Option(min=1, help="paired scenes to measure")] = 20,
+    seed: Annotated[int, typer.Option(help="first scene seed")] = 700000,
+    frames: Annotated[int, typer.Option(min=1, help="frames averaged per view")] = 50,
+    calib: Annotated[str, typer.Option(help="calibration error of the camera maps: metres,degrees")] = "0.005,0.1",
+    out: Annotated[Path | None, typer.Option(help="write the model (JSON) here")] = None,
+) -> None:
+    """Measure the camera path against the analytic map on paired scenes (see module doc).
+
+    Example: python -m vbm.sim.corrupt --scenes 20 --seed 700000 --out sim/data/corruption.json
+    """
+    from tqdm import tqdm
+
+    from vbm.calib.cli import parse_perturb
+    from vbm.mapping.cli_common import check_writable
+    from vbm.mapping.pipeline import build_map, usable_views
+    from vbm.sim.rig_mapper import simulate_views
+    from vbm.sim.world import SimWorld
+
+    check_writable(out, "--out")
+    cal = parse_perturb(calib)
+    acc: dict[str, np.ndarray] = {}
+    with SimWorld() as world:
+        for s in tqdm(range(seed, seed + scenes), desc="paired maps", unit="scene"):
+            sim = simulate_views(s, frames, world=world)
+            ext = sim.rig.mocap_poses(*cal, seed=s) if cal[0] > 0 or cal[1] > 0 else sim.rig.true_poses
+            cam = build_map(usable_views(sim.views)[0], ext, sim.truth.workspace).ortho
+            st = pair_stats(sim.truth, cam, robot_cells_of(world, sim.truth.workspace))
+            for k, v in st.items():
+                acc[k] = acc.get(k, 0) + v
+    model = summarise(acc, scenes, frames, cal)
+    typer.echo(f"{'class':6s} {'cells':>8s} {'unknown':>8s} {'outlier':>8s} {'height sd (cm)':>15s} {'colour sd':>10s}")
+    for name, c in model.classes.items():
+        typer.echo(
+            f"{name:6s} {c.cells:8d} {c.unknown:8.3f} {c.outlier:8.3f} {c.height_std_m * 100:15.2f}"
+            f" {c.colour_std:10.1f}"
+        )
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(model.model_dump(), indent=1))
+        typer.echo(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,49 @@
+"""The planner draws its own robot into the map as training saw it (``vbm.policy.robot.stamp_self``)."""
+
+import numpy as np
+import pytest
+
+from vbm.mapping.pipeline import build_map, usable_views
+from vbm.policy.robot import ROBOT_TOP, self_mask, stamp_self
+from vbm.sim.oracle import a_valid
+from vbm.sim.rig_mapper import simulate_views
+
+
+def _iou(prob, target):
+    p, t = prob >= 0.5, target.astype(bool)
+    return float((p & t).sum() / max((p | t).sum(), 1))
+
+
+@pytest.fixture(scope="module")
+def room(world):
+    """Seed 500101 (never trained on): the analytic map and the camera-path map of the same room."""
+    sim = simulate_views(500101, 20, world=world)
+    cam = build_map(usable_views(sim.views)[0], sim.rig.true_poses, sim.truth.workspace).ortho
+    return sim, cam
+
+
+def test_the_stamp_reproduces_the_analytic_robot(room):
+    sim, _ = room
+    tr, r = sim.truth, sim.scene.robot
+    before = tr.height.copy()
+    st = stamp_self(tr, r)
+    assert np.array_equal(tr.height, before), "the input map must not change"
+    box = self_mask(r, tr.workspace)
+    off = np.abs(st.height - tr.height) > 0.01
+    assert off[~box].sum() == 0 and off.sum() <= 0.03 * box.sum()
+    assert st.known[box].all() and ROBOT_TOP.exists()
+    far = stamp_self(tr, (50.0, 50.0, 0.0))  # a robot off the map changes nothing
+    assert far is tr
+
+
+def test_stage1_works_on_camera_maps_once_the_robot_is_stamped(room):
+    """Cameras see the robot's meshes: stage 1 collapses there; with the stamp it is back near the analytic map."""
+    from vbm.policy.model import Stage1Policy
+
+    sim, cam = room
+    pol = Stage1Policy.load(None)
+    r, target = sim.scene.robot, a_valid(sim.scene, sim.truth.workspace)
+    analytic = _iou(pol.predict(sim.truth, r), target)
+    raw = _iou(pol.predict(cam, r), target)
+    stamped = _iou(pol.predict(stamp_self(cam, r), r), target)
+    assert raw < 0.3 and stamped > 0.7 and stamped > analytic - 0.1, (analytic, raw, stamped)
