@@ -1,4 +1,4 @@
-"""What the camera path does to an ortho map, measured and replayed: training maps that look like camera maps.
+"""What the camera path does to an ortho map: camera-path maps against analytic maps of the same scenes.
 
 Fitting (``python -m vbm.sim.corrupt --scenes 20 --seed 700000 --out sim/data/corruption.json``): for each
 scene, the analytic map (:func:`vbm.sim.ortho.render_ortho`) and the camera-path map of the same room (the
@@ -15,9 +15,10 @@ Per class: the share of cells the camera map leaves unknown, the share of known 
 more than ``OUTLIER_M`` (taken, in the replay, from a neighbour within ``EDGE_CELLS``: the mixed-pixel
 bleeding seen at edges), the standard deviation of the other cells' height error, and of the colour error.
 
-Replay (:func:`corrupt`, used by ``vbm-datagen --corrupt FILE``): each analytic training map gets unknown
-cells, edge bleeding and noise drawn with those statistics (unknown cells: height 0, black, as the camera
-path writes them).
+Measured on 20 unseen scenes (BENCHMARKS.md): camera maps match the analytic ones almost everywhere but on
+the robot (43 % of its cells off by more than 5 cm, colour error sd 70: the cameras see its meshes) and at
+box edges (4 % outliers, colour sd 27). Hence :func:`vbm.policy.robot.stamp_self`, which draws the robot as
+training saw it; a training set corrupted with these statistics is the next step for the edges.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ class ClassStats(BaseModel):
 
 
 class CorruptionModel(BaseModel):
-    """Per-class statistics of camera-path maps against analytic maps of the same scenes."""
+    """Per-class statistics of camera-path maps against analytic maps of the same scenes (JSON, ``--out``)."""
 
     model_config = ConfigDict(extra="forbid")
     classes: dict[str, ClassStats]
@@ -117,40 +118,6 @@ def summarise(acc: dict[str, np.ndarray], scenes: int, frames: int, calib: tuple
             colour_std=float(np.sqrt(ce2 / max(known, 1))),
         )
     return CorruptionModel(classes=classes, scenes=scenes, frames=frames, calib_error=calib)
-
-
-def corrupt(
-    rgb: np.ndarray, height: np.ndarray, robot_cells: np.ndarray, model: CorruptionModel, rng: np.random.Generator
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """An analytic map made to look like a camera map.
-
-    Args:
-        rgb: (H, W, 3) uint8; height: (H, W) float32 m; robot_cells: (H, W) bool, the robot's own cells.
-    Returns:
-        (rgb uint8, height float32, known bool), unknown cells height 0 and black.
-    """
-    H, W = height.shape
-    cls = cell_classes(height, robot_cells)
-    p_unk = np.array([model.classes[c].unknown for c in CLASSES])[cls]
-    p_out = np.array([model.classes[c].outlier for c in CLASSES])[cls]
-    sd_h = np.array([model.classes[c].height_std_m for c in CLASSES])[cls]
-    sd_c = np.array([model.classes[c].colour_std for c in CLASSES])[cls]
-    h = height.astype(np.float32).copy()
-    c = rgb.astype(np.float32).copy()
-    bleed = rng.random((H, W)) < p_out
-    if bleed.any():  # take a neighbour's height and colour (mixed pixels at edges)
-        v, u = np.nonzero(bleed)
-        dv = rng.integers(-EDGE_CELLS, EDGE_CELLS + 1, len(v))
-        du = rng.integers(-EDGE_CELLS, EDGE_CELLS + 1, len(v))
-        vv, uu = np.clip(v + dv, 0, H - 1), np.clip(u + du, 0, W - 1)
-        h[v, u] = height[vv, uu]
-        c[v, u] = rgb[vv, uu]
-    h += (rng.standard_normal((H, W)) * sd_h).astype(np.float32)
-    c += rng.standard_normal((H, W, 1)).astype(np.float32) * sd_c[..., None].astype(np.float32)
-    known = rng.random((H, W)) >= p_unk
-    h = np.where(known, np.clip(h, 0.0, None), 0.0).astype(np.float32)
-    c = np.where(known[..., None], np.clip(c, 0, 255), 0).astype(np.uint8)
-    return c, h, known
 
 
 def robot_cells_of(world, ws) -> np.ndarray:

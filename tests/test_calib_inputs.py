@@ -16,7 +16,7 @@ from vbm.sim.config import SceneConfig
 from vbm.sim.rig import RigConfig, SimRig
 from vbm.sim.scene import sample_scene
 
-RIG = RigConfig(width=160, height=120)
+RIG = RigConfig(width=320, height=240)
 
 
 @pytest.fixture(scope="module")

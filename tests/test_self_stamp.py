@@ -47,3 +47,19 @@ def test_stage1_works_on_camera_maps_once_the_robot_is_stamped(room):
     raw = _iou(pol.predict(cam, r), target)
     stamped = _iou(pol.predict(stamp_self(cam, r), r), target)
     assert raw < 0.3 and stamped > 0.7 and stamped > analytic - 0.1, (analytic, raw, stamped)
+
+
+def test_corruption_statistics_command(tmp_path):
+    """``python -m vbm.sim.corrupt``: paired camera-path / analytic maps, statistics per cell class."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from vbm.sim.corrupt import CLASSES, CorruptionModel, app
+
+    out = tmp_path / "c.json"
+    r = CliRunner().invoke(app, ["--scenes", "1", "--seed", "500101", "--frames", "3", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    m = CorruptionModel.load(out)
+    assert set(m.classes) == set(CLASSES) and m.scenes == 1 and json.loads(out.read_text())["frames"] == 3
+    assert m.classes["robot"].outlier > 5 * m.classes["flat"].outlier  # the meshes: where the maps differ
