@@ -61,11 +61,9 @@ class CorruptionModel(BaseModel):
 
 
 def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
-    out = mask.copy()
-    for dv in range(-r, r + 1):
-        for du in range(-r, r + 1):
-            out |= np.roll(np.roll(mask, dv, 0), du, 1)
-    return out
+    from scipy.ndimage import binary_dilation
+
+    return binary_dilation(mask, structure=np.ones((2 * r + 1, 2 * r + 1), bool))
 
 
 def cell_classes(height: np.ndarray, robot_cells: np.ndarray) -> np.ndarray:

@@ -49,7 +49,10 @@ def main(
     out: Annotated[Path, typer.Option(help="write the table here")] = Path("policy/data/robot_top.npz"),
     step: Annotated[float, typer.Option(min=0.001, max=0.03, help="sample spacing, m")] = 0.005,
 ) -> None:
-    """Sample the robot's top view as the analytic map draws it (see module doc)."""
+    """Sample the robot's top view as the analytic map draws it (see module doc).
+
+    Example: python -m vbm.sim.robot_template --out policy/data/robot_top.npz
+    """
     t = robot_top(step)
     out.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out, **t)

@@ -63,3 +63,18 @@ def test_corruption_statistics_command(tmp_path):
     m = CorruptionModel.load(out)
     assert set(m.classes) == set(CLASSES) and m.scenes == 1 and json.loads(out.read_text())["frames"] == 3
     assert m.classes["robot"].outlier > 5 * m.classes["flat"].outlier  # the meshes: where the maps differ
+
+
+def test_the_shipped_robot_table_is_the_simulators_robot(tmp_path):
+    """``python -m vbm.sim.robot_template`` re-makes ``policy/data/robot_top.npz`` exactly (robot model changed
+    without re-making the table: this fails)."""
+    from typer.testing import CliRunner
+
+    from vbm.sim.robot_template import app
+
+    out = tmp_path / "top.npz"
+    r = CliRunner().invoke(app, ["--out", str(out)])
+    assert r.exit_code == 0, r.output
+    with np.load(out) as new, np.load(ROBOT_TOP) as shipped:
+        for k in ("height", "rgb", "origin", "step"):
+            assert np.array_equal(new[k], shipped[k]), k
