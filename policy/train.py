@@ -56,19 +56,24 @@ def init_from(model, cfg: Stage1Config, path: Path, log=print) -> dict:
     return {"checkpoint": str(path), "command": ck.get("command"), "train": ck.get("train"), "init": ck.get("init")}
 
 
-def loss_fn(logits: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
-    """Loss of (B, K, H, W) logits against {0, 1} targets. ``mse`` is on sigmoid probabilities (paper)."""
+def loss_fn(logits: torch.Tensor, target: torch.Tensor, kind: str, weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Loss of (B, K, H, W) logits against {0, 1} targets. ``mse`` is on sigmoid probabilities (paper).
+    ``weight`` (broadcast to the logits): per-cell weights of the bce part (and of mse)."""
     if kind == "mse":
-        return F.mse_loss(torch.sigmoid(logits), target)
+        return (
+            F.mse_loss(torch.sigmoid(logits), target, reduction="none").mul(weight).mean()
+            if weight is not None
+            else F.mse_loss(torch.sigmoid(logits), target)
+        )
     if kind == "bce":
-        return F.binary_cross_entropy_with_logits(logits, target)
+        return F.binary_cross_entropy_with_logits(logits, target, weight=weight)
     p = torch.sigmoid(logits).flatten(1)
     t = target.flatten(1)
     dice = 1 - (2 * (p * t).sum(1) + 1) / (p.sum(1) + t.sum(1) + 1)
     if kind == "dice":
         return dice.mean()
     if kind == "bce+dice":
-        return F.binary_cross_entropy_with_logits(logits, target) + dice.mean()
+        return F.binary_cross_entropy_with_logits(logits, target, weight=weight) + dice.mean()
     raise ValueError(f"loss must be one of {LOSSES}, got {kind!r}")
 
 
@@ -116,8 +121,12 @@ def train(
     command: str = "",
     device: str = "cpu",
     log=print,
+    focus_weight: float = 0.0,
 ) -> dict:
-    """Train (or continue training) and write the checkpoint to ``out``. Returns the training record."""
+    """Train (or continue training) and write the checkpoint to ``out``. Returns the training record.
+
+    ``focus_weight``: the bce weight of the focus cells (:class:`vbm.policy.data.Stage1Data`: the border of
+    A_valid nearest the robot, where the pick is made) is 1 + this; 0 weighs every cell alike."""
     from tqdm import tqdm
 
     if loss not in LOSSES:
@@ -169,6 +178,7 @@ def train(
                 "batch": batch,
                 "lr": lr,
                 "loss": loss,
+                "focus_weight": focus_weight,
                 "seed": seed,
                 "parameters": n_params(model),
                 "threads": torch.get_num_threads(),
@@ -199,7 +209,10 @@ def train(
             r = torch.from_numpy(data.robot[idx]).to(device)
             target = torch.from_numpy(data.targets(idx)).to(device).float()
             logits = forward_full(model, s, r, cfg, pooled=data.pooled)
-            value = loss_fn(logits, target, loss)
+            w = None
+            if focus_weight > 0:
+                w = 1.0 + focus_weight * torch.from_numpy(data.focus_maps(idx)).to(device).float()[:, None]
+            value = loss_fn(logits, target, loss, w)
             opt.zero_grad(set_to_none=True)
             value.backward()
             opt.step()

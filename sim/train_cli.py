@@ -66,6 +66,14 @@ def train_stage1(
     batch: Annotated[int, typer.Option(min=1)] = 32,
     lr: Annotated[float, typer.Option(min=0.0)] = 1e-4,
     loss: Annotated[str, typer.Option(help="mse (paper), bce, dice or bce+dice")] = "mse",
+    focus_weight: Annotated[
+        float,
+        typer.Option(
+            min=0.0,
+            help="extra bce weight on the border of A_valid nearest the robot (valid poses within 0.3 m of the "
+            "cheapest one's cost and 2 cells around them); 0: every cell alike",
+        ),
+    ] = 0.0,
     seed: Annotated[int, typer.Option()] = 0,
     limit: Annotated[int | None, typer.Option(min=1, help="use only the first N scenes")] = None,
     val: Annotated[int, typer.Option(min=0, help="hold out the last N scenes for a per-epoch IoU")] = 64,
@@ -122,6 +130,7 @@ def train_stage1(
         command=command,
         device=device,
         log=typer.echo,
+        focus_weight=focus_weight,
     )
     typer.echo(f"wrote {out}: {rec['steps']} steps, {rec['epochs']:.2f} epochs, {rec['seconds'] / 60:.1f} min")
 

@@ -173,3 +173,25 @@ def test_sample_study(data, tmp_path):
     assert res.output.count("resuming") == 4 and res.output.count("IoU") >= 12
     res = _study([*args[:4], "--sizes", "2,50", *tiny, "--quiet"])
     assert res.exit_code == 2 and "needs 50" in res.output
+
+
+def test_focus_weighting_on_the_border_nearest_the_robot(data, tmp_path):
+    """``--focus-weight``: the cells where the pick is made (valid poses near the cheapest, and around them)."""
+    from vbm.policy import data as D
+    from vbm.policy.model import Stage1Config
+    from vbm.sim.stage1_eval import shard_paths
+
+    cfg = Stage1Config(arch="equivariant", widths=[2, 2, 2, 2], dim=2, crop=9, downsample=2)
+    ds = D.load(data, shard_paths(data), cfg, progress=False)
+    idx = np.arange(len(ds))
+    focus, target = ds.focus_maps(idx), ds.targets(idx)
+    for f, t in zip(focus, target, strict=True):
+        if t.any():  # inside the focus: valid cells and cells just outside A_valid
+            assert f.any() and (f & t.any(0)).any() and (f & ~t.any(0)).any()
+            assert f.sum() < 0.2 * f.size
+    ck = tmp_path / "focus.pt"
+    res = _train(["--data", str(data), "--out", str(ck), "--epochs", "1", "--focus-weight", "5", *TINY])
+    assert res.exit_code == 0, res.output
+    assert torch.load(ck, weights_only=False)["train"]["focus_weight"] == 5.0
+    res = _train(["--data", str(data), "--out", str(tmp_path / "x.pt"), "--focus-weight", "-1", *TINY])
+    assert res.exit_code == 2
