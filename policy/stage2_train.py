@@ -128,3 +128,18 @@ def evaluate(net, episodes: list[Episode]) -> dict:
         "cost_ratio_median": float(np.median(ratio)) if ratio else None,
         "episodes": len(episodes),
     }
+
+
+def cheapest_success(episodes: list[Episode]) -> float:
+    """Success rate of the costmap rule (``vbm-hybrid``: the cheapest candidate) on the episodes, with their
+    navigation costs (the simulator's, which the map-made costmap approximates): the line a learned stage 2
+    has to beat on the same candidates."""
+    out = []
+    for ep in episodes:
+        ok = np.isfinite(ep.cost)
+        if not ok.any():
+            out.append(False)
+            continue
+        i = int(np.flatnonzero(ok)[np.argmin(ep.cost[ok])])
+        out.append(is_success(bool(ep.valid[i]), float(ep.cost[i]), ep.nbs_cost))
+    return float(np.mean(out)) if out else float("nan")

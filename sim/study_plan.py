@@ -120,6 +120,9 @@ def register(app: typer.Typer) -> None:
                 f"{100 * res[v]['final_mean']:.1f} % (min {100 * res[v]['final_min']:.1f}, max "
                 f"{100 * res[v]['final_max']:.1f}) over {seeds} seeds"
             )
+        cheap = S.cheapest_success(eps)
+        ax.axhline(cheap, color="k", ls="--", lw=1, label="cheapest candidate (vbm-hybrid's rule)")
+        typer.echo(f"cheapest candidate (vbm-hybrid's rule) on the same episodes: {100 * cheap:.1f} %")
         ax.set_xlabel("interactions")
         ax.set_ylabel("success, last 100 interactions")
         ax.set_ylim(0, 1)
@@ -134,6 +137,7 @@ def register(app: typer.Typer) -> None:
             json_out,
             {
                 "variants": res,
+                "cheapest_candidate_success": cheap,
                 "seeds": seeds,
                 "interactions": interactions,
                 "scenes": len(eps),

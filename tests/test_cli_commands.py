@@ -69,6 +69,8 @@ def test_vbm_eval_stage2_curve(tmp_path):
     assert res.exit_code == 0, res.output
     d = json.loads(out.read_text())
     assert set(d["variants"]) == {"signed", "none"} and d["seeds"] == 2
+    # oracle candidates are all valid: the cheapest one is the optimum on every scene
+    assert d["cheapest_candidate_success"] == 1.0 and "vbm-hybrid's rule" in res.output
     assert png.stat().st_size > 5_000
 
 
