@@ -118,17 +118,37 @@ def footprint_kernel(ws: Workspace, k: int) -> np.ndarray:
     return inside.astype(np.float64)
 
 
+@lru_cache(maxsize=8)
+def _kernel_spectra(ws: Workspace) -> tuple[np.ndarray, tuple[int, int], int]:
+    """rfft2 of every yaw bin's (flipped) footprint kernel, zero-padded for a full linear correlation with an
+    (H, W) map; the padded shape and the kernel radius R (read-only, per workspace)."""
+    from scipy import fft
+
+    kern = [footprint_kernel(ws, k)[::-1, ::-1] for k in range(ws.n_rot)]
+    r = kern[0].shape[0] // 2
+    shape = tuple(fft.next_fast_len(n + 2 * r, real=True) for n in ws.shape)
+    spec = np.stack([fft.rfft2(k.astype(np.float32), shape) for k in kern])  # complex64: counts < 2^12 stay exact
+    spec.flags.writeable = False
+    return spec, shape, r
+
+
 def footprint_hits(occ: np.ndarray, ws: Workspace) -> np.ndarray:
     """(H, W) bool occupancy -> (K, H, W) bool: the footprint at (k, v, u) covers an occupied cell centre
-    (cells off the grid are free; the workspace bound is :func:`footprint_inside`). One FFT correlation
-    per yaw bin."""
-    from scipy.signal import fftconvolve
+    (cells off the grid are free; the workspace bound is :func:`footprint_inside`). One FFT of the map, one
+    product and inverse FFT per yaw bin (the kernels' spectra are cached per workspace)."""
+    from scipy import fft
 
-    occ_f = occ.astype(np.float64)
-    out = np.empty((ws.n_rot, *occ.shape), dtype=bool)
-    for k in range(ws.n_rot):
-        kern = footprint_kernel(ws, k)
-        out[k] = fftconvolve(occ_f, kern[::-1, ::-1], mode="same") > 0.5  # integer counts: robust threshold
+    spec, shape, r = _kernel_spectra(ws)
+    H, W = occ.shape
+    full = fft.irfft2(fft.rfft2(occ.astype(np.float32), shape)[None] * spec, shape, axes=(-2, -1))
+    return full[:, r : r + H, r : r + W] > 0.5  # integer counts: robust threshold
+
+
+@lru_cache(maxsize=8)
+def _inside_grid(ws: Workspace) -> np.ndarray:
+    """(K, H, W) bool :func:`footprint_inside` of every grid pose (read-only, per workspace)."""
+    out = footprint_inside(pose_grid(ws), ws)
+    out.flags.writeable = False
     return out
 
 
@@ -194,7 +214,7 @@ def map_occupancy(om, robot_pose, margin_cells: int = 0) -> np.ndarray:
 def clear_poses(occ: np.ndarray, ws: Workspace) -> np.ndarray:
     """(H, W) bool occupancy -> (K, H, W) bool: base poses whose footprint covers no occupied cell and stays
     inside the workspace (the map-side check every proposed pose must pass)."""
-    return ~footprint_hits(occ, ws) & footprint_inside(pose_grid(ws), ws)
+    return ~footprint_hits(occ, ws) & _inside_grid(ws)
 
 
 ROBOT_TOP = Path(__file__).parent / "data" / "robot_top.npz"  # made by python -m vbm.sim.robot_template

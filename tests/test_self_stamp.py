@@ -78,3 +78,22 @@ def test_the_shipped_robot_table_is_the_simulators_robot(tmp_path):
     with np.load(out) as new, np.load(ROBOT_TOP) as shipped:
         for k in ("height", "rgb", "origin", "step"):
             assert np.array_equal(new[k], shipped[k]), k
+
+
+def test_footprint_hits_counts_the_cells_under_every_footprint():
+    """The planner's footprint check (one FFT per map, cached kernel spectra, float32) equals the direct count
+    of occupied cell centres under the footprint, on random maps of every density."""
+    from vbm.mapping.workspace import DEFAULT_WORKSPACE as ws
+    from vbm.policy.robot import footprint_hits, footprint_kernel
+
+    rng = np.random.default_rng(0)
+    K, H, W = ws.n_rot, *ws.shape
+    for density in (0.0, 0.002, 0.05, 0.5, 1.0):
+        occ = rng.random(ws.shape) < density
+        hits = footprint_hits(occ, ws)
+        for _ in range(40):
+            k, v, u = int(rng.integers(K)), int(rng.integers(H)), int(rng.integers(W))
+            kern = footprint_kernel(ws, k).astype(bool)
+            r = kern.shape[0] // 2
+            pad = np.pad(occ, r)
+            assert hits[k, v, u] == bool((pad[v : v + 2 * r + 1, u : u + 2 * r + 1] & kern).any()), (density, k, v, u)
