@@ -29,6 +29,7 @@ from __future__ import annotations
 import functools
 import logging
 import time
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Annotated
 
@@ -92,6 +93,22 @@ def parse_prior_sigma(text: str) -> tuple[float, float]:
     if a <= 0 or b <= 0:
         raise ValueError("--prior-sigma values must be > 0")
     return a, b
+
+
+@dataclass(frozen=True)
+class Job:
+    """One ``vbm-calibrate`` run's refinement settings and outputs, passed whole to each source's path."""
+
+    method: str = DEFAULT_METHOD
+    rounds: int | None = None
+    prior_sigma: tuple[float, float] = PRIOR_SIGMA["mocap"]
+    objects: list | None = None  # calibration objects (posegraph only)
+    out: Path | None = None  # calib file
+    json_out: Path | None = None
+    plot: Path | None = None
+
+    def refine(self, views, start: dict):
+        return refine(views, start, self.method, self.rounds, self.prior_sigma, objects=self.objects, progress=True)
 
 
 def camera_table(res, start: dict, truth: dict | None = None) -> list[str]:
@@ -218,10 +235,7 @@ def run_sim_calibration(
     perturb: tuple[float, float],
     init: str,
     mocap: Path | None,
-    method: str,
-    rounds: int | None = None,
-    prior_sigma: tuple[float, float] = PRIOR_SIGMA["mocap"],
-    objects=None,
+    job: Job,
 ):
     """Initial poses + refinement on a simulated rig's views (a ``calib_source`` factory's result).
 
@@ -252,7 +266,7 @@ def run_sim_calibration(
         raise ValueError(f"--init must be 'mocap' or 'charuco', got {init!r}")
     times["init"] = time.perf_counter() - t0
     views = screen_views(views, init_poses, msgs)
-    res = refine(views, init_poses, method, rounds, prior_sigma, objects=objects, progress=True)
+    res = job.refine(views, init_poses)
     res.warnings[:0] = msgs
     times["icp"] = res.time_s
     return init_poses, res, times
@@ -328,17 +342,14 @@ def calibrate(
     if objects and method != "posegraph" and not compare:
         raise ValueError(f"--calib-objects needs --method posegraph (got {method})")
     psig = parse_prior_sigma(prior_sigma) if prior_sigma is not None else PRIOR_SIGMA.get(init, PRIOR_SIGMA["mocap"])
+    job = Job(method, rounds, psig, objects, out, json_out, plot)
     if source == "mcap":
-        _calibrate_recording(
-            mcap_file, init, mocap, method, frames, rounds, out, json_out, plot, episode, psig, min_frames, objects
-        )
+        _calibrate_recording(mcap_file, init, mocap, frames, episode, min_frames, job)
         return
     if source == "cameras":
         if init != "mocap":
             raise ValueError("--source cameras starts from --calib-init; --init charuco needs the simulated rig")
-        _calibrate_cameras(
-            mocap, method, frames, rounds, out, json_out, plot, config, endpoint, timeout, truth, psig, objects
-        )
+        _calibrate_cameras(mocap, frames, config, endpoint, timeout, truth, job)
         return
     pert = parse_perturb(perturb)
     simulate = calib_source(source)
@@ -348,9 +359,8 @@ def calibrate(
     reports = {}
     results = {}
     for m in methods:
-        init_poses, res, times = run_sim_calibration(
-            sim, seed, pert, init, mocap, m, rounds, psig, objects if m == "posegraph" else None
-        )
+        mjob = replace(job, method=m, objects=objects if m == "posegraph" else None)
+        init_poses, res, times = run_sim_calibration(sim, seed, pert, init, mocap, mjob)
         truth = sim.rig.true_poses
         resid = {c: r.residual_m for c, r in res.cameras.items()}
         rep = {
@@ -435,21 +445,7 @@ def calibrate(
         typer.echo(f"wrote {plot}")
 
 
-def _calibrate_recording(
-    path,
-    init,
-    mocap,
-    method,
-    frames,
-    rounds,
-    out,
-    json_out,
-    plot,
-    episode=None,
-    prior_sigma=PRIOR_SIGMA["mocap"],
-    min_frames=MIN_FRAMES,
-    objects=None,
-) -> None:
+def _calibrate_recording(path, init, mocap, frames, episode, min_frames, job: Job) -> None:
     """``--source mcap FILE``: the recorded frames, the recorded (or mocap) poses as the start, ICP."""
     from vbm.calib.calibfile import load_calib
     from vbm.calib.mcapsource import views_from_recording
@@ -476,39 +472,10 @@ def _calibrate_recording(
     start = rec_poses if given is None else {c: T for c, T in given.items() if c not in missing}
     summary = {"source": "mcap", "recording": str(path), "missing_cameras": missing}
     times = {"read_average": time.perf_counter() - t0}
-    _refine_and_write(
-        views,
-        start,
-        msgs,
-        method,
-        rounds,
-        out,
-        json_out,
-        plot,
-        summary,
-        times,
-        Path(path).name,
-        None,
-        prior_sigma,
-        objects=objects,
-    )
+    _refine_and_write(views, start, msgs, summary, times, Path(path).name, job)
 
 
-def _calibrate_cameras(
-    calib_init,
-    method,
-    frames,
-    rounds,
-    out,
-    json_out,
-    plot,
-    config,
-    endpoint,
-    timeout,
-    truth_file,
-    prior_sigma=PRIOR_SIGMA["mocap"],
-    objects=None,
-) -> None:
+def _calibrate_cameras(calib_init, frames, config, endpoint, timeout, truth_file, job: Job) -> None:
     """``--source cameras``: averaged views of the cameras on the network, the initial poses of
     ``--calib-init``, ICP; errors against ``--truth`` when given (the simulated rig writes it)."""
     from vbm.calib.calibfile import load_calib
@@ -535,44 +502,15 @@ def _calibrate_cameras(
             )
     start = {c: k.T_world_camera for c, k in init.items()}
     summary = {"source": "cameras", "calib_init": str(calib_init), "cameras": list(init)}
-    _refine_and_write(
-        views,
-        start,
-        msgs,
-        method,
-        rounds,
-        out,
-        json_out,
-        plot,
-        summary,
-        dict(got.time_s),
-        "cameras",
-        truth,
-        prior_sigma,
-        objects=objects,
-    )
+    _refine_and_write(views, start, msgs, summary, dict(got.time_s), "cameras", job, truth)
 
 
-def _refine_and_write(
-    views,
-    start,
-    msgs,
-    method,
-    rounds,
-    out,
-    json_out,
-    plot,
-    summary,
-    times,
-    title,
-    truth=None,
-    prior_sigma=PRIOR_SIGMA["mocap"],
-    objects=None,
-):
+def _refine_and_write(views, start, msgs, summary, times, title, job: Job, truth=None):
     """Refine ``views`` from ``start``; print a table per camera, write the calib file, JSON and plot."""
     from vbm.calib.calibfile import save_calib
     from vbm.mapping.workspace import DEFAULT_WORKSPACE
 
+    method, out, json_out, plot = job.method, job.out, job.json_out, job.plot
     check_method(method)
     if not any(v.camera_id in start for v in views):
         raise ValueError(f"{title}: no camera with a view has an initial pose (record T_world_camera or --calib-init)")
@@ -582,7 +520,7 @@ def _refine_and_write(
         for w in msgs:
             typer.echo(f"warning: {w}", err=True)
     t0 = time.perf_counter()
-    res = refine(views, start, method, rounds, prior_sigma, objects=objects, progress=True)
+    res = job.refine(views, start)
     msgs += res.warnings
     for w in res.warnings:
         typer.echo(f"warning: {w}", err=True)

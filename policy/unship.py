@@ -126,6 +126,9 @@ def unship(src: Path) -> tuple[dict, float]:
 
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
+    if argv in (["-h"], ["--help"]):
+        print(__doc__)
+        return
     if len(argv) != 2:
         print("usage: python -m vbm.policy.unship SHIPPED.pt TRAIN.pt", file=sys.stderr)
         raise SystemExit(2)

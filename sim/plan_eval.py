@@ -97,9 +97,9 @@ def evaluate_plan(
                 excluded[truth] += 1
                 if infeasible and truth == "no_valid_pose":
                     om = render_ortho(world, ws)
+                    if oracle:
+                        stage1.set_scene(world.scene, ws)
                     for m in visual:
-                        if oracle:
-                            stage1.set_scene(world.scene, ws)
                         p = planners[m].plan(om, world.scene.robot)
                         infe[m]["scenes"] += 1
                         if p.pose is not None:

@@ -108,6 +108,7 @@ def test_refinement_head_from_a_trained_model(data, tmp_path):
     assert res.exit_code == 0, res.output
     with pytest.raises(SystemExit):
         unship_main([str(tmp_path / "missing.pt"), str(back)])
+    unship_main(["--help"])  # prints the module doc with its example, exit 0
     # the init must be the same architecture
     bad = ["--data", str(data), "--out", str(tmp_path / "u.pt"), "--arch", "unet", "--init", str(base), *TINY]
     res = _train(bad)
