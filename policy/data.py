@@ -69,9 +69,12 @@ def check_grid(folder: Path, ws: Workspace) -> None:
             )
 
 
-def load(folder: Path, shards: list[Path], cfg, limit: int | None = None, progress: bool = True) -> Stage1Data:
+def load(
+    folder: Path, shards: list[Path], cfg, limit: int | None = None, progress: bool = True, full_res: bool = False
+) -> Stage1Data:
     """Read the ``shards`` of datagen ``folder`` (in seed order) into a :class:`Stage1Data` at the resolution
-    of ``cfg`` (a Stage1Config). The datagen side lists a folder's shards (it owns the folder's layout)."""
+    of ``cfg`` (a Stage1Config), or at the workspace's with ``full_res`` (for maps corrupted in training before
+    they are pooled). The datagen side lists a folder's shards (it owns the folder's layout)."""
     from tqdm import tqdm
 
     from vbm.policy.model import pool, scene_tensor
@@ -97,7 +100,7 @@ def load(folder: Path, shards: list[Path], cfg, limit: int | None = None, progre
             raise ValueError(f"{path} does not hold {K}x{H}x{W} masks / {H}x{W} images for the model's grid")
         with torch.no_grad():
             s = scene_tensor(arr["rgb"][:take], arr["height"][:take], ws)
-            scenes.append((s if cfg.refine else pool(s, cfg)).half().numpy())
+            scenes.append((s if cfg.refine or full_res else pool(s, cfg)).half().numpy())
         robots.append(arr["robot"][:take].astype(np.float32))
         masks.append(arr["a_valid"][:take])  # already np.packbits of each (K, H, W) mask
         seeds.append(arr["seeds"][:take].astype(np.int64))
@@ -113,7 +116,7 @@ def load(folder: Path, shards: list[Path], cfg, limit: int | None = None, progre
         np.concatenate(masks),
         np.concatenate(seeds),
         (K, H, W),
-        pooled=not cfg.refine,
+        pooled=not (cfg.refine or full_res),
         focus=np.concatenate(focus),
     )
 

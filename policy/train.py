@@ -15,6 +15,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from vbm.policy.augment import corrupt_scenes
 from vbm.policy.data import Stage1Data
 from vbm.policy.evaluate import summarise
 from vbm.policy.model import Stage1Config, Stage1Error, build, forward_full, read_checkpoint, save_checkpoint
@@ -122,15 +123,23 @@ def train(
     device: str = "cpu",
     log=print,
     focus_weight: float = 0.0,
+    camera_look=None,
+    look_share: float = 0.5,
+    look_path: str | None = None,
 ) -> dict:
     """Train (or continue training) and write the checkpoint to ``out``. Returns the training record.
 
     ``focus_weight``: the bce weight of the focus cells (:class:`vbm.policy.data.Stage1Data`: the border of
-    A_valid nearest the robot, where the pick is made) is 1 + this; 0 weighs every cell alike."""
+    A_valid nearest the robot, where the pick is made) is 1 + this; 0 weighs every cell alike.
+    ``camera_look`` (a :class:`vbm.policy.augment.CameraLook`): a share ``look_share`` of each batch is given
+    the camera path's look (:func:`vbm.policy.augment.corrupt_scenes`; needs full-resolution ``data``), drawn
+    from a generator seeded by (``seed``, step), so a resumed run draws what the uninterrupted one would."""
     from tqdm import tqdm
 
     if loss not in LOSSES:
         raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
+    if camera_look is not None and data.pooled:
+        raise ValueError("the camera look is drawn on full-resolution maps: load the data with full_res=True")
     out = Path(out)
     torch.manual_seed(seed)
     model = build(cfg).to(device)
@@ -179,6 +188,8 @@ def train(
                 "lr": lr,
                 "loss": loss,
                 "focus_weight": focus_weight,
+                "camera_look": look_path if camera_look is not None else None,
+                "look_share": look_share if camera_look is not None else 0.0,
                 "seed": seed,
                 "parameters": n_params(model),
                 "threads": torch.get_num_threads(),
@@ -205,7 +216,12 @@ def train(
         )
         while state["pos"] < n:
             idx = np.sort(perm[state["pos"] : state["pos"] + batch])
-            s = torch.from_numpy(data.scene[idx]).to(device).float()
+            if camera_look is not None:
+                look_rng = np.random.default_rng([seed, state["step"]])
+                s = corrupt_scenes(data.scene[idx], data.robot[idx], cfg.workspace, camera_look, look_rng, look_share)
+                s = torch.from_numpy(s).to(device)
+            else:
+                s = torch.from_numpy(data.scene[idx]).to(device).float()
             r = torch.from_numpy(data.robot[idx]).to(device)
             target = torch.from_numpy(data.targets(idx)).to(device).float()
             logits = forward_full(model, s, r, cfg, pooled=data.pooled)

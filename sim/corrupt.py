@@ -131,6 +131,67 @@ def robot_cells_of(world, ws) -> np.ndarray:
     return out.reshape(ws.shape)
 
 
+def look_samples(truth, camera, robot_cells: np.ndarray) -> dict[str, np.ndarray]:
+    """The rows :class:`vbm.policy.augment.CameraLook` is made of, from one paired scene (robot band left out).
+
+    Returns: ``outer`` (N, 5), ``inner`` (M, 4), ``top`` (T, 2) [colour ratio, height offset m] and ``unknown``
+    (4, 2) [unknown cells, cells] per kind."""
+    from vbm.policy.augment import FLOOR, INNER, OUTER, TOP, cell_kinds, neighbour_top
+
+    kind = cell_kinds(truth.height)
+    kind[_dilate(robot_cells, 2 * EDGE_CELLS)] = -1
+    t_rgb = truth.rgb.astype(np.float64)
+    c_rgb = camera.rgb.astype(np.float64)
+    nb_h, nb_c = neighbour_top(truth.height, truth.rgb)
+    kn = camera.known
+    m = (kind == OUTER) & kn
+    floorish = (np.abs(camera.height[m] - truth.height[m]) < 0.01) & (np.abs(c_rgb[m] - t_rgb[m]).max(-1) < 15)
+    outer = np.concatenate(
+        [
+            floorish[:, None].astype(np.float64),
+            (camera.height[m] / np.maximum(nb_h[m], STEP_M))[:, None],
+            c_rgb[m] / np.maximum(nb_c[m].astype(np.float64), 1.0),
+        ],
+        axis=1,
+    )
+    m = (kind == INNER) & kn
+    inner = np.concatenate(
+        [(camera.height[m] - truth.height[m])[:, None], c_rgb[m] / np.maximum(t_rgb[m], 1.0)], axis=1
+    )
+    m = (kind == TOP) & kn
+    top = np.stack([(c_rgb[m] / np.maximum(t_rgb[m], 1.0)).mean(-1), camera.height[m] - truth.height[m]], axis=1)
+    unknown = np.array([[((kind == k) & ~kn).sum(), (kind == k).sum()] for k in (FLOOR, OUTER, INNER, TOP)])
+    return {"outer": outer, "inner": inner, "top": top, "unknown": unknown.astype(np.float64)}
+
+
+LOOK_ROWS = 3000  # samples kept per rim kind in the fitted look
+
+
+def summarise_look(parts: list[dict[str, np.ndarray]], frames: int, calib: tuple[float, float], seed: int = 0):
+    """Pool :func:`look_samples` of many scenes into a :class:`vbm.policy.augment.CameraLook`."""
+    from vbm.policy.augment import CameraLook
+
+    rng = np.random.default_rng(seed)
+
+    def rows(key):
+        a = np.concatenate([p[key] for p in parts])
+        a = a[np.all(np.isfinite(a), axis=1)]
+        return np.round(a[rng.permutation(len(a))[:LOOK_ROWS]], 4).tolist()
+
+    top = np.concatenate([p["top"] for p in parts])
+    unk = sum(p["unknown"] for p in parts)
+    return CameraLook(
+        outer=rows("outer"),
+        inner=rows("inner"),
+        top_ratio=(float(top[:, 0].mean()), float(top[:, 0].std())),
+        top_dh=(float(top[:, 1].mean()), float(top[:, 1].std())),
+        unknown=[float(u / max(c, 1)) for u, c in unk],
+        scenes=len(parts),
+        frames=frames,
+        calib_error=calib,
+    )
+
+
 app = typer.Typer(add_completion=False)
 
 
@@ -141,10 +202,14 @@ def fit(
     frames: Annotated[int, typer.Option(min=1, help="frames averaged per view")] = 50,
     calib: Annotated[str, typer.Option(help="calibration error of the camera maps: metres,degrees")] = "0.005,0.1",
     out: Annotated[Path | None, typer.Option(help="write the model (JSON) here")] = None,
+    look_out: Annotated[
+        Path | None, typer.Option(help="write the camera look for training (vbm-train stage1 --camera-look) here")
+    ] = None,
 ) -> None:
     """Measure the camera path against the analytic map on paired scenes (see module doc).
 
-    Example: python -m vbm.sim.corrupt --scenes 20 --seed 700000 --out sim/data/corruption.json
+    Example: python -m vbm.sim.corrupt --scenes 20 --seed 700000 --out out/corruption.json \\
+        --look-out policy/data/camera_look.json
     """
     from tqdm import tqdm
 
@@ -155,6 +220,8 @@ def fit(
     from vbm.sim.world import SimWorld
 
     check_writable(out, "--out")
+    check_writable(look_out, "--look-out")
+    looks = []
     cal = parse_perturb(calib)
     acc: dict[str, np.ndarray] = {}
     with SimWorld() as world:
@@ -162,7 +229,9 @@ def fit(
             sim = simulate_views(s, frames, world=world)
             ext = sim.rig.mocap_poses(*cal, seed=s) if cal[0] > 0 or cal[1] > 0 else sim.rig.true_poses
             cam = build_map(usable_views(sim.views)[0], ext, sim.truth.workspace).ortho
-            st = pair_stats(sim.truth, cam, robot_cells_of(world, sim.truth.workspace))
+            rc = robot_cells_of(world, sim.truth.workspace)
+            st = pair_stats(sim.truth, cam, rc)
+            looks.append(look_samples(sim.truth, cam, rc))
             for k, v in st.items():
                 acc[k] = acc.get(k, 0) + v
     model = summarise(acc, scenes, frames, cal)
@@ -176,6 +245,20 @@ def fit(
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(model.model_dump(), indent=1))
         typer.echo(f"wrote {out}")
+    look = summarise_look(looks, frames, cal)
+    o = np.asarray(look.outer)
+    side = o[o[:, 0] < 0.5]
+    typer.echo(
+        f"camera look: outer rim {100 * (1 - o[:, 0].mean()):.0f} % side-coloured (height {np.median(side[:, 1]):.2f}"
+        f" of the top, colour x{np.median(side[:, 2:]):.2f} median), tops colour x{look.top_ratio[0]:.3f}"
+        f" +- {look.top_ratio[1]:.3f}, height {100 * look.top_dh[0]:+.2f} +- {100 * look.top_dh[1]:.2f} cm, unknown "
+        + " / ".join(f"{100 * u:.2f} %" for u in look.unknown)
+        + " (floor / outer / inner / top)"
+    )
+    if look_out is not None:
+        look_out.parent.mkdir(parents=True, exist_ok=True)
+        look_out.write_text(look.model_dump_json())
+        typer.echo(f"wrote {look_out}")
 
 
 if __name__ == "__main__":

@@ -74,6 +74,16 @@ def train_stage1(
             "cheapest one's cost and 2 cells around them); 0: every cell alike",
         ),
     ] = 0.0,
+    camera_look: Annotated[
+        Path | None,
+        typer.Option(
+            help="train on maps that look like camera maps: a camera-look model (JSON, python -m vbm.sim.corrupt "
+            "--look-out; the fitted one is policy/data/camera_look.json) applied to --look-share of the scenes",
+        ),
+    ] = None,
+    look_share: Annotated[
+        float, typer.Option(min=0.0, max=1.0, help="share of training scenes given the camera look")
+    ] = 0.5,
     seed: Annotated[int, typer.Option()] = 0,
     limit: Annotated[int | None, typer.Option(min=1, help="use only the first N scenes")] = None,
     val: Annotated[int, typer.Option(min=0, help="hold out the last N scenes for a per-epoch IoU")] = 64,
@@ -87,10 +97,13 @@ def train_stage1(
     """Train stage 1 on A_valid masks (paper: MSE, Adam 1e-4, batch 32; widths 16,32,64,128).
 
     Example: vbm-train stage1 --data data/train15k --arch equivariant --out out/stage1.pt --epochs 3
+
+    With camera-looking maps: ... --camera-look policy/data/camera_look.json --look-share 0.5
     """
     import torch
 
     from vbm.policy import data as D
+    from vbm.policy.augment import CameraLook
     from vbm.policy.model import Stage1Config
     from vbm.policy.train import train
     from vbm.sim.stage1_eval import shard_paths
@@ -103,8 +116,9 @@ def train_stage1(
         w = [4, 8, 16, 32] if arch == "equivariant" else [12, 24, 48, 96]
     cfg = Stage1Config(arch=arch, widths=w, dim=dim, crop=crop, downsample=downsample, refine=refine)
     cfg.model_shape()
+    look = CameraLook.load(camera_look) if camera_look is not None else None
     t0 = time.perf_counter()
-    ds = D.load(data, shard_paths(data), cfg, limit=limit, progress=not quiet)
+    ds = D.load(data, shard_paths(data), cfg, limit=limit, progress=not quiet, full_res=look is not None)
     typer.echo(f"loaded {len(ds)} scenes from {data} in {time.perf_counter() - t0:.1f} s")
     n_val = min(val, len(ds) // 5)
     if n_val:
@@ -131,6 +145,9 @@ def train_stage1(
         device=device,
         log=typer.echo,
         focus_weight=focus_weight,
+        camera_look=look,
+        look_share=look_share,
+        look_path=None if camera_look is None else str(camera_look),
     )
     typer.echo(f"wrote {out}: {rec['steps']} steps, {rec['epochs']:.2f} epochs, {rec['seconds'] / 60:.1f} min")
 

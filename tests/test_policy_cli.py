@@ -176,6 +176,24 @@ def test_sample_study(data, tmp_path):
     assert res.exit_code == 2 and "needs 50" in res.output
 
 
+def test_training_on_camera_looking_maps(data, tmp_path):
+    """``--camera-look``: a share of each batch gets the camera path's look; recorded in the checkpoint; a
+    model without a refinement head is trained on full-resolution maps pooled after the corruption."""
+    from vbm.policy.augment import DEFAULT_LOOK
+
+    ck = tmp_path / "look.pt"
+    res = _train(["--data", str(data), "--out", str(ck), "--epochs", "1", "--camera-look", str(DEFAULT_LOOK), *TINY])
+    assert res.exit_code == 0, res.output
+    tr = torch.load(ck, weights_only=False)["train"]
+    assert tr["camera_look"] == str(DEFAULT_LOOK) and tr["look_share"] == 0.5
+    res = _train(
+        ["--data", str(data), "--out", str(tmp_path / "x.pt"), "--camera-look", str(tmp_path / "no.json"), *TINY]
+    )
+    assert res.exit_code != 0 and "no camera-look model" in res.output
+    res = _train(["--data", str(data), "--out", str(tmp_path / "y.pt"), "--look-share", "1.5", *TINY])
+    assert res.exit_code == 2
+
+
 def test_focus_weighting_on_the_border_nearest_the_robot(data, tmp_path):
     """``--focus-weight``: the cells where the pick is made (valid poses near the cheapest, and around them)."""
     from vbm.policy import data as D

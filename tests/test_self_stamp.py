@@ -55,14 +55,62 @@ def test_corruption_statistics_command(tmp_path):
 
     from typer.testing import CliRunner
 
+    from vbm.policy.augment import CameraLook
     from vbm.sim.corrupt import CLASSES, CorruptionModel, app
 
-    out = tmp_path / "c.json"
-    r = CliRunner().invoke(app, ["--scenes", "1", "--seed", "500101", "--frames", "3", "--out", str(out)])
+    out, look = tmp_path / "c.json", tmp_path / "look.json"
+    args = ["--scenes", "1", "--seed", "500101", "--frames", "3", "--out", str(out), "--look-out", str(look)]
+    r = CliRunner().invoke(app, args)
     assert r.exit_code == 0, r.output
     m = CorruptionModel.load(out)
     assert set(m.classes) == set(CLASSES) and m.scenes == 1 and json.loads(out.read_text())["frames"] == 3
     assert m.classes["robot"].outlier > 5 * m.classes["flat"].outlier  # the meshes: where the maps differ
+    lk = CameraLook.load(look)
+    o = np.asarray(lk.outer)
+    # the cameras see the boxes' sides: some cells just outside an edge hold part of the side, darker than the top
+    assert lk.scenes == 1 and 0.05 < 1 - o[:, 0].mean() < 0.95 and np.median(o[o[:, 0] < 0.5, 2:]) < 1.0
+    assert 0.9 < lk.top_ratio[0] < 1.0 and abs(lk.top_dh[0]) < 0.02 and "camera look: outer rim" in r.output
+
+
+def test_the_shipped_camera_look_gives_analytic_maps_the_camera_rim():
+    """:func:`vbm.policy.augment.corrupt` with the fitted look on a box: only the cells around its edges and its
+    top change (the robot's cells not at all), the same seed gives the same map, unknown cells are black."""
+    from vbm.mapping.workspace import DEFAULT_WORKSPACE as ws
+    from vbm.policy.augment import INNER, OUTER, TOP, CameraLook, cell_kinds, corrupt
+    from vbm.policy.robot import self_mask
+
+    look = CameraLook.load()
+    assert look.scenes >= 10 and len(look.outer) >= 1000
+    H, W = ws.shape
+    height = np.zeros((H, W), np.float32)
+    rgb = np.full((H, W, 3), 200, np.uint8)
+    height[40:80, 50:110], rgb[40:80, 50:110] = 0.6, 150  # a table
+    keep = self_mask((1.5, -1.5, 0.3), ws)
+    height[keep], rgb[keep] = 0.4, 90  # the robot, drawn as the planner draws it
+    kind = cell_kinds(height)
+    assert (kind[39, 60], kind[40, 60], kind[60, 80], kind[20, 20]) == (OUTER, INNER, TOP, 0)
+    a = corrupt(rgb, height, look, np.random.default_rng(3), keep=keep)
+    b = corrupt(rgb, height, look, np.random.default_rng(3), keep=keep)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    c_rgb, c_h, known = a
+    assert np.array_equal(c_h[keep], height[keep]) and np.array_equal(c_rgb[keep], rgb[keep].astype(np.float32))
+    changed = (np.abs(c_h - height) > 1e-6) | (np.abs(c_rgb - rgb).max(-1) > 0.5)
+    rim = np.isin(kind, (OUTER, INNER, TOP))
+    assert changed[~rim & known].sum() == 0 and changed[kind == OUTER].mean() > 0.2
+    assert (c_h[kind == OUTER] <= 0.6 + 1e-6).all() and (c_rgb[~known] == 0).all() and (c_h[~known] == 0).all()
+
+
+def test_a_bad_camera_look_is_refused_with_its_name(tmp_path):
+    import pytest
+
+    from vbm.policy.augment import CameraLook
+
+    with pytest.raises(FileNotFoundError, match="no camera-look model"):
+        CameraLook.load(tmp_path / "none.json")
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"outer": [[1, 2]], "inner": [[0, 1, 1, 1]]}')
+    with pytest.raises(ValueError, match="bad.json"):
+        CameraLook.load(bad)
 
 
 def test_the_shipped_robot_table_is_the_simulators_robot(tmp_path):
