@@ -52,6 +52,28 @@ def find_cube(om, min_height: float = 0.2) -> tuple[np.ndarray, float, int]:
     return xy, float(np.median(om.height[cells])), int(len(vu))
 
 
+def reach_check(om, prob: np.ndarray, threshold: float, cube_size: float = 0.075) -> tuple[np.ndarray, str | None]:
+    """Zero the poses of a (K, H, W) stage-1 map ``prob`` (at or above ``threshold``) from which the arm cannot
+    reach the object the map shows: the green cube found by :func:`find_cube`, with the shipped IRM of its
+    grasp height (:func:`vbm.policy.irm.snap_irm`, the same map A_valid is labelled with).
+
+    Returns the new map and None, or ``prob`` unchanged and why the check could not be made (no green object
+    on the map, no IRM for its height): the planner then keeps stage 1's poses and says so."""
+    try:
+        cube_xy, top, _ = find_cube(om)
+        irm = _snap(top - cube_size / 2, 0.0)
+    except MapPlanError as exc:
+        return prob, f"reach not checked: {exc}"
+    kvu = np.argwhere(prob >= threshold)
+    if not len(kvu):
+        return prob, None
+    ok = irm.lookup(world_to_body(om.workspace.index_to_pose(kvu), cube_xy))
+    out = prob.copy()
+    bad = kvu[~ok]
+    out[bad[:, 0], bad[:, 1], bad[:, 2]] = 0
+    return out, None
+
+
 class NbsMapPlanner:
     """NBS from the ortho map alone (see module doc)."""
 

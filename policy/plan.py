@@ -2,7 +2,8 @@
 
 Stage 1 (the shipped equivariant Transporter by default) proposes a (K, H, W) feasibility map; candidates
 are kept only where the base footprint is clear on the map (occupied and unknown cells, the robot's own
-cells cleared), thresholded and thinned (:mod:`policy.candidates`); stage 2 chooses one:
+cells cleared) and the arm reaches the object the map shows (its IRM), thresholded and thinned
+(:mod:`policy.candidates`); stage 2 chooses one:
 
 * ``gnn``: the graph attention network trained with REINFORCE (:mod:`policy.gnn`), argmax of its
   likelihoods, refined to the closest pose of the chosen block;
@@ -18,6 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from vbm.mapping.orthomap import OrthoMap
+from vbm.policy.candidates import THRESHOLD
+from vbm.policy.nbs_map import reach_check
 from vbm.policy.robot import clear_poses, map_occupancy, stamp_self
 
 SHIPPED_STAGE2 = Path(__file__).parent / "models" / "stage2_gnn.pt"
@@ -53,6 +56,7 @@ class Decision:
     stage1_map: np.ndarray | None = None
     ranking: np.ndarray | None = None  # (M, 3) kvu, best first (the choice, then the next ones to try)
     ranking_scores: np.ndarray | None = None  # (M,) GNN likelihood (higher better) or map cost in m (lower better)
+    note: str | None = None  # a check the planner could not make on this map (e.g. no object found for the reach)
 
 
 class Policy:
@@ -66,14 +70,19 @@ class Policy:
         torch_threads: int | None = 1,
         check_footprint: bool = True,
         stamp_self: bool = True,
+        check_reach: bool = True,
     ):
         """``torch_threads``: intra-op threads for inference (process-wide; None leaves torch's default).
         One thread is fastest for these small models on a busy 2-core machine (GNN: 9 ms vs 80 ms median).
         ``check_footprint``: keep only stage-1 poses whose base footprint is clear on the map (occupied and
         unknown cells, the robot's own cells cleared: :func:`vbm.policy.robot.clear_poses`).
         ``stamp_self``: draw the robot into the map at its pose as the training maps show it
-        (:func:`vbm.policy.robot.stamp_self`; camera maps show its meshes, on which stage 1 fails)."""
+        (:func:`vbm.policy.robot.stamp_self`; camera maps show its meshes, on which stage 1 fails).
+        ``check_reach``: keep only poses from which the arm reaches the object the map shows (the green cube
+        and the shipped IRM: :func:`vbm.policy.nbs_map.reach_check`); without an object on the map the poses
+        stay and the decision's ``note`` says the reach was not checked."""
         self.check_footprint = check_footprint
+        self.check_reach = check_reach
         self.stamp_self = stamp_self
         if torch_threads is not None:
             import torch
@@ -120,16 +129,19 @@ class Policy:
         proposed = int((prob >= 0.5).sum())
         if self.check_footprint:  # no confident pose into obstacles: the map must show the footprint clear
             prob = np.where(clear_poses(map_occupancy(ortho, robot), ws), prob, np.float32(0.0)).astype(prob.dtype)
+        note = None
+        if self.check_reach:  # ... and the arm must reach the object from it
+            prob, note = reach_check(ortho, prob, THRESHOLD)
         cands = select_candidates(prob, ws)
         t2 = time.perf_counter()
         empty = np.zeros(0)
         if len(cands) == 0:
             why = "stage 1 proposes no feasible pose"
             if proposed:
-                why = (
-                    f"no feasible pose: all {proposed} poses stage 1 proposes put the base footprint on obstacles, "
-                    "unknown cells or outside the workspace on this map"
-                )
+                checks = "put the base footprint on obstacles, unknown cells or outside the workspace"
+                if self.check_reach and note is None:
+                    checks += ", or are out of the arm's reach of the object"
+                why = f"no feasible pose: all {proposed} poses stage 1 proposes {checks} on this map"
             return Decision(
                 None,
                 None,
@@ -140,6 +152,7 @@ class Policy:
                 self.selector,
                 reason=why,
                 stage1_map=prob if keep_map else None,
+                note=note,
             )
         if self.selector == "hybrid":
             kvu, cost, dist = select_hybrid(cands.mask, ortho, robot)
@@ -175,6 +188,7 @@ class Policy:
             prob if keep_map else None,
             ranking,
             rank_scores,
+            note,
         )
 
 

@@ -105,16 +105,20 @@ def footprint_cells(pose, ws: Workspace) -> np.ndarray:
 
 
 @lru_cache(maxsize=16)
-def footprint_kernel(ws: Workspace, k: int) -> np.ndarray:
-    """(2R+1, 2R+1) float64: 1 at cell offsets (dv, du) (centre = 0) whose centres fall under the footprint
-    of a base at a cell centre with yaw bin ``k``: :func:`footprint_cells` as a correlation kernel."""
+def footprint_kernel(ws: Workspace, k: int, overlap: bool = True) -> np.ndarray:
+    """(2R+1, 2R+1) float64: 1 at the cell offsets (dv, du) (centre = 0) under the footprint of a base at a cell
+    centre with yaw bin ``k``: cells whose square overlaps it (``overlap``, the planner's check: a box edge
+    anywhere inside an occupied cell may be under the base), or cells whose centre it covers
+    (:func:`footprint_cells`, the robot's own goal check)."""
     yaw = float(ws.bin_to_yaw(k))
     reach = math.ceil(CIRCUMSCRIBED_RADIUS / ws.pixel) + 1
     dv, du = np.meshgrid(np.arange(-reach, reach + 1), np.arange(-reach, reach + 1), indexing="ij")
     xy = np.stack([du * ws.pixel, -dv * ws.pixel], axis=-1)  # cell offsets in metres (row down = -y)
     inside = np.zeros(dv.shape, dtype=bool)
+    if overlap:
+        cells = np.concatenate([xy, np.zeros(dv.shape + (1,)), np.full(dv.shape + (2,), ws.pixel / 2)], axis=-1)
     for rect in _part_rects(np.array([0.0, 0.0, yaw]), FOOTPRINT_PARTS, scalar_trig=True):
-        inside |= points_in_rect(xy, rect)
+        inside |= rects_overlap(cells, rect) if overlap else points_in_rect(xy, rect)
     return inside.astype(np.float64)
 
 
@@ -133,9 +137,10 @@ def _kernel_spectra(ws: Workspace) -> tuple[np.ndarray, tuple[int, int], int]:
 
 
 def footprint_hits(occ: np.ndarray, ws: Workspace) -> np.ndarray:
-    """(H, W) bool occupancy -> (K, H, W) bool: the footprint at (k, v, u) covers an occupied cell centre
-    (cells off the grid are free; the workspace bound is :func:`footprint_inside`). One FFT of the map, one
-    product and inverse FFT per yaw bin (the kernels' spectra are cached per workspace)."""
+    """(H, W) bool occupancy -> (K, H, W) bool: the footprint at (k, v, u) overlaps an occupied cell
+    (:func:`footprint_kernel`; cells off the grid are free; the workspace bound is :func:`footprint_inside`).
+    One FFT of the map, one product and inverse FFT per yaw bin (the kernels' spectra are cached per
+    workspace)."""
     from scipy import fft
 
     spec, shape, r = _kernel_spectra(ws)

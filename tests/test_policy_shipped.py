@@ -93,4 +93,54 @@ def test_footprint_benchmark_command_runs_and_writes_json(tmp_path):
     res = CliRunner().invoke(app, ["--feasible", "2", "--infeasible", "1", "--quiet", "--json", str(out)])
     assert res.exit_code == 0, res.output
     d = json.loads(out.read_text())
-    assert d["infeasible_scenes"] == 1 and len(d["rows"]) == 4 and "vbm check on" in res.output
+    assert d["infeasible_scenes"] == 1 and len(d["rows"]) == 6 and "vbm footprint+reach" in res.output
+
+
+def test_the_planner_proposes_only_poses_from_which_the_arm_reaches_the_object_it_sees(world):
+    """``Policy(check_reach=True)`` (the default): every pose left after the check reaches the green cube found
+    on the map with the shipped IRM; a map that shows the cube elsewhere moves or empties the choice; a map
+    with no green object keeps stage 1's poses and the decision's note says the reach was not checked."""
+    from vbm.mapping.geometry import world_to_body
+    from vbm.mapping.workspace import DEFAULT_WORKSPACE
+    from vbm.policy.irm import snap_irm
+    from vbm.policy.model import Stage1Policy
+    from vbm.policy.nbs_map import find_cube
+    from vbm.policy.plan import Policy
+    from vbm.sim.config import SceneConfig
+    from vbm.sim.ortho import render_ortho
+    from vbm.sim.scene import sample_scene
+
+    ws = DEFAULT_WORKSPACE
+    scene = sample_scene(SceneConfig(), 5)
+    world.load(scene)
+    om = render_ortho(world, ws)
+    robot = np.array(scene.robot)
+    stage1 = Stage1Policy.load()
+    pol = Policy(stage1=stage1, selector="hybrid")
+    d = pol.plan(om, robot)
+    assert d.pose is not None and d.note is None
+    xy, top, _ = find_cube(om)
+    irm = snap_irm(top - 0.075 / 2)
+    assert irm.lookup(world_to_body(np.asarray(d.candidates), xy)).all()
+    # the same room, but the green cells painted 1.5 m away on the floor: nothing stage 1 proposes reaches there
+    c = om.rgb.astype(int)
+    green = (c[..., 1] > 120) & (c[..., 1] > c[..., 0] + 60) & (c[..., 1] > c[..., 2] + 60) & (om.height > 0.2)
+    vv, uu = np.nonzero(green)
+    rgb, height = om.rgb.copy(), om.height.copy()
+    rgb[green], height[green] = om.rgb[0, 0], 0.0
+    offsets = [np.array(xy) + 1.5 * np.array(o) for o in ((1, 0), (-1, 0), (0, 1), (0, -1))]
+    far = max((o for o in offsets if np.abs(o).max() < 2.1), key=lambda o: np.hypot(*(o - robot[:2])))
+    fv, fu = (int(i) for i in ws.world_to_pix(far))
+    rgb[vv - vv.min() + fv, uu - uu.min() + fu] = om.rgb[vv[0], uu[0]]
+    height[vv - vv.min() + fv, uu - uu.min() + fu] = top
+    moved = OrthoMap(rgb, height, om.known, ws)
+    got = pol.plan(moved, robot)
+    fxy, _, _ = find_cube(moved)
+    if got.pose is None:
+        assert "reach of the object" in got.reason, got.reason
+    else:
+        assert irm.lookup(world_to_body(np.asarray(got.candidates), fxy)).all()
+    # no green object at all: stage 1's poses stay, and the decision says why the reach was not checked
+    plain = OrthoMap(np.where(green[..., None], om.rgb[0, 0], om.rgb).astype(np.uint8), om.height, om.known, ws)
+    nd = pol.plan(plain, robot)
+    assert nd.note is not None and nd.note.startswith("reach not checked: no green object"), nd.note

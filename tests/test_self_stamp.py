@@ -130,7 +130,8 @@ def test_the_shipped_robot_table_is_the_simulators_robot(tmp_path):
 
 def test_footprint_hits_counts_the_cells_under_every_footprint():
     """The planner's footprint check (one FFT per map, cached kernel spectra, float32) equals the direct count
-    of occupied cell centres under the footprint, on random maps of every density."""
+    of occupied cells the footprint overlaps, on random maps of every density; the kernel holds every cell
+    whose centre the footprint covers and a rim of cells it only partly covers."""
     from vbm.mapping.workspace import DEFAULT_WORKSPACE as ws
     from vbm.policy.robot import footprint_hits, footprint_kernel
 
@@ -145,3 +146,6 @@ def test_footprint_hits_counts_the_cells_under_every_footprint():
             r = kern.shape[0] // 2
             pad = np.pad(occ, r)
             assert hits[k, v, u] == bool((pad[v : v + 2 * r + 1, u : u + 2 * r + 1] & kern).any()), (density, k, v, u)
+    for k in range(K):
+        over, centre = footprint_kernel(ws, k).astype(bool), footprint_kernel(ws, k, overlap=False).astype(bool)
+        assert (centre <= over).all() and 0 < over.sum() - centre.sum() < 0.5 * centre.sum()
