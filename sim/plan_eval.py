@@ -59,6 +59,7 @@ def evaluate_plan(
     progress: bool = True,
     keep: int = 6,
     infeasible: bool = False,
+    reach_check: bool = True,
 ) -> tuple[dict, list[dict], list]:
     """Returns (summary, per-scene records, up to ``keep`` scenes' plot data).
 
@@ -82,10 +83,10 @@ def evaluate_plan(
     oracle = isinstance(stage1, OracleStage1)
     planners = {}
     if "vbm" in methods:
-        planners["vbm"] = Policy(stage1=stage1, stage2_path=stage2_path, selector="gnn")
+        planners["vbm"] = Policy(stage1=stage1, stage2_path=stage2_path, selector="gnn", check_reach=reach_check)
     if "vbm-hybrid" in methods:
         s1 = planners["vbm"].stage1 if stage1 is None and "vbm" in planners else stage1
-        planners["vbm-hybrid"] = Policy(stage1=s1, selector="hybrid")
+        planners["vbm-hybrid"] = Policy(stage1=s1, selector="hybrid", check_reach=reach_check)
     records, plots = [], []
     excluded = {"no_valid_pose": 0, "no_reachable_pose": 0}
     visual = [m for m in methods if m.startswith("vbm")]

@@ -39,6 +39,9 @@ def register(app: typer.Typer) -> None:
                 "the full pybullet check"
             ),
         ] = False,
+        reach_check: Annotated[
+            bool, typer.Option(help="the planners keep only poses from which the arm reaches the cube the map shows")
+        ] = True,
         json_out: Annotated[Path | None, typer.Option("--json")] = None,
         plot: Annotated[Path | None, typer.Option(help="PNG: six scenes, candidates and choices")] = None,
         quiet: bool = False,
@@ -58,9 +61,19 @@ def register(app: typer.Typer) -> None:
         t0 = time.perf_counter()
         cfg = scene_config(config)
         summary, records, plots = evaluate_plan(
-            scenes, seed, ms, s1, stage2, not no_astar, cfg=cfg, progress=not quiet, infeasible=infeasible
+            scenes,
+            seed,
+            ms,
+            s1,
+            stage2,
+            not no_astar,
+            cfg=cfg,
+            progress=not quiet,
+            infeasible=infeasible,
+            reach_check=reach_check,
         )
         summary["config"] = cfg.model_dump()
+        summary["reach_check"] = reach_check
         summary.update({"seed": seed, "wall_s": time.perf_counter() - t0, "machine": machine(), "methods": ms})
         typer.echo(format_plan_table(summary, ms))
         write_json(json_out, {**summary, "per_scene": records})

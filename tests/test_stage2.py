@@ -178,11 +178,13 @@ def test_plan_eval_on_a_scene_family_with_infeasible_scenes(tmp_path):
     res = CliRunner().invoke(eval_app, [*args, "--config", str(cfg), "--infeasible", "--json", str(out)])
     assert res.exit_code == 0, res.output
     d = json.loads(out.read_text())
-    assert d["config"]["n_obstacles"] == [9, 14]
+    assert d["config"]["n_obstacles"] == [9, 14] and d["reach_check"] is True
     inf = d["infeasible"]["vbm-hybrid"]
     assert inf["scenes"] == d["excluded_reasons"]["no_valid_pose"] >= 1
     assert 0 <= inf["proposed_failing"] <= inf["proposed"] <= inf["scenes"]
     assert "without a valid pose" in res.output
+    res = CliRunner().invoke(eval_app, [*args, "--config", str(cfg), "--no-reach-check", "--json", str(out)])
+    assert res.exit_code == 0 and json.loads(out.read_text())["reach_check"] is False, res.output
     cfg.write_text("n_obstacles: [-1, 3]\n")
     res = CliRunner().invoke(eval_app, [*args, "--config", str(cfg)])
     assert res.exit_code == 2 and "n_obstacles" in res.output and "Traceback" not in res.output
