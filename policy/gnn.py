@@ -14,6 +14,13 @@ it), 64-d. An MLP (2 x 64, ReLU) gives one logit per candidate; softmax over can
 Node features (world frame, metres scaled by 1/2.4): candidate (x, y, cos yaw, sin yaw, stage-1 score,
 dx, dy, distance to the robot); robot (x, y, cos yaw, sin yaw, 0, 0, 0, 0). The height image gets a
 second channel, a Gaussian blob at the robot's position, so the embedding knows where the robot is.
+
+A network built with ``map_cost=True`` (checkpoint meta ``node_dim`` 9) also gets, per candidate, its path
+length on the costmap made from the map (:func:`vbm.policy.hybrid.cost_map_from_ortho`, the costmap the
+``hybrid`` selector ranks by; scaled like the positions, capped at ``COST_CAP_M``; 0 for the robot node): the
+paper's costmap embedding mu(d) is one vector for the whole scene, from which the network must work out every
+candidate's route; this gives the route's length directly and leaves the network to weigh it against the
+stage-1 score and the rest.
 """
 
 from __future__ import annotations
@@ -27,8 +34,10 @@ from torch import nn
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 
 NODE_DIM = 8
+NODE_DIM_COST = 9  # with the map-made navigation cost
 HIDDEN = 64
 SCALE = 2.4
+COST_CAP_M = 10.0  # path length given to unreachable candidates
 
 
 class BasicBlock(nn.Module):
@@ -68,13 +77,16 @@ class CostmapEncoder(nn.Module):
 class Stage2Net(nn.Module):
     """Scores N candidates of one scene (see module doc)."""
 
-    def __init__(self, hidden: int = HIDDEN, layers: int = 3, enc_width: int = 16):
+    def __init__(self, hidden: int = HIDDEN, layers: int = 3, enc_width: int = 16, node_dim: int = NODE_DIM):
         super().__init__()
         from torch_geometric.nn import GATConv
 
+        if node_dim not in (NODE_DIM, NODE_DIM_COST):
+            raise ValueError(f"node_dim must be {NODE_DIM} or {NODE_DIM_COST} (with the map cost), got {node_dim}")
+        self.node_dim = node_dim
         self.encoder = CostmapEncoder(enc_width, hidden)
-        self.inp_c = nn.Linear(NODE_DIM, hidden)
-        self.inp_r = nn.Linear(NODE_DIM, hidden)
+        self.inp_c = nn.Linear(node_dim, hidden)
+        self.inp_r = nn.Linear(node_dim, hidden)
         self.gat = nn.ModuleList([GATConv((hidden, hidden), hidden, add_self_loops=False) for _ in range(layers)])
         self.w_cbp = nn.ModuleList([nn.Linear(hidden, hidden) for _ in range(layers)])
         self.w_r = nn.ModuleList([nn.Linear(hidden, hidden, bias=False) for _ in range(layers)])
@@ -82,7 +94,7 @@ class Stage2Net(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(hidden, 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU(), nn.Linear(64, 1))
 
     def forward(self, cand: torch.Tensor, robot: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
-        """cand (N, 8), robot (8,), image (1, 2, H, W) -> (N,) logits."""
+        """cand (N, D), robot (D,), image (1, 2, H, W) -> (N,) logits (D = ``node_dim``)."""
         n = cand.shape[0]
         mu = self.encoder(image)[0]
         h = torch.relu(self.inp_c(cand))
@@ -99,8 +111,11 @@ class Stage2Net(nn.Module):
         return self.mlp(h)[:, 0]
 
 
-def node_features(poses: np.ndarray, scores: np.ndarray, robot_pose) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 3) candidate poses, (N,) scores, robot (x, y, yaw) -> ((N, 8), (8,)) float32 node features."""
+def node_features(
+    poses: np.ndarray, scores: np.ndarray, robot_pose, map_cost: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) candidate poses, (N,) scores, robot (x, y, yaw) -> ((N, 8), (8,)) float32 node features; with
+    ``map_cost`` ((N,) path lengths in m on the map-made costmap, inf: unreachable) ((N, 9), (9,))."""
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
     rx, ry, ryaw = (float(v) for v in robot_pose)
     dx, dy = poses[:, 0] - rx, poses[:, 1] - ry
@@ -118,6 +133,12 @@ def node_features(poses: np.ndarray, scores: np.ndarray, robot_pose) -> tuple[np
         axis=1,
     )
     rob = np.array([rx / SCALE, ry / SCALE, math.cos(ryaw), math.sin(ryaw), 0, 0, 0, 0])
+    if map_cost is not None:
+        c = np.minimum(np.asarray(map_cost, dtype=np.float64).reshape(-1), COST_CAP_M)
+        if c.shape != (len(poses),):
+            raise ValueError(f"map_cost must hold one value per candidate ({len(poses)}), got {c.shape}")
+        cand = np.concatenate([cand, (c / SCALE)[:, None]], axis=1)
+        rob = np.append(rob, 0.0)
     return cand.astype(np.float32), rob.astype(np.float32)
 
 
@@ -149,7 +170,7 @@ def load_checkpoint(path) -> tuple[Stage2Net, dict]:
     if not isinstance(ck, dict) or ck.get("kind") != CHECKPOINT_KIND:
         kind = ck.get("kind") if isinstance(ck, dict) else type(ck).__name__
         raise ValueError(f"{path} is not a stage-2 GNN checkpoint (found {kind!r})")
-    net = Stage2Net()
+    net = Stage2Net(node_dim=int(ck["meta"].get("node_dim", NODE_DIM)))
     net.load_state_dict(ck["state_dict"])
     net.eval()
     return net, ck["meta"]

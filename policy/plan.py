@@ -112,8 +112,8 @@ class Policy:
         import torch
 
         from vbm.policy.candidates import refine, select_candidates
-        from vbm.policy.gnn import image_features, node_features
-        from vbm.policy.hybrid import select_hybrid
+        from vbm.policy.gnn import NODE_DIM_COST, image_features, node_features
+        from vbm.policy.hybrid import cost_map_from_ortho, select_hybrid
 
         if not isinstance(ortho, OrthoMap):
             raise PlanError(f"expected an OrthoMap, got {type(ortho).__name__}")
@@ -164,7 +164,11 @@ class Policy:
             ranking = np.array(first + [cands.kvu[i] for i in nxt], dtype=np.int64).reshape(-1, 3)
             rank_scores = np.array(([cost] if kvu is not None else []) + [-sel[i] for i in nxt], dtype=np.float64)
         else:
-            cf, rf = node_features(cands.poses, cands.scores, robot)
+            map_cost = None
+            if self.stage2.node_dim == NODE_DIM_COST:  # a GNN that also sees each candidate's map-made cost
+                kr = np.stack([refine(cands, i, robot[:2], ws) for i in range(len(cands))])
+                map_cost = cost_map_from_ortho(ortho, robot)[kr[:, 1], kr[:, 2]]
+            cf, rf = node_features(cands.poses, cands.scores, robot, map_cost)
             img = image_features(ortho.height * ortho.known, robot, ws)
             with torch.no_grad():
                 logits = self.stage2(torch.from_numpy(cf), torch.from_numpy(rf), torch.from_numpy(img)[None])

@@ -33,8 +33,8 @@ class Episode:
     """Everything one decision needs, precomputed from a scene."""
 
     seed: int
-    cand: np.ndarray  # (N, 8) node features
-    robot: np.ndarray  # (8,)
+    cand: np.ndarray  # (N, D) node features (D = 8, or 9 with the map-made cost: vbm.policy.gnn)
+    robot: np.ndarray  # (D,)
     image: np.ndarray  # (2, H, W)
     reward: np.ndarray  # (N,) reward of each (refined) candidate
     cost: np.ndarray  # (N,) nav cost of each refined candidate, m (inf unreachable)
@@ -77,7 +77,7 @@ def train(
 
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    net = Stage2Net()
+    net = Stage2Net(node_dim=int(episodes[0].cand.shape[1]))
     if init_state:
         net.load_state_dict(init_state)
     opt = torch.optim.Adam(net.parameters(), lr=lr)

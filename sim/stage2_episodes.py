@@ -20,7 +20,9 @@ import numpy as np
 from vbm.mapping.geometry import world_to_body
 from vbm.mapping.orthomap import OrthoMap
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
-from vbm.policy.candidates import refine, select_candidates
+from vbm.policy.candidates import THRESHOLD, refine, select_candidates
+from vbm.policy.hybrid import cost_map_from_ortho
+from vbm.policy.nbs_map import reach_check
 from vbm.policy.robot import clear_poses, footprint_collides, footprint_inside, map_occupancy
 from vbm.policy.stage2_train import Episode
 from vbm.sim.irm import irm_for
@@ -30,8 +32,10 @@ from vbm.sim.scene import SceneState
 COST_CAP = 10.0  # m, the cost of an unreachable pose
 
 
-def make_episode(sample, prob: np.ndarray, ws: Workspace = DEFAULT_WORKSPACE) -> Episode | None:
-    """Candidates + rewards for one datagen :class:`vbm.sim.datagen.Sample` and a (K, H, W) stage-1 map."""
+def make_episode(sample, prob: np.ndarray, ws: Workspace = DEFAULT_WORKSPACE, map_cost: bool = False) -> Episode | None:
+    """Candidates + rewards for one datagen :class:`vbm.sim.datagen.Sample` and a (K, H, W) stage-1 map; with
+    ``map_cost`` the node features hold each candidate's path length on the map-made costmap (as
+    :class:`vbm.policy.plan.Policy` gives them to a GNN trained so)."""
     from vbm.policy.gnn import image_features, node_features
 
     scene = SceneState.from_dict(sample.scene)
@@ -50,17 +54,27 @@ def make_episode(sample, prob: np.ndarray, ws: Workspace = DEFAULT_WORKSPACE) ->
     nbs = float(dist[av[:, 1], av[:, 2]].min())
     if not math.isfinite(nbs):
         return None
-    cf, rf = node_features(poses, cands.scores, robot)
+    mc = None
+    if map_cost:
+        om = OrthoMap(rgb=sample.rgb, height=sample.height, workspace=ws)
+        mc = cost_map_from_ortho(om, robot)[kvu[:, 1], kvu[:, 2]]
+    cf, rf = node_features(poses, cands.scores, robot, mc)
     return Episode(sample.seed, cf, rf, image_features(sample.height, robot, ws), reward, cost, free & ik, kvu, nbs)
 
 
 def folder_episodes(
-    data: Path, scenes: int, stage1: str, progress: bool, skip: int = 0, footprint: bool = True
+    data: Path,
+    scenes: int,
+    stage1: str,
+    progress: bool,
+    skip: int = 0,
+    footprint: bool = True,
+    map_cost: bool = False,
 ) -> list[Episode]:
     """Episodes from the first ``scenes`` samples (after ``skip``) of a datagen folder; ``stage1`` is a
     :func:`vbm.sim.plan_eval.stage1_from_spec` spec (oracle | shipped | checkpoint path). With a learned
-    stage 1 and ``footprint`` the candidates pass the planner's footprint check first
-    (:class:`vbm.policy.plan.Policy` ``check_footprint``), so stage 2 learns on what it will be given."""
+    stage 1 and ``footprint`` the candidates pass the planner's checks first (:class:`vbm.policy.plan.Policy`
+    ``check_footprint`` and ``check_reach``), so stage 2 learns on what it will be given."""
     from tqdm import tqdm
 
     from vbm.sim.config import SceneConfig
@@ -84,7 +98,8 @@ def folder_episodes(
                 prob = s1.predict(om, smp.robot)
                 if footprint:
                     prob = np.where(clear_poses(map_occupancy(om, smp.robot), ws), prob, np.float32(0.0))
-            ep = make_episode(smp, prob, ws)
+                    prob, _ = reach_check(om, prob, THRESHOLD)
+            ep = make_episode(smp, prob, ws, map_cost)
             if ep is not None:
                 out.append(ep)
             bar.update(1)

@@ -164,6 +164,10 @@ def train_stage2(
     advantage: Annotated[str, typer.Option(help="paper | signed | none (no greedy baseline)")] = "signed",
     lr: Annotated[float, typer.Option(min=0.0)] = 1e-4,
     batch: Annotated[int, typer.Option(min=1, help="episodes per gradient step")] = 8,
+    map_cost: Annotated[
+        bool,
+        typer.Option(help="give each candidate its path length on the map-made costmap (the hybrid's) as a feature"),
+    ] = False,
     seed: int = 0,
     json_out: Annotated[Path | None, typer.Option("--json")] = None,
     quiet: bool = False,
@@ -184,7 +188,7 @@ def train_stage2(
     check_writable(json_out, "--json")
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    eps = folder_episodes(data, scenes + val, stage1, not quiet)
+    eps = folder_episodes(data, scenes + val, stage1, not quiet, map_cost=map_cost)
     if len(eps) < 2:
         raise ValueError(f"{data}: fewer than 2 usable scenes")
     train_eps, val_eps = eps[: max(1, len(eps) - val)], eps[max(1, len(eps) - val) :] or eps[-1:]
@@ -199,6 +203,8 @@ def train_stage2(
         "val_scenes": len(val_eps),
         "stage1": stage1,
         "advantage": advantage,
+        "node_dim": int(net.node_dim),
+        "map_cost": map_cost,
         "lr": lr,
         "batch": batch,
         "seed": seed,

@@ -154,6 +154,36 @@ def test_cli_train_and_plan_end_to_end(tiny_data, tmp_path):
     assert res.exit_code == 2 and "foo" in res.output
 
 
+def test_a_gnn_that_sees_the_map_made_cost(tiny_data, tmp_path, world):
+    """``vbm-train stage2 --map-cost``: 9 node features (the last: each candidate's path length on the map-made
+    costmap, m / 2.4); the planner loads it and gives it those costs; a network of another width is refused."""
+    import pytest
+
+    from vbm.mapping.workspace import DEFAULT_WORKSPACE as ws
+    from vbm.policy.gnn import Stage2Net, load_checkpoint, node_features
+    from vbm.policy.hybrid import cost_map_from_ortho
+    from vbm.policy.plan import Policy
+    from vbm.sim.ortho import render_ortho
+    from vbm.sim.scene import sample_scene
+    from vbm.sim.train_cli import app as train_app
+
+    ck = tmp_path / "s2c.pt"
+    args = ["stage2", "--data", str(tiny_data), "--out", str(ck), "--interactions", "20", "--scenes", "4"]
+    res = CliRunner().invoke(train_app, [*args, "--val", "2", "--map-cost", "--stage1", "shipped", "--quiet"])
+    assert res.exit_code == 0, res.output
+    net, meta = load_checkpoint(ck)
+    assert net.node_dim == 9 and meta["map_cost"] is True and meta["node_dim"] == 9
+    scene = sample_scene(SceneConfig(), 901)
+    world.load(scene)
+    om = render_ortho(world, ws)
+    d = Policy(stage2_path=ck, selector="gnn").plan(om, scene.robot)
+    assert d.pose is not None and np.isfinite(cost_map_from_ortho(om, scene.robot)[d.kvu[1], d.kvu[2]])
+    cf, rf = node_features(np.zeros((2, 3)), np.ones(2), (0, 0, 0), np.array([1.2, np.inf]))
+    assert cf.shape == (2, 9) and rf.shape == (9,) and np.allclose(cf[:, 8], [0.5, 10 / 2.4])
+    with pytest.raises(ValueError, match="node_dim"):
+        Stage2Net(node_dim=5)
+
+
 def test_planner_bad_input(tmp_path):
     from vbm.policy.plan import PlanError, Policy
     from vbm.sim.plan_eval import OracleStage1
