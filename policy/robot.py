@@ -104,31 +104,34 @@ def footprint_cells(pose, ws: Workspace) -> np.ndarray:
     return inside
 
 
-@lru_cache(maxsize=16)
-def footprint_kernel(ws: Workspace, k: int, overlap: bool = True) -> np.ndarray:
-    """(2R+1, 2R+1) float64: 1 at the cell offsets (dv, du) (centre = 0) under the footprint of a base at a cell
-    centre with yaw bin ``k``: cells whose square overlaps it (``overlap``, the planner's check: a box edge
-    anywhere inside an occupied cell may be under the base), or cells whose centre it covers
-    (:func:`footprint_cells`, the robot's own goal check)."""
+CHECK_PAD = 0.015  # m: the planner's footprint check grows the base by this (see footprint_kernel)
+
+
+@lru_cache(maxsize=64)
+def footprint_kernel(ws: Workspace, k: int, pad: float = CHECK_PAD) -> np.ndarray:
+    """(2R+1, 2R+1) float64: 1 at the cell offsets (dv, du) (centre = 0) whose centres lie under the footprint,
+    grown by ``pad`` m, of a base at a cell centre with yaw bin ``k``.
+
+    An occupied cell says only that its centre is covered; the box's edge lies anywhere up to the next cell
+    centre. With ``pad`` 0 (:func:`footprint_cells`, the robot's own goal check) a base that overlaps a box by
+    less than a cell passes; half a cell (the default) takes the edge at the cell's border."""
     yaw = float(ws.bin_to_yaw(k))
-    reach = math.ceil(CIRCUMSCRIBED_RADIUS / ws.pixel) + 1
+    reach = math.ceil((CIRCUMSCRIBED_RADIUS + pad) / ws.pixel) + 1
     dv, du = np.meshgrid(np.arange(-reach, reach + 1), np.arange(-reach, reach + 1), indexing="ij")
     xy = np.stack([du * ws.pixel, -dv * ws.pixel], axis=-1)  # cell offsets in metres (row down = -y)
     inside = np.zeros(dv.shape, dtype=bool)
-    if overlap:
-        cells = np.concatenate([xy, np.zeros(dv.shape + (1,)), np.full(dv.shape + (2,), ws.pixel / 2)], axis=-1)
-    for rect in _part_rects(np.array([0.0, 0.0, yaw]), FOOTPRINT_PARTS, scalar_trig=True):
-        inside |= rects_overlap(cells, rect) if overlap else points_in_rect(xy, rect)
+    for rect in _part_rects(np.array([0.0, 0.0, yaw]), FOOTPRINT_PARTS, pad=pad, scalar_trig=True):
+        inside |= points_in_rect(xy, rect)
     return inside.astype(np.float64)
 
 
-@lru_cache(maxsize=8)
-def _kernel_spectra(ws: Workspace) -> tuple[np.ndarray, tuple[int, int], int]:
+@lru_cache(maxsize=16)
+def _kernel_spectra(ws: Workspace, pad: float = CHECK_PAD) -> tuple[np.ndarray, tuple[int, int], int]:
     """rfft2 of every yaw bin's (flipped) footprint kernel, zero-padded for a full linear correlation with an
     (H, W) map; the padded shape and the kernel radius R (read-only, per workspace)."""
     from scipy import fft
 
-    kern = [footprint_kernel(ws, k)[::-1, ::-1] for k in range(ws.n_rot)]
+    kern = [footprint_kernel(ws, k, pad)[::-1, ::-1] for k in range(ws.n_rot)]
     r = kern[0].shape[0] // 2
     shape = tuple(fft.next_fast_len(n + 2 * r, real=True) for n in ws.shape)
     spec = np.stack([fft.rfft2(k.astype(np.float32), shape) for k in kern])  # complex64: counts < 2^12 stay exact
@@ -136,14 +139,14 @@ def _kernel_spectra(ws: Workspace) -> tuple[np.ndarray, tuple[int, int], int]:
     return spec, shape, r
 
 
-def footprint_hits(occ: np.ndarray, ws: Workspace) -> np.ndarray:
-    """(H, W) bool occupancy -> (K, H, W) bool: the footprint at (k, v, u) overlaps an occupied cell
-    (:func:`footprint_kernel`; cells off the grid are free; the workspace bound is :func:`footprint_inside`).
-    One FFT of the map, one product and inverse FFT per yaw bin (the kernels' spectra are cached per
-    workspace)."""
+def footprint_hits(occ: np.ndarray, ws: Workspace, pad: float = CHECK_PAD) -> np.ndarray:
+    """(H, W) bool occupancy -> (K, H, W) bool: the footprint at (k, v, u), grown by ``pad`` m, covers an
+    occupied cell centre (:func:`footprint_kernel`; cells off the grid are free; the workspace bound is
+    :func:`footprint_inside`). One FFT of the map, one product and inverse FFT per yaw bin (the kernels'
+    spectra are cached per workspace)."""
     from scipy import fft
 
-    spec, shape, r = _kernel_spectra(ws)
+    spec, shape, r = _kernel_spectra(ws, pad)
     H, W = occ.shape
     full = fft.irfft2(fft.rfft2(occ.astype(np.float32), shape)[None] * spec, shape, axes=(-2, -1))
     return full[:, r : r + H, r : r + W] > 0.5  # integer counts: robust threshold
@@ -216,10 +219,10 @@ def map_occupancy(om, robot_pose, margin_cells: int = 0) -> np.ndarray:
     return occ
 
 
-def clear_poses(occ: np.ndarray, ws: Workspace) -> np.ndarray:
-    """(H, W) bool occupancy -> (K, H, W) bool: base poses whose footprint covers no occupied cell and stays
-    inside the workspace (the map-side check every proposed pose must pass)."""
-    return ~footprint_hits(occ, ws) & _inside_grid(ws)
+def clear_poses(occ: np.ndarray, ws: Workspace, pad: float = CHECK_PAD) -> np.ndarray:
+    """(H, W) bool occupancy -> (K, H, W) bool: base poses whose footprint (grown by ``pad`` m) covers no
+    occupied cell centre and stays inside the workspace (the map-side check every proposed pose must pass)."""
+    return ~footprint_hits(occ, ws, pad) & _inside_grid(ws)
 
 
 ROBOT_TOP = Path(__file__).parent / "data" / "robot_top.npz"  # made by python -m vbm.sim.robot_template

@@ -130,8 +130,8 @@ def test_the_shipped_robot_table_is_the_simulators_robot(tmp_path):
 
 def test_footprint_hits_counts_the_cells_under_every_footprint():
     """The planner's footprint check (one FFT per map, cached kernel spectra, float32) equals the direct count
-    of occupied cells the footprint overlaps, on random maps of every density; the kernel holds every cell
-    whose centre the footprint covers and a rim of cells it only partly covers."""
+    of occupied cell centres under the footprint grown by half a cell, on random maps of every density; the
+    kernel holds every cell whose centre the footprint itself covers and a rim around them."""
     from vbm.mapping.workspace import DEFAULT_WORKSPACE as ws
     from vbm.policy.robot import footprint_hits, footprint_kernel
 
@@ -147,5 +147,5 @@ def test_footprint_hits_counts_the_cells_under_every_footprint():
             pad = np.pad(occ, r)
             assert hits[k, v, u] == bool((pad[v : v + 2 * r + 1, u : u + 2 * r + 1] & kern).any()), (density, k, v, u)
     for k in range(K):
-        over, centre = footprint_kernel(ws, k).astype(bool), footprint_kernel(ws, k, overlap=False).astype(bool)
+        over, centre = footprint_kernel(ws, k).astype(bool), footprint_kernel(ws, k, 0.0).astype(bool)
         assert (centre <= over).all() and 0 < over.sum() - centre.sum() < 0.5 * centre.sum()
