@@ -15,12 +15,12 @@ Node features (world frame, metres scaled by 1/2.4): candidate (x, y, cos yaw, s
 dx, dy, distance to the robot); robot (x, y, cos yaw, sin yaw, 0, 0, 0, 0). The height image gets a
 second channel, a Gaussian blob at the robot's position, so the embedding knows where the robot is.
 
-A network built with ``map_cost=True`` (checkpoint meta ``node_dim`` 9) also gets, per candidate, its path
-length on the costmap made from the map (:func:`vbm.policy.hybrid.cost_map_from_ortho`, the costmap the
-``hybrid`` selector ranks by; scaled like the positions, capped at ``COST_CAP_M``; 0 for the robot node): the
-paper's costmap embedding mu(d) is one vector for the whole scene, from which the network must work out every
-candidate's route; this gives the route's length directly and leaves the network to weigh it against the
-stage-1 score and the rest.
+A network with ``node_dim`` 9 (``vbm-train stage2 --map-cost``) also gets, per candidate, how much longer its
+path on the costmap made from the map is than the shortest candidate's (:func:`vbm.policy.hybrid.
+cost_map_from_ortho`, the costmap the ``hybrid`` selector ranks by; in units of ``REL_COST_M``, capped at
+``REL_COST_CAP``, which unreachable candidates get; 0 for the robot node). The paper's costmap embedding mu(d)
+is one vector for the whole scene, from which the network must work out every candidate's route; this gives
+the routes' lengths directly and leaves the network to weigh them against the stage-1 score and the rest.
 """
 
 from __future__ import annotations
@@ -37,7 +37,8 @@ NODE_DIM = 8
 NODE_DIM_COST = 9  # with the map-made navigation cost
 HIDDEN = 64
 SCALE = 2.4
-COST_CAP_M = 10.0  # path length given to unreachable candidates
+REL_COST_M = 0.1  # unit of the map-cost feature: metres longer than the shortest candidate's path
+REL_COST_CAP = 10.0  # feature value of unreachable candidates (and the cap)
 
 
 class BasicBlock(nn.Module):
@@ -115,7 +116,8 @@ def node_features(
     poses: np.ndarray, scores: np.ndarray, robot_pose, map_cost: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """(N, 3) candidate poses, (N,) scores, robot (x, y, yaw) -> ((N, 8), (8,)) float32 node features; with
-    ``map_cost`` ((N,) path lengths in m on the map-made costmap, inf: unreachable) ((N, 9), (9,))."""
+    ``map_cost`` ((N,) path lengths in m on the map-made costmap, inf: unreachable) ((N, 9), (9,)), the last
+    feature the excess over the shortest finite one in ``REL_COST_M`` units (see module doc)."""
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
     rx, ry, ryaw = (float(v) for v in robot_pose)
     dx, dy = poses[:, 0] - rx, poses[:, 1] - ry
@@ -134,10 +136,14 @@ def node_features(
     )
     rob = np.array([rx / SCALE, ry / SCALE, math.cos(ryaw), math.sin(ryaw), 0, 0, 0, 0])
     if map_cost is not None:
-        c = np.minimum(np.asarray(map_cost, dtype=np.float64).reshape(-1), COST_CAP_M)
+        c = np.asarray(map_cost, dtype=np.float64).reshape(-1)
         if c.shape != (len(poses),):
             raise ValueError(f"map_cost must hold one value per candidate ({len(poses)}), got {c.shape}")
-        cand = np.concatenate([cand, (c / SCALE)[:, None]], axis=1)
+        fin = np.isfinite(c)
+        rel = np.full(c.shape, REL_COST_CAP)
+        if fin.any():
+            rel[fin] = np.minimum((c[fin] - c[fin].min()) / REL_COST_M, REL_COST_CAP)
+        cand = np.concatenate([cand, rel[:, None]], axis=1)
         rob = np.append(rob, 0.0)
     return cand.astype(np.float32), rob.astype(np.float32)
 

@@ -155,8 +155,9 @@ def test_cli_train_and_plan_end_to_end(tiny_data, tmp_path):
 
 
 def test_a_gnn_that_sees_the_map_made_cost(tiny_data, tmp_path, world):
-    """``vbm-train stage2 --map-cost``: 9 node features (the last: each candidate's path length on the map-made
-    costmap, m / 2.4); the planner loads it and gives it those costs; a network of another width is refused."""
+    """``vbm-train stage2 --map-cost``: 9 node features (the last: how much longer each candidate's path on the
+    map-made costmap is than the shortest one's, in 0.1 m); the planner loads it and gives it those costs; a
+    network of another width is refused."""
     import pytest
 
     from vbm.mapping.workspace import DEFAULT_WORKSPACE as ws
@@ -178,8 +179,8 @@ def test_a_gnn_that_sees_the_map_made_cost(tiny_data, tmp_path, world):
     om = render_ortho(world, ws)
     d = Policy(stage2_path=ck, selector="gnn").plan(om, scene.robot)
     assert d.pose is not None and np.isfinite(cost_map_from_ortho(om, scene.robot)[d.kvu[1], d.kvu[2]])
-    cf, rf = node_features(np.zeros((2, 3)), np.ones(2), (0, 0, 0), np.array([1.2, np.inf]))
-    assert cf.shape == (2, 9) and rf.shape == (9,) and np.allclose(cf[:, 8], [0.5, 10 / 2.4])
+    cf, rf = node_features(np.zeros((3, 3)), np.ones(3), (0, 0, 0), np.array([1.2, np.inf, 1.45]))
+    assert cf.shape == (3, 9) and rf.shape == (9,) and np.allclose(cf[:, 8], [0, 10, 2.5]) and rf[8] == 0
     with pytest.raises(ValueError, match="node_dim"):
         Stage2Net(node_dim=5)
 
