@@ -189,7 +189,9 @@ def mapping_cmd(
 
 
 def _stage1_drop(pol, sim, est) -> dict:
-    """Stage 1 IoU (threshold 0.5) against A_valid on the analytic map and on the camera-path map."""
+    """Stage 1 IoU (threshold 0.5) against A_valid on the analytic map and on the camera-path map, each with
+    the robot drawn in as the planner draws it (:func:`vbm.policy.robot.stamp_self`)."""
+    from vbm.policy.robot import stamp_self
     from vbm.sim.oracle import a_valid
 
     target = a_valid(sim.scene, sim.truth.workspace)
@@ -199,8 +201,9 @@ def _stage1_drop(pol, sim, est) -> dict:
         union = (pred | target).sum()
         return float((pred & target).sum() / union) if union else 1.0
 
-    a = iou(pol.predict(sim.truth, sim.scene.robot))
-    c = iou(pol.predict(est, sim.scene.robot))
+    r = sim.scene.robot
+    a = iou(pol.predict(stamp_self(sim.truth, r), r))
+    c = iou(pol.predict(stamp_self(est, r), r))
     return {"iou_analytic": a, "iou_camera": c, "iou_drop": a - c}
 
 

@@ -86,6 +86,19 @@ def test_vbm_eval_mapping(tmp_path):
     assert "height_rmse_m" in json.dumps(d) and "occupancy_iou" in json.dumps(d)
 
 
+def test_vbm_eval_mapping_scores_stage1_on_both_maps_as_the_planner_sees_them(tmp_path):
+    """``--stage1 shipped``: stage 1 on the analytic and the camera-path map of the same room, both with the
+    robot drawn in as the planner draws it (without it the camera map's IoU collapses: BENCHMARKS.md)."""
+    from vbm.sim.eval_cli import app
+
+    out = tmp_path / "m.json"
+    args = ["mapping", "--seed", "500101", "--frames", "3", "--extrinsics", "truth", "--stage1", "shipped"]
+    res = CliRunner().invoke(app, [*args, "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    s1 = json.loads(out.read_text())["stage1"]
+    assert s1["iou_analytic"] > 0.6 and s1["iou_camera"] > 0.6 and abs(s1["iou_drop"]) < 0.2, s1
+
+
 @pytest.mark.parametrize(
     "module, args, says",
     [
