@@ -164,7 +164,7 @@ class Policy:
             ranking = np.array(first + [cands.kvu[i] for i in nxt], dtype=np.int64).reshape(-1, 3)
             rank_scores = np.array(([cost] if kvu is not None else []) + [-sel[i] for i in nxt], dtype=np.float64)
         else:
-            map_cost = None
+            map_cost, kr = None, None
             if self.stage2.node_dim == NODE_DIM_COST:  # a GNN that also sees each candidate's map-made cost
                 kr = np.stack([refine(cands, i, robot[:2], ws) for i in range(len(cands))])
                 map_cost = cost_map_from_ortho(ortho, robot)[kr[:, 1], kr[:, 2]]
@@ -174,7 +174,10 @@ class Policy:
                 logits = self.stage2(torch.from_numpy(cf), torch.from_numpy(rf), torch.from_numpy(img)[None])
             sel = torch.softmax(logits, 0).numpy()
             order = np.argsort(-sel, kind="stable")[:rank]
-            ranking = np.stack([refine(cands, int(i), robot[:2], ws) for i in order]).astype(np.int64)
+            if kr is None:
+                ranking = np.stack([refine(cands, int(i), robot[:2], ws) for i in order]).astype(np.int64)
+            else:  # refined already, for the costs
+                ranking = kr[order].astype(np.int64)
             rank_scores = sel[order].astype(np.float64)
             kvu = ranking[0]
             reason = None
