@@ -59,6 +59,23 @@ class Decision:
     note: str | None = None  # a check the planner could not make on this map (e.g. no object found for the reach)
 
 
+def map_checks(
+    ortho: OrthoMap, robot_pose, prob: np.ndarray, footprint: bool = True, reach: bool = True
+) -> tuple[np.ndarray, str | None]:
+    """The planner's own checks of a (K, H, W) stage-1 map on the ortho map it was made from: poses whose
+    base footprint is not clear on the map (:func:`vbm.policy.robot.clear_poses`, the robot's own cells
+    cleared) and, with ``reach``, poses from which the arm does not reach the object the map shows
+    (:func:`vbm.policy.nbs_map.reach_check`) are set to 0. Returns the map and a note on a check that could
+    not be made (else None)."""
+    if footprint:
+        ws = ortho.workspace
+        prob = np.where(clear_poses(map_occupancy(ortho, robot_pose), ws), prob, np.float32(0.0)).astype(prob.dtype)
+    note = None
+    if reach:
+        prob, note = reach_check(ortho, prob, THRESHOLD)
+    return prob, note
+
+
 class Policy:
     """Holds the loaded models; :meth:`plan` is pure given its inputs (deterministic)."""
 
@@ -127,11 +144,8 @@ class Policy:
         prob = self.stage1.predict(ortho, robot)
         t1 = time.perf_counter()
         proposed = int((prob >= 0.5).sum())
-        if self.check_footprint:  # no confident pose into obstacles: the map must show the footprint clear
-            prob = np.where(clear_poses(map_occupancy(ortho, robot), ws), prob, np.float32(0.0)).astype(prob.dtype)
-        note = None
-        if self.check_reach:  # ... and the arm must reach the object from it
-            prob, note = reach_check(ortho, prob, THRESHOLD)
+        # no confident pose into obstacles (the map must show the footprint clear) or out of the arm's reach
+        prob, note = map_checks(ortho, robot, prob, self.check_footprint, self.check_reach)
         cands = select_candidates(prob, ws)
         t2 = time.perf_counter()
         empty = np.zeros(0)

@@ -20,10 +20,10 @@ import numpy as np
 from vbm.mapping.geometry import world_to_body
 from vbm.mapping.orthomap import OrthoMap
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
-from vbm.policy.candidates import THRESHOLD, refine, select_candidates
+from vbm.policy.candidates import refine, select_candidates
 from vbm.policy.hybrid import cost_map_from_ortho
-from vbm.policy.nbs_map import reach_check
-from vbm.policy.robot import clear_poses, footprint_collides, footprint_inside, map_occupancy
+from vbm.policy.plan import map_checks
+from vbm.policy.robot import footprint_collides, footprint_inside
 from vbm.policy.stage2_train import Episode
 from vbm.sim.irm import irm_for
 from vbm.sim.navigation import cost_to_all
@@ -97,8 +97,7 @@ def folder_episodes(
                 om = OrthoMap(rgb=smp.rgb, height=smp.height, workspace=ws)
                 prob = s1.predict(om, smp.robot)
                 if footprint:
-                    prob = np.where(clear_poses(map_occupancy(om, smp.robot), ws), prob, np.float32(0.0))
-                    prob, _ = reach_check(om, prob, THRESHOLD)
+                    prob, _ = map_checks(om, smp.robot, prob)
             ep = make_episode(smp, prob, ws, map_cost)
             if ep is not None:
                 out.append(ep)
