@@ -5,6 +5,7 @@ graph network they are thinned: the grid is cut into ``block`` x ``block`` cells
 every block the best-scoring pose (any orientation) is kept; if more than ``max_candidates`` remain, the
 highest-scoring ones are kept. Each kept candidate remembers its block so that the chosen one can be refined
 to the exact pose in its block closest to the robot (:func:`refine`), which needs no object or map state.
+Given a costmap, blocks are represented by, and kept for, their cheapest pose instead (no refinement).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import numpy as np
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 
 THRESHOLD = 0.5
+WIDEN = 2  # cells: stage 1's poses are widened by this before the planner's map checks draw the border
 BLOCK = 4
 MAX_CANDIDATES = 64
 
@@ -42,14 +44,40 @@ class Candidates:
         return len(self.kvu)
 
 
+def widen(prob: np.ndarray, cells: int = WIDEN) -> np.ndarray:
+    """(K, H, W) stage-1 map -> the same with every pose given the best value within ``cells`` cells of it (same
+    yaw bin): a (2 cells + 1)^2 maximum filter (nothing outside the grid).
+
+    Stage 1 finds the region of valid poses but is least sure at its border, where the cheapest pose lies; the
+    planner's map checks (footprint, reach) draw that border to a few millimetres, so the region is widened
+    first and the checks cut it back."""
+    if cells <= 0:
+        return prob
+    out = np.asarray(prob)
+    for ax in (1, 2):  # separable: rows, then columns (shifted maxima: 7x faster than scipy's filter here)
+        src, out = out, out.copy()
+        for d in range(1, cells + 1):
+            lo = [slice(None)] * 3
+            hi = [slice(None)] * 3
+            lo[ax], hi[ax] = slice(None, -d), slice(d, None)
+            np.maximum(out[tuple(hi)], src[tuple(lo)], out=out[tuple(hi)])
+            np.maximum(out[tuple(lo)], src[tuple(hi)], out=out[tuple(lo)])
+    return out
+
+
 def select_candidates(
     prob: np.ndarray,
     ws: Workspace = DEFAULT_WORKSPACE,
     threshold: float = THRESHOLD,
     block: int = BLOCK,
     max_candidates: int = MAX_CANDIDATES,
+    cost: np.ndarray | None = None,
 ) -> Candidates:
-    """Threshold and thin a (K, H, W) stage-1 map (float in [0, 1] or bool) into :class:`Candidates`."""
+    """Threshold and thin a (K, H, W) stage-1 map (float in [0, 1] or bool) into :class:`Candidates`.
+
+    ``cost``: (H, W) path length (m, inf: unreachable) on a costmap; with it every block is represented by its
+    cheapest pose (then the best score) and the cheapest blocks are kept, so a candidate is already the pose
+    :class:`vbm.policy.plan.Policy` drives to and the cheapest pose of the whole map is always among them."""
     prob = np.asarray(prob)
     if prob.shape != (ws.n_rot, *ws.shape):
         raise ValueError(f"stage-1 map must be {(ws.n_rot, *ws.shape)}, got {prob.shape}")
@@ -63,12 +91,14 @@ def select_candidates(
     blk = kvu[:, 1:] // block
     # best per block: sort by (block, -score) and take the first of every block
     key = blk[:, 0] * (ws.width // block + 1) + blk[:, 1]
-    order = np.lexsort((-s, key))
+    c = None if cost is None else np.asarray(cost, np.float64)[kvu[:, 1], kvu[:, 2]]
+    order = np.lexsort((-s, key)) if c is None else np.lexsort((-s, c, key))
     first = np.ones(len(order), bool)
     first[1:] = key[order][1:] != key[order][:-1]
     keep = order[first]
     if len(keep) > max_candidates:
-        keep = keep[np.argsort(-s[keep], kind="stable")[:max_candidates]]
+        rank = -s[keep] if c is None else c[keep]
+        keep = keep[np.argsort(rank, kind="stable")[:max_candidates]]
     keep = np.sort(keep)
     return Candidates(
         kvu=kvu[keep].astype(np.int64),

@@ -21,6 +21,9 @@ cost_map_from_ortho`, the costmap the ``hybrid`` selector ranks by; in units of 
 ``REL_COST_CAP``, which unreachable candidates get; 0 for the robot node). The paper's costmap embedding mu(d)
 is one vector for the whole scene, from which the network must work out every candidate's route; this gives
 the routes' lengths directly and leaves the network to weigh them against the stage-1 score and the rest.
+Such a network also adds the feature, times a learned negative gain, to its logits (``cost_skip``): it starts
+as the costmap rule and learns its corrections. Its candidates are each block's cheapest pose on that costmap
+(:func:`vbm.policy.candidates.select_candidates` with ``cost``).
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ HIDDEN = 64
 SCALE = 2.4
 REL_COST_M = 0.1  # unit of the map-cost feature: metres longer than the shortest candidate's path
 REL_COST_CAP = 10.0  # feature value of unreachable candidates (and the cap)
+COST_SKIP_GAIN = 3.0  # logits per REL_COST_M of extra path at the start of training (Stage2Net cost_skip)
 
 
 class BasicBlock(nn.Module):
@@ -78,13 +82,28 @@ class CostmapEncoder(nn.Module):
 class Stage2Net(nn.Module):
     """Scores N candidates of one scene (see module doc)."""
 
-    def __init__(self, hidden: int = HIDDEN, layers: int = 3, enc_width: int = 16, node_dim: int = NODE_DIM):
+    def __init__(
+        self,
+        hidden: int = HIDDEN,
+        layers: int = 3,
+        enc_width: int = 16,
+        node_dim: int = NODE_DIM,
+        cost_skip: bool | None = None,
+    ):
+        """``cost_skip`` (default: on with the map cost): the logit of a candidate is the MLP's minus a learned
+        gain (softplus, starts at ``COST_SKIP_GAIN``) times its map-cost feature, so an untrained network already
+        prefers the cheapest candidate (the ``hybrid`` selector's rule) and training learns when not to."""
         super().__init__()
         from torch_geometric.nn import GATConv
 
         if node_dim not in (NODE_DIM, NODE_DIM_COST):
             raise ValueError(f"node_dim must be {NODE_DIM} or {NODE_DIM_COST} (with the map cost), got {node_dim}")
         self.node_dim = node_dim
+        self.cost_skip = (node_dim == NODE_DIM_COST) if cost_skip is None else bool(cost_skip)
+        if self.cost_skip and node_dim != NODE_DIM_COST:
+            raise ValueError("cost_skip needs the map-cost feature (node_dim 9)")
+        if self.cost_skip:
+            self.cost_gain = nn.Parameter(torch.tensor(math.log(math.expm1(COST_SKIP_GAIN))))
         self.encoder = CostmapEncoder(enc_width, hidden)
         self.inp_c = nn.Linear(node_dim, hidden)
         self.inp_r = nn.Linear(node_dim, hidden)
@@ -109,7 +128,10 @@ class Stage2Net(nn.Module):
         for gat, wc, wr, wd in zip(self.gat, self.w_cbp, self.w_r, self.w_d, strict=True):
             msg = gat((h, h), edges) if n > 1 else torch.zeros_like(h)
             h = torch.relu(wc(h) + wr(r)[None] + wd(mu)[None] + msg)
-        return self.mlp(h)[:, 0]
+        out = self.mlp(h)[:, 0]
+        if self.cost_skip:
+            out = out - nn.functional.softplus(self.cost_gain) * cand[:, NODE_DIM_COST - 1]
+        return out
 
 
 def node_features(
@@ -176,7 +198,8 @@ def load_checkpoint(path) -> tuple[Stage2Net, dict]:
     if not isinstance(ck, dict) or ck.get("kind") != CHECKPOINT_KIND:
         kind = ck.get("kind") if isinstance(ck, dict) else type(ck).__name__
         raise ValueError(f"{path} is not a stage-2 GNN checkpoint (found {kind!r})")
-    net = Stage2Net(node_dim=int(ck["meta"].get("node_dim", NODE_DIM)))
+    meta = ck["meta"]
+    net = Stage2Net(node_dim=int(meta.get("node_dim", NODE_DIM)), cost_skip=bool(meta.get("cost_skip", False)))
     net.load_state_dict(ck["state_dict"])
     net.eval()
     return net, ck["meta"]

@@ -52,10 +52,16 @@ def find_cube(om, min_height: float = 0.2) -> tuple[np.ndarray, float, int]:
     return xy, float(np.median(om.height[cells])), int(len(vu))
 
 
-def reach_check(om, prob: np.ndarray, threshold: float, cube_size: float = 0.075) -> tuple[np.ndarray, str | None]:
+REACH_ROBUST_M = 0.003  # the reach check holds with the object moved this far in x and y (its position's error)
+
+
+def reach_check(
+    om, prob: np.ndarray, threshold: float, cube_size: float = 0.075, robust_m: float = REACH_ROBUST_M
+) -> tuple[np.ndarray, str | None]:
     """Zero the poses of a (K, H, W) stage-1 map ``prob`` (at or above ``threshold``) from which the arm cannot
     reach the object the map shows: the green cube found by :func:`find_cube`, with the shipped IRM of its
-    grasp height (:func:`vbm.policy.irm.snap_irm`, the same map A_valid is labelled with).
+    grasp height (:func:`vbm.policy.irm.snap_irm`, the same map A_valid is labelled with). A pose is kept only
+    if it reaches the object at its found position and moved by ``robust_m`` along +-x and +-y.
 
     Returns the new map and None, or ``prob`` unchanged and why the check could not be made (no green object
     on the map, no IRM for its height): the planner then keeps stage 1's poses and says so."""
@@ -67,7 +73,11 @@ def reach_check(om, prob: np.ndarray, threshold: float, cube_size: float = 0.075
     kvu = np.argwhere(prob >= threshold)
     if not len(kvu):
         return prob, None
-    ok = irm.lookup(world_to_body(om.workspace.index_to_pose(kvu), cube_xy))
+    poses = om.workspace.index_to_pose(kvu)
+    ok = irm.lookup(world_to_body(poses, cube_xy))
+    if robust_m > 0:  # the centroid of 3 cm cells is off by 4 mm (median), 8 mm (95 %): keep poses that reach anyway
+        for d in ((robust_m, 0.0), (-robust_m, 0.0), (0.0, robust_m), (0.0, -robust_m)):
+            ok &= irm.lookup(world_to_body(poses, cube_xy + np.array(d)))
     out = prob.copy()
     bad = kvu[~ok]
     out[bad[:, 0], bad[:, 1], bad[:, 2]] = 0

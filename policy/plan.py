@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from vbm.mapping.orthomap import OrthoMap
-from vbm.policy.candidates import THRESHOLD
+from vbm.policy.candidates import THRESHOLD, WIDEN, widen
 from vbm.policy.nbs_map import reach_check
-from vbm.policy.robot import clear_poses, map_occupancy, stamp_self
+from vbm.policy.robot import clear_poses_fitted, map_occupancy, self_mask, stamp_self
 
 SHIPPED_STAGE2 = Path(__file__).parent / "models" / "stage2_gnn.pt"
 SELECTORS = ("gnn", "hybrid")
@@ -60,19 +60,26 @@ class Decision:
 
 
 def map_checks(
-    ortho: OrthoMap, robot_pose, prob: np.ndarray, footprint: bool = True, reach: bool = True
+    ortho: OrthoMap, robot_pose, prob: np.ndarray, footprint: bool = True, reach: bool = True, widen_cells: int = WIDEN
 ) -> tuple[np.ndarray, str | None]:
-    """The planner's own checks of a (K, H, W) stage-1 map on the ortho map it was made from: poses whose
-    base footprint is not clear on the map (:func:`vbm.policy.robot.clear_poses`, the robot's own cells
-    cleared) and, with ``reach``, poses from which the arm does not reach the object the map shows
-    (:func:`vbm.policy.nbs_map.reach_check`) are set to 0. Returns the map and a note on a check that could
-    not be made (else None)."""
-    if footprint:
-        ws = ortho.workspace
-        prob = np.where(clear_poses(map_occupancy(ortho, robot_pose), ws), prob, np.float32(0.0)).astype(prob.dtype)
+    """The planner's own checks of a (K, H, W) stage-1 map on the ortho map it was made from.
+
+    The map is first widened by ``widen_cells`` (:func:`vbm.policy.candidates.widen`; only with a check on,
+    since the checks draw the border). Then poses from which the arm does not reach the object the map shows
+    (``reach``, :func:`vbm.policy.nbs_map.reach_check`) and poses whose base footprint is not clear on the map
+    (``footprint``: the boxes fitted to the map tested exactly, other cells cell by cell, the robot's own cells
+    cleared: :func:`vbm.policy.robot.clear_poses_fitted`) are set to 0. Returns the map and a note on a check
+    that could not be made (else None)."""
+    if footprint or reach:
+        prob = widen(prob, widen_cells)
     note = None
     if reach:
         prob, note = reach_check(ortho, prob, THRESHOLD)
+    if footprint:
+        occ = map_occupancy(ortho, robot_pose)
+        hidden = self_mask(robot_pose, ortho.workspace)
+        ok = clear_poses_fitted(occ, ortho.workspace, where=prob >= THRESHOLD, hidden=hidden)
+        prob = np.where(ok, prob, np.float32(0.0)).astype(prob.dtype)
     return prob, note
 
 
@@ -88,16 +95,21 @@ class Policy:
         check_footprint: bool = True,
         stamp_self: bool = True,
         check_reach: bool = True,
+        widen_cells: int = WIDEN,
     ):
         """``torch_threads``: intra-op threads for inference (process-wide; None leaves torch's default).
         One thread is fastest for these small models on a busy 2-core machine (GNN: 9 ms vs 80 ms median).
         ``check_footprint``: keep only stage-1 poses whose base footprint is clear on the map (occupied and
-        unknown cells, the robot's own cells cleared: :func:`vbm.policy.robot.clear_poses`).
+        unknown cells, the robot's own cells cleared, boxes fitted to the map tested exactly:
+        :func:`vbm.policy.robot.clear_poses_fitted`).
         ``stamp_self``: draw the robot into the map at its pose as the training maps show it
         (:func:`vbm.policy.robot.stamp_self`; camera maps show its meshes, on which stage 1 fails).
         ``check_reach``: keep only poses from which the arm reaches the object the map shows (the green cube
         and the shipped IRM: :func:`vbm.policy.nbs_map.reach_check`); without an object on the map the poses
-        stay and the decision's ``note`` says the reach was not checked."""
+        stay and the decision's ``note`` says the reach was not checked.
+        ``widen_cells``: stage 1's poses are widened by this many cells before the checks
+        (:func:`vbm.policy.candidates.widen`; 0 = stage 1's own border)."""
+        self.widen_cells = widen_cells
         self.check_footprint = check_footprint
         self.check_reach = check_reach
         self.stamp_self = stamp_self
@@ -145,8 +157,12 @@ class Policy:
         t1 = time.perf_counter()
         proposed = int((prob >= 0.5).sum())
         # no confident pose into obstacles (the map must show the footprint clear) or out of the arm's reach
-        prob, note = map_checks(ortho, robot, prob, self.check_footprint, self.check_reach)
-        cands = select_candidates(prob, ws)
+        prob, note = map_checks(ortho, robot, prob, self.check_footprint, self.check_reach, self.widen_cells)
+        dist = None
+        if self.selector == "gnn" and self.stage2.node_dim == NODE_DIM_COST:
+            # a GNN that sees each candidate's map-made cost: blocks by their cheapest pose (no refinement)
+            dist = cost_map_from_ortho(ortho, robot)
+        cands = select_candidates(prob, ws, cost=dist)
         t2 = time.perf_counter()
         empty = np.zeros(0)
         if len(cands) == 0:
@@ -178,20 +194,17 @@ class Policy:
             ranking = np.array(first + [cands.kvu[i] for i in nxt], dtype=np.int64).reshape(-1, 3)
             rank_scores = np.array(([cost] if kvu is not None else []) + [-sel[i] for i in nxt], dtype=np.float64)
         else:
-            map_cost, kr = None, None
-            if self.stage2.node_dim == NODE_DIM_COST:  # a GNN that also sees each candidate's map-made cost
-                kr = np.stack([refine(cands, i, robot[:2], ws) for i in range(len(cands))])
-                map_cost = cost_map_from_ortho(ortho, robot)[kr[:, 1], kr[:, 2]]
+            map_cost = None if dist is None else dist[cands.kvu[:, 1], cands.kvu[:, 2]]
             cf, rf = node_features(cands.poses, cands.scores, robot, map_cost)
             img = image_features(ortho.height * ortho.known, robot, ws)
             with torch.no_grad():
                 logits = self.stage2(torch.from_numpy(cf), torch.from_numpy(rf), torch.from_numpy(img)[None])
             sel = torch.softmax(logits, 0).numpy()
             order = np.argsort(-sel, kind="stable")[:rank]
-            if kr is None:
+            if dist is None:
                 ranking = np.stack([refine(cands, int(i), robot[:2], ws) for i in order]).astype(np.int64)
-            else:  # refined already, for the costs
-                ranking = kr[order].astype(np.int64)
+            else:  # the cheapest pose of each block already
+                ranking = cands.kvu[order].astype(np.int64)
             rank_scores = sel[order].astype(np.float64)
             kvu = ranking[0]
             reason = None

@@ -225,6 +225,34 @@ def clear_poses(occ: np.ndarray, ws: Workspace, pad: float = CHECK_PAD) -> np.nd
     return ~footprint_hits(occ, ws, pad) & _inside_grid(ws)
 
 
+def clear_poses_fitted(
+    occ: np.ndarray,
+    ws: Workspace,
+    where: np.ndarray | None = None,
+    hidden: np.ndarray | None = None,
+    pad: float = CHECK_PAD,
+    clearance: float = 0.0,
+) -> np.ndarray:
+    """(H, W) bool occupancy -> (K, H, W) bool, as :func:`clear_poses`, but the components of ``occ`` that
+    :func:`vbm.policy.boxes.fit_boxes` explains as rectangles are tested exactly against those rectangles
+    (footprint grown by ``clearance`` m; sub-cell edges, no ``pad``); the other cells as in :func:`clear_poses`.
+
+    ``where``: (K, H, W) bool, the poses to test against the rectangles (False elsewhere in the answer); None:
+    all (slower: the exact test costs about 1 us a pose). ``hidden``: (H, W) bool cells the map cannot see
+    into (the robot's own: :func:`self_mask`), which a fitted box may cover or not."""
+    from vbm.policy.boxes import fit_boxes
+
+    rects, explained = fit_boxes(occ, ws, hidden)
+    ok = clear_poses(occ & ~explained, ws, pad)
+    if where is not None:
+        ok &= where
+    if len(rects):
+        idx = np.argwhere(ok)
+        hit = footprint_collides(ws.index_to_pose(idx), rects, clearance)
+        ok[tuple(idx[hit].T)] = False
+    return ok
+
+
 ROBOT_TOP = Path(__file__).parent / "data" / "robot_top.npz"  # made by python -m vbm.sim.robot_template
 
 

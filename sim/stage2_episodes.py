@@ -39,11 +39,17 @@ def make_episode(sample, prob: np.ndarray, ws: Workspace = DEFAULT_WORKSPACE, ma
     from vbm.policy.gnn import image_features, node_features
 
     scene = SceneState.from_dict(sample.scene)
-    cands = select_candidates(prob, ws)
+    robot = np.asarray(scene.robot)
+    mdist = None
+    if map_cost:  # as the planner does: blocks by their cheapest pose on the map-made costmap
+        mdist = cost_map_from_ortho(OrthoMap(rgb=sample.rgb, height=sample.height, workspace=ws), robot)
+    cands = select_candidates(prob, ws, cost=mdist)
     if len(cands) == 0 or not sample.a_valid.any():
         return None
-    robot = np.asarray(scene.robot)
-    kvu = np.stack([refine(cands, i, robot[:2], ws) for i in range(len(cands))])
+    if mdist is None:
+        kvu = np.stack([refine(cands, i, robot[:2], ws) for i in range(len(cands))])
+    else:
+        kvu = cands.kvu
     poses = ws.index_to_pose(kvu)
     free = footprint_inside(poses, ws) & ~footprint_collides(poses, scene.box_rects)
     ik = irm_for(scene.grasp_height).lookup(world_to_body(poses, np.array(scene.cube[:2])))
@@ -54,10 +60,7 @@ def make_episode(sample, prob: np.ndarray, ws: Workspace = DEFAULT_WORKSPACE, ma
     nbs = float(dist[av[:, 1], av[:, 2]].min())
     if not math.isfinite(nbs):
         return None
-    mc = None
-    if map_cost:
-        om = OrthoMap(rgb=sample.rgb, height=sample.height, workspace=ws)
-        mc = cost_map_from_ortho(om, robot)[kvu[:, 1], kvu[:, 2]]
+    mc = None if mdist is None else mdist[kvu[:, 1], kvu[:, 2]]
     cf, rf = node_features(poses, cands.scores, robot, mc)
     return Episode(sample.seed, cf, rf, image_features(sample.height, robot, ws), reward, cost, free & ik, kvu, nbs)
 

@@ -204,6 +204,7 @@ def train_stage2(
         "stage1": stage1,
         "advantage": advantage,
         "node_dim": int(net.node_dim),
+        "cost_skip": bool(net.cost_skip),
         "map_cost": map_cost,
         "lr": lr,
         "batch": batch,

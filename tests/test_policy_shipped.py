@@ -52,7 +52,7 @@ def test_no_pose_is_proposed_whose_footprint_the_map_shows_blocked(world):
     """The policy's own map check: a pose stage 1 likes is dropped once the map shows an obstacle under its
     footprint; with every pose blocked the answer is "no feasible pose" with the reason."""
     from vbm.policy.plan import Policy
-    from vbm.policy.robot import clear_poses, map_occupancy
+    from vbm.policy.robot import clear_poses_fitted, map_occupancy, self_mask
     from vbm.sim.config import SceneConfig
     from vbm.sim.ortho import render_ortho
     from vbm.sim.scene import sample_scene
@@ -72,7 +72,7 @@ def test_no_pose_is_proposed_whose_footprint_the_map_shows_blocked(world):
     blocked = OrthoMap(om.rgb, np.where(near, np.float32(0.5), om.height), om.known, ws)
     d = on.plan(blocked, robot)
     assert d.pose is not None and d.pose != first.pose
-    assert clear_poses(map_occupancy(blocked, robot), ws)[d.kvu]  # the chosen footprint is clear on the map
+    assert clear_poses_fitted(map_occupancy(blocked, robot), ws, hidden=self_mask(robot, ws))[d.kvu]  # clear on the map
     # every floor cell becomes unknown (a camera saw nothing there): nothing is proposed, and it says why
     blind = OrthoMap(om.rgb, om.height, om.height > 0.3, ws)
     d = on.plan(blind, robot)

@@ -1,0 +1,127 @@
+"""Boxes seen on an ortho map: oriented rectangles fitted to the occupied cells, for sub-cell footprint checks.
+
+A map cell says only whether its *centre* is covered, so a box's edge lies somewhere between its last covered
+cell centre and the next free one: up to a whole cell (3 cm) for an edge along the grid. Along an edge at an
+angle to the grid the centres fall at every fraction of a cell from it, and the staircase of covered and free
+centres pins the edge down to a few millimetres. :func:`fit_boxes` finds, for every connected component of
+occupied cells, the oriented rectangle that covers exactly its cell centres (tables and boxes are
+rectangles); each edge is put half-way between the outermost covered centres and the nearest free centres
+beyond them. Components that no rectangle explains (merged boxes, clutter, the camera path's ragged edges)
+stay cells and are checked cell by cell (:func:`vbm.policy.robot.clear_poses`).
+
+Rectangles are (cx, cy, yaw, hx, hy): world frame, metres and radians (:mod:`vbm.mapping.geometry`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vbm.mapping.workspace import Workspace
+
+MIN_CELLS = 6  # smaller components stay cells
+COARSE_DEG = 0.5  # first pass over the yaw in [0, 90) deg
+SLACK_M = 0.004  # the first pass lets free centres this close inside the edges pass
+FINE_SPAN_DEG = 1.0  # second pass: this far either side of the first pass's best
+FINE_DEG = 0.02
+TOL_M = 0.001  # a rectangle may miss its cell centres, or cover free ones, by this much (the yaw's step)
+RING = 2  # free cells this many cells around a component bound its edges
+
+
+def _fit_one(pts: np.ndarray, free: np.ndarray, pixel: float) -> np.ndarray | None:
+    """(M, 2) covered and (F, 2) free cell centres (m) -> the (5,) rectangle, or None if no rectangle covers all
+    of ``pts`` and none of ``free``."""
+
+    def extents(yaw: np.ndarray, slack: float):
+        # per yaw: how many free centres lie inside the covered centres' box (shrunk by slack), and its area
+        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+        a, b = pts[None, :, 0] * c + pts[None, :, 1] * s, -pts[None, :, 0] * s + pts[None, :, 1] * c
+        fa, fb = free[None, :, 0] * c + free[None, :, 1] * s, -free[None, :, 0] * s + free[None, :, 1] * c
+        lo_a, hi_a, lo_b, hi_b = a.min(1), a.max(1), b.min(1), b.max(1)
+        inside = (
+            (fa >= lo_a[:, None] + slack)
+            & (fa <= hi_a[:, None] - slack)
+            & (fb >= lo_b[:, None] + slack)
+            & (fb <= hi_b[:, None] - slack)
+        )
+        area = (hi_a - lo_a + pixel) * (hi_b - lo_b + pixel)
+        return inside.sum(axis=1), area
+
+    # coarse: a long edge 0.25 deg off moves 3.5 mm at its ends, so free centres that close are let pass
+    coarse = np.deg2rad(np.arange(0.0, 90.0, COARSE_DEG))
+    bad, area = extents(coarse, SLACK_M)
+    start = coarse[np.lexsort((area, bad))[0]]
+    fine = start + np.deg2rad(np.arange(-FINE_SPAN_DEG, FINE_SPAN_DEG + 1e-9, FINE_DEG))
+    bad, area = extents(fine, TOL_M)
+    ok = np.flatnonzero(bad == 0)
+    if not len(ok):
+        return None
+    amin = area[ok].min()
+    # the middle of the yaws that reach (about) the least area
+    yaw = float(np.median(fine[ok[area[ok] <= amin * (1 + 1e-6)]]))
+    c, s = np.cos(yaw), np.sin(yaw)
+    a, b = pts @ np.array([c, s]), pts @ np.array([-s, c])
+    fa, fb = free @ np.array([c, s]), free @ np.array([-s, c])
+    lo_a, hi_a, lo_b, hi_b = a.min(), a.max(), b.min(), b.max()
+
+    def edge(inner: float, beyond: np.ndarray, sign: float) -> float:
+        # half-way to the nearest free centre beyond the edge (at most half a cell; it may lie up to TOL_M inside)
+        gap = pixel if len(beyond) == 0 else min(float(np.min(sign * (beyond - inner))), pixel)
+        return inner + sign * gap / 2
+
+    span_b = (fb >= lo_b - TOL_M) & (fb <= hi_b + TOL_M)
+    span_a = (fa >= lo_a - TOL_M) & (fa <= hi_a + TOL_M)
+    e_a1 = edge(hi_a, fa[span_b & (fa > hi_a - TOL_M)], 1.0)
+    e_a0 = edge(lo_a, fa[span_b & (fa < lo_a + TOL_M)], -1.0)
+    e_b1 = edge(hi_b, fb[span_a & (fb > hi_b - TOL_M)], 1.0)
+    e_b0 = edge(lo_b, fb[span_a & (fb < lo_b + TOL_M)], -1.0)
+    ma, mb = (e_a0 + e_a1) / 2, (e_b0 + e_b1) / 2
+    return np.array([c * ma - s * mb, s * ma + c * mb, yaw, (e_a1 - e_a0) / 2, (e_b1 - e_b0) / 2])
+
+
+def fit_boxes(
+    occ: np.ndarray, ws: Workspace, hidden: np.ndarray | None = None, min_cells: int = MIN_CELLS
+) -> tuple[np.ndarray, np.ndarray]:
+    """Fit oriented rectangles to the connected components (8-neighbour) of an occupancy grid.
+
+    Args:
+        occ: (H, W) bool, occupied cells of the workspace grid ``ws``.
+        ws: the grid.
+        hidden: (H, W) bool, cells that may be either (e.g. under the robot itself, which the map cannot see
+            past): a rectangle may cover them or not.
+        min_cells: components with fewer cells are left as cells.
+    Returns:
+        ((N, 5) float64 rectangles (cx, cy, yaw, hx, hy), world frame, m / rad; (H, W) bool, the cells the
+        rectangles stand for). A rectangle is kept only if it covers every cell centre of its component and no
+        free (not hidden) one: it explains the map at the map's own resolution.
+    """
+    from scipy.ndimage import binary_dilation, binary_erosion, find_objects, label
+
+    from vbm.mapping.geometry import points_in_rect
+
+    occ = np.asarray(occ, dtype=bool)
+    if occ.shape != ws.shape:
+        raise ValueError(f"occupancy must be {ws.shape}, got {occ.shape}")
+    seen = np.ones_like(occ) if hidden is None else ~np.asarray(hidden, dtype=bool)
+    lab, n = label(occ, structure=np.ones((3, 3), bool))
+    rects, explained = [], np.zeros_like(occ)
+    H, W = occ.shape
+    for i, sl in enumerate(find_objects(lab), start=1):
+        v0, v1 = max(sl[0].start - RING, 0), min(sl[0].stop + RING, H)
+        u0, u1 = max(sl[1].start - RING, 0), min(sl[1].stop + RING, W)
+        comp = lab[v0:v1, u0:u1] == i
+        if comp.sum() < min_cells:
+            continue
+        free = ~occ[v0:v1, u0:u1] & seen[v0:v1, u0:u1]
+        ring = binary_dilation(comp, structure=np.ones((3, 3), bool), iterations=RING) & free
+        vv, uu = np.meshgrid(np.arange(v0, v1), np.arange(u0, u1), indexing="ij")
+        xy = ws.pix_to_world(np.stack([vv, uu], axis=-1))
+        edge = comp & ~binary_erosion(comp, structure=np.ones((3, 3), bool))  # the extremes lie on the edge
+        rect = _fit_one(xy[edge], xy[ring], ws.pixel)
+        if rect is None:
+            continue
+        # the rectangle must cover exactly the component's centres in the window (no covered free cell)
+        if np.any(comp & ~points_in_rect(xy, rect, TOL_M)) or np.any(free & points_in_rect(xy, rect, -TOL_M)):
+            continue
+        rects.append(rect)
+        explained[v0:v1, u0:u1] |= comp
+    return np.array(rects, dtype=np.float64).reshape(-1, 5), explained

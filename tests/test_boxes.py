@@ -1,0 +1,139 @@
+"""The planner's sub-cell view of the map: boxes fitted to occupied cells, the widened stage-1 region, the robust
+reach check, and cost-ranked candidates."""
+
+import numpy as np
+import pytest
+
+from vbm.mapping.geometry import points_in_rect
+from vbm.mapping.workspace import DEFAULT_WORKSPACE
+from vbm.policy.boxes import fit_boxes
+from vbm.policy.robot import clear_poses, clear_poses_fitted, footprint_collides, pose_grid
+
+WS = DEFAULT_WORKSPACE
+
+
+def _raster(rects) -> np.ndarray:
+    xy = WS.cell_centres()
+    occ = np.zeros(WS.shape, bool)
+    for r in rects:
+        occ |= points_in_rect(xy, np.asarray(r, float))
+    return occ
+
+
+def _yaw_err(a: float, b: float) -> float:
+    d = (a - b) % (np.pi / 2)
+    return min(d, np.pi / 2 - d)
+
+
+def test_boxes_are_found_to_millimetres_at_any_yaw():
+    rng = np.random.default_rng(0)
+    errs = []
+    for _ in range(12):
+        true = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(0, np.pi), 0.8, 0.4])
+        rects, explained = fit_boxes(_raster([true]), WS)
+        assert len(rects) == 1 and explained.sum() == _raster([true]).sum()
+        r = rects[0]
+        ext = sorted(r[3:]) if _yaw_err(r[2], true[2]) < 0.1 else None
+        assert ext is not None
+        errs.append([np.hypot(*(r[:2] - true[:2])), _yaw_err(r[2], true[2]), *(np.array(ext) - [0.4, 0.8])])
+    e = np.abs(np.array(errs))
+    # at an angle to the grid, to a millimetre; within a degree of it, the cells leave up to half a cell open
+    assert np.median(e[:, 0]) < 0.001 and e[:, 0].max() < 0.015  # centre, m
+    assert np.rad2deg(np.median(e[:, 1])) < 0.1 and np.rad2deg(e[:, 1]).max() < 1.0  # yaw, deg
+    assert np.median(e[:, 2:]) < 0.001 and e[:, 2:].max() < 0.016  # half extents, m
+    # an axis-aligned box: every edge half-way between its last covered centre and the next free one
+    r = fit_boxes(_raster([[0.0, 0.0, 0.0, 0.3, 0.2]]), WS)[0][0]
+    assert abs(r[3] - 0.3) < 0.016 and abs(r[4] - 0.2) < 0.016
+
+
+def test_what_no_rectangle_explains_stays_cells():
+    # two boxes that touch make an L: no rectangle covers exactly its cells
+    occ = _raster([[0.0, 0.0, 0.3, 0.5, 0.2], [0.45, 0.45, 0.3, 0.2, 0.2]])
+    rects, explained = fit_boxes(occ, WS)
+    assert len(rects) == 0 and not explained.any()
+    # a few cells are too few to fit
+    tiny = _raster([[1.0, 1.0, 0.0, 0.03, 0.03]])
+    assert len(fit_boxes(tiny, WS)[0]) == 0
+    with pytest.raises(ValueError, match="occupancy"):
+        fit_boxes(occ[:10], WS)
+
+
+def test_hidden_cells_may_be_covered():
+    """The robot hides a corner of the table: without ``hidden`` the notch is no rectangle; with it, it is."""
+    true = np.array([0.2, -0.1, 0.4, 0.8, 0.4])
+    occ = _raster([true])
+    notch = points_in_rect(WS.cell_centres(), np.array([0.9, -0.1, 0.0, 0.25, 0.25]))
+    seen = occ & ~notch
+    assert len(fit_boxes(seen, WS)[0]) == 0
+    rects, _ = fit_boxes(seen, WS, hidden=notch)
+    assert len(rects) == 1 and np.hypot(*(rects[0][:2] - true[:2])) < 0.01
+
+
+def test_fitted_footprint_check_is_exact_where_the_cell_check_guesses():
+    """Against the true rectangle, the fitted check decides base poses near a yawed table better than the
+    half-cell pad: fewer clear poses lost, and no pose said clear that overlaps the table by more than 3 mm."""
+    true = np.array([0.1, 0.2, 0.37, 0.8, 0.4])
+    occ = _raster([true])
+    poses = pose_grid(WS)
+    truth = ~footprint_collides(poses, true[None])
+    deep = footprint_collides(poses, true[None], clearance=-0.003)  # overlaps by more than 3 mm
+    fitted = clear_poses_fitted(occ, WS)
+    cells = clear_poses(occ, WS)
+    inside = cells | fitted
+    assert not (fitted & deep).any()
+    lost_fit, lost_cells = (truth & inside & ~fitted).sum(), (truth & inside & ~cells).sum()
+    assert lost_fit < 0.25 * lost_cells, (lost_fit, lost_cells)
+    # ``where`` restricts the exact test to the poses asked about
+    where = np.zeros_like(fitted)
+    where[0, 10:20, 10:20] = True
+    assert not (clear_poses_fitted(occ, WS, where=where) & ~where).any()
+
+
+def test_widen_is_a_maximum_filter_per_yaw():
+    from scipy.ndimage import maximum_filter
+
+    from vbm.policy.candidates import widen
+
+    p = np.random.default_rng(1).random((WS.n_rot, 30, 40)).astype(np.float32)
+    for c in (1, 2, 3):
+        assert np.array_equal(widen(p, c), maximum_filter(p, size=(1, 2 * c + 1, 2 * c + 1), mode="constant"))
+    assert widen(p, 0) is p
+
+
+def test_candidates_ranked_by_cost_are_each_blocks_cheapest_pose():
+    from vbm.policy.candidates import select_candidates
+
+    rng = np.random.default_rng(2)
+    prob = (rng.random((WS.n_rot, *WS.shape)) > 0.97).astype(np.float32)
+    cost = rng.random(WS.shape) * 5
+    c = select_candidates(prob, WS, cost=cost, max_candidates=10)
+    assert len(c) == 10
+    mask_cost = np.where(prob >= 0.5, cost[None], np.inf).min(axis=0)
+    assert mask_cost.min() in cost[c.kvu[:, 1], c.kvu[:, 2]]  # the cheapest pose of the map is a candidate
+    for (_k, v, u), (bv, bu) in zip(c.kvu, c.block, strict=True):
+        blk = mask_cost[bv * 4 : bv * 4 + 4, bu * 4 : bu * 4 + 4]
+        assert np.isclose(cost[v, u], blk.min())
+    kept = np.sort(cost[c.kvu[:, 1], c.kvu[:, 2]])
+    blocks = [mask_cost[i : i + 4, j : j + 4].min() for i in range(0, WS.shape[0], 4) for j in range(0, WS.shape[1], 4)]
+    assert np.allclose(kept, np.sort(blocks)[:10])
+
+
+def test_reach_check_holds_with_the_object_a_few_millimetres_off():
+    """The robust reach check keeps only poses that reach the cube found on the map and the cube moved 3 mm
+    each way; they are a subset of the plain check's poses."""
+    from vbm.mapping.orthomap import OrthoMap
+    from vbm.policy.nbs_map import reach_check
+
+    ws = WS
+    rgb = np.full((*ws.shape, 3), 200, np.uint8)
+    height = np.zeros(ws.shape, np.float32)
+    table = _raster([[0.0, 0.0, 0.3, 0.8, 0.4]])
+    height[table], rgb[table] = 0.6, (150, 100, 60)
+    cube = _raster([[0.1, 0.05, 0.2, 0.0375, 0.0375]])
+    height[cube], rgb[cube] = 0.675, (30, 200, 30)
+    om = OrthoMap(rgb, height)
+    ones = np.ones((ws.n_rot, *ws.shape), np.float32)
+    plain, note = reach_check(om, ones, 0.5, robust_m=0.0)
+    robust, _ = reach_check(om, ones, 0.5)
+    assert note is None and plain.sum() > robust.sum() > 0.8 * plain.sum()
+    assert not (robust > plain).any()
