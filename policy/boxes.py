@@ -24,7 +24,7 @@ SLACK_M = 0.004  # the first pass lets free centres this close inside the edges 
 FINE_SPAN_DEG = 1.0  # second pass: this far either side of the first pass's best
 FINE_DEG = 0.02
 TOL_M = 0.001  # a rectangle may miss its cell centres, or cover free ones, by this much (the yaw's step)
-RING = 2  # free cells this many cells around a component bound its edges
+RING = 1  # free cells this many cells around a component bound its edges
 
 
 def _fit_one(pts: np.ndarray, free: np.ndarray, pixel: float) -> np.ndarray | None:
@@ -46,6 +46,10 @@ def _fit_one(pts: np.ndarray, free: np.ndarray, pixel: float) -> np.ndarray | No
         area = (hi_a - lo_a + pixel) * (hi_b - lo_b + pixel)
         return inside.sum(axis=1), area
 
+    if len(pts) >= 3:  # the extremes of every projection are corners of the convex hull
+        import cv2
+
+        pts = cv2.convexHull(pts.astype(np.float32)).reshape(-1, 2).astype(np.float64)
     # coarse: a long edge 0.25 deg off moves 3.5 mm at its ends, so free centres that close are let pass
     coarse = np.deg2rad(np.arange(0.0, 90.0, COARSE_DEG))
     bad, area = extents(coarse, SLACK_M)
@@ -79,7 +83,11 @@ def _fit_one(pts: np.ndarray, free: np.ndarray, pixel: float) -> np.ndarray | No
 
 
 def fit_boxes(
-    occ: np.ndarray, ws: Workspace, hidden: np.ndarray | None = None, min_cells: int = MIN_CELLS
+    occ: np.ndarray,
+    ws: Workspace,
+    hidden: np.ndarray | None = None,
+    min_cells: int = MIN_CELLS,
+    near: tuple[slice, slice] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Fit oriented rectangles to the connected components (8-neighbour) of an occupancy grid.
 
@@ -89,6 +97,7 @@ def fit_boxes(
         hidden: (H, W) bool, cells that may be either (e.g. under the robot itself, which the map cannot see
             past): a rectangle may cover them or not.
         min_cells: components with fewer cells are left as cells.
+        near: (rows, columns) window: components without a cell in it are left as cells (not fitted).
     Returns:
         ((N, 5) float64 rectangles (cx, cy, yaw, hx, hy), world frame, m / rad; (H, W) bool, the cells the
         rectangles stand for). A rectangle is kept only if it covers every cell centre of its component and no
@@ -110,6 +119,8 @@ def fit_boxes(
         u0, u1 = max(sl[1].start - RING, 0), min(sl[1].stop + RING, W)
         comp = lab[v0:v1, u0:u1] == i
         if comp.sum() < min_cells:
+            continue
+        if near is not None and not (lab[near] == i).any():
             continue
         free = ~occ[v0:v1, u0:u1] & seen[v0:v1, u0:u1]
         ring = binary_dilation(comp, structure=np.ones((3, 3), bool), iterations=RING) & free

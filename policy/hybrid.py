@@ -40,14 +40,18 @@ def cost_map_from_ortho(om: OrthoMap, robot_pose) -> np.ndarray:
     return NavGraph.build(free, ws.pixel).dijkstra((v, u))
 
 
-def select_hybrid(mask: np.ndarray, om: OrthoMap, robot_pose) -> tuple[np.ndarray | None, float, np.ndarray]:
-    """Cheapest pose of a (K, H, W) candidate mask on the map-made costmap.
+def select_hybrid(
+    mask: np.ndarray, om: OrthoMap, robot_pose, dist: np.ndarray | None = None
+) -> tuple[np.ndarray | None, float, np.ndarray]:
+    """Cheapest pose of a (K, H, W) candidate mask on the map-made costmap (``dist``: that costmap,
+    :func:`cost_map_from_ortho`, if already made).
 
     Returns:
         (kvu of the choice or None, its cost in m, (H, W) cost map).
     """
     ws = om.workspace
-    dist = cost_map_from_ortho(om, robot_pose)
+    if dist is None:
+        dist = cost_map_from_ortho(om, robot_pose)
     kvu = np.argwhere(mask)
     if len(kvu) == 0:
         return None, float("inf"), dist

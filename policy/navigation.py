@@ -35,6 +35,9 @@ def costmap_from_occupancy(
     return dist >= radius - ws.pixel
 
 
+_NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
+
+
 @dataclass
 class NavGraph:
     """8-connected grid graph of the traversable cells."""
@@ -45,31 +48,27 @@ class NavGraph:
 
     @staticmethod
     def build(free: np.ndarray, pixel: float) -> NavGraph:
-        from scipy.sparse import coo_matrix
+        """The graph of an (H, W) bool traversable grid (edges as in the module doc), as a CSR matrix built
+        directly: every cell's 8 neighbour slots in increasing column order, the missing edges dropped."""
+        from scipy.sparse import csr_matrix
 
         H, W = free.shape
+        pad = np.zeros((H + 2, W + 2), dtype=bool)
+        pad[1:-1, 1:-1] = free
         idx = np.arange(H * W).reshape(H, W)
-        rows, cols, wts = [], [], []
-        for dv, du in ((0, 1), (1, 0), (1, 1), (1, -1)):
-            a = free[max(0, -dv) : H - max(0, dv), max(0, -du) : W - max(0, du)]
-            src = idx[max(0, -dv) : H - max(0, dv), max(0, -du) : W - max(0, du)]
-            dst = idx[max(0, dv) : H + min(0, dv), max(0, du) : W + min(0, du)]
-            b = free[max(0, dv) : H + min(0, dv), max(0, du) : W + min(0, du)]
-            ok = a & b
+        oks, cols, wts = [], [], []
+        for dv, du in _NEIGHBOURS:  # row-major order of the offsets = increasing column index
+            ok = free & pad[1 + dv : 1 + dv + H, 1 + du : 1 + du + W]
             if dv and du:  # diagonal: both side cells must be free
-                side1 = free[max(0, dv) : H + min(0, dv), max(0, -du) : W - max(0, du)]
-                side2 = free[max(0, -dv) : H - max(0, dv), max(0, du) : W + min(0, du)]
-                ok &= side1 & side2
-            w = pixel * (math.sqrt(2.0) if dv and du else 1.0)
-            rows.append(src[ok])
-            cols.append(dst[ok])
-            wts.append(np.full(int(ok.sum()), w))
-        r = np.concatenate(rows)
-        c = np.concatenate(cols)
-        w = np.concatenate(wts)
-        m = coo_matrix(
-            (np.concatenate([w, w]), (np.concatenate([r, c]), np.concatenate([c, r]))), shape=(H * W, H * W)
-        ).tocsr()
+                ok = ok & pad[1 + dv : 1 + dv + H, 1 : 1 + W] & pad[1 : 1 + H, 1 + du : 1 + du + W]
+            oks.append(ok.ravel())
+            cols.append((idx + dv * W + du).ravel())
+            wts.append(pixel * (math.sqrt(2.0) if dv and du else 1.0))
+        ok = np.stack(oks, axis=1)  # (H*W, 8)
+        col = np.stack(cols, axis=1)[ok]
+        data = np.broadcast_to(np.array(wts), ok.shape)[ok]
+        indptr = np.concatenate([[0], np.cumsum(ok.sum(axis=1))])
+        m = csr_matrix((data, col, indptr), shape=(H * W, H * W))
         return NavGraph(free=free, pixel=pixel, matrix=m)
 
     def dijkstra(self, start_vu: tuple[int, int]) -> np.ndarray:

@@ -136,6 +136,13 @@ class Policy:
                 )
             self.stage2, self.stage2_meta = load_checkpoint(path)
 
+    def _pool(self):
+        if getattr(self, "_executor", None) is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vbm-costmap")
+        return self._executor
+
     def plan(self, ortho: OrthoMap, robot_pose, keep_map: bool = False, rank: int = 1) -> Decision:
         """Plan one decision; ``rank`` > 1 also returns the next best poses (for re-planning on failure)."""
         import torch
@@ -153,16 +160,17 @@ class Policy:
         t0 = time.perf_counter()
         if self.stamp_self:
             ortho = stamp_self(ortho, robot)
+        needs_cost = self.selector == "hybrid" or self.stage2.node_dim == NODE_DIM_COST
+        # the costmap does not depend on stage 1: made on a second thread while torch runs stage 1
+        costs = self._pool().submit(cost_map_from_ortho, ortho, robot) if needs_cost else None
         prob = self.stage1.predict(ortho, robot)
         t1 = time.perf_counter()
         proposed = int((prob >= 0.5).sum())
         # no confident pose into obstacles (the map must show the footprint clear) or out of the arm's reach
         prob, note = map_checks(ortho, robot, prob, self.check_footprint, self.check_reach, self.widen_cells)
-        dist = None
-        if self.selector == "gnn" and self.stage2.node_dim == NODE_DIM_COST:
-            # a GNN that sees each candidate's map-made cost: blocks by their cheapest pose (no refinement)
-            dist = cost_map_from_ortho(ortho, robot)
-        cands = select_candidates(prob, ws, cost=dist)
+        dist = None if costs is None else costs.result()
+        # a GNN that sees each candidate's map-made cost: blocks by their cheapest pose (no refinement)
+        cands = select_candidates(prob, ws, cost=dist if self.selector == "gnn" else None)
         t2 = time.perf_counter()
         empty = np.zeros(0)
         if len(cands) == 0:
@@ -185,7 +193,7 @@ class Policy:
                 note=note,
             )
         if self.selector == "hybrid":
-            kvu, cost, dist = select_hybrid(cands.mask, ortho, robot)
+            kvu, cost, dist = select_hybrid(cands.mask, ortho, robot, dist)
             sel = -dist[cands.kvu[:, 1], cands.kvu[:, 2]]
             reason = None if kvu is not None else "no candidate is reachable on the map-made costmap"
             order = [i for i in np.argsort(-sel, kind="stable") if np.isfinite(sel[i])]

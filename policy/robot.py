@@ -242,7 +242,15 @@ def clear_poses_fitted(
     into (the robot's own: :func:`self_mask`), which a fitted box may cover or not."""
     from vbm.policy.boxes import fit_boxes
 
-    rects, explained = fit_boxes(occ, ws, hidden)
+    near = None
+    if where is not None:  # only boxes a footprint at one of these poses can reach are worth fitting
+        vu = np.flatnonzero(where.any(axis=0))
+        if len(vu) == 0:
+            return np.zeros(where.shape, dtype=bool)
+        v, u = np.divmod(vu, ws.width)
+        r = math.ceil((CIRCUMSCRIBED_RADIUS + pad) / ws.pixel) + 1
+        near = (slice(max(v.min() - r, 0), v.max() + r + 1), slice(max(u.min() - r, 0), u.max() + r + 1))
+    rects, explained = fit_boxes(occ, ws, hidden, near=near)
     ok = clear_poses(occ & ~explained, ws, pad)
     if where is not None:
         ok &= where

@@ -14,6 +14,7 @@ import numpy as np
 import typer
 
 from vbm.mapping.cli_common import friendly, machine, write_json
+from vbm.policy.candidates import WIDEN
 from vbm.sim.cli import ConfigOpt, scene_config
 
 
@@ -42,6 +43,9 @@ def register(app: typer.Typer) -> None:
         reach_check: Annotated[
             bool, typer.Option(help="the planners keep only poses from which the arm reaches the cube the map shows")
         ] = True,
+        widen: Annotated[
+            int, typer.Option(min=0, help="cells stage 1's poses are widened by before the planner's checks")
+        ] = WIDEN,
         json_out: Annotated[Path | None, typer.Option("--json")] = None,
         plot: Annotated[Path | None, typer.Option(help="PNG: six scenes, candidates and choices")] = None,
         quiet: bool = False,
@@ -71,9 +75,11 @@ def register(app: typer.Typer) -> None:
             progress=not quiet,
             infeasible=infeasible,
             reach_check=reach_check,
+            widen=widen,
         )
         summary["config"] = cfg.model_dump()
         summary["reach_check"] = reach_check
+        summary["widen_cells"] = widen
         summary.update({"seed": seed, "wall_s": time.perf_counter() - t0, "machine": machine(), "methods": ms})
         typer.echo(format_plan_table(summary, ms))
         write_json(json_out, {**summary, "per_scene": records})
