@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from vbm.mapping.geometry import points_in_rect
 from vbm.mapping.workspace import Workspace
 
 MIN_CELLS = 6  # smaller components stay cells
@@ -104,8 +105,6 @@ def fit_boxes(
         free (not hidden) one: it explains the map at the map's own resolution.
     """
     from scipy.ndimage import binary_dilation, binary_erosion, find_objects, label
-
-    from vbm.mapping.geometry import points_in_rect
 
     occ = np.asarray(occ, dtype=bool)
     if occ.shape != ws.shape:

@@ -1,13 +1,18 @@
 """The policy as one function: ``plan(ortho_map, robot_pose) -> Decision``.
 
-Stage 1 (the shipped equivariant Transporter by default) proposes a (K, H, W) feasibility map; candidates
-are kept only where the base footprint is clear on the map (occupied and unknown cells, the robot's own
-cells cleared) and the arm reaches the object the map shows (its IRM), thresholded and thinned
-(:mod:`policy.candidates`); stage 2 chooses one:
+Stage 1 (the shipped equivariant Transporter by default) proposes a (K, H, W) feasibility map. The planner
+widens its region by two cells (:func:`policy.candidates.widen`) and cuts it back with its own checks on the
+map: the arm reaches the object the map shows (its IRM, robust to 3 mm of error in the object's position) and
+the base footprint is clear (boxes fitted to the map tested exactly, other occupied and unknown cells cell by
+cell, the robot's own cells cleared). The poses left are thresholded and thinned (:mod:`policy.candidates`);
+stage 2 chooses one:
 
 * ``gnn``: the graph attention network trained with REINFORCE (:mod:`policy.gnn`), argmax of its
-  likelihoods, refined to the closest pose of the chosen block;
+  likelihoods; a GNN that sees the map-made cost gets each block's cheapest pose as its candidate, else the
+  chosen block is refined to its pose closest to the robot;
 * ``hybrid``: the cheapest candidate on a costmap made from the ortho map itself (:mod:`policy.hybrid`).
+
+The costmap depends on the map alone, so it is made on a second thread while stage 1 runs.
 """
 
 from __future__ import annotations
@@ -64,13 +69,14 @@ def map_checks(
 ) -> tuple[np.ndarray, str | None]:
     """The planner's own checks of a (K, H, W) stage-1 map on the ortho map it was made from.
 
-    The map is first widened by ``widen_cells`` (:func:`vbm.policy.candidates.widen`; only with a check on,
-    since the checks draw the border). Then poses from which the arm does not reach the object the map shows
+    The map is first widened by ``widen_cells`` (:func:`vbm.policy.candidates.widen`; only with the reach check
+    on, since it is what draws the border of the region: the footprint alone would leave poses out of reach).
+    Then poses from which the arm does not reach the object the map shows
     (``reach``, :func:`vbm.policy.nbs_map.reach_check`) and poses whose base footprint is not clear on the map
     (``footprint``: the boxes fitted to the map tested exactly, other cells cell by cell, the robot's own cells
     cleared: :func:`vbm.policy.robot.clear_poses_fitted`) are set to 0. Returns the map and a note on a check
     that could not be made (else None)."""
-    if footprint or reach:
+    if reach:
         prob = widen(prob, widen_cells)
     note = None
     if reach:

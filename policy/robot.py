@@ -26,6 +26,7 @@ import numpy as np
 from vbm.mapping.geometry import points_in_rect, rects_overlap, world_to_body
 from vbm.mapping.orthomap import OBSTACLE_HEIGHT, OrthoMap
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.policy.boxes import fit_boxes
 
 FOOTPRINT_PARTS: tuple[tuple[float, float, float, float], ...] = (
     (0.0, 0.0, 0.505, 0.286),  # chassis: (cx, cy, hx, hy) in the base frame, metres
@@ -240,8 +241,6 @@ def clear_poses_fitted(
     ``where``: (K, H, W) bool, the poses to test against the rectangles (False elsewhere in the answer); None:
     all (slower: the exact test costs about 1 us a pose). ``hidden``: (H, W) bool cells the map cannot see
     into (the robot's own: :func:`self_mask`), which a fitted box may cover or not."""
-    from vbm.policy.boxes import fit_boxes
-
     near = None
     if where is not None:  # only boxes a footprint at one of these poses can reach are worth fitting
         vu = np.flatnonzero(where.any(axis=0))

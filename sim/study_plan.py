@@ -99,6 +99,9 @@ def register(app: typer.Typer) -> None:
         variants: Annotated[str, typer.Option(help="comma list of paper,signed,none")] = "paper,signed,none",
         stage1: str = "oracle",
         lr: Annotated[float, typer.Option(min=0.0)] = 1e-3,
+        map_cost: Annotated[
+            bool, typer.Option(help="candidates with their map-made cost and the cost skip, as vbm-train --map-cost")
+        ] = False,
         json_out: Annotated[Path | None, typer.Option("--json")] = None,
         quiet: bool = False,
     ) -> None:
@@ -116,7 +119,7 @@ def register(app: typer.Typer) -> None:
         from vbm.sim.stage2_episodes import folder_episodes
 
         torch.set_num_threads(1)
-        eps = folder_episodes(data, scenes, stage1, not quiet)
+        eps = folder_episodes(data, scenes, stage1, not quiet, map_cost=map_cost)
         res = {}
         fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
         for v in [x.strip() for x in variants.split(",") if x.strip()]:
@@ -162,6 +165,7 @@ def register(app: typer.Typer) -> None:
                 "scenes": len(eps),
                 "stage1": stage1,
                 "lr": lr,
+                "map_cost": map_cost,
                 "machine": machine(),
             },
         )

@@ -71,7 +71,12 @@ def test_vbm_eval_stage2_curve(tmp_path):
     assert set(d["variants"]) == {"signed", "none"} and d["seeds"] == 2
     # oracle candidates are all valid: the cheapest one is the optimum on every scene
     assert d["cheapest_candidate_success"] == 1.0 and "vbm-hybrid's rule" in res.output
-    assert png.stat().st_size > 5_000
+    assert png.stat().st_size > 5_000 and d["map_cost"] is False
+    # the shipped configuration: candidates with their map-made cost, the GNN with the cost skip
+    args = ["stage2-curve", "--data", str(data), "--png", str(png), "--seeds", "1", "--interactions", "100"]
+    res = CliRunner().invoke(app, [*args, "--scenes", "3", "--variants", "signed", "--map-cost", "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    assert json.loads(out.read_text())["map_cost"] is True
 
 
 def test_vbm_eval_mapping(tmp_path):

@@ -214,8 +214,13 @@ def test_plan_eval_on_a_scene_family_with_infeasible_scenes(tmp_path):
     assert inf["scenes"] == d["excluded_reasons"]["no_valid_pose"] >= 1
     assert 0 <= inf["proposed_failing"] <= inf["proposed"] <= inf["scenes"]
     assert "without a valid pose" in res.output
-    res = CliRunner().invoke(eval_app, [*args, "--config", str(cfg), "--no-reach-check", "--json", str(out)])
-    assert res.exit_code == 0 and json.loads(out.read_text())["reach_check"] is False, res.output
+    assert d["widen_cells"] == 2
+    res = CliRunner().invoke(
+        eval_app, [*args, "--config", str(cfg), "--no-reach-check", "--widen", "0", "--json", str(out)]
+    )
+    assert res.exit_code == 0, res.output
+    d = json.loads(out.read_text())
+    assert d["reach_check"] is False and d["widen_cells"] == 0
     cfg.write_text("n_obstacles: [-1, 3]\n")
     res = CliRunner().invoke(eval_app, [*args, "--config", str(cfg)])
     assert res.exit_code == 2 and "n_obstacles" in res.output and "Traceback" not in res.output
