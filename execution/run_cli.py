@@ -117,7 +117,7 @@ def run(
     endpoint: Annotated[
         str | None, typer.Option(help="zenoh endpoint to listen on (default: free loopback port)")
     ] = None,
-    planner: Annotated[str | None, typer.Option(help="planner name (default from config: vbm-hybrid)")] = None,
+    planner: Annotated[str | None, typer.Option(help="planner name (default from config: vbm)")] = None,
     map_source: Annotated[
         str | None,
         typer.Option("--map", help="map source: sim-ortho (default from config) | sim-rig | cameras (over zenoh)"),

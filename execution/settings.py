@@ -35,7 +35,7 @@ class RunSettings(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     map_source: str = Field("sim-ortho", description="where the ortho map comes from (vbm.policy.registry)")
-    planner: str = Field("vbm-hybrid", description="base pose planner (vbm.policy.registry); the better one on Table I")
+    planner: str = Field("vbm", description="base pose planner (vbm.policy.registry); the better one on Table I")
     n_candidates: int = Field(20, ge=1, le=1000, description="ranked candidates kept per plan")
     max_attempts: int = Field(3, ge=1, description="candidates tried per decision (next one on reject/failure)")
     ack_timeout_s: float = Field(0.5, gt=0.0, description="wait for the robot's ack of one goal publication")

@@ -113,10 +113,19 @@ class Stage2Net(nn.Module):
         self.w_d = nn.ModuleList([nn.Linear(hidden, hidden, bias=False) for _ in range(layers)])
         self.mlp = nn.Sequential(nn.Linear(hidden, 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU(), nn.Linear(64, 1))
 
-    def forward(self, cand: torch.Tensor, robot: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
-        """cand (N, D), robot (D,), image (1, 2, H, W) -> (N,) logits (D = ``node_dim``)."""
+    def embed(self, image: torch.Tensor) -> torch.Tensor:
+        """image (1, 2, H, W) -> (64,) the scene embedding mu(d) (it needs no candidate: the planner makes it
+        while stage 1 runs)."""
+        return self.encoder(image)[0]
+
+    def forward(
+        self, cand: torch.Tensor, robot: torch.Tensor, image: torch.Tensor | None, mu: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """cand (N, D), robot (D,), image (1, 2, H, W) or its :meth:`embed` ``mu`` -> (N,) logits
+        (D = ``node_dim``)."""
         n = cand.shape[0]
-        mu = self.encoder(image)[0]
+        if mu is None:
+            mu = self.embed(image)
         h = torch.relu(self.inp_c(cand))
         r = torch.relu(self.inp_r(robot))
         if n > 1:

@@ -64,8 +64,24 @@ class Decision:
     note: str | None = None  # a check the planner could not make on this map (e.g. no object found for the reach)
 
 
+SENSOR_CLEARANCE = 0.015  # m: on a map from sensors (one with unknown cells) the footprint is grown by this
+
+
+def clearance_for(ortho: OrthoMap) -> float:
+    """Extra clearance (m) of the footprint check on this map: 0 on a map with every cell known (the simulator's
+    exact render), :data:`SENSOR_CLEARANCE` on a map with unknown cells (a camera map: its extrinsics are good
+    to about 1.5 cm, so its boxes sit where the map puts them, up to a few centimetres from where they are)."""
+    return 0.0 if bool(np.all(ortho.known)) else SENSOR_CLEARANCE
+
+
 def map_checks(
-    ortho: OrthoMap, robot_pose, prob: np.ndarray, footprint: bool = True, reach: bool = True, widen_cells: int = WIDEN
+    ortho: OrthoMap,
+    robot_pose,
+    prob: np.ndarray,
+    footprint: bool = True,
+    reach: bool = True,
+    widen_cells: int = WIDEN,
+    clearance: float | None = None,
 ) -> tuple[np.ndarray, str | None]:
     """The planner's own checks of a (K, H, W) stage-1 map on the ortho map it was made from.
 
@@ -73,8 +89,9 @@ def map_checks(
     on, since it is what draws the border of the region: the footprint alone would leave poses out of reach).
     Then poses from which the arm does not reach the object the map shows
     (``reach``, :func:`vbm.policy.nbs_map.reach_check`) and poses whose base footprint is not clear on the map
-    (``footprint``: the boxes fitted to the map tested exactly, other cells cell by cell, the robot's own cells
-    cleared: :func:`vbm.policy.robot.clear_poses_fitted`) are set to 0. Returns the map and a note on a check
+    (``footprint``: the boxes fitted to the map tested exactly, other cells cell by cell, the footprint grown by
+    ``clearance`` m (None: :func:`clearance_for`), the robot's own cells cleared:
+    :func:`vbm.policy.robot.clear_poses_fitted`) are set to 0. Returns the map and a note on a check
     that could not be made (else None)."""
     if reach:
         prob = widen(prob, widen_cells)
@@ -84,7 +101,8 @@ def map_checks(
     if footprint:
         occ = map_occupancy(ortho, robot_pose)
         hidden = self_mask(robot_pose, ortho.workspace)
-        ok = clear_poses_fitted(occ, ortho.workspace, where=prob >= THRESHOLD, hidden=hidden)
+        clearance = clearance_for(ortho) if clearance is None else clearance
+        ok = clear_poses_fitted(occ, ortho.workspace, where=prob >= THRESHOLD, hidden=hidden, clearance=clearance)
         prob = np.where(ok, prob, np.float32(0.0)).astype(prob.dtype)
     return prob, note
 
@@ -149,6 +167,13 @@ class Policy:
             self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vbm-costmap")
         return self._executor
 
+    def _embed(self, img: np.ndarray):
+        """The GNN's scene embedding of (2, H, W) image features (on the pool's thread; grad mode is per thread)."""
+        import torch
+
+        with torch.no_grad():
+            return self.stage2.embed(torch.from_numpy(img)[None])
+
     def plan(self, ortho: OrthoMap, robot_pose, keep_map: bool = False, rank: int = 1) -> Decision:
         """Plan one decision; ``rank`` > 1 also returns the next best poses (for re-planning on failure)."""
         import torch
@@ -169,6 +194,9 @@ class Policy:
         needs_cost = self.selector == "hybrid" or self.stage2.node_dim == NODE_DIM_COST
         # the costmap does not depend on stage 1: made on a second thread while torch runs stage 1
         costs = self._pool().submit(cost_map_from_ortho, ortho, robot) if needs_cost else None
+        mu = None
+        if self.selector == "gnn":
+            mu = self._pool().submit(self._embed, image_features(ortho.height * ortho.known, robot, ws))
         prob = self.stage1.predict(ortho, robot)
         t1 = time.perf_counter()
         proposed = int((prob >= 0.5).sum())
@@ -210,9 +238,8 @@ class Policy:
         else:
             map_cost = None if dist is None else dist[cands.kvu[:, 1], cands.kvu[:, 2]]
             cf, rf = node_features(cands.poses, cands.scores, robot, map_cost)
-            img = image_features(ortho.height * ortho.known, robot, ws)
             with torch.no_grad():
-                logits = self.stage2(torch.from_numpy(cf), torch.from_numpy(rf), torch.from_numpy(img)[None])
+                logits = self.stage2(torch.from_numpy(cf), torch.from_numpy(rf), None, mu.result())
             sel = torch.softmax(logits, 0).numpy()
             order = np.argsort(-sel, kind="stable")[:rank]
             if dist is None:

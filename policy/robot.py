@@ -236,7 +236,8 @@ def clear_poses_fitted(
 ) -> np.ndarray:
     """(H, W) bool occupancy -> (K, H, W) bool, as :func:`clear_poses`, but the components of ``occ`` that
     :func:`vbm.policy.boxes.fit_boxes` explains as rectangles are tested exactly against those rectangles
-    (footprint grown by ``clearance`` m; sub-cell edges, no ``pad``); the other cells as in :func:`clear_poses`.
+    (footprint grown by ``clearance`` m; sub-cell edges, no ``pad``); the other cells as in :func:`clear_poses`
+    with the footprint grown by ``pad`` + ``clearance``.
 
     ``where``: (K, H, W) bool, the poses to test against the rectangles (False elsewhere in the answer); None:
     all (slower: the exact test costs about 1 us a pose). ``hidden``: (H, W) bool cells the map cannot see
@@ -250,7 +251,7 @@ def clear_poses_fitted(
         r = math.ceil((CIRCUMSCRIBED_RADIUS + pad) / ws.pixel) + 1
         near = (slice(max(v.min() - r, 0), v.max() + r + 1), slice(max(u.min() - r, 0), u.max() + r + 1))
     rects, explained = fit_boxes(occ, ws, hidden, near=near)
-    ok = clear_poses(occ & ~explained, ws, pad)
+    ok = clear_poses(occ & ~explained, ws, pad + clearance)
     if where is not None:
         ok &= where
     if len(rects):

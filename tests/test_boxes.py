@@ -137,3 +137,27 @@ def test_reach_check_holds_with_the_object_a_few_millimetres_off():
     robust, _ = reach_check(om, ones, 0.5)
     assert note is None and plain.sum() > robust.sum() > 0.8 * plain.sum()
     assert not (robust > plain).any()
+
+
+def test_a_map_from_sensors_gets_a_wider_berth():
+    """A map with unknown cells (a camera map, registered to about 1.5 cm) grows the footprint by
+    ``SENSOR_CLEARANCE`` in both the fitted-box and the cell check; the simulator's exact map does not."""
+    from vbm.mapping.orthomap import OrthoMap
+    from vbm.policy.plan import SENSOR_CLEARANCE, clearance_for, map_checks
+
+    rgb = np.full((*WS.shape, 3), 200, np.uint8)
+    height = np.zeros(WS.shape, np.float32)
+    table = _raster([[0.0, 0.0, 0.3, 0.8, 0.4]])
+    height[table] = 0.6
+    exact = OrthoMap(rgb, height)
+    known = np.ones(WS.shape, bool)
+    known[0, 0] = False  # one cell no camera saw, in a corner
+    seen = OrthoMap(rgb, height, known)
+    assert clearance_for(exact) == 0.0 and clearance_for(seen) == SENSOR_CLEARANCE
+    robot = (-1.8, -1.8, 0.0)
+    ones = np.ones((WS.n_rot, *WS.shape), np.float32)
+    a, _ = map_checks(exact, robot, ones, reach=False)
+    b, _ = map_checks(seen, robot, ones, reach=False)
+    c, _ = map_checks(seen, robot, ones, reach=False, clearance=0.0)
+    assert (b <= a).all() and b.sum() < a.sum()  # fewer poses near the table
+    assert ((c > 0) == (a > 0))[:, 20:-20, 20:-20].all()  # same as the exact map with the clearance off

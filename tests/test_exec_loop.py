@@ -58,8 +58,9 @@ def test_vbm_run_end_to_end(tmp_path):
     args = ["--episodes", "2", "--seed", "0", "--record", str(tmp_path / "r.mcap"), "--json", str(out)]
     res = CliRunner().invoke(app, [*args, "--plot", str(tmp_path / "r.png")])
     assert res.exit_code == 0, res.output
-    # the default planner is the better visual one on Table I: stage 1 + the map-made costmap
-    assert "planner: vbm-net stage 1 + map costmap selection" in res.output and "episode   1 seed    1" in res.output
+    # the default planner is the better visual one on Table I: stage 1 + the stage-2 GNN
+    assert "planner: vbm-net (stage 1 equivariant Transporter + stage 2 GNN)" in res.output
+    assert "episode   1 seed    1" in res.output
     data = json.loads(out.read_text())
     assert {"episodes", "success_rate", "latency_s", "goals_acked", "planner", "map_source"} <= set(data)
     assert len(data["episodes"]) == 2 and data["success_rate"] == 1.0 and data["goals_acked"] == 2
