@@ -5,8 +5,9 @@ cell centre and the next free one: up to a whole cell (3 cm) for an edge along t
 angle to the grid the centres fall at every fraction of a cell from it, and the staircase of covered and free
 centres pins the edge down to a few millimetres. :func:`fit_boxes` finds, for every connected component of
 occupied cells, the oriented rectangle that covers exactly its cell centres (tables and boxes are
-rectangles); each edge is put half-way between the outermost covered centres and the nearest free centres
-beyond them. Components that no rectangle explains (merged boxes, clutter, the camera path's ragged edges)
+rectangles); each edge is put at the nearest free centres beyond its outermost covered ones, at most 3/4 of a
+cell out: where the edge lies in that gap the map cannot say, and the cheapest pose hugs it (half-way, a table
+at 45 deg to the grid let 6 of 60 chosen poses touch it by 3-6 mm). Components that no rectangle explains (merged boxes, clutter, the camera path's ragged edges)
 stay cells and are checked cell by cell (:func:`vbm.policy.robot.clear_poses`).
 
 Rectangles are (cx, cy, yaw, hx, hy): world frame, metres and radians (:mod:`vbm.mapping.geometry`).
@@ -24,6 +25,7 @@ COARSE_DEG = 0.5  # first pass over the yaw in [0, 90) deg
 SLACK_M = 0.004  # the first pass lets free centres this close inside the edges pass
 FINE_SPAN_DEG = 1.0  # second pass: this far either side of the first pass's best
 FINE_DEG = 0.02
+EDGE_MAX = 0.75  # cells: an edge is put at most this far beyond its outermost covered centres
 TOL_M = 0.001  # a rectangle may miss its cell centres, or cover free ones, by this much (the yaw's step)
 RING = 1  # free cells this many cells around a component bound its edges
 
@@ -69,9 +71,10 @@ def _fit_one(pts: np.ndarray, free: np.ndarray, pixel: float) -> np.ndarray | No
     lo_a, hi_a, lo_b, hi_b = a.min(), a.max(), b.min(), b.max()
 
     def edge(inner: float, beyond: np.ndarray, sign: float) -> float:
-        # half-way to the nearest free centre beyond the edge (at most half a cell; it may lie up to TOL_M inside)
-        gap = pixel if len(beyond) == 0 else min(float(np.min(sign * (beyond - inner))), pixel)
-        return inner + sign * gap / 2
+        # out to the nearest free centre beyond the edge (the edge lies anywhere in that gap, and the cheapest
+        # pose hugs it), at most 3/4 of a cell out; a free centre may lie up to TOL_M inside
+        gap = pixel if len(beyond) == 0 else float(np.min(sign * (beyond - inner)))
+        return inner + sign * min(gap, EDGE_MAX * pixel)
 
     span_b = (fb >= lo_b - TOL_M) & (fb <= hi_b + TOL_M)
     span_a = (fa >= lo_a - TOL_M) & (fa <= hi_a + TOL_M)

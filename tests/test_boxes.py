@@ -36,14 +36,16 @@ def test_boxes_are_found_to_millimetres_at_any_yaw():
         ext = sorted(r[3:]) if _yaw_err(r[2], true[2]) < 0.1 else None
         assert ext is not None
         errs.append([np.hypot(*(r[:2] - true[:2])), _yaw_err(r[2], true[2]), *(np.array(ext) - [0.4, 0.8])])
-    e = np.abs(np.array(errs))
-    # at an angle to the grid, to a millimetre; within a degree of it, the cells leave up to half a cell open
-    assert np.median(e[:, 0]) < 0.001 and e[:, 0].max() < 0.015  # centre, m
+    e = np.array(errs)
+    # at an angle to the grid, to a millimetre; within a degree of it, the cells leave up to a cell open and
+    # the edges go out towards the free centres (at most 3/4 of a cell)
+    assert np.median(np.abs(e[:, 0])) < 0.001 and np.abs(e[:, 0]).max() < 0.02  # centre, m
     assert np.rad2deg(np.median(e[:, 1])) < 0.1 and np.rad2deg(e[:, 1]).max() < 1.0  # yaw, deg
-    assert np.median(e[:, 2:]) < 0.001 and e[:, 2:].max() < 0.016  # half extents, m
-    # an axis-aligned box: every edge half-way between its last covered centre and the next free one
-    r = fit_boxes(_raster([[0.0, 0.0, 0.0, 0.3, 0.2]]), WS)[0][0]
-    assert abs(r[3] - 0.3) < 0.016 and abs(r[4] - 0.2) < 0.016
+    assert np.median(np.abs(e[:, 2:])) < 0.001  # half extents, m
+    assert e[:, 2:].min() > -0.01 and e[:, 2:].max() < 0.025  # rather too big than too small
+    # an axis-aligned box: every edge 3/4 of a cell beyond its last covered centre (the next free one is a cell out)
+    r = fit_boxes(_raster([[0.005, 0.005, 0.0, 0.3, 0.2]]), WS)[0][0]
+    assert 0.3 - 0.015 < r[3] < 0.3 + 0.023 and 0.2 - 0.015 < r[4] < 0.2 + 0.023
 
 
 def test_what_no_rectangle_explains_stays_cells():
