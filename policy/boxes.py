@@ -7,8 +7,9 @@ centres pins the edge down to a few millimetres. :func:`fit_boxes` finds, for ev
 occupied cells, the oriented rectangle that covers exactly its cell centres (tables and boxes are
 rectangles); each edge is put at the nearest free centres beyond its outermost covered ones, at most 3/4 of a
 cell out: where the edge lies in that gap the map cannot say, and the cheapest pose hugs it (half-way, a table
-at 45 deg to the grid let 6 of 60 chosen poses touch it by 3-6 mm). Components that no rectangle explains (merged boxes, clutter, the camera path's ragged edges)
-stay cells and are checked cell by cell (:func:`vbm.policy.robot.clear_poses`).
+at 45 deg to the grid let 6 of 60 chosen poses touch it by 3-6 mm). Components that no rectangle explains
+(merged boxes, clutter, the camera path's ragged edges) stay cells and are checked cell by cell
+(:func:`vbm.policy.robot.clear_poses`).
 
 Rectangles are (cx, cy, yaw, hx, hy): world frame, metres and radians (:mod:`vbm.mapping.geometry`).
 """
