@@ -12,7 +12,8 @@ stage 2 chooses one:
   chosen block is refined to its pose closest to the robot;
 * ``hybrid``: the cheapest candidate on a costmap made from the ortho map itself (:mod:`policy.hybrid`).
 
-The costmap depends on the map alone, so it is made on a second thread while stage 1 runs.
+The costmap and the GNN's scene embedding depend on the map alone, so they are made on a second thread while
+stage 1 runs.
 """
 
 from __future__ import annotations
@@ -93,11 +94,9 @@ def map_checks(
     ``clearance`` m (None: :func:`clearance_for`), the robot's own cells cleared:
     :func:`vbm.policy.robot.clear_poses_fitted`) are set to 0. Returns the map and a note on a check
     that could not be made (else None)."""
-    if reach:
-        prob = widen(prob, widen_cells)
     note = None
     if reach:
-        prob, note = reach_check(ortho, prob, THRESHOLD)
+        prob, note = reach_check(ortho, widen(prob, widen_cells), THRESHOLD)
     if footprint:
         occ = map_occupancy(ortho, robot_pose)
         hidden = self_mask(robot_pose, ortho.workspace)
@@ -134,6 +133,7 @@ class Policy:
         ``widen_cells``: stage 1's poses are widened by this many cells before the checks
         (:func:`vbm.policy.candidates.widen`; 0 = stage 1's own border)."""
         self.widen_cells = widen_cells
+        self._executor = None
         self.check_footprint = check_footprint
         self.check_reach = check_reach
         self.stamp_self = stamp_self
@@ -161,10 +161,11 @@ class Policy:
             self.stage2, self.stage2_meta = load_checkpoint(path)
 
     def _pool(self):
-        if getattr(self, "_executor", None) is None:
+        """One worker thread for what depends on the map alone (the costmap, the GNN's scene embedding)."""
+        if self._executor is None:
             from concurrent.futures import ThreadPoolExecutor
 
-            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vbm-costmap")
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vbm-plan")
         return self._executor
 
     def _embed(self, img: np.ndarray):
@@ -192,7 +193,7 @@ class Policy:
         if self.stamp_self:
             ortho = stamp_self(ortho, robot)
         needs_cost = self.selector == "hybrid" or self.stage2.node_dim == NODE_DIM_COST
-        # the costmap does not depend on stage 1: made on a second thread while torch runs stage 1
+        # the costmap and the GNN's embedding do not depend on stage 1: made on a second thread meanwhile
         costs = self._pool().submit(cost_map_from_ortho, ortho, robot) if needs_cost else None
         mu = None
         if self.selector == "gnn":
