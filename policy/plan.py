@@ -133,7 +133,7 @@ class Policy:
         ``widen_cells``: stage 1's poses are widened by this many cells before the checks
         (:func:`vbm.policy.candidates.widen`; 0 = stage 1's own border)."""
         self.widen_cells = widen_cells
-        self._executor = None
+        self._executor, self._executor_pid = None, None
         self.check_footprint = check_footprint
         self.check_reach = check_reach
         self.stamp_self = stamp_self
@@ -162,10 +162,14 @@ class Policy:
 
     def _pool(self):
         """One worker thread for what depends on the map alone (the costmap, the GNN's scene embedding)."""
-        if self._executor is None:
+        import os
+
+        # a forked child inherits the pool object but not its thread: it makes its own
+        if self._executor is None or self._executor_pid != os.getpid():
             from concurrent.futures import ThreadPoolExecutor
 
             self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vbm-plan")
+            self._executor_pid = os.getpid()
         return self._executor
 
     def _embed(self, img: np.ndarray):

@@ -144,3 +144,27 @@ def test_the_planner_proposes_only_poses_from_which_the_arm_reaches_the_object_i
     plain = OrthoMap(np.where(green[..., None], om.rgb[0, 0], om.rgb).astype(np.uint8), om.height, om.known, ws)
     nd = pol.plan(plain, robot)
     assert nd.note is not None and nd.note.startswith("reach not checked: no green object"), nd.note
+
+
+def _plan_in_child(pol, om, robot, q):
+    q.put(pol.plan(om, robot).pose)
+
+
+def test_the_planner_works_in_a_forked_child():
+    """The planner makes its costmap on a worker thread; a forked child (which inherits the pool but not its
+    thread) makes its own pool and gives the same decision."""
+    import multiprocessing as mp
+    from pathlib import Path
+
+    from vbm.policy.plan import Policy
+
+    m = np.load(Path(__file__).parent / "data" / "ortho_seed0.npz")
+    om, robot = OrthoMap(m["rgb"], m["height"], m["known"]), tuple(m["robot_pose"])
+    pol = Policy(selector="hybrid")
+    here = pol.plan(om, robot).pose
+    ctx = mp.get_context("fork")
+    q = ctx.Queue()
+    p = ctx.Process(target=_plan_in_child, args=(pol, om, robot, q))
+    p.start()
+    p.join(60)
+    assert p.exitcode == 0 and q.get(timeout=5) == here
