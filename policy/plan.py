@@ -119,6 +119,7 @@ class Policy:
         stamp_self: bool = True,
         check_reach: bool = True,
         widen_cells: int = WIDEN,
+        clearance: float | None = None,
     ):
         """``torch_threads``: intra-op threads for inference (process-wide; None leaves torch's default).
         One thread is fastest for these small models on a busy 2-core machine (GNN: 9 ms vs 80 ms median).
@@ -131,8 +132,14 @@ class Policy:
         and the shipped IRM: :func:`vbm.policy.nbs_map.reach_check`); without an object on the map the poses
         stay and the decision's ``note`` says the reach was not checked.
         ``widen_cells``: stage 1's poses are widened by this many cells before the checks
-        (:func:`vbm.policy.candidates.widen`; 0 = stage 1's own border)."""
+        (:func:`vbm.policy.candidates.widen`; 0 = stage 1's own border).
+        ``clearance``: m the footprint check grows the base by on top of its own margins; None: by the map
+        (:func:`clearance_for`: 0 on a map with every cell known, ``SENSOR_CLEARANCE`` on one from sensors).
+        Set it for a map source whose registration you know better or worse."""
+        if clearance is not None and not (np.isfinite(clearance) and 0.0 <= clearance <= 0.5):
+            raise PlanError(f"clearance must be in [0, 0.5] m, got {clearance!r}")
         self.widen_cells = widen_cells
+        self.clearance = clearance
         self._executor, self._executor_pid = None, None
         self.check_footprint = check_footprint
         self.check_reach = check_reach
@@ -206,7 +213,9 @@ class Policy:
         t1 = time.perf_counter()
         proposed = int((prob >= 0.5).sum())
         # no confident pose into obstacles (the map must show the footprint clear) or out of the arm's reach
-        prob, note = map_checks(ortho, robot, prob, self.check_footprint, self.check_reach, self.widen_cells)
+        prob, note = map_checks(
+            ortho, robot, prob, self.check_footprint, self.check_reach, self.widen_cells, self.clearance
+        )
         dist = None if costs is None else costs.result()
         # a GNN that sees each candidate's map-made cost: blocks by their cheapest pose (no refinement)
         cands = select_candidates(prob, ws, cost=dist if self.selector == "gnn" else None)

@@ -163,3 +163,23 @@ def test_a_map_from_sensors_gets_a_wider_berth():
     c, _ = map_checks(seen, robot, ones, reach=False, clearance=0.0)
     assert (b <= a).all() and b.sum() < a.sum()  # fewer poses near the table
     assert ((c > 0) == (a > 0))[:, 20:-20, 20:-20].all()  # same as the exact map with the clearance off
+
+
+def test_the_policy_takes_a_clearance_and_refuses_a_bad_one():
+    from vbm.mapping.orthomap import OrthoMap
+    from vbm.policy.plan import PlanError, Policy
+
+    rgb = np.full((*WS.shape, 3), 200, np.uint8)
+    height = np.zeros(WS.shape, np.float32)
+    table = _raster([[0.0, 0.0, 0.3, 0.8, 0.4]])
+    height[table], rgb[table] = 0.6, (150, 100, 60)
+    cube = _raster([[0.1, 0.05, 0.2, 0.0375, 0.0375]])
+    height[cube], rgb[cube] = 0.675, (30, 200, 30)
+    om, robot = OrthoMap(rgb, height), (-1.5, -1.2, 0.3)
+    near = Policy(selector="hybrid").plan(om, robot, keep_map=True)
+    far = Policy(selector="hybrid", clearance=0.05).plan(om, robot, keep_map=True)
+    assert near.pose is not None and (far.stage1_map <= near.stage1_map).all()
+    assert (far.stage1_map >= 0.5).sum() < (near.stage1_map >= 0.5).sum()
+    for bad in (-0.01, float("nan"), 2.0):
+        with pytest.raises(PlanError, match="clearance"):
+            Policy(selector="hybrid", clearance=bad)
