@@ -98,8 +98,8 @@ def map_checks(
     if reach:
         prob, note = reach_check(ortho, widen(prob, widen_cells), THRESHOLD)
     if footprint:
-        occ = map_occupancy(ortho, robot_pose)
         hidden = self_mask(robot_pose, ortho.workspace)
+        occ = map_occupancy(ortho, robot_pose, own=hidden)
         clearance = clearance_for(ortho) if clearance is None else clearance
         ok = clear_poses_fitted(occ, ortho.workspace, where=prob >= THRESHOLD, hidden=hidden, clearance=clearance)
         prob = np.where(ok, prob, np.float32(0.0)).astype(prob.dtype)

@@ -207,14 +207,14 @@ def pose_grid(ws: Workspace = DEFAULT_WORKSPACE) -> np.ndarray:
     return out
 
 
-def map_occupancy(om, robot_pose, margin_cells: int = 0) -> np.ndarray:
+def map_occupancy(om, robot_pose, margin_cells: int = 0, own: np.ndarray | None = None) -> np.ndarray:
     """(H, W) bool: cells of an :class:`~vbm.mapping.orthomap.OrthoMap` a base footprint must not cover:
     taller than ``OBSTACLE_HEIGHT`` (0.10 m) or unknown, minus the robot itself at ``robot_pose``
-    (:func:`self_mask`), dilated by ``margin_cells`` (3 x 3) for safety."""
+    (:func:`self_mask`, or ``own`` if already made), dilated by ``margin_cells`` (3 x 3) for safety."""
     from scipy.ndimage import binary_dilation
 
     occ = (om.height > OBSTACLE_HEIGHT) | ~om.known
-    occ &= ~self_mask(robot_pose, om.workspace)
+    occ &= ~(self_mask(robot_pose, om.workspace) if own is None else own)
     if margin_cells > 0:
         occ = binary_dilation(occ, structure=np.ones((3, 3), bool), iterations=margin_cells)
     return occ

@@ -20,6 +20,17 @@ def _raster(rects) -> np.ndarray:
     return occ
 
 
+def _table_and_cube() -> tuple[np.ndarray, np.ndarray]:
+    """(H, W, 3) uint8 rgb and (H, W) float32 height of a yawed table with the green cube on it."""
+    rgb = np.full((*WS.shape, 3), 200, np.uint8)
+    height = np.zeros(WS.shape, np.float32)
+    table = _raster([[0.0, 0.0, 0.3, 0.8, 0.4]])
+    height[table], rgb[table] = 0.6, (150, 100, 60)
+    cube = _raster([[0.1, 0.05, 0.2, 0.0375, 0.0375]])
+    height[cube], rgb[cube] = 0.675, (30, 200, 30)
+    return rgb, height
+
+
 def _yaw_err(a: float, b: float) -> float:
     d = (a - b) % (np.pi / 2)
     return min(d, np.pi / 2 - d)
@@ -127,13 +138,7 @@ def test_reach_check_holds_with_the_object_a_few_millimetres_off():
     from vbm.policy.nbs_map import reach_check
 
     ws = WS
-    rgb = np.full((*ws.shape, 3), 200, np.uint8)
-    height = np.zeros(ws.shape, np.float32)
-    table = _raster([[0.0, 0.0, 0.3, 0.8, 0.4]])
-    height[table], rgb[table] = 0.6, (150, 100, 60)
-    cube = _raster([[0.1, 0.05, 0.2, 0.0375, 0.0375]])
-    height[cube], rgb[cube] = 0.675, (30, 200, 30)
-    om = OrthoMap(rgb, height)
+    om = OrthoMap(*_table_and_cube())
     ones = np.ones((ws.n_rot, *ws.shape), np.float32)
     plain, note = reach_check(om, ones, 0.5, robust_m=0.0)
     robust, _ = reach_check(om, ones, 0.5)
@@ -169,13 +174,7 @@ def test_the_policy_takes_a_clearance_and_refuses_a_bad_one():
     from vbm.mapping.orthomap import OrthoMap
     from vbm.policy.plan import PlanError, Policy
 
-    rgb = np.full((*WS.shape, 3), 200, np.uint8)
-    height = np.zeros(WS.shape, np.float32)
-    table = _raster([[0.0, 0.0, 0.3, 0.8, 0.4]])
-    height[table], rgb[table] = 0.6, (150, 100, 60)
-    cube = _raster([[0.1, 0.05, 0.2, 0.0375, 0.0375]])
-    height[cube], rgb[cube] = 0.675, (30, 200, 30)
-    om, robot = OrthoMap(rgb, height), (-1.5, -1.2, 0.3)
+    om, robot = OrthoMap(*_table_and_cube()), (-1.5, -1.2, 0.3)
     near = Policy(selector="hybrid").plan(om, robot, keep_map=True)
     far = Policy(selector="hybrid", clearance=0.05).plan(om, robot, keep_map=True)
     assert near.pose is not None and (far.stage1_map <= near.stage1_map).all()
