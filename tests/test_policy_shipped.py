@@ -168,3 +168,18 @@ def test_the_planner_works_in_a_forked_child():
     p.start()
     p.join(60)
     assert p.exitcode == 0 and q.get(timeout=5) == here
+
+
+def test_checks_study_command_runs_and_writes_json(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from vbm.sim.study_checks import RULES, app
+
+    out = tmp_path / "c.json"
+    res = CliRunner().invoke(app, ["--scenes", "2", "--seed", "20000", "--quiet", "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    d = json.loads(out.read_text())
+    assert d["scenes_used"] == 2 and len(d["rows"]) == len(RULES) and "bound" in res.output
+    assert all(0 <= r["success_rate"] <= r["in_a_valid_rate"] <= 1 for r in d["rows"])
