@@ -93,7 +93,7 @@ class CamerasSource:
             for v in views
             if v.camera_id in res.info.get("cameras_used", [])
         ]
-        timings = {"query": t_query - t0, "fuse": res.time_s["fuse"], "project": res.time_s["project"]}
+        timings = {"query": t_query - t0, **{k: res.time_s[k] for k in ("fuse", "project", "detail")}}
         return MapFrame(res.ortho, timings, self.label, frames=frames, t_last_input=t_query)
 
     def close(self) -> None:

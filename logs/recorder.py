@@ -10,6 +10,7 @@ topic                                   schema                     what
 ``/ortho/height``                       foxglove.RawImage 32FC1    heights in metres (exact float32)
 ``/ortho/known``                        foxglove.RawImage mono8    255 where observed
 ``/ortho/grid``                         foxglove.Grid              the height map in 3D (world frame)
+``/ortho/detail/rgb|height|known``      foxglove.RawImage          the map's detail crop around the object, if any
 ``/plan/candidates``                    foxglove.PosesInFrame      ranked candidates (best first)
 ``/plan/chosen``                        foxglove.PoseInFrame       the first candidate
 ``/robot/goal``                         foxglove.PoseInFrame       each goal sent
@@ -45,6 +46,7 @@ from vbm.mapping.workspace import WORLD_FRAME
 
 FRAME_BASE = "base_link"
 FRAME_ORTHO = "ortho"
+FRAME_DETAIL = "ortho_detail"
 JSON_SCHEMA = json.dumps({"type": "object"}).encode()
 
 
@@ -272,18 +274,24 @@ class McapRecorder:
             {"episode": episode, "seed": seed, "scene": _scene_dict(scene)},
         )
 
+    def ortho_images(self, om, prefix: str, frame_id: str, t_ns: int) -> None:
+        """``{prefix}/rgb``, ``/height`` (exact float32), ``/known`` of an ortho map, in an image frame with its
+        origin at the top-left cell corner, x along columns (+x), y along rows (-y), z down, so the image lies
+        on the room seen from above."""
+        ws = om.workspace
+        T = np.array([[1, 0, 0, ws.x_min], [0, -1, 0, ws.y_max], [0, 0, -1, ws.z_max], [0, 0, 0, 1]], np.float64)
+        self.static_transform(self.world_frame, frame_id, T, t_ns)
+        self.image(f"{prefix}/rgb", om.rgb, "rgb8", frame_id, t_ns)
+        self.image(f"{prefix}/height", om.height.astype(np.float32), "32FC1", frame_id, t_ns)
+        self.image(f"{prefix}/known", om.known.astype(np.uint8) * 255, "mono8", frame_id, t_ns)
+
     def map_frame(self, episode: int, frame, t_ns: int) -> None:
         om = frame.ortho
-        ws = om.workspace
-        # the ortho images' frame: origin at the top-left cell corner, x along columns (+x), y along rows
-        # (-y), z down, so the image lies on the room seen from above
-        T = np.array([[1, 0, 0, ws.x_min], [0, -1, 0, ws.y_max], [0, 0, -1, ws.z_max], [0, 0, 0, 1]], np.float64)
-        self.static_transform(self.world_frame, FRAME_ORTHO, T, t_ns)
         for f in frame.frames:
             self.camera_frame(f, t_ns)
-        self.image("/ortho/rgb", om.rgb, "rgb8", FRAME_ORTHO, t_ns)
-        self.image("/ortho/height", om.height.astype(np.float32), "32FC1", FRAME_ORTHO, t_ns)
-        self.image("/ortho/known", om.known.astype(np.uint8) * 255, "mono8", FRAME_ORTHO, t_ns)
+        self.ortho_images(om, "/ortho", FRAME_ORTHO, t_ns)
+        if om.detail is not None:
+            self.ortho_images(om.detail, "/ortho/detail", FRAME_DETAIL, t_ns)
         self.grid(om, t_ns)
 
     def plan(
@@ -298,6 +306,7 @@ class McapRecorder:
                 "map_source": source,
                 "map_source_name": source_name,
                 "workspace": inputs.ortho.workspace.model_dump(),
+                "detail_workspace": None if inputs.ortho.detail is None else inputs.ortho.detail.workspace.model_dump(),
                 "robot_pose": [float(v) for v in inputs.robot_pose],
                 "scene": _scene_dict(inputs.scene),
                 "planner": planner.name,

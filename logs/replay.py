@@ -68,7 +68,7 @@ def _decode_image(data: bytes) -> tuple[np.ndarray, int]:
     return arr.copy(), m.timestamp.seconds * 1_000_000_000 + m.timestamp.nanos
 
 
-IMAGE_TOPICS = ("/ortho/rgb", "/ortho/height", "/ortho/known")
+IMAGE_TOPICS = tuple(f"{p}/{n}" for p in ("/ortho", "/ortho/detail") for n in ("rgb", "height", "known"))
 
 
 def read_recording(path: Path | str) -> Recording:
@@ -208,14 +208,34 @@ def plan_inputs(rec: Recording, episode: int):
 
     d = rec.inputs[episode]
     stamp = int(d["ortho_stamp_ns"])
-    try:
-        rgb = rec.images[("/ortho/rgb", stamp)]
-        height = rec.images[("/ortho/height", stamp)]
-        known = rec.images[("/ortho/known", stamp)] > 0
-    except KeyError as exc:
-        raise ReplayError(f"episode {episode}: ortho image {exc.args[0][0]} at stamp {stamp} is missing") from None
-    om = OrthoMap(rgb=rgb, height=height, known=known, workspace=Workspace(**d["workspace"]))
+
+    def layers(prefix: str) -> dict:
+        try:
+            return {
+                "rgb": rec.images[(f"{prefix}/rgb", stamp)],
+                "height": rec.images[(f"{prefix}/height", stamp)],
+                "known": rec.images[(f"{prefix}/known", stamp)] > 0,
+            }
+        except KeyError as exc:
+            raise ReplayError(f"episode {episode}: ortho image {exc.args[0][0]} at stamp {stamp} is missing") from None
+
+    detail = None
+    if d.get("detail_workspace"):
+        detail = OrthoMap(**layers("/ortho/detail"), workspace=Workspace(**d["detail_workspace"]))
+    om = OrthoMap(**layers("/ortho"), workspace=Workspace(**d["workspace"]), detail=detail)
     return PlanInputs(om, tuple(float(v) for v in d["robot_pose"]), d.get("scene") or None)
+
+
+def same_map(a: OrthoMap, b: OrthoMap) -> bool:
+    """Two ortho maps are identical, their detail crops included (layers bit for bit, same workspaces)."""
+    if a.workspace != b.workspace or not all(np.array_equal(getattr(a, n), getattr(b, n)) for n in MAP_LAYERS):
+        return False
+    if (a.detail is None) != (b.detail is None):
+        return False
+    return a.detail is None or same_map(a.detail, b.detail)
+
+
+MAP_LAYERS = ("rgb", "height", "known")
 
 
 def _remake_map(rec: Recording, episode: int, d: dict):
@@ -274,10 +294,7 @@ def replay(path: Path | str, planners: dict | None = None) -> dict:
             inputs = plan_inputs(rec, ep)
             remade = _remake_map(rec, ep, d)
             if remade is not None:
-                same = all(
-                    np.array_equal(getattr(remade, a), getattr(inputs.ortho, a)) for a in ("rgb", "height", "known")
-                )
-                item["map_match"] = bool(same)
+                item["map_match"] = same_map(remade, inputs.ortho)
                 inputs.ortho = remade  # plan from the re-made map: the whole pipeline is replayed
             name = d["planner"]
             if name not in planners:

@@ -24,12 +24,16 @@ class OrthoMap:
         height: (H, W) float32 metres above the floor of the highest surface; 0 on bare floor.
         known: (H, W) bool, False where nothing was observed (height there is 0 and must not be trusted).
         workspace: the grid (H, W = workspace.shape).
+        detail: optional finer crop of the same room around the object (:mod:`vbm.mapping.detail`): an
+            OrthoMap on a small workspace of its own (5 mm cells by default) inside this one, or None. The
+            planner locates the object on it (a 3 cm cell leaves the object's position 4 mm off, median).
     """
 
     rgb: np.ndarray
     height: np.ndarray
     known: np.ndarray | None = None
     workspace: Workspace = field(default=DEFAULT_WORKSPACE)
+    detail: OrthoMap | None = None
 
     def __post_init__(self) -> None:
         shape = self.workspace.shape
@@ -44,3 +48,18 @@ class OrthoMap:
         self.height = self.height.astype(np.float32, copy=False)
         if not np.isfinite(self.height).all():
             raise OrthoMapError("height has NaN or inf values; mark unknown cells with known=False instead")
+        if self.detail is not None:
+            d = self.detail
+            if not isinstance(d, OrthoMap) or d.detail is not None:
+                raise OrthoMapError("detail must be an OrthoMap without a detail of its own")
+            a, b = d.workspace, self.workspace
+            tol = 1e-9
+            if a.x_min < b.x_min - tol or a.x_max > b.x_max + tol or a.y_min < b.y_min - tol or a.y_max > b.y_max + tol:
+                raise OrthoMapError("detail's workspace must lie inside the map's workspace")
+            if a.pixel > b.pixel:
+                raise OrthoMapError(f"detail's cells ({a.pixel} m) must be finer than the map's ({b.pixel} m)")
+
+    def with_layers(self, rgb: np.ndarray, height: np.ndarray, known: np.ndarray) -> OrthoMap:
+        """A new map on the same grid with these layers and the same detail crop (a change near the robot, e.g.
+        its own model drawn in, keeps the crop around the object)."""
+        return OrthoMap(rgb=rgb, height=height, known=known, workspace=self.workspace, detail=self.detail)

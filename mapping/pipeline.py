@@ -1,4 +1,4 @@
-"""The camera path end to end: sources -> averaged views -> TSDF -> clutter removal -> OrthoMap.
+"""The camera path end to end: sources -> averaged views -> TSDF -> clutter removal -> OrthoMap (+ detail crop).
 
 Bad input is handled here, once, for every caller:
 
@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vbm.mapping.average import AveragedView, AverageParams, average_source
+from vbm.mapping.detail import detail_from_views, detail_window
 from vbm.mapping.fusion import FusionParams, fuse_views
 from vbm.mapping.orthomap import OrthoMap
 from vbm.mapping.project import ProjectParams, project_fused
@@ -77,7 +78,8 @@ def build_map(
     fusion: FusionParams | None = None,
     project: ProjectParams | None = None,
 ) -> MapResult:
-    """Averaged views + T_world_camera per camera -> OrthoMap (timed per stage)."""
+    """Averaged views + T_world_camera per camera -> OrthoMap (timed per stage), with its detail crop around the
+    object (:mod:`vbm.mapping.detail`) when the map shows one."""
     views, msgs = usable_views(views)
     missing = [v.camera_id for v in views if v.camera_id not in extrinsics]
     if missing:
@@ -91,5 +93,10 @@ def build_map(
     t1 = time.perf_counter()
     om, info = project_fused(fused, project)
     t2 = time.perf_counter()
+    win = detail_window(om)
+    if win is not None:
+        om.detail = detail_from_views(views, extrinsics, win)
+    t3 = time.perf_counter()
     info["cameras_used"] = [v.camera_id for v in views]
-    return MapResult(om, {"fuse": t1 - t0, "project": t2 - t1, "map_total": t2 - t0}, info, msgs, fused)
+    times = {"fuse": t1 - t0, "project": t2 - t1, "detail": t3 - t2, "map_total": t3 - t0}
+    return MapResult(om, times, info, msgs, fused)

@@ -3,9 +3,10 @@
 It needs nothing but an :class:`~mapping.orthomap.OrthoMap` and the robot's pose, so it works unchanged
 on the camera path's maps:
 
-1. **object**: the cells of the green cube (colour close to green, at least ``min_cube_height`` high);
-   its position is their centroid, the grasp height its top minus half the cube edge (snapped to the
-   nearest shipped IRM, within 3 cm), the IRM shrunk by ``reach_margin_m`` (2 cm) for the centroid's error;
+1. **object**: the cells of the green cube (colour close to green, at least ``min_cube_height`` high), on
+   the map's detail crop if it has one (:mod:`vbm.mapping.detail`); its position is their centroid, the
+   grasp height its top minus half the cube edge (snapped to the nearest shipped IRM, within 3 cm), the IRM
+   shrunk by ``reach_margin_m`` (2 cm) for the centroid's error;
 2. **occupancy**: cells taller than ``OBSTACLE_HEIGHT`` or unknown, minus the robot itself at its current
    pose (:func:`vbm.policy.robot.self_mask`), dilated by ``margin_cells`` (3 x 3) for safety;
 3. **candidates**: IRM placed at the object (reach) AND the footprint's cells free on the occupancy AND the
@@ -21,6 +22,7 @@ import time
 
 import numpy as np
 
+from vbm.mapping.detail import object_cells
 from vbm.mapping.geometry import world_to_body, wrap_angle
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.policy.irm import IRMError, snap_irm
@@ -40,36 +42,72 @@ def _snap(grasp_height: float, margin_m: float):
         raise MapPlanError(str(exc)) from None
 
 
-def find_cube(om, min_height: float = 0.2) -> tuple[np.ndarray, float, int]:
-    """(x, y) centroid of the green cube's cells, its top height (median, m), and the cell count."""
-    rgb = om.rgb.astype(np.int16)
-    green = (rgb[..., 1] > 120) & (rgb[..., 1] > rgb[..., 0] + 60) & (rgb[..., 1] > rgb[..., 2] + 60)
-    cells = green & om.known & (om.height > min_height)
+TOP_BAND_M = 0.02  # m: on the detail crop, the object's top is its cells within this of its highest (sides out)
+
+
+def _locate(om, min_height: float, use_detail: bool) -> tuple[np.ndarray, float, int, float]:
+    """(x, y), top height, cell count and the cell size (m) of the map the object was found on."""
+    d = om.detail if use_detail else None
+    if d is not None:
+        cells = object_cells(d, min_height)
+        if cells.any():
+            h = d.height[cells]
+            cells &= d.height >= np.percentile(h, 95) - TOP_BAND_M
+            vu = np.argwhere(cells)
+            xy = d.workspace.pix_to_world(vu).mean(axis=0)
+            return xy, float(np.median(d.height[cells])), int(len(vu)), float(d.workspace.pixel)
+    cells = object_cells(om, min_height)
     if not cells.any():
         raise MapPlanError("no green object on the map (nothing green above the floor)")
     vu = np.argwhere(cells)
     xy = om.workspace.pix_to_world(vu).mean(axis=0)
-    return xy, float(np.median(om.height[cells])), int(len(vu))
+    return xy, float(np.median(om.height[cells])), int(len(vu)), float(om.workspace.pixel)
+
+
+def find_cube(om, min_height: float = 0.2, use_detail: bool = True) -> tuple[np.ndarray, float, int]:
+    """(x, y) centroid of the green cube's cells (m, world frame), its top height (median, m), and the cell count.
+
+    With ``use_detail`` and a detail crop on the map that shows the cube (``OrthoMap.detail``,
+    :mod:`vbm.mapping.detail`), the cube is found there: its top cells (within ``TOP_BAND_M`` of its highest,
+    so side faces seen by cameras do not pull the centroid), else on the map's own cells.
+
+    Raises:
+        MapPlanError: no green object above ``min_height`` on either.
+    """
+    xy, top, n, _ = _locate(om, min_height, use_detail)
+    return xy, top, n
 
 
 REACH_ROBUST_M = 0.003  # the reach check holds with the object moved this far in x and y (its position's error)
+REACH_ROBUST_DETAIL_M = 0.001  # the same when the object was found on a detail crop (5 mm cells: 0.3 mm median)
 
 
 def reach_check(
-    om, prob: np.ndarray, threshold: float, cube_size: float = 0.075, robust_m: float = REACH_ROBUST_M
+    om,
+    prob: np.ndarray,
+    threshold: float,
+    cube_size: float = 0.075,
+    robust_m: float | None = None,
+    use_detail: bool = True,
 ) -> tuple[np.ndarray, str | None]:
     """Zero the poses of a (K, H, W) stage-1 map ``prob`` (at or above ``threshold``) from which the arm cannot
-    reach the object the map shows: the green cube found by :func:`find_cube`, with the shipped IRM of its
-    grasp height (:func:`vbm.policy.irm.snap_irm`, the same map A_valid is labelled with). A pose is kept only
-    if it reaches the object at its found position and moved by ``robust_m`` along +-x and +-y.
+    reach the object the map shows: the green cube found by :func:`find_cube` (on the detail crop if the map
+    has one), with the shipped IRM of its grasp height (:func:`vbm.policy.irm.snap_irm`, the same map A_valid
+    is labelled with). A pose is kept only if it reaches the object at its found position and moved by
+    ``robust_m`` along +-x and +-y (None: by where it was found, ``REACH_ROBUST_DETAIL_M`` on the detail crop
+    of a map with every cell known (the simulator's exact render), else ``REACH_ROBUST_M``: on the map's 3 cm
+    cells, or on any map from sensors, whose object sits up to its calibration's error (about 1 cm) away).
 
     Returns the new map and None, or ``prob`` unchanged and why the check could not be made (no green object
     on the map, no IRM for its height): the planner then keeps stage 1's poses and says so."""
     try:
-        cube_xy, top, _ = find_cube(om)
+        cube_xy, top, _, pixel = _locate(om, 0.2, use_detail)
         irm = _snap(top - cube_size / 2, 0.0)
     except MapPlanError as exc:
         return prob, f"reach not checked: {exc}"
+    if robust_m is None:  # a map from sensors (unknown cells) is off by its calibration's error, detail or not
+        fine = pixel < om.workspace.pixel and bool(np.all(om.known))
+        robust_m = REACH_ROBUST_DETAIL_M if fine else REACH_ROBUST_M
     kvu = np.argwhere(prob >= threshold)
     if not len(kvu):
         return prob, None

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from vbm.mapping.geometry import points_in_rect, rects_overlap, world_to_body
-from vbm.mapping.orthomap import OBSTACLE_HEIGHT, OrthoMap
+from vbm.mapping.orthomap import OBSTACLE_HEIGHT
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.policy.boxes import fit_boxes
 
@@ -299,4 +299,4 @@ def stamp_self(om, robot_pose):
     height[m] = np.minimum(t["height"][j, i], ws.z_max)
     rgb[m] = t["rgb"][j, i]
     known[m] = True
-    return OrthoMap(rgb=rgb, height=height, known=known, workspace=ws)
+    return om.with_layers(rgb, height, known)

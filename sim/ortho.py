@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from vbm.mapping.detail import detail_window
 from vbm.mapping.geometry import points_in_rect
 from vbm.mapping.orthomap import OrthoMap
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
@@ -45,12 +46,18 @@ def cast_rays(world: SimWorld, xy: np.ndarray, z_top: float) -> tuple[np.ndarray
     return height, rgb, body
 
 
-def render_ortho(world: SimWorld, workspace: Workspace = DEFAULT_WORKSPACE, method: str = "fast") -> OrthoMap:
+def render_ortho(
+    world: SimWorld, workspace: Workspace = DEFAULT_WORKSPACE, method: str = "fast", detail: bool = True
+) -> OrthoMap:
     """Render the loaded scene (robot included) top-down.
 
+    Args:
+        detail: also render the detail crop around the object (:mod:`vbm.mapping.detail`: 5 mm cells, placed
+            from this map's object cells as a camera-path source places it) as ``OrthoMap.detail``.
     Returns:
         OrthoMap: rgb (H, W, 3) uint8, height (H, W) float32 metres above the floor (0 on bare floor),
-        known all True (the simulator knows everything).
+        known all True (the simulator knows everything); ``detail`` the crop, or None (``detail=False``, or no
+        object on the map).
     """
     H, W = workspace.shape
     xy = workspace.cell_centres().reshape(-1, 2)
@@ -78,4 +85,8 @@ def render_ortho(world: SimWorld, workspace: Workspace = DEFAULT_WORKSPACE, meth
     else:
         raise ValueError(f"method must be 'fast' or 'rays', got {method!r}")
     height = np.clip(height, 0.0, workspace.z_max)
-    return OrthoMap(rgb=rgb.reshape(H, W, 3), height=height.reshape(H, W), workspace=workspace)
+    om = OrthoMap(rgb=rgb.reshape(H, W, 3), height=height.reshape(H, W), workspace=workspace)
+    win = detail_window(om) if detail else None
+    if win is not None:
+        om.detail = render_ortho(world, win, method, detail=False)
+    return om

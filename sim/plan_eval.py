@@ -62,12 +62,14 @@ def evaluate_plan(
     infeasible: bool = False,
     reach_check: bool = True,
     widen: int = WIDEN,
+    detail: bool = True,
 ) -> tuple[dict, list[dict], list]:
     """Returns (summary, per-scene records, up to ``keep`` scenes' plot data).
 
     ``infeasible``: the scenes without a valid pose are planned on too; the summary's ``infeasible`` holds, per
     visual method, ``scenes``, ``proposed`` (a pose came out) and ``proposed_failing`` (it fails the full
-    pybullet check), and ``failing_seeds``.
+    pybullet check), and ``failing_seeds``. ``detail``: the maps carry their detail crop around the object
+    (:func:`vbm.sim.ortho.render_ortho`).
     """
     from tqdm import tqdm
 
@@ -101,7 +103,7 @@ def evaluate_plan(
             if isinstance(truth, str):
                 excluded[truth] += 1
                 if infeasible and truth == "no_valid_pose":
-                    om = render_ortho(world, ws)
+                    om = render_ortho(world, ws, detail=detail)
                     if oracle:
                         stage1.set_scene(world.scene, ws)
                     for m in visual:
@@ -121,7 +123,7 @@ def evaluate_plan(
                 truth.dist,
                 truth.nbs_cost,
             )
-            om = render_ortho(world, ws)
+            om = render_ortho(world, ws, detail=detail)
             if oracle:
                 stage1.set_scene(sc, ws)
             rec: dict = {"seed": s, "nbs_cost_m": nbs_cost}

@@ -181,7 +181,7 @@ class SimRigMapper:
             self.calibration_s = time.perf_counter() - tc
             timings["calibrate"] = self.calibration_s
         mr = build_map(views, self.extrinsics, self.ws)
-        timings.update({"fuse": mr.time_s["fuse"], "project": mr.time_s["project"]})
+        timings.update({k: mr.time_s[k] for k in ("fuse", "project", "detail")})
         self.n_captures += 1
         frames = [
             {
@@ -228,4 +228,4 @@ def stamp_robot(om, world, radius: float = 1.25):
     known[j] = True
     n = int(own.sum())
     H, W = ws.shape
-    return OrthoMap(rgb.reshape(H, W, 3), height.reshape(H, W).astype(np.float32), known.reshape(H, W), ws), n
+    return om.with_layers(rgb.reshape(H, W, 3), height.reshape(H, W).astype(np.float32), known.reshape(H, W)), n

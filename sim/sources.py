@@ -79,7 +79,7 @@ class SimRigSource:
         from vbm.sim.rig_mapper import stamp_robot
 
         om, timings, frames = self.mapper.capture()
-        t_last = time.perf_counter() - timings.get("fuse", 0.0) - timings.get("project", 0.0)
+        t_last = time.perf_counter() - sum(timings.get(k, 0.0) for k in ("fuse", "project", "detail"))
         if self.robot_stamp:
             t0 = time.perf_counter()
             om, _ = stamp_robot(om, self.mapper.world)

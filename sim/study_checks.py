@@ -3,7 +3,8 @@
     python -m vbm.sim.study_checks --scenes 300 --seed 20000 --json out/checks_20000.json
 
 For every scene (analytic ortho map, the shipped stage 1 or ``--stage1 CKPT``) the candidate mask is built
-under each rule from the planner's own functions (``candidates.widen``, ``nbs_map.reach_check``,
+under each rule from the planner's own functions (``candidates.widen``, ``nbs_map.reach_check`` on the
+map's 3 cm cells or on its 5 mm detail crop,
 ``robot.clear_poses`` / ``clear_poses_fitted``) or from the simulator's truth (the bound rows), and the
 hybrid's rule picks its cheapest pose on the map-made costmap. Per rule: success (the pose in A_valid and
 within the tolerance of NBS's cost) and the share of picks in A_valid.
@@ -21,13 +22,15 @@ import typer
 app = typer.Typer(add_completion=False)
 
 RULES = (
-    ("stage 1 >= 0.5, cells grown 1.5 cm, reach at the centroid", "p", "cells", "r0"),
-    ("+ boxes fitted to the map", "p", "fit", "r0"),
-    ("+ stage 1 widened by 2 cells", "w", "fit", "r0"),
-    ("+ reach robust to 3 mm (the planner's default)", "w", "fit", "r3"),
-    ("  reach robust to 5 mm", "w", "fit", "r5"),
-    ("  fitted boxes with 5 mm clearance", "w", "fit5", "r3"),
-    ("  no stage 1 (the map checks alone)", "all", "fit", "r3"),
+    ("stage 1 >= 0.5, cells grown 1.5 cm, reach at the centroid", "p", "cells", "c0"),
+    ("+ boxes fitted to the map", "p", "fit", "c0"),
+    ("+ stage 1 widened by 2 cells", "w", "fit", "c0"),
+    ("+ reach robust to 3 mm", "w", "fit", "c3"),
+    ("+ cube found on the 5 mm detail crop, robust to 1 mm (default)", "w", "fit", "d1"),
+    ("  detail crop, reach robust to 3 mm", "w", "fit", "d3"),
+    ("  fitted boxes with 5 mm clearance", "w", "fit5", "d1"),
+    ("  stage 1 >= 0.1 (widened)", "w01", "fit", "d1"),
+    ("  no stage 1 (the map checks alone)", "all", "fit", "d1"),
     ("  bound: the true cube position", "w", "fit", "true"),
     ("  bound: the true cube position and the true boxes", "w", "true", "true"),
 )
@@ -79,14 +82,18 @@ def main(
             prob = s1.predict(om, robot)
             own = self_mask(robot, ws)
             occ = map_occupancy(om, robot, own=own)
-            region = {"p": prob >= 0.5, "w": widen(prob, WIDEN) >= 0.5, "all": ones > 0}
+            wide = widen(prob, WIDEN)
+            region = {"p": prob >= 0.5, "w": wide >= 0.5, "w01": wide >= 0.1, "all": ones > 0}
             foot = {
                 "cells": clear_poses(occ, ws),
                 "fit": clear_poses_fitted(occ, ws, hidden=own),
                 "fit5": clear_poses_fitted(occ, ws, hidden=own, clearance=0.005),
                 "true": free_mask(truth.scene, ws),
             }
-            reach = {f"r{int(m * 1000)}": reach_check(om, ones, 0.5, robust_m=m)[0] > 0 for m in (0.0, 0.003, 0.005)}
+            reach = {
+                f"{'d' if fine else 'c'}{int(m * 1000)}": reach_check(om, ones, 0.5, robust_m=m, use_detail=fine)[0] > 0
+                for fine, m in ((False, 0.0), (False, 0.003), (True, 0.001), (True, 0.003))
+            }
             reach["true"] = reach_mask(truth.scene, truth.irm, ws)
             mdist = cost_map_from_ortho(om, robot)
             for name, rg, fp, rc in RULES:
@@ -106,9 +113,9 @@ def main(
         {"rule": name, "success_rate": succ[name] / used, "in_a_valid_rate": valid[name] / used} for name, *_ in RULES
     ]
     typer.echo(f"{used} scenes from seed {seed} (stage 1: {stage1})")
-    typer.echo(f"{'rule':56s} {'success':>8s} {'in A_valid':>10s}")
+    typer.echo(f"{'rule':64s} {'success':>8s} {'in A_valid':>10s}")
     for r in rows:
-        typer.echo(f"{r['rule']:56s} {100 * r['success_rate']:7.1f}% {100 * r['in_a_valid_rate']:9.1f}%")
+        typer.echo(f"{r['rule']:64s} {100 * r['success_rate']:7.1f}% {100 * r['in_a_valid_rate']:9.1f}%")
     write_json(
         json_out,
         {

@@ -46,6 +46,10 @@ def register(app: typer.Typer) -> None:
         widen: Annotated[
             int, typer.Option(min=0, help="cells stage 1's poses are widened by before the planner's checks")
         ] = WIDEN,
+        detail: Annotated[
+            bool,
+            typer.Option(help="the maps carry the 5 mm detail crop around the object (the planners find it there)"),
+        ] = True,
         json_out: Annotated[Path | None, typer.Option("--json")] = None,
         plot: Annotated[Path | None, typer.Option(help="PNG: six scenes, candidates and choices")] = None,
         quiet: bool = False,
@@ -76,8 +80,10 @@ def register(app: typer.Typer) -> None:
             infeasible=infeasible,
             reach_check=reach_check,
             widen=widen,
+            detail=detail,
         )
         summary["config"] = cfg.model_dump()
+        summary["detail"] = detail
         summary["reach_check"] = reach_check
         summary["widen_cells"] = widen
         summary.update({"seed": seed, "wall_s": time.perf_counter() - t0, "machine": machine(), "methods": ms})

@@ -251,7 +251,9 @@ def test_live_loop_on_simulated_cameras_over_zenoh_and_replay_remaps(tmp_path):
     times = [m.log_time for _, m in msgs]
     assert min(times) >= t_start and max(times) <= time.time_ns() and len(times) > 100
     static = [m for topic, m in msgs if topic == "/tf_static"]
-    assert len(static) == 9  # 8 cameras that do not move (once each, not per episode) and the ortho frame
+    # 8 cameras that do not move (once each, not per episode), the ortho frame, and the detail crop's frame once
+    # per episode (it moves with the object)
+    assert len(static) == 9 + 2
     assert not any(topic == "/tf" and b"cam_" in m.data for topic, m in msgs)
 
 

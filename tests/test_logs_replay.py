@@ -182,6 +182,7 @@ def test_replay_remakes_the_map_from_recorded_camera_frames(tmp_path, monkeypatc
 
         def capture(self):
             om = self.inner.capture().ortho
+            om.detail = None  # the toy camera is the coarse map: it has no detail crop
             frames = [{"camera": "top", "rgb": om.rgb, "depth": om.height, "K": np.eye(3), "T_world_camera": T}]
             return MapFrame(om, {"capture": 0.0}, self.label, frames, t_last_input=time.perf_counter())
 
@@ -219,6 +220,17 @@ def test_replay_remakes_the_map_from_recorded_camera_frames(tmp_path, monkeypatc
     monkeypatch.setitem(registry._EXTRA["map_replayer"], "toy-rig", remake_wrong)
     rep = replay(path)
     assert rep["maps_matched"] == 0 and "ortho map" in rep["results"][0]["diffs"][0]
+
+    def remake_with_detail(frames, ws):  # a detail crop the recorded map did not have is a difference too
+        om = remake(frames, ws)
+        om.detail = OrthoMap(om.rgb[:8, :8].copy(), om.height[:8, :8].copy(), workspace=crop_of(ws))
+        return om
+
+    def crop_of(ws):
+        return ws.model_copy(update={"x_max": ws.x_min + 8 * ws.pixel, "y_min": ws.y_max - 8 * ws.pixel})
+
+    monkeypatch.setitem(registry._EXTRA["map_replayer"], "toy-rig", remake_with_detail)
+    assert replay(path)["maps_matched"] == 0
 
 
 def test_export_to_a_ros2_bag_that_rosbags_reads(recording, tmp_path):
