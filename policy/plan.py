@@ -1,10 +1,11 @@
 """The policy as one function: ``plan(ortho_map, robot_pose) -> Decision``.
 
 Stage 1 (the shipped equivariant Transporter by default) proposes a (K, H, W) feasibility map. The planner
-widens its region by two cells (:func:`policy.candidates.widen`) and cuts it back with its own checks on the
-map: the arm reaches the object the map shows (its IRM, robust to 3 mm of error in the object's position) and
-the base footprint is clear (boxes fitted to the map tested exactly, other occupied and unknown cells cell by
-cell, the robot's own cells cleared). The poses left are thresholded and thinned (:mod:`policy.candidates`);
+widens its region by two cells (:func:`policy.candidates.widen`), takes it down to 0.1 and cuts it back with
+its own checks on the map (:func:`map_checks`): the arm reaches the object the map shows (its IRM, robust to
+the error of the object's position: found on the map's 5 mm detail crop if it has one) and the base footprint
+is clear (boxes fitted to the map tested exactly, other occupied and unknown cells cell by cell, the robot's
+own cells cleared). The poses left are thinned (:mod:`policy.candidates`);
 stage 2 chooses one:
 
 * ``gnn``: the graph attention network trained with REINFORCE (:mod:`policy.gnn`), argmax of its
@@ -75,6 +76,9 @@ def clearance_for(ortho: OrthoMap) -> float:
     return 0.0 if bool(np.all(ortho.known)) else SENSOR_CLEARANCE
 
 
+REGION_THRESHOLD = 0.1  # with the reach check made, stage 1's widened poses down to this value are checked
+
+
 def map_checks(
     ortho: OrthoMap,
     robot_pose,
@@ -83,26 +87,38 @@ def map_checks(
     reach: bool = True,
     widen_cells: int = WIDEN,
     clearance: float | None = None,
+    threshold: float = REGION_THRESHOLD,
 ) -> tuple[np.ndarray, str | None]:
     """The planner's own checks of a (K, H, W) stage-1 map on the ortho map it was made from.
 
-    The map is first widened by ``widen_cells`` (:func:`vbm.policy.candidates.widen`; only with the reach check
-    on, since it is what draws the border of the region: the footprint alone would leave poses out of reach).
-    Then poses from which the arm does not reach the object the map shows
-    (``reach``, :func:`vbm.policy.nbs_map.reach_check`) and poses whose base footprint is not clear on the map
+    With the reach check made, the region is stage 1's map widened by ``widen_cells``
+    (:func:`vbm.policy.candidates.widen`) and taken down to ``threshold``: the reach check then draws the border
+    (stage 1 is least sure there, and the cheapest pose lies on it). Without it (``reach`` off, or no object on
+    the map) the region is stage 1's own, >= ``THRESHOLD``: the footprint alone would leave poses out of reach.
+    Poses from which the arm does not reach the object the map shows (``reach``,
+    :func:`vbm.policy.nbs_map.reach_check`) and poses whose base footprint is not clear on the map
     (``footprint``: the boxes fitted to the map tested exactly, other cells cell by cell, the footprint grown by
     ``clearance`` m (None: :func:`clearance_for`), the robot's own cells cleared:
-    :func:`vbm.policy.robot.clear_poses_fitted`) are set to 0. Returns the map and a note on a check
+    :func:`vbm.policy.robot.clear_poses_fitted`) are set to 0, and so is every pose outside the region.
+
+    Returns the map (> 0 exactly on the poses kept, each with its stage-1 value, widened) and a note on a check
     that could not be made (else None)."""
-    note = None
+    zero = np.float32(0.0)
+    note, region = None, None
     if reach:
-        prob, note = reach_check(ortho, widen(prob, widen_cells), THRESHOLD)
+        wide = widen(prob, widen_cells)
+        checked, note = reach_check(ortho, wide, threshold)
+        if note is None:  # the reach check was made: it draws the border
+            region = np.where(wide >= threshold, checked, zero)
+    if region is None:  # stage 1's own border
+        region = np.where(prob >= THRESHOLD, prob, zero)
+    prob = region.astype(prob.dtype, copy=False)
     if footprint:
         hidden = self_mask(robot_pose, ortho.workspace)
         occ = map_occupancy(ortho, robot_pose, own=hidden)
         clearance = clearance_for(ortho) if clearance is None else clearance
-        ok = clear_poses_fitted(occ, ortho.workspace, where=prob >= THRESHOLD, hidden=hidden, clearance=clearance)
-        prob = np.where(ok, prob, np.float32(0.0)).astype(prob.dtype)
+        ok = clear_poses_fitted(occ, ortho.workspace, where=prob > 0, hidden=hidden, clearance=clearance)
+        prob = np.where(ok, prob, zero).astype(prob.dtype)
     return prob, note
 
 
@@ -120,6 +136,7 @@ class Policy:
         check_reach: bool = True,
         widen_cells: int = WIDEN,
         clearance: float | None = None,
+        region_threshold: float = REGION_THRESHOLD,
     ):
         """``torch_threads``: intra-op threads for inference (process-wide; None leaves torch's default).
         One thread is fastest for these small models on a busy 2-core machine (GNN: 9 ms vs 80 ms median).
@@ -135,7 +152,12 @@ class Policy:
         (:func:`vbm.policy.candidates.widen`; 0 = stage 1's own border).
         ``clearance``: m the footprint check grows the base by on top of its own margins; None: by the map
         (:func:`clearance_for`: 0 on a map with every cell known, ``SENSOR_CLEARANCE`` on one from sensors).
-        Set it for a map source whose registration you know better or worse."""
+        Set it for a map source whose registration you know better or worse.
+        ``region_threshold``: with the reach check made, widened stage-1 poses down to this value are checked
+        (:func:`map_checks`; ``THRESHOLD`` = 0.5 keeps only the poses stage 1 is sure of)."""
+        if not (np.isfinite(region_threshold) and 0.0 < region_threshold <= 1.0):
+            raise PlanError(f"region_threshold must be in (0, 1], got {region_threshold!r}")
+        self.region_threshold = float(region_threshold)
         if clearance is not None and not (np.isfinite(clearance) and 0.0 <= clearance <= 0.5):
             raise PlanError(f"clearance must be in [0, 0.5] m, got {clearance!r}")
         self.widen_cells = widen_cells
@@ -214,11 +236,20 @@ class Policy:
         proposed = int((prob >= 0.5).sum())
         # no confident pose into obstacles (the map must show the footprint clear) or out of the arm's reach
         prob, note = map_checks(
-            ortho, robot, prob, self.check_footprint, self.check_reach, self.widen_cells, self.clearance
+            ortho,
+            robot,
+            prob,
+            self.check_footprint,
+            self.check_reach,
+            self.widen_cells,
+            self.clearance,
+            self.region_threshold,
         )
         dist = None if costs is None else costs.result()
-        # a GNN that sees each candidate's map-made cost: blocks by their cheapest pose (no refinement)
-        cands = select_candidates(prob, ws, cost=dist if self.selector == "gnn" else None)
+        # a GNN that sees each candidate's map-made cost: blocks by their cheapest pose (no refinement);
+        # the map is 0 outside the checked region and at least its threshold inside
+        th = min(self.region_threshold, THRESHOLD)
+        cands = select_candidates(prob, ws, threshold=th, cost=dist if self.selector == "gnn" else None)
         t2 = time.perf_counter()
         empty = np.zeros(0)
         if len(cands) == 0:

@@ -251,7 +251,13 @@ def clear_poses_fitted(
         r = math.ceil((CIRCUMSCRIBED_RADIUS + pad) / ws.pixel) + 1
         near = (slice(max(v.min() - r, 0), v.max() + r + 1), slice(max(u.min() - r, 0), u.max() + r + 1))
     rects, explained = fit_boxes(occ, ws, hidden, near=near)
-    ok = clear_poses(occ & ~explained, ws, pad + clearance)
+    rest = occ & ~explained
+    if near is not None:  # cells beyond the window cannot reach a footprint at a pose of ``where``
+        inside = np.zeros_like(rest)
+        inside[near] = True
+        rest &= inside
+    # every cell near the poses explained by rectangles (the usual case on an exact map): no FFT needed
+    ok = clear_poses(rest, ws, pad + clearance) if rest.any() else _inside_grid(ws).copy()
     if where is not None:
         ok &= where
     if len(rects):

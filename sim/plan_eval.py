@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from vbm.policy.candidates import WIDEN
+from vbm.policy.plan import REGION_THRESHOLD
 from vbm.policy.stage2_train import is_success
 from vbm.sim.config import SceneConfig
 from vbm.sim.oracle import a_valid
@@ -63,6 +64,7 @@ def evaluate_plan(
     reach_check: bool = True,
     widen: int = WIDEN,
     detail: bool = True,
+    region: float = REGION_THRESHOLD,
 ) -> tuple[dict, list[dict], list]:
     """Returns (summary, per-scene records, up to ``keep`` scenes' plot data).
 
@@ -88,11 +90,18 @@ def evaluate_plan(
     planners = {}
     if "vbm" in methods:
         planners["vbm"] = Policy(
-            stage1=stage1, stage2_path=stage2_path, selector="gnn", check_reach=reach_check, widen_cells=widen
+            stage1=stage1,
+            stage2_path=stage2_path,
+            selector="gnn",
+            check_reach=reach_check,
+            widen_cells=widen,
+            region_threshold=region,
         )
     if "vbm-hybrid" in methods:
         s1 = planners["vbm"].stage1 if stage1 is None and "vbm" in planners else stage1
-        planners["vbm-hybrid"] = Policy(stage1=s1, selector="hybrid", check_reach=reach_check, widen_cells=widen)
+        planners["vbm-hybrid"] = Policy(
+            stage1=s1, selector="hybrid", check_reach=reach_check, widen_cells=widen, region_threshold=region
+        )
     records, plots = [], []
     excluded = {"no_valid_pose": 0, "no_reachable_pose": 0}
     visual = [m for m in methods if m.startswith("vbm")]

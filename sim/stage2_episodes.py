@@ -20,9 +20,9 @@ import numpy as np
 from vbm.mapping.geometry import world_to_body
 from vbm.mapping.orthomap import OrthoMap
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
-from vbm.policy.candidates import refine, select_candidates
+from vbm.policy.candidates import THRESHOLD, refine, select_candidates
 from vbm.policy.hybrid import cost_map_from_ortho
-from vbm.policy.plan import map_checks
+from vbm.policy.plan import REGION_THRESHOLD, map_checks
 from vbm.policy.robot import footprint_collides, footprint_inside
 from vbm.policy.stage2_train import Episode
 from vbm.sim.irm import irm_for
@@ -32,10 +32,12 @@ from vbm.sim.scene import SceneState
 COST_CAP = 10.0  # m, the cost of an unreachable pose
 
 
-def make_episode(sample, prob: np.ndarray, ws: Workspace = DEFAULT_WORKSPACE, map_cost: bool = False) -> Episode | None:
-    """Candidates + rewards for one datagen :class:`vbm.sim.datagen.Sample` and a (K, H, W) stage-1 map; with
-    ``map_cost`` the node features hold each candidate's path length on the map-made costmap (as
-    :class:`vbm.policy.plan.Policy` gives them to a GNN trained so)."""
+def make_episode(
+    sample, prob: np.ndarray, ws: Workspace = DEFAULT_WORKSPACE, map_cost: bool = False, threshold: float = THRESHOLD
+) -> Episode | None:
+    """Candidates + rewards for one datagen :class:`vbm.sim.datagen.Sample` and a (K, H, W) stage-1 map (poses
+    >= ``threshold``); with ``map_cost`` the node features hold each candidate's path length on the map-made
+    costmap (as :class:`vbm.policy.plan.Policy` gives them to a GNN trained so)."""
     from vbm.policy.gnn import image_features, node_features
 
     scene = SceneState.from_dict(sample.scene)
@@ -43,7 +45,7 @@ def make_episode(sample, prob: np.ndarray, ws: Workspace = DEFAULT_WORKSPACE, ma
     mdist = None
     if map_cost:  # as the planner does: blocks by their cheapest pose on the map-made costmap
         mdist = cost_map_from_ortho(OrthoMap(rgb=sample.rgb, height=sample.height, workspace=ws), robot)
-    cands = select_candidates(prob, ws, cost=mdist)
+    cands = select_candidates(prob, ws, threshold=threshold, cost=mdist)
     if len(cands) == 0 or not sample.a_valid.any():
         return None
     if mdist is None:
@@ -94,14 +96,16 @@ def folder_episodes(
             seen += 1
             if seen <= skip:
                 continue
+            th = THRESHOLD
             if isinstance(s1, OracleStage1):
                 prob = smp.a_valid.astype(np.float32)
             else:  # as the planner sees them: stage 1, then the footprint check on the map
                 om = OrthoMap(rgb=smp.rgb, height=smp.height, workspace=ws)
                 prob = s1.predict(om, smp.robot)
-                if footprint:
+                if footprint:  # the checked map is 0 outside its region, >= its threshold inside
                     prob, _ = map_checks(om, smp.robot, prob)
-            ep = make_episode(smp, prob, ws, map_cost)
+                    th = min(REGION_THRESHOLD, THRESHOLD)
+            ep = make_episode(smp, prob, ws, map_cost, th)
             if ep is not None:
                 out.append(ep)
             bar.update(1)

@@ -26,13 +26,13 @@ RULES = (
     ("+ boxes fitted to the map", "p", "fit", "c0"),
     ("+ stage 1 widened by 2 cells", "w", "fit", "c0"),
     ("+ reach robust to 3 mm", "w", "fit", "c3"),
-    ("+ cube found on the 5 mm detail crop, robust to 1 mm (default)", "w", "fit", "d1"),
+    ("+ cube found on the 5 mm detail crop, robust to 1 mm", "w", "fit", "d1"),
+    ("+ stage 1 down to 0.1 (widened; the planner's default)", "w01", "fit", "d1"),
     ("  detail crop, reach robust to 3 mm", "w", "fit", "d3"),
     ("  fitted boxes with 5 mm clearance", "w", "fit5", "d1"),
-    ("  stage 1 >= 0.1 (widened)", "w01", "fit", "d1"),
     ("  no stage 1 (the map checks alone)", "all", "fit", "d1"),
-    ("  bound: the true cube position", "w", "fit", "true"),
-    ("  bound: the true cube position and the true boxes", "w", "true", "true"),
+    ("  bound: the true cube position", "w01", "fit", "true"),
+    ("  bound: the true cube position and the true boxes", "w01", "true", "true"),
 )
 
 

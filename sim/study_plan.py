@@ -15,6 +15,7 @@ import typer
 
 from vbm.mapping.cli_common import friendly, machine, write_json
 from vbm.policy.candidates import WIDEN
+from vbm.policy.plan import REGION_THRESHOLD
 from vbm.sim.cli import ConfigOpt, scene_config
 
 
@@ -46,6 +47,12 @@ def register(app: typer.Typer) -> None:
         widen: Annotated[
             int, typer.Option(min=0, help="cells stage 1's poses are widened by before the planner's checks")
         ] = WIDEN,
+        region: Annotated[
+            float,
+            typer.Option(
+                min=0.001, max=1.0, help="with the reach check, widened stage-1 poses down to this value are checked"
+            ),
+        ] = REGION_THRESHOLD,
         detail: Annotated[
             bool,
             typer.Option(help="the maps carry the 5 mm detail crop around the object (the planners find it there)"),
@@ -81,9 +88,11 @@ def register(app: typer.Typer) -> None:
             reach_check=reach_check,
             widen=widen,
             detail=detail,
+            region=region,
         )
         summary["config"] = cfg.model_dump()
         summary["detail"] = detail
+        summary["region_threshold"] = region
         summary["reach_check"] = reach_check
         summary["widen_cells"] = widen
         summary.update({"seed": seed, "wall_s": time.perf_counter() - t0, "machine": machine(), "methods": ms})

@@ -102,6 +102,23 @@ def test_fitted_footprint_check_is_exact_where_the_cell_check_guesses():
     assert not (clear_poses_fitted(occ, WS, where=where) & ~where).any()
 
 
+def test_a_pose_region_gets_the_same_answer_as_the_whole_map():
+    """``where`` only skips work (boxes far off, the FFT when every near cell is a fitted box): the answer on
+    its poses is the whole map's, with and without cells no rectangle explains near them."""
+    rng = np.random.default_rng(7)
+    for trial in range(4):
+        rects = [[rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(0, 3), 0.3, 0.2] for _ in range(3)]
+        occ = _raster(rects)
+        if trial % 2:  # an L-shaped blob: cells, not a rectangle
+            occ[40:60, 100:104] = True
+            occ[56:60, 100:120] = True
+        full = clear_poses_fitted(occ, WS)
+        where = np.zeros_like(full)
+        v, u = rng.integers(30, 130, 2)
+        where[:, v - 12 : v + 12, u - 12 : u + 12] = True
+        assert np.array_equal(clear_poses_fitted(occ, WS, where=where), full & where)
+
+
 def test_widen_is_a_maximum_filter_per_yaw():
     from scipy.ndimage import maximum_filter
 
