@@ -199,3 +199,25 @@ def test_the_policy_takes_a_clearance_and_refuses_a_bad_one():
     for bad in (-0.01, float("nan"), 2.0):
         with pytest.raises(PlanError, match="clearance"):
             Policy(selector="hybrid", clearance=bad)
+    for bad in (0.0, 1.5, float("nan")):
+        with pytest.raises(PlanError, match="region_threshold"):
+            Policy(selector="hybrid", region_threshold=bad)
+
+
+def test_the_region_goes_down_to_its_threshold_only_where_the_reach_is_checked():
+    from vbm.mapping.orthomap import OrthoMap
+    from vbm.policy.plan import map_checks
+
+    rgb, height = _table_and_cube()
+    om, robot = OrthoMap(rgb, height), (-1.5, -1.2, 0.3)
+    d = np.hypot(*(WS.cell_centres() - (0.1, 0.05)).transpose(2, 0, 1))  # m from the cube
+    prob = np.broadcast_to(np.clip(1 - d / 1.8, 0, 1), (WS.n_rot, *WS.shape)).astype(np.float32)
+    low, note = map_checks(om, robot, prob, threshold=0.1)
+    high, _ = map_checks(om, robot, prob, threshold=0.5)
+    assert note is None and not ((high > 0) & ~(low > 0)).any() and (low > 0).sum() > (high > 0).sum() > 0
+    assert low[low > 0].min() >= 0.1
+    # no object on the map: no reach check, so stage 1's own region (>= 0.5, not widened) and the reason why
+    plain, note = map_checks(OrthoMap(np.full_like(rgb, 200), height), robot, prob, footprint=False)
+    assert "reach not checked" in note and np.array_equal(plain > 0, prob >= 0.5)
+    off, note = map_checks(om, robot, prob, footprint=False, reach=False)
+    assert note is None and np.array_equal(off > 0, prob >= 0.5)

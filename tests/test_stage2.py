@@ -150,6 +150,14 @@ def test_cli_train_and_plan_end_to_end(tiny_data, tmp_path):
         assert {"planning_time_s", "path_length_m", "success_rate", "executes_rate"} <= set(d[m])
     assert d["vbm-hybrid"]["optimal_rate"] == 1.0 and d["nbs"]["success_rate"] == 1.0
     assert png.stat().st_size > 10_000
+    assert d["detail"] is True and d["region_threshold"] == 0.1
+    # the ablations: maps without their detail crop, stage 1's region at 0.5; a region out of range refused
+    abl = ["plan", "--scenes", "1", "--seed", "900", "--methods", "vbm-hybrid", "--stage1", "oracle", "--quiet"]
+    res = CliRunner().invoke(eval_app, [*abl, "--no-detail", "--region", "0.5", "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    d = json.loads(out.read_text())
+    assert d["detail"] is False and d["region_threshold"] == 0.5 and d["vbm-hybrid"]["success_rate"] is not None
+    assert CliRunner().invoke(eval_app, [*abl, "--region", "0"]).exit_code == 2
     res = CliRunner().invoke(eval_app, ["plan", "--scenes", "1", "--methods", "nbs,foo", "--quiet"])
     assert res.exit_code == 2 and "foo" in res.output
 
