@@ -50,7 +50,8 @@ def _locate(om, min_height: float, use_detail: bool) -> tuple[np.ndarray, float,
     d = om.detail if use_detail else None
     if d is not None:
         cells = object_cells(d, min_height)
-        if cells.any():
+        cut = cells[0].any() or cells[-1].any() or cells[:, 0].any() or cells[:, -1].any()
+        if cells.any() and not cut:  # an object the crop cuts (too big, or two of them) is found on the map
             h = d.height[cells]
             cells &= d.height >= np.percentile(h, 95) - TOP_BAND_M
             vu = np.argwhere(cells)
@@ -69,7 +70,8 @@ def find_cube(om, min_height: float = 0.2, use_detail: bool = True) -> tuple[np.
 
     With ``use_detail`` and a detail crop on the map that shows the cube (``OrthoMap.detail``,
     :mod:`vbm.mapping.detail`), the cube is found there: its top cells (within ``TOP_BAND_M`` of its highest,
-    so side faces seen by cameras do not pull the centroid), else on the map's own cells.
+    so side faces seen by cameras do not pull the centroid), else (no crop, no object on it, or an object that
+    reaches the crop's edge) on the map's own cells.
 
     Raises:
         MapPlanError: no green object above ``min_height`` on either.

@@ -87,6 +87,10 @@ def test_the_cube_is_found_on_the_detail_to_a_millimetre():
         err_coarse.append(np.hypot(*(find_cube(om, use_detail=False)[0] - cube[:2])))
         assert object_cells(om.detail).sum() > 150
     assert max(err_fine) < 0.0025 and np.median(err_fine) < 0.0005 and np.median(err_coarse) > 4 * np.median(err_fine)
+    # a green object the crop cuts (here: a green table) is found on the map's own cells
+    big = _with_detail()
+    big.detail.rgb[big.detail.height > 0.5] = GREEN
+    assert np.allclose(find_cube(big)[0], find_cube(big, use_detail=False)[0])
     # a detail that shows no object: the map's own cells
     om = _with_detail()
     om.detail = OrthoMap(np.zeros_like(om.detail.rgb), om.detail.height, workspace=om.detail.workspace)
