@@ -37,7 +37,14 @@ def test_map_from_true_extrinsics_matches_truth(small_sim):
     sc = sim.scene
     v, u = om.workspace.world_to_pix(np.array(sc.cube[:2]))
     assert abs(om.height[v, u] - (sc.table.h + sc.cube_size)) < 0.03
-    assert set(mr.time_s) >= {"fuse", "project", "map_total"}
+    assert set(mr.time_s) >= {"fuse", "project", "detail", "map_total"}
+    # the detail crop from the views' own points: 5 mm cells around the cube, which is found there closer than on
+    # the 3 cm cells (here 4.7 against 14.6 mm; quarter-resolution views: full ones give 1-4 mm, BENCHMARKS.md)
+    from vbm.policy.nbs_map import find_cube
+
+    assert om.detail is not None and om.detail.workspace.pixel == 0.005
+    err = {d: float(np.hypot(*(find_cube(om, use_detail=d)[0] - sc.cube[:2]))) for d in (True, False)}
+    assert err[True] < 0.006 and err[True] < err[False], err
 
 
 def _empty_view(cid, intr, n_frames):
