@@ -226,6 +226,9 @@ def plan_inputs(rec: Recording, episode: int):
     return PlanInputs(om, tuple(float(v) for v in d["robot_pose"]), d.get("scene") or None)
 
 
+MAP_LAYERS = ("rgb", "height", "known")
+
+
 def same_map(a: OrthoMap, b: OrthoMap) -> bool:
     """Two ortho maps are identical, their detail crops included (layers bit for bit, same workspaces)."""
     if a.workspace != b.workspace or not all(np.array_equal(getattr(a, n), getattr(b, n)) for n in MAP_LAYERS):
@@ -233,9 +236,6 @@ def same_map(a: OrthoMap, b: OrthoMap) -> bool:
     if (a.detail is None) != (b.detail is None):
         return False
     return a.detail is None or same_map(a.detail, b.detail)
-
-
-MAP_LAYERS = ("rgb", "height", "known")
 
 
 def _remake_map(rec: Recording, episode: int, d: dict):

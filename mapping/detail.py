@@ -110,7 +110,7 @@ def detail_from_views(views, extrinsics: dict[str, np.ndarray], ws: Workspace) -
         if T is None:
             continue
         p, flat = backproject(v.depth, v.intrinsics, np.asarray(T, dtype=np.float64))
-        inside = (p[:, 0] >= ws.x_min) & (p[:, 0] < ws.x_max) & (p[:, 1] >= ws.y_min) & (p[:, 1] < ws.y_max)
+        inside = ws.contains_xy(p[:, :2])  # a coarse cut; detail_from_points keeps the cells' own points
         pts.append(p[inside])
         cols.append(v.rgb.reshape(-1, 3)[flat[inside]])
     return detail_from_points(np.concatenate(pts), np.concatenate(cols), ws)

@@ -59,6 +59,12 @@ class OrthoMap:
             if a.pixel > b.pixel:
                 raise OrthoMapError(f"detail's cells ({a.pixel} m) must be finer than the map's ({b.pixel} m)")
 
+    @property
+    def fully_known(self) -> bool:
+        """Every cell observed (the simulator's exact render); a map with unknown cells is one from sensors,
+        whose geometry is only as good as its calibration."""
+        return bool(np.all(self.known))
+
     def with_layers(self, rgb: np.ndarray, height: np.ndarray, known: np.ndarray) -> OrthoMap:
         """A new map on the same grid with these layers and the same detail crop (a change near the robot, e.g.
         its own model drawn in, keeps the crop around the object)."""

@@ -108,7 +108,7 @@ def reach_check(
     except MapPlanError as exc:
         return prob, f"reach not checked: {exc}"
     if robust_m is None:  # a map from sensors (unknown cells) is off by its calibration's error, detail or not
-        fine = pixel < om.workspace.pixel and bool(np.all(om.known))
+        fine = pixel < om.workspace.pixel and om.fully_known
         robust_m = REACH_ROBUST_DETAIL_M if fine else REACH_ROBUST_M
     kvu = np.argwhere(prob >= threshold)
     if not len(kvu):

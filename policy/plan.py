@@ -73,10 +73,16 @@ def clearance_for(ortho: OrthoMap) -> float:
     """Extra clearance (m) of the footprint check on this map: 0 on a map with every cell known (the simulator's
     exact render), :data:`SENSOR_CLEARANCE` on a map with unknown cells (a camera map: its extrinsics are good
     to about 1.5 cm, so its boxes sit where the map puts them, up to a few centimetres from where they are)."""
-    return 0.0 if bool(np.all(ortho.known)) else SENSOR_CLEARANCE
+    return 0.0 if ortho.fully_known else SENSOR_CLEARANCE
 
 
 REGION_THRESHOLD = 0.1  # with the reach check made, stage 1's widened poses down to this value are checked
+
+
+def candidate_threshold(region_threshold: float = REGION_THRESHOLD) -> float:
+    """The threshold for :func:`vbm.policy.candidates.select_candidates` on a map from :func:`map_checks`, which
+    is 0 outside its region and at least ``region_threshold`` (or ``THRESHOLD``, stage 1's own) inside."""
+    return min(region_threshold, THRESHOLD)
 
 
 def map_checks(
@@ -247,8 +253,7 @@ class Policy:
         )
         dist = None if costs is None else costs.result()
         # a GNN that sees each candidate's map-made cost: blocks by their cheapest pose (no refinement);
-        # the map is 0 outside the checked region and at least its threshold inside
-        th = min(self.region_threshold, THRESHOLD)
+        th = candidate_threshold(self.region_threshold)
         cands = select_candidates(prob, ws, threshold=th, cost=dist if self.selector == "gnn" else None)
         t2 = time.perf_counter()
         empty = np.zeros(0)

@@ -22,7 +22,7 @@ from vbm.mapping.orthomap import OrthoMap
 from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.policy.candidates import THRESHOLD, refine, select_candidates
 from vbm.policy.hybrid import cost_map_from_ortho
-from vbm.policy.plan import REGION_THRESHOLD, map_checks
+from vbm.policy.plan import candidate_threshold, map_checks
 from vbm.policy.robot import footprint_collides, footprint_inside
 from vbm.policy.stage2_train import Episode
 from vbm.sim.irm import irm_for
@@ -104,7 +104,7 @@ def folder_episodes(
                 prob = s1.predict(om, smp.robot)
                 if footprint:  # the checked map is 0 outside its region, >= its threshold inside
                     prob, _ = map_checks(om, smp.robot, prob)
-                    th = min(REGION_THRESHOLD, THRESHOLD)
+                    th = candidate_threshold()
             ep = make_episode(smp, prob, ws, map_cost, th)
             if ep is not None:
                 out.append(ep)
