@@ -54,6 +54,7 @@ class Sample:
     cand_kvu: np.ndarray  # (N, 3) int
     cand_cost: np.ndarray  # (N,) float
     scene: dict
+    ortho: object = None  # the OrthoMap with its detail crop, when the scene was rendered for the planner's checks
 
 
 class _Worker:

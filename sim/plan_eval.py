@@ -21,7 +21,7 @@ import numpy as np
 
 from vbm.policy.candidates import WIDEN
 from vbm.policy.plan import REGION_THRESHOLD
-from vbm.policy.stage2_train import is_success
+from vbm.policy.stage2_train import SUCCESS_ABS, SUCCESS_REL, is_success
 from vbm.sim.config import SceneConfig
 from vbm.sim.oracle import a_valid
 
@@ -148,9 +148,10 @@ def evaluate_plan(
                     kvu = None if pose is None else tuple(int(i) for i in ws.pose_to_index(np.array(pose)))
                     extra = {}
                 else:
-                    p = planners[m].plan(om, sc.robot, keep_map=len(plots) < keep)
+                    p = planners[m].plan(om, sc.robot, keep_map=True)
                     pose, t, kvu = p.pose, p.timings["total_s"], p.kvu
                     extra = {"timings": p.timings, "candidates": int(len(p.candidates)), "reason": p.reason}
+                    extra.update(_ceilings(p, ws, mask, dist, nbs_cost))
                     if len(plots) < keep:
                         rec.setdefault("_plan", {})[m] = p
                 if pose is None:
@@ -210,6 +211,11 @@ def evaluate_plan(
             ]
             out[m]["path_ratio_to_nbs_median"] = float(np.median(ratios)) if ratios else None
             out[m]["path_ratio_to_nbs_mean"] = float(np.mean(ratios)) if ratios else None
+            # the best any selector could do on the same poses (truth costs): the ceiling of stage 2
+            out[m]["ceiling"] = {
+                "region": float(np.mean([r["success_in_region"] for r in rs])),
+                "candidates": float(np.mean([r["success_in_candidates"] for r in rs])),
+            }
     if astar and "nbs" in methods and records:
         t_a = np.array([r["nbs_astar_time_s"] for r in records])
         out["nbs_astar"] = {"planning_time_s": _stats(list(t_a))}
@@ -218,6 +224,18 @@ def evaluate_plan(
                 t_m = np.array([r[m]["planning_time_s"] for r in records])
                 out[m]["speedup_vs_nbs_astar_median"] = float(np.median(t_a / t_m))
     return out, records, plots
+
+
+def _ceilings(p, ws, mask: np.ndarray, dist: np.ndarray, nbs_cost: float) -> dict:
+    """Whether any selector could have succeeded on this decision's poses: some pose of the checked region
+    (``in_region``: what the costmap rule picks from) or of the thinned candidates (``in_candidates``: what the
+    GNN picks from) is valid and within the success tolerance of NBS's cost (the truth's costs)."""
+    ok = mask & (dist <= max(nbs_cost * (1 + SUCCESS_REL), nbs_cost + SUCCESS_ABS))[None]
+    region = p.stage1_map is not None and bool((ok & (p.stage1_map > 0)).any())
+    kvu = ws.pose_to_index(np.asarray(p.candidates, dtype=np.float64).reshape(-1, 3)).reshape(-1, 3)
+    kvu = kvu[ws.inside(kvu[:, 1:])]
+    cands = bool(ok[kvu[:, 0], kvu[:, 1], kvu[:, 2]].any()) if len(kvu) else False
+    return {"success_in_region": region, "success_in_candidates": cands}
 
 
 def format_plan_table(summary: dict, methods: list[str]) -> str:
@@ -252,6 +270,13 @@ def format_plan_table(summary: dict, methods: list[str]) -> str:
             f"{m} on {d['scenes']} scenes without a valid pose: proposed {d['proposed']}, failing the full check "
             f"{d['proposed_failing']}"
         )
+    for m in methods:
+        c = summary[m].get("ceiling")
+        if c is not None:
+            lines.append(
+                f"{m}: a successful pose was in its checked region in {100 * c['region']:.1f} % of scenes, among "
+                f"its candidates in {100 * c['candidates']:.1f} % (the best any selector could do)"
+            )
     for m in methods:
         d = summary[m]
         if "speedup_vs_nbs_astar_median" in d:

@@ -30,15 +30,19 @@ def shard_paths(folder: Path) -> list[Path]:
     return paths
 
 
-def fresh_samples(scenes: int, seed: int, cfg=None) -> Iterator:
-    """Scenes ``seed .. seed+scenes-1`` drawn and labelled by the oracle now (:func:`make_sample`)."""
+def fresh_samples(scenes: int, seed: int, cfg=None, detail: bool = False) -> Iterator:
+    """Scenes ``seed .. seed+scenes-1`` drawn and labelled by the oracle now (:func:`make_sample`).
+
+    ``detail``: also render the map as the planner gets it (with its detail crop) into ``Sample.ortho``."""
+    from vbm.sim.ortho import render_ortho
     from vbm.sim.world import SimWorld
 
     cfg = cfg or SceneConfig()
     with SimWorld() as world:
         for s in range(seed, seed + scenes):
             d = make_sample(world, cfg, s)
-            yield Sample(**{**d, "scene": {}})
+            om = render_ortho(world, cfg.workspace, detail=True) if detail else None
+            yield Sample(**{**d, "scene": {}, "ortho": om})
 
 
 def folder_samples(folder: Path, ws, limit: int | None = None) -> Iterator:
@@ -52,12 +56,28 @@ def folder_samples(folder: Path, ws, limit: int | None = None) -> Iterator:
             yield s
 
 
-def evaluate(policy, samples, threshold: float = 0.5, progress: bool = True, keep_first: bool = True) -> dict:
-    """Run ``policy`` (a Stage1Policy) on samples; metrics, median inference time, and the first example."""
+def checked_region(policy, ortho: OrthoMap, robot) -> np.ndarray:
+    """(K, H, W) bool: the poses the planner chooses from on ``ortho`` (robot drawn in, stage 1, then its
+    footprint and reach checks on the map: :func:`vbm.policy.plan.map_checks` with the planner's defaults)."""
+    from vbm.policy.plan import map_checks
+    from vbm.policy.robot import stamp_self
+
+    om = stamp_self(ortho, robot)
+    region, _ = map_checks(om, robot, policy.predict(om, robot))
+    return region > 0
+
+
+def evaluate(
+    policy, samples, threshold: float = 0.5, progress: bool = True, keep_first: bool = True, checks: bool = False
+) -> dict:
+    """Run ``policy`` (a Stage1Policy) on samples; metrics, median inference time, and the first example.
+
+    ``checks``: also score the region the planner chooses from (:func:`checked_region`; on ``Sample.ortho``
+    where the sample has it, else on its 3 cm layers) as ``out["checked"]``."""
     from tqdm import tqdm
 
     ws = policy.workspace
-    rows, times, seeds, first = [], [], [], None
+    rows, times, seeds, first, checked = [], [], [], None, []
     blank = OrthoMap(np.zeros((*ws.shape, 3), np.uint8), np.zeros(ws.shape, np.float32), workspace=ws)
     policy.predict(blank, (0, 0, 0))  # warm-up
     for s in tqdm(samples, desc="stage1 eval", unit="scene", disable=not progress):
@@ -68,6 +88,9 @@ def evaluate(policy, samples, threshold: float = 0.5, progress: bool = True, kee
         pred = prob >= threshold
         t = s.a_valid.astype(bool)
         rows.append([(pred & t).sum(), pred.sum(), t.sum()])
+        if checks:
+            c = checked_region(policy, s.ortho if s.ortho is not None else om, s.robot)
+            checked.append([(c & t).sum(), c.sum(), t.sum()])
         seeds.append(s.seed)
         if first is None and keep_first:
             first = {"rgb": s.rgb, "robot": s.robot, "gt": t, "prob": prob, "seed": s.seed}
@@ -77,6 +100,8 @@ def evaluate(policy, samples, threshold: float = 0.5, progress: bool = True, kee
     out["inference_time_s"] = float(np.median(times))
     out["scenes"] = len(rows)
     out["threshold"] = threshold
+    if checks:
+        out["checked"] = summarise(np.array(checked))
     out["per_scene"] = [
         {"seed": int(seed), "tp": int(a), "pred": int(b), "gt": int(c), "time_s": t}
         for seed, (a, b, c), t in zip(seeds, rows, times, strict=True)
@@ -90,6 +115,12 @@ def format_table(res: dict, name: str) -> str:
         f"{name:<28} {res['iou']:7.4f} {res['dice']:7.4f} {res['precision']:7.4f} {res['recall']:7.4f} "
         f"{1000 * res['inference_time_s']:9.1f} {res['scenes']:6d}"
     )
+    c = res.get("checked")
+    if c is not None:  # the planner's region: no time of its own (the checks are timed by vbm-eval plan)
+        row += (
+            f"\n{'+ planner checks':<28} {c['iou']:7.4f} {c['dice']:7.4f} {c['precision']:7.4f} {c['recall']:7.4f} "
+            f"{'':>9} {res['scenes']:6d}"
+        )
     return head + "\n" + row
 
 

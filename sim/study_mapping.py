@@ -134,9 +134,11 @@ def mapping_cmd(
             }
             if pol is not None:
                 rec["stage1"] = _stage1_drop(pol, sim, mr.ortho)
+                d1 = rec["stage1"]
                 typer.echo(
-                    f"seed {s}  stage 1 IoU vs A_valid: analytic map {rec['stage1']['iou_analytic']:.3f}, camera map "
-                    f"{rec['stage1']['iou_camera']:.3f} (drop {rec['stage1']['iou_drop']:+.3f})"
+                    f"seed {s}  stage 1 IoU vs A_valid: analytic map {d1['iou_analytic']:.3f}, camera map "
+                    f"{d1['iou_camera']:.3f} (drop {d1['iou_drop']:+.3f}); with the planner's checks "
+                    f"{d1['checked_analytic']:.3f} / {d1['checked_camera']:.3f}"
                 )
             records.append(rec)
             for w in warns:
@@ -177,7 +179,9 @@ def mapping_cmd(
         "per_scene": records,
     }
     if pol is not None:
-        summary["stage1"] = {k: med(["stage1", k]) for k in ("iou_analytic", "iou_camera", "iou_drop")}
+        keys = ("iou_analytic", "iou_camera", "iou_drop", "checked_analytic", "checked_camera", "checked_drop")
+        summary["stage1"] = {k: med(["stage1", k]) for k in keys}  # medians; the means as well:
+        summary["stage1"]["mean"] = {k: float(np.mean([r["stage1"][k] for r in records])) for k in keys}
         summary["stage1"]["checkpoint"] = stage1
     if scenes > 1:
         typer.echo(
@@ -190,21 +194,31 @@ def mapping_cmd(
 
 def _stage1_drop(pol, sim, est) -> dict:
     """Stage 1 IoU (threshold 0.5) against A_valid on the analytic map and on the camera-path map, each with
-    the robot drawn in as the planner draws it (:func:`vbm.policy.robot.stamp_self`)."""
+    the robot drawn in as the planner draws it (:func:`vbm.policy.robot.stamp_self`); and the same for the
+    region the planner chooses from (``checked_*``: stage 1 then the planner's checks on that map,
+    :func:`vbm.sim.stage1_eval.checked_region`)."""
     from vbm.policy.robot import stamp_self
     from vbm.sim.oracle import a_valid
+    from vbm.sim.stage1_eval import checked_region
 
     target = a_valid(sim.scene, sim.truth.workspace)
 
-    def iou(prob):
-        pred = prob >= 0.5
+    def iou(pred):
         union = (pred | target).sum()
         return float((pred & target).sum() / union) if union else 1.0
 
     r = sim.scene.robot
-    a = iou(pol.predict(stamp_self(sim.truth, r), r))
-    c = iou(pol.predict(stamp_self(est, r), r))
-    return {"iou_analytic": a, "iou_camera": c, "iou_drop": a - c}
+    a = iou(pol.predict(stamp_self(sim.truth, r), r) >= 0.5)
+    c = iou(pol.predict(stamp_self(est, r), r) >= 0.5)
+    ca, cc = iou(checked_region(pol, sim.truth, r)), iou(checked_region(pol, est, r))
+    return {
+        "iou_analytic": a,
+        "iou_camera": c,
+        "iou_drop": a - c,
+        "checked_analytic": ca,
+        "checked_camera": cc,
+        "checked_drop": ca - cc,
+    }
 
 
 def _plot(path: Path, est, truth, title: str) -> None:

@@ -26,6 +26,13 @@ def stage1_eval(
     config: ConfigOpt = None,
     arch: Annotated[str | None, typer.Option(help="fail unless the checkpoint has this architecture")] = None,
     threshold: Annotated[float, typer.Option(min=0.0, max=1.0)] = 0.5,
+    checks: Annotated[
+        bool,
+        typer.Option(
+            help="also score the region the planner chooses from: stage 1 on the map with the robot drawn in, "
+            "then the planner's footprint and reach checks (fresh scenes: on the map with its detail crop)"
+        ),
+    ] = False,
     threads: Annotated[int | None, typer.Option(min=1, help="torch CPU threads")] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="write the summary here")] = None,
     plot: Annotated[Path | None, typer.Option(help="PNG: ortho image, ground truth and prediction per yaw")] = None,
@@ -34,6 +41,8 @@ def stage1_eval(
     """The paper's Table II for one stage-1 model: IoU, Dice, precision, recall (threshold 0.5) + time.
 
     Example: vbm-eval stage1 --scenes 50 --seed 100000 --json out/stage1.json --plot out/stage1.png
+
+    The planner's region against A_valid too: vbm-eval stage1 --scenes 50 --checks
 
     Any scene family: --config YAML with SceneConfig fields (as vbm-datagen --config), e.g. dense clutter.
     """
@@ -52,8 +61,11 @@ def stage1_eval(
     policy = Stage1Policy.load(ckpt, arch=arch)
     if cfg.workspace != policy.workspace:
         fail(f"--config: its workspace {cfg.workspace} is not the model's {policy.workspace}")
-    samples = folder_samples(data, policy.workspace, limit) if data is not None else fresh_samples(scenes, seed, cfg)
-    res, first = evaluate(policy, samples, threshold=threshold, progress=not quiet)
+    if data is not None:
+        samples = folder_samples(data, policy.workspace, limit)
+    else:
+        samples = fresh_samples(scenes, seed, cfg, detail=checks)
+    res, first = evaluate(policy, samples, threshold=threshold, progress=not quiet, checks=checks)
     name = f"{policy.cfg.arch} {policy.cfg.widths}"
     typer.echo(format_table(res, name))
     summary = {

@@ -214,3 +214,18 @@ def test_focus_weighting_on_the_border_nearest_the_robot(data, tmp_path):
     assert torch.load(ck, weights_only=False)["train"]["focus_weight"] == 5.0
     res = _train(["--data", str(data), "--out", str(tmp_path / "x.pt"), "--focus-weight", "-1", *TINY])
     assert res.exit_code == 2
+
+
+def test_eval_scores_the_planners_region_with_checks(tmp_path):
+    """``--checks``: the region the planner chooses from (stage 1, then its footprint and reach checks on the
+    map with its detail crop) is scored beside the network; on exact maps the checks draw the border better."""
+    js = tmp_path / "c.json"
+    res = _eval(["--scenes", "3", "--seed", "20000", "--checks", "--json", str(js), "--quiet"])
+    assert res.exit_code == 0, res.output
+    assert "+ planner checks" in res.output
+    out = json.loads(js.read_text())
+    c = out["checked"]
+    assert set(c) >= {"iou", "dice", "precision", "recall", "pooled"}
+    assert c["iou"] > out["iou"] + 0.03 and c["precision"] > out["precision"], (c, out["iou"])
+    res = _eval(["--scenes", "1", "--seed", "20000", "--json", str(js), "--quiet"])
+    assert "checked" not in json.loads(js.read_text()) and "planner checks" not in res.output

@@ -150,6 +150,11 @@ def test_cli_train_and_plan_end_to_end(tiny_data, tmp_path):
         assert {"planning_time_s", "path_length_m", "success_rate", "executes_rate"} <= set(d[m])
     assert d["vbm-hybrid"]["optimal_rate"] == 1.0 and d["nbs"]["success_rate"] == 1.0
     assert png.stat().st_size > 10_000
+    # the best any selector could do on the same poses: the oracle's region holds the optimum
+    assert d["vbm-hybrid"]["ceiling"]["region"] == 1.0
+    for m in ("vbm", "vbm-hybrid"):
+        assert d[m]["ceiling"]["region"] >= d[m]["success_rate"] and 0 <= d[m]["ceiling"]["candidates"] <= 1
+    assert "the best any selector could do" in res.output
     assert d["detail"] is True and d["region_threshold"] == 0.1
     # the ablations: maps without their detail crop, stage 1's region at 0.5; a region out of range refused
     abl = ["plan", "--scenes", "1", "--seed", "900", "--methods", "vbm-hybrid", "--stage1", "oracle", "--quiet"]
