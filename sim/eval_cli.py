@@ -16,6 +16,7 @@ STUDIES = (
     "vbm.sim.study_stage1",  # vbm-eval stage1, stage1-samples
     "vbm.sim.study_plan",  # vbm-eval plan, stage2-curve
     "vbm.sim.study_faults",  # vbm-eval faults
+    "vbm.sim.study_live",  # vbm-eval live
 )
 
 for _name in STUDIES:

@@ -180,6 +180,7 @@ def mapping_cmd(
     }
     if pol is not None:
         keys = ("iou_analytic", "iou_camera", "iou_drop", "checked_analytic", "checked_camera", "checked_drop")
+        keys += ("checked_recall_analytic", "checked_recall_camera")
         summary["stage1"] = {k: med(["stage1", k]) for k in keys}  # medians; the means as well:
         summary["stage1"]["mean"] = {k: float(np.mean([r["stage1"][k] for r in records])) for k in keys}
         summary["stage1"]["checkpoint"] = stage1
@@ -207,11 +208,17 @@ def _stage1_drop(pol, sim, est) -> dict:
         union = (pred | target).sum()
         return float((pred & target).sum() / union) if union else 1.0
 
+    def kept(pred):  # the share of the valid poses the region keeps
+        return float((pred & target).sum() / target.sum()) if target.any() else 1.0
+
     r = sim.scene.robot
     a = iou(pol.predict(stamp_self(sim.truth, r), r) >= 0.5)
     c = iou(pol.predict(stamp_self(est, r), r) >= 0.5)
-    ca, cc = iou(checked_region(pol, sim.truth, r)), iou(checked_region(pol, est, r))
+    ra, rc = checked_region(pol, sim.truth, r), checked_region(pol, est, r)
+    ca, cc = iou(ra), iou(rc)
     return {
+        "checked_recall_analytic": kept(ra),
+        "checked_recall_camera": kept(rc),
         "iou_analytic": a,
         "iou_camera": c,
         "iou_drop": a - c,

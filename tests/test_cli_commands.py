@@ -104,7 +104,8 @@ def test_vbm_eval_mapping_scores_stage1_on_both_maps_as_the_planner_sees_them(tm
     assert s1["iou_analytic"] > 0.6 and s1["iou_camera"] > 0.6 and abs(s1["iou_drop"]) < 0.2, s1
     # the planner's region (stage 1 and its checks): on the exact map the checks draw the border better
     assert s1["checked_analytic"] > s1["iou_analytic"] and s1["checked_camera"] > 0.6, s1
-    assert set(s1["mean"]) >= {"iou_drop", "checked_drop"}, s1
+    assert set(s1["mean"]) >= {"iou_drop", "checked_drop", "checked_recall_camera"}, s1
+    assert 0 < s1["checked_recall_camera"] <= 1 and s1["checked_recall_analytic"] > 0.9, s1
 
 
 @pytest.mark.parametrize(

@@ -69,6 +69,37 @@ def test_vbm_run_end_to_end(tmp_path):
     assert (tmp_path / "r.png").stat().st_size > 20_000
     rec = read_recording(tmp_path / "r.mcap")
     assert rec.complete and sorted(rec.decisions) == [0, 1]
+    _score_live(tmp_path, out)
+
+
+def _score_live(tmp_path, run):
+    """``vbm-eval live``: the run's first goals scored against each room's truth, as Table I scores them."""
+    from vbm.sim.eval_cli import app as eval_app
+
+    score = tmp_path / "s.json"
+    res = CliRunner().invoke(eval_app, ["live", str(run), "--json", str(score), "--quiet"])
+    assert res.exit_code == 0, res.output
+    s = json.loads(score.read_text())
+    assert s["episodes"] == 2 and [r["seed"] for r in s["per_episode"]] == [0, 1]
+    assert s["grasp_rate"] == 1.0 and 0 <= s["success_rate"] <= s["first_goal_valid_rate"] <= 1
+    for r in s["per_episode"]:
+        assert r["cost_m"] >= r["nbs_cost_m"] - 0.05 or not r["valid"], r  # NBS is the cheapest valid pose
+    assert "success (as Table I)" in res.output
+    # a first goal moved out of the room is invalid and no success
+    data = json.loads(run.read_text())
+    data["episodes"][0]["attempts"][0]["pose"] = [9.0, 9.0, 0.0]
+    moved = tmp_path / "moved.json"
+    moved.write_text(json.dumps(data))
+    res = CliRunner().invoke(eval_app, ["live", str(moved), "--json", str(score), "--quiet"])
+    assert res.exit_code == 0, res.output
+    row = json.loads(score.read_text())["per_episode"][0]
+    assert row["valid"] is False and row["optimal"] is False and row["cost_m"] == float("inf"), row
+    # bad input: one line, exit 2
+    (tmp_path / "bad.json").write_text("{not json")
+    (tmp_path / "empty.json").write_text("{}")
+    for f, says in (("bad.json", "is not a JSON file"), ("empty.json", "has no episodes"), ("none.json", "no run")):
+        res = CliRunner().invoke(eval_app, ["live", str(tmp_path / f), "--quiet"])
+        assert res.exit_code == 2 and says in res.output, res.output
 
 
 def test_vbm_run_config_errors_are_one_line(tmp_path):
