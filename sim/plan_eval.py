@@ -26,6 +26,7 @@ from vbm.sim.config import SceneConfig
 from vbm.sim.oracle import a_valid
 
 ALL_METHODS = ("fbp", "pbs", "nbs", "vbm", "vbm-hybrid")
+MAP_SOURCES = ("analytic", "sim-rig")  # what the visual planners plan on (the scores use the truth)
 
 
 class OracleStage1:
@@ -65,8 +66,14 @@ def evaluate_plan(
     widen: int = WIDEN,
     detail: bool = True,
     region: float = REGION_THRESHOLD,
+    map_source: str = "analytic",
+    extrinsics: str = "refined",
 ) -> tuple[dict, list[dict], list]:
     """Returns (summary, per-scene records, up to ``keep`` scenes' plot data).
+
+    ``map_source``: the visual planners plan on the simulator's exact render (``analytic``) or on the map the
+    simulated 8-camera rig makes of the same room (``sim-rig``: :class:`vbm.sim.rig_mapper.SimRigMapper`, the
+    live loop's ``--map sim-rig``, calibrated once with ``extrinsics``); the scores always use the truth.
 
     ``infeasible``: the scenes without a valid pose are planned on too; the summary's ``infeasible`` holds, per
     visual method, ``scenes``, ``proposed`` (a pose came out) and ``proposed_failing`` (it fails the full
@@ -84,8 +91,25 @@ def evaluate_plan(
     bad = [m for m in methods if m not in ALL_METHODS]
     if bad:
         raise ValueError(f"unknown method(s) {bad}; choose from {','.join(ALL_METHODS)}")
+    if map_source not in MAP_SOURCES:
+        raise ValueError(f"map source must be one of {', '.join(MAP_SOURCES)}, got {map_source!r}")
     cfg = cfg or SceneConfig()
     ws = cfg.workspace
+    mapper = None
+    if map_source == "sim-rig":
+        from vbm.sim.rig_mapper import SimRigMapper
+
+        mapper = SimRigMapper(ws, extrinsics=extrinsics)
+
+    def make_map(world, scene):
+        if mapper is None:
+            return render_ortho(world, ws, detail=detail)
+        mapper.load(scene)
+        om = mapper.capture()[0]
+        if not detail:
+            om.detail = None
+        return om
+
     oracle = isinstance(stage1, OracleStage1)
     planners = {}
     if "vbm" in methods:
@@ -112,7 +136,7 @@ def evaluate_plan(
             if isinstance(truth, str):
                 excluded[truth] += 1
                 if infeasible and truth == "no_valid_pose":
-                    om = render_ortho(world, ws, detail=detail)
+                    om = make_map(world, world.scene)
                     if oracle:
                         stage1.set_scene(world.scene, ws)
                     for m in visual:
@@ -132,7 +156,7 @@ def evaluate_plan(
                 truth.dist,
                 truth.nbs_cost,
             )
-            om = render_ortho(world, ws, detail=detail)
+            om = make_map(world, sc)
             if oracle:
                 stage1.set_scene(sc, ws)
             rec: dict = {"seed": s, "nbs_cost_m": nbs_cost}
@@ -183,7 +207,10 @@ def evaluate_plan(
                 plots.append((sc, om, mask, rec.pop("_plan", {}), {m: rec[m]["pose"] for m in methods}))
             rec.pop("_plan", None)
             records.append(rec)
+    if mapper is not None:
+        mapper.close()
     out: dict = {
+        "map": map_source if mapper is None else f"sim-rig (8 RGB-D cameras, extrinsics {extrinsics})",
         "scenes_used": len(records),
         "scenes_excluded": int(sum(excluded.values())),
         "excluded_reasons": excluded,
@@ -264,6 +291,7 @@ def format_plan_table(summary: dict, methods: list[str]) -> str:
     lines.append(
         f"scenes used {summary['scenes_used']}, excluded {summary['scenes_excluded']}; "
         f"stage 1: {summary['stage1']}; success tolerance: {summary['success_tolerance']}"
+        + (f"; visual planners on: {summary['map']}" if "map" in summary else "")
     )
     for m, d in summary.get("infeasible", {}).items():
         lines.append(

@@ -13,7 +13,7 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from vbm.mapping.cli_common import friendly, machine, write_json
+from vbm.mapping.cli_common import fail, friendly, machine, write_json
 from vbm.policy.candidates import WIDEN
 from vbm.policy.plan import REGION_THRESHOLD
 from vbm.sim.cli import ConfigOpt, scene_config
@@ -57,6 +57,17 @@ def register(app: typer.Typer) -> None:
             bool,
             typer.Option(help="the maps carry the 5 mm detail crop around the object (the planners find it there)"),
         ] = True,
+        map_source: Annotated[
+            str,
+            typer.Option(
+                "--map",
+                help="what the visual planners plan on: analytic (the exact render) or sim-rig (the map the "
+                "simulated camera rig makes of the same room, as vbm-run --map sim-rig); scores use the truth",
+            ),
+        ] = "analytic",
+        extrinsics: Annotated[
+            str, typer.Option(help="with --map sim-rig: refined (mocap + refinement), charuco, mocap or truth")
+        ] = "refined",
         json_out: Annotated[Path | None, typer.Option("--json")] = None,
         plot: Annotated[Path | None, typer.Option(help="PNG: six scenes, candidates and choices")] = None,
         quiet: bool = False,
@@ -68,9 +79,15 @@ def register(app: typer.Typer) -> None:
         Any scene family: --config YAML with SceneConfig fields (as vbm-datagen --config); with --infeasible
         the scenes without a valid pose are scored too (JSON ``infeasible``: scenes, proposed,
         proposed_failing per visual method).
-        """
-        from vbm.sim.plan_eval import evaluate_plan, format_plan_table, save_plan_plot, stage1_from_spec
 
+        On camera maps: vbm-eval plan --map sim-rig --scenes 20 --seed 500300 --methods nbs,vbm,vbm-hybrid
+        """
+        from vbm.sim.plan_eval import MAP_SOURCES, evaluate_plan, format_plan_table, save_plan_plot, stage1_from_spec
+
+        if map_source not in MAP_SOURCES:
+            fail(f"--map must be one of {', '.join(MAP_SOURCES)}, got {map_source!r}")
+        if extrinsics not in ("refined", "charuco", "mocap", "truth"):
+            fail(f"--extrinsics must be refined, charuco, mocap or truth, got {extrinsics!r}")
         ms = [m.strip() for m in methods.split(",") if m.strip()]
         s1 = stage1_from_spec(stage1) if any(m.startswith("vbm") for m in ms) else None
         t0 = time.perf_counter()
@@ -89,6 +106,8 @@ def register(app: typer.Typer) -> None:
             widen=widen,
             detail=detail,
             region=region,
+            map_source=map_source,
+            extrinsics=extrinsics,
         )
         summary["config"] = cfg.model_dump()
         summary["detail"] = detail

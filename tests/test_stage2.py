@@ -237,3 +237,22 @@ def test_plan_eval_on_a_scene_family_with_infeasible_scenes(tmp_path):
     cfg.write_text("n_obstacles: [-1, 3]\n")
     res = CliRunner().invoke(eval_app, [*args, "--config", str(cfg)])
     assert res.exit_code == 2 and "n_obstacles" in res.output and "Traceback" not in res.output
+
+
+def test_plan_eval_on_camera_maps(tmp_path):
+    """``vbm-eval plan --map sim-rig``: the visual planners plan on the map the simulated camera rig makes of
+    each room (as in the live loop), scored against the same truth; a bad map source or extrinsics refused."""
+    from vbm.sim.eval_cli import app as eval_app
+
+    out = tmp_path / "cam.json"
+    args = ["plan", "--scenes", "1", "--seed", "500301", "--methods", "nbs,vbm-hybrid", "--no-astar", "--quiet"]
+    res = CliRunner().invoke(eval_app, [*args, "--map", "sim-rig", "--extrinsics", "truth", "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    d = json.loads(out.read_text())
+    assert d["map"] == "sim-rig (8 RGB-D cameras, extrinsics truth)" and "visual planners on: sim-rig" in res.output
+    rec = d["per_scene"][0]["vbm-hybrid"]
+    assert rec["pose"] is not None and d["nbs"]["success_rate"] == 1.0
+    assert d["vbm-hybrid"]["ceiling"]["region"] >= d["vbm-hybrid"]["success_rate"]
+    for bad, says in ((["--map", "lidar"], "--map must be one of"), (["--extrinsics", "guess"], "--extrinsics must")):
+        res = CliRunner().invoke(eval_app, [*args, *bad])
+        assert res.exit_code == 2 and says in res.output, res.output
