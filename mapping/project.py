@@ -41,8 +41,12 @@ class ProjectParams:
     speck_support: int = 2  # neighbours within speck_height needed to keep a raised surface
     fill_min_neighbours: int = 6
     carve: bool = True  # free-space check against the averaged views
-    carve_tol_abs: float = 0.03  # m
-    carve_tol_rel: float = 0.01  # of the depth
+    # the free-space check's tolerance: carve_tol_abs + carve_tol_rel * depth + carve_sem_k * the standard error of
+    # the view's averaged depth at that pixel (its std / sqrt(samples)). 3 cm + 1 % (before 2026-12-19) let TSDF
+    # voxels just past box edges pass as surface: obstacles grew 4-6 mm (median) on every side (BENCHMARKS.md)
+    carve_tol_abs: float = 0.006  # m
+    carve_tol_rel: float = 0.002  # of the depth
+    carve_sem_k: float = 1.0
     max_passes: int = 4
 
 
@@ -80,13 +84,16 @@ def _neighbour_stack(a: np.ndarray, fill) -> np.ndarray:
     return np.stack(out)
 
 
-def free_space_votes(points: np.ndarray, views, extrinsics: dict, tol_abs: float, tol_rel: float):
+def free_space_votes(
+    points: np.ndarray, views, extrinsics: dict, tol_abs: float, tol_rel: float, sem_k: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
     """For world points (N, 3): how many views see through each point and how many see it.
 
     A view *sees through* a point when its depth at the point's pixel is more than ``tol`` beyond the
     point (the point lies in observed free space); it *sees* the point when the depth agrees within ``tol``
-    (``tol = tol_abs + tol_rel * z``). Views that see something in front of the point (occlusion) or have
-    no depth there do not vote.
+    (``tol = tol_abs + tol_rel * z + sem_k * std / sqrt(count)``, m: the view's averaged depth is as good as its
+    standard error, so views averaged over few frames vote more loosely). Views that see something in front of
+    the point (occlusion) or have no depth there do not vote.
     """
     n = len(points)
     through = np.zeros(n, np.int32)
@@ -105,6 +112,11 @@ def free_space_votes(points: np.ndarray, views, extrinsics: dict, tol_abs: float
         d[ins] = v.depth[r[ins], u[ins]]
         ok = ins & (d > 0)
         tol = tol_abs + tol_rel * z
+        if sem_k > 0:
+            sem = np.zeros(n, np.float32)
+            cnt = np.maximum(v.count[r[ins], u[ins]], 1)
+            sem[ins] = v.std[r[ins], u[ins]] / np.sqrt(cnt)
+            tol = tol + sem_k * sem
         through += ok & (d > z + tol)
         seen += ok & (np.abs(d - z) <= tol)
     return through, seen
@@ -144,7 +156,9 @@ def project_fused(fused, params: ProjectParams | None = None) -> tuple[OrthoMap,
             cand = any_ & (h > p.floor_tol)
             vv, uu = np.nonzero(cand)
             pts = np.column_stack([centres[vv, uu], h[vv, uu]])
-            through, seen = free_space_votes(pts, fused.views, fused.extrinsics, p.carve_tol_abs, p.carve_tol_rel)
+            through, seen = free_space_votes(
+                pts, fused.views, fused.extrinsics, p.carve_tol_abs, p.carve_tol_rel, p.carve_sem_k
+            )
             bad = through > seen
             drop[vv[bad], uu[bad]] = True
             info["carved"] += int(bad.sum())

@@ -121,3 +121,46 @@ def test_robot_stamp_draws_the_model_at_its_pose(small_sim, world):
     robot_cells = rob & (truth.height > 0.05) & (st.height == truth.height)
     assert robot_cells.sum() >= n * 0.95  # stamped cells carry the model's height
     assert (st.height[~rob] == om.height[~rob]).all()  # nothing else changes
+
+
+def test_free_space_votes_tolerance_follows_the_views_noise():
+    """A view whose averaged depth lies 2 cm beyond a point sees through it when its depth is precise, and sees
+    it when its standard error covers the gap (``sem_k``); a view with no depth there does not vote."""
+    from vbm.mapping.project import free_space_votes
+
+    intr = Intrinsics(64, 48, 50.0, 50.0, 31.5, 23.5)
+    depth = np.full(intr.shape, 2.02, np.float32)
+    std = np.full(intr.shape, 0.05, np.float32)
+    count = np.full(intr.shape, 4, np.int32)
+    view = AveragedView("c0", intr, depth, np.zeros((*intr.shape, 3), np.uint8), count, std, 4)
+    T = np.eye(4)  # camera at the origin looking along +z: the point 2 m ahead
+    pts = np.array([[0.0, 0.0, 2.0]])
+    through, seen = free_space_votes(pts, [view], {"c0": T}, 0.006, 0.002, sem_k=0.0)
+    assert through.tolist() == [1] and seen.tolist() == [0]
+    through, seen = free_space_votes(pts, [view], {"c0": T}, 0.006, 0.002, sem_k=2.0)  # 2 x 0.05 / 2 = 5 cm
+    assert through.tolist() == [0] and seen.tolist() == [1]
+    view.depth[:] = 0.0
+    assert [a.tolist() for a in free_space_votes(pts, [view], {"c0": T}, 0.006, 0.002, 2.0)] == [[0], [0]]
+
+
+def test_box_edges_do_not_grow_past_the_truth(world):
+    """Full-resolution views, true extrinsics: the map's raised cells beyond the true boxes (TSDF voxels just past
+    an edge that the free-space check must drop) stay few, and none of them far out."""
+    from vbm.policy.robot import self_mask
+    from vbm.sim.config import SceneConfig
+    from vbm.sim.scene import sample_scene
+
+    seed = 500106
+    sim = simulate_views(seed, n_frames=10, world=world)
+    om = build_map(sim.views, sim.rig.true_poses).ortho
+    ws, sc = om.workspace, sample_scene(SceneConfig(), seed)
+    own = self_mask(sc.robot, ws)
+    extra = (om.height > 0.1) & ~own & ~((sim.truth.height > 0.1) & ~own)
+    xy = ws.pix_to_world(np.argwhere(extra))
+    out = np.full(len(xy), np.inf)
+    for b in (sc.table, *sc.obstacles):
+        c, s = np.cos(b.yaw), np.sin(b.yaw)
+        a, q = (xy[:, 0] - b.cx) * c + (xy[:, 1] - b.cy) * s, -(xy[:, 0] - b.cx) * s + (xy[:, 1] - b.cy) * c
+        out = np.minimum(out, np.hypot(np.maximum(np.abs(a) - b.lx / 2, 0), np.maximum(np.abs(q) - b.ly / 2, 0)))
+    # the 3 cm / 1 % tolerance used before left 87 such cells here (10 frames), this one 68
+    assert len(out) < 78 and np.percentile(out, 90) < 0.02, (len(out), np.percentile(out, 90))
