@@ -43,8 +43,9 @@ class ProjectParams:
     carve: bool = True  # free-space check against the averaged views
     # the free-space check's tolerance: carve_tol_abs + carve_tol_rel * depth + carve_sem_k * the standard error of
     # the view's averaged depth at that pixel (its std / sqrt(samples)). 3 cm + 1 % (before 2026-12-19) let TSDF
-    # voxels just past box edges pass as surface: obstacles grew 4-6 mm (median) on every side (BENCHMARKS.md)
-    carve_tol_abs: float = 0.006  # m
+    # voxels just past box edges pass as surface: obstacles grew 4-6 mm (median) on every side (BENCHMARKS.md).
+    # 6 mm carved more of that but, with refined extrinsics (about 1 cm off), real edge cells too: 1 cm
+    carve_tol_abs: float = 0.01  # m
     carve_tol_rel: float = 0.002  # of the depth
     carve_sem_k: float = 1.0
     max_passes: int = 4

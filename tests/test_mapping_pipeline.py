@@ -162,5 +162,5 @@ def test_box_edges_do_not_grow_past_the_truth(world):
         c, s = np.cos(b.yaw), np.sin(b.yaw)
         a, q = (xy[:, 0] - b.cx) * c + (xy[:, 1] - b.cy) * s, -(xy[:, 0] - b.cx) * s + (xy[:, 1] - b.cy) * c
         out = np.minimum(out, np.hypot(np.maximum(np.abs(a) - b.lx / 2, 0), np.maximum(np.abs(q) - b.ly / 2, 0)))
-    # the 3 cm / 1 % tolerance used before left 87 such cells here (10 frames), this one 68
+    # the 3 cm / 1 % tolerance used before left 87 such cells here (10 frames), this one 70
     assert len(out) < 78 and np.percentile(out, 90) < 0.02, (len(out), np.percentile(out, 90))
