@@ -43,8 +43,13 @@ class Episode:
     nbs_cost: float  # min nav cost over all of A_valid
 
 
+def success_cost_bound(nbs_cost: float) -> float:
+    """The highest path cost (m) that still counts as a success against NBS's ``nbs_cost`` (m)."""
+    return max(nbs_cost * (1 + SUCCESS_REL), nbs_cost + SUCCESS_ABS)
+
+
 def is_success(valid: bool, cost: float, nbs_cost: float) -> bool:
-    return bool(valid and math.isfinite(cost) and cost <= max(nbs_cost * (1 + SUCCESS_REL), nbs_cost + SUCCESS_ABS))
+    return bool(valid and math.isfinite(cost) and cost <= success_cost_bound(nbs_cost))
 
 
 def advantage(r: float, r_b: float, kind: str) -> float:

@@ -21,7 +21,7 @@ import numpy as np
 
 from vbm.policy.candidates import WIDEN
 from vbm.policy.plan import REGION_THRESHOLD
-from vbm.policy.stage2_train import SUCCESS_ABS, SUCCESS_REL, is_success
+from vbm.policy.stage2_train import is_success, success_cost_bound
 from vbm.sim.config import SceneConfig
 from vbm.sim.oracle import a_valid
 
@@ -255,9 +255,10 @@ def evaluate_plan(
 
 def _ceilings(p, ws, mask: np.ndarray, dist: np.ndarray, nbs_cost: float) -> dict:
     """Whether any selector could have succeeded on this decision's poses: some pose of the checked region
-    (``in_region``: what the costmap rule picks from) or of the thinned candidates (``in_candidates``: what the
-    GNN picks from) is valid and within the success tolerance of NBS's cost (the truth's costs)."""
-    ok = mask & (dist <= max(nbs_cost * (1 + SUCCESS_REL), nbs_cost + SUCCESS_ABS))[None]
+    (``success_in_region``: what the costmap rule picks from) or of the thinned candidates
+    (``success_in_candidates``: what the GNN picks from) is valid and within the success tolerance of NBS's
+    cost (the truth's costs, :func:`vbm.policy.stage2_train.success_cost_bound`)."""
+    ok = mask & (dist <= success_cost_bound(nbs_cost))[None]
     region = p.stage1_map is not None and bool((ok & (p.stage1_map > 0)).any())
     kvu = ws.pose_to_index(np.asarray(p.candidates, dtype=np.float64).reshape(-1, 3)).reshape(-1, 3)
     kvu = kvu[ws.inside(kvu[:, 1:])]
