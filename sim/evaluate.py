@@ -31,6 +31,13 @@ class Truth:
     dist: np.ndarray  # (H, W) path length from the robot, m
     nbs_cost: float  # lowest cost over A_valid, m
 
+    def pose_cost(self, kvu, ws) -> tuple[bool, float]:
+        """A (k, v, u) grid pose -> (in A_valid, path length to it from the robot in m; inf off the grid)."""
+        k, v, u = (int(i) for i in kvu)
+        if not bool(ws.inside(np.array([v, u]))):
+            return False, math.inf
+        return bool(self.mask[k, v, u]), float(self.dist[v, u])
+
 
 def prepare_scene(world, cfg: SceneConfig, seed: int) -> Truth | str:
     """Draw scene ``seed``, load it into ``world`` and compute its ground truth; a scene without a valid

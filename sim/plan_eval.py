@@ -188,16 +188,16 @@ def evaluate_plan(
                         **extra,
                     }
                     continue
-                cost = float(dist[kvu[1], kvu[2]]) if ws.inside(np.array(kvu[1:])) else math.inf
+                valid, cost = truth.pose_cost(kvu, ws)
+                optimal = is_success(valid, cost, nbs_cost)
                 if m == "fbp":
                     cost = ch.path_length_m  # the whole drive from pose to pose
-                valid = bool(mask[kvu]) if ws.inside(np.array(kvu[1:])) else False
                 executes = bool(world.check_pose(pose)["ok"]) and math.isfinite(cost)
                 rec[m] = {
                     "pose": pose,
                     "planning_time_s": t,
                     "path_length_m": cost,
-                    "optimal": is_success(valid, float(dist[kvu[1], kvu[2]]) if valid else math.inf, nbs_cost),
+                    "optimal": optimal,
                     "executes": executes,
                     **extra,
                 }

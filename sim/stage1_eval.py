@@ -56,14 +56,19 @@ def folder_samples(folder: Path, ws, limit: int | None = None) -> Iterator:
             yield s
 
 
-def checked_region(policy, ortho: OrthoMap, robot) -> np.ndarray:
+def checked_region(policy, ortho: OrthoMap, robot, prob: np.ndarray | None = None) -> np.ndarray:
     """(K, H, W) bool: the poses the planner chooses from on ``ortho`` (robot drawn in, stage 1, then its
-    footprint and reach checks on the map: :func:`vbm.policy.plan.map_checks` with the planner's defaults)."""
+    footprint and reach checks on the map: :func:`vbm.policy.plan.map_checks` with the planner's defaults).
+
+    ``ortho`` is drawn in here unless ``prob`` is given: then ``ortho`` must already have the robot drawn in
+    (:func:`vbm.policy.robot.stamp_self`) and ``prob`` be stage 1 on it."""
     from vbm.policy.plan import map_checks
     from vbm.policy.robot import stamp_self
 
-    om = stamp_self(ortho, robot)
-    region, _ = map_checks(om, robot, policy.predict(om, robot))
+    if prob is None:
+        ortho = stamp_self(ortho, robot)
+        prob = policy.predict(ortho, robot)
+    region, _ = map_checks(ortho, robot, prob)
     return region > 0
 
 

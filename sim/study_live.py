@@ -57,10 +57,7 @@ def score_run(run: dict, cfg=None, progress: bool = False) -> dict:
             if pose is None:
                 rows.append({**row, "valid": False, "cost_m": math.inf, "optimal": False})
                 continue
-            kvu = ws.pose_to_index(np.array(pose, dtype=np.float64))
-            inside = bool(ws.inside(kvu[1:]))
-            valid = inside and bool(truth.mask[tuple(kvu)])
-            cost = float(truth.dist[kvu[1], kvu[2]]) if inside else math.inf
+            valid, cost = truth.pose_cost(ws.pose_to_index(np.array(pose, dtype=np.float64)), ws)
             rows.append({**row, "valid": valid, "cost_m": cost, "optimal": is_success(valid, cost, truth.nbs_cost)})
     used = [r for r in rows if "excluded" not in r]
     ratios = [r["cost_m"] / r["nbs_cost_m"] for r in used if math.isfinite(r["cost_m"]) and r["nbs_cost_m"] > 0]

@@ -212,9 +212,9 @@ def _stage1_drop(pol, sim, est) -> dict:
         return float((pred & target).sum() / target.sum()) if target.any() else 1.0
 
     r = sim.scene.robot
-    a = iou(pol.predict(stamp_self(sim.truth, r), r) >= 0.5)
-    c = iou(pol.predict(stamp_self(est, r), r) >= 0.5)
-    ra, rc = checked_region(pol, sim.truth, r), checked_region(pol, est, r)
+    (ma, pa), (mc, pc) = ((m, pol.predict(m, r)) for m in (stamp_self(sim.truth, r), stamp_self(est, r)))
+    a, c = iou(pa >= 0.5), iou(pc >= 0.5)
+    ra, rc = checked_region(pol, ma, r, pa), checked_region(pol, mc, r, pc)
     ca, cc = iou(ra), iou(rc)
     return {
         "checked_recall_analytic": kept(ra),
