@@ -37,7 +37,7 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/vbm-eval baselines --scenes 100 --seed 0 --json $(OUT)/baselines.json --plot $(OUT)/baselines.png
 	$(BIN)/vbm-eval oracle --scenes 50 --seed 1000 --json $(OUT)/oracle.json
-	$(BIN)/python -m vbm.sim.bench_cameras --frames 50 --repeats 3 --json $(OUT)/bench_cameras.json
+	$(BIN)/python -m vbm.sim.bench.cameras --frames 50 --repeats 3 --json $(OUT)/bench_cameras.json
 	$(BIN)/vbm-eval plan --scenes 119 --seed 100000 --methods nbs,vbm,vbm-hybrid --no-astar --json $(OUT)/plan.json
 	$(BIN)/vbm-eval plan --map sim-rig --scenes 60 --seed 500300 --methods nbs,vbm,vbm-hybrid --no-astar --json $(OUT)/plan_camera.json
 

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vbm.mapping.camera import CameraError, Intrinsics
+from vbm.common.camera import CameraError, Intrinsics
 
 FORMAT = "vbm-calib/1"
 

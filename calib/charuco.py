@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vbm.mapping.camera import Intrinsics
+from vbm.common.camera import Intrinsics
 
 
 class CharucoError(RuntimeError):

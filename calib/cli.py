@@ -37,16 +37,16 @@ import numpy as np
 import typer
 
 from vbm.calib.charuco import CharucoError
-from vbm.calib.mcapsource import MIN_FRAMES
 from vbm.calib.objects import CalibObjectError, load_objects
 from vbm.calib.posegraph import CalibrationError
 from vbm.calib.refine import DEFAULT_METHOD, METHODS, PRIOR_SIGMA, check_method, refine, screen_views
-from vbm.mapping.cli_common import check_writable, friendly, write_json
+from vbm.common import registry
+from vbm.common.cli import check_writable, friendly, write_json
 from vbm.mapping.pipeline import MappingError
 
 app = typer.Typer(add_completion=False, help=__doc__.split("\n\n")[0])
 
-# A rig that ``--source`` can name besides ``mcap`` is a ``calib_source`` of :mod:`vbm.policy.registry`:
+# A rig that ``--source`` can name besides ``mcap`` is a ``calib_source`` of :mod:`vbm.common.registry`:
 # called as ``factory(seed, frames, calib_objects=, progress=)``, it returns the rig's averaged
 # views (the simulator's ``SimViews``):
 # ``views``, ``time_s`` and ``rig`` (``ids``, ``intrinsics``, ``cameras``, ``true_poses``,
@@ -54,12 +54,12 @@ app = typer.Typer(add_completion=False, help=__doc__.split("\n\n")[0])
 
 
 def calib_source(name: str):
-    """The factory of the rig ``--source name`` (kind ``calib_source`` of :mod:`vbm.policy.registry`).
+    """The factory of the rig ``--source name`` (kind ``calib_source`` of :mod:`vbm.common.registry`).
 
     Raises:
         ValueError: no such source, or its module cannot be imported here.
     """
-    from vbm.policy import registry
+    from vbm.common import registry
 
     if not registry.has("calib_source", name):
         known = ", ".join(sorted({*registry.names("calib_source"), "mcap", "cameras"}))
@@ -321,7 +321,7 @@ def calibrate(
     ] = None,
     min_frames: Annotated[
         int, typer.Option(min=1, help="--source mcap: raw frames a camera's view needs (else it is left out)")
-    ] = MIN_FRAMES,
+    ] = 5,
     config: Annotated[Path | None, typer.Option(help="--source cameras: YAML with a zenoh section")] = None,
     endpoint: Annotated[str | None, typer.Option(help="--source cameras: listen here (cameras connect)")] = None,
     timeout: Annotated[
@@ -430,7 +430,7 @@ def calibrate(
     )
     write_json(json_out, summary)
     if plot is not None:
-        from vbm.mapping.workspace import DEFAULT_WORKSPACE
+        from vbm.common.workspace import DEFAULT_WORKSPACE
 
         overlay_plot(
             plot,
@@ -448,7 +448,6 @@ def calibrate(
 def _calibrate_recording(path, init, mocap, frames, episode, min_frames, job: Job) -> None:
     """``--source mcap FILE``: the recorded frames, the recorded (or mocap) poses as the start, ICP."""
     from vbm.calib.calibfile import load_calib
-    from vbm.calib.mcapsource import views_from_recording
     from vbm.mapping.pipeline import usable_views
 
     if path is None:
@@ -460,6 +459,7 @@ def _calibrate_recording(path, init, mocap, frames, episode, min_frames, job: Jo
     if mocap is not None:
         given = {c: k.T_world_camera for c, k in load_calib(mocap, need_intrinsics=False).items()}
     missing: list[str] = []
+    views_from_recording = registry.factory("recorded_views", "mcap")
     views, rec_poses, msgs = views_from_recording(
         path, frames, episode, list(given or ()), min_frames=min_frames, missing=missing
     )
@@ -479,8 +479,8 @@ def _calibrate_cameras(calib_init, frames, config, endpoint, timeout, truth_file
     """``--source cameras``: averaged views of the cameras on the network, the initial poses of
     ``--calib-init``, ICP; errors against ``--truth`` when given (the simulated rig writes it)."""
     from vbm.calib.calibfile import load_calib
+    from vbm.common import registry
     from vbm.mapping.pipeline import usable_views
-    from vbm.policy import registry
 
     if calib_init is None:
         raise ValueError(
@@ -508,7 +508,7 @@ def _calibrate_cameras(calib_init, frames, config, endpoint, timeout, truth_file
 def _refine_and_write(views, start, msgs, summary, times, title, job: Job, truth=None):
     """Refine ``views`` from ``start``; print a table per camera, write the calib file, JSON and plot."""
     from vbm.calib.calibfile import save_calib
-    from vbm.mapping.workspace import DEFAULT_WORKSPACE
+    from vbm.common.workspace import DEFAULT_WORKSPACE
 
     method, out, json_out, plot = job.method, job.out, job.json_out, job.plot
     check_method(method)
@@ -566,7 +566,7 @@ def _refine_and_write(views, start, msgs, summary, times, title, job: Job, truth
 
 
 def main() -> None:
-    from vbm.mapping.cli_common import run_app
+    from vbm.common.cli import run_app
 
     run_app(app, "vbm-calibrate")
 

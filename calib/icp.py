@@ -31,8 +31,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from vbm.common.workspace import DEFAULT_WORKSPACE
 from vbm.mapping.fusion import backproject
-from vbm.mapping.workspace import DEFAULT_WORKSPACE
 
 log = logging.getLogger(__name__)
 

@@ -35,7 +35,7 @@ pair's point-to-plane residuals; only correspondences whose two normals agree co
 ``level_snap_deg`` of the vertical count as vertical (the scatter of estimated normals on the floor would
 otherwise pose as information along it). Neighbouring points' errors are correlated (voxel grid, averaged
 depth, normals, surface shape), so N points carry less than N independent measurements: the information is
-divided by the correlation factor ``info_corr``, fitted on training seeds (``python -m vbm.sim.bench_calib
+divided by the correlation factor ``info_corr``, fitted on training seeds (``python -m vbm.sim.bench.calib
 --seeds 0:5 --fit``: the smallest factor whose 2-sigma bounds hold >= 95 % of the true errors there).
 (``cov_corr`` states the covariance with another factor than the weights: the sandwich H^-1 M H^-1.
 ``information="open3d"`` uses open3d's matrix instead, moved into the source frame, for comparison: it
@@ -70,7 +70,7 @@ from vbm.calib.icp import (
     estimate_normals,
     refine_extrinsics,
 )
-from vbm.mapping.workspace import DEFAULT_WORKSPACE
+from vbm.common.workspace import DEFAULT_WORKSPACE
 
 log = logging.getLogger(__name__)
 
@@ -107,7 +107,7 @@ class PoseGraphParams:
     normal_nn: int = 50
     min_planarity: float = 0.05  # points whose neighbourhood is a line (see icp.estimate_normals) are left out
     information: str = "point-to-plane"  # or "open3d" (point-to-point, get_information_matrix_from_point_clouds)
-    # correlation factor, fitted on training seeds (python -m vbm.sim.bench_calib --seeds 0:5 --fit): the
+    # correlation factor, fitted on training seeds (python -m vbm.sim.bench.calib --seeds 0:5 --fit): the
     # pairs' information is that of independent points divided by this; cov_corr (None: the same) is the
     # factor of the pairs' noise for the stated covariance, if the graph is weighted with another one
     info_corr: float = 150.0

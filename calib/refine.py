@@ -17,7 +17,7 @@ import numpy as np
 from vbm.calib.icp import ICPParams, RefineResult, refine_extrinsics
 from vbm.calib.objects import CalibBox, model_points
 from vbm.calib.posegraph import CalibrationError, PoseGraphParams, refine_posegraph
-from vbm.mapping.workspace import Workspace
+from vbm.common.workspace import Workspace
 
 METHODS = ("posegraph", "open3d", "kiss")
 DEFAULT_METHOD = "posegraph"

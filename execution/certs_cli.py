@@ -56,7 +56,7 @@ def init(
 
 
 def main() -> None:
-    from vbm.mapping.cli_common import run_app
+    from vbm.common.cli import run_app
 
     run_app(app, "vbm-certs")
 

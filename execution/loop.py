@@ -1,6 +1,6 @@
 """The live map-and-plan loop: per decision, map -> plan -> validate -> send -> follow status -> re-plan.
 
-It needs no simulator: any robot that speaks the key layout (:mod:`vbm.execution.keys`) works. One decision
+It needs no simulator: any robot that speaks the key layout (:mod:`vbm.common.keys`) works. One decision
 (:meth:`LiveLoop.decide`):
 
 1. robot pose: the latest on ``<ns>/<robot>/pose`` (waited for up to ``pose_timeout_s``), unless a world

@@ -20,7 +20,7 @@ Pose (robot -> planner, ``<ns>/<robot>/pose``): the base pose in the world frame
 
     {"type": "pose", "v": 1, "x": 0.1, "y": 0.2, "yaw": 0.3, "stamp_ns": 1712..., "frame_id": "map"}
 
-World frame: metres, z up, yaw counter-clockwise from +x (see ``mapping/workspace.py``). ``stamp_ns`` is
+World frame: metres, z up, yaw counter-clockwise from +x (see ``common/workspace.py``). ``stamp_ns`` is
 nanoseconds since the Unix epoch. Decoding is strict: :class:`MessageError` names what is wrong.
 """
 
@@ -31,7 +31,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, field
 
-from vbm.mapping.workspace import WORLD_FRAME
+from vbm.common.workspace import WORLD_FRAME
 
 VERSION = 1
 ENCODING = "application/json"

@@ -140,14 +140,14 @@ def run(
 
       vbm-run --robot external --map cameras --calib calib.yaml --planner vbm --episodes 1
     """
+    from vbm.common import registry
+    from vbm.common.cli import check_writable, machine
+    from vbm.common.config import ConfigError
     from vbm.execution.loop import LiveLoop, LoopError, summarise
     from vbm.execution.settings import load_file
     from vbm.execution.transport import PlannerLink
     from vbm.execution.zconfig import SessionError, free_port, open_session
     from vbm.logs.recorder import McapRecorder
-    from vbm.mapping.cli_common import check_writable, machine
-    from vbm.mapping.config import ConfigError
-    from vbm.policy import registry
 
     if robot not in ("embedded", "external"):
         typer.echo(f"error: --robot must be embedded or external, got {robot!r}", err=True)
@@ -278,7 +278,7 @@ def run(
 
 
 def main() -> None:
-    from vbm.mapping.cli_common import run_app
+    from vbm.common.cli import run_app
 
     run_app(app, "vbm-run")
 

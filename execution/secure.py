@@ -32,7 +32,7 @@ import datetime as dt
 import ipaddress
 from pathlib import Path
 
-from vbm.execution.keys import Keys, check_chunk
+from vbm.common.keys import Keys, check_chunk
 from vbm.execution.zconfig import ZenohSettings
 
 PLANNER, VIEWER = "planner", "viewer"

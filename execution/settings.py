@@ -5,16 +5,16 @@ zenoh:            # vbm.execution.zconfig.ZenohSettings (endpoint, mode, scoutin
   endpoint: tcp/127.0.0.1:7447
 run:              # RunSettings below (timeouts, retries, planner, map source)
   ack_timeout_s: 0.5
-workspace:        # vbm.mapping.workspace.Workspace (the mapped area and grid)
+workspace:        # vbm.common.workspace.Workspace (the mapped area and grid)
   pixel: 0.03
-scene:            # for a world driver (--world sim: vbm.sim.config.SceneConfig, the simulated room)
+scene:            # for a world driver (--world sim: vbm.sim.world.config.SceneConfig, the simulated room)
   n_obstacles: [0, 4]
-sim:              # for the simulator (vbm.sim.episodes.SimSettings: scene reset timeout, drive speed)
+sim:              # for the simulator (vbm.sim.world.episodes.SimSettings: scene reset timeout, drive speed)
   drive_speed_m_s: 0.0
 ```
 The core validates its own sections; ``scene`` and ``sim`` are handed to the world driver or simulated
 robot, which validate them. Unknown keys and bad values give a one-line
-:class:`vbm.mapping.config.ConfigError` naming the field.
+:class:`vbm.common.config.ConfigError` naming the field.
 """
 
 from __future__ import annotations
@@ -24,9 +24,9 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from vbm.common.config import load_config, read_yaml_mapping
+from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.execution.zconfig import ZenohSettings
-from vbm.mapping.config import load_config, read_yaml_mapping
-from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 
 
 class RunSettings(BaseModel):
@@ -34,8 +34,8 @@ class RunSettings(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    map_source: str = Field("sim-ortho", description="where the ortho map comes from (vbm.policy.registry)")
-    planner: str = Field("vbm", description="base pose planner (vbm.policy.registry); the better one on Table I")
+    map_source: str = Field("sim-ortho", description="where the ortho map comes from (vbm.common.registry)")
+    planner: str = Field("vbm", description="base pose planner (vbm.common.registry); the better one on Table I")
     n_candidates: int = Field(20, ge=1, le=1000, description="ranked candidates kept per plan")
     max_attempts: int = Field(3, ge=1, description="candidates tried per decision (next one on reject/failure)")
     ack_timeout_s: float = Field(0.5, gt=0.0, description="wait for the robot's ack of one goal publication")

@@ -22,7 +22,7 @@ from collections import defaultdict
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
-from vbm.execution.keys import Keys
+from vbm.common.keys import Keys
 from vbm.execution.messages import (
     ACKS,
     ENCODING,
@@ -246,7 +246,7 @@ class PlannerLink:
         data = goal.encode()
         ros = None
         if self._ros_pub is not None and all(math.isfinite(v) for v in goal.pose):  # ROS gets sane goals only
-            from vbm.mapping.rosmsg import encode_pose_stamped
+            from vbm.common.rosmsg import encode_pose_stamped
 
             ros = encode_pose_stamped(goal.pose, goal.stamp_ns, goal.frame_id)
         self.board.expect(goal.id)

@@ -18,8 +18,8 @@ import math
 
 import numpy as np
 
+from vbm.common.workspace import Workspace
 from vbm.mapping.orthomap import OBSTACLE_HEIGHT, OrthoMap
-from vbm.mapping.workspace import Workspace
 from vbm.policy.robot import footprint_cells, footprint_inside, self_mask
 
 

@@ -3,7 +3,7 @@
 A real rig needs none: the robot is where it is (its pose arrives on ``<ns>/<robot>/pose``) and the map
 shows the room as it is. A test bench does: the simulator's episodes draw a new room, load it into the
 simulated cameras and robot, and know the robot's start pose. A world is registered by name
-(:mod:`vbm.policy.registry`, kind ``world``) and ``vbm-run --world NAME`` drives the loop with it.
+(:mod:`vbm.common.registry`, kind ``world``) and ``vbm-run --world NAME`` drives the loop with it.
 """
 
 from __future__ import annotations

@@ -34,7 +34,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from vbm.execution.keys import Keys, check_chunk, check_key
+from vbm.common.keys import Keys, check_chunk, check_key
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 log = logging.getLogger(__name__)

@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from vbm.mapping.camera import Intrinsics
-from vbm.mapping.rosmsg import (
+from vbm.common.camera import Intrinsics
+from vbm.common.rosmsg import (
     CAMERA_INFO,
     IMAGE,
     POSE_STAMPED,

@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vbm.mapping.workspace import WORLD_FRAME
+from vbm.common.workspace import WORLD_FRAME
 
 FRAME_BASE = "base_link"
 FRAME_ORTHO = "ortho"

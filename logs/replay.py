@@ -7,7 +7,7 @@ Inputs per decision (see :mod:`vbm.logs.recorder`): ``/vbm/plan_inputs`` (robot 
 and the ortho images with that stamp (``/ortho/rgb``, ``/ortho/height``, ``/ortho/known``, exact). For the
 ``sim-ortho`` map source the recorded ortho map *is* the source's output, so replay starts at planning.
 A map source that records camera frames (``MapFrame.frames``) and has a map replayer of its name in
-:mod:`vbm.policy.registry` gets its mapping re-run from the recorded frames: the re-made map is compared
+:mod:`vbm.common.registry` gets its mapping re-run from the recorded frames: the re-made map is compared
 with the recorded one (exactly) and planning runs on the re-made map.
 A decision matches when the method, the candidate count and every candidate's pose, grid index and score
 are equal (exact float equality).
@@ -21,9 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
+from vbm.common import registry
+from vbm.common.workspace import Workspace
 from vbm.mapping.orthomap import OrthoMap
-from vbm.mapping.workspace import Workspace
-from vbm.policy import registry
 from vbm.policy.planner import PlanInputs
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -276,7 +276,7 @@ def replay(path: Path | str, planners: dict | None = None) -> dict:
 
     Args:
         planners: name -> planner instance to use (default: the registered planner of the recorded name,
-            :mod:`vbm.policy.registry`).
+            :mod:`vbm.common.registry`).
     """
 
     rec = read_recording(path)

@@ -33,8 +33,8 @@ def replay_cmd(
 
       vbm-replay torn.mcap --repair fixed.mcap   (a recording whose writer was killed, for Foxglove / mcap)
     """
+    from vbm.common.cli import check_writable
     from vbm.logs.replay import ReplayError, replay
-    from vbm.mapping.cli_common import check_writable
 
     try:
         check_writable(json_out, "--json")
@@ -110,7 +110,7 @@ def _fmt(p) -> str:
 
 
 def main() -> None:
-    from vbm.mapping.cli_common import run_app
+    from vbm.common.cli import run_app
 
     run_app(app, "vbm-replay")
 

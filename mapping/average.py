@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vbm.mapping.camera import CameraError, Intrinsics, RGBDFrame, check_frame
+from vbm.common.camera import CameraError, Intrinsics, RGBDFrame, check_frame
 
 log = logging.getLogger(__name__)
 

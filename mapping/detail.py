@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from vbm.common.workspace import Workspace
 from vbm.mapping.fusion import backproject
 from vbm.mapping.orthomap import OrthoMap
-from vbm.mapping.workspace import Workspace
 
 DETAIL_PIXEL = 0.005  # m: the crop's cell edge
 DETAIL_HALF = 0.12  # m: half the crop's side (the object's half diagonal, 5.3 cm, plus its coarse error, twice)

@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vbm.mapping.camera import Intrinsics
-from vbm.mapping.workspace import DEFAULT_WORKSPACE
+from vbm.common.camera import Intrinsics
+from vbm.common.workspace import DEFAULT_WORKSPACE
 
 
 def pixel_rays(intr: Intrinsics) -> np.ndarray:

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 
 OBSTACLE_HEIGHT = 0.10  # m: map cells higher than this are obstacles for the base (floor clutter is lower)
 

@@ -17,12 +17,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.mapping.average import AveragedView, AverageParams, average_source
 from vbm.mapping.detail import detail_from_views, detail_window
 from vbm.mapping.fusion import FusionParams, fuse_views
 from vbm.mapping.orthomap import OrthoMap
 from vbm.mapping.project import ProjectParams, project_fused
-from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 
 log = logging.getLogger(__name__)
 

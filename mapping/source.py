@@ -2,7 +2,7 @@
 
 A **map source** (:class:`MapSource`) turns the room into a :class:`MapFrame` (ortho map + per-stage
 timings + optionally the raw camera frames it was made from). Sources are registered by name
-(:mod:`vbm.policy.registry`); the live loop only sees this protocol. A **map replayer** re-makes the map
+(:mod:`vbm.common.registry`); the live loop only sees this protocol. A **map replayer** re-makes the map
 from recorded frames (``vbm-replay``).
 """
 

@@ -11,15 +11,15 @@ at 45 deg to the grid let 6 of 60 chosen poses touch it by 3-6 mm). Components t
 (merged boxes, clutter, the camera path's ragged edges) stay cells and are checked cell by cell
 (:func:`vbm.policy.robot.clear_poses`).
 
-Rectangles are (cx, cy, yaw, hx, hy): world frame, metres and radians (:mod:`vbm.mapping.geometry`).
+Rectangles are (cx, cy, yaw, hx, hy): world frame, metres and radians (:mod:`vbm.common.geometry`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from vbm.mapping.geometry import points_in_rect
-from vbm.mapping.workspace import Workspace
+from vbm.common.geometry import points_in_rect
+from vbm.common.workspace import Workspace
 
 MIN_CELLS = 6  # smaller components stay cells
 COARSE_DEG = 0.5  # first pass over the yaw in [0, 90) deg

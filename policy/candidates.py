@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 
 THRESHOLD = 0.5
 WIDEN = 2  # cells: stage 1's poses are widened by this before the planner's map checks draw the border

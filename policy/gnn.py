@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 
 NODE_DIM = 8
 NODE_DIM_COST = 9  # with the map-made navigation cost

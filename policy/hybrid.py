@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vbm.mapping.geometry import wrap_angle
+from vbm.common.geometry import wrap_angle
 from vbm.mapping.orthomap import OBSTACLE_HEIGHT, OrthoMap
 from vbm.policy.navigation import NavGraph, costmap_from_occupancy
 from vbm.policy.robot import own_cells

@@ -5,7 +5,8 @@ network access). ``predict(ortho, robot_pose)`` gives the (K, H, W) feasibility 
 workspace grid, channel k = world yaw ``theta_k = 2*pi*k/K`` (:mod:`policy.nets` explains how the channels
 relate to the robot's heading); ``propose(...)`` gives world poses ``(x, y, yaw)``.
 
-Inference uses plain torch only; e2cnn is imported when an equivariant model is built for training.
+Inference uses plain torch only; the training model (e2cnn), its export and checkpoint writing are in
+:mod:`vbm.train.model`.
 """
 
 from __future__ import annotations
@@ -18,8 +19,8 @@ import torch
 import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.mapping.orthomap import OrthoMap
-from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.policy.nets import (
     N_GROUP,
     PlainStage1,
@@ -112,37 +113,15 @@ class Stage1Config(BaseModel):
 # ------------------------------------------------------------------------------------ building
 
 
-def build(cfg: Stage1Config, exported: bool = False) -> torch.nn.Module:
-    """The training model (``exported=False``; e2cnn for equivariant) or its plain-torch inference shape."""
+def build_exported(cfg: Stage1Config) -> torch.nn.Module:
+    """The plain-torch inference shape of a stage-1 model (training builds the e2cnn one: :mod:`vbm.train.model`)."""
     K = cfg.workspace.n_rot
     cfg.model_shape()
     if cfg.arch == "unet":
         return PlainStage1(plain_unet(IN_CH, cfg.widths, K), plain_refine(K, IN_CH, cfg.refine) if cfg.refine else None)
-    if exported:
-        ch = channels(cfg.widths)
-        head = plain_refine(K, IN_CH, N_GROUP * cfg.refine) if cfg.refine else None
-        return Transporter(plain_unet(IN_CH, ch, cfg.dim), plain_unet(IN_CH, ch, cfg.dim), cfg.crop, K, head)
-    from vbm.policy.equivariant import equivariant_refine, equivariant_unet
-
-    key = equivariant_unet(IN_CH, cfg.widths, cfg.dim)
-    query = equivariant_unet(IN_CH, cfg.widths, cfg.dim)
-    head = equivariant_refine(K, IN_CH, cfg.refine) if cfg.refine else None
-    return Transporter(key, query, cfg.crop, K, head)
-
-
-def export_model(model: torch.nn.Module, cfg: Stage1Config) -> torch.nn.Module:
-    """Plain-torch inference copy (eval mode) of a training model."""
-    if cfg.arch == "unet":
-        out = build(cfg, exported=True)
-        out.load_state_dict(model.state_dict())
-        return out.eval()
-    from vbm.policy.equivariant import export_head, export_unet
-
-    head = export_head(model.refine) if cfg.refine else None
-    out = Transporter(export_unet(model.key), export_unet(model.query), cfg.crop, cfg.workspace.n_rot, head)
-    with torch.no_grad():
-        out.bias.copy_(model.bias)
-    return out.eval()
+    ch = channels(cfg.widths)
+    head = plain_refine(K, IN_CH, N_GROUP * cfg.refine) if cfg.refine else None
+    return Transporter(plain_unet(IN_CH, ch, cfg.dim), plain_unet(IN_CH, ch, cfg.dim), cfg.crop, K, head)
 
 
 # ------------------------------------------------------------------------------------- inputs
@@ -197,22 +176,6 @@ def forward_full(
 
 
 # --------------------------------------------------------------------------------- checkpoints
-
-
-def save_checkpoint(path: Path, cfg: Stage1Config, model: torch.nn.Module, extra: dict | None = None) -> None:
-    """Checkpoint with the config, the training state and the exported (plain torch) inference weights."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    exported = export_model(model, cfg).cpu()
-    data = {
-        "format": CKPT_FORMAT,
-        "config": cfg.model_dump(mode="json"),
-        "exported": exported.state_dict(),
-        **(extra or {}),
-    }
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(data, tmp)
-    tmp.replace(path)
 
 
 def read_checkpoint(path: Path) -> dict:
@@ -278,7 +241,7 @@ class Stage1Policy:
         except ValueError as exc:
             raise Stage1Error(f"{path}: bad model config: {exc}") from None
         check_compatible(cfg, path, arch, workspace)
-        model = build(cfg, exported=True)
+        model = build_exported(cfg)
         try:
             model.load_state_dict(data["exported"])
         except RuntimeError as exc:

@@ -9,7 +9,7 @@
   A* (networkx, octile heuristic) gives the same number for one goal at a time (the paper's way).
 
 The occupancy comes from an ortho map on the robot (:mod:`vbm.policy.hybrid`, :mod:`vbm.policy.nbs_map`)
-or from the simulator's true boxes (``vbm.sim.navigation``).
+or from the simulator's true boxes (``vbm.sim.world.navigation``).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.policy.robot import INSCRIBED_RADIUS
 
 

@@ -22,9 +22,9 @@ import time
 
 import numpy as np
 
+from vbm.common.geometry import world_to_body, wrap_angle
+from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.mapping.detail import object_cells
-from vbm.mapping.geometry import world_to_body, wrap_angle
-from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.policy.irm import IRMError, snap_irm
 from vbm.policy.navigation import NavGraph, costmap_from_occupancy
 from vbm.policy.planner import Plan, PlanInputs, PlanningError

@@ -1,6 +1,6 @@
 """The planner contract: :class:`PlanInputs` (ortho map + robot pose) -> a ranked :class:`Plan`.
 
-Planners are registered by name (:mod:`vbm.policy.registry`) and must be deterministic functions of their
+Planners are registered by name (:mod:`vbm.common.registry`) and must be deterministic functions of their
 inputs: ``vbm-replay`` re-runs them from a recording and compares every decision exactly.
 """
 

@@ -3,7 +3,7 @@
 The one home of the robot's description and of everything derived from it on the workspace grid: the
 footprint (collision with boxes, inside the workspace, its cells on the grid), the robot's own cells in an
 ortho map and its top view as the training maps draw it (:func:`stamp_self`), the grid of candidate poses.
-The simulator (``vbm.sim.robot``) builds its pybullet model on these numbers; the planner, the goal
+The simulator (``vbm.sim.world.robot``) builds its pybullet model on these numbers; the planner, the goal
 validation and the baselines use them without a simulator.
 
 Base frame: origin on the floor under the base centre, x forward, y left, z up; the base pose in the
@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from vbm.mapping.geometry import points_in_rect, rects_overlap, world_to_body
+from vbm.common.geometry import points_in_rect, rects_overlap, world_to_body
+from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.mapping.orthomap import OBSTACLE_HEIGHT
-from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.policy.boxes import fit_boxes
 
 FOOTPRINT_PARTS: tuple[tuple[float, float, float, float], ...] = (
@@ -267,7 +267,7 @@ def clear_poses_fitted(
     return ok
 
 
-ROBOT_TOP = Path(__file__).parent / "data" / "robot_top.npz"  # made by python -m vbm.sim.robot_template
+ROBOT_TOP = Path(__file__).parent / "data" / "robot_top.npz"  # made by python -m vbm.sim.world.robot_template
 
 
 @lru_cache(maxsize=1)

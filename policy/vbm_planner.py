@@ -13,7 +13,7 @@ import threading
 
 import numpy as np
 
-from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.policy.planner import Plan, PlanInputs
 
 LABELS = {

@@ -3,7 +3,7 @@ import pytest
 
 @pytest.fixture(scope="session")
 def world():
-    from vbm.sim.world import SimWorld
+    from vbm.sim.world.bullet import SimWorld
 
     w = SimWorld()
     yield w

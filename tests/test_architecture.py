@@ -1,7 +1,9 @@
 """The architecture's rule, checked on the source (AST, function-local imports included).
 
-* The real-world core (calib, mapping, policy, execution, logs) never imports the simulator.
-* Core packages import each other one way: mapping at the bottom; no package cycle; no module cycle.
+* The real-world core (common, mapping, calib, policy, logs, execution) never imports the simulator or the
+  training package; training never imports the simulator.
+* Packages import each other one way, by layer (:data:`LAYERS`): a package imports only packages of lower
+  layers; ``common`` imports no other package. No module cycle.
 * Every project import goes through the ``vbm`` namespace (a bare ``import mapping`` would load a second
   copy of the module, or another distribution's).
 """
@@ -12,8 +14,19 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-CORE = ("calib", "mapping", "policy", "execution", "logs")
-PACKAGES = (*CORE, "sim")
+# the layer of each package: a package may import packages of lower layers only (same layer: siblings)
+LAYERS = {
+    "common": 0,  # the bottom: workspace grid, geometry, config tree, registry, key layout, wire formats, CLI
+    "mapping": 1,  # RGB-D views -> voxel map -> OrthoMap
+    "calib": 2,  # the rig's extrinsics (builds on the camera path's views and fusion)
+    "policy": 2,  # inference: OrthoMap + robot pose -> base pose
+    "logs": 3,  # recordings and replay (re-maps, re-plans)
+    "execution": 4,  # the live loop, zenoh, cameras on the network
+    "train": 5,  # training on the core
+    "sim": 6,  # the test bench on the core (and the training it drives)
+}
+CORE = ("common", "mapping", "calib", "policy", "logs", "execution")
+PACKAGES = tuple(LAYERS)
 
 
 def _imports(path: Path):
@@ -37,8 +50,9 @@ def _module_graph():
     """{vbm.pkg.module: {(imported vbm module, line, local)}} over the project's packages."""
     graph = {}
     for pkg in PACKAGES:
-        for f in sorted((ROOT / pkg).glob("*.py")):
-            name = f"vbm.{pkg}" if f.stem == "__init__" else f"vbm.{pkg}.{f.stem}"
+        for f in sorted((ROOT / pkg).rglob("*.py")):
+            parts = f.relative_to(ROOT / pkg).with_suffix("").parts
+            name = ".".join(("vbm", pkg, *(parts[:-1] if parts[-1] == "__init__" else parts)))
             graph[name] = [(m, line, local, f) for m, line, local in _imports(f)]
     return graph
 
@@ -46,14 +60,24 @@ def _module_graph():
 GRAPH = _module_graph()
 
 
-def test_the_core_never_imports_the_simulator():
-    hits = [
+def _forbidden(graph, packages, targets, libs=()):
+    """Imports from ``packages`` of a package in ``targets`` (or of a library in ``libs``), as lines."""
+    return [
         f"{f.relative_to(ROOT)}:{line} imports {m}"
-        for mod, imps in GRAPH.items()
-        if mod.split(".")[1] in CORE
+        for mod, imps in graph.items()
+        if mod.split(".")[1] in packages
         for m, line, _, f in imps
-        if m == "vbm.sim" or m.startswith("vbm.sim.") or m.split(".")[0] == "sim" or "pybullet" in m
+        if m.split(".")[:2] in ([["vbm", t] for t in targets]) or m.split(".")[0] in (*targets, *libs)
     ]
+
+
+def test_the_core_never_imports_the_simulator_or_training():
+    hits = _forbidden(GRAPH, CORE, ("sim", "train"), ("pybullet", "e2cnn"))
+    assert hits == [], "\n".join(hits)
+
+
+def test_training_never_imports_the_simulator():
+    hits = _forbidden(GRAPH, ("train",), ("sim",), ("pybullet",))
     assert hits == [], "\n".join(hits)
 
 
@@ -61,7 +85,7 @@ def test_project_imports_use_the_vbm_namespace():
     files = [*(ROOT / p for p in PACKAGES), ROOT / "tests"]
     hits = []
     for d in files:
-        for f in sorted(d.glob("*.py")):
+        for f in sorted(d.rglob("*.py")):
             hits += [
                 f"{f.relative_to(ROOT)}:{line} imports {m}" for m, line, _ in _imports(f) if m.split(".")[0] in PACKAGES
             ]
@@ -90,17 +114,38 @@ def _cycle(edges: dict[str, set[str]]) -> list[str] | None:
     return None
 
 
-def test_core_packages_form_no_cycle_and_mapping_is_the_bottom():
-    edges: dict[str, set[str]] = {p: set() for p in PACKAGES}
-    for mod, imps in GRAPH.items():
+def _layer_violations(graph) -> list[str]:
+    """Imports of a package from one of the same or a higher layer, as lines."""
+    out = []
+    for mod, imps in graph.items():
         src = mod.split(".")[1]
-        for m, *_ in imps:
+        for m, line, _, f in imps:
             parts = m.split(".")
-            if parts[0] == "vbm" and len(parts) > 1 and parts[1] in PACKAGES and parts[1] != src:
-                edges[src].add(parts[1])
-    core = {p: edges[p] & set(CORE) for p in CORE}
-    assert _cycle(core) is None, f"package cycle: {' -> '.join(_cycle(core))}"
-    assert core["mapping"] == set(), f"mapping must be the bottom, imports {core['mapping']}"
+            if parts[0] == "vbm" and len(parts) > 1 and parts[1] in LAYERS and parts[1] != src:
+                if LAYERS[parts[1]] >= LAYERS[src]:
+                    out.append(f"{f.relative_to(ROOT)}:{line} ({src}, layer {LAYERS[src]}) imports {m}")
+    return out
+
+
+def test_packages_import_only_lower_layers():
+    hits = _layer_violations(GRAPH)
+    assert hits == [], "\n".join(hits)
+
+
+def test_the_layer_check_fails_on_a_violation():
+    """The checks above can fail: an upward import (mapping -> policy) and a core import of the simulator are
+    both reported."""
+    fake = ROOT / "mapping" / "fake.py"
+    graph = {"vbm.mapping.fake": [("vbm.policy.plan", 3, True, fake), ("vbm.sim.world.oracle", 4, False, fake)]}
+    assert len(_layer_violations(graph)) == 2
+    assert len(_forbidden(graph, CORE, ("sim", "train"))) == 1
+
+
+def test_the_package_order():
+    """Every package is in a layer, and the layers are what the README's Architecture section draws."""
+    assert set(PACKAGES) == {p.name for p in ROOT.iterdir() if (p / "__init__.py").exists() and p.name != "tests"}
+    text = (ROOT / "README.md").read_text()
+    assert "common  <──  mapping  <──  calib, policy  <──  logs  <──  execution" in text
 
 
 def test_no_module_cycle_even_through_function_local_imports():
@@ -117,7 +162,7 @@ def test_function_local_project_imports_only_defer_heavy_dependencies(pkg):
     """Outside the command modules (``cli.py``, ``*_cli.py``: they import late so that ``--help`` is fast),
     function-local project imports are for modules that pull torch, e2cnn or rosbags. A budget per package
     that may only shrink."""
-    budget = {"calib": 0, "mapping": 0, "policy": 10, "execution": 1, "logs": 0}
+    budget = {"common": 0, "calib": 0, "mapping": 0, "policy": 10, "execution": 1, "logs": 0}
     local = [
         f"{f.relative_to(ROOT)}:{line} {m}"
         for mod, imps in GRAPH.items()
@@ -136,15 +181,15 @@ def test_inference_and_the_live_loop_load_no_training_or_simulator_code():
 
     code = (
         "import sys, numpy as np\n"
-        "import vbm.execution.run_cli, vbm.execution.loop, vbm.logs.replay, vbm.policy.registry, vbm.calib.cli\n"
+        "import vbm.execution.run_cli, vbm.execution.loop, vbm.logs.replay, vbm.common.registry, vbm.calib.cli\n"
         "from vbm.mapping.orthomap import OrthoMap\n"
         "from vbm.policy.plan import Policy\n"
         "m = np.load('tests/data/ortho_seed0.npz')\n"
         "om = OrthoMap(m['rgb'], m['height'], m['known'])\n"
         "for sel in ('gnn', 'hybrid'):\n"
         "    assert Policy(selector=sel).plan(om, tuple(m['robot_pose'])).pose is not None\n"
-        "bad = [n for n in sys.modules if n.startswith('vbm.sim') or n in ('pybullet', 'e2cnn') or n in\n"
-        "       ('vbm.policy.train', 'vbm.policy.stage2_train', 'vbm.policy.data', 'vbm.policy.equivariant')]\n"
+        "bad = [n for n in sys.modules if n.split('.')[:2] in (['vbm', 'sim'], ['vbm', 'train'])\n"
+        "       or n.split('.')[0] in ('pybullet', 'e2cnn')]\n"
         "assert not bad, bad\n"
     )
     res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)

@@ -4,10 +4,10 @@ import numpy as np
 from typer.testing import CliRunner
 
 from vbm.policy.robot import footprint_collides
-from vbm.sim.baselines import fbp_poses
-from vbm.sim.config import SceneConfig
-from vbm.sim.evaluate import evaluate_baselines
-from vbm.sim.scene import sample_scene
+from vbm.sim.studies.evaluate import evaluate_baselines
+from vbm.sim.world.baselines import fbp_poses
+from vbm.sim.world.config import SceneConfig
+from vbm.sim.world.scene import sample_scene
 
 
 def test_fbp_poses_face_the_table():
@@ -32,7 +32,7 @@ def test_baselines_order_and_success():
 
 
 def test_cli_baselines_end_to_end(tmp_path):
-    from vbm.sim.cli import eval_app
+    from vbm.sim.studies.tables import eval_app
 
     out, png = tmp_path / "b.json", tmp_path / "b.png"
     res = CliRunner().invoke(

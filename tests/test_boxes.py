@@ -4,8 +4,8 @@ reach check, and cost-ranked candidates."""
 import numpy as np
 import pytest
 
-from vbm.mapping.geometry import points_in_rect
-from vbm.mapping.workspace import DEFAULT_WORKSPACE
+from vbm.common.geometry import points_in_rect
+from vbm.common.workspace import DEFAULT_WORKSPACE
 from vbm.policy.boxes import fit_boxes
 from vbm.policy.robot import clear_poses, clear_poses_fitted, footprint_collides, pose_grid
 

@@ -5,7 +5,7 @@ import pytest
 
 from vbm.calib.charuco import BoardSpec, CharucoError, charuco_init, locate_camera, render_board_view
 from vbm.calib.icp import pose_error
-from vbm.sim.rig import RigConfig, rig_poses
+from vbm.sim.rig.render import RigConfig, rig_poses
 
 
 def test_board_pose_from_rendered_views():

@@ -7,9 +7,9 @@ import pytest
 
 from vbm.calib.calibfile import CalibError, CameraCalib, load_calib, save_calib
 from vbm.calib.icp import ICPParams, pose_error, refine_extrinsics
-from vbm.mapping.camera import Intrinsics
-from vbm.sim.rig import RigConfig
-from vbm.sim.rig_mapper import simulate_views
+from vbm.common.camera import Intrinsics
+from vbm.sim.rig.mapper import simulate_views
+from vbm.sim.rig.render import RigConfig
 
 
 @pytest.fixture(scope="module")
@@ -158,8 +158,8 @@ def test_calibrate_from_a_recording(tmp_path, small_sim):
 
 def test_recorded_views_come_from_one_episode(tmp_path, small_sim):
     """Frames of different episodes (other rooms, the robot elsewhere) are never averaged together."""
-    from vbm.calib.mcapsource import views_from_recording
     from vbm.logs.recorder import McapRecorder
+    from vbm.logs.views import views_from_recording
 
     cam = small_sim.rig.cameras[0]
     path = tmp_path / "two.mcap"

@@ -8,13 +8,13 @@ from typer.testing import CliRunner
 
 from vbm.calib.calibfile import CameraCalib, save_calib
 from vbm.calib.cli import app
-from vbm.calib.mcapsource import frames_disagree, views_from_recording
 from vbm.calib.posegraph import CalibrationError
 from vbm.calib.refine import check_moves
 from vbm.logs.recorder import McapRecorder
-from vbm.sim.config import SceneConfig
-from vbm.sim.rig import RigConfig, SimRig
-from vbm.sim.scene import sample_scene
+from vbm.logs.views import frames_disagree, views_from_recording
+from vbm.sim.rig.render import RigConfig, SimRig
+from vbm.sim.world.config import SceneConfig
+from vbm.sim.world.scene import sample_scene
 
 RIG = RigConfig(width=320, height=240)
 

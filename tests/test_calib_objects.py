@@ -9,8 +9,8 @@ from typer.testing import CliRunner
 from vbm.calib.cli import app
 from vbm.calib.objects import CalibBox, CalibObjectError, load_objects, model_points, save_objects
 from vbm.calib.refine import refine
-from vbm.sim.rig import RigConfig
-from vbm.sim.rig_mapper import SIM_CALIB_OBJECTS, simulate_views
+from vbm.sim.rig.mapper import SIM_CALIB_OBJECTS, simulate_views
+from vbm.sim.rig.render import RigConfig
 
 
 def test_objects_file_round_trip_and_one_line_errors(tmp_path):
@@ -99,8 +99,8 @@ def test_cli_calib_objects_errors(tmp_path):
 
 
 def test_bench_calib_runs_end_to_end(tmp_path):
-    """``python -m vbm.sim.bench_calib``: one seed, few frames, with the calibration boxes."""
-    from vbm.sim.bench_calib import app as bench
+    """``python -m vbm.sim.bench.calib``: one seed, few frames, with the calibration boxes."""
+    from vbm.sim.bench.calib import app as bench
 
     js = tmp_path / "bench.json"
     r = CliRunner().invoke(

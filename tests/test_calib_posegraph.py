@@ -13,8 +13,8 @@ from vbm.calib.icp import ICPParams, pose_error, refine_extrinsics
 from vbm.calib.posegraph import CalibrationError, PoseGraphParams, axis_errors, refine_posegraph
 from vbm.mapping.average import AveragedView
 from vbm.mapping.fusion import pixel_rays
-from vbm.sim.rig import RigConfig
-from vbm.sim.rig_mapper import simulate_views
+from vbm.sim.rig.mapper import simulate_views
+from vbm.sim.rig.render import RigConfig
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +60,7 @@ def test_posegraph_beats_one_camera_at_a_time_icp_on_the_same_views(small_sim, s
 
 def test_the_stated_bounds_hold_the_true_error(small_sim, graph_result):
     # per camera and axis, |error| / sigma: 2-sigma coverage 0.90 and largest 2.8 on these views (quarter
-    # size, 8 frames: harder than the full-size rig the factors were fitted on, python -m vbm.sim.bench_calib)
+    # size, 8 frames: harder than the full-size rig the factors were fitted on, python -m vbm.sim.bench.calib)
     z = []
     for c, r in graph_result.cameras.items():
         e = axis_errors(r.T, small_sim.rig.true_poses[c])
@@ -111,7 +111,7 @@ def _render(rig, boxes=(), noise=0.002, seed=0):
 def test_a_floor_only_room_leaves_x_y_and_yaw_unconstrained_and_says_so(small_sim, start):
     rig = small_sim.rig
     # independent Gaussian depth noise here: the simulator's correlation factor (fitted on its systematic
-    # errors, see vbm.sim.bench_calib) would hide the contrast this test is about
+    # errors, see vbm.sim.bench.calib) would hide the contrast this test is about
     p = PoseGraphParams(init_rounds=2, info_corr=20.0)
     floor = refine_posegraph(_render(rig), start, params=p)
     boxes = refine_posegraph(_render(rig, BOXES), start, params=p)
@@ -170,8 +170,8 @@ def test_vbm_calibrate_refuses_a_single_camera(small_sim, tmp_path):
     from typer.testing import CliRunner
 
     from vbm.calib.cli import app
-    from vbm.policy import registry
-    from vbm.sim.rig_mapper import SimViews
+    from vbm.common import registry
+    from vbm.sim.rig.mapper import SimViews
 
     one = SimViews(small_sim.scene, small_sim.rig, small_sim.views[:1], None, dict(small_sim.time_s))
     registry.register("calib_source", "one-camera", lambda seed, frames, **options: one)
@@ -208,7 +208,7 @@ def test_vbm_calibrate_posegraph_end_to_end(tmp_path, small_sim):
     from typer.testing import CliRunner
 
     from vbm.calib.cli import app
-    from vbm.policy import registry
+    from vbm.common import registry
 
     registry.register("calib_source", "sim-small", lambda seed, frames, **options: small_sim)
     try:

@@ -5,12 +5,12 @@ import math
 import numpy as np
 import pytest
 
-from vbm.mapping.camera import CameraError, CameraSource, Intrinsics, RGBDFrame, check_frame
+from vbm.common.camera import CameraError, CameraSource, Intrinsics, RGBDFrame, check_frame
+from vbm.common.workspace import DEFAULT_WORKSPACE as WS
 from vbm.mapping.fusion import backproject
-from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
-from vbm.sim.config import SceneConfig
-from vbm.sim.rig import RigConfig, SimRig, look_at
-from vbm.sim.scene import sample_scene
+from vbm.sim.rig.render import RigConfig, SimRig, look_at
+from vbm.sim.world.config import SceneConfig
+from vbm.sim.world.scene import sample_scene
 
 SMALL = RigConfig(width=160, height=120)
 
@@ -53,7 +53,7 @@ def test_sim_camera_fits_the_contract(rig):
 
 
 def test_rendered_depth_matches_the_analytic_scene(world, rig):
-    from vbm.sim.ortho import render_ortho
+    from vbm.sim.world.ortho import render_ortho
 
     truth = render_ortho(world)
     sc = world.scene

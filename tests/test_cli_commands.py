@@ -8,7 +8,7 @@ from typer.testing import CliRunner
 
 
 def test_vbm_eval_oracle(tmp_path):
-    from vbm.sim.eval_cli import app
+    from vbm.sim.studies.cli import app
 
     out = tmp_path / "o.json"
     res = CliRunner().invoke(
@@ -22,7 +22,7 @@ def test_vbm_eval_oracle(tmp_path):
 
 def test_vbm_irm_coarse(tmp_path):
     from vbm.policy.irm import IRM, erode
-    from vbm.sim.cli import irm_app
+    from vbm.sim.studies.tables import irm_app
 
     out = tmp_path / "irm.npz"
     args = ["--res", "0.1", "--out", str(out), "--quiet"]
@@ -38,9 +38,9 @@ def test_vbm_irm_coarse(tmp_path):
 
 
 def test_vbm_eval_stage2_curve(tmp_path):
-    from vbm.sim.config import SceneConfig
-    from vbm.sim.datagen import generate
-    from vbm.sim.eval_cli import app
+    from vbm.sim.datagen.scenes import generate
+    from vbm.sim.studies.cli import app
+    from vbm.sim.world.config import SceneConfig
 
     data = tmp_path / "d"
     generate(data, scenes=3, seed=40, cfg=SceneConfig(), workers=1, shard_size=3, progress=False)
@@ -80,7 +80,7 @@ def test_vbm_eval_stage2_curve(tmp_path):
 
 
 def test_vbm_eval_mapping(tmp_path):
-    from vbm.sim.eval_cli import app
+    from vbm.sim.studies.cli import app
 
     out = tmp_path / "m.json"
     res = CliRunner().invoke(
@@ -94,7 +94,7 @@ def test_vbm_eval_mapping(tmp_path):
 def test_vbm_eval_mapping_scores_stage1_on_both_maps_as_the_planner_sees_them(tmp_path):
     """``--stage1 shipped``: stage 1 on the analytic and the camera-path map of the same room, both with the
     robot drawn in as the planner draws it (without it the camera map's IoU collapses: BENCHMARKS.md)."""
-    from vbm.sim.eval_cli import app
+    from vbm.sim.studies.cli import app
 
     out = tmp_path / "m.json"
     args = ["mapping", "--seed", "500101", "--frames", "3", "--extrinsics", "truth", "--stage1", "shipped"]
@@ -130,7 +130,7 @@ def test_usage_errors_are_one_line(module, args, says):
 
 
 def test_bad_outputs_and_values_are_refused_before_any_work(tmp_path):
-    from vbm.sim.cli import datagen_app, irm_app
+    from vbm.sim.studies.tables import datagen_app, irm_app
 
     afile = tmp_path / "a-file"
     afile.write_text("")
@@ -140,7 +140,7 @@ def test_bad_outputs_and_values_are_refused_before_any_work(tmp_path):
     assert res.exit_code == 2 and "--table-height" in res.output
     res = CliRunner().invoke(irm_app, ["--out", str(afile / "x.npz"), "--table-height", "0.5"])
     assert res.exit_code == 2 and "cannot write --out" in res.output
-    from vbm.sim.train_cli import app as train_app
+    from vbm.sim.datagen.train_cli import app as train_app
 
     for cmd in ("stage1", "stage2"):  # refused before any data is read or any budget spent
         res = CliRunner().invoke(train_app, [cmd, "--data", str(tmp_path / "none"), "--out", str(afile / "m.pt")])

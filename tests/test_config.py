@@ -1,8 +1,8 @@
 import pytest
 from typer.testing import CliRunner
 
-from vbm.mapping.config import ConfigError, load_config
-from vbm.sim.config import SceneConfig
+from vbm.common.config import ConfigError, load_config
+from vbm.sim.world.config import SceneConfig
 
 
 @pytest.mark.parametrize(
@@ -29,7 +29,7 @@ def test_unknown_field():
 
 
 def test_cli_bad_config_is_one_line(tmp_path):
-    from vbm.sim.cli import eval_app
+    from vbm.sim.studies.tables import eval_app
 
     bad = tmp_path / "bad.yaml"
     bad.write_text("table_length: -2\n")

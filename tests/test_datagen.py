@@ -3,12 +3,12 @@ import json
 import numpy as np
 from typer.testing import CliRunner
 
-from vbm.sim.config import SceneConfig
-from vbm.sim.datagen import load_dataset, make_sample, read_shard
+from vbm.sim.datagen.scenes import load_dataset, make_sample, read_shard
+from vbm.sim.world.config import SceneConfig
 
 
 def test_datagen_cli_resumable(tmp_path, world):
-    from vbm.sim.cli import datagen_app
+    from vbm.sim.studies.tables import datagen_app
 
     out = tmp_path / "d"
     args = [

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
+from vbm.common.geometry import points_in_rect
+from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.mapping.detail import DETAIL_PIXEL, detail_from_points, detail_window, object_cells
-from vbm.mapping.geometry import points_in_rect
 from vbm.mapping.orthomap import OrthoMap, OrthoMapError
-from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.policy.nbs_map import REACH_ROBUST_DETAIL_M, REACH_ROBUST_M, find_cube, reach_check
 
 GREEN = (40, 200, 40)
@@ -112,9 +112,9 @@ def test_reach_is_made_robust_by_where_the_cube_was_found():
 
 
 def test_simulated_maps_carry_a_detail_that_locates_the_cube(world):
-    from vbm.sim.config import SceneConfig
-    from vbm.sim.ortho import render_ortho
-    from vbm.sim.scene import sample_scene
+    from vbm.sim.world.config import SceneConfig
+    from vbm.sim.world.ortho import render_ortho
+    from vbm.sim.world.scene import sample_scene
 
     cfg = SceneConfig()
     errs = []

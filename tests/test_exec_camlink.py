@@ -7,16 +7,16 @@ import time
 import numpy as np
 import pytest
 
-from vbm.execution.camlink import CameraServer, parse_n, request_views
-from vbm.execution.testing import session_pair, wait_until
-from vbm.mapping.camera import Intrinsics, RGBDFrame
-from vbm.mapping.rosmsg import (
+from vbm.common.camera import Intrinsics, RGBDFrame
+from vbm.common.rosmsg import (
     WireError,
     decode_camera_info,
     decode_image,
     encode_camera_info,
     encode_image,
 )
+from vbm.execution.cameras.link import CameraServer, parse_n, request_views
+from vbm.execution.testing import session_pair, wait_until
 
 INTR = Intrinsics(64, 48, 60.0, 61.0, 31.5, 23.5)
 
@@ -214,9 +214,9 @@ def test_live_loop_on_simulated_cameras_over_zenoh_and_replay_remaps(tmp_path):
     from vbm.execution.run_cli import app
     from vbm.execution.zconfig import loopback_settings, open_session
     from vbm.logs.replay import replay
-    from vbm.sim.cameras import serve_rig
-    from vbm.sim.rig import RigConfig, rig_poses
-    from vbm.sim.robot_server import SimRobotServer
+    from vbm.sim.rig.cameras import serve_rig
+    from vbm.sim.rig.render import RigConfig, rig_poses
+    from vbm.sim.robot.server import SimRobotServer
 
     rig = RigConfig(width=320, height=240)
     calib = tmp_path / "calib.yaml"
@@ -264,7 +264,7 @@ def test_cameras_offline_give_no_map_decisions_and_the_loop_goes_on(tmp_path):
     from vbm.calib.calibfile import CameraCalib, save_calib
     from vbm.execution.run_cli import app
     from vbm.execution.zconfig import loopback_settings, open_session
-    from vbm.sim.robot_server import SimRobotServer
+    from vbm.sim.robot.server import SimRobotServer
 
     calib = tmp_path / "calib.yaml"
     save_calib(calib, {"ghost0": CameraCalib(INTR, np.eye(4)), "ghost1": CameraCalib(INTR, np.eye(4))})
@@ -323,10 +323,10 @@ def test_a_camera_that_offers_only_ros2_topics_is_averaged_on_the_planner_side()
 
 
 def test_capture_benchmark_command_runs_and_writes_json(tmp_path):
-    """python -m vbm.sim.bench_cameras on a tiny setting: the table and the JSON with both modes."""
+    """python -m vbm.sim.bench.cameras on a tiny setting: the table and the JSON with both modes."""
     from typer.testing import CliRunner
 
-    from vbm.sim.bench_cameras import app
+    from vbm.sim.bench.cameras import app
 
     out = tmp_path / "b.json"
     res = CliRunner().invoke(app, ["--cameras", "2", "--frames", "3", "--repeats", "1", "--json", str(out)])

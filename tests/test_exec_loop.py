@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from vbm.common import registry
+from vbm.common.workspace import DEFAULT_WORKSPACE as WS
 from vbm.execution.loop import LiveLoop, LoopError
 from vbm.execution.settings import RunSettings
 from vbm.execution.testing import session_pair, wait_until
@@ -16,17 +18,15 @@ from vbm.execution.zconfig import loopback_settings, open_session
 from vbm.logs.recorder import McapRecorder
 from vbm.logs.replay import read_recording
 from vbm.mapping.source import MapSource
-from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
-from vbm.policy import registry
 from vbm.policy.planner import PlanInputs, Planner
-from vbm.sim.baselines import nbs
-from vbm.sim.config import SceneConfig
-from vbm.sim.episodes import SimEpisodes
-from vbm.sim.ortho import render_ortho
-from vbm.sim.planners import NbsTruthPlanner
-from vbm.sim.robot_server import SimRobotServer
-from vbm.sim.scene import sample_scene
-from vbm.sim.sources import SimOrthoSource
+from vbm.sim.rig.sources import SimOrthoSource
+from vbm.sim.robot.server import SimRobotServer
+from vbm.sim.world.baselines import nbs
+from vbm.sim.world.config import SceneConfig
+from vbm.sim.world.episodes import SimEpisodes
+from vbm.sim.world.ortho import render_ortho
+from vbm.sim.world.planners import NbsTruthPlanner
+from vbm.sim.world.scene import sample_scene
 
 
 def _said(robot: SimRobotServer, state: str) -> bool:
@@ -74,7 +74,7 @@ def test_vbm_run_end_to_end(tmp_path):
 
 def _score_live(tmp_path, run):
     """``vbm-eval live``: the run's first goals scored against each room's truth, as Table I scores them."""
-    from vbm.sim.eval_cli import app as eval_app
+    from vbm.sim.studies.cli import app as eval_app
 
     score = tmp_path / "s.json"
     res = CliRunner().invoke(eval_app, ["live", str(run), "--json", str(score), "--quiet"])

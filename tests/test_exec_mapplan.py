@@ -5,17 +5,17 @@ import math
 import numpy as np
 import pytest
 
+from vbm.common import registry
+from vbm.common.workspace import DEFAULT_WORKSPACE as WS
 from vbm.mapping.orthomap import OrthoMap
-from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
-from vbm.policy import registry
 from vbm.policy.nbs_map import MapPlanError, NbsMapPlanner, find_cube
 from vbm.policy.planner import PlanInputs
-from vbm.sim.config import SceneConfig
-from vbm.sim.episodes import SimEpisodes
-from vbm.sim.oracle import a_valid
-from vbm.sim.ortho import render_ortho
-from vbm.sim.robot_server import check_on_scene
-from vbm.sim.scene import sample_scene
+from vbm.sim.robot.server import check_on_scene
+from vbm.sim.world.config import SceneConfig
+from vbm.sim.world.episodes import SimEpisodes
+from vbm.sim.world.oracle import a_valid
+from vbm.sim.world.ortho import render_ortho
+from vbm.sim.world.scene import sample_scene
 
 
 def test_map_planner_choices_are_valid_in_the_simulator(world):
@@ -48,8 +48,8 @@ def test_loop_with_map_planner_records_and_replays(tmp_path):
     from vbm.execution.transport import PlannerLink
     from vbm.logs.recorder import McapRecorder
     from vbm.logs.replay import replay
-    from vbm.sim.robot_server import SimRobotServer
-    from vbm.sim.sources import SimOrthoSource
+    from vbm.sim.rig.sources import SimOrthoSource
+    from vbm.sim.robot.server import SimRobotServer
 
     path = tmp_path / "map.mcap"
     with session_pair() as (s, ps, rs):

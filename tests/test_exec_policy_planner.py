@@ -7,13 +7,13 @@ pytest.importorskip("torch")
 
 
 def test_policy_adapter_ranks_the_policy_choice_first(world):
-    from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
+    from vbm.common.workspace import DEFAULT_WORKSPACE as WS
     from vbm.policy.planner import PlanInputs
     from vbm.policy.vbm_planner import PolicyPlanner
-    from vbm.sim.config import SceneConfig
-    from vbm.sim.ortho import render_ortho
-    from vbm.sim.plan_eval import OracleStage1
-    from vbm.sim.scene import sample_scene
+    from vbm.sim.studies.plan_eval import OracleStage1
+    from vbm.sim.world.config import SceneConfig
+    from vbm.sim.world.ortho import render_ortho
+    from vbm.sim.world.scene import sample_scene
 
     stage1 = OracleStage1()
     planner = PolicyPlanner(WS, "hybrid", stage1=stage1)

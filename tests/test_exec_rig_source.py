@@ -1,14 +1,14 @@
 import numpy as np
 
-from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
-from vbm.policy import registry
-from vbm.sim.config import SceneConfig
-from vbm.sim.scene import sample_scene
+from vbm.common import registry
+from vbm.common.workspace import DEFAULT_WORKSPACE as WS
+from vbm.sim.world.config import SceneConfig
+from vbm.sim.world.scene import sample_scene
 
 
 def test_sim_rig_source_maps_the_room_from_cameras():
-    from vbm.sim.rig import RigConfig
-    from vbm.sim.sources import SimRigSource
+    from vbm.sim.rig.render import RigConfig
+    from vbm.sim.rig.sources import SimRigSource
 
     assert "sim-rig" in registry.names("map_source")
     src = SimRigSource(WS, n_frames=3, extrinsics="truth", rig_cfg=RigConfig(width=160, height=120), robot_stamp=True)

@@ -13,10 +13,10 @@ from vbm.execution.messages import ACCEPTED, FAILED, GRASPING, NAVIGATING, REJEC
 from vbm.execution.testing import session_pair, wait_until
 from vbm.execution.transport import PlannerLink
 from vbm.execution.zconfig import loopback_settings, open_session
-from vbm.sim.baselines import nbs
-from vbm.sim.config import SceneConfig
-from vbm.sim.robot_server import SimRobotServer, reset_sim_robot
-from vbm.sim.scene import sample_scene
+from vbm.sim.robot.server import SimRobotServer, reset_sim_robot
+from vbm.sim.world.baselines import nbs
+from vbm.sim.world.config import SceneConfig
+from vbm.sim.world.scene import sample_scene
 
 SEED = 3
 
@@ -89,9 +89,9 @@ def test_malformed_goals_are_rejected(live):
 def test_unreachable_grasp_fails_after_driving(live):
     scene, pl, _, _ = live
     # a free, reachable pose far from the cube: accepted, driven to, then the IK fails
-    from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
-    from vbm.sim.navigation import cost_to_all
-    from vbm.sim.robot_server import check_on_scene
+    from vbm.common.workspace import DEFAULT_WORKSPACE as WS
+    from vbm.sim.robot.server import check_on_scene
+    from vbm.sim.world.navigation import cost_to_all
 
     dist = cost_to_all(scene)
     pose = next(
@@ -127,7 +127,7 @@ def test_robot_process_killed_mid_goal_planner_times_out():
             [
                 sys.executable,
                 "-m",
-                "vbm.sim.robot_cli",
+                "vbm.sim.robot.cli",
                 "--sim",
                 "--endpoint",
                 s.endpoint,
@@ -160,7 +160,7 @@ def test_robot_process_killed_mid_goal_planner_times_out():
 def test_robot_cli_errors_are_one_line(tmp_path):
     from typer.testing import CliRunner
 
-    from vbm.sim.robot_cli import app
+    from vbm.sim.robot.cli import app
 
     res = CliRunner().invoke(app, [])
     assert res.exit_code == 2 and "only --sim" in res.output
@@ -193,7 +193,7 @@ def test_robot_cli_serves_cameras_and_writes_their_truth_and_mocap_files(tmp_pat
 
     from vbm.calib.calibfile import load_calib
     from vbm.execution.zconfig import free_port
-    from vbm.sim.robot_cli import app
+    from vbm.sim.robot.cli import app
 
     truth, mocap = tmp_path / "truth.yaml", tmp_path / "mocap.yaml"
     args = ["--sim", "--cameras", "2", "--calib-out", str(truth), "--mocap-out", str(mocap), "--perturb", "0.05,3"]

@@ -7,12 +7,12 @@ import time
 
 import pytest
 
-from vbm.execution.keys import KeyError_, Keys
+from vbm.common.keys import KeyError_, Keys
+from vbm.common.rosmsg import decode_pose_stamped, encode_pose_stamped
 from vbm.execution.messages import ACCEPTED, FAILED, SUCCEEDED, Goal, MessageError, RobotPose, Status
 from vbm.execution.testing import session_pair, wait_until
 from vbm.execution.transport import PlannerLink, RobotLink, request_plan
 from vbm.execution.zconfig import SessionError, ZenohSettings, loopback_settings, open_session
-from vbm.mapping.rosmsg import decode_pose_stamped, encode_pose_stamped
 
 
 # ------------------------------------------------------------------------------------------ pure

@@ -3,7 +3,7 @@
 
 import pytest
 
-from vbm.sim.faults import FAST, bad_cli_inputs, run_case
+from vbm.sim.studies.faults import FAST, bad_cli_inputs, run_case
 
 
 @pytest.mark.parametrize("name", FAST)
@@ -16,8 +16,13 @@ def test_the_bad_command_lines_are_over_a_hundred_and_cover_every_command():
     cases = bad_cli_inputs()
     assert len(cases) >= 100
     modules = {m for m, _ in cases}
-    assert {"vbm.execution.run_cli", "vbm.logs.replay_cli", "vbm.calib.cli", "vbm.execution.camera_cli"} <= modules
-    assert {"vbm.sim.robot_cli", "vbm.execution.certs_cli", "vbm.sim.eval_cli", "vbm.sim.train_cli"} <= modules
+    assert {"vbm.execution.run_cli", "vbm.logs.replay_cli", "vbm.calib.cli", "vbm.execution.cameras.cli"} <= modules
+    assert {
+        "vbm.sim.robot.cli",
+        "vbm.execution.certs_cli",
+        "vbm.sim.studies.cli",
+        "vbm.sim.datagen.train_cli",
+    } <= modules
 
 
 def test_faults_command_runs_one_case_and_writes_json(tmp_path):
@@ -25,7 +30,7 @@ def test_faults_command_runs_one_case_and_writes_json(tmp_path):
 
     from typer.testing import CliRunner
 
-    from vbm.sim.eval_cli import app
+    from vbm.sim.studies.cli import app
 
     out = tmp_path / "f.json"
     res = CliRunner().invoke(app, ["faults", "--fast", "--only", "camera_dies", "--json", str(out)])

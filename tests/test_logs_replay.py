@@ -92,10 +92,10 @@ def test_a_different_decision_is_caught(tmp_path, world):
     """Record a plan that the planner would not make: replay must report it and --check must fail."""
     from vbm.logs.recorder import McapRecorder
     from vbm.policy.planner import PlanInputs
-    from vbm.sim.config import SceneConfig
-    from vbm.sim.ortho import render_ortho
-    from vbm.sim.planners import NbsTruthPlanner
-    from vbm.sim.scene import sample_scene
+    from vbm.sim.world.config import SceneConfig
+    from vbm.sim.world.ortho import render_ortho
+    from vbm.sim.world.planners import NbsTruthPlanner
+    from vbm.sim.world.scene import sample_scene
 
     sc = sample_scene(SceneConfig(), 7)
     world.load(sc)
@@ -153,17 +153,17 @@ def test_replay_remakes_the_map_from_recorded_camera_frames(tmp_path, monkeypatc
 
     from scipy.spatial.transform import Rotation
 
+    from vbm.common import registry
     from vbm.execution.loop import LiveLoop
     from vbm.execution.testing import session_pair
     from vbm.execution.transport import PlannerLink
     from vbm.logs.recorder import McapRecorder
     from vbm.mapping.orthomap import OrthoMap
     from vbm.mapping.source import MapFrame
-    from vbm.policy import registry
     from vbm.policy.nbs_map import NbsMapPlanner
-    from vbm.sim.episodes import SimEpisodes
-    from vbm.sim.robot_server import SimRobotServer
-    from vbm.sim.sources import SimOrthoSource
+    from vbm.sim.rig.sources import SimOrthoSource
+    from vbm.sim.robot.server import SimRobotServer
+    from vbm.sim.world.episodes import SimEpisodes
 
     T = np.eye(4)
     T[:3, :3] = Rotation.from_euler("xyz", [2.1, 0.3, -0.7]).as_matrix()
@@ -292,7 +292,7 @@ def test_check_fails_when_a_started_episode_has_no_decision(recording, tmp_path)
 
 def test_a_malformed_message_or_broken_config_is_skipped_and_the_rest_is_read(recording, tmp_path):
     bad = tmp_path / "bad.mcap"
-    from vbm.sim.faults import rewrite_messages
+    from vbm.sim.studies.faults import rewrite_messages
 
     rewrite_messages(
         recording,

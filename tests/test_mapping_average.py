@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
+from vbm.common.camera import CameraError, Intrinsics, RGBDFrame
 from vbm.mapping.average import AverageParams, ViewAverager, average_source, clip_mean, clip_mean_numpy
-from vbm.mapping.camera import CameraError, Intrinsics, RGBDFrame
-from vbm.sim.config import SceneConfig
-from vbm.sim.rig import RigConfig, SimRig
-from vbm.sim.scene import sample_scene
+from vbm.sim.rig.render import RigConfig, SimRig
+from vbm.sim.world.config import SceneConfig
+from vbm.sim.world.scene import sample_scene
 
 
 def _stack(n=30, p=4000, seed=0):

@@ -5,13 +5,13 @@ import logging
 import numpy as np
 import pytest
 
+from vbm.common.camera import Intrinsics
 from vbm.mapping.average import AveragedView
-from vbm.mapping.camera import Intrinsics
 from vbm.mapping.evaluate import compare_maps
 from vbm.mapping.fusion import FusionParams
 from vbm.mapping.pipeline import MappingError, build_map, usable_views
-from vbm.sim.rig import RigConfig
-from vbm.sim.rig_mapper import robot_mask, simulate_views
+from vbm.sim.rig.mapper import robot_mask, simulate_views
+from vbm.sim.rig.render import RigConfig
 
 SMALL = RigConfig(width=320, height=240)
 
@@ -86,9 +86,9 @@ def test_intrinsics_mismatch_in_backprojection():
 
 
 def test_sim_rig_mapper_for_the_live_loop():
-    from vbm.sim.config import SceneConfig
-    from vbm.sim.rig_mapper import SimRigMapper
-    from vbm.sim.scene import sample_scene
+    from vbm.sim.rig.mapper import SimRigMapper
+    from vbm.sim.world.config import SceneConfig
+    from vbm.sim.world.scene import sample_scene
 
     m = SimRigMapper(n_frames=4, extrinsics="truth", rig_cfg=RigConfig(width=160, height=120))
     try:
@@ -108,8 +108,8 @@ def test_sim_rig_mapper_for_the_live_loop():
 
 
 def test_robot_stamp_draws_the_model_at_its_pose(small_sim, world):
-    from vbm.sim.ortho import render_ortho
-    from vbm.sim.rig_mapper import stamp_robot
+    from vbm.sim.rig.mapper import stamp_robot
+    from vbm.sim.world.ortho import render_ortho
 
     sim = small_sim
     world.load(sim.scene)
@@ -147,8 +147,8 @@ def test_box_edges_do_not_grow_past_the_truth(world):
     """Full-resolution views, true extrinsics: the map's raised cells beyond the true boxes (TSDF voxels just past
     an edge that the free-space check must drop) stay few, and none of them far out."""
     from vbm.policy.robot import self_mask
-    from vbm.sim.config import SceneConfig
-    from vbm.sim.scene import sample_scene
+    from vbm.sim.world.config import SceneConfig
+    from vbm.sim.world.scene import sample_scene
 
     seed = 500106
     sim = simulate_views(seed, n_frames=10, world=world)

@@ -26,7 +26,7 @@ def test_robot_cameras_calibration_loop_and_replay_as_separate_processes(tmp_pat
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     mocap, truth, calib = tmp_path / "m.yaml", tmp_path / "truth.yaml", tmp_path / "c.yaml"
     robot = subprocess.Popen(
-        [sys.executable, "-m", "vbm.sim.robot_cli", "--sim", "--cameras", "8", "--seed", "3", "--endpoint", endpoint,
+        [sys.executable, "-m", "vbm.sim.robot.cli", "--sim", "--cameras", "8", "--seed", "3", "--endpoint", endpoint,
          "--mocap-out", str(mocap), "--calib-out", str(truth), "--preview-hz", "0", "--duration", "400"],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip

@@ -3,11 +3,11 @@ import math
 import numpy as np
 import pytest
 
-from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
+from vbm.common.workspace import DEFAULT_WORKSPACE as WS
 from vbm.policy.navigation import NavGraph, costmap_from_occupancy
-from vbm.sim.config import SceneConfig
-from vbm.sim.navigation import nav_graph, occupancy
-from vbm.sim.scene import sample_scene
+from vbm.sim.world.config import SceneConfig
+from vbm.sim.world.navigation import nav_graph, occupancy
+from vbm.sim.world.scene import sample_scene
 
 
 def test_free_grid_lengths_are_octile():

@@ -1,11 +1,11 @@
 import numpy as np
 
-from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
+from vbm.common.workspace import DEFAULT_WORKSPACE as WS
 from vbm.policy.irm import load_irm
-from vbm.sim.config import SceneConfig
-from vbm.sim.irm import irm_for
-from vbm.sim.oracle import a_valid, free_mask, reach_mask
-from vbm.sim.scene import Box, SceneState, sample_scene
+from vbm.sim.world.config import SceneConfig
+from vbm.sim.world.irm import irm_for
+from vbm.sim.world.oracle import a_valid, free_mask, reach_mask
+from vbm.sim.world.scene import Box, SceneState, sample_scene
 
 
 def test_irm_is_shipped_and_sane():
@@ -25,7 +25,7 @@ def test_a_valid_is_reach_and_free():
 
 
 def test_fast_mask_agrees_with_full_check():
-    from vbm.sim.evaluate import evaluate_oracle
+    from vbm.sim.studies.evaluate import evaluate_oracle
 
     res = evaluate_oracle(scenes=4, seed=500, poses_per_scene=30, progress=False)
     assert res["poses"] == 120 and res["true_pos"] > 20 and res["true_neg"] > 20
@@ -37,7 +37,7 @@ def test_unreachable_object_gives_empty_mask_not_crash():
     table = Box(0.0, 0.0, 0.0, 2.4, 2.4, 0.6)
     sc = SceneState(table=table, cube=(0.0, 0.0, 0.0), cube_size=0.075, robot=(-2.0, -2.0, 0.0))
     assert not a_valid(sc).any()
-    from vbm.sim.baselines import nbs, pbs
+    from vbm.sim.world.baselines import nbs, pbs
 
     assert nbs(sc).pose is None and pbs(sc).pose is None
 

@@ -19,8 +19,8 @@ import cv2
 import numpy as np
 import pytest
 
-from vbm.mapping.camera import CameraError, Intrinsics, check_frame
-from vbm.mapping.orbbec import (
+from vbm.common.camera import CameraError, Intrinsics, check_frame
+from vbm.execution.cameras.orbbec import (
     COLOR_FORMATS,
     DEPTH_FORMATS,
     align_frameset,
@@ -381,7 +381,7 @@ def test_the_conversions_need_neither_the_sdk_nor_opencv_to_import():
     code = (
         "import sys; sys.modules['pyorbbecsdk'] = None\n"
         "import numpy as np\n"
-        "from vbm.mapping import orbbec\n"
+        "from vbm.execution.cameras import orbbec\n"
         "assert 'cv2' not in sys.modules\n"
         "rgb = orbbec.color_to_rgb(bytes(range(24)), 'BGR', 4, 2)\n"
         "assert rgb[0, 0].tolist() == [2, 1, 0] and 'cv2' not in sys.modules\n"
@@ -563,7 +563,7 @@ def recording(tmp_path):
 
 
 def test_driver_drops_the_warmup_and_plays_a_recording_once_or_looping(monkeypatch, recording):
-    from vbm.mapping.orbbec import OrbbecCamera
+    from vbm.execution.cameras.orbbec import OrbbecCamera
 
     sdk = fake_sdk([fake_frameset(i) for i in range(6)])
     monkeypatch.setitem(sys.modules, "pyorbbecsdk", sdk)
@@ -583,7 +583,7 @@ def test_driver_drops_the_warmup_and_plays_a_recording_once_or_looping(monkeypat
 
 
 def test_driver_picks_a_format_it_reads_from_a_live_device(monkeypatch):
-    from vbm.mapping.orbbec import OrbbecCamera
+    from vbm.execution.cameras.orbbec import OrbbecCamera
 
     offered = [FakeProfile(OBFormat.H264), FakeProfile(OBFormat.MJPG), FakeProfile(OBFormat.YUYV, 8, 4)]
     sdk = fake_sdk([fake_frameset(i) for i in range(3)], colour_profiles=offered, devices=("XY9", "AB123"))
@@ -605,7 +605,7 @@ def test_driver_picks_a_format_it_reads_from_a_live_device(monkeypatch):
 
 
 def test_driver_timeouts_end_quietly_or_with_the_reason(monkeypatch, recording):
-    from vbm.mapping.orbbec import OrbbecCamera
+    from vbm.execution.cameras.orbbec import OrbbecCamera
 
     sdk = fake_sdk([])  # a device that delivers nothing
     monkeypatch.setitem(sys.modules, "pyorbbecsdk", sdk)
@@ -724,7 +724,7 @@ def test_sdk_the_sdks_align_filter_registers_depth_to_colour(ob):
 
 
 def test_sdk_bad_driver_input_is_a_clear_error(ob, tmp_path):
-    from vbm.mapping.orbbec import OrbbecCamera
+    from vbm.execution.cameras.orbbec import OrbbecCamera
 
     missing = tmp_path / "missing.bag"
     with pytest.raises(CameraError, match="no Orbbec SDK recording at") as e:
@@ -738,7 +738,7 @@ def test_sdk_bad_driver_input_is_a_clear_error(ob, tmp_path):
 
 
 def test_sdk_a_live_device_with_none_attached_is_a_clear_error(ob):
-    from vbm.mapping.orbbec import OrbbecCamera
+    from vbm.execution.cameras.orbbec import OrbbecCamera
 
     ctx = ob.Context()  # held: each first Context costs the SDK a second to enumerate and one to tear down
     if ctx.query_devices().get_count() > 0:
@@ -758,7 +758,7 @@ def test_sdk_driver_plays_an_sdk_recording(ob):
             "no Orbbec SDK recording available: set VBM_ORBBEC_BAG to a .bag written by the SDK's RecordDevice "
             "(colour + depth) to play it through the driver"
         )
-    from vbm.mapping.orbbec import OrbbecCamera
+    from vbm.execution.cameras.orbbec import OrbbecCamera
 
     cam = OrbbecCamera("cam0", file=bag, warmup=2)
     try:

@@ -7,9 +7,9 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from vbm.policy.evaluate import summarise
-from vbm.sim.config import SceneConfig
-from vbm.sim.datagen import generate
+from vbm.sim.datagen.scenes import generate
+from vbm.sim.world.config import SceneConfig
+from vbm.train.evaluate import summarise
 
 TINY = ["--widths", "2,2,2,2", "--dim", "2", "--crop", "9", "--batch", "2", "--val", "1", "--quiet"]
 
@@ -22,13 +22,13 @@ def data(tmp_path_factory):
 
 
 def _train(args):
-    from vbm.sim.train_cli import app
+    from vbm.sim.datagen.train_cli import app
 
     return CliRunner().invoke(app, ["stage1", *args])
 
 
 def _eval(args):
-    from vbm.sim.eval_cli import app
+    from vbm.sim.studies.cli import app
 
     return CliRunner().invoke(app, ["stage1", *args])
 
@@ -86,7 +86,7 @@ def test_refinement_head_from_a_trained_model(data, tmp_path):
     res = _eval(["--ckpt", str(ref), "--data", str(data), "--quiet"])
     assert res.exit_code == 0, res.output
     # shipping keeps the inference weights and the record of both phases, drops the training state
-    from vbm.policy.ship import main as ship_main
+    from vbm.train.ship import main as ship_main
 
     slim = tmp_path / "slim.pt"
     ship_main([str(ref), str(slim)])
@@ -94,8 +94,8 @@ def test_refinement_head_from_a_trained_model(data, tmp_path):
     assert "train_state" not in sk and "optimizer" not in sk and sk["init"]["checkpoint"] == str(base)
     assert _eval(["--ckpt", str(slim), "--data", str(data), "--quiet"]).exit_code == 0
     # a shipped model's training state is recovered exactly (the expansion is linear) and trains on
-    from vbm.policy.unship import main as unship_main
-    from vbm.policy.unship import unship
+    from vbm.train.unship import main as unship_main
+    from vbm.train.unship import unship
 
     rec, err = unship(slim)
     assert err < 1e-5 and set(rec["exported"]) == set(sk["exported"])
@@ -150,7 +150,7 @@ def test_summarise():
 
 
 def _study(args):
-    from vbm.sim.eval_cli import app
+    from vbm.sim.studies.cli import app
 
     return CliRunner().invoke(app, ["stage1-samples", *args])
 
@@ -179,7 +179,7 @@ def test_sample_study(data, tmp_path):
 def test_training_on_camera_looking_maps(data, tmp_path):
     """``--camera-look``: a share of each batch gets the camera path's look; recorded in the checkpoint; a
     model without a refinement head is trained on full-resolution maps pooled after the corruption."""
-    from vbm.policy.augment import DEFAULT_LOOK
+    from vbm.train.augment import DEFAULT_LOOK
 
     ck = tmp_path / "look.pt"
     res = _train(["--data", str(data), "--out", str(ck), "--epochs", "1", "--camera-look", str(DEFAULT_LOOK), *TINY])
@@ -196,9 +196,9 @@ def test_training_on_camera_looking_maps(data, tmp_path):
 
 def test_focus_weighting_on_the_border_nearest_the_robot(data, tmp_path):
     """``--focus-weight``: the cells where the pick is made (valid poses near the cheapest, and around them)."""
-    from vbm.policy import data as D
     from vbm.policy.model import Stage1Config
-    from vbm.sim.stage1_eval import shard_paths
+    from vbm.sim.studies.stage1_eval import shard_paths
+    from vbm.train import data as D
 
     cfg = Stage1Config(arch="equivariant", widths=[2, 2, 2, 2], dim=2, crop=9, downsample=2)
     ds = D.load(data, shard_paths(data), cfg, progress=False)

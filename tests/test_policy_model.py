@@ -8,18 +8,11 @@ import numpy as np
 import pytest
 import torch
 
+from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.mapping.orthomap import OrthoMap
-from vbm.mapping.workspace import DEFAULT_WORKSPACE, Workspace
-from vbm.policy.model import (
-    Stage1Config,
-    Stage1Error,
-    Stage1Policy,
-    build,
-    export_model,
-    forward_full,
-    save_checkpoint,
-)
+from vbm.policy.model import Stage1Config, Stage1Error, Stage1Policy, build_exported, forward_full
 from vbm.policy.nets import n_params, query_rotations, rotate
+from vbm.train.model import build, export_model, save_checkpoint
 
 TINY = dict(widths=[2, 2, 3, 3], dim=3, crop=9, downsample=2)
 
@@ -172,7 +165,7 @@ def test_policy_predicts_world_poses(tiny_ckpt):
     prob = pol.predict(_ortho(), (0.2, -0.3, 1.0))
     # the BN-folded inference model gives what the exported model gives
     cfg = pol.cfg
-    ex = build(cfg, exported=True)
+    ex = build_exported(cfg)
     ex.load_state_dict(torch.load(tiny_ckpt, weights_only=False)["exported"])
     from vbm.policy.model import scene_tensor
 

@@ -7,8 +7,8 @@ import sys
 import numpy as np
 import torch
 
+from vbm.common.workspace import DEFAULT_WORKSPACE
 from vbm.mapping.orthomap import OrthoMap
-from vbm.mapping.workspace import DEFAULT_WORKSPACE
 from vbm.policy.model import SHIPPED, Stage1Policy, forward_full
 
 
@@ -53,9 +53,9 @@ def test_no_pose_is_proposed_whose_footprint_the_map_shows_blocked(world):
     footprint; with every pose blocked the answer is "no feasible pose" with the reason."""
     from vbm.policy.plan import Policy
     from vbm.policy.robot import clear_poses_fitted, map_occupancy, self_mask
-    from vbm.sim.config import SceneConfig
-    from vbm.sim.ortho import render_ortho
-    from vbm.sim.scene import sample_scene
+    from vbm.sim.world.config import SceneConfig
+    from vbm.sim.world.ortho import render_ortho
+    from vbm.sim.world.scene import sample_scene
 
     ws = DEFAULT_WORKSPACE
     scene = sample_scene(SceneConfig(), 3)
@@ -87,7 +87,7 @@ def test_footprint_benchmark_command_runs_and_writes_json(tmp_path):
 
     from typer.testing import CliRunner
 
-    from vbm.sim.bench_footprint import app
+    from vbm.sim.bench.footprint import app
 
     out = tmp_path / "fp.json"
     res = CliRunner().invoke(app, ["--feasible", "2", "--infeasible", "1", "--quiet", "--json", str(out)])
@@ -100,15 +100,15 @@ def test_the_planner_proposes_only_poses_from_which_the_arm_reaches_the_object_i
     """``Policy(check_reach=True)`` (the default): every pose left after the check reaches the green cube found
     on the map with the shipped IRM; a map that shows the cube elsewhere moves or empties the choice; a map
     with no green object keeps stage 1's poses and the decision's note says the reach was not checked."""
-    from vbm.mapping.geometry import world_to_body
-    from vbm.mapping.workspace import DEFAULT_WORKSPACE
+    from vbm.common.geometry import world_to_body
+    from vbm.common.workspace import DEFAULT_WORKSPACE
     from vbm.policy.irm import snap_irm
     from vbm.policy.model import Stage1Policy
     from vbm.policy.nbs_map import find_cube
     from vbm.policy.plan import Policy
-    from vbm.sim.config import SceneConfig
-    from vbm.sim.ortho import render_ortho
-    from vbm.sim.scene import sample_scene
+    from vbm.sim.world.config import SceneConfig
+    from vbm.sim.world.ortho import render_ortho
+    from vbm.sim.world.scene import sample_scene
 
     ws = DEFAULT_WORKSPACE
     scene = sample_scene(SceneConfig(), 5)
@@ -175,7 +175,7 @@ def test_checks_study_command_runs_and_writes_json(tmp_path):
 
     from typer.testing import CliRunner
 
-    from vbm.sim.study_checks import RULES, app
+    from vbm.sim.studies.checks import RULES, app
 
     out = tmp_path / "c.json"
     res = CliRunner().invoke(app, ["--scenes", "2", "--seed", "20000", "--quiet", "--json", str(out)])

@@ -69,7 +69,7 @@ def recording(tmp_path_factory):
 
 
 def test_driver_reads_a_recording_through_the_real_pipeline(recording, tmp_path):
-    from vbm.mapping.realsense import RealSenseCamera
+    from vbm.execution.cameras.realsense import RealSenseCamera
 
     cam = RealSenseCamera("cam0", file=recording, realtime=False)
     try:
@@ -92,9 +92,9 @@ def test_driver_reads_a_recording_through_the_real_pipeline(recording, tmp_path)
 def test_bad_driver_input_is_a_clear_error(tmp_path):
     from typer.testing import CliRunner
 
-    from vbm.execution.camera_cli import app
-    from vbm.mapping.camera import CameraError
-    from vbm.mapping.realsense import RealSenseCamera
+    from vbm.common.camera import CameraError
+    from vbm.execution.cameras.cli import app
+    from vbm.execution.cameras.realsense import RealSenseCamera
 
     with pytest.raises(CameraError, match="no RealSense recording"):
         RealSenseCamera("cam0", file=tmp_path / "missing.db3")
@@ -112,10 +112,10 @@ def test_bad_driver_input_is_a_clear_error(tmp_path):
 
 def test_vbm_camera_process_serves_the_recording_as_a_ros2_camera(recording):
     """vbm-camera realsense --file as its own process; what arrives over zenoh is decoded with rosbags."""
-    from vbm.execution.camlink import request_views
+    from vbm.common.rosmsg import decode_camera_info, decode_image
+    from vbm.execution.cameras.link import request_views
     from vbm.execution.testing import wait_until
     from vbm.execution.zconfig import loopback_settings, open_session
-    from vbm.mapping.rosmsg import decode_camera_info, decode_image
 
     s = loopback_settings()
     with open_session(s, "planner") as ps:
@@ -126,7 +126,7 @@ def test_vbm_camera_process_serves_the_recording_as_a_ros2_camera(recording):
         cmd = [
             sys.executable,
             "-m",
-            "vbm.execution.camera_cli",
+            "vbm.execution.cameras.cli",
             "realsense",
             "--camera",
             "cam0",

@@ -51,10 +51,10 @@ def test_certs_init_writes_a_ca_certificates_and_role_files_and_refuses_bad_inpu
 
 
 def test_only_the_planner_commands_and_only_the_robot_reports(certs, tmp_path):
-    from vbm.sim.baselines import nbs
-    from vbm.sim.config import SceneConfig
-    from vbm.sim.robot_server import SimRobotServer, reset_sim_robot
-    from vbm.sim.scene import sample_scene
+    from vbm.sim.robot.server import SimRobotServer, reset_sim_robot
+    from vbm.sim.world.baselines import nbs
+    from vbm.sim.world.config import SceneConfig
+    from vbm.sim.world.scene import sample_scene
 
     planner_z = load_file(certs / "planner.yaml").zenoh
     ps = _session(planner_z, "planner")
@@ -118,7 +118,7 @@ def test_only_the_planner_commands_and_only_the_robot_reports(certs, tmp_path):
 def test_only_camera_k_serves_camera_k(certs):
     from test_exec_camlink import ToyCamera
 
-    from vbm.execution.camlink import CameraServer, cameras_alive, request_views
+    from vbm.execution.cameras.link import CameraServer, cameras_alive, request_views
 
     planner_z = load_file(certs / "planner.yaml").zenoh
     keys = planner_z.keys
@@ -152,7 +152,7 @@ def _robot_serves_cam0(d) -> bool:
     """Does a camera server under the robot's certificate reach the planner (token seen, view answered)?"""
     from test_exec_camlink import ToyCamera
 
-    from vbm.execution.camlink import CameraServer, cameras_alive, request_views
+    from vbm.execution.cameras.link import CameraServer, cameras_alive, request_views
 
     planner_z = load_file(d / "planner.yaml").zenoh
     keys = planner_z.keys

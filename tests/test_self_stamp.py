@@ -5,8 +5,8 @@ import pytest
 
 from vbm.mapping.pipeline import build_map, usable_views
 from vbm.policy.robot import ROBOT_TOP, self_mask, stamp_self
-from vbm.sim.oracle import a_valid
-from vbm.sim.rig_mapper import simulate_views
+from vbm.sim.rig.mapper import simulate_views
+from vbm.sim.world.oracle import a_valid
 
 
 def _iou(prob, target):
@@ -50,13 +50,13 @@ def test_stage1_works_on_camera_maps_once_the_robot_is_stamped(room):
 
 
 def test_corruption_statistics_command(tmp_path):
-    """``python -m vbm.sim.corrupt``: paired camera-path / analytic maps, statistics per cell class."""
+    """``python -m vbm.sim.studies.corruption``: paired camera-path / analytic maps, statistics per cell class."""
     import json
 
     from typer.testing import CliRunner
 
-    from vbm.policy.augment import CameraLook
-    from vbm.sim.corrupt import CLASSES, CorruptionModel, app
+    from vbm.sim.studies.corruption import CLASSES, CorruptionModel, app
+    from vbm.train.augment import CameraLook
 
     out, look = tmp_path / "c.json", tmp_path / "look.json"
     args = ["--scenes", "1", "--seed", "500101", "--frames", "3", "--out", str(out), "--look-out", str(look)]
@@ -73,11 +73,11 @@ def test_corruption_statistics_command(tmp_path):
 
 
 def test_the_shipped_camera_look_gives_analytic_maps_the_camera_rim():
-    """:func:`vbm.policy.augment.corrupt` with the fitted look on a box: only the cells around its edges and its
+    """:func:`vbm.train.augment.corrupt` with the fitted look on a box: only the cells around its edges and its
     top change (the robot's cells not at all), the same seed gives the same map, unknown cells are black."""
-    from vbm.mapping.workspace import DEFAULT_WORKSPACE as ws
-    from vbm.policy.augment import INNER, OUTER, TOP, CameraLook, cell_kinds, corrupt
+    from vbm.common.workspace import DEFAULT_WORKSPACE as ws
     from vbm.policy.robot import self_mask
+    from vbm.train.augment import INNER, OUTER, TOP, CameraLook, cell_kinds, corrupt
 
     look = CameraLook.load()
     assert look.scenes >= 10 and len(look.outer) >= 1000
@@ -103,7 +103,7 @@ def test_the_shipped_camera_look_gives_analytic_maps_the_camera_rim():
 def test_a_bad_camera_look_is_refused_with_its_name(tmp_path):
     import pytest
 
-    from vbm.policy.augment import CameraLook
+    from vbm.train.augment import CameraLook
 
     with pytest.raises(FileNotFoundError, match="no camera-look model"):
         CameraLook.load(tmp_path / "none.json")
@@ -114,11 +114,11 @@ def test_a_bad_camera_look_is_refused_with_its_name(tmp_path):
 
 
 def test_the_shipped_robot_table_is_the_simulators_robot(tmp_path):
-    """``python -m vbm.sim.robot_template`` re-makes ``policy/data/robot_top.npz`` exactly (robot model changed
+    """``python -m vbm.sim.world.robot_template`` re-makes ``policy/data/robot_top.npz`` exactly (robot model changed
     without re-making the table: this fails)."""
     from typer.testing import CliRunner
 
-    from vbm.sim.robot_template import app
+    from vbm.sim.world.robot_template import app
 
     out = tmp_path / "top.npz"
     r = CliRunner().invoke(app, ["--out", str(out)])
@@ -132,7 +132,7 @@ def test_footprint_hits_counts_the_cells_under_every_footprint():
     """The planner's footprint check (one FFT per map, cached kernel spectra, float32) equals the direct count
     of occupied cell centres under the footprint grown by half a cell, on random maps of every density; the
     kernel holds every cell whose centre the footprint itself covers and a rim around them."""
-    from vbm.mapping.workspace import DEFAULT_WORKSPACE as ws
+    from vbm.common.workspace import DEFAULT_WORKSPACE as ws
     from vbm.policy.robot import footprint_hits, footprint_kernel
 
     rng = np.random.default_rng(0)

@@ -3,12 +3,12 @@ import math
 import numpy as np
 import pytest
 
-from vbm.mapping.geometry import rects_overlap
-from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
+from vbm.common.geometry import rects_overlap
+from vbm.common.workspace import DEFAULT_WORKSPACE as WS
 from vbm.policy.robot import CIRCUMSCRIBED_RADIUS, footprint_collides
-from vbm.sim import robot as R
-from vbm.sim.config import SceneConfig
-from vbm.sim.scene import SceneError, sample_scene
+from vbm.sim.world import robot as R
+from vbm.sim.world.config import SceneConfig
+from vbm.sim.world.scene import SceneError, sample_scene
 
 
 def test_scenes_are_deterministic_and_valid():
@@ -42,8 +42,8 @@ def test_too_many_obstacles_is_a_scene_error():
 
 
 def test_ortho_fast_matches_rays_and_shows_robot(world):
-    from vbm.sim.ortho import render_ortho
-    from vbm.sim.world import COLOUR_CUBE
+    from vbm.sim.world.bullet import COLOUR_CUBE
+    from vbm.sim.world.ortho import render_ortho
 
     for seed in (0, 3):
         sc = sample_scene(SceneConfig(), seed)

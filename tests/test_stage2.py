@@ -5,16 +5,16 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
+from vbm.common.workspace import DEFAULT_WORKSPACE as WS
 from vbm.policy.candidates import BLOCK, refine, select_candidates
-from vbm.sim.config import SceneConfig
-from vbm.sim.oracle import a_valid
-from vbm.sim.scene import sample_scene
+from vbm.sim.world.config import SceneConfig
+from vbm.sim.world.oracle import a_valid
+from vbm.sim.world.scene import sample_scene
 
 
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
-    from vbm.sim.datagen import generate
+    from vbm.sim.datagen.scenes import generate
 
     out = tmp_path_factory.mktemp("s2data")
     generate(out, scenes=6, seed=300, cfg=SceneConfig(), workers=1, shard_size=3, progress=False)
@@ -38,8 +38,8 @@ def test_candidates_thinning_and_refine():
 
 def test_hybrid_matches_nbs_on_true_candidates(world):
     from vbm.policy.hybrid import occupancy_from_ortho, select_hybrid
-    from vbm.sim.navigation import cost_to_all
-    from vbm.sim.ortho import render_ortho
+    from vbm.sim.world.navigation import cost_to_all
+    from vbm.sim.world.ortho import render_ortho
 
     for seed in (1, 5, 9):
         sc = sample_scene(SceneConfig(), seed)
@@ -74,7 +74,7 @@ def test_gnn_is_permutation_equivariant():
 
 
 def test_advantages():
-    from vbm.policy.stage2_train import EPS, advantage
+    from vbm.train.stage2 import EPS, advantage
 
     assert advantage(1.0, 2.0, "paper") == pytest.approx(np.log1p(EPS))  # never below log(1 + eps)
     assert advantage(2.0, 1.0, "paper") == pytest.approx(np.log(2.0))
@@ -85,8 +85,8 @@ def test_advantages():
 
 
 def test_reinforce_learns_on_a_few_scenes(tiny_data):
-    from vbm.policy.stage2_train import evaluate, train
-    from vbm.sim.stage2_episodes import folder_episodes
+    from vbm.sim.datagen.episodes import folder_episodes
+    from vbm.train.stage2 import evaluate, train
 
     torch.set_num_threads(1)
     eps = folder_episodes(tiny_data, 6, "oracle", progress=False)
@@ -99,8 +99,8 @@ def test_reinforce_learns_on_a_few_scenes(tiny_data):
 
 
 def test_cli_train_and_plan_end_to_end(tiny_data, tmp_path):
-    from vbm.sim.eval_cli import app as eval_app
-    from vbm.sim.train_cli import app as train_app
+    from vbm.sim.datagen.train_cli import app as train_app
+    from vbm.sim.studies.cli import app as eval_app
 
     ck = tmp_path / "s2.pt"
     res = CliRunner().invoke(
@@ -173,13 +173,13 @@ def test_a_gnn_that_sees_the_map_made_cost(tiny_data, tmp_path, world):
     network of another width is refused."""
     import pytest
 
-    from vbm.mapping.workspace import DEFAULT_WORKSPACE as ws
+    from vbm.common.workspace import DEFAULT_WORKSPACE as ws
     from vbm.policy.gnn import Stage2Net, load_checkpoint, node_features
     from vbm.policy.hybrid import cost_map_from_ortho
     from vbm.policy.plan import Policy
-    from vbm.sim.ortho import render_ortho
-    from vbm.sim.scene import sample_scene
-    from vbm.sim.train_cli import app as train_app
+    from vbm.sim.datagen.train_cli import app as train_app
+    from vbm.sim.world.ortho import render_ortho
+    from vbm.sim.world.scene import sample_scene
 
     ck = tmp_path / "s2c.pt"
     args = ["stage2", "--data", str(tiny_data), "--out", str(ck), "--interactions", "20", "--scenes", "4"]
@@ -200,7 +200,7 @@ def test_a_gnn_that_sees_the_map_made_cost(tiny_data, tmp_path, world):
 
 def test_planner_bad_input(tmp_path):
     from vbm.policy.plan import PlanError, Policy
-    from vbm.sim.plan_eval import OracleStage1
+    from vbm.sim.studies.plan_eval import OracleStage1
 
     with pytest.raises(PlanError, match="selector"):
         Policy(stage1=OracleStage1(), selector="magic")
@@ -213,7 +213,7 @@ def test_planner_bad_input(tmp_path):
 
 def test_plan_eval_on_a_scene_family_with_infeasible_scenes(tmp_path):
     """``vbm-eval plan --config YAML --infeasible``: any scene family, and scenes without a valid pose scored."""
-    from vbm.sim.eval_cli import app as eval_app
+    from vbm.sim.studies.cli import app as eval_app
 
     cfg, out = tmp_path / "dense.yaml", tmp_path / "dense.json"
     cfg.write_text("n_obstacles: [9, 14]\n")
@@ -242,7 +242,7 @@ def test_plan_eval_on_a_scene_family_with_infeasible_scenes(tmp_path):
 def test_plan_eval_on_camera_maps(tmp_path):
     """``vbm-eval plan --map sim-rig``: the visual planners plan on the map the simulated camera rig makes of
     each room (as in the live loop), scored against the same truth; a bad map source or extrinsics refused."""
-    from vbm.sim.eval_cli import app as eval_app
+    from vbm.sim.studies.cli import app as eval_app
 
     out = tmp_path / "cam.json"
     args = ["plan", "--scenes", "1", "--seed", "500301", "--methods", "nbs,vbm-hybrid", "--no-astar", "--quiet"]

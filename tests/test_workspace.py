@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from vbm.mapping.workspace import DEFAULT_WORKSPACE as WS
-from vbm.mapping.workspace import Workspace
+from vbm.common.workspace import DEFAULT_WORKSPACE as WS
+from vbm.common.workspace import Workspace
 
 
 def test_defaults():

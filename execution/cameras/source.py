@@ -1,0 +1,193 @@
+"""``cameras``: the live loop's map source over the cameras on the network (``vbm-run --map cameras --calib C``).
+
+Per decision: ask every camera of the calib file for one averaged view of ``n_frames`` frames, all at once
+(:func:`vbm.execution.cameras.link.request_views`, the averaging runs next to each camera), fuse the views that
+came back with the calib file's extrinsics and project them (:func:`vbm.mapping.pipeline.build_map`). A
+camera that does not answer in ``view_timeout_s``, answers with an error or sends a malformed view is left
+out with a warning that names it; with none left the source retries ``view_retries`` times, then raises
+:class:`~vbm.mapping.source.MapSourceError` (the loop records that decision as ``no_map`` and goes on).
+
+The views are handed to the recorder (``MapFrame.frames``), and :func:`remap` re-makes the map from them
+offline (the ``cameras`` map replayer of ``vbm-replay``). :func:`live_views` is the same capture for
+``vbm-calibrate --source cameras`` (kind ``live_views`` of :mod:`vbm.common.registry`).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from vbm.calib.calibfile import load_calib
+from vbm.common.camera import Intrinsics
+from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.execution.cameras.link import cameras_alive, request_views
+from vbm.execution.settings import load_file
+from vbm.execution.zconfig import SessionError, open_session
+from vbm.mapping.average import AveragedView
+from vbm.mapping.pipeline import MappingError, build_map
+from vbm.mapping.source import MapFrame, MapSourceError
+
+log = logging.getLogger(__name__)
+
+
+class CamerasSource:
+    """See module doc. Needs :meth:`attach` (the planner's zenoh session and the run settings) before use."""
+
+    name = "cameras"
+
+    def __init__(self, ws: Workspace = DEFAULT_WORKSPACE):
+        self.ws = ws
+        self.label = "cameras (averaged views over zenoh, fused with the calib file's extrinsics)"
+        self.session = self.keys = self.calib = None
+        self.warnings: list[str] = []
+
+    def attach(self, session, keys, run) -> None:
+        """Bind to the loop's zenoh session; read the calib file named by ``run.calib``."""
+        if run.calib is None:
+            raise ValueError("map source 'cameras' needs a calib file: --calib CALIB.yaml (or run: {calib: ...})")
+        self.calib = load_calib(run.calib)
+        if not self.calib:
+            raise ValueError(f"calib file {run.calib} names no camera")
+        for cid in self.calib:
+            keys.check_camera(cid)
+        self.session, self.keys, self.run = session, keys, run
+        self.label = f"cameras ({len(self.calib)} over zenoh, {run.n_frames} frames/view, calib {run.calib})"
+
+    def capture(self) -> MapFrame:
+        if self.session is None:
+            raise MapSourceError("map source 'cameras' is not attached to a zenoh session")
+        run = self.run
+        t0 = time.perf_counter()
+        for attempt in range(run.view_retries + 1):
+            replies = request_views(self.session, self.keys, list(self.calib), run.n_frames, run.view_timeout_s)
+            views = [r.view for r in replies.values() if r.view is not None]
+            self.warnings = [f"{r.error}; left out" for r in replies.values() if r.error]
+            for w in self.warnings:
+                log.warning(w)
+            if views:
+                break
+            if attempt < run.view_retries:
+                time.sleep(0.5)
+        t_query = time.perf_counter()
+        if not views:
+            raise MapSourceError(f"no camera gave a view ({'; '.join(self.warnings)})")
+        extr = {cid: c.T_world_camera for cid, c in self.calib.items()}
+        try:
+            res = build_map(views, extr, self.ws)
+        except MappingError as exc:
+            raise MapSourceError(str(exc)) from None
+        self.warnings += res.warnings
+        frames = [
+            {
+                "camera": v.camera_id,
+                "rgb": v.rgb,
+                "depth": v.depth,
+                "K": v.intrinsics.K,
+                "T_world_camera": np.asarray(extr[v.camera_id], dtype=np.float64),
+                "stamp_ns": int(v.stamp * 1e9),
+                "n_frames": int(v.n_frames),
+            }
+            for v in views
+            if v.camera_id in res.info.get("cameras_used", [])
+        ]
+        timings = {"query": t_query - t0, **{k: res.time_s[k] for k in ("fuse", "project", "detail")}}
+        return MapFrame(res.ortho, timings, self.label, frames=frames, t_last_input=t_query)
+
+    def close(self) -> None:
+        pass
+
+
+def remap(frames: list[dict], ws: Workspace):
+    """The ortho map re-made from recorded views (``{"camera", "rgb", "depth", "K", "T_world_camera"}``)."""
+    views, extr = [], {}
+    for f in frames:
+        K = np.asarray(f["K"], dtype=np.float64)
+        h, w = np.asarray(f["depth"]).shape
+        intr = Intrinsics(int(w), int(h), float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+        depth = np.asarray(f["depth"], dtype=np.float32)
+        count = (depth > 0).astype(np.int32)
+        views.append(AveragedView(f["camera"], intr, depth, np.asarray(f["rgb"]), count, np.zeros_like(depth), 1))
+        extr[f["camera"]] = np.asarray(f["T_world_camera"], dtype=np.float64)
+    return build_map(views, extr, ws).ortho
+
+
+@dataclass
+class LiveViews:
+    """Averaged views of the cameras on the network (what ``vbm-calibrate --source cameras`` refines)."""
+
+    views: list[AveragedView]
+    warnings: list[str]
+    time_s: dict[str, float]
+
+
+def wait_for_cameras(session, keys, cameras: list[str], wait_s: float) -> set[str]:
+    """Poll the cameras' liveliness tokens until all of ``cameras`` are up or ``wait_s`` s have passed
+    (camera processes reconnect to a new listener within about a second); -> the ones that are up."""
+    deadline = time.perf_counter() + wait_s
+    alive: set[str] = set()
+    while True:
+        alive = cameras_alive(session, keys, timeout=0.5)
+        if set(cameras) <= alive or time.perf_counter() >= deadline:
+            return alive
+        time.sleep(0.2)
+
+
+def live_views(
+    cameras: list[str],
+    n_frames: int = 50,
+    config=None,
+    endpoint: str | None = None,
+    timeout_s: float = 10.0,
+    wait_s: float = 5.0,
+    progress: bool = True,
+) -> LiveViews:
+    """One averaged view of ``n_frames`` from every camera in ``cameras``, all in parallel, over zenoh.
+
+    This process takes the planner's place on the network (it listens on the configured endpoint; camera
+    processes connect to it), waits up to ``wait_s`` for every camera's liveliness token, then asks them all
+    at once (:func:`vbm.execution.cameras.link.request_views`). A camera that does not answer within
+    ``timeout_s``, or sends a malformed view, is left out with a warning naming it.
+
+    Args:
+        config: YAML with a ``zenoh`` section (``vbm-run --config``); None: the defaults.
+        endpoint: overrides the config's endpoint.
+    Raises:
+        ValueError: bad config, a camera name that is not a key chunk, the session cannot be opened, or no
+            camera gave a view (the message names every camera and why).
+    """
+    from tqdm import tqdm
+
+    cfg = load_file(config)
+    zs = cfg.zenoh.with_endpoint(endpoint) if endpoint else cfg.zenoh
+    for cid in cameras:
+        zs.keys.check_camera(cid)
+    try:
+        session = open_session(zs, "planner")
+    except SessionError as exc:
+        raise ValueError(str(exc)) from None
+    warnings: list[str] = []
+    t0 = time.perf_counter()
+    try:
+        alive = wait_for_cameras(session, zs.keys, cameras, wait_s)
+        t1 = time.perf_counter()
+        absent = [c for c in cameras if c not in alive]
+        if absent:
+            warnings.append(
+                f"camera(s) {', '.join(absent)} have no liveliness token on {zs.endpoint} after {wait_s:.0f} s; "
+                "trying their ROS 2 topics"
+            )
+        with tqdm(total=len(cameras), desc=f"capture {n_frames} frames/view", unit="cam", disable=not progress) as bar:
+            replies = request_views(
+                session, zs.keys, list(cameras), n_frames, timeout_s, on_reply=lambda r: bar.update(1)
+            )
+        t2 = time.perf_counter()
+    finally:
+        session.close()
+    views = [r.view for r in replies.values() if r.view is not None]
+    warnings += [f"{r.error}; left out" for r in replies.values() if r.error]
+    if not views:
+        raise ValueError(f"no camera gave a view: {'; '.join(warnings)}")
+    return LiveViews(views, warnings, {"wait_cameras": t1 - t0, "capture": t2 - t1})

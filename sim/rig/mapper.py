@@ -1,0 +1,231 @@
+"""The camera path on the simulated rig (``vbm-eval mapping``, ``vbm-calibrate --source sim``, ``sim-rig``).
+
+One scene (:func:`vbm.sim.world.scene.sample_scene`) in a :class:`vbm.sim.world.bullet.SimWorld` (robot included), the
+8-camera rig of :mod:`vbm.sim.rig.render`, ``n_frames`` noisy frames per camera averaged per view
+(:mod:`vbm.mapping.average`), then the core's mapping pipeline. Timings per stage.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from vbm.calib.objects import CalibBox
+from vbm.calib.refine import DEFAULT_METHOD, PRIOR_SIGMA, refine
+from vbm.common.workspace import DEFAULT_WORKSPACE
+from vbm.mapping.average import AveragedView, AverageParams, average_source
+from vbm.mapping.orthomap import OrthoMap
+from vbm.mapping.pipeline import build_map
+from vbm.sim.rig.render import RigConfig, SimRig
+from vbm.sim.world.bullet import SimWorld
+from vbm.sim.world.config import SceneConfig
+from vbm.sim.world.ortho import cast_rays, render_ortho
+from vbm.sim.world.scene import Box, sample_scene
+
+# calibration boxes for the simulated room (``python -m vbm.sim.bench.calib --calib-objects``): turned, near the
+# corners of the workspace, where the cameras of the far side see two faces of each
+SIM_CALIB_OBJECTS = (
+    CalibBox(name="box_ne", size=(0.50, 0.40, 0.60), pose=(1.55, 1.50, 25.0)),
+    CalibBox(name="box_nw", size=(0.45, 0.45, 0.50), pose=(-1.55, 1.45, -35.0)),
+    CalibBox(name="box_sw", size=(0.60, 0.35, 0.45), pose=(-1.50, -1.55, 60.0)),
+    CalibBox(name="box_se", size=(0.40, 0.55, 0.55), pose=(1.50, -1.50, -15.0)),
+)
+
+
+def with_calib_objects(scene, objects):
+    """The scene with the calibration boxes standing in it as extra obstacles."""
+    boxes = tuple(Box(o.pose[0], o.pose[1], math.radians(o.pose[2]), *o.size) for o in objects)
+    return replace(scene, obstacles=tuple(scene.obstacles) + boxes)
+
+
+@dataclass
+class SimViews:
+    scene: object
+    rig: object
+    views: list[AveragedView]
+    truth: OrthoMap | None  # vbm.sim.world.ortho.render_ortho; None in SimRigMapper's calibration views
+    time_s: dict[str, float] = field(default_factory=dict)
+
+
+def simulate_views(
+    seed: int,
+    n_frames: int = 50,
+    rig_cfg=None,
+    scene_cfg=None,
+    average: AverageParams | None = None,
+    world=None,
+    calib_objects=None,
+    progress: bool = False,
+) -> SimViews:
+    """Render the rig over scene ``seed`` and average ``n_frames`` frames per camera.
+
+    Args:
+        world: an existing SimWorld to reuse (a new one is made and closed otherwise).
+        calib_objects: calibration boxes (:class:`vbm.calib.objects.CalibBox`) placed in the room too.
+        progress: a progress bar over the cameras (stderr).
+    """
+    own = world is None
+    world = world or SimWorld()
+    try:
+        sc = sample_scene(scene_cfg or SceneConfig(), seed)
+        if calib_objects:
+            sc = with_calib_objects(sc, calib_objects)
+        world.load(sc)
+        t0 = time.perf_counter()
+        rig = SimRig(world, rig_cfg or RigConfig(), seed=seed)
+        t1 = time.perf_counter()
+        truth = render_ortho(world, (scene_cfg or SceneConfig()).workspace)
+        views, t_frames, t_avg = [], 0.0, 0.0
+        from tqdm import tqdm
+
+        for cam in tqdm(rig.cameras, desc=f"capture {n_frames} frames/view", unit="cam", disable=not progress):
+            ta = time.perf_counter()
+            v = average_source(cam, n_frames, average)
+            t_frames += time.perf_counter() - ta - v.time_s
+            t_avg += v.time_s
+            views.append(v)
+        times = {
+            "render": t1 - t0,
+            "frames_sim": t_frames,
+            "average": t_avg,
+            "average_per_view": t_avg / max(len(views), 1),
+        }
+        return SimViews(sc, rig, views, truth, times)
+    finally:
+        if own:
+            world.close()
+
+
+def robot_mask(ws, robot_pose, radius: float = 0.8) -> np.ndarray:
+    """(H, W) bool: cells within ``radius`` m of the robot's base centre."""
+    xy = ws.cell_centres()
+    return np.hypot(xy[..., 0] - robot_pose[0], xy[..., 1] - robot_pose[1]) <= radius
+
+
+class SimRigMapper:
+    """The camera path as a live map source over a simulated room.
+
+    :class:`vbm.sim.rig.sources.SimRigSource` wraps it into the ``sim-rig`` map source (``load(scene)``,
+    ``capture()``, ``close()``). The rig does not move between scenes, so it is calibrated once (on the first
+    capture) and the extrinsics are reused.
+
+    Args:
+        extrinsics: ``refined`` (mocap + refinement), ``charuco`` (ChArUco + refinement), ``mocap`` or ``truth``.
+        method: the refinement (:mod:`vbm.calib.refine`; default the joint pose graph).
+    """
+
+    def __init__(
+        self,
+        ws=None,
+        n_frames: int = 50,
+        extrinsics: str = "refined",
+        rig_cfg=None,
+        seed: int = 0,
+        perturb: tuple[float, float] = (0.05, 3.0),
+        method: str = DEFAULT_METHOD,
+    ):
+        if extrinsics not in ("refined", "charuco", "mocap", "truth"):
+            raise ValueError(f"extrinsics must be refined, charuco, mocap or truth, got {extrinsics!r}")
+        self.ws = ws or DEFAULT_WORKSPACE
+        self.n_frames = n_frames
+        self.mode = extrinsics
+        self.rig_cfg = rig_cfg
+        self.seed = seed
+        self.perturb = perturb
+        self.method = method
+        self.world = SimWorld()
+        self.scene = None
+        self.extrinsics: dict[str, np.ndarray] | None = None
+        self.calibration_s = 0.0
+        self.n_captures = 0
+        self.warnings: list[str] = []
+
+    def load(self, scene) -> None:
+        self.world.load(scene)
+        self.scene = scene
+
+    def _calibrate(self, sim) -> dict[str, np.ndarray]:
+        if self.mode == "truth":
+            return sim.rig.true_poses
+        if self.mode == "charuco":
+            from vbm.calib.charuco import charuco_init_sim
+
+            init, msgs, _, _ = charuco_init_sim(sim, self.seed)
+            self.warnings += msgs
+        else:
+            init = sim.rig.mocap_poses(*self.perturb, seed=self.seed)
+        if self.mode == "mocap":
+            return init
+        prior = PRIOR_SIGMA["charuco" if self.mode == "charuco" else "mocap"]
+        res = refine(sim.views, init, self.method, prior_sigma=prior, ws=self.ws)
+        self.warnings += res.warnings
+        return res.extrinsics
+
+    def capture(self):
+        """-> (OrthoMap, timings {render, average, calibrate?, fuse, project}, frames for a recorder)."""
+        if self.scene is None:
+            raise RuntimeError("sim-rig: load a scene first")
+        t0 = time.perf_counter()
+        rig = SimRig(self.world, self.rig_cfg or RigConfig(), seed=self.seed * 1000 + self.n_captures)
+        t1 = time.perf_counter()
+        views = [average_source(c, self.n_frames) for c in rig.cameras]
+        t2 = time.perf_counter()
+        timings = {"render": t1 - t0, "capture_average": t2 - t1}
+        if self.extrinsics is None:
+            sim = SimViews(self.scene, rig, views, None)
+            tc = time.perf_counter()
+            self.extrinsics = self._calibrate(sim)
+            self.calibration_s = time.perf_counter() - tc
+            timings["calibrate"] = self.calibration_s
+        mr = build_map(views, self.extrinsics, self.ws)
+        timings.update({k: mr.time_s[k] for k in ("fuse", "project", "detail")})
+        self.n_captures += 1
+        frames = [
+            {
+                "camera": v.camera_id,
+                "rgb": v.rgb,
+                "depth": v.depth,
+                "K": v.intrinsics.K,
+                "T_world_camera": self.extrinsics[v.camera_id],
+                "stamp_ns": int(v.stamp * 1e9),
+                "n_frames": int(v.n_frames),
+            }
+            for v in views
+            if v.camera_id in self.extrinsics
+        ]
+        return mr.ortho, timings, frames
+
+    def close(self) -> None:
+        self.world.close()
+
+
+def stamp_robot(om, world, radius: float = 1.25):
+    """Draw the robot's own model into an ortho map at its known pose (robot self-stamping).
+
+    The planner knows where its robot is and what it looks like; the cameras see its visual meshes, while
+    the policy was trained on maps that show its collision model. Cells where a vertical ray
+    (:func:`vbm.sim.world.ortho.cast_rays` in ``world``, the robot placed at the scene's start pose) hits the robot
+    get the model's height and colour; every other cell keeps the camera data.
+
+    Returns:
+        a new OrthoMap and the number of stamped cells.
+    """
+    ws = om.workspace
+    sc = world.scene
+    xy = ws.cell_centres().reshape(-1, 2)
+    near = np.flatnonzero(np.hypot(xy[:, 0] - sc.robot[0], xy[:, 1] - sc.robot[1]) <= radius)
+    h_hit, c_hit, body = cast_rays(world, xy[near], ws.z_max + 0.5)
+    own = np.isin(body, [world.robot.base, world.robot.arm])
+    rgb = om.rgb.reshape(-1, 3).copy()
+    height = om.height.reshape(-1).copy()
+    known = om.known.reshape(-1).copy()
+    j = near[own]
+    height[j] = np.minimum(h_hit[own], ws.z_max)
+    rgb[j] = c_hit[own]
+    known[j] = True
+    n = int(own.sum())
+    H, W = ws.shape
+    return om.with_layers(rgb.reshape(H, W, 3), height.reshape(H, W).astype(np.float32), known.reshape(H, W)), n

@@ -1,0 +1,129 @@
+"""``vbm-robot --sim``: the simulated robot as a process, on the zenoh link of :mod:`vbm.execution.transport`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+
+app = typer.Typer(add_completion=False)
+
+
+@app.command()
+def robot(
+    sim: Annotated[bool, typer.Option("--sim", help="run the simulated robot (pybullet Husky + Panda)")] = False,
+    config: Annotated[Path | None, typer.Option(help="YAML with zenoh / run / scene sections")] = None,
+    endpoint: Annotated[
+        str | None, typer.Option(help="planner endpoint to connect to, e.g. tcp/127.0.0.1:7447")
+    ] = None,
+    name: Annotated[str | None, typer.Option("--robot", help="robot name (zenoh key chunk)")] = None,
+    drive_speed: Annotated[float | None, typer.Option(help="m/s; 0 teleports")] = None,
+    duration: Annotated[float, typer.Option(help="exit after this many seconds (0: run until Ctrl-C)")] = 0.0,
+    cameras: Annotated[
+        int, typer.Option(min=0, max=32, help="also serve this many simulated cameras of the room (cam0, cam1, ...)")
+    ] = 0,
+    preview_hz: Annotated[float, typer.Option(min=0.0, help="camera preview rate (0: none)")] = 2.0,
+    mocap_out: Annotated[
+        Path | None, typer.Option(help="write the cameras' perturbed 'mocap' poses here (a calib file)")
+    ] = None,
+    calib_out: Annotated[Path | None, typer.Option(help="write the cameras' true poses here (a calib file)")] = None,
+    perturb: Annotated[str, typer.Option(help="mocap error: metres,degrees per camera")] = "0.05,3",
+    seed: Annotated[
+        int | None,
+        typer.Option(help="load this seed's scene at start (a room for vbm-calibrate; default: empty until reset)"),
+    ] = None,
+) -> None:
+    """Serve goals on vbm/<robot>/goal and report status, pose and liveliness; with --cameras, also the
+    simulated cameras of the room, on the keys and queryables of real camera processes.
+
+    Examples:
+
+      vbm-robot --sim   (then, in another shell: vbm-run --robot external --world sim)
+
+      vbm-robot --sim --cameras 8 --seed 0 --mocap-out m.yaml   (then: vbm-calibrate --source cameras
+      --calib-init m.yaml --out c.yaml; vbm-run --robot external --world sim --map cameras --calib c.yaml)
+    """
+    from vbm.common.cli import serve_until
+    from vbm.common.config import ConfigError
+    from vbm.execution.settings import load_file
+    from vbm.execution.zconfig import SessionError, open_session
+    from vbm.sim.robot.server import SimRobotServer
+    from vbm.sim.world.episodes import scene_config, sim_settings
+
+    if not sim:
+        typer.echo(
+            "error: only --sim is available; a ROS 2 robot takes the goal from /goal_pose through "
+            "zenoh-bridge-ros2dds (see README)",
+            err=True,
+        )
+        raise typer.Exit(2)
+    try:
+        cfg = load_file(config)
+        zs = cfg.zenoh
+        if endpoint:
+            zs = zs.with_endpoint(endpoint)
+        if name:
+            zs = zs.model_copy(update={"robot": name})
+        zs = type(zs).model_validate(zs.model_dump())
+        settings = sim_settings(cfg)
+        pert = _perturb(perturb)  # checked before anything starts
+        scene = None
+        if seed is not None:
+            from vbm.sim.world.scene import sample_scene
+
+            scene = sample_scene(scene_config(cfg), seed)
+        session = open_session(zs, "robot")
+    except (ConfigError, SessionError, ValueError) as exc:
+        typer.echo(f"error: {str(exc).splitlines()[0]}", err=True)
+        raise typer.Exit(2) from None
+    speed = settings.drive_speed_m_s if drive_speed is None else drive_speed
+    server = SimRobotServer(session, zs.keys, cfg.workspace, drive_speed_m_s=speed)
+    if scene is not None:
+        server.load(scene)
+    server.start()
+    cams = []
+    if cameras:
+        from vbm.calib.calibfile import CameraCalib, save_calib
+        from vbm.sim.rig.cameras import serve_rig
+        from vbm.sim.rig.render import RigConfig, perturb_pose, rig_poses
+
+        rig = RigConfig(n_cameras=max(cameras, RigConfig().n_cameras))
+        cams = serve_rig(session, zs.keys, server, cameras, rig, preview_hz=preview_hz)
+        true = dict(list(rig_poses(rig).items())[:cameras])
+        if calib_out:
+            save_calib(calib_out, {c: CameraCalib(rig.intrinsics, T) for c, T in true.items()}, source="truth")
+        if mocap_out:
+            m, deg = pert
+            rng = np.random.default_rng([7919, 0])
+            poses = {c: perturb_pose(T, m, deg, rng) for c, T in true.items()}
+            save_calib(mocap_out, {c: CameraCalib(rig.intrinsics, T) for c, T in poses.items()}, source="mocap")
+        typer.echo(f"serving {cameras} simulated cameras: {', '.join(true)}", err=True)
+    typer.echo(f"sim robot '{zs.robot}' online: goals on {zs.keys.goal}, connecting to {zs.endpoint}", err=True)
+    try:
+        serve_until(duration)
+    finally:
+        for c in cams:
+            c.stop()
+        server.stop()
+        session.close()
+    typer.echo(f"sim robot '{zs.robot}' stopped after {server.handled} goals", err=True)
+
+
+def _perturb(text: str) -> tuple[float, float]:
+    try:
+        m, deg = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"--perturb must be 'metres,degrees', got {text!r}") from None
+    return m, deg
+
+
+def main() -> None:
+    from vbm.common.cli import run_app
+
+    run_app(app, "vbm-robot")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,243 @@
+"""Evaluations on simulated scenes: the paper's Table I for the baselines, and the oracle agreement."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from vbm.sim.world.config import SceneConfig
+
+METHODS = ("fbp", "pbs", "nbs")
+
+
+def _stats(values: list[float]) -> dict:
+    a = np.asarray([v for v in values if np.isfinite(v)], dtype=np.float64)
+    if len(a) == 0:
+        return {"mean": None, "std": None, "median": None, "n": 0}
+    return {"mean": float(a.mean()), "std": float(a.std()), "median": float(np.median(a)), "n": int(len(a))}
+
+
+@dataclass
+class Truth:
+    """Ground truth of one scene loaded in a world: A_valid, navigation graph, costs from the start."""
+
+    scene: object  # SceneState
+    irm: object  # IRM
+    mask: np.ndarray  # (K, H, W) bool A_valid
+    graph: object  # NavGraph
+    dist: np.ndarray  # (H, W) path length from the robot, m
+    nbs_cost: float  # lowest cost over A_valid, m
+
+    def pose_cost(self, kvu, ws) -> tuple[bool, float]:
+        """A (k, v, u) grid pose -> (in A_valid, path length to it from the robot in m; inf off the grid)."""
+        k, v, u = (int(i) for i in kvu)
+        if not bool(ws.inside(np.array([v, u]))):
+            return False, math.inf
+        return bool(self.mask[k, v, u]), float(self.dist[v, u])
+
+
+def prepare_scene(world, cfg: SceneConfig, seed: int) -> Truth | str:
+    """Draw scene ``seed``, load it into ``world`` and compute its ground truth; a scene without a valid
+    (or without a reachable valid) pose gives the reason ``"no_valid_pose"`` / ``"no_reachable_pose"``."""
+    from vbm.sim.world.irm import irm_for
+    from vbm.sim.world.navigation import nav_graph
+    from vbm.sim.world.oracle import a_valid
+    from vbm.sim.world.scene import sample_scene
+
+    ws = cfg.workspace
+    sc = sample_scene(cfg, seed)
+    world.load(sc)
+    irm = irm_for(sc.grasp_height)
+    mask = a_valid(sc, ws, irm)
+    if not mask.any():
+        return "no_valid_pose"
+    graph = nav_graph(sc, ws)
+    rv, ru = (int(i) for i in ws.world_to_pix(np.array(sc.robot[:2])))
+    dist = graph.dijkstra((rv, ru))
+    kvu = np.argwhere(mask)
+    cost = dist[kvu[:, 1], kvu[:, 2]]
+    if not np.isfinite(cost).any():
+        return "no_reachable_pose"
+    return Truth(sc, irm, mask, graph, dist, float(cost.min()))
+
+
+def evaluate_baselines(
+    scenes: int, seed: int, cfg: SceneConfig | None = None, astar: bool = True, progress: bool = True
+) -> tuple[dict, list[dict]]:
+    """Run FBP, PBS, NBS (Dijkstra; and A* per candidate if ``astar``) on scenes ``seed .. seed+scenes-1``.
+
+    A scene is excluded when no pose of A_valid is reachable by navigation (as in the paper, where scenes
+    with no valid base pose are left out). Success: the chosen pose passes the full pybullet check
+    (IK + no collision) and a path to it exists.
+
+    Returns:
+        (summary dict as written by ``--json``, per-scene records).
+    """
+    from tqdm import tqdm
+
+    from vbm.sim.world.baselines import fbp, nbs, pbs
+    from vbm.sim.world.bullet import SimWorld
+
+    cfg = cfg or SceneConfig()
+    ws = cfg.workspace
+    records: list[dict] = []
+    excluded = {"no_valid_pose": 0, "no_reachable_pose": 0}
+    with SimWorld() as world:
+        for s in tqdm(range(seed, seed + scenes), desc="scenes", disable=not progress, unit="scene"):
+            truth = prepare_scene(world, cfg, s)
+            if isinstance(truth, str):
+                excluded[truth] += 1
+                continue
+            sc, irm, mask, graph = truth.scene, truth.irm, truth.mask, truth.graph
+            rec = {"seed": s, "candidates": int(mask.sum()), "nbs_cost_m": truth.nbs_cost}
+            choices = {
+                "fbp": fbp(sc, world, ws),
+                "pbs": pbs(sc, ws, irm, graph),
+                "nbs": nbs(sc, ws, irm),
+            }
+            if astar:
+                choices["nbs_astar"] = nbs(sc, ws, irm, use_astar=True)
+            for name, ch in choices.items():
+                ok = ch.pose is not None and math.isfinite(ch.path_length_m)
+                if ok and name != "fbp":  # FBP already ran the full check on its pose
+                    ok = world.check_pose(ch.pose)["ok"]
+                rec[name] = {
+                    "pose": ch.pose,
+                    "path_length_m": ch.path_length_m,
+                    "planning_time_s": ch.planning_time_s,
+                    "success": bool(ok),
+                    "tries": ch.tries,
+                }
+            records.append(rec)
+    summary = summarise(records, excluded, astar)
+    return summary, records
+
+
+def summarise(records: list[dict], excluded: dict, astar: bool) -> dict:
+    out: dict = {
+        "scenes_used": len(records),
+        "scenes_excluded": int(sum(excluded.values())),
+        "excluded_reasons": excluded,
+    }
+    names = list(METHODS) + (["nbs_astar"] if astar else [])
+    for name in names:
+        rs = [r[name] for r in records]
+        out[name] = {
+            "planning_time_s": _stats([r["planning_time_s"] for r in rs]),
+            "path_length_m": _stats([r["path_length_m"] for r in rs if r["success"]]),
+            "success_rate": float(np.mean([r["success"] for r in rs])) if rs else None,
+        }
+    if astar and records:
+        # the two NBS variants must agree on the cost (same graph, exact searches)
+        diff = [abs(r["nbs"]["path_length_m"] - r["nbs_astar"]["path_length_m"]) for r in records]
+        out["nbs"]["planning_time_astar_s"] = out["nbs_astar"]["planning_time_s"]
+        out["nbs"]["astar_dijkstra_max_cost_diff_m"] = float(max(diff))
+        t_a = np.array([r["nbs_astar"]["planning_time_s"] for r in records])
+        t_d = np.array([r["nbs"]["planning_time_s"] for r in records])
+        out["nbs"]["astar_over_dijkstra_time_ratio_median"] = float(np.median(t_a / t_d))
+    return out
+
+
+def format_table(summary: dict) -> str:
+    """The paper's Table I as text."""
+
+    def ms(d: dict, f: str) -> str:
+        return "-" if d["mean"] is None else f"{d['mean']:{f}} +- {d['std']:{f}}"
+
+    rows = [("Method", "Planning time (s)", "Path length (m)", "Success (%)")]
+    labels = {"fbp": "FBP", "pbs": "PBS", "nbs": "NBS (Dijkstra)", "nbs_astar": "NBS (A* per cand.)"}
+    for name, label in labels.items():
+        if name not in summary:
+            continue
+        m = summary[name]
+        rows.append(
+            (
+                label,
+                ms(m["planning_time_s"], ".3f"),
+                ms(m["path_length_m"], ".2f"),
+                "-" if m["success_rate"] is None else f"{100 * m['success_rate']:.1f}",
+            )
+        )
+    w = [max(len(r[i]) for r in rows) for i in range(4)]
+    lines = ["  ".join(c.ljust(w[i]) for i, c in enumerate(r)) for r in rows]
+    lines.insert(1, "  ".join("-" * x for x in w))
+    lines.append(
+        f"scenes used: {summary['scenes_used']}, excluded (no valid/reachable pose): "
+        f"{summary['scenes_excluded']} {summary['excluded_reasons']}"
+    )
+    if "astar_dijkstra_max_cost_diff_m" in summary.get("nbs", {}):
+        lines.append(
+            f"NBS A* vs Dijkstra: max cost difference {summary['nbs']['astar_dijkstra_max_cost_diff_m']:.2e} m, "
+            f"time ratio (median) {summary['nbs']['astar_over_dijkstra_time_ratio_median']:.1f}x"
+        )
+    return "\n".join(lines)
+
+
+def evaluate_oracle(
+    scenes: int, seed: int, poses_per_scene: int = 40, cfg: SceneConfig | None = None, progress: bool = True
+) -> dict:
+    """Agreement of the fast A_valid mask with the full pybullet check.
+
+    Per scene, half the sampled poses are drawn from A_valid (if any) and half from poses within 1.5 m of
+    the cube (mostly invalid), so both kinds of error are measured.
+    """
+    from tqdm import tqdm
+
+    from vbm.sim.world.bullet import SimWorld
+    from vbm.sim.world.irm import irm_for
+    from vbm.sim.world.oracle import a_valid
+    from vbm.sim.world.scene import sample_scene
+
+    cfg = cfg or SceneConfig()
+    ws = cfg.workspace
+    rng = np.random.default_rng(seed)
+    n = agree = tp = fp = fn = tn = 0
+    disagreements = []
+    t0 = time.perf_counter()
+    with SimWorld() as world:
+        for s in tqdm(range(seed, seed + scenes), desc="oracle", disable=not progress, unit="scene"):
+            sc = sample_scene(cfg, s)
+            world.load(sc)
+            mask = a_valid(sc, ws, irm_for(sc.grasp_height))
+            pos = np.argwhere(mask)
+            picks = []
+            if len(pos):
+                picks += [pos[i] for i in rng.integers(0, len(pos), poses_per_scene // 2)]
+            while len(picks) < poses_per_scene:
+                r, a = rng.uniform(0.0, 1.5), rng.uniform(-np.pi, np.pi)
+                vu = ws.world_to_pix(np.array(sc.cube[:2]) + r * np.array([np.cos(a), np.sin(a)]))
+                if ws.inside(vu):
+                    picks.append(np.array([rng.integers(ws.n_rot), *vu]))
+            for kvu in picks:
+                fast = bool(mask[tuple(kvu)])
+                full = world.check_pose(tuple(ws.index_to_pose(kvu)))
+                n += 1
+                agree += fast == full["ok"]
+                tp += fast and full["ok"]
+                fp += fast and not full["ok"]
+                fn += (not fast) and full["ok"]
+                tn += (not fast) and not full["ok"]
+                if fast != full["ok"] and len(disagreements) < 20:
+                    disagreements.append(
+                        {
+                            "seed": s,
+                            "kvu": [int(i) for i in kvu],
+                            "fast": fast,
+                            "ik_ok": full["ik_ok"],
+                            "collision_free": full["collision_free"],
+                        }
+                    )
+    return {
+        "poses": n,
+        "agreement": agree / max(n, 1),
+        "true_pos": tp,
+        "false_pos": fp,
+        "false_neg": fn,
+        "true_neg": tn,
+        "scenes": scenes,
+        "time_s": time.perf_counter() - t0,
+        "disagreements": disagreements,
+    }

@@ -1,0 +1,211 @@
+"""Stage-2 studies for ``vbm-eval``: ``plan`` (the paper's Table I for every method, see
+:mod:`vbm.sim.studies.plan_eval`) and ``stage2-curve`` (the REINFORCE learning curve over seeds).
+
+Heavy imports (torch, torch_geometric, pybullet) happen inside the commands.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+
+from vbm.common.cli import fail, friendly, machine, write_json
+from vbm.policy.candidates import WIDEN
+from vbm.policy.plan import REGION_THRESHOLD
+from vbm.sim.studies.tables import ConfigOpt, scene_config
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``plan`` and ``stage2-curve`` to the vbm-eval app."""
+
+    @app.command("plan")
+    @friendly
+    def plan_cmd(
+        scenes: Annotated[int, typer.Option(min=1)] = 100,
+        seed: Annotated[int, typer.Option(help="first scene seed (use seeds never used in training)")] = 100000,
+        methods: Annotated[
+            str, typer.Option(help="comma list of fbp,pbs,nbs,vbm,vbm-hybrid")
+        ] = "fbp,pbs,nbs,vbm,vbm-hybrid",
+        stage1: Annotated[str, typer.Option(help="shipped | oracle (true A_valid: stage 2 alone) | CKPT")] = "shipped",
+        stage2: Annotated[Path | None, typer.Option(help="stage-2 checkpoint (default: the shipped one)")] = None,
+        no_astar: Annotated[bool, typer.Option("--no-astar", help="skip timing NBS with A* per candidate")] = False,
+        config: ConfigOpt = None,
+        infeasible: Annotated[
+            bool,
+            typer.Option(
+                help="also score scenes without a valid pose: proposals of each visual method, and how many fail "
+                "the full pybullet check"
+            ),
+        ] = False,
+        reach_check: Annotated[
+            bool, typer.Option(help="the planners keep only poses from which the arm reaches the cube the map shows")
+        ] = True,
+        widen: Annotated[
+            int, typer.Option(min=0, help="cells stage 1's poses are widened by before the planner's checks")
+        ] = WIDEN,
+        region: Annotated[
+            float,
+            typer.Option(
+                min=0.001, max=1.0, help="with the reach check, widened stage-1 poses down to this value are checked"
+            ),
+        ] = REGION_THRESHOLD,
+        detail: Annotated[
+            bool,
+            typer.Option(help="the maps carry the 5 mm detail crop around the object (the planners find it there)"),
+        ] = True,
+        map_source: Annotated[
+            str,
+            typer.Option(
+                "--map",
+                help="what the visual planners plan on: analytic (the exact render) or sim-rig (the map the "
+                "simulated camera rig makes of the same room, as vbm-run --map sim-rig); scores use the truth",
+            ),
+        ] = "analytic",
+        extrinsics: Annotated[
+            str, typer.Option(help="with --map sim-rig: refined (mocap + refinement), charuco, mocap or truth")
+        ] = "refined",
+        json_out: Annotated[Path | None, typer.Option("--json")] = None,
+        plot: Annotated[Path | None, typer.Option(help="PNG: six scenes, candidates and choices")] = None,
+        quiet: bool = False,
+    ) -> None:
+        """The paper's Table I for every method on the same scenes, with executes and optimal rates.
+
+        Example: vbm-eval plan --scenes 100 --seed 100000 --json out/plan.json --plot out/plan.png
+
+        Any scene family: --config YAML with SceneConfig fields (as vbm-datagen --config); with --infeasible
+        the scenes without a valid pose are scored too (JSON ``infeasible``: scenes, proposed,
+        proposed_failing per visual method).
+
+        On camera maps: vbm-eval plan --map sim-rig --scenes 20 --seed 500300 --methods nbs,vbm,vbm-hybrid
+        """
+        from vbm.sim.studies.plan_eval import (
+            MAP_SOURCES,
+            evaluate_plan,
+            format_plan_table,
+            save_plan_plot,
+            stage1_from_spec,
+        )
+
+        if map_source not in MAP_SOURCES:
+            fail(f"--map must be one of {', '.join(MAP_SOURCES)}, got {map_source!r}")
+        if extrinsics not in ("refined", "charuco", "mocap", "truth"):
+            fail(f"--extrinsics must be refined, charuco, mocap or truth, got {extrinsics!r}")
+        ms = [m.strip() for m in methods.split(",") if m.strip()]
+        s1 = stage1_from_spec(stage1) if any(m.startswith("vbm") for m in ms) else None
+        t0 = time.perf_counter()
+        cfg = scene_config(config)
+        summary, records, plots = evaluate_plan(
+            scenes,
+            seed,
+            ms,
+            s1,
+            stage2,
+            not no_astar,
+            cfg=cfg,
+            progress=not quiet,
+            infeasible=infeasible,
+            reach_check=reach_check,
+            widen=widen,
+            detail=detail,
+            region=region,
+            map_source=map_source,
+            extrinsics=extrinsics,
+        )
+        summary["config"] = cfg.model_dump()
+        summary["detail"] = detail
+        summary["region_threshold"] = region
+        summary["reach_check"] = reach_check
+        summary["widen_cells"] = widen
+        summary.update({"seed": seed, "wall_s": time.perf_counter() - t0, "machine": machine(), "methods": ms})
+        typer.echo(format_plan_table(summary, ms))
+        write_json(json_out, {**summary, "per_scene": records})
+        if plot is not None and plots:
+            plot.parent.mkdir(parents=True, exist_ok=True)
+            save_plan_plot(plot, plots, cfg.workspace)
+            typer.echo(f"wrote {plot}")
+
+    @app.command("stage2-curve")
+    @friendly
+    def curve_cmd(
+        data: Annotated[Path, typer.Option(help="datagen folder")],
+        png: Annotated[Path, typer.Option(help="learning-curve picture")],
+        seeds: Annotated[int, typer.Option(min=1)] = 5,
+        interactions: Annotated[int, typer.Option(min=100)] = 3000,
+        scenes: Annotated[int, typer.Option(min=2)] = 1000,
+        variants: Annotated[str, typer.Option(help="comma list of paper,signed,none")] = "paper,signed,none",
+        stage1: str = "oracle",
+        lr: Annotated[float, typer.Option(min=0.0)] = 1e-3,
+        map_cost: Annotated[
+            bool, typer.Option(help="candidates with their map-made cost and the cost skip, as vbm-train --map-cost")
+        ] = False,
+        json_out: Annotated[Path | None, typer.Option("--json")] = None,
+        quiet: bool = False,
+    ) -> None:
+        """The paper's learning-curve figure: success over the last 100 interactions, mean and min/max over seeds.
+
+        Example: vbm-eval stage2-curve --data data/train15k --png out/stage2_curve.png --seeds 5
+        """
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        import torch
+
+        from vbm.sim.datagen.episodes import folder_episodes
+        from vbm.train import stage2 as S
+
+        torch.set_num_threads(1)
+        eps = folder_episodes(data, scenes, stage1, not quiet, map_cost=map_cost)
+        res = {}
+        fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
+        for v in [x.strip() for x in variants.split(",") if x.strip()]:
+            curves = []
+            for s in range(seeds):
+                _, c = S.train(eps, interactions, s, v, lr=lr, progress=not quiet)
+                c = np.asarray(c, float)
+                curves.append(np.convolve(c, np.ones(100) / 100, mode="valid"))
+            a = np.stack(curves)
+            x = np.arange(100, interactions + 1)
+            ax.plot(x, a.mean(0), label=v)
+            ax.fill_between(x, a.min(0), a.max(0), alpha=0.2)
+            res[v] = {
+                "final_mean": float(a[:, -1].mean()),
+                "final_min": float(a[:, -1].min()),
+                "final_max": float(a[:, -1].max()),
+            }
+            typer.echo(
+                f"{v}: success over the last 100 interactions at {interactions}: mean "
+                f"{100 * res[v]['final_mean']:.1f} % (min {100 * res[v]['final_min']:.1f}, max "
+                f"{100 * res[v]['final_max']:.1f}) over {seeds} seeds"
+            )
+        cheap = S.cheapest_success(eps)
+        ax.axhline(cheap, color="k", ls="--", lw=1, label="cheapest candidate (vbm-hybrid's rule)")
+        typer.echo(f"cheapest candidate (vbm-hybrid's rule) on the same episodes: {100 * cheap:.1f} %")
+        ax.set_xlabel("interactions")
+        ax.set_ylabel("success, last 100 interactions")
+        ax.set_ylim(0, 1)
+        ax.legend()
+        ax.set_title(f"stage 2 REINFORCE, {seeds} seeds (mean, min/max), candidates: {stage1}")
+        fig.tight_layout()
+        png.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(png)
+        plt.close(fig)
+        typer.echo(f"wrote {png}")
+        write_json(
+            json_out,
+            {
+                "variants": res,
+                "cheapest_candidate_success": cheap,
+                "seeds": seeds,
+                "interactions": interactions,
+                "scenes": len(eps),
+                "stage1": stage1,
+                "lr": lr,
+                "map_cost": map_cost,
+                "machine": machine(),
+            },
+        )

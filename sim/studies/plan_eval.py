@@ -1,0 +1,361 @@
+"""The paper's Table I for every method on the same scenes: FBP, PBS, NBS (true state) and the visual
+methods VBM (stage 1 + GNN) and VBM-hybrid (stage 1 + map-made costmap), planning from the ortho map.
+
+Definitions (all on the same scenes, scenes without a reachable valid pose excluded and counted):
+
+* ``optimal``: the chosen pose is valid (in the oracle's A_valid) and its navigation cost is within
+  2 % or one diagonal cell (0.0425 m) of NBS's cost, the minimum over A_valid.
+* ``executes``: the full pybullet check passes at the chosen pose (IK for the cube + no contact).
+* ``success_rate``: for the visual methods, as in the paper, = optimal AND executes; for FBP/PBS/NBS (true
+  state), = executes, as in ``vbm-eval baselines``. ``optimal_rate`` and ``executes_rate`` are reported
+  for every method.
+* planning time: ortho map in, pose out (stage 1 + candidates + stage 2) for the visual methods.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from vbm.policy.candidates import WIDEN
+from vbm.policy.plan import REGION_THRESHOLD
+from vbm.sim.world.config import SceneConfig
+from vbm.sim.world.oracle import a_valid
+from vbm.train.stage2 import is_success, success_cost_bound
+
+ALL_METHODS = ("fbp", "pbs", "nbs", "vbm", "vbm-hybrid")
+MAP_SOURCES = ("analytic", "sim-rig")  # what the visual planners plan on (the scores use the truth)
+
+
+class OracleStage1:
+    """Stage-1 stand-in that returns the true A_valid (upper bound: measures stage 2 alone)."""
+
+    def __init__(self):
+        self.mask = None
+
+    def set_scene(self, scene, ws) -> None:
+        self.mask = a_valid(scene, ws).astype(np.float32)
+
+    def predict(self, ortho, robot_pose) -> np.ndarray:
+        return self.mask
+
+
+def stage1_from_spec(spec: str):
+    """'oracle' -> OracleStage1 (true A_valid); 'shipped' -> the shipped model; else a checkpoint path."""
+    if spec == "oracle":
+        return OracleStage1()
+    from vbm.policy.model import Stage1Policy
+
+    return Stage1Policy.load(None if spec == "shipped" else Path(spec))
+
+
+def evaluate_plan(
+    scenes: int,
+    seed: int,
+    methods: list[str],
+    stage1=None,
+    stage2_path=None,
+    astar: bool = True,
+    cfg: SceneConfig | None = None,
+    progress: bool = True,
+    keep: int = 6,
+    infeasible: bool = False,
+    reach_check: bool = True,
+    widen: int = WIDEN,
+    detail: bool = True,
+    region: float = REGION_THRESHOLD,
+    map_source: str = "analytic",
+    extrinsics: str = "refined",
+) -> tuple[dict, list[dict], list]:
+    """Returns (summary, per-scene records, up to ``keep`` scenes' plot data).
+
+    ``map_source``: the visual planners plan on the simulator's exact render (``analytic``) or on the map the
+    simulated 8-camera rig makes of the same room (``sim-rig``: :class:`vbm.sim.rig.mapper.SimRigMapper`, the
+    live loop's ``--map sim-rig``, calibrated once with ``extrinsics``); the scores always use the truth.
+
+    ``infeasible``: the scenes without a valid pose are planned on too; the summary's ``infeasible`` holds, per
+    visual method, ``scenes``, ``proposed`` (a pose came out) and ``proposed_failing`` (it fails the full
+    pybullet check), and ``failing_seeds``. ``detail``: the maps carry their detail crop around the object
+    (:func:`vbm.sim.world.ortho.render_ortho`).
+    """
+    from tqdm import tqdm
+
+    from vbm.policy.plan import Policy
+    from vbm.sim.studies.evaluate import _stats, prepare_scene
+    from vbm.sim.world.baselines import fbp, nbs, pbs
+    from vbm.sim.world.bullet import SimWorld
+    from vbm.sim.world.ortho import render_ortho
+
+    bad = [m for m in methods if m not in ALL_METHODS]
+    if bad:
+        raise ValueError(f"unknown method(s) {bad}; choose from {','.join(ALL_METHODS)}")
+    if map_source not in MAP_SOURCES:
+        raise ValueError(f"map source must be one of {', '.join(MAP_SOURCES)}, got {map_source!r}")
+    cfg = cfg or SceneConfig()
+    ws = cfg.workspace
+    mapper = None
+    if map_source == "sim-rig":
+        from vbm.sim.rig.mapper import SimRigMapper
+
+        mapper = SimRigMapper(ws, extrinsics=extrinsics)
+
+    def make_map(world, scene):
+        if mapper is None:
+            return render_ortho(world, ws, detail=detail)
+        mapper.load(scene)
+        om = mapper.capture()[0]
+        if not detail:
+            om.detail = None
+        return om
+
+    oracle = isinstance(stage1, OracleStage1)
+    planners = {}
+    if "vbm" in methods:
+        planners["vbm"] = Policy(
+            stage1=stage1,
+            stage2_path=stage2_path,
+            selector="gnn",
+            check_reach=reach_check,
+            widen_cells=widen,
+            region_threshold=region,
+        )
+    if "vbm-hybrid" in methods:
+        s1 = planners["vbm"].stage1 if stage1 is None and "vbm" in planners else stage1
+        planners["vbm-hybrid"] = Policy(
+            stage1=s1, selector="hybrid", check_reach=reach_check, widen_cells=widen, region_threshold=region
+        )
+    records, plots = [], []
+    excluded = {"no_valid_pose": 0, "no_reachable_pose": 0}
+    visual = [m for m in methods if m.startswith("vbm")]
+    infe = {m: {"scenes": 0, "proposed": 0, "proposed_failing": 0, "failing_seeds": []} for m in visual}
+    with SimWorld() as world:
+        for s in tqdm(range(seed, seed + scenes), desc="plan", disable=not progress, unit="scene"):
+            truth = prepare_scene(world, cfg, s)
+            if isinstance(truth, str):
+                excluded[truth] += 1
+                if infeasible and truth == "no_valid_pose":
+                    om = make_map(world, world.scene)
+                    if oracle:
+                        stage1.set_scene(world.scene, ws)
+                    for m in visual:
+                        p = planners[m].plan(om, world.scene.robot)
+                        infe[m]["scenes"] += 1
+                        if p.pose is not None:
+                            infe[m]["proposed"] += 1
+                            if not world.check_pose(p.pose)["ok"]:
+                                infe[m]["proposed_failing"] += 1
+                                infe[m]["failing_seeds"].append(s)
+                continue
+            sc, irm, mask, graph, dist, nbs_cost = (
+                truth.scene,
+                truth.irm,
+                truth.mask,
+                truth.graph,
+                truth.dist,
+                truth.nbs_cost,
+            )
+            om = make_map(world, sc)
+            if oracle:
+                stage1.set_scene(sc, ws)
+            rec: dict = {"seed": s, "nbs_cost_m": nbs_cost}
+            for m in methods:
+                if m in ("fbp", "pbs", "nbs"):
+                    if m == "fbp":
+                        ch = fbp(sc, world, ws)
+                    elif m == "pbs":
+                        ch = pbs(sc, ws, irm, graph)
+                    else:
+                        ch = nbs(sc, ws, irm)
+                    pose, t = ch.pose, ch.planning_time_s
+                    kvu = None if pose is None else tuple(int(i) for i in ws.pose_to_index(np.array(pose)))
+                    extra = {}
+                else:
+                    p = planners[m].plan(om, sc.robot, keep_map=True)
+                    pose, t, kvu = p.pose, p.timings["total_s"], p.kvu
+                    extra = {"timings": p.timings, "candidates": int(len(p.candidates)), "reason": p.reason}
+                    extra.update(_ceilings(p, ws, mask, dist, nbs_cost))
+                    if len(plots) < keep:
+                        rec.setdefault("_plan", {})[m] = p
+                if pose is None:
+                    rec[m] = {
+                        "pose": None,
+                        "planning_time_s": t,
+                        "path_length_m": math.inf,
+                        "optimal": False,
+                        "executes": False,
+                        **extra,
+                    }
+                    continue
+                valid, cost = truth.pose_cost(kvu, ws)
+                optimal = is_success(valid, cost, nbs_cost)
+                if m == "fbp":
+                    cost = ch.path_length_m  # the whole drive from pose to pose
+                executes = bool(world.check_pose(pose)["ok"]) and math.isfinite(cost)
+                rec[m] = {
+                    "pose": pose,
+                    "planning_time_s": t,
+                    "path_length_m": cost,
+                    "optimal": optimal,
+                    "executes": executes,
+                    **extra,
+                }
+            if astar and "nbs" in methods:
+                rec["nbs_astar_time_s"] = nbs(sc, ws, irm, use_astar=True).planning_time_s
+            if len(plots) < keep:
+                plots.append((sc, om, mask, rec.pop("_plan", {}), {m: rec[m]["pose"] for m in methods}))
+            rec.pop("_plan", None)
+            records.append(rec)
+    if mapper is not None:
+        mapper.close()
+    out: dict = {
+        "map": map_source if mapper is None else f"sim-rig (8 RGB-D cameras, extrinsics {extrinsics})",
+        "scenes_used": len(records),
+        "scenes_excluded": int(sum(excluded.values())),
+        "excluded_reasons": excluded,
+        "stage1": "oracle A_valid" if oracle else "stage-1 model",
+        "success_tolerance": "cost <= max(1.02 * NBS, NBS + 0.0425 m) and valid",
+    }
+    if infeasible:
+        out["infeasible"] = infe
+    for m in methods:
+        rs = [r[m] for r in records]
+        visual = m.startswith("vbm")
+        succ = [(r["optimal"] and r["executes"]) if visual else r["executes"] for r in rs]
+        out[m] = {
+            "planning_time_s": _stats([r["planning_time_s"] for r in rs]),
+            "path_length_m": _stats([r["path_length_m"] for r in rs if r["executes"]]),
+            "success_rate": float(np.mean(succ)) if rs else None,
+            "optimal_rate": float(np.mean([r["optimal"] for r in rs])) if rs else None,
+            "executes_rate": float(np.mean([r["executes"] for r in rs])) if rs else None,
+        }
+        if visual and rs:
+            ratios = [
+                r["path_length_m"] / max(rec["nbs_cost_m"], 1e-9)
+                for r, rec in zip(rs, records, strict=True)
+                if math.isfinite(r["path_length_m"]) and rec["nbs_cost_m"] > 0
+            ]
+            out[m]["path_ratio_to_nbs_median"] = float(np.median(ratios)) if ratios else None
+            out[m]["path_ratio_to_nbs_mean"] = float(np.mean(ratios)) if ratios else None
+            # the best any selector could do on the same poses (truth costs): the ceiling of stage 2
+            out[m]["ceiling"] = {
+                "region": float(np.mean([r["success_in_region"] for r in rs])),
+                "candidates": float(np.mean([r["success_in_candidates"] for r in rs])),
+            }
+    if astar and "nbs" in methods and records:
+        t_a = np.array([r["nbs_astar_time_s"] for r in records])
+        out["nbs_astar"] = {"planning_time_s": _stats(list(t_a))}
+        for m in methods:
+            if m.startswith("vbm"):
+                t_m = np.array([r[m]["planning_time_s"] for r in records])
+                out[m]["speedup_vs_nbs_astar_median"] = float(np.median(t_a / t_m))
+    return out, records, plots
+
+
+def _ceilings(p, ws, mask: np.ndarray, dist: np.ndarray, nbs_cost: float) -> dict:
+    """Whether any selector could have succeeded on this decision's poses: some pose of the checked region
+    (``success_in_region``: what the costmap rule picks from) or of the thinned candidates
+    (``success_in_candidates``: what the GNN picks from) is valid and within the success tolerance of NBS's
+    cost (the truth's costs, :func:`vbm.train.stage2.success_cost_bound`)."""
+    ok = mask & (dist <= success_cost_bound(nbs_cost))[None]
+    region = p.stage1_map is not None and bool((ok & (p.stage1_map > 0)).any())
+    kvu = ws.pose_to_index(np.asarray(p.candidates, dtype=np.float64).reshape(-1, 3)).reshape(-1, 3)
+    kvu = kvu[ws.inside(kvu[:, 1:])]
+    cands = bool(ok[kvu[:, 0], kvu[:, 1], kvu[:, 2]].any()) if len(kvu) else False
+    return {"success_in_region": region, "success_in_candidates": cands}
+
+
+def format_plan_table(summary: dict, methods: list[str]) -> str:
+    def ms(d: dict, f: str) -> str:
+        return "-" if d["mean"] is None else f"{d['mean']:{f}} +- {d['std']:{f}}"
+
+    rows = [("Method", "Planning time (s)", "Path length (m)", "Success (%)", "Optimal (%)", "Executes (%)")]
+    for m in methods:
+        d = summary[m]
+        pct = lambda v: "-" if v is None else f"{100 * v:.1f}"  # noqa: E731
+        rows.append(
+            (
+                m.upper() if not m.startswith("vbm") else m,
+                ms(d["planning_time_s"], ".3f"),
+                ms(d["path_length_m"], ".2f"),
+                pct(d["success_rate"]),
+                pct(d["optimal_rate"]),
+                pct(d["executes_rate"]),
+            )
+        )
+    if "nbs_astar" in summary:
+        rows.append(("NBS (A* per cand.)", ms(summary["nbs_astar"]["planning_time_s"], ".3f"), "", "", "", ""))
+    w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = ["  ".join(c.ljust(w[i]) for i, c in enumerate(r)) for r in rows]
+    lines.insert(1, "  ".join("-" * x for x in w))
+    lines.append(
+        f"scenes used {summary['scenes_used']}, excluded {summary['scenes_excluded']}; "
+        f"stage 1: {summary['stage1']}; success tolerance: {summary['success_tolerance']}"
+        + (f"; visual planners on: {summary['map']}" if "map" in summary else "")
+    )
+    for m, d in summary.get("infeasible", {}).items():
+        lines.append(
+            f"{m} on {d['scenes']} scenes without a valid pose: proposed {d['proposed']}, failing the full check "
+            f"{d['proposed_failing']}"
+        )
+    for m in methods:
+        c = summary[m].get("ceiling")
+        if c is not None:
+            lines.append(
+                f"{m}: a successful pose was in its checked region in {100 * c['region']:.1f} % of scenes, among "
+                f"its candidates in {100 * c['candidates']:.1f} % (the best any selector could do)"
+            )
+    for m in methods:
+        d = summary[m]
+        if "speedup_vs_nbs_astar_median" in d:
+            lines.append(
+                f"{m}: {d['speedup_vs_nbs_astar_median']:.1f}x faster than NBS with A* per candidate "
+                f"(median per scene); path / NBS path median {d['path_ratio_to_nbs_median']:.3f}"
+            )
+    return "\n".join(lines)
+
+
+def save_plan_plot(path, plots: list, ws) -> None:
+    """The paper's qualitative figure: ortho image, candidates (yellow arrows), choice (green), NBS (blue)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(plots)
+    cols = min(3, n)
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 5 * rows), dpi=90, squeeze=False)
+    ext = [ws.x_min, ws.x_max, ws.y_min, ws.y_max]
+    for ax, (sc, om, _mask, plans, poses) in zip(axes.ravel(), plots, strict=False):
+        ax.imshow(om.rgb, extent=ext, origin="upper", interpolation="nearest")
+        p = plans.get("vbm") or plans.get("vbm-hybrid")
+        if p is not None:
+            for x, y, yaw in p.candidates:
+                ax.arrow(x, y, 0.15 * np.cos(yaw), 0.15 * np.sin(yaw), color="gold", width=0.008, head_width=0.05)
+        # NBS widest and underneath, so an identical VBM choice stays visible on top of it
+        for label, colour, width in (("nbs", "royalblue", 0.045), ("vbm-hybrid", "cyan", 0.03), ("vbm", "lime", 0.016)):
+            if poses.get(label) is None:
+                continue
+            x, y, yaw = poses[label]
+            ax.arrow(
+                x,
+                y,
+                0.35 * np.cos(yaw),
+                0.35 * np.sin(yaw),
+                color=colour,
+                width=width,
+                head_width=3 * width + 0.03,
+                label=label,
+            )
+        ax.set_xlim(ws.x_min, ws.x_max)
+        ax.set_ylim(ws.y_min, ws.y_max)
+        ax.set_title(f"scene {sc.seed}", fontsize=9)
+        ax.legend(loc="lower left", fontsize=7)
+    for ax in axes.ravel()[n:]:
+        ax.axis("off")
+    fig.suptitle("candidates (yellow), VBM choice (green), hybrid (cyan), NBS (blue); arrow tail = base centre")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

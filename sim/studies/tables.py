@@ -1,0 +1,193 @@
+"""Command-line tools of the simulated world: ``vbm-eval``, ``vbm-datagen``, ``vbm-irm``."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from vbm.common.cli import check_writable, friendly, machine, write_json
+from vbm.common.config import load_config, read_yaml_mapping
+from vbm.sim.world.config import SceneConfig
+
+eval_app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Evaluate planners on simulated scenes.\n\nExamples:\n\n  vbm-eval baselines --scenes 100 --seed 0 "
+    "--json out/baselines.json --plot out/baselines.png\n\n  vbm-eval oracle --scenes 20 --seed 1000",
+)
+
+ConfigOpt = Annotated[
+    Path | None,
+    typer.Option("--config", help="YAML file with SceneConfig fields (defaults in sim/world/config.py)"),
+]
+
+
+def scene_config(path: Path | None) -> SceneConfig:
+    if path is None:
+        return SceneConfig()
+    return load_config(SceneConfig, read_yaml_mapping(path, "SceneConfig fields"))
+
+
+@eval_app.command("baselines")
+@friendly
+def baselines_cmd(
+    scenes: Annotated[int, typer.Option(min=1, help="number of scenes")] = 100,
+    seed: Annotated[int, typer.Option(help="first scene seed")] = 0,
+    json_out: Annotated[Path | None, typer.Option("--json", help="write the summary here")] = None,
+    plot: Annotated[Path | None, typer.Option(help="PNG of a scene with A_valid and each method's choice")] = None,
+    no_astar: Annotated[bool, typer.Option("--no-astar", help="skip the (slow) A*-per-candidate NBS timing")] = False,
+    config: ConfigOpt = None,
+    quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
+) -> None:
+    """The paper's Table I for FBP, PBS and NBS on the same scenes (true simulator state).
+
+    Example: vbm-eval baselines --scenes 100 --seed 0 --json out/baselines.json --plot out/baselines.png
+    """
+    from vbm.sim.studies.evaluate import evaluate_baselines, format_table
+
+    cfg = scene_config(config)
+    t0 = time.perf_counter()
+    summary, records = evaluate_baselines(scenes, seed, cfg, astar=not no_astar, progress=not quiet)
+    summary["seed"] = seed
+    summary["wall_s"] = time.perf_counter() - t0
+    summary["machine"] = machine()
+    typer.echo(format_table(summary))
+    write_json(json_out, {**summary, "per_scene": records})
+    if plot is not None and records:
+        # show the scene (of the first ten) where the methods differ most
+        rec = max(records[:10], key=lambda r: r["fbp"]["path_length_m"] - r["nbs"]["path_length_m"])
+        _plot_scene(plot, rec, cfg)
+        typer.echo(f"wrote {plot}")
+
+
+def _plot_scene(path: Path, rec: dict, cfg: SceneConfig) -> None:
+    from vbm.mapping.plots import save_scene_plot
+    from vbm.sim.world.bullet import SimWorld
+    from vbm.sim.world.oracle import a_valid
+    from vbm.sim.world.ortho import render_ortho
+    from vbm.sim.world.scene import sample_scene
+
+    sc = sample_scene(cfg, rec["seed"])
+    with SimWorld() as world:
+        world.load(sc)
+        om = render_ortho(world, cfg.workspace)
+    poses = {"robot": sc.robot, **{m: rec[m]["pose"] for m in ("fbp", "pbs", "nbs")}}
+    lengths = ", ".join(f"{m.upper()} {rec[m]['path_length_m']:.2f} m" for m in ("fbp", "pbs", "nbs"))
+    save_scene_plot(
+        path,
+        om,
+        a_valid(sc, cfg.workspace),
+        poses,
+        f"scene {rec['seed']}: A_valid (yellow), choices; path {lengths}",
+    )
+
+
+@eval_app.command("oracle")
+@friendly
+def oracle_cmd(
+    scenes: Annotated[int, typer.Option(min=1)] = 20,
+    seed: Annotated[int, typer.Option()] = 1000,
+    poses: Annotated[int, typer.Option(min=2, help="poses checked per scene")] = 40,
+    json_out: Annotated[Path | None, typer.Option("--json")] = None,
+    config: ConfigOpt = None,
+    quiet: bool = False,
+) -> None:
+    """Agreement of the fast A_valid mask with the full pybullet check (IK + contacts) of sampled poses.
+
+    Example: vbm-eval oracle --scenes 50 --seed 1000 --json out/oracle.json
+    """
+    from vbm.sim.studies.evaluate import evaluate_oracle
+
+    res = evaluate_oracle(scenes, seed, poses, scene_config(config), progress=not quiet)
+    typer.echo(
+        f"oracle agreement {100 * res['agreement']:.2f} % over {res['poses']} poses in {scenes} scenes "
+        f"(TP {res['true_pos']}, TN {res['true_neg']}, FP {res['false_pos']}, FN {res['false_neg']}), "
+        f"{res['time_s']:.1f} s"
+    )
+    write_json(json_out, {**res, "machine": machine()})
+
+
+# ------------------------------------------------------------------------------------------ datagen
+datagen_app = typer.Typer(add_completion=False)
+
+
+@datagen_app.command()
+@friendly
+def datagen_cmd(
+    out: Annotated[Path, typer.Option(help="output folder (resumable: finished shards are kept)")],
+    scenes: Annotated[int, typer.Option(min=1)] = 1000,
+    seed: Annotated[int, typer.Option(help="first scene seed")] = 0,
+    workers: Annotated[int, typer.Option(min=1, help="worker processes")] = 2,
+    shard_size: Annotated[int, typer.Option(min=1, help="scenes per shard file")] = 100,
+    config: ConfigOpt = None,
+    json_out: Annotated[Path | None, typer.Option("--json", help="write the manifest summary here")] = None,
+    quiet: bool = False,
+) -> None:
+    """Generate training samples (ortho RGB + height, poses, A_valid, costmap, nav costs) in shards.
+
+    Example: vbm-datagen --scenes 15000 --seed 0 --out data/train --workers 2
+    """
+    from vbm.sim.datagen.scenes import generate
+
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file; it must be a folder (new, or one to resume)")
+    man = generate(out, scenes, seed, scene_config(config), workers, shard_size, progress=not quiet)
+    run = man["last_run"]
+    rate = run["scenes_per_s"]
+    typer.echo(
+        f"{man['scenes']} scenes in {out} ({len(man['shards'])} shards); this run: {run['new_scenes']} new in "
+        f"{run['wall_s']:.1f} s" + (f" = {rate:.1f} scenes/s" if rate else "")
+    )
+    write_json(json_out, {k: v for k, v in man.items() if k != "shards"} | {"machine": machine()})
+
+
+def datagen_main() -> None:
+    from vbm.common.cli import run_app
+
+    run_app(datagen_app, "vbm-datagen")
+
+
+# ------------------------------------------------------------------------------------------ irm
+irm_app = typer.Typer(add_completion=False)
+
+
+@irm_app.command()
+@friendly
+def irm_cmd(
+    table_height: Annotated[float, typer.Option(min=0.05, max=1.5, help="table top height, m")] = 0.6,
+    cube_size: Annotated[float, typer.Option(min=0.005, max=0.3, help="cube edge, m")] = 0.075,
+    res: Annotated[float, typer.Option(min=0.002, help="grid step of the base-frame map, m")] = 0.01,
+    out: Annotated[Path | None, typer.Option(help="file to write (default: the shipped set in policy/data/)")] = None,
+    force: Annotated[bool, typer.Option(help="recompute even if cached")] = False,
+    quiet: bool = False,
+) -> None:
+    """Compute the robot's inverse reachability map for a top-down grasp and add it to the shipped set in policy/data/.
+
+    Example: vbm-irm --table-height 0.6 --force
+    """
+    from vbm.policy.irm import irm_path
+    from vbm.sim.world.irm import compute_irm, save_computed
+
+    h = table_height + cube_size / 2
+    path = out if out is not None else irm_path(h)
+    check_writable(path, "--out")  # before minutes of IK
+    if path.exists() and not force:
+        typer.echo(f"{path} exists (use --force to recompute)")
+        return
+    irm, info = compute_irm(h, res=res, progress=not quiet)
+    save_computed(irm, path, info)
+    typer.echo(f"wrote {path}: {info['reachable']} of {info['points']} points reachable, {info['time_s']:.1f} s")
+
+
+def irm_main() -> None:
+    from vbm.common.cli import run_app
+
+    run_app(irm_app, "vbm-irm")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(eval_app())

@@ -1,0 +1,265 @@
+"""Supervised training of stage 1 on A_valid masks (paper: MSE, Adam 1e-4, batch 32).
+
+Resumable: the checkpoint at ``out`` holds the config, the training weights, the optimiser, the epoch
+permutation and the position in it, and RNG states; running the same command again continues. Seeds are
+fixed (``seed``): the same command on the same data gives the same run (up to torch's CPU kernels).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from vbm.policy.model import Stage1Config, Stage1Error, forward_full, read_checkpoint
+from vbm.policy.nets import n_params
+from vbm.train.augment import corrupt_scenes
+from vbm.train.data import Stage1Data
+from vbm.train.evaluate import summarise
+from vbm.train.model import build, save_checkpoint
+
+LOSSES = ("mse", "bce", "dice", "bce+dice")
+
+
+_CACHED = (".filter", ".expanded_bias")  # e2cnn R2Conv eval-mode caches, rebuilt from the weights
+
+
+def train_state(model) -> dict:
+    """The training weights without e2cnn's eval-mode filter caches (which depend on the module's mode)."""
+    return {k: v for k, v in model.state_dict().items() if not k.endswith(_CACHED)}
+
+
+def load_train_state(model, state: dict, new_ok: bool = False) -> list[str]:
+    """Load training weights; with ``new_ok`` the model may have modules the state lacks (returned by name)."""
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    missing = [k for k in missing if not k.endswith(_CACHED)]
+    unexpected = [k for k in unexpected if not k.endswith(_CACHED)]
+    if (missing and not new_ok) or unexpected:
+        raise Stage1Error(f"training state does not fit the model: missing {missing[:3]}, unexpected {unexpected[:3]}")
+    return sorted({k.split(".")[0] for k in missing})
+
+
+def init_from(model, cfg: Stage1Config, path: Path, log=print) -> dict:
+    """Start from another training checkpoint's weights: same architecture, modules it lacks (a new refinement
+    head) keep their initial values. Returns that checkpoint's training record (kept in the new checkpoint's
+    ``init`` field, so a shipped model lists every phase that made it)."""
+    ck = read_checkpoint(path)
+    if "train_state" not in ck:
+        raise Stage1Error(f"{path} has no training weights (a shipped checkpoint?); give a vbm-train checkpoint")
+    old = Stage1Config(**ck["config"])
+    if old.model_copy(update={"refine": cfg.refine}) != cfg:
+        raise Stage1Error(f"{path} holds a {old.describe()} but the command asks for a {cfg.describe()}")
+    missing = load_train_state(model, ck["train_state"], new_ok=True)
+    log(f"initialised from {path} (new modules: {', '.join(missing) or 'none'})")
+    return {"checkpoint": str(path), "command": ck.get("command"), "train": ck.get("train"), "init": ck.get("init")}
+
+
+def loss_fn(logits: torch.Tensor, target: torch.Tensor, kind: str, weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Loss of (B, K, H, W) logits against {0, 1} targets. ``mse`` is on sigmoid probabilities (paper).
+    ``weight`` (broadcast to the logits): per-cell weights of the bce part (and of mse)."""
+    if kind == "mse":
+        return (
+            F.mse_loss(torch.sigmoid(logits), target, reduction="none").mul(weight).mean()
+            if weight is not None
+            else F.mse_loss(torch.sigmoid(logits), target)
+        )
+    if kind == "bce":
+        return F.binary_cross_entropy_with_logits(logits, target, weight=weight)
+    p = torch.sigmoid(logits).flatten(1)
+    t = target.flatten(1)
+    dice = 1 - (2 * (p * t).sum(1) + 1) / (p.sum(1) + t.sum(1) + 1)
+    if kind == "dice":
+        return dice.mean()
+    if kind == "bce+dice":
+        return F.binary_cross_entropy_with_logits(logits, target, weight=weight) + dice.mean()
+    raise ValueError(f"loss must be one of {LOSSES}, got {kind!r}")
+
+
+def counts(prob: np.ndarray, target: np.ndarray, thr: float = 0.5) -> np.ndarray:
+    """Per-scene (B, 3) true positives, predicted positives, target positives at ``thr``."""
+    pred = prob >= thr
+    t = target.astype(bool)
+    ax = tuple(range(1, pred.ndim))
+    return np.stack([(pred & t).sum(ax), pred.sum(ax), t.sum(ax)], axis=1)
+
+
+@torch.no_grad()
+def validate(model, cfg: Stage1Config, data: Stage1Data, batch: int = 16, device: str = "cpu") -> dict:
+    """Mean per-scene IoU / Dice on ``data`` (model put in eval mode and back)."""
+
+    was = model.training
+    model.eval()
+    rows = []
+    for a in range(0, len(data), batch):
+        idx = np.arange(a, min(a + batch, len(data)))
+        s = torch.from_numpy(data.scene[idx]).to(device).float()
+        r = torch.from_numpy(data.robot[idx]).to(device)
+        logits = forward_full(model, s, r, cfg, pooled=data.pooled)
+        rows.append(counts(torch.sigmoid(logits).cpu().numpy(), data.targets(idx)))
+    model.train(was)
+    return summarise(np.concatenate(rows))
+
+
+def train(
+    data: Stage1Data,
+    cfg: Stage1Config,
+    out: Path,
+    epochs: int = 10,
+    batch: int = 32,
+    lr: float = 1e-4,
+    loss: str = "mse",
+    seed: int = 0,
+    val: Stage1Data | None = None,
+    resume: bool = True,
+    max_minutes: float | None = None,
+    max_steps: int | None = None,
+    ckpt_every: int = 50,
+    init: Path | None = None,
+    progress: bool = True,
+    command: str = "",
+    device: str = "cpu",
+    log=print,
+    focus_weight: float = 0.0,
+    camera_look=None,
+    look_share: float = 0.5,
+    look_path: str | None = None,
+) -> dict:
+    """Train (or continue training) and write the checkpoint to ``out``. Returns the training record.
+
+    ``focus_weight``: the bce weight of the focus cells (:class:`vbm.train.data.Stage1Data`: the border of
+    A_valid nearest the robot, where the pick is made) is 1 + this; 0 weighs every cell alike.
+    ``camera_look`` (a :class:`vbm.train.augment.CameraLook`): a share ``look_share`` of each batch is given
+    the camera path's look (:func:`vbm.train.augment.corrupt_scenes`; needs full-resolution ``data``), drawn
+    from a generator seeded by (``seed``, step), so a resumed run draws what the uninterrupted one would."""
+    from tqdm import tqdm
+
+    if loss not in LOSSES:
+        raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
+    if camera_look is not None and data.pooled:
+        raise ValueError("the camera look is drawn on full-resolution maps: load the data with full_res=True")
+    out = Path(out)
+    torch.manual_seed(seed)
+    model = build(cfg).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    state = {"epoch": 0, "pos": 0, "step": 0, "seconds": 0.0, "perm": None, "history": []}
+    if resume and out.exists():
+        ck = read_checkpoint(out)
+        old = Stage1Config(**ck["config"])
+        if old != cfg:
+            raise Stage1Error(
+                f"{out} holds a {old.describe()} but the command asks for a {cfg.describe()}; use another --out"
+            )
+        if "train_state" in ck:
+            load_train_state(model, ck["train_state"])
+            opt.load_state_dict(ck["optimizer"])
+            for g in opt.param_groups:
+                g["lr"] = lr
+            state.update(ck["progress"])
+            torch.set_rng_state(ck["rng"]["torch"])
+            log(f"resuming {out}: epoch {state['epoch']}, step {state['step']}")
+    if init is not None and state["step"] == 0:
+        state["init"] = init_from(model, cfg, Path(init), log)
+    n = len(data)
+    if n < 1:
+        raise ValueError("no training scenes")
+    steps_per_epoch = math.ceil(n / batch)
+    log(f"{cfg.arch} {cfg.widths}: {n_params(model)} parameters, {n} scenes, {steps_per_epoch} steps/epoch")
+    t_start = time.perf_counter()
+    seconds0 = state["seconds"]
+    rng = np.random.default_rng(seed + 7919 * state["epoch"])
+
+    def save(final: bool = False):
+        state["seconds"] = seconds0 + time.perf_counter() - t_start
+        extra = {
+            "train_state": train_state(model),
+            "optimizer": opt.state_dict(),
+            "progress": dict(state),
+            "rng": {"torch": torch.get_rng_state()},
+            "train": {
+                "scenes": n,
+                "seeds": [int(data.seeds.min()), int(data.seeds.max())],
+                "epochs": state["epoch"] + state["pos"] / n,
+                "steps": state["step"],
+                "seconds": state["seconds"],
+                "batch": batch,
+                "lr": lr,
+                "loss": loss,
+                "focus_weight": focus_weight,
+                "camera_look": look_path if camera_look is not None else None,
+                "look_share": look_share if camera_look is not None else 0.0,
+                "seed": seed,
+                "parameters": n_params(model),
+                "threads": torch.get_num_threads(),
+                "device": str(device),
+            },
+            "history": state["history"],
+            "command": command,
+            "init": state.get("init"),
+        }
+        save_checkpoint(out, cfg, model, extra)
+
+    stop = max_steps is not None and state["step"] >= max_steps
+    model.train()
+    while state["epoch"] < epochs and not stop:
+        if state["perm"] is None or len(state["perm"]) != n:
+            state["perm"] = rng.permutation(n)
+        perm = state["perm"]
+        bar = tqdm(
+            total=steps_per_epoch,
+            initial=state["pos"] // batch,
+            desc=f"epoch {state['epoch'] + 1}/{epochs}",
+            unit="batch",
+            disable=not progress,
+        )
+        while state["pos"] < n:
+            idx = np.sort(perm[state["pos"] : state["pos"] + batch])
+            if camera_look is not None:
+                look_rng = np.random.default_rng([seed, state["step"]])
+                s = corrupt_scenes(data.scene[idx], data.robot[idx], cfg.workspace, camera_look, look_rng, look_share)
+                s = torch.from_numpy(s).to(device)
+            else:
+                s = torch.from_numpy(data.scene[idx]).to(device).float()
+            r = torch.from_numpy(data.robot[idx]).to(device)
+            target = torch.from_numpy(data.targets(idx)).to(device).float()
+            logits = forward_full(model, s, r, cfg, pooled=data.pooled)
+            w = None
+            if focus_weight > 0:
+                w = 1.0 + focus_weight * torch.from_numpy(data.focus_maps(idx)).to(device).float()[:, None]
+            value = loss_fn(logits, target, loss, w)
+            opt.zero_grad(set_to_none=True)
+            value.backward()
+            opt.step()
+            state["pos"] += len(idx)
+            state["step"] += 1
+            bar.update(1)
+            bar.set_postfix(loss=f"{value.item():.4f}")
+            if state["step"] % 10 == 0:
+                state["history"].append({"step": state["step"], "loss": float(value.item())})
+            if ckpt_every and state["step"] % ckpt_every == 0:
+                save()
+            if max_minutes is not None and time.perf_counter() - t_start > 60 * max_minutes:
+                stop = True
+                break
+            if max_steps is not None and state["step"] >= max_steps:
+                stop = True
+                break
+        bar.close()
+        if not stop:
+            state["epoch"] += 1
+            state["pos"] = 0
+            state["perm"] = None
+        if val is not None and len(val):
+            v = validate(model, cfg, val, device=device)
+            state["history"].append({"step": state["step"], "val_iou": v["iou"], "val_dice": v["dice"]})
+            log(f"epoch {state['epoch']} step {state['step']}: val IoU {v['iou']:.4f} Dice {v['dice']:.4f}")
+        save()
+    if stop and max_steps is not None and state["step"] >= max_steps:
+        log(f"stopped at step {state['step']} (max_steps)")
+    elif stop:
+        log(f"stopped after {max_minutes} min at epoch {state['epoch']} + {state['pos']}/{n} scenes")
+    save(final=True)
+    return {"steps": state["step"], "epochs": state["epoch"] + state["pos"] / n, "seconds": state["seconds"]}
