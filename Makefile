@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 APT_PKGS := libusb-1.0-0 libgl1 libegl1 libgomp1
 OUT    ?= out
 
-.PHONY: demo test lint bench clean system
+.PHONY: demo test lint bench clean system arch
 
 system:
 	@missing=""; for p in $(APT_PKGS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
@@ -30,6 +30,9 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
+
+arch: $(STAMP)
+	$(BIN)/python tests/test_architecture.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .

@@ -12,43 +12,14 @@ empty floor before the scene is set up.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from vbm.common.camera import Intrinsics
+from vbm.common.config import BoardSpec
 
 
 class CharucoError(RuntimeError):
     """No camera could locate the board (the message names the cameras)."""
-
-
-@dataclass(frozen=True)
-class BoardSpec:
-    squares: tuple[int, int] = (5, 5)
-    square: float = 0.4  # m
-    marker: float = 0.3  # m
-    dictionary: str = "DICT_4X4_50"
-    centre: tuple[float, float] = (0.0, 0.0)  # world x, y of the board centre on the floor
-    px_per_square: int = 120  # resolution of the board image used for rendering
-
-    def board(self):
-        import cv2
-
-        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
-        return cv2.aruco.CharucoBoard(self.squares, self.square, self.marker, d)
-
-    @property
-    def size(self) -> tuple[float, float]:
-        return self.squares[0] * self.square, self.squares[1] * self.square
-
-    def T_world_board(self) -> np.ndarray:
-        """Board frame (origin at the board image's top-left corner, x right, y down, z into the floor)."""
-        w, h = self.size
-        T = np.eye(4)
-        T[:3, :3] = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
-        T[:3, 3] = [self.centre[0] - w / 2, self.centre[1] + h / 2, 0.0]
-        return T
 
 
 def render_board_view(

@@ -10,6 +10,7 @@ Examples::
     vbm-calibrate --source sim --method posegraph --prior-sigma 0.05,3 --out out/calib.yaml   # joint + error bars
     vbm-calibrate --source cameras --calib-init out/mocap.yaml --out out/calib.yaml   # live cameras (zenoh)
     vbm-calibrate --source mcap run.mcap --episode 0 --out out/calib.yaml             # a recording's frames
+    vbm-calibrate --config rig.yaml --method open3d --dump-config     # the effective config tree, as YAML
 
 ``--source sim`` is the simulated rig. The core does not import the simulator: a rig that ``--source`` can
 name is a registered ``calib_source`` (the simulator's: ``sim``). ``--source cameras`` asks the camera
@@ -22,6 +23,12 @@ parallel (kind ``live_views``: the transport lives in :mod:`vbm.execution`, abov
 per axis (:mod:`vbm.calib.posegraph`; a ``quality`` block per camera in the calib file and the JSON). A
 table per camera shows the error against the truth where it is known, the 1-sigma and the inlier RMSE.
 Inputs that cannot give a calibration (one camera, no overlapping views) are refused (exit code 2).
+
+Every parameter comes from the config tree (:mod:`vbm.common.config`; ``--config FILE``, ``--dump-config``
+prints it); flags given override it: ``--method`` calib.method, ``--frames`` cameras.n_frames, ``--min-frames``
+calib.init.min_frames, ``--calib-objects`` calib.objects.file, ``--endpoint`` zenoh.endpoint, ``--prior-sigma``
+calib.init.prior_sigma.mocap (or ``.charuco`` with ``--init charuco``). The refinement starts from calib.icp /
+calib.posegraph, the ChArUco board is calib.init.board.
 """
 
 from __future__ import annotations
@@ -29,7 +36,7 @@ from __future__ import annotations
 import functools
 import logging
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Annotated
 
@@ -39,9 +46,10 @@ import typer
 from vbm.calib.charuco import CharucoError
 from vbm.calib.objects import CalibObjectError, load_objects
 from vbm.calib.posegraph import CalibrationError
-from vbm.calib.refine import DEFAULT_METHOD, METHODS, PRIOR_SIGMA, check_method, refine, screen_views
+from vbm.calib.refine import METHODS, check_method, refine, screen_views
 from vbm.common import registry
-from vbm.common.cli import check_writable, friendly, write_json
+from vbm.common.cli import ConfigOpt, DumpOpt, check_writable, effective_config, friendly, write_json
+from vbm.common.config import CalibConfig, Config
 from vbm.mapping.pipeline import MappingError
 
 app = typer.Typer(add_completion=False, help=__doc__.split("\n\n")[0])
@@ -95,20 +103,46 @@ def parse_prior_sigma(text: str) -> tuple[float, float]:
     return a, b
 
 
+def prior_key(init: str) -> str:
+    """The ``calib.init.prior_sigma`` entry of an initial guess (``charuco``; anything else: ``mocap``)."""
+    return "charuco" if init == "charuco" else "mocap"
+
+
 @dataclass(frozen=True)
 class Job:
-    """One ``vbm-calibrate`` run's refinement settings and outputs, passed whole to each source's path."""
+    """One ``vbm-calibrate`` run's refinement settings and outputs, passed whole to each source's path.
 
-    method: str = DEFAULT_METHOD
+    ``calib``: the tree's calibration section (method, the board, prior sigmas, ICP and pose-graph parameters);
+    ``init``: which initial guess, hence which prior sigma; ``rounds``: ``--rounds`` (None: the parameters').
+    """
+
+    calib: CalibConfig = field(default_factory=CalibConfig)
+    init: str = "mocap"
     rounds: int | None = None
-    prior_sigma: tuple[float, float] = PRIOR_SIGMA["mocap"]
     objects: list | None = None  # calibration objects (posegraph only)
     out: Path | None = None  # calib file
     json_out: Path | None = None
     plot: Path | None = None
 
+    @property
+    def method(self) -> str:
+        return self.calib.method
+
+    @property
+    def prior_sigma(self) -> tuple[float, float]:
+        return getattr(self.calib.init.prior_sigma, prior_key(self.init))
+
+    def with_method(self, method: str) -> Job:
+        """This job by another method (calibration objects kept for the pose graph only)."""
+        calib = self.calib.model_copy(update={"method": method})
+        return replace(self, calib=calib, objects=self.objects if method == "posegraph" else None)
+
     def refine(self, views, start: dict):
-        return refine(views, start, self.method, self.rounds, self.prior_sigma, objects=self.objects, progress=True)
+        c = self.calib
+        return refine(
+            views, start, c.method, self.rounds, self.prior_sigma, objects=self.objects, progress=True,
+            icp=c.icp, posegraph=c.posegraph,
+        )  # fmt: skip
 
 
 def camera_table(res, start: dict, truth: dict | None = None) -> list[str]:
@@ -260,7 +294,7 @@ def run_sim_calibration(
     elif init == "charuco":
         from vbm.calib.charuco import charuco_init_sim
 
-        init_poses, cmsgs, _, _ = charuco_init_sim(sim, seed)
+        init_poses, cmsgs, _, _ = charuco_init_sim(sim, seed, spec=job.calib.init.board)
         msgs += cmsgs
     else:
         raise ValueError(f"--init must be 'mocap' or 'charuco', got {init!r}")
@@ -275,6 +309,8 @@ def run_sim_calibration(
 @app.command()
 @functools.partial(friendly, extra_errors=(MappingError, CharucoError, CalibObjectError))
 def calibrate(
+    config: ConfigOpt = None,
+    dump_config: DumpOpt = False,
     source: Annotated[
         str, typer.Option(help="sim (the simulated rig), cameras (live, over zenoh) or mcap (a recording)")
     ] = "sim",
@@ -291,8 +327,8 @@ def calibrate(
         ),
     ] = None,
     method: Annotated[
-        str, typer.Option(help="posegraph (joint, with 1-sigma) or open3d / kiss (ICP, one camera at a time)")
-    ] = DEFAULT_METHOD,
+        str | None, typer.Option(help="posegraph (joint, with 1-sigma) or open3d / kiss (ICP, one camera at a time)")
+    ] = None,
     compare: Annotated[
         bool, typer.Option(help="run open3d, kiss and posegraph on the same views and report each")
     ] = False,
@@ -303,7 +339,7 @@ def calibrate(
             "Default: 0.05,3 from --calib-init / mocap, 0.005,0.1 from the board"
         ),
     ] = None,
-    frames: Annotated[int, typer.Option(min=1, help="frames averaged per view")] = 50,
+    frames: Annotated[int | None, typer.Option(min=1, help="frames averaged per view (default 50)")] = None,
     rounds: Annotated[int | None, typer.Option(min=1, help="ICP rounds over all cameras")] = None,
     out: Annotated[Path | None, typer.Option(help="write the calib file here")] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="write the summary here")] = None,
@@ -320,9 +356,8 @@ def calibrate(
         ),
     ] = None,
     min_frames: Annotated[
-        int, typer.Option(min=1, help="--source mcap: raw frames a camera's view needs (else it is left out)")
-    ] = 5,
-    config: Annotated[Path | None, typer.Option(help="--source cameras: YAML with a zenoh section")] = None,
+        int | None, typer.Option(min=1, help="--source mcap: raw frames a camera's view needs (else it is left out)")
+    ] = None,
     endpoint: Annotated[str | None, typer.Option(help="--source cameras: listen here (cameras connect)")] = None,
     timeout: Annotated[
         float, typer.Option(min=0.1, max=3600.0, help="--source cameras: seconds to wait for the views")
@@ -333,59 +368,113 @@ def calibrate(
 
     Example: vbm-calibrate --source sim --seed 0 --perturb 0.05,3 --init mocap --out out/calib.yaml
     """
-    from vbm.calib.calibfile import save_calib
-
-    logging.basicConfig(level=logging.ERROR)
-    check_writable(out, "--out")  # before any capture or ICP
-    check_method(method)
-    objects = load_objects(calib_objects) if calib_objects is not None else None
-    if objects and method != "posegraph" and not compare:
-        raise ValueError(f"--calib-objects needs --method posegraph (got {method})")
-    psig = parse_prior_sigma(prior_sigma) if prior_sigma is not None else PRIOR_SIGMA.get(init, PRIOR_SIGMA["mocap"])
-    job = Job(method, rounds, psig, objects, out, json_out, plot)
+    flags = {
+        "calib.method": method,
+        "cameras.n_frames": frames,
+        "calib.init.min_frames": min_frames,
+        "calib.objects.file": calib_objects,
+        "zenoh.endpoint": endpoint,
+        f"calib.init.prior_sigma.{prior_key(init)}": prior_sigma,
+    }
+    cfg, job = _settings(config, flags, dump_config, init, rounds, compare, out, json_out, plot)
+    n_frames = cfg.cameras.n_frames
     if source == "mcap":
-        _calibrate_recording(mcap_file, init, mocap, frames, episode, min_frames, job)
-        return
-    if source == "cameras":
+        _calibrate_recording(mcap_file, init, mocap, n_frames, episode, cfg.calib.init.min_frames, job)
+    elif source == "cameras":
         if init != "mocap":
             raise ValueError("--source cameras starts from --calib-init; --init charuco needs the simulated rig")
-        _calibrate_cameras(mocap, frames, config, endpoint, timeout, truth, job)
-        return
-    pert = parse_perturb(perturb)
+        _calibrate_cameras(mocap, n_frames, config, cfg.zenoh.endpoint, timeout, truth, job)
+    else:
+        _calibrate_sim(source, seed, parse_perturb(perturb), init, mocap, n_frames, compare, job)
+
+
+def _settings(config, flags: dict, dump: bool, init, rounds, compare, out, json_out, plot) -> tuple[Config, Job]:
+    """The config tree (``config`` with the flags on top, dotted keys; ``dump``: print it and exit 0) and the Job.
+
+    Runs before any capture or refinement: bad flags, a bad tree, an unwritable ``--out`` or bad calibration
+    objects end the command here (one line).
+    """
+    if flags["calib.method"] is not None:
+        check_method(flags["calib.method"])  # the message names --method
+    key = f"calib.init.prior_sigma.{prior_key(init)}"
+    if flags[key] is not None:
+        flags = {**flags, key: parse_prior_sigma(flags[key])}
+    cfg = effective_config(config, flags, dump)
+    logging.basicConfig(level=logging.ERROR)
+    check_writable(out, "--out")  # before any capture or ICP
+    calib = cfg.calib
+    objects = load_objects(calib.objects.file) if calib.objects.file is not None else None
+    if objects and calib.method != "posegraph" and not compare:
+        raise ValueError(f"--calib-objects needs --method posegraph (got {calib.method})")
+    return cfg, Job(calib, init, rounds, objects, out, json_out, plot)
+
+
+def _calibrate_sim(source: str, seed: int, pert, init: str, mocap, frames: int, compare: bool, job: Job) -> None:
+    """``--source sim`` (or another ``calib_source``): the rig's views, each method's refinement and its errors
+    against the true poses; the tables, the calib file (of the best method with ``--compare``), JSON, plot."""
     simulate = calib_source(source)
     t_start = time.perf_counter()
-    methods = list(METHODS) if compare else [method]
-    sim = simulate(seed, frames, calib_objects=objects, progress=True)
-    reports = {}
-    results = {}
+    methods = list(METHODS) if compare else [job.method]
+    sim = simulate(seed, frames, calib_objects=job.objects, progress=True)
+    reports, results = {}, {}
     for m in methods:
-        mjob = replace(job, method=m, objects=objects if m == "posegraph" else None)
-        init_poses, res, times = run_sim_calibration(sim, seed, pert, init, mocap, mjob)
-        truth = sim.rig.true_poses
-        resid = {c: r.residual_m for c, r in res.cameras.items()}
-        rep = {
-            "method": m,
-            **error_summary(res.extrinsics, truth),
-            "initial": {k: v for k, v in error_summary(init_poses, truth).items() if k != "per_camera"},
-            "residual_m": residual_summary(resid),
-            "converged": {c: r.converged for c, r in res.cameras.items()},
-            "history": res.history,
-            "warnings": res.warnings,
-            "time_s": {"calibration": times["init"] + times["icp"], **times},
-        }
-        if res.quality:
-            rep["quality"] = res.quality
-        reports[m] = rep
-        results[m] = res
+        init_poses, results[m], reports[m] = _sim_report(sim, seed, pert, init, mocap, job.with_method(m))
     best = methods[0] if not compare else min(methods, key=lambda k: reports[k]["translation_error_m"]["max"])
-    rep = reports[method if not compare else best]
-    res = results[method if not compare else best]
+    rep, res = reports[best], results[best]
     rep["time_s"]["total"] = time.perf_counter() - t_start
+    _print_reports(reports, results, rep, init_poses, sim.rig.true_poses)
+    if job.out is not None:
+        from vbm.calib.calibfile import save_calib
+
+        save_calib(job.out, calib_cameras(res, sim.rig.intrinsics), source=calib_file_source(rep["method"]))
+        typer.echo(f"wrote {job.out}")
+    meta = {"seed": seed, "perturb": list(pert), "prior_sigma": list(job.prior_sigma), "init": init, "frames": frames}
+    write_json(job.json_out, _sim_summary(rep, reports, best if compare else None, {**meta, "source": source}))
+    if job.plot is not None:
+        from vbm.common.workspace import DEFAULT_WORKSPACE
+
+        ini = rep["initial"]
+        overlay_plot(
+            job.plot,
+            sim.views,
+            init_poses,
+            res.extrinsics,
+            DEFAULT_WORKSPACE,
+            f"seed {seed}: {rep['method']}, max error {rep['translation_error_m']['max'] * 100:.1f} cm / "
+            f"{rep['rotation_error_deg']['max']:.2f} deg (initial {ini['translation_error_m']['max'] * 100:.1f} cm / "
+            f"{ini['rotation_error_deg']['max']:.1f} deg)",
+        )
+        typer.echo(f"wrote {job.plot}")
+
+
+def _sim_report(sim, seed: int, pert, init: str, mocap, job: Job):
+    """One method on the simulated rig -> (initial poses, RefineResult, report: errors against the truth,
+    residuals, convergence, history, warnings, timings, the pose graph's quality)."""
+    init_poses, res, times = run_sim_calibration(sim, seed, pert, init, mocap, job)
+    truth = sim.rig.true_poses
+    resid = {c: r.residual_m for c, r in res.cameras.items()}
+    rep = {
+        "method": job.method,
+        **error_summary(res.extrinsics, truth),
+        "initial": {k: v for k, v in error_summary(init_poses, truth).items() if k != "per_camera"},
+        "residual_m": residual_summary(resid),
+        "converged": {c: r.converged for c, r in res.cameras.items()},
+        "history": res.history,
+        "warnings": res.warnings,
+        "time_s": {"calibration": times["init"] + times["icp"], **times},
+    }
+    if res.quality:
+        rep["quality"] = res.quality
+    return init_poses, res, rep
+
+
+def _print_reports(reports: dict, results: dict, rep: dict, init_poses: dict, truth: dict) -> None:
+    """The chosen report's warnings, a table per camera per method, then one line per method (and the start)."""
     for w in rep["warnings"]:
         typer.echo(f"warning: {w}", err=True)
-    for m in methods:
+    for m, res in results.items():
         typer.echo(f"{m}, per camera:")
-        for line in camera_table(results[m], init_poses, sim.rig.true_poses):
+        for line in camera_table(res, init_poses, truth):
             typer.echo("  " + line)
     typer.echo(
         f"{'method':9s} {'trans max/mean (cm)':>20s} {'rot max/mean (deg)':>20s} {'residual (mm)':>14s} {'ICP s':>7s}"
@@ -404,11 +493,13 @@ def calibrate(
             f"     {r['rotation_error_deg']['max']:9.3f} /{r['rotation_error_deg']['mean']:6.3f}"
             f" {r['residual_m']['mean'] * 1000:14.1f} {r['time_s']['icp']:7.1f} {sig}"
         )
-    if out is not None:
-        save_calib(out, calib_cameras(res, sim.rig.intrinsics), source=calib_file_source(rep["method"]))
-        typer.echo(f"wrote {out}")
+
+
+def _sim_summary(rep: dict, reports: dict, best: str | None, meta: dict) -> dict:
+    """The JSON summary: the chosen report; with ``--compare`` (``best`` given) each method's errors, residuals,
+    timings and quality, and the best method as ``default``; then ``meta`` (seed, perturb, prior sigma, ...)."""
     summary = dict(rep)
-    if compare:
+    if best is not None:
         summary["comparison"] = {
             m: {
                 k: r[k]
@@ -418,31 +509,8 @@ def calibrate(
             for m, r in reports.items()
         }
         summary["default"] = best
-    summary.update(
-        {
-            "seed": seed,
-            "perturb": list(pert),
-            "prior_sigma": list(psig),
-            "init": init,
-            "frames": frames,
-            "source": source,
-        }
-    )
-    write_json(json_out, summary)
-    if plot is not None:
-        from vbm.common.workspace import DEFAULT_WORKSPACE
-
-        overlay_plot(
-            plot,
-            sim.views,
-            init_poses,
-            res.extrinsics,
-            DEFAULT_WORKSPACE,
-            f"seed {seed}: {rep['method']}, max error {rep['translation_error_m']['max'] * 100:.1f} cm / "
-            f"{rep['rotation_error_deg']['max']:.2f} deg (initial {ini['translation_error_m']['max'] * 100:.1f} cm / "
-            f"{ini['rotation_error_deg']['max']:.1f} deg)",
-        )
-        typer.echo(f"wrote {plot}")
+    summary.update(meta)
+    return summary
 
 
 def _calibrate_recording(path, init, mocap, frames, episode, min_frames, job: Job) -> None:
@@ -477,7 +545,11 @@ def _calibrate_recording(path, init, mocap, frames, episode, min_frames, job: Jo
 
 def _calibrate_cameras(calib_init, frames, config, endpoint, timeout, truth_file, job: Job) -> None:
     """``--source cameras``: averaged views of the cameras on the network, the initial poses of
-    ``--calib-init``, ICP; errors against ``--truth`` when given (the simulated rig writes it)."""
+    ``--calib-init``, ICP; errors against ``--truth`` when given (the simulated rig writes it).
+
+    ``config``: the ``--config`` file (the live views read its zenoh section), ``endpoint``: the tree's
+    zenoh.endpoint (``--endpoint`` applied).
+    """
     from vbm.calib.calibfile import load_calib
     from vbm.common import registry
     from vbm.mapping.pipeline import usable_views

@@ -31,60 +31,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from vbm.common.config import ICPParams
 from vbm.common.workspace import DEFAULT_WORKSPACE
 from vbm.mapping.fusion import backproject
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class ICPParams:
-    method: str = "open3d"  # "kiss" | "open3d"
-    rounds: int = 20
-    # correspondence distance per round (last value repeats), m: coarse to fine, slowly
-    max_corr: tuple[float, ...] = (
-        0.5,
-        0.45,
-        0.4,
-        0.35,
-        0.3,
-        0.25,
-        0.2,
-        0.17,
-        0.14,
-        0.12,
-        0.1,
-        0.08,
-        0.07,
-        0.06,
-        0.05,
-        0.04,
-        0.03,
-    )
-    voxel: float = 0.03  # down-sampling of every camera's cloud, m
-    edge_jump: float = 0.03  # drop pixels next to depth jumps larger than this (+1 % of depth), m; 0 = keep
-    stride: int = 2  # back-project every n-th pixel
-    crop_margin: float = 0.3  # keep points within the workspace box + this margin (initial poses), m
-    max_iterations: int = 60
-    # robust kernel scale, at least this (m): a kernel as tight as the last correspondence distance
-    # ignores the centimetre misfits on box walls that fix x/y/yaw, and the floor alone cannot
-    kernel_min: float = 0.05
-    min_fitness: float = 0.5  # fraction of the points above the floor with a neighbour within 10 cm
-    max_step: tuple[float, float] = (0.25, 8.0)  # largest accepted correction per round: m, deg
-    floor_band: float = 0.06  # points below this (after refinement) fit the floor plane, m
-    level_each: bool = True  # level every camera on its own floor points before ICP
-    coarse: bool = False  # global x/y/yaw search on height images before ICP (experimental: off)
-    coarse_cell: float = 0.04  # m
-    coarse_yaw_deg: float = 5.0
-    coarse_yaw_step_deg: float = 0.5
-    coarse_shift: float = 0.2  # m
-    floor_start_band: float = 0.3  # first floor selection (initial poses): points below this height, m
-    fix_gauge: bool = True
-    update: str = "gauss-seidel"  # or "jacobi": every camera against the previous round's poses
-    # re-register each camera from its levelled start once the others converged (off: no gain measured)
-    restart: bool = False
-    restart_corr: tuple[float, ...] = (0.3, 0.15, 0.08, 0.04, 0.03)
-    polish_rounds: int = 2
 
 
 @dataclass
@@ -410,117 +361,182 @@ def refine_extrinsics(views, init: dict[str, np.ndarray], ws=None, params: ICPPa
     warnings: list[str] = []
     views = [v for v in views if v.camera_id in init]
     clouds = camera_clouds(views, init, ws, p)
-    ids = [c for c in clouds if len(clouds[c]) >= 50]
-    for c in clouds:
-        if c not in ids:
-            warnings.append(
-                f"camera {c}: too few points in the workspace for ICP ({len(clouds[c])}); initial pose kept"
-            )
+    ids = _cameras_with_points(clouds, warnings)
     results = {c: CameraResult(c, init[c].copy(), init[c].copy()) for c in clouds}
     if len(ids) < 2:
         warnings.append("ICP needs at least two cameras with points; initial poses kept")
         return RefineResult(results, time.perf_counter() - t0, p.method, 0, [], warnings)
-    if p.method == "open3d":
-        backend = _Open3D({c: clouds[c] for c in ids}, p)
-    elif p.method == "kiss":
-        backend = _Kiss({c: clouds[c] for c in ids}, p)
-    else:
-        raise ValueError(f"ICP method must be 'kiss' or 'open3d', got {p.method!r}")
+    backend = _backend({c: clouds[c] for c in ids}, p)
     poses = {c: init[c].copy() for c in ids}
     if p.level_each:
         # the floor is z = 0 by definition: level every camera on its own floor points first (absolute
         # height, roll and pitch per camera; this removes most of the far-field error of a tilted start)
-        for c in ids:
-            F = _floor_fix({c: clouds[c]}, poses, p.floor_start_band)
-            if F is not None and _rot_deg(F) <= p.max_step[1] and abs(F[2, 3]) <= p.max_step[0]:
-                poses[c] = F @ poses[c]
-            else:
-                warnings.append(f"camera {c}: no floor plane found; not levelled")
+        for c in _level_each(clouds, ids, poses, p.floor_start_band, p.max_step):
+            warnings.append(f"camera {c}: no floor plane found; not levelled")
     if p.coarse:
         poses = coarse_planar_search({c: clouds[c] for c in ids}, poses, ws, p)
     start = {c: poses[c].copy() for c in ids}
     failed: set[str] = set()
     history = []
     for r in range(p.rounds):
-        mc = p.max_corr[min(r, len(p.max_corr) - 1)]
-        moved = []
-        ref = dict(poses) if p.update == "jacobi" else poses  # Jacobi: everyone against last round's poses
-        for cid in ids:
-            if cid in failed:
-                continue
-            others = [o for o in ids if o != cid]
-            T, fit, rmse = backend.align(cid, others, ref, mc)
-            # the floor matches anywhere: judge convergence on the structures (points above the floor)
-            fit = _structure_fitness(clouds, cid, others, T, ref, 0.1)
-            step = np.linalg.inv(poses[cid]) @ T
-            dt, dr = float(np.linalg.norm(step[:3, 3])), _rot_deg(step)
-            ok = np.isfinite(T).all() and fit >= p.min_fitness and dt <= p.max_step[0] and dr <= p.max_step[1]
-            if not ok:
-                why = (
-                    f"fitness {fit:.2f} < {p.min_fitness}"
-                    if fit < p.min_fitness
-                    else f"correction {dt * 100:.1f} cm / {dr:.1f} deg exceeds {p.max_step[0] * 100:.0f} cm / "
-                    f"{p.max_step[1]:.0f} deg"
-                )
-                msg = f"camera {cid}: ICP did not converge in round {r + 1} ({why}); initial pose kept"
-                warnings.append(msg)
-                log.warning(msg)
-                failed.add(cid)
-                poses[cid] = init[cid].copy()
-                results[cid].converged = False
-                results[cid].note = "ICP did not converge; initial pose kept"
-                continue
-            poses[cid] = T
-            results[cid].fitness, results[cid].residual_m = fit, rmse
-            moved.append((dt, dr))
-        history.append(
-            {
-                "round": r + 1,
-                "max_corr_m": mc,
-                "max_step_m": max((m[0] for m in moved), default=0.0),
-                "max_step_deg": max((m[1] for m in moved), default=0.0),
-            }
-        )
+        history.append(_icp_round(r, backend, clouds, ids, init, poses, failed, results, p, warnings))
     good = [c for c in ids if c not in failed]
     if p.restart and len(good) >= 3:
-        # a camera can settle in a local minimum (sliding along a table edge) while the others converge:
-        # re-register each camera from its levelled start against the now consistent others, keep the pose
-        # whose structure points (above the floor) agree better, then polish all together
-        n_restart = 0
-        for cid in good:
-            others = [o for o in good if o != cid]
-            T = start[cid]
-            for mc in p.restart_corr:
-                cur = dict(poses)
-                cur[cid] = T
-                T, _, _ = backend.align(cid, others, cur, mc)
-            a = _structure_score(clouds, cid, others, poses[cid], poses)
-            b = _structure_score(clouds, cid, others, T, poses)
-            if b > a + 0.02:
-                poses[cid] = T
-                n_restart += 1
-        for _ in range(p.polish_rounds):
-            for cid in good:
-                T, _, _ = backend.align(cid, [o for o in good if o != cid], poses, p.max_corr[-1])
-                step = np.linalg.inv(poses[cid]) @ T
-                if np.linalg.norm(step[:3, 3]) <= 0.05 and _rot_deg(step) <= 1.0:
-                    poses[cid] = T
-        history.append({"restarts_kept": n_restart})
+        history.append({"restarts_kept": _restart(backend, clouds, good, start, poses, p)})
     if p.fix_gauge and len(good) >= 2:
-        F = _floor_fix({c: clouds[c] for c in good}, poses, p.floor_band)
-        if F is not None:
-            for c in good:
-                poses[c] = F @ poses[c]
+        _fix_gauge(clouds, good, init, poses, p, warnings)
+    _final_residuals(clouds, ids, poses, results, p)
+    return RefineResult(results, time.perf_counter() - t0, p.method, p.rounds, history, warnings)
+
+
+def _cameras_with_points(clouds: dict[str, np.ndarray], warnings: list[str]) -> list[str]:
+    """The cameras with enough points (>= 50) for ICP; a warning (appended) for each of the others."""
+    ids = [c for c in clouds if len(clouds[c]) >= 50]
+    for c in clouds:
+        if c not in ids:
+            warnings.append(
+                f"camera {c}: too few points in the workspace for ICP ({len(clouds[c])}); initial pose kept"
+            )
+    return ids
+
+
+def _backend(clouds: dict[str, np.ndarray], p: ICPParams) -> _Open3D | _Kiss:
+    """The registration back end named by ``p.method`` over these camera-frame clouds (N_c x 3, m)."""
+    if p.method == "open3d":
+        return _Open3D(clouds, p)
+    if p.method == "kiss":
+        return _Kiss(clouds, p)
+    raise ValueError(f"ICP method must be 'kiss' or 'open3d', got {p.method!r}")
+
+
+def _level_each(
+    clouds: dict[str, np.ndarray], ids: list[str], poses: dict[str, np.ndarray], band: float, max_step
+) -> list[str]:
+    """Level every camera on its own floor points (world z < ``band``, m): ``poses`` (4 x 4 T_world_camera)
+    updated in place where the fix is within ``max_step`` (m, deg); returns the cameras left as they were."""
+    not_levelled = []
+    for c in ids:
+        F = _floor_fix({c: clouds[c]}, poses, band)
+        if F is not None and _rot_deg(F) <= max_step[1] and abs(F[2, 3]) <= max_step[0]:
+            poses[c] = F @ poses[c]
         else:
-            warnings.append("too few floor points to level the rig; floor fix skipped")
-        G = _planar_procrustes(np.array([poses[c][:3, 3] for c in good]), np.array([init[c][:3, 3] for c in good]))
+            not_levelled.append(c)
+    return not_levelled
+
+
+def _icp_round(
+    r: int,
+    backend,
+    clouds: dict[str, np.ndarray],
+    ids: list[str],
+    init: dict[str, np.ndarray],
+    poses: dict[str, np.ndarray],
+    failed: set[str],
+    results: dict[str, CameraResult],
+    p: ICPParams,
+    warnings: list[str],
+) -> dict:
+    """Round ``r`` (0-based): every camera not ``failed`` aligned to the others (``poses``, 4 x 4 T_world_camera,
+    updated in place; Gauss-Seidel or Jacobi); one that diverges gets its initial pose back and joins ``failed``.
+    Returns the round's history entry (correspondence distance, largest accepted step: m, deg)."""
+    mc = p.max_corr[min(r, len(p.max_corr) - 1)]
+    moved = []
+    ref = dict(poses) if p.update == "jacobi" else poses  # Jacobi: everyone against last round's poses
+    for cid in ids:
+        if cid in failed:
+            continue
+        others = [o for o in ids if o != cid]
+        T, fit, rmse = backend.align(cid, others, ref, mc)
+        # the floor matches anywhere: judge convergence on the structures (points above the floor)
+        fit = _structure_fitness(clouds, cid, others, T, ref, 0.1)
+        step = np.linalg.inv(poses[cid]) @ T
+        dt, dr = float(np.linalg.norm(step[:3, 3])), _rot_deg(step)
+        ok = np.isfinite(T).all() and fit >= p.min_fitness and dt <= p.max_step[0] and dr <= p.max_step[1]
+        if not ok:
+            why = (
+                f"fitness {fit:.2f} < {p.min_fitness}"
+                if fit < p.min_fitness
+                else f"correction {dt * 100:.1f} cm / {dr:.1f} deg exceeds {p.max_step[0] * 100:.0f} cm / "
+                f"{p.max_step[1]:.0f} deg"
+            )
+            msg = f"camera {cid}: ICP did not converge in round {r + 1} ({why}); initial pose kept"
+            warnings.append(msg)
+            log.warning(msg)
+            failed.add(cid)
+            poses[cid] = init[cid].copy()
+            results[cid].converged = False
+            results[cid].note = "ICP did not converge; initial pose kept"
+            continue
+        poses[cid] = T
+        results[cid].fitness, results[cid].residual_m = fit, rmse
+        moved.append((dt, dr))
+    return {
+        "round": r + 1,
+        "max_corr_m": mc,
+        "max_step_m": max((m[0] for m in moved), default=0.0),
+        "max_step_deg": max((m[1] for m in moved), default=0.0),
+    }
+
+
+def _restart(
+    backend, clouds: dict[str, np.ndarray], good: list[str], start: dict[str, np.ndarray], poses: dict, p: ICPParams
+) -> int:
+    """Re-register each ``good`` camera from its levelled ``start`` (4 x 4 T_world_camera), keep it where its
+    structure agrees better, then polish all (``poses`` updated in place); returns the restarts kept."""
+    # a camera can settle in a local minimum (sliding along a table edge) while the others converge:
+    # re-register each camera from its levelled start against the now consistent others, keep the pose
+    # whose structure points (above the floor) agree better, then polish all together
+    n_restart = 0
+    for cid in good:
+        others = [o for o in good if o != cid]
+        T = start[cid]
+        for mc in p.restart_corr:
+            cur = dict(poses)
+            cur[cid] = T
+            T, _, _ = backend.align(cid, others, cur, mc)
+        a = _structure_score(clouds, cid, others, poses[cid], poses)
+        b = _structure_score(clouds, cid, others, T, poses)
+        if b > a + 0.02:
+            poses[cid] = T
+            n_restart += 1
+    for _ in range(p.polish_rounds):
+        for cid in good:
+            T, _, _ = backend.align(cid, [o for o in good if o != cid], poses, p.max_corr[-1])
+            step = np.linalg.inv(poses[cid]) @ T
+            if np.linalg.norm(step[:3, 3]) <= 0.05 and _rot_deg(step) <= 1.0:
+                poses[cid] = T
+    return n_restart
+
+
+def _fix_gauge(
+    clouds: dict[str, np.ndarray],
+    good: list[str],
+    init: dict[str, np.ndarray],
+    poses: dict[str, np.ndarray],
+    p: ICPParams,
+    warnings: list[str],
+) -> None:
+    """Move the whole rig (``poses``, 4 x 4 T_world_camera, in place): its floor points onto z = 0, then its
+    camera centres onto the ``init`` centres in x, y, yaw (2-D Procrustes)."""
+    F = _floor_fix({c: clouds[c] for c in good}, poses, p.floor_band)
+    if F is not None:
         for c in good:
-            poses[c] = G @ poses[c]
-    # final residuals against the refined map of the others
+            poses[c] = F @ poses[c]
+    else:
+        warnings.append("too few floor points to level the rig; floor fix skipped")
+    G = _planar_procrustes(np.array([poses[c][:3, 3] for c in good]), np.array([init[c][:3, 3] for c in good]))
+    for c in good:
+        poses[c] = G @ poses[c]
+
+
+def _final_residuals(
+    clouds: dict[str, np.ndarray], ids: list[str], poses: dict[str, np.ndarray], results: dict, p: ICPParams
+) -> None:
+    """Every camera's refined pose, fitness and residual (m) against the refined map of the others, into
+    ``results``."""
     for cid in ids:
         results[cid].T = poses[cid]
         others = [o for o in ids if o != cid]
         tgt = np.concatenate([_transform(poses[o], clouds[o]) for o in others])
         fit, rmse = _fitness(_transform(poses[cid], clouds[cid]), tgt, p.max_corr[-1])
         results[cid].fitness, results[cid].residual_m = fit, rmse
-    return RefineResult(results, time.perf_counter() - t0, p.method, p.rounds, history, warnings)

@@ -60,16 +60,17 @@ import numpy as np
 
 from vbm.calib.icp import (
     CameraResult,
-    ICPParams,
     RefineResult,
     _fitness,
     _floor_fix,
+    _level_each,
     _rot_deg,
     _transform,
     camera_clouds,
     estimate_normals,
     refine_extrinsics,
 )
+from vbm.common.config import PoseGraphParams
 from vbm.common.workspace import DEFAULT_WORKSPACE
 
 log = logging.getLogger(__name__)
@@ -80,55 +81,6 @@ AXES_R = ("roll", "pitch", "yaw")
 
 class CalibrationError(ValueError):
     """The inputs cannot give a trustworthy calibration (one line: what is missing)."""
-
-
-@dataclass(frozen=True)
-class PoseGraphParams:
-    # clouds (voxel, stride, crop, edge_jump), floor bands and the robust kernel's floor: as in ICPParams
-    icp: ICPParams = ICPParams()
-    init_rounds: int = 6  # coarse start: rounds of refine_extrinsics (0: start from the levelled initial poses)
-    init_corr: tuple[float, ...] = (0.5, 0.3, 0.2, 0.12, 0.08, 0.05)
-    init_voxel: float = 0.06  # coarse start on clouds this sparse (m): 40 % faster, same result on seeds 0-4
-    prior_sigma: tuple[float, float] = (0.05, 3.0)  # start uncertainty, RMS error: m, deg (mocap)
-    floor_sigma: tuple[float, float] = (0.003, 0.1)  # floor prior: height m, roll/pitch deg
-    use_floor: bool = True
-    pair_corr: tuple[float, ...] = (0.1, 0.06, 0.03)  # first pairwise ICP (after the coarse start), m
-    refine_corr: tuple[float, ...] = (0.03,)  # pairwise ICP again after each optimisation, m
-    outer: int = 2  # optimisations (each after a pass of pairwise ICP)
-    first_partners: int = 2  # first pass: each camera with the cameras it overlaps most (this many)
-    first_radius: float = 0.2  # m: overlap at the start poses (their errors: decimetres far out)
-    # later passes also: pairs that see this fraction of each other's structure (not-level surfaces)
-    min_structure: float = 0.3
-    max_iterations: int = 20  # ICP iterations per correspondence distance
-    info_distance: float = 0.03  # correspondences for the information matrix, m
-    level_snap_deg: float = 10.0  # information: normals this close to vertical count as vertical
-    normal_agree_deg: float = 20.0  # information: correspondences whose normals differ more are not counted
-    normal_radius: float = 0.12  # m, and at most normal_nn neighbours: the pairs' normals
-    normal_nn: int = 50
-    min_planarity: float = 0.05  # points whose neighbourhood is a line (see icp.estimate_normals) are left out
-    information: str = "point-to-plane"  # or "open3d" (point-to-point, get_information_matrix_from_point_clouds)
-    # correlation factor, fitted on training seeds (python -m vbm.sim.bench.calib --seeds 0:5 --fit): the
-    # pairs' information is that of independent points divided by this; cov_corr (None: the same) is the
-    # factor of the pairs' noise for the stated covariance, if the graph is weighted with another one
-    info_corr: float = 150.0
-    cov_corr: float | None = None
-    degenerate_points: float = 2.0  # a pair's direction pinned by fewer points than this is left free
-    degenerate_length: float = 1.0  # m per rad: rotations and translations on one scale for that test
-    min_pair_points: int = 300  # correspondences a pair needs to become an edge
-    min_pair_fitness: float = 0.2  # fraction of the source's points with a correspondence
-    min_object_points: int = 200  # correspondences on the calibration objects a camera needs for an object edge
-    # how well the objects' poses are known (m, deg; RMS per axis): one error shared by every camera
-    object_sigma: tuple[float, float] = (0.005, 0.1)
-    # each camera's own error in registering onto the objects beyond what its points say (the boxes' real
-    # shape, depth bias at their edges; m, deg per axis), added to the object edge's covariance
-    object_edge_floor: tuple[float, float] = (0.003, 0.15)
-    max_pair_step: tuple[float, float] = (0.25, 8.0)  # pair correction beyond this from the start: dropped
-    line_process_chi2: float = 50.0  # robust kernel scale (Mahalanobis^2 of an edge; larger ones are cut)
-    edge_prune_threshold: float = 0.25
-    min_points: int = 50  # a camera with fewer points in the workspace is left out
-    warn_sigma: tuple[float, float] = (0.03, 1.0)  # 1-sigma above this (m, deg): "weakly constrained"
-    # 1-sigma relative to the rig above this times the prior's (per axis): "unconstrained by this scene"
-    unconstrained: float = 0.5
 
 
 MEASURED = ("pair", "object")  # edges from registrations: weighted by info_corr, pruned by the line process
@@ -541,12 +493,6 @@ def graph_covariance(g: Graph) -> np.ndarray:
     return pose_covariance(g.edges, g.all_poses(), noise)[:n, :n]
 
 
-def graph_covariances(g: Graph) -> dict[str, np.ndarray]:
-    """6 x 6 covariance per camera."""
-    C = graph_covariance(g)
-    return {c: C[6 * k : 6 * k + 6, 6 * k : 6 * k + 6] for k, c in enumerate(g.ids)}
-
-
 def gauge_projector(poses: list[np.ndarray], length: float = 1.0) -> np.ndarray:
     """(6 n, 6 n) matrix M that removes from stacked per-camera errors (the parametrisation of
     :func:`axis_errors`) the one rigid motion of the whole rig that fits them best (least squares, rotation
@@ -576,7 +522,7 @@ def relative_covariances(g: Graph, C: np.ndarray | None = None) -> dict[str, np.
 def reweight(g: Graph, info_corr: float, params: PoseGraphParams | None = None) -> Graph:
     """The same graph with the pairs' information divided by ``info_corr`` instead, optimised again (for
     fitting the correlation factor on training data without registering the pairs again)."""
-    p = replace(params or PoseGraphParams(), info_corr=info_corr)
+    p = (params or PoseGraphParams()).model_copy(update={"info_corr": info_corr})
     f = g.info_corr / info_corr
     edges = [replace(e, info=e.info * f, confidence=1.0) if e.kind in MEASURED else e for e in g.edges]
     out, edges = _optimise(edges, g.all_poses(), p)
@@ -655,12 +601,45 @@ def refine_posegraph(
     p = params or PoseGraphParams()
     if p.information not in ("point-to-plane", "open3d"):
         raise ValueError(f"information must be 'point-to-plane' or 'open3d', got {p.information!r}")
-    ip = p.icp
     t0 = time.perf_counter()
     warnings: list[str] = []
     views = [v for v in views if v.camera_id in init]
-    clouds = camera_clouds(views, init, ws, ip)
+    clouds = camera_clouds(views, init, ws, p.icp)
     results = {c: CameraResult(c, init[c].copy(), init[c].copy()) for c in clouds}
+    ids = _usable_cameras(clouds, results, p, warnings)
+    node = {c: k + 1 for k, c in enumerate(ids)}
+    pairs = _Pairs({c: clouds[c] for c in ids}, p)
+    if objects is not None:
+        pairs.add_model(*objects)
+    poses = _start_poses(views, init, ws, clouds, ids, node, p)
+    pair_list = [(a, b) for i, a in enumerate(ids) for b in ids[i + 1 :]]
+    first = _first_pairs(pairs, pair_list, ids, poses, p)
+    poses, T_obj, edges, history = _optimise_passes(
+        pairs, first, pair_list, clouds, init, poses, node, objects is not None, p, progress, warnings
+    )
+    for e in edges:
+        if e.kind in MEASURED and e.confidence <= p.edge_prune_threshold:
+            e.confidence = 0.0
+    sig_t, sig_r = _prior_sigma_axis(p)
+    graph = Graph(ids, edges, poses, p.info_corr, (sig_t, math.degrees(sig_r)), p.cov_corr, T_obj)
+    quality = _camera_quality(graph, clouds, results, node, objects is not None, p, warnings)
+    for msg in warnings:
+        log.warning(msg)
+    _rig_quality(quality, edges, len(pair_list), objects is not None, warnings)
+    res = RefineResult(results, time.perf_counter() - t0, "posegraph", p.outer, history, warnings)
+    res.quality = quality
+    res.graph = graph
+    return res
+
+
+def _usable_cameras(
+    clouds: dict[str, np.ndarray], results: dict[str, CameraResult], p: PoseGraphParams, warnings: list[str]
+) -> list[str]:
+    """The cameras with at least ``min_points`` points; the others marked left out (``results``, a warning).
+
+    Raises:
+        CalibrationError: fewer than two usable cameras.
+    """
     ids = [c for c in clouds if len(clouds[c]) >= p.min_points]
     for c in clouds:
         if c not in ids:
@@ -676,32 +655,35 @@ def refine_posegraph(
             f"{len(ids)} usable ({', '.join(ids) or 'none'})"
             + (f", too few depth points: {', '.join(out)}" if out else "")
         )
-    sig_t = p.prior_sigma[0] / math.sqrt(3)
-    sig_r = math.radians(p.prior_sigma[1]) / math.sqrt(3)
-    prior_info = np.diag([1 / sig_r**2] * 3 + [1 / sig_t**2] * 3)
-    node = {c: k + 1 for k, c in enumerate(ids)}
-    pairs = _Pairs({c: clouds[c] for c in ids}, p)
-    # the calibration objects: one node (where they really are), tied to the world by how well their poses
-    # are known; every camera that sees them gets an edge to that node
-    T_obj, obj_node = None, len(ids) + 1
-    if objects is not None:
-        pairs.add_model(*objects)
-        T_obj = np.eye(4)
-        s_t, s_r = p.object_sigma[0], math.radians(p.object_sigma[1])
-        obj_info = np.diag([1 / s_r**2] * 3 + [1 / s_t**2] * 3)
+    return ids
+
+
+def _prior_sigma_axis(p: PoseGraphParams) -> tuple[float, float]:
+    """The start uncertainty per axis: (m, rad), the RMS ``prior_sigma`` (m, deg) over sqrt(3)."""
+    return p.prior_sigma[0] / math.sqrt(3), math.radians(p.prior_sigma[1]) / math.sqrt(3)
+
+
+def _start_poses(views, init: dict[str, np.ndarray], ws, clouds: dict, ids: list[str], node: dict, p: PoseGraphParams):
+    """The graph's start: every camera (T_world_camera, 4 x 4) levelled on its own floor points, then
+    ``init_rounds`` of one-camera-against-the-rest ICP (the cameras where it converged)."""
     # the start: every camera levelled on its own floor points (height, roll, pitch), then a few rounds of
     # one-camera-against-the-rest ICP (robust to the start's rotation errors, which move far points by
     # decimetres); its translations along the floor are not trusted: the priors stay at ``init``
+    ip = p.icp
     poses = {c: init[c].copy() for c in ids}
-    for c in ids:
-        F = _floor_fix({c: clouds[c]}, poses, ip.floor_start_band)
-        if F is not None and _rot_deg(F) <= ip.max_step[1] and abs(F[2, 3]) <= ip.max_step[0]:
-            poses[c] = F @ poses[c]
+    _level_each(clouds, ids, poses, ip.floor_start_band, ip.max_step)
     if p.init_rounds > 0:
-        coarse = replace(ip, rounds=p.init_rounds, max_corr=p.init_corr, fix_gauge=False, voxel=p.init_voxel)
+        coarse = ip.model_copy(
+            update={"rounds": p.init_rounds, "max_corr": p.init_corr, "fix_gauge": False, "voxel": p.init_voxel}
+        )
         start = refine_extrinsics([v for v in views if v.camera_id in node], init, ws, coarse)
         poses.update({c: start.cameras[c].T for c in ids if start.cameras[c].converged})
-    pair_list = [(a, b) for i, a in enumerate(ids) for b in ids[i + 1 :]]
+    return poses
+
+
+def _first_pairs(pairs, pair_list: list[tuple[str, str]], ids: list[str], poses: dict, p: PoseGraphParams):
+    """The first pass's pairs: every camera with the ``first_partners`` cameras whose structure it overlaps
+    most at the start ``poses`` (4 x 4 T_world_camera; within ``first_radius`` m)."""
     # first pass: every camera with the cameras whose structure it overlaps most at the start (neighbours:
     # their ICP converges and is not biased); later passes: those and every pair that sees enough of the
     # same structure at the optimised poses (opposite cameras share only level surfaces)
@@ -717,6 +699,40 @@ def refine_posegraph(
     for c in ids:
         mine = sorted((pr for pr in pair_list if c in pr and rank[pr][1] > 0.05), key=lambda pr: rank[pr], reverse=True)
         first.update(mine[: p.first_partners])
+    return first
+
+
+def _optimise_passes(
+    pairs,
+    first: set[tuple[str, str]],
+    pair_list: list[tuple[str, str]],
+    clouds: dict[str, np.ndarray],
+    init: dict[str, np.ndarray],
+    poses: dict[str, np.ndarray],
+    node: dict[str, int],
+    with_objects: bool,
+    p: PoseGraphParams,
+    progress: bool,
+    warnings: list[str],
+):
+    """``outer`` passes of pairwise ICP + one optimisation of the graph (pairs, object edges, priors, floor).
+
+    Returns:
+        (poses: camera id -> optimised T_world_camera 4 x 4, T_obj: T_world_objects 4 x 4 or None, the last
+        pass's edges, history: one entry per pass)
+    Raises:
+        CalibrationError: no pair registered in a pass.
+    """
+    ids = list(node)
+    sig_t, sig_r = _prior_sigma_axis(p)
+    prior_info = np.diag([1 / sig_r**2] * 3 + [1 / sig_t**2] * 3)
+    # the calibration objects: one node (where they really are), tied to the world by how well their poses
+    # are known; every camera that sees them gets an edge to that node
+    T_obj, obj_node = None, len(ids) + 1
+    if with_objects:
+        T_obj = np.eye(4)
+        s_t, s_r = p.object_sigma[0], math.radians(p.object_sigma[1])
+        obj_info = np.diag([1 / s_r**2] * 3 + [1 / s_t**2] * 3)
     history: list[dict] = []
     edges: list[Edge] = []
     for it in range(p.outer):
@@ -729,19 +745,10 @@ def refine_posegraph(
         desc = f"pose graph pass {it + 1}/{p.outer}: pairwise ICP" if progress else None
         edges = _pair_edges(pairs, use, poses, node, schedule, p, desc)
         n_pairs = len(edges)
-        if objects is not None:
+        if with_objects:
             edges += _object_edges(pairs, ids, poses, T_obj, node, obj_node, schedule, p)
             edges.append(Edge(obj_node, 0, np.eye(4), obj_info.copy(), False, "objects-prior"))
-        for c in ids:
-            edges.append(Edge(node[c], 0, init[c].copy(), prior_info.copy(), False, "prior"))
-            if p.use_floor:
-                F = _floor_fix({c: clouds[c]}, poses, ip.floor_band if it else ip.floor_start_band)
-                if F is not None:
-                    Tf = F @ poses[c]
-                    info = _floor_info(Tf[:3, :3], p.floor_sigma[0], math.radians(p.floor_sigma[1]))
-                    edges.append(Edge(node[c], 0, Tf, info, False, "floor"))
-                elif it == 0:
-                    warnings.append(f"camera {c}: no floor plane found; no floor prior")
+        edges += _prior_edges(clouds, init, poses, node, prior_info, it, p, warnings)
         if n_pairs == 0:
             raise CalibrationError(
                 f"no two cameras' views overlap enough to register them ({', '.join(ids)}): no trustworthy "
@@ -763,10 +770,48 @@ def refine_posegraph(
                 "max_step_m": float(max(np.linalg.norm(poses[c][:3, 3] - before[c][:3, 3]) for c in ids)),
             }
         )
-    for e in edges:
-        if e.kind in MEASURED and e.confidence <= p.edge_prune_threshold:
-            e.confidence = 0.0
-    graph = Graph(ids, edges, poses, p.info_corr, (sig_t, math.degrees(sig_r)), p.cov_corr, T_obj)
+    return poses, T_obj, edges, history
+
+
+def _prior_edges(
+    clouds: dict[str, np.ndarray],
+    init: dict[str, np.ndarray],
+    poses: dict[str, np.ndarray],
+    node: dict[str, int],
+    prior_info: np.ndarray,
+    it: int,
+    p: PoseGraphParams,
+    warnings: list[str],
+) -> list[Edge]:
+    """Per camera: the prior edge to the world (its ``init`` pose, ``prior_info`` 6 x 6) and, with
+    ``use_floor``, the floor edge (its floor points on z = 0 at ``poses``: height, roll, pitch) of pass ``it``."""
+    ip = p.icp
+    edges = []
+    for c in node:
+        edges.append(Edge(node[c], 0, init[c].copy(), prior_info.copy(), False, "prior"))
+        if p.use_floor:
+            F = _floor_fix({c: clouds[c]}, poses, ip.floor_band if it else ip.floor_start_band)
+            if F is not None:
+                Tf = F @ poses[c]
+                info = _floor_info(Tf[:3, :3], p.floor_sigma[0], math.radians(p.floor_sigma[1]))
+                edges.append(Edge(node[c], 0, Tf, info, False, "floor"))
+            elif it == 0:
+                warnings.append(f"camera {c}: no floor plane found; no floor prior")
+    return edges
+
+
+def _camera_quality(
+    graph: Graph,
+    clouds: dict[str, np.ndarray],
+    results: dict[str, CameraResult],
+    node: dict[str, int],
+    with_objects: bool,
+    p: PoseGraphParams,
+    warnings: list[str],
+) -> dict:
+    """Every camera's result from the optimised ``graph``: pose, fitness and residual (m), covariance (6 x 6)
+    and its 1-sigma, quality block; returns the rig's quality dict with the cameras' blocks."""
+    ids, edges, poses = graph.ids, graph.edges, graph.poses
     C_all = graph_covariance(graph)
     covs = {c: C_all[6 * k : 6 * k + 6, 6 * k : 6 * k + 6] for k, c in enumerate(ids)}
     rel = relative_covariances(graph, C_all)
@@ -784,14 +829,14 @@ def refine_posegraph(
         rms = float(np.sqrt(np.average([e.rmse**2 for e in mine], weights=n_corr))) if mine else float("nan")
         q["inlier_rmse_mm"] = round(rms * 1000, 2) if mine else None
         q["pairs"] = len(mine)
-        if objects is not None:
+        if with_objects:
             obj = [e for e in edges if e.kind == "object" and e.source == node[c] and e.confidence > 0]
             q["object_points"] = int(sum(e.n for e in obj))
         q["correspondences"] = int(sum(n_corr))
         tgt = np.concatenate([_transform(poses[o], clouds[o]) for o in ids if o != c])
         r = results[c]
         r.T = poses[c]
-        r.fitness, r.residual_m = _fitness(_transform(poses[c], clouds[c]), tgt, ip.max_corr[-1])
+        r.fitness, r.residual_m = _fitness(_transform(poses[c], clouds[c]), tgt, p.icp.max_corr[-1])
         r.cov = covs[c]
         r.sigma_t_m, r.sigma_r_deg = _sigmas(covs[c])
         r.quality = q
@@ -800,18 +845,18 @@ def refine_posegraph(
             warns.append(f"{c}: no pair with another camera kept; its pose rests on the initial pose and the floor")
         warnings += warns
         quality["cameras"][c] = q
-    for msg in warnings:
-        log.warning(msg)
+    return quality
+
+
+def _rig_quality(quality: dict, edges: list[Edge], pairs_tried: int, with_objects: bool, warnings: list[str]) -> None:
+    """The rig's summary into ``quality`` (largest 1-sigma, edges kept, constrained); a warning (appended and
+    logged) when no camera sees the calibration objects."""
     quality["sigma_translation_max_cm"] = max(q["sigma_translation_max_cm"] for q in quality["cameras"].values())
     quality["pair_edges"] = sum(e.kind == "pair" and e.confidence > 0 for e in edges)
-    quality["pairs_tried"] = len(pair_list)
-    if objects is not None:
+    quality["pairs_tried"] = pairs_tried
+    if with_objects:
         quality["object_edges"] = sum(e.kind == "object" and e.confidence > 0 for e in edges)
         if quality["object_edges"] == 0:
             warnings.append("no camera sees enough of the calibration objects (--calib-objects): check their poses")
             log.warning(warnings[-1])
     quality["constrained"] = all(q["constrained"] for q in quality["cameras"].values())
-    res = RefineResult(results, time.perf_counter() - t0, "posegraph", p.outer, history, warnings)
-    res.quality = quality
-    res.graph = graph
-    return res

@@ -14,16 +14,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from vbm.calib.icp import ICPParams, RefineResult, refine_extrinsics
+from vbm.calib.icp import RefineResult, refine_extrinsics
 from vbm.calib.objects import CalibBox, model_points
-from vbm.calib.posegraph import CalibrationError, PoseGraphParams, refine_posegraph
+from vbm.calib.posegraph import CalibrationError, refine_posegraph
+from vbm.common.config import CalibConfig, ICPParams, InitSettings, PoseGraphParams
 from vbm.common.workspace import Workspace
 
 METHODS = ("posegraph", "open3d", "kiss")
-DEFAULT_METHOD = "posegraph"
+DEFAULT_METHOD = CalibConfig().method
 MIN_VALID_FRACTION = 0.005  # a view with less valid depth than this is left out (named warning)
 # how good a start is (metres, degrees; RMS per camera): mocap as simulated / a ChArUco board's measured error
-PRIOR_SIGMA = {"mocap": (0.05, 3.0), "charuco": (0.005, 0.1)}
+PRIOR_SIGMA = InitSettings().prior_sigma.model_dump()
 MAX_MOVE_SIGMA = 3.0
 
 
@@ -102,13 +103,17 @@ def refine(
     ws: Workspace | None = None,
     objects: list[CalibBox] | None = None,
     progress: bool = False,
+    icp: ICPParams | None = None,
+    posegraph: PoseGraphParams | None = None,
 ) -> RefineResult:
     """``views`` (AveragedView list) refined from ``start`` ({camera: 4 x 4 T_world_camera, m}) by ``method``
     -> RefineResult.
 
-    ``rounds``: ICP rounds (open3d, kiss) or the pose graph's coarse-start rounds (posegraph).
-    ``objects``: known calibration objects (:mod:`vbm.calib.objects`; posegraph only). ``progress``: bars
-    on stderr (posegraph).
+    ``rounds``: ICP rounds (open3d, kiss) or the pose graph's coarse-start rounds (posegraph); None: those of
+    the parameters. ``objects``: known calibration objects (:mod:`vbm.calib.objects`; posegraph only).
+    ``progress``: bars on stderr (posegraph). ``icp`` / ``posegraph``: the parameters to start from (the config
+    tree's ``calib.icp`` / ``calib.posegraph``; None: the defaults); ``method``, ``rounds`` and ``prior_sigma``
+    are set on top of them.
 
     Raises:
         CalibrationError: fewer than two usable cameras, no overlapping pair, fewer than two refined, or a
@@ -118,13 +123,14 @@ def refine(
     if objects and method != "posegraph":
         raise ValueError(f"--calib-objects needs --method posegraph (got {method})")
     if method == "posegraph":
-        p = PoseGraphParams(prior_sigma=prior_sigma)
-        if rounds is not None:
-            p = PoseGraphParams(prior_sigma=prior_sigma, init_rounds=rounds)
+        sigma = tuple(float(x) for x in prior_sigma)
+        update = {"prior_sigma": sigma, **({} if rounds is None else {"init_rounds": rounds})}
+        p = (posegraph or PoseGraphParams()).model_copy(update=update)
         model = model_points(objects) if objects else None
         res = refine_posegraph(views, start, ws, params=p, objects=model, progress=progress)
     else:
-        params = ICPParams(method=method) if rounds is None else ICPParams(method=method, rounds=rounds)
+        update = {"method": method, **({} if rounds is None else {"rounds": rounds})}
+        params = (icp or ICPParams()).model_copy(update=update)
         res = refine_extrinsics(views, start, ws, params=params)
         refined = [c for c, r in res.cameras.items() if r.converged and np.isfinite(r.residual_m)]
         if len(refined) < 2:

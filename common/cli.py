@@ -6,10 +6,11 @@ import functools
 import json
 import platform
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
-from vbm.common.config import ConfigError
+from vbm.common.config import ConfigError, dump_config, load_config
 
 
 def fail(msg: str, code: int = 2) -> None:
@@ -114,3 +115,25 @@ def run_app(app: typer.Typer, prog_name: str) -> None:
         typer.echo(f"{prog_name}: error: {' '.join(exc.format_message().split())}", err=True)
         sys.exit(exc.exit_code)
     sys.exit(rv if isinstance(rv, int) else 0)
+
+
+ConfigOpt = Annotated[
+    Path | None,
+    typer.Option("--config", help="YAML of the config tree, any of its sections (--dump-config prints them all)"),
+]
+DumpOpt = Annotated[bool, typer.Option("--dump-config", help="print the effective config tree as YAML and exit")]
+
+
+def effective_config(path: Path | None, overrides: dict | None = None, dump: bool = False, extra=None):
+    """The command's config tree: ``path`` with the command's flags (``overrides``, dotted keys) on top; with
+    ``dump``, print it as YAML and exit 0 (``extra(cfg) -> cfg`` fills sections a command validates itself, e.g.
+    the simulator's ``scene``, before printing).
+
+    Raises:
+        ConfigError: unreadable file, unknown key or bad value (one line naming the key).
+    """
+    cfg = load_config(path, overrides)
+    if dump:
+        typer.echo(dump_config(extra(cfg) if extra else cfg), nl=False)
+        raise typer.Exit(0)
+    return cfg

@@ -1,27 +1,521 @@
-"""Typed, validated configuration: the one way configs are built and read (defaults live in code).
+"""The config tree: every parameter of the stack, one section per stage (pydantic; defaults live here).
 
-Bad values raise :class:`ConfigError` with a one-line message that names the field.
+```yaml
+zenoh:      ZenohSettings    the zenoh session (endpoint, mode, namespace, robot name, TLS options)
+workspace:  Workspace        the mapped area and its grid (vbm.common.workspace)
+cameras:    CamerasSettings  the cameras map source: calib file, frames per view, timeouts
+mapping:                     the camera path (vbm.mapping)
+  average:  AverageParams    per-view averaging of N frames
+  fusion:   FusionParams     TSDF fusion
+  project:  ProjectParams    orthographic projection and clutter removal
+calib:                       calibration (vbm.calib)
+  init:     InitSettings     the initial guess: ChArUco board, a recording's views
+  icp:      ICPParams        one camera at a time ICP
+  posegraph: PoseGraphParams the joint pose graph
+  objects:  ObjectsSettings  calibration objects
+policy:     PolicySettings   the planner's checks and inference threads (vbm.policy.plan.Policy)
+run:        RunSettings      the live loop: planner, map source, timeouts, retries
+record:     RecordSettings   MCAP recordings
+scene:      {...}            the world driver's room (the simulator: vbm.sim.world.config.SceneConfig)
+sim:        {...}            the simulated robot (vbm.sim.world.episodes.SimSettings)
+```
+Every stage takes its own section. :func:`load_config` is the one place a file meets a command's flags
+(``overrides``: dotted keys, e.g. ``{"run.planner": "vbm"}``); :func:`dump_config` prints the tree as YAML
+(``--dump-config`` of every command), and a recording stores it. Unknown keys and bad values are one-line
+:class:`ConfigError` messages that name the key (``run.ack_timeout_s``).
 """
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ValidationError
+import ipaddress
+import json
+import math
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from vbm.common.keys import Keys, check_chunk, check_key
+from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+Role = Literal["planner", "robot", "camera", "client"]
+TLS_FILE_KEYS = ("_certificate", "_private_key")
+
+
+class Section(BaseModel):
+    """A config section: immutable, unknown keys refused."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+# ------------------------------------------------------------------------------------------------ zenoh
+
+
+class ZenohSettings(Section):
+    """Zenoh session settings shared by the planner, the robot and camera drivers (see module doc)."""
+
+    mode: Literal["peer", "client"] = "peer"
+    endpoint: str = Field(DEFAULT_ENDPOINT, description="the planner listens here; robots and cameras connect")
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    namespace: str = "vbm"
+    robot: str = "sim"
+    ros_goal_key: str = "goal_pose"
+    publish_ros_goal: bool = True
+    world_frame: str = Field("map", description="the world frame's name in goals, poses, the ROS 2 goal and MCAP")
+    options: dict[str, Any] = Field(default_factory=dict)
+
+    @field_validator("endpoint", "listen", "connect")
+    @classmethod
+    def _endpoints(cls, v):
+        for e in (v,) if isinstance(v, str) else v:
+            proto, sep, rest = e.partition("/")
+            if not sep or proto not in ("tcp", "udp", "tls", "quic", "unixsock-stream", "ws") or not rest:
+                raise ValueError(f"endpoint {e!r} must look like tcp/127.0.0.1:7447")
+        return v
+
+    @field_validator("robot")
+    @classmethod
+    def _robot(cls, v: str) -> str:
+        return check_chunk(v, "robot name")
+
+    @field_validator("world_frame")
+    @classmethod
+    def _frame(cls, v: str) -> str:
+        return check_chunk(v, "world frame name")
+
+    @field_validator("namespace", "ros_goal_key")
+    @classmethod
+    def _ns(cls, v: str) -> str:
+        return check_key(v, "key")
+
+    @property
+    def keys(self) -> Keys:
+        return Keys(
+            robot=self.robot, namespace=self.namespace, ros_goal_key=self.ros_goal_key, world_frame=self.world_frame
+        )
+
+    def insecure_warning(self, role: Role) -> str | None:
+        """The risk of this session, if the planner's endpoint is off loopback without mutual TLS."""
+        proto, _, rest = self.endpoint.partition("/")
+        host = rest.rpartition(":")[0].strip("[]")
+        try:
+            loopback = ipaddress.ip_address(host).is_loopback
+        except ValueError:
+            loopback = host == "localhost"
+        mtls = proto in ("tls", "quic") and bool(self.options.get("transport/link/tls/enable_mtls"))
+        if loopback or mtls or role not in ("planner", "robot"):
+            return None
+        return (
+            f"the {role} is on {self.endpoint} without secure mode: anyone who reaches it can command the robot "
+            "and forge its statuses (vbm-certs init DIR --endpoint tls/HOST:PORT, then --config DIR/ROLE.yaml)"
+        )
+
+    def with_endpoint(self, endpoint: str) -> ZenohSettings:
+        return self.model_copy(update={"endpoint": endpoint})
+
+    def endpoints(self, role: Role) -> tuple[list[str], list[str]]:
+        """(listen, connect) endpoint lists for a role: the planner listens on ``endpoint``, others connect."""
+        listen, connect = list(self.listen), list(self.connect)
+        if role == "planner":
+            listen.insert(0, self.endpoint)
+        else:
+            connect.insert(0, self.endpoint)
+        return listen, connect
+
+    def zenoh_config(self, role: Role):
+        """A ``zenoh.Config`` for ``role`` (imports zenoh)."""
+        import zenoh
+
+        listen, connect = self.endpoints(role)
+        cfg = zenoh.Config()
+        mode = self.mode
+        cfg.insert_json5("mode", json.dumps(mode))
+        cfg.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+        cfg.insert_json5("listen/endpoints", json.dumps(listen))
+        cfg.insert_json5("connect/endpoints", json.dumps(connect))
+        # a peer that starts before the planner keeps retrying, quickly at first
+        cfg.insert_json5(
+            "connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2})
+        )
+        for path, value in self.options.items():
+            cfg.insert_json5(path, json.dumps(value))
+        return cfg
+
+
+# --------------------------------------------------------------------------------------------- cameras
+
+
+class CamerasSettings(Section):
+    """The ``cameras`` map source (:mod:`vbm.execution.cameras.source`): averaged views over zenoh."""
+
+    calib: Path | None = Field(None, description="calib file of the cameras (map source 'cameras')")
+    n_frames: int = Field(50, ge=1, le=600, description="frames averaged per camera view (map source 'cameras')")
+    view_timeout_s: float = Field(10.0, gt=0.0, description="wait for the cameras' views (map source 'cameras')")
+    view_retries: int = Field(2, ge=0, description="retries when no camera gave a view (map source 'cameras')")
+
+
+# --------------------------------------------------------------------------------------------- mapping
+
+
+class AverageParams(Section):
+    """Per-view averaging of N depth frames (:mod:`vbm.mapping.average`): robust clipped mean per pixel."""
+
+    min_valid: int = 10
+    k_sigma: float = 2.5
+    min_band: float = 0.002
+    wide_abs: float = 0.03
+    wide_rel: float = 0.015
+    max_depth: float = 20.0
+    n_colour: int = 5
+
+    def effective_min_valid(self, n_frames: int) -> int:
+        """``min_valid`` capped at 40 % of the frames actually received (at least 1)."""
+        return max(1, min(self.min_valid, math.ceil(0.4 * n_frames)))
+
+
+class FusionParams(Section):
+    """TSDF fusion settings.
+
+    The voxel grid is aligned with the workspace grid: every ortho cell centre is a voxel column
+    (``voxel_size = pixel / columns_per_pixel``), so the height of a cell is read on the column at its centre.
+    """
+
+    columns_per_pixel: int = 2  # voxel = pixel / this (1, 2 or 4); 2 -> 1.5 cm voxels on the 3 cm grid
+    trunc_voxels: float = 3.0  # truncation distance in voxels
+    depth_max: float = 8.0  # m; farther depth is ignored
+    block_resolution: int = 8
+    block_count: int = 8000
+    depth_stride: int | None = None  # integrate every n-th pixel; None: width // 320 (640 x 480 -> 320 x 240)
+    crop_margin: float = 0.1  # depth pixels whose point falls this far outside the workspace are dropped
+    z_min: float = -0.10  # lowest height kept (below: noise / reflections), m
+
+
+class ProjectParams(Section):
+    """Orthographic projection of the fused TSDF (:mod:`vbm.mapping.project`)."""
+
+    floor_tol: float = 0.03  # m
+    min_views: float = 1.0  # TSDF weight needed on both voxels of a crossing
+    max_step: float = 2.0  # largest TSDF step between neighbouring voxels that is a real crossing (2: any)
+    speck_height: float = 0.06  # m
+    speck_support: int = 2  # neighbours within speck_height needed to keep a raised surface
+    fill_min_neighbours: int = 6
+    carve: bool = True  # free-space check against the averaged views
+    # the free-space check's tolerance: carve_tol_abs + carve_tol_rel * depth + carve_sem_k * the standard error of
+    # the view's averaged depth at that pixel (its std / sqrt(samples)). 3 cm + 1 % (before 2026-12-19) let TSDF
+    # voxels just past box edges pass as surface: obstacles grew 4-6 mm (median) on every side (BENCHMARKS.md).
+    # 6 mm carved more of that but, with refined extrinsics (about 1 cm off), real edge cells too: 1 cm
+    carve_tol_abs: float = 0.01  # m
+    carve_tol_rel: float = 0.002  # of the depth
+    carve_sem_k: float = 1.0
+    max_passes: int = 4
+
+
+class MappingConfig(Section):
+    """The camera path: per-view averaging -> TSDF fusion -> ortho projection."""
+
+    average: AverageParams = AverageParams()
+    fusion: FusionParams = FusionParams()
+    project: ProjectParams = ProjectParams()
+
+
+# ----------------------------------------------------------------------------------------------- calib
+
+
+class BoardSpec(Section):
+    """The ChArUco board of the ``charuco`` initial guess (:mod:`vbm.calib.charuco`), lying on the floor."""
+
+    squares: tuple[int, int] = (5, 5)
+    square: float = 0.4  # m
+    marker: float = 0.3  # m
+    dictionary: str = "DICT_4X4_50"
+    centre: tuple[float, float] = (0.0, 0.0)  # world x, y of the board centre on the floor
+    px_per_square: int = 120  # resolution of the board image used for rendering
+
+    def board(self):
+        import cv2
+
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
+        return cv2.aruco.CharucoBoard(self.squares, self.square, self.marker, d)
+
+    @property
+    def size(self) -> tuple[float, float]:
+        return self.squares[0] * self.square, self.squares[1] * self.square
+
+    def T_world_board(self) -> np.ndarray:
+        """Board frame (origin at the board image's top-left corner, x right, y down, z into the floor)."""
+        w, h = self.size
+        T = np.eye(4)
+        T[:3, :3] = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+        T[:3, 3] = [self.centre[0] - w / 2, self.centre[1] + h / 2, 0.0]
+        return T
+
+
+class PriorSigma(Section):
+    """How good each initial guess is: RMS error per axis (m, deg), the pose graph's prior and the largest move."""
+
+    mocap: tuple[float, float] = (0.05, 3.0)  # a mocap system (or a tape measure: 0.01, 1)
+    charuco: tuple[float, float] = (0.005, 0.1)  # a ChArUco board's measured error
+
+
+class InitSettings(Section):
+    """The initial guess of the extrinsics and the inputs it needs."""
+
+    board: BoardSpec = BoardSpec()
+    min_frames: int = Field(5, ge=1, description="raw frames a recorded camera's view needs (--source mcap)")
+    prior_sigma: PriorSigma = PriorSigma()
+
+
+class ICPParams(Section):
+    """One-camera-at-a-time ICP refinement (:func:`vbm.calib.icp.refine_extrinsics`)."""
+
+    method: str = "open3d"  # "kiss" | "open3d"
+    rounds: int = 20
+    # correspondence distance per round (last value repeats), m: coarse to fine, slowly
+    max_corr: tuple[float, ...] = (
+        0.5,
+        0.45,
+        0.4,
+        0.35,
+        0.3,
+        0.25,
+        0.2,
+        0.17,
+        0.14,
+        0.12,
+        0.1,
+        0.08,
+        0.07,
+        0.06,
+        0.05,
+        0.04,
+        0.03,
+    )
+    voxel: float = 0.03  # down-sampling of every camera's cloud, m
+    edge_jump: float = 0.03  # drop pixels next to depth jumps larger than this (+1 % of depth), m; 0 = keep
+    stride: int = 2  # back-project every n-th pixel
+    crop_margin: float = 0.3  # keep points within the workspace box + this margin (initial poses), m
+    max_iterations: int = 60
+    # robust kernel scale, at least this (m): a kernel as tight as the last correspondence distance
+    # ignores the centimetre misfits on box walls that fix x/y/yaw, and the floor alone cannot
+    kernel_min: float = 0.05
+    min_fitness: float = 0.5  # fraction of the points above the floor with a neighbour within 10 cm
+    max_step: tuple[float, float] = (0.25, 8.0)  # largest accepted correction per round: m, deg
+    floor_band: float = 0.06  # points below this (after refinement) fit the floor plane, m
+    level_each: bool = True  # level every camera on its own floor points before ICP
+    coarse: bool = False  # global x/y/yaw search on height images before ICP (experimental: off)
+    coarse_cell: float = 0.04  # m
+    coarse_yaw_deg: float = 5.0
+    coarse_yaw_step_deg: float = 0.5
+    coarse_shift: float = 0.2  # m
+    floor_start_band: float = 0.3  # first floor selection (initial poses): points below this height, m
+    fix_gauge: bool = True
+    update: str = "gauss-seidel"  # or "jacobi": every camera against the previous round's poses
+    # re-register each camera from its levelled start once the others converged (off: no gain measured)
+    restart: bool = False
+    restart_corr: tuple[float, ...] = (0.3, 0.15, 0.08, 0.04, 0.03)
+    polish_rounds: int = 2
+
+
+class PoseGraphParams(Section):
+    """The joint pose graph (:func:`vbm.calib.posegraph.refine_posegraph`)."""
+
+    # clouds (voxel, stride, crop, edge_jump), floor bands and the robust kernel's floor: as in ICPParams
+    icp: ICPParams = ICPParams()
+    init_rounds: int = 6  # coarse start: rounds of refine_extrinsics (0: start from the levelled initial poses)
+    init_corr: tuple[float, ...] = (0.5, 0.3, 0.2, 0.12, 0.08, 0.05)
+    init_voxel: float = 0.06  # coarse start on clouds this sparse (m): 40 % faster, same result on seeds 0-4
+    prior_sigma: tuple[float, float] = (0.05, 3.0)  # start uncertainty, RMS error: m, deg (mocap)
+    floor_sigma: tuple[float, float] = (0.003, 0.1)  # floor prior: height m, roll/pitch deg
+    use_floor: bool = True
+    pair_corr: tuple[float, ...] = (0.1, 0.06, 0.03)  # first pairwise ICP (after the coarse start), m
+    refine_corr: tuple[float, ...] = (0.03,)  # pairwise ICP again after each optimisation, m
+    outer: int = 2  # optimisations (each after a pass of pairwise ICP)
+    first_partners: int = 2  # first pass: each camera with the cameras it overlaps most (this many)
+    first_radius: float = 0.2  # m: overlap at the start poses (their errors: decimetres far out)
+    # later passes also: pairs that see this fraction of each other's structure (not-level surfaces)
+    min_structure: float = 0.3
+    max_iterations: int = 20  # ICP iterations per correspondence distance
+    info_distance: float = 0.03  # correspondences for the information matrix, m
+    level_snap_deg: float = 10.0  # information: normals this close to vertical count as vertical
+    normal_agree_deg: float = 20.0  # information: correspondences whose normals differ more are not counted
+    normal_radius: float = 0.12  # m, and at most normal_nn neighbours: the pairs' normals
+    normal_nn: int = 50
+    min_planarity: float = 0.05  # points whose neighbourhood is a line (see icp.estimate_normals) are left out
+    information: str = "point-to-plane"  # or "open3d" (point-to-point, get_information_matrix_from_point_clouds)
+    # correlation factor, fitted on training seeds (python -m vbm.sim.bench.calib --seeds 0:5 --fit): the
+    # pairs' information is that of independent points divided by this; cov_corr (None: the same) is the
+    # factor of the pairs' noise for the stated covariance, if the graph is weighted with another one
+    info_corr: float = 150.0
+    cov_corr: float | None = None
+    degenerate_points: float = 2.0  # a pair's direction pinned by fewer points than this is left free
+    degenerate_length: float = 1.0  # m per rad: rotations and translations on one scale for that test
+    min_pair_points: int = 300  # correspondences a pair needs to become an edge
+    min_pair_fitness: float = 0.2  # fraction of the source's points with a correspondence
+    min_object_points: int = 200  # correspondences on the calibration objects a camera needs for an object edge
+    # how well the objects' poses are known (m, deg; RMS per axis): one error shared by every camera
+    object_sigma: tuple[float, float] = (0.005, 0.1)
+    # each camera's own error in registering onto the objects beyond what its points say (the boxes' real
+    # shape, depth bias at their edges; m, deg per axis), added to the object edge's covariance
+    object_edge_floor: tuple[float, float] = (0.003, 0.15)
+    max_pair_step: tuple[float, float] = (0.25, 8.0)  # pair correction beyond this from the start: dropped
+    line_process_chi2: float = 50.0  # robust kernel scale (Mahalanobis^2 of an edge; larger ones are cut)
+    edge_prune_threshold: float = 0.25
+    min_points: int = 50  # a camera with fewer points in the workspace is left out
+    warn_sigma: tuple[float, float] = (0.03, 1.0)  # 1-sigma above this (m, deg): "weakly constrained"
+    # 1-sigma relative to the rig above this times the prior's (per axis): "unconstrained by this scene"
+    unconstrained: float = 0.5
+
+
+class ObjectsSettings(Section):
+    """Calibration objects (boxes of known size and pose, :mod:`vbm.calib.objects`)."""
+
+    file: Path | None = Field(None, description="YAML of the objects (None: none; vbm-calibrate --calib-objects)")
+
+
+class CalibConfig(Section):
+    """Calibration: the method, the initial guess, and each method's parameters."""
+
+    method: Literal["posegraph", "open3d", "kiss"] = "posegraph"
+    init: InitSettings = InitSettings()
+    icp: ICPParams = ICPParams()
+    posegraph: PoseGraphParams = PoseGraphParams()
+    objects: ObjectsSettings = ObjectsSettings()
+
+
+# ---------------------------------------------------------------------------------------------- policy
+
+
+class PolicySettings(Section):
+    """The planner's own checks of stage 1's poses on the map, and inference (:class:`vbm.policy.plan.Policy`)."""
+
+    torch_threads: int | None = Field(1, ge=1, description="intra-op threads for inference (None: torch's)")
+    check_footprint: bool = Field(True, description="keep only poses whose base footprint is clear on the map")
+    check_reach: bool = Field(True, description="keep only poses from which the arm reaches the object on the map")
+    stamp_self: bool = Field(True, description="draw the robot into the map at its pose, as the training maps show it")
+    widen_cells: int = Field(2, ge=0, le=10, description="stage 1's poses widened by this many cells before the checks")
+    clearance: float | None = Field(
+        None, ge=0.0, le=0.5, description="m the footprint check grows the base by (None: by the map)"
+    )
+    sensor_clearance: float = Field(0.015, ge=0.0, le=0.5, description="that growth on a map from sensors, m")
+    region_threshold: float = Field(
+        0.1, gt=0.0, le=1.0, description="with the reach check made, widened stage-1 poses down to this are checked"
+    )
+
+
+# ------------------------------------------------------------------------------------------ run, record
+
+
+class RunSettings(Section):
+    """How the live loop talks to the robot and which stages it uses."""
+
+    map_source: str = Field("sim-ortho", description="where the ortho map comes from (vbm.common.registry)")
+    planner: str = Field("vbm", description="base pose planner (vbm.common.registry); the better one on Table I")
+    n_candidates: int = Field(20, ge=1, le=1000, description="ranked candidates kept per plan")
+    max_attempts: int = Field(3, ge=1, description="candidates tried per decision (next one on reject/failure)")
+    ack_timeout_s: float = Field(0.5, gt=0.0, description="wait for the robot's ack of one goal publication")
+    ack_retries: int = Field(2, ge=0, description="re-publications of a goal without ack")
+    result_timeout_s: float = Field(30.0, gt=0.0, description="wait for the end of a goal after its ack")
+    robot_timeout_s: float = Field(10.0, gt=0.0, description="wait for the robot to come online")
+    pose_timeout_s: float = Field(5.0, gt=0.0, description="wait for the robot's pose on <ns>/<robot>/pose")
+
+
+class RecordSettings(Section):
+    """MCAP recordings (:mod:`vbm.logs.recorder`)."""
+
+    chunk_size: int = Field(256 * 1024, ge=4096, description="MCAP chunk size, bytes (zstd per chunk)")
+
+
+# ----------------------------------------------------------------------------------------------- tree
+
+
+class Config(Section):
+    """The whole tree (module doc). ``scene`` and ``sim`` belong to the world driver, which validates them."""
+
+    zenoh: ZenohSettings = ZenohSettings()
+    workspace: Workspace = DEFAULT_WORKSPACE
+    cameras: CamerasSettings = CamerasSettings()
+    mapping: MappingConfig = MappingConfig()
+    calib: CalibConfig = CalibConfig()
+    policy: PolicySettings = PolicySettings()
+    run: RunSettings = RunSettings()
+    record: RecordSettings = RecordSettings()
+    scene: dict[str, Any] = Field(default_factory=dict, description="the world driver's room settings")
+    sim: dict[str, Any] = Field(default_factory=dict, description="the simulated robot's settings")
 
 
 class ConfigError(ValueError):
     """A configuration value is invalid; the message is one line and names the field."""
 
 
-def load_config(cls: type[BaseModel], values: dict | None = None) -> BaseModel:
-    """Build a config, turning pydantic's multi-line report into a one-line :class:`ConfigError`."""
+def validate(cls: type[BaseModel], values: dict | None = None, where: str = "") -> BaseModel:
+    """Build a config section, turning pydantic's multi-line report into a one-line :class:`ConfigError`
+    naming the key (``where``: the section's dotted path in the tree, e.g. ``run``)."""
     try:
         return cls(**(values or {}))
     except ValidationError as exc:
         err = exc.errors()[0]
         field = ".".join(str(p) for p in err.get("loc", ()))
         msg = err.get("msg", "invalid value").removeprefix("Value error, ")
-        where = f"{cls.__name__}.{field}" if field else cls.__name__
-        raise ConfigError(f"invalid {where}: {msg}") from None
+        if err.get("type") == "extra_forbidden":
+            msg = "unknown key"
+        key = ".".join(k for k in (where, field) if k)
+        raise ConfigError(f"invalid {key or cls.__name__}: {msg}") from None
+
+
+def merge(values: dict, overrides: dict[str, Any] | None) -> dict:
+    """``values`` (a nested mapping) with dotted-key ``overrides`` set (None values are skipped: a flag not given).
+
+    ``merge({"run": {"planner": "a"}}, {"run.planner": "b", "zenoh.endpoint": None}) == {"run": {"planner": "b"}}``
+    """
+    out = json.loads(json.dumps(values, default=str)) if values else {}
+    for key, value in (overrides or {}).items():
+        if value is None:
+            continue
+        *path, last = key.split(".")
+        node = out
+        for k in path:
+            if not isinstance(node.get(k, {}), dict):
+                raise ConfigError(f"invalid {key}: {k} is not a section")
+            node = node.setdefault(k, {})
+        node[last] = value
+    return out
+
+
+def load_config(path: Path | str | None = None, overrides: dict[str, Any] | None = None) -> Config:
+    """The tree from a YAML file (None: all defaults) with a command's flags on top.
+
+    Args:
+        path: YAML of any sections of :class:`Config` (certificate and key files in ``zenoh.options`` are
+            relative to the file, as ``vbm-certs`` writes them).
+        overrides: dotted keys -> values (``{"run.planner": "vbm"}``); None values are ignored.
+    Raises:
+        ConfigError: the file cannot be read, or a key is unknown or a value bad (one line naming the key).
+    """
+    values = {} if path is None else read_yaml_mapping(path, "config sections (vbm-run --dump-config shows them)")
+    z = values.get("zenoh")
+    if path is not None and isinstance(z, dict) and isinstance(z.get("options"), dict):
+        base = Path(path).resolve().parent
+        z["options"] = {
+            k: str(base / v) if k.endswith(TLS_FILE_KEYS) and isinstance(v, str) and not Path(v).is_absolute() else v
+            for k, v in z["options"].items()
+        }
+    return validate(Config, merge(values, overrides))
+
+
+def config_dict(cfg: BaseModel) -> dict:
+    """The tree as plain JSON types (what a recording stores and :func:`dump_config` prints)."""
+    return cfg.model_dump(mode="json")
+
+
+def dump_config(cfg: BaseModel) -> str:
+    """The tree as YAML: fed back through ``--config`` it gives the same tree."""
+    import yaml
+
+    return yaml.safe_dump(config_dict(cfg), sort_keys=False, default_flow_style=None, width=110)
 
 
 def read_yaml_mapping(path, what: str) -> dict:

@@ -6,6 +6,8 @@ yaw in radians CCW from +x, half extents along its own x and y in metres.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -83,6 +85,26 @@ def world_to_body(pose: np.ndarray, world_xy: np.ndarray) -> np.ndarray:
     return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
 
 
-def wrap_angle(a: np.ndarray | float) -> np.ndarray:
-    """Angles in radians to [-pi, pi)."""
+def _remainder_angle(a: float) -> float:
+    if not math.isfinite(a):
+        return a
+    r = math.remainder(a, 2.0 * math.pi)
+    return math.pi if r <= -math.pi else r
+
+
+def wrap_angle(a: np.ndarray | float, include_pi: bool = False) -> np.ndarray:
+    """Angles in radians, element-wise, wrapped by whole turns into one of two half-open ranges:
+
+    * ``[-pi, pi)`` (default): ``np.mod(a + pi, 2 pi) - pi`` (pi itself comes out as -pi; the sum rounds, so an
+      angle already inside may move by a few ulps: for turns and comparisons). NaN and inf give NaN.
+    * ``(-pi, pi]`` (``include_pi``; the range of yaws on the wire, :mod:`vbm.execution.messages`): the IEEE
+      remainder by 2 pi (``math.remainder``), exact for any finite float (an angle already inside comes back
+      unchanged; pi stays pi, -pi becomes pi). NaN and inf pass through.
+
+    Returns float64 of ``a``'s shape (a numpy float64 for a scalar)."""
+    if include_pi:
+        a = np.asarray(a, dtype=np.float64)
+        if a.ndim == 0:
+            return np.float64(_remainder_angle(float(a)))
+        return np.vectorize(_remainder_angle, otypes=[np.float64])(a)
     return np.mod(np.asarray(a, dtype=np.float64) + np.pi, 2 * np.pi) - np.pi

@@ -126,17 +126,3 @@ class Keys:
     @property
     def all_cams_alive(self) -> str:
         return f"{self.namespace}/cams/*/alive"
-
-    def as_dict(self) -> dict:
-        return {
-            "goal": self.goal,
-            "status": self.status,
-            "pose": self.pose,
-            "cancel": self.cancel,
-            "alive": self.alive,
-            "sim_reset": self.sim_reset,
-            "plan": self.plan,
-            "trigger": self.trigger,
-            "cameras_alive": self.all_cams_alive,
-            "ros_goal": self.ros_goal_key,
-        }

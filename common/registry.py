@@ -4,14 +4,14 @@ Each kind is a Python entry-point group, so a package adds a stage by declaring 
 ``pyproject.toml`` and the core never names (nor imports) the package that provides it::
 
     [project.entry-points."vbm.planners"]
-    my-planner = "my_pkg.planner:MyPlanner"          # called as factory(workspace) -> Planner
+    my-planner = "my_pkg.planner:MyPlanner"          # called as factory(workspace, config) -> Planner
 
 The groups and what their entries are called with:
 
-* ``vbm.map_sources``: ``factory(workspace) -> MapSource`` (:mod:`vbm.mapping.source`)
-* ``vbm.map_replayers``: ``replayer(frames, workspace) -> OrthoMap``: re-maps recorded camera frames
+* ``vbm.map_sources``: ``factory(workspace, config) -> MapSource`` (:mod:`vbm.mapping.source`)
+* ``vbm.map_replayers``: ``replayer(frames, workspace, config) -> OrthoMap``: re-maps recorded camera frames
   offline (``vbm-replay``), registered under the name of the map source that recorded them
-* ``vbm.planners``: ``factory(workspace) -> Planner`` (:mod:`vbm.policy.planner`)
+* ``vbm.planners``: ``factory(workspace, config) -> Planner`` (:mod:`vbm.policy.planner`)
 * ``vbm.worlds``: ``factory() -> World``: a driver that sets up a room before each decision (the
   simulator's episodes); see :mod:`vbm.execution.world`
 * ``vbm.calib_sources``: ``factory(seed, frames, **options) -> views`` of a rig to calibrate (options:
@@ -24,6 +24,9 @@ The groups and what their entries are called with:
   mcap``; the core's: :func:`vbm.logs.views.views_from_recording`)
 * ``vbm.camera_drivers``: ``factory(name, serial=, file=, width=, height=, fps=) -> CameraSource``
   (``vbm-camera DRIVER``, :mod:`vbm.common.camera`)
+
+``config`` is the whole tree (:class:`vbm.common.config.Config`, or None: the defaults); each stage reads
+its own section (a planner ``policy``, the cameras source ``cameras`` and ``mapping``).
 
 This distribution's own entries (the core's and the simulator's) are in its ``pyproject.toml``.
 :func:`register` adds an entry at run time (tests, notebooks); it wins over an entry point of that name.

@@ -28,16 +28,17 @@ import dataclasses
 import secrets
 import time
 
-import numpy as np
-
+from vbm.common.config import RunSettings
+from vbm.common.stats import latency_stats
 from vbm.execution.messages import SUCCEEDED, Goal
-from vbm.execution.settings import RunSettings
+from vbm.execution.records import UNSET, Attempt, DecisionRecord
 from vbm.execution.transport import PlannerLink
 from vbm.execution.validate import check_basic, check_on_map
 from vbm.mapping.source import MapSource, MapSourceError
 from vbm.policy.planner import PlanInputs, Planner, PlanningError, pose_tuple
 
 STAGES = ("reset", "map", "query", "capture", "average", "fuse", "project", "plan", "validate", "e2e", "ack", "execute")
+SHOWN_STAGES = ("reset", "map", "query", "plan", "e2e", "ack", "execute")  # the ones a decision's line shows
 
 
 class LoopError(RuntimeError):
@@ -146,7 +147,7 @@ class LiveLoop:
         scene: dict | None = None,
         seed: int | None = None,
         prep_s: float | None = None,
-    ) -> dict:
+    ) -> DecisionRecord:
         """One decision (see module doc); returns its record.
 
         Args:
@@ -156,142 +157,155 @@ class LiveLoop:
             seed: the world's seed for the record, if any.
             prep_s: seconds the world took to set up the room (recorded as the ``reset`` stage).
         """
-        run, lat = self.run, {}
-        rec: dict = {"episode": index, "seed": seed, "success": False, "attempts": [], "latency_s": lat}
+        rec = DecisionRecord(episode=index, seed=seed)
         t0 = time.perf_counter()
         if prep_s is not None:
-            lat["reset"] = prep_s
+            rec.latency_s["reset"] = prep_s
         self.rec.episode_start(index, seed, scene)
-        if robot_pose is None:
-            robot_pose = self.current_pose()
-        robot_pose = pose_tuple(robot_pose)
+        robot_pose = pose_tuple(self.current_pose() if robot_pose is None else robot_pose)
         self.rec.robot_pose(robot_pose)
+        frame = self._capture(rec)
+        if frame is None:
+            return self._stop(rec, t0, prep_s)
+        plan = self._plan(rec, frame, robot_pose, scene)
+        if plan is None:
+            return self._stop(rec, t0, prep_s)
+        if not len(plan.poses):
+            rec.outcome, rec.reason = "no_candidate", "the planner found no valid, reachable base pose"
+            return self._finish(rec, frame, plan)
+        self._try_candidates(rec, frame, plan, robot_pose)
+        if rec.outcome is UNSET:
+            last = rec.attempts[-1] if rec.attempts else None
+            rec.outcome = "failed"
+            rec.reason = (last.reason or last.skipped or "no attempt left") if last else "no attempt left"
+        rec.goals_acked = sum(1 for a in rec.attempts if a.ack)
+        rec.wall_s = time.perf_counter() - t0 + (prep_s or 0.0)
+        return self._finish(rec, frame, plan)
 
+    def _capture(self, rec: DecisionRecord):
+        """The map (None: the source could not make one; the record says why)."""
         try:
             frame = self.source.capture()
         except MapSourceError as exc:
-            rec.update(outcome="no_map", reason=str(exc).splitlines()[0], goals_acked=0)
-            rec["wall_s"] = time.perf_counter() - t0 + (prep_s or 0.0)
-            self.rec.outcome(rec)
-            return rec
-        t_frame = frame.t_last_input if frame.t_last_input is not None else time.perf_counter()
+            rec.outcome, rec.reason = "no_map", str(exc).splitlines()[0]
+            return None
+        rec.latency_s.update(frame.timings)
+        return frame
+
+    def _plan(self, rec: DecisionRecord, frame, robot_pose, scene):
+        """The planner's ranked candidates on the frame's map, recorded (None: no plan; the record says why)."""
+        self._t_frame = frame.t_last_input if frame.t_last_input is not None else time.perf_counter()
         ortho_ns = time.time_ns()
-        lat.update(frame.timings)
         if self.planner.needs_true_state and scene is None:
             raise LoopError(f"planner {self.planner.name!r} needs the true state of a simulated world (--world sim)")
         inputs = PlanInputs(frame.ortho, robot_pose, scene if self.planner.needs_true_state else None)
         self.latest = inputs
-        self.rec.map_frame(index, frame, ortho_ns)
+        self.rec.map_frame(rec.episode, frame, ortho_ns)
+        n = self.run.n_candidates
         try:
-            plan = self.planner.plan(inputs, run.n_candidates)
+            plan = self.planner.plan(inputs, n)
         except PlanningError as exc:
-            rec.update(outcome="no_plan", reason=str(exc).splitlines()[0], goals_acked=0, map_source=frame.source)
-            rec["wall_s"] = time.perf_counter() - t0 + (prep_s or 0.0)
-            self.rec.outcome(rec)
-            return rec
-        lat["plan"] = plan.time_s
+            rec.outcome, rec.reason, rec.map_source = "no_plan", str(exc).splitlines()[0], frame.source
+            return None
+        rec.latency_s["plan"] = plan.time_s
         self.last_plan = plan
-        self.rec.plan(index, inputs, plan, self.planner, run.n_candidates, ortho_ns, frame.source, self.source.name)
-        rec.update(
-            method=plan.method,
-            map_source=frame.source,
-            n_valid=plan.n_valid,
-            chosen=plan.chosen,
-            start=list(robot_pose),
-        )
-        if not len(plan.poses):
-            rec.update(outcome="no_candidate", reason="the planner found no valid, reachable base pose")
-            return self._finish(rec, frame, plan)
+        self.rec.plan(rec.episode, inputs, plan, self.planner, n, ortho_ns, frame.source, self.source.name)
+        rec.method, rec.map_source, rec.n_valid = plan.method, frame.source, plan.n_valid
+        rec.chosen, rec.start = plan.chosen, list(robot_pose)
+        return plan
 
+    def _try_candidates(self, rec: DecisionRecord, frame, plan, robot_pose) -> None:
+        """Best candidate first: check it on the map, send it, follow it; the next one on reject or failure,
+        up to ``max_attempts`` goals sent (candidates the map check skips do not count)."""
         t_val = 0.0
         for i, cand in enumerate(plan.poses):
-            if sum("goal_id" in a for a in rec["attempts"]) >= run.max_attempts:
-                break  # candidates the map check skipped do not count: only goals sent do
+            if rec.goals_sent >= self.run.max_attempts:
+                break
             tv = time.perf_counter()
             why = check_on_map(cand, frame.ortho, robot_pose)
             t_val += time.perf_counter() - tv
             if why:
-                rec["attempts"].append({"candidate": i, "pose": cand.tolist(), "skipped": why})
+                rec.attempts.append(Attempt(i, cand.tolist(), skipped=why))
                 continue
-            wait_ns = int(1e9 * run.ack_timeout_s * (run.ack_retries + 1))  # how long the planner waits for the ack
-            goal = Goal(
-                f"e{index}-c{i}-{secrets.token_hex(16)}",  # 128 random bits: statuses are trusted only for goals sent
-                *(float(v) for v in cand),
-                frame_id=self.link.keys.world_frame,
-                episode=index,
-                deadline_ns=time.time_ns() + wait_ns,
-            )
-            if "e2e" not in lat:
-                lat["validate"] = t_val
-                lat["e2e"] = time.perf_counter() - t_frame
-            self.rec.goal(goal)
-            ack = self.link.send_goal(goal, run.ack_timeout_s, run.ack_retries)
-            att = {"candidate": i, "goal_id": goal.id, "pose": list(goal.pose), "tries": ack.tries}
-            rec["attempts"].append(att)
-            if ack.status is None:
-                self._give_up(goal.id)
-                att.update(ack=None, reason=ack.reason)
-                rec.update(outcome=ack.reason.split(":")[0], reason=ack.reason)
+            if "e2e" not in rec.latency_s:
+                rec.latency_s["validate"] = t_val
+                rec.latency_s["e2e"] = time.perf_counter() - self._t_frame
+            if self._send(rec, i, cand):
                 break
-            att.update(ack=ack.status.state, ack_s=ack.ack_s)
-            lat.setdefault("ack", ack.ack_s)
-            if not ack.accepted:
-                att["reason"] = ack.status.reason
-                self._log_statuses(goal.id)
-                continue
-            res = self.link.wait_result(goal.id, run.result_timeout_s)
-            self._pose_after = time.perf_counter()
-            lat.setdefault("execute", res.wait_s)
+
+    def _send(self, rec: DecisionRecord, i: int, cand) -> bool:
+        """Send candidate ``i`` as a goal and follow it to its end; -> True when the decision is over (succeeded,
+        or the robot did not answer: nothing is tried after that)."""
+        run, lat = self.run, rec.latency_s
+        wait_ns = int(1e9 * run.ack_timeout_s * (run.ack_retries + 1))  # how long the planner waits for the ack
+        goal = Goal(
+            f"e{rec.episode}-c{i}-{secrets.token_hex(16)}",  # 128 random bits: statuses are trusted only for goals sent
+            *(float(v) for v in cand),
+            frame_id=self.link.keys.world_frame,
+            episode=rec.episode,
+            deadline_ns=time.time_ns() + wait_ns,
+        )
+        self.rec.goal(goal)
+        ack = self.link.send_goal(goal, run.ack_timeout_s, run.ack_retries)
+        att = Attempt(i, list(goal.pose), goal_id=goal.id, tries=ack.tries)
+        rec.attempts.append(att)
+        if ack.status is None:
+            self._give_up(goal.id)
+            att.ack, att.reason = None, ack.reason
+            rec.outcome, rec.reason = ack.reason.split(":")[0], ack.reason
+            return True
+        att.ack, att.ack_s = ack.status.state, ack.ack_s
+        lat.setdefault("ack", ack.ack_s)
+        if not ack.accepted:
+            att.reason = ack.status.reason
             self._log_statuses(goal.id)
-            if self.link.board.pose is not None:
-                self.rec.robot_pose(self.link.board.pose.pose)
-            if res.status is None:
-                self._give_up(goal.id)
-                att.update(final=None, reason=res.reason)
-                rec.update(outcome=res.reason.split(":")[0], reason=res.reason)
-                break
-            att.update(final=res.status.state, reason=res.status.reason, detail=res.status.detail)
-            if res.status.state == SUCCEEDED:
-                rec.update(
-                    success=True,
-                    outcome="succeeded",
-                    reason="",
-                    pose=list(goal.pose),
-                    path_length_m=res.status.detail.get("path_length_m"),
-                )
-                break
-        if "outcome" not in rec:
-            last = rec["attempts"][-1] if rec["attempts"] else {}
-            rec.update(outcome="failed", reason=last.get("reason") or last.get("skipped", "no attempt left"))
-        rec["goals_acked"] = sum(1 for a in rec["attempts"] if a.get("ack"))
-        rec["wall_s"] = time.perf_counter() - t0 + (prep_s or 0.0)
-        return self._finish(rec, frame, plan)
+            return False
+        res = self.link.wait_result(goal.id, run.result_timeout_s)
+        self._pose_after = time.perf_counter()
+        lat.setdefault("execute", res.wait_s)
+        self._log_statuses(goal.id)
+        if self.link.board.pose is not None:
+            self.rec.robot_pose(self.link.board.pose.pose)
+        if res.status is None:
+            self._give_up(goal.id)
+            att.final, att.reason = None, res.reason
+            rec.outcome, rec.reason = res.reason.split(":")[0], res.reason
+            return True
+        att.final, att.reason, att.detail = res.status.state, res.status.reason, res.status.detail
+        if res.status.state != SUCCEEDED:
+            return False
+        rec.success, rec.outcome, rec.reason = True, "succeeded", ""
+        rec.pose, rec.path_length_m = list(goal.pose), res.status.detail.get("path_length_m")
+        return True
 
     def _log_statuses(self, goal_id: str) -> None:
         for st, _ in self.link.board.history(goal_id):
             self.rec.status(st)
 
-    def _finish(self, rec: dict, frame, plan) -> dict:
-        rec.setdefault("goals_acked", 0)
-        self.rec.outcome(rec)
+    def _stop(self, rec: DecisionRecord, t0: float, prep_s: float | None) -> DecisionRecord:
+        """A decision that ended before any candidate (no map, no plan): recorded, not drawn."""
+        rec.goals_acked = 0
+        rec.wall_s = time.perf_counter() - t0 + (prep_s or 0.0)
+        self.rec.outcome(rec.to_dict())
+        return rec
+
+    def _finish(self, rec: DecisionRecord, frame, plan) -> DecisionRecord:
+        if rec.goals_acked is UNSET:
+            rec.goals_acked = 0
+        self.rec.outcome(rec.to_dict())
         self.frames.append((rec, frame.ortho, plan))
         return rec
 
 
-def summarise(records: list[dict], method: str, source: str) -> dict:
+def summarise(records: list[DecisionRecord], method: str, source: str) -> dict:
     """The JSON summary of a run (``episodes`` is the per-episode list)."""
+    records = [r.to_dict() for r in records]
     with_cand = [r for r in records if r.get("outcome") != "no_candidate"]
     lat: dict = {}
     for stage in STAGES:
         vals = [r["latency_s"][stage] for r in records if r["latency_s"].get(stage) is not None]
         if vals:
-            a = np.asarray(vals)
-            lat[stage] = {
-                "median": float(np.median(a)),
-                "p90": float(np.percentile(a, 90)),
-                "max": float(a.max()),
-                "n": len(vals),
-            }
+            lat[stage] = latency_stats(vals)
     n_ok = sum(r["success"] for r in with_cand)
     return {
         "planner": method,

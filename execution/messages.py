@@ -7,7 +7,8 @@ Goal (planner -> robot, ``<ns>/<robot>/goal``)::
 
 ``deadline_ns`` (optional): the planner waits for the ack until then; a robot that gets to the goal later
 rejects it as ``stale`` (clocks of planner and robot must agree to well under a second: NTP on a LAN).
-Messages over 64 kB and ids over 128 characters are rejected; ``yaw`` is normalised to (-pi, pi] on decode.
+Messages over 64 kB and ids over 128 characters are rejected; ``yaw`` is normalised to (-pi, pi] on decode
+(exactly: :func:`vbm.common.geometry.wrap_angle` with ``include_pi``).
 
 Status (robot -> planner, ``<ns>/<robot>/status``): ``state`` is one of :data:`STATES`; ``accepted`` and
 ``rejected`` are the ack of a goal, ``succeeded`` and ``failed`` its end; ``reason`` says why a goal was
@@ -31,6 +32,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, field
 
+from vbm.common.geometry import wrap_angle
 from vbm.common.workspace import WORLD_FRAME
 
 VERSION = 1
@@ -99,14 +101,6 @@ def _num(obj: dict, name: str, kind: str) -> float:
         raise MessageError(f"{kind}: field {name!r} is an integer too large for a float") from None
 
 
-def normalise_yaw(yaw: float) -> float:
-    """An angle (rad) as the same angle in (-pi, pi] (exact for any finite float; NaN and inf pass through)."""
-    if not math.isfinite(yaw):
-        return yaw
-    r = math.remainder(yaw, 2.0 * math.pi)
-    return math.pi if r <= -math.pi else r
-
-
 def _dump(obj: dict) -> bytes:
     # NaN / inf are written as JSON's non-standard tokens so that a bad goal reaches the validator
     return json.dumps(obj, separators=(",", ":")).encode()
@@ -160,7 +154,7 @@ class Goal:
             id=gid,
             x=_num(obj, "x", "goal"),
             y=_num(obj, "y", "goal"),
-            yaw=normalise_yaw(_num(obj, "yaw", "goal")),
+            yaw=float(wrap_angle(_num(obj, "yaw", "goal"), include_pi=True)),  # exact, to (-pi, pi]
             stamp_ns=stamp,
             frame_id=got,
             episode=ep,
@@ -189,10 +183,6 @@ class Status:
     reason: str = ""
     stamp_ns: int = field(default_factory=now_ns)
     detail: dict = field(default_factory=dict)
-
-    @property
-    def is_ack(self) -> bool:
-        return self.state in ACKS
 
     @property
     def is_final(self) -> bool:

@@ -12,30 +12,29 @@ from __future__ import annotations
 import json
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-app = typer.Typer(add_completion=False)
+from vbm.common.cli import ConfigOpt, DumpOpt, check_writable, effective_config
+from vbm.execution.loop import SHOWN_STAGES
 
-STAGE_COLS = ("reset", "map", "query", "plan", "e2e", "ack", "execute")
+app = typer.Typer(add_completion=False)
 
 
 def _ms(v) -> str:
     return "-" if v is None else f"{1000 * v:.1f}"
 
 
-def _line(r: dict) -> str:
-    lat = r["latency_s"]
-    stages = "  ".join(f"{s} {_ms(lat.get(s))}" for s in STAGE_COLS)
-    extra = f" path {r['path_length_m']:.2f} m" if r.get("path_length_m") is not None else ""
-    why = f" ({r['reason'][:70]})" if r.get("reason") else ""
-    seed = "-" if r.get("seed") is None else r["seed"]
-    return (
-        f"episode {r['episode']:>3} seed {seed:>4}: {r['outcome']:<14} goals {len(r['attempts'])}"
-        f"{extra}{why} | ms: {stages}"
-    )
+def _line(r) -> str:
+    """One line per decision (a :class:`vbm.execution.records.DecisionRecord`)."""
+    stages = "  ".join(f"{s} {_ms(r.latency_s.get(s))}" for s in SHOWN_STAGES)
+    extra = f" path {r.path_length_m:.2f} m" if isinstance(r.path_length_m, (int, float)) else ""
+    why = f" ({r.reason[:70]})" if r.reason else ""
+    seed = "-" if r.seed is None else r.seed
+    return f"episode {r.episode:>3} seed {seed:>4}: {r.outcome:<14} goals {len(r.attempts)}{extra}{why} | ms: {stages}"
 
 
 def _table(summary: dict) -> str:
@@ -71,12 +70,12 @@ def save_plot(path: Path, frames: list, title: str) -> None:
     for ax in axes.flat[n:]:
         ax.axis("off")
     for ax, (rec, om, plan) in zip(axes.flat, frames, strict=False):
-        draw_scene(ax, om, plan.mask, {"robot": rec.get("start")})
-        for att in rec["attempts"]:
-            if "goal_id" not in att:
+        draw_scene(ax, om, plan.mask, {"robot": rec.start or None})
+        for att in rec.attempts:
+            if not att.sent:
                 continue
-            x, y, yaw = att["pose"]
-            ok = att.get("final") == "succeeded"
+            x, y, yaw = att.pose
+            ok = att.final == "succeeded"
             colour = "lime" if ok else "red"
             ax.annotate(
                 "",
@@ -85,8 +84,8 @@ def save_plot(path: Path, frames: list, title: str) -> None:
                 arrowprops={"arrowstyle": "-|>", "color": colour, "lw": 2.5},
             )
             ax.plot([x], [y], "o", color=colour, ms=5)
-        seed = "" if rec.get("seed") is None else f" (seed {rec['seed']})"
-        ax.set_title(f"ep {rec['episode']}{seed}: {rec['outcome']}", fontsize=9)
+        seed = "" if rec.seed is None else f" (seed {rec.seed})"
+        ax.set_title(f"ep {rec.episode}{seed}: {rec.outcome}", fontsize=9)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -96,9 +95,8 @@ def save_plot(path: Path, frames: list, title: str) -> None:
 
 @app.command()
 def run(
-    config: Annotated[
-        Path | None, typer.Option(help="YAML with zenoh / run / workspace / scene / sim sections")
-    ] = None,
+    config: ConfigOpt = None,
+    dump_config: DumpOpt = False,
     episodes: Annotated[int, typer.Option(min=1, help="decisions to make (with a world: episodes, one room each)")] = 5,
     seed: Annotated[int, typer.Option(help="world: room seed of the first episode (then +1 each)")] = 0,
     record: Annotated[Path | None, typer.Option(help="write an MCAP recording here")] = None,
@@ -117,12 +115,12 @@ def run(
     endpoint: Annotated[
         str | None, typer.Option(help="zenoh endpoint to listen on (default: free loopback port)")
     ] = None,
-    planner: Annotated[str | None, typer.Option(help="planner name (default from config: vbm)")] = None,
+    planner: Annotated[str | None, typer.Option(help="planner name (run.planner; default vbm)")] = None,
     map_source: Annotated[
         str | None,
-        typer.Option("--map", help="map source: sim-ortho (default from config) | sim-rig | cameras (over zenoh)"),
+        typer.Option("--map", help="map source (run.map_source): sim-ortho (default) | sim-rig | cameras"),
     ] = None,
-    calib: Annotated[Path | None, typer.Option(help="calib file of the cameras (--map cameras)")] = None,
+    calib: Annotated[Path | None, typer.Option(help="calib file of the cameras (cameras.calib; --map cameras)")] = None,
     trigger: Annotated[
         bool, typer.Option(help="make each decision when a message arrives on <ns>/planner/trigger (any payload)")
     ] = False,
@@ -139,120 +137,191 @@ def run(
       vbm-run --robot external --map MY_SOURCE --planner vbm --trigger --episodes 100   # on request
 
       vbm-run --robot external --map cameras --calib calib.yaml --planner vbm --episodes 1
-    """
-    from vbm.common import registry
-    from vbm.common.cli import check_writable, machine
-    from vbm.common.config import ConfigError
-    from vbm.execution.loop import LiveLoop, LoopError, summarise
-    from vbm.execution.settings import load_file
-    from vbm.execution.transport import PlannerLink
-    from vbm.execution.zconfig import SessionError, free_port, open_session
-    from vbm.logs.recorder import McapRecorder
 
-    if robot not in ("embedded", "external"):
-        typer.echo(f"error: --robot must be embedded or external, got {robot!r}", err=True)
-        raise typer.Exit(2)
-    world_name = world if world is not None else ("sim" if robot == "embedded" else "none")
-    if world_name == "none" and robot == "embedded":
-        typer.echo("error: --robot embedded needs a world that provides the robot (--world sim)", err=True)
-        raise typer.Exit(2)
+      vbm-run --config my_rig.yaml --dump-config        # the effective config tree, as YAML
+    """
+    from vbm.common.config import ConfigError
+    from vbm.execution.loop import LoopError
+    from vbm.execution.zconfig import SessionError
+
+    world_name = _world_name(robot, world)
+    overrides = {
+        "run.planner": planner,
+        "run.map_source": map_source,
+        "cameras.calib": calib,
+        "zenoh.endpoint": endpoint,
+    }
     t_start = time.perf_counter()
     opened: list = []
-    stopped = None
+    stages = None
     records: list[dict] = []
+    stopped = None
     try:
         for path, what in ((record, "--record"), (json_out, "--json"), (plot, "--plot")):
             check_writable(path, what)
-        cfg = load_file(config)
-        zs, rs = cfg.zenoh, cfg.run
-        if planner:
-            rs = rs.model_copy(update={"planner": planner})
-        if map_source:
-            rs = rs.model_copy(update={"map_source": map_source})
-        if calib:
-            rs = rs.model_copy(update={"calib": calib})
-        if endpoint:
-            zs = type(zs).model_validate({**zs.model_dump(), "endpoint": endpoint})
-        elif robot == "embedded" and (config is None or "endpoint" not in (cfg.zenoh.model_fields_set)):
-            zs = zs.with_endpoint(f"tcp/127.0.0.1:{free_port()}")
-        cfg = cfg.model_copy(update={"zenoh": zs, "run": rs})
-        ws = cfg.workspace
-        the_world = None
-        if world_name != "none":
-            the_world = registry.make("world", world_name)
-            the_world.configure(cfg)
-        the_planner = registry.make("planner", rs.planner, ws)
-        if the_planner.needs_true_state and the_world is None:
-            raise ValueError(f"planner {rs.planner!r} reads the true state of a simulated room: add --world sim")
-        source = registry.make("map_source", rs.map_source, ws)
-        opened.append(source)
-        ps = open_session(zs, "planner")
-        opened.append(ps)
-        if robot == "embedded":
-            rsess = open_session(zs, "robot")
-            opened.append(rsess)
-            opened.append(the_world.embedded_robot(rsess, cfg))
-        link = PlannerLink(ps, zs.keys, publish_ros_goal=zs.publish_ros_goal)
-        opened.append(link)
-        if hasattr(source, "attach"):
-            source.attach(ps, zs.keys, rs)
-        recorder = None
-        if record is not None:
-            recorder = McapRecorder(
-                record,
-                world_frame=zs.world_frame,
-                config={
-                    "zenoh": zs.model_dump(mode="json"),
-                    "run": rs.model_dump(mode="json"),
-                    "workspace": ws.model_dump(),
-                    "scene": dict(cfg.scene),
-                    "world": world_name,
-                    "episodes": episodes,
-                    "seed": seed,
-                    "robot": robot,
-                    "planner_label": the_planner.label,
-                    "map_source": source.label,
-                },
-            )
-            opened.append(recorder)
-        loop = LiveLoop(link, source, the_planner, rs, recorder)
-        typer.echo(
-            f"planner: {the_planner.label}; map: {source.label}; world: {world_name}; zenoh {zs.endpoint}, "
-            f"robot '{zs.robot}'"
-        )
-        loop.wait_robot()
-        requests = threading.Semaphore(0)
-        if trigger:
-            link.on_trigger(lambda _payload: requests.release())
-            typer.echo(f"waiting for a message on {zs.keys.trigger} before each decision")
-        try:
-            for i in range(episodes):
-                while trigger and not requests.acquire(timeout=0.2):
-                    if link.board.alive is False:
-                        raise LoopError("the robot went offline")
-                if the_world is not None:
-                    setup = the_world.prepare(loop, i, seed + i)
-                    r = loop.decide(i, setup.robot_pose, setup.scene, setup.seed, setup.prep_s)
-                else:
-                    r = loop.decide(i)
-                records.append(r)
-                if not quiet:
-                    typer.echo(_line(r))
-        except LoopError as exc:  # e.g. the robot went away between decisions: keep what was done
-            stopped = f"stopped after {len(records)} of {episodes} decisions: {str(exc).splitlines()[0]}"
-        except KeyboardInterrupt:
-            stopped = f"interrupted after {len(records)} of {episodes} decisions"
+        cfg = effective_config(config, overrides, dump_config)
+        cfg = _endpoint_for(cfg, robot, explicit=endpoint is not None or _names_endpoint(config))
+        stages = _open_stages(cfg, world_name, robot, record, episodes, seed, opened)
+        stopped = _decide(stages, episodes, seed, trigger, quiet, records)
     except (ConfigError, SessionError, LoopError, ValueError) as exc:
         typer.echo(f"error: {str(exc).splitlines()[0]}", err=True)
         raise typer.Exit(2) from None
     finally:
-        for obj in reversed(opened):
-            try:
-                (obj.stop if hasattr(obj, "stop") else obj.close)()
-            except Exception:  # noqa: BLE001 - best effort shutdown
-                pass
-    summary = summarise(records, the_planner.label, source.label)
-    summary.update(seed=seed, wall_s=time.perf_counter() - t_start, robot=robot, endpoint=zs.endpoint)
+        _close(opened)
+    _report(stages, records, stopped, seed, robot, world_name, t_start, json_out, record, plot)
+
+
+def _world_name(robot: str, world: str | None) -> str:
+    if robot not in ("embedded", "external"):
+        typer.echo(f"error: --robot must be embedded or external, got {robot!r}", err=True)
+        raise typer.Exit(2)
+    name = world if world is not None else ("sim" if robot == "embedded" else "none")
+    if name == "none" and robot == "embedded":
+        typer.echo("error: --robot embedded needs a world that provides the robot (--world sim)", err=True)
+        raise typer.Exit(2)
+    return name
+
+
+def _names_endpoint(path: Path | None) -> bool:
+    """Does the config file set ``zenoh.endpoint``?"""
+    from vbm.common.config import read_yaml_mapping
+
+    if path is None:
+        return False
+    z = read_yaml_mapping(path, "config sections").get("zenoh")
+    return isinstance(z, dict) and "endpoint" in z
+
+
+def _endpoint_for(cfg, robot: str, explicit: bool):
+    """The embedded demo listens on a free loopback port unless an endpoint was given."""
+    from vbm.execution.zconfig import free_port
+
+    if robot == "embedded" and not explicit:
+        return cfg.model_copy(update={"zenoh": cfg.zenoh.with_endpoint(f"tcp/127.0.0.1:{free_port()}")})
+    return cfg
+
+
+@dataclass
+class _Stages:
+    """What a run opened: its config, world, planner, map source, link, recorder and loop."""
+
+    cfg: object
+    world_name: str
+    world: object
+    planner: object
+    source: object
+    link: object
+    loop: object
+
+
+def _open_stages(cfg, world_name: str, robot: str, record: Path | None, episodes: int, seed: int, opened: list):
+    """World, planner and map source from the registry, the zenoh sessions and link, the recorder, the loop;
+    everything opened is appended to ``opened`` (closed in reverse order by the caller)."""
+    from vbm.common import registry
+    from vbm.execution.loop import LiveLoop
+    from vbm.execution.transport import PlannerLink
+    from vbm.execution.zconfig import open_session
+
+    zs, rs, ws = cfg.zenoh, cfg.run, cfg.workspace
+    the_world = None
+    if world_name != "none":
+        the_world = registry.make("world", world_name)
+        the_world.configure(cfg)
+    the_planner = registry.make("planner", rs.planner, ws, cfg)
+    if the_planner.needs_true_state and the_world is None:
+        raise ValueError(f"planner {rs.planner!r} reads the true state of a simulated room: add --world sim")
+    source = registry.make("map_source", rs.map_source, ws, cfg)
+    opened.append(source)
+    ps = open_session(zs, "planner")
+    opened.append(ps)
+    if robot == "embedded":
+        rsess = open_session(zs, "robot")
+        opened.append(rsess)
+        opened.append(the_world.embedded_robot(rsess, cfg))
+    link = PlannerLink(ps, zs.keys, publish_ros_goal=zs.publish_ros_goal)
+    opened.append(link)
+    if hasattr(source, "attach"):
+        source.attach(ps, zs.keys)
+    recorder = None
+    if record is not None:
+        recorder = _recorder(cfg, record, world_name, episodes, seed, robot, the_planner.label, source.label)
+        opened.append(recorder)
+    loop = LiveLoop(link, source, the_planner, rs, recorder)
+    typer.echo(
+        f"planner: {the_planner.label}; map: {source.label}; world: {world_name}; zenoh {zs.endpoint}, "
+        f"robot '{zs.robot}'"
+    )
+    return _Stages(cfg, world_name, the_world, the_planner, source, link, loop)
+
+
+def _recorder(cfg, path: Path, world_name: str, episodes: int, seed: int, robot: str, planner: str, source: str):
+    """The MCAP recorder; the recording keeps the whole tree (``tree``) and the run's own facts."""
+    from vbm.common.config import config_dict
+    from vbm.logs.recorder import McapRecorder
+
+    zs, rs = cfg.zenoh, cfg.run
+    meta = {
+        "zenoh": zs.model_dump(mode="json"),
+        "run": rs.model_dump(mode="json"),
+        "workspace": cfg.workspace.model_dump(),
+        "scene": dict(cfg.scene),
+        "world": world_name,
+        "episodes": episodes,
+        "seed": seed,
+        "robot": robot,
+        "planner_label": planner,
+        "map_source": source,
+        "tree": config_dict(cfg),
+    }
+    return McapRecorder(path, world_frame=zs.world_frame, config=meta, chunk_size=cfg.record.chunk_size)
+
+
+def _decide(st: _Stages, episodes: int, seed: int, trigger: bool, quiet: bool, records: list) -> str | None:
+    """The decisions, one after another (on a trigger message each, with ``trigger``); -> why the run stopped
+    early (None: it made them all). Records are appended to ``records`` as they are made."""
+    from vbm.execution.loop import LoopError
+
+    loop, link = st.loop, st.link
+    loop.wait_robot()
+    requests = threading.Semaphore(0)
+    if trigger:
+        link.on_trigger(lambda _payload: requests.release())
+        typer.echo(f"waiting for a message on {st.cfg.zenoh.keys.trigger} before each decision")
+    try:
+        for i in range(episodes):
+            while trigger and not requests.acquire(timeout=0.2):
+                if link.board.alive is False:
+                    raise LoopError("the robot went offline")
+            if st.world is not None:
+                setup = st.world.prepare(loop, i, seed + i)
+                r = loop.decide(i, setup.robot_pose, setup.scene, setup.seed, setup.prep_s)
+            else:
+                r = loop.decide(i)
+            records.append(r)
+            if not quiet:
+                typer.echo(_line(r))
+    except LoopError as exc:  # e.g. the robot went away between decisions: keep what was done
+        return f"stopped after {len(records)} of {episodes} decisions: {str(exc).splitlines()[0]}"
+    except KeyboardInterrupt:
+        return f"interrupted after {len(records)} of {episodes} decisions"
+    return None
+
+
+def _close(opened: list) -> None:
+    for obj in reversed(opened):
+        try:
+            (obj.stop if hasattr(obj, "stop") else obj.close)()
+        except Exception:  # noqa: BLE001 - best effort shutdown
+            pass
+
+
+def _report(st, records, stopped, seed, robot, world_name, t_start, json_out, record, plot) -> None:
+    """The summary table, JSON, recording and plot; exit 1 if the run stopped early."""
+    from vbm.common.cli import machine
+    from vbm.execution.loop import summarise
+
+    summary = summarise(records, st.planner.label, st.source.label)
+    summary.update(seed=seed, wall_s=time.perf_counter() - t_start, robot=robot, endpoint=st.cfg.zenoh.endpoint)
     summary["world"] = world_name
     summary["stopped"] = stopped
     summary["machine"] = machine()
@@ -263,12 +332,12 @@ def run(
         typer.echo(f"wrote {json_out}")
     if record is not None:
         typer.echo(f"wrote {record}")
-    if plot is not None and loop.frames:
+    if plot is not None and st.loop.frames:
         sr = summary["success_rate"]
         save_plot(
             plot,
-            loop.frames,
-            f"vbm-run: planner {the_planner.label}, map {rs.map_source}; candidates yellow, choice green, "
+            st.loop.frames,
+            f"vbm-run: planner {st.planner.label}, map {st.cfg.run.map_source}; candidates yellow, choice green, "
             f"failed red; success {'-' if sr is None else f'{100 * sr:.0f} %'}",
         )
         typer.echo(f"wrote {plot}")

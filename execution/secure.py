@@ -32,8 +32,8 @@ import datetime as dt
 import ipaddress
 from pathlib import Path
 
+from vbm.common.config import ZenohSettings
 from vbm.common.keys import Keys, check_chunk
-from vbm.execution.zconfig import ZenohSettings
 
 PLANNER, VIEWER = "planner", "viewer"
 VALID_DAYS = 825  # the longest leaf validity browsers accept; renew with `vbm-certs init --force`
@@ -137,7 +137,7 @@ def tls_options(cn: str, listen: bool) -> dict:
     """zenoh config paths -> values for mutual TLS as ``cn`` (``listen``: the planner's listener side); file
     names relative to the folder of the config file that holds them."""
     base = "transport/link/tls"
-    cert, key = f"{cn}.pem", f"{cn}.key"  # relative to the config file (execution.settings.load_file)
+    cert, key = f"{cn}.pem", f"{cn}.key"  # relative to the config file (common.config.load_config)
     opts = {
         f"{base}/root_ca_certificate": "ca.pem",
         f"{base}/enable_mtls": True,

@@ -237,10 +237,6 @@ class PlannerLink:
         """True once the robot's liveliness token is seen (within ``timeout`` s)."""
         return self.board.wait_alive(timeout)
 
-    @property
-    def robot_alive(self) -> bool:
-        return bool(self.board.alive)
-
     def publish_goal(self, goal: Goal) -> float:
         """Publish ``goal`` (and its ROS 2 copy); returns the ``perf_counter`` time of the goal's put."""
         data = goal.encode()

@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
-from vbm.execution.settings import FileConfig
+from vbm.common.config import Config
 
 
 @dataclass
@@ -35,10 +35,10 @@ class Setup:
 class World(Protocol):
     name: str
 
-    def configure(self, cfg: FileConfig) -> None:
+    def configure(self, cfg: Config) -> None:
         """Validate the file's ``scene`` / ``sim`` sections (raise ConfigError or ValueError)."""
 
-    def embedded_robot(self, session, cfg: FileConfig):
+    def embedded_robot(self, session, cfg: Config):
         """Start a robot in this process on ``session``; returns an object with ``stop()``."""
 
     def prepare(self, loop, index: int, seed: int) -> Setup:

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from vbm.common import registry
+from vbm.common.config import Config, ConfigError, validate
 from vbm.common.workspace import Workspace
 from vbm.mapping.orthomap import OrthoMap
 from vbm.policy.planner import PlanInputs
@@ -238,6 +239,16 @@ def same_map(a: OrthoMap, b: OrthoMap) -> bool:
     return a.detail is None or same_map(a.detail, b.detail)
 
 
+def recorded_tree(rec: Recording) -> Config:
+    """The config tree the recording was made with (its ``tree``; a recording from before the tree was stored
+    ran on the defaults of every section it does not name)."""
+    meta = rec.config or {}
+    try:
+        return validate(Config, meta.get("tree") or {"workspace": meta.get("workspace") or {}}, "the recording's tree")
+    except ConfigError as exc:
+        raise ReplayError(str(exc)) from None
+
+
 def _remake_map(rec: Recording, episode: int, d: dict):
     """The ortho map re-made from the episode's recorded camera frames, if its map source can (else None)."""
 
@@ -250,7 +261,7 @@ def _remake_map(rec: Recording, episode: int, d: dict):
     missing = [f["camera"] for f in frames if not {"rgb", "depth", "K"} <= set(f)]
     if missing:
         raise ReplayError(f"episode {episode}: camera frames of {missing} are incomplete in the recording")
-    return fn(frames, ws)
+    return fn(frames, ws, recorded_tree(rec))
 
 
 def compare(recorded: dict, replayed: dict) -> list[str]:
@@ -298,7 +309,7 @@ def replay(path: Path | str, planners: dict | None = None) -> dict:
                 inputs.ortho = remade  # plan from the re-made map: the whole pipeline is replayed
             name = d["planner"]
             if name not in planners:
-                planners[name] = registry.make("planner", name, Workspace(**d["workspace"]))
+                planners[name] = registry.make("planner", name, Workspace(**d["workspace"]), recorded_tree(rec))
             plan = planners[name].plan(inputs, int(d["n_candidates"]))
         except (ReplayError, ValueError, KeyError, TypeError, AttributeError, IndexError) as exc:
             item["error"] = (

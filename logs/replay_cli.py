@@ -22,59 +22,99 @@ def replay_cmd(
     repair: Annotated[
         Path | None, typer.Option(help="instead: write every readable record of a torn recording to this valid MCAP")
     ] = None,
+    dump_config: Annotated[
+        bool, typer.Option("--dump-config", help="print the config tree the recording was made with (YAML) and exit")
+    ] = False,
 ) -> None:
-    """Replay every decision of a recording with the recorded inputs; decisions must match exactly.
+    """Replay every decision of a recording with the recorded inputs and the recorded config tree; decisions
+    must match exactly.
 
     Examples:
 
       vbm-replay out/demo.mcap --check
+
+      vbm-replay out/demo.mcap --dump-config   (the tree it ran with: vbm-run --config it to run it again)
 
       vbm-replay out/demo.mcap --export-ros2 out/demo_ros2   (then: ros2 bag play out/demo_ros2)
 
       vbm-replay torn.mcap --repair fixed.mcap   (a recording whose writer was killed, for Foxglove / mcap)
     """
     from vbm.common.cli import check_writable
-    from vbm.logs.replay import ReplayError, replay
 
     try:
         check_writable(json_out, "--json")
     except ValueError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+        _fail(str(exc))
+    if dump_config:
+        return _dump(file)
     if repair is not None:
-        from vbm.logs.repair import repair_recording
-
-        try:
-            check_writable(repair, "--repair")
-            rep = repair_recording(file, repair)
-        except ValueError as exc:
-            typer.echo(f"error: {exc}", err=True)
-            raise typer.Exit(2) from None
-        state = "was complete" if rep["complete"] else f"was torn ({rep['stopped']})"
-        typer.echo(f"wrote {repair}: {rep['messages']} messages on {rep['channels']} channels; {file} {state}")
-        return
+        return _repair(file, repair)
     if export_ros2 is not None:
-        from vbm.logs.export_ros2 import export_ros2 as export
+        return _export(file, export_ros2)
+    rep = _replay(file)
+    _print_report(rep)
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(rep, indent=1, default=float))
+        typer.echo(f"wrote {json_out}")
+    missing = rep["episodes_without_decision"]
+    bad = rep["skipped"] or rep["stopped"]
+    if check and (rep["matched"] != rep["decisions"] or rep["decisions"] == 0 or bad or missing):
+        raise typer.Exit(1)
 
-        if not file.is_file():
-            typer.echo(f"error: {file} does not exist", err=True)
-            raise typer.Exit(2)
-        try:
-            rep = export(file, export_ros2)
-        except ValueError as exc:
-            typer.echo(f"error: {exc}", err=True)
-            raise typer.Exit(2) from None
-        skipped = sum(rep["skipped"].values())
-        typer.echo(
-            f"wrote {export_ros2}: {rep['messages']} messages on {len(rep['topics'])} topics ({skipped} skipped)"
-        )
-        return
+
+def _fail(msg: str) -> None:
+    typer.echo(f"error: {msg}", err=True)
+    raise typer.Exit(2)
+
+
+def _dump(file: Path) -> None:
+    """The recording's config tree as YAML (defaults for a recording made before the tree was stored)."""
+    from vbm.common.config import dump_config
+    from vbm.logs.replay import ReplayError, read_recording, recorded_tree
 
     try:
-        rep = replay(file)
+        typer.echo(dump_config(recorded_tree(read_recording(file))), nl=False)
     except ReplayError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+        _fail(str(exc))
+
+
+def _repair(file: Path, out: Path) -> None:
+    from vbm.common.cli import check_writable
+    from vbm.logs.repair import repair_recording
+
+    try:
+        check_writable(out, "--repair")
+        rep = repair_recording(file, out)
+    except ValueError as exc:
+        _fail(str(exc))
+    state = "was complete" if rep["complete"] else f"was torn ({rep['stopped']})"
+    typer.echo(f"wrote {out}: {rep['messages']} messages on {rep['channels']} channels; {file} {state}")
+
+
+def _export(file: Path, out: Path) -> None:
+    from vbm.logs.export_ros2 import export_ros2 as export
+
+    if not file.is_file():
+        _fail(f"{file} does not exist")
+    try:
+        rep = export(file, out)
+    except ValueError as exc:
+        _fail(str(exc))
+    skipped = sum(rep["skipped"].values())
+    typer.echo(f"wrote {out}: {rep['messages']} messages on {len(rep['topics'])} topics ({skipped} skipped)")
+
+
+def _replay(file: Path) -> dict:
+    from vbm.logs.replay import ReplayError, replay
+
+    try:
+        return replay(file)
+    except ReplayError as exc:
+        _fail(str(exc))
+
+
+def _print_report(rep: dict) -> None:
     for r in rep["results"]:
         if r["match"]:
             typer.echo(f"episode {r['episode']:>3}: match ({r.get('planner')}, chosen {_fmt(r.get('chosen'))})")
@@ -95,14 +135,6 @@ def replay_cmd(
         typer.echo(f"warning: {rep['stopped']}; replayed what was readable", err=True)
     if rep["episodes_without_decision"]:
         typer.echo(f"warning: episodes {rep['episodes_without_decision']} have inputs but no decision", err=True)
-    if json_out is not None:
-        json_out.parent.mkdir(parents=True, exist_ok=True)
-        json_out.write_text(json.dumps(rep, indent=1, default=float))
-        typer.echo(f"wrote {json_out}")
-    missing = rep["episodes_without_decision"]
-    bad = rep["skipped"] or rep["stopped"]
-    if check and (rep["matched"] != rep["decisions"] or rep["decisions"] == 0 or bad or missing):
-        raise typer.Exit(1)
 
 
 def _fmt(p) -> str:

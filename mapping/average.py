@@ -27,26 +27,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vbm.common.camera import CameraError, Intrinsics, RGBDFrame, check_frame
+from vbm.common.config import AverageParams
 
 log = logging.getLogger(__name__)
 
 N_REF = 5  # frames (evenly spaced) whose median is the robust starting point
 TILE = 1024  # pixels per tile: 50 frames x 1024 px x 4 B = 200 kB, stays in L2 across the three passes
-
-
-@dataclass(frozen=True)
-class AverageParams:
-    min_valid: int = 10
-    k_sigma: float = 2.5
-    min_band: float = 0.002
-    wide_abs: float = 0.03
-    wide_rel: float = 0.015
-    max_depth: float = 20.0
-    n_colour: int = 5
-
-    def effective_min_valid(self, n_frames: int) -> int:
-        """``min_valid`` capped at 40 % of the frames actually received (at least 1)."""
-        return max(1, min(self.min_valid, int(np.ceil(0.4 * n_frames))))
 
 
 @dataclass
@@ -73,10 +59,6 @@ class AveragedView:
     stamp: float = 0.0
     time_s: float = 0.0
     warnings: list[str] = field(default_factory=list)
-
-    @property
-    def valid_fraction(self) -> float:
-        return float((self.depth > 0).mean())
 
 
 def clip_mean_numpy(stack: np.ndarray, p: AverageParams, min_valid: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

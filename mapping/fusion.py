@@ -7,11 +7,10 @@ extracted as a coloured point cloud in the world frame.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from vbm.common.camera import Intrinsics
+from vbm.common.config import FusionParams
 from vbm.common.workspace import DEFAULT_WORKSPACE
 
 
@@ -48,24 +47,6 @@ def backproject(
     if T_world_camera is not None:
         pts = pts @ T_world_camera[:3, :3].T + T_world_camera[:3, 3]
     return pts, flat
-
-
-@dataclass(frozen=True)
-class FusionParams:
-    """TSDF fusion settings.
-
-    The voxel grid is aligned with the workspace grid: every ortho cell centre is a voxel column
-    (``voxel_size = pixel / columns_per_pixel``), so the height of a cell is read on the column at its centre.
-    """
-
-    columns_per_pixel: int = 2  # voxel = pixel / this (1, 2 or 4); 2 -> 1.5 cm voxels on the 3 cm grid
-    trunc_voxels: float = 3.0  # truncation distance in voxels
-    depth_max: float = 8.0  # m; farther depth is ignored
-    block_resolution: int = 8
-    block_count: int = 8000
-    depth_stride: int | None = None  # integrate every n-th pixel; None: width // 320 (640 x 480 -> 320 x 240)
-    crop_margin: float = 0.1  # depth pixels whose point falls this far outside the workspace are dropped
-    z_min: float = -0.10  # lowest height kept (below: noise / reflections), m
 
 
 class Fused:
@@ -138,15 +119,6 @@ class Fused:
             return out
 
         return (k_lo + np.arange(Nz)) * vx, tsdf, weight, colour_of
-
-    def extract_points(self) -> tuple[np.ndarray, np.ndarray]:
-        """open3d's surface extraction (zero crossings in all directions), world frame, colours uint8."""
-        pcd = self.vbg.extract_point_cloud(weight_threshold=1.0)
-        if "positions" not in pcd.point or len(pcd.point.positions) == 0:
-            return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
-        pts = pcd.point.positions.numpy().astype(np.float64) - self.shift
-        col = np.clip(pcd.point.colors.numpy() + 0.5, 0, 255).astype(np.uint8)
-        return pts, col
 
 
 def crop_depth(

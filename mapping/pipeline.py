@@ -17,12 +17,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from vbm.common.config import FusionParams, ProjectParams
 from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
-from vbm.mapping.average import AveragedView, AverageParams, average_source
+from vbm.mapping.average import AveragedView
 from vbm.mapping.detail import detail_from_views, detail_window
-from vbm.mapping.fusion import FusionParams, fuse_views
+from vbm.mapping.fusion import fuse_views
 from vbm.mapping.orthomap import OrthoMap
-from vbm.mapping.project import ProjectParams, project_fused
+from vbm.mapping.project import project_fused
 
 log = logging.getLogger(__name__)
 
@@ -61,14 +62,6 @@ def usable_views(views: list[AveragedView]) -> tuple[list[AveragedView], list[st
         names = ", ".join(v.camera_id for v in views) or "none given"
         raise MappingError(f"no usable camera: every camera delivered no frames or no valid depth ({names})")
     return keep, msgs
-
-
-def average_sources(
-    sources, n_frames: int = 50, params: AverageParams | None = None
-) -> tuple[list[AveragedView], float]:
-    """Average ``n_frames`` of every source. Returns the views and the estimator time (s, summed)."""
-    views = [average_source(s, n_frames, params) for s in sources]
-    return views, float(sum(v.time_s for v in views))
 
 
 def build_map(

@@ -25,30 +25,10 @@ Clutter removal, in order:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
+from vbm.common.config import ProjectParams
 from vbm.mapping.orthomap import OrthoMap
-
-
-@dataclass(frozen=True)
-class ProjectParams:
-    floor_tol: float = 0.03  # m
-    min_views: float = 1.0  # TSDF weight needed on both voxels of a crossing
-    max_step: float = 2.0  # largest TSDF step between neighbouring voxels that is a real crossing (2: any)
-    speck_height: float = 0.06  # m
-    speck_support: int = 2  # neighbours within speck_height needed to keep a raised surface
-    fill_min_neighbours: int = 6
-    carve: bool = True  # free-space check against the averaged views
-    # the free-space check's tolerance: carve_tol_abs + carve_tol_rel * depth + carve_sem_k * the standard error of
-    # the view's averaged depth at that pixel (its std / sqrt(samples)). 3 cm + 1 % (before 2026-12-19) let TSDF
-    # voxels just past box edges pass as surface: obstacles grew 4-6 mm (median) on every side (BENCHMARKS.md).
-    # 6 mm carved more of that but, with refined extrinsics (about 1 cm off), real edge cells too: 1 cm
-    carve_tol_abs: float = 0.01  # m
-    carve_tol_rel: float = 0.002  # of the depth
-    carve_sem_k: float = 1.0
-    max_passes: int = 4
 
 
 def _crossings(tsdf: np.ndarray, weight: np.ndarray, p: ProjectParams) -> np.ndarray:

@@ -14,10 +14,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vbm.common.config import PolicySettings
 from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 
 THRESHOLD = 0.5
-WIDEN = 2  # cells: stage 1's poses are widened by this before the planner's map checks draw the border
+WIDEN = PolicySettings().widen_cells  # cells: stage 1's poses are widened by this before the map checks draw the border
 BLOCK = 4
 MAX_CANDIDATES = 64
 

@@ -11,7 +11,6 @@ Inference uses plain torch only; the training model (e2cnn), its export and chec
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
@@ -300,8 +299,3 @@ class Stage1Policy:
         score = prob[kvu[:, 0], kvu[:, 1], kvu[:, 2]]
         order = np.argsort(-score, kind="stable")
         return self.workspace.index_to_pose(kvu[order]), score[order]
-
-    def timed_predict(self, ortho: OrthoMap, robot_pose) -> tuple[np.ndarray, float]:
-        t0 = time.perf_counter()
-        out = self.predict(ortho, robot_pose)
-        return out, time.perf_counter() - t0

@@ -7,6 +7,8 @@
   side cells are free (no corner cutting). Path length in metres, orientation ignored.
 * One Dijkstra pass (scipy.sparse.csgraph) gives the cost from the robot to every cell at once;
   A* (networkx, octile heuristic) gives the same number for one goal at a time (the paper's way).
+* Ranking candidates by path cost, ties broken by the smaller turn from the robot's yaw: :func:`rank_by_cost`
+  (every planner that ranks by cost uses it: ``nbs``, ``nbs-map``, the baselines, ``hybrid``).
 
 The occupancy comes from an ortho map on the robot (:mod:`vbm.policy.hybrid`, :mod:`vbm.policy.nbs_map`)
 or from the simulator's true boxes (``vbm.sim.world.navigation``).
@@ -19,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vbm.common.geometry import wrap_angle
 from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.policy.robot import INSCRIBED_RADIUS
 
@@ -116,3 +119,47 @@ class NavGraph:
             return float(nx.astar_path_length(self.nx_graph(), s, g, heuristic=h, weight="weight"))
         except (nx.NetworkXNoPath, nx.NodeNotFound):
             return math.inf
+
+
+COST_TIE_M = 1e-9  # m: path costs this close are a tie, broken by the smaller turn
+RANK_TIES = ("rounded", "window", "exact")
+
+
+def rank_by_cost(
+    cost: np.ndarray,
+    k: np.ndarray | None,
+    robot_yaw: float,
+    ws: Workspace | None,
+    n: int | None = None,
+    ties: str = "rounded",
+) -> np.ndarray:
+    """Candidates best first: (M,) int64 indices into the (N,) path costs ``cost`` (m; entries that are not
+    finite are left out), at most ``n`` (None: all). The lowest cost comes first; a tie goes to the smaller turn
+    ``|wrap_angle(ws.bin_to_yaw(k) - robot_yaw)|`` (rad; ``k``: (N,) the candidates' yaw bins), then to the
+    lower index. ``ties`` says which costs tie:
+
+    * ``"rounded"``: costs equal once rounded to ``COST_TIE_M`` (``np.round(cost * 1e9)``), at every place
+      (``nbs``, ``nbs-map``: their whole ranking).
+    * ``"window"``: for the first place only, every cost within ``COST_TIE_M`` of the lowest; the others follow
+      by exact cost, then index (the one choice of the baselines PBS / NBS and of ``hybrid``).
+    * ``"exact"``: exact cost, then index; no turn (``k``, ``robot_yaw``, ``ws`` unused: may be None).
+    """
+    if ties not in RANK_TIES:
+        raise ValueError(f"ties must be one of {RANK_TIES}, got {ties!r}")
+    cost = np.asarray(cost)
+    idx = np.flatnonzero(np.isfinite(cost))
+    c = cost[idx]
+    if ties == "exact" or len(idx) == 0:
+        return idx[np.argsort(c, kind="stable")][:n]
+    k = np.asarray(k)
+    if ties == "rounded":
+        turn = np.abs(wrap_angle(ws.bin_to_yaw(k[idx]) - robot_yaw))
+        return idx[np.lexsort((np.arange(len(idx)), turn, np.round(c * 1e9)))][:n]
+    tie = np.flatnonzero(c <= c.min() + COST_TIE_M)
+    turn = np.abs(wrap_angle(ws.bin_to_yaw(k[idx[tie]]) - robot_yaw))
+    first = tie[int(np.argmin(turn))]
+    if n is not None and n <= 1:
+        return idx[[first]][:n]
+    rest = np.delete(np.arange(len(idx)), first)
+    rest = rest[np.argsort(c[rest], kind="stable")]
+    return idx[np.concatenate([[first], rest])][:n]

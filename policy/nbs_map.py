@@ -12,7 +12,7 @@ on the camera path's maps:
 3. **candidates**: IRM placed at the object (reach) AND the footprint's cells free on the occupancy AND the
    footprint inside the workspace, at every cell centre and yaw bin;
 4. **ranking**: navigation cost on the occupancy's costmap (inflated by the inscribed radius), one
-   Dijkstra pass from the robot, ties as in ``nbs``.
+   Dijkstra pass from the robot, ties as in ``nbs`` (:func:`vbm.policy.navigation.rank_by_cost`).
 """
 
 from __future__ import annotations
@@ -22,24 +22,20 @@ import time
 
 import numpy as np
 
-from vbm.common.geometry import world_to_body, wrap_angle
+from vbm.common.geometry import world_to_body
 from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.mapping.detail import object_cells
 from vbm.policy.irm import IRMError, snap_irm
-from vbm.policy.navigation import NavGraph, costmap_from_occupancy
+from vbm.policy.navigation import NavGraph, costmap_from_occupancy, rank_by_cost
 from vbm.policy.planner import Plan, PlanInputs, PlanningError
 from vbm.policy.robot import clear_poses, map_occupancy, pose_grid
-
-
-class MapPlanError(PlanningError):
-    """The map does not show what the planner needs (no object found, no IRM for its height)."""
 
 
 def _snap(grasp_height: float, margin_m: float):
     try:
         return snap_irm(grasp_height, margin_m=margin_m)
     except IRMError as exc:
-        raise MapPlanError(str(exc)) from None
+        raise PlanningError(str(exc)) from None
 
 
 TOP_BAND_M = 0.02  # m: on the detail crop, the object's top is its cells within this of its highest (sides out)
@@ -59,7 +55,7 @@ def _locate(om, min_height: float, use_detail: bool) -> tuple[np.ndarray, float,
             return xy, float(np.median(d.height[cells])), int(len(vu)), float(d.workspace.pixel)
     cells = object_cells(om, min_height)
     if not cells.any():
-        raise MapPlanError("no green object on the map (nothing green above the floor)")
+        raise PlanningError("no green object on the map (nothing green above the floor)")
     vu = np.argwhere(cells)
     xy = om.workspace.pix_to_world(vu).mean(axis=0)
     return xy, float(np.median(om.height[cells])), int(len(vu)), float(om.workspace.pixel)
@@ -74,7 +70,7 @@ def find_cube(om, min_height: float = 0.2, use_detail: bool = True) -> tuple[np.
     reaches the crop's edge) on the map's own cells.
 
     Raises:
-        MapPlanError: no green object above ``min_height`` on either.
+        PlanningError: no green object above ``min_height`` on either.
     """
     xy, top, n, _ = _locate(om, min_height, use_detail)
     return xy, top, n
@@ -105,7 +101,7 @@ def reach_check(
     try:
         cube_xy, top, _, pixel = _locate(om, 0.2, use_detail)
         irm = _snap(top - cube_size / 2, 0.0)
-    except MapPlanError as exc:
+    except PlanningError as exc:
         return prob, f"reach not checked: {exc}"
     if robust_m is None:  # a map from sensors (unknown cells) is off by its calibration's error, detail or not
         fine = pixel < om.workspace.pixel and om.fully_known
@@ -164,8 +160,7 @@ class NbsMapPlanner:
             cost = dist[cands[:, 1], cands[:, 2]] if len(cands) else np.zeros(0)
             keep = np.isfinite(cost)
             cands, cost = cands[keep], cost[keep]
-            turn = np.abs(wrap_angle(ws.bin_to_yaw(cands[:, 0]) - robot[2]))
-            order = np.lexsort((np.arange(len(cands)), turn, np.round(cost * 1e9)))[:n]
+            order = rank_by_cost(cost, cands[:, 0], robot[2], ws, n)
             kvu = cands[order].astype(np.int64).reshape(-1, 3)
             return Plan(
                 method=self.label,
@@ -177,3 +172,8 @@ class NbsMapPlanner:
                 time_s=time.perf_counter() - t0,
                 extra={"cube_xy": cube_xy.tolist(), "cube_top_m": top, "grasp_height_m": irm.grasp_height},
             )
+
+
+def nbs_map_planner(ws: Workspace = DEFAULT_WORKSPACE, config=None) -> NbsMapPlanner:
+    """``nbs-map`` as the registry makes it (its margins are fixed: ``config`` is not read)."""
+    return NbsMapPlanner(ws)

@@ -1,4 +1,4 @@
-"""The policy as one function: ``plan(ortho_map, robot_pose) -> Decision``.
+"""The policy as one function: ``plan(ortho_map, robot_pose) -> Plan`` (:class:`vbm.policy.planner.Plan`).
 
 Stage 1 (the shipped equivariant Transporter by default) proposes a (K, H, W) feasibility map. The planner
 widens its region by two cells (:func:`policy.candidates.widen`), takes it down to 0.1 and cuts it back with
@@ -20,63 +20,40 @@ stage 1 runs.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from vbm.common.config import PolicySettings
 from vbm.mapping.orthomap import OrthoMap
 from vbm.policy.candidates import THRESHOLD, WIDEN, widen
+from vbm.policy.navigation import rank_by_cost
 from vbm.policy.nbs_map import reach_check
+from vbm.policy.planner import Plan, PlanningError
 from vbm.policy.robot import clear_poses_fitted, map_occupancy, self_mask, stamp_self
 
 SHIPPED_STAGE2 = Path(__file__).parent / "models" / "stage2_gnn.pt"
 SELECTORS = ("gnn", "hybrid")
 
 
-class PlanError(ValueError):
-    """Bad input to the planner (message names the problem)."""
+LABELS = {
+    "gnn": "vbm-net (stage 1 equivariant Transporter + stage 2 GNN)",
+    "hybrid": "vbm-net stage 1 + map costmap selection",
+}
 
 
-@dataclass
-class Decision:
-    """A planning decision.
-
-    Attributes:
-        pose: chosen (x, y, yaw) world pose, or None with ``reason`` set.
-        kvu: its grid index (k, v, u) or None.
-        candidates: (N, 3) world poses of the (thinned) candidates.
-        scores: (N,) stage-1 values of the candidates; ``selection``: (N,) stage-2 scores (GNN likelihoods,
-            or minus the map-made nav cost for ``hybrid``).
-        timings: seconds per stage (stage1, candidates, stage2, total).
-        selector: "gnn" or "hybrid".
-    """
-
-    pose: tuple[float, float, float] | None
-    kvu: tuple[int, int, int] | None
-    candidates: np.ndarray
-    scores: np.ndarray
-    selection: np.ndarray
-    timings: dict = field(default_factory=dict)
-    selector: str = "gnn"
-    reason: str | None = None
-    stage1_map: np.ndarray | None = None
-    ranking: np.ndarray | None = None  # (M, 3) kvu, best first (the choice, then the next ones to try)
-    ranking_scores: np.ndarray | None = None  # (M,) GNN likelihood (higher better) or map cost in m (lower better)
-    note: str | None = None  # a check the planner could not make on this map (e.g. no object found for the reach)
+SENSOR_CLEARANCE = PolicySettings().sensor_clearance  # m: on a map from sensors the footprint is grown by this
 
 
-SENSOR_CLEARANCE = 0.015  # m: on a map from sensors (one with unknown cells) the footprint is grown by this
-
-
-def clearance_for(ortho: OrthoMap) -> float:
+def clearance_for(ortho: OrthoMap, sensor: float = SENSOR_CLEARANCE) -> float:
     """Extra clearance (m) of the footprint check on this map: 0 on a map with every cell known (the simulator's
-    exact render), :data:`SENSOR_CLEARANCE` on a map with unknown cells (a camera map: its extrinsics are good
-    to about 1.5 cm, so its boxes sit where the map puts them, up to a few centimetres from where they are)."""
-    return 0.0 if ortho.fully_known else SENSOR_CLEARANCE
+    exact render), ``sensor`` (``policy.sensor_clearance``) on a map with unknown cells (a camera map: its
+    extrinsics are good to about 1.5 cm, so its boxes sit where the map puts them, up to a few centimetres from
+    where they are)."""
+    return 0.0 if ortho.fully_known else sensor
 
 
-REGION_THRESHOLD = 0.1  # with the reach check made, stage 1's widened poses down to this value are checked
+REGION_THRESHOLD = PolicySettings().region_threshold  # with the reach check made, widened poses down to this: checked
 
 
 def candidate_threshold(region_threshold: float = REGION_THRESHOLD) -> float:
@@ -136,49 +113,39 @@ class Policy:
         stage1=None,
         stage2_path: Path | None = None,
         selector: str = "gnn",
-        torch_threads: int | None = 1,
-        check_footprint: bool = True,
-        stamp_self: bool = True,
-        check_reach: bool = True,
-        widen_cells: int = WIDEN,
-        clearance: float | None = None,
-        region_threshold: float = REGION_THRESHOLD,
+        settings: PolicySettings | None = None,
     ):
-        """``torch_threads``: intra-op threads for inference (process-wide; None leaves torch's default).
-        One thread is fastest for these small models on a busy 2-core machine (GNN: 9 ms vs 80 ms median).
-        ``check_footprint``: keep only stage-1 poses whose base footprint is clear on the map (occupied and
-        unknown cells, the robot's own cells cleared, boxes fitted to the map tested exactly:
-        :func:`vbm.policy.robot.clear_poses_fitted`).
-        ``stamp_self``: draw the robot into the map at its pose as the training maps show it
-        (:func:`vbm.policy.robot.stamp_self`; camera maps show its meshes, on which stage 1 fails).
-        ``check_reach``: keep only poses from which the arm reaches the object the map shows (the green cube
-        and the shipped IRM: :func:`vbm.policy.nbs_map.reach_check`); without an object on the map the poses
-        stay and the decision's ``note`` says the reach was not checked.
-        ``widen_cells``: stage 1's poses are widened by this many cells before the checks
-        (:func:`vbm.policy.candidates.widen`; 0 = stage 1's own border).
-        ``clearance``: m the footprint check grows the base by on top of its own margins; None: by the map
-        (:func:`clearance_for`: 0 on a map with every cell known, ``SENSOR_CLEARANCE`` on one from sensors).
-        Set it for a map source whose registration you know better or worse.
-        ``region_threshold``: with the reach check made, widened stage-1 poses down to this value are checked
-        (:func:`map_checks`; ``THRESHOLD`` = 0.5 keeps only the poses stage 1 is sure of)."""
-        if not (np.isfinite(region_threshold) and 0.0 < region_threshold <= 1.0):
-            raise PlanError(f"region_threshold must be in (0, 1], got {region_threshold!r}")
-        self.region_threshold = float(region_threshold)
-        if clearance is not None and not (np.isfinite(clearance) and 0.0 <= clearance <= 0.5):
-            raise PlanError(f"clearance must be in [0, 0.5] m, got {clearance!r}")
-        self.widen_cells = widen_cells
-        self.clearance = clearance
+        """``stage1``: a stage-1 model with ``predict(ortho, robot)`` (None: the shipped one); ``stage2_path``: the
+        GNN checkpoint (None: the shipped one; only for ``selector="gnn"``); ``settings``: the tree's ``policy``
+        section (:class:`vbm.common.config.PolicySettings`: the map checks, the widening, the footprint clearance,
+        the region threshold, inference threads).
+
+        ``torch_threads`` is process-wide; one thread is fastest for these small models on a busy 2-core machine
+        (GNN: 9 ms vs 80 ms median). Camera maps show the robot's meshes, on which stage 1 fails: ``stamp_self``
+        draws it as the training maps show it (:func:`vbm.policy.robot.stamp_self`). Without an object on the
+        map the reach check keeps the poses and the decision's ``note`` says so."""
+        st = settings if settings is not None else PolicySettings()
+        if not isinstance(st, PolicySettings):
+            raise PlanningError(
+                f"settings must be a PolicySettings (the config's policy section), not {type(st).__name__}"
+            )
+        self.settings = st
+        self.region_threshold = float(st.region_threshold)
+        self.widen_cells = st.widen_cells
+        self.clearance = st.clearance
+        self.sensor_clearance = st.sensor_clearance
         self._executor, self._executor_pid = None, None
-        self.check_footprint = check_footprint
-        self.check_reach = check_reach
-        self.stamp_self = stamp_self
-        if torch_threads is not None:
+        self.check_footprint = st.check_footprint
+        self.check_reach = st.check_reach
+        self.stamp_self = st.stamp_self
+        if st.torch_threads is not None:
             import torch
 
-            torch.set_num_threads(torch_threads)
+            torch.set_num_threads(st.torch_threads)
         if selector not in SELECTORS:
-            raise PlanError(f"selector must be one of {SELECTORS}, got {selector!r}")
+            raise PlanningError(f"selector must be one of {SELECTORS}, got {selector!r}")
         self.selector = selector
+        self.label = LABELS[selector]
         if stage1 is None:
             from vbm.policy.model import Stage1Policy
 
@@ -190,7 +157,7 @@ class Policy:
 
             path = Path(stage2_path) if stage2_path else SHIPPED_STAGE2
             if not path.exists():
-                raise PlanError(
+                raise PlanningError(
                     f"no stage-2 checkpoint at {path}; train one (vbm-train stage2) or use --selector hybrid"
                 )
             self.stage2, self.stage2_meta = load_checkpoint(path)
@@ -214,33 +181,84 @@ class Policy:
         with torch.no_grad():
             return self.stage2.embed(torch.from_numpy(img)[None])
 
-    def plan(self, ortho: OrthoMap, robot_pose, keep_map: bool = False, rank: int = 1) -> Decision:
-        """Plan one decision; ``rank`` > 1 also returns the next best poses (for re-planning on failure)."""
-        import torch
+    def plan(self, ortho: OrthoMap, robot_pose, keep_map: bool = False, rank: int = 1) -> Plan:
+        """Plan one decision: a :class:`vbm.policy.planner.Plan` of the ``rank`` best poses (its choice first,
+        then the next ones to try on failure; ``scores`` is the rank), with the candidates, stage 2's scores,
+        the timings, and (``keep_map``) stage 1's checked map and its mask.
 
-        from vbm.policy.candidates import refine, select_candidates
-        from vbm.policy.gnn import NODE_DIM_COST, image_features, node_features
-        from vbm.policy.hybrid import cost_map_from_ortho, select_hybrid
-
-        if not isinstance(ortho, OrthoMap):
-            raise PlanError(f"expected an OrthoMap, got {type(ortho).__name__}")
-        robot = np.asarray(robot_pose, dtype=np.float64).reshape(-1)
-        if robot.shape != (3,) or not np.isfinite(robot).all():
-            raise PlanError(f"robot pose must be finite (x, y, yaw), got {robot.tolist()}")
+        Steps: check the inputs (:func:`_check_inputs`), draw the robot in, start the map-only work on the
+        second thread (:meth:`_start_map_work`), stage 1, the planner's checks (:meth:`_checks`), the thinned
+        candidates (:meth:`_candidates`), then stage 2 (:meth:`_select_hybrid` or :meth:`_select_gnn`), or the
+        reason there is nothing to choose from (:meth:`_no_candidate`)."""
+        robot = _check_inputs(ortho, robot_pose)
         ws = ortho.workspace
         t0 = time.perf_counter()
         if self.stamp_self:
             ortho = stamp_self(ortho, robot)
+        costs, mu = self._start_map_work(ortho, robot, ws)
+        prob = self.stage1.predict(ortho, robot)
+        t1 = time.perf_counter()
+        prob, proposed, note = self._checks(ortho, robot, prob)
+        dist = None if costs is None else costs.result()
+        cands = self._candidates(prob, ws, dist)
+        t2 = time.perf_counter()
+        if len(cands) == 0:
+            return self._no_candidate(cands, proposed, note, _timings(t0, t1, t2, t2), prob if keep_map else None)
+        if self.selector == "hybrid":
+            kvu, sel, ranking, reason = self._select_hybrid(cands, ortho, robot, dist, rank)
+        else:
+            kvu, sel, ranking = self._select_gnn(cands, robot, ws, dist, mu, rank)
+            reason = None
+        t3 = time.perf_counter()
+        timings = _timings(t0, t1, t2, t3)
+        if kvu is None:
+            return self._result(ws, None, cands, sel, timings, prob if keep_map else None, reason, note)
+        return self._result(ws, ranking, cands, sel, timings, prob if keep_map else None, reason, note)
+
+    def _result(self, ws, ranking, cands, sel, timings: dict, stage1_map, reason, note) -> Plan:
+        """The :class:`Plan`: the ranked poses (the choice's pose exactly as its grid index gives it), or none."""
+        if ranking is None or not len(ranking):
+            poses, kvus, n_valid = np.zeros((0, 3)), np.zeros((0, 3), np.int64), 0
+        else:
+            kvus = np.asarray(ranking, dtype=np.int64).reshape(-1, 3)
+            poses = ws.index_to_pose(kvus)
+            poses[0] = ws.index_to_pose(kvus[0])
+            n_valid = int(len(cands))
+        return Plan(
+            self.label,
+            poses,
+            kvus,
+            np.arange(len(kvus), dtype=np.float64),  # the rank: the policy's scores live in units per selector
+            n_valid,
+            None if stage1_map is None else np.asarray(stage1_map) >= 0.5,
+            float(timings["total_s"]),
+            reason=reason,
+            note=note,
+            timings=timings,
+            candidates=cands.poses,
+            candidate_scores=cands.scores,
+            selection=sel,
+            stage1_map=stage1_map,
+        )
+
+    def _start_map_work(self, ortho: OrthoMap, robot: np.ndarray, ws):
+        """Futures of what depends on the map alone, made on the pool's thread while stage 1 runs: the map-made
+        costmap (for ``hybrid``, or a GNN that sees it; else None) and the GNN's scene embedding (else None)."""
+        from vbm.policy.gnn import NODE_DIM_COST, image_features
+        from vbm.policy.hybrid import cost_map_from_ortho
+
         needs_cost = self.selector == "hybrid" or self.stage2.node_dim == NODE_DIM_COST
-        # the costmap and the GNN's embedding do not depend on stage 1: made on a second thread meanwhile
         costs = self._pool().submit(cost_map_from_ortho, ortho, robot) if needs_cost else None
         mu = None
         if self.selector == "gnn":
             mu = self._pool().submit(self._embed, image_features(ortho.height * ortho.known, robot, ws))
-        prob = self.stage1.predict(ortho, robot)
-        t1 = time.perf_counter()
+        return costs, mu
+
+    def _checks(self, ortho: OrthoMap, robot: np.ndarray, prob: np.ndarray) -> tuple[np.ndarray, int, str | None]:
+        """Stage 1's map cut back by the planner's own checks (:func:`map_checks`): no confident pose into
+        obstacles (the map must show the footprint clear) or out of the arm's reach. Returns the map, how many
+        poses stage 1 proposed (>= 0.5) and the note on a check that could not be made."""
         proposed = int((prob >= 0.5).sum())
-        # no confident pose into obstacles (the map must show the footprint clear) or out of the arm's reach
         prob, note = map_checks(
             ortho,
             robot,
@@ -248,73 +266,75 @@ class Policy:
             self.check_footprint,
             self.check_reach,
             self.widen_cells,
-            self.clearance,
+            clearance_for(ortho, self.sensor_clearance) if self.clearance is None else self.clearance,
             self.region_threshold,
         )
-        dist = None if costs is None else costs.result()
-        # a GNN that sees each candidate's map-made cost: blocks by their cheapest pose (no refinement);
+        return prob, proposed, note
+
+    def _candidates(self, prob: np.ndarray, ws, dist: np.ndarray | None):
+        """The thinned candidates (:func:`vbm.policy.candidates.select_candidates`); a GNN that sees each
+        candidate's map-made cost gets blocks by their cheapest pose (no refinement)."""
+        from vbm.policy.candidates import select_candidates
+
         th = candidate_threshold(self.region_threshold)
-        cands = select_candidates(prob, ws, threshold=th, cost=dist if self.selector == "gnn" else None)
-        t2 = time.perf_counter()
-        empty = np.zeros(0)
-        if len(cands) == 0:
-            why = "stage 1 proposes no feasible pose"
-            if proposed:
-                checks = "put the base footprint on obstacles, unknown cells or outside the workspace"
-                if self.check_reach and note is None:
-                    checks += ", or are out of the arm's reach of the object"
-                why = f"no feasible pose: all {proposed} poses stage 1 proposes {checks} on this map"
-            return Decision(
-                None,
-                None,
-                cands.poses,
-                cands.scores,
-                empty,
-                _timings(t0, t1, t2, t2),
-                self.selector,
-                reason=why,
-                stage1_map=prob if keep_map else None,
-                note=note,
-            )
-        if self.selector == "hybrid":
-            kvu, cost, dist = select_hybrid(cands.mask, ortho, robot, dist)
-            sel = -dist[cands.kvu[:, 1], cands.kvu[:, 2]]
-            reason = None if kvu is not None else "no candidate is reachable on the map-made costmap"
-            order = [i for i in np.argsort(-sel, kind="stable") if np.isfinite(sel[i])]
-            nxt = [i for i in order if kvu is None or tuple(cands.kvu[i]) != tuple(kvu)][: rank - (kvu is not None)]
-            first = [kvu] if kvu is not None else []
-            ranking = np.array(first + [cands.kvu[i] for i in nxt], dtype=np.int64).reshape(-1, 3)
-            rank_scores = np.array(([cost] if kvu is not None else []) + [-sel[i] for i in nxt], dtype=np.float64)
-        else:
-            map_cost = None if dist is None else dist[cands.kvu[:, 1], cands.kvu[:, 2]]
-            cf, rf = node_features(cands.poses, cands.scores, robot, map_cost)
-            with torch.no_grad():
-                logits = self.stage2(torch.from_numpy(cf), torch.from_numpy(rf), None, mu.result())
-            sel = torch.softmax(logits, 0).numpy()
-            order = np.argsort(-sel, kind="stable")[:rank]
-            if dist is None:
-                ranking = np.stack([refine(cands, int(i), robot[:2], ws) for i in order]).astype(np.int64)
-            else:  # the cheapest pose of each block already
-                ranking = cands.kvu[order].astype(np.int64)
-            rank_scores = sel[order].astype(np.float64)
-            kvu = ranking[0]
-            reason = None
-        t3 = time.perf_counter()
-        pose = None if kvu is None else tuple(float(v) for v in ws.index_to_pose(np.asarray(kvu)))
-        return Decision(
-            pose,
-            None if kvu is None else tuple(int(i) for i in kvu),
-            cands.poses,
-            cands.scores,
-            sel,
-            _timings(t0, t1, t2, t3),
-            self.selector,
-            reason,
-            prob if keep_map else None,
-            ranking,
-            rank_scores,
-            note,
-        )
+        return select_candidates(prob, ws, threshold=th, cost=dist if self.selector == "gnn" else None)
+
+    def _no_candidate(self, cands, proposed: int, note: str | None, timings: dict, stage1_map) -> Plan:
+        """The decision without a pose when no candidate is left, saying why."""
+        why = "stage 1 proposes no feasible pose"
+        if proposed:
+            checks = "put the base footprint on obstacles, unknown cells or outside the workspace"
+            if self.check_reach and note is None:
+                checks += ", or are out of the arm's reach of the object"
+            why = f"no feasible pose: all {proposed} poses stage 1 proposes {checks} on this map"
+        return self._result(None, None, cands, np.zeros(0), timings, stage1_map, why, note)
+
+    def _select_hybrid(self, cands, ortho: OrthoMap, robot: np.ndarray, dist: np.ndarray, rank: int):
+        """``hybrid``: the cheapest pose of the checked region on the map-made costmap
+        (:func:`vbm.policy.hybrid.select_hybrid`), then the next candidates by cost (exact, then index:
+        :func:`vbm.policy.navigation.rank_by_cost`). Returns (kvu or None, (N,) minus each candidate's cost,
+        (M, 3) ranking, the reason there is no choice or None)."""
+        from vbm.policy.hybrid import select_hybrid
+
+        kvu, cost, dist = select_hybrid(cands.mask, ortho, robot, dist)
+        sel = -dist[cands.kvu[:, 1], cands.kvu[:, 2]]
+        reason = None if kvu is not None else "no candidate is reachable on the map-made costmap"
+        order = rank_by_cost(-sel, None, 0.0, None, ties="exact")
+        nxt = [i for i in order if kvu is None or tuple(cands.kvu[i]) != tuple(kvu)][: rank - (kvu is not None)]
+        first = [kvu] if kvu is not None else []
+        ranking = np.array(first + [cands.kvu[i] for i in nxt], dtype=np.int64).reshape(-1, 3)
+        return kvu, sel, ranking, reason
+
+    def _select_gnn(self, cands, robot: np.ndarray, ws, dist: np.ndarray | None, mu, rank: int):
+        """``gnn``: the candidates by the GNN's likelihood (stable order), each refined to its block's pose closest
+        to the robot unless the GNN saw the map-made cost. Returns (kvu, (N,) likelihoods, (M, 3) ranking)."""
+        import torch
+
+        from vbm.policy.candidates import refine
+        from vbm.policy.gnn import node_features
+
+        map_cost = None if dist is None else dist[cands.kvu[:, 1], cands.kvu[:, 2]]
+        cf, rf = node_features(cands.poses, cands.scores, robot, map_cost)
+        with torch.no_grad():
+            logits = self.stage2(torch.from_numpy(cf), torch.from_numpy(rf), None, mu.result())
+        sel = torch.softmax(logits, 0).numpy()
+        order = np.argsort(-sel, kind="stable")[:rank]
+        if dist is None:
+            ranking = np.stack([refine(cands, int(i), robot[:2], ws) for i in order]).astype(np.int64)
+        else:  # the cheapest pose of each block already
+            ranking = cands.kvu[order].astype(np.int64)
+        return ranking[0], sel, ranking
+
+
+def _check_inputs(ortho, robot_pose) -> np.ndarray:
+    """The robot pose as a (3,) float64 array, after checking the inputs (a :class:`PlanningError` names the
+    problem)."""
+    if not isinstance(ortho, OrthoMap):
+        raise PlanningError(f"expected an OrthoMap, got {type(ortho).__name__}")
+    robot = np.asarray(robot_pose, dtype=np.float64).reshape(-1)
+    if robot.shape != (3,) or not np.isfinite(robot).all():
+        raise PlanningError(f"robot pose must be finite (x, y, yaw), got {robot.tolist()}")
+    return robot
 
 
 def _timings(t0: float, t1: float, t2: float, t3: float) -> dict:
@@ -324,7 +344,7 @@ def _timings(t0: float, t1: float, t2: float, t3: float) -> dict:
 _POLICIES: dict[tuple, Policy] = {}
 
 
-def plan(ortho_map: OrthoMap, robot_pose, selector: str = "gnn") -> Decision:
+def plan(ortho_map: OrthoMap, robot_pose, selector: str = "gnn") -> Plan:
     """Plan with the shipped checkpoints (loaded once per process)."""
     key = (selector,)
     if key not in _POLICIES:

@@ -41,6 +41,9 @@ class Plan:
         n_valid: how many candidates the planner considered in all (before keeping the top N).
         mask: (K, H, W) bool of all candidates (for pictures), or None.
         time_s: wall time of :meth:`Planner.plan`.
+        extra: what a planner reports besides (e.g. the object it found).
+
+    This is the one plan type: the learned policy returns it too, with its own fields (below) filled in.
     """
 
     method: str
@@ -51,10 +54,24 @@ class Plan:
     mask: np.ndarray | None = None
     time_s: float = 0.0
     extra: dict = field(default_factory=dict)
+    # what a learned policy (vbm.policy.plan.Policy) also says about its decision; empty for other planners
+    reason: str | None = None  # why there is no pose (N = 0)
+    note: str | None = None  # a check the planner could not make on this map (e.g. no object found for the reach)
+    timings: dict = field(default_factory=dict)  # seconds per stage (stage1_s, candidates_s, stage2_s, total_s)
+    candidates: np.ndarray | None = None  # (M, 3) world poses of the thinned candidates stage 2 chose from
+    candidate_scores: np.ndarray | None = None  # (M,) their stage-1 values
+    selection: np.ndarray | None = None  # (M,) stage 2's scores (GNN likelihood, or minus the map-made cost)
+    stage1_map: np.ndarray | None = None  # (K, H, W) float32 stage 1's map after the planner's checks
 
     @property
     def chosen(self) -> tuple[float, float, float] | None:
+        """The best pose (x, y, yaw), or None when there is no candidate."""
         return tuple(float(v) for v in self.poses[0]) if len(self.poses) else None
+
+    @property
+    def chosen_kvu(self) -> tuple[int, int, int] | None:
+        """The best pose's grid index (k, v, u), or None."""
+        return tuple(int(v) for v in self.kvu[0]) if len(self.kvu) else None
 
     def decision(self) -> dict:
         """The decision as exact JSON (floats round-trip through ``repr``): compared by ``vbm-replay``."""

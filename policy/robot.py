@@ -210,7 +210,9 @@ def pose_grid(ws: Workspace = DEFAULT_WORKSPACE) -> np.ndarray:
 def map_occupancy(om, robot_pose, margin_cells: int = 0, own: np.ndarray | None = None) -> np.ndarray:
     """(H, W) bool: cells of an :class:`~vbm.mapping.orthomap.OrthoMap` a base footprint must not cover:
     taller than ``OBSTACLE_HEIGHT`` (0.10 m) or unknown, minus the robot itself at ``robot_pose``
-    (:func:`self_mask`, or ``own`` if already made), dilated by ``margin_cells`` (3 x 3) for safety."""
+    (:func:`self_mask`; ``own``: that mask if already made, or another outline of the robot, such as
+    :func:`own_cells` for a costmap), dilated by ``margin_cells`` (3 x 3) for safety. The one occupancy made
+    from a map: the footprint checks, ``nbs-map`` and the ``hybrid`` costmap (:mod:`vbm.policy.hybrid`)."""
     from scipy.ndimage import binary_dilation
 
     occ = (om.height > OBSTACLE_HEIGHT) | ~om.known

@@ -114,17 +114,23 @@ def _cycle(edges: dict[str, set[str]]) -> list[str] | None:
     return None
 
 
-def _layer_violations(graph) -> list[str]:
-    """Imports of a package from one of the same or a higher layer, as lines."""
-    out = []
+def _cross_package(graph):
+    """(importing package, imported package, module, line, file) of every import between two packages."""
     for mod, imps in graph.items():
         src = mod.split(".")[1]
         for m, line, _, f in imps:
             parts = m.split(".")
             if parts[0] == "vbm" and len(parts) > 1 and parts[1] in LAYERS and parts[1] != src:
-                if LAYERS[parts[1]] >= LAYERS[src]:
-                    out.append(f"{f.relative_to(ROOT)}:{line} ({src}, layer {LAYERS[src]}) imports {m}")
-    return out
+                yield src, parts[1], m, line, f
+
+
+def _layer_violations(graph) -> list[str]:
+    """Imports of a package from one of the same or a higher layer, as lines."""
+    return [
+        f"{f.relative_to(ROOT)}:{line} ({src}, layer {LAYERS[src]}) imports {m}"
+        for src, dst, m, line, f in _cross_package(graph)
+        if LAYERS[dst] >= LAYERS[src]
+    ]
 
 
 def test_packages_import_only_lower_layers():
@@ -187,10 +193,56 @@ def test_inference_and_the_live_loop_load_no_training_or_simulator_code():
         "m = np.load('tests/data/ortho_seed0.npz')\n"
         "om = OrthoMap(m['rgb'], m['height'], m['known'])\n"
         "for sel in ('gnn', 'hybrid'):\n"
-        "    assert Policy(selector=sel).plan(om, tuple(m['robot_pose'])).pose is not None\n"
+        "    assert Policy(selector=sel).plan(om, tuple(m['robot_pose'])).chosen is not None\n"
         "bad = [n for n in sys.modules if n.split('.')[:2] in (['vbm', 'sim'], ['vbm', 'train'])\n"
         "       or n.split('.')[0] in ('pybullet', 'e2cnn')]\n"
         "assert not bad, bad\n"
     )
     res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr[-2000:]
+
+
+def _core_functions():
+    """(lines, 'file:function') of every function in the core."""
+    rows = []
+    for pkg in CORE:
+        for f in sorted((ROOT / pkg).rglob("*.py")):
+            tree = ast.parse(f.read_text(), str(f))
+            rows += [
+                (n.end_lineno - n.lineno + 1, f"{f.relative_to(ROOT)}:{n.name}")
+                for n in ast.walk(tree)
+                if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))
+            ]
+    return sorted(rows, reverse=True)
+
+
+def test_no_core_function_is_over_80_lines():
+    long = [f"{w} ({n} lines)" for n, w in _core_functions() if n > 80]
+    assert long == [], "split into named steps: " + "; ".join(long)
+
+
+def report() -> str:
+    """What ``make arch`` prints: the package order with the imports that realise it, the longest core
+    functions, and the function-local project imports outside command modules."""
+    edges: dict[str, set[str]] = {p: set() for p in PACKAGES}
+    for src, dst, *_ in _cross_package(GRAPH):
+        edges[src].add(dst)
+    local = [
+        f"  {f.relative_to(ROOT)}:{line} {m}"
+        for mod, imps in GRAPH.items()
+        if mod.split(".")[1] in CORE
+        for m, line, is_local, f in imps
+        if is_local and m.startswith("vbm.") and not (f.stem == "cli" or f.stem.endswith("_cli"))
+    ]
+    out = ["package order (layer: package -> the packages it imports):"]
+    out += [f"  {LAYERS[p]}: {p:9s} -> {', '.join(sorted(edges[p], key=LAYERS.get)) or '-'}" for p in PACKAGES]
+    out.append("longest core functions:")
+    out += [f"  {n:4d} lines  {w}" for n, w in _core_functions()[:5]]
+    out.append(f"function-local project imports outside command modules (core): {len(local)}")
+    out += local
+    out.append(f"layer violations: {len(_layer_violations(GRAPH))}")
+    return "\n".join(out)
+
+
+if __name__ == "__main__":
+    print(report())

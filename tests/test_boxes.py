@@ -4,6 +4,7 @@ reach check, and cost-ranked candidates."""
 import numpy as np
 import pytest
 
+from vbm.common.config import ConfigError, PolicySettings, load_config
 from vbm.common.geometry import points_in_rect
 from vbm.common.workspace import DEFAULT_WORKSPACE
 from vbm.policy.boxes import fit_boxes
@@ -189,19 +190,22 @@ def test_a_map_from_sensors_gets_a_wider_berth():
 
 def test_the_policy_takes_a_clearance_and_refuses_a_bad_one():
     from vbm.mapping.orthomap import OrthoMap
-    from vbm.policy.plan import PlanError, Policy
+    from vbm.policy.plan import Policy
+    from vbm.policy.planner import PlanningError
 
     om, robot = OrthoMap(*_table_and_cube()), (-1.5, -1.2, 0.3)
     near = Policy(selector="hybrid").plan(om, robot, keep_map=True)
-    far = Policy(selector="hybrid", clearance=0.05).plan(om, robot, keep_map=True)
-    assert near.pose is not None and (far.stage1_map <= near.stage1_map).all()
+    far = Policy(selector="hybrid", settings=PolicySettings(clearance=0.05)).plan(om, robot, keep_map=True)
+    assert near.chosen is not None and (far.stage1_map <= near.stage1_map).all()
     assert (far.stage1_map >= 0.5).sum() < (near.stage1_map >= 0.5).sum()
     for bad in (-0.01, float("nan"), 2.0):
-        with pytest.raises(PlanError, match="clearance"):
-            Policy(selector="hybrid", clearance=bad)
+        with pytest.raises(ConfigError, match="policy.clearance"):
+            load_config(None, {"policy.clearance": bad})
     for bad in (0.0, 1.5, float("nan")):
-        with pytest.raises(PlanError, match="region_threshold"):
-            Policy(selector="hybrid", region_threshold=bad)
+        with pytest.raises(ConfigError, match="policy.region_threshold"):
+            load_config(None, {"policy.region_threshold": bad})
+    with pytest.raises(PlanningError, match="PolicySettings"):
+        Policy(selector="hybrid", settings={"clearance": 0.05})
 
 
 def test_the_region_goes_down_to_its_threshold_only_where_the_reach_is_checked():

@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from vbm.calib.charuco import BoardSpec, CharucoError, charuco_init, locate_camera, render_board_view
+from vbm.calib.charuco import CharucoError, charuco_init, locate_camera, render_board_view
 from vbm.calib.icp import pose_error
+from vbm.common.config import BoardSpec
 from vbm.sim.rig.render import RigConfig, rig_poses
 
 

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from vbm.calib.calibfile import CalibError, CameraCalib, load_calib, save_calib
-from vbm.calib.icp import ICPParams, pose_error, refine_extrinsics
+from vbm.calib.icp import pose_error, refine_extrinsics
 from vbm.common.camera import Intrinsics
+from vbm.common.config import ICPParams
 from vbm.sim.rig.mapper import simulate_views
 from vbm.sim.rig.render import RigConfig
 
@@ -120,6 +121,145 @@ def test_vbm_calibrate_cli_errors(tmp_path):
     )
     r = CliRunner().invoke(app, ["--mocap", str(tmp_path / "mocap.yaml"), "--frames", "1"])
     assert r.exit_code == 2 and "camZ" in r.output and "not in the rig" in r.output
+
+
+def test_vbm_calibrate_dumps_its_config_tree_with_the_flags_on_top(tmp_path):
+    """``--dump-config`` alone prints the tree and exits 0 (before any capture); the flags are overrides of the
+    tree; the dump fed back is the same tree; a bad value in the file is one line naming its key."""
+    import yaml
+    from typer.testing import CliRunner
+
+    from vbm.calib.cli import app
+
+    r = CliRunner().invoke(app, ["--dump-config"])
+    assert r.exit_code == 0, r.output
+    tree = yaml.safe_load(r.output)
+    assert tree["calib"]["method"] == "posegraph" and tree["cameras"]["n_frames"] == 50
+    assert tree["calib"]["init"]["min_frames"] == 5 and tree["calib"]["init"]["prior_sigma"]["mocap"] == [0.05, 3.0]
+    first = CliRunner().invoke(app, ["--dump-config", "--method", "open3d", "--frames", "7"])
+    assert first.exit_code == 0, first.output
+    tree = yaml.safe_load(first.output)
+    assert tree["calib"]["method"] == "open3d" and tree["cameras"]["n_frames"] == 7
+    f = tmp_path / "dump.yaml"
+    f.write_text(first.output)
+    second = CliRunner().invoke(app, ["--config", str(f), "--dump-config"])
+    assert second.exit_code == 0, second.output
+    assert yaml.safe_load(second.output) == tree and second.output == first.output
+    args = ["--dump-config", "--min-frames", "3", "--init", "charuco", "--prior-sigma", "0.01,0.2", "--endpoint",
+            "tcp/127.0.0.1:7999", "--calib-objects", str(tmp_path / "boxes.yaml")]  # fmt: skip
+    tree = yaml.safe_load(CliRunner().invoke(app, args).output)
+    init = tree["calib"]["init"]
+    assert init["min_frames"] == 3 and init["prior_sigma"] == {"mocap": [0.05, 3.0], "charuco": [0.01, 0.2]}
+    assert tree["zenoh"]["endpoint"] == "tcp/127.0.0.1:7999"
+    assert tree["calib"]["objects"]["file"] == str(tmp_path / "boxes.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text('calib: {icp: {voxel: "x"}}\n')
+    r = CliRunner().invoke(app, ["--config", str(bad)])
+    lines = [ln for ln in r.output.splitlines() if ln.strip()]
+    assert r.exit_code == 2 and len(lines) == 1 and "calib.icp.voxel" in lines[0], r.output
+    r = CliRunner().invoke(app, ["--config", str(bad), "--dump-config"])
+    assert r.exit_code == 2 and "calib.icp.voxel" in r.output
+
+
+def test_vbm_calibrate_takes_a_zenoh_only_file_and_the_tree_reaches_the_source(tmp_path):
+    """A YAML with only a ``zenoh`` section (the old ``--config``) is a tree; ``--endpoint`` overrides it; the
+    file's ``cameras.n_frames`` is what the rig is asked for when ``--frames`` is not given."""
+    import yaml
+    from typer.testing import CliRunner
+
+    from vbm.calib.cli import app
+    from vbm.common import registry
+
+    z = tmp_path / "zenoh.yaml"
+    z.write_text("zenoh:\n  endpoint: tcp/127.0.0.1:7555\n")
+    r = CliRunner().invoke(app, ["--config", str(z), "--dump-config"])
+    assert r.exit_code == 0 and yaml.safe_load(r.output)["zenoh"]["endpoint"] == "tcp/127.0.0.1:7555", r.output
+    r = CliRunner().invoke(app, ["--config", str(z), "--endpoint", "tcp/127.0.0.1:7556", "--dump-config"])
+    assert yaml.safe_load(r.output)["zenoh"]["endpoint"] == "tcp/127.0.0.1:7556"
+    r = CliRunner().invoke(app, ["--config", str(z), "--endpoint", "nowhere"])
+    assert r.exit_code == 2 and "zenoh.endpoint" in r.output
+    asked = []
+
+    def rig(seed, frames, **options):
+        asked.append(frames)
+        raise ValueError("no rig here")
+
+    (tmp_path / "c.yaml").write_text("cameras: {n_frames: 9}\ncalib: {method: open3d}\n")
+    registry.register("calib_source", "asked", rig)
+    try:
+        r = CliRunner().invoke(app, ["--source", "asked", "--config", str(tmp_path / "c.yaml")])
+        assert r.exit_code == 2 and "no rig here" in r.output and asked == [9], r.output
+        r = CliRunner().invoke(app, ["--source", "asked", "--config", str(tmp_path / "c.yaml"), "--frames", "4"])
+        assert r.exit_code == 2 and asked == [9, 4], r.output
+    finally:
+        registry.unregister("calib_source", "asked")
+
+
+def test_vbm_calibrate_cameras_gets_the_config_file_and_the_trees_endpoint(tmp_path, monkeypatch):
+    """``--source cameras``: the live views get the ``--config`` file, the tree's endpoint (``--endpoint``
+    applied) and the tree's frames per view."""
+    from typer.testing import CliRunner
+
+    from vbm.calib.cli import app
+    from vbm.common import registry
+
+    eye = "[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]"
+    init = tmp_path / "init.yaml"
+    init.write_text(f"cameras:\n  cam0:\n    T_world_camera: {eye}\n  cam1:\n    T_world_camera: {eye}\n")
+    cfg = tmp_path / "rig.yaml"
+    cfg.write_text("zenoh:\n  endpoint: tcp/127.0.0.1:7561\ncameras:\n  n_frames: 12\n")
+    asked = []
+
+    def live_views(cameras, n_frames, config=None, endpoint=None, timeout_s=10.0):
+        asked.append((cameras, n_frames, config, endpoint, timeout_s))
+        raise ValueError("no camera gave a view")
+
+    factory = registry.factory
+    monkeypatch.setattr(
+        registry, "factory", lambda kind, name: live_views if kind == "live_views" else factory(kind, name)
+    )
+    base = ["--source", "cameras", "--calib-init", str(init), "--config", str(cfg)]
+    r = CliRunner().invoke(app, base)
+    assert r.exit_code == 2 and "no camera gave a view" in r.output, r.output
+    assert asked[-1] == (["cam0", "cam1"], 12, cfg, "tcp/127.0.0.1:7561", 20.0)
+    r = CliRunner().invoke(app, [*base, "--endpoint", "tcp/127.0.0.1:7562", "--frames", "3", "--timeout", "5"])
+    assert r.exit_code == 2 and asked[-1] == (["cam0", "cam1"], 3, cfg, "tcp/127.0.0.1:7562", 5.0), r.output
+
+
+def test_refine_starts_from_the_trees_parameters(monkeypatch):
+    """``refine`` sets method, rounds and prior sigma on top of the given ICP / pose-graph parameters; with the
+    default sections the parameters are those of the plain constructions."""
+    import vbm.calib.refine as rf
+    from vbm.common.config import CalibConfig, PoseGraphParams, load_config
+
+    got = {}
+
+    class Stop(Exception):
+        pass
+
+    def capture(views, start, ws, params, **kw):
+        got["p"] = params
+        raise Stop
+
+    monkeypatch.setattr(rf, "refine_extrinsics", capture)
+    monkeypatch.setattr(rf, "refine_posegraph", capture)
+    calib = CalibConfig()
+    for method, rounds, want in (
+        ("open3d", None, ICPParams(method="open3d")),
+        ("kiss", 3, ICPParams(method="kiss", rounds=3)),
+        ("posegraph", None, PoseGraphParams(prior_sigma=(0.01, 1.0))),
+        ("posegraph", 2, PoseGraphParams(prior_sigma=(0.01, 1.0), init_rounds=2)),
+    ):
+        with pytest.raises(Stop):
+            rf.refine([], {}, method, rounds, (0.01, 1.0), icp=calib.icp, posegraph=calib.posegraph)
+        assert got["p"] == want, method
+    tree = load_config(None, {"calib.icp.voxel": 0.05, "calib.posegraph.outer": 3})
+    with pytest.raises(Stop):
+        rf.refine([], {}, "open3d", 4, icp=tree.calib.icp, posegraph=tree.calib.posegraph)
+    assert got["p"] == ICPParams(method="open3d", rounds=4, voxel=0.05)
+    with pytest.raises(Stop):
+        rf.refine([], {}, "posegraph", None, (0.02, 2.0), icp=tree.calib.icp, posegraph=tree.calib.posegraph)
+    assert got["p"] == PoseGraphParams(prior_sigma=(0.02, 2.0), outer=3)
 
 
 def test_calibrate_from_a_recording(tmp_path, small_sim):

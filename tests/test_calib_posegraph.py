@@ -9,8 +9,9 @@ import pytest
 
 from vbm.calib.calibfile import load_calib, save_calib
 from vbm.calib.cli import calib_cameras, error_summary
-from vbm.calib.icp import ICPParams, pose_error, refine_extrinsics
-from vbm.calib.posegraph import CalibrationError, PoseGraphParams, axis_errors, refine_posegraph
+from vbm.calib.icp import pose_error, refine_extrinsics
+from vbm.calib.posegraph import CalibrationError, axis_errors, refine_posegraph
+from vbm.common.config import ICPParams, PoseGraphParams
 from vbm.mapping.average import AveragedView
 from vbm.mapping.fusion import pixel_rays
 from vbm.sim.rig.mapper import simulate_views

@@ -1,4 +1,5 @@
-"""End-to-end runs of the commands not covered elsewhere: vbm-eval oracle / stage2-curve / mapping, vbm-irm."""
+"""End-to-end runs of the commands not covered elsewhere: vbm-eval oracle / stage2-curve / mapping, vbm-irm; every
+simulator command's --dump-config."""
 
 import json
 
@@ -106,6 +107,62 @@ def test_vbm_eval_mapping_scores_stage1_on_both_maps_as_the_planner_sees_them(tm
     assert s1["checked_analytic"] > s1["iou_analytic"] and s1["checked_camera"] > 0.6, s1
     assert set(s1["mean"]) >= {"iou_drop", "checked_drop", "checked_recall_camera"}, s1
     assert 0 < s1["checked_recall_camera"] <= 1 and s1["checked_recall_analytic"] > 0.9, s1
+
+
+DUMP_CASES = [
+    ("vbm.sim.studies.cli", ["mapping"], {"cameras.n_frames": 50, "calib.method": "posegraph"}),
+    (
+        "vbm.sim.studies.cli",
+        ["mapping", "--frames", "7", "--method", "kiss"],
+        {"cameras.n_frames": 7, "calib.method": "kiss"},
+    ),
+    ("vbm.sim.studies.cli", ["stage1"], {}),
+    ("vbm.sim.studies.cli", ["stage1-samples", "--data", "D", "--out", "O"], {}),
+    ("vbm.sim.studies.cli", ["stage2-curve", "--data", "D", "--png", "P.png"], {}),
+    ("vbm.sim.studies.cli", ["faults"], {}),
+    ("vbm.sim.studies.cli", ["checks"], {}),
+    ("vbm.sim.studies.cli", ["corruption", "--frames", "3"], {"cameras.n_frames": 3}),
+    ("vbm.sim.studies.tables", [], {"scene.table_height": 0.6, "scene.cube_size": 0.075}),  # vbm-irm
+    ("vbm.sim.studies.tables", ["--table-height", "0.7"], {"scene.table_height": 0.7}),
+    ("vbm.sim.datagen.train_cli", ["stage1", "--data", "D", "--out", "O.pt"], {}),
+    ("vbm.sim.datagen.train_cli", ["stage2", "--data", "D", "--out", "O.pt"], {}),
+]
+
+
+@pytest.mark.parametrize("module, args, expect", DUMP_CASES, ids=lambda v: " ".join(v) if isinstance(v, list) else None)
+def test_simulator_commands_dump_their_config_tree(module, args, expect, tmp_path):
+    """``--dump-config`` with only the required arguments: the tree as YAML (flags applied), exit 0, before any
+    model, data folder or pybullet is touched (the data and output paths need not exist)."""
+    import importlib
+
+    import yaml
+
+    app = getattr(importlib.import_module(module), "irm_app" if module.endswith("tables") else "app")
+    args = [str(tmp_path / a) if a in ("D", "O", "O.pt", "P.png") else a for a in args]
+    res = CliRunner().invoke(app, [*args, "--dump-config"])
+    assert res.exit_code == 0, res.output
+    tree = yaml.safe_load(res.output)
+    assert set(tree) >= {"zenoh", "mapping", "policy", "scene"}, res.output
+    for key, value in expect.items():
+        section, name = key.rsplit(".", 1)
+        node = tree
+        for k in section.split("."):
+            node = node[k]
+        assert node[name] == value, (key, node)
+    assert not any(tmp_path.iterdir())  # nothing written, nothing read
+    # the dump fed back through --config gives the same tree
+    f = tmp_path / "tree.yaml"
+    f.write_text(res.output)
+    again = CliRunner().invoke(app, [*args, "--config", str(f), "--dump-config"])
+    assert again.exit_code == 0 and yaml.safe_load(again.output) == tree, again.output
+
+
+@pytest.mark.parametrize("cmd", ["checks", "corruption"])
+def test_checks_and_corruption_are_vbm_eval_commands(cmd):
+    from vbm.sim.studies.cli import app
+
+    res = CliRunner().invoke(app, [cmd, "--help"])
+    assert res.exit_code == 0 and "--dump-config" in res.output and "--config" in res.output, res.output
 
 
 @pytest.mark.parametrize(

@@ -16,7 +16,7 @@ from vbm.common.rosmsg import (
     encode_image,
 )
 from vbm.execution.cameras.link import CameraServer, parse_n, request_views
-from vbm.execution.testing import session_pair, wait_until
+from vbm.sim.bench.loopback import session_pair, wait_until
 
 INTR = Intrinsics(64, 48, 60.0, 61.0, 31.5, 23.5)
 
@@ -222,7 +222,7 @@ def test_live_loop_on_simulated_cameras_over_zenoh_and_replay_remaps(tmp_path):
     calib = tmp_path / "calib.yaml"
     save_calib(calib, {c: CameraCalib(rig.intrinsics, T) for c, T in rig_poses(rig).items()}, source="truth")
     cfg = tmp_path / "run.yaml"
-    cfg.write_text(f"run:\n  n_frames: 4\n  view_timeout_s: 20\n  calib: {calib}\n")
+    cfg.write_text(f"cameras:\n  n_frames: 4\n  view_timeout_s: 20\n  calib: {calib}\n")
     s = loopback_settings()
     rs = open_session(s, "robot")
     robot = SimRobotServer(rs, s.keys).start()
@@ -269,7 +269,7 @@ def test_cameras_offline_give_no_map_decisions_and_the_loop_goes_on(tmp_path):
     calib = tmp_path / "calib.yaml"
     save_calib(calib, {"ghost0": CameraCalib(INTR, np.eye(4)), "ghost1": CameraCalib(INTR, np.eye(4))})
     cfg = tmp_path / "run.yaml"
-    cfg.write_text("run:\n  view_timeout_s: 0.5\n  view_retries: 1\n")
+    cfg.write_text("cameras:\n  view_timeout_s: 0.5\n  view_retries: 1\n")
     s = loopback_settings()
     rs = open_session(s, "robot")
     robot = SimRobotServer(rs, s.keys).start()

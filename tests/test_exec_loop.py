@@ -9,16 +9,16 @@ import pytest
 from typer.testing import CliRunner
 
 from vbm.common import registry
+from vbm.common.config import RunSettings
 from vbm.common.workspace import DEFAULT_WORKSPACE as WS
 from vbm.execution.loop import LiveLoop, LoopError
-from vbm.execution.settings import RunSettings
-from vbm.execution.testing import session_pair, wait_until
 from vbm.execution.transport import PlannerLink, request_plan
 from vbm.execution.zconfig import loopback_settings, open_session
 from vbm.logs.recorder import McapRecorder
 from vbm.logs.replay import read_recording
 from vbm.mapping.source import MapSource
 from vbm.policy.planner import PlanInputs, Planner
+from vbm.sim.bench.loopback import session_pair, wait_until
 from vbm.sim.rig.sources import SimOrthoSource
 from vbm.sim.robot.server import SimRobotServer
 from vbm.sim.world.baselines import nbs
@@ -152,8 +152,8 @@ def test_robot_dies_mid_goal_episode_ends_and_recording_stays_readable(tmp_path)
                 t0 = time.perf_counter()
                 r = SimEpisodes().episode(loop, 0, 1)
                 assert time.perf_counter() - t0 < 8.0
-                assert not r["success"] and r["outcome"] == "robot_offline", r
-                assert r["attempts"][0]["ack"] == "accepted"
+                assert not r.success and r.outcome == "robot_offline", r
+                assert r.attempts[0].ack == "accepted"
         finally:
             robot.stop()
             src.close()
@@ -173,7 +173,7 @@ def test_plan_queryable_answers_with_the_loop_plan():
                 loop = LiveLoop(pl, src, NbsTruthPlanner())
                 loop.wait_robot()
                 r = SimEpisodes().episode(loop, 0, 2)
-                assert r["success"]
+                assert r.success
                 reply = None
                 for _ in range(40):
                     try:
@@ -283,7 +283,7 @@ def static_map(world):
     class StaticMap:  # e.g. a map made elsewhere
         name, label = "static", "static map"
 
-        def __init__(self, ws):
+        def __init__(self, ws, config=None):
             pass
 
         def capture(self):

@@ -8,8 +8,8 @@ import pytest
 from vbm.common import registry
 from vbm.common.workspace import DEFAULT_WORKSPACE as WS
 from vbm.mapping.orthomap import OrthoMap
-from vbm.policy.nbs_map import MapPlanError, NbsMapPlanner, find_cube
-from vbm.policy.planner import PlanInputs
+from vbm.policy.nbs_map import NbsMapPlanner, find_cube
+from vbm.policy.planner import PlanInputs, PlanningError
 from vbm.sim.robot.server import check_on_scene
 from vbm.sim.world.config import SceneConfig
 from vbm.sim.world.episodes import SimEpisodes
@@ -38,16 +38,16 @@ def test_map_planner_choices_are_valid_in_the_simulator(world):
 
 def test_map_without_object_is_a_clear_error():
     om = OrthoMap(rgb=np.full((*WS.shape, 3), 200, np.uint8), height=np.zeros(WS.shape, np.float32))
-    with pytest.raises(MapPlanError, match="no green object"):
+    with pytest.raises(PlanningError, match="no green object"):
         NbsMapPlanner().plan(PlanInputs(om, (0.0, 0.0, 0.0)), 5)
 
 
 def test_loop_with_map_planner_records_and_replays(tmp_path):
     from vbm.execution.loop import LiveLoop
-    from vbm.execution.testing import session_pair
     from vbm.execution.transport import PlannerLink
     from vbm.logs.recorder import McapRecorder
     from vbm.logs.replay import replay
+    from vbm.sim.bench.loopback import session_pair
     from vbm.sim.rig.sources import SimOrthoSource
     from vbm.sim.robot.server import SimRobotServer
 
@@ -60,7 +60,7 @@ def test_loop_with_map_planner_records_and_replays(tmp_path):
                 loop = LiveLoop(pl, src, NbsMapPlanner(), recorder=rec)
                 loop.wait_robot()
                 r = SimEpisodes().episode(loop, 0, 4)
-                assert r["success"] and r["method"] == "nbs (on the ortho map)"
+                assert r.success and r.method == "nbs (on the ortho map)"
         finally:
             robot.stop()
             src.close()

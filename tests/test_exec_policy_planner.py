@@ -24,8 +24,8 @@ def test_policy_adapter_ranks_the_policy_choice_first(world):
     inputs = PlanInputs(render_ortho(world), sc.robot)
     plan = planner.plan(inputs, 5)
     direct = planner.policy.plan(inputs.ortho, sc.robot)
-    assert plan.chosen == direct.pose and 1 < len(plan.poses) <= 5
-    assert np.array_equal(plan.kvu[0], direct.kvu) and plan.mask is not None
+    assert plan.chosen == direct.chosen and 1 < len(plan.poses) <= 5
+    assert np.array_equal(plan.kvu[0], direct.chosen_kvu) and plan.mask is not None
     assert plan.decision() == planner.plan(inputs, 5).decision()  # deterministic: replayable
     assert world.check_pose(plan.chosen)["ok"]
 

@@ -10,9 +10,9 @@ import time
 import pytest
 
 from vbm.execution.messages import ACCEPTED, FAILED, GRASPING, NAVIGATING, REJECTED, SUCCEEDED, Goal
-from vbm.execution.testing import session_pair, wait_until
 from vbm.execution.transport import PlannerLink
 from vbm.execution.zconfig import loopback_settings, open_session
+from vbm.sim.bench.loopback import session_pair, wait_until
 from vbm.sim.robot.server import SimRobotServer, reset_sim_robot
 from vbm.sim.world.baselines import nbs
 from vbm.sim.world.config import SceneConfig

@@ -7,12 +7,13 @@ import time
 
 import pytest
 
+from vbm.common.config import ZenohSettings
 from vbm.common.keys import KeyError_, Keys
 from vbm.common.rosmsg import decode_pose_stamped, encode_pose_stamped
 from vbm.execution.messages import ACCEPTED, FAILED, SUCCEEDED, Goal, MessageError, RobotPose, Status
-from vbm.execution.testing import session_pair, wait_until
 from vbm.execution.transport import PlannerLink, RobotLink, request_plan
-from vbm.execution.zconfig import SessionError, ZenohSettings, loopback_settings, open_session
+from vbm.execution.zconfig import SessionError, loopback_settings, open_session
+from vbm.sim.bench.loopback import session_pair, wait_until
 
 
 # ------------------------------------------------------------------------------------------ pure

@@ -155,12 +155,12 @@ def test_replay_remakes_the_map_from_recorded_camera_frames(tmp_path, monkeypatc
 
     from vbm.common import registry
     from vbm.execution.loop import LiveLoop
-    from vbm.execution.testing import session_pair
     from vbm.execution.transport import PlannerLink
     from vbm.logs.recorder import McapRecorder
     from vbm.mapping.orthomap import OrthoMap
     from vbm.mapping.source import MapFrame
     from vbm.policy.nbs_map import NbsMapPlanner
+    from vbm.sim.bench.loopback import session_pair
     from vbm.sim.rig.sources import SimOrthoSource
     from vbm.sim.robot.server import SimRobotServer
     from vbm.sim.world.episodes import SimEpisodes
@@ -189,7 +189,7 @@ def test_replay_remakes_the_map_from_recorded_camera_frames(tmp_path, monkeypatc
         def close(self):
             self.inner.close()
 
-    def remake(frames, ws):
+    def remake(frames, ws, config=None):
         (f,) = frames
         assert np.array_equal(f["T_world_camera"], T)  # the camera pose comes back bit for bit
         return OrthoMap(rgb=f["rgb"], height=f["depth"], workspace=ws)
@@ -203,7 +203,7 @@ def test_replay_remakes_the_map_from_recorded_camera_frames(tmp_path, monkeypatc
                 loop = LiveLoop(pl, src, NbsMapPlanner(), recorder=rec)
                 loop.wait_robot()
                 for ep in range(2):
-                    assert SimEpisodes().episode(loop, ep, 10 + ep)["success"]
+                    assert SimEpisodes().episode(loop, ep, 10 + ep).success
         finally:
             robot.stop()
             src.close()
@@ -212,7 +212,7 @@ def test_replay_remakes_the_map_from_recorded_camera_frames(tmp_path, monkeypatc
     assert rep["maps_remade"] == 2 and rep["maps_matched"] == 2 and rep["matched"] == 2, rep["results"]
     assert "re-made from the recorded camera frames" in rep["map_replay"]
 
-    def remake_wrong(frames, ws):
+    def remake_wrong(frames, ws, config=None):
         om = remake(frames, ws)
         om.height = om.height + np.float32(0.001)
         return om
@@ -221,7 +221,7 @@ def test_replay_remakes_the_map_from_recorded_camera_frames(tmp_path, monkeypatc
     rep = replay(path)
     assert rep["maps_matched"] == 0 and "ortho map" in rep["results"][0]["diffs"][0]
 
-    def remake_with_detail(frames, ws):  # a detail crop the recorded map did not have is a difference too
+    def remake_with_detail(frames, ws, config=None):  # a detail crop the recorded map did not have is a difference too
         om = remake(frames, ws)
         om.detail = OrthoMap(om.rgb[:8, :8].copy(), om.height[:8, :8].copy(), workspace=crop_of(ws))
         return om
@@ -349,3 +349,38 @@ def test_repair_makes_a_torn_recording_readable_by_the_mcap_library(recording, t
     assert replay(fixed)["matched"] >= 1
     res = CliRunner().invoke(replay_app, [str(torn), "--repair", str(torn)])
     assert res.exit_code == 2 and "another output file" in res.output
+
+
+def test_a_recording_keeps_the_config_tree_and_replay_plans_with_it(tmp_path):
+    """The whole tree is in the recording (``vbm-replay --dump-config`` prints it) and the replay's planner is
+    built from it: a run with the policy's widening at 0 replays exactly, with widening 0."""
+    import yaml
+
+    from vbm.execution.run_cli import app
+
+    cfg, path = tmp_path / "c.yaml", tmp_path / "run.mcap"
+    cfg.write_text("policy:\n  widen_cells: 0\nrun:\n  planner: vbm-hybrid\n")
+    res = CliRunner().invoke(app, ["--config", str(cfg), "--episodes", "2", "--seed", "7", "--record", str(path)])
+    assert res.exit_code == 0, res.output
+    dumped = CliRunner().invoke(replay_app, [str(path), "--dump-config"])
+    assert dumped.exit_code == 0, dumped.output
+    tree = yaml.safe_load(dumped.output)
+    assert tree["policy"]["widen_cells"] == 0 and tree["run"]["planner"] == "vbm-hybrid"
+    from vbm.logs.replay import recorded_tree
+
+    assert recorded_tree(read_recording(path)).policy.widen_cells == 0
+    rep = replay(path)
+    assert rep["decisions"] == 2 and rep["matched"] == 2
+
+
+def test_a_recording_made_before_the_config_tree_still_replays_exactly():
+    """``tests/data/demo_3f4c638.mcap``: the README's demo (5 episodes, seed 0) recorded by the code of
+    3f4c638, before recordings stored the tree; it replays on the defaults, decision for decision."""
+    from pathlib import Path
+
+    old = Path(__file__).parent / "data" / "demo_3f4c638.mcap"
+    res = CliRunner().invoke(replay_app, [str(old), "--check"])
+    assert res.exit_code == 0, res.output
+    assert "5/5 decisions reproduced" in res.output
+    dumped = CliRunner().invoke(replay_app, [str(old), "--dump-config"])
+    assert dumped.exit_code == 0 and "widen_cells: 2" in dumped.output

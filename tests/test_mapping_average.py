@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from vbm.common.camera import CameraError, Intrinsics, RGBDFrame
-from vbm.mapping.average import AverageParams, ViewAverager, average_source, clip_mean, clip_mean_numpy
+from vbm.common.config import AverageParams
+from vbm.mapping.average import ViewAverager, average_source, clip_mean, clip_mean_numpy
 from vbm.sim.rig.render import RigConfig, SimRig
 from vbm.sim.world.config import SceneConfig
 from vbm.sim.world.scene import sample_scene

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from vbm.common.camera import Intrinsics
+from vbm.common.config import FusionParams
 from vbm.mapping.average import AveragedView
 from vbm.mapping.evaluate import compare_maps
-from vbm.mapping.fusion import FusionParams
 from vbm.mapping.pipeline import MappingError, build_map, usable_views
 from vbm.sim.rig.mapper import robot_mask, simulate_views
 from vbm.sim.rig.render import RigConfig

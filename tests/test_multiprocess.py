@@ -47,7 +47,7 @@ def test_robot_cameras_calibration_loop_and_replay_as_separate_processes(tmp_pat
         assert rep["translation_error_m"]["max"] < 0.03 and rep["rotation_error_deg"]["max"] < 0.5, rep
 
         cfg = tmp_path / "run.yaml"
-        cfg.write_text("run:\n  n_frames: 10\n  view_timeout_s: 30\n")
+        cfg.write_text("cameras:\n  n_frames: 10\n  view_timeout_s: 30\n")
         out, rec = tmp_path / "r.json", tmp_path / "r.mcap"
         run = _cli(
             "vbm.execution.run_cli", "--config", str(cfg), "--robot", "external", "--world", "sim",

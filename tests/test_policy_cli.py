@@ -64,7 +64,7 @@ def test_train_resume_and_eval(data, tmp_path):
     assert res.exit_code == 2 and "'equivariant' but 'unet'" in res.output
     # fresh scenes of another family (--config, as vbm-datagen takes it)
     fam = tmp_path / "family.yaml"
-    fam.write_text("n_obstacles: [5, 6]\ntable_yaw_deg: [0, 0]\n")
+    fam.write_text("scene:\n  n_obstacles: [5, 6]\n  table_yaw_deg: [0, 0]\n")
     res = _eval(
         ["--ckpt", str(ck), "--scenes", "2", "--seed", "777", "--config", str(fam), "--json", str(js), "--quiet"]
     )

@@ -7,6 +7,7 @@ import sys
 import numpy as np
 import torch
 
+from vbm.common.config import PolicySettings
 from vbm.common.workspace import DEFAULT_WORKSPACE
 from vbm.mapping.orthomap import OrthoMap
 from vbm.policy.model import SHIPPED, Stage1Policy, forward_full
@@ -63,23 +64,28 @@ def test_no_pose_is_proposed_whose_footprint_the_map_shows_blocked(world):
     om = render_ortho(world, ws)
     robot = np.array(scene.robot)
     stage1 = Stage1Policy.load()
-    on, off = Policy(stage1=stage1, selector="hybrid"), Policy(stage1=stage1, selector="hybrid", check_footprint=False)
+    on, off = (
+        Policy(stage1=stage1, selector="hybrid"),
+        Policy(stage1=stage1, selector="hybrid", settings=PolicySettings(check_footprint=False)),
+    )
     first = off.plan(om, robot)
-    assert first.pose is not None
+    assert first.chosen is not None
     # a box appears where that pose's base would stand
-    v, u = (int(i) for i in ws.world_to_pix(np.array(first.pose[:2])))
+    v, u = (int(i) for i in ws.world_to_pix(np.array(first.chosen[:2])))
     near = np.abs(np.arange(ws.shape[0])[:, None] - v) + np.abs(np.arange(ws.shape[1])[None] - u) < 6
     blocked = OrthoMap(om.rgb, np.where(near, np.float32(0.5), om.height), om.known, ws)
     d = on.plan(blocked, robot)
-    assert d.pose is not None and d.pose != first.pose
-    assert clear_poses_fitted(map_occupancy(blocked, robot), ws, hidden=self_mask(robot, ws))[d.kvu]  # clear on the map
+    assert d.chosen is not None and d.chosen != first.chosen
+    assert clear_poses_fitted(map_occupancy(blocked, robot), ws, hidden=self_mask(robot, ws))[
+        d.chosen_kvu
+    ]  # clear on the map
     # every floor cell becomes unknown (a camera saw nothing there): nothing is proposed, and it says why
     blind = OrthoMap(om.rgb, om.height, om.height > 0.3, ws)
     d = on.plan(blind, robot)
-    assert d.pose is None and d.reason.startswith("no feasible pose"), d.reason
-    gnn_off = Policy(stage1=stage1, selector="gnn", check_footprint=False)
-    assert gnn_off.plan(blind, robot).pose is not None  # without the check the GNN would have proposed one
-    assert Policy(stage1=stage1, selector="gnn").plan(blind, robot).pose is None
+    assert d.chosen is None and d.reason.startswith("no feasible pose"), d.reason
+    gnn_off = Policy(stage1=stage1, selector="gnn", settings=PolicySettings(check_footprint=False))
+    assert gnn_off.plan(blind, robot).chosen is not None  # without the check the GNN would have proposed one
+    assert Policy(stage1=stage1, selector="gnn").plan(blind, robot).chosen is None
 
 
 def test_footprint_benchmark_command_runs_and_writes_json(tmp_path):
@@ -118,7 +124,7 @@ def test_the_planner_proposes_only_poses_from_which_the_arm_reaches_the_object_i
     stage1 = Stage1Policy.load()
     pol = Policy(stage1=stage1, selector="hybrid")
     d = pol.plan(om, robot)
-    assert d.pose is not None and d.note is None
+    assert d.chosen is not None and d.note is None
     xy, top, _ = find_cube(om)
     irm = snap_irm(top - 0.075 / 2)
     assert irm.lookup(world_to_body(np.asarray(d.candidates), xy)).all()
@@ -136,7 +142,7 @@ def test_the_planner_proposes_only_poses_from_which_the_arm_reaches_the_object_i
     moved = OrthoMap(rgb, height, om.known, ws)
     got = pol.plan(moved, robot)
     fxy, _, _ = find_cube(moved)
-    if got.pose is None:
+    if got.chosen is None:
         assert "reach of the object" in got.reason, got.reason
     else:
         assert irm.lookup(world_to_body(np.asarray(got.candidates), fxy)).all()
@@ -147,7 +153,7 @@ def test_the_planner_proposes_only_poses_from_which_the_arm_reaches_the_object_i
 
 
 def _plan_in_child(pol, om, robot, q):
-    q.put(pol.plan(om, robot).pose)
+    q.put(pol.plan(om, robot).chosen)
 
 
 def test_the_planner_works_in_a_forked_child():
@@ -161,7 +167,7 @@ def test_the_planner_works_in_a_forked_child():
     m = np.load(Path(__file__).parent / "data" / "ortho_seed0.npz")
     om, robot = OrthoMap(m["rgb"], m["height"], m["known"]), tuple(m["robot_pose"])
     pol = Policy(selector="hybrid")
-    here = pol.plan(om, robot).pose
+    here = pol.plan(om, robot).chosen
     ctx = mp.get_context("fork")
     q = ctx.Queue()
     p = ctx.Process(target=_plan_in_child, args=(pol, om, robot, q))
@@ -175,10 +181,11 @@ def test_checks_study_command_runs_and_writes_json(tmp_path):
 
     from typer.testing import CliRunner
 
-    from vbm.sim.studies.checks import RULES, app
+    from vbm.sim.studies.checks import RULES
+    from vbm.sim.studies.cli import app
 
     out = tmp_path / "c.json"
-    res = CliRunner().invoke(app, ["--scenes", "2", "--seed", "20000", "--quiet", "--json", str(out)])
+    res = CliRunner().invoke(app, ["checks", "--scenes", "2", "--seed", "20000", "--quiet", "--json", str(out)])
     assert res.exit_code == 0, res.output
     d = json.loads(out.read_text())
     assert d["scenes_used"] == 2 and len(d["rows"]) == len(RULES) and "bound" in res.output

@@ -114,8 +114,8 @@ def test_vbm_camera_process_serves_the_recording_as_a_ros2_camera(recording):
     """vbm-camera realsense --file as its own process; what arrives over zenoh is decoded with rosbags."""
     from vbm.common.rosmsg import decode_camera_info, decode_image
     from vbm.execution.cameras.link import request_views
-    from vbm.execution.testing import wait_until
     from vbm.execution.zconfig import loopback_settings, open_session
+    from vbm.sim.bench.loopback import wait_until
 
     s = loopback_settings()
     with open_session(s, "planner") as ps:

@@ -10,13 +10,13 @@ import time
 import pytest
 from typer.testing import CliRunner
 
+from vbm.common.config import ZenohSettings, load_config
 from vbm.execution.certs_cli import app as certs_app
 from vbm.execution.messages import REJECTED, SUCCEEDED, Goal, Status
 from vbm.execution.secure import make_ca, make_leaf, tls_options
-from vbm.execution.settings import load_file
-from vbm.execution.testing import wait_until
 from vbm.execution.transport import PlannerLink
-from vbm.execution.zconfig import SessionError, ZenohSettings, free_port, open_session
+from vbm.execution.zconfig import SessionError, free_port, open_session
+from vbm.sim.bench.loopback import wait_until
 
 
 @pytest.fixture(scope="module")
@@ -39,9 +39,9 @@ def test_certs_init_writes_a_ca_certificates_and_role_files_and_refuses_bad_inpu
     assert {"ca.pem", "ca.key", "planner.pem", "robot-sim.pem", "cam0.key", "viewer.pem"} <= names
     assert {"planner.yaml", "robot.yaml", "cam0.yaml", "cam1.yaml", "viewer.yaml"} <= names
     assert (certs / "ca.key").stat().st_mode & 0o077 == 0  # private keys: owner only
-    z = load_file(certs / "robot.yaml").zenoh  # certificate paths resolve next to the config file
+    z = load_config(certs / "robot.yaml").zenoh  # certificate paths resolve next to the config file
     assert z.options["transport/link/tls/connect_certificate"] == str(certs / "robot-sim.pem")
-    assert "access_control" in load_file(certs / "planner.yaml").zenoh.options
+    assert "access_control" in load_config(certs / "planner.yaml").zenoh.options
     assert z.insecure_warning("robot") is None
     again = CliRunner().invoke(certs_app, ["init", str(certs), "--endpoint", z.endpoint])
     assert again.exit_code == 2 and "already holds a CA" in again.output
@@ -56,9 +56,9 @@ def test_only_the_planner_commands_and_only_the_robot_reports(certs, tmp_path):
     from vbm.sim.world.config import SceneConfig
     from vbm.sim.world.scene import sample_scene
 
-    planner_z = load_file(certs / "planner.yaml").zenoh
+    planner_z = load_config(certs / "planner.yaml").zenoh
     ps = _session(planner_z, "planner")
-    rs = _session(load_file(certs / "robot.yaml").zenoh, "robot")
+    rs = _session(load_config(certs / "robot.yaml").zenoh, "robot")
     robot = SimRobotServer(rs, planner_z.keys).start()
     pl = PlannerLink(ps, planner_z.keys)
     intruders = []
@@ -120,11 +120,11 @@ def test_only_camera_k_serves_camera_k(certs):
 
     from vbm.execution.cameras.link import CameraServer, cameras_alive, request_views
 
-    planner_z = load_file(certs / "planner.yaml").zenoh
+    planner_z = load_config(certs / "planner.yaml").zenoh
     keys = planner_z.keys
     ps = _session(planner_z, "planner")
-    cs = _session(load_file(certs / "cam0.yaml").zenoh, "camera")
-    viewer = _session(load_file(certs / "viewer.yaml").zenoh, "client")
+    cs = _session(load_config(certs / "cam0.yaml").zenoh, "camera")
+    viewer = _session(load_config(certs / "viewer.yaml").zenoh, "client")
     cam = CameraServer(cs, keys, ToyCamera("cam0", fps=0), preview_hz=0).start()
     try:
         assert wait_until(lambda: "cam0" in cameras_alive(ps, keys, 0.5), timeout=5.0)
@@ -154,10 +154,10 @@ def _robot_serves_cam0(d) -> bool:
 
     from vbm.execution.cameras.link import CameraServer, cameras_alive, request_views
 
-    planner_z = load_file(d / "planner.yaml").zenoh
+    planner_z = load_config(d / "planner.yaml").zenoh
     keys = planner_z.keys
     ps = _session(planner_z, "planner")
-    rs = _session(load_file(d / "robot.yaml").zenoh, "robot")
+    rs = _session(load_config(d / "robot.yaml").zenoh, "robot")
     cam = CameraServer(rs, keys, ToyCamera("cam0", fps=0), preview_hz=0).start()
     try:
         seen = wait_until(lambda: "cam0" in cameras_alive(ps, keys, 0.5), timeout=3.0)

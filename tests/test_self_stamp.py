@@ -50,16 +50,18 @@ def test_stage1_works_on_camera_maps_once_the_robot_is_stamped(room):
 
 
 def test_corruption_statistics_command(tmp_path):
-    """``python -m vbm.sim.studies.corruption``: paired camera-path / analytic maps, statistics per cell class."""
+    """``vbm-eval corruption``: paired camera-path / analytic maps, statistics per cell class."""
     import json
 
     from typer.testing import CliRunner
 
-    from vbm.sim.studies.corruption import CLASSES, CorruptionModel, app
+    from vbm.sim.studies.cli import app
+    from vbm.sim.studies.corruption import CLASSES, CorruptionModel
     from vbm.train.augment import CameraLook
 
     out, look = tmp_path / "c.json", tmp_path / "look.json"
-    args = ["--scenes", "1", "--seed", "500101", "--frames", "3", "--out", str(out), "--look-out", str(look)]
+    args = ["corruption", "--scenes", "1", "--seed", "500101", "--frames", "3", "--out", str(out)]
+    args += ["--look-out", str(look)]
     r = CliRunner().invoke(app, args)
     assert r.exit_code == 0, r.output
     m = CorruptionModel.load(out)

@@ -37,7 +37,8 @@ def test_candidates_thinning_and_refine():
 
 
 def test_hybrid_matches_nbs_on_true_candidates(world):
-    from vbm.policy.hybrid import occupancy_from_ortho, select_hybrid
+    from vbm.policy.hybrid import select_hybrid
+    from vbm.policy.robot import map_occupancy, own_cells
     from vbm.sim.world.navigation import cost_to_all
     from vbm.sim.world.ortho import render_ortho
 
@@ -46,7 +47,8 @@ def test_hybrid_matches_nbs_on_true_candidates(world):
         world.load(sc)
         om = render_ortho(world)
         v, u = WS.world_to_pix(np.array(sc.robot[:2]))
-        assert om.height[v, u] > 0.3 and not occupancy_from_ortho(om, sc.robot)[v, u]  # the robot sees itself
+        occ = map_occupancy(om, sc.robot, own=own_cells(sc.robot, om.workspace))
+        assert om.height[v, u] > 0.3 and not occ[v, u]  # the robot sees itself
         mask = a_valid(sc)
         kvu, _, _ = select_hybrid(mask, om, sc.robot)
         true = cost_to_all(sc)
@@ -191,7 +193,7 @@ def test_a_gnn_that_sees_the_map_made_cost(tiny_data, tmp_path, world):
     world.load(scene)
     om = render_ortho(world, ws)
     d = Policy(stage2_path=ck, selector="gnn").plan(om, scene.robot)
-    assert d.pose is not None and np.isfinite(cost_map_from_ortho(om, scene.robot)[d.kvu[1], d.kvu[2]])
+    assert d.chosen is not None and np.isfinite(cost_map_from_ortho(om, scene.robot)[d.chosen_kvu[1], d.chosen_kvu[2]])
     cf, rf = node_features(np.zeros((3, 3)), np.ones(3), (0, 0, 0), np.array([1.2, np.inf, 1.45]))
     assert cf.shape == (3, 9) and rf.shape == (9,) and np.allclose(cf[:, 8], [0, 10, 2.5]) and rf[8] == 0
     with pytest.raises(ValueError, match="node_dim"):
@@ -199,15 +201,16 @@ def test_a_gnn_that_sees_the_map_made_cost(tiny_data, tmp_path, world):
 
 
 def test_planner_bad_input(tmp_path):
-    from vbm.policy.plan import PlanError, Policy
+    from vbm.policy.plan import Policy
+    from vbm.policy.planner import PlanningError
     from vbm.sim.studies.plan_eval import OracleStage1
 
-    with pytest.raises(PlanError, match="selector"):
+    with pytest.raises(PlanningError, match="selector"):
         Policy(stage1=OracleStage1(), selector="magic")
-    with pytest.raises(PlanError, match="stage-2 checkpoint"):
+    with pytest.raises(PlanningError, match="stage-2 checkpoint"):
         Policy(stage1=OracleStage1(), stage2_path=tmp_path / "none.pt")
     p = Policy(stage1=OracleStage1(), selector="hybrid")
-    with pytest.raises(PlanError, match="OrthoMap"):
+    with pytest.raises(PlanningError, match="OrthoMap"):
         p.plan(np.zeros((160, 160)), (0, 0, 0))
 
 
@@ -216,7 +219,7 @@ def test_plan_eval_on_a_scene_family_with_infeasible_scenes(tmp_path):
     from vbm.sim.studies.cli import app as eval_app
 
     cfg, out = tmp_path / "dense.yaml", tmp_path / "dense.json"
-    cfg.write_text("n_obstacles: [9, 14]\n")
+    cfg.write_text("scene:\n  n_obstacles: [9, 14]\n")
     # dense clutter from seed 600000: of the first scenes some have no valid pose
     args = ["plan", "--scenes", "3", "--seed", "600000", "--methods", "nbs,vbm-hybrid", "--no-astar", "--quiet"]
     res = CliRunner().invoke(eval_app, [*args, "--config", str(cfg), "--infeasible", "--json", str(out)])
@@ -234,7 +237,7 @@ def test_plan_eval_on_a_scene_family_with_infeasible_scenes(tmp_path):
     assert res.exit_code == 0, res.output
     d = json.loads(out.read_text())
     assert d["reach_check"] is False and d["widen_cells"] == 0
-    cfg.write_text("n_obstacles: [-1, 3]\n")
+    cfg.write_text("scene:\n  n_obstacles: [-1, 3]\n")
     res = CliRunner().invoke(eval_app, [*args, "--config", str(cfg)])
     assert res.exit_code == 2 and "n_obstacles" in res.output and "Traceback" not in res.output
 

@@ -1,7 +1,7 @@
 """What the camera path does to an ortho map, as a training-time corruption of analytic maps.
 
 Camera-path maps (fused depth from 8 RGB-D cameras) differ from the analytic maps stage 1 is trained on almost
-only around height steps (``python -m vbm.sim.studies.corruption``, BENCHMARKS.md): the cameras see the sides of boxes,
+only around height steps (``vbm-eval corruption``, BENCHMARKS.md): the cameras see the sides of boxes,
 so the floor cell just outside a box edge often holds part of the side (a height between the floor and the
 top, a dark shaded colour), the top's edge cells sit a little lower, and tops are shaded a few percent darker.
 Replacing only those cells of a camera map by the analytic ones brings stage 1 back to its analytic IoU.
@@ -10,7 +10,7 @@ Replacing only those cells of a camera map by the analytic ones brings stage 1 b
 (height as a fraction of the neighbouring top, colour as a ratio of the top's colour, or "left as floor"),
 samples of the inner rim (height offset, colour ratio), the tops' colour ratio and height offset, and the
 share of unknown cells. :func:`corrupt` draws a camera-looking map from an analytic one with them, for
-training (``vbm-train stage1 --camera-look``). Fitted by ``python -m vbm.sim.studies.corruption --look-out FILE``; the
+training (``vbm-train stage1 --camera-look``). Fitted by ``vbm-eval corruption --look-out FILE``; the
 shipped fit is :data:`DEFAULT_LOOK`.
 """
 
@@ -53,9 +53,7 @@ class CameraLook(BaseModel):
     def load(cls, path: Path | str = DEFAULT_LOOK) -> CameraLook:
         path = Path(path)
         if not path.exists():
-            raise FileNotFoundError(
-                f"no camera-look model at {path} (fit one: python -m vbm.sim.studies.corruption --look-out)"
-            )
+            raise FileNotFoundError(f"no camera-look model at {path} (fit one: vbm-eval corruption --look-out)")
         look = cls.model_validate_json(path.read_text())
         if (
             not look.outer

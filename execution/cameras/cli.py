@@ -16,6 +16,8 @@ from typing import Annotated
 
 import typer
 
+from vbm.common.cli import ConfigOpt, DumpOpt, effective_config
+
 app = typer.Typer(add_completion=False)
 
 
@@ -23,8 +25,9 @@ app = typer.Typer(add_completion=False)
 def camera(
     driver: Annotated[str, typer.Argument(help="camera driver: realsense, orbbec or sim")],
     name: Annotated[str, typer.Option("--camera", help="camera name (the calib file's id, a key chunk)")],
-    config: Annotated[Path | None, typer.Option(help="YAML with a zenoh section (endpoint, ...)")] = None,
-    endpoint: Annotated[str | None, typer.Option(help="planner endpoint to connect to")] = None,
+    config: ConfigOpt = None,
+    dump_config: DumpOpt = False,
+    endpoint: Annotated[str | None, typer.Option(help="planner endpoint to connect to (zenoh.endpoint)")] = None,
     serial: Annotated[str | None, typer.Option(help="device serial number (default: the first one found)")] = None,
     file: Annotated[Path | None, typer.Option(help="play a recording instead of a device")] = None,
     width: Annotated[int, typer.Option(min=16, help="image width (devices)")] = 640,
@@ -49,12 +52,10 @@ def camera(
 
       vbm-camera sim --camera cam2 --option seed=4   (camera 2 of the simulated room of scene seed 4)
     """
-    from vbm.common import registry
     from vbm.common.camera import CameraError
     from vbm.common.cli import serve_until
     from vbm.common.config import ConfigError
     from vbm.execution.cameras.link import CameraServer
-    from vbm.execution.settings import load_file
     from vbm.execution.zconfig import SessionError, open_session
 
     if depth_encoding not in ("32FC1", "16UC1"):
@@ -62,23 +63,9 @@ def camera(
         raise typer.Exit(2)
     source = session = None
     try:
-        cfg = load_file(config)
-        zs = cfg.zenoh.with_endpoint(endpoint) if endpoint else cfg.zenoh
+        zs = effective_config(config, {"zenoh.endpoint": endpoint}, dump_config).zenoh
         zs.keys.check_camera(name)
-        make = registry.factory("camera_driver", driver)
-        opts = {}
-        for item in option or []:
-            key, sep, value = item.partition("=")
-            if not sep or not key.strip():
-                raise ValueError(f"--option must be KEY=VALUE, got {item!r}")
-            opts[key.strip()] = value.strip()
-        kw = {"options": opts} if opts else {}
-        try:
-            source = make(name, serial=serial, file=file, width=width, height=height, fps=fps, **kw)
-        except TypeError:
-            if not opts:
-                raise
-            raise ValueError(f"camera driver {driver!r} takes no --option") from None
+        source = _open_driver(driver, name, option, serial=serial, file=file, width=width, height=height, fps=fps)
         session = open_session(zs, "camera")
     except (ConfigError, SessionError, CameraError, ValueError) as exc:
         if source is not None:
@@ -99,6 +86,26 @@ def camera(
         source.close()
         session.close()
     typer.echo(f"camera {name} stopped after {server.views_served} views", err=True)
+
+
+def _open_driver(driver: str, name: str, option: list[str] | None, **device):
+    """The registered camera driver, opened with the device settings and the ``--option KEY=VALUE`` pairs."""
+    from vbm.common import registry
+
+    make = registry.factory("camera_driver", driver)
+    opts = {}
+    for item in option or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--option must be KEY=VALUE, got {item!r}")
+        opts[key.strip()] = value.strip()
+    kw = {"options": opts} if opts else {}
+    try:
+        return make(name, **device, **kw)
+    except TypeError:
+        if not opts:
+            raise
+        raise ValueError(f"camera driver {driver!r} takes no --option") from None
 
 
 def main() -> None:

@@ -296,7 +296,6 @@ class OrbbecCamera:
             raise CameraError(
                 f"{name}: the Orbbec driver needs pyorbbecsdk: pip install --no-deps pyorbbecsdk2==2.1.2"
             ) from None
-        import time
 
         self._ob, self._id, self.timeout_ms = ob, name, int(timeout_s * 1000)
         self._errors = (RuntimeError, ob.OBError)
@@ -305,45 +304,69 @@ class OrbbecCamera:
         self._playback = self._ctx = self.serial = None
         self._started = False
         if file is not None:
-            file = Path(file)
-            if not file.is_file():
-                raise CameraError(f"{name}: no Orbbec SDK recording at {file}")
-            what = f"recording {file}"
-            try:
-                self._playback = ob.PlaybackDevice(str(file))
-                self.pipe = ob.Pipeline(self._playback)
-            except self._errors as exc:
-                raise CameraError(f"{name}: the Orbbec SDK cannot open {what}: {_one_line(exc)}") from None
-            color_profile = self._recorded_profile(ob.OBSensorType.COLOR_SENSOR, "colour", what)
-            depth_profile = self._recorded_profile(ob.OBSensorType.DEPTH_SENSOR, "depth", what)
+            what, color_profile, depth_profile = self._open_recording(Path(file))
         else:
-            device = self._open_device(serial)
-            what = f"device {self.serial}"
-            try:
-                self.pipe = ob.Pipeline(device)
-            except self._errors as exc:
-                raise CameraError(f"{name}: the Orbbec SDK cannot open {what}: {_one_line(exc)}") from None
-            F = ob.OBFormat
-            color_profile = self._pick_profile(
-                ob.OBSensorType.COLOR_SENSOR,
-                "colour",
-                what,
-                [(width, height, getattr(F, f), fps) for f in COLOR_FORMATS if hasattr(F, f)],
-                f"{width} x {height} @ {fps} fps in a format this driver reads ({', '.join(COLOR_FORMATS)})",
-            )
-            depth_profile = self._pick_profile(
-                ob.OBSensorType.DEPTH_SENSOR,
-                "depth",
-                what,
-                [(width, height, F.Y16, fps), (0, 0, F.Y16, fps)],
-                f"Y16 @ {fps} fps",
-            )
+            what, color_profile, depth_profile = self._open_live(serial, width, height, fps)
+        self.color_format = self._check_formats(color_profile, depth_profile, what)
+        self._start(color_profile, depth_profile, what)
+        self._start_align(color_profile)
+        self._warm_up(warmup, timeout_s)
+
+    # ------------------------------------------------------------------------------ setup
+    def _open_recording(self, file: Path):
+        """Open the SDK recording ``file`` in a pipeline: (what, colour profile, depth profile) as recorded."""
+        ob = self._ob
+        if not file.is_file():
+            raise CameraError(f"{self._id}: no Orbbec SDK recording at {file}")
+        what = f"recording {file}"
+        try:
+            self._playback = ob.PlaybackDevice(str(file))
+            self.pipe = ob.Pipeline(self._playback)
+        except self._errors as exc:
+            raise CameraError(f"{self._id}: the Orbbec SDK cannot open {what}: {_one_line(exc)}") from None
+        color_profile = self._recorded_profile(ob.OBSensorType.COLOR_SENSOR, "colour", what)
+        depth_profile = self._recorded_profile(ob.OBSensorType.DEPTH_SENSOR, "depth", what)
+        return what, color_profile, depth_profile
+
+    def _open_live(self, serial: str | None, width: int, height: int, fps: int):
+        """Open a live device in a pipeline: (what, colour profile, depth profile) at ``width`` x ``height`` px
+        and ``fps`` (colour in a format this driver reads, depth Y16)."""
+        ob = self._ob
+        device = self._open_device(serial)
+        what = f"device {self.serial}"
+        try:
+            self.pipe = ob.Pipeline(device)
+        except self._errors as exc:
+            raise CameraError(f"{self._id}: the Orbbec SDK cannot open {what}: {_one_line(exc)}") from None
+        F = ob.OBFormat
+        color_profile = self._pick_profile(
+            ob.OBSensorType.COLOR_SENSOR,
+            "colour",
+            what,
+            [(width, height, getattr(F, f), fps) for f in COLOR_FORMATS if hasattr(F, f)],
+            f"{width} x {height} @ {fps} fps in a format this driver reads ({', '.join(COLOR_FORMATS)})",
+        )
+        depth_profile = self._pick_profile(
+            ob.OBSensorType.DEPTH_SENSOR,
+            "depth",
+            what,
+            [(width, height, F.Y16, fps), (0, 0, F.Y16, fps)],
+            f"Y16 @ {fps} fps",
+        )
+        return what, color_profile, depth_profile
+
+    def _check_formats(self, color_profile, depth_profile, what: str) -> str:
+        """The colour stream's format name, after checking that this driver reads both streams' formats."""
         cfmt, dfmt = format_name(color_profile.get_format()), format_name(depth_profile.get_format())
         if cfmt not in COLOR_FORMATS:
-            raise CameraError(f"{name}: the colour stream of {what} is {cfmt}, which this driver does not read")
+            raise CameraError(f"{self._id}: the colour stream of {what} is {cfmt}, which this driver does not read")
         if dfmt not in DEPTH_FORMATS:
-            raise CameraError(f"{name}: the depth stream of {what} is {dfmt}, not 16-bit depth (Y16)")
-        self.color_format = cfmt
+            raise CameraError(f"{self._id}: the depth stream of {what} is {dfmt}, not 16-bit depth (Y16)")
+        return cfmt
+
+    def _start(self, color_profile, depth_profile, what: str) -> None:
+        """Start the pipeline on both streams (full framesets only; frame sync on a live device if it can)."""
+        ob = self._ob
         self._config = ob.Config()
         self._config.enable_stream(color_profile)
         self._config.enable_stream(depth_profile)
@@ -359,8 +382,12 @@ class OrbbecCamera:
         try:
             self.pipe.start(self._config)
         except self._errors as exc:
-            raise CameraError(f"{name}: the Orbbec SDK cannot start {what}: {_one_line(exc)}") from None
+            raise CameraError(f"{self._id}: the Orbbec SDK cannot start {what}: {_one_line(exc)}") from None
         self._started = True
+
+    def _start_align(self, color_profile) -> None:
+        """The colour intrinsics and the filter that aligns depth to colour (the pipeline closed if either fails)."""
+        ob = self._ob
         try:
             self._intr = self._color_intrinsics(color_profile)
             self.align = ob.AlignFilter(align_to_stream=ob.OBStreamType.COLOR_STREAM)
@@ -368,7 +395,12 @@ class OrbbecCamera:
             self.close()
             if isinstance(exc, CameraError):
                 raise
-            raise CameraError(f"{name}: the Orbbec SDK cannot align depth to colour: {_one_line(exc)}") from None
+            raise CameraError(f"{self._id}: the Orbbec SDK cannot align depth to colour: {_one_line(exc)}") from None
+
+    def _warm_up(self, warmup: int, timeout_s: float) -> None:
+        """Drop the first ``warmup`` framesets (at most ``timeout_s`` s): exposure and sync settle."""
+        import time
+
         deadline, dropped = time.monotonic() + timeout_s, 0
         while dropped < warmup and time.monotonic() < deadline:  # the first framesets: exposure and sync settle
             try:
@@ -384,7 +416,6 @@ class OrbbecCamera:
                 except self._errors:
                     pass
 
-    # ------------------------------------------------------------------------------ setup
     def _open_device(self, serial: str | None):
         ob = self._ob
         self._ctx = ob.Context()

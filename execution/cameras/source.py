@@ -22,9 +22,9 @@ import numpy as np
 
 from vbm.calib.calibfile import load_calib
 from vbm.common.camera import Intrinsics
+from vbm.common.config import Config, load_config
 from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.execution.cameras.link import cameras_alive, request_views
-from vbm.execution.settings import load_file
 from vbm.execution.zconfig import SessionError, open_session
 from vbm.mapping.average import AveragedView
 from vbm.mapping.pipeline import MappingError, build_map
@@ -38,28 +38,33 @@ class CamerasSource:
 
     name = "cameras"
 
-    def __init__(self, ws: Workspace = DEFAULT_WORKSPACE):
+    def __init__(self, ws: Workspace = DEFAULT_WORKSPACE, config: Config | None = None):
+        """``config``: the tree; its ``cameras`` section (calib file, frames per view, timeouts) and ``mapping``
+        section (fusion, projection) are read."""
+        cfg = config if config is not None else Config()
         self.ws = ws
+        self.cameras, self.mapping = cfg.cameras, cfg.mapping
         self.label = "cameras (averaged views over zenoh, fused with the calib file's extrinsics)"
         self.session = self.keys = self.calib = None
         self.warnings: list[str] = []
 
-    def attach(self, session, keys, run) -> None:
-        """Bind to the loop's zenoh session; read the calib file named by ``run.calib``."""
-        if run.calib is None:
-            raise ValueError("map source 'cameras' needs a calib file: --calib CALIB.yaml (or run: {calib: ...})")
-        self.calib = load_calib(run.calib)
+    def attach(self, session, keys) -> None:
+        """Bind to the loop's zenoh session; read the calib file named by ``cameras.calib``."""
+        cams = self.cameras
+        if cams.calib is None:
+            raise ValueError("map source 'cameras' needs a calib file: --calib CALIB.yaml (or cameras: {calib: ...})")
+        self.calib = load_calib(cams.calib)
         if not self.calib:
-            raise ValueError(f"calib file {run.calib} names no camera")
+            raise ValueError(f"calib file {cams.calib} names no camera")
         for cid in self.calib:
             keys.check_camera(cid)
-        self.session, self.keys, self.run = session, keys, run
-        self.label = f"cameras ({len(self.calib)} over zenoh, {run.n_frames} frames/view, calib {run.calib})"
+        self.session, self.keys = session, keys
+        self.label = f"cameras ({len(self.calib)} over zenoh, {cams.n_frames} frames/view, calib {cams.calib})"
 
     def capture(self) -> MapFrame:
         if self.session is None:
             raise MapSourceError("map source 'cameras' is not attached to a zenoh session")
-        run = self.run
+        run = self.cameras
         t0 = time.perf_counter()
         for attempt in range(run.view_retries + 1):
             replies = request_views(self.session, self.keys, list(self.calib), run.n_frames, run.view_timeout_s)
@@ -76,7 +81,7 @@ class CamerasSource:
             raise MapSourceError(f"no camera gave a view ({'; '.join(self.warnings)})")
         extr = {cid: c.T_world_camera for cid, c in self.calib.items()}
         try:
-            res = build_map(views, extr, self.ws)
+            res = build_map(views, extr, self.ws, self.mapping.fusion, self.mapping.project)
         except MappingError as exc:
             raise MapSourceError(str(exc)) from None
         self.warnings += res.warnings
@@ -100,8 +105,10 @@ class CamerasSource:
         pass
 
 
-def remap(frames: list[dict], ws: Workspace):
-    """The ortho map re-made from recorded views (``{"camera", "rgb", "depth", "K", "T_world_camera"}``)."""
+def remap(frames: list[dict], ws: Workspace, config: Config | None = None):
+    """The ortho map re-made from recorded views (``{"camera", "rgb", "depth", "K", "T_world_camera"}``) with the
+    ``mapping`` section of ``config`` (the recording's tree; None: the defaults)."""
+    mapping = (config if config is not None else Config()).mapping
     views, extr = [], {}
     for f in frames:
         K = np.asarray(f["K"], dtype=np.float64)
@@ -111,7 +118,7 @@ def remap(frames: list[dict], ws: Workspace):
         count = (depth > 0).astype(np.int32)
         views.append(AveragedView(f["camera"], intr, depth, np.asarray(f["rgb"]), count, np.zeros_like(depth), 1))
         extr[f["camera"]] = np.asarray(f["T_world_camera"], dtype=np.float64)
-    return build_map(views, extr, ws).ortho
+    return build_map(views, extr, ws, mapping.fusion, mapping.project).ortho
 
 
 @dataclass
@@ -160,7 +167,7 @@ def live_views(
     """
     from tqdm import tqdm
 
-    cfg = load_file(config)
+    cfg = load_config(config)
     zs = cfg.zenoh.with_endpoint(endpoint) if endpoint else cfg.zenoh
     for cid in cameras:
         zs.keys.check_camera(cid)

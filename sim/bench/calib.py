@@ -140,15 +140,15 @@ def main(
 
     Example: python -m vbm.sim.bench.calib --seeds 9000:9020 --frames 20 --json out/bench_calib.json
     """
-    from dataclasses import replace
 
     from vbm.calib.charuco import charuco_init_sim
     from vbm.calib.cli import parse_perturb
-    from vbm.calib.icp import ICPParams, refine_extrinsics
+    from vbm.calib.icp import refine_extrinsics
     from vbm.calib.objects import model_points
-    from vbm.calib.posegraph import PoseGraphParams, refine_posegraph
+    from vbm.calib.posegraph import refine_posegraph
     from vbm.calib.refine import PRIOR_SIGMA
     from vbm.common.cli import machine, write_json
+    from vbm.common.config import ICPParams, PoseGraphParams
     from vbm.mapping.evaluate import compare_maps
     from vbm.mapping.pipeline import build_map, usable_views
     from vbm.sim.rig.mapper import SIM_CALIB_OBJECTS, robot_mask, simulate_views
@@ -163,9 +163,9 @@ def main(
     model = model_points(list(objects)) if objects else None
     params = PoseGraphParams(prior_sigma=psig)
     if info_corr is not None:
-        params = replace(params, info_corr=info_corr)
+        params = params.model_copy(update={"info_corr": info_corr})
     if cov_corr is not None:
-        params = replace(params, cov_corr=cov_corr)
+        params = params.model_copy(update={"cov_corr": cov_corr})
     rows, graphs = [], []
     head = (
         f"{'seed':>6s} {'start':>6s} {'open3d max/mean':>16s} {'posegraph max/mean':>19s} {'1-sig max':>9s}"

@@ -33,7 +33,7 @@ def main(
     """
     from vbm.common.cli import machine, write_json
     from vbm.execution.cameras.link import request_views
-    from vbm.execution.testing import session_pair
+    from vbm.sim.bench.loopback import session_pair
     from vbm.sim.rig.cameras import serve_rig
     from vbm.sim.rig.render import RigConfig
     from vbm.sim.robot.server import SimRobotServer, reset_sim_robot

@@ -49,6 +49,7 @@ def main(
     from tqdm import tqdm
 
     from vbm.common.cli import check_writable, machine, write_json
+    from vbm.common.config import PolicySettings
     from vbm.policy.model import Stage1Policy
     from vbm.policy.plan import Policy
     from vbm.sim.studies.evaluate import prepare_scene
@@ -60,7 +61,11 @@ def main(
     check_writable(json_out, "--json")
     s1 = Stage1Policy.load(None if stage1 == "shipped" else Path(stage1))
     policies = {
-        v: Policy(stage1=s1, selector=v[0], check_footprint=CHECKS[v[1]][0], check_reach=CHECKS[v[1]][1])
+        v: Policy(
+            stage1=s1,
+            selector=v[0],
+            settings=PolicySettings(check_footprint=CHECKS[v[1]][0], check_reach=CHECKS[v[1]][1]),
+        )
         for v in VARIANTS
     }
     world = SimWorld()
@@ -74,7 +79,7 @@ def main(
         out = {}
         for v, pol in policies.items():
             d = pol.plan(om, scene_robot)
-            out[v] = None if d.pose is None else bool(world.check_pose(d.pose)["ok"])
+            out[v] = None if d.chosen is None else bool(world.check_pose(d.chosen)["ok"])
         return out
 
     dense = SceneConfig(n_obstacles=(9, 14))

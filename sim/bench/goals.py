@@ -16,24 +16,18 @@ import time
 from pathlib import Path
 from typing import Annotated
 
-import numpy as np
 import typer
 
+from vbm.common.stats import latency_stats
 from vbm.execution.messages import ACCEPTED, Goal, Status
-from vbm.execution.testing import session_pair
 from vbm.execution.transport import PlannerLink, RobotLink
+from vbm.sim.bench.loopback import session_pair
 
 app = typer.Typer(add_completion=False)
 
 
 def _stats(v: list[float]) -> dict:
-    a = np.asarray(v) * 1000.0
-    return {
-        "median_ms": float(np.median(a)),
-        "p90_ms": float(np.percentile(a, 90)),
-        "max_ms": float(a.max()),
-        "n": len(v),
-    }
+    return latency_stats(v, scale=1000.0, suffix="_ms")
 
 
 def bench_echo(n: int) -> dict:

@@ -17,7 +17,7 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from vbm.common.cli import check_writable, friendly, machine, write_json
+from vbm.common.cli import ConfigOpt, DumpOpt, check_writable, effective_config, friendly, machine, write_json
 
 app = typer.Typer(
     add_completion=False,
@@ -77,8 +77,7 @@ def train_stage1(
     camera_look: Annotated[
         Path | None,
         typer.Option(
-            help="train on maps that look like camera maps: a camera-look model (JSON, "
-            "python -m vbm.sim.studies.corruption "
+            help="train on maps that look like camera maps: a camera-look model (JSON, vbm-eval corruption "
             "--look-out; the fitted one is train/data/camera_look.json) applied to --look-share of the scenes",
         ),
     ] = None,
@@ -93,6 +92,8 @@ def train_stage1(
     threads: Annotated[int | None, typer.Option(min=1, help="torch CPU threads")] = None,
     device: Annotated[str, typer.Option(help="torch device: cpu, cuda, cuda:1, ...")] = "cpu",
     resume: Annotated[bool, typer.Option(help="continue from --out if it exists")] = True,
+    config: ConfigOpt = None,
+    dump_config: DumpOpt = False,
     quiet: Annotated[bool, typer.Option(help="no progress bars")] = False,
 ) -> None:
     """Train stage 1 on A_valid masks (paper: MSE, Adam 1e-4, batch 32; widths 16,32,64,128).
@@ -100,7 +101,10 @@ def train_stage1(
     Example: vbm-train stage1 --data data/train15k --arch equivariant --out out/stage1.pt --epochs 3
 
     With camera-looking maps: ... --camera-look train/data/camera_look.json --look-share 0.5
+
+    The scenes and their workspace are the --data folder's (its manifest): the tree's scene section is not used.
     """
+    effective_config(config, None, dump_config)
     import torch
 
     from vbm.policy.model import Stage1Config
@@ -171,12 +175,17 @@ def train_stage2(
     ] = False,
     seed: int = 0,
     json_out: Annotated[Path | None, typer.Option("--json")] = None,
+    config: ConfigOpt = None,
+    dump_config: DumpOpt = False,
     quiet: bool = False,
 ) -> None:
     """Train the stage-2 GNN with REINFORCE (greedy baseline, log-scaled advantage).
 
     Example: vbm-train stage2 --data data/train15k --out policy/models/stage2_gnn.pt --interactions 20000
+
+    The scenes are the --data folder's (its manifest): the tree's scene section is not used.
     """
+    effective_config(config, None, dump_config)
     import torch
 
     from vbm.policy.gnn import save_checkpoint

@@ -15,8 +15,9 @@ import numpy as np
 
 from vbm.calib.objects import CalibBox
 from vbm.calib.refine import DEFAULT_METHOD, PRIOR_SIGMA, refine
+from vbm.common.config import AverageParams, MappingConfig
 from vbm.common.workspace import DEFAULT_WORKSPACE
-from vbm.mapping.average import AveragedView, AverageParams, average_source
+from vbm.mapping.average import AveragedView, average_source
 from vbm.mapping.orthomap import OrthoMap
 from vbm.mapping.pipeline import build_map
 from vbm.sim.rig.render import RigConfig, SimRig
@@ -126,6 +127,7 @@ class SimRigMapper:
         seed: int = 0,
         perturb: tuple[float, float] = (0.05, 3.0),
         method: str = DEFAULT_METHOD,
+        mapping: MappingConfig | None = None,
     ):
         if extrinsics not in ("refined", "charuco", "mocap", "truth"):
             raise ValueError(f"extrinsics must be refined, charuco, mocap or truth, got {extrinsics!r}")
@@ -136,6 +138,7 @@ class SimRigMapper:
         self.seed = seed
         self.perturb = perturb
         self.method = method
+        self.mapping = mapping or MappingConfig()
         self.world = SimWorld()
         self.scene = None
         self.extrinsics: dict[str, np.ndarray] | None = None
@@ -171,7 +174,7 @@ class SimRigMapper:
         t0 = time.perf_counter()
         rig = SimRig(self.world, self.rig_cfg or RigConfig(), seed=self.seed * 1000 + self.n_captures)
         t1 = time.perf_counter()
-        views = [average_source(c, self.n_frames) for c in rig.cameras]
+        views = [average_source(c, self.n_frames, self.mapping.average) for c in rig.cameras]
         t2 = time.perf_counter()
         timings = {"render": t1 - t0, "capture_average": t2 - t1}
         if self.extrinsics is None:
@@ -180,7 +183,7 @@ class SimRigMapper:
             self.extrinsics = self._calibrate(sim)
             self.calibration_s = time.perf_counter() - tc
             timings["calibrate"] = self.calibration_s
-        mr = build_map(views, self.extrinsics, self.ws)
+        mr = build_map(views, self.extrinsics, self.ws, self.mapping.fusion, self.mapping.project)
         timings.update({k: mr.time_s[k] for k in ("fuse", "project", "detail")})
         self.n_captures += 1
         frames = [

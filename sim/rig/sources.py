@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import time
 
+from vbm.common.config import Config, MappingConfig
 from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.mapping.source import MapFrame
 
@@ -26,7 +27,8 @@ class SimOrthoSource:
     name = "sim-ortho"
     label = "sim-ortho (rendered from the simulator state)"
 
-    def __init__(self, ws: Workspace = DEFAULT_WORKSPACE):
+    def __init__(self, ws: Workspace = DEFAULT_WORKSPACE, config: Config | None = None):
+        """``config`` (the tree) is not read: the exact render has no parameters."""
         from vbm.sim.world.bullet import SimWorld
 
         self.ws = ws
@@ -61,11 +63,14 @@ class SimRigSource:
         robot_stamp: bool = False,
         rig_cfg=None,
         seed: int = 0,
+        mapping: MappingConfig | None = None,
     ):
         from vbm.sim.rig.mapper import SimRigMapper
 
         self.ws = ws
-        self.mapper = SimRigMapper(ws, n_frames=n_frames, extrinsics=extrinsics, rig_cfg=rig_cfg, seed=seed)
+        self.mapper = SimRigMapper(
+            ws, n_frames=n_frames, extrinsics=extrinsics, rig_cfg=rig_cfg, seed=seed, mapping=mapping
+        )
         self.robot_stamp = robot_stamp
         self.label = f"sim-rig (8 RGB-D cameras, {n_frames} frames/view, extrinsics {extrinsics}" + (
             ", robot self-stamped)" if robot_stamp else ")"
@@ -88,3 +93,10 @@ class SimRigSource:
 
     def close(self) -> None:
         self.mapper.close()
+
+
+def sim_rig_source(ws: Workspace = DEFAULT_WORKSPACE, config: Config | None = None) -> SimRigSource:
+    """``sim-rig`` as the registry makes it: the rig's frames per view (``cameras.n_frames``) and the camera path's
+    parameters (``mapping``) from the tree."""
+    cfg = config if config is not None else Config()
+    return SimRigSource(ws, n_frames=cfg.cameras.n_frames, mapping=cfg.mapping)

@@ -8,13 +8,16 @@ from typing import Annotated
 import numpy as np
 import typer
 
+from vbm.common.cli import ConfigOpt, DumpOpt, effective_config
+
 app = typer.Typer(add_completion=False)
 
 
 @app.command()
 def robot(
     sim: Annotated[bool, typer.Option("--sim", help="run the simulated robot (pybullet Husky + Panda)")] = False,
-    config: Annotated[Path | None, typer.Option(help="YAML with zenoh / run / scene sections")] = None,
+    config: ConfigOpt = None,
+    dump_config: DumpOpt = False,
     endpoint: Annotated[
         str | None, typer.Option(help="planner endpoint to connect to, e.g. tcp/127.0.0.1:7447")
     ] = None,
@@ -47,10 +50,10 @@ def robot(
     """
     from vbm.common.cli import serve_until
     from vbm.common.config import ConfigError
-    from vbm.execution.settings import load_file
     from vbm.execution.zconfig import SessionError, open_session
     from vbm.sim.robot.server import SimRobotServer
-    from vbm.sim.world.episodes import scene_config, sim_settings
+    from vbm.sim.world.config import scene_of, with_scene_defaults
+    from vbm.sim.world.episodes import sim_settings
 
     if not sim:
         typer.echo(
@@ -60,20 +63,17 @@ def robot(
         )
         raise typer.Exit(2)
     try:
-        cfg = load_file(config)
+        cfg = effective_config(
+            config, {"zenoh.endpoint": endpoint, "zenoh.robot": name}, dump_config, extra=with_scene_defaults
+        )
         zs = cfg.zenoh
-        if endpoint:
-            zs = zs.with_endpoint(endpoint)
-        if name:
-            zs = zs.model_copy(update={"robot": name})
-        zs = type(zs).model_validate(zs.model_dump())
         settings = sim_settings(cfg)
         pert = _perturb(perturb)  # checked before anything starts
         scene = None
         if seed is not None:
             from vbm.sim.world.scene import sample_scene
 
-            scene = sample_scene(scene_config(cfg), seed)
+            scene = sample_scene(scene_of(cfg), seed)
         session = open_session(zs, "robot")
     except (ConfigError, SessionError, ValueError) as exc:
         typer.echo(f"error: {str(exc).splitlines()[0]}", err=True)

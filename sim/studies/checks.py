@@ -1,6 +1,6 @@
-"""Study: where the costmap selection loses success, rule by rule, on the same scenes.
+"""Study ``vbm-eval checks``: where the costmap selection loses success, rule by rule, on the same scenes.
 
-    python -m vbm.sim.studies.checks --scenes 300 --seed 20000 --json out/checks_20000.json
+    vbm-eval checks --scenes 300 --seed 20000 --json out/checks_20000.json
 
 For every scene (analytic ortho map, the shipped stage 1 or ``--stage1 CKPT``) the candidate mask is built
 under each rule from the planner's own functions (``candidates.widen``, ``nbs_map.reach_check`` on the
@@ -19,7 +19,8 @@ from typing import Annotated
 import numpy as np
 import typer
 
-app = typer.Typer(add_completion=False)
+from vbm.common.cli import ConfigOpt, DumpOpt, friendly
+from vbm.sim.world.config import sim_config
 
 RULES = (
     ("stage 1 >= 0.5, cells grown 1.5 cm, reach at the centroid", "p", "cells", "c0"),
@@ -36,18 +37,28 @@ RULES = (
 )
 
 
-@app.command()
-def main(
+def register(app: typer.Typer) -> None:
+    """Add ``checks`` to the vbm-eval app."""
+    app.command("checks")(friendly(checks_cmd))
+
+
+def checks_cmd(
     scenes: Annotated[int, typer.Option(min=1, help="scenes to draw (those without a valid pose are skipped)")] = 300,
     seed: Annotated[int, typer.Option(help="first scene seed (use seeds never used in training)")] = 20000,
     stage1: Annotated[str, typer.Option(help="'shipped' or a stage-1 checkpoint")] = "shipped",
     json_out: Annotated[Path | None, typer.Option("--json", help="write the results here")] = None,
+    config: ConfigOpt = None,
+    dump_config: DumpOpt = False,
     quiet: bool = False,
 ) -> None:
-    """Success of the costmap selection under each candidate rule (see module doc).
+    """Success of the costmap selection under each candidate rule: the rules' masks from the planner's own
+    functions or the simulator's truth, the hybrid's cheapest pick on the map-made costmap.
 
-    Example: python -m vbm.sim.studies.checks --scenes 300 --seed 20000 --json out/checks.json
+    Example: vbm-eval checks --scenes 300 --seed 20000 --json out/checks.json
+
+    Any scene family: --config YAML with a scene section (as vbm-datagen --config).
     """
+    cfg = sim_config(config, dump_config)[1]
     from tqdm import tqdm
 
     from vbm.common.cli import check_writable, machine, write_json
@@ -58,14 +69,12 @@ def main(
     from vbm.policy.robot import clear_poses, clear_poses_fitted, map_occupancy, self_mask, stamp_self
     from vbm.sim.studies.evaluate import prepare_scene
     from vbm.sim.world.bullet import SimWorld
-    from vbm.sim.world.config import SceneConfig
     from vbm.sim.world.oracle import free_mask, reach_mask
     from vbm.sim.world.ortho import render_ortho
     from vbm.train.stage2 import is_success
 
     check_writable(json_out, "--json")
     s1 = Stage1Policy.load(None if stage1 == "shipped" else Path(stage1))
-    cfg = SceneConfig()
     ws = cfg.workspace
     ones = np.ones((ws.n_rot, *ws.shape), np.float32)
     succ = {r[0]: 0 for r in RULES}
@@ -127,7 +136,3 @@ def main(
             "machine": machine(),
         },
     )
-
-
-if __name__ == "__main__":
-    app()

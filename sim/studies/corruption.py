@@ -1,6 +1,6 @@
 """What the camera path does to an ortho map: camera-path maps against analytic maps of the same scenes.
 
-Fitting (``python -m vbm.sim.studies.corruption --scenes 20 --seed 700000 --out sim/data/corruption.json``): for each
+Fitting (``vbm-eval corruption --scenes 20 --seed 700000 --out sim/data/corruption.json``): for each
 scene, the analytic map (:func:`vbm.sim.world.ortho.render_ortho`) and the camera-path map of the same room (the
 8-camera rig, ``--frames`` averaged per view, the true extrinsics plus a small calibration error) are compared
 cell by cell, in three classes of the analytic map:
@@ -30,6 +30,9 @@ from typing import Annotated
 import numpy as np
 import typer
 from pydantic import BaseModel, ConfigDict
+
+from vbm.common.cli import ConfigOpt, DumpOpt, friendly
+from vbm.sim.world.config import sim_config
 
 STEP_M = 0.05
 EDGE_CELLS = 2
@@ -192,25 +195,34 @@ def summarise_look(parts: list[dict[str, np.ndarray]], frames: int, calib: tuple
     )
 
 
-app = typer.Typer(add_completion=False)
+def register(app: typer.Typer) -> None:
+    """Add ``corruption`` to the vbm-eval app."""
+    app.command("corruption")(friendly(fit))
 
 
-@app.command()
 def fit(
     scenes: Annotated[int, typer.Option(min=1, help="paired scenes to measure")] = 20,
     seed: Annotated[int, typer.Option(help="first scene seed")] = 700000,
-    frames: Annotated[int, typer.Option(min=1, help="frames averaged per view")] = 50,
+    frames: Annotated[int | None, typer.Option(min=1, help="cameras.n_frames: frames averaged per view (50)")] = None,
     calib: Annotated[str, typer.Option(help="calibration error of the camera maps: metres,degrees")] = "0.005,0.1",
     out: Annotated[Path | None, typer.Option(help="write the model (JSON) here")] = None,
     look_out: Annotated[
         Path | None, typer.Option(help="write the camera look for training (vbm-train stage1 --camera-look) here")
     ] = None,
+    config: ConfigOpt = None,
+    dump_config: DumpOpt = False,
 ) -> None:
-    """Measure the camera path against the analytic map on paired scenes (see module doc).
+    """Measure the camera path against the analytic map on paired scenes, per cell class (flat, box edges, robot),
+    and fit the camera look that vbm-train stage1 --camera-look draws.
 
-    Example: python -m vbm.sim.studies.corruption --scenes 20 --seed 700000 --out out/corruption.json \\
+    Example: vbm-eval corruption --scenes 20 --seed 700000 --out out/corruption.json \\
         --look-out train/data/camera_look.json
+
+    The tree (--config) gives the scene family (scene), the camera path's parameters (mapping) and the frames
+    per view (cameras.n_frames).
     """
+    tree, scene_cfg = sim_config(config, dump_config, {"cameras.n_frames": frames})
+    frames, mp = tree.cameras.n_frames, tree.mapping
     from tqdm import tqdm
 
     from vbm.calib.cli import parse_perturb
@@ -226,9 +238,9 @@ def fit(
     acc: dict[str, np.ndarray] = {}
     with SimWorld() as world:
         for s in tqdm(range(seed, seed + scenes), desc="paired maps", unit="scene"):
-            sim = simulate_views(s, frames, world=world)
+            sim = simulate_views(s, frames, scene_cfg=scene_cfg, average=mp.average, world=world)
             ext = sim.rig.mocap_poses(*cal, seed=s) if cal[0] > 0 or cal[1] > 0 else sim.rig.true_poses
-            cam = build_map(usable_views(sim.views)[0], ext, sim.truth.workspace).ortho
+            cam = build_map(usable_views(sim.views)[0], ext, sim.truth.workspace, mp.fusion, mp.project).ortho
             rc = robot_cells_of(world, sim.truth.workspace)
             st = pair_stats(sim.truth, cam, rc)
             looks.append(look_samples(sim.truth, cam, rc))
@@ -259,7 +271,3 @@ def fit(
         look_out.parent.mkdir(parents=True, exist_ok=True)
         look_out.write_text(look.model_dump_json())
         typer.echo(f"wrote {look_out}")
-
-
-if __name__ == "__main__":
-    app()

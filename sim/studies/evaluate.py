@@ -1,4 +1,10 @@
-"""Evaluations on simulated scenes: the paper's Table I for the baselines, and the oracle agreement."""
+"""Evaluations on simulated scenes: the paper's Table I for the baselines, and the oracle agreement.
+
+The one Table I evaluator, used by ``vbm-eval baselines`` (:func:`evaluate_baselines`) and ``vbm-eval plan``
+(:func:`vbm.sim.studies.plan_eval.evaluate_plan`): a scene's truth (:func:`prepare_scene`), the baselines run on
+it (:func:`run_baseline`), a method's pose scored against it (:func:`score_pose`), and the table's rows
+(:func:`table_header`, :func:`table_row`).
+"""
 
 from __future__ import annotations
 
@@ -9,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vbm.sim.world.config import SceneConfig
+from vbm.train.stage2 import is_success
 
 METHODS = ("fbp", "pbs", "nbs")
 
@@ -64,6 +71,74 @@ def prepare_scene(world, cfg: SceneConfig, seed: int) -> Truth | str:
     return Truth(sc, irm, mask, graph, dist, float(cost.min()))
 
 
+def run_baseline(name: str, world, truth: Truth, ws):
+    """A baseline's :class:`~vbm.sim.world.baselines.Choice` on a prepared scene: ``fbp`` (drives and runs the
+    full check in ``world``), ``pbs`` (on the truth's graph), ``nbs`` (one Dijkstra pass), ``nbs_astar`` (NBS with
+    one A* per candidate cell)."""
+    from vbm.sim.world.baselines import fbp, nbs, pbs
+
+    sc, irm = truth.scene, truth.irm
+    if name == "fbp":
+        return fbp(sc, world, ws)
+    if name == "pbs":
+        return pbs(sc, ws, irm, truth.graph)
+    if name == "nbs":
+        return nbs(sc, ws, irm)
+    if name == "nbs_astar":
+        return nbs(sc, ws, irm, use_astar=True)
+    raise ValueError(f"unknown baseline {name!r}; choose from fbp, pbs, nbs, nbs_astar")
+
+
+def score_pose(
+    world, truth: Truth, ws, pose, kvu=None, path_length_m: float | None = None, checked: bool = False
+) -> dict:
+    """A method's chosen ``pose`` (x, y, yaw, or None) scored against the scene's truth (loaded in ``world``).
+
+    ``kvu``: its grid index (None: the cell and yaw bin the pose lies in); ``path_length_m``: the method's own
+    measure of its drive (FBP: the whole drive from pose to pose; None: the truth's path length from the robot
+    to the pose); ``checked``: the method ran the full pybullet check on the pose itself and it passed (FBP), so
+    it is not run again.
+
+    Returns ``{"path_length_m", "optimal", "executes"}``: the path length (inf without a pose); ``optimal``: the
+    pose is in A_valid and the truth's path cost to it is within the success tolerance of NBS's
+    (:func:`vbm.train.stage2.is_success`); ``executes``: the path is finite and the full check passes (run only
+    then)."""
+    if pose is None:
+        return {"path_length_m": math.inf, "optimal": False, "executes": False}
+    if kvu is None:
+        kvu = tuple(int(i) for i in ws.pose_to_index(np.array(pose)))
+    valid, cost = truth.pose_cost(kvu, ws)
+    optimal = is_success(valid, cost, truth.nbs_cost)
+    if path_length_m is not None:
+        cost = path_length_m
+    executes = math.isfinite(cost) and (checked or bool(world.check_pose(pose)["ok"]))
+    return {"path_length_m": cost, "optimal": optimal, "executes": executes}
+
+
+def table_header(records: list[dict], excluded: dict) -> dict:
+    """Table I's scene counts: scenes used, excluded (no valid / no reachable pose) and why."""
+    return {
+        "scenes_used": len(records),
+        "scenes_excluded": int(sum(excluded.values())),
+        "excluded_reasons": excluded,
+    }
+
+
+def table_row(rs: list[dict], success: list[bool], executes: list[bool], optimal: list[bool] | None = None) -> dict:
+    """One method's row of Table I from its per-scene records ``rs`` (each with ``planning_time_s`` and
+    ``path_length_m``): planning time over every scene, path length over the scenes where its pose ``executes``,
+    the rate of ``success``; given ``optimal``, also the optimal and executes rates (None without scenes)."""
+    row = {
+        "planning_time_s": _stats([r["planning_time_s"] for r in rs]),
+        "path_length_m": _stats([r["path_length_m"] for r, e in zip(rs, executes, strict=True) if e]),
+        "success_rate": float(np.mean(success)) if rs else None,
+    }
+    if optimal is not None:
+        row["optimal_rate"] = float(np.mean(optimal)) if rs else None
+        row["executes_rate"] = float(np.mean(executes)) if rs else None
+    return row
+
+
 def evaluate_baselines(
     scenes: int, seed: int, cfg: SceneConfig | None = None, astar: bool = True, progress: bool = True
 ) -> tuple[dict, list[dict]]:
@@ -78,7 +153,6 @@ def evaluate_baselines(
     """
     from tqdm import tqdm
 
-    from vbm.sim.world.baselines import fbp, nbs, pbs
     from vbm.sim.world.bullet import SimWorld
 
     cfg = cfg or SceneConfig()
@@ -91,24 +165,17 @@ def evaluate_baselines(
             if isinstance(truth, str):
                 excluded[truth] += 1
                 continue
-            sc, irm, mask, graph = truth.scene, truth.irm, truth.mask, truth.graph
-            rec = {"seed": s, "candidates": int(mask.sum()), "nbs_cost_m": truth.nbs_cost}
-            choices = {
-                "fbp": fbp(sc, world, ws),
-                "pbs": pbs(sc, ws, irm, graph),
-                "nbs": nbs(sc, ws, irm),
-            }
-            if astar:
-                choices["nbs_astar"] = nbs(sc, ws, irm, use_astar=True)
+            rec = {"seed": s, "candidates": int(truth.mask.sum()), "nbs_cost_m": truth.nbs_cost}
+            names = list(METHODS) + (["nbs_astar"] if astar else [])
+            choices = {name: run_baseline(name, world, truth, ws) for name in names}
             for name, ch in choices.items():
-                ok = ch.pose is not None and math.isfinite(ch.path_length_m)
-                if ok and name != "fbp":  # FBP already ran the full check on its pose
-                    ok = world.check_pose(ch.pose)["ok"]
+                # each method's own path length; FBP already ran the full check on its pose
+                score = score_pose(world, truth, ws, ch.pose, None, ch.path_length_m, checked=name == "fbp")
                 rec[name] = {
                     "pose": ch.pose,
-                    "path_length_m": ch.path_length_m,
+                    "path_length_m": score["path_length_m"],
                     "planning_time_s": ch.planning_time_s,
-                    "success": bool(ok),
+                    "success": score["executes"],
                     "tries": ch.tries,
                 }
             records.append(rec)
@@ -117,19 +184,13 @@ def evaluate_baselines(
 
 
 def summarise(records: list[dict], excluded: dict, astar: bool) -> dict:
-    out: dict = {
-        "scenes_used": len(records),
-        "scenes_excluded": int(sum(excluded.values())),
-        "excluded_reasons": excluded,
-    }
+    """The baselines' Table I (:func:`table_header`, :func:`table_row`: success = executes) and the A* check."""
+    out: dict = table_header(records, excluded)
     names = list(METHODS) + (["nbs_astar"] if astar else [])
     for name in names:
         rs = [r[name] for r in records]
-        out[name] = {
-            "planning_time_s": _stats([r["planning_time_s"] for r in rs]),
-            "path_length_m": _stats([r["path_length_m"] for r in rs if r["success"]]),
-            "success_rate": float(np.mean([r["success"] for r in rs])) if rs else None,
-        }
+        ok = [r["success"] for r in rs]
+        out[name] = table_row(rs, ok, ok)
     if astar and records:
         # the two NBS variants must agree on the cost (same graph, exact searches)
         diff = [abs(r["nbs"]["path_length_m"] - r["nbs_astar"]["path_length_m"]) for r in records]

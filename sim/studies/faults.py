@@ -34,10 +34,11 @@ from pathlib import Path
 
 import numpy as np
 
+from vbm.common.config import ZenohSettings
 from vbm.execution.messages import ACCEPTED, NAVIGATING, SUCCEEDED, Goal, Status
-from vbm.execution.testing import session_pair, wait_until
 from vbm.execution.transport import PlannerLink
-from vbm.execution.zconfig import ZenohSettings, loopback_settings, open_session
+from vbm.execution.zconfig import loopback_settings, open_session
+from vbm.sim.bench.loopback import session_pair, wait_until
 from vbm.sim.robot.server import SimRobotServer, reset_sim_robot
 from vbm.sim.world.baselines import nbs
 from vbm.sim.world.config import SceneConfig
@@ -146,8 +147,8 @@ def secure_injection(n_flood: int = 500) -> Case:
     from cryptography import x509
     from cryptography.hazmat.primitives import serialization
 
+    from vbm.common.config import load_config
     from vbm.execution.secure import make_leaf, role_files, tls_options
-    from vbm.execution.settings import load_file
     from vbm.execution.zconfig import free_port
 
     tmp = Path(tempfile.mkdtemp(prefix="vbm-faults-"))
@@ -155,12 +156,12 @@ def secure_injection(n_flood: int = 500) -> Case:
     ca = x509.load_pem_x509_certificate((tmp / "ca.pem").read_bytes())
     ca_key = serialization.load_pem_private_key((tmp / "ca.key").read_bytes(), None)
     make_leaf(tmp, "someone", ca, ca_key, [])
-    pz = load_file(files["planner"]).zenoh
+    pz = load_config(files["planner"]).zenoh
     keys = pz.keys
     scene = sample_scene(SceneConfig(), SEED)
     executed = believed = answered = 0
     delivered = sent = 0
-    with open_session(pz, "planner") as ps, open_session(load_file(files["robot"]).zenoh, "robot") as rs:
+    with open_session(pz, "planner") as ps, open_session(load_config(files["robot"]).zenoh, "robot") as rs:
         robot = SimRobotServer(rs, keys).start()
         try:
             with PlannerLink(ps, keys) as pl:

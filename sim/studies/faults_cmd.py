@@ -9,7 +9,7 @@ from typing import Annotated
 
 import typer
 
-from vbm.common.cli import check_writable, friendly, machine, write_json
+from vbm.common.cli import ConfigOpt, DumpOpt, check_writable, effective_config, friendly, machine, write_json
 
 
 def register(app: typer.Typer) -> None:
@@ -21,12 +21,18 @@ def register(app: typer.Typer) -> None:
         fast: Annotated[
             bool, typer.Option(help="in-process cases only, robot in this process (what tests run)")
         ] = False,
+        config: ConfigOpt = None,
+        dump_config: DumpOpt = False,
     ) -> None:
         """Run the fault cases on loopback (robot and planner killed, floods, intruders with and without
         secure mode, a camera dying mid-capture, corrupt recordings, bad command lines).
 
         Example: vbm-eval faults --json out/faults.json
+
+        The cases set up their own sessions (free loopback ports) and rooms: --config is read and checked, and
+        --dump-config prints it, but no case takes its settings from it.
         """
+        effective_config(config, None, dump_config)
         from vbm.sim.studies.faults import ALL, FAST, run_case
 
         check_writable(json_out, "--json")

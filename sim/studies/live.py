@@ -15,8 +15,8 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from vbm.common.cli import fail, friendly, machine, write_json
-from vbm.sim.studies.tables import ConfigOpt, scene_config
+from vbm.common.cli import ConfigOpt, DumpOpt, fail, friendly, machine, write_json
+from vbm.sim.world.config import sim_config
 
 
 def first_goal(episode: dict) -> list[float] | None:
@@ -101,6 +101,7 @@ def register(app: typer.Typer) -> None:
     def live_cmd(
         run: Annotated[Path, typer.Argument(help="the JSON of a vbm-run in the simulated world (vbm-run --json)")],
         config: ConfigOpt = None,
+        dump_config: DumpOpt = False,
         json_out: Annotated[Path | None, typer.Option("--json", help="write the scores here")] = None,
         quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
     ) -> None:
@@ -109,7 +110,7 @@ def register(app: typer.Typer) -> None:
         Example: vbm-run --map sim-rig --episodes 20 --seed 500300 --json out/live.json &&
         vbm-eval live out/live.json --json out/live_score.json
 
-        --config: the scene family the run's rooms came from (SceneConfig fields), if not the default.
+        --config: the scene family the run's rooms came from (its scene section), if not the default.
         """
         if not run.is_file():
             fail(f"no run summary at {run} (write one with vbm-run --json)")
@@ -120,7 +121,7 @@ def register(app: typer.Typer) -> None:
         if not isinstance(data, dict):
             fail(f"{run} is not a vbm-run summary (expected a JSON object)")
         try:
-            s = score_run(data, scene_config(config), progress=not quiet)
+            s = score_run(data, sim_config(config, dump_config)[1], progress=not quiet)
         except (ValueError, KeyError, TypeError) as exc:
             fail(f"{run}: {exc}")
         typer.echo(format_live(s))

@@ -9,11 +9,12 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from vbm.common.cli import fail, write_json
+from vbm.common.cli import ConfigOpt, DumpOpt, fail, friendly, write_json
+from vbm.sim.world.config import sim_config
 
 
 def register(app: typer.Typer) -> None:
-    app.command("mapping")(mapping_cmd)
+    app.command("mapping")(friendly(mapping_cmd))
 
 
 def _fmt(r: dict) -> str:
@@ -27,14 +28,15 @@ def _fmt(r: dict) -> str:
 def mapping_cmd(
     seed: Annotated[int, typer.Option(help="first scene seed (also the noise seed)")] = 0,
     scenes: Annotated[int, typer.Option(min=1, help="number of scenes (seeds seed, seed+1, ...)")] = 1,
-    frames: Annotated[int, typer.Option(min=1, help="frames averaged per view")] = 50,
+    frames: Annotated[int | None, typer.Option(min=1, help="cameras.n_frames: frames averaged per view (50)")] = None,
     extrinsics: Annotated[
         str, typer.Option(help="refined (mocap + --method), charuco (ChArUco + --method), mocap, or truth")
     ] = "refined",
     perturb: Annotated[str, typer.Option(help="simulated mocap error: metres,degrees")] = "0.05,3",
     method: Annotated[
-        str, typer.Option(help="refinement: posegraph (joint), open3d or kiss (one camera at a time)")
-    ] = "posegraph",
+        str | None,
+        typer.Option(help="calib.method: the refinement, posegraph (joint), open3d or kiss (one camera at a time)"),
+    ] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="write the summary here")] = None,
     plot: Annotated[Path | None, typer.Option(help="PNG: truth vs map (RGB, height, error) of the first scene")] = None,
     robot_stamp: Annotated[
@@ -44,14 +46,21 @@ def mapping_cmd(
         str | None,
         typer.Option(help="also run stage 1 on both maps: 'shipped' or a checkpoint path; reports the IoU drop"),
     ] = None,
+    config: ConfigOpt = None,
+    dump_config: DumpOpt = False,
 ) -> None:
     """Build the ortho map from the simulated 8-camera rig and compare it with the analytic truth.
 
     Example: vbm-eval mapping --seed 0 --json out/mapping.json --plot out/mapping.png
+
+    The tree (--config) gives the scene family (scene), the camera path's parameters (mapping), the frames per
+    view (cameras.n_frames), the refinement (calib.method) and its priors (calib.init.prior_sigma).
     """
+    tree, scene_cfg = sim_config(config, dump_config, {"cameras.n_frames": frames, "calib.method": method})
+    frames, method, mp = tree.cameras.n_frames, tree.calib.method, tree.mapping
     from vbm.calib.cli import error_summary, parse_perturb
     from vbm.calib.posegraph import CalibrationError
-    from vbm.calib.refine import PRIOR_SIGMA, check_method, refine
+    from vbm.calib.refine import check_method, refine
     from vbm.mapping.evaluate import compare_maps
     from vbm.mapping.pipeline import MappingError, build_map, usable_views
     from vbm.sim.rig.mapper import robot_mask, simulate_views
@@ -76,7 +85,7 @@ def mapping_cmd(
     with SimWorld() as world:
         for s in range(seed, seed + scenes):
             t0 = time.perf_counter()
-            sim = simulate_views(s, frames, world=world)
+            sim = simulate_views(s, frames, scene_cfg=scene_cfg, average=mp.average, world=world)
             times = dict(sim.time_s)
             try:
                 views, warns = usable_views(sim.views)
@@ -95,9 +104,9 @@ def mapping_cmd(
                 else:
                     ext = sim.rig.mocap_poses(*pert, seed=s)
                 if extrinsics in ("refined", "charuco"):
-                    prior = PRIOR_SIGMA["charuco" if extrinsics == "charuco" else "mocap"]
+                    prior = getattr(tree.calib.init.prior_sigma, "charuco" if extrinsics == "charuco" else "mocap")
                     try:
-                        res = refine(views, ext, method, prior_sigma=prior)
+                        res = refine(views, ext, method, prior_sigma=prior, ws=sim.truth.workspace)
                     except CalibrationError as exc:  # the map is then made from the start poses, and says so
                         warns.append(f"calibration refused, map from the start poses: {exc}")
                     else:
@@ -106,7 +115,7 @@ def mapping_cmd(
                         warns += res.warnings
                 calib_err = error_summary(ext, truth_poses)
                 calib_err.pop("per_camera")
-            mr = build_map(views, ext, sim.truth.workspace)
+            mr = build_map(views, ext, sim.truth.workspace, mp.fusion, mp.project)
             if robot_stamp:
                 from vbm.sim.rig.mapper import stamp_robot
 

@@ -13,10 +13,10 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from vbm.common.cli import fail, friendly, machine, write_json
+from vbm.common.cli import ConfigOpt, DumpOpt, effective_config, fail, friendly, machine, write_json
 from vbm.policy.candidates import WIDEN
 from vbm.policy.plan import REGION_THRESHOLD
-from vbm.sim.studies.tables import ConfigOpt, scene_config
+from vbm.sim.world.config import sim_config
 
 
 def register(app: typer.Typer) -> None:
@@ -34,6 +34,7 @@ def register(app: typer.Typer) -> None:
         stage2: Annotated[Path | None, typer.Option(help="stage-2 checkpoint (default: the shipped one)")] = None,
         no_astar: Annotated[bool, typer.Option("--no-astar", help="skip timing NBS with A* per candidate")] = False,
         config: ConfigOpt = None,
+        dump_config: DumpOpt = False,
         infeasible: Annotated[
             bool,
             typer.Option(
@@ -42,17 +43,21 @@ def register(app: typer.Typer) -> None:
             ),
         ] = False,
         reach_check: Annotated[
-            bool, typer.Option(help="the planners keep only poses from which the arm reaches the cube the map shows")
-        ] = True,
+            bool | None,
+            typer.Option(help="policy.check_reach: keep only poses from which the arm reaches the cube on the map"),
+        ] = None,
         widen: Annotated[
-            int, typer.Option(min=0, help="cells stage 1's poses are widened by before the planner's checks")
-        ] = WIDEN,
+            int | None,
+            typer.Option(min=0, help=f"policy.widen_cells: stage-1 poses widened by this before the checks ({WIDEN})"),
+        ] = None,
         region: Annotated[
-            float,
+            float | None,
             typer.Option(
-                min=0.001, max=1.0, help="with the reach check, widened stage-1 poses down to this value are checked"
+                min=0.001,
+                max=1.0,
+                help=f"policy.region_threshold: with the reach check, widened poses down to this ({REGION_THRESHOLD})",
             ),
-        ] = REGION_THRESHOLD,
+        ] = None,
         detail: Annotated[
             bool,
             typer.Option(help="the maps carry the 5 mm detail crop around the object (the planners find it there)"),
@@ -76,7 +81,7 @@ def register(app: typer.Typer) -> None:
 
         Example: vbm-eval plan --scenes 100 --seed 100000 --json out/plan.json --plot out/plan.png
 
-        Any scene family: --config YAML with SceneConfig fields (as vbm-datagen --config); with --infeasible
+        Any scene family: --config YAML with a scene section (as vbm-datagen --config); with --infeasible
         the scenes without a valid pose are scored too (JSON ``infeasible``: scenes, proposed,
         proposed_failing per visual method).
 
@@ -90,6 +95,9 @@ def register(app: typer.Typer) -> None:
             stage1_from_spec,
         )
 
+        overrides = {"policy.check_reach": reach_check, "policy.widen_cells": widen, "policy.region_threshold": region}
+        tree, cfg = sim_config(config, dump_config, overrides)
+        reach_check, widen, region = tree.policy.check_reach, tree.policy.widen_cells, tree.policy.region_threshold
         if map_source not in MAP_SOURCES:
             fail(f"--map must be one of {', '.join(MAP_SOURCES)}, got {map_source!r}")
         if extrinsics not in ("refined", "charuco", "mocap", "truth"):
@@ -97,7 +105,6 @@ def register(app: typer.Typer) -> None:
         ms = [m.strip() for m in methods.split(",") if m.strip()]
         s1 = stage1_from_spec(stage1) if any(m.startswith("vbm") for m in ms) else None
         t0 = time.perf_counter()
-        cfg = scene_config(config)
         summary, records, plots = evaluate_plan(
             scenes,
             seed,
@@ -143,12 +150,17 @@ def register(app: typer.Typer) -> None:
             bool, typer.Option(help="candidates with their map-made cost and the cost skip, as vbm-train --map-cost")
         ] = False,
         json_out: Annotated[Path | None, typer.Option("--json")] = None,
+        config: ConfigOpt = None,
+        dump_config: DumpOpt = False,
         quiet: bool = False,
     ) -> None:
         """The paper's learning-curve figure: success over the last 100 interactions, mean and min/max over seeds.
 
         Example: vbm-eval stage2-curve --data data/train15k --png out/stage2_curve.png --seeds 5
+
+        The scenes are the --data folder's (its manifest): the tree's scene section is not used.
         """
+        effective_config(config, None, dump_config)
         import matplotlib
 
         matplotlib.use("Agg")

@@ -1,7 +1,9 @@
 """The paper's Table I for every method on the same scenes: FBP, PBS, NBS (true state) and the visual
 methods VBM (stage 1 + GNN) and VBM-hybrid (stage 1 + map-made costmap), planning from the ortho map.
 
-Definitions (all on the same scenes, scenes without a reachable valid pose excluded and counted):
+Definitions (all on the same scenes, scenes without a reachable valid pose excluded and counted; the scoring
+and the rows are the one Table I evaluator's: :func:`vbm.sim.studies.evaluate.score_pose`,
+:func:`~vbm.sim.studies.evaluate.table_row`):
 
 * ``optimal``: the chosen pose is valid (in the oracle's A_valid) and its navigation cost is within
   2 % or one diagonal cell (0.0425 m) of NBS's cost, the minimum over A_valid.
@@ -19,11 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
+from vbm.common.config import PolicySettings
 from vbm.policy.candidates import WIDEN
 from vbm.policy.plan import REGION_THRESHOLD
 from vbm.sim.world.config import SceneConfig
 from vbm.sim.world.oracle import a_valid
-from vbm.train.stage2 import is_success, success_cost_bound
+from vbm.train.stage2 import success_cost_bound
 
 ALL_METHODS = ("fbp", "pbs", "nbs", "vbm", "vbm-hybrid")
 MAP_SOURCES = ("analytic", "sim-rig")  # what the visual planners plan on (the scores use the truth)
@@ -83,8 +86,15 @@ def evaluate_plan(
     from tqdm import tqdm
 
     from vbm.policy.plan import Policy
-    from vbm.sim.studies.evaluate import _stats, prepare_scene
-    from vbm.sim.world.baselines import fbp, nbs, pbs
+    from vbm.sim.studies.evaluate import (
+        METHODS,
+        _stats,
+        prepare_scene,
+        run_baseline,
+        score_pose,
+        table_header,
+        table_row,
+    )
     from vbm.sim.world.bullet import SimWorld
     from vbm.sim.world.ortho import render_ortho
 
@@ -111,21 +121,13 @@ def evaluate_plan(
         return om
 
     oracle = isinstance(stage1, OracleStage1)
+    settings = PolicySettings(check_reach=reach_check, widen_cells=widen, region_threshold=region)
     planners = {}
     if "vbm" in methods:
-        planners["vbm"] = Policy(
-            stage1=stage1,
-            stage2_path=stage2_path,
-            selector="gnn",
-            check_reach=reach_check,
-            widen_cells=widen,
-            region_threshold=region,
-        )
+        planners["vbm"] = Policy(stage1=stage1, stage2_path=stage2_path, selector="gnn", settings=settings)
     if "vbm-hybrid" in methods:
         s1 = planners["vbm"].stage1 if stage1 is None and "vbm" in planners else stage1
-        planners["vbm-hybrid"] = Policy(
-            stage1=s1, selector="hybrid", check_reach=reach_check, widen_cells=widen, region_threshold=region
-        )
+        planners["vbm-hybrid"] = Policy(stage1=s1, selector="hybrid", settings=settings)
     records, plots = [], []
     excluded = {"no_valid_pose": 0, "no_reachable_pose": 0}
     visual = [m for m in methods if m.startswith("vbm")]
@@ -142,67 +144,34 @@ def evaluate_plan(
                     for m in visual:
                         p = planners[m].plan(om, world.scene.robot)
                         infe[m]["scenes"] += 1
-                        if p.pose is not None:
+                        if p.chosen is not None:
                             infe[m]["proposed"] += 1
-                            if not world.check_pose(p.pose)["ok"]:
+                            if not world.check_pose(p.chosen)["ok"]:
                                 infe[m]["proposed_failing"] += 1
                                 infe[m]["failing_seeds"].append(s)
                 continue
-            sc, irm, mask, graph, dist, nbs_cost = (
-                truth.scene,
-                truth.irm,
-                truth.mask,
-                truth.graph,
-                truth.dist,
-                truth.nbs_cost,
-            )
+            sc, mask, dist, nbs_cost = truth.scene, truth.mask, truth.dist, truth.nbs_cost
             om = make_map(world, sc)
             if oracle:
                 stage1.set_scene(sc, ws)
             rec: dict = {"seed": s, "nbs_cost_m": nbs_cost}
             for m in methods:
-                if m in ("fbp", "pbs", "nbs"):
-                    if m == "fbp":
-                        ch = fbp(sc, world, ws)
-                    elif m == "pbs":
-                        ch = pbs(sc, ws, irm, graph)
-                    else:
-                        ch = nbs(sc, ws, irm)
-                    pose, t = ch.pose, ch.planning_time_s
-                    kvu = None if pose is None else tuple(int(i) for i in ws.pose_to_index(np.array(pose)))
-                    extra = {}
+                own = None  # the path length scored: the truth's, but FBP's own (the whole drive from pose to pose)
+                if m in METHODS:
+                    ch = run_baseline(m, world, truth, ws)
+                    pose, t, kvu, extra = ch.pose, ch.planning_time_s, None, {}
+                    own = ch.path_length_m if m == "fbp" else None
                 else:
                     p = planners[m].plan(om, sc.robot, keep_map=True)
-                    pose, t, kvu = p.pose, p.timings["total_s"], p.kvu
+                    pose, t, kvu = p.chosen, p.timings["total_s"], p.chosen_kvu
                     extra = {"timings": p.timings, "candidates": int(len(p.candidates)), "reason": p.reason}
                     extra.update(_ceilings(p, ws, mask, dist, nbs_cost))
                     if len(plots) < keep:
                         rec.setdefault("_plan", {})[m] = p
-                if pose is None:
-                    rec[m] = {
-                        "pose": None,
-                        "planning_time_s": t,
-                        "path_length_m": math.inf,
-                        "optimal": False,
-                        "executes": False,
-                        **extra,
-                    }
-                    continue
-                valid, cost = truth.pose_cost(kvu, ws)
-                optimal = is_success(valid, cost, nbs_cost)
-                if m == "fbp":
-                    cost = ch.path_length_m  # the whole drive from pose to pose
-                executes = bool(world.check_pose(pose)["ok"]) and math.isfinite(cost)
-                rec[m] = {
-                    "pose": pose,
-                    "planning_time_s": t,
-                    "path_length_m": cost,
-                    "optimal": optimal,
-                    "executes": executes,
-                    **extra,
-                }
+                score = score_pose(world, truth, ws, pose, kvu, own, checked=m == "fbp")  # FBP ran the full check
+                rec[m] = {"pose": pose, "planning_time_s": t, **score, **extra}
             if astar and "nbs" in methods:
-                rec["nbs_astar_time_s"] = nbs(sc, ws, irm, use_astar=True).planning_time_s
+                rec["nbs_astar_time_s"] = run_baseline("nbs_astar", world, truth, ws).planning_time_s
             if len(plots) < keep:
                 plots.append((sc, om, mask, rec.pop("_plan", {}), {m: rec[m]["pose"] for m in methods}))
             rec.pop("_plan", None)
@@ -211,9 +180,7 @@ def evaluate_plan(
         mapper.close()
     out: dict = {
         "map": map_source if mapper is None else f"sim-rig (8 RGB-D cameras, extrinsics {extrinsics})",
-        "scenes_used": len(records),
-        "scenes_excluded": int(sum(excluded.values())),
-        "excluded_reasons": excluded,
+        **table_header(records, excluded),
         "stage1": "oracle A_valid" if oracle else "stage-1 model",
         "success_tolerance": "cost <= max(1.02 * NBS, NBS + 0.0425 m) and valid",
     }
@@ -222,14 +189,9 @@ def evaluate_plan(
     for m in methods:
         rs = [r[m] for r in records]
         visual = m.startswith("vbm")
-        succ = [(r["optimal"] and r["executes"]) if visual else r["executes"] for r in rs]
-        out[m] = {
-            "planning_time_s": _stats([r["planning_time_s"] for r in rs]),
-            "path_length_m": _stats([r["path_length_m"] for r in rs if r["executes"]]),
-            "success_rate": float(np.mean(succ)) if rs else None,
-            "optimal_rate": float(np.mean([r["optimal"] for r in rs])) if rs else None,
-            "executes_rate": float(np.mean([r["executes"] for r in rs])) if rs else None,
-        }
+        ex, opt = [r["executes"] for r in rs], [r["optimal"] for r in rs]
+        succ = [o and e for o, e in zip(opt, ex, strict=True)] if visual else ex
+        out[m] = table_row(rs, succ, ex, opt)
         if visual and rs:
             ratios = [
                 r["path_length_m"] / max(rec["nbs_cost_m"], 1e-9)

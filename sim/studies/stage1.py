@@ -12,9 +12,9 @@ from typing import Annotated
 
 import typer
 
-from vbm.common.cli import fail, friendly, machine, write_json
+from vbm.common.cli import ConfigOpt, DumpOpt, fail, friendly, machine, write_json
 from vbm.sim.datagen.train_cli import parse_ints
-from vbm.sim.studies.tables import ConfigOpt, scene_config
+from vbm.sim.world.config import sim_config
 
 
 def stage1_eval(
@@ -24,6 +24,7 @@ def stage1_eval(
     seed: Annotated[int, typer.Option(help="first fresh scene seed (use seeds never trained on)")] = 100000,
     limit: Annotated[int | None, typer.Option(min=1, help="with --data: at most N scenes")] = None,
     config: ConfigOpt = None,
+    dump_config: DumpOpt = False,
     arch: Annotated[str | None, typer.Option(help="fail unless the checkpoint has this architecture")] = None,
     threshold: Annotated[float, typer.Option(min=0.0, max=1.0)] = 0.5,
     checks: Annotated[
@@ -44,8 +45,9 @@ def stage1_eval(
 
     The planner's region against A_valid too: vbm-eval stage1 --scenes 50 --checks
 
-    Any scene family: --config YAML with SceneConfig fields (as vbm-datagen --config), e.g. dense clutter.
+    Any scene family: --config YAML with a scene section (as vbm-datagen --config), e.g. dense clutter.
     """
+    tree, cfg = sim_config(config, dump_config)
     import torch
 
     from vbm.policy.model import SHIPPED, Stage1Policy
@@ -53,9 +55,8 @@ def stage1_eval(
 
     if (data is None) == (scenes is None):
         fail("give exactly one of --data DIR or --scenes N (with --seed S)")
-    if config is not None and data is not None:
-        fail("--config sets the scenes drawn with --scenes; a --data folder has its own (its manifest)")
-    cfg = scene_config(config)
+    if tree.scene and data is not None:
+        fail("--config: its scene section sets the scenes drawn with --scenes; a --data folder has its own")
     if threads:
         torch.set_num_threads(threads)
     policy = Stage1Policy.load(ckpt, arch=arch)
@@ -106,13 +107,18 @@ def stage1_samples(
     threads: Annotated[int | None, typer.Option(min=1, help="torch CPU threads")] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="write the runs here")] = None,
     plot: Annotated[Path | None, typer.Option(help="PNG: IoU against training scenes per architecture")] = None,
+    config: ConfigOpt = None,
+    dump_config: DumpOpt = False,
     quiet: Annotated[bool, typer.Option(help="no progress bars")] = False,
 ) -> None:
     """Sample efficiency: IoU of each architecture after training on N scenes (equal samples seen per run).
 
     Example: vbm-eval stage1-samples --data data/train15k --out out/samples --json out/samples.json
     --plot out/samples.png
+
+    The fresh scenes each model is scored on are drawn from the tree's scene section (--config).
     """
+    scene_cfg = sim_config(config, dump_config)[1]
     import torch
 
     from vbm.sim.studies.stage1_eval import fresh_samples
@@ -137,7 +143,7 @@ def stage1_samples(
     for arch in cfg.archs:
         cfg.model(arch).model_shape()
     typer.echo(f"drawing {eval_scenes} fresh scenes (seeds {eval_seed}..{eval_seed + eval_scenes - 1})")
-    ev = list(fresh_samples(eval_scenes, eval_seed))
+    ev = list(fresh_samples(eval_scenes, eval_seed, scene_cfg))
     res = run_study(data, out, cfg, ev, progress=not quiet, log=typer.echo)
     typer.echo(format_table(res["runs"]))
     summary = {

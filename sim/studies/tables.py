@@ -9,9 +9,8 @@ from typing import Annotated
 
 import typer
 
-from vbm.common.cli import check_writable, friendly, machine, write_json
-from vbm.common.config import load_config, read_yaml_mapping
-from vbm.sim.world.config import SceneConfig
+from vbm.common.cli import ConfigOpt, DumpOpt, check_writable, friendly, machine, write_json
+from vbm.sim.world.config import SceneConfig, sim_config
 
 eval_app = typer.Typer(
     add_completion=False,
@@ -19,17 +18,6 @@ eval_app = typer.Typer(
     help="Evaluate planners on simulated scenes.\n\nExamples:\n\n  vbm-eval baselines --scenes 100 --seed 0 "
     "--json out/baselines.json --plot out/baselines.png\n\n  vbm-eval oracle --scenes 20 --seed 1000",
 )
-
-ConfigOpt = Annotated[
-    Path | None,
-    typer.Option("--config", help="YAML file with SceneConfig fields (defaults in sim/world/config.py)"),
-]
-
-
-def scene_config(path: Path | None) -> SceneConfig:
-    if path is None:
-        return SceneConfig()
-    return load_config(SceneConfig, read_yaml_mapping(path, "SceneConfig fields"))
 
 
 @eval_app.command("baselines")
@@ -41,6 +29,7 @@ def baselines_cmd(
     plot: Annotated[Path | None, typer.Option(help="PNG of a scene with A_valid and each method's choice")] = None,
     no_astar: Annotated[bool, typer.Option("--no-astar", help="skip the (slow) A*-per-candidate NBS timing")] = False,
     config: ConfigOpt = None,
+    dump_config: DumpOpt = False,
     quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
 ) -> None:
     """The paper's Table I for FBP, PBS and NBS on the same scenes (true simulator state).
@@ -49,7 +38,7 @@ def baselines_cmd(
     """
     from vbm.sim.studies.evaluate import evaluate_baselines, format_table
 
-    cfg = scene_config(config)
+    cfg = sim_config(config, dump_config)[1]
     t0 = time.perf_counter()
     summary, records = evaluate_baselines(scenes, seed, cfg, astar=not no_astar, progress=not quiet)
     summary["seed"] = seed
@@ -94,6 +83,7 @@ def oracle_cmd(
     poses: Annotated[int, typer.Option(min=2, help="poses checked per scene")] = 40,
     json_out: Annotated[Path | None, typer.Option("--json")] = None,
     config: ConfigOpt = None,
+    dump_config: DumpOpt = False,
     quiet: bool = False,
 ) -> None:
     """Agreement of the fast A_valid mask with the full pybullet check (IK + contacts) of sampled poses.
@@ -102,7 +92,7 @@ def oracle_cmd(
     """
     from vbm.sim.studies.evaluate import evaluate_oracle
 
-    res = evaluate_oracle(scenes, seed, poses, scene_config(config), progress=not quiet)
+    res = evaluate_oracle(scenes, seed, poses, sim_config(config, dump_config)[1], progress=not quiet)
     typer.echo(
         f"oracle agreement {100 * res['agreement']:.2f} % over {res['poses']} poses in {scenes} scenes "
         f"(TP {res['true_pos']}, TN {res['true_neg']}, FP {res['false_pos']}, FN {res['false_neg']}), "
@@ -124,6 +114,7 @@ def datagen_cmd(
     workers: Annotated[int, typer.Option(min=1, help="worker processes")] = 2,
     shard_size: Annotated[int, typer.Option(min=1, help="scenes per shard file")] = 100,
     config: ConfigOpt = None,
+    dump_config: DumpOpt = False,
     json_out: Annotated[Path | None, typer.Option("--json", help="write the manifest summary here")] = None,
     quiet: bool = False,
 ) -> None:
@@ -135,7 +126,7 @@ def datagen_cmd(
 
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file; it must be a folder (new, or one to resume)")
-    man = generate(out, scenes, seed, scene_config(config), workers, shard_size, progress=not quiet)
+    man = generate(out, scenes, seed, sim_config(config, dump_config)[1], workers, shard_size, progress=not quiet)
     run = man["last_run"]
     rate = run["scenes_per_s"]
     typer.echo(
@@ -158,21 +149,31 @@ irm_app = typer.Typer(add_completion=False)
 @irm_app.command()
 @friendly
 def irm_cmd(
-    table_height: Annotated[float, typer.Option(min=0.05, max=1.5, help="table top height, m")] = 0.6,
-    cube_size: Annotated[float, typer.Option(min=0.005, max=0.3, help="cube edge, m")] = 0.075,
+    table_height: Annotated[
+        float | None, typer.Option(min=0.05, max=1.5, help="scene.table_height: table top height, m (0.6)")
+    ] = None,
+    cube_size: Annotated[
+        float | None, typer.Option(min=0.005, max=0.3, help="scene.cube_size: cube edge, m (0.075)")
+    ] = None,
     res: Annotated[float, typer.Option(min=0.002, help="grid step of the base-frame map, m")] = 0.01,
     out: Annotated[Path | None, typer.Option(help="file to write (default: the shipped set in policy/data/)")] = None,
     force: Annotated[bool, typer.Option(help="recompute even if cached")] = False,
+    config: ConfigOpt = None,
+    dump_config: DumpOpt = False,
     quiet: bool = False,
 ) -> None:
     """Compute the robot's inverse reachability map for a top-down grasp and add it to the shipped set in policy/data/.
 
     Example: vbm-irm --table-height 0.6 --force
+
+    The grasp height is the scene's table top plus half its cube (scene.table_height, scene.cube_size: --config
+    with a scene section computes the map for that scene family).
     """
+    scene = sim_config(config, dump_config, {"scene.table_height": table_height, "scene.cube_size": cube_size})[1]
     from vbm.policy.irm import irm_path
     from vbm.sim.world.irm import compute_irm, save_computed
 
-    h = table_height + cube_size / 2
+    h = scene.table_height + scene.cube_size / 2
     path = out if out is not None else irm_path(h)
     check_writable(path, "--out")  # before minutes of IK
     if path.exists() and not force:

@@ -17,10 +17,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vbm.common.geometry import wrap_angle
 from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.policy.irm import IRM
-from vbm.policy.navigation import NavGraph
+from vbm.policy.navigation import NavGraph, rank_by_cost
 from vbm.policy.robot import FOOTPRINT_PARTS
 from vbm.sim.world.navigation import nav_graph
 from vbm.sim.world.oracle import a_valid
@@ -71,11 +70,9 @@ def fbp_poses(scene: SceneState) -> np.ndarray:
 
 
 def _pick(cands: np.ndarray, key: np.ndarray, ws: Workspace, robot_yaw: float) -> tuple[int, int, int]:
-    """Lowest key, ties (within 1e-9) broken by the smaller turn from the robot's yaw, then index order."""
-    best = key.min()
-    tie = np.flatnonzero(key <= best + 1e-9)
-    turn = np.abs(wrap_angle(ws.bin_to_yaw(cands[tie, 0]) - robot_yaw))
-    i = tie[int(np.argmin(turn))]
+    """Lowest key, ties (within 1e-9) broken by the smaller turn from the robot's yaw, then index order
+    (:func:`vbm.policy.navigation.rank_by_cost`, ``ties="window"``)."""
+    i = rank_by_cost(key, cands[:, 0], robot_yaw, ws, n=1, ties="window")[0]
     return tuple(int(c) for c in cands[i])
 
 

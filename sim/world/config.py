@@ -1,15 +1,19 @@
 """Typed, validated configuration of the simulated world (defaults in code).
 
 All lengths in metres, angles in degrees in the config (radians inside the code).
-Bad values raise :class:`vbm.common.config.ConfigError` (through :func:`vbm.common.config.load_config`).
+The tree's ``scene`` section (:class:`vbm.common.config.Config`) holds these fields; bad values raise
+:class:`vbm.common.config.ConfigError` naming the key (``scene.n_obstacles``).
 """
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from vbm.common.cli import effective_config
+from vbm.common.config import Config, ConfigError, validate
 from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 
 
@@ -69,3 +73,24 @@ class SceneConfig(BaseModel):
                 f"(table + obstacles would cover {need:.1f} of {ws_area:.1f} m^2; limit 35 %)"
             )
         return self
+
+
+def scene_of(cfg: Config) -> SceneConfig:
+    """The tree's ``scene`` section as a SceneConfig on the tree's workspace (one-line errors naming the key)."""
+    values = dict(cfg.scene)
+    if "workspace" in values:
+        raise ConfigError("invalid scene.workspace: set the top-level workspace section instead")
+    return validate(SceneConfig, {**values, "workspace": cfg.workspace}, "scene")
+
+
+def with_scene_defaults(cfg: Config) -> Config:
+    """The tree with its ``scene`` section filled in (what ``--dump-config`` of a simulator command prints)."""
+    scene = scene_of(cfg).model_dump(mode="json", exclude={"workspace"})
+    return cfg.model_copy(update={"scene": scene})
+
+
+def sim_config(path: Path | None, dump: bool = False, overrides: dict | None = None) -> tuple[Config, SceneConfig]:
+    """A simulator command's tree (``--config`` with the flags on top) and its scene family; with ``dump``, print
+    the tree with the scene section filled in and exit."""
+    cfg = effective_config(path, overrides, dump, extra=with_scene_defaults)
+    return cfg, scene_of(cfg)

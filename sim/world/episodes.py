@@ -12,10 +12,10 @@ import time
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from vbm.common.config import ConfigError, load_config
+from vbm.common.config import validate
 from vbm.execution.loop import LoopError
 from vbm.execution.world import Setup
-from vbm.sim.world.config import SceneConfig
+from vbm.sim.world.config import SceneConfig, scene_of
 
 
 class SimSettings(BaseModel):
@@ -27,16 +27,8 @@ class SimSettings(BaseModel):
     drive_speed_m_s: float = Field(0.0, ge=0.0, description="sim robot: 0 teleports, else sleeps path/speed")
 
 
-def scene_config(cfg) -> SceneConfig:
-    """The file's ``scene`` section as a SceneConfig on the file's workspace."""
-    values = dict(cfg.scene)
-    if "workspace" in values:
-        raise ConfigError("invalid SceneConfig.workspace: set the top-level workspace section instead")
-    return load_config(SceneConfig, {**values, "workspace": cfg.workspace})
-
-
 def sim_settings(cfg) -> SimSettings:
-    return load_config(SimSettings, dict(cfg.sim))
+    return validate(SimSettings, dict(cfg.sim), "sim")
 
 
 class SimEpisodes:
@@ -49,7 +41,7 @@ class SimEpisodes:
         self.settings = SimSettings()
 
     def configure(self, cfg) -> None:
-        self.scene_cfg = scene_config(cfg)
+        self.scene_cfg = scene_of(cfg)
         self.settings = sim_settings(cfg)
 
     def embedded_robot(self, session, cfg):
@@ -81,7 +73,7 @@ class SimEpisodes:
             ) from None
         return Setup(seed=seed, scene=scene.to_dict(), robot_pose=pose, prep_s=time.perf_counter() - t0)
 
-    def episode(self, loop, index: int, seed: int) -> dict:
+    def episode(self, loop, index: int, seed: int):
         """Set up the room for ``seed`` and make the decision: the record of one episode."""
         setup = self.prepare(loop, index, seed)
         return loop.decide(index, setup.robot_pose, setup.scene, setup.seed, setup.prep_s)

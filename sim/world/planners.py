@@ -1,7 +1,8 @@
 """Planners that read the simulator's true state: the paper's NBS baseline as a live-loop planner.
 
 ``nbs`` (label ``nbs (true state)``): IRM A_valid + navigation cost on the true boxes. Candidates are ranked
-by (navigation cost rounded to 1e-9 m, turn from the robot's yaw, grid index), so the first one is
+by (navigation cost rounded to 1e-9 m, turn from the robot's yaw, grid index:
+:func:`vbm.policy.navigation.rank_by_cost`), so the first one is
 :func:`vbm.sim.world.baselines.nbs`'s choice. It needs ``PlanInputs.scene`` (the scene as ``SceneState.to_dict()``
 or a :class:`~vbm.sim.world.scene.SceneState`); the map-only twin is ``nbs-map`` (:mod:`vbm.policy.nbs_map`).
 """
@@ -14,8 +15,8 @@ import time
 
 import numpy as np
 
-from vbm.common.geometry import wrap_angle
 from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.policy.navigation import rank_by_cost
 from vbm.policy.planner import Plan, PlanInputs
 from vbm.sim.world.irm import irm_for
 from vbm.sim.world.navigation import nav_graph
@@ -30,7 +31,8 @@ class NbsTruthPlanner:
     label = "nbs (true state)"
     needs_true_state = True
 
-    def __init__(self, ws: Workspace = DEFAULT_WORKSPACE):
+    def __init__(self, ws: Workspace = DEFAULT_WORKSPACE, config=None):
+        """``config`` (the tree) is not read: the baseline has no parameters."""
         self.ws = ws
         self._lock = threading.Lock()  # the plan queryable may call in from a zenoh thread
 
@@ -49,8 +51,7 @@ class NbsTruthPlanner:
             cost = dist[cands[:, 1], cands[:, 2]] if len(cands) else np.zeros(0)
             keep = np.isfinite(cost)
             cands, cost = cands[keep], cost[keep]
-            turn = np.abs(wrap_angle(ws.bin_to_yaw(cands[:, 0]) - scene.robot[2]))
-            order = np.lexsort((np.arange(len(cands)), turn, np.round(cost * 1e9)))[:n]
+            order = rank_by_cost(cost, cands[:, 0], scene.robot[2], ws, n)
             kvu = cands[order].astype(np.int64)
             poses = ws.index_to_pose(kvu) if len(kvu) else np.zeros((0, 3))
             return Plan(

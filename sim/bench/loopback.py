@@ -1,11 +1,13 @@
-"""Helpers for tests and benchmarks: two zenoh sessions on a free loopback port, always closed."""
+"""Loopback harness of the test bench (the tests, the fault suite, the benchmarks): two zenoh sessions on a free
+loopback port, always closed, and a polling wait."""
 
 from __future__ import annotations
 
 import contextlib
 import time
 
-from vbm.execution.zconfig import ZenohSettings, loopback_settings, open_session
+from vbm.common.config import ZenohSettings
+from vbm.execution.zconfig import loopback_settings, open_session
 
 
 @contextlib.contextmanager
