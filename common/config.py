@@ -2,6 +2,7 @@
 
 ```yaml
 zenoh:      ZenohSettings    the zenoh session (endpoint, mode, namespace, robot name, TLS options)
+robot:      RobotSettings    the robot process's side: what it does when the planner goes away
 workspace:  Workspace        the mapped area and its grid (vbm.common.workspace)
 cameras:    CamerasSettings  the cameras map source: calib file, frames per view, timeouts
 mapping:                     the camera path (vbm.mapping)
@@ -45,9 +46,10 @@ TLS_FILE_KEYS = ("_certificate", "_private_key")
 
 
 class Section(BaseModel):
-    """A config section: immutable, unknown keys refused."""
+    """A config section: immutable, unknown keys refused; an infinite value (``run.robot_wait_s: .inf``) dumps as
+    such and reads back."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", ser_json_inf_nan="constants")
 
 
 # ------------------------------------------------------------------------------------------------ zenoh
@@ -144,6 +146,19 @@ class ZenohSettings(Section):
         for path, value in self.options.items():
             cfg.insert_json5(path, json.dumps(value))
         return cfg
+
+
+# ----------------------------------------------------------------------------------------------- robot
+
+
+class RobotSettings(Section):
+    """What a robot process (the simulated one, an adapter) does on its side of the link."""
+
+    on_planner_lost: Literal["stop", "finish"] = Field(
+        "stop",
+        description="when the planner's liveliness token goes away: stop the running goal (it fails "
+        "planner_lost) and drop the queued ones, or finish the running goal",
+    )
 
 
 # --------------------------------------------------------------------------------------------- cameras
@@ -421,6 +436,12 @@ class RunSettings(Section):
     result_timeout_s: float = Field(30.0, gt=0.0, description="wait for the end of a goal after its ack")
     robot_timeout_s: float = Field(10.0, gt=0.0, description="wait for the robot to come online")
     pose_timeout_s: float = Field(5.0, gt=0.0, description="wait for the robot's pose on <ns>/<robot>/pose")
+    robot_wait_s: float = Field(
+        30.0,
+        ge=0.0,
+        description="a robot that went away: wait this long for it to come back, then go on (0: end the run; "
+        "vbm-run --forever: no end)",
+    )
 
 
 class RecordSettings(Section):
@@ -436,6 +457,7 @@ class Config(Section):
     """The whole tree (module doc). ``scene`` and ``sim`` belong to the world driver, which validates them."""
 
     zenoh: ZenohSettings = ZenohSettings()
+    robot: RobotSettings = RobotSettings()
     workspace: Workspace = DEFAULT_WORKSPACE
     cameras: CamerasSettings = CamerasSettings()
     mapping: MappingConfig = MappingConfig()

@@ -9,6 +9,7 @@ key expression                     direction                   payload (see :mod
 ``<ns>/<robot>/cancel``            planner -> robot            ``{"type": "cancel", "goal_id": ...}`` (JSON)
 ``<ns>/<robot>/alive``             robot (liveliness token)    none: present while the robot is online
 ``<ns>/<robot>/sim/reset``         queryable on a sim robot    scene (JSON) -> the robot's pose (JSON)
+``<ns>/planner/alive``             planner (liveliness token)  none: present while the planner runs
 ``<ns>/planner/plan``              queryable on the planner    plan request (JSON) -> plan (JSON)
 ``<ns>/planner/trigger``           anyone -> ``vbm-run``       any payload: make the next decision
 ``<camera>/color/image_raw``       camera -> viewers           CDR ``sensor_msgs/Image`` rgb8 (preview)
@@ -89,6 +90,11 @@ class Keys:
     @property
     def alive(self) -> str:
         return f"{self.namespace}/{self.robot}/alive"
+
+    @property
+    def planner_alive(self) -> str:
+        """The planner's liveliness token: a robot whose planner is gone stops its goal."""
+        return f"{self.namespace}/planner/alive"
 
     @property
     def sim_reset(self) -> str:

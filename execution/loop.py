@@ -30,10 +30,11 @@ import time
 
 from vbm.common.config import RunSettings
 from vbm.common.stats import latency_stats
+from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.execution.messages import SUCCEEDED, Goal
 from vbm.execution.records import UNSET, Attempt, DecisionRecord
 from vbm.execution.transport import PlannerLink
-from vbm.execution.validate import check_basic, check_on_map
+from vbm.execution.validate import check_basic, check_on_map, check_robot_pose
 from vbm.mapping.source import MapSource, MapSourceError
 from vbm.policy.planner import PlanInputs, Planner, PlanningError, pose_tuple
 
@@ -43,6 +44,21 @@ SHOWN_STAGES = ("reset", "map", "query", "plan", "e2e", "ack", "execute")  # the
 
 class LoopError(RuntimeError):
     """The loop cannot go on (robot not online, no robot pose, the world could not set up the room)."""
+
+
+class RobotOffline(LoopError):
+    """The robot's liveliness token went away between or before decisions: the run waits for it to come back
+    (``run.robot_wait_s``) and then makes the same decision again."""
+
+
+class BadPose(LoopError):
+    """The robot's pose cannot be believed (bad messages only, or a pose far outside the workspace): the decision
+    is ``bad_pose`` and the loop goes on."""
+
+
+class WorldError(LoopError):
+    """The world could not set up the room for one decision (e.g. a bad reset reply): the decision is recorded
+    as ``reset_failed`` and the loop goes on."""
 
 
 class NullRecorder:
@@ -65,11 +81,13 @@ class LiveLoop:
         run: RunSettings | None = None,
         recorder=None,
         serve_plans: bool = True,
+        workspace: Workspace = DEFAULT_WORKSPACE,
     ):
         self.link = link
         self.source = source
         self.planner = planner
         self.run = run or RunSettings()
+        self.ws = workspace  # where a robot pose can be (check_robot_pose)
         self.rec = recorder or NullRecorder()
         self.latest: PlanInputs | None = None
         self.last_plan = None
@@ -127,14 +145,18 @@ class LiveLoop:
     def current_pose(self) -> tuple[float, float, float]:
         """The robot's pose from ``<ns>/<robot>/pose``: one received after its last goal ended (a pose sent
         before the final status may arrive after it), waiting up to ``pose_timeout_s``."""
-        deadline = time.perf_counter() + self.run.pose_timeout_s
+        t_start = time.perf_counter()
+        deadline = t_start + self.run.pose_timeout_s
         while True:
             p = self.link.board.wait_pose(self._pose_after, min(0.1, self.run.pose_timeout_s))
             if p is not None:
                 return tuple(float(v) for v in p.pose)
             if self.link.board.alive is False:
-                raise LoopError("the robot went offline")
+                raise RobotOffline("the robot went offline")
             if time.perf_counter() > deadline:
+                t_bad, why = self.link.board.last_bad.get(self.link.keys.pose, (0.0, ""))
+                if t_bad >= t_start:
+                    raise BadPose(f"bad_pose: no believable pose within {self.run.pose_timeout_s:.0f} s: {why}")
                 raise LoopError(
                     f"no robot pose on {self.link.keys.pose} within {self.run.pose_timeout_s:.0f} s "
                     "(the robot must publish its localisation there)"
@@ -161,8 +183,15 @@ class LiveLoop:
         t0 = time.perf_counter()
         if prep_s is not None:
             rec.latency_s["reset"] = prep_s
+        try:
+            robot_pose = self.current_pose() if robot_pose is None else robot_pose
+        except BadPose as exc:
+            return self.failed(index, seed, "bad_pose", str(exc))
+        why = check_robot_pose(robot_pose, self.ws)
+        if why:
+            return self.failed(index, seed, "bad_pose", why)
+        robot_pose = pose_tuple(robot_pose)
         self.rec.episode_start(index, seed, scene)
-        robot_pose = pose_tuple(self.current_pose() if robot_pose is None else robot_pose)
         self.rec.robot_pose(robot_pose)
         frame = self._capture(rec)
         if frame is None:
@@ -181,6 +210,20 @@ class LiveLoop:
         rec.goals_acked = sum(1 for a in rec.attempts if a.ack)
         rec.wall_s = time.perf_counter() - t0 + (prep_s or 0.0)
         return self._finish(rec, frame, plan)
+
+    def failed(self, index: int, seed: int | None, outcome: str, reason: str) -> DecisionRecord:
+        """The record of a decision that could not start (e.g. ``reset_failed``), recorded like the others."""
+        rec = DecisionRecord(episode=index, seed=seed, outcome=outcome, reason=reason, goals_acked=0, wall_s=0.0)
+        self.rec.outcome(rec.to_dict())
+        return rec
+
+    def wait_back(self, timeout_s: float) -> bool:
+        """After the robot went away: wait up to ``timeout_s`` (inf: without end) for its token to come back."""
+        deadline = time.perf_counter() + timeout_s
+        while not self.link.wait_robot(min(1.0, max(0.0, deadline - time.perf_counter()))):
+            if time.perf_counter() >= deadline:
+                return False
+        return True
 
     def _capture(self, rec: DecisionRecord):
         """The map (None: the source could not make one; the record says why)."""

@@ -101,6 +101,14 @@ def _num(obj: dict, name: str, kind: str) -> float:
         raise MessageError(f"{kind}: field {name!r} is an integer too large for a float") from None
 
 
+def _stamp(obj: dict, kind: str) -> int:
+    """The message's ``stamp_ns`` (0 when absent): an integer of nanoseconds in [0, 2^63)."""
+    v = obj.get("stamp_ns", 0)
+    if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v < 2**63:
+        raise MessageError(f"{kind}: field 'stamp_ns' must be an integer in [0, 2^63), got {str(v)[:40]!r}")
+    return v
+
+
 def _dump(obj: dict) -> bytes:
     # NaN / inf are written as JSON's non-standard tokens so that a bad goal reaches the validator
     return json.dumps(obj, separators=(",", ":")).encode()
@@ -140,9 +148,7 @@ class Goal:
         ep = obj.get("episode")
         if ep is not None and (isinstance(ep, bool) or not isinstance(ep, int)):
             raise MessageError(f"goal: field 'episode' must be an integer or null, got {ep!r}")
-        stamp = obj.get("stamp_ns", 0)
-        if isinstance(stamp, bool) or not isinstance(stamp, int):
-            raise MessageError(f"goal: field 'stamp_ns' must be an integer, got {stamp!r}")
+        stamp = _stamp(obj, "goal")
         deadline = obj.get("deadline_ns")
         if deadline is not None and (isinstance(deadline, bool) or not isinstance(deadline, int)):
             raise MessageError(f"goal: field 'deadline_ns' must be an integer or null, got {deadline!r}")
@@ -207,7 +213,10 @@ class Status:
         detail = obj.get("detail", {})
         if not isinstance(detail, dict):
             raise MessageError("status: detail must be an object")
-        return Status(gid, state, str(obj.get("reason", "")), int(obj.get("stamp_ns", 0)), detail)
+        reason = obj.get("reason", "")
+        if not isinstance(reason, str):
+            raise MessageError("status: reason must be a string")
+        return Status(gid, state, reason, _stamp(obj, "status"), detail)
 
 
 @dataclass(frozen=True)
@@ -228,10 +237,16 @@ class RobotPose:
         return _dump({"type": "pose", "v": VERSION, **asdict(self)})
 
     @staticmethod
-    def decode(data: bytes | str) -> RobotPose:
+    def decode(data: bytes | str, frame: str | None = None) -> RobotPose:
+        """``frame``: the world frame the pose must be in (None: any; its ``frame_id`` is kept)."""
         obj = _load(data, "pose")
+        got = obj.get("frame_id", WORLD_FRAME)
+        if not isinstance(got, str):
+            raise MessageError("pose: frame_id must be a string")
+        if frame is not None and got != frame:
+            raise MessageError(f"pose: frame_id must be {frame!r} (the world frame), got {got[:40]!r}")
         p = RobotPose(
-            _num(obj, "x", "pose"), _num(obj, "y", "pose"), _num(obj, "yaw", "pose"), int(obj.get("stamp_ns", 0))
+            _num(obj, "x", "pose"), _num(obj, "y", "pose"), _num(obj, "yaw", "pose"), _stamp(obj, "pose"), got
         )
         if not all(math.isfinite(v) for v in p.pose):
             raise MessageError("pose: coordinates must be finite")

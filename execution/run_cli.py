@@ -124,6 +124,9 @@ def run(
     trigger: Annotated[
         bool, typer.Option(help="make each decision when a message arrives on <ns>/planner/trigger (any payload)")
     ] = False,
+    forever: Annotated[
+        bool, typer.Option(help="a robot that went away: wait for it without end (run.robot_wait_s: .inf)")
+    ] = False,
     quiet: Annotated[bool, typer.Option(help="only the summary")] = False,
 ) -> None:
     """Map, plan, send the goal over zenoh, wait for the robot, log; per-stage latency and outcome per decision.
@@ -145,29 +148,28 @@ def run(
     from vbm.execution.zconfig import SessionError
 
     world_name = _world_name(robot, world)
-    overrides = {
-        "run.planner": planner,
-        "run.map_source": map_source,
-        "cameras.calib": calib,
-        "zenoh.endpoint": endpoint,
-    }
+    overrides = {"run.planner": planner, "run.map_source": map_source, "cameras.calib": calib}
+    overrides |= {"zenoh.endpoint": endpoint, "run.robot_wait_s": float("inf") if forever else None}
     t_start = time.perf_counter()
     opened: list = []
     stages = None
     records: list[dict] = []
-    stopped = None
+    stopped = error = None
+    writable = False
     try:
         for path, what in ((record, "--record"), (json_out, "--json"), (plot, "--plot")):
             check_writable(path, what)
+        writable = True
         cfg = effective_config(config, overrides, dump_config)
         cfg = _endpoint_for(cfg, robot, explicit=endpoint is not None or _names_endpoint(config))
         stages = _open_stages(cfg, world_name, robot, record, episodes, seed, opened)
         stopped = _decide(stages, episodes, seed, trigger, quiet, records)
     except (ConfigError, SessionError, LoopError, ValueError) as exc:
-        typer.echo(f"error: {str(exc).splitlines()[0]}", err=True)
-        raise typer.Exit(2) from None
+        error = str(exc).splitlines()[0]
     finally:
         _close(opened)
+    if error is not None:
+        _fail(error, json_out if writable else None, stages, records, seed, robot, world_name)
     _report(stages, records, stopped, seed, robot, world_name, t_start, json_out, record, plot)
 
 
@@ -246,7 +248,7 @@ def _open_stages(cfg, world_name: str, robot: str, record: Path | None, episodes
     if record is not None:
         recorder = _recorder(cfg, record, world_name, episodes, seed, robot, the_planner.label, source.label)
         opened.append(recorder)
-    loop = LiveLoop(link, source, the_planner, rs, recorder)
+    loop = LiveLoop(link, source, the_planner, rs, recorder, workspace=ws)
     typer.echo(
         f"planner: {the_planner.label}; map: {source.label}; world: {world_name}; zenoh {zs.endpoint}, "
         f"robot '{zs.robot}'"
@@ -278,8 +280,11 @@ def _recorder(cfg, path: Path, world_name: str, episodes: int, seed: int, robot:
 
 def _decide(st: _Stages, episodes: int, seed: int, trigger: bool, quiet: bool, records: list) -> str | None:
     """The decisions, one after another (on a trigger message each, with ``trigger``); -> why the run stopped
-    early (None: it made them all). Records are appended to ``records`` as they are made."""
-    from vbm.execution.loop import LoopError
+    early (None: it made them all). Records are appended to ``records`` as they are made. A robot that goes
+    away ends its decision (``robot_offline``), not the run: the run waits ``run.robot_wait_s`` for it to come
+    back and goes on (a decision it could not start is made again); a room the world could not set up is a
+    ``reset_failed`` decision."""
+    from vbm.execution.loop import LoopError, RobotOffline, WorldError
 
     loop, link = st.loop, st.link
     loop.wait_robot()
@@ -287,24 +292,51 @@ def _decide(st: _Stages, episodes: int, seed: int, trigger: bool, quiet: bool, r
     if trigger:
         link.on_trigger(lambda _payload: requests.release())
         typer.echo(f"waiting for a message on {st.cfg.zenoh.keys.trigger} before each decision")
+    i = 0
     try:
-        for i in range(episodes):
-            while trigger and not requests.acquire(timeout=0.2):
-                if link.board.alive is False:
-                    raise LoopError("the robot went offline")
-            if st.world is not None:
-                setup = st.world.prepare(loop, i, seed + i)
-                r = loop.decide(i, setup.robot_pose, setup.scene, setup.seed, setup.prep_s)
-            else:
-                r = loop.decide(i)
+        while i < episodes:
+            try:
+                while trigger and not requests.acquire(timeout=0.2):
+                    if link.board.alive is False:
+                        raise RobotOffline("the robot went offline")
+                r = _one_decision(st, i, seed)
+            except RobotOffline as exc:
+                if not _robot_back(st, exc):
+                    return f"stopped after {len(records)} of {episodes} decisions: {str(exc).splitlines()[0]}"
+                continue  # the same decision again
+            except WorldError as exc:
+                r = loop.failed(i, seed + i if st.world is not None else None, "reset_failed", str(exc))
             records.append(r)
+            i += 1
             if not quiet:
                 typer.echo(_line(r))
-    except LoopError as exc:  # e.g. the robot went away between decisions: keep what was done
+            if r.outcome == "robot_offline" and i < episodes and not _robot_back(st, RobotOffline(r.reason)):
+                return f"stopped after {len(records)} of {episodes} decisions: the robot did not come back"
+    except LoopError as exc:
         return f"stopped after {len(records)} of {episodes} decisions: {str(exc).splitlines()[0]}"
     except KeyboardInterrupt:
         return f"interrupted after {len(records)} of {episodes} decisions"
     return None
+
+
+def _one_decision(st: _Stages, i: int, seed: int):
+    """Decision ``i``: the world sets up its room first (if there is a world)."""
+    if st.world is None:
+        return st.loop.decide(i)
+    setup = st.world.prepare(st.loop, i, seed + i)
+    return st.loop.decide(i, setup.robot_pose, setup.scene, setup.seed, setup.prep_s)
+
+
+def _robot_back(st: _Stages, why: Exception) -> bool:
+    """Wait ``run.robot_wait_s`` for the robot to come back (saying so); -> whether it did."""
+    wait = st.cfg.run.robot_wait_s
+    if wait <= 0:
+        return False
+    how = "without end" if wait == float("inf") else f"up to {wait:.0f} s"
+    typer.echo(f"warning: {str(why).splitlines()[0]}; waiting {how} for it to come back", err=True)
+    back = st.loop.wait_back(wait)
+    typer.echo("the robot is back" if back else "the robot did not come back", err=True)
+    return back
 
 
 def _close(opened: list) -> None:
@@ -313,6 +345,26 @@ def _close(opened: list) -> None:
             (obj.stop if hasattr(obj, "stop") else obj.close)()
         except Exception:  # noqa: BLE001 - best effort shutdown
             pass
+
+
+def _write_json(path: Path | None, summary: dict) -> None:
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(summary, indent=1, default=float))
+        typer.echo(f"wrote {path}")
+
+
+def _fail(error: str, json_out: Path | None, st, records, seed, robot, world_name) -> None:
+    """A run that ended in an error: one line, the decisions it made in the JSON (the summary is always
+    written), exit 2."""
+    from vbm.execution.loop import summarise
+
+    typer.echo(f"error: {error}", err=True)
+    planner = None if st is None else st.planner.label
+    source = None if st is None else st.source.label
+    summary = summarise(records, planner, source)
+    _write_json(json_out, {"error": error, **summary, "seed": seed, "robot": robot, "world": world_name})
+    raise typer.Exit(2)
 
 
 def _report(st, records, stopped, seed, robot, world_name, t_start, json_out, record, plot) -> None:
@@ -326,10 +378,7 @@ def _report(st, records, stopped, seed, robot, world_name, t_start, json_out, re
     summary["stopped"] = stopped
     summary["machine"] = machine()
     typer.echo(_table(summary))
-    if json_out is not None:
-        json_out.parent.mkdir(parents=True, exist_ok=True)
-        json_out.write_text(json.dumps(summary, indent=1, default=float))
-        typer.echo(f"wrote {json_out}")
+    _write_json(json_out, summary)
     if record is not None:
         typer.echo(f"wrote {record}")
     if plot is not None and st.loop.frames:

@@ -183,6 +183,14 @@ def access_policy(keys: Keys, robot: str, cameras: list[str], robot_hosts_camera
             _rule(
                 "robot-token-watched", ["declare_liveliness_subscriber", "liveliness_query"], ["egress"], [keys.alive]
             ),
+            # the robot watches the planner's token (a robot whose planner is gone stops its goal)
+            _rule(
+                "robot-watches-planner",
+                ["declare_liveliness_subscriber", "liveliness_query"],
+                ["ingress"],
+                [keys.planner_alive],
+            ),
+            _rule("robot-sees-planner", ["liveliness_token"], ["egress"], [keys.planner_alive]),
             _rule("robot-reset-queryable", ["declare_queryable", "reply"], ["ingress"], [keys.sim_reset]),
             _rule("robot-reset-query", ["query"], ["egress"], [keys.sim_reset]),
             # a robot may ask for a plan or the next decision (vbm-run --trigger)

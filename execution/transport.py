@@ -60,6 +60,9 @@ class StatusBoard:
         self.alive: bool | None = None  # None: never heard of
         self.alive_changes = 0
         self.bad_messages = 0
+        self.bad_by_key: dict[str, int] = {}
+        self.last_bad: dict[str, tuple[float, str]] = {}  # key -> (perf_counter time, why)
+        self._logged: dict[str, float] = {}
         self.ignored = 0  # statuses not believed (see post)
         self.expect_all = expect_all
         self._expected: set[str] = set()
@@ -105,6 +108,20 @@ class StatusBoard:
             self._by_goal[st.goal_id].append(_Received(st, time.perf_counter()))
             self._cv.notify_all()
             return True
+
+    def bad(self, key: str, exc: Exception) -> None:
+        """A message on ``key`` that cannot be believed: counted, and logged at most once per key per second."""
+        why = str(exc).splitlines()[0] if isinstance(exc, MessageError) else f"{type(exc).__name__}: {exc}"
+        now = time.perf_counter()
+        with self._cv:
+            self.bad_messages += 1
+            self.bad_by_key[key] = self.bad_by_key.get(key, 0) + 1
+            self.last_bad[key] = (now, why)
+            quiet = now - self._logged.get(key, -1e9) < 1.0
+            if not quiet:
+                self._logged[key] = now
+        if not quiet:
+            log.warning("bad message on %s (%d so far): %s", key, self.bad_by_key[key], why)
 
     def set_pose(self, p: RobotPose) -> None:
         with self._cv:
@@ -211,21 +228,21 @@ class PlannerLink:
         ]
         self._queryables: list = []
         self.sent = 0
+        # held while this planner runs: a robot whose planner is gone stops its goal (RobotLink's on_planner)
+        self._token = session.liveliness().declare_token(keys.planner_alive)
 
     # ----------------------------------------------------------------------------- callbacks
     def _on_status(self, sample) -> None:
         try:
             self.board.post(Status.decode(sample.payload.to_bytes()))
-        except MessageError as exc:
-            self.board.bad_messages += 1
-            log.warning("bad status message: %s", exc)
+        except Exception as exc:  # noqa: BLE001 - no exception escapes a zenoh callback
+            self.board.bad(self.keys.status, exc)
 
     def _on_pose(self, sample) -> None:
         try:
-            self.board.set_pose(RobotPose.decode(sample.payload.to_bytes()))
-        except MessageError as exc:
-            self.board.bad_messages += 1
-            log.warning("bad pose message: %s", exc)
+            self.board.set_pose(RobotPose.decode(sample.payload.to_bytes(), self.keys.world_frame))
+        except Exception as exc:  # noqa: BLE001 - no exception escapes a zenoh callback
+            self.board.bad(self.keys.pose, exc)
 
     def _on_alive(self, sample) -> None:
         import zenoh
@@ -312,13 +329,13 @@ class PlannerLink:
         self._subs.append(self.session.declare_subscriber(self.keys.trigger, lambda s: callback(s.payload.to_bytes())))
 
     def close(self) -> None:
-        for ent in [*self._queryables, *self._subs, self._goal_pub, self._ros_pub]:
+        for ent in [self._token, *self._queryables, *self._subs, self._goal_pub, self._ros_pub]:
             if ent is not None:
                 try:
                     ent.undeclare()
                 except Exception:  # noqa: BLE001 - session may already be closed
                     pass
-        self._queryables, self._subs = [], []
+        self._queryables, self._subs, self._token = [], [], None
 
     def __enter__(self) -> PlannerLink:
         return self
@@ -359,7 +376,10 @@ class RobotLink:
         on_goal: Callable[[bytes], None],
         on_reset: Callable[[object], None] | None = None,
         on_cancel: Callable[[bytes], None] | None = None,
+        on_planner: Callable[[bool], None] | None = None,
     ):
+        """``on_planner(alive)``: called on zenoh's thread when the planner's liveliness token appears (True) or
+        goes away (False: the planner process ended, was killed or lost its link); exceptions are logged."""
         import zenoh
 
         self.keys = keys
@@ -374,6 +394,18 @@ class RobotLink:
         self._cancel_sub = (
             session.declare_subscriber(keys.cancel, lambda s: on_cancel(s.payload.to_bytes())) if on_cancel else None
         )
+        self._planner_sub = None
+        if on_planner is not None:
+
+            def planner_changed(sample) -> None:
+                try:
+                    on_planner(sample.kind == zenoh.SampleKind.PUT)
+                except Exception:  # noqa: BLE001 - no exception escapes a zenoh callback
+                    log.exception("robot link: the planner-liveliness handler failed")
+
+            self._planner_sub = session.liveliness().declare_subscriber(
+                keys.planner_alive, planner_changed, history=True
+            )
         # declared last: once the planner sees the token, the subscriber above is known too
         self._token = session.liveliness().declare_token(keys.alive)
         self._closed = False
@@ -394,7 +426,8 @@ class RobotLink:
             if self._closed:
                 return
             self._closed = True
-        for ent in (self._token, self._goal_sub, self._reset_q, self._cancel_sub, self._status_pub, self._pose_pub):
+        ents = (self._token, self._planner_sub, self._goal_sub, self._reset_q, self._cancel_sub)
+        for ent in (*ents, self._status_pub, self._pose_pub):
             if ent is not None:
                 try:
                     ent.undeclare()

@@ -40,6 +40,27 @@ def check_basic(pose, ws: Workspace) -> str | None:
     return None
 
 
+POSE_MARGIN_M = 1.0  # a robot pose this far outside the workspace is still believed (the robot may stand there)
+
+
+def check_robot_pose(pose, ws: Workspace, margin: float = POSE_MARGIN_M) -> str | None:
+    """Can the robot be where it says? (x, y, yaw) finite, (x, y) inside the workspace grown by ``margin`` m;
+    ``None`` or why not (``bad_pose: ...``)."""
+    try:
+        vals = [float(v) for v in pose]
+    except (TypeError, ValueError, OverflowError):
+        return f"bad_pose: {str(pose)[:60]} is not three numbers"
+    if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
+        return f"bad_pose: {str(pose)[:60]} is not three finite numbers"
+    x, y = vals[0], vals[1]
+    if not (ws.x_min - margin <= x <= ws.x_max + margin and ws.y_min - margin <= y <= ws.y_max + margin):
+        return (
+            f"bad_pose: the robot at ({x:.4g}, {y:.4g}) is more than {margin} m outside the workspace "
+            f"x [{ws.x_min}, {ws.x_max}] y [{ws.y_min}, {ws.y_max}]"
+        )
+    return None
+
+
 def check_on_map(
     pose, om: OrthoMap, robot_pose=None, obstacle_height: float = OBSTACLE_HEIGHT, unknown_is_obstacle: bool = True
 ) -> str | None:

@@ -312,3 +312,116 @@ def test_cancel_and_preempt_end_the_running_goal():
                 assert pl.wait_result("p-2", 30.0).status.state == SUCCEEDED
         finally:
             robot.stop()
+
+
+def _final(robot, gid):
+    """The robot's own last status of goal ``gid`` (what it said on its status key), or None."""
+    said = robot._seen.get(gid) or []
+    return said[-1] if said and said[-1].is_final else None
+
+
+@pytest.mark.parametrize("policy", ["stop", "finish"])
+def test_a_robot_whose_planner_goes_away_stops_its_goal(policy):
+    """The planner holds ``vbm/planner/alive``; when it goes (the link closed, as a process that ends does), a
+    driving robot stops within 0.5 s and the goal fails ``planner_lost`` (``robot.on_planner_lost: stop``, the
+    default), or drives on to its end (``finish``)."""
+    with session_pair() as (s, ps, rs):
+        robot = SimRobotServer(rs, s.keys, drive_speed_m_s=0.3, on_planner_lost=policy).start()
+        try:
+            pl = PlannerLink(ps, s.keys)
+            assert pl.wait_robot(5.0) and wait_until(lambda: robot.planner_alive is True, timeout=5.0)
+            scene = sample_scene(SceneConfig(), SEED)
+            reset_sim_robot(ps, s.keys, scene, timeout=3.0, retry_s=10.0)
+            choice = nbs(scene)
+            assert choice.path_length_m > 0.5  # over 1.5 s of driving
+            assert pl.send_goal(Goal("g-1", *choice.pose), ack_timeout=2.0).accepted
+            assert wait_until(lambda: NAVIGATING in _states(pl, "g-1"))
+            t0 = time.perf_counter()
+            pl.close()
+            assert wait_until(lambda: _final(robot, "g-1") is not None, timeout=10.0)
+            took, last = time.perf_counter() - t0, _final(robot, "g-1")
+            assert robot.planner_alive is False
+            if policy == "stop":
+                assert last.state == FAILED and last.reason_code == "planner_lost", last
+                assert took < 0.5, took
+                assert robot.pose == scene.robot  # it stopped where it was
+            else:
+                assert last.state == SUCCEEDED and took > 0.5, (last, took)
+        finally:
+            robot.stop()
+
+
+def test_goals_queued_before_the_planner_went_away_are_dropped():
+    with session_pair() as (s, ps, rs):
+        robot = SimRobotServer(rs, s.keys)
+        try:
+            robot._on_planner(True)
+            old = robot._generation
+            robot._on_planner(False)
+            robot._goal(Goal("queued", 0.0, 0.0, 0.0).encode(), old)
+            last = _final(robot, "queued")
+            assert last.state == REJECTED and last.reason_code == "planner_lost", last
+            with pytest.raises(ValueError, match="on_planner_lost"):
+                SimRobotServer(rs, s.keys, on_planner_lost="coast")
+        finally:
+            robot.stop()
+
+
+def test_kill_9_of_vbm_run_mid_goal_stops_the_robot(tmp_path):
+    """The acceptance case: ``vbm-run`` (a separate process) is killed with SIGKILL while its goal drives; the
+    robot (here in the test process, on vbm-run's endpoint) stops within 0.5 s, the goal failed ``planner_lost``."""
+    port = loopback_settings().endpoint.rsplit(":", 1)[1]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("run:\n  result_timeout_s: 60\n")
+    cmd = [sys.executable, "-m", "vbm.execution.run_cli", "--config", str(cfg), "--robot", "external"]
+    cmd += ["--world", "sim", "--endpoint", endpoint, "--planner", "nbs-map", "--episodes", "1", "--seed", "11"]
+    log = open(tmp_path / "vbm-run.log", "w")  # noqa: SIM115 - closed below
+    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, text=True)
+    rs = None
+    try:
+        rs = open_session(loopback_settings(int(port)), "robot")
+        robot = SimRobotServer(rs, loopback_settings(int(port)).keys, drive_speed_m_s=0.05).start()
+        try:
+            assert wait_until(lambda: robot.running is not None, timeout=90.0), (tmp_path / "vbm-run.log").read_text()
+            gid = robot.running
+            time.sleep(0.3)  # driving
+            proc.send_signal(signal.SIGKILL)
+            t0 = time.perf_counter()
+            assert wait_until(lambda: _final(robot, gid) is not None, timeout=10.0)
+            took, last = time.perf_counter() - t0, _final(robot, gid)
+            assert last.state == FAILED and last.reason_code == "planner_lost", last
+            assert took < 0.5, took
+        finally:
+            robot.stop()
+    finally:
+        proc.kill()
+        proc.wait(10)
+        log.close()
+        if rs is not None:
+            rs.close()
+
+
+def test_cancels_for_goals_the_robot_does_not_hold_leave_no_state_and_poison_nothing():
+    """10k cancel requests for unknown ids keep nothing (the cancelled set only holds queued goals, and a reset
+    clears it); a later goal with one of those ids runs."""
+    from vbm.execution.messages import dumps
+
+    with session_pair() as (s, ps, rs):
+        robot = SimRobotServer(rs, s.keys).start()
+        try:
+            with PlannerLink(ps, s.keys) as pl:
+                assert pl.wait_robot(5.0)
+                scene = sample_scene(SceneConfig(), SEED)
+                reset_sim_robot(ps, s.keys, scene, timeout=3.0, retry_s=10.0)
+                for i in range(10_000):
+                    robot._on_cancel(dumps({"type": "cancel", "goal_id": f"later-{i}"}))
+                assert robot._cancelled == set() and robot._queued == {}
+                ack = pl.send_goal(Goal("later-7", *nbs(scene).pose), ack_timeout=2.0)
+                assert ack.accepted, ack.status
+                assert pl.wait_result("later-7", 30.0).status.state == SUCCEEDED
+                robot._cancelled.add("stale-entry")
+                reset_sim_robot(ps, s.keys, scene, timeout=3.0, retry_s=10.0)
+                assert robot._cancelled == set()
+        finally:
+            robot.stop()

@@ -64,6 +64,8 @@ def test_only_the_planner_commands_and_only_the_robot_reports(certs, tmp_path):
     intruders = []
     try:
         assert pl.wait_robot(5.0)
+        # over TLS with access control the robot sees the planner's liveliness token (it stops when it goes)
+        assert wait_until(lambda: robot.planner_alive is True, timeout=5.0)
         scene = sample_scene(SceneConfig(), 3)
         reset_sim_robot(ps, planner_z.keys, scene, timeout=3.0, retry_s=10.0)
         pose = nbs(scene).pose

@@ -79,7 +79,9 @@ def robot(
         typer.echo(f"error: {str(exc).splitlines()[0]}", err=True)
         raise typer.Exit(2) from None
     speed = settings.drive_speed_m_s if drive_speed is None else drive_speed
-    server = SimRobotServer(session, zs.keys, cfg.workspace, drive_speed_m_s=speed)
+    server = SimRobotServer(
+        session, zs.keys, cfg.workspace, drive_speed_m_s=speed, on_planner_lost=cfg.robot.on_planner_lost
+    )
     if scene is not None:
         server.load(scene)
     server.start()

@@ -58,6 +58,7 @@ from vbm.sim.world.bullet import SimWorld
 from vbm.sim.world.navigation import nav_graph
 from vbm.sim.world.scene import SceneState
 
+MAX_REMEMBERED = 4096  # goals whose statuses the robot keeps for retries (cleared on reset)
 log = logging.getLogger(__name__)
 
 
@@ -83,7 +84,13 @@ class SimRobotServer:
         drive_speed_m_s: float = 0.0,
         pose_period_s: float = 0.5,
         max_waiting: int = 16,
+        on_planner_lost: str = "stop",
     ):
+        """``on_planner_lost``: ``stop`` (the running goal fails ``planner_lost``, queued goals are dropped) or
+        ``finish`` (the running goal goes on) when the planner's liveliness token goes away (the tree's
+        ``robot.on_planner_lost``)."""
+        if on_planner_lost not in ("stop", "finish"):
+            raise ValueError(f"on_planner_lost must be stop or finish, got {on_planner_lost!r}")
         self.keys = keys
         self.ws = ws
         self.drive_speed = drive_speed_m_s
@@ -103,7 +110,12 @@ class SimRobotServer:
         self.running: str | None = None  # the id of the goal being executed
         self._interrupt = threading.Event()  # ends the running goal's drive (cancel, preempt, stop)
         self._why = ""
-        self._cancelled: set[str] = set()  # queued goals cancelled before they started
+        self._cancelled: set[str] = set()  # queued goals cancelled before they started (a subset of _queued)
+        self._queued: dict[str, int] = {}  # ids of the goals in the queue -> how many copies (retries)
+        self._qlock = threading.Lock()  # _queued is written on zenoh's thread and the worker's
+        self.on_planner_lost = on_planner_lost
+        self.planner_alive: bool | None = None  # None: never seen
+        self._generation = 0  # goals queued before the planner was lost (an older generation) are dropped
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"sim-robot-{keys.robot}", daemon=True)
         self.handled = 0
@@ -113,6 +125,7 @@ class SimRobotServer:
             on_goal=self._on_goal,
             on_cancel=self._on_cancel,
             on_reset=lambda query: self._q.put(("reset", query)),
+            on_planner=self._on_planner,
         )
 
     # ------------------------------------------------------------------------------ lifecycle
@@ -153,7 +166,7 @@ class SimRobotServer:
                 kind, item = "tick", None
             try:
                 if kind == "goal":
-                    self._goal(item)
+                    self._goal(*item)
                     self.handled += 1
                 elif kind == "reset":
                     self._reset(item)
@@ -162,6 +175,19 @@ class SimRobotServer:
             if self.pose is not None and time.perf_counter() - last_pose >= self.pose_period:
                 self._publish_pose()
                 last_pose = time.perf_counter()
+
+    def _on_planner(self, alive: bool) -> None:
+        """On zenoh's thread: the planner's liveliness token came (True) or went (False). Gone, with
+        ``on_planner_lost == "stop"``: the running goal stops where it is and fails ``planner_lost``; the goals
+        queued so far are dropped (answered ``rejected``, ``planner_lost``)."""
+        was, self.planner_alive = self.planner_alive, alive
+        if alive or not was or self.on_planner_lost != "stop":
+            return
+        self._generation += 1
+        if self.running is not None:
+            log.warning("sim robot: the planner is gone: stopping goal %s", self.running)
+            self._why = "planner_lost: the planner's liveliness token went away"
+            self._interrupt.set()
 
     def _on_cancel(self, payload: bytes) -> None:
         """On zenoh's thread: stop the running goal if it is the one, else drop it when it is dequeued."""
@@ -173,8 +199,9 @@ class SimRobotServer:
         if gid == self.running:
             self._why = "cancelled: by the planner while driving"
             self._interrupt.set()
-        elif gid not in self._seen:
+        elif gid in self._queued and gid not in self._seen:
             self._cancelled.add(gid)
+        # a cancel for a goal this robot does not hold is ignored: it must not reject a later goal of that id
 
     def _on_goal(self, payload: bytes) -> None:
         """On zenoh's thread: queue the goal, or answer ``busy`` at once (a goal runs, or too many wait);
@@ -188,18 +215,35 @@ class SimRobotServer:
             if goal is not None and goal.preempt and goal.id != self.running:
                 self._why = f"cancelled: preempted by goal {goal.id}"
                 self._interrupt.set()
-                self._q.put(("goal", payload))
+                self._enqueue(payload)
                 return
         if self.running is not None or waiting >= self.max_waiting:
             gid = Goal.peek_id(payload)
             if gid is not None and (gid == self.running or gid in self._seen):
-                self._q.put(("goal", payload))  # a retry: the worker answers it from what it said before
+                self._enqueue(payload)  # a retry: answered from what it said before
                 return
             if waiting >= self.max_waiting or self.running is not None:
                 why = f"executing goal {self.running}" if self.running else f"{waiting} goals waiting"
                 self.link.publish_status(Status(gid, REJECTED, f"busy: {why}"))
                 return
-        self._q.put(("goal", payload))
+        self._enqueue(payload)
+
+    def _enqueue(self, payload: bytes) -> None:
+        """Queue a goal for the worker, with the planner generation it came in and its id noted."""
+        gid = Goal.peek_id(payload)
+        if gid is not None:
+            with self._qlock:
+                self._queued[gid] = self._queued.get(gid, 0) + 1
+        self._q.put(("goal", (payload, self._generation)))
+
+    def _dequeued(self, payload: bytes) -> None:
+        gid = Goal.peek_id(payload)
+        with self._qlock:
+            n = self._queued.get(gid, 0) - 1
+            if n > 0:
+                self._queued[gid] = n
+            else:
+                self._queued.pop(gid, None)
 
     def _publish_pose(self) -> None:
         if self.pose is not None:
@@ -209,6 +253,10 @@ class SimRobotServer:
         if st.is_final and st.goal_id == self.running:
             self.running = None  # before the planner hears it: its next goal must not find us busy
         if st.goal_id is not None:
+            if st.goal_id not in self._seen and len(self._seen) >= MAX_REMEMBERED:
+                old = next(iter(self._seen))  # the oldest goal: its retries now count as new goals
+                self._seen.pop(old)
+                self._poses.pop(old, None)
             self._seen.setdefault(st.goal_id, []).append(st)
         self.link.publish_status(st)
 
@@ -235,8 +283,13 @@ class SimRobotServer:
         self.pose = tuple(float(v) for v in scene.robot)
         self._seen.clear()
         self._poses.clear()
+        self._cancelled.clear()
 
-    def _goal(self, payload: bytes) -> None:
+    def _goal(self, payload: bytes, generation: int | None = None) -> None:
+        self._dequeued(payload)
+        if generation is not None and generation != self._generation:
+            self._say(Status(Goal.peek_id(payload), REJECTED, "planner_lost: queued when the planner went away"))
+            return
         try:
             goal = Goal.decode(payload, self.keys.world_frame)
         except MessageError as exc:
@@ -333,6 +386,7 @@ def reset_sim_robot(
     Raises:
         TimeoutError: no sim robot answered.
         RuntimeError: the robot refused the scene.
+        KeyError, ValueError, TypeError: the reply holds no pose, or not 3 finite numbers.
     """
     from vbm.execution.transport import query_json
 
@@ -340,7 +394,13 @@ def reset_sim_robot(
     while True:
         try:
             reply = query_json(session, keys.sim_reset, {"scene": scene.to_dict()}, timeout)
-            return tuple(float(v) for v in reply["pose"])
+            pose = reply["pose"]
+            if not isinstance(pose, list) or len(pose) != 3:
+                raise ValueError(f"'pose' must be a list of 3 numbers, got {pose!r:.80}")
+            pose = tuple(float(v) for v in pose)
+            if not all(math.isfinite(v) for v in pose):
+                raise ValueError(f"'pose' must be finite, got {pose}")
+            return pose
         except TimeoutError:
             if time.perf_counter() > deadline or (offline is not None and offline()):
                 raise

@@ -12,6 +12,8 @@ Each case returns a :class:`Case`: what should happen, what did, and whether tha
   new robot process takes the next goal;
 * ``planner_killed``: ``vbm-run --record`` killed (SIGKILL) after two finished episodes: the recording
   replays what it holds, ``--repair`` makes it readable by the mcap library with every message kept;
+* ``planner_lost``: ``vbm-run`` killed (SIGKILL) while its goal drives: the robot, watching the planner's
+  liveliness token, stops within 0.5 s and the goal fails ``planner_lost``;
 * ``camera_dies``: one of two cameras vanishes mid-capture: the other's view arrives, the dead one is
   named with a reason, nothing hangs;
 * ``corrupt_recordings``: truncations at 10 / 50 / 90 %, flipped bytes, a malformed JSON message, wrong
@@ -284,6 +286,45 @@ def planner_killed() -> Case:
     )
 
 
+def planner_lost() -> Case:
+    """See module doc."""
+    s = loopback_settings()
+    tmp = Path(tempfile.mkdtemp(prefix="vbm-faults-"))
+    cfg = tmp / "c.yaml"
+    cfg.write_text("run:\n  result_timeout_s: 60\n")
+    cmd = [sys.executable, "-m", "vbm.execution.run_cli", "--config", str(cfg), "--robot", "external", "--world"]
+    cmd += ["sim", "--endpoint", s.endpoint, "--planner", "nbs-map", "--episodes", "1", "--seed", "11", "--quiet"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    rs = robot = None
+    try:
+        rs = open_session(s, "robot")
+        robot = SimRobotServer(rs, s.keys, drive_speed_m_s=0.05).start()  # a goal drives for seconds
+        if not wait_until(lambda: robot.running is not None, timeout=120.0):
+            return Case("planner_lost", "a goal running", "vbm-run sent no goal", False)
+        gid = robot.running
+        time.sleep(0.3)
+        os.kill(proc.pid, signal.SIGKILL)
+        t0 = time.perf_counter()
+        wait_until(lambda: bool(robot._seen.get(gid)) and robot._seen[gid][-1].is_final, timeout=10.0)
+        took = time.perf_counter() - t0
+        last = robot._seen[gid][-1]
+    finally:
+        if robot is not None:
+            robot.stop()
+        if rs is not None:
+            rs.close()
+        proc.kill()
+        proc.wait(10)
+    ok = last.is_final and last.reason_code == "planner_lost" and took < 0.5
+    return Case(
+        "planner_lost",
+        "kill -9 of vbm-run while its goal drives: the robot stops within 0.5 s, the goal fails planner_lost",
+        f"goal {last.state} ({last.reason_code}) {1000 * took:.0f} ms after the kill",
+        ok,
+        {"stop_ms": 1000 * took},
+    )
+
+
 def camera_dies() -> Case:
     """See module doc."""
     from vbm.common.camera import Intrinsics, RGBDFrame
@@ -535,7 +576,7 @@ def bad_cli() -> Case:
 
 
 FAST = ("flood", "secure_injection", "camera_dies", "corrupt_recordings")
-ALL = (*FAST, "robot_killed", "planner_killed", "bad_cli")
+ALL = (*FAST, "robot_killed", "planner_killed", "planner_lost", "bad_cli")
 
 
 def run_case(name: str, fast: bool) -> Case:
@@ -544,6 +585,7 @@ def run_case(name: str, fast: bool) -> Case:
         "secure_injection": secure_injection,
         "robot_killed": robot_killed,
         "planner_killed": planner_killed,
+        "planner_lost": planner_lost,
         "camera_dies": camera_dies,
         "corrupt_recordings": corrupt_recordings,
         "bad_cli": bad_cli,

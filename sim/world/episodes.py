@@ -13,7 +13,7 @@ import time
 from pydantic import BaseModel, ConfigDict, Field
 
 from vbm.common.config import validate
-from vbm.execution.loop import LoopError
+from vbm.execution.loop import LoopError, RobotOffline, WorldError
 from vbm.execution.world import Setup
 from vbm.sim.world.config import SceneConfig, scene_of
 
@@ -48,7 +48,11 @@ class SimEpisodes:
         from vbm.sim.robot.server import SimRobotServer
 
         return SimRobotServer(
-            session, cfg.zenoh.keys, cfg.workspace, drive_speed_m_s=self.settings.drive_speed_m_s
+            session,
+            cfg.zenoh.keys,
+            cfg.workspace,
+            drive_speed_m_s=self.settings.drive_speed_m_s,
+            on_planner_lost=cfg.robot.on_planner_lost,
         ).start()
 
     def prepare(self, loop, index: int, seed: int) -> Setup:
@@ -65,9 +69,11 @@ class SimEpisodes:
             pose = reset_sim_robot(
                 link.session, link.keys, scene, timeout=2.0, retry_s=self.settings.reset_timeout_s, offline=gone
             )
+        except (RuntimeError, KeyError, ValueError, TypeError) as exc:  # an error reply, or a reply without a pose
+            raise WorldError(f"the simulated robot's reset reply: {type(exc).__name__}: {exc}") from None
         except TimeoutError:
             if gone():
-                raise LoopError("the robot went offline") from None
+                raise RobotOffline("the robot went offline") from None
             raise LoopError(
                 f"the simulated robot did not answer {link.keys.sim_reset} within {self.settings.reset_timeout_s:.0f} s"
             ) from None
