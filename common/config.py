@@ -171,6 +171,10 @@ class CamerasSettings(Section):
     n_frames: int = Field(50, ge=1, le=600, description="frames averaged per camera view (map source 'cameras')")
     view_timeout_s: float = Field(10.0, gt=0.0, description="wait for the cameras' views (map source 'cameras')")
     view_retries: int = Field(2, ge=0, description="retries when no camera gave a view (map source 'cameras')")
+    miss_limit: int = Field(2, ge=1, description="a camera that missed this many decisions in a row is unhealthy")
+    unhealthy_grace_s: float = Field(
+        0.5, ge=0.0, description="an unhealthy camera is waited for this long after the others (then left out)"
+    )
 
 
 # --------------------------------------------------------------------------------------------- mapping

@@ -10,7 +10,11 @@ Inputs that cannot give a trustworthy view are left out with a warning naming th
 (:func:`screen_frames`): fewer than ``MIN_FRAMES`` raw frames (a recorded averaged view counts as the frames it
 averaged, its ``n_frames``), or frames that disagree with each other (the scene moved while recording, or
 frames of two scenes under one episode). A camera the recording has elsewhere but not in this episode, or
-that the initial poses name but the recording lacks, is named as missing.
+that the initial poses name but the recording lacks, is named as missing; so is every camera left out.
+
+A recording that ends early (a cut file, a killed recorder) inside the episode's camera frames may have lost
+the cameras recorded after the cut: nothing in the file names them, so the caller is told (``cut``) and the
+initial poses' cameras (``expected``) are the only way to name them.
 """
 
 from __future__ import annotations
@@ -53,18 +57,42 @@ def frames_disagree(depths: list[np.ndarray], step: int = 4) -> tuple[int, float
 
 def screen_frames(cid: str, frames: list[dict], min_frames: int = MIN_FRAMES) -> str | None:
     """Why the complete frames of camera ``cid`` cannot make a trustworthy view (None: they can)."""
+    why = _screen(cid, frames, min_frames)
+    return None if why is None else why[1]
+
+
+def _screen(cid: str, frames: list[dict], min_frames: int) -> tuple[str, str] | None:
+    """(short reason, warning) when the frames of ``cid`` cannot make a trustworthy view, else None."""
     raw = sum(int(f.get("n_frames", 1)) for f in frames)
     if raw < min_frames:
-        return f"camera {cid}: only {raw} frame(s) in the recording (a view needs {min_frames}); left out"
+        return (
+            f"only {raw} frame(s), a view needs {min_frames}",
+            f"camera {cid}: only {raw} frame(s) in the recording (a view needs {min_frames}); left out",
+        )
     if len(frames) >= 2:
         n_bad, share = frames_disagree([f["depth"] for f in frames])
         if n_bad:
             return (
+                "its frames disagree",
                 f"camera {cid}: its frames disagree ({n_bad} of {len(frames)} differ from the others on up to "
                 f"{share * 100:.0f} % of pixels): the scene moved while recording, or frames of two scenes; "
-                "left out"
+                "left out",
             )
     return None
+
+
+def frames_cut(rec, episode: int) -> str | None:
+    """Why the camera frames of ``episode`` may be incomplete (the file ends inside them), else None.
+
+    They are complete when the file is whole, or when something recorded after them was read: the episode's plan
+    inputs, decision or outcome (the live loop records the frames first), or a later episode.
+    """
+    if rec.stopped is None:
+        return None
+    after = {*rec.started, *rec.frames, *rec.inputs, *rec.decisions, *rec.outcomes}
+    if episode in rec.inputs or episode in rec.decisions or episode in rec.outcomes or any(e > episode for e in after):
+        return None
+    return f"the recording ends inside episode {episode}'s camera frames"
 
 
 def views_from_recording(
@@ -73,7 +101,8 @@ def views_from_recording(
     episode: int | None = None,
     expected: list[str] | None = None,
     min_frames: int = MIN_FRAMES,
-    missing: list[str] | None = None,
+    missing: list[str] | dict[str, str] | None = None,
+    cut: list[str] | None = None,
 ) -> tuple[list[AveragedView], dict[str, np.ndarray], list[str]]:
     """-> averaged views of one episode (``None``: the first with frames), recorded T_world_camera per camera
     (where recorded), warnings.
@@ -81,7 +110,10 @@ def views_from_recording(
     Args:
         expected: cameras that should be there (the initial poses' ids); each one the episode lacks is named.
         min_frames: raw frames a view needs (at most ``n_frames``).
-        missing: if given, the missing cameras' ids are appended to it.
+        missing: if given, every camera of ``expected`` or of the recording (frames or calibration records, any
+            episode) that gets no view: its id is appended (a list) or set to a short reason (a dict).
+        cut: if given, why the episode's camera frames may be incomplete is appended (the file ends inside them:
+            cameras recorded after the cut are lost, and nothing in the file names them).
     Raises:
         ValueError: the file cannot be read, holds no camera frames, or not for that episode (one line).
     """
@@ -105,12 +137,28 @@ def views_from_recording(
     by_cam: dict[str, list[dict]] = {}
     for f in rec.frames[episode]:
         by_cam.setdefault(f["camera"], []).append(f)
+    truncated = frames_cut(rec, episode)
+    if truncated is not None:
+        msgs.append(f"{path}: {truncated}: any camera recorded after the cut is lost, and the file does not name it")
+        if cut is not None:
+            cut.append(truncated)
+
+    def left_out(cid: str, why: str) -> None:
+        if isinstance(missing, dict):
+            missing[cid] = why
+        elif missing is not None:
+            missing.append(cid)
+
     elsewhere = {f["camera"] for fs in rec.frames.values() for f in fs}
     for cid in sorted((elsewhere | set(expected or ())) - set(by_cam)):
-        where = "the recording has it in other episodes" if cid in elsewhere else "not in the recording at all"
+        if cid in elsewhere:
+            where, short = "the recording has it in other episodes", "in other episodes only"
+        elif truncated is not None:
+            where, short = "not in the recording: it ends before it", "the recording ends before it"
+        else:
+            where, short = "not in the recording at all", "not in the recording"
         msgs.append(f"camera {cid}: missing, no frames in episode {episode} ({where}); not calibrated")
-        if missing is not None:
-            missing.append(cid)
+        left_out(cid, f"no frames in episode {episode}: {short}")
     views, poses = [], {}
     for cid, frames in sorted(by_cam.items()):
         full = [f for f in frames if {"rgb", "depth", "K"} <= set(f)]
@@ -121,14 +169,18 @@ def views_from_recording(
                 poses[cid] = np.asarray(f["T_world_camera"], dtype=np.float64)
         if not full:
             msgs.append(f"camera {cid}: no complete frame; left out")
+            torn = truncated is not None and rec.frames[episode][-1]["camera"] == cid
+            left_out(cid, "no complete frame" + (" (the recording ends inside it)" if torn else ""))
             continue
         shapes = {np.asarray(f["depth"]).shape[:2] for f in full}
         if len(shapes) > 1:
             msgs.append(f"camera {cid}: frames of different sizes {sorted(shapes)}; left out")
+            left_out(cid, "frames of different sizes")
             continue
-        why = screen_frames(cid, full[:n_frames], min(min_frames, n_frames))
+        why = _screen(cid, full[:n_frames], min(min_frames, n_frames))
         if why:
-            msgs.append(why)
+            msgs.append(why[1])
+            left_out(cid, why[0])
             continue
         K = np.asarray(full[0]["K"], dtype=np.float64)
         h, w = np.asarray(full[0]["depth"]).shape[:2]

@@ -334,3 +334,42 @@ def test_capture_benchmark_command_runs_and_writes_json(tmp_path):
     d = json.loads(out.read_text())
     assert d["cameras"] == 2 and len(d["parallel_s"]) == 1 and d["speedup"] > 0 and "parallel is" in res.output
     assert d["sequential_median_s"] >= 2 * 3 / 30  # two cameras one after another cannot beat their frame rate
+
+
+def test_a_dead_camera_costs_little_once_it_is_unhealthy(tmp_path):
+    """One camera holds its token but never answers (hung driver). The cameras source waits the whole
+    timeout for it until it missed ``cameras.miss_limit`` (2) decisions, then only ``unhealthy_grace_s`` after
+    the others: <= 1 s more than a decision without it. A camera that answers again is healthy at once."""
+    from vbm.calib.calibfile import CameraCalib, save_calib
+    from vbm.common.config import Config
+    from vbm.common.workspace import DEFAULT_WORKSPACE as WS
+    from vbm.execution.cameras.source import CamerasSource
+
+    calib = tmp_path / "calib.yaml"
+    save_calib(calib, {c: CameraCalib(INTR, np.eye(4)) for c in ("cam0", "hung")})
+    cfg = Config.model_validate({"cameras": {"calib": str(calib), "n_frames": 5, "view_timeout_s": 3.0}})
+    with session_pair() as (s, ps, rs):
+        cam = CameraServer(rs, s.keys, ToyCamera("cam0"), preview_hz=0).start()
+        hung_token = rs.liveliness().declare_token(s.keys.cam_alive("hung"))
+        held = []  # the queries it took: kept, so they stay open without a reply
+        hung = rs.declare_queryable(s.keys.cam_view("hung"), held.append)  # takes the query, never replies
+        try:
+            assert wait_until(lambda: request_views(ps, s.keys, ["cam0"], 1, 0.5)["cam0"].view is not None, 10.0)
+            src = CamerasSource(WS, cfg)
+            src.attach(ps, s.keys)
+            walls, errors = [], []
+            for _ in range(5):
+                t0 = time.perf_counter()
+                try:
+                    src.capture()
+                except Exception as exc:  # noqa: BLE001 - a map the toy views cannot make is fine here
+                    errors.append(type(exc).__name__)
+                walls.append(time.perf_counter() - t0)
+            assert src.misses["hung"] == 5 and src.misses["cam0"] == 0
+            assert walls[0] > 2.9 and walls[1] > 2.9, walls  # the whole timeout, twice
+            assert max(walls[2:]) < 1.0 + 0.5, walls  # then the others' time (5 frames) + the grace
+        finally:
+            held.clear()
+            hung.undeclare()
+            hung_token.undeclare()
+            cam.stop()

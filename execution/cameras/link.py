@@ -299,65 +299,89 @@ def request_views(
     timeout: float = 10.0,
     topics: bool = True,
     on_reply=None,
+    unhealthy: set[str] | frozenset = frozenset(),
+    grace_s: float = 0.5,
 ) -> dict[str, ViewReply]:
     """Ask every camera for one averaged view of ``n`` frames, all at once; wait up to ``timeout`` s in all.
 
     Cameras with a liveliness token get the view query; with ``topics``, the others (a bridged ROS 2 driver,
     or a camera that is offline) are averaged here from their topics (:func:`average_topics`), in parallel.
-    ``on_reply(reply)`` is called as each camera's reply is in (a progress bar).
+    ``on_reply(reply)`` is called as each camera's reply is in (a progress bar). Cameras in ``unhealthy``
+    (they missed the last decisions) are asked too, but waited for only ``grace_s`` s after the others are
+    in: a dead camera costs that, not the whole timeout; one that answers again in time is back.
 
     Returns:
         camera -> :class:`ViewReply` (``view`` None and ``error`` set for a camera that did not answer in
         time, answered with an error, or sent a malformed view).
     """
-    import zenoh
-
     t0 = time.perf_counter()
     alive = cameras_alive(session, keys, min(timeout, 1.0)) if topics else set(cameras)
     out: dict[str, ViewReply] = {}
+    lock = threading.Lock()
+
+    def finish(cam: str, view, error: str | None) -> None:
+        with lock:
+            out[cam] = ViewReply(cam, view, error, time.perf_counter() - t0)
+        if on_reply is not None:
+            on_reply(out[cam])
 
     def from_topics(cam: str) -> None:
         try:
-            view, error = average_topics(session, keys, cam, n, timeout), None
+            finish(cam, average_topics(session, keys, cam, n, timeout), None)
         except WireError as exc:
-            view, error = None, f"{exc} (no view queryable either: camera offline?)"
-        out[cam] = ViewReply(cam, view, error, time.perf_counter() - t0)
-        if on_reply is not None:
-            on_reply(out[cam])
+            finish(cam, None, f"{exc} (no view queryable either: camera offline?)")
 
-    threads = [threading.Thread(target=from_topics, args=(c,), daemon=True) for c in cameras if c not in alive]
-    for th in threads:
-        th.start()
-    pending = {
-        cam: session.get(
-            f"{keys.cam_view(cam)}?n={int(n)}", consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout
-        )
-        for cam in cameras
-        if cam in alive
+    def query(cam: str) -> None:
+        finish(cam, *_query_view(session, keys, cam, n, timeout))
+
+    threads = {
+        c: threading.Thread(target=query if c in alive else from_topics, args=(c,), daemon=True)
+        for c in cameras
+        if c in alive or topics
     }
-    for cam, replies in pending.items():  # each get runs on its own; collecting them in turn waits for the slowest
-        parts: dict[str, bytes] = {}
-        error = None
-        for reply in replies:
-            if reply.ok is None:
-                why = reply.err.payload.to_bytes().decode(errors="replace")
-                error = why if why.startswith(f"{cam}: ") else f"{cam}: {why}"
-                continue
-            part = reply.ok.attachment.to_bytes().decode(errors="replace") if reply.ok.attachment else ""
-            if part in PARTS:
-                parts[part] = reply.ok.payload.to_bytes()
-        wait = time.perf_counter() - t0
-        if error is None and not parts:
-            error = f"{cam}: no answer on {keys.cam_view(cam)} within {timeout:.1f} s (camera offline?)"
-        view = None
-        if error is None:
-            try:
-                view = _decode_view(cam, parts)
-            except WireError as exc:
-                error = str(exc)
-        out[cam] = ViewReply(cam, view, error, wait)
-        if on_reply is not None:
-            on_reply(out[cam])
-    for th in threads:
-        th.join(timeout + 1.0)
-    return {c: out.get(c, ViewReply(c, None, f"{c}: no view within {timeout:.1f} s", timeout)) for c in cameras}
+    for th in threads.values():
+        th.start()
+    deadline = t0 + timeout + 1.0
+    for c in cameras:
+        if c in threads and c not in unhealthy:
+            threads[c].join(max(0.0, deadline - time.perf_counter()))
+    late = min(deadline, time.perf_counter() + grace_s)
+    for c in cameras:
+        if c in threads and c in unhealthy:
+            threads[c].join(max(0.0, late - time.perf_counter()))
+    with lock:
+        got = dict(out)
+    return {c: got.get(c, ViewReply(c, None, _no_view(c, timeout, c in unhealthy, grace_s), timeout)) for c in cameras}
+
+
+def _no_view(cam: str, timeout: float, unhealthy: bool, grace_s: float) -> str:
+    if unhealthy:
+        return f"{cam}: no view {grace_s:.1f} s after the other cameras (it missed the decisions before too)"
+    return f"{cam}: no view within {timeout:.1f} s"
+
+
+def _query_view(session, keys: Keys, cam: str, n: int, timeout: float) -> tuple[AveragedView | None, str | None]:
+    """One camera's view queryable asked for ``n`` frames: (view, None) or (None, why not)."""
+    import zenoh
+
+    replies = session.get(
+        f"{keys.cam_view(cam)}?n={int(n)}", consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout
+    )
+    parts: dict[str, bytes] = {}
+    error = None
+    for reply in replies:
+        if reply.ok is None:
+            why = reply.err.payload.to_bytes().decode(errors="replace")
+            error = why if why.startswith(f"{cam}: ") else f"{cam}: {why}"
+            continue
+        part = reply.ok.attachment.to_bytes().decode(errors="replace") if reply.ok.attachment else ""
+        if part in PARTS:
+            parts[part] = reply.ok.payload.to_bytes()
+    if error is None and not parts:
+        error = f"{cam}: no answer on {keys.cam_view(cam)} within {timeout:.1f} s (camera offline?)"
+    if error is not None:
+        return None, error
+    try:
+        return _decode_view(cam, parts), None
+    except WireError as exc:
+        return None, str(exc)

@@ -5,7 +5,10 @@ Per decision: ask every camera of the calib file for one averaged view of ``n_fr
 came back with the calib file's extrinsics and project them (:func:`vbm.mapping.pipeline.build_map`). A
 camera that does not answer in ``view_timeout_s``, answers with an error or sends a malformed view is left
 out with a warning that names it; with none left the source retries ``view_retries`` times, then raises
-:class:`~vbm.mapping.source.MapSourceError` (the loop records that decision as ``no_map`` and goes on).
+:class:`~vbm.mapping.source.MapSourceError` (the loop records that decision as ``no_map`` and goes on). A
+camera that missed ``miss_limit`` decisions in a row is unhealthy: it is still asked, but waited for only
+``unhealthy_grace_s`` after the others, so one dead camera costs about that per decision, not the timeout;
+the first view it gives makes it healthy again.
 
 The views are handed to the recorder (``MapFrame.frames``), and :func:`remap` re-makes the map from them
 offline (the ``cameras`` map replayer of ``vbm-replay``). :func:`live_views` is the same capture for
@@ -46,6 +49,7 @@ class CamerasSource:
         self.cameras, self.mapping = cfg.cameras, cfg.mapping
         self.label = "cameras (averaged views over zenoh, fused with the calib file's extrinsics)"
         self.session = self.keys = self.calib = None
+        self.misses: dict[str, int] = {}  # camera -> decisions missed in a row
         self.warnings: list[str] = []
 
     def attach(self, session, keys) -> None:
@@ -67,7 +71,17 @@ class CamerasSource:
         run = self.cameras
         t0 = time.perf_counter()
         for attempt in range(run.view_retries + 1):
-            replies = request_views(self.session, self.keys, list(self.calib), run.n_frames, run.view_timeout_s)
+            replies = request_views(
+                self.session,
+                self.keys,
+                list(self.calib),
+                run.n_frames,
+                run.view_timeout_s,
+                unhealthy={c for c, m in self.misses.items() if m >= run.miss_limit},
+                grace_s=run.unhealthy_grace_s,
+            )
+            for c, r in replies.items():
+                self.misses[c] = 0 if r.view is not None else self.misses.get(c, 0) + 1
             views = [r.view for r in replies.values() if r.view is not None]
             self.warnings = [f"{r.error}; left out" for r in replies.values() if r.error]
             for w in self.warnings:
