@@ -348,55 +348,12 @@ def test_vbm_run_decides_on_trigger(tmp_path, static_map):
         robot.close()
 
 
-def _vbm_run(tmp_path, endpoint: str, *args: str):
-    """``vbm-run --robot external --world sim`` as its own process on ``endpoint``; its output in a file."""
-    import subprocess
-    import sys
-
-    log = open(tmp_path / "vbm-run.log", "w")  # noqa: SIM115 - closed by the caller's proc.wait
-    cmd = [sys.executable, "-m", "vbm.execution.run_cli", "--robot", "external", "--world", "sim"]
-    cmd += ["--endpoint", endpoint, "--planner", "nbs-map", *args]
-    return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, text=True), log
-
-
-def test_a_robot_restarted_mid_run_and_the_run_finishes_all_its_episodes(tmp_path):
-    """The robot is killed after its first goal and a new one comes up 2 s later: the run waits for it
-    (``run.robot_wait_s``) and makes all 4 decisions; the summary says so."""
-    s = loopback_settings()
-    cfg, out = tmp_path / "c.yaml", tmp_path / "run.json"
-    cfg.write_text("run:\n  robot_wait_s: 60\n")
-    proc, log = _vbm_run(
-        tmp_path, s.endpoint, "--config", str(cfg), "--episodes", "4", "--seed", "20", "--json", str(out)
-    )
-    sessions, robots = [], []
-    try:
-        for _ in range(2):
-            sessions.append(open_session(s, "robot"))
-            robots.append(SimRobotServer(sessions[-1], s.keys).start())
-            if len(robots) == 1:
-                assert wait_until(lambda: robots[0].handled >= 1, timeout=120.0), (tmp_path / "vbm-run.log").read_text()
-                robots[0].crash()
-                sessions[0].close()
-                time.sleep(2.0)
-        assert proc.wait(180) == 0, (tmp_path / "vbm-run.log").read_text()
-    finally:
-        proc.kill()
-        log.close()
-        for r in robots:
-            r.stop()
-        for ss in sessions[1:]:
-            ss.close()
-    d = json.loads(out.read_text())
-    assert d["n_episodes"] == 4 and d["stopped"] is None, d["outcomes"]
-    assert sum(r["outcome"] == "succeeded" for r in d["episodes"]) >= 3, d["outcomes"]
-    assert "waiting up to 60 s for it to come back" in (tmp_path / "vbm-run.log").read_text()
-
-
 def test_a_bad_reset_reply_is_a_reset_failed_decision_and_the_loop_goes_on(tmp_path):
     """A robot whose reset queryable answers with an error, or without a pose: every decision is
     ``reset_failed`` with the reason, no traceback, exit 0 and the summary written; with no robot at all the
     run ends with a one-line error and still writes its summary."""
     from vbm.execution.messages import dumps
+    from vbm.sim.studies.faults import vbm_run_process
 
     s = loopback_settings()
     out = tmp_path / "run.json"
@@ -414,9 +371,10 @@ def test_a_bad_reset_reply_is_a_reset_failed_decision_and_the_loop_goes_on(tmp_p
     token = rs.liveliness().declare_token(s.keys.alive)
     queryable = rs.declare_queryable(s.keys.sim_reset, reset)
     try:
-        proc, log = _vbm_run(tmp_path, s.endpoint, "--episodes", "3", "--seed", "1", "--json", str(out))
+        proc = vbm_run_process(
+            s.endpoint, tmp_path / "vbm-run.log", "--episodes", "3", "--seed", "1", "--json", str(out)
+        )
         code = proc.wait(120)
-        log.close()
     finally:
         queryable.undeclare()
         token.undeclare()
@@ -426,71 +384,7 @@ def test_a_bad_reset_reply_is_a_reset_failed_decision_and_the_loop_goes_on(tmp_p
     d = json.loads(out.read_text())
     assert [r["outcome"] for r in d["episodes"]] == ["reset_failed"] * 3, d["episodes"]
     assert "replied with an error" in d["episodes"][0]["reason"] and "pose" in d["episodes"][1]["reason"]
-    proc, log = _vbm_run(tmp_path, loopback_settings().endpoint, "--episodes", "1", "--json", str(out))
+    proc = vbm_run_process(loopback_settings().endpoint, tmp_path / "run2.log", "--episodes", "1", "--json", str(out))
     assert proc.wait(60) == 2
-    log.close()
     d = json.loads(out.read_text())
     assert "no robot online" in d["error"] and d["n_episodes"] == 0
-
-
-def test_bad_robot_poses_are_bad_pose_decisions_and_malformed_messages_raise_nothing(caplog):
-    """Poses in another frame, far outside the workspace, with a malformed stamp, or not JSON: none is
-    believed; the decision is ``bad_pose`` with the reason and the loop goes on. 200 malformed status and pose
-    messages are counted, logged at most once per key per second, and no exception leaves a zenoh callback."""
-    import logging
-
-    from vbm.execution.messages import RobotPose
-    from vbm.policy.nbs_map import NbsMapPlanner
-
-    class NoMap:
-        name, label = "none", "no map (never reached)"
-
-        def capture(self):
-            raise AssertionError("a bad pose must end the decision before the map")
-
-    with session_pair() as (s, ps, rs):
-        token = rs.liveliness().declare_token(s.keys.alive)
-        pub = rs.declare_publisher(s.keys.pose)
-        try:
-            with PlannerLink(ps, s.keys) as pl:
-                loop = LiveLoop(pl, NoMap(), NbsMapPlanner(), RunSettings(pose_timeout_s=0.5), serve_plans=False)
-                loop.wait_robot()
-                stop = threading.Event()
-
-                def publish(payload):
-                    def go():
-                        while not stop.is_set():
-                            pub.put(payload)
-                            time.sleep(0.02)
-
-                    return threading.Thread(target=go, daemon=True)
-
-                cases = [
-                    (RobotPose(0.5, 0.5, 0.0, frame_id="odom").encode(), "frame_id must be 'map'"),
-                    (b'{"type": "pose", "v": 1, "x": 0, "y": 0, "yaw": 0, "stamp_ns": "soon"}', "stamp_ns"),
-                    (RobotPose(1e300, 0.0, 0.0).encode(), "outside the workspace"),
-                    (RobotPose(9.0, 0.0, 0.0).encode(), "more than 1.0 m outside"),
-                ]
-                for i, (payload, says) in enumerate(cases):
-                    stop.clear()
-                    t = publish(payload)
-                    t.start()
-                    r = loop.decide(i)
-                    stop.set()
-                    t.join()
-                    assert r.outcome == "bad_pose" and says in r.reason, (i, r)
-                caplog.set_level(logging.WARNING, logger="vbm.execution.transport")
-                caplog.clear()
-                n0 = pl.board.bad_messages
-                bad = [b"\xff\xfe", b"[1, 2]", b'{"type": "pose", "x": "1"}', b'{"type": "status", "state": 3}']
-                for i in range(100):
-                    pub.put(bad[i % 4])
-                    rs.put(s.keys.status, bad[(i + 3) % 4])
-                assert wait_until(lambda: pl.board.bad_messages - n0 >= 200, timeout=10.0)
-                logged = [r for r in caplog.records if "bad message" in r.getMessage()]
-                assert 1 <= len(logged) <= 4 and not any(r.exc_info for r in caplog.records)
-                pub.put(RobotPose(0.1, -0.2, 0.3).encode())  # a good pose is believed again
-                assert wait_until(lambda: pl.board.pose is not None and pl.board.pose.x == 0.1, timeout=5.0)
-        finally:
-            pub.undeclare()
-            token.undeclare()

@@ -12,6 +12,14 @@ def test_fault_case(name):
     assert case.ok, f"{case.name}: expected {case.expected}; observed {case.observed}"
 
 
+@pytest.mark.parametrize("name", ["planner_lost", "robot_restarted"])
+def test_process_fault_case(name):
+    """Two of the slow cases, with ``vbm-run`` as its own process: killed mid-goal (the robot stops within
+    0.5 s, ``planner_lost``), and a robot restarted mid-run (the run makes all its decisions)."""
+    case = run_case(name, fast=False)
+    assert case.ok, f"{case.name}: expected {case.expected}; observed {case.observed}"
+
+
 def test_the_bad_command_lines_are_over_a_hundred_and_cover_every_command():
     cases = bad_cli_inputs()
     assert len(cases) >= 100

@@ -14,6 +14,14 @@ Each case returns a :class:`Case`: what should happen, what did, and whether tha
   replays what it holds, ``--repair`` makes it readable by the mcap library with every message kept;
 * ``planner_lost``: ``vbm-run`` killed (SIGKILL) while its goal drives: the robot, watching the planner's
   liveliness token, stops within 0.5 s and the goal fails ``planner_lost``;
+* ``robot_restarted``: the robot killed after its first goal of four, a new robot process up 2 s later: the
+  run waits for it and makes all its decisions;
+* ``bad_messages``: robot poses in another frame, with a malformed stamp, or far outside the workspace are
+  ``bad_pose`` decisions; 200 malformed status and pose messages are counted, logged at most once per key per
+  second, and raise nothing;
+* ``cancel_flood``: 10k cancels for goals the robot does not hold leave no state and reject no later goal;
+* ``camera_hangs``: a camera that holds its token but never answers costs the timeout twice, then at most
+  ``cameras.unhealthy_grace_s`` more per decision;
 * ``camera_dies``: one of two cameras vanishes mid-capture: the other's view arrives, the dead one is
   named with a reason, nothing hangs;
 * ``corrupt_recordings``: truncations at 10 / 50 / 90 %, flipped bytes, a malformed JSON message, wrong
@@ -25,18 +33,20 @@ Each case returns a :class:`Case`: what should happen, what did, and whether tha
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from vbm.common.config import ZenohSettings
+from vbm.common.config import RunSettings, ZenohSettings
 from vbm.execution.messages import ACCEPTED, NAVIGATING, SUCCEEDED, Goal, Status
 from vbm.execution.transport import PlannerLink
 from vbm.execution.zconfig import loopback_settings, open_session
@@ -292,9 +302,8 @@ def planner_lost() -> Case:
     tmp = Path(tempfile.mkdtemp(prefix="vbm-faults-"))
     cfg = tmp / "c.yaml"
     cfg.write_text("run:\n  result_timeout_s: 60\n")
-    cmd = [sys.executable, "-m", "vbm.execution.run_cli", "--config", str(cfg), "--robot", "external", "--world"]
-    cmd += ["sim", "--endpoint", s.endpoint, "--planner", "nbs-map", "--episodes", "1", "--seed", "11", "--quiet"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    args = ("--config", str(cfg), "--episodes", "1", "--seed", "11", "--quiet")
+    proc = vbm_run_process(s.endpoint, tmp / "vbm-run.log", *args)
     rs = robot = None
     try:
         rs = open_session(s, "robot")
@@ -323,6 +332,229 @@ def planner_lost() -> Case:
         ok,
         {"stop_ms": 1000 * took},
     )
+
+
+def vbm_run_process(endpoint: str, log: Path, *args: str) -> subprocess.Popen:
+    """``vbm-run --robot external --world sim --planner nbs-map`` as its own process on ``endpoint``."""
+    cmd = [sys.executable, "-m", "vbm.execution.run_cli", "--robot", "external", "--world", "sim"]
+    cmd += ["--endpoint", endpoint, "--planner", "nbs-map", *args]
+    with open(log, "w") as f:
+        return subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, text=True)
+
+
+def robot_restarted() -> Case:
+    """See module doc."""
+    s = loopback_settings()
+    tmp = Path(tempfile.mkdtemp(prefix="vbm-faults-"))
+    cfg, out, log = tmp / "c.yaml", tmp / "run.json", tmp / "vbm-run.log"
+    cfg.write_text("run:\n  robot_wait_s: 60\n")
+    proc = vbm_run_process(s.endpoint, log, "--config", str(cfg), "--episodes", "4", "--seed", "20", "--json", str(out))
+    sessions, robots = [], []
+    try:
+        for _ in range(2):
+            sessions.append(open_session(s, "robot"))
+            robots.append(SimRobotServer(sessions[-1], s.keys).start())
+            if len(robots) == 1:
+                if not wait_until(lambda: robots[0].handled >= 1, timeout=120.0):
+                    return Case("robot_restarted", "a first goal", "vbm-run sent no goal", False)
+                robots[0].crash()
+                sessions[0].close()
+                time.sleep(2.0)
+        code = proc.wait(180)
+    finally:
+        proc.kill()
+        for r in robots:
+            r.stop()
+        for ss in sessions[1:]:
+            ss.close()
+    d = json.loads(out.read_text()) if out.exists() else {}
+    ok_eps = sum(r["outcome"] == "succeeded" for r in d.get("episodes", []))
+    waited = "waiting up to 60 s for it to come back" in log.read_text()
+    ok = code == 0 and d.get("n_episodes") == 4 and d.get("stopped") is None and ok_eps >= 3 and waited
+    return Case(
+        "robot_restarted",
+        "the robot killed after its first goal, a new one up 2 s later: the run makes all 4 decisions",
+        f"exit {code}, {d.get('n_episodes')} decisions ({d.get('outcomes')}), waited for the robot: {waited}",
+        ok,
+        {"outcomes": d.get("outcomes")},
+    )
+
+
+def bad_messages() -> Case:
+    """See module doc."""
+    import logging
+
+    from vbm.execution.loop import LiveLoop
+    from vbm.execution.messages import RobotPose
+    from vbm.policy.nbs_map import NbsMapPlanner
+
+    class NoMap:
+        name, label = "none", "no map (never reached: a bad pose ends the decision first)"
+
+        def capture(self):
+            raise AssertionError("a bad pose must end the decision before the map")
+
+    class Count(logging.Handler):
+        def __init__(self):
+            super().__init__(logging.WARNING)
+            self.lines, self.tracebacks = 0, 0
+
+        def emit(self, record):
+            self.lines += "bad message" in record.getMessage()
+            self.tracebacks += record.exc_info is not None
+
+    cases = [
+        (RobotPose(0.5, 0.5, 0.0, frame_id="odom").encode(), "frame_id must be 'map'"),
+        (b'{"type": "pose", "v": 1, "x": 0, "y": 0, "yaw": 0, "stamp_ns": "soon"}', "stamp_ns"),
+        (RobotPose(1e300, 0.0, 0.0).encode(), "outside the workspace"),
+        (RobotPose(9.0, 0.0, 0.0).encode(), "more than 1.0 m outside"),
+    ]
+    junk = [b"\xff\xfe", b"[1, 2]", b'{"type": "pose", "x": "1"}', b'{"type": "status", "state": 3}']
+    handler = Count()
+    logging.getLogger("vbm.execution.transport").addHandler(handler)
+    outcomes = []
+    with session_pair() as (s, ps, rs):
+        token = rs.liveliness().declare_token(s.keys.alive)
+        pub = rs.declare_publisher(s.keys.pose)
+        try:
+            with PlannerLink(ps, s.keys) as pl:
+                run = RunSettings(pose_timeout_s=0.5)
+                loop = LiveLoop(pl, NoMap(), NbsMapPlanner(), run, serve_plans=False)
+                loop.wait_robot()
+                for i, (payload, says) in enumerate(cases):
+                    stop = threading.Event()
+                    t = threading.Thread(target=_repeat, args=(pub, payload, stop), daemon=True)
+                    t.start()
+                    r = loop.decide(i)
+                    stop.set()
+                    t.join()
+                    outcomes.append(r.outcome == "bad_pose" and says in r.reason)
+                n0, lines0 = pl.board.bad_messages, handler.lines
+                for i in range(100):
+                    pub.put(junk[i % 4])
+                    rs.put(s.keys.status, junk[(i + 3) % 4])
+                counted = wait_until(lambda: pl.board.bad_messages - n0 >= 200, timeout=10.0)
+                pub.put(RobotPose(0.1, -0.2, 0.3).encode())
+                again = wait_until(lambda: pl.board.pose is not None and pl.board.pose.x == 0.1, timeout=5.0)
+        finally:
+            pub.undeclare()
+            token.undeclare()
+            logging.getLogger("vbm.execution.transport").removeHandler(handler)
+    logged = handler.lines - lines0
+    ok = all(outcomes) and counted and again and 1 <= logged <= 4 and handler.tracebacks == 0
+    return Case(
+        "bad_messages",
+        "bad poses (frame odom, malformed stamp, 1e300, 9 m out) are bad_pose decisions; 200 malformed status and "
+        "pose messages counted, logged <= once per key per second, no traceback; a good pose is believed again",
+        f"bad_pose decisions {sum(outcomes)}/{len(outcomes)}; counted 200: {counted}; {logged} log lines, "
+        f"{handler.tracebacks} tracebacks; good pose believed: {again}",
+        ok,
+    )
+
+
+def _repeat(pub, payload: bytes, stop: threading.Event) -> None:
+    while not stop.is_set():
+        pub.put(payload)
+        time.sleep(0.02)
+
+
+def cancel_flood() -> Case:
+    """See module doc."""
+    from vbm.execution.messages import dumps
+
+    with session_pair() as (s, ps, rs):
+        robot = SimRobotServer(rs, s.keys).start()
+        try:
+            with PlannerLink(ps, s.keys) as pl:
+                pl.wait_robot(5.0)
+                scene = sample_scene(SceneConfig(), SEED)
+                reset_sim_robot(ps, s.keys, scene, timeout=3.0, retry_s=10.0)
+                for i in range(10_000):
+                    robot._on_cancel(dumps({"type": "cancel", "goal_id": f"later-{i}"}))
+                kept = len(robot._cancelled) + len(robot._queued)
+                ack = pl.send_goal(Goal("later-7", *nbs(scene).pose), ack_timeout=2.0)
+                done = ack.accepted and pl.wait_result("later-7", 30.0).status.state == SUCCEEDED
+                robot._cancelled.add("stale-entry")
+                reset_sim_robot(ps, s.keys, scene, timeout=3.0, retry_s=10.0)
+                cleared = not robot._cancelled
+        finally:
+            robot.stop()
+    return Case(
+        "cancel_flood",
+        "10k cancels for unknown goal ids keep no state and poison nothing; a reset clears the cancelled set",
+        f"{kept} ids kept; a later goal with one of those ids ran to success: {done}; reset cleared: {cleared}",
+        kept == 0 and done and cleared,
+    )
+
+
+def camera_hangs() -> Case:
+    """See module doc."""
+    from vbm.calib.calibfile import CameraCalib, save_calib
+    from vbm.common.config import Config
+    from vbm.common.workspace import DEFAULT_WORKSPACE
+    from vbm.execution.cameras.link import CameraServer, request_views
+    from vbm.execution.cameras.source import CamerasSource
+
+    intr = _toy_intrinsics()
+    tmp = Path(tempfile.mkdtemp(prefix="vbm-faults-"))
+    calib = tmp / "calib.yaml"
+    save_calib(calib, {c: CameraCalib(intr, np.eye(4)) for c in ("cam0", "hung")})
+    cfg = Config.model_validate({"cameras": {"calib": str(calib), "n_frames": 5, "view_timeout_s": 3.0}})
+    walls = []
+    with session_pair() as (s, ps, rs):
+        cam = CameraServer(rs, s.keys, _WallCamera("cam0", intr), preview_hz=0).start()
+        token = rs.liveliness().declare_token(s.keys.cam_alive("hung"))
+        held = []  # the queries it took stay open without a reply: a hung driver
+        hung = rs.declare_queryable(s.keys.cam_view("hung"), held.append)
+        try:
+            wait_until(lambda: request_views(ps, s.keys, ["cam0"], 1, 0.5)["cam0"].view is not None, 10.0)
+            src = CamerasSource(DEFAULT_WORKSPACE, cfg)
+            src.attach(ps, s.keys)
+            for _ in range(5):
+                t0 = time.perf_counter()
+                try:
+                    src.capture()
+                except Exception:  # noqa: BLE001 - the toy views need not make a map
+                    pass
+                walls.append(time.perf_counter() - t0)
+        finally:
+            held.clear()
+            hung.undeclare()
+            token.undeclare()
+            cam.stop()
+    ok = walls[0] > 2.9 and walls[1] > 2.9 and max(walls[2:]) < 1.5 and src.misses["cam0"] == 0
+    return Case(
+        "camera_hangs",
+        "a camera that holds its token but never answers costs the 3 s timeout twice, then <= 1 s more per decision",
+        "decision times " + ", ".join(f"{w:.2f} s" for w in walls),
+        ok,
+        {"walls_s": walls},
+    )
+
+
+def _toy_intrinsics():
+    from vbm.common.camera import Intrinsics
+
+    return Intrinsics(64, 48, 60.0, 61.0, 31.5, 23.5)
+
+
+class _WallCamera:
+    """A camera that sees a flat wall 2 m away at 30 fps."""
+
+    def __init__(self, name: str, intr):
+        self.id, self.intrinsics, self.k = name, intr, 0
+
+    def frames(self, n):
+        from vbm.common.camera import RGBDFrame
+
+        for _ in range(n):
+            time.sleep(1 / 30)
+            self.k += 1
+            depth = np.full(self.intrinsics.shape, 2.0, np.float32)
+            yield RGBDFrame(self.id, self.k / 30, np.full((*self.intrinsics.shape, 3), 128, np.uint8), depth)
+
+    def close(self):
+        pass
 
 
 def camera_dies() -> Case:
@@ -575,8 +807,16 @@ def bad_cli() -> Case:
     )
 
 
-FAST = ("flood", "secure_injection", "camera_dies", "corrupt_recordings")
-ALL = (*FAST, "robot_killed", "planner_killed", "planner_lost", "bad_cli")
+FAST = (
+    "flood",
+    "secure_injection",
+    "camera_dies",
+    "camera_hangs",
+    "corrupt_recordings",
+    "bad_messages",
+    "cancel_flood",
+)
+ALL = (*FAST, "robot_killed", "robot_restarted", "planner_killed", "planner_lost", "bad_cli")
 
 
 def run_case(name: str, fast: bool) -> Case:
@@ -586,6 +826,10 @@ def run_case(name: str, fast: bool) -> Case:
         "robot_killed": robot_killed,
         "planner_killed": planner_killed,
         "planner_lost": planner_lost,
+        "robot_restarted": robot_restarted,
+        "bad_messages": bad_messages,
+        "cancel_flood": cancel_flood,
+        "camera_hangs": camera_hangs,
         "camera_dies": camera_dies,
         "corrupt_recordings": corrupt_recordings,
         "bad_cli": bad_cli,
