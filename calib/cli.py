@@ -22,7 +22,14 @@ parallel (kind ``live_views``: the transport lives in :mod:`vbm.execution`, abov
 (``--prior-sigma``: how good the start is, metres,degrees) and the floor, and states every camera's 1-sigma
 per axis (:mod:`vbm.calib.posegraph`; a ``quality`` block per camera in the calib file and the JSON). A
 table per camera shows the error against the truth where it is known, the 1-sigma and the inlier RMSE.
-Inputs that cannot give a calibration (one camera, no overlapping views) are refused (exit code 2).
+Inputs that cannot give a calibration (one camera, no overlapping views) are refused (exit code 2). So is a
+calibration that would leave out a camera of the start file (``--calib-init`` / ``--mocap``), of the recording
+(``--source mcap``: every camera it holds frames or calibration records of, in any episode) or of the simulated
+rig: too few frames, frames that disagree, absent from the episode, no view, cut away by a truncated recording
+(a recording cut inside the episode's camera frames, without a start file to name the rig's cameras, is refused
+too: what was after the cut is unknown). The one-line error names each camera and why; ``--allow-missing``
+calibrates the others (``missing_cameras`` in the JSON still names them). ``--truth FILE`` (``--source cameras``
+or ``mcap``): report the error against those known poses.
 
 Every parameter comes from the config tree (:mod:`vbm.common.config`; ``--config FILE``, ``--dump-config``
 prints it); flags given override it: ``--method`` calib.method, ``--frames`` cameras.n_frames, ``--min-frames``
@@ -35,6 +42,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import re
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -108,6 +116,66 @@ def prior_key(init: str) -> str:
     return "charuco" if init == "charuco" else "mocap"
 
 
+def _cam_order(cid: str) -> list:
+    """Sort key: camera ids in natural order (cam2 before cam10)."""
+    return [(0, int(t), "") if t.isdigit() else (1, 0, t) for t in re.split(r"(\d+)", cid) if t]
+
+
+def left_out(before, after, missing: dict[str, str], start: dict | None = None) -> None:
+    """Set ``missing[camera]`` to why each view of ``before`` is not in ``after`` (left out by
+    :func:`vbm.mapping.pipeline.usable_views` or :func:`vbm.calib.refine.screen_views`; ``start``: the initial
+    poses the latter needed). A reason already there is kept."""
+    kept = {v.camera_id for v in after}
+    for v in before:
+        c = v.camera_id
+        if c in kept or c in missing:
+            continue
+        if start is not None and c not in start:
+            missing[c] = "no initial pose"
+        elif v.n_frames == 0:
+            missing[c] = "no frames"
+        elif not (v.depth > 0).any():
+            missing[c] = "no valid depth"
+        else:
+            missing[c] = "too little valid depth"
+
+
+def missing_text(missing: dict[str, str], unknown: str | None = None) -> str:
+    """``missing`` (camera -> why) as one clause, cameras grouped by reason; ``unknown``: why more cameras may be
+    lost that nobody can name (a recording cut inside its camera frames)."""
+    groups: dict[str, list[str]] = {}
+    for c in sorted(missing, key=_cam_order):
+        groups.setdefault(missing[c], []).append(c)
+    parts = []
+    if missing:
+        parts.append(
+            f"{len(missing)} camera(s) would not be calibrated: "
+            + "; ".join(f"{', '.join(cs)} ({why})" for why, cs in groups.items())
+        )
+    if unknown:
+        parts.append(f"{unknown}: any camera recorded after the cut is lost too (--calib-init names the rig's cameras)")
+    return "; ".join(parts)
+
+
+def check_missing(title: str, missing: dict[str, str], kept: int, job: Job, unknown: str | None = None) -> None:
+    """Refuse (CalibrationError, one line) a calibration lacking cameras, unless ``job.allow_missing``: then warn."""
+    if not missing and not unknown:
+        return
+    text = f"{title}: {missing_text(missing, unknown)}"
+    if not job.allow_missing:
+        raise CalibrationError(f"{text}; --allow-missing calibrates the {kept} there are")
+    typer.echo(f"warning: {text}; calibrating the {kept} there are (--allow-missing)", err=True)
+
+
+def load_truth(path: Path | None) -> dict[str, np.ndarray] | None:
+    """``--truth``: the known T_world_camera per camera of a calib file (intrinsics optional); None: no file."""
+    from vbm.calib.calibfile import load_calib
+
+    if path is None:
+        return None
+    return {c: k.T_world_camera for c, k in load_calib(path, need_intrinsics=False).items()}
+
+
 @dataclass(frozen=True)
 class Job:
     """One ``vbm-calibrate`` run's refinement settings and outputs, passed whole to each source's path.
@@ -123,6 +191,7 @@ class Job:
     out: Path | None = None  # calib file
     json_out: Path | None = None
     plot: Path | None = None
+    allow_missing: bool = False  # calibrate what is there when a camera is missing (else refuse)
 
     @property
     def method(self) -> str:
@@ -299,7 +368,20 @@ def run_sim_calibration(
     else:
         raise ValueError(f"--init must be 'mocap' or 'charuco', got {init!r}")
     times["init"] = time.perf_counter() - t0
+    usable = views
     views = screen_views(views, init_poses, msgs)
+    missing: dict[str, str] = {}
+    left_out(sim.views, usable, missing)
+    left_out(usable, views, missing, init_poses)
+    for c in sim.rig.ids:
+        if c not in missing and c not in {v.camera_id for v in views}:
+            missing[c] = "no view"
+    if missing:
+        if not job.allow_missing:
+            raise CalibrationError(
+                f"the rig: {missing_text(missing)}; --allow-missing calibrates the {len(views)} there are"
+            )
+        msgs.append(f"{missing_text(missing)}; calibrating the {len(views)} there are (--allow-missing)")
     res = job.refine(views, init_poses)
     res.warnings[:0] = msgs
     times["icp"] = res.time_s
@@ -362,30 +444,48 @@ def calibrate(
     timeout: Annotated[
         float, typer.Option(min=0.1, max=3600.0, help="--source cameras: seconds to wait for the views")
     ] = 20.0,
-    truth: Annotated[Path | None, typer.Option(help="a calib file of known poses: report the error against it")] = None,
+    truth: Annotated[
+        Path | None,
+        typer.Option(help="--source cameras / mcap: a calib file of known poses: report the error against it"),
+    ] = None,
+    allow_missing: Annotated[
+        bool,
+        typer.Option(
+            help="calibrate the cameras there are when one of the start file, the recording or the rig is missing "
+            "(default: refuse, naming them); missing_cameras in the JSON names them"
+        ),
+    ] = False,
 ) -> None:
     """Calibrate the rig's extrinsics; with the simulated rig also report the error against the true poses.
 
     Example: vbm-calibrate --source sim --seed 0 --perturb 0.05,3 --init mocap --out out/calib.yaml
     """
-    flags = {
-        "calib.method": method,
-        "cameras.n_frames": frames,
-        "calib.init.min_frames": min_frames,
-        "calib.objects.file": calib_objects,
-        "zenoh.endpoint": endpoint,
-        f"calib.init.prior_sigma.{prior_key(init)}": prior_sigma,
-    }
+    flags = {"calib.method": method, "cameras.n_frames": frames, "calib.init.min_frames": min_frames}
+    flags |= {"calib.objects.file": calib_objects, "zenoh.endpoint": endpoint}
+    flags[f"calib.init.prior_sigma.{prior_key(init)}"] = prior_sigma
     cfg, job = _settings(config, flags, dump_config, init, rounds, compare, out, json_out, plot)
+    job = replace(job, allow_missing=allow_missing)
+    inputs = {"mcap_file": mcap_file, "episode": episode, "config": config, "timeout": timeout, "perturb": perturb}
+    _by_source(source, cfg, job, init, mocap, truth, seed, compare, inputs)
+
+
+def _by_source(source: str, cfg: Config, job: Job, init, mocap, truth, seed, compare, inputs: dict) -> None:
+    """The source's own path: a recording, the cameras on the network, or a registered (simulated) rig."""
     n_frames = cfg.cameras.n_frames
     if source == "mcap":
-        _calibrate_recording(mcap_file, init, mocap, n_frames, episode, cfg.calib.init.min_frames, job)
+        args = (inputs["mcap_file"], init, mocap, n_frames, inputs["episode"], cfg.calib.init.min_frames)
+        _calibrate_recording(*args, job, truth)
     elif source == "cameras":
         if init != "mocap":
             raise ValueError("--source cameras starts from --calib-init; --init charuco needs the simulated rig")
-        _calibrate_cameras(mocap, n_frames, config, cfg.zenoh.endpoint, timeout, truth, job)
+        _calibrate_cameras(mocap, n_frames, inputs["config"], cfg.zenoh.endpoint, inputs["timeout"], truth, job)
     else:
-        _calibrate_sim(source, seed, parse_perturb(perturb), init, mocap, n_frames, compare, job)
+        if truth is not None:
+            raise ValueError(
+                f"--truth is for --source cameras or mcap; --source {source} reports the error against the rig's "
+                "own true poses"
+            )
+        _calibrate_sim(source, seed, parse_perturb(inputs["perturb"]), init, mocap, n_frames, compare, job)
 
 
 def _settings(config, flags: dict, dump: bool, init, rounds, compare, out, json_out, plot) -> tuple[Config, Job]:
@@ -455,6 +555,7 @@ def _sim_report(sim, seed: int, pert, init: str, mocap, job: Job):
     resid = {c: r.residual_m for c, r in res.cameras.items()}
     rep = {
         "method": job.method,
+        "missing_cameras": sorted((c for c in sim.rig.ids if c not in res.cameras), key=_cam_order),
         **error_summary(res.extrinsics, truth),
         "initial": {k: v for k, v in error_summary(init_poses, truth).items() if k != "per_camera"},
         "residual_m": residual_summary(resid),
@@ -513,8 +614,14 @@ def _sim_summary(rep: dict, reports: dict, best: str | None, meta: dict) -> dict
     return summary
 
 
-def _calibrate_recording(path, init, mocap, frames, episode, min_frames, job: Job) -> None:
-    """``--source mcap FILE``: the recorded frames, the recorded (or mocap) poses as the start, ICP."""
+def _calibrate_recording(path, init, mocap, frames, episode, min_frames, job: Job, truth_file=None) -> None:
+    """``--source mcap FILE``: the recorded frames, the recorded (or mocap) poses as the start, ICP; errors against
+    ``--truth`` when given.
+
+    Every camera of the start file and of the recording (frames or calibration records, any episode) must get a
+    view, unless ``job.allow_missing``; so must the cameras after the cut of a recording cut inside the episode's
+    frames, which only a start file can name (without one such a recording is refused).
+    """
     from vbm.calib.calibfile import load_calib
     from vbm.mapping.pipeline import usable_views
 
@@ -526,21 +633,34 @@ def _calibrate_recording(path, init, mocap, frames, episode, min_frames, job: Jo
     given = None
     if mocap is not None:
         given = {c: k.T_world_camera for c, k in load_calib(mocap, need_intrinsics=False).items()}
-    missing: list[str] = []
+    truth = load_truth(truth_file)
+    missing: dict[str, str] = {}
+    cut: list[str] = []
     views_from_recording = registry.factory("recorded_views", "mcap")
     views, rec_poses, msgs = views_from_recording(
-        path, frames, episode, list(given or ()), min_frames=min_frames, missing=missing
+        path, frames, episode, list(given or ()), min_frames=min_frames, missing=missing, cut=cut
     )
     if len(views) < 2:
+        for w in msgs:
+            typer.echo(f"warning: {w}", err=True)
+        why = missing_text(missing, cut[0] if cut and given is None else None)
         raise CalibrationError(
-            f"{path}: {len(views)} camera(s) with a trustworthy view, calibration needs two: " + "; ".join(msgs)
+            f"{path}: {len(views)} camera(s) with a trustworthy view, calibration needs two"
+            + (f"; {why}" if why else "")
         )
+    read = views
     views, more = usable_views(views)
     msgs += more
+    left_out(read, views, missing)
     start = rec_poses if given is None else {c: T for c, T in given.items() if c not in missing}
-    summary = {"source": "mcap", "recording": str(path), "missing_cameras": missing}
+    summary = {"source": "mcap", "recording": str(path), "missing_cameras": []}
+    if truth_file is not None:
+        summary["truth"] = str(truth_file)
     times = {"read_average": time.perf_counter() - t0}
-    _refine_and_write(views, start, msgs, summary, times, Path(path).name, job)
+    unknown = cut[0] if cut and given is None else None  # a start file names every camera the cut may hide
+    _refine_and_write(
+        views, start, msgs, summary, times, Path(path).name, job, truth, list(given or ()), missing, unknown
+    )
 
 
 def _calibrate_cameras(calib_init, frames, config, endpoint, timeout, truth_file, job: Job) -> None:
@@ -560,11 +680,16 @@ def _calibrate_cameras(calib_init, frames, config, endpoint, timeout, truth_file
             "intrinsics optional)"
         )
     init = load_calib(calib_init, need_intrinsics=False)
-    truth = None if truth_file is None else {c: k.T_world_camera for c, k in load_calib(truth_file).items()}
+    truth = load_truth(truth_file)
     capture = registry.factory("live_views", "cameras")
     got = capture(list(init), frames, config=config, endpoint=endpoint, timeout_s=timeout)
     views, msgs = usable_views(got.views)
     msgs = list(got.warnings) + msgs
+    missing: dict[str, str] = {}
+    left_out(got.views, views, missing)
+    for c in init:
+        if c not in missing and c not in {v.camera_id for v in got.views}:
+            missing[c] = "gave no view"
     for v in views:
         given = init[v.camera_id].intrinsics
         if given is not None and given != v.intrinsics:
@@ -573,26 +698,58 @@ def _calibrate_cameras(calib_init, frames, config, endpoint, timeout, truth_file
                 f"{given.to_dict()}; using the camera's"
             )
     start = {c: k.T_world_camera for c, k in init.items()}
-    summary = {"source": "cameras", "calib_init": str(calib_init), "cameras": list(init)}
-    _refine_and_write(views, start, msgs, summary, dict(got.time_s), "cameras", job, truth)
+    summary = {"source": "cameras", "calib_init": str(calib_init), "cameras": list(init), "missing_cameras": []}
+    if truth_file is not None:
+        summary["truth"] = str(truth_file)
+    _refine_and_write(views, start, msgs, summary, dict(got.time_s), "cameras", job, truth, list(init), missing)
 
 
-def _refine_and_write(views, start, msgs, summary, times, title, job: Job, truth=None):
-    """Refine ``views`` from ``start``; print a table per camera, write the calib file, JSON and plot."""
+def _refine_and_write(
+    views, start, msgs, summary, times, title, job: Job, truth=None, expected=(), missing=None, unknown=None
+):
+    """Refine ``views`` from ``start``; print a table per camera, write the calib file, JSON and plot.
+
+    ``expected``: cameras that must be calibrated (the start file's); ``missing``: camera -> why, of those already
+    left out (more are added: no initial pose, too little depth, not refined); ``unknown``: why cameras nobody can
+    name may be missing (a cut recording). Any of them refuses the run (one line naming them) unless
+    ``job.allow_missing``; ``summary["missing_cameras"]`` names them either way.
+    """
     from vbm.calib.calibfile import save_calib
     from vbm.common.workspace import DEFAULT_WORKSPACE
 
     method, out, json_out, plot = job.method, job.out, job.json_out, job.plot
+    missing = {} if missing is None else missing
     check_method(method)
     if not any(v.camera_id in start for v in views):
         raise ValueError(f"{title}: no camera with a view has an initial pose (record T_world_camera or --calib-init)")
+    given = views
     try:  # the reasons cameras were left out come before any refusal
         views = screen_views(views, start, msgs)
     finally:
         for w in msgs:
             typer.echo(f"warning: {w}", err=True)
+    left_out(given, views, missing, start)
+    kept = {v.camera_id for v in views}
+    for c in expected:
+        if c not in kept and c not in missing:
+            missing[c] = "no view"
+    summary["missing_cameras"] = sorted(missing, key=_cam_order)
+    if unknown:
+        summary["recording_cut"] = unknown
+    label = title if summary.get("source") == "mcap" else f"--source {summary.get('source')}"
+    check_missing(label, missing, len(kept), job, unknown)
+    if truth is not None and not kept & set(truth):
+        raise ValueError(
+            f"--truth names none of the cameras calibrated here ({', '.join(sorted(kept, key=_cam_order))}; "
+            f"it has {', '.join(sorted(truth, key=_cam_order))})"
+        )
     t0 = time.perf_counter()
     res = job.refine(views, start)
+    unrefined = {c: "not refined" for c in sorted(kept - set(res.cameras), key=_cam_order)}
+    if unrefined:
+        missing.update(unrefined)
+        summary["missing_cameras"] = sorted(missing, key=_cam_order)
+        check_missing(label, unrefined, len(res.cameras), job)
     msgs += res.warnings
     for w in res.warnings:
         typer.echo(f"warning: {w}", err=True)
@@ -619,22 +776,28 @@ def _refine_and_write(views, start, msgs, summary, times, title, job: Job, truth
     if res.quality:
         summary["quality"] = res.quality
     if truth is not None:
-        known = {c: T for c, T in truth.items() if c in res.extrinsics}
-        if known:
-            summary.update(error_summary({c: res.extrinsics[c] for c in known}, known))
-            summary["initial"] = {
-                k: v for k, v in error_summary({c: start[c] for c in known}, known).items() if k != "per_camera"
-            }
-            typer.echo(
-                f"error against the truth: {summary['translation_error_m']['max'] * 100:.2f} cm / "
-                f"{summary['rotation_error_deg']['max']:.2f} deg max (initial "
-                f"{summary['initial']['translation_error_m']['max'] * 100:.2f} cm / "
-                f"{summary['initial']['rotation_error_deg']['max']:.2f} deg)"
-            )
+        _truth_report(summary, res, start, truth)
     write_json(json_out, summary)
     if plot is not None:
         overlay_plot(plot, views, start, res.extrinsics, DEFAULT_WORKSPACE, f"{title}: {method}")
         typer.echo(f"wrote {plot}")
+
+
+def _truth_report(summary: dict, res, start: dict, truth: dict) -> None:
+    """The error against known poses (``--truth``), before and after, into ``summary`` and printed."""
+    known = {c: T for c, T in truth.items() if c in res.extrinsics}
+    if not known:
+        return
+    summary.update(error_summary({c: res.extrinsics[c] for c in known}, known))
+    summary["initial"] = {
+        k: v for k, v in error_summary({c: start[c] for c in known}, known).items() if k != "per_camera"
+    }
+    typer.echo(
+        f"error against the truth: {summary['translation_error_m']['max'] * 100:.2f} cm / "
+        f"{summary['rotation_error_deg']['max']:.2f} deg max (initial "
+        f"{summary['initial']['translation_error_m']['max'] * 100:.2f} cm / "
+        f"{summary['initial']['rotation_error_deg']['max']:.2f} deg)"
+    )
 
 
 def main() -> None:

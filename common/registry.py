@@ -19,9 +19,10 @@ The groups and what their entries are called with:
 * ``vbm.live_views``: ``factory(cameras, n_frames, config=, endpoint=, timeout_s=, wait_s=, progress=)
   -> LiveViews`` (``views``, ``warnings``, ``time_s``): averaged views of cameras on the network
   (``vbm-calibrate --source cameras``; the core's: :func:`vbm.execution.cameras.source.live_views`)
-* ``vbm.recorded_views``: ``factory(path, n_frames, episode, expected, min_frames=, missing=) -> (views,
+* ``vbm.recorded_views``: ``factory(path, n_frames, episode, expected, min_frames=, missing=, cut=) -> (views,
   recorded T_world_camera per camera, warnings)``: averaged views from a recording (``vbm-calibrate --source
-  mcap``; the core's: :func:`vbm.logs.views.views_from_recording`)
+  mcap``; the core's: :func:`vbm.logs.views.views_from_recording`; ``missing``, a list or a dict, gets the
+  cameras left out (with the reason), ``cut`` why the file may have lost cameras)
 * ``vbm.camera_drivers``: ``factory(name, serial=, file=, width=, height=, fps=) -> CameraSource``
   (``vbm-camera DRIVER``, :mod:`vbm.common.camera`)
 

@@ -30,10 +30,11 @@ from __future__ import annotations
 
 import datetime as dt
 import ipaddress
+import re
 from pathlib import Path
 
-from vbm.common.config import ZenohSettings
-from vbm.common.keys import Keys, check_chunk
+from vbm.common.config import ZenohSettings, validate
+from vbm.common.keys import Keys, check_chunk, check_key
 
 PLANNER, VIEWER = "planner", "viewer"
 VALID_DAYS = 825  # the longest leaf validity browsers accept; renew with `vbm-certs init --force`
@@ -233,6 +234,33 @@ def access_policy(keys: Keys, robot: str, cameras: list[str], robot_hosts_camera
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
+_HOST = re.compile(r"^[A-Za-z0-9_]([A-Za-z0-9_-]*[A-Za-z0-9_])?(\.[A-Za-z0-9_]([A-Za-z0-9_-]*[A-Za-z0-9_])?)*$")
+
+
+def parse_tls_endpoint(endpoint: str) -> tuple[str, int]:
+    """``tls/HOST:PORT`` (HOST a name, an IPv4 address or a bracketed IPv6 one; PORT 1..65535) -> (host, port).
+
+    Raises:
+        ValueError: anything else (one line naming ``--endpoint`` and what is allowed).
+    """
+    proto, _, rest = endpoint.partition("/")
+    host, _, port = rest.rpartition(":")
+    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    if proto != "tls" or not host or not (port.isascii() and port.isdigit()):
+        raise ValueError(f"--endpoint must be tls/HOST:PORT (the planner's address), got {endpoint!r}")
+    if not 1 <= int(port) <= 65535:
+        raise ValueError(f"--endpoint {endpoint!r}: the port must be in 1..65535, got {int(port)}")
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        if len(host) > 253 or not _HOST.match(host):
+            raise ValueError(
+                f"--endpoint {endpoint!r}: the host must be a host name (letters, digits, '-', '_' and dots) or "
+                f"an IP address, got {host!r}"
+            ) from None
+    return host, int(port)
+
+
 def role_files(
     out: Path,
     robot: str,
@@ -247,19 +275,18 @@ def role_files(
     Returns:
         role -> config file (``planner``, ``robot``, ``cam0`` .., ``viewer``).
     Raises:
-        ValueError: the endpoint is not ``tls/HOST:PORT``, a name is not a key chunk, or ``out`` already holds
+        ValueError: the endpoint is not ``tls/HOST:PORT`` (:func:`parse_tls_endpoint`), the robot name is not one
+            key chunk or the namespace not a key, or ``out`` already holds
             a CA (``force`` replaces it: every role then needs its new files).
     """
     import yaml
 
-    proto, _, rest = endpoint.partition("/")
-    host, _, port = rest.rpartition(":")
-    if proto != "tls" or not host or not port.isdigit():
-        raise ValueError(f"--endpoint must be tls/HOST:PORT (the planner's address), got {endpoint!r}")
-    host = host.strip("[]")
+    host, _ = parse_tls_endpoint(endpoint)
     if cameras < 0 or cameras > 64:
         raise ValueError(f"--cameras must be in 0..64, got {cameras}")
-    zs = ZenohSettings(endpoint=endpoint, robot=robot, namespace=namespace)  # validates the names
+    check_chunk(robot, "--robot")
+    check_key(namespace, "--namespace")
+    zs = validate(ZenohSettings, {"endpoint": endpoint, "robot": robot, "namespace": namespace}, "zenoh")
     out = Path(out)
     if (out / "ca.key").exists() and not force:
         raise ValueError(f"{out} already holds a CA (ca.key); use --force to replace every certificate in it")

@@ -80,7 +80,6 @@ def export_ros2(src: Path | str, out: Path | str) -> dict:
     Raises:
         ValueError: ``out`` exists, or ``src`` is not a readable MCAP file.
     """
-    from mcap.exceptions import McapError
     from mcap.reader import make_reader
     from mcap_protobuf.decoder import DecoderFactory
     from rosbags.rosbag2 import StoragePlugin, Writer
@@ -88,6 +87,12 @@ def export_ros2(src: Path | str, out: Path | str) -> dict:
     out = Path(out)
     if out.exists():
         raise ValueError(f"--export-ros2: {out} exists; give a new directory")
+    try:  # fail with one line before any work when the folder cannot be made (e.g. under /proc)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.mkdir()
+        out.rmdir()
+    except OSError as exc:
+        raise ValueError(f"--export-ros2: cannot create the folder {out}: {exc.strerror or exc}") from None
     ts = typestore()
     string = ts.types["std_msgs/msg/String"]
     conns: dict[str, object] = {}
@@ -118,10 +123,18 @@ def export_ros2(src: Path | str, out: Path | str) -> dict:
                     topics[channel.topic] = kind
                 w.write(conns[channel.topic], message.log_time, data)
                 n += 1
-    except (McapError, ValueError, KeyError, EOFError) as exc:
+    except OSError as exc:  # the bag cannot be written (disk full, permissions)
+        import shutil
+
+        shutil.rmtree(out, ignore_errors=True)  # no half-written bag
+        raise ValueError(f"--export-ros2: cannot write {out}: {exc.strerror or exc}") from None
+    except Exception as exc:  # noqa: BLE001 - McapError, a CRC or decompression error, bad message data ...
         import shutil
 
         shutil.rmtree(out, ignore_errors=True)  # no half-written bag
         what = f"{exc.__class__.__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
-        raise ValueError(f"--export-ros2: {src} cannot be read to the end ({what})") from None
+        raise ValueError(
+            f"--export-ros2: {src} cannot be read to the end ({what}); "
+            "vbm-replay FILE --repair OUT first keeps every readable record"
+        ) from None
     return {"messages": n, "skipped": skipped, "topics": topics}

@@ -87,7 +87,8 @@ class McapRecorder:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-        self._w = Writer(self._f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        # data-section CRC: damage outside the CRC-checked chunks (metadata, indexes) shows on replay too
+        self._w = Writer(self._f, chunk_size=chunk_size, compression=CompressionType.ZSTD, enable_data_crcs=True)
         self._w.start(profile="", library="vbm-stack logs.recorder")
         self._lock = threading.Lock()
         self._channels: dict[str, int] = {}

@@ -20,7 +20,11 @@ def replay_cmd(
         Path | None, typer.Option(help="instead: write the recording as a ROS 2 bag (rosbag2, MCAP) in this new folder")
     ] = None,
     repair: Annotated[
-        Path | None, typer.Option(help="instead: write every readable record of a torn recording to this valid MCAP")
+        Path | None,
+        typer.Option(
+            help="instead: write every readable record of a torn or damaged recording to this valid MCAP "
+            "(exit 0: every record kept; 1: written, but some records were lost, the report says which)"
+        ),
     ] = None,
     dump_config: Annotated[
         bool, typer.Option("--dump-config", help="print the config tree the recording was made with (YAML) and exit")
@@ -37,10 +41,28 @@ def replay_cmd(
 
       vbm-replay out/demo.mcap --export-ros2 out/demo_ros2   (then: ros2 bag play out/demo_ros2)
 
-      vbm-replay torn.mcap --repair fixed.mcap   (a recording whose writer was killed, for Foxglove / mcap)
+      vbm-replay torn.mcap --repair fixed.mcap   (writer killed, or a corrupt chunk)
+
+    --repair skips a corrupt chunk and keeps the rest; the report counts what was lost.
+
+    Exit codes: 0 done (--repair: every record of FILE kept);
+    1 --check found a difference or an unreadable part,
+    or --repair had to drop records (OUT still holds all the rest);
+    2 bad input.
     """
     from vbm.common.cli import check_writable
 
+    jobs = [
+        name
+        for name, on in (("--dump-config", dump_config), ("--repair", repair), ("--export-ros2", export_ros2))
+        if on not in (None, False)
+    ]
+    if len(jobs) > 1:
+        _fail(f"{' and '.join(jobs)} are separate jobs; give one of them")
+    if check and jobs:
+        _fail(f"--check applies to a replay, not to {jobs[0]}")
+    if json_out is not None and jobs and jobs[0] != "--repair":
+        _fail(f"--json writes a replay's or a repair's report, not one of {jobs[0]}")
     try:
         check_writable(json_out, "--json")
     except ValueError as exc:
@@ -48,7 +70,7 @@ def replay_cmd(
     if dump_config:
         return _dump(file)
     if repair is not None:
-        return _repair(file, repair)
+        return _repair(file, repair, json_out)
     if export_ros2 is not None:
         return _export(file, export_ros2)
     rep = _replay(file)
@@ -58,7 +80,7 @@ def replay_cmd(
         json_out.write_text(json.dumps(rep, indent=1, default=float))
         typer.echo(f"wrote {json_out}")
     missing = rep["episodes_without_decision"]
-    bad = rep["skipped"] or rep["stopped"]
+    bad = rep["skipped"] or rep["stopped"] or rep["lost"]
     if check and (rep["matched"] != rep["decisions"] or rep["decisions"] == 0 or bad or missing):
         raise typer.Exit(1)
 
@@ -79,7 +101,7 @@ def _dump(file: Path) -> None:
         _fail(str(exc))
 
 
-def _repair(file: Path, out: Path) -> None:
+def _repair(file: Path, out: Path, json_out: Path | None = None) -> None:
     from vbm.common.cli import check_writable
     from vbm.logs.repair import repair_recording
 
@@ -88,18 +110,43 @@ def _repair(file: Path, out: Path) -> None:
         rep = repair_recording(file, out)
     except ValueError as exc:
         _fail(str(exc))
+    except OSError as exc:
+        _fail(f"--repair: {exc.strerror or exc} ({exc.filename or out})")
     state = "was complete" if rep["complete"] else f"was torn ({rep['stopped']})"
-    typer.echo(f"wrote {out}: {rep['messages']} messages on {rep['channels']} channels; {file} {state}")
+    total = rep["messages_total"]
+    kept = f"{rep['messages']}" + ("" if total is None else f" of {total}")
+    typer.echo(f"wrote {out}: {kept} messages on {rep['channels']} channels; {file} {state}")
+    n_lost = rep["messages_lost"]
+    if rep["bytes_lost"] or n_lost != 0:
+        n, more = rep["chunks_lost"], rep["chunks_lost_unknown"]
+        chunks = f"{n} chunk" + ("" if n == 1 and not more else "s") + (" or more" if more else "")
+        if more and not n:
+            chunks = "an unknown number of chunks"
+        typer.echo(
+            f"lost: {chunks} ({rep['bytes_lost']} bytes), "
+            + ("an unknown number of messages" if n_lost is None else f"{n_lost} messages"),
+            err=True,
+        )
+    if rep["damaged"]:
+        for line in rep["lost"][:10]:
+            typer.echo(f"warning: {line}", err=True)
+        if len(rep["lost"]) > 10:
+            typer.echo(f"warning: ... and {len(rep['lost']) - 10} more lost parts", err=True)
+    if json_out is not None:
+        json_out.write_text(json.dumps(rep, indent=1))
+        typer.echo(f"wrote {json_out}")
+    if rep["damaged"]:
+        raise typer.Exit(1)
 
 
 def _export(file: Path, out: Path) -> None:
     from vbm.logs.export_ros2 import export_ros2 as export
+    from vbm.logs.replay import ReplayError, check_file
 
-    if not file.is_file():
-        _fail(f"{file} does not exist")
     try:
+        check_file(file)
         rep = export(file, out)
-    except ValueError as exc:
+    except (ReplayError, ValueError) as exc:
         _fail(str(exc))
     skipped = sum(rep["skipped"].values())
     typer.echo(f"wrote {out}: {rep['messages']} messages on {len(rep['topics'])} topics ({skipped} skipped)")
@@ -131,6 +178,10 @@ def _print_report(rep: dict) -> None:
         typer.echo(f"warning: {why}", err=True)
     if len(rep["skipped"]) > 10:
         typer.echo(f"warning: ... and {len(rep['skipped']) - 10} more unreadable messages", err=True)
+    for why in rep["lost"][:10]:
+        typer.echo(f"warning: {why}; replayed the rest", err=True)
+    if len(rep["lost"]) > 10:
+        typer.echo(f"warning: ... and {len(rep['lost']) - 10} more unreadable parts", err=True)
     if rep["stopped"]:
         typer.echo(f"warning: {rep['stopped']}; replayed what was readable", err=True)
     if rep["episodes_without_decision"]:

@@ -118,22 +118,8 @@ def views_from_recording(
         ValueError: the file cannot be read, holds no camera frames, or not for that episode (one line).
     """
 
-    try:
-        rec = read_recording(path)
-    except ReplayError as exc:
-        raise ValueError(f"--source mcap: {exc}") from None
-    msgs = []
-    if rec.stopped:
-        msgs.append(f"{path}: recording ends early ({rec.stopped}); using the frames before that")
-    with_frames = sorted(ep for ep, fs in rec.frames.items() if fs)
-    if not with_frames:
-        raise ValueError(f"--source mcap: {path} holds no camera frames (/cams/<name>/color, depth)")
-    if episode is None:
-        episode = with_frames[0]
-        if len(with_frames) > 1:
-            msgs.append(f"{path}: {len(with_frames)} episodes with frames; using episode {episode} (--episode K)")
-    elif episode not in rec.frames or not rec.frames[episode]:
-        raise ValueError(f"--source mcap: {path} has no camera frames for episode {episode} (have {with_frames})")
+    rec, msgs = _read(path)
+    episode = _pick_episode(rec, path, episode, msgs)
     by_cam: dict[str, list[dict]] = {}
     for f in rec.frames[episode]:
         by_cam.setdefault(f["camera"], []).append(f)
@@ -149,6 +135,44 @@ def views_from_recording(
         elif missing is not None:
             missing.append(cid)
 
+    _absent(rec, by_cam, expected, episode, truncated, msgs, left_out)
+    views, poses = [], {}
+    for cid, frames in sorted(by_cam.items()):
+        torn = truncated is not None and rec.frames[episode][-1]["camera"] == cid
+        view = _camera_view(cid, frames, n_frames, min_frames, torn, msgs, poses, left_out)
+        if view is not None:
+            views.append(view)
+    return views, poses, msgs
+
+
+def _read(path: Path | str):
+    """The recording and the first warnings (one line if it cannot be read)."""
+    try:
+        rec = read_recording(path)
+    except ReplayError as exc:
+        raise ValueError(f"--source mcap: {exc}") from None
+    msgs = []
+    if rec.stopped:
+        msgs.append(f"{path}: recording ends early ({rec.stopped}); using the frames before that")
+    return rec, msgs
+
+
+def _pick_episode(rec, path, episode: int | None, msgs: list[str]) -> int:
+    """The episode whose frames to use (None: the first with frames)."""
+    with_frames = sorted(ep for ep, fs in rec.frames.items() if fs)
+    if not with_frames:
+        raise ValueError(f"--source mcap: {path} holds no camera frames (/cams/<name>/color, depth)")
+    if episode is None:
+        episode = with_frames[0]
+        if len(with_frames) > 1:
+            msgs.append(f"{path}: {len(with_frames)} episodes with frames; using episode {episode} (--episode K)")
+    elif episode not in rec.frames or not rec.frames[episode]:
+        raise ValueError(f"--source mcap: {path} has no camera frames for episode {episode} (have {with_frames})")
+    return episode
+
+
+def _absent(rec, by_cam: dict, expected, episode: int, truncated, msgs: list[str], left_out) -> None:
+    """Name every camera the recording (any episode) or the initial poses have but this episode lacks."""
     elsewhere = {f["camera"] for fs in rec.frames.values() for f in fs}
     for cid in sorted((elsewhere | set(expected or ())) - set(by_cam)):
         if cid in elsewhere:
@@ -159,37 +183,38 @@ def views_from_recording(
             where, short = "not in the recording at all", "not in the recording"
         msgs.append(f"camera {cid}: missing, no frames in episode {episode} ({where}); not calibrated")
         left_out(cid, f"no frames in episode {episode}: {short}")
-    views, poses = [], {}
-    for cid, frames in sorted(by_cam.items()):
-        full = [f for f in frames if {"rgb", "depth", "K"} <= set(f)]
-        if len(full) < len(frames):
-            msgs.append(f"camera {cid}: {len(frames) - len(full)} incomplete frame(s) in the recording skipped")
-        for f in frames:
-            if "T_world_camera" in f:
-                poses[cid] = np.asarray(f["T_world_camera"], dtype=np.float64)
-        if not full:
-            msgs.append(f"camera {cid}: no complete frame; left out")
-            torn = truncated is not None and rec.frames[episode][-1]["camera"] == cid
-            left_out(cid, "no complete frame" + (" (the recording ends inside it)" if torn else ""))
-            continue
-        shapes = {np.asarray(f["depth"]).shape[:2] for f in full}
-        if len(shapes) > 1:
-            msgs.append(f"camera {cid}: frames of different sizes {sorted(shapes)}; left out")
-            left_out(cid, "frames of different sizes")
-            continue
-        why = _screen(cid, full[:n_frames], min(min_frames, n_frames))
-        if why:
-            msgs.append(why[1])
-            left_out(cid, why[0])
-            continue
-        K = np.asarray(full[0]["K"], dtype=np.float64)
-        h, w = np.asarray(full[0]["depth"]).shape[:2]
-        intr = Intrinsics(int(w), int(h), float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
-        acc = ViewAverager(cid, intr, min(n_frames, len(full)))
-        for f in full[:n_frames]:
-            try:
-                acc.add(RGBDFrame(cid, f.get("stamp_ns", 0) * 1e-9, np.asarray(f["rgb"]), np.asarray(f["depth"])))
-            except CameraError as exc:
-                msgs.append(f"{exc}; frame skipped")
-        views.append(acc.result())
-    return views, poses, msgs
+
+
+def _camera_view(cid: str, frames, n_frames: int, min_frames: int, torn: bool, msgs, poses: dict, left_out):
+    """One camera's averaged view from its recorded frames (its last recorded pose into ``poses``), or None
+    with the reason (``torn``: the file ends inside this camera's frames)."""
+    full = [f for f in frames if {"rgb", "depth", "K"} <= set(f)]
+    if len(full) < len(frames):
+        msgs.append(f"camera {cid}: {len(frames) - len(full)} incomplete frame(s) in the recording skipped")
+    for f in frames:
+        if "T_world_camera" in f:
+            poses[cid] = np.asarray(f["T_world_camera"], dtype=np.float64)
+    if not full:
+        msgs.append(f"camera {cid}: no complete frame; left out")
+        left_out(cid, "no complete frame" + (": the recording ends inside it" if torn else ""))
+        return None
+    shapes = {np.asarray(f["depth"]).shape[:2] for f in full}
+    if len(shapes) > 1:
+        msgs.append(f"camera {cid}: frames of different sizes {sorted(shapes)}; left out")
+        left_out(cid, "frames of different sizes")
+        return None
+    why = _screen(cid, full[:n_frames], min(min_frames, n_frames))
+    if why:
+        msgs.append(why[1])
+        left_out(cid, why[0])
+        return None
+    K = np.asarray(full[0]["K"], dtype=np.float64)
+    h, w = np.asarray(full[0]["depth"]).shape[:2]
+    intr = Intrinsics(int(w), int(h), float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+    acc = ViewAverager(cid, intr, min(n_frames, len(full)))
+    for f in full[:n_frames]:
+        try:
+            acc.add(RGBDFrame(cid, f.get("stamp_ns", 0) * 1e-9, np.asarray(f["rgb"]), np.asarray(f["depth"])))
+        except CameraError as exc:
+            msgs.append(f"{exc}; frame skipped")
+    return acc.result()

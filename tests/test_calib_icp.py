@@ -317,3 +317,61 @@ def test_recorded_views_come_from_one_episode(tmp_path, small_sim):
     assert far[0].n_frames == 3 and abs(float(np.median(far[0].depth[ok] / views[0].depth[ok])) - 2.0) < 0.01
     with pytest.raises(ValueError, match="no camera frames for episode 7"):
         views_from_recording(path, 50, episode=7)
+
+
+def test_vbm_calibrate_cameras_refuses_a_camera_of_the_start_file_that_gave_no_view(tmp_path, small_sim, monkeypatch):
+    """``--source cameras``: a camera of --calib-init that gave no view (or an unusable one) refuses the run, naming
+    it; --allow-missing calibrates the others and the JSON names it."""
+    from types import SimpleNamespace
+
+    from typer.testing import CliRunner
+
+    from vbm.calib.cli import app
+    from vbm.common import registry
+
+    sim = small_sim
+    init = tmp_path / "init.yaml"
+    save_calib(init, {c: CameraCalib(None, T) for c, T in sim.rig.true_poses.items()}, source="mocap")
+    views = [v for v in sim.views if v.camera_id != "cam5"]
+
+    def live_views(cameras, n_frames, config=None, endpoint=None, timeout_s=10.0):
+        return SimpleNamespace(views=views, warnings=["cam5: no answer within 1.0 s; left out"], time_s={})
+
+    factory = registry.factory
+    monkeypatch.setattr(
+        registry, "factory", lambda kind, name: live_views if kind == "live_views" else factory(kind, name)
+    )
+    js = tmp_path / "c.json"
+    base = ["--source", "cameras", "--calib-init", str(init), "--json", str(js)]
+    r = CliRunner().invoke(app, base)
+    assert r.exit_code == 2 and not js.exists(), r.output
+    assert r.output.strip().splitlines()[-1] == (
+        "error: --source cameras: 1 camera(s) would not be calibrated: cam5 (gave no view); --allow-missing "
+        "calibrates the 7 there are"
+    )
+    r = CliRunner().invoke(app, [*base, "--allow-missing"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(js.read_text())
+    assert d["missing_cameras"] == ["cam5"] and sorted(d["frames_kept"]) == [c for c in sim.rig.ids if c != "cam5"]
+
+
+def test_vbm_calibrate_sim_refuses_a_camera_of_the_rig_without_a_view(small_sim):
+    """A rig camera left out (here: no valid depth) refuses the simulated rig's calibration too."""
+    from dataclasses import replace
+
+    from typer.testing import CliRunner
+
+    from vbm.calib.cli import app
+    from vbm.common import registry
+
+    blind = [replace(v, depth=np.zeros_like(v.depth)) if v.camera_id == "cam2" else v for v in small_sim.views]
+    registry.register("calib_source", "blind", lambda seed, frames, **kw: replace(small_sim, views=blind))
+    try:
+        r = CliRunner().invoke(app, ["--source", "blind"])
+    finally:
+        registry.unregister("calib_source", "blind")
+    assert r.exit_code == 2, r.output
+    assert r.output.strip().splitlines()[-1] == (
+        "error: the rig: 1 camera(s) would not be calibrated: cam2 (no valid depth); --allow-missing calibrates "
+        "the 7 there are"
+    )

@@ -202,3 +202,27 @@ def test_bad_outputs_and_values_are_refused_before_any_work(tmp_path):
     for cmd in ("stage1", "stage2"):  # refused before any data is read or any budget spent
         res = CliRunner().invoke(train_app, [cmd, "--data", str(tmp_path / "none"), "--out", str(afile / "m.pt")])
         assert res.exit_code == 2 and "cannot write --out" in res.output, res.output
+
+
+@pytest.mark.parametrize(
+    "args, says",
+    [
+        (["vbm.execution.certs_cli", "init", "DIR", "--endpoint", "tls/1.2.3.4:99999"], "the port must be in 1..65535"),
+        (["vbm.execution.certs_cli", "init", "DIR", "--endpoint", "tls/1.2.3.4:0"], "the port must be in 1..65535"),
+        (
+            ["vbm.execution.certs_cli", "init", "DIR", "--endpoint", "tls/1.2.3.4:7447", "--namespace", "a b"],
+            "--namespace 'a b' must be",
+        ),
+        (["vbm.calib.cli", "--source", "sim", "--truth", "DIR/t.yaml"], "--truth is for --source cameras or mcap"),
+    ],
+)
+def test_certs_and_calibrate_refuse_bad_values_in_one_line(tmp_path, args, says):
+    """As a user sees it (a process): one line on stderr naming the option, exit 2, no pydantic report."""
+    import subprocess
+    import sys
+
+    argv = [a.replace("DIR", str(tmp_path / "d")) for a in args]
+    res = subprocess.run([sys.executable, "-m", *argv], capture_output=True, text=True, timeout=60)
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert res.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: ") and says in lines[0], res.stderr
+    assert "validation error" not in res.stderr and not (tmp_path / "d").exists()

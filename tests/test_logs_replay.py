@@ -74,7 +74,8 @@ def test_truncated_and_corrupt_files_replay_what_is_readable(recording, tmp_path
     bad[mid : mid + 64] = bytes(64)
     (tmp_path / "bad.mcap").write_bytes(bytes(bad))
     res = CliRunner().invoke(replay_app, [str(tmp_path / "bad.mcap"), "--check"])
-    assert res.exit_code == 1 and "Traceback" not in res.output and "stopped" in res.output
+    assert res.exit_code == 1 and "Traceback" not in res.output and "skipped" in res.output
+    assert replay(tmp_path / "bad.mcap")["decisions"] >= 1  # the damaged chunk is skipped, the rest replayed
 
     head = tmp_path / "head.mcap"
     head.write_bytes(data[:20])
@@ -342,13 +343,22 @@ def test_repair_makes_a_torn_recording_readable_by_the_mcap_library(recording, t
         list(make_reader(f).iter_messages())
     fixed = tmp_path / "fixed.mcap"
     res = CliRunner().invoke(replay_app, [str(torn), "--repair", str(fixed)])
-    assert res.exit_code == 0 and "was torn" in res.output, res.output
+    # the cut is in the summary (the data section is whole): every record kept, exit 0
+    assert res.exit_code == 0 and "was torn" in res.output and "only the summary is missing" in res.output
     with open(fixed, "rb") as f:
         n = sum(1 for _ in make_reader(f).iter_messages())
     assert n == read_recording(torn).messages > 0  # every message read before the tear is kept
     assert replay(fixed)["matched"] >= 1
     res = CliRunner().invoke(replay_app, [str(torn), "--repair", str(torn)])
     assert res.exit_code == 2 and "another output file" in res.output
+    # cut inside the last chunk: that chunk is lost, exit 1, and the report says so
+    with open(recording, "rb") as f:
+        last = max(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    torn.write_bytes(data[: last.chunk_start_offset + last.chunk_length // 2])
+    res = CliRunner().invoke(replay_app, [str(torn), "--repair", str(fixed)])
+    assert res.exit_code == 1 and "was torn" in res.output and "cut off by the tear" in res.output, res.output
+    with open(fixed, "rb") as f:
+        assert sum(1 for _ in make_reader(f).iter_messages()) == read_recording(torn).messages > 0
 
 
 def test_a_recording_keeps_the_config_tree_and_replay_plans_with_it(tmp_path):

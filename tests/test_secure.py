@@ -178,3 +178,46 @@ def test_the_robot_serves_the_cameras_only_with_robot_hosts_cameras(certs, tmp_p
     args = ["init", str(d), "--robot", "sim", "--cameras", "2", "--endpoint", endpoint, "--robot-hosts-cameras"]
     assert CliRunner().invoke(certs_app, args).exit_code == 0
     assert _robot_serves_cam0(d)
+
+
+@pytest.mark.parametrize(
+    ("args", "says"),
+    [
+        (["--endpoint", "tls/127.0.0.1:0"], "--endpoint 'tls/127.0.0.1:0': the port must be in 1..65535, got 0"),
+        (
+            ["--endpoint", "tls/127.0.0.1:99999"],
+            "--endpoint 'tls/127.0.0.1:99999': the port must be in 1..65535, got 99999",
+        ),
+        (["--endpoint", "tls/:7447"], "--endpoint must be tls/HOST:PORT (the planner's address), got 'tls/:7447'"),
+        (["--endpoint", "tls/[]:7447"], "--endpoint must be tls/HOST:PORT (the planner's address), got 'tls/[]:7447'"),
+        (
+            ["--endpoint", "tls/a b:7447"],
+            "--endpoint 'tls/a b:7447': the host must be a host name (letters, digits, '-', '_' and dots) or an IP "
+            "address, got 'a b'",
+        ),
+        (
+            ["--endpoint", "tls/127.0.0.1:7447", "--namespace", "a b"],
+            "--namespace 'a b' must be chunks of letters, digits, '_', '.', '-' joined by '/'",
+        ),
+        (
+            ["--endpoint", "tls/127.0.0.1:7447", "--robot", "a b"],
+            "--robot 'a b' must be one zenoh key chunk: letters, digits, '_', '.', '-' only",
+        ),
+        (
+            ["--endpoint", "tls/127.0.0.1:7447", "--robot", "a/b"],
+            "--robot 'a/b' must be one zenoh key chunk: letters, digits, '_', '.', '-' only",
+        ),
+    ],
+)
+def test_certs_init_refuses_a_bad_port_host_or_name_in_one_line(tmp_path, args, says):
+    res = CliRunner().invoke(certs_app, ["init", str(tmp_path / "c"), *args])
+    assert res.exit_code == 2 and res.output.strip() == f"error: {says}", res.output
+    assert "validation error" not in res.output and not (tmp_path / "c").exists()
+
+
+def test_certs_init_takes_ipv6_hosts_names_and_a_namespace_of_chunks(tmp_path):
+    for i, (endpoint, ns) in enumerate([("tls/[::1]:1", "a/b"), ("tls/planner.lan:65535", "vbm")]):
+        res = CliRunner().invoke(certs_app, ["init", str(tmp_path / str(i)), "--endpoint", endpoint, "--namespace", ns,
+                                             "--cameras", "0"])  # fmt: skip
+        assert res.exit_code == 0, res.output
+        assert load_config(tmp_path / str(i) / "planner.yaml").zenoh.namespace == ns
