@@ -372,6 +372,8 @@ def _query_view(session, keys: Keys, cam: str, n: int, timeout: float) -> tuple[
     for reply in replies:
         if reply.ok is None:
             why = reply.err.payload.to_bytes().decode(errors="replace")
+            if why.strip().lower() == "timeout":  # zenoh's own reply when the query times out
+                why = f"no answer on {keys.cam_view(cam)} within {timeout:.1f} s (camera hung?)"
             error = why if why.startswith(f"{cam}: ") else f"{cam}: {why}"
             continue
         part = reply.ok.attachment.to_bytes().decode(errors="replace") if reply.ok.attachment else ""

@@ -22,6 +22,7 @@ Each case returns a :class:`Case`: what should happen, what did, and whether tha
 * ``cancel_flood``: 10k cancels for goals the robot does not hold leave no state and reject no later goal;
 * ``camera_hangs``: a camera that holds its token but never answers costs the timeout twice, then at most
   ``cameras.unhealthy_grace_s`` more per decision;
+* ``damaged_chunk``: one flipped bit in chunk 2 of a recording: ``--repair`` keeps >= 90 % of the messages;
 * ``camera_dies``: one of two cameras vanishes mid-capture: the other's view arrives, the dead one is
   named with a reason, nothing hangs;
 * ``corrupt_recordings``: truncations at 10 / 50 / 90 %, flipped bytes, a malformed JSON message, wrong
@@ -557,6 +558,47 @@ class _WallCamera:
         pass
 
 
+def damaged_chunk() -> Case:
+    """See module doc."""
+    from mcap.reader import make_reader
+
+    from vbm.execution.run_cli import app as run_app
+    from vbm.logs.repair import repair_recording
+
+    tmp = Path(tempfile.mkdtemp(prefix="vbm-faults-"))
+    cfg, rec, fixed = tmp / "c.yaml", tmp / "run.mcap", tmp / "fixed.mcap"
+    cfg.write_text("record:\n  chunk_size: 4096\n")
+    res = _invoke(run_app, ["--config", str(cfg), "--episodes", "3", "--seed", "5", "--record", str(rec), "--quiet"])
+    if res.exit_code != 0:
+        return Case("damaged_chunk", "a recording", f"vbm-run failed: {res.output[-200:]}", False)
+    with open(rec, "rb") as f:
+        reader = make_reader(f)
+        total = sum(1 for _ in reader.iter_messages())
+        chunks = sorted(reader.get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    data = bytearray(rec.read_bytes())
+    c = chunks[1]  # the second chunk: a bit in the middle of its compressed data
+    data[c.chunk_start_offset + c.chunk_length // 2] ^= 0x10
+    rec.write_bytes(bytes(data))
+    info = repair_recording(rec, fixed)
+    with open(fixed, "rb") as f:
+        kept = sum(1 for _ in make_reader(f).iter_messages())
+    ok = kept >= 0.9 * total and kept == info["messages"]
+    return Case(
+        "damaged_chunk",
+        "one flipped bit in chunk 2 of a recording: --repair keeps >= 90 % of the messages, readable by the mcap "
+        "library",
+        f"kept {kept} of {total} messages ({len(chunks)} chunks); the report says {info['messages']} kept",
+        ok,
+        {"kept": kept, "total": total},
+    )
+
+
+def _invoke(app, args: list[str]):
+    from typer.testing import CliRunner
+
+    return CliRunner().invoke(app, args)
+
+
 def camera_dies() -> Case:
     """See module doc."""
     from vbm.common.camera import Intrinsics, RGBDFrame
@@ -718,6 +760,8 @@ def bad_cli_inputs() -> list[tuple[str, list[str]]]:
     rep = "vbm.logs.replay_cli"
     cases += [(rep, a) for a in ([], ["/nonexistent.mcap"], ["/etc"], ["/etc/hostname"], ["/dev/null", "--check"])]
     cases += [(rep, ["/etc/hostname", "--json", "/proc/x/y"]), (rep, ["/etc/hostname", "--repair", "/etc/hostname"])]
+    cases += [(rep, ["/dev/zero"]), (rep, ["/etc/hostname", "--export-ros2", "/proc/x"])]
+    cases += [(rep, ["/etc/hostname", "--export-ros2", "/tmp/vbm-faults-bag", "--repair", "/tmp/vbm-faults.mcap"])]
     cal = "vbm.calib.cli"
     for opt in ("--frames", "--rounds", "--timeout"):
         cases += [(cal, [opt, v]) for v in bad_values]
@@ -771,6 +815,9 @@ def bad_cli_inputs() -> list[tuple[str, list[str]]]:
         (certs, ["init", "/proc/x", "--endpoint", "tls/1.2.3.4:7447"]),
         (certs, ["init", "/tmp/vbm-faults-certs", "--endpoint", "tls/1.2.3.4:7447", "--cameras", "-2"]),
         (certs, ["init", "/tmp/vbm-faults-certs", "--endpoint", "tls/1.2.3.4:7447", "--robot", "a/b"]),
+        (certs, ["init", "/tmp/vbm-faults-certs", "--endpoint", "tls/1.2.3.4:99999"]),
+        (certs, ["init", "/tmp/vbm-faults-certs", "--endpoint", "tls/1.2.3.4:0"]),
+        (certs, ["init", "/tmp/vbm-faults-certs", "--endpoint", "tls/1.2.3.4:7447", "--namespace", "a b"]),
     ]
     ev = "vbm.sim.studies.cli"
     cases += [(ev, []), (ev, ["nope"]), (ev, ["plan", "--scenes", "-1"]), (ev, ["stage1", "--scenes", "x"])]
@@ -813,6 +860,7 @@ FAST = (
     "camera_dies",
     "camera_hangs",
     "corrupt_recordings",
+    "damaged_chunk",
     "bad_messages",
     "cancel_flood",
 )
@@ -830,6 +878,7 @@ def run_case(name: str, fast: bool) -> Case:
         "bad_messages": bad_messages,
         "cancel_flood": cancel_flood,
         "camera_hangs": camera_hangs,
+        "damaged_chunk": damaged_chunk,
         "camera_dies": camera_dies,
         "corrupt_recordings": corrupt_recordings,
         "bad_cli": bad_cli,
