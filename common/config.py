@@ -28,6 +28,7 @@ Every stage takes its own section. :func:`load_config` is the one place a file m
 
 from __future__ import annotations
 
+import copy
 import ipaddress
 import json
 import math
@@ -497,7 +498,7 @@ def merge(values: dict, overrides: dict[str, Any] | None) -> dict:
 
     ``merge({"run": {"planner": "a"}}, {"run.planner": "b", "zenoh.endpoint": None}) == {"run": {"planner": "b"}}``
     """
-    out = json.loads(json.dumps(values, default=str)) if values else {}
+    out = copy.deepcopy(values) if values else {}
     for key, value in (overrides or {}).items():
         if value is None:
             continue

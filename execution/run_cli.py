@@ -153,7 +153,7 @@ def run(
     t_start = time.perf_counter()
     opened: list = []
     stages = None
-    records: list[dict] = []
+    records: list = []  # DecisionRecord
     stopped = error = None
     writable = False
     try:
@@ -161,7 +161,7 @@ def run(
             check_writable(path, what)
         writable = True
         cfg = effective_config(config, overrides, dump_config)
-        cfg = _endpoint_for(cfg, robot, explicit=endpoint is not None or _names_endpoint(config))
+        cfg = _endpoint_for(cfg, robot)
         stages = _open_stages(cfg, world_name, robot, record, episodes, seed, opened)
         stopped = _decide(stages, episodes, seed, trigger, quiet, records)
     except (ConfigError, SessionError, LoopError, ValueError) as exc:
@@ -184,21 +184,11 @@ def _world_name(robot: str, world: str | None) -> str:
     return name
 
 
-def _names_endpoint(path: Path | None) -> bool:
-    """Does the config file set ``zenoh.endpoint``?"""
-    from vbm.common.config import read_yaml_mapping
-
-    if path is None:
-        return False
-    z = read_yaml_mapping(path, "config sections").get("zenoh")
-    return isinstance(z, dict) and "endpoint" in z
-
-
-def _endpoint_for(cfg, robot: str, explicit: bool):
-    """The embedded demo listens on a free loopback port unless an endpoint was given."""
+def _endpoint_for(cfg, robot: str):
+    """The embedded demo listens on a free loopback port unless an endpoint was given (file or flag)."""
     from vbm.execution.zconfig import free_port
 
-    if robot == "embedded" and not explicit:
+    if robot == "embedded" and "endpoint" not in cfg.zenoh.model_fields_set:
         return cfg.model_copy(update={"zenoh": cfg.zenoh.with_endpoint(f"tcp/127.0.0.1:{free_port()}")})
     return cfg
 

@@ -211,18 +211,16 @@ class Policy:
             reason = None
         t3 = time.perf_counter()
         timings = _timings(t0, t1, t2, t3)
-        if kvu is None:
-            return self._result(ws, None, cands, sel, timings, prob if keep_map else None, reason, note)
-        return self._result(ws, ranking, cands, sel, timings, prob if keep_map else None, reason, note)
+        chosen = None if kvu is None else ranking
+        return self._result(ws, chosen, cands, sel, timings, prob if keep_map else None, reason, note)
 
     def _result(self, ws, ranking, cands, sel, timings: dict, stage1_map, reason, note) -> Plan:
-        """The :class:`Plan`: the ranked poses (the choice's pose exactly as its grid index gives it), or none."""
+        """The :class:`Plan`: the ranked poses (best first, as their grid indices give them), or none."""
         if ranking is None or not len(ranking):
             poses, kvus, n_valid = np.zeros((0, 3)), np.zeros((0, 3), np.int64), 0
         else:
             kvus = np.asarray(ranking, dtype=np.int64).reshape(-1, 3)
             poses = ws.index_to_pose(kvus)
-            poses[0] = ws.index_to_pose(kvus[0])
             n_valid = int(len(cands))
         return Plan(
             self.label,

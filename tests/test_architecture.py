@@ -221,6 +221,11 @@ def test_no_core_function_is_over_80_lines():
     assert long == [], "split into named steps: " + "; ".join(long)
 
 
+def test_the_report_make_arch_prints():
+    text = report()
+    assert "0: common    -> -" in text and "layer violations: 0" in text and "longest core functions:" in text
+
+
 def report() -> str:
     """What ``make arch`` prints: the package order with the imports that realise it, the longest core
     functions, and the function-local project imports outside command modules."""

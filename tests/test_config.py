@@ -102,6 +102,17 @@ def test_every_command_dumps_its_config_and_takes_the_dump_back(module, args, tm
     assert yaml.safe_load(second.output) == tree
 
 
+def test_vbm_run_forever_waits_for_its_robot_without_end(tmp_path):
+    """``--forever`` is ``run.robot_wait_s: .inf``, and the dump of it reads back."""
+    from vbm.execution.run_cli import app
+
+    res = CliRunner().invoke(app, ["--forever", "--dump-config"])
+    assert res.exit_code == 0 and yaml.safe_load(res.output)["run"]["robot_wait_s"] == float("inf")
+    f = tmp_path / "d.yaml"
+    f.write_text(res.output)
+    assert load_config(f).run.robot_wait_s == float("inf")
+
+
 def test_cli_bad_config_is_one_line(tmp_path):
     from vbm.sim.studies.tables import eval_app
 

@@ -335,19 +335,17 @@ def request_views(
         finish(cam, *_query_view(session, keys, cam, n, timeout))
 
     threads = {
-        c: threading.Thread(target=query if c in alive else from_topics, args=(c,), daemon=True)
-        for c in cameras
-        if c in alive or topics
+        c: threading.Thread(target=query if c in alive else from_topics, args=(c,), daemon=True) for c in cameras
     }
     for th in threads.values():
         th.start()
     deadline = t0 + timeout + 1.0
     for c in cameras:
-        if c in threads and c not in unhealthy:
+        if c not in unhealthy:
             threads[c].join(max(0.0, deadline - time.perf_counter()))
     late = min(deadline, time.perf_counter() + grace_s)
     for c in cameras:
-        if c in threads and c in unhealthy:
+        if c in unhealthy:
             threads[c].join(max(0.0, late - time.perf_counter()))
     with lock:
         got = dict(out)
