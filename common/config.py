@@ -2,7 +2,7 @@
 
 ```yaml
 zenoh:      ZenohSettings    the zenoh session (endpoint, mode, namespace, robot name, TLS options)
-robot:      RobotSettings    the robot process's side: what it does when the planner goes away
+robot:      RobotSettings    the robot process's side: planner lost, map frame, the Nav2 adapter (robot.nav2)
 workspace:  Workspace        the mapped area and its grid (vbm.common.workspace)
 cameras:    CamerasSettings  the cameras map source: calib file, frames per view, timeouts
 mapping:                     the camera path (vbm.mapping)
@@ -67,7 +67,11 @@ class ZenohSettings(Section):
     namespace: str = "vbm"
     robot: str = "sim"
     ros_goal_key: str = "goal_pose"
-    publish_ros_goal: bool = True
+    publish_ros_goal: bool = Field(
+        False,
+        description="also publish each accepted goal once as a ROS 2 PoseStamped on ros_goal_key (a picture for "
+        "RViz / Foxglove; a Nav2 robot is driven by vbm-nav2, which can cancel)",
+    )
     world_frame: str = Field("map", description="the world frame's name in goals, poses, the ROS 2 goal and MCAP")
     options: dict[str, Any] = Field(default_factory=dict)
 
@@ -152,8 +156,64 @@ class ZenohSettings(Section):
 # ----------------------------------------------------------------------------------------------- robot
 
 
+class Nav2Settings(Section):
+    """``vbm-nav2``: a Nav2 robot behind zenoh-bridge-ros2dds (:mod:`vbm.execution.nav2.adapter`)."""
+
+    action: str = Field("navigate_to_pose", description="the NavigateToPose action's ROS name (no leading slash)")
+    ros_namespace: str = Field("", description="the bridge's namespace setting, without slashes ('' : none)")
+    distro: Literal["humble", "jazzy"] = Field("humble", description="ROS 2 distro of the robot (result type)")
+    pose: Literal["amcl_pose", "tf"] = Field(
+        "amcl_pose", description="the robot's pose: the amcl_pose topic, or TF map -> (odom ->) base_link"
+    )
+    odom_frame: str = Field("odom", description="REP 105 odometry frame (pose: tf)")
+    base_frame: str = Field("base_link", description="REP 105 base frame (pose: tf)")
+    behavior_tree: str = Field("", description="behaviour tree file for the goals ('': the navigator's default)")
+    send_timeout_s: float = Field(2.0, gt=0.0, description="wait for the answer to send_goal / cancel_goal")
+    result_timeout_s: float = Field(
+        600.0,
+        gt=0.0,
+        description="wait for a goal's get_result (the bridge's own "
+        "queries_timeout.actions.get_result must be at least this)",
+    )
+    probe_s: float = Field(1.0, gt=0.0, description="ask the action server this often whether it is there")
+    probe_misses: int = Field(2, ge=1, description="unanswered probes in a row: the robot is offline")
+    feedback_period_s: float = Field(0.5, gt=0.0, description="forward Nav2's feedback as 'navigating' this often")
+    pose_period_s: float = Field(0.2, gt=0.0, description="publish the robot's pose on our key this often")
+
+    @field_validator("action", "ros_namespace")
+    @classmethod
+    def _keys(cls, v: str) -> str:
+        return check_key(v, "ROS name") if v else v
+
+    @field_validator("odom_frame", "base_frame")
+    @classmethod
+    def _frames(cls, v: str) -> str:
+        return check_chunk(v, "frame name")
+
+
 class RobotSettings(Section):
-    """What a robot process (the simulated one, an adapter) does on its side of the link."""
+    """What a robot process (the simulated one, an adapter) does on its side of the link, and where the robot's
+    map frame sits in the rig's world frame (REP 105: the robot localises in ``map``; the rig's cameras are
+    calibrated in the world frame; the two are related by ``map_from_world``)."""
+
+    map_frame: str = Field("map", description="the robot's map frame (REP 105): goals and poses leave in it")
+    map_from_world: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0),
+        description="the world frame's origin in the robot's map frame: x, y (m), yaw (rad); identity in the simulator",
+    )
+    nav2: Nav2Settings = Nav2Settings()
+
+    @field_validator("map_frame")
+    @classmethod
+    def _map_frame(cls, v: str) -> str:
+        return check_chunk(v, "map frame name")
+
+    @field_validator("map_from_world")
+    @classmethod
+    def _finite(cls, v):
+        if not all(math.isfinite(x) for x in v):
+            raise ValueError("map_from_world must be 3 finite numbers: x, y, yaw")
+        return v
 
     on_planner_lost: Literal["stop", "finish"] = Field(
         "stop",

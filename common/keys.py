@@ -12,12 +12,15 @@ key expression                     direction                   payload (see :mod
 ``<ns>/planner/alive``             planner (liveliness token)  none: present while the planner runs
 ``<ns>/planner/plan``              queryable on the planner    plan request (JSON) -> plan (JSON)
 ``<ns>/planner/trigger``           anyone -> ``vbm-run``       any payload: make the next decision
+``<ns>/planner/target``            anyone -> ``vbm-run``       the object to grasp: JSON or CDR ``PoseStamped``
 ``<camera>/color/image_raw``       camera -> viewers           CDR ``sensor_msgs/Image`` rgb8 (preview)
 ``<camera>/depth/image_raw``       camera -> viewers           CDR ``sensor_msgs/Image`` 32FC1 / 16UC1
 ``<camera>/color/camera_info``     camera -> viewers           CDR ``sensor_msgs/CameraInfo``
 ``<ns>/cams/<camera>/view``        queryable on a camera       ``?n=50`` -> averaged view (:mod:`execution.camlink`)
 ``<ns>/cams/<camera>/alive``       camera (liveliness token)   none: present while the camera runs
-``goal_pose`` (``ros_goal_key``)   planner -> ROS 2            CDR ``geometry_msgs/msg/PoseStamped``
+``goal_pose`` (``ros_goal_key``)   planner -> ROS 2            CDR ``geometry_msgs/msg/PoseStamped`` (off by default)
+``[<rns>/]<action>/_action/...``   Nav2 (bridged) <-> adapter  NavigateToPose: :class:`ActionKeys`
+``[<rns>/]amcl_pose``, ``tf``      Nav2 (bridged) -> adapter   CDR ``PoseWithCovarianceStamped``, ``TFMessage``
 =================================  ==========================  =============================================
 
 ``<ns>`` is the namespace (default ``vbm``), ``<robot>`` the robot name (default ``sim``). The camera
@@ -108,6 +111,11 @@ class Keys:
     def trigger(self) -> str:
         return f"{self.namespace}/planner/trigger"
 
+    @property
+    def target(self) -> str:
+        """The object the next decisions are for (:mod:`vbm.execution.target`); without one, the green cube."""
+        return f"{self.namespace}/planner/target"
+
     def check_camera(self, name: str) -> str:
         """A camera name (one key chunk, e.g. ``cam0``), checked."""
         return check_chunk(name, "camera name")
@@ -132,3 +140,61 @@ class Keys:
     @property
     def all_cams_alive(self) -> str:
         return f"{self.namespace}/cams/*/alive"
+
+
+@dataclass(frozen=True)
+class ActionKeys:
+    """Keys of a ROS 2 action and the robot's ROS topics as zenoh-bridge-ros2dds names them (``vbm-nav2``).
+
+    The bridge maps the ROS name ``/<name>`` to the key ``<name>`` (leading slash stripped) and prefixes every key
+    with its own ``namespace`` setting (``namespace: /bot1`` -> ``bot1/...``), which is ``ros_namespace`` here
+    (empty: none). An action ``A`` has the queryables ``A/_action/send_goal``, ``cancel_goal``, ``get_result``
+    and the publications ``A/_action/feedback``, ``A/_action/status`` (see :mod:`vbm.execution.nav2.wire`)."""
+
+    action: str = "navigate_to_pose"
+    ros_namespace: str = ""
+
+    def __post_init__(self) -> None:
+        check_key(self.action, "action name")
+        if self.ros_namespace:
+            check_key(self.ros_namespace, "ROS namespace")
+
+    def topic(self, name: str) -> str:
+        """The key of the ROS topic (or service) ``name`` (no leading slash)."""
+        check_key(name, "ROS topic")
+        return f"{self.ros_namespace}/{name}" if self.ros_namespace else name
+
+    def _action(self, part: str) -> str:
+        return self.topic(f"{self.action}/_action/{part}")
+
+    @property
+    def send_goal(self) -> str:
+        return self._action("send_goal")
+
+    @property
+    def cancel_goal(self) -> str:
+        return self._action("cancel_goal")
+
+    @property
+    def get_result(self) -> str:
+        return self._action("get_result")
+
+    @property
+    def feedback(self) -> str:
+        return self._action("feedback")
+
+    @property
+    def status(self) -> str:
+        return self._action("status")
+
+    @property
+    def amcl_pose(self) -> str:
+        return self.topic("amcl_pose")
+
+    @property
+    def tf(self) -> str:
+        return self.topic("tf")
+
+    @property
+    def tf_static(self) -> str:
+        return self.topic("tf_static")

@@ -7,12 +7,14 @@ It needs no simulator: any robot that speaks the key layout (:mod:`vbm.common.ke
    driver gives it (the simulator's episodes reset the robot and know its start pose);
 2. map: :meth:`MapSource.capture` (per-stage timings of the source, e.g. ``map`` for ``sim-ortho``); a
    source that cannot make a map this time ends the decision as ``no_map`` (the loop goes on);
-3. ``plan``: :meth:`Planner.plan` -> ranked candidates (a :class:`PlanningError`, e.g. no object on the
-   map, ends the decision as ``no_plan``);
+3. ``plan``: :meth:`Planner.plan` -> ranked candidates, for the target of the decision (the latest on
+   ``<ns>/planner/target``, else ``--target``, else None: the planner finds the green cube by colour;
+   :mod:`vbm.execution.target`); a :class:`PlanningError` ends the decision with its code: ``no_plan`` (e.g.
+   no object on the map), ``no_target`` (the target is not on anything), ``unreachable`` (no pose reaches it);
 4. for each candidate, best first, up to ``max_attempts`` goals: ``validate`` on the map (finite, inside
-   the workspace, no obstacle under the footprint), send, wait for the ack (``ack``, with timeout and
-   retries), wait for the end (``execute``); rejected or failed -> next candidate; no ack, robot gone or
-   no end in time -> the decision ends with that reason (nothing hangs);
+   the workspace, no obstacle under the footprint), send (the goal carries the plan's target), wait for the
+   ack (``ack``, with timeout and retries), wait for the end (``execute``); rejected or failed -> next
+   candidate; no ack, robot gone or no end in time -> the decision ends with that reason (nothing hangs);
 5. log everything (recorder) and flush.
 
 ``e2e`` is the end-to-end latency from the last map input (``MapFrame.t_last_input``, the last camera
@@ -33,10 +35,11 @@ from vbm.common.stats import latency_stats
 from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.execution.messages import SUCCEEDED, Goal
 from vbm.execution.records import UNSET, Attempt, DecisionRecord
+from vbm.execution.target import TargetBoard, TargetListener
 from vbm.execution.transport import PlannerLink
 from vbm.execution.validate import check_basic, check_on_map, check_robot_pose
 from vbm.mapping.source import MapSource, MapSourceError
-from vbm.policy.planner import PlanInputs, Planner, PlanningError, pose_tuple
+from vbm.policy.planner import PlanInputs, Planner, PlanningError, Target, pose_tuple
 
 STAGES = ("reset", "map", "query", "capture", "average", "fuse", "project", "plan", "validate", "e2e", "ack", "execute")
 SHOWN_STAGES = ("reset", "map", "query", "plan", "e2e", "ack", "execute")  # the ones a decision's line shows
@@ -82,7 +85,11 @@ class LiveLoop:
         recorder=None,
         serve_plans: bool = True,
         workspace: Workspace = DEFAULT_WORKSPACE,
+        target: Target | None = None,
+        listen_target: bool = True,
     ):
+        """``target``: the object to grasp until one arrives on ``<ns>/planner/target`` (None: the planner's
+        colour detector); ``listen_target``: subscribe to that key (on the link's session)."""
         self.link = link
         self.source = source
         self.planner = planner
@@ -93,8 +100,18 @@ class LiveLoop:
         self.last_plan = None
         self.frames: list[tuple] = []  # (decision record, ortho, plan) for pictures
         self._pose_after = 0.0  # perf_counter time of the last goal's end: the next pose must be newer
+        session = getattr(link, "session", None)
+        if listen_target and session is not None:
+            self.targets: TargetBoard = TargetListener(session, link.keys, target)
+        else:
+            self.targets = TargetBoard(target, link.keys.world_frame)
         if serve_plans:
             link.serve_plans(self._serve_plan)
+
+    def close(self) -> None:
+        """Stop listening for targets (the link and its session are closed by their owner)."""
+        if isinstance(self.targets, TargetListener):
+            self.targets.close()
 
     def _give_up(self, goal_id: str) -> None:
         """The planner stops waiting for a goal: tell the robot to cancel it (a robot that is gone, or never
@@ -132,6 +149,7 @@ class LiveLoop:
             "candidates": plan.decision()["poses"],
             "n_valid": plan.n_valid,
             "time_s": plan.time_s,
+            "target": None if plan.target is None else plan.target.to_dict(),
         }
 
     # ----------------------------------------------------------------------------- decisions
@@ -241,20 +259,27 @@ class LiveLoop:
         ortho_ns = time.time_ns()
         if self.planner.needs_true_state and scene is None:
             raise LoopError(f"planner {self.planner.name!r} needs the true state of a simulated world (--world sim)")
-        inputs = PlanInputs(frame.ortho, robot_pose, scene if self.planner.needs_true_state else None)
+        target = self.targets.latest()
+        inputs = PlanInputs(frame.ortho, robot_pose, scene if self.planner.needs_true_state else None, target)
         self.latest = inputs
         self.rec.map_frame(rec.episode, frame, ortho_ns)
         n = self.run.n_candidates
         try:
             plan = self.planner.plan(inputs, n)
         except PlanningError as exc:
-            rec.outcome, rec.reason, rec.map_source = "no_plan", str(exc).splitlines()[0], frame.source
+            rec.outcome, rec.reason, rec.map_source = exc.code, str(exc).splitlines()[0], frame.source
+            if target is not None:
+                rec.target = {**target.to_dict(), "source": "given"}
+            self.rec.plan_failed(rec.episode, inputs, exc, self.planner, n, ortho_ns, frame.source, self.source.name)
             return None
         rec.latency_s["plan"] = plan.time_s
         self.last_plan = plan
         self.rec.plan(rec.episode, inputs, plan, self.planner, n, ortho_ns, frame.source, self.source.name)
         rec.method, rec.map_source, rec.n_valid = plan.method, frame.source, plan.n_valid
         rec.chosen, rec.start = plan.chosen, list(robot_pose)
+        if plan.target is not None:
+            source = plan.extra.get("target_source", "given" if target is not None else "planner")
+            rec.target = {**plan.target.to_dict(), "source": source}
         return plan
 
     def _try_candidates(self, rec: DecisionRecord, frame, plan, robot_pose) -> None:
@@ -273,12 +298,13 @@ class LiveLoop:
             if "e2e" not in rec.latency_s:
                 rec.latency_s["validate"] = t_val
                 rec.latency_s["e2e"] = time.perf_counter() - self._t_frame
-            if self._send(rec, i, cand):
+            if self._send(rec, i, cand, plan.target):
                 break
 
-    def _send(self, rec: DecisionRecord, i: int, cand) -> bool:
-        """Send candidate ``i`` as a goal and follow it to its end; -> True when the decision is over (succeeded,
-        or the robot did not answer: nothing is tried after that)."""
+    def _send(self, rec: DecisionRecord, i: int, cand, target: Target | None = None) -> bool:
+        """Send candidate ``i`` as a goal (with the plan's ``target``: the object to grasp from it) and follow it
+        to its end; -> True when the decision is over (succeeded, or the robot did not answer: nothing is tried
+        after that)."""
         run, lat = self.run, rec.latency_s
         wait_ns = int(1e9 * run.ack_timeout_s * (run.ack_retries + 1))  # how long the planner waits for the ack
         goal = Goal(
@@ -287,6 +313,7 @@ class LiveLoop:
             frame_id=self.link.keys.world_frame,
             episode=rec.episode,
             deadline_ns=time.time_ns() + wait_ns,
+            target=target,
         )
         self.rec.goal(goal)
         ack = self.link.send_goal(goal, run.ack_timeout_s, run.ack_retries)

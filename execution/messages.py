@@ -3,7 +3,13 @@
 Goal (planner -> robot, ``<ns>/<robot>/goal``)::
 
     {"type": "goal", "v": 1, "id": "e3-c0-9f2c41d7", "stamp_ns": 1712..., "frame_id": "map",
-     "x": 1.23, "y": -0.45, "yaw": 1.5708, "episode": 3, "deadline_ns": 1712...}
+     "x": 1.23, "y": -0.45, "yaw": 1.5708, "episode": 3, "deadline_ns": 1712...,
+     "target": {"x": -0.54, "y": -0.27, "z": 0.6375, "size": 0.075}}
+
+``target`` (optional; absent or null: not said): the object to grasp from the goal, in the goal's frame: its
+centre (x, y, z; z = the centre's height above the floor, m) and edge length ``size`` (m), as
+:class:`vbm.policy.planner.Target` defines it; decoded strictly (exactly those four fields, finite numbers,
+size > 0). Goals without it (older planners) still decode.
 
 ``deadline_ns`` (optional): the planner waits for the ack until then; a robot that gets to the goal later
 rejects it as ``stale`` (clocks of planner and robot must agree to well under a second: NTP on a LAN).
@@ -34,6 +40,7 @@ from dataclasses import asdict, dataclass, field
 
 from vbm.common.geometry import wrap_angle
 from vbm.common.workspace import WORLD_FRAME
+from vbm.policy.planner import Target
 
 VERSION = 1
 ENCODING = "application/json"
@@ -127,13 +134,17 @@ class Goal:
     episode: int | None = None
     deadline_ns: int | None = None  # the planner waits for an ack until then (Unix ns); later: reject as stale
     preempt: bool = False  # replace the goal the robot is executing (else: rejected as busy)
+    target: Target | None = None  # the object to grasp from the goal (same frame), or None: not said
 
     @property
     def pose(self) -> tuple[float, float, float]:
         return (self.x, self.y, self.yaw)
 
     def encode(self) -> bytes:
-        return _dump({"type": "goal", "v": VERSION, **asdict(self)})
+        obj = {"type": "goal", "v": VERSION, **asdict(self)}
+        if self.target is None:
+            del obj["target"]  # a goal without a target is the message older robots know
+        return _dump(obj)
 
     @staticmethod
     def decode(data: bytes | str, frame: str = WORLD_FRAME) -> Goal:
@@ -155,7 +166,9 @@ class Goal:
         preempt = obj.get("preempt", False)
         if not isinstance(preempt, bool):
             raise MessageError(f"goal: field 'preempt' must be true or false, got {str(preempt)[:40]!r}")
+        target = _target(obj.get("target"), "goal")
         return Goal(
+            target=target,
             preempt=preempt,
             id=gid,
             x=_num(obj, "x", "goal"),
@@ -178,6 +191,16 @@ class Goal:
             return gid if isinstance(gid, str) and 0 < len(gid) <= MAX_ID_CHARS else None
         except (UnicodeDecodeError, json.JSONDecodeError, AttributeError, RecursionError, ValueError):
             return None
+
+
+def _target(v, kind: str) -> Target | None:
+    """The optional ``target`` object of a message (None: absent or null), strictly."""
+    if v is None:
+        return None
+    try:
+        return Target.from_dict(v)
+    except ValueError as exc:
+        raise MessageError(f"{kind}: field 'target': {str(exc).splitlines()[0][:160]}") from None
 
 
 @dataclass(frozen=True)

@@ -51,9 +51,11 @@ class Attempt:
 class DecisionRecord:
     """One decision of the live loop (an episode in the simulator's runs).
 
-    ``outcome``: succeeded | failed | no_map | no_plan | no_candidate | a transport reason (e.g. ``no_ack``);
-    ``latency_s``: seconds per stage (:data:`vbm.execution.loop.STAGES`); ``start``, ``chosen``, ``pose``: world
-    poses (x, y, yaw)."""
+    ``outcome``: succeeded | failed | no_map | no_plan | no_target | unreachable | no_candidate | a transport
+    reason (e.g. ``no_ack``); ``latency_s``: seconds per stage (:data:`vbm.execution.loop.STAGES`); ``start``,
+    ``chosen``, ``pose``: world poses (x, y, yaw); ``target``: the object the decision was for, in the world frame
+    (``{"x", "y", "z", "size", "source"}``: centre and edge in m, ``source`` ``given`` (``--target`` or
+    ``<ns>/planner/target``) or ``colour`` (the planner's detector); left out when the planner names none)."""
 
     episode: int
     seed: int | None
@@ -68,6 +70,7 @@ class DecisionRecord:
     method: str = UNSET
     n_valid: int = UNSET
     chosen: Any = UNSET
+    target: dict = UNSET
     start: list = UNSET
     pose: list = UNSET
     path_length_m: float | None = UNSET

@@ -22,6 +22,31 @@ from vbm.common.cli import ConfigOpt, DumpOpt, check_writable, effective_config
 from vbm.execution.loop import SHOWN_STAGES
 
 app = typer.Typer(add_completion=False)
+PLOT_FRAMES = 6  # decisions drawn by --plot (the first ones)
+EpisodesOpt = Annotated[
+    int | None,
+    typer.Option(
+        min=1, help="decisions to make (with a world: episodes, one room each); default 5, --forever: no limit"
+    ),
+]
+MapOpt = Annotated[
+    str | None,
+    typer.Option("--map", help="map source (run.map_source): sim-ortho (default) | sim-rig | cameras | file:ORTHO.npz"),
+]
+TargetOpt = Annotated[
+    str | None,
+    typer.Option(
+        help="the object to grasp: x,y,z[,size] (m, world frame; z: its centre, size: its edge, 0.075) until "
+        "one arrives on <ns>/planner/target (default: that key, else the green cube found by colour)"
+    ),
+]
+ForeverOpt = Annotated[
+    bool,
+    typer.Option(
+        help="decide until SIGINT or SIGTERM (no count limit unless --episodes is given), then end cleanly; "
+        "a robot that went away is waited for without end (run.robot_wait_s: .inf)"
+    ),
+]
 
 
 def _ms(v) -> str:
@@ -62,7 +87,7 @@ def save_plot(path: Path, frames: list, title: str) -> None:
 
     from vbm.mapping.plots import draw_scene
 
-    frames = frames[:6]
+    frames = frames[:PLOT_FRAMES]
     n = len(frames)
     cols = min(n, 3)
     rows = (n + cols - 1) // cols
@@ -97,14 +122,14 @@ def save_plot(path: Path, frames: list, title: str) -> None:
 def run(
     config: ConfigOpt = None,
     dump_config: DumpOpt = False,
-    episodes: Annotated[int, typer.Option(min=1, help="decisions to make (with a world: episodes, one room each)")] = 5,
+    episodes: EpisodesOpt = None,
     seed: Annotated[int, typer.Option(help="world: room seed of the first episode (then +1 each)")] = 0,
     record: Annotated[Path | None, typer.Option(help="write an MCAP recording here")] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="write the summary JSON here")] = None,
     plot: Annotated[Path | None, typer.Option(help="PNG: ortho map, candidates and choice per decision")] = None,
     robot: Annotated[
         str, typer.Option(help="external (a robot on the network) | embedded (the world's robot here)")
-    ] = ("embedded"),
+    ] = "embedded",
     world: Annotated[
         str | None,
         typer.Option(
@@ -116,18 +141,14 @@ def run(
         str | None, typer.Option(help="zenoh endpoint to listen on (default: free loopback port)")
     ] = None,
     planner: Annotated[str | None, typer.Option(help="planner name (run.planner; default vbm)")] = None,
-    map_source: Annotated[
-        str | None,
-        typer.Option("--map", help="map source (run.map_source): sim-ortho (default) | sim-rig | cameras"),
-    ] = None,
+    map_source: MapOpt = None,
     calib: Annotated[Path | None, typer.Option(help="calib file of the cameras (cameras.calib; --map cameras)")] = None,
     trigger: Annotated[
         bool, typer.Option(help="make each decision when a message arrives on <ns>/planner/trigger (any payload)")
     ] = False,
-    forever: Annotated[
-        bool, typer.Option(help="a robot that went away: wait for it without end (run.robot_wait_s: .inf)")
-    ] = False,
+    forever: ForeverOpt = False,
     quiet: Annotated[bool, typer.Option(help="only the summary")] = False,
+    target: TargetOpt = None,
 ) -> None:
     """Map, plan, send the goal over zenoh, wait for the robot, log; per-stage latency and outcome per decision.
 
@@ -148,6 +169,7 @@ def run(
     from vbm.execution.zconfig import SessionError
 
     world_name = _world_name(robot, world)
+    episodes = episodes if episodes is not None or forever else 5  # None: no count limit (--forever)
     overrides = {"run.planner": planner, "run.map_source": map_source, "cameras.calib": calib}
     overrides |= {"zenoh.endpoint": endpoint, "run.robot_wait_s": float("inf") if forever else None}
     t_start = time.perf_counter()
@@ -155,22 +177,23 @@ def run(
     stages = None
     records: list = []  # DecisionRecord
     stopped = error = None
-    writable = False
+    writable, stop = False, _Stop().install()  # SIGINT / SIGTERM: the run ends after the current decision
     try:
         for path, what in ((record, "--record"), (json_out, "--json"), (plot, "--plot")):
             check_writable(path, what)
         writable = True
         cfg = effective_config(config, overrides, dump_config)
         cfg = _endpoint_for(cfg, robot)
-        stages = _open_stages(cfg, world_name, robot, record, episodes, seed, opened)
-        stopped = _decide(stages, episodes, seed, trigger, quiet, records)
+        stages = _open_stages(cfg, world_name, robot, record, episodes, seed, opened, target)
+        stopped = _decide(stages, episodes, seed, trigger, quiet, records, stop)
     except (ConfigError, SessionError, LoopError, ValueError) as exc:
         error = str(exc).splitlines()[0]
     finally:
         _close(opened)
-    if error is not None:
-        _fail(error, json_out if writable else None, stages, records, seed, robot, world_name)
-    _report(stages, records, stopped, seed, robot, world_name, t_start, json_out, record, plot)
+    with stop:  # the summary is written with the handlers still in place (restored on the way out)
+        if error is not None:
+            _fail(error, json_out if writable else None, stages, records, seed, robot, world_name)
+        _report(stages, records, stopped, seed, robot, world_name, t_start, json_out, record, plot)
 
 
 def _world_name(robot: str, world: str | None) -> str:
@@ -204,26 +227,37 @@ class _Stages:
     source: object
     link: object
     loop: object
+    ended_by: str | None = None  # the signal that ended the run (SIGINT, SIGTERM), if one did
 
 
-def _open_stages(cfg, world_name: str, robot: str, record: Path | None, episodes: int, seed: int, opened: list):
+def _open_stages(
+    cfg, world_name: str, robot: str, record: Path | None, episodes: int, seed: int, opened: list, target=None
+):
     """World, planner and map source from the registry, the zenoh sessions and link, the recorder, the loop;
     everything opened is appended to ``opened`` (closed in reverse order by the caller)."""
     from vbm.common import registry
     from vbm.execution.loop import LiveLoop
+    from vbm.execution.target import parse_target
     from vbm.execution.transport import PlannerLink
     from vbm.execution.zconfig import open_session
+    from vbm.mapping.saved import source_name
 
+    fixed = None if target is None else parse_target(target)  # --target (ValueError: one line)
     zs, rs, ws = cfg.zenoh, cfg.run, cfg.workspace
     the_world = None
     if world_name != "none":
         the_world = registry.make("world", world_name)
         the_world.configure(cfg)
+    source = registry.make("map_source", source_name(rs.map_source), ws, cfg)  # file:PATH -> the source `file`
+    opened.append(source)
+    if the_world is not None and getattr(source, "fixed_room", False):
+        raise ValueError(
+            f"--map {rs.map_source} is one fixed room, but --world {world_name} sets up a new room for every "
+            "decision: run it with --robot external --world none (a robot in the mapped room)"
+        )
     the_planner = registry.make("planner", rs.planner, ws, cfg)
     if the_planner.needs_true_state and the_world is None:
         raise ValueError(f"planner {rs.planner!r} reads the true state of a simulated room: add --world sim")
-    source = registry.make("map_source", rs.map_source, ws, cfg)
-    opened.append(source)
     ps = open_session(zs, "planner")
     opened.append(ps)
     if robot == "embedded":
@@ -238,7 +272,9 @@ def _open_stages(cfg, world_name: str, robot: str, record: Path | None, episodes
     if record is not None:
         recorder = _recorder(cfg, record, world_name, episodes, seed, robot, the_planner.label, source.label)
         opened.append(recorder)
-    loop = LiveLoop(link, source, the_planner, rs, recorder, workspace=ws)
+    loop = LiveLoop(link, source, the_planner, rs, recorder, workspace=ws, target=fixed)
+    if fixed is not None:
+        typer.echo(f"target: {fixed.x}, {fixed.y}, {fixed.z} (size {fixed.size} m), until one on {zs.keys.target}")
     typer.echo(
         f"planner: {the_planner.label}; map: {source.label}; world: {world_name}; zenoh {zs.endpoint}, "
         f"robot '{zs.robot}'"
@@ -268,45 +304,80 @@ def _recorder(cfg, path: Path, world_name: str, episodes: int, seed: int, robot:
     return McapRecorder(path, world_frame=zs.world_frame, config=meta, chunk_size=cfg.record.chunk_size)
 
 
-def _decide(st: _Stages, episodes: int, seed: int, trigger: bool, quiet: bool, records: list) -> str | None:
-    """The decisions, one after another (on a trigger message each, with ``trigger``); -> why the run stopped
-    early (None: it made them all). Records are appended to ``records`` as they are made. A robot that goes
+def _decide(
+    st: _Stages, episodes: int | None, seed: int, trigger: bool, quiet: bool, records: list, stop: _Stop
+) -> str | None:
+    """The decisions, one after another (on a trigger message each, with ``trigger``), ``episodes`` of them
+    (None: until a signal); -> why the run stopped early (None: it made them all, or a signal ended a run without
+    a count limit). Records are appended to ``records`` as they are made. A robot that goes
     away ends its decision (``robot_offline``), not the run: the run waits ``run.robot_wait_s`` for it to come
     back and goes on (a decision it could not start is made again); a room the world could not set up is a
-    ``reset_failed`` decision."""
+    ``reset_failed`` decision. ``stop`` (SIGINT / SIGTERM) ends the run between decisions."""
     from vbm.execution.loop import LoopError, RobotOffline, WorldError
 
     loop, link = st.loop, st.link
+    of = "" if episodes is None else f" of {episodes}"
     loop.wait_robot()
+    stop.guard(link)
     requests = threading.Semaphore(0)
     if trigger:
         link.on_trigger(lambda _payload: requests.release())
         typer.echo(f"waiting for a message on {st.cfg.zenoh.keys.trigger} before each decision")
     i = 0
     try:
-        while i < episodes:
+        while (episodes is None or i < episodes) and not stop.is_set():
             try:
-                while trigger and not requests.acquire(timeout=0.2):
-                    if link.board.alive is False:
-                        raise RobotOffline("the robot went offline")
+                if trigger and not _wait_trigger(requests, link, stop):
+                    break  # stopped while waiting for a request
                 r = _one_decision(st, i, seed)
             except RobotOffline as exc:
-                if not _robot_back(st, exc):
-                    return f"stopped after {len(records)} of {episodes} decisions: {str(exc).splitlines()[0]}"
-                continue  # the same decision again
+                if _robot_back(st, exc, stop):
+                    continue  # the same decision again
+                if stop.is_set():
+                    break
+                return f"stopped after {len(records)}{of} decisions: {_first(exc)}"
             except WorldError as exc:
                 r = loop.failed(i, seed + i if st.world is not None else None, "reset_failed", str(exc))
             records.append(r)
+            del loop.frames[PLOT_FRAMES:]  # a run without end keeps the pictures of its first decisions only
             i += 1
             if not quiet:
                 typer.echo(_line(r))
-            if r.outcome == "robot_offline" and i < episodes and not _robot_back(st, RobotOffline(r.reason)):
-                return f"stopped after {len(records)} of {episodes} decisions: the robot did not come back"
+            more = episodes is None or i < episodes
+            if r.outcome == "robot_offline" and more and not _robot_back(st, RobotOffline(r.reason), stop):
+                if stop.is_set():
+                    break
+                return f"stopped after {len(records)}{of} decisions: the robot did not come back"
     except LoopError as exc:
-        return f"stopped after {len(records)} of {episodes} decisions: {str(exc).splitlines()[0]}"
+        return f"stopped after {len(records)}{of} decisions: {_first(exc)}"
     except KeyboardInterrupt:
-        return f"interrupted after {len(records)} of {episodes} decisions"
+        return f"interrupted after {len(records)}{of} decisions"
+    st.ended_by = stop.signal
+    if stop.is_set():
+        typer.echo(f"{stop.signal}: ended after {len(records)} decisions")
+        if episodes is not None and i < episodes:
+            return f"interrupted ({stop.signal}) after {len(records)}{of} decisions"
     return None
+
+
+def _first(exc: Exception) -> str:
+    return str(exc).splitlines()[0]
+
+
+def _wait_trigger(requests: threading.Semaphore, link, stop: _Stop) -> bool:
+    """Wait for a trigger message; -> False when a signal came first.
+
+    Raises:
+        RobotOffline: the robot went away while waiting.
+    """
+    from vbm.execution.loop import RobotOffline
+
+    while not requests.acquire(timeout=0.2):
+        if stop.is_set():
+            return False
+        if link.board.alive is False:
+            raise RobotOffline("the robot went offline")
+    return True
 
 
 def _one_decision(st: _Stages, i: int, seed: int):
@@ -317,16 +388,124 @@ def _one_decision(st: _Stages, i: int, seed: int):
     return st.loop.decide(i, setup.robot_pose, setup.scene, setup.seed, setup.prep_s)
 
 
-def _robot_back(st: _Stages, why: Exception) -> bool:
-    """Wait ``run.robot_wait_s`` for the robot to come back (saying so); -> whether it did."""
+def _robot_back(st: _Stages, why: Exception, stop: _Stop) -> bool:
+    """Wait ``run.robot_wait_s`` for the robot to come back (saying so), or until a signal; -> whether it did."""
     wait = st.cfg.run.robot_wait_s
     if wait <= 0:
         return False
     how = "without end" if wait == float("inf") else f"up to {wait:.0f} s"
     typer.echo(f"warning: {str(why).splitlines()[0]}; waiting {how} for it to come back", err=True)
-    back = st.loop.wait_back(wait)
-    typer.echo("the robot is back" if back else "the robot did not come back", err=True)
+    deadline = time.perf_counter() + wait
+    back = False
+    while not (back or stop.is_set() or time.perf_counter() >= deadline):
+        back = st.loop.wait_back(min(0.5, max(0.0, deadline - time.perf_counter())))
+    gone = "stopped waiting for the robot" if stop.is_set() else "the robot did not come back"
+    typer.echo("the robot is back" if back else gone, err=True)
     return back
+
+
+class _Stop:
+    """SIGINT and SIGTERM while ``vbm-run`` runs (the same for both): the first ends the run after the current
+    decision (the recording is closed, the summary written); a second abandons that decision: the goal in flight
+    is cancelled (:meth:`vbm.execution.transport.PlannerLink.cancel`) and no further goal is sent (the decision
+    ends ``interrupted``); a third raises KeyboardInterrupt. Installed from the main thread only (elsewhere
+    signals keep their handlers), and the handlers it replaced are put back by :meth:`restore`."""
+
+    SIGNALS = ("SIGINT", "SIGTERM")
+
+    def __init__(self) -> None:
+        self._event = threading.Event()
+        self.signal: str | None = None  # the first signal's name
+        self.count = 0
+        self.abandon = False
+        self._old: dict = {}
+        self._link = None
+        self._goal: str | None = None  # the id of the last goal sent
+
+    def install(self) -> _Stop:
+        import signal
+
+        if threading.current_thread() is threading.main_thread():
+            for name in self.SIGNALS:
+                sig = getattr(signal, name)
+                self._old[sig] = signal.signal(sig, self._on_signal)
+        return self
+
+    def restore(self) -> None:
+        import signal
+
+        for sig, old in self._old.items():
+            signal.signal(sig, old if old is not None else signal.SIG_DFL)
+        self._old = {}
+
+    def is_set(self) -> bool:
+        return self._event.is_set()
+
+    def __enter__(self) -> _Stop:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.restore()
+
+    def _on_signal(self, signum, _frame) -> None:
+        import os
+        import signal
+
+        name = signal.Signals(signum).name
+        self.count += 1
+        if self.count == 1:
+            self.signal = name
+            self._event.set()
+            msg = f"{name}: ending the run after the current decision (a second signal abandons it)"
+        elif self.count == 2:
+            self.abandon = True
+            msg = f"{name}: abandoning the current decision (its goal is cancelled)"
+            goal, link = self._goal, self._link
+            if goal is not None and link is not None:  # not from the handler: zenoh may be busy on this thread
+                threading.Thread(target=self._cancel, args=(link, goal), daemon=True).start()
+        else:
+            raise KeyboardInterrupt
+        os.write(2, f"{msg}\n".encode())  # no buffered print in a signal handler
+
+    @staticmethod
+    def _cancel(link, goal_id: str) -> None:
+        try:
+            link.cancel(goal_id)
+        except Exception:  # noqa: BLE001 - a closed session: the robot's planner watch stops it
+            pass
+
+    def guard(self, link) -> None:
+        """Route ``link.send_goal`` and ``link.wait_result`` through here. After a second signal no goal is sent
+        (an :class:`~vbm.execution.transport.AckResult` without status) and the wait for the goal in flight ends
+        at once, without a final status unless it succeeded: the decision ends ``interrupted`` (the loop tells
+        the robot to cancel it, :meth:`vbm.execution.loop.LiveLoop._give_up`)."""
+        import dataclasses
+
+        from vbm.execution.messages import SUCCEEDED
+        from vbm.execution.transport import AckResult
+
+        send, wait, why = link.send_goal, link.wait_result, "interrupted: a second signal abandoned the decision"
+
+        def send_goal(goal, ack_timeout: float = 0.5, retries: int = 2):
+            if self.abandon:
+                return AckResult(None, 0, None, why)
+            self._goal = goal.id
+            return send(goal, ack_timeout, retries)
+
+        def wait_result(goal_id: str, timeout: float):
+            t0 = time.perf_counter()
+            while True:  # in slices, so that a second signal ends the wait
+                left = timeout - (time.perf_counter() - t0)
+                res = wait(goal_id, max(0.0, min(0.2, left)))
+                done = res.status is not None or not res.reason.startswith("result_timeout")
+                if self.abandon and not (res.status is not None and res.status.state == SUCCEEDED):
+                    return dataclasses.replace(res, status=None, reason=why, wait_s=time.perf_counter() - t0)
+                if done or left <= 0.2:
+                    reason = res.reason if done else f"result_timeout: no final status in {timeout:.1f} s"
+                    return dataclasses.replace(res, reason=reason, wait_s=time.perf_counter() - t0)
+
+        self._link = link
+        link.send_goal, link.wait_result = send_goal, wait_result
 
 
 def _close(opened: list) -> None:
@@ -366,6 +545,7 @@ def _report(st, records, stopped, seed, robot, world_name, t_start, json_out, re
     summary.update(seed=seed, wall_s=time.perf_counter() - t_start, robot=robot, endpoint=st.cfg.zenoh.endpoint)
     summary["world"] = world_name
     summary["stopped"] = stopped
+    summary["signal"] = st.ended_by  # SIGINT / SIGTERM: the signal that ended the run (None: none did)
     summary["machine"] = machine()
     typer.echo(_table(summary))
     _write_json(json_out, summary)

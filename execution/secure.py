@@ -3,8 +3,9 @@
 ``vbm-certs init DIR --robot NAME --cameras N --endpoint tls/HOST:PORT`` writes::
 
     DIR/ca.pem, DIR/ca.key              the CA (keep ca.key off the robots; it signs new certificates)
-    DIR/<role>.pem, DIR/<role>.key      one certificate per role: planner, robot-NAME, cam0..camN-1, viewer
+    DIR/<role>.pem, DIR/<role>.key      one certificate per role: planner, robot-NAME, bridge-NAME, cam0..camN-1, viewer
     DIR/planner.yaml, DIR/robot.yaml, DIR/camK.yaml, DIR/viewer.yaml   the config file for each role
+    DIR/bridge.yaml, DIR/bridge.json5   the robot's zenoh-bridge-ros2dds (its own format; the YAML: the Nav2 stand-in)
 
 Every config file has a ``zenoh`` section with the TLS endpoint and zenoh's own TLS settings (mutual
 authentication: each side shows a certificate signed by the CA; plain TCP, no certificate and a
@@ -19,6 +20,9 @@ certificate's common name, default deny:
 * only ``camK`` may publish camera K's preview topics, hold its token and answer its view queryable (and,
   with ``--robot-hosts-cameras``, ``robot-NAME``: the simulated robot serves the rig from its process);
 * ``robot-NAME`` may also ask the planner for a plan and put the trigger of the next decision;
+* ``bridge-NAME`` (zenoh-bridge-ros2dds on the robot, ``DIR/bridge.json5`` in its own format) may serve the
+  NavigateToPose action's queryables and publish its feedback / status and ``amcl_pose`` / ``tf``; only
+  ``robot-NAME`` (``vbm-nav2``) may call the action and read those topics;
 * ``viewer`` may only subscribe (to what the planner publishes or routes to it); it may put nothing and
   query nothing;
 * a certificate of this CA with any other name gets nothing.
@@ -34,7 +38,7 @@ import re
 from pathlib import Path
 
 from vbm.common.config import ZenohSettings, validate
-from vbm.common.keys import Keys, check_chunk, check_key
+from vbm.common.keys import ActionKeys, Keys, check_chunk, check_key
 
 PLANNER, VIEWER = "planner", "viewer"
 VALID_DAYS = 825  # the longest leaf validity browsers accept; renew with `vbm-certs init --force`
@@ -156,82 +160,104 @@ def _rule(rid: str, messages: list[str], flows: list[str], keys: list[str]) -> d
     return {"id": rid, "permission": "allow", "messages": messages, "flows": flows, "key_exprs": keys}
 
 
-def access_policy(keys: Keys, robot: str, cameras: list[str], robot_hosts_cameras: bool = False) -> dict:
+def bridge_cn(robot: str) -> str:
+    """The certificate common name of the zenoh-bridge-ros2dds of robot ``robot``."""
+    return f"bridge-{check_chunk(robot, 'robot name')}"
+
+
+def access_policy(
+    keys: Keys, robot: str, cameras: list[str], robot_hosts_cameras: bool = False, ros_namespace: str = ""
+) -> dict:
     """zenoh's ``access_control`` section for the planner (see module doc): default deny; per remote role
     (by certificate common name) the messages it may send (ingress) and receive (egress).
 
     ``robot_hosts_cameras``: the robot's certificate may also serve every camera (the simulated robot,
     ``vbm-robot --sim --cameras N``, renders the rig in its own process); off, only camK serves camK."""
-    ns, rb = keys.namespace, robot_cn(robot)
+    rb = robot_cn(robot)
     rules, subjects, policies = [], [], []
+    ak = ActionKeys(ros_namespace=ros_namespace)
 
     def grant(subject: str, cn: str | list[str], rule_list: list[dict]) -> None:
         rules.extend(rule_list)
         subjects.append({"id": subject, "cert_common_names": [cn] if isinstance(cn, str) else cn})
         policies.append({"id": f"{subject}-policy", "rules": [r["id"] for r in rule_list], "subjects": [subject]})
 
+    grant("robot", rb, _robot_rules(keys, ak))
+    grant("bridge", bridge_cn(robot), _bridge_rules(ak))
+    for cam in cameras:
+        grant(f"camera-{cam}", [cam, rb] if robot_hosts_cameras else cam, _camera_rules(keys, cam))
+    grant("viewer", VIEWER, _viewer_rules(keys, cameras))
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def _nav2_keys(ak: ActionKeys) -> tuple[list[str], list[str]]:
+    """The NavigateToPose queryables and the Nav2 topics that ``vbm-nav2`` reads, as the bridge names them."""
+    return [ak.send_goal, ak.cancel_goal, ak.get_result], [ak.feedback, ak.status, ak.amcl_pose, ak.tf, ak.tf_static]
+
+
+def _robot_rules(keys: Keys, ak: ActionKeys) -> list[dict]:
+    """``robot-NAME``: the robot of our key layout (the simulated robot, or ``vbm-nav2``)."""
     robot_out = [keys.status, keys.pose]
     robot_in = [keys.goal, keys.ros_goal_key, keys.cancel]
-    grant(
-        "robot",
-        rb,
-        [
-            _rule("robot-puts", ["put"], ["ingress"], robot_out),
-            _rule("robot-gets-goals", ["put"], ["egress"], robot_in),
-            _rule("robot-subscribes", ["declare_subscriber"], ["ingress"], robot_in),
-            _rule("robot-is-subscribed", ["declare_subscriber"], ["egress"], robot_out),
-            _rule("robot-token", ["liveliness_token"], ["ingress"], [keys.alive]),
-            _rule(
-                "robot-token-watched", ["declare_liveliness_subscriber", "liveliness_query"], ["egress"], [keys.alive]
-            ),
-            # the robot watches the planner's token (a robot whose planner is gone stops its goal)
-            _rule(
-                "robot-watches-planner",
-                ["declare_liveliness_subscriber", "liveliness_query"],
-                ["ingress"],
-                [keys.planner_alive],
-            ),
-            _rule("robot-sees-planner", ["liveliness_token"], ["egress"], [keys.planner_alive]),
-            _rule("robot-reset-queryable", ["declare_queryable", "reply"], ["ingress"], [keys.sim_reset]),
-            _rule("robot-reset-query", ["query"], ["egress"], [keys.sim_reset]),
-            # a robot may ask for a plan or the next decision (vbm-run --trigger)
-            _rule("robot-asks", ["query"], ["ingress"], [keys.plan]),
-            _rule("robot-gets-plans", ["reply"], ["egress"], [keys.plan]),
-            _rule("robot-triggers", ["put"], ["ingress"], [keys.trigger]),
-        ],
-    )
-    for cam in cameras:
-        topics = [keys.cam_topic(cam, t) for t in ("color", "depth", "info")]
-        view, alive = keys.cam_view(cam), keys.cam_alive(cam)
-        grant(
-            f"camera-{cam}",
-            [cam, rb] if robot_hosts_cameras else cam,
-            [
-                _rule(f"{cam}-puts", ["put"], ["ingress"], topics),
-                _rule(f"{cam}-is-subscribed", ["declare_subscriber"], ["egress"], topics),
-                _rule(f"{cam}-token", ["liveliness_token"], ["ingress"], [alive]),
-                _rule(
-                    f"{cam}-token-watched",
-                    ["declare_liveliness_subscriber", "liveliness_query"],
-                    ["egress"],
-                    [alive, keys.all_cams_alive],
-                ),
-                _rule(f"{cam}-view-queryable", ["declare_queryable", "reply"], ["ingress"], [view]),
-                _rule(f"{cam}-view-query", ["query"], ["egress"], [view]),
-            ],
-        )
-    everything = [f"{ns}/**", keys.ros_goal_key, *[f"{c}/**" for c in cameras]]
-    grant(
-        "viewer",
-        VIEWER,
-        [
-            _rule(
-                "viewer-subscribes", ["declare_subscriber", "declare_liveliness_subscriber"], ["ingress"], everything
-            ),
-            _rule("viewer-receives", ["put", "liveliness_token"], ["egress"], everything),
-        ],
-    )
-    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+    action, ros_topics = _nav2_keys(ak)
+    watch = ["declare_liveliness_subscriber", "liveliness_query"]
+    return [
+        _rule("robot-puts", ["put"], ["ingress"], robot_out),
+        _rule("robot-gets-goals", ["put"], ["egress"], robot_in),
+        _rule("robot-subscribes", ["declare_subscriber"], ["ingress"], robot_in),
+        _rule("robot-is-subscribed", ["declare_subscriber"], ["egress"], robot_out),
+        _rule("robot-token", ["liveliness_token"], ["ingress"], [keys.alive]),
+        _rule("robot-token-watched", watch, ["egress"], [keys.alive]),
+        # the robot watches the planner's token (a robot whose planner is gone stops its goal)
+        _rule("robot-watches-planner", watch, ["ingress"], [keys.planner_alive]),
+        _rule("robot-sees-planner", ["liveliness_token"], ["egress"], [keys.planner_alive]),
+        _rule("robot-reset-queryable", ["declare_queryable", "reply"], ["ingress"], [keys.sim_reset]),
+        _rule("robot-reset-query", ["query"], ["egress"], [keys.sim_reset]),
+        # a robot may ask for a plan or the next decision (vbm-run --trigger)
+        _rule("robot-asks", ["query"], ["ingress"], [keys.plan]),
+        _rule("robot-gets-plans", ["reply"], ["egress"], [keys.plan]),
+        _rule("robot-triggers", ["put"], ["ingress"], [keys.trigger]),
+        # vbm-nav2 (this certificate) drives Nav2 through the bridge: NavigateToPose, amcl_pose and tf
+        _rule("robot-calls-nav2", ["query"], ["ingress"], action),
+        _rule("robot-gets-nav2-replies", ["reply"], ["egress"], action),
+        _rule("robot-subscribes-nav2", ["declare_subscriber"], ["ingress"], ros_topics),
+        _rule("robot-gets-nav2-topics", ["put"], ["egress"], ros_topics),
+    ]
+
+
+def _bridge_rules(ak: ActionKeys) -> list[dict]:
+    """``bridge-NAME``: zenoh-bridge-ros2dds on the robot serves the action and publishes the Nav2 topics."""
+    action, ros_topics = _nav2_keys(ak)
+    return [
+        _rule("bridge-action-queryables", ["declare_queryable", "reply"], ["ingress"], action),
+        _rule("bridge-action-called", ["query"], ["egress"], action),
+        _rule("bridge-publishes", ["put"], ["ingress"], ros_topics),
+        _rule("bridge-is-subscribed", ["declare_subscriber"], ["egress"], ros_topics),
+    ]
+
+
+def _camera_rules(keys: Keys, cam: str) -> list[dict]:
+    """``camK``: camera K's preview topics, its token and its view queryable."""
+    topics = [keys.cam_topic(cam, t) for t in ("color", "depth", "info")]
+    view, alive = keys.cam_view(cam), keys.cam_alive(cam)
+    watch = ["declare_liveliness_subscriber", "liveliness_query"]
+    return [
+        _rule(f"{cam}-puts", ["put"], ["ingress"], topics),
+        _rule(f"{cam}-is-subscribed", ["declare_subscriber"], ["egress"], topics),
+        _rule(f"{cam}-token", ["liveliness_token"], ["ingress"], [alive]),
+        _rule(f"{cam}-token-watched", watch, ["egress"], [alive, keys.all_cams_alive]),
+        _rule(f"{cam}-view-queryable", ["declare_queryable", "reply"], ["ingress"], [view]),
+        _rule(f"{cam}-view-query", ["query"], ["egress"], [view]),
+    ]
+
+
+def _viewer_rules(keys: Keys, cameras: list[str]) -> list[dict]:
+    """``viewer``: may subscribe to everything, send nothing."""
+    everything = [f"{keys.namespace}/**", keys.ros_goal_key, *[f"{c}/**" for c in cameras]]
+    return [
+        _rule("viewer-subscribes", ["declare_subscriber", "declare_liveliness_subscriber"], ["ingress"], everything),
+        _rule("viewer-receives", ["put", "liveliness_token"], ["egress"], everything),
+    ]
 
 
 _HOST = re.compile(r"^[A-Za-z0-9_]([A-Za-z0-9_-]*[A-Za-z0-9_])?(\.[A-Za-z0-9_]([A-Za-z0-9_-]*[A-Za-z0-9_])?)*$")
@@ -293,7 +319,8 @@ def role_files(
     out.mkdir(parents=True, exist_ok=True)
     ca, ca_key = make_ca(out)
     cams = [f"cam{i}" for i in range(cameras)]
-    roles = {PLANNER: PLANNER, "robot": robot_cn(robot), **{c: c for c in cams}, VIEWER: VIEWER}
+    roles = {PLANNER: PLANNER, "robot": robot_cn(robot), "bridge": bridge_cn(robot), **{c: c for c in cams}}
+    roles[VIEWER] = VIEWER
     for cn in roles.values():
         make_leaf(out, cn, ca, ca_key, [host, "localhost", "127.0.0.1"] if cn == PLANNER else [])
     files = {}
@@ -302,9 +329,57 @@ def role_files(
         if role == PLANNER:
             options["access_control"] = access_policy(zs.keys, robot, cams, robot_hosts_cameras)
         section = {"endpoint": endpoint, "robot": robot, "namespace": namespace, "options": options}
-        if role == VIEWER:
+        if role in (VIEWER, "bridge"):
             section["mode"] = "client"  # the planner routes to its clients
         files[role] = out / f"{role}.yaml"
         header = f"# vbm secure mode: the {role} role (certificate common name {cn}); made by vbm-certs init\n"
         files[role].write_text(header + yaml.safe_dump({"zenoh": section}, sort_keys=False, width=200))
+    files["bridge.json5"] = out / "bridge.json5"
+    files["bridge.json5"].write_text(bridge_config(endpoint, robot))
     return files
+
+
+def bridge_config(endpoint: str, robot: str, ros_namespace: str = "") -> str:
+    """zenoh-bridge-ros2dds's own config file (JSON5, bridge 1.x) for the robot's side in secure mode: a client
+    of the planner with the ``bridge-NAME`` certificate, routing only what ``vbm-nav2`` needs (the Nav2
+    NavigateToPose action server and the amcl_pose / tf topics). Run on the robot: ``zenoh-bridge-ros2dds -c
+    bridge.json5`` from the folder that holds the certificates."""
+    import json
+
+    cn = bridge_cn(robot)
+    ns = f"/{ros_namespace}" if ros_namespace else "/"
+    cfg = {
+        "mode": "client",
+        "connect": {"endpoints": [endpoint]},
+        "transport": {
+            "link": {
+                "tls": {
+                    "root_ca_certificate": "ca.pem",
+                    "enable_mtls": True,
+                    "connect_certificate": f"{cn}.pem",
+                    "connect_private_key": f"{cn}.key",
+                    "verify_name_on_connect": True,
+                }
+            }
+        },
+        "plugins": {
+            "ros2dds": {
+                "namespace": ns,
+                "allow": {
+                    "publishers": ["/amcl_pose", "/tf", "/tf_static"],
+                    "subscribers": [],
+                    "service_servers": [],
+                    "service_clients": [],
+                    "action_servers": ["/navigate_to_pose"],
+                    "action_clients": [],
+                },
+                # a long navigation: the bridge's get_result must wait as long as vbm-nav2 does
+                "queries_timeout": {"default": 5.0, "actions": {"get_result": 600.0}},
+            }
+        },
+    }
+    head = (
+        f"// zenoh-bridge-ros2dds (tested layout: version 1.10) on robot {robot!r}, secure mode; made by vbm-certs "
+        "init.\n// Run it from this folder: zenoh-bridge-ros2dds -c bridge.json5\n"
+    )
+    return head + json.dumps(cfg, indent=2) + "\n"

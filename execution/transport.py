@@ -1,7 +1,8 @@
 """The two ends of the planner <-> robot link over zenoh (key layout: :mod:`execution.keys`).
 
-* :class:`PlannerLink` publishes goals (and the ROS 2 ``PoseStamped`` copy), listens to the robot's status,
-  pose and liveliness token, waits for the ack of a goal with a timeout and retries, then for its end;
+* :class:`PlannerLink` publishes goals (and, if asked, a ROS 2 ``PoseStamped`` copy of each accepted one),
+  listens to the robot's status, pose and liveliness token, waits for the ack of a goal with a timeout and
+  retries, then for its end;
   it can also serve plans on the ``<ns>/planner/plan`` queryable. It believes only statuses of goals it
   sent, in a legal order (:meth:`StatusBoard.post`): a forged ``succeeded`` for a goal it never sent, or
   one before the ack, is logged and ignored.
@@ -28,7 +29,6 @@ from vbm.execution.messages import (
     ENCODING,
     FINAL,
     Goal,
-    MessageError,
     RobotPose,
     Status,
     dumps,
@@ -49,6 +49,42 @@ class _Received:
     t: float  # time.perf_counter() at reception
 
 
+class BadLog:
+    """Messages that cannot be believed, counted per key; each is logged with its key, one line, at most
+    ``per_window`` per key per ``window_s`` (a flood is counted, and its rest said once the window ends)."""
+
+    def __init__(self, name: str = "", per_window: int = 20, window_s: float = 10.0) -> None:
+        self.name = f"{name}: " if name else ""
+        self.per_window, self.window_s = per_window, window_s
+        self.total = 0
+        self.by_key: dict[str, int] = {}
+        self.last: dict[str, tuple[float, str]] = {}  # key -> (perf_counter time, why)
+        self._window: dict[str, tuple[float, int, int]] = {}  # key -> (start, logged, suppressed)
+        self._lock = threading.Lock()
+
+    def __call__(self, key: str, exc: Exception | str) -> None:
+        if isinstance(exc, str):
+            why = exc
+        elif isinstance(exc, ValueError):
+            why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        else:
+            why = f"{type(exc).__name__}: {exc}"
+        now = time.perf_counter()
+        with self._lock:
+            self.total += 1
+            n = self.by_key[key] = self.by_key.get(key, 0) + 1
+            self.last[key] = (now, why)
+            start, logged, quiet = self._window.get(key, (now, 0, 0))
+            if now - start >= self.window_s:
+                if quiet:
+                    log.warning("%s%d more bad messages on %s were not logged", self.name, quiet, key)
+                start, logged, quiet = now, 0, 0
+            say = logged < self.per_window
+            self._window[key] = (start, logged + say, quiet + (not say))
+        if say:
+            log.warning("%sbad message on %s (%d so far): %s", self.name, key, n, why[:300])
+
+
 class StatusBoard:
     """Thread-safe store of the robot's statuses (per goal id), latest pose and liveliness."""
 
@@ -59,10 +95,7 @@ class StatusBoard:
         self.pose_t = 0.0
         self.alive: bool | None = None  # None: never heard of
         self.alive_changes = 0
-        self.bad_messages = 0
-        self.bad_by_key: dict[str, int] = {}
-        self.last_bad: dict[str, tuple[float, str]] = {}  # key -> (perf_counter time, why)
-        self._logged: dict[str, float] = {}
+        self._bad = BadLog(per_window=1, window_s=1.0)  # at most one line per key per second
         self.ignored = 0  # statuses not believed (see post)
         self.expect_all = expect_all
         self._expected: set[str] = set()
@@ -111,17 +144,20 @@ class StatusBoard:
 
     def bad(self, key: str, exc: Exception) -> None:
         """A message on ``key`` that cannot be believed: counted, and logged at most once per key per second."""
-        why = str(exc).splitlines()[0] if isinstance(exc, MessageError) else f"{type(exc).__name__}: {exc}"
-        now = time.perf_counter()
-        with self._cv:
-            self.bad_messages += 1
-            self.bad_by_key[key] = self.bad_by_key.get(key, 0) + 1
-            self.last_bad[key] = (now, why)
-            quiet = now - self._logged.get(key, -1e9) < 1.0
-            if not quiet:
-                self._logged[key] = now
-        if not quiet:
-            log.warning("bad message on %s (%d so far): %s", key, self.bad_by_key[key], why)
+        self._bad(key, exc)
+
+    @property
+    def bad_messages(self) -> int:
+        return self._bad.total
+
+    @property
+    def bad_by_key(self) -> dict[str, int]:
+        return self._bad.by_key
+
+    @property
+    def last_bad(self) -> dict[str, tuple[float, str]]:
+        """key -> (perf_counter time, why) of its last bad message."""
+        return self._bad.last
 
     def set_pose(self, p: RobotPose) -> None:
         with self._cv:
@@ -206,7 +242,10 @@ class ResultWait:
 class PlannerLink:
     """Planner side of the link (see module doc). Close it (or use ``with``) before closing the session."""
 
-    def __init__(self, session, keys: Keys, publish_ros_goal: bool = True):
+    def __init__(self, session, keys: Keys, publish_ros_goal: bool = False):
+        """``publish_ros_goal``: also publish each goal the robot accepted, once, as a ROS 2 ``PoseStamped`` on
+        ``keys.ros_goal_key`` (``goal_pose``; for RViz / Foxglove: a topic cannot carry the goal's cancel, so a
+        Nav2 robot is driven by ``vbm-nav2``, which can)."""
         import zenoh
 
         self.keys = keys
@@ -228,6 +267,7 @@ class PlannerLink:
         ]
         self._queryables: list = []
         self.sent = 0
+        self.ros_copies = 0
         # held while this planner runs: a robot whose planner is gone stops its goal (RobotLink's on_planner)
         self._token = session.liveliness().declare_token(keys.planner_alive)
 
@@ -255,20 +295,22 @@ class PlannerLink:
         return self.board.wait_alive(timeout)
 
     def publish_goal(self, goal: Goal) -> float:
-        """Publish ``goal`` (and its ROS 2 copy); returns the ``perf_counter`` time of the goal's put."""
+        """Publish ``goal``; returns the ``perf_counter`` time of the goal's put."""
         data = goal.encode()
-        ros = None
-        if self._ros_pub is not None and all(math.isfinite(v) for v in goal.pose):  # ROS gets sane goals only
-            from vbm.common.rosmsg import encode_pose_stamped
-
-            ros = encode_pose_stamped(goal.pose, goal.stamp_ns, goal.frame_id)
         self.board.expect(goal.id)
         t0 = time.perf_counter()
         self._goal_pub.put(data)
-        if ros is not None:
-            self._ros_pub.put(ros)
         self.sent += 1
         return t0
+
+    def _ros_copy(self, goal: Goal) -> None:
+        """The ROS 2 ``PoseStamped`` copy of a goal the robot accepted, once (``zenoh.publish_ros_goal``)."""
+        if self._ros_pub is None or not all(math.isfinite(v) for v in goal.pose):
+            return
+        from vbm.common.rosmsg import encode_pose_stamped
+
+        self._ros_pub.put(encode_pose_stamped(goal.pose, goal.stamp_ns, goal.frame_id))
+        self.ros_copies += 1
 
     def cancel(self, goal_id: str) -> None:
         """Ask the robot to stop goal ``goal_id`` (it ends ``failed``, ``cancelled``) or drop it if queued."""
@@ -297,6 +339,8 @@ class PlannerLink:
                 return AckResult(None, tries, None, f"robot_offline: {exc}")
             if got is not None:
                 st, t = got
+                if st.state == "accepted":
+                    self._ros_copy(goal)
                 return AckResult(st, tries, max(0.0, t - t0))
         return AckResult(None, tries, None, f"ack_timeout: no ack in {tries} x {ack_timeout:.2f} s")
 
@@ -377,9 +421,12 @@ class RobotLink:
         on_reset: Callable[[object], None] | None = None,
         on_cancel: Callable[[bytes], None] | None = None,
         on_planner: Callable[[bool], None] | None = None,
+        online: bool = True,
     ):
         """``on_planner(alive)``: called on zenoh's thread when the planner's liveliness token appears (True) or
-        goes away (False: the planner process ended, was killed or lost its link); exceptions are logged."""
+        goes away (False: the planner process ended, was killed or lost its link); exceptions are logged.
+        ``online``: declare the robot's liveliness token now (an adapter declares it with :meth:`set_online`
+        once the robot behind it answers, and withdraws it when the robot stops answering)."""
         import zenoh
 
         self.keys = keys
@@ -406,10 +453,29 @@ class RobotLink:
             self._planner_sub = session.liveliness().declare_subscriber(
                 keys.planner_alive, planner_changed, history=True
             )
-        # declared last: once the planner sees the token, the subscriber above is known too
-        self._token = session.liveliness().declare_token(keys.alive)
         self._closed = False
         self._lock = threading.Lock()
+        self._token = None
+        if online:  # declared last: once the planner sees the token, the subscribers above are known too
+            self.set_online(True)
+
+    def set_online(self, online: bool) -> None:
+        """Declare (True) or withdraw (False) the robot's liveliness token ``<ns>/<robot>/alive``."""
+        with self._lock:
+            if self._closed or online == (self._token is not None):
+                return
+            if online:
+                self._token = self.session.liveliness().declare_token(self.keys.alive)
+            else:
+                token, self._token = self._token, None
+                try:
+                    token.undeclare()
+                except Exception:  # noqa: BLE001 - the session may be closing
+                    pass
+
+    @property
+    def online(self) -> bool:
+        return self._token is not None
 
     def publish_status(self, st: Status) -> None:
         with self._lock:
@@ -427,6 +493,7 @@ class RobotLink:
                 return
             self._closed = True
         ents = (self._token, self._planner_sub, self._goal_sub, self._reset_q, self._cancel_sub)
+        self._token = None
         for ent in (*ents, self._status_pub, self._pose_pub):
             if ent is not None:
                 try:

@@ -17,7 +17,7 @@ YAML (the ``zenoh:`` section of a config file; every field optional)::
       namespace: vbm                  # first key chunk(s): vbm/<robot>/goal ...
       robot: sim                      # robot name (key chunk)
       ros_goal_key: goal_pose         # zenoh-bridge-ros2dds key of the ROS 2 topic /goal_pose
-      publish_ros_goal: true          # also publish each goal as CDR PoseStamped there
+      publish_ros_goal: false         # true: each accepted goal, once, as CDR PoseStamped there
       options: {}                     # other zenoh config paths -> values, e.g. {"transport/unicast/lowlatency": true}
 
 Key layout: :mod:`vbm.common.keys`. The settings are the tree's ``zenoh`` section
@@ -57,6 +57,17 @@ def open_session(settings: ZenohSettings, role: Role):
         raise SessionError(
             f"cannot open zenoh session ({role}, listen={listen}, connect={connect}): {str(exc).splitlines()[0]}"
         ) from None
+
+
+def client_mode(settings: ZenohSettings) -> ZenohSettings:
+    """``settings`` in zenoh's client mode unless the file chose a mode: a process that talks to another spoke
+    of the planner's star (the Nav2 adapter and the bridged robot, both connected to the planner) needs the
+    planner to route for it, which a peer does for its clients, not for other peers."""
+    if "mode" in settings.model_fields_set:
+        return settings
+    # like a peer, it waits for the planner to come up (a client gives up at once by default) and reconnects
+    wait = {"connect/timeout_ms": -1, "connect/exit_on_failure": False} | dict(settings.options)
+    return settings.model_copy(update={"mode": "client", "options": wait})
 
 
 def free_port(host: str = "127.0.0.1") -> int:

@@ -25,8 +25,9 @@ topic                                   schema                     what
 JSON channels (``json`` encoding, jsonschema): ``/vbm/cams/<name>`` (exact camera pose per frame),
 ``/vbm/config`` (config and versions, also as MCAP metadata
 records ``config`` and ``versions``), ``/vbm/episode`` (episode start: seed, scene), ``/vbm/plan_inputs``
-(what the planner consumed besides the images: robot pose, scene, planner), ``/vbm/decision`` (the plan,
-exact), ``/vbm/goal``, ``/vbm/status``, ``/vbm/outcome``.
+(what the planner consumed besides the images: robot pose, scene, the given target or null, planner),
+``/vbm/decision`` (the plan, exact, with the object it is for; or, when the planner raised, ``error``: its
+outcome code and ``reason``), ``/vbm/goal``, ``/vbm/status``, ``/vbm/outcome``.
 
 Chunked (256 KiB) and zstd-compressed. Every episode ends with a flush (the open chunk is written out and
 the file flushed), so a crash loses at most the episode in progress: the file without its summary still
@@ -295,10 +296,10 @@ class McapRecorder:
             self.ortho_images(om.detail, "/ortho/detail", FRAME_DETAIL, t_ns)
         self.grid(om, t_ns)
 
-    def plan(
-        self, episode: int, inputs, plan, planner, n: int, ortho_t_ns: int, source: str, source_name: str | None = None
+    def _plan_inputs(
+        self, episode: int, inputs, planner, n: int, ortho_t_ns: int, source: str, source_name: str | None, t: int
     ) -> None:
-        t = time.time_ns()
+        target = getattr(inputs, "target", None)
         self.json(
             "/vbm/plan_inputs",
             {
@@ -310,16 +311,33 @@ class McapRecorder:
                 "detail_workspace": None if inputs.ortho.detail is None else inputs.ortho.detail.workspace.model_dump(),
                 "robot_pose": [float(v) for v in inputs.robot_pose],
                 "scene": _scene_dict(inputs.scene),
+                "target": None if target is None else target.to_dict(),
                 "planner": planner.name,
                 "planner_label": planner.label,
                 "n_candidates": n,
             },
             t,
         )
+
+    def plan(
+        self, episode: int, inputs, plan, planner, n: int, ortho_t_ns: int, source: str, source_name: str | None = None
+    ) -> None:
+        t = time.time_ns()
+        self._plan_inputs(episode, inputs, planner, n, ortho_t_ns, source, source_name, t)
         self.json("/vbm/decision", {"episode": episode, **plan.decision(), "time_s": plan.time_s}, t)
         self.poses("/plan/candidates", plan.poses, t)
         if plan.chosen is not None:
             self.pose("/plan/chosen", plan.chosen, t)
+
+    def plan_failed(
+        self, episode: int, inputs, exc, planner, n: int, ortho_t_ns: int, source: str, source_name: str | None = None
+    ) -> None:
+        """A planning call that raised (:class:`vbm.policy.planner.PlanningError`): its inputs, and a decision
+        ``{"error": code, "reason": first line}`` that ``vbm-replay`` checks the planner raises again."""
+        t = time.time_ns()
+        self._plan_inputs(episode, inputs, planner, n, ortho_t_ns, source, source_name, t)
+        code = getattr(exc, "code", "no_plan")
+        self.json("/vbm/decision", {"episode": episode, "error": code, "reason": str(exc).splitlines()[0]}, t)
 
     def goal(self, goal) -> None:
         t = time.time_ns()

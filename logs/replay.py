@@ -6,14 +6,17 @@ stopped. A corrupt chunk (its CRC or decompression fails) is skipped and reading
 (found from the chunk index when the summary is intact, else by scanning forward); the report lists every
 skipped part (``lost``), and decisions whose records were all in intact chunks still replay.
 
-Inputs per decision (see :mod:`vbm.logs.recorder`): ``/vbm/plan_inputs`` (robot pose, scene, planner, workspace)
+Inputs per decision (see :mod:`vbm.logs.recorder`): ``/vbm/plan_inputs`` (robot pose, scene, the given target,
+planner, workspace; a recording made before targets has none: the planner finds the object by colour, as it did)
 and the ortho images with that stamp (``/ortho/rgb``, ``/ortho/height``, ``/ortho/known``, exact). For the
 ``sim-ortho`` map source the recorded ortho map *is* the source's output, so replay starts at planning.
 A map source that records camera frames (``MapFrame.frames``) and has a map replayer of its name in
 :mod:`vbm.common.registry` gets its mapping re-run from the recorded frames: the re-made map is compared
 with the recorded one (exactly) and planning runs on the re-made map.
 A decision matches when the method, the candidate count and every candidate's pose, grid index and score
-are equal (exact float equality).
+are equal (exact float equality), and so is the object it was for (when the recording names one). A recorded
+planning error (``{"error": code}``: ``no_plan``, ``no_target``, ``unreachable``) matches when the planner
+raises the same code with the same message again.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from vbm.common import registry
 from vbm.common.config import Config, ConfigError, validate
 from vbm.common.workspace import Workspace
 from vbm.mapping.orthomap import OrthoMap
-from vbm.policy.planner import PlanInputs
+from vbm.policy.planner import PlanInputs, PlanningError, Target
 
 MAGIC = b"\x89MCAP0\r\n"
 
@@ -680,7 +683,13 @@ def plan_inputs(rec: Recording, episode: int):
     if d.get("detail_workspace"):
         detail = OrthoMap(**layers("/ortho/detail"), workspace=Workspace(**d["detail_workspace"]))
     om = OrthoMap(**layers("/ortho"), workspace=Workspace(**d["workspace"]), detail=detail)
-    return PlanInputs(om, tuple(float(v) for v in d["robot_pose"]), d.get("scene") or None)
+    target = d.get("target")
+    if target is not None:
+        try:
+            target = Target.from_dict(target)
+        except ValueError as exc:
+            raise ReplayError(f"episode {episode}: recorded {str(exc).splitlines()[0]}") from None
+    return PlanInputs(om, tuple(float(v) for v in d["robot_pose"]), d.get("scene") or None, target)
 
 
 MAP_LAYERS = ("rgb", "height", "known")
@@ -721,8 +730,14 @@ def _remake_map(rec: Recording, episode: int, d: dict):
 
 
 def compare(recorded: dict, replayed: dict) -> list[str]:
-    """Differences between two decisions (empty: identical)."""
+    """Differences between two decisions (empty: identical). A decision may be a planning error
+    (``{"error": code, "reason": text}``); the target is compared when the recorded decision has one."""
+    if "error" in recorded or "error" in replayed:
+        a, b = (f"{d['error']} ({d.get('reason')})" if "error" in d else "a plan" for d in (recorded, replayed))
+        return [] if a == b else [f"recorded {a}, replayed {b}"]
     diffs = []
+    if "target" in recorded and recorded["target"] != replayed.get("target"):
+        diffs.append(f"target: recorded {recorded['target']}, replayed {replayed.get('target')}")
     for key in ("method", "n_valid"):
         if recorded.get(key) != replayed.get(key):
             diffs.append(f"{key}: recorded {recorded.get(key)!r}, replayed {replayed.get(key)!r}")
@@ -748,42 +763,14 @@ def replay(path: Path | str, planners: dict | None = None) -> dict:
 
     rec = read_recording(path)
     planners = dict(planners or {})
-    results = []
-    for ep in sorted(rec.decisions):
-        recorded = rec.decisions[ep]
-        item = {"episode": ep, "match": False}
-        if ep not in rec.inputs:
-            item["error"] = "the decision's inputs are missing"
-            results.append(item)
-            continue
-        d = rec.inputs[ep]
-        try:
-            inputs = plan_inputs(rec, ep)
-            remade = _remake_map(rec, ep, d)
-            if remade is not None:
-                item["map_match"] = same_map(remade, inputs.ortho)
-                inputs.ortho = remade  # plan from the re-made map: the whole pipeline is replayed
-            name = d["planner"]
-            if name not in planners:
-                planners[name] = registry.make("planner", name, Workspace(**d["workspace"]), recorded_tree(rec))
-            plan = planners[name].plan(inputs, int(d["n_candidates"]))
-        except (ReplayError, ValueError, KeyError, TypeError, AttributeError, IndexError) as exc:
-            item["error"] = (
-                f"{exc.__class__.__name__}: {str(exc)[:200]}" if not isinstance(exc, ReplayError) else str(exc)
-            )
-            results.append(item)
-            continue
-        diffs = compare(recorded, plan.decision())
-        if item.get("map_match") is False:
-            diffs.insert(0, "ortho map: the map re-made from the recorded camera frames differs from the recorded one")
-        item.update(match=not diffs, diffs=diffs[:5], chosen=plan.chosen, planner=d.get("planner_label", name))
-        results.append(item)
+    results = [_replay_one(rec, ep, planners) for ep in sorted(rec.decisions)]
     n = len(results)
     matched = sum(r["match"] for r in results)
     remapped = [r for r in results if "map_match" in r]
     # an episode that started (or has inputs) but has no decision is missing one, unless the loop recorded
     # that there was nothing to decide on (no map, or no plan possible on it)
-    undecidable = {ep for ep, o in rec.outcomes.items() if o.get("outcome") in ("no_map", "no_plan")}
+    nothing = ("no_map", "no_plan", "no_target", "unreachable")
+    undecidable = {ep for ep, o in rec.outcomes.items() if o.get("outcome") in nothing}
     incomplete = sorted((set(rec.inputs) | rec.started) - set(rec.decisions) - undecidable)
     return {
         "file": str(rec.path),
@@ -811,3 +798,40 @@ def replay(path: Path | str, planners: dict | None = None) -> dict:
         ),
         "results": results,
     }
+
+
+def _replay_one(rec, ep: int, planners: dict) -> dict:
+    """Re-map (where frames were recorded) and re-plan decision ``ep``; -> its result item (``match``,
+    ``diffs``, ``chosen``, ``planner``, ``map_match``, ``error`` / ``error_code``). ``planners`` caches one
+    planner per recorded name."""
+    recorded = rec.decisions[ep]
+    item = {"episode": ep, "match": False}
+    if ep not in rec.inputs:
+        item["error"] = "the decision's inputs are missing"
+        return item
+    d = rec.inputs[ep]
+    try:
+        inputs = plan_inputs(rec, ep)
+        remade = _remake_map(rec, ep, d)
+        if remade is not None:
+            item["map_match"] = same_map(remade, inputs.ortho)
+            inputs.ortho = remade  # plan from the re-made map: the whole pipeline is replayed
+        name = d["planner"]
+        if name not in planners:
+            planners[name] = registry.make("planner", name, Workspace(**d["workspace"]), recorded_tree(rec))
+        try:
+            plan = planners[name].plan(inputs, int(d["n_candidates"]))
+            replayed = plan.decision()
+        except PlanningError as exc:  # a recorded error is a decision too; else a difference
+            plan, replayed = None, {"error": exc.code, "reason": str(exc).splitlines()[0]}
+    except (ReplayError, ValueError, KeyError, TypeError, AttributeError, IndexError) as exc:
+        item["error"] = f"{exc.__class__.__name__}: {str(exc)[:200]}" if not isinstance(exc, ReplayError) else str(exc)
+        return item
+    diffs = compare(recorded, replayed)
+    if item.get("map_match") is False:
+        diffs.insert(0, "ortho map: the map re-made from the recorded camera frames differs from the recorded one")
+    chosen = None if plan is None else plan.chosen
+    item.update(match=not diffs, diffs=diffs[:5], chosen=chosen, planner=d.get("planner_label", name))
+    if "error" in replayed:
+        item["error_code"] = replayed["error"]
+    return item

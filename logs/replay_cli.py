@@ -1,4 +1,5 @@
-"""``vbm-replay FILE.mcap [--check] [--json FILE]``: re-run planning from a recording and compare decisions."""
+"""``vbm-replay FILE.mcap [--check] [--json FILE]``: re-run planning from a recording and compare decisions
+(or, one at a time: ``--dump-config``, ``--export-ros2 DIR``, ``--export-map DIR``, ``--repair OUT``)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,13 @@ from typing import Annotated
 import typer
 
 app = typer.Typer(add_completion=False)
+ExportMapOpt = Annotated[
+    Path | None,
+    typer.Option(
+        help="instead: write every recorded decision's ortho map (detail crop included) to this folder, one "
+        "file per decision (DIR/ortho_e003.npz: vbm-run --map file:DIR/ortho_e003.npz plans on it)"
+    ),
+]
 
 
 @app.command()
@@ -19,6 +27,7 @@ def replay_cmd(
     export_ros2: Annotated[
         Path | None, typer.Option(help="instead: write the recording as a ROS 2 bag (rosbag2, MCAP) in this new folder")
     ] = None,
+    export_map: ExportMapOpt = None,
     repair: Annotated[
         Path | None,
         typer.Option(
@@ -41,38 +50,27 @@ def replay_cmd(
 
       vbm-replay out/demo.mcap --export-ros2 out/demo_ros2   (then: ros2 bag play out/demo_ros2)
 
+      vbm-replay out/demo.mcap --export-map out/maps   (then: vbm-run --map file:out/maps/ortho_e000.npz ...)
+
       vbm-replay torn.mcap --repair fixed.mcap   (writer killed, or a corrupt chunk)
 
     --repair skips a corrupt chunk and keeps the rest; the report counts what was lost.
 
     Exit codes: 0 done (--repair: every record of FILE kept);
     1 --check found a difference or an unreadable part,
-    or --repair had to drop records (OUT still holds all the rest);
+    or --repair had to drop records (OUT still holds all the rest),
+    or --export-map found a decision whose map it could not rebuild, or none at all;
     2 bad input.
     """
-    from vbm.common.cli import check_writable
-
-    jobs = [
-        name
-        for name, on in (("--dump-config", dump_config), ("--repair", repair), ("--export-ros2", export_ros2))
-        if on not in (None, False)
-    ]
-    if len(jobs) > 1:
-        _fail(f"{' and '.join(jobs)} are separate jobs; give one of them")
-    if check and jobs:
-        _fail(f"--check applies to a replay, not to {jobs[0]}")
-    if json_out is not None and jobs and jobs[0] != "--repair":
-        _fail(f"--json writes a replay's or a repair's report, not one of {jobs[0]}")
-    try:
-        check_writable(json_out, "--json")
-    except ValueError as exc:
-        _fail(str(exc))
+    _one_job(check, json_out, dump_config=dump_config, repair=repair, export_ros2=export_ros2, export_map=export_map)
     if dump_config:
         return _dump(file)
     if repair is not None:
         return _repair(file, repair, json_out)
     if export_ros2 is not None:
         return _export(file, export_ros2)
+    if export_map is not None:
+        return _export_map(file, export_map, json_out)
     rep = _replay(file)
     _print_report(rep)
     if json_out is not None:
@@ -83,6 +81,24 @@ def replay_cmd(
     bad = rep["skipped"] or rep["stopped"] or rep["lost"]
     if check and (rep["matched"] != rep["decisions"] or rep["decisions"] == 0 or bad or missing):
         raise typer.Exit(1)
+
+
+def _one_job(check: bool, json_out: Path | None, **jobs) -> None:
+    """At most one of the jobs besides a replay (``--dump-config``, ``--repair``, ...), not with ``--check``, and
+    ``--json`` only for a replay's, a repair's or a map export's report (written: checked before any work)."""
+    from vbm.common.cli import check_writable
+
+    given = ["--" + name.replace("_", "-") for name, on in jobs.items() if on not in (None, False)]
+    if len(given) > 1:
+        _fail(f"{' and '.join(given)} are separate jobs; give one of them")
+    if check and given:
+        _fail(f"--check applies to a replay, not to {given[0]}")
+    if json_out is not None and given and given[0] not in ("--repair", "--export-map"):
+        _fail(f"--json writes a replay's, a repair's or a map export's report, not one of {given[0]}")
+    try:
+        check_writable(json_out, "--json")
+    except ValueError as exc:
+        _fail(str(exc))
 
 
 def _fail(msg: str) -> None:
@@ -150,6 +166,35 @@ def _export(file: Path, out: Path) -> None:
         _fail(str(exc))
     skipped = sum(rep["skipped"].values())
     typer.echo(f"wrote {out}: {rep['messages']} messages on {len(rep['topics'])} topics ({skipped} skipped)")
+
+
+def _export_map(file: Path, out: Path, json_out: Path | None) -> None:
+    """Every recorded decision's ortho map -> ``out/ortho_eNNN.npz`` (:mod:`vbm.logs.export_map`)."""
+    from vbm.logs.export_map import export_maps
+    from vbm.logs.replay import ReplayError
+
+    try:
+        rep = export_maps(file, out)
+    except (ReplayError, ValueError) as exc:
+        _fail(str(exc))
+    except OSError as exc:
+        _fail(f"--export-map: {exc.strerror or exc} ({exc.filename or out})")
+    for m in rep["maps"]:
+        crop = "" if m["detail"] is None else f" + detail crop {m['detail'][0]} x {m['detail'][1]}"
+        typer.echo(f"wrote {m['path']}: episode {m['episode']}, {m['shape'][0]} x {m['shape'][1]} cells{crop}")
+    typer.echo(f"{len(rep['maps'])} maps written to {out}")
+    for why in rep["skipped"]:
+        typer.echo(f"warning: not exported: {why}", err=True)
+    for why in [*rep["lost"], *([rep["stopped"]] if rep["stopped"] else [])][:10]:
+        typer.echo(f"warning: {why}; exported what was readable", err=True)
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(rep, indent=1, default=float))
+        typer.echo(f"wrote {json_out}")
+    if rep["skipped"] or not rep["maps"]:
+        if not rep["maps"]:
+            typer.echo(f"warning: {file} holds no decision with a map: nothing exported", err=True)
+        raise typer.Exit(1)
 
 
 def _replay(file: Path) -> dict:

@@ -3,38 +3,48 @@
 It needs nothing but an :class:`~mapping.orthomap.OrthoMap` and the robot's pose, so it works unchanged
 on the camera path's maps:
 
-1. **object**: the cells of the green cube (colour close to green, at least ``min_cube_height`` high), on
-   the map's detail crop if it has one (:mod:`vbm.mapping.detail`); its position is their centroid, the
-   grasp height its top minus half the cube edge (snapped to the nearest shipped IRM, within 3 cm), the IRM
-   shrunk by ``reach_margin_m`` (2 cm) for the centroid's error;
+1. **object**: the given target (:attr:`vbm.policy.planner.PlanInputs.target`: its centre is the grasp
+   point; checked by :func:`check_target`), else the cells of the green cube (colour close to green, at least
+   ``min_cube_height`` high), on the map's detail crop if it has one (:mod:`vbm.mapping.detail`); its position
+   is their centroid, the grasp height its top minus half the cube edge; the grasp height is snapped to the
+   nearest shipped IRM (within 3 cm), the IRM shrunk by ``reach_margin_m`` (2 cm) for the position's error;
 2. **occupancy**: cells taller than ``OBSTACLE_HEIGHT`` or unknown, minus the robot itself at its current
    pose (:func:`vbm.policy.robot.self_mask`), dilated by ``margin_cells`` (3 x 3) for safety;
 3. **candidates**: IRM placed at the object (reach) AND the footprint's cells free on the occupancy AND the
    footprint inside the workspace, at every cell centre and yaw bin;
 4. **ranking**: navigation cost on the occupancy's costmap (inflated by the inscribed radius), one
    Dijkstra pass from the robot, ties as in ``nbs`` (:func:`vbm.policy.navigation.rank_by_cost`).
+
+A given target that is not on anything raises :class:`~vbm.policy.planner.NoTarget`; one that no pose
+reaches (no IRM for its height, or no candidate) :class:`~vbm.policy.planner.Unreachable`.
 """
 
 from __future__ import annotations
 
 import threading
 import time
+from typing import NamedTuple
 
 import numpy as np
 
 from vbm.common.geometry import world_to_body
 from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.mapping.detail import object_cells
+from vbm.mapping.orthomap import OBSTACLE_HEIGHT
 from vbm.policy.irm import IRMError, snap_irm
 from vbm.policy.navigation import NavGraph, costmap_from_occupancy, rank_by_cost
-from vbm.policy.planner import Plan, PlanInputs, PlanningError
+from vbm.policy.planner import DEFAULT_TARGET_SIZE, NoTarget, Plan, PlanInputs, PlanningError, Target, Unreachable
 from vbm.policy.robot import clear_poses, map_occupancy, pose_grid
 
 
-def _snap(grasp_height: float, margin_m: float):
+def _snap(grasp_height: float, margin_m: float, given: bool = False):
+    """The shipped IRM for a grasp height; none: :class:`PlanningError` (:class:`Unreachable` for a given
+    target: no pose is known to reach an object at that height)."""
     try:
         return snap_irm(grasp_height, margin_m=margin_m)
     except IRMError as exc:
+        if given:
+            raise Unreachable(f"no pose reaches the target: {exc}") from None
         raise PlanningError(str(exc)) from None
 
 
@@ -76,6 +86,92 @@ def find_cube(om, min_height: float = 0.2, use_detail: bool = True) -> tuple[np.
     return xy, top, n
 
 
+FLOOR_M = OBSTACLE_HEIGHT  # m: a target whose map height is at most this is on the floor (nothing under it)
+
+
+def check_target(om, target: Target) -> float:
+    """Check a given target against the map: its centre inside the workspace (x, y within the bounds, z in
+    (0, z_max]) and something under it (the highest known cell within ``size / 2`` of its centre, the cell
+    under the centre always included, above ``FLOOR_M``). Returns that height (m).
+
+    Raises:
+        NoTarget: the target is outside the workspace, or the map shows nothing under it (only floor, or
+            unknown cells).
+    """
+    ws = om.workspace
+    if not (ws.contains_xy(target.xy) and 0.0 < target.z <= ws.z_max):
+        raise NoTarget(
+            f"target ({target.x:.3f}, {target.y:.3f}, {target.z:.3f}) is outside the workspace "
+            f"(x {ws.x_min}..{ws.x_max}, y {ws.y_min}..{ws.y_max}, z 0..{ws.z_max} m)"
+        )
+    centres = ws.cell_centres()
+    r = target.size / 2 + ws.pixel / 2
+    near = (np.abs(centres[..., 0] - target.x) <= r) & (np.abs(centres[..., 1] - target.y) <= r) & om.known
+    top = float(om.height[near].max()) if near.any() else None
+    if top is None or top <= FLOOR_M:
+        what = "only unknown cells" if top is None else f"height {top:.3f} m: the floor"
+        raise NoTarget(
+            f"target ({target.x:.3f}, {target.y:.3f}, {target.z:.3f}) is off the table: the map shows nothing "
+            f"under it ({what})"
+        )
+    return top
+
+
+class Located(NamedTuple):
+    """The object the planner plans for: the target, the cell size (m) of the map it was found on (for a given
+    target: the map's own) and where it came from (``given`` | ``colour``)."""
+
+    target: Target
+    pixel: float
+    source: str
+
+
+def locate_target(
+    om, target: Target | None = None, cube_size: float = DEFAULT_TARGET_SIZE, use_detail: bool = True
+) -> Located:
+    """The object to plan for: a given ``target`` checked on the map (:func:`check_target`), else the green cube
+    found by colour (:func:`find_cube`; its centre: its top minus half ``cube_size``).
+
+    Raises:
+        NoTarget: a given target is not on anything.
+        PlanningError: no target given and no green object on the map.
+    """
+    if target is not None:
+        check_target(om, target)
+        return Located(target, float(om.workspace.pixel), "given")
+    xy, top, _, pixel = _locate(om, 0.2, use_detail)
+    return Located(Target(float(xy[0]), float(xy[1]), top - cube_size / 2, cube_size), pixel, "colour")
+
+
+def reach_irm(target: Target, margin_m: float = 0.0):
+    """The shipped IRM for a given target's height (its centre, ``z``), shrunk by ``margin_m``.
+
+    Raises:
+        Unreachable: none within 3 cm of ``z``: no pose is known to reach the target.
+    """
+    return _snap(target.z, margin_m, given=True)
+
+
+def any_pose_reaches(om, robot_pose, target: Target, margin_cells: int = 0) -> bool:
+    """Does any base pose of the grid reach ``target`` (its IRM at its centre) with its footprint clear on the
+    map (:func:`vbm.policy.robot.clear_poses` on :func:`vbm.policy.robot.map_occupancy`)? Raises
+    :class:`Unreachable` when no IRM is shipped for its height."""
+    irm = reach_irm(target)
+    ws = om.workspace
+    reach = irm.lookup(world_to_body(pose_grid(ws), target.xy))
+    if not reach.any():
+        return False
+    return bool((reach & clear_poses(map_occupancy(om, robot_pose, margin_cells), ws)).any())
+
+
+def unreachable(target: Target) -> Unreachable:
+    """The error of a given target no pose reaches."""
+    return Unreachable(
+        f"no base pose reaches the target ({target.x:.3f}, {target.y:.3f}, {target.z:.3f}): none from which the "
+        "arm reaches it has its footprint clear on the map"
+    )
+
+
 REACH_ROBUST_M = 0.003  # the reach check holds with the object moved this far in x and y (its position's error)
 REACH_ROBUST_DETAIL_M = 0.001  # the same when the object was found on a detail crop (5 mm cells: 0.3 mm median)
 
@@ -87,6 +183,7 @@ def reach_check(
     cube_size: float = 0.075,
     robust_m: float | None = None,
     use_detail: bool = True,
+    target: Target | Located | None = None,
 ) -> tuple[np.ndarray, str | None]:
     """Zero the poses of a (K, H, W) stage-1 map ``prob`` (at or above ``threshold``) from which the arm cannot
     reach the object the map shows: the green cube found by :func:`find_cube` (on the detail crop if the map
@@ -96,13 +193,24 @@ def reach_check(
     of a map with every cell known (the simulator's exact render), else ``REACH_ROBUST_M``: on the map's 3 cm
     cells, or on any map from sensors, whose object sits up to its calibration's error (about 1 cm) away).
 
+    ``target``: the object to reach instead of the green cube: a :class:`~vbm.policy.planner.Target` (its centre
+    is the grasp point; robust by ``REACH_ROBUST_M``, as an object found on the map's cells), or what
+    :func:`locate_target` returned. A given target is not checked here (:func:`check_target` is), and no IRM for
+    its height raises :class:`~vbm.policy.planner.Unreachable` rather than leaving the check undone.
+
     Returns the new map and None, or ``prob`` unchanged and why the check could not be made (no green object
     on the map, no IRM for its height): the planner then keeps stage 1's poses and says so."""
+    if isinstance(target, Target):
+        target = Located(target, float(om.workspace.pixel), "given")
     try:
-        cube_xy, top, _, pixel = _locate(om, 0.2, use_detail)
-        irm = _snap(top - cube_size / 2, 0.0)
+        if target is None:
+            target = locate_target(om, None, cube_size, use_detail)
+        irm = _snap(target.target.z, 0.0, given=target.source == "given")
+    except Unreachable:
+        raise
     except PlanningError as exc:
         return prob, f"reach not checked: {exc}"
+    cube_xy, pixel = target.target.xy, target.pixel
     if robust_m is None:  # a map from sensors (unknown cells) is off by its calibration's error, detail or not
         fine = pixel < om.workspace.pixel and om.fully_known
         robust_m = REACH_ROBUST_DETAIL_M if fine else REACH_ROBUST_M
@@ -148,12 +256,16 @@ class NbsMapPlanner:
             t0 = time.perf_counter()
             om, ws = inputs.ortho, inputs.ortho.workspace
             robot = tuple(float(v) for v in inputs.robot_pose)
-            cube_xy, top, _ = find_cube(om)
-            irm = _snap(top - self.cube_size / 2, self.reach_margin_m)
+            obj = locate_target(om, inputs.target, self.cube_size)
+            given = obj.source == "given"
+            cube_xy = obj.target.xy
+            irm = _snap(obj.target.z, self.reach_margin_m, given)
             occ = self.occupancy(om, robot)
             poses = pose_grid(ws)
             ok = irm.lookup(world_to_body(poses, cube_xy)) & clear_poses(occ, ws)
             cands = np.argwhere(ok)
+            if given and not len(cands):
+                raise unreachable(obj.target)
             graph = NavGraph.build(costmap_from_occupancy(occ, ws), ws.pixel)
             rv, ru = (int(i) for i in ws.world_to_pix(np.array(robot[:2])))
             dist = graph.dijkstra((rv, ru))
@@ -170,7 +282,13 @@ class NbsMapPlanner:
                 n_valid=int(len(cands)),
                 mask=ok,
                 time_s=time.perf_counter() - t0,
-                extra={"cube_xy": cube_xy.tolist(), "cube_top_m": top, "grasp_height_m": irm.grasp_height},
+                extra={
+                    "cube_xy": cube_xy.tolist(),
+                    "cube_top_m": obj.target.top,
+                    "grasp_height_m": irm.grasp_height,
+                    "target_source": obj.source,
+                },
+                target=obj.target,
             )
 
 

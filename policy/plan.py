@@ -2,8 +2,9 @@
 
 Stage 1 (the shipped equivariant Transporter by default) proposes a (K, H, W) feasibility map. The planner
 widens its region by two cells (:func:`policy.candidates.widen`), takes it down to 0.1 and cuts it back with
-its own checks on the map (:func:`map_checks`): the arm reaches the object the map shows (its IRM, robust to
-the error of the object's position: found on the map's 5 mm detail crop if it has one) and the base footprint
+its own checks on the map (:func:`map_checks`): the arm reaches the object (a given target, else the green cube
+the map shows; its IRM, robust to the error of the object's position: found on the map's 5 mm detail crop if it
+has one) and the base footprint
 is clear (boxes fitted to the map tested exactly, other occupied and unknown cells cell by cell, the robot's
 own cells cleared). The poses left are thinned (:mod:`policy.candidates`);
 stage 2 chooses one:
@@ -15,6 +16,12 @@ stage 2 chooses one:
 
 The costmap and the GNN's scene embedding depend on the map alone, so they are made on a second thread while
 stage 1 runs.
+
+A given target (:class:`vbm.policy.planner.Target`) replaces the colour detector in the reach check; one that
+is not on anything raises :class:`~vbm.policy.planner.NoTarget`, one that no pose reaches (no candidate left
+and no pose of the grid reaches it with its footprint clear) :class:`~vbm.policy.planner.Unreachable`. Stage 1
+itself sees only the map: it proposes poses around the object it learnt (the green cube), so a target
+elsewhere leaves no candidate (``no_candidate``) unless stage 1 proposes poses near it.
 """
 
 from __future__ import annotations
@@ -28,8 +35,8 @@ from vbm.common.config import PolicySettings
 from vbm.mapping.orthomap import OrthoMap
 from vbm.policy.candidates import THRESHOLD, WIDEN, widen
 from vbm.policy.navigation import rank_by_cost
-from vbm.policy.nbs_map import reach_check
-from vbm.policy.planner import Plan, PlanningError
+from vbm.policy.nbs_map import Located, any_pose_reaches, locate_target, reach_check, reach_irm, unreachable
+from vbm.policy.planner import Plan, PlanningError, Target
 from vbm.policy.robot import clear_poses_fitted, map_occupancy, self_mask, stamp_self
 
 SHIPPED_STAGE2 = Path(__file__).parent / "models" / "stage2_gnn.pt"
@@ -71,6 +78,7 @@ def map_checks(
     widen_cells: int = WIDEN,
     clearance: float | None = None,
     threshold: float = REGION_THRESHOLD,
+    target: Target | Located | None = None,
 ) -> tuple[np.ndarray, str | None]:
     """The planner's own checks of a (K, H, W) stage-1 map on the ortho map it was made from.
 
@@ -78,7 +86,7 @@ def map_checks(
     (:func:`vbm.policy.candidates.widen`) and taken down to ``threshold``: the reach check then draws the border
     (stage 1 is least sure there, and the cheapest pose lies on it). Without it (``reach`` off, or no object on
     the map) the region is stage 1's own, >= ``THRESHOLD``: the footprint alone would leave poses out of reach.
-    Poses from which the arm does not reach the object the map shows (``reach``,
+    Poses from which the arm does not reach the object (``target``; None: the green cube the map shows) (``reach``,
     :func:`vbm.policy.nbs_map.reach_check`) and poses whose base footprint is not clear on the map
     (``footprint``: the boxes fitted to the map tested exactly, other cells cell by cell, the footprint grown by
     ``clearance`` m (None: :func:`clearance_for`), the robot's own cells cleared:
@@ -90,7 +98,7 @@ def map_checks(
     note, region = None, None
     if reach:
         wide = widen(prob, widen_cells)
-        checked, note = reach_check(ortho, wide, threshold)
+        checked, note = reach_check(ortho, wide, threshold, target=target)
         if note is None:  # the reach check was made: it draws the border
             region = np.where(wide >= threshold, checked, zero)
     if region is None:  # stage 1's own border
@@ -181,29 +189,41 @@ class Policy:
         with torch.no_grad():
             return self.stage2.embed(torch.from_numpy(img)[None])
 
-    def plan(self, ortho: OrthoMap, robot_pose, keep_map: bool = False, rank: int = 1) -> Plan:
+    def plan(
+        self, ortho: OrthoMap, robot_pose, keep_map: bool = False, rank: int = 1, target: Target | None = None
+    ) -> Plan:
         """Plan one decision: a :class:`vbm.policy.planner.Plan` of the ``rank`` best poses (its choice first,
         then the next ones to try on failure; ``scores`` is the rank), with the candidates, stage 2's scores,
-        the timings, and (``keep_map``) stage 1's checked map and its mask.
+        the timings, the object it is for (``target``: the given one, else the green cube found by colour) and
+        (``keep_map``) stage 1's checked map and its mask.
 
-        Steps: check the inputs (:func:`_check_inputs`), draw the robot in, start the map-only work on the
-        second thread (:meth:`_start_map_work`), stage 1, the planner's checks (:meth:`_checks`), the thinned
-        candidates (:meth:`_candidates`), then stage 2 (:meth:`_select_hybrid` or :meth:`_select_gnn`), or the
-        reason there is nothing to choose from (:meth:`_no_candidate`)."""
+        Steps: check the inputs (:func:`_check_inputs`), draw the robot in, the object (:meth:`_object`), start
+        the map-only work on the second thread (:meth:`_start_map_work`), stage 1, the planner's checks
+        (:meth:`_checks`), the thinned candidates (:meth:`_candidates`), then stage 2 (:meth:`_select_hybrid` or
+        :meth:`_select_gnn`), or the reason there is nothing to choose from (:meth:`_no_candidate`).
+
+        Raises:
+            NoTarget: a given target is not on anything (:func:`vbm.policy.nbs_map.check_target`).
+            Unreachable: no pose reaches a given target (no candidate left, and none of the grid's poses reaches
+                it with its footprint clear; or no IRM for its height)."""
         robot = _check_inputs(ortho, robot_pose)
         ws = ortho.workspace
         t0 = time.perf_counter()
         if self.stamp_self:
             ortho = stamp_self(ortho, robot)
+        obj = self._object(ortho, target)
         costs, mu = self._start_map_work(ortho, robot, ws)
         prob = self.stage1.predict(ortho, robot)
         t1 = time.perf_counter()
-        prob, proposed, note = self._checks(ortho, robot, prob)
+        prob, proposed, note = self._checks(ortho, robot, prob, obj)
         dist = None if costs is None else costs.result()
         cands = self._candidates(prob, ws, dist)
         t2 = time.perf_counter()
         if len(cands) == 0:
-            return self._no_candidate(cands, proposed, note, _timings(t0, t1, t2, t2), prob if keep_map else None)
+            if target is not None and not any_pose_reaches(ortho, robot, target):
+                raise unreachable(target)
+            timings = _timings(t0, t1, t2, t2)
+            return self._no_candidate(cands, proposed, note, timings, prob if keep_map else None, obj)
         if self.selector == "hybrid":
             kvu, sel, ranking, reason = self._select_hybrid(cands, ortho, robot, dist, rank)
         else:
@@ -212,9 +232,23 @@ class Policy:
         t3 = time.perf_counter()
         timings = _timings(t0, t1, t2, t3)
         chosen = None if kvu is None else ranking
-        return self._result(ws, chosen, cands, sel, timings, prob if keep_map else None, reason, note)
+        return self._result(ws, chosen, cands, sel, timings, prob if keep_map else None, reason, note, obj)
 
-    def _result(self, ws, ranking, cands, sel, timings: dict, stage1_map, reason, note) -> Plan:
+    def _object(self, ortho: OrthoMap, target: Target | None) -> Located | None:
+        """The object the plan is for: a given target checked on the map (:class:`NoTarget` if it is not on
+        anything; with the reach check, :class:`Unreachable` if no IRM is shipped for its height: before stage
+        1 runs), else the green cube found by colour, or None (no green object: the reach check says so)."""
+        if target is None:
+            try:
+                return locate_target(ortho, None)
+            except PlanningError:
+                return None
+        obj = locate_target(ortho, target)
+        if self.check_reach:
+            reach_irm(target)
+        return obj
+
+    def _result(self, ws, ranking, cands, sel, timings: dict, stage1_map, reason, note, obj=None) -> Plan:
         """The :class:`Plan`: the ranked poses (best first, as their grid indices give them), or none."""
         if ranking is None or not len(ranking):
             poses, kvus, n_valid = np.zeros((0, 3)), np.zeros((0, 3), np.int64), 0
@@ -237,6 +271,8 @@ class Policy:
             candidate_scores=cands.scores,
             selection=sel,
             stage1_map=stage1_map,
+            target=None if obj is None else obj.target,
+            extra={} if obj is None else {"target_source": obj.source},
         )
 
     def _start_map_work(self, ortho: OrthoMap, robot: np.ndarray, ws):
@@ -252,10 +288,13 @@ class Policy:
             mu = self._pool().submit(self._embed, image_features(ortho.height * ortho.known, robot, ws))
         return costs, mu
 
-    def _checks(self, ortho: OrthoMap, robot: np.ndarray, prob: np.ndarray) -> tuple[np.ndarray, int, str | None]:
+    def _checks(
+        self, ortho: OrthoMap, robot: np.ndarray, prob: np.ndarray, obj: Located | None = None
+    ) -> tuple[np.ndarray, int, str | None]:
         """Stage 1's map cut back by the planner's own checks (:func:`map_checks`): no confident pose into
-        obstacles (the map must show the footprint clear) or out of the arm's reach. Returns the map, how many
-        poses stage 1 proposed (>= 0.5) and the note on a check that could not be made."""
+        obstacles (the map must show the footprint clear) or out of the arm's reach of the object ``obj``
+        (None: found by colour in the check). Returns the map, how many poses stage 1 proposed (>= 0.5) and the
+        note on a check that could not be made."""
         proposed = int((prob >= 0.5).sum())
         prob, note = map_checks(
             ortho,
@@ -266,6 +305,7 @@ class Policy:
             self.widen_cells,
             clearance_for(ortho, self.sensor_clearance) if self.clearance is None else self.clearance,
             self.region_threshold,
+            obj,
         )
         return prob, proposed, note
 
@@ -277,7 +317,7 @@ class Policy:
         th = candidate_threshold(self.region_threshold)
         return select_candidates(prob, ws, threshold=th, cost=dist if self.selector == "gnn" else None)
 
-    def _no_candidate(self, cands, proposed: int, note: str | None, timings: dict, stage1_map) -> Plan:
+    def _no_candidate(self, cands, proposed: int, note: str | None, timings: dict, stage1_map, obj=None) -> Plan:
         """The decision without a pose when no candidate is left, saying why."""
         why = "stage 1 proposes no feasible pose"
         if proposed:
@@ -285,7 +325,7 @@ class Policy:
             if self.check_reach and note is None:
                 checks += ", or are out of the arm's reach of the object"
             why = f"no feasible pose: all {proposed} poses stage 1 proposes {checks} on this map"
-        return self._result(None, None, cands, np.zeros(0), timings, stage1_map, why, note)
+        return self._result(None, None, cands, np.zeros(0), timings, stage1_map, why, note, obj)
 
     def _select_hybrid(self, cands, ortho: OrthoMap, robot: np.ndarray, dist: np.ndarray, rank: int):
         """``hybrid``: the cheapest pose of the checked region on the map-made costmap

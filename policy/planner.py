@@ -1,4 +1,4 @@
-"""The planner contract: :class:`PlanInputs` (ortho map + robot pose) -> a ranked :class:`Plan`.
+"""The planner contract: :class:`PlanInputs` (ortho map + robot pose [+ target]) -> a ranked :class:`Plan`.
 
 Planners are registered by name (:mod:`vbm.common.registry`) and must be deterministic functions of their
 inputs: ``vbm-replay`` re-runs them from a recording and compares every decision exactly.
@@ -16,8 +16,85 @@ from vbm.mapping.orthomap import OrthoMap
 
 
 class PlanningError(ValueError):
-    """This map does not let the planner decide (e.g. no object on it): the loop records the decision as
-    ``no_plan`` with the message and goes on."""
+    """This map does not let the planner decide (e.g. no object on it): the loop records the decision with
+    the outcome :attr:`code` (``no_plan`` here; the subclasses say more) and the message, and goes on."""
+
+    code = "no_plan"
+
+
+class NoTarget(PlanningError):
+    """The given target is not on anything: outside the workspace, or the map shows nothing under it (its
+    height there is near the floor, or unknown). Outcome ``no_target``."""
+
+    code = "no_target"
+
+
+class Unreachable(PlanningError):
+    """No base pose reaches the given target: no reach map (IRM) for its height, or none of the poses from
+    which the arm reaches it has its footprint clear on the map. Outcome ``unreachable``."""
+
+    code = "unreachable"
+
+
+DEFAULT_TARGET_SIZE = 0.075  # m: the edge of the simulator's (and the shipped IRM's) green cube
+TARGET_KEYS = ("x", "y", "z", "size")
+
+
+@dataclass(frozen=True)
+class Target:
+    """The object to grasp, in the world frame (metres, z up; see :mod:`vbm.common.workspace`).
+
+    Attributes:
+        x, y: the object's centre on the floor plane (m).
+        z: the height of the object's **centre** above the floor (m): the grasp height, at which the arm's reach
+            map (IRM, :mod:`vbm.policy.irm`) is looked up. Its top is ``z + size / 2`` (:attr:`top`); a cube of
+            edge 0.075 m on the simulator's 0.6 m table has z = 0.6375.
+        size: the object's edge length (m; its bounding cube), > 0.
+    """
+
+    x: float
+    y: float
+    z: float
+    size: float = DEFAULT_TARGET_SIZE
+
+    def __post_init__(self) -> None:
+        for name in TARGET_KEYS:
+            v = getattr(self, name)
+            try:
+                ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(float(v))
+            except OverflowError:  # an integer too large for a float
+                ok = False
+            if not ok:
+                raise ValueError(f"target: {name} must be a finite number, got {str(v)[:40]!r}")
+            object.__setattr__(self, name, float(v))
+        if self.size <= 0:
+            raise ValueError(f"target: size must be > 0 m, got {self.size}")
+
+    @property
+    def xy(self) -> np.ndarray:
+        """(2,) float64 (x, y), m."""
+        return np.array([self.x, self.y], dtype=np.float64)
+
+    @property
+    def top(self) -> float:
+        """Height of the object's top above the floor (m)."""
+        return self.z + self.size / 2
+
+    def to_dict(self) -> dict:
+        """``{"x", "y", "z", "size"}`` (floats; exact through JSON)."""
+        return {k: getattr(self, k) for k in TARGET_KEYS}
+
+    @staticmethod
+    def from_dict(d: dict) -> Target:
+        """The inverse of :meth:`to_dict` (strict: exactly those keys, finite numbers; ValueError names the
+        problem)."""
+        if not isinstance(d, dict):
+            raise ValueError(f"target must be an object with {list(TARGET_KEYS)}, got {type(d).__name__}")
+        extra, missing = set(d) - set(TARGET_KEYS), [k for k in TARGET_KEYS if k not in d]
+        if extra or missing:
+            what = f"unknown {sorted(extra)}" if extra else f"missing {missing}"
+            raise ValueError(f"target must have exactly the fields {list(TARGET_KEYS)} ({what})")
+        return Target(**{k: d[k] for k in TARGET_KEYS})
 
 
 @dataclass
@@ -27,6 +104,7 @@ class PlanInputs:
     ortho: OrthoMap
     robot_pose: tuple[float, float, float]
     scene: dict | None = None  # the simulator's true state (its to_dict()) for true-state planners, else None
+    target: Target | None = None  # the object to grasp; None: the planner finds it (the green cube, by colour)
 
 
 @dataclass
@@ -42,6 +120,9 @@ class Plan:
         mask: (K, H, W) bool of all candidates (for pictures), or None.
         time_s: wall time of :meth:`Planner.plan`.
         extra: what a planner reports besides (e.g. the object it found).
+        target: the object the plan is for (the given :attr:`PlanInputs.target`, or the one the planner found on
+            the map), or None (none found, or a planner that does not say); ``extra["target_source"]`` says
+            which (``given`` | ``colour``).
 
     This is the one plan type: the learned policy returns it too, with its own fields (below) filled in.
     """
@@ -54,6 +135,7 @@ class Plan:
     mask: np.ndarray | None = None
     time_s: float = 0.0
     extra: dict = field(default_factory=dict)
+    target: Target | None = None
     # what a learned policy (vbm.policy.plan.Policy) also says about its decision; empty for other planners
     reason: str | None = None  # why there is no pose (N = 0)
     note: str | None = None  # a check the planner could not make on this map (e.g. no object found for the reach)
@@ -74,14 +156,18 @@ class Plan:
         return tuple(int(v) for v in self.kvu[0]) if len(self.kvu) else None
 
     def decision(self) -> dict:
-        """The decision as exact JSON (floats round-trip through ``repr``): compared by ``vbm-replay``."""
-        return {
+        """The decision as exact JSON (floats round-trip through ``repr``): compared by ``vbm-replay``. The
+        target (when the plan has one) is part of it."""
+        out = {
             "method": self.method,
             "n_valid": int(self.n_valid),
             "poses": [[float(v) for v in p] for p in self.poses],
             "kvu": [[int(v) for v in p] for p in self.kvu],
             "scores": [float(v) for v in self.scores],
         }
+        if self.target is not None:
+            out["target"] = self.target.to_dict()
+        return out
 
 
 @runtime_checkable

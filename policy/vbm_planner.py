@@ -1,7 +1,8 @@
 """The learned policy (:mod:`vbm.policy.plan`) as a registered :class:`~vbm.policy.planner.Planner`.
 
 ``vbm`` = stage 1 (equivariant Transporter) + stage 2 GNN; ``vbm-hybrid`` = stage 1 + the cheapest
-candidate on a costmap made from the map. Both need only the ortho map and the robot pose. The ranked
+candidate on a costmap made from the map. Both need only the ortho map and the robot pose (and the target, if
+one is given: :attr:`vbm.policy.planner.PlanInputs.target`; else the green cube found by colour). The ranked
 list is the policy's own (its choice first, then the next ones to try: the :class:`Plan` it returns); a
 rejected or failed goal falls back to the next. Needs the shipped checkpoints; without them the planner is
 "not available" with the reason.
@@ -40,7 +41,7 @@ class PolicyPlanner:
 
     def plan(self, inputs: PlanInputs, n: int) -> Plan:
         with self._lock:
-            return self.policy.plan(inputs.ortho, inputs.robot_pose, keep_map=True, rank=n)
+            return self.policy.plan(inputs.ortho, inputs.robot_pose, keep_map=True, rank=n, target=inputs.target)
 
 
 def gnn_planner(ws: Workspace = DEFAULT_WORKSPACE, config: Config | None = None) -> PolicyPlanner:

@@ -172,7 +172,7 @@ def test_result_wait_ends_when_robot_goes_offline():
 
 def test_plan_queryable_and_ros_goal_key():
     with session_pair() as (s, ps, rs):
-        with PlannerLink(ps, s.keys) as pl:
+        with PlannerLink(ps, s.keys, publish_ros_goal=True) as pl:
             pl.serve_plans(lambda req: 1 / 0 if req.get("boom") else {"pose": [1.0, 2.0, 0.5], "echo": req})
             got = None
             for _ in range(20):  # the queryable declaration takes a moment to reach the other session
@@ -194,4 +194,27 @@ def test_plan_queryable_and_ros_goal_key():
             assert wait_until(lambda: ros, 2.0)
             d = decode_pose_stamped(ros[-1])
             assert (d["x"], d["y"], d["stamp_ns"]) == (1.5, -1.0, 42) and d["yaw"] == pytest.approx(-2.0)
+            time.sleep(0.2)
+            assert len(ros) == 1 == pl.ros_copies  # once, for the accepted goal
             sub.undeclare()
+
+
+def test_ros_goal_copy_goes_out_once_per_accepted_goal_and_never_for_a_rejected_one():
+    """Two unanswered copies, then the ack: one PoseStamped; a rejected goal: none."""
+    with session_pair() as (s, ps, rs):
+        with PlannerLink(ps, s.keys, publish_ros_goal=True) as pl:
+            ros = []
+            sub = rs.declare_subscriber(s.keys.ros_goal_key, lambda smp: ros.append(smp.payload.to_bytes()))
+            robot = EchoRobot(rs, s.keys, drop=2)
+            assert pl.wait_robot(3.0)
+            time.sleep(0.1)
+            ack = pl.send_goal(Goal("retried", 1.0, 0.0, 0.0), 0.2, retries=2)
+            assert ack.accepted and ack.tries == 3
+            robot.link.close()
+            no = RobotLink(rs, s.keys, lambda p: no.publish_status(Status(Goal.decode(p).id, "rejected", "busy: x")))
+            time.sleep(0.2)
+            assert pl.send_goal(Goal("refused", 1.0, 0.0, 0.0), 0.5, retries=0).status.state == "rejected"
+            time.sleep(0.2)
+            assert len(ros) == 1 == pl.ros_copies
+            sub.undeclare()
+            no.close()

@@ -5,6 +5,7 @@ certificate of the same CA under another role (viewer) or another name, no certi
 another CA, or plain TCP.
 """
 
+import json
 import time
 
 import pytest
@@ -221,3 +222,48 @@ def test_certs_init_takes_ipv6_hosts_names_and_a_namespace_of_chunks(tmp_path):
                                              "--cameras", "0"])  # fmt: skip
         assert res.exit_code == 0, res.output
         assert load_config(tmp_path / str(i) / "planner.yaml").zenoh.namespace == ns
+
+
+def test_vbm_nav2_drives_the_bridge_role_and_no_other_certificate_can_pose_as_nav2(certs):
+    """Secure mode with Nav2: vbm-nav2 (robot certificate) calls NavigateToPose on the bridge's certificate
+    (the stand-in in the bridge's place); the same stand-in under the viewer's certificate is never reached."""
+
+    from vbm.common.config import Nav2Settings
+    from vbm.common.keys import ActionKeys
+    from vbm.execution.nav2.adapter import Nav2Adapter
+    from vbm.execution.nav2.standin import StandInRobot
+    from vbm.execution.zconfig import client_mode
+
+    bridge = json.loads(
+        "\n".join(ln for ln in (certs / "bridge.json5").read_text().splitlines() if not ln.startswith("//"))
+    )
+    assert bridge["plugins"]["ros2dds"]["allow"]["action_servers"] == ["/navigate_to_pose"]
+    assert bridge["transport"]["link"]["tls"]["connect_certificate"] == "bridge-sim.pem"
+    planner_z = load_config(certs / "planner.yaml").zenoh
+    fast = Nav2Settings(probe_s=0.2, pose_period_s=0.05)
+    ps = _session(planner_z, "planner")
+    opened = [ps]
+    try:
+        pl = PlannerLink(ps, planner_z.keys)
+        rogue = _session(client_mode(load_config(certs / "viewer.yaml").zenoh), "client")
+        opened.append(rogue)
+        fake = StandInRobot(rogue, ActionKeys()).start()
+        rs = _session(client_mode(load_config(certs / "robot.yaml").zenoh), "robot")
+        opened.append(rs)
+        adapter = Nav2Adapter(rs, planner_z.keys, fast).start()
+        assert not pl.wait_robot(2.0)  # the viewer's certificate may not serve the action: nobody answers
+        fake.stop()
+        bs = _session(load_config(certs / "bridge.yaml").zenoh, "client")
+        opened.append(bs)
+        standin = StandInRobot(bs, ActionKeys(), speed=5.0).start()
+        assert pl.wait_robot(10.0)
+        g = Goal(f"tls-{time.time_ns()}", 0.5, 0.5, 0.0)
+        assert pl.send_goal(g, ack_timeout=2.0).accepted
+        assert pl.wait_result(g.id, 10.0).status.state == SUCCEEDED
+        assert len(standin.server.received) == 1
+        adapter.stop()
+        standin.stop()
+        pl.close()
+    finally:
+        for s in reversed(opened):
+            s.close()

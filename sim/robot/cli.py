@@ -37,6 +37,14 @@ def robot(
         int | None,
         typer.Option(help="load this seed's scene at start (a room for vbm-calibrate; default: empty until reset)"),
     ] = None,
+    nav2: Annotated[
+        bool,
+        typer.Option(
+            "--nav2",
+            help="speak Nav2 instead of our keys: NavigateToPose, amcl_pose and tf as zenoh-bridge-ros2dds carries "
+            "them (then run vbm-nav2); navigation only",
+        ),
+    ] = False,
 ) -> None:
     """Serve goals on vbm/<robot>/goal and report status, pose and liveliness; with --cameras, also the
     simulated cameras of the room, on the keys and queryables of real camera processes.
@@ -47,18 +55,20 @@ def robot(
 
       vbm-robot --sim --cameras 8 --seed 0 --mocap-out m.yaml   (then: vbm-calibrate --source cameras
       --calib-init m.yaml --out c.yaml; vbm-run --robot external --world sim --map cameras --calib c.yaml)
+
+      vbm-robot --sim --nav2   (a simulated Nav2 robot; then: vbm-nav2, and vbm-run --robot external --world sim)
     """
     from vbm.common.cli import serve_until
     from vbm.common.config import ConfigError
-    from vbm.execution.zconfig import SessionError, open_session
+    from vbm.execution.zconfig import SessionError, client_mode, open_session
     from vbm.sim.robot.server import SimRobotServer
     from vbm.sim.world.config import scene_of, with_scene_defaults
     from vbm.sim.world.episodes import sim_settings
 
     if not sim:
         typer.echo(
-            "error: only --sim is available; a ROS 2 robot takes the goal from /goal_pose through "
-            "zenoh-bridge-ros2dds (see README)",
+            "error: only --sim is available here; a ROS 2 robot with Nav2 is driven through zenoh-bridge-ros2dds "
+            "by vbm-nav2 (see README, 'A Nav2 robot from zero')",
             err=True,
         )
         raise typer.Exit(2)
@@ -74,14 +84,30 @@ def robot(
             from vbm.sim.world.scene import sample_scene
 
             scene = sample_scene(scene_of(cfg), seed)
-        session = open_session(zs, "robot")
+        session = open_session(client_mode(zs) if nav2 else zs, "robot")  # the planner routes it to vbm-nav2
     except (ConfigError, SessionError, ValueError) as exc:
         typer.echo(f"error: {str(exc).splitlines()[0]}", err=True)
         raise typer.Exit(2) from None
     speed = settings.drive_speed_m_s if drive_speed is None else drive_speed
-    server = SimRobotServer(
-        session, zs.keys, cfg.workspace, drive_speed_m_s=speed, on_planner_lost=cfg.robot.on_planner_lost
-    )
+    if nav2:
+        from vbm.common.keys import ActionKeys
+        from vbm.sim.robot.nav2 import SimNav2Server
+
+        n2, rs = cfg.robot.nav2, cfg.robot
+        server = SimNav2Server(
+            session,
+            zs.keys,
+            ActionKeys(n2.action, n2.ros_namespace),
+            n2.distro,
+            rs.map_frame,
+            rs.map_from_world,
+            ws=cfg.workspace,
+            drive_speed_m_s=speed,
+        )
+    else:
+        server = SimRobotServer(
+            session, zs.keys, cfg.workspace, drive_speed_m_s=speed, on_planner_lost=cfg.robot.on_planner_lost
+        )
     if scene is not None:
         server.load(scene)
     server.start()
@@ -102,7 +128,8 @@ def robot(
             poses = {c: perturb_pose(T, m, deg, rng) for c, T in true.items()}
             save_calib(mocap_out, {c: CameraCalib(rig.intrinsics, T) for c, T in poses.items()}, source="mocap")
         typer.echo(f"serving {cameras} simulated cameras: {', '.join(true)}", err=True)
-    typer.echo(f"sim robot '{zs.robot}' online: goals on {zs.keys.goal}, connecting to {zs.endpoint}", err=True)
+    where = server.akeys.send_goal if nav2 else zs.keys.goal
+    typer.echo(f"sim robot '{zs.robot}' online: goals on {where}, connecting to {zs.endpoint}", err=True)
     try:
         serve_until(duration)
     finally:

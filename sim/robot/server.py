@@ -119,7 +119,12 @@ class SimRobotServer:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"sim-robot-{keys.robot}", daemon=True)
         self.handled = 0
-        self.link = RobotLink(
+        self.grasp = True  # False: navigation only (a goal ends at the base pose, as Nav2's does)
+        self.link = self._make_link(session, keys)
+
+    def _make_link(self, session, keys: Keys):
+        """The robot's side of our key layout (a Nav2 front replaces it: :mod:`vbm.sim.robot.nav2`)."""
+        return RobotLink(
             session,
             keys,
             on_goal=self._on_goal,
@@ -353,6 +358,9 @@ class SimRobotServer:
             return
         self.pose = tuple(float(v) for v in goal.pose)
         self._publish_pose()
+        if not self.grasp:
+            self._say(Status(goal.id, SUCCEEDED, detail={"path_length_m": length}))
+            return
         self._say(Status(goal.id, GRASPING, detail={"path_length_m": length}))
         with self.world_lock:
             res = self.world.check_pose(goal.pose)

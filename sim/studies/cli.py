@@ -17,6 +17,7 @@ STUDIES = (
     "vbm.sim.studies.plan",  # vbm-eval plan, stage2-curve
     "vbm.sim.studies.faults_cmd",  # vbm-eval faults
     "vbm.sim.studies.live",  # vbm-eval live
+    "vbm.sim.studies.nav2",  # vbm-eval nav2
     "vbm.sim.studies.checks",  # vbm-eval checks
     "vbm.sim.studies.corruption",  # vbm-eval corruption
 )
