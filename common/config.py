@@ -4,7 +4,7 @@
 zenoh:      ZenohSettings    the zenoh session (endpoint, mode, namespace, robot name, TLS options)
 robot:      RobotSettings    the robot process's side: planner lost, map frame, the Nav2 adapter (robot.nav2)
 workspace:  Workspace        the mapped area and its grid (vbm.common.workspace)
-cameras:    CamerasSettings  the cameras map source: calib file, frames per view, timeouts
+cameras:    CamerasSettings  the cameras map source: calib file, frames per view, timeouts, topic layouts, sync
 mapping:                     the camera path (vbm.mapping)
   average:  AverageParams    per-view averaging of N frames
   fusion:   FusionParams     TSDF fusion
@@ -36,9 +36,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from vbm.common.keys import Keys, check_chunk, check_key
+from vbm.common.keys import CAMERA_LAYOUTS, CameraTopics, KeyError_, Keys, camera_layout, check_chunk, check_key
 from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -54,6 +54,81 @@ class Section(BaseModel):
 
 
 # ------------------------------------------------------------------------------------------------ zenoh
+
+ENDPOINT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
+ENDPOINT_FORM = "PROTO/HOST:PORT, e.g. tcp/192.168.1.10:7447, tcp/[::1]:7447"
+
+
+def _hostname_ok(host: str) -> bool:
+    """A host name: dot-separated labels of 1-63 letters, digits, '_' and inner '-' (253 characters in all)."""
+    if not host or len(host) > 253:
+        return False
+    for label in host.removesuffix(".").split("."):
+        if not 0 < len(label) <= 63 or label[0] == "-" or label[-1] == "-":
+            return False
+        if not all(c.isascii() and (c.isalnum() or c in "-_") for c in label):
+            return False
+    return True
+
+
+def endpoint_problem(endpoint: str, listen: bool = False) -> str | None:
+    """What is wrong with a zenoh endpoint (``PROTO/ADDRESS[?METADATA][#CONFIG]``), or None when zenoh can take it.
+
+    ``tcp``, ``udp``, ``tls``, ``quic`` and ``ws`` need ``HOST:PORT``: HOST an IPv4 address, an IPv6 address in
+    brackets or a host name; PORT 1-65535 (0 too where ``listen``: any free port). ``unixsock-stream`` needs a path.
+    Checked here, before zenoh sees it, so a typo is one line naming the problem (zenoh's own message is a Rust
+    parser error with its source path in it, and a bad ``connect`` endpoint is only retried, never reported).
+    """
+    if not isinstance(endpoint, str):
+        return f"{endpoint!r} is not a string"
+    proto, sep, rest = endpoint.partition("/")
+    if not sep:
+        return f"{endpoint!r} has no protocol"
+    if proto not in ENDPOINT_PROTOCOLS:
+        return f"{endpoint!r}: unknown protocol {proto!r} (one of {', '.join(ENDPOINT_PROTOCOLS)})"
+    address = rest.partition("#")[0].partition("?")[0]
+    if not address:
+        return f"{endpoint!r} has no address"
+    if proto == "unixsock-stream":
+        return None
+    if address.startswith("["):  # [IPv6]:PORT
+        close = address.find("]")
+        if close < 0:
+            return f"{endpoint!r}: no ']' after the IPv6 address"
+        host, after = address[: close + 1], address[close + 1 :]
+        if after and not after.startswith(":"):
+            return f"{endpoint!r}: {after!r} after ']' (the port follows as :PORT)"
+        port = after[1:]
+    elif address.count(":") > 1:
+        return f"{endpoint!r}: an IPv6 address goes in brackets, before the port"
+    else:
+        host, colon, port = address.rpartition(":")
+        if not colon:
+            host, port = address, ""
+    if not port:
+        return f"{endpoint!r} has no port"
+    if not (port.isascii() and port.isdigit()):
+        return f"{endpoint!r}: port {port!r} is not a number"
+    low = 0 if listen else 1
+    if not low <= int(port) <= 65535:
+        return f"{endpoint!r}: port {int(port)} is out of range {low}-65535"
+    if not host:
+        return f"{endpoint!r} has no host before the port"
+    if host.startswith("["):
+        try:
+            ipaddress.IPv6Address(host[1:-1])
+        except ValueError:
+            return f"{endpoint!r}: {host[1:-1]!r} is not an IPv6 address"
+        return None
+    if host.replace(".", "").isdigit():
+        try:
+            ipaddress.IPv4Address(host)
+        except ValueError:
+            return f"{endpoint!r}: {host!r} is not an IPv4 address"
+        return None
+    if not _hostname_ok(host):
+        return f"{endpoint!r}: {host!r} is not an IP address or a host name"
+    return None
 
 
 class ZenohSettings(Section):
@@ -73,15 +148,26 @@ class ZenohSettings(Section):
         "RViz / Foxglove; a Nav2 robot is driven by vbm-nav2, which can cancel)",
     )
     world_frame: str = Field("map", description="the world frame's name in goals, poses, the ROS 2 goal and MCAP")
+    publish_tf: bool = Field(
+        True,
+        description="vbm-run publishes tf / tf_static (CDR, the keys the bridge maps to /tf, /tf_static): the rig, "
+        "the robot without odometry, the goal (execution/tf_live.py)",
+    )
+    tf_cameras: bool = Field(
+        True, description="publish_tf: also world -> <camera>_color_optical_frame (off when the drivers publish TF)"
+    )
+    tf_period_s: float = Field(0.1, gt=0.0, description="publish_tf: tf this often (tf_static every 1 s)")
     options: dict[str, Any] = Field(default_factory=dict)
 
     @field_validator("endpoint", "listen", "connect")
     @classmethod
-    def _endpoints(cls, v):
+    def _endpoints(cls, v, info):
+        """One line naming the problem (:func:`endpoint_problem`); ``endpoint`` names its flag too."""
         for e in (v,) if isinstance(v, str) else v:
-            proto, sep, rest = e.partition("/")
-            if not sep or proto not in ("tcp", "udp", "tls", "quic", "unixsock-stream", "ws") or not rest:
-                raise ValueError(f"endpoint {e!r} must look like tcp/127.0.0.1:7447")
+            problem = endpoint_problem(e, listen=info.field_name == "listen")
+            if problem:
+                flag = "--endpoint or zenoh.endpoint: " if info.field_name == "endpoint" else ""
+                raise ValueError(f"{problem} ({flag}{ENDPOINT_FORM})")
         return v
 
     @field_validator("robot")
@@ -122,6 +208,14 @@ class ZenohSettings(Section):
         )
 
     def with_endpoint(self, endpoint: str) -> ZenohSettings:
+        """A copy on ``endpoint`` (checked as the field is; the other fields and which were set stay).
+
+        Raises:
+            ConfigError: a bad endpoint (one line, as from the tree).
+        """
+        problem = endpoint_problem(endpoint)
+        if problem:
+            raise ConfigError(f"invalid zenoh.endpoint: {problem} (--endpoint or zenoh.endpoint: {ENDPOINT_FORM})")
         return self.model_copy(update={"endpoint": endpoint})
 
     def endpoints(self, role: Role) -> tuple[list[str], list[str]]:
@@ -225,8 +319,82 @@ class RobotSettings(Section):
 # --------------------------------------------------------------------------------------------- cameras
 
 
+class CameraLayout(Section):
+    """Where one camera's colour, depth (registered to colour) and colour camera info are: the topics of an official
+    ROS 2 driver behind zenoh-bridge-ros2dds (a preset), or three templates (ROS topics or zenoh keys with ``{name}``,
+    the camera's name; a leading ``/`` is dropped, as the bridge does). In YAML a preset's name alone will do::
+
+        layout: realsense2_camera          # camera/NAME/color/image_raw, .../aligned_depth_to_color/image_raw, ...
+        layout: {preset: realsense2_camera, namespace: rig}    # the driver's camera_namespace:=rig
+        layout: {color: /rig/{name}/rgb, depth: /rig/{name}/depth_registered, info: /rig/{name}/rgb_info}
+
+    Templates given with a preset replace that preset's topic. The keys: :func:`vbm.common.keys.camera_layout`.
+    """
+
+    preset: str | None = Field(
+        None,
+        description=f"one of {', '.join(CAMERA_LAYOUTS)}, or custom (the three templates); none: vbm, or custom "
+        "when templates are given",
+    )
+    namespace: str | None = Field(
+        None,
+        description="the driver's namespace above the camera name (realsense2_camera: camera_namespace, default "
+        "'camera'; '' for none)",
+    )
+    color: str | None = Field(None, description="colour image topic template with {name} (rgb8)")
+    depth: str | None = Field(None, description="depth image topic template with {name} (16UC1 mm or 32FC1 m)")
+    info: str | None = Field(None, description="colour camera_info topic template with {name}")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _preset_name(cls, v):
+        return {"preset": v} if isinstance(v, str) else v
+
+    @field_validator("preset")
+    @classmethod
+    def _preset(cls, v: str | None) -> str | None:
+        if v is not None and v not in (*CAMERA_LAYOUTS, "custom"):
+            raise ValueError(
+                f"unknown camera layout {v!r}: use one of {', '.join(CAMERA_LAYOUTS)} or custom (color, depth, info "
+                "templates with {name})"
+            )
+        return v
+
+    @model_validator(mode="after")
+    def _resolves(self) -> CameraLayout:
+        self.topics()
+        return self
+
+    def topics(self) -> CameraTopics:
+        """The layout's three key templates (:class:`~vbm.common.keys.CameraTopics`).
+
+        Raises:
+            ValueError: a custom layout without all three templates, a namespace on a custom layout, or a template
+                or namespace that is not a key (one line).
+        """
+        given = {t: getattr(self, t) for t in ("color", "depth", "info") if getattr(self, t) is not None}
+        preset = self.preset or ("custom" if given else "vbm")
+        try:
+            if preset == "custom":
+                missing = [t for t in ("color", "depth", "info") if t not in given]
+                if missing:
+                    raise ValueError(f"a custom camera layout needs the {', '.join(missing)} template(s) too")
+                if self.namespace is not None:
+                    raise ValueError("a custom camera layout takes no namespace: put it in the templates")
+                return CameraTopics(**given, layout="custom")
+            base = camera_layout(preset, self.namespace)
+            if not given:
+                return base
+            topics = {t: given.get(t, getattr(base, t)) for t in ("color", "depth", "info")}
+            return CameraTopics(**topics, layout=f"{preset} (modified)")
+        except KeyError_ as exc:
+            raise ValueError(str(exc)) from None
+
+
 class CamerasSettings(Section):
-    """The ``cameras`` map source (:mod:`vbm.execution.cameras.source`): averaged views over zenoh."""
+    """The ``cameras`` map source (:mod:`vbm.execution.cameras.source`): averaged views over zenoh; for a camera
+    with no view queryable (an official ROS 2 driver), its topics (``layout``, ``layouts``) are averaged on the
+    planner's side, colour and depth paired by their header stamps within ``sync_slop_s``."""
 
     calib: Path | None = Field(None, description="calib file of the cameras (map source 'cameras')")
     n_frames: int = Field(50, ge=1, le=600, description="frames averaged per camera view (map source 'cameras')")
@@ -236,6 +404,29 @@ class CamerasSettings(Section):
     unhealthy_grace_s: float = Field(
         0.5, ge=0.0, description="an unhealthy camera is waited for this long after the others (then left out)"
     )
+    layout: CameraLayout = Field(
+        CameraLayout(), description="every camera's topics: vbm, realsense2_camera, orbbec_camera or templates"
+    )
+    layouts: dict[str, CameraLayout] = Field(
+        default_factory=dict, description="per camera name: its own layout (cameras not named here use layout)"
+    )
+    sync_slop_s: float = Field(
+        0.02,
+        gt=0.0,
+        le=1.0,
+        description="colour and depth frames (topics path) pair when their header stamps are this close, s",
+    )
+
+    @field_validator("layouts")
+    @classmethod
+    def _layout_names(cls, v: dict) -> dict:
+        for name in v:
+            check_chunk(name, "camera name")
+        return v
+
+    def topics(self, camera: str) -> CameraTopics:
+        """The key templates of ``camera``'s topics: its entry in ``layouts``, else ``layout``."""
+        return self.layouts.get(camera, self.layout).topics()
 
 
 # --------------------------------------------------------------------------------------------- mapping
@@ -532,6 +723,15 @@ class Config(Section):
     record: RecordSettings = RecordSettings()
     scene: dict[str, Any] = Field(default_factory=dict, description="the world driver's room settings")
     sim: dict[str, Any] = Field(default_factory=dict, description="the simulated robot's settings")
+
+    @model_validator(mode="after")
+    def _frames(self):
+        if tuple(self.robot.map_from_world) != (0.0, 0.0, 0.0) and self.zenoh.world_frame == self.robot.map_frame:
+            raise ValueError(
+                f"robot.map_from_world is not the identity, so the rig's world frame and the robot's map are two "
+                f"frames: give them two names (zenoh.world_frame: rig; robot.map_frame: {self.robot.map_frame})"
+            )
+        return self
 
 
 class ConfigError(ValueError):

@@ -1,4 +1,4 @@
-"""Pure 2-D geometry on oriented rectangles (top-down footprints).
+"""Pure 2-D geometry on oriented rectangles (top-down footprints), angles and planar frames.
 
 A rectangle is an array ``(..., 5)`` float64 ``(cx, cy, yaw, hx, hy)``: centre in metres (world frame),
 yaw in radians CCW from +x, half extents along its own x and y in metres.
@@ -108,3 +108,23 @@ def wrap_angle(a: np.ndarray | float, include_pi: bool = False) -> np.ndarray:
             return np.float64(_remainder_angle(float(a)))
         return np.vectorize(_remainder_angle, otypes=[np.float64])(a)
     return np.mod(np.asarray(a, dtype=np.float64) + np.pi, 2 * np.pi) - np.pi
+
+
+# ----------------------------------------------------------------------------------- planar frames
+def se2_compose(a, b) -> tuple[float, float, float]:
+    """Planar transforms: ``a`` (x, y, yaw of frame B in frame A; m, m, rad) then ``b`` (a pose in frame B)
+    -> ``b`` in frame A, yaw wrapped to [-pi, pi)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], float(wrap_angle(a[2] + b[2])))
+
+
+def se2_invert(a) -> tuple[float, float, float]:
+    """The inverse of the planar transform ``a`` (x, y, yaw): ``se2_compose(se2_invert(a), a)`` is identity."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return (-c * a[0] - s * a[1], s * a[0] - c * a[1], float(wrap_angle(-a[2])))
+
+
+def se2_matrix(a) -> np.ndarray:
+    """Planar (x, y, yaw) -> the (4, 4) float64 homogeneous transform (z = 0, rotation about z)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return np.array([[c, -s, 0, a[0]], [s, c, 0, a[1]], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=np.float64)

@@ -217,18 +217,28 @@ TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 
 def encode_tf(parent: str, child: str, T: np.ndarray, stamp_ns: int) -> bytes:
     """One 4 x 4 ``T_parent_child`` -> CDR ``tf2_msgs/TFMessage`` (a single TransformStamped)."""
+    return encode_tf_many([(parent, child, T)], stamp_ns)
+
+
+def encode_tf_many(transforms: list, stamp_ns: int) -> bytes:
+    """``[(parent, child, T_parent_child (4, 4) float, m)]`` -> one CDR ``tf2_msgs/TFMessage``, every
+    TransformStamped stamped ``stamp_ns`` (ns since the epoch)."""
     from scipy.spatial.transform import Rotation
 
     ts = typestore()
     Ty = ts.types
-    T = np.asarray(T, dtype=np.float64)
-    qx, qy, qz, qw = (float(v) for v in Rotation.from_matrix(T[:3, :3]).as_quat())
-    tr = Ty["geometry_msgs/msg/TransformStamped"](
-        header=_header(stamp_ns, parent),
-        child_frame_id=child,
-        transform=Ty["geometry_msgs/msg/Transform"](
-            translation=Ty["geometry_msgs/msg/Vector3"](x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
-            rotation=Ty["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw),
-        ),
-    )
-    return bytes(ts.serialize_cdr(Ty[TF_MESSAGE](transforms=[tr]), TF_MESSAGE))
+    out = []
+    for parent, child, T in transforms:
+        T = np.asarray(T, dtype=np.float64)
+        qx, qy, qz, qw = (float(v) for v in Rotation.from_matrix(T[:3, :3]).as_quat())
+        out.append(
+            Ty["geometry_msgs/msg/TransformStamped"](
+                header=_header(stamp_ns, parent),
+                child_frame_id=child,
+                transform=Ty["geometry_msgs/msg/Transform"](
+                    translation=Ty["geometry_msgs/msg/Vector3"](x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
+                    rotation=Ty["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw),
+                ),
+            )
+        )
+    return bytes(ts.serialize_cdr(Ty[TF_MESSAGE](transforms=out), TF_MESSAGE))

@@ -27,6 +27,13 @@ def init(
         bool,
         typer.Option(help="the robot's certificate may also serve the cameras (vbm-robot --sim --cameras N)"),
     ] = False,
+    camera_layout: Annotated[
+        str,
+        typer.Option(
+            help="the cameras' topics: vbm (vbm-camera) | realsense2_camera | orbbec_camera (the official ROS 2 "
+            "driver behind a zenoh-bridge-ros2dds with the camK certificate on each camera's host)"
+        ),
+    ] = "vbm",
 ) -> None:
     """Make the CA, one certificate per role and DIR/planner.yaml, robot.yaml, camK.yaml, viewer.yaml.
 
@@ -43,7 +50,7 @@ def init(
     from vbm.execution.secure import role_files
 
     try:
-        files = role_files(out, robot, cameras, endpoint, namespace, force, robot_hosts_cameras)
+        files = role_files(out, robot, cameras, endpoint, namespace, force, robot_hosts_cameras, camera_layout)
     except OSError as exc:
         typer.echo(f"error: cannot write to {out}: {exc.strerror or exc}", err=True)
         raise typer.Exit(2) from None

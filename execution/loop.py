@@ -87,15 +87,18 @@ class LiveLoop:
         workspace: Workspace = DEFAULT_WORKSPACE,
         target: Target | None = None,
         listen_target: bool = True,
+        live_tf=None,
     ):
         """``target``: the object to grasp until one arrives on ``<ns>/planner/target`` (None: the planner's
-        colour detector); ``listen_target``: subscribe to that key (on the link's session)."""
+        colour detector); ``listen_target``: subscribe to that key (on the link's session); ``live_tf``: a
+        :class:`vbm.execution.tf_live.LiveTF` told of each map's cameras and each goal (None: no live TF)."""
         self.link = link
         self.source = source
         self.planner = planner
         self.run = run or RunSettings()
         self.ws = workspace  # where a robot pose can be (check_robot_pose)
         self.rec = recorder or NullRecorder()
+        self.tf = live_tf or NullRecorder()
         self.latest: PlanInputs | None = None
         self.last_plan = None
         self.frames: list[tuple] = []  # (decision record, ortho, plan) for pictures
@@ -210,7 +213,7 @@ class LiveLoop:
             return self.failed(index, seed, "bad_pose", why)
         robot_pose = pose_tuple(robot_pose)
         self.rec.episode_start(index, seed, scene)
-        self.rec.robot_pose(robot_pose)
+        self._record_pose(robot_pose)
         frame = self._capture(rec)
         if frame is None:
             return self._stop(rec, t0, prep_s)
@@ -253,6 +256,13 @@ class LiveLoop:
         rec.latency_s.update(frame.timings)
         return frame
 
+    def _record_pose(self, pose) -> None:
+        """The robot's pose to the recorder (and live TF), with its odometry where the robot's last pose message
+        (the one ``pose`` came from) carried one."""
+        last = self.link.board.pose
+        odom = last.odom if last is not None and tuple(last.pose) == tuple(pose) else None
+        self.rec.robot_pose(pose, odom=odom)
+
     def _plan(self, rec: DecisionRecord, frame, robot_pose, scene):
         """The planner's ranked candidates on the frame's map, recorded (None: no plan; the record says why)."""
         self._t_frame = frame.t_last_input if frame.t_last_input is not None else time.perf_counter()
@@ -263,6 +273,7 @@ class LiveLoop:
         inputs = PlanInputs(frame.ortho, robot_pose, scene if self.planner.needs_true_state else None, target)
         self.latest = inputs
         self.rec.map_frame(rec.episode, frame, ortho_ns)
+        self.tf.cameras_of(frame)
         n = self.run.n_candidates
         try:
             plan = self.planner.plan(inputs, n)
@@ -316,6 +327,7 @@ class LiveLoop:
             target=target,
         )
         self.rec.goal(goal)
+        self.tf.goal(goal)
         ack = self.link.send_goal(goal, run.ack_timeout_s, run.ack_retries)
         att = Attempt(i, list(goal.pose), goal_id=goal.id, tries=ack.tries)
         rec.attempts.append(att)
@@ -335,7 +347,7 @@ class LiveLoop:
         lat.setdefault("execute", res.wait_s)
         self._log_statuses(goal.id)
         if self.link.board.pose is not None:
-            self.rec.robot_pose(self.link.board.pose.pose)
+            self._record_pose(self.link.board.pose.pose)
         if res.status is None:
             self._give_up(goal.id)
             att.final, att.reason = None, res.reason

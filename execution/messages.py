@@ -25,7 +25,10 @@ rejected or failed (one of :data:`REASONS` followed by ``: details``)::
 
 Pose (robot -> planner, ``<ns>/<robot>/pose``): the base pose in the world frame::
 
-    {"type": "pose", "v": 1, "x": 0.1, "y": 0.2, "yaw": 0.3, "stamp_ns": 1712..., "frame_id": "map"}
+    {"type": "pose", "v": 1, "x": 0.1, "y": 0.2, "yaw": 0.3, "stamp_ns": 1712..., "frame_id": "map",
+     "odom": {"x": 0.0, "y": 0.1, "yaw": 0.3}}
+
+``odom`` (optional): the base in the robot's odometry frame (REP 105), from a robot that has one.
 
 World frame: metres, z up, yaw counter-clockwise from +x (see ``common/workspace.py``). ``stamp_ns`` is
 nanoseconds since the Unix epoch. Decoding is strict: :class:`MessageError` names what is wrong.
@@ -244,20 +247,28 @@ class Status:
 
 @dataclass(frozen=True)
 class RobotPose:
-    """The robot base pose in the world frame."""
+    """The robot base pose in the world frame; ``odom`` (optional): the same base in the robot's odometry frame
+    (x, y, yaw; REP 105 ``odom -> base_link``), from a robot that has one, so that recordings and live TF hold
+    ``map -> odom -> base_link``."""
 
     x: float
     y: float
     yaw: float
     stamp_ns: int = field(default_factory=now_ns)
     frame_id: str = WORLD_FRAME
+    odom: tuple[float, float, float] | None = None
 
     @property
     def pose(self) -> tuple[float, float, float]:
         return (self.x, self.y, self.yaw)
 
     def encode(self) -> bytes:
-        return _dump({"type": "pose", "v": VERSION, **asdict(self)})
+        obj = {"type": "pose", "v": VERSION, **asdict(self)}
+        if self.odom is None:
+            del obj["odom"]  # the message robots without odometry send
+        else:
+            obj["odom"] = {"x": self.odom[0], "y": self.odom[1], "yaw": self.odom[2]}
+        return _dump(obj)
 
     @staticmethod
     def decode(data: bytes | str, frame: str | None = None) -> RobotPose:
@@ -268,10 +279,15 @@ class RobotPose:
             raise MessageError("pose: frame_id must be a string")
         if frame is not None and got != frame:
             raise MessageError(f"pose: frame_id must be {frame!r} (the world frame), got {got[:40]!r}")
+        odom = obj.get("odom")
+        if odom is not None:
+            if not isinstance(odom, dict) or set(odom) != {"x", "y", "yaw"}:
+                raise MessageError("pose: field 'odom' must be an object of exactly x, y, yaw")
+            odom = tuple(_num(odom, k, "pose odom") for k in ("x", "y", "yaw"))
         p = RobotPose(
-            _num(obj, "x", "pose"), _num(obj, "y", "pose"), _num(obj, "yaw", "pose"), _stamp(obj, "pose"), got
+            _num(obj, "x", "pose"), _num(obj, "y", "pose"), _num(obj, "yaw", "pose"), _stamp(obj, "pose"), got, odom
         )
-        if not all(math.isfinite(v) for v in p.pose):
+        if not all(math.isfinite(v) for v in (*p.pose, *(odom or ()))):
             raise MessageError("pose: coordinates must be finite")
         return p
 

@@ -272,7 +272,10 @@ def _open_stages(
     if record is not None:
         recorder = _recorder(cfg, record, world_name, episodes, seed, robot, the_planner.label, source.label)
         opened.append(recorder)
-    loop = LiveLoop(link, source, the_planner, rs, recorder, workspace=ws, target=fixed)
+    live_tf = _live_tf(cfg, ps, link)
+    if live_tf is not None:
+        opened.append(live_tf)
+    loop = LiveLoop(link, source, the_planner, rs, recorder, workspace=ws, target=fixed, live_tf=live_tf)
     if fixed is not None:
         typer.echo(f"target: {fixed.x}, {fixed.y}, {fixed.z} (size {fixed.size} m), until one on {zs.keys.target}")
     typer.echo(
@@ -280,6 +283,21 @@ def _open_stages(
         f"robot '{zs.robot}'"
     )
     return _Stages(cfg, world_name, the_world, the_planner, source, link, loop)
+
+
+def _live_tf(cfg, session, link):
+    """The rig, the robot and the goal on tf / tf_static (``zenoh.publish_tf``), or None."""
+    from vbm.common.keys import ActionKeys
+    from vbm.execution.tf_live import LiveTF
+
+    zs, rb = cfg.zenoh, cfg.robot
+    if not zs.publish_tf:
+        return None
+    keys = ActionKeys(rb.nav2.action, rb.nav2.ros_namespace)
+    pose = lambda: link.board.pose  # noqa: E731 - the latest pose the robot published
+    return LiveTF(
+        session, keys, zs.world_frame, rb.map_frame, rb.map_from_world, pose, zs.tf_period_s, zs.tf_cameras
+    ).start()
 
 
 def _recorder(cfg, path: Path, world_name: str, episodes: int, seed: int, robot: str, planner: str, source: str):
@@ -301,7 +319,14 @@ def _recorder(cfg, path: Path, world_name: str, episodes: int, seed: int, robot:
         "map_source": source,
         "tree": config_dict(cfg),
     }
-    return McapRecorder(path, world_frame=zs.world_frame, config=meta, chunk_size=cfg.record.chunk_size)
+    return McapRecorder(
+        path,
+        world_frame=zs.world_frame,
+        config=meta,
+        chunk_size=cfg.record.chunk_size,
+        map_frame=cfg.robot.map_frame,
+        map_from_world=cfg.robot.map_from_world,
+    )
 
 
 def _decide(

@@ -38,7 +38,7 @@ import re
 from pathlib import Path
 
 from vbm.common.config import ZenohSettings, validate
-from vbm.common.keys import ActionKeys, Keys, check_chunk, check_key
+from vbm.common.keys import CAMERA_TOPICS, ActionKeys, CameraTopics, Keys, camera_layout, check_chunk, check_key
 
 PLANNER, VIEWER = "planner", "viewer"
 VALID_DAYS = 825  # the longest leaf validity browsers accept; renew with `vbm-certs init --force`
@@ -166,13 +166,20 @@ def bridge_cn(robot: str) -> str:
 
 
 def access_policy(
-    keys: Keys, robot: str, cameras: list[str], robot_hosts_cameras: bool = False, ros_namespace: str = ""
+    keys: Keys,
+    robot: str,
+    cameras: list[str],
+    robot_hosts_cameras: bool = False,
+    ros_namespace: str = "",
+    camera_topics: CameraTopics | None = None,
 ) -> dict:
     """zenoh's ``access_control`` section for the planner (see module doc): default deny; per remote role
     (by certificate common name) the messages it may send (ingress) and receive (egress).
 
     ``robot_hosts_cameras``: the robot's certificate may also serve every camera (the simulated robot,
-    ``vbm-robot --sim --cameras N``, renders the rig in its own process); off, only camK serves camK."""
+    ``vbm-robot --sim --cameras N``, renders the rig in its own process); off, only camK serves camK.
+    ``camera_topics``: where the cameras publish (a driver's layout, :func:`vbm.common.keys.camera_layout`;
+    default our camera processes' keys): camK may publish camera K's topics there."""
     rb = robot_cn(robot)
     rules, subjects, policies = [], [], []
     ak = ActionKeys(ros_namespace=ros_namespace)
@@ -185,8 +192,8 @@ def access_policy(
     grant("robot", rb, _robot_rules(keys, ak))
     grant("bridge", bridge_cn(robot), _bridge_rules(ak))
     for cam in cameras:
-        grant(f"camera-{cam}", [cam, rb] if robot_hosts_cameras else cam, _camera_rules(keys, cam))
-    grant("viewer", VIEWER, _viewer_rules(keys, cameras))
+        grant(f"camera-{cam}", [cam, rb] if robot_hosts_cameras else cam, _camera_rules(keys, cam, camera_topics))
+    grant("viewer", VIEWER, _viewer_rules(keys, cameras, camera_topics))
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
@@ -233,12 +240,15 @@ def _bridge_rules(ak: ActionKeys) -> list[dict]:
         _rule("bridge-action-called", ["query"], ["egress"], action),
         _rule("bridge-publishes", ["put"], ["ingress"], ros_topics),
         _rule("bridge-is-subscribed", ["declare_subscriber"], ["egress"], ros_topics),
+        # the planner's live TF (execution/tf_live.py) to the robot's ROS 2 side: RViz, Foxglove
+        _rule("bridge-subscribes-tf", ["declare_subscriber"], ["ingress"], [ak.tf, ak.tf_static]),
+        _rule("bridge-gets-tf", ["put"], ["egress"], [ak.tf, ak.tf_static]),
     ]
 
 
-def _camera_rules(keys: Keys, cam: str) -> list[dict]:
-    """``camK``: camera K's preview topics, its token and its view queryable."""
-    topics = [keys.cam_topic(cam, t) for t in ("color", "depth", "info")]
+def _camera_rules(keys: Keys, cam: str, layout: CameraTopics | None = None) -> list[dict]:
+    """``camK``: camera K's topics (in ``layout``), its token and its view queryable."""
+    topics = [keys.cam_topic(cam, t, layout) for t in CAMERA_TOPICS]
     view, alive = keys.cam_view(cam), keys.cam_alive(cam)
     watch = ["declare_liveliness_subscriber", "liveliness_query"]
     return [
@@ -251,9 +261,10 @@ def _camera_rules(keys: Keys, cam: str) -> list[dict]:
     ]
 
 
-def _viewer_rules(keys: Keys, cameras: list[str]) -> list[dict]:
+def _viewer_rules(keys: Keys, cameras: list[str], layout: CameraTopics | None = None) -> list[dict]:
     """``viewer``: may subscribe to everything, send nothing."""
-    everything = [f"{keys.namespace}/**", keys.ros_goal_key, *[f"{c}/**" for c in cameras]]
+    cams = [f"{c}/**" for c in cameras] + [keys.cam_topic(c, t, layout) for c in cameras for t in CAMERA_TOPICS]
+    everything = [f"{keys.namespace}/**", keys.ros_goal_key, *dict.fromkeys(cams)]
     return [
         _rule("viewer-subscribes", ["declare_subscriber", "declare_liveliness_subscriber"], ["ingress"], everything),
         _rule("viewer-receives", ["put", "liveliness_token"], ["egress"], everything),
@@ -295,8 +306,12 @@ def role_files(
     namespace: str = "vbm",
     force: bool = False,
     robot_hosts_cameras: bool = False,
+    camera_preset: str = "vbm",
 ) -> dict[str, Path]:
     """Make the CA, a certificate per role and a config file per role in ``out`` (see module doc).
+    ``camera_preset``: the cameras' topic layout (:data:`vbm.common.keys.CAMERA_LAYOUTS`: our camera processes,
+    or an official ROS 2 driver behind a bridge on the camera's host with the camK certificate); the planner's
+    file then reads the cameras there (``cameras: {layout: ...}``).
 
     Returns:
         role -> config file (``planner``, ``robot``, ``cam0`` .., ``viewer``).
@@ -312,6 +327,7 @@ def role_files(
         raise ValueError(f"--cameras must be in 0..64, got {cameras}")
     check_chunk(robot, "--robot")
     check_key(namespace, "--namespace")
+    layout = camera_layout(camera_preset)  # KeyError_ (a ValueError): an unknown preset
     zs = validate(ZenohSettings, {"endpoint": endpoint, "robot": robot, "namespace": namespace}, "zenoh")
     out = Path(out)
     if (out / "ca.key").exists() and not force:
@@ -327,13 +343,16 @@ def role_files(
     for role, cn in roles.items():
         options = tls_options(cn, listen=role == PLANNER)
         if role == PLANNER:
-            options["access_control"] = access_policy(zs.keys, robot, cams, robot_hosts_cameras)
+            options["access_control"] = access_policy(zs.keys, robot, cams, robot_hosts_cameras, camera_topics=layout)
         section = {"endpoint": endpoint, "robot": robot, "namespace": namespace, "options": options}
         if role in (VIEWER, "bridge"):
             section["mode"] = "client"  # the planner routes to its clients
+        tree = {"zenoh": section}
+        if role == PLANNER and camera_preset != "vbm":
+            tree["cameras"] = {"layout": camera_preset}
         files[role] = out / f"{role}.yaml"
         header = f"# vbm secure mode: the {role} role (certificate common name {cn}); made by vbm-certs init\n"
-        files[role].write_text(header + yaml.safe_dump({"zenoh": section}, sort_keys=False, width=200))
+        files[role].write_text(header + yaml.safe_dump(tree, sort_keys=False, width=200))
     files["bridge.json5"] = out / "bridge.json5"
     files["bridge.json5"].write_text(bridge_config(endpoint, robot))
     return files
@@ -367,7 +386,7 @@ def bridge_config(endpoint: str, robot: str, ros_namespace: str = "") -> str:
                 "namespace": ns,
                 "allow": {
                     "publishers": ["/amcl_pose", "/tf", "/tf_static"],
-                    "subscribers": [],
+                    "subscribers": ["/tf", "/tf_static"],  # the planner's live TF, for RViz / Foxglove
                     "service_servers": [],
                     "service_clients": [],
                     "action_servers": ["/navigate_to_pose"],

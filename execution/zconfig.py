@@ -26,7 +26,9 @@ Key layout: :mod:`vbm.common.keys`. The settings are the tree's ``zenoh`` sectio
 
 from __future__ import annotations
 
+import json
 import logging
+import re
 import socket
 import sys
 
@@ -51,12 +53,45 @@ def open_session(settings: ZenohSettings, role: Role):
         log.warning(risk)
         print(f"warning: {risk}", file=sys.stderr)
     try:
-        return zenoh.open(settings.zenoh_config(role))
+        cfg = settings.zenoh_config(role)
+    except zenoh.ZError as exc:
+        raise SessionError(f"zenoh refuses {_refused(settings, role)}: {zenoh_reason(exc)}") from None
+    try:
+        return zenoh.open(cfg)
     except zenoh.ZError as exc:
         listen, connect = settings.endpoints(role)
+        where = [f"listen on {', '.join(listen)}"] if listen else []
+        where += [f"connect to {', '.join(connect)}"] if connect else []
         raise SessionError(
-            f"cannot open zenoh session ({role}, listen={listen}, connect={connect}): {str(exc).splitlines()[0]}"
+            f"cannot open zenoh session ({role}: {'; '.join(where)}; set by --endpoint or the zenoh section): "
+            f"{zenoh_reason(exc)}"
         ) from None
+
+
+def _refused(settings: ZenohSettings, role: Role) -> str:
+    """Which setting zenoh's config refused: the first ``zenoh.options`` entry it refuses alone, else the
+    endpoints (reached only when the endpoints skipped :func:`vbm.common.config.endpoint_problem`)."""
+    import zenoh
+
+    for path, value in settings.options.items():
+        try:
+            zenoh.Config().insert_json5(path, json.dumps(value))
+        except zenoh.ZError:
+            return f"zenoh.options[{path!r}] = {json.dumps(value)}"
+    listen, connect = settings.endpoints(role)
+    return f"the endpoints (listen {listen}, connect {connect}; --endpoint or the zenoh section)"
+
+
+def zenoh_reason(exc: BaseException) -> str:
+    """zenoh's error text as one plain line: the message inside a ``Json5Err(Message { msg: "..." ...})`` wrapper,
+    without the Rust source locations (``at /root/.cargo/.../lib.rs:62``) zenoh appends."""
+    text = str(exc).strip()
+    m = re.search(r'msg: "((?:[^"\\]|\\.)*)"', text) or re.match(r'Str\("((?:[^"\\]|\\.)*)"\)', text)
+    if m:  # the message inside zenoh's Json5Err(Message { msg: "..." }) or Str("...")
+        text = re.sub(r"\\(.)", r"\1", m.group(1))  # Rust's Debug escapes: \" and \\
+    text = re.sub(r"\s*\bat \S+\.rs(?::\d+)*\.?", "", text)  # "at /root/.cargo/.../lib.rs:62."
+    text = " ".join(text.split()).rstrip(". ")
+    return text or exc.__class__.__name__
 
 
 def client_mode(settings: ZenohSettings) -> ZenohSettings:

@@ -1,7 +1,8 @@
 """MCAP recording of everything the live loop sees and decides, with the foxglove well-known schemas.
 
 Channels (protobuf, ``foxglove.*`` schemas, open in Foxglove; frames: the world frame (``map`` unless
-configured), ``base_link``, ``ortho``, ``cam_<name>``):
+configured), ``base_link``, ``odom``, ``ortho``, ``<camera>_color_optical_frame``; the tree of
+:mod:`vbm.common.frames`):
 
 ======================================  =========================  ===========================================
 topic                                   schema                     what
@@ -15,11 +16,11 @@ topic                                   schema                     what
 ``/plan/chosen``                        foxglove.PoseInFrame       the first candidate
 ``/robot/goal``                         foxglove.PoseInFrame       each goal sent
 ``/robot/pose``                         foxglove.PoseInFrame       the robot's pose
-``/tf``                                 foxglove.FrameTransform    world -> base_link (the robot moves)
-``/tf_static``                          foxglove.FrameTransform    world -> cameras, world -> ortho
+``/tf``                                 foxglove.FrameTransform    world -> base_link, or map -> odom -> base_link
+``/tf_static``                          foxglove.FrameTransform    world -> cameras, world -> ortho, map -> world
 ``/robot/log``, ``/vbm/log``            foxglove.Log               robot statuses; episode outcomes
 ``/cams/<name>/color``, ``.../depth``   foxglove.RawImage          camera frames (rgb8, 32FC1 metres)
-``/cams/<name>/calibration``            foxglove.CameraCalibration intrinsics (frame ``cam_<name>``)
+``/cams/<name>/calibration``            foxglove.CameraCalibration intrinsics (``<name>_color_optical_frame``)
 ======================================  =========================  ===========================================
 
 JSON channels (``json`` encoding, jsonschema): ``/vbm/cams/<name>`` (exact camera pose per frame),
@@ -43,11 +44,10 @@ from pathlib import Path
 
 import numpy as np
 
+from vbm.common.frames import BASE_FRAME, DETAIL_FRAME, ODOM_FRAME, ORTHO_FRAME, camera_frame
+from vbm.common.geometry import se2_compose, se2_invert, se2_matrix
 from vbm.common.workspace import WORLD_FRAME
 
-FRAME_BASE = "base_link"
-FRAME_ORTHO = "ortho"
-FRAME_DETAIL = "ortho_detail"
 JSON_SCHEMA = json.dumps({"type": "object"}).encode()
 
 
@@ -82,7 +82,18 @@ def _yaw_quat(q, yaw: float) -> None:
 class McapRecorder:
     """Write an MCAP file (see module doc). Thread-safe; ``close()`` writes the summary and footer."""
 
-    def __init__(self, path: Path | str, config: dict, chunk_size: int = 256 * 1024, world_frame: str = WORLD_FRAME):
+    def __init__(
+        self,
+        path: Path | str,
+        config: dict,
+        chunk_size: int = 256 * 1024,
+        world_frame: str = WORLD_FRAME,
+        map_frame: str | None = None,
+        map_from_world=(0.0, 0.0, 0.0),
+    ):
+        """``world_frame``: the rig's frame (cameras, ortho, goals); ``map_frame`` (default: the world frame) and
+        ``map_from_world`` (x, y, yaw): the robot's map frame and where the world's origin lies in it (REP 105;
+        written on ``/tf_static`` when the two frames differ)."""
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
@@ -96,12 +107,18 @@ class McapRecorder:
         self._schemas: dict[str, int] = {}
         self._static: dict[tuple[str, str], np.ndarray] = {}  # what /tf_static holds
         self.world_frame = world_frame
+        self.robot_map_frame = map_frame or world_frame
+        self.map_from_world = tuple(float(v) for v in map_from_world)
         self._closed = False
         self.messages = 0
         vers = versions()
         self._w.add_metadata("config", {"json": json.dumps(config, default=str)})
         self._w.add_metadata("versions", vers)
         self.json("/vbm/config", {"config": config, "versions": vers})
+        if self.robot_map_frame != self.world_frame:
+            self.static_transform(
+                self.robot_map_frame, self.world_frame, se2_matrix(self.map_from_world), time.time_ns()
+            )
         self.flush()
 
     # ------------------------------------------------------------------------------ low level
@@ -217,10 +234,16 @@ class McapRecorder:
         self._static[key] = T.copy()
         self.transform(parent, child, T, t_ns, topic="/tf_static")
 
-    def base_transform(self, pose, t_ns: int) -> None:
-        c, s = np.cos(pose[2]), np.sin(pose[2])
-        T = np.array([[c, -s, 0, pose[0]], [s, c, 0, pose[1]], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=np.float64)
-        self.transform(self.world_frame, FRAME_BASE, T, t_ns)
+    def base_transform(self, pose, t_ns: int, odom=None) -> None:
+        """The robot's base on ``/tf``: ``pose`` (x, y, yaw in the world frame). Without ``odom``: world ->
+        base_link. With ``odom`` (the base in the robot's odometry frame): REP 105's map -> odom -> base_link,
+        map -> odom being ``map_from_world`` composed with the pose and the inverse odometry."""
+        if odom is None:
+            self.transform(self.world_frame, BASE_FRAME, se2_matrix(pose), t_ns)
+            return
+        map_odom = se2_compose(se2_compose(self.map_from_world, pose), se2_invert(odom))
+        self.transform(self.robot_map_frame, ODOM_FRAME, se2_matrix(map_odom), t_ns)
+        self.transform(ODOM_FRAME, BASE_FRAME, se2_matrix(odom), t_ns)
 
     def grid(self, om, t_ns: int) -> None:
         from foxglove_schemas_protobuf.Grid_pb2 import Grid
@@ -243,7 +266,7 @@ class McapRecorder:
         from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 
         name = frame["camera"]
-        cam = f"cam_{name}"
+        cam = camera_frame(name)
         stamp = int(frame.get("stamp_ns", t_ns))
         self.image(f"/cams/{name}/color", frame["rgb"], "rgb8", cam, stamp)
         self.image(f"/cams/{name}/depth", np.asarray(frame["depth"], dtype=np.float32), "32FC1", cam, stamp)
@@ -291,9 +314,9 @@ class McapRecorder:
         om = frame.ortho
         for f in frame.frames:
             self.camera_frame(f, t_ns)
-        self.ortho_images(om, "/ortho", FRAME_ORTHO, t_ns)
+        self.ortho_images(om, "/ortho", ORTHO_FRAME, t_ns)
         if om.detail is not None:
-            self.ortho_images(om.detail, "/ortho/detail", FRAME_DETAIL, t_ns)
+            self.ortho_images(om.detail, "/ortho/detail", DETAIL_FRAME, t_ns)
         self.grid(om, t_ns)
 
     def _plan_inputs(
@@ -366,10 +389,11 @@ class McapRecorder:
         _ts(t, msg.timestamp)
         self.proto("/vbm/log", msg, t)
 
-    def robot_pose(self, pose, t_ns: int | None = None) -> None:
+    def robot_pose(self, pose, t_ns: int | None = None, odom=None) -> None:
+        """The robot's pose (x, y, yaw, world frame) on ``/robot/pose`` and ``/tf`` (see :meth:`base_transform`)."""
         t = time.time_ns() if t_ns is None else t_ns
         self.pose("/robot/pose", pose, t)
-        self.base_transform(pose, t)
+        self.base_transform(pose, t, odom)
 
     def outcome(self, record: dict) -> None:
         self.json("/vbm/outcome", record)

@@ -27,6 +27,13 @@ def replay_cmd(
     export_ros2: Annotated[
         Path | None, typer.Option(help="instead: write the recording as a ROS 2 bag (rosbag2, MCAP) in this new folder")
     ] = None,
+    distro: Annotated[
+        str | None,
+        typer.Option(
+            help="--export-ros2: the ROS 2 whose rosbag2 reads the bag: humble (default; metadata version 5, which "
+            "every distro from Humble on reads) or jazzy (version 9 with type hashes; Humble cannot read it)"
+        ),
+    ] = None,
     export_map: ExportMapOpt = None,
     repair: Annotated[
         Path | None,
@@ -50,6 +57,8 @@ def replay_cmd(
 
       vbm-replay out/demo.mcap --export-ros2 out/demo_ros2   (then: ros2 bag play out/demo_ros2)
 
+      vbm-replay out/demo.mcap --export-ros2 out/demo_jazzy --distro jazzy   (as Jazzy's rosbag2 writes it)
+
       vbm-replay out/demo.mcap --export-map out/maps   (then: vbm-run --map file:out/maps/ortho_e000.npz ...)
 
       vbm-replay torn.mcap --repair fixed.mcap   (writer killed, or a corrupt chunk)
@@ -63,12 +72,14 @@ def replay_cmd(
     2 bad input.
     """
     _one_job(check, json_out, dump_config=dump_config, repair=repair, export_ros2=export_ros2, export_map=export_map)
+    if distro is not None and export_ros2 is None:
+        _fail("--distro applies to --export-ros2 (the ROS 2 that reads the bag)")
     if dump_config:
         return _dump(file)
     if repair is not None:
         return _repair(file, repair, json_out)
     if export_ros2 is not None:
-        return _export(file, export_ros2)
+        return _export(file, export_ros2, distro)
     if export_map is not None:
         return _export_map(file, export_map, json_out)
     rep = _replay(file)
@@ -155,17 +166,22 @@ def _repair(file: Path, out: Path, json_out: Path | None = None) -> None:
         raise typer.Exit(1)
 
 
-def _export(file: Path, out: Path) -> None:
+def _export(file: Path, out: Path, distro: str | None) -> None:
+    from vbm.logs.export_ros2 import DEFAULT_DISTRO, check_distro
     from vbm.logs.export_ros2 import export_ros2 as export
     from vbm.logs.replay import ReplayError, check_file
 
     try:
+        distro = check_distro(DEFAULT_DISTRO if distro is None else distro.strip().lower())
         check_file(file)
-        rep = export(file, out)
+        rep = export(file, out, distro)
     except (ReplayError, ValueError) as exc:
         _fail(str(exc))
     skipped = sum(rep["skipped"].values())
-    typer.echo(f"wrote {out}: {rep['messages']} messages on {len(rep['topics'])} topics ({skipped} skipped)")
+    typer.echo(
+        f"wrote {out}: {rep['messages']} messages on {len(rep['topics'])} topics ({skipped} skipped), "
+        f"rosbag2 metadata version {rep['version']} for ROS 2 {rep['distro']}"
+    )
 
 
 def _export_map(file: Path, out: Path, json_out: Path | None) -> None:

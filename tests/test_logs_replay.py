@@ -144,7 +144,8 @@ def test_camera_frames_are_recorded_with_calibration_and_transform(tmp_path):
     depth = np.frombuffer(got["/cams/c0/depth"].data, "<f4").reshape(48, 64)
     assert np.array_equal(depth, frame["depth"]) and got["/cams/c0/color"].encoding == "rgb8"
     assert list(got["/cams/c0/calibration"].K) == [50.0, 0, 32, 0, 50.0, 24, 0, 0, 1]
-    assert got["/tf_static"].child_frame_id == "cam_c0" and got["/tf_static"].translation.z == 2.5  # fixed camera
+    static = got["/tf_static"]  # the fixed camera, under the drivers' frame name
+    assert static.child_frame_id == "c0_color_optical_frame" and static.translation.z == 2.5
     assert read_recording(tmp_path / "cam.mcap").complete
 
 

@@ -14,10 +14,11 @@ import time
 import pytest
 
 from vbm.common.config import Nav2Settings, ZenohSettings
+from vbm.common.geometry import se2_compose, se2_invert
 from vbm.common.keys import ActionKeys
 from vbm.execution.messages import Goal
 from vbm.execution.nav2 import wire
-from vbm.execution.nav2.adapter import Nav2Adapter, compose, invert
+from vbm.execution.nav2.adapter import Nav2Adapter
 from vbm.execution.nav2.standin import StandInRobot
 from vbm.execution.transport import PlannerLink
 from vbm.execution.zconfig import free_port, open_session
@@ -68,7 +69,7 @@ def test_wire_round_trips_for_humble_and_jazzy():
 def test_planar_frames_compose_and_invert():
     a = (1.0, 2.0, 0.7)
     p = (0.3, -0.4, 0.2)
-    back = compose(invert(a), compose(a, p))
+    back = se2_compose(se2_invert(a), se2_compose(a, p))
     assert back == pytest.approx(p)
 
 
@@ -85,7 +86,9 @@ def test_goals_succeed_with_statuses_in_order_in_the_map_frame(rig):
     got = standin.server.received
     assert len(got) == 3 and all(r.frame_id == "map" for r in got)
     assert got[-1].pose == pytest.approx((1.3, 0.5, 0.3))
-    assert link.board.wait_pose(0.0, 2.0) is not None
+    time.sleep(0.3)  # the robot stands: amcl_pose and tf (map -> odom -> base_link) agree from here on
+    pose = link.board.wait_pose(time.perf_counter(), 2.0)
+    assert pose is not None and pose.odom == pytest.approx(pose.pose, abs=1e-9)  # the stand-in: map -> odom = I
 
 
 def test_map_from_world_moves_goals_and_poses():

@@ -267,3 +267,33 @@ def test_vbm_nav2_drives_the_bridge_role_and_no_other_certificate_can_pose_as_na
     finally:
         for s in reversed(opened):
             s.close()
+
+
+def test_a_driver_layout_lets_camera_k_publish_only_camera_k_on_the_drivers_topics(tmp_path):
+    """vbm-certs init --camera-layout realsense2_camera: camK (the bridge beside the official driver) may put
+    camera/camK/...; another camera's certificate may not, and the planner's file reads that layout."""
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    args = ["init", str(tmp_path), "--cameras", "2", "--endpoint", endpoint, "--camera-layout", "realsense2_camera"]
+    res = CliRunner().invoke(certs_app, args)
+    assert res.exit_code == 0, res.output
+    cfg = load_config(tmp_path / "planner.yaml")
+    layout = cfg.cameras.topics("cam0")
+    key = cfg.zenoh.keys.cam_topic("cam0", "color", layout)
+    assert key == "camera/cam0/color/image_raw"
+    ps = _session(cfg.zenoh, "planner")
+    got: list[bytes] = []
+    sub = ps.declare_subscriber(key, lambda s: got.append(bytes(s.payload.to_bytes())))
+    c0, c1 = (_session(load_config(tmp_path / f"cam{i}.yaml").zenoh, "camera") for i in (0, 1))
+    try:
+        time.sleep(0.5)
+        c1.put(key, b"forged by cam1")
+        c0.put(key, b"from cam0")
+        assert wait_until(lambda: got, timeout=3.0)
+        time.sleep(0.3)
+        assert got == [b"from cam0"]
+    finally:
+        sub.undeclare()
+        for s in (c0, c1, ps):
+            s.close()
+    bad = CliRunner().invoke(certs_app, ["init", str(tmp_path / "x"), "--endpoint", endpoint, "--camera-layout", "x"])
+    assert bad.exit_code == 2 and "unknown camera layout 'x'" in bad.output

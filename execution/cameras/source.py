@@ -10,6 +10,10 @@ camera that missed ``miss_limit`` decisions in a row is unhealthy: it is still a
 ``unhealthy_grace_s`` after the others, so one dead camera costs about that per decision, not the timeout;
 the first view it gives makes it healthy again.
 
+A camera with no view queryable (an official ROS 2 driver behind zenoh-bridge-ros2dds) is averaged here from its
+topics, on the keys of its layout (``cameras.layout``, per camera ``cameras.layouts``: ``realsense2_camera``,
+``orbbec_camera`` or templates), colour and depth paired by header stamps within ``cameras.sync_slop_s``.
+
 The views are handed to the recorder (``MapFrame.frames``), and :func:`remap` re-makes the map from them
 offline (the ``cameras`` map replayer of ``vbm-replay``). :func:`live_views` is the same capture for
 ``vbm-calibrate --source cameras`` (kind ``live_views`` of :mod:`vbm.common.registry`).
@@ -49,6 +53,7 @@ class CamerasSource:
         self.cameras, self.mapping = cfg.cameras, cfg.mapping
         self.label = "cameras (averaged views over zenoh, fused with the calib file's extrinsics)"
         self.session = self.keys = self.calib = None
+        self.layouts: dict = {}  # camera -> CameraTopics (the keys of its topics)
         self.misses: dict[str, int] = {}  # camera -> decisions missed in a row
         self.warnings: list[str] = []
 
@@ -62,8 +67,11 @@ class CamerasSource:
             raise ValueError(f"calib file {cams.calib} names no camera")
         for cid in self.calib:
             keys.check_camera(cid)
+        self.layouts = {cid: cams.topics(cid) for cid in self.calib}
         self.session, self.keys = session, keys
-        self.label = f"cameras ({len(self.calib)} over zenoh, {cams.n_frames} frames/view, calib {cams.calib})"
+        drivers = sorted({t.layout for t in self.layouts.values()} - {"vbm"})
+        topics = f", topics {'/'.join(drivers)} (sync {cams.sync_slop_s * 1e3:.0f} ms)" if drivers else ""
+        self.label = f"cameras ({len(self.calib)} over zenoh, {cams.n_frames} frames/view, calib {cams.calib}{topics})"
 
     def capture(self) -> MapFrame:
         if self.session is None:
@@ -79,6 +87,8 @@ class CamerasSource:
                 run.view_timeout_s,
                 unhealthy={c for c, m in self.misses.items() if m >= run.miss_limit},
                 grace_s=run.unhealthy_grace_s,
+                layouts=self.layouts,
+                sync_slop_s=run.sync_slop_s,
             )
             for c, r in replies.items():
                 self.misses[c] = 0 if r.view is not None else self.misses.get(c, 0) + 1
@@ -172,8 +182,13 @@ def live_views(
     at once (:func:`vbm.execution.cameras.link.request_views`). A camera that does not answer within
     ``timeout_s``, or sends a malformed view, is left out with a warning naming it.
 
+    A camera whose layout is a ROS 2 driver's (``cameras.layout`` / ``cameras.layouts`` of the config) has no
+    token: it is not waited for, and is averaged here from its topics (colour and depth paired by header stamps
+    within ``cameras.sync_slop_s``).
+
     Args:
-        config: YAML with a ``zenoh`` section (``vbm-run --config``); None: the defaults.
+        config: YAML with ``zenoh`` and ``cameras`` sections (``vbm-run --config``), or the tree itself; None: the
+            defaults.
         endpoint: overrides the config's endpoint.
     Raises:
         ValueError: bad config, a camera name that is not a key chunk, the session cannot be opened, or no
@@ -181,10 +196,12 @@ def live_views(
     """
     from tqdm import tqdm
 
-    cfg = load_config(config)
+    cfg = config if isinstance(config, Config) else load_config(config)
     zs = cfg.zenoh.with_endpoint(endpoint) if endpoint else cfg.zenoh
     for cid in cameras:
         zs.keys.check_camera(cid)
+    layouts = {cid: cfg.cameras.topics(cid) for cid in cameras}
+    ours = [c for c in cameras if layouts[c].layout == "vbm"]  # our camera processes: a token, a view queryable
     try:
         session = open_session(zs, "planner")
     except SessionError as exc:
@@ -192,9 +209,9 @@ def live_views(
     warnings: list[str] = []
     t0 = time.perf_counter()
     try:
-        alive = wait_for_cameras(session, zs.keys, cameras, wait_s)
+        alive = wait_for_cameras(session, zs.keys, ours, wait_s) if ours else set()
         t1 = time.perf_counter()
-        absent = [c for c in cameras if c not in alive]
+        absent = [c for c in ours if c not in alive]
         if absent:
             warnings.append(
                 f"camera(s) {', '.join(absent)} have no liveliness token on {zs.endpoint} after {wait_s:.0f} s; "
@@ -202,7 +219,14 @@ def live_views(
             )
         with tqdm(total=len(cameras), desc=f"capture {n_frames} frames/view", unit="cam", disable=not progress) as bar:
             replies = request_views(
-                session, zs.keys, list(cameras), n_frames, timeout_s, on_reply=lambda r: bar.update(1)
+                session,
+                zs.keys,
+                list(cameras),
+                n_frames,
+                timeout_s,
+                on_reply=lambda r: bar.update(1),
+                layouts=layouts,
+                sync_slop_s=cfg.cameras.sync_slop_s,
             )
         t2 = time.perf_counter()
     finally:

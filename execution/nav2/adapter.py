@@ -23,8 +23,10 @@ Our cancel request and a planner whose liveliness token goes away (``robot.on_pl
 ``probe_s`` a ``get_result`` for a random id (which rclcpp_action answers at once with status UNKNOWN);
 ``probe_misses`` in a row without an answer withdraw it. The robot's pose comes from ``amcl_pose`` or from TF
 (``map -> odom -> base_link``, or ``map -> base_link``), goes into the world frame and out on our pose key every
-``pose_period_s``. Every message that cannot be believed (a reply, feedback, status, pose or TF that does not
-decode) is counted and logged with its key (:class:`vbm.execution.transport.BadLog`); nothing escapes a callback.
+``pose_period_s``, with the base in the odometry frame (``odom -> base_link`` from TF, where the robot publishes
+it) so that the planner records ``map -> odom -> base_link``. Every message that cannot be believed (a reply,
+feedback, status, pose or TF that does not decode) is counted and logged with its key
+(:class:`vbm.execution.transport.BadLog`); nothing escapes a callback.
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ import time
 from dataclasses import dataclass, field
 
 from vbm.common.config import Nav2Settings
-from vbm.common.geometry import wrap_angle
+from vbm.common.geometry import se2_compose, se2_invert
 from vbm.common.keys import ActionKeys, Keys
 from vbm.execution.messages import (
     ACCEPTED,
@@ -58,18 +60,6 @@ log = logging.getLogger(__name__)
 MAX_REMEMBERED = 4096
 FRESH_POSE_S = 0.5  # after a goal's end, wait this long for a pose from after it
 AT_GOAL_M = 0.05  # ... unless the last pose is this close to the goal
-
-
-def compose(a, b) -> tuple[float, float, float]:
-    """Planar poses: ``a`` (x, y, yaw of frame B in frame A) then ``b`` (in frame B) -> ``b`` in frame A."""
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], float(wrap_angle(a[2] + b[2])))
-
-
-def invert(a) -> tuple[float, float, float]:
-    """The inverse planar transform of ``a`` (x, y, yaw)."""
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return (-c * a[0] - s * a[1], s * a[0] - c * a[1], float(wrap_angle(-a[2])))
 
 
 @dataclass
@@ -103,7 +93,7 @@ class Nav2Adapter:
         self.ak = ActionKeys(settings.action, settings.ros_namespace)
         self.map_frame = map_frame
         self.map_from_world = tuple(float(v) for v in map_from_world)
-        self.world_from_map = invert(self.map_from_world)
+        self.world_from_map = se2_invert(self.map_from_world)
         self.on_planner_lost = on_planner_lost
         self.bad = BadLog("vbm-nav2")
         self.pose_map: tuple[float, float, float] | None = None  # the robot in the map frame
@@ -127,9 +117,10 @@ class Nav2Adapter:
             self._subs.append(
                 session.declare_subscriber(self.ak.amcl_pose, self._guard(self.ak.amcl_pose, self._on_amcl))
             )
-        else:
-            for key in (self.ak.tf, self.ak.tf_static):
-                self._subs.append(session.declare_subscriber(key, self._guard(key, self._on_tf)))
+        for key in (self.ak.tf, self.ak.tf_static):  # the pose (pose: tf) and odom -> base_link (both)
+            self._subs.append(session.declare_subscriber(key, self._guard(key, self._on_tf)))
+        m, o, b = map_frame, settings.odom_frame, settings.base_frame
+        self._tf_pairs = {(m, b), (m, o), (o, b)}  # the only transforms kept (a robot's tf holds many more)
         self._zenoh = zenoh
         self._threads = [
             threading.Thread(target=self._work, name="vbm-nav2-goals", daemon=True),
@@ -238,14 +229,17 @@ class Nav2Adapter:
     def _on_tf(self, data: bytes) -> None:
         s = self.s
         for parent, child, t in wire.decode_tf(data):
-            self._tf[(parent, child)] = t
+            if (parent, child) in self._tf_pairs:
+                self._tf[(parent, child)] = t
+        if s.pose != "tf":
+            return
         direct = self._tf.get((self.map_frame, s.base_frame))
         if direct is not None:
             self._set_pose(direct)
             return
         a, b = self._tf.get((self.map_frame, s.odom_frame)), self._tf.get((s.odom_frame, s.base_frame))
         if a is not None and b is not None:
-            self._set_pose(compose(a, b))
+            self._set_pose(se2_compose(a, b))
 
     def _set_pose(self, pose_map) -> None:
         run = self.running
@@ -270,14 +264,22 @@ class Nav2Adapter:
     def world_pose(self) -> tuple[float, float, float] | None:
         """The robot's pose in the rig's world frame, or None before Nav2 said where it is."""
         p = self.pose_map
-        return None if p is None else compose(self.world_from_map, p)
+        return None if p is None else se2_compose(self.world_from_map, p)
+
+    def _pose_message(self) -> RobotPose | None:
+        """The robot's pose for the planner (world frame), with ``odom -> base_link`` where TF gave it."""
+        p = self.world_pose()
+        if p is None:
+            return None
+        odom = self._tf.get((self.s.odom_frame, self.s.base_frame))  # REP 105 odom -> base_link
+        return RobotPose(*p, frame_id=self.keys.world_frame, odom=odom)
 
     def _publish_poses(self) -> None:
         while not self._stop.wait(self.s.pose_period_s):
-            p = self.world_pose()
-            if p is not None and self.server_online:
+            msg = self._pose_message()
+            if msg is not None and self.server_online:
                 try:
-                    self.link.publish_pose(RobotPose(*p, frame_id=self.keys.world_frame))
+                    self.link.publish_pose(msg)
                 except Exception:  # noqa: BLE001 - a closing session
                     if not self._stop.is_set():
                         log.exception("vbm-nav2: pose publication failed")
@@ -367,7 +369,7 @@ class Nav2Adapter:
         if not all(math.isfinite(v) for v in goal.pose):
             self._say(Status(goal.id, REJECTED, "not_finite: a coordinate is NaN or infinite"))
             return
-        target = compose(self.map_from_world, goal.pose)
+        target = se2_compose(self.map_from_world, goal.pose)
         run = self.running = _Running(goal, wire.new_uuid(), target, last_pose=self.pose_map)
         req = wire.encode_send_goal(run.uuid, target, self.map_frame, time.time_ns(), self.s.behavior_tree)
         try:
@@ -428,9 +430,9 @@ class Nav2Adapter:
         t_end = time.perf_counter()
         while self._pose_stale(run.target, t_end) and time.perf_counter() - t_end < FRESH_POSE_S:
             time.sleep(0.01)  # a pose from after the end, so the planner's next decision starts where the robot is
-        p = self.world_pose()
-        if p is not None:
-            self.link.publish_pose(RobotPose(*p, frame_id=self.keys.world_frame))
+        msg = self._pose_message()
+        if msg is not None:
+            self.link.publish_pose(msg)
         detail = {"nav2_status": res.name, "path_length_m": round(run.travelled_m, 4)}
         if res.error_code or res.error_msg:
             detail |= {"error_code": res.error_code, "error_msg": res.error_msg[:200]}

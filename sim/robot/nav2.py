@@ -20,11 +20,11 @@ import time
 
 import numpy as np
 
+from vbm.common.geometry import se2_compose, se2_invert
 from vbm.common.keys import ActionKeys, Keys
 from vbm.common.rosmsg import encode_tf
 from vbm.execution.messages import ACCEPTED, FAILED, NAVIGATING, REJECTED, SUCCEEDED, Goal, Status, encode_cancel
 from vbm.execution.nav2 import wire
-from vbm.execution.nav2.adapter import compose, invert
 from vbm.execution.nav2.server import ActionServer
 from vbm.sim.robot.server import SimRobotServer, check_on_scene
 
@@ -49,7 +49,7 @@ class _Front:
 
     def publish_pose(self, p) -> None:
         r = self.robot
-        pose = compose(r.map_from_world, p.pose)
+        pose = se2_compose(r.map_from_world, p.pose)
         now = time.time_ns()
         self.amcl.put(wire.encode_pose_cov(pose, r.map_frame, now))
         T = np.eye(4)
@@ -96,7 +96,7 @@ class SimNav2Server(SimRobotServer):
         """On zenoh's thread: accept a goal whose footprint is clear on the scene; it preempts a running one."""
         if req.frame_id != self.map_frame or self.scene is None:
             return False
-        pose = compose(invert(self.map_from_world), req.pose)
+        pose = se2_compose(se2_invert(self.map_from_world), req.pose)
         if check_on_scene(pose, self.scene, self.ws):
             return False
         gid = req.goal_id.hex()
@@ -130,7 +130,7 @@ class SimNav2Server(SimRobotServer):
             speed = self.drive_speed
             srv.feedback(
                 uuid,
-                compose(self.map_from_world, self.pose),
+                se2_compose(self.map_from_world, self.pose),
                 self.map_frame,
                 length,
                 length / speed if speed > 0 else 0.0,
