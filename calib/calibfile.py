@@ -64,6 +64,15 @@ def _orthonormalise(T: np.ndarray) -> np.ndarray:
     return out
 
 
+def _plain(v):
+    """An intrinsics value as YAML writes it plainly: float, int, str (a distortion model), a list of floats (d)."""
+    if isinstance(v, str):
+        return v
+    if isinstance(v, (list, tuple)):
+        return [float(x) for x in v]
+    return float(v) if isinstance(v, float) else int(v)
+
+
 def save_calib(path: str | Path, cams: dict[str, CameraCalib], source: str = "") -> None:
     import yaml
 
@@ -71,9 +80,7 @@ def save_calib(path: str | Path, cams: dict[str, CameraCalib], source: str = "")
     for cid, c in cams.items():
         entry = {}
         if c.intrinsics is not None:
-            entry["intrinsics"] = {
-                k: (float(v) if isinstance(v, float) else int(v)) for k, v in c.intrinsics.to_dict().items()
-            }
+            entry["intrinsics"] = {k: _plain(v) for k, v in c.intrinsics.to_dict().items()}
         entry["T_world_camera"] = [[float(x) for x in row] for row in np.asarray(c.T_world_camera)]
         if c.residual_m is not None:
             entry["residual_m"] = float(c.residual_m)

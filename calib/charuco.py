@@ -16,6 +16,7 @@ import numpy as np
 
 from vbm.common.camera import Intrinsics
 from vbm.common.config import BoardSpec
+from vbm.mapping.undistort import distortion_canvas, rectify_maps, undistort_points
 
 
 class CharucoError(RuntimeError):
@@ -30,8 +31,24 @@ def render_board_view(
     rng: np.random.Generator | None = None,
     noise: float = 2.0,
 ) -> np.ndarray:
-    """Grey (H, W) uint8 image of the board on the floor seen by a camera (over ``background`` if given)."""
+    """Grey (H, W) uint8 image of the board on the floor seen by a camera (over ``background`` if given). A camera
+    with lens distortion sees it distorted: drawn on the ideal canvas of
+    :func:`vbm.mapping.undistort.distortion_canvas` (the background remapped onto it), then remapped (bilinear)."""
     import cv2
+
+    if intr.distorted:
+        canvas, mx, my = distortion_canvas(intr)
+        bg = background
+        if bg is not None:  # the background is of the distorted image: onto the canvas along the same rays
+            g = cv2.cvtColor(bg, cv2.COLOR_RGB2GRAY) if bg.ndim == 3 else bg
+            bx, by = rectify_maps(intr, canvas.K, (canvas.width, canvas.height))
+            bg = cv2.remap(g, bx, by, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        ideal = render_board_view(spec, canvas, T_world_camera, bg, noise=0.0)
+        out = cv2.remap(ideal.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        if noise > 0:
+            rng = rng or np.random.default_rng(0)
+            out = out + rng.normal(0, noise, out.shape)
+        return np.clip(out + 0.5, 0, 255).astype(np.uint8)
 
     nx, ny = spec.squares
     px = spec.px_per_square
@@ -65,7 +82,8 @@ def render_board_view(
 
 
 def locate_camera(spec: BoardSpec, gray: np.ndarray, intr: Intrinsics, min_corners: int = 6):
-    """Board pose in one image -> (T_world_camera or None, number of corners, reprojection RMS px)."""
+    """Board pose in one image -> (T_world_camera or None, number of corners, reprojection RMS px). The image may be
+    distorted (``intr`` says how): the corners are undistorted before PnP; an undistorted view is on K."""
     import cv2
 
     board = spec.board()
@@ -75,6 +93,8 @@ def locate_camera(spec: BoardSpec, gray: np.ndarray, intr: Intrinsics, min_corne
     if n < min_corners:
         return None, n, float("nan")
     obj, imgp = board.matchImagePoints(corners, ids)
+    if intr.distorted:  # PnP on K: the corners where an ideal lens would have imaged them
+        imgp = undistort_points(intr, imgp.reshape(-1, 2)).reshape(-1, 1, 2).astype(np.float32)
     ok, rvec, tvec = cv2.solvePnP(obj, imgp, intr.K, None, flags=cv2.SOLVEPNP_ITERATIVE)
     if not ok:
         return None, n, float("nan")

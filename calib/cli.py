@@ -192,6 +192,7 @@ class Job:
     json_out: Path | None = None
     plot: Path | None = None
     allow_missing: bool = False  # calibrate what is there when a camera is missing (else refuse)
+    undistort: bool = True  # mapping.undistort: undo the lens distortion of the views before ICP / ChArUco
 
     @property
     def method(self) -> str:
@@ -352,7 +353,7 @@ def run_sim_calibration(
 
     times: dict[str, float] = {}
     times.update(sim.time_s)
-    views, msgs = usable_views(sim.views)
+    views, msgs = usable_views(sim.views, job.undistort)
     t0 = time.perf_counter()
     if init == "mocap":
         if mocap is not None:
@@ -506,7 +507,7 @@ def _settings(config, flags: dict, dump: bool, init, rounds, compare, out, json_
     objects = load_objects(calib.objects.file) if calib.objects.file is not None else None
     if objects and calib.method != "posegraph" and not compare:
         raise ValueError(f"--calib-objects needs --method posegraph (got {calib.method})")
-    return cfg, Job(calib, init, rounds, objects, out, json_out, plot)
+    return cfg, Job(calib, init, rounds, objects, out, json_out, plot, undistort=cfg.mapping.undistort)
 
 
 def _calibrate_sim(source: str, seed: int, pert, init: str, mocap, frames: int, compare: bool, job: Job) -> None:
@@ -649,7 +650,7 @@ def _calibrate_recording(path, init, mocap, frames, episode, min_frames, job: Jo
             + (f"; {why}" if why else "")
         )
     read = views
-    views, more = usable_views(views)
+    views, more = usable_views(views, job.undistort)
     msgs += more
     left_out(read, views, missing)
     start = rec_poses if given is None else {c: T for c, T in given.items() if c not in missing}
@@ -683,8 +684,9 @@ def _calibrate_cameras(calib_init, frames, config, endpoint, timeout, truth_file
     truth = load_truth(truth_file)
     capture = registry.factory("live_views", "cameras")
     got = capture(list(init), frames, config=config, endpoint=endpoint, timeout_s=timeout)
-    views, msgs = usable_views(got.views)
+    views, msgs = usable_views(got.views, job.undistort)
     msgs = list(got.warnings) + msgs
+    reported = {v.camera_id: v.intrinsics for v in got.views}  # as the camera sent them (distortion included)
     missing: dict[str, str] = {}
     left_out(got.views, views, missing)
     for c in init:
@@ -692,9 +694,9 @@ def _calibrate_cameras(calib_init, frames, config, endpoint, timeout, truth_file
             missing[c] = "gave no view"
     for v in views:
         given = init[v.camera_id].intrinsics
-        if given is not None and given != v.intrinsics:
+        if given is not None and given != reported[v.camera_id]:
             msgs.append(
-                f"{v.camera_id}: the camera reports intrinsics {v.intrinsics.to_dict()}, --calib-init says "
+                f"{v.camera_id}: the camera reports intrinsics {reported[v.camera_id].to_dict()}, --calib-init says "
                 f"{given.to_dict()}; using the camera's"
             )
     start = {c: k.T_world_camera for c, k in init.items()}
@@ -756,7 +758,7 @@ def _refine_and_write(
     resid = {c: r.residual_m for c, r in res.cameras.items()}
     for line in camera_table(res, start, truth):
         typer.echo(line)
-    intr = {v.camera_id: v.intrinsics for v in views}
+    intr = {v.camera_id: v.camera_intrinsics or v.intrinsics for v in views}  # the camera's own (with its lens)
     if out is not None:
         save_calib(out, calib_cameras(res, intr), calib_file_source(method))
         typer.echo(f"wrote {out}")

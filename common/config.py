@@ -7,6 +7,7 @@ workspace:  Workspace        the mapped area and its grid (vbm.common.workspace)
 cameras:    CamerasSettings  the cameras map source: calib file, frames per view, timeouts, topic layouts, sync
 mapping:                     the camera path (vbm.mapping)
   average:  AverageParams    per-view averaging of N frames
+  undistort: bool           undo lens distortion on each view (default true)
   fusion:   FusionParams     TSDF fusion
   project:  ProjectParams    orthographic projection and clutter removal
 calib:                       calibration (vbm.calib)
@@ -276,7 +277,10 @@ class Nav2Settings(Section):
 
     @field_validator("action", "ros_namespace")
     @classmethod
-    def _keys(cls, v: str) -> str:
+    def _keys(cls, v: str, info) -> str:
+        v = v.strip("/")  # ROS names are written with slashes (/bot1, /navigate_to_pose); the bridge's keys have none
+        if not v and info.field_name == "action":
+            raise ValueError("the NavigateToPose action needs a name (navigate_to_pose)")
         return check_key(v, "ROS name") if v else v
 
     @field_validator("odom_frame", "base_frame")
@@ -486,9 +490,14 @@ class ProjectParams(Section):
 
 
 class MappingConfig(Section):
-    """The camera path: per-view averaging -> TSDF fusion -> ortho projection."""
+    """The camera path: per-view averaging -> (undistortion) -> TSDF fusion -> ortho projection."""
 
     average: AverageParams = AverageParams()
+    undistort: bool = Field(
+        True,
+        description="undo each camera's lens distortion (CameraInfo's distortion_model and d) on its averaged view "
+        "before fusion and calibration (vbm.mapping.undistort); off: distorted views are taken as pinhole",
+    )
     fusion: FusionParams = FusionParams()
     project: ProjectParams = ProjectParams()
 

@@ -12,7 +12,9 @@ Encodings: colour ``rgb8`` (``bgr8`` is accepted and flipped), depth ``16UC1`` (
 get wrong: the encoding, ``step`` against ``width``, the data length, a size limit (:data:`MAX_IMAGE_BYTES`),
 and that ``header.frame_id`` names the camera the key says it comes from (``NAME`` or ``NAME_...``, as
 the ROS 2 drivers' ``NAME_color_optical_frame``). Errors are :class:`WireError` with one line that names the
-camera.
+camera. CameraInfo carries the lens distortion both ways (``distortion_model`` and ``d``: ``plumb_bob``,
+``rational_polynomial``, ``equidistant``; read as OpenCV reads a coefficient vector, see
+:func:`decode_camera_info`).
 
 Goals: zenoh-bridge-ros2dds forwards a zenoh key to a ROS 2 topic with the CDR bytes as they are: the goal
 published as a PoseStamped on ``goal_pose`` (the key of the ROS 2 topic ``/goal_pose``) reaches Nav2. Poses
@@ -26,7 +28,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from vbm.common.camera import Intrinsics
+from vbm.common.camera import DISTORTION_MODELS, Intrinsics
 from vbm.common.workspace import WORLD_FRAME
 
 IMAGE = "sensor_msgs/msg/Image"
@@ -127,7 +129,8 @@ def decode_image(
 
 
 def encode_camera_info(intr: Intrinsics, stamp_ns: int, frame_id: str) -> bytes:
-    """Pinhole intrinsics -> CDR ``sensor_msgs/CameraInfo`` (plumb_bob, no distortion)."""
+    """Intrinsics -> CDR ``sensor_msgs/CameraInfo``: ``k`` and ``p`` from K (no rectification: ``r`` = I), and
+    ``distortion_model`` / ``d`` from the intrinsics (``plumb_bob`` with 5 zeros for an undistorted camera)."""
     T = typestore().types
     K = intr.K
     P = np.zeros((3, 4))
@@ -136,8 +139,8 @@ def encode_camera_info(intr: Intrinsics, stamp_ns: int, frame_id: str) -> bytes:
         header=_header(stamp_ns, frame_id),
         height=intr.height,
         width=intr.width,
-        distortion_model="plumb_bob",
-        d=np.zeros(5),
+        distortion_model=intr.distortion_model,
+        d=intr.D,
         k=K.reshape(-1),
         r=np.eye(3).reshape(-1),
         p=P.reshape(-1),
@@ -148,11 +151,59 @@ def encode_camera_info(intr: Intrinsics, stamp_ns: int, frame_id: str) -> bytes:
     return bytes(typestore().serialize_cdr(msg, CAMERA_INFO))
 
 
-def decode_camera_info(data: bytes, camera: str | None = None) -> Intrinsics:
-    """CDR ``sensor_msgs/CameraInfo`` bytes -> :class:`Intrinsics` (from ``k``; distortion is not modelled).
+def _distortion(model: str, d: np.ndarray, who: str) -> tuple[str, tuple[float, ...]]:
+    """CameraInfo's ``distortion_model`` and ``d`` -> (model, coefficients) of :class:`Intrinsics`.
+
+    Read as OpenCV reads a coefficient vector, so that what the official drivers publish is taken: an empty ``d``,
+    or an all-zero one under no model (``""``, ``none``: an uncalibrated camera), is no distortion;
+    ``plumb_bob`` and ``rational_polynomial`` take 4, 5, 8, 12 or 14 coefficients (k1 k2 t1 t2 [k3 [k4 k5 k6
+    [s1..s4 [tx ty]]]]; the missing ones are 0), and a ``plumb_bob`` with k4..k6 in use (orbbec_camera fills 8) is
+    ``rational_polynomial``; ``equidistant`` takes exactly 4.
 
     Raises:
-        WireError: malformed, another camera's, or not a pinhole matrix.
+        WireError: an unknown model with coefficients, a length the model cannot have, thin-prism or tilt
+            coefficients that are not 0 (not modelled), or non-finite coefficients (one line).
+    """
+    d = np.asarray(d, dtype=np.float64).reshape(-1)
+    if d.size and not np.isfinite(d).all():
+        raise WireError(f"{who}: camera_info distortion coefficients d {d.tolist()} are not finite")
+    if model not in DISTORTION_MODELS:
+        if not d.any():
+            return "plumb_bob", ()
+        raise WireError(
+            f"{who}: camera_info distortion model {model!r} is not one of {', '.join(DISTORTION_MODELS)} "
+            f"(d = {d.tolist()})"
+        )
+    if d.size == 0:
+        return model, ()
+    if model == "equidistant":
+        if d.size != 4:
+            raise WireError(
+                f"{who}: camera_info equidistant needs 4 distortion coefficients, d has {d.size}: {d.tolist()}"
+            )
+        return model, tuple(float(v) for v in d)
+    if d.size not in (4, 5, 8, 12, 14):
+        raise WireError(
+            f"{who}: camera_info {model} takes 4, 5, 8, 12 or 14 distortion coefficients (OpenCV's), d has "
+            f"{d.size}: {d.tolist()}"
+        )
+    if d[8:].any():
+        raise WireError(
+            f"{who}: camera_info thin-prism / tilt coefficients (d[8:] = {d[8:].tolist()}) are not modelled"
+        )
+    full = np.zeros(8)
+    full[: min(d.size, 8)] = d[:8]
+    if model == "plumb_bob" and not full[5:].any():
+        return model, tuple(float(v) for v in full[:5])
+    return "rational_polynomial", tuple(float(v) for v in full)
+
+
+def decode_camera_info(data: bytes, camera: str | None = None) -> Intrinsics:
+    """CDR ``sensor_msgs/CameraInfo`` bytes -> :class:`Intrinsics`: K from ``k``, the lens distortion from
+    ``distortion_model`` and ``d`` (``plumb_bob`` 5, ``rational_polynomial`` 8, ``equidistant`` 4 coefficients).
+
+    Raises:
+        WireError: malformed, another camera's, not a pinhole matrix, or a distortion it cannot take (one line).
     """
     who = camera or "camera"
     try:
@@ -163,8 +214,9 @@ def decode_camera_info(data: bytes, camera: str | None = None) -> Intrinsics:
     k = np.asarray(msg.k, dtype=np.float64)
     if k.shape != (9,) or not np.isfinite(k).all() or k[1] != 0 or k[3] != 0 or tuple(k[6:]) != (0.0, 0.0, 1.0):
         raise WireError(f"{who}: camera_info K {k.tolist()} is not a pinhole matrix")
+    model, d = _distortion(str(msg.distortion_model), msg.d, who)
     try:
-        return Intrinsics(int(msg.width), int(msg.height), float(k[0]), float(k[4]), float(k[2]), float(k[5]))
+        return Intrinsics(int(msg.width), int(msg.height), float(k[0]), float(k[4]), float(k[2]), float(k[5]), model, d)
     except ValueError as exc:
         raise WireError(f"{who}: {exc}") from None
 

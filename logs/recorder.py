@@ -262,7 +262,10 @@ class McapRecorder:
 
     def camera_frame(self, frame: dict, t_ns: int) -> None:
         """One RGB-D frame: ``{"camera", "rgb" (H,W,3 uint8), "depth" (H,W float32 m), "K" (3x3),
-        "T_world_camera" (4x4)}``, optionally ``"n_frames"``: the raw frames an averaged view holds."""
+        "T_world_camera" (4x4)}``, optionally ``"n_frames"``: the raw frames an averaged view holds, and the lens
+        distortion of the images: ``"distortion_model"`` (ROS: plumb_bob, rational_polynomial, equidistant) and
+        ``"D"`` (its coefficients), written to the CameraCalibration's ``distortion_model`` and ``D`` (default
+        plumb_bob, 5 zeros: an undistorted image)."""
         from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 
         name = frame["camera"]
@@ -272,9 +275,11 @@ class McapRecorder:
         self.image(f"/cams/{name}/depth", np.asarray(frame["depth"], dtype=np.float32), "32FC1", cam, stamp)
         K = np.asarray(frame["K"], dtype=np.float64)
         h, w = np.asarray(frame["depth"]).shape[:2]
-        cal = CameraCalibration(frame_id=cam, width=int(w), height=int(h), distortion_model="plumb_bob")
+        model = str(frame.get("distortion_model") or "plumb_bob")
+        D = np.asarray(frame["D"], dtype=np.float64).reshape(-1) if frame.get("D") is not None else np.zeros(5)
+        cal = CameraCalibration(frame_id=cam, width=int(w), height=int(h), distortion_model=model)
         _ts(stamp, cal.timestamp)
-        cal.D.extend([0.0] * 5)
+        cal.D.extend(D.tolist())
         cal.K.extend(K.reshape(-1).tolist())
         cal.R.extend(np.eye(3).reshape(-1).tolist())
         P = np.zeros((3, 4))

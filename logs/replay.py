@@ -624,7 +624,11 @@ def _take_camera(rec: Recording, topic: str, data: bytes) -> None:
     if kind == "calibration":
         from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 
-        f["K"] = np.asarray(CameraCalibration.FromString(data).K, dtype=np.float64).reshape(3, 3)
+        cal = CameraCalibration.FromString(data)
+        f["K"] = np.asarray(cal.K, dtype=np.float64).reshape(3, 3)
+        D = np.asarray(cal.D, dtype=np.float64)
+        if D.any():  # the lens distortion of the recorded images (an undistorted camera's frame has no "D")
+            f["distortion_model"], f["D"] = cal.distortion_model, D
     elif kind in ("color", "depth"):
         arr, stamp = _decode_image(data)
         f["rgb" if kind == "color" else "depth"] = arr

@@ -3,8 +3,9 @@
 Every camera's recorded RGB-D frames (``/cams/<name>/{color,depth,calibration}``) of **one** episode (the
 first by default: frames of different rooms, or of the robot at different poses, must not be averaged
 together) are averaged per camera (:mod:`vbm.mapping.average`); the intrinsics come from the recorded
-``K`` and image size, the initial extrinsics from the last recorded ``T_world_camera`` of each camera
-(``/vbm/cams/<name>``) unless a mocap file is given.
+``K``, image size and lens distortion (``distortion_model``, ``D``: undone with the other views' by
+:func:`vbm.mapping.pipeline.usable_views`), the initial extrinsics from the last recorded ``T_world_camera`` of
+each camera (``/vbm/cams/<name>``) unless a mocap file is given.
 
 Inputs that cannot give a trustworthy view are left out with a warning naming the camera and why
 (:func:`screen_frames`): fewer than ``MIN_FRAMES`` raw frames (a recorded averaged view counts as the frames it
@@ -208,9 +209,14 @@ def _camera_view(cid: str, frames, n_frames: int, min_frames: int, torn: bool, m
         msgs.append(why[1])
         left_out(cid, why[0])
         return None
-    K = np.asarray(full[0]["K"], dtype=np.float64)
     h, w = np.asarray(full[0]["depth"]).shape[:2]
-    intr = Intrinsics(int(w), int(h), float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+    try:  # K and the lens distortion as recorded (undone where the views enter calibration: usable_views)
+        f0 = full[0]
+        intr = Intrinsics.from_matrix(f0["K"], w, h, f0.get("distortion_model"), f0.get("D"))
+    except CameraError as exc:
+        msgs.append(f"camera {cid}: recorded {exc}; left out")
+        left_out(cid, "bad recorded intrinsics")
+        return None
     acc = ViewAverager(cid, intr, min(n_frames, len(full)))
     for f in full[:n_frames]:
         try:

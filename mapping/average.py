@@ -47,6 +47,8 @@ class AveragedView:
         n_frames: frames received.
         stamp: time of the last frame, s.
         time_s: averaging time (the estimator only, not frame delivery).
+        camera_intrinsics: after undistortion (:func:`vbm.mapping.undistort.undistort_view`), the camera's own
+            intrinsics, lens distortion included (``intrinsics`` is then K without distortion); None before.
     """
 
     camera_id: str
@@ -59,6 +61,7 @@ class AveragedView:
     stamp: float = 0.0
     time_s: float = 0.0
     warnings: list[str] = field(default_factory=list)
+    camera_intrinsics: Intrinsics | None = None
 
 
 def clip_mean_numpy(stack: np.ndarray, p: AverageParams, min_valid: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -7,6 +7,11 @@ Bad input is handled here, once, for every caller:
 * frames of the wrong size or dtype raise :class:`mapping.camera.CameraError` naming the camera;
   NaN/inf depth is masked (NaN is the contract's "invalid"; inf and negative values are counted in a warning);
 * a camera without extrinsics raises :class:`MappingError` naming it.
+
+Lens distortion is undone here too, once, for every consumer (fusion, the free-space check, the detail crop, and
+``vbm-calibrate``'s ICP / pose graph / ChArUco, which take their views through :func:`usable_views`): each kept view
+is remapped onto its K (:func:`vbm.mapping.undistort.undistort_views`) when ``undistort`` (``mapping.undistort``)
+is on.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from vbm.mapping.detail import detail_from_views, detail_window
 from vbm.mapping.fusion import fuse_views
 from vbm.mapping.orthomap import OrthoMap
 from vbm.mapping.project import project_fused
+from vbm.mapping.undistort import undistort_views
 
 log = logging.getLogger(__name__)
 
@@ -41,8 +47,10 @@ class MapResult:
     fused: object = None
 
 
-def usable_views(views: list[AveragedView]) -> tuple[list[AveragedView], list[str]]:
-    """Drop views with no frames or no valid depth; warnings name each dropped camera.
+def usable_views(views: list[AveragedView], undistort: bool = True) -> tuple[list[AveragedView], list[str]]:
+    """Drop views with no frames or no valid depth; warnings name each dropped camera. ``undistort``
+    (``mapping.undistort``): the kept views are undistorted onto their K (:mod:`vbm.mapping.undistort`; a view
+    without distortion is kept as it is); off, a distorted view goes on as a pinhole one (the loss it shows).
 
     Raises:
         MappingError: if none is left.
@@ -61,7 +69,7 @@ def usable_views(views: list[AveragedView]) -> tuple[list[AveragedView], list[st
     if not keep:
         names = ", ".join(v.camera_id for v in views) or "none given"
         raise MappingError(f"no usable camera: every camera delivered no frames or no valid depth ({names})")
-    return keep, msgs
+    return undistort_views(keep, undistort), msgs
 
 
 def build_map(
@@ -70,10 +78,14 @@ def build_map(
     ws: Workspace = DEFAULT_WORKSPACE,
     fusion: FusionParams | None = None,
     project: ProjectParams | None = None,
+    undistort: bool = True,
 ) -> MapResult:
     """Averaged views + T_world_camera per camera -> OrthoMap (timed per stage), with its detail crop around the
-    object (:mod:`vbm.mapping.detail`) when the map shows one."""
-    views, msgs = usable_views(views)
+    object (:mod:`vbm.mapping.detail`) when the map shows one. ``undistort``: ``mapping.undistort``
+    (:func:`usable_views`)."""
+    tu = time.perf_counter()
+    views, msgs = usable_views(views, undistort)
+    t_undistort = time.perf_counter() - tu
     missing = [v.camera_id for v in views if v.camera_id not in extrinsics]
     if missing:
         raise MappingError(f"no extrinsics for camera(s) {', '.join(missing)}; calibrate them or leave them out")
@@ -91,5 +103,5 @@ def build_map(
         om.detail = detail_from_views(views, extrinsics, win)
     t3 = time.perf_counter()
     info["cameras_used"] = [v.camera_id for v in views]
-    times = {"fuse": t1 - t0, "project": t2 - t1, "detail": t3 - t2, "map_total": t3 - t0}
+    times = {"fuse": t1 - t0, "project": t2 - t1, "detail": t3 - t2, "map_total": t3 - t0, "undistort": t_undistort}
     return MapResult(om, times, info, msgs, fused)

@@ -148,7 +148,7 @@ def planner_and_driver_sessions():
 
 def check_view(v, frames: int) -> None:
     depth, _ = scene()
-    assert v.n_frames == frames and v.intrinsics == INTR
+    assert v.n_frames == frames and v.intrinsics.pinhole() == INTR  # the lens as published travels with the view
     assert v.depth[1, 1] == 0.0 and abs(float(v.depth[5, 5]) - 2.0) < 1e-6 and abs(float(v.depth[24, 30]) - 1.5) < 1e-6
     assert v.rgb[3, 3].tolist() == [30, 160, 0]
 

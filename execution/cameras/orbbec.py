@@ -21,6 +21,11 @@ The pure conversion functions (:func:`color_to_rgb`, :func:`depth_to_metres`, :f
 SDK's data layouts and format *names* (``OBFormat.name``) and work on any object with the SDK's frame
 interface.
 
+Device controls (a live device only; :mod:`vbm.execution.cameras.orbbec_options`): ``options`` sets the depth
+work mode, a depth preset, the laser, LDP, the laser power and the depth exposure before the streams start
+(``vbm-camera orbbec --option laser=off``); ``OrbbecCamera.list_devices()`` lists the attached devices
+(``vbm-camera orbbec --list``).
+
 Needs ``pip install --no-deps pyorbbecsdk2==2.1.2``. ``--no-deps`` because that wheel's metadata pins
 ``open3d==0.18.0`` and ``numpy<2`` (on Python < 3.12; plus opencv-python, pygame, pynput, av), which only its
 bundled examples need: the binding itself runs on numpy 2, and installing its dependencies would downgrade
@@ -29,12 +34,14 @@ this project's numpy 2 and open3d 0.20 (and put opencv-python beside opencv-pyth
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 
 import numpy as np
 
-from vbm.common.camera import CameraError, Intrinsics, RGBDFrame
+from vbm.common.camera import CameraError, Intrinsics, RGBDFrame, plumb_bob_from_modified_brown_conrady
+from vbm.execution.cameras import orbbec_options
+from vbm.execution.cameras.orbbec_options import OrbbecOptions, apply_options
 
 # colour formats (the SDK's OBFormat names) that color_to_rgb reads, in the order a live device is asked for
 COLOR_FORMATS = ("RGB", "BGR", "YUYV", "YUY2", "UYVY", "NV12", "NV21", "I420", "MJPG", "RGBA", "BGRA")
@@ -169,21 +176,75 @@ def depth_to_metres(
     return (values.astype(np.float64) * (s / 1000.0)).astype(np.float32)
 
 
+def _model_name(model) -> str:
+    """``OBCameraDistortionModel.BROWN_CONRADY_K6`` (an enum, or a name) -> ``brown_conrady_k6``."""
+    name = str(getattr(model, "name", None) or model).rsplit(".", 1)[-1].lower()
+    return name.removeprefix("ob_distortion_")
+
+
+def distortion_from_ob(dist, width: int, height: int, fx: float, fy: float, cx: float, cy: float, camera_id="camera"):
+    """The SDK's ``OBCameraDistortion`` (``k1`` .. ``k6``, ``p1``, ``p2``; ``model`` where the SDK has it) -> the
+    ROS distortion model and its coefficients (OpenCV's order), as orbbec_camera publishes them in CameraInfo.
+
+    * ``brown_conrady``: ``plumb_bob`` (k1, k2, p1, p2, k3); ``brown_conrady_k6``: ``rational_polynomial``
+      (k1, k2, p1, p2, k3, k4, k5, k6); ``kannala_brandt4``: ``equidistant`` (k1, k2, k3, k4); ``none``: none;
+    * ``modified_brown_conrady`` / ``inverse_brown_conrady`` (librealsense's models, tangential terms on the radially
+      distorted point): ``plumb_bob``, fitted (:func:`~vbm.common.camera.plumb_bob_from_modified_brown_conrady`);
+    * no ``model`` (pyorbbecsdk before 2.x): ``rational_polynomial`` when k4 .. k6 are used, else ``plumb_bob``.
+
+    Args:
+        width, height, fx, fy, cx, cy: the colour image's size and K (pixels; for the fit).
+    Returns:
+        (distortion_model, d tuple of floats; empty: none).
+    Raises:
+        CameraError: unreadable coefficients or an unknown model (one line naming the camera).
+    """
+    try:
+        k1, k2, k3, k4, k5, k6, p1, p2 = (float(getattr(dist, k, 0.0) or 0.0) for k in _OB_COEFFS)
+    except (TypeError, ValueError) as exc:
+        raise CameraError(f"camera {camera_id}: colour distortion is unreadable: {_one_line(exc)}") from None
+    model = _model_name(dist.model) if getattr(dist, "model", None) is not None else None
+    if model is None:
+        model = "brown_conrady_k6" if (k4, k5, k6) != (0.0, 0.0, 0.0) else "brown_conrady"
+    if model == "none" or not any((k1, k2, k3, k4, k5, k6, p1, p2)):
+        return "plumb_bob", ()
+    if model == "brown_conrady":
+        return "plumb_bob", (k1, k2, p1, p2, k3)
+    if model == "brown_conrady_k6":
+        return "rational_polynomial", (k1, k2, p1, p2, k3, k4, k5, k6)
+    if model == "kannala_brandt4":
+        return "equidistant", (k1, k2, k3, k4)
+    if model in ("modified_brown_conrady", "inverse_brown_conrady"):
+        d, _ = plumb_bob_from_modified_brown_conrady((k1, k2, p1, p2, k3), width, height, fx, fy, cx, cy)
+        return "plumb_bob", d
+    raise CameraError(f"camera {camera_id}: Orbbec distortion model {model!r} has no ROS counterpart")
+
+
+_OB_COEFFS = ("k1", "k2", "k3", "k4", "k5", "k6", "p1", "p2")
+
+
 def intrinsics_from_param(
-    param, width: int | None = None, height: int | None = None, camera_id: str = "camera"
+    param, width: int | None = None, height: int | None = None, camera_id: str = "camera", distortion=None
 ) -> Intrinsics:
-    """The SDK's colour intrinsics -> :class:`Intrinsics`.
+    """The SDK's colour intrinsics -> :class:`Intrinsics`, the lens distortion included.
 
     Args:
         param: an ``OBCameraIntrinsic`` (``fx``, ``fy``, ``cx``, ``cy`` in pixels, OpenCV convention;
             ``width``, ``height``), as ``VideoStreamProfile.get_intrinsic()`` gives it, or an
-            ``OBCameraParam`` (``Pipeline.get_camera_param()``), whose ``rgb_intrinsic`` is taken.
+            ``OBCameraParam`` (``Pipeline.get_camera_param()``), whose ``rgb_intrinsic`` is taken (and its
+            ``rgb_distortion``, unless ``distortion`` is given).
         width, height: the colour stream's image size. When the intrinsics are for another size they are
-            scaled to it (pixel-centre convention kept); when they report no size (0) this size is theirs.
+            scaled to it (pixel-centre convention kept; the distortion, on normalised coordinates, is unchanged);
+            when they report no size (0) this size is theirs.
         camera_id: named in the errors.
+        distortion: an ``OBCameraDistortion`` (``VideoStreamProfile.get_distortion()``), see
+            :func:`distortion_from_ob`; None: the param's ``rgb_distortion``, else none.
     Raises:
-        CameraError: no size at all, or non-positive focal lengths (the device reported no calibration).
+        CameraError: no size at all, non-positive focal lengths (the device reported no calibration), or a
+            distortion it cannot take.
     """
+    if distortion is None:
+        distortion = getattr(param, "rgb_distortion", None)
     intr = getattr(param, "rgb_intrinsic", param)
     try:
         fx, fy, cx, cy = (float(getattr(intr, k)) for k in ("fx", "fy", "cx", "cy"))
@@ -200,7 +261,13 @@ def intrinsics_from_param(
     if iw > 0 and ih > 0 and (iw, ih) != (w, h):  # calibrated at another resolution: scale to the stream's
         sx, sy = w / iw, h / ih
         fx, fy, cx, cy = fx * sx, fy * sy, (cx + 0.5) * sx - 0.5, (cy + 0.5) * sy - 0.5
-    return Intrinsics(w, h, fx, fy, cx, cy)
+    model, d = ("plumb_bob", ())
+    if distortion is not None:
+        model, d = distortion_from_ob(distortion, w, h, fx, fy, cx, cy, camera_id)
+    try:
+        return Intrinsics(w, h, fx, fy, cx, cy, model, d)
+    except CameraError as exc:
+        raise CameraError(f"camera {camera_id}: colour {exc}") from None
 
 
 def frame_stamp(frame) -> float:
@@ -275,7 +342,13 @@ def frame_from_frameset(frameset, camera_id: str, intrinsics: Intrinsics | None 
 
 
 class OrbbecCamera:
-    """See module doc. ``name`` is the camera's id in calib files and keys."""
+    """See module doc. ``name`` is the camera's id in calib files and keys. ``options``: device controls
+    (:class:`~vbm.execution.cameras.orbbec_options.OrbbecOptions`, or its ``{name: value}`` pairs: depth work
+    mode, preset, laser, LDP, laser power, exposure), set on the device before its streams start; a live device
+    only. ``applied_options``: what was set, ``name=value``."""
+
+    options_model = OrbbecOptions  # vbm-camera checks --option NAME=VALUE with it before opening the device
+    list_devices = staticmethod(orbbec_options.list_devices)  # vbm-camera orbbec --list
 
     def __init__(
         self,
@@ -289,7 +362,14 @@ class OrbbecCamera:
         realtime: bool = True,
         repeat: bool = True,
         warmup: int = 5,
+        options: OrbbecOptions | Mapping[str, object] | None = None,
     ):
+        self._options = OrbbecOptions.coerce(options)
+        if file is not None and self._options.given():
+            raise CameraError(
+                f"{name}: device options ({self._options.describe()}) need a live device, not a recording"
+            )
+        self.applied_options: list[str] = []
         try:
             import pyorbbecsdk as ob
         except ImportError:
@@ -333,6 +413,8 @@ class OrbbecCamera:
         and ``fps`` (colour in a format this driver reads, depth Y16)."""
         ob = self._ob
         device = self._open_device(serial)
+        if self._options.given():  # before the streams start: a work mode or preset switch restarts them
+            self.applied_options = apply_options(ob, device, self._options, f"{self._id}: Orbbec {self.serial}")
         what = f"device {self.serial}"
         try:
             self.pipe = ob.Pipeline(device)
@@ -465,7 +547,8 @@ class OrbbecCamera:
         vp = profile.as_video_stream_profile() if hasattr(profile, "as_video_stream_profile") else profile
         w, h = int(vp.get_width()), int(vp.get_height())
         try:
-            return intrinsics_from_param(vp.get_intrinsic(), w, h, self._id)
+            dist = vp.get_distortion() if hasattr(vp, "get_distortion") else None
+            return intrinsics_from_param(vp.get_intrinsic(), w, h, self._id, dist)
         except (CameraError, *self._errors):  # the profile carries none: the pipeline's calibration
             try:
                 param = self.pipe.get_camera_param()

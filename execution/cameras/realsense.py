@@ -8,21 +8,86 @@ Frames are stamped with the device timestamp (seconds). A recording loops (``rep
 stream's frame rate (``realtime``) as the device would deliver it. The first ``warmup`` framesets after
 start are dropped: their depth is not yet registered to colour (and a device's exposure is settling).
 
+Device controls (a live device only; :mod:`vbm.execution.cameras.realsense_options`): ``options`` sets the
+visual preset, the emitter, the laser power and the exposure on the stereo module once the pipeline runs
+(``vbm-camera realsense --option visual_preset="High Accuracy"``); ``RealSenseCamera.list_devices()`` lists the
+attached devices (``vbm-camera realsense --list``).
+
 Needs the ``realsense`` extra (``pip install 'vbm-stack[realsense]'``).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 
 import numpy as np
 
-from vbm.common.camera import CameraError, Intrinsics, RGBDFrame
+from vbm.common.camera import CameraError, Intrinsics, RGBDFrame, plumb_bob_from_modified_brown_conrady
+from vbm.execution.cameras import realsense_options
+from vbm.execution.cameras.controls import short
+from vbm.execution.cameras.realsense_options import RealSenseOptions, apply_options
+
+
+def _enum_name(v) -> str:
+    """``rs.distortion.inverse_brown_conrady`` (a pybind11 enum, or its name as a string) -> its lower-case name."""
+    name = getattr(v, "name", None) or str(v)
+    return str(name).rsplit(".", 1)[-1].lower()
+
+
+def intrinsics_from_rs(ci, camera_id: str = "camera") -> Intrinsics:
+    """librealsense's ``rs.intrinsics`` of the colour stream -> :class:`Intrinsics`, its distortion as ROS models it.
+
+    Args:
+        ci: ``width``, ``height``, ``fx``, ``fy``, ``ppx``, ``ppy`` (pixels), ``model`` (``rs.distortion``) and
+            ``coeffs`` (5 floats), as ``video_stream_profile.get_intrinsics()`` gives them.
+        camera_id: named in the errors.
+
+    The models, as realsense2_camera publishes them in CameraInfo (coefficients in OpenCV's order):
+
+    * ``none``: no distortion; ``brown_conrady``: ``plumb_bob`` (k1, k2, p1, p2, k3) as they are;
+    * ``modified_brown_conrady``, ``inverse_brown_conrady`` (the D400 colour streams): librealsense projects both
+      with the tangential terms on the radially distorted point: ``plumb_bob`` with the same coefficients where
+      the tangential ones are 0, else fitted to that model
+      (:func:`~vbm.common.camera.plumb_bob_from_modified_brown_conrady`; hundredths of a pixel off);
+    * ``kannala_brandt4`` (the fisheye streams): ``equidistant`` (k1, k2, k3, k4).
+
+    Raises:
+        CameraError: unreadable intrinsics, bad coefficients, or ``ftheta`` (no ROS model); one line naming the
+            camera.
+    """
+    try:
+        w, h = int(ci.width), int(ci.height)
+        fx, fy, cx, cy = float(ci.fx), float(ci.fy), float(ci.ppx), float(ci.ppy)
+        model = _enum_name(getattr(ci, "model", "none"))
+        coeffs = [float(c) for c in (getattr(ci, "coeffs", None) or ())]
+    except (AttributeError, TypeError, ValueError) as exc:
+        raise CameraError(f"camera {camera_id}: colour intrinsics are unreadable: {exc}") from None
+    coeffs = (coeffs + [0.0] * 5)[:5]
+    if model == "none" or not any(coeffs):
+        ros, d = "plumb_bob", ()
+    elif model == "brown_conrady":
+        ros, d = "plumb_bob", tuple(coeffs)
+    elif model in ("modified_brown_conrady", "inverse_brown_conrady"):
+        ros, d = "plumb_bob", plumb_bob_from_modified_brown_conrady(coeffs, w, h, fx, fy, cx, cy)[0]
+    elif model == "kannala_brandt4":
+        ros, d = "equidistant", tuple(coeffs[:4])
+    else:
+        raise CameraError(f"camera {camera_id}: RealSense distortion model {model!r} has no ROS counterpart")
+    try:
+        return Intrinsics(w, h, fx, fy, cx, cy, ros, d)
+    except CameraError as exc:
+        raise CameraError(f"camera {camera_id}: {exc}") from None
 
 
 class RealSenseCamera:
-    """See module doc. ``name`` is the camera's id in calib files and keys."""
+    """See module doc. ``name`` is the camera's id in calib files and keys. ``options``: device controls
+    (:class:`~vbm.execution.cameras.realsense_options.RealSenseOptions`, or its ``{name: value}`` pairs: visual
+    preset, emitter, laser power, exposure), set on the device's stereo module once the pipeline runs, before the
+    warm-up; a live device only. ``applied_options``: what was set, ``name=value``."""
+
+    options_model = RealSenseOptions  # vbm-camera checks --option NAME=VALUE with it before opening the device
+    list_devices = staticmethod(realsense_options.list_devices)  # vbm-camera realsense --list
 
     def __init__(
         self,
@@ -36,7 +101,12 @@ class RealSenseCamera:
         realtime: bool = True,
         repeat: bool = True,
         warmup: int = 5,
+        options: RealSenseOptions | Mapping[str, object] | None = None,
     ):
+        options = RealSenseOptions.coerce(options)
+        if file is not None and options.given():
+            raise CameraError(f"{name}: device options ({options.describe()}) need a live device, not a recording")
+        self.applied_options: list[str] = []
         try:
             import pyrealsense2 as rs
         except ImportError:
@@ -64,6 +134,8 @@ class RealSenseCamera:
             what = f"recording {file}" if file is not None else f"device {serial or '(first found)'}"
             raise CameraError(f"{name}: librealsense cannot open {what}: {exc}") from None
         device = profile.get_device()
+        if options.given():
+            self._apply_options(rs, device, options, serial)
         # a recording is played as fast as it is read (librealsense's real-time playback drops framesets
         # when the reader falls behind) and paced here at the stream's rate when ``realtime``
         self.period = 0.0
@@ -73,7 +145,7 @@ class RealSenseCamera:
                 self.period = 1.0 / max(1, profile.get_stream(rs.stream.color).fps())
         self.depth_scale = float(device.first_depth_sensor().get_depth_scale())
         ci = profile.get_stream(rs.stream.color).as_video_stream_profile().get_intrinsics()
-        self._intr = Intrinsics(int(ci.width), int(ci.height), float(ci.fx), float(ci.fy), float(ci.ppx), float(ci.ppy))
+        self._intr = intrinsics_from_rs(ci, name)
         self.align = rs.align(rs.stream.color)
         self.serial = device.get_info(rs.camera_info.serial_number) if file is None else None
         for _ in range(warmup):  # the first framesets after start are not yet registered (nor exposed)
@@ -81,6 +153,25 @@ class RealSenseCamera:
                 self.align.process(self.pipe.wait_for_frames(self.timeout_ms))
             except RuntimeError:
                 break
+
+    def _apply_options(self, rs, device, options: RealSenseOptions, serial: str | None) -> None:
+        """Set ``options`` on the device's stereo module; on failure the pipeline is stopped and the one-line
+        CameraError raised."""
+        try:
+            found = device.get_info(rs.camera_info.serial_number)
+        except RuntimeError:
+            found = serial or "(first found)"
+        try:
+            self.applied_options = apply_options(
+                rs, device.first_depth_sensor(), options, f"{self._id}: RealSense {found}"
+            )
+        except (CameraError, RuntimeError) as exc:
+            self.close()
+            if isinstance(exc, CameraError):
+                raise
+            raise CameraError(
+                f"{self._id}: RealSense {found} has no stereo module for the options: {short(exc)}"
+            ) from None
 
     @property
     def id(self) -> str:

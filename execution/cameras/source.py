@@ -105,7 +105,7 @@ class CamerasSource:
             raise MapSourceError(f"no camera gave a view ({'; '.join(self.warnings)})")
         extr = {cid: c.T_world_camera for cid, c in self.calib.items()}
         try:
-            res = build_map(views, extr, self.ws, self.mapping.fusion, self.mapping.project)
+            res = build_map(views, extr, self.ws, self.mapping.fusion, self.mapping.project, self.mapping.undistort)
         except MappingError as exc:
             raise MapSourceError(str(exc)) from None
         self.warnings += res.warnings
@@ -115,6 +115,8 @@ class CamerasSource:
                 "rgb": v.rgb,
                 "depth": v.depth,
                 "K": v.intrinsics.K,
+                "distortion_model": v.intrinsics.distortion_model,
+                "D": v.intrinsics.D,  # the views as received: a replay undoes D as build_map did here
                 "T_world_camera": np.asarray(extr[v.camera_id], dtype=np.float64),
                 "stamp_ns": int(v.stamp * 1e9),
                 "n_frames": int(v.n_frames),
@@ -130,19 +132,19 @@ class CamerasSource:
 
 
 def remap(frames: list[dict], ws: Workspace, config: Config | None = None):
-    """The ortho map re-made from recorded views (``{"camera", "rgb", "depth", "K", "T_world_camera"}``) with the
-    ``mapping`` section of ``config`` (the recording's tree; None: the defaults)."""
+    """The ortho map re-made from recorded views (``{"camera", "rgb", "depth", "K", "T_world_camera"}``, and the
+    lens distortion ``"distortion_model"``, ``"D"`` where recorded) with the ``mapping`` section of ``config`` (the
+    recording's tree; None: the defaults): the views are undistorted as the live map's were (``mapping.undistort``)."""
     mapping = (config if config is not None else Config()).mapping
     views, extr = [], {}
     for f in frames:
-        K = np.asarray(f["K"], dtype=np.float64)
         h, w = np.asarray(f["depth"]).shape
-        intr = Intrinsics(int(w), int(h), float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+        intr = Intrinsics.from_matrix(f["K"], w, h, f.get("distortion_model"), f.get("D"))
         depth = np.asarray(f["depth"], dtype=np.float32)
         count = (depth > 0).astype(np.int32)
         views.append(AveragedView(f["camera"], intr, depth, np.asarray(f["rgb"]), count, np.zeros_like(depth), 1))
         extr[f["camera"]] = np.asarray(f["T_world_camera"], dtype=np.float64)
-    return build_map(views, extr, ws, mapping.fusion, mapping.project).ortho
+    return build_map(views, extr, ws, mapping.fusion, mapping.project, mapping.undistort).ortho
 
 
 @dataclass

@@ -93,7 +93,8 @@ class _Room:
 class RoomCamera(LiveSimCamera):
     """``vbm-camera sim``: one camera of the simulated rig over its own copy of a scene's room (the robot at
     its start pose), as a standalone camera process. Driver options (``--option``): ``seed`` (the scene,
-    default 0), ``noise_seed`` (default 0). ``name`` must be a rig camera (``cam0`` .. ``cam7``)."""
+    default 0), ``noise_seed`` (default 0), the lens ``k1``, ``k2``, ``p1``, ``p2``, ``k3`` (plumb_bob, default 0:
+    :class:`~vbm.sim.rig.render.RigConfig`). ``name`` must be a rig camera (``cam0`` .. ``cam7``)."""
 
     def __init__(self, name, serial=None, file=None, width=640, height=480, fps=30, options=None):
         from vbm.common.camera import CameraError
@@ -101,15 +102,24 @@ class RoomCamera(LiveSimCamera):
         from vbm.sim.world.scene import sample_scene
 
         opts = dict(options or {})
-        unknown = set(opts) - {"seed", "noise_seed"}
+        lens_keys = ("k1", "k2", "p1", "p2", "k3")
+        unknown = set(opts) - {"seed", "noise_seed", *lens_keys}
         if unknown or serial or file:
             what = ", ".join(sorted(unknown)) or ("--serial" if serial else "--file")
-            raise CameraError(f"{name}: the sim driver takes --option seed=N / noise_seed=N only, not {what}")
+            raise CameraError(
+                f"{name}: the sim driver takes --option seed=N / noise_seed=N / k1, k2, p1, p2, k3=X only, not {what}"
+            )
         try:
             seed, noise_seed = int(opts.get("seed", 0)), int(opts.get("noise_seed", 0))
         except ValueError:
             raise CameraError(f"{name}: --option seed / noise_seed must be integers, got {opts}") from None
-        cfg = RigConfig(width=width, height=height, fps=fps)
+        lens = {k: opts[k] for k in lens_keys if k in opts}
+        try:
+            cfg = RigConfig(width=width, height=height, fps=fps, **{k: float(v) for k, v in lens.items()})
+        except (ValueError, TypeError) as exc:  # not a number, or out of RigConfig's range (pydantic's message)
+            lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+            why = lines[2] if len(lines) > 2 and lines[0].endswith("RigConfig") else lines[0]
+            raise CameraError(f"{name}: --option {', '.join(f'{k}={v}' for k, v in lens.items())}: {why}") from None
         poses = rig_poses(cfg)
         if name not in poses:
             raise CameraError(f"{name}: the simulated rig has cameras {', '.join(poses)}")

@@ -20,6 +20,7 @@ from vbm.common.workspace import DEFAULT_WORKSPACE
 from vbm.mapping.average import AveragedView, average_source
 from vbm.mapping.orthomap import OrthoMap
 from vbm.mapping.pipeline import build_map
+from vbm.mapping.undistort import undistort_views
 from vbm.sim.rig.render import RigConfig, SimRig
 from vbm.sim.world.bullet import SimWorld
 from vbm.sim.world.config import SceneConfig
@@ -178,12 +179,14 @@ class SimRigMapper:
         t2 = time.perf_counter()
         timings = {"render": t1 - t0, "capture_average": t2 - t1}
         if self.extrinsics is None:
-            sim = SimViews(self.scene, rig, views, None)
+            # the refinement sees what the map sees: the views undistorted when mapping.undistort is on
+            sim = SimViews(self.scene, rig, undistort_views(views, self.mapping.undistort), None)
             tc = time.perf_counter()
             self.extrinsics = self._calibrate(sim)
             self.calibration_s = time.perf_counter() - tc
             timings["calibrate"] = self.calibration_s
-        mr = build_map(views, self.extrinsics, self.ws, self.mapping.fusion, self.mapping.project)
+        mp = self.mapping
+        mr = build_map(views, self.extrinsics, self.ws, mp.fusion, mp.project, mp.undistort)
         timings.update({k: mr.time_s[k] for k in ("fuse", "project", "detail")})
         self.n_captures += 1
         frames = [
@@ -192,6 +195,8 @@ class SimRigMapper:
                 "rgb": v.rgb,
                 "depth": v.depth,
                 "K": v.intrinsics.K,
+                "distortion_model": v.intrinsics.distortion_model,
+                "D": v.intrinsics.D,  # the views as averaged (distorted): a replay undoes D as the live map did
                 "T_world_camera": self.extrinsics[v.camera_id],
                 "stamp_ns": int(v.stamp * 1e9),
                 "n_frames": int(v.n_frames),

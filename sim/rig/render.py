@@ -13,6 +13,15 @@ seeded generator:
 * colour noise, Gaussian with ``colour_sigma`` (uint8 levels; a bank of 4 noise images drawn once per camera,
   picked and rolled per frame -- colour is averaged over only a few frames).
 
+**Lens distortion** (``RigConfig.k1``, ``k2``, ``p1``, ``p2``, ``k3``: ROS ``plumb_bob``, OpenCV's order; all 0 by
+default): a view is rendered as an ideal pinhole image on K, on a canvas padded so that it holds every ray the
+distorted image sees, and then distorted by the inverse mapping: for each pixel of the distorted image,
+``cv2.undistortPoints`` gives the ideal pixel on K seen along the same ray, and the ideal image is remapped there
+(``cv2.remap``; depth, a property of the 3-D point along the ray, by :func:`vbm.mapping.undistort.remap_depth`:
+bilinear inside one surface, nearest neighbour across depth edges, never blended; colour bilinear). The noise
+model then acts on the distorted image, as a real sensor's does. The cameras' intrinsics (``RigConfig.intrinsics``,
+their CameraInfo) carry the coefficients, so the core undoes them (:mod:`vbm.mapping.undistort`).
+
 "Mocap" extrinsics are the true poses perturbed by a fixed-magnitude error in a random direction
 (default 5 cm and 3 deg per camera), written in the calib file format (:mod:`calib.calibfile`).
 
@@ -30,6 +39,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from vbm.common.camera import Intrinsics, RGBDFrame
 from vbm.mapping.fusion import pixel_rays
+from vbm.mapping.undistort import distortion_canvas, remap_depth
 from vbm.sim.world.bullet import COLOUR_FLOOR, SimWorld
 
 CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV camera axes -> OpenGL camera axes (and back)
@@ -74,11 +84,19 @@ class RigConfig(BaseModel):
     near: float = Field(0.1, gt=0.0)
     far: float = Field(12.0, gt=0.0)
     fps: float = Field(30.0, gt=0.0)
+    k1: float = Field(0.0, ge=-1.0, le=1.0, description="lens distortion, radial k1 (plumb_bob; e.g. -0.05)")
+    k2: float = Field(0.0, ge=-1.0, le=1.0, description="lens distortion, radial k2 (plumb_bob; e.g. 0.06)")
+    p1: float = Field(0.0, ge=-0.1, le=0.1, description="lens distortion, tangential p1 (plumb_bob t1)")
+    p2: float = Field(0.0, ge=-0.1, le=0.1, description="lens distortion, tangential p2 (plumb_bob t2)")
+    k3: float = Field(0.0, ge=-1.0, le=1.0, description="lens distortion, radial k3 (plumb_bob)")
     noise: NoiseModel = NoiseModel()
 
     @property
     def intrinsics(self) -> Intrinsics:
-        return Intrinsics.from_fov(self.width, self.height, self.hfov_deg)
+        """The cameras' intrinsics: K from the field of view, and the ``plumb_bob`` distortion (k1 k2 p1 p2 k3)."""
+        base = Intrinsics.from_fov(self.width, self.height, self.hfov_deg)
+        d = (self.k1, self.k2, self.p1, self.p2, self.k3)
+        return Intrinsics(base.width, base.height, base.fx, base.fy, base.cx, base.cy, "plumb_bob", d)
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
@@ -126,7 +144,18 @@ def gl_matrices(intr: Intrinsics, T_world_camera: np.ndarray, near: float, far: 
 def render_view(
     world: SimWorld, intr: Intrinsics, T_world_camera: np.ndarray, near: float = 0.1, far: float = 12.0
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Clean RGB (H, W, 3) uint8 and metric z-depth (H, W) float32 (0 = nothing within ``far``)."""
+    """Clean RGB (H, W, 3) uint8 and metric z-depth (H, W) float32 (0 = nothing within ``far``) of the camera at
+    ``T_world_camera`` (OpenCV axes). With lens distortion in ``intr``: the ideal render on the padded canvas of
+    :func:`vbm.mapping.undistort.distortion_canvas`, distorted by remapping (depth edge-aware, colour bilinear;
+    see the module doc)."""
+    if intr.distorted:
+        import cv2
+
+        canvas, mx, my = distortion_canvas(intr)
+        rgb, depth = render_view(world, canvas, T_world_camera, near, far)
+        depth = remap_depth(depth, mx, my)
+        rgb = cv2.remap(rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return rgb, depth
     p = world.p
     view, proj = gl_matrices(intr, T_world_camera, near, far)
     r = p.getCameraImage(

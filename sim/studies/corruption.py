@@ -240,7 +240,8 @@ def fit(
         for s in tqdm(range(seed, seed + scenes), desc="paired maps", unit="scene"):
             sim = simulate_views(s, frames, scene_cfg=scene_cfg, average=mp.average, world=world)
             ext = sim.rig.mocap_poses(*cal, seed=s) if cal[0] > 0 or cal[1] > 0 else sim.rig.true_poses
-            cam = build_map(usable_views(sim.views)[0], ext, sim.truth.workspace, mp.fusion, mp.project).ortho
+            kept = usable_views(sim.views, mp.undistort)[0]
+            cam = build_map(kept, ext, sim.truth.workspace, mp.fusion, mp.project, mp.undistort).ortho
             rc = robot_cells_of(world, sim.truth.workspace)
             st = pair_stats(sim.truth, cam, rc)
             looks.append(look_samples(sim.truth, cam, rc))

@@ -88,7 +88,7 @@ def mapping_cmd(
             sim = simulate_views(s, frames, scene_cfg=scene_cfg, average=mp.average, world=world)
             times = dict(sim.time_s)
             try:
-                views, warns = usable_views(sim.views)
+                views, warns = usable_views(sim.views, mp.undistort)
             except MappingError as exc:
                 fail(str(exc))
             truth_poses = sim.rig.true_poses
@@ -115,7 +115,7 @@ def mapping_cmd(
                         warns += res.warnings
                 calib_err = error_summary(ext, truth_poses)
                 calib_err.pop("per_camera")
-            mr = build_map(views, ext, sim.truth.workspace, mp.fusion, mp.project)
+            mr = build_map(views, ext, sim.truth.workspace, mp.fusion, mp.project, mp.undistort)
             if robot_stamp:
                 from vbm.sim.rig.mapper import stamp_robot
 
