@@ -81,6 +81,56 @@ def render_board_view(
     return np.clip(out + 0.5, 0, 255).astype(np.uint8)
 
 
+def board_image(spec: BoardSpec, dpi: float = 100.0, margin_m: float = 0.02) -> np.ndarray:
+    """The board to print, at ``dpi`` pixels per inch: (H, W) uint8, white margin of ``margin_m`` metres around
+    it; printed at 100 % one square measures ``spec.square`` metres."""
+    px_per_m = dpi / 0.0254
+    nx, ny = spec.squares
+    w, h = (round(n * spec.square * px_per_m) for n in (nx, ny))
+    m = round(margin_m * px_per_m)
+    if w > 30000 or h > 30000:
+        raise ValueError(f"--dpi {dpi:g}: the image would be {w} x {h} px; give a lower --dpi")
+    return spec.board().generateImage((w + 2 * m, h + 2 * m), marginSize=m, borderBits=1)
+
+
+def overlay_board(
+    rgb: np.ndarray, spec: BoardSpec, intr: Intrinsics, T_world_camera: np.ndarray, depth: np.ndarray | None = None
+) -> np.ndarray:
+    """The board drawn onto a camera's colour image where the camera sees it, the rest of the image kept:
+    ``rgb`` (H, W, 3) uint8 -> (H, W, 3) uint8. Two noise-free renders of :func:`render_board_view` over black and
+    over white give the board's grey value premultiplied by its coverage (``B``) and the coverage itself
+    (``1 - (W - B) / 255``), so ``out = rgb * (W - B) / 255 + B`` (lens distortion as ``intr`` has it).
+    ``depth`` (H, W) float32 m, the view's z-depth: the board shows only where the camera sees the floor (a
+    point within 2 cm of z = 0), not through the table or a box standing on it."""
+    h, w = rgb.shape[:2]
+    black = render_board_view(spec, intr, T_world_camera, np.zeros((h, w), np.uint8), noise=0.0).astype(np.float32)
+    white = render_board_view(spec, intr, T_world_camera, np.full((h, w), 255, np.uint8), noise=0.0)
+    keep = (white.astype(np.float32) - black) / 255.0
+    if depth is not None:
+        floor = _floor_mask(np.asarray(depth, dtype=np.float64), intr, T_world_camera)
+        keep = np.where(floor, keep, 1.0)
+        black = np.where(floor, black, 0.0)
+    out = rgb.astype(np.float32) * keep[..., None] + black[..., None]
+    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+
+
+def _floor_mask(depth: np.ndarray, intr: Intrinsics, T_world_camera: np.ndarray, tol: float = 0.03) -> np.ndarray:
+    """(H, W) bool: pixels whose depth puts them on the floor (world z within ``tol`` m of 0), or without depth."""
+    h, w = depth.shape
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    pix = np.stack([u.ravel(), v.ravel()], axis=1)
+    if intr.distorted:
+        ideal = undistort_points(intr, pix)  # where an ideal lens would image these rays, on K
+    else:
+        ideal = pix
+    x = (ideal[:, 0] - intr.cx) / intr.fx
+    y = (ideal[:, 1] - intr.cy) / intr.fy
+    d = depth.ravel()
+    P = np.stack([x * d, y * d, d], axis=1)
+    z = P @ T_world_camera[2, :3] + T_world_camera[2, 3]
+    return ((d <= 0) | (np.abs(z) < tol)).reshape(h, w)  # no depth (a hole): the floor's print shows
+
+
 def locate_camera(spec: BoardSpec, gray: np.ndarray, intr: Intrinsics, min_corners: int = 6):
     """Board pose in one image -> (T_world_camera or None, number of corners, reprojection RMS px). The image may be
     distorted (``intr`` says how): the corners are undistorted before PnP; an undistorted view is on K."""

@@ -57,7 +57,8 @@ from vbm.calib.posegraph import CalibrationError
 from vbm.calib.refine import METHODS, check_method, refine, screen_views
 from vbm.common import registry
 from vbm.common.cli import ConfigOpt, DumpOpt, check_writable, effective_config, friendly, write_json
-from vbm.common.config import CalibConfig, Config
+from vbm.common.config import CalibConfig, Config, load_board
+from vbm.common.keys import check_chunk
 from vbm.mapping.pipeline import MappingError
 
 app = typer.Typer(add_completion=False, help=__doc__.split("\n\n")[0])
@@ -389,6 +390,39 @@ def run_sim_calibration(
     return init_poses, res, times
 
 
+CalibObjectsOpt = Annotated[
+    Path | None,
+    typer.Option(
+        help="YAML of boxes of known size and pose (vbm.calib.objects): they fix where the rig sits; "
+        "with --source sim they are also placed in the simulated room"
+    ),
+]
+AllowMissingOpt = Annotated[
+    bool,
+    typer.Option(
+        help="calibrate the cameras there are when one of the start file, the recording or the rig is missing "
+        "(default: refuse, naming them); missing_cameras in the JSON names them"
+    ),
+]
+BoardOpt = Annotated[
+    Path | None,
+    typer.Option(help="--init charuco: the board file (squares, square, marker, dictionary, centre, yaw)"),
+]
+PrintBoardOpt = Annotated[
+    Path | None,
+    typer.Option(help="write the board (--board, else the tree's calib.init.board) as a PNG to print, and exit"),
+]
+DpiOpt = Annotated[float, typer.Option(min=10.0, max=1200.0, help="--print-board: pixels per inch")]
+CameraNamesOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--cameras",
+        help="--source cameras --init charuco: cameras to calibrate, cam0,cam1,... (default: those of --calib-init, "
+        "else cam0..cam7)",
+    ),
+]
+
+
 @app.command()
 @functools.partial(friendly, extra_errors=(MappingError, CharucoError, CalibObjectError))
 def calibrate(
@@ -431,13 +465,7 @@ def calibrate(
     episode: Annotated[
         int | None, typer.Option(help="--source mcap: the episode whose frames to use (default: the first)")
     ] = None,
-    calib_objects: Annotated[
-        Path | None,
-        typer.Option(
-            help="YAML of boxes of known size and pose (vbm.calib.objects): they fix where the rig sits; "
-            "with --source sim they are also placed in the simulated room"
-        ),
-    ] = None,
+    calib_objects: CalibObjectsOpt = None,
     min_frames: Annotated[
         int | None, typer.Option(min=1, help="--source mcap: raw frames a camera's view needs (else it is left out)")
     ] = None,
@@ -449,13 +477,11 @@ def calibrate(
         Path | None,
         typer.Option(help="--source cameras / mcap: a calib file of known poses: report the error against it"),
     ] = None,
-    allow_missing: Annotated[
-        bool,
-        typer.Option(
-            help="calibrate the cameras there are when one of the start file, the recording or the rig is missing "
-            "(default: refuse, naming them); missing_cameras in the JSON names them"
-        ),
-    ] = False,
+    allow_missing: AllowMissingOpt = False,
+    board: BoardOpt = None,
+    print_board: PrintBoardOpt = None,
+    dpi: DpiOpt = 100.0,
+    camera_names: CameraNamesOpt = None,
 ) -> None:
     """Calibrate the rig's extrinsics; with the simulated rig also report the error against the true poses.
 
@@ -464,10 +490,46 @@ def calibrate(
     flags = {"calib.method": method, "cameras.n_frames": frames, "calib.init.min_frames": min_frames}
     flags |= {"calib.objects.file": calib_objects, "zenoh.endpoint": endpoint}
     flags[f"calib.init.prior_sigma.{prior_key(init)}"] = prior_sigma
+    if board is not None:
+        flags["calib.init.board"] = load_board(board).model_dump(mode="json")
     cfg, job = _settings(config, flags, dump_config, init, rounds, compare, out, json_out, plot)
+    if print_board is not None:
+        _print_board(cfg.calib.init.board, print_board, dpi)
+        return
     job = replace(job, allow_missing=allow_missing)
     inputs = {"mcap_file": mcap_file, "episode": episode, "config": config, "timeout": timeout, "perturb": perturb}
+    inputs["camera_names"] = _camera_names(camera_names)
     _by_source(source, cfg, job, init, mocap, truth, seed, compare, inputs)
+
+
+def _print_board(spec, path: Path, dpi: float) -> None:
+    """``--print-board``: the board as a PNG at ``dpi``; says its printed size."""
+    import cv2
+
+    from vbm.calib.charuco import board_image
+
+    check_writable(path, "--print-board")
+    img = board_image(spec, dpi)
+    if not cv2.imwrite(str(path), img):
+        raise ValueError(f"--print-board {path}: could not write a PNG there")
+    w, h = spec.size
+    typer.echo(
+        f"wrote {path}: {img.shape[1]} x {img.shape[0]} px at {dpi:g} dpi, board {w * 100:g} x {h * 100:g} cm "
+        f"({spec.squares[0]} x {spec.squares[1]} squares of {spec.square * 1000:g} mm, {spec.dictionary}); print at "
+        "100 % and measure a square"
+    )
+
+
+def _camera_names(text: str | None) -> list[str] | None:
+    """``--cameras cam0,cam1`` -> the names (each a zenoh key chunk); None: not given."""
+    if text is None:
+        return None
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise ValueError(f"--cameras must name cameras, e.g. cam0,cam1, got {text!r}")
+    for n in names:
+        check_chunk(n, "--cameras name")
+    return names
 
 
 def _by_source(source: str, cfg: Config, job: Job, init, mocap, truth, seed, compare, inputs: dict) -> None:
@@ -477,9 +539,13 @@ def _by_source(source: str, cfg: Config, job: Job, init, mocap, truth, seed, com
         args = (inputs["mcap_file"], init, mocap, n_frames, inputs["episode"], cfg.calib.init.min_frames)
         _calibrate_recording(*args, job, truth)
     elif source == "cameras":
-        if init != "mocap":
-            raise ValueError("--source cameras starts from --calib-init; --init charuco needs the simulated rig")
-        _calibrate_cameras(mocap, n_frames, inputs["config"], cfg.zenoh.endpoint, inputs["timeout"], truth, job)
+        args = (mocap, n_frames, inputs["config"], cfg.zenoh.endpoint, inputs["timeout"], truth, job)
+        if init == "charuco":
+            _calibrate_cameras_charuco(*args, inputs["camera_names"])
+        elif init == "mocap":
+            _calibrate_cameras(*args)
+        else:
+            raise ValueError(f"--init must be 'mocap' or 'charuco', got {init!r}")
     else:
         if truth is not None:
             raise ValueError(
@@ -704,6 +770,64 @@ def _calibrate_cameras(calib_init, frames, config, endpoint, timeout, truth_file
     if truth_file is not None:
         summary["truth"] = str(truth_file)
     _refine_and_write(views, start, msgs, summary, dict(got.time_s), "cameras", job, truth, list(init), missing)
+
+
+def _calibrate_cameras_charuco(calib_init, frames, config, endpoint, timeout, truth_file, job: Job, names) -> None:
+    """``--source cameras --init charuco``: averaged views of the cameras on the network; each colour view is
+    searched for the board (``calib.init.board``, ``--board``), PnP (lens distortion undone) gives its start; a
+    camera that does not see the board is named and starts from ``--calib-init`` when that file has it (the
+    refinement then takes the looser prior, ``calib.init.prior_sigma.mocap``, for all); then the refinement.
+
+    ``names``: the cameras to calibrate (``--cameras``; default: those of ``--calib-init``, else cam0..cam7).
+    """
+    from vbm.calib.calibfile import load_calib
+    from vbm.calib.charuco import charuco_init
+    from vbm.common import registry
+    from vbm.mapping.pipeline import usable_views
+
+    fallback = load_calib(calib_init, need_intrinsics=False) if calib_init is not None else {}
+    cams = names or list(fallback) or [f"cam{i}" for i in range(8)]
+    truth = load_truth(truth_file)
+    spec = job.calib.init.board
+    capture = registry.factory("live_views", "cameras")
+    got = capture(cams, frames, config=config, endpoint=endpoint, timeout_s=timeout)
+    views, msgs = usable_views(got.views, job.undistort)
+    msgs = list(got.warnings) + msgs
+    missing: dict[str, str] = {}
+    left_out(got.views, views, missing)
+    gray = {v.camera_id: _gray(v.rgb) for v in views}
+    try:
+        start, board_report, cmsgs = charuco_init(gray, {v.camera_id: v.intrinsics for v in views}, spec)
+    except CharucoError:
+        start, board_report, cmsgs = {}, {}, [f"no camera located the ChArUco board ({', '.join(gray)})"]
+    fell_back = [c for c in sorted(set(gray) - set(start), key=_cam_order) if c in fallback]
+    for c in fell_back:
+        start[c] = fallback[c].T_world_camera
+        cmsgs.append(f"{c}: starts from --calib-init {calib_init} (it does not see the board)")
+    if fell_back:
+        job = replace(job, init="mocap")  # a start that is not the board's: the looser prior for all
+    if not start:
+        raise ValueError(
+            f"--init charuco: no camera sees the board ({'; '.join(cmsgs)}); check --board (squares, sizes, "
+            "dictionary) against the printed one, or give --calib-init for a start"
+        )
+    msgs += cmsgs
+    summary = {"source": "cameras", "init": "charuco", "board": spec.model_dump(mode="json"), "cameras": cams}
+    summary["board_seen"] = {c: {k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()}
+                             for c, r in board_report.items()}  # fmt: skip
+    summary["missing_cameras"] = []
+    if calib_init is not None:
+        summary["calib_init"] = str(calib_init)
+    if truth_file is not None:
+        summary["truth"] = str(truth_file)
+    _refine_and_write(views, start, msgs, summary, dict(got.time_s), "cameras", job, truth, cams, missing)
+
+
+def _gray(rgb) -> np.ndarray:
+    """(H, W, 3) uint8 RGB -> (H, W) uint8 grey (what the board detector reads)."""
+    import cv2
+
+    return cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2GRAY)
 
 
 def _refine_and_write(

@@ -33,6 +33,7 @@ import copy
 import ipaddress
 import json
 import math
+import re
 from pathlib import Path
 from typing import Any, Literal
 
@@ -506,14 +507,49 @@ class MappingConfig(Section):
 
 
 class BoardSpec(Section):
-    """The ChArUco board of the ``charuco`` initial guess (:mod:`vbm.calib.charuco`), lying on the floor."""
+    """The ChArUco board of the ``charuco`` initial guess (:mod:`vbm.calib.charuco`), lying flat on the floor,
+    printed side up. A board file (``vbm-calibrate --board BOARD.yaml``) holds these fields::
+
+        squares: [5, 7]            # squares along the board's x (its image's columns) and y (rows)
+        square: 0.15               # m, the side of one chessboard square as printed
+        marker: 0.11               # m, the side of one ArUco marker (< square)
+        dictionary: DICT_4X4_50    # cv2.aruco's predefined dictionary
+        centre: [0.0, 0.0]         # world x, y (m) of the board's centre on the floor
+        yaw: 0.0                   # deg: the board's x axis (its image's rows run along it) from world +x, CCW
+    """
 
     squares: tuple[int, int] = (5, 5)
-    square: float = 0.4  # m
-    marker: float = 0.3  # m
+    square: float = Field(0.4, gt=0.0, le=2.0, description="m, a chessboard square's side")
+    marker: float = Field(0.3, gt=0.0, description="m, an ArUco marker's side (smaller than square)")
     dictionary: str = "DICT_4X4_50"
     centre: tuple[float, float] = (0.0, 0.0)  # world x, y of the board centre on the floor
-    px_per_square: int = 120  # resolution of the board image used for rendering
+    yaw: float = Field(0.0, ge=-360.0, le=360.0, description="deg, the board's x axis from world +x, CCW")
+    px_per_square: int = Field(120, ge=20, le=1000, description="pixels per square of the board image")
+
+    @field_validator("squares")
+    @classmethod
+    def _squares(cls, v):
+        if min(v) < 2 or max(v) > 40:
+            raise ValueError(f"squares must be 2..40 along each side, got {list(v)}")
+        return v
+
+    @field_validator("dictionary")
+    @classmethod
+    def _dictionary(cls, v: str) -> str:
+        if not re.fullmatch(r"DICT_(4X4|5X5|6X6|7X7)_(50|100|250|1000)|DICT_ARUCO_ORIGINAL", v):
+            raise ValueError(f"dictionary must be one of cv2.aruco's, e.g. DICT_4X4_50 or DICT_5X5_100, got {v!r}")
+        return v
+
+    @model_validator(mode="after")
+    def _fits(self):
+        if self.marker >= self.square:
+            raise ValueError(f"marker ({self.marker} m) must be smaller than square ({self.square} m)")
+        need = self.squares[0] * self.squares[1] // 2
+        have = 1024 if self.dictionary == "DICT_ARUCO_ORIGINAL" else int(self.dictionary.rsplit("_", 1)[1])
+        if need > have:
+            raise ValueError(f"a {self.squares[0]} x {self.squares[1]} board needs {need} markers; {self.dictionary}"
+                             f" has {have}")  # fmt: skip
+        return self
 
     def board(self):
         import cv2
@@ -526,12 +562,35 @@ class BoardSpec(Section):
         return self.squares[0] * self.square, self.squares[1] * self.square
 
     def T_world_board(self) -> np.ndarray:
-        """Board frame (origin at the board image's top-left corner, x right, y down, z into the floor)."""
+        """Board frame (origin at the board image's top-left corner, x right, y down, z into the floor) in the
+        world: (4, 4) float64, metres; turned by ``yaw`` about the board's centre."""
         w, h = self.size
+        c, s = np.cos(np.radians(self.yaw)), np.sin(np.radians(self.yaw))
+        Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         T = np.eye(4)
-        T[:3, :3] = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
-        T[:3, 3] = [self.centre[0] - w / 2, self.centre[1] + h / 2, 0.0]
+        T[:3, :3] = Rz @ np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+        T[:3, 3] = np.array([self.centre[0], self.centre[1], 0.0]) + Rz @ np.array([-w / 2, h / 2, 0.0])
         return T
+
+
+def load_board(path: Path | str) -> BoardSpec:
+    """A board file (YAML of :class:`BoardSpec`'s fields) -> the spec.
+
+    Raises:
+        ConfigError: missing or unreadable file, not a mapping, or a bad field (one line naming it).
+    """
+    import yaml
+
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except OSError as exc:
+        raise ConfigError(f"--board {path}: {exc.strerror or exc}") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"--board {path}: not YAML ({str(exc).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"--board {path}: expected a mapping of board fields (squares, square, marker, ...)")
+    return validate(BoardSpec, data, "board")
 
 
 class PriorSigma(Section):

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import time
 
+from vbm.calib.charuco import overlay_board
 from vbm.execution.cameras.link import CameraServer
 from vbm.sim.rig.render import RigConfig, SimCamera, _drop_probability, _View, render_view, rig_poses
 
@@ -19,9 +20,11 @@ from vbm.sim.rig.render import RigConfig, SimCamera, _drop_probability, _View, r
 class LiveSimCamera:
     """A :class:`vbm.common.camera.CameraSource` over the robot's world, re-rendered when it changes."""
 
-    def __init__(self, robot, camera_id: str, index: int, T_world_camera, cfg: RigConfig, seed: int):
+    def __init__(self, robot, camera_id: str, index: int, T_world_camera, cfg: RigConfig, seed: int, board=None):
+        """``board``: a :class:`vbm.common.config.BoardSpec` lying on the floor in every view (a calibration
+        session: ``vbm-robot --sim --cameras 8 --board BOARD.yaml``), or None."""
         self.robot, self._id, self.index, self.T = robot, camera_id, index, T_world_camera
-        self.cfg, self.seed = cfg, seed
+        self.cfg, self.seed, self.board = cfg, seed, board
         self._cam: SimCamera | None = None
         self._version = -1
         self._k = 0
@@ -37,10 +40,12 @@ class LiveSimCamera:
     def _camera(self) -> SimCamera:
         with self.robot.world_lock:
             if self._cam is None or self._version != self.robot.version:
-                if self.robot.scene is None:
+                if self.robot.scene is None and self.board is None:  # a board session may show the bare floor
                     raise ValueError(f"{self._id}: the simulated room is empty (no scene loaded yet)")
                 intr, nz = self.cfg.intrinsics, self.cfg.noise
                 rgb, depth = render_view(self.robot.world, intr, self.T, self.cfg.near, self.cfg.far)
+                if self.board is not None:  # printed on the floor: colour only, the depth is the floor's
+                    rgb = overlay_board(rgb, self.board, intr, self.T, depth)
                 view = _View(rgb, depth, nz.sigma(depth).astype("float32"), _drop_probability(rgb, depth, nz))
                 old = self._cam
                 self._cam = SimCamera(self._id, intr, view, nz, self.seed, self.index, self.cfg.fps)
@@ -66,12 +71,15 @@ class LiveSimCamera:
         pass
 
 
-def serve_rig(session, keys, robot, n_cameras: int = 8, cfg: RigConfig | None = None, seed: int = 0, **server_kw):
-    """Start a :class:`CameraServer` for each of the first ``n_cameras`` cameras of the rig; returns them."""
+def serve_rig(
+    session, keys, robot, n_cameras: int = 8, cfg: RigConfig | None = None, seed: int = 0, board=None, **server_kw
+):
+    """Start a :class:`CameraServer` for each of the first ``n_cameras`` cameras of the rig; returns them.
+    ``board``: a ChArUco board on the floor in every view (:class:`LiveSimCamera`)."""
     cfg = cfg or RigConfig()
     poses = list(rig_poses(cfg).items())[:n_cameras]
     return [
-        CameraServer(session, keys, LiveSimCamera(robot, cid, i, T, cfg, seed), **server_kw).start()
+        CameraServer(session, keys, LiveSimCamera(robot, cid, i, T, cfg, seed, board), **server_kw).start()
         for i, (cid, T) in enumerate(poses)
     ]
 

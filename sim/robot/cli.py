@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated
 
@@ -37,6 +38,17 @@ def robot(
         int | None,
         typer.Option(help="load this seed's scene at start (a room for vbm-calibrate; default: empty until reset)"),
     ] = None,
+    board: Annotated[
+        Path | None,
+        typer.Option(
+            help="--cameras: a ChArUco board lies on the floor in every view (a board file; the bare floor "
+            "when no scene is loaded), for vbm-calibrate --source cameras --init charuco"
+        ),
+    ] = None,
+    lens: Annotated[
+        str | None,
+        typer.Option(help="--cameras: lens distortion of every camera, k1,k2[,p1,p2,k3] (plumb_bob; e.g. -0.05,0.06)"),
+    ] = None,
     nav2: Annotated[
         bool,
         typer.Option(
@@ -59,7 +71,7 @@ def robot(
       vbm-robot --sim --nav2   (a simulated Nav2 robot; then: vbm-nav2, and vbm-run --robot external --world sim)
     """
     from vbm.common.cli import serve_until
-    from vbm.common.config import ConfigError
+    from vbm.common.config import ConfigError, load_board
     from vbm.execution.zconfig import SessionError, client_mode, open_session
     from vbm.sim.robot.server import SimRobotServer
     from vbm.sim.world.config import scene_of, with_scene_defaults
@@ -79,6 +91,8 @@ def robot(
         zs = cfg.zenoh
         settings = sim_settings(cfg)
         pert = _perturb(perturb)  # checked before anything starts
+        spec = load_board(board) if board is not None else None
+        distortion = _lens(lens)
         scene = None
         if seed is not None:
             from vbm.sim.world.scene import sample_scene
@@ -117,8 +131,8 @@ def robot(
         from vbm.sim.rig.cameras import serve_rig
         from vbm.sim.rig.render import RigConfig, perturb_pose, rig_poses
 
-        rig = RigConfig(n_cameras=max(cameras, RigConfig().n_cameras))
-        cams = serve_rig(session, zs.keys, server, cameras, rig, preview_hz=preview_hz)
+        rig = RigConfig(n_cameras=max(cameras, RigConfig().n_cameras), **distortion)
+        cams = serve_rig(session, zs.keys, server, cameras, rig, board=spec, preview_hz=preview_hz)
         true = dict(list(rig_poses(rig).items())[:cameras])
         if calib_out:
             save_calib(calib_out, {c: CameraCalib(rig.intrinsics, T) for c, T in true.items()}, source="truth")
@@ -138,6 +152,29 @@ def robot(
         server.stop()
         session.close()
     typer.echo(f"sim robot '{zs.robot}' stopped after {server.handled} goals", err=True)
+
+
+def _lens(text: str | None) -> dict[str, float]:
+    """``--lens k1,k2[,p1,p2,k3]`` -> RigConfig's distortion fields ({} for none)."""
+    if text is None:
+        return {}
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) not in (2, 5) or not all(math.isfinite(v) for v in vals):
+        raise ValueError(f"--lens must be k1,k2 or k1,k2,p1,p2,k3 (finite numbers), got {text!r}")
+    from pydantic import ValidationError
+
+    from vbm.sim.rig.render import RigConfig
+
+    d = dict(zip(("k1", "k2", "p1", "p2", "k3"), vals, strict=False))
+    try:
+        RigConfig(**d)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise ValueError(f"--lens {err['loc'][0]}: {err['msg']}") from None
+    return d
 
 
 def _perturb(text: str) -> tuple[float, float]:
