@@ -731,7 +731,14 @@ class CalibConfig(Section):
 class PolicySettings(Section):
     """The planner's own checks of stage 1's poses on the map, and inference (:class:`vbm.policy.plan.Policy`)."""
 
-    torch_threads: int | None = Field(1, ge=1, description="intra-op threads for inference (None: torch's)")
+    torch_threads: int | None = Field(
+        1, ge=1, description="intra-op threads for inference, torch's and each ONNX Runtime session's (None: theirs)"
+    )
+    runtime: Literal["auto", "onnx", "torch"] = Field(
+        "auto",
+        description="what runs stage 1 and the GNN: onnx (the models' ONNX exports on ONNX Runtime, else an error), "
+        "torch (the checkpoints), auto (onnx where the exports and ONNX Runtime are there, else torch with a warning)",
+    )
     check_footprint: bool = Field(True, description="keep only poses whose base footprint is clear on the map")
     check_reach: bool = Field(True, description="keep only poses from which the arm reaches the object on the map")
     stamp_self: bool = Field(True, description="draw the robot into the map at its pose, as the training maps show it")

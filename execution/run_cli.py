@@ -270,7 +270,7 @@ def _open_stages(
         source.attach(ps, zs.keys)
     recorder = None
     if record is not None:
-        recorder = _recorder(cfg, record, world_name, episodes, seed, robot, the_planner.label, source.label)
+        recorder = _recorder(cfg, record, world_name, episodes, seed, robot, the_planner, source.label)
         opened.append(recorder)
     live_tf = _live_tf(cfg, ps, link)
     if live_tf is not None:
@@ -300,12 +300,18 @@ def _live_tf(cfg, session, link):
     ).start()
 
 
-def _recorder(cfg, path: Path, world_name: str, episodes: int, seed: int, robot: str, planner: str, source: str):
-    """The MCAP recorder; the recording keeps the whole tree (``tree``) and the run's own facts."""
+def _recorder(cfg, path: Path, world_name: str, episodes: int, seed: int, robot: str, planner, source: str):
+    """The MCAP recorder; the recording keeps the whole tree (``tree``) and the run's own facts. The tree's
+    ``policy.runtime`` is the one that ran (``auto`` resolved, where both networks ran on one), so that a replay
+    on another machine runs the networks as the run did."""
     from vbm.common.config import config_dict
     from vbm.logs.recorder import McapRecorder
 
     zs, rs = cfg.zenoh, cfg.run
+    tree = config_dict(cfg)
+    ran = set((getattr(getattr(planner, "policy", None), "runtimes", None) or {}).values()) - {"none"}
+    if len(ran) == 1 and tree.get("policy", {}).get("runtime") == "auto":
+        tree["policy"]["runtime"] = ran.pop()
     meta = {
         "zenoh": zs.model_dump(mode="json"),
         "run": rs.model_dump(mode="json"),
@@ -315,9 +321,9 @@ def _recorder(cfg, path: Path, world_name: str, episodes: int, seed: int, robot:
         "episodes": episodes,
         "seed": seed,
         "robot": robot,
-        "planner_label": planner,
+        "planner_label": planner.label,
         "map_source": source,
-        "tree": config_dict(cfg),
+        "tree": tree,
     }
     return McapRecorder(
         path,

@@ -21,6 +21,7 @@ raises the same code with the same message again.
 
 from __future__ import annotations
 
+import copy
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -712,8 +713,12 @@ def recorded_tree(rec: Recording) -> Config:
     """The config tree the recording was made with (its ``tree``; a recording from before the tree was stored
     ran on the defaults of every section it does not name)."""
     meta = rec.config or {}
+    tree = copy.deepcopy(meta.get("tree") or {"workspace": meta.get("workspace") or {}})
+    policy = tree.setdefault("policy", {})
+    if isinstance(policy, dict):
+        policy.setdefault("runtime", "torch")  # recorded before ONNX Runtime ran the networks: torch did
     try:
-        return validate(Config, meta.get("tree") or {"workspace": meta.get("workspace") or {}}, "the recording's tree")
+        return validate(Config, tree, "the recording's tree")
     except ConfigError as exc:
         raise ReplayError(str(exc)) from None
 

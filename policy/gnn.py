@@ -34,14 +34,17 @@ import numpy as np
 import torch
 from torch import nn
 
-from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.policy.features import (  # noqa: F401 - the node and image features, re-exported for their users
+    NODE_DIM,
+    NODE_DIM_COST,
+    REL_COST_CAP,
+    REL_COST_M,
+    SCALE,
+    image_features,
+    node_features,
+)
 
-NODE_DIM = 8
-NODE_DIM_COST = 9  # with the map-made navigation cost
 HIDDEN = 64
-SCALE = 2.4
-REL_COST_M = 0.1  # unit of the map-cost feature: metres longer than the shortest candidate's path
-REL_COST_CAP = 10.0  # feature value of unreachable candidates (and the cap)
 COST_SKIP_GAIN = 3.0  # logits per REL_COST_M of extra path at the start of training (Stage2Net cost_skip)
 
 
@@ -143,50 +146,77 @@ class Stage2Net(nn.Module):
         return out
 
 
-def node_features(
-    poses: np.ndarray, scores: np.ndarray, robot_pose, map_cost: np.ndarray | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 3) candidate poses, (N,) scores, robot (x, y, yaw) -> ((N, 8), (8,)) float32 node features; with
-    ``map_cost`` ((N,) path lengths in m on the map-made costmap, inf: unreachable) ((N, 9), (9,)), the last
-    feature the excess over the shortest finite one in ``REL_COST_M`` units (see module doc)."""
-    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
-    rx, ry, ryaw = (float(v) for v in robot_pose)
-    dx, dy = poses[:, 0] - rx, poses[:, 1] - ry
-    cand = np.stack(
-        [
-            poses[:, 0] / SCALE,
-            poses[:, 1] / SCALE,
-            np.cos(poses[:, 2]),
-            np.sin(poses[:, 2]),
-            scores,
-            dx / SCALE,
-            dy / SCALE,
-            np.hypot(dx, dy) / SCALE,
-        ],
-        axis=1,
-    )
-    rob = np.array([rx / SCALE, ry / SCALE, math.cos(ryaw), math.sin(ryaw), 0, 0, 0, 0])
-    if map_cost is not None:
-        c = np.asarray(map_cost, dtype=np.float64).reshape(-1)
-        if c.shape != (len(poses),):
-            raise ValueError(f"map_cost must hold one value per candidate ({len(poses)}), got {c.shape}")
-        fin = np.isfinite(c)
-        rel = np.full(c.shape, REL_COST_CAP)
-        if fin.any():
-            rel[fin] = np.minimum((c[fin] - c[fin].min()) / REL_COST_M, REL_COST_CAP)
-        cand = np.concatenate([cand, rel[:, None]], axis=1)
-        rob = np.append(rob, 0.0)
-    return cand.astype(np.float32), rob.astype(np.float32)
+def dense_gat(gat: nn.Module, h: torch.Tensor, offdiag: torch.Tensor, has: torch.Tensor) -> torch.Tensor:
+    """One ``GATConv((h, h), edges)`` of :class:`Stage2Net` on its graph (every candidate j != i sends to i) as
+    dense tensor ops, with the same arithmetic as torch_geometric's (the same max shift and the 1e-16 of its
+    softmax; sums in another order): no edge list, no scatter, so ONNX export takes it.
+
+    Args:
+        gat: a ``GATConv`` with 1 head, no edge features, no residual, no self loops (what Stage2Net builds).
+        h: (N, F) node features (sources and destinations). offdiag: (N, N) bool, True where j != i.
+        has: (N, 1) bool, True where node i has a source (N > 1): the bias is added only there, since
+            Stage2Net's message is zero without edges (N = 1).
+    Returns:
+        (N, out) messages: ``sum_j alpha_ij W_src h_j + bias``, alpha the softmax over j != i of
+        ``leaky_relu(a_src . W_src h_j + a_dst . W_dst h_i)``.
+    """
+    xs, xd = gat.lin_src(h), gat.lin_dst(h)
+    a_src = (xs * gat.att_src[0]).sum(-1)  # (N,)
+    a_dst = (xd * gat.att_dst[0]).sum(-1)
+    e = nn.functional.leaky_relu(a_src[None, :] + a_dst[:, None], gat.negative_slope)  # [i, j]: j -> i
+    top = torch.where(offdiag, e, torch.full_like(e, -math.inf)).amax(-1, keepdim=True)
+    top = torch.where(has, top, torch.zeros_like(top))
+    w = torch.where(offdiag, torch.exp(e - top), torch.zeros_like(e))
+    alpha = w / (w.sum(-1, keepdim=True) + 1e-16)
+    return alpha @ xs + gat.bias * has.to(h.dtype)
 
 
-def image_features(
-    height: np.ndarray, robot_pose, ws: Workspace = DEFAULT_WORKSPACE, sigma: float = 0.15
-) -> np.ndarray:
-    """(H, W) height m + robot pose -> (2, H, W) float32: height / z_max and a Gaussian blob at the robot."""
-    xy = ws.cell_centres()
-    d2 = (xy[..., 0] - robot_pose[0]) ** 2 + (xy[..., 1] - robot_pose[1]) ** 2
-    blob = np.exp(-d2 / (2 * sigma**2))
-    return np.stack([np.asarray(height, np.float32) / ws.z_max, blob.astype(np.float32)])
+class DenseStage2(nn.Module):
+    """:class:`Stage2Net`'s forward with its GAT layers as :func:`dense_gat` (the same weights: it holds the net),
+    the form ONNX export takes: ``forward(cand (N, D), robot (D,), mu (64,)) -> (N,) logits`` for any N >= 1."""
+
+    def __init__(self, net: Stage2Net):
+        super().__init__()
+        for gat in net.gat:
+            if gat.heads != 1 or gat.lin_edge is not None or gat.res is not None or gat.add_self_loops:
+                raise ValueError("dense_gat needs GATConv layers with 1 head, no edge features, residual or self loops")
+        self.net = net
+
+    def forward(self, cand: torch.Tensor, robot: torch.Tensor, mu: torch.Tensor) -> torch.Tensor:
+        net = self.net
+        h = torch.relu(net.inp_c(cand))
+        r = torch.relu(net.inp_r(robot))
+        idx = torch.cumsum(torch.ones_like(cand[:, 0]), 0)  # 1..N with N from the input (a dynamic ONNX axis)
+        offdiag = idx[:, None] != idx[None, :]
+        has = offdiag.to(cand.dtype).sum(-1, keepdim=True) > 0
+        for gat, wc, wr, wd in zip(net.gat, net.w_cbp, net.w_r, net.w_d, strict=True):
+            h = torch.relu(wc(h) + wr(r)[None] + wd(mu)[None] + dense_gat(gat, h, offdiag, has))
+        out = net.mlp(h)[:, 0]
+        if net.cost_skip:
+            out = out - nn.functional.softplus(net.cost_gain) * cand[:, NODE_DIM_COST - 1]
+        return out
+
+
+class TorchStage2:
+    """Stage 2 on torch for the planner: the interface :class:`vbm.policy.runtime.OnnxStage2` shares.
+
+    ``embed(img)`` (2, H, W) image features -> the scene embedding (opaque: passed back to ``likelihood``);
+    ``likelihood(cand, robot, mu)`` (N, D), (D,) node features -> (N,) float32 softmax over the candidates."""
+
+    runtime = "torch"
+
+    def __init__(self, net: Stage2Net, meta: dict, path=None):
+        self.net, self.meta, self.path = net, meta, path
+        self.node_dim, self.cost_skip = net.node_dim, net.cost_skip
+
+    def embed(self, img: np.ndarray) -> torch.Tensor:
+        with torch.no_grad():  # grad mode is per thread: the planner calls this on its second thread
+            return self.net.embed(torch.from_numpy(np.ascontiguousarray(img, dtype=np.float32))[None])
+
+    def likelihood(self, cand: np.ndarray, robot: np.ndarray, mu: torch.Tensor) -> np.ndarray:
+        with torch.no_grad():
+            logits = self.net(torch.from_numpy(cand), torch.from_numpy(robot), None, mu)
+        return torch.softmax(logits, 0).numpy()
 
 
 CHECKPOINT_KIND = "vbm-stage2-gnn"

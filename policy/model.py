@@ -1,4 +1,4 @@
-"""Stage 1 (pi_bp): model configuration, input preparation, checkpoints and the public inference API.
+"""Stage 1 (pi_bp) on torch: input preparation, checkpoints and the torch model behind the public inference API.
 
 Public entry point: :class:`Stage1Policy` (``Stage1Policy.load()`` reads the shipped checkpoint, no
 network access). ``predict(ortho, robot_pose)`` gives the (K, H, W) feasibility map in [0, 1] on the
@@ -6,7 +6,9 @@ workspace grid, channel k = world yaw ``theta_k = 2*pi*k/K`` (:mod:`policy.nets`
 relate to the robot's heading); ``propose(...)`` gives world poses ``(x, y, yaw)``.
 
 Inference uses plain torch only; the training model (e2cnn), its export and checkpoint writing are in
-:mod:`vbm.train.model`.
+:mod:`vbm.train.model`. The configuration and the input checks live in :mod:`vbm.policy.stage1_spec` (no
+torch), shared with the same model exported to ONNX (:class:`vbm.policy.runtime.OnnxStage1`, which the planner
+runs when the export is there: ``policy.runtime``).
 """
 
 from __future__ import annotations
@@ -16,10 +18,8 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
-from vbm.mapping.orthomap import OrthoMap
+from vbm.common.workspace import Workspace
 from vbm.policy.nets import (
     N_GROUP,
     PlainStage1,
@@ -30,84 +30,16 @@ from vbm.policy.nets import (
     refined,
     robot_crop,
 )
-
-CKPT_FORMAT = 1
-ARCHS = ("equivariant", "unet")
-SHIPPED = Path(__file__).parent / "models" / "stage1_equivariant.pt"
-IN_CH = 4  # RGB + height
-
-
-class Stage1Error(ValueError):
-    """Bad input to stage 1 (shape, values, pose, checkpoint); the message says what and why."""
-
-
-class Stage1Config(BaseModel):
-    """Architecture of a stage-1 model (stored in every checkpoint).
-
-    Attributes:
-        arch: ``equivariant`` (C8 Transporter) or ``unet`` (plain U-Net ablation).
-        widths: per U-Net level: regular C8 fields (equivariant; 8 channels each) or channels (unet).
-        dim: scalar feature channels the key and query nets output (equivariant only).
-        crop: query crop edge in model pixels (odd), centred on the robot.
-        downsample: the scene is average-pooled by this factor before the nets; the logits are upsampled
-            back (bilinear) to the workspace grid.
-        refine: width of a full-resolution refinement head on the upsampled logits and the full-resolution
-            scene (regular C8 fields for equivariant, channels for unet; 0 = none).
-        workspace: the grid the model was trained on.
-    """
-
-    model_config = ConfigDict(extra="forbid")
-
-    arch: str = "equivariant"
-    widths: list[int] = Field(default_factory=lambda: [4, 8, 16, 32])
-    dim: int = Field(8, ge=1)
-    crop: int = Field(25, ge=3)
-    downsample: int = Field(2, ge=1)
-    refine: int = Field(0, ge=0)
-    workspace: Workspace = DEFAULT_WORKSPACE
-
-    @field_validator("arch")
-    @classmethod
-    def _arch(cls, v: str) -> str:
-        if v not in ARCHS:
-            raise ValueError(f"arch must be one of {ARCHS}, got {v!r}")
-        return v
-
-    @field_validator("crop")
-    @classmethod
-    def _odd(cls, v: int) -> int:
-        if v % 2 == 0:
-            raise ValueError(f"crop must be odd (centred on the robot), got {v}")
-        return v
-
-    @field_validator("widths")
-    @classmethod
-    def _widths(cls, v: list[int]) -> list[int]:
-        if not v or any(w < 1 for w in v):
-            raise ValueError(f"widths must be positive integers, got {v}")
-        return v
-
-    def model_shape(self) -> tuple[int, int]:
-        H, W = self.workspace.shape
-        div = self.downsample * 2 ** (len(self.widths) - 1)
-        if H % div or W % div:
-            raise ValueError(f"grid {H}x{W} is not divisible by downsample*2^(levels-1) = {div}")
-        return H // self.downsample, W // self.downsample
-
-    def describe(self) -> str:
-        """One line naming the architecture and the grid (for errors that compare two configs)."""
-        return (
-            f"{self.arch} model {self.widths} (dim {self.dim}, crop {self.crop}, downsample {self.downsample}, "
-            f"refine {self.refine}, grid {self.grid_text()})"
-        )
-
-    def grid_text(self) -> str:
-        ws = self.workspace
-        return (
-            f"{ws.height}x{ws.width} @ {ws.pixel} m, K={ws.n_rot}, "
-            f"x [{ws.x_min}, {ws.x_max}], y [{ws.y_min}, {ws.y_max}]"
-        )
-
+from vbm.policy.stage1_spec import (  # noqa: F401 - the model's config and API, re-exported for its users
+    ARCHS,
+    CKPT_FORMAT,
+    IN_CH,
+    SHIPPED,
+    Stage1Base,
+    Stage1Config,
+    Stage1Error,
+    check_compatible,
+)
 
 # ------------------------------------------------------------------------------------ building
 
@@ -190,15 +122,6 @@ def read_checkpoint(path: Path) -> dict:
     return data
 
 
-def check_compatible(cfg: Stage1Config, path: Path, arch: str | None, workspace: Workspace | None) -> None:
-    """Raise naming both sides when a checkpoint's architecture or grid is not the one asked for."""
-    if arch is not None and cfg.arch != arch:
-        raise Stage1Error(f"checkpoint {path} holds architecture {cfg.arch!r} but {arch!r} was asked for")
-    if workspace is not None and cfg.workspace != workspace:
-        want = Stage1Config(workspace=workspace).grid_text()
-        raise Stage1Error(f"checkpoint {path} was trained for grid {cfg.grid_text()} but the workspace is {want}")
-
-
 # ------------------------------------------------------------------------------------ the policy
 
 
@@ -216,17 +139,17 @@ def fuse_bn(model: torch.nn.Module) -> torch.nn.Module:
     return model
 
 
-class Stage1Policy:
-    """Inference wrapper around an exported stage-1 model (plain torch, eval mode, no e2cnn)."""
+class Stage1Policy(Stage1Base):
+    """Inference wrapper around an exported stage-1 model on torch (plain torch, eval mode, no e2cnn); the
+    input checks, ``predict`` and ``propose`` are :class:`~vbm.policy.stage1_spec.Stage1Base`'s."""
 
-    def __init__(self, model: torch.nn.Module, cfg: Stage1Config, meta: dict | None = None):
+    runtime = "torch"
+
+    def __init__(self, model: torch.nn.Module, cfg: Stage1Config, meta: dict | None = None, path: Path | None = None):
         self.model = fuse_bn(model.eval())
         self.cfg = cfg
         self.meta = meta or {}
-
-    @property
-    def workspace(self) -> Workspace:
-        return self.cfg.workspace
+        self.path = None if path is None else Path(path)
 
     @classmethod
     def load(
@@ -246,56 +169,13 @@ class Stage1Policy:
         except RuntimeError as exc:
             raise Stage1Error(f"{path}: weights do not fit architecture {cfg.arch!r} {cfg.widths}: {exc}") from None
         meta = {k: v for k, v in data.items() if k in ("train", "history", "command")}
-        return cls(model, cfg, meta)
-
-    # ---------------------------------------------------------------- validation
-    def _check(self, rgb: np.ndarray, height: np.ndarray, robot: np.ndarray) -> None:
-        ws = self.workspace
-        shape = ws.shape
-        if rgb.shape[-3:] != (*shape, 3):
-            raise Stage1Error(f"rgb must be (H, W, 3) = {(*shape, 3)} for this model's grid, got {rgb.shape}")
-        if height.shape[-2:] != shape:
-            raise Stage1Error(f"height must be (H, W) = {shape} for this model's grid, got {height.shape}")
-        if not np.isfinite(height).all():
-            raise Stage1Error("height has NaN or inf values; fill unknown cells before planning")
-        robot = np.asarray(robot, dtype=np.float64)
-        if robot.shape[-1:] != (3,) or not np.isfinite(robot).all():
-            raise Stage1Error(f"robot pose must be finite (x, y, yaw), got {robot.tolist()}")
-        inside = ws.contains_xy(robot[..., :2])
-        if not np.all(inside):
-            raise Stage1Error(
-                f"robot pose {robot.tolist()} is outside the workspace x [{ws.x_min}, {ws.x_max}], "
-                f"y [{ws.y_min}, {ws.y_max}]"
-            )
+        return cls(model, cfg, meta, path)
 
     # ---------------------------------------------------------------- inference
     @torch.no_grad()
     def predict_batch(self, rgb: np.ndarray, height: np.ndarray, robot: np.ndarray) -> np.ndarray:
         """(B, H, W, 3) uint8, (B, H, W) heights, (B, 3) poses -> (B, K, H, W) float32 in [0, 1]."""
-        rgb, height, robot = np.asarray(rgb), np.asarray(height), np.asarray(robot, dtype=np.float64)
-        if rgb.ndim != 4 or height.ndim != 3 or robot.ndim != 2:
-            raise Stage1Error(
-                f"batch shapes must be (B, H, W, 3), (B, H, W), (B, 3); got {rgb.shape}, {height.shape}, {robot.shape}"
-            )
-        self._check(rgb, height, robot)
+        rgb, height, robot = self._checked_batch(rgb, height, robot)
         scene = scene_tensor(rgb, height, self.workspace)
         logits = forward_full(self.model, scene, torch.as_tensor(robot, dtype=torch.float32), self.cfg)
         return torch.sigmoid(logits).numpy()
-
-    def predict(self, ortho: OrthoMap, robot_pose) -> np.ndarray:
-        """One scene -> (K, H, W) float32 feasibility in [0, 1]; channel k = world yaw 2*pi*k/K."""
-        if not isinstance(ortho, OrthoMap):
-            raise Stage1Error(f"expected an OrthoMap, got {type(ortho).__name__}")
-        robot = np.asarray(robot_pose, dtype=np.float64).reshape(-1)
-        if robot.shape != (3,):
-            raise Stage1Error(f"robot pose must be (x, y, yaw), got {robot.tolist()}")
-        return self.predict_batch(ortho.rgb[None], ortho.height[None], robot[None])[0]
-
-    def propose(self, ortho: OrthoMap, robot_pose, threshold: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
-        """Feasible base poses: ((N, 3) world poses (x, y, yaw) at cell centres / bin yaws, (N,) scores),
-        highest score first."""
-        prob = self.predict(ortho, robot_pose)
-        kvu = np.argwhere(prob >= threshold)
-        score = prob[kvu[:, 0], kvu[:, 1], kvu[:, 2]]
-        order = np.argsort(-score, kind="stable")
-        return self.workspace.index_to_pose(kvu[order]), score[order]

@@ -34,7 +34,7 @@ from vbm.mapping.orthomap import OBSTACLE_HEIGHT
 from vbm.policy.irm import IRMError, snap_irm
 from vbm.policy.navigation import NavGraph, costmap_from_occupancy, rank_by_cost
 from vbm.policy.planner import DEFAULT_TARGET_SIZE, NoTarget, Plan, PlanInputs, PlanningError, Target, Unreachable
-from vbm.policy.robot import clear_poses, map_occupancy, pose_grid
+from vbm.policy.robot import cell_centres, clear_poses, map_occupancy, pose_grid
 
 
 def _snap(grasp_height: float, margin_m: float, given: bool = False):
@@ -104,7 +104,7 @@ def check_target(om, target: Target) -> float:
             f"target ({target.x:.3f}, {target.y:.3f}, {target.z:.3f}) is outside the workspace "
             f"(x {ws.x_min}..{ws.x_max}, y {ws.y_min}..{ws.y_max}, z 0..{ws.z_max} m)"
         )
-    centres = ws.cell_centres()
+    centres = cell_centres(ws)
     r = target.size / 2 + ws.pixel / 2
     near = (np.abs(centres[..., 0] - target.x) <= r) & (np.abs(centres[..., 1] - target.y) <= r) & om.known
     top = float(om.height[near].max()) if near.any() else None

@@ -24,6 +24,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from vbm.policy.stage1_spec import fft_size as _fft_size
+
 N_GROUP = 8  # C8: the rotation group of the equivariant model; one regular field is N_GROUP channels
 
 
@@ -102,12 +104,23 @@ def plain_unet(cin: int, chans: list[int], cout: int) -> UNet:
 # ------------------------------------------------------------------------------------- rotations
 
 
+def rot90(x: torch.Tensor, k: int) -> torch.Tensor:
+    """``torch.rot90(x, k, dims=(-2, -1))`` (counter-clockwise as displayed) as flips and a transpose: the same
+    values (a permutation), in ops that ONNX export knows (``aten::rot90`` has no ONNX form)."""
+    k %= 4
+    if k == 0:
+        return x
+    if k == 2:
+        return x.flip(-2, -1)
+    return x.flip(-1).transpose(-2, -1) if k == 1 else x.transpose(-2, -1).flip(-1)
+
+
 def rotate(x: torch.Tensor, angle: float) -> torch.Tensor:
     """Rotate (..., C, n, n) maps counter-clockwise (as displayed, row 0 on top) by ``angle`` rad about the
     map centre, bilinear, zeros outside. Multiples of 90 deg are exact (``torch.rot90``)."""
     quarter = angle / (math.pi / 2)
     if abs(quarter - round(quarter)) < 1e-9:
-        return torch.rot90(x, int(round(quarter)) % 4, dims=(-2, -1))
+        return rot90(x, int(round(quarter)))
     n_h, n_w = x.shape[-2:]
     c, s = math.cos(angle), math.sin(angle)
     # output pixel at (X, Y) (y up, normalised) samples the input at R(-angle) (X, Y); grid is (x right, y down)
@@ -129,7 +142,7 @@ def query_rotations(q: torch.Tensor, n_rot: int) -> torch.Tensor:
         return torch.stack(out, dim=1)
     per = n_rot // 4
     base = [rotate(q, 2 * math.pi * r / n_rot) for r in range(per)]
-    out = [torch.rot90(base[k % per], k // per, dims=(-2, -1)) for k in range(n_rot)]
+    out = [rot90(base[k % per], k // per) for k in range(n_rot)]
     return torch.stack(out, dim=1)
 
 
@@ -219,13 +232,6 @@ def correlate(phi: torch.Tensor, kern: torch.Tensor) -> torch.Tensor:
     fk = torch.fft.rfft2(kern.flip(-2, -1), s=(ph, pw))  # convolution with the flipped kernel
     out = torch.fft.irfft2((fp.unsqueeze(1) * fk).sum(2), s=(ph, pw))
     return out[..., r : r + h, r : r + w]
-
-
-def _fft_size(n: int) -> int:
-    """Smallest 2^a or 3 * 2^a >= n (the FFT lengths that run fastest here; 128 beats 125 by 1.6x)."""
-    best = 1 << max(n - 1, 0).bit_length()
-    three = 3 * (1 << max((n + 2) // 3 - 1, 0).bit_length())
-    return min(best, three)
 
 
 def plain_refine(n_rot: int, cin: int, chans: int) -> nn.Sequential:

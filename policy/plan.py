@@ -15,7 +15,8 @@ stage 2 chooses one:
 * ``hybrid``: the cheapest candidate on a costmap made from the ortho map itself (:mod:`policy.hybrid`).
 
 The costmap and the GNN's scene embedding depend on the map alone, so they are made on a second thread while
-stage 1 runs.
+stage 1 runs. Both networks run on ONNX Runtime from their shipped exports, or on torch (``policy.runtime``,
+:mod:`vbm.policy.runtime`); the planner itself imports no torch when they run on ONNX Runtime.
 
 A given target (:class:`vbm.policy.planner.Target`) replaces the colour detector in the reach check; one that
 is not on anything raises :class:`~vbm.policy.planner.NoTarget`, one that no pose reaches (no candidate left
@@ -33,13 +34,15 @@ import numpy as np
 
 from vbm.common.config import PolicySettings
 from vbm.mapping.orthomap import OrthoMap
-from vbm.policy.candidates import THRESHOLD, WIDEN, widen
+from vbm.policy.candidates import THRESHOLD, WIDEN, refine, select_candidates, widen
+from vbm.policy.features import NODE_DIM_COST, image_features, node_features
+from vbm.policy.hybrid import cost_map_from_ortho, select_hybrid
 from vbm.policy.navigation import rank_by_cost
 from vbm.policy.nbs_map import Located, any_pose_reaches, locate_target, reach_check, reach_irm, unreachable
 from vbm.policy.planner import Plan, PlanningError, Target
 from vbm.policy.robot import clear_poses_fitted, map_occupancy, self_mask, stamp_self
+from vbm.policy.runtime import SHIPPED_STAGE2, RuntimeUnavailable, pick_stage1, pick_stage2
 
-SHIPPED_STAGE2 = Path(__file__).parent / "models" / "stage2_gnn.pt"
 SELECTORS = ("gnn", "hybrid")
 
 
@@ -126,12 +129,17 @@ class Policy:
         """``stage1``: a stage-1 model with ``predict(ortho, robot)`` (None: the shipped one); ``stage2_path``: the
         GNN checkpoint (None: the shipped one; only for ``selector="gnn"``); ``settings``: the tree's ``policy``
         section (:class:`vbm.common.config.PolicySettings`: the map checks, the widening, the footprint clearance,
-        the region threshold, inference threads).
+        the region threshold, the inference runtime and threads).
 
-        ``torch_threads`` is process-wide; one thread is fastest for these small models on a busy 2-core machine
-        (GNN: 9 ms vs 80 ms median). Camera maps show the robot's meshes, on which stage 1 fails: ``stamp_self``
-        draws it as the training maps show it (:func:`vbm.policy.robot.stamp_self`). Without an object on the
-        map the reach check keeps the poses and the decision's ``note`` says so."""
+        ``policy.runtime`` picks what runs the networks (:mod:`vbm.policy.runtime`): their ONNX exports on ONNX
+        Runtime (``auto``, the default, where they are there, else torch with a one-line warning; ``onnx``
+        demands them) or the checkpoints on torch (``torch``); a stage-1 model given on torch and loaded from a
+        checkpoint is swapped for that checkpoint's export the same way. ``stage1.runtime`` and
+        ``stage2.runtime`` say which ran. ``torch_threads`` sets each ONNX Runtime session's intra-op threads
+        and, where torch runs, torch's (process-wide); one thread is fastest for these small models on a busy
+        2-core machine (GNN: 9 ms vs 80 ms median). Camera maps show the robot's meshes, on which stage 1 fails:
+        ``stamp_self`` draws it as the training maps show it (:func:`vbm.policy.robot.stamp_self`). Without an
+        object on the map the reach check keeps the poses and the decision's ``note`` says so."""
         st = settings if settings is not None else PolicySettings()
         if not isinstance(st, PolicySettings):
             raise PlanningError(
@@ -146,29 +154,32 @@ class Policy:
         self.check_footprint = st.check_footprint
         self.check_reach = st.check_reach
         self.stamp_self = st.stamp_self
-        if st.torch_threads is not None:
-            import torch
-
-            torch.set_num_threads(st.torch_threads)
         if selector not in SELECTORS:
             raise PlanningError(f"selector must be one of {SELECTORS}, got {selector!r}")
         self.selector = selector
         self.label = LABELS[selector]
-        if stage1 is None:
-            from vbm.policy.model import Stage1Policy
+        threads = st.torch_threads
+        try:
+            self.stage1 = pick_stage1(stage1, st.runtime, threads, _torch_stage1)
+            self.stage2 = None
+            if selector == "gnn":
+                path = Path(stage2_path) if stage2_path else SHIPPED_STAGE2
+                if not path.exists():
+                    raise PlanningError(
+                        f"no stage-2 checkpoint at {path}; train one (vbm-train stage2) or use --selector hybrid"
+                    )
+                self.stage2 = pick_stage2(path, st.runtime, threads, _torch_stage2)
+                self.stage2_meta = self.stage2.meta
+        except RuntimeUnavailable as exc:
+            raise PlanningError(str(exc)) from None
+        self.runtimes = {"stage1": getattr(self.stage1, "runtime", "none")}  # what ran each network (Plan.extra)
+        if self.stage2 is not None:
+            self.runtimes["stage2"] = self.stage2.runtime
+        on_torch = [m for m in (self.stage1, self.stage2) if getattr(m, "runtime", None) == "torch"]
+        if on_torch and threads is not None:
+            import torch
 
-            stage1 = Stage1Policy.load()
-        self.stage1 = stage1
-        self.stage2 = None
-        if selector == "gnn":
-            from vbm.policy.gnn import load_checkpoint
-
-            path = Path(stage2_path) if stage2_path else SHIPPED_STAGE2
-            if not path.exists():
-                raise PlanningError(
-                    f"no stage-2 checkpoint at {path}; train one (vbm-train stage2) or use --selector hybrid"
-                )
-            self.stage2, self.stage2_meta = load_checkpoint(path)
+            torch.set_num_threads(threads)
 
     def _pool(self):
         """One worker thread for what depends on the map alone (the costmap, the GNN's scene embedding)."""
@@ -182,12 +193,10 @@ class Policy:
             self._executor_pid = os.getpid()
         return self._executor
 
-    def _embed(self, img: np.ndarray):
-        """The GNN's scene embedding of (2, H, W) image features (on the pool's thread; grad mode is per thread)."""
-        import torch
-
-        with torch.no_grad():
-            return self.stage2.embed(torch.from_numpy(img)[None])
+    def _embed(self, ortho: OrthoMap, robot: np.ndarray, ws):
+        """The GNN's scene embedding of the map's image features (:func:`vbm.policy.features.image_features`),
+        both made on the pool's thread."""
+        return self.stage2.embed(image_features(ortho.height * ortho.known, robot, ws))
 
     def plan(
         self, ortho: OrthoMap, robot_pose, keep_map: bool = False, rank: int = 1, target: Target | None = None
@@ -272,20 +281,17 @@ class Policy:
             selection=sel,
             stage1_map=stage1_map,
             target=None if obj is None else obj.target,
-            extra={} if obj is None else {"target_source": obj.source},
+            extra={"runtime": dict(self.runtimes), **({} if obj is None else {"target_source": obj.source})},
         )
 
     def _start_map_work(self, ortho: OrthoMap, robot: np.ndarray, ws):
         """Futures of what depends on the map alone, made on the pool's thread while stage 1 runs: the map-made
         costmap (for ``hybrid``, or a GNN that sees it; else None) and the GNN's scene embedding (else None)."""
-        from vbm.policy.gnn import NODE_DIM_COST, image_features
-        from vbm.policy.hybrid import cost_map_from_ortho
-
         needs_cost = self.selector == "hybrid" or self.stage2.node_dim == NODE_DIM_COST
         costs = self._pool().submit(cost_map_from_ortho, ortho, robot) if needs_cost else None
         mu = None
         if self.selector == "gnn":
-            mu = self._pool().submit(self._embed, image_features(ortho.height * ortho.known, robot, ws))
+            mu = self._pool().submit(self._embed, ortho, robot, ws)
         return costs, mu
 
     def _checks(
@@ -312,8 +318,6 @@ class Policy:
     def _candidates(self, prob: np.ndarray, ws, dist: np.ndarray | None):
         """The thinned candidates (:func:`vbm.policy.candidates.select_candidates`); a GNN that sees each
         candidate's map-made cost gets blocks by their cheapest pose (no refinement)."""
-        from vbm.policy.candidates import select_candidates
-
         th = candidate_threshold(self.region_threshold)
         return select_candidates(prob, ws, threshold=th, cost=dist if self.selector == "gnn" else None)
 
@@ -332,8 +336,6 @@ class Policy:
         (:func:`vbm.policy.hybrid.select_hybrid`), then the next candidates by cost (exact, then index:
         :func:`vbm.policy.navigation.rank_by_cost`). Returns (kvu or None, (N,) minus each candidate's cost,
         (M, 3) ranking, the reason there is no choice or None)."""
-        from vbm.policy.hybrid import select_hybrid
-
         kvu, cost, dist = select_hybrid(cands.mask, ortho, robot, dist)
         sel = -dist[cands.kvu[:, 1], cands.kvu[:, 2]]
         reason = None if kvu is not None else "no candidate is reachable on the map-made costmap"
@@ -346,22 +348,30 @@ class Policy:
     def _select_gnn(self, cands, robot: np.ndarray, ws, dist: np.ndarray | None, mu, rank: int):
         """``gnn``: the candidates by the GNN's likelihood (stable order), each refined to its block's pose closest
         to the robot unless the GNN saw the map-made cost. Returns (kvu, (N,) likelihoods, (M, 3) ranking)."""
-        import torch
-
-        from vbm.policy.candidates import refine
-        from vbm.policy.gnn import node_features
-
         map_cost = None if dist is None else dist[cands.kvu[:, 1], cands.kvu[:, 2]]
         cf, rf = node_features(cands.poses, cands.scores, robot, map_cost)
-        with torch.no_grad():
-            logits = self.stage2(torch.from_numpy(cf), torch.from_numpy(rf), None, mu.result())
-        sel = torch.softmax(logits, 0).numpy()
+        sel = self.stage2.likelihood(cf, rf, mu.result())
         order = np.argsort(-sel, kind="stable")[:rank]
         if dist is None:
             ranking = np.stack([refine(cands, int(i), robot[:2], ws) for i in order]).astype(np.int64)
         else:  # the cheapest pose of each block already
             ranking = cands.kvu[order].astype(np.int64)
         return ranking[0], sel, ranking
+
+
+def _torch_stage1(path: Path):
+    """A stage-1 checkpoint on torch (the runtime's fallback, or ``policy.runtime: torch``)."""
+    from vbm.policy.model import Stage1Policy
+
+    return Stage1Policy.load(path)
+
+
+def _torch_stage2(path: Path):
+    """A stage-2 checkpoint on torch (:class:`vbm.policy.gnn.TorchStage2`)."""
+    from vbm.policy.gnn import TorchStage2, load_checkpoint
+
+    net, meta = load_checkpoint(path)
+    return TorchStage2(net, meta, path)
 
 
 def _check_inputs(ortho, robot_pose) -> np.ndarray:

@@ -98,7 +98,7 @@ def footprint_inside(poses: np.ndarray, ws: Workspace = DEFAULT_WORKSPACE) -> np
 def footprint_cells(pose, ws: Workspace) -> np.ndarray:
     """(H, W) bool: the cells whose centres lie under the footprint at one (3,) world pose."""
     p = np.asarray(pose, dtype=np.float64)
-    xy = ws.cell_centres()
+    xy = cell_centres(ws)
     inside = np.zeros(ws.shape, dtype=bool)
     for rect in _part_rects(p, FOOTPRINT_PARTS, scalar_trig=True):
         inside |= points_in_rect(xy, rect)
@@ -161,13 +161,27 @@ def _inside_grid(ws: Workspace) -> np.ndarray:
     return out
 
 
+_CENTRES: dict[Workspace, np.ndarray] = {}
+
+
+def cell_centres(ws: Workspace) -> np.ndarray:
+    """``ws.cell_centres()``: (H, W, 2) float64 world (x, y) of every cell centre, made once per grid (cached,
+    read-only; the planner needs it several times a plan)."""
+    out = _CENTRES.get(ws)
+    if out is None:
+        out = ws.cell_centres()
+        out.flags.writeable = False
+        _CENTRES[ws] = out
+    return out
+
+
 def self_mask(robot_pose, ws: Workspace) -> np.ndarray:
     """(H, W) bool: cell centres inside the robot's box in the ortho map at ``robot_pose`` (:data:`SELF_BOX`).
 
     Used where a map cell under a goal's footprint must not count as an obstacle just because the robot
     itself stands there now (goal validation, the map-only NBS)."""
     p = np.array([float(v) for v in robot_pose])
-    return points_in_rect(ws.cell_centres(), _part_rects(p, (SELF_BOX,), scalar_trig=True)[0])
+    return points_in_rect(cell_centres(ws), _part_rects(p, (SELF_BOX,), scalar_trig=True)[0])
 
 
 def own_cells(robot_pose, ws: Workspace, margin: float = SELF_MARGIN) -> np.ndarray:
@@ -176,7 +190,7 @@ def own_cells(robot_pose, ws: Workspace, margin: float = SELF_MARGIN) -> np.ndar
     A more generous outline than :func:`self_mask`, for costmaps: the navigation graph must not see the
     robot as an obstacle around its own start cell."""
     p = np.array([float(v) for v in robot_pose])
-    xy = ws.cell_centres()
+    xy = cell_centres(ws)
     reach = 0.8 + margin + ws.pixel  # farthest robot part from the base centre
     near = np.hypot(xy[..., 0] - p[0], xy[..., 1] - p[1]) < reach
     own = np.zeros(ws.shape, bool)
@@ -198,7 +212,7 @@ def pose_grid(ws: Workspace = DEFAULT_WORKSPACE) -> np.ndarray:
     """(K, H, W, 3) float64 world poses (x, y, yaw) of every cell centre and yaw bin (cached, read-only)."""
     if ws in _GRIDS:
         return _GRIDS[ws]
-    xy = ws.cell_centres()
+    xy = cell_centres(ws)
     out = np.empty((ws.n_rot, *ws.shape, 3))
     out[..., :2] = xy[None]
     out[..., 2] = ws.yaws[:, None, None]
@@ -298,7 +312,7 @@ def stamp_self(om, robot_pose):
     m = self_mask(robot_pose, ws)
     if not m.any():
         return om
-    body = world_to_body(np.asarray([float(v) for v in robot_pose]), ws.cell_centres()[m])
+    body = world_to_body(np.asarray([float(v) for v in robot_pose]), cell_centres(ws)[m])
     step = float(t["step"])
     ny, nx = t["height"].shape
     i = np.clip(np.rint((body[:, 0] - t["origin"][0]) / step).astype(int), 0, nx - 1)

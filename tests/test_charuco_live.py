@@ -53,7 +53,9 @@ def test_board_files_are_checked_in_one_line(tmp_path):
         load_board(tmp_path / "none.yaml")
 
 
-def test_live_cameras_are_calibrated_from_the_board_and_a_blind_camera_from_calib_init(tmp_path, rig_views, monkeypatch):
+def test_live_cameras_are_calibrated_from_the_board_and_a_blind_camera_from_calib_init(
+    tmp_path, rig_views, monkeypatch
+):
     sim = rig_views
     spec = BoardSpec(centre=(0.3, -0.2), yaw=15.0)
     (tmp_path / "b.yaml").write_text(BOARD)

@@ -121,7 +121,9 @@ def register(app: typer.Typer) -> None:
             region=region,
             map_source=map_source,
             extrinsics=extrinsics,
+            runtime=tree.policy.runtime,  # policy.runtime of --config: auto | onnx | torch
         )
+        summary["runtime"] = tree.policy.runtime
         summary["config"] = cfg.model_dump()
         summary["detail"] = detail
         summary["region_threshold"] = region

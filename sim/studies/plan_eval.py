@@ -71,12 +71,14 @@ def evaluate_plan(
     region: float = REGION_THRESHOLD,
     map_source: str = "analytic",
     extrinsics: str = "refined",
+    runtime: str = "auto",
 ) -> tuple[dict, list[dict], list]:
     """Returns (summary, per-scene records, up to ``keep`` scenes' plot data).
 
     ``map_source``: the visual planners plan on the simulator's exact render (``analytic``) or on the map the
     simulated 8-camera rig makes of the same room (``sim-rig``: :class:`vbm.sim.rig.mapper.SimRigMapper`, the
     live loop's ``--map sim-rig``, calibrated once with ``extrinsics``); the scores always use the truth.
+    ``runtime``: ``policy.runtime`` of the learned planners (auto, onnx, torch).
 
     ``infeasible``: the scenes without a valid pose are planned on too; the summary's ``infeasible`` holds, per
     visual method, ``scenes``, ``proposed`` (a pose came out) and ``proposed_failing`` (it fails the full
@@ -121,7 +123,7 @@ def evaluate_plan(
         return om
 
     oracle = isinstance(stage1, OracleStage1)
-    settings = PolicySettings(check_reach=reach_check, widen_cells=widen, region_threshold=region)
+    settings = PolicySettings(check_reach=reach_check, widen_cells=widen, region_threshold=region, runtime=runtime)
     planners = {}
     if "vbm" in methods:
         planners["vbm"] = Policy(stage1=stage1, stage2_path=stage2_path, selector="gnn", settings=settings)
