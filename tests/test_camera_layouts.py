@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 
 from vbm.common.camera import Intrinsics
-from vbm.common.config import CamerasSettings, Config, ConfigError, dump_config, load_config
+from vbm.common.config import CamerasSettings, Config, ConfigError, ZenohSettings, dump_config, load_config
 from vbm.common.keys import CameraTopics, KeyError_, Keys, camera_layout
 from vbm.common.rosmsg import CAMERA_INFO, decode_image, encode_image, typestore
 from vbm.execution.cameras.link import StampSync, request_views
-from vbm.execution.zconfig import loopback_settings, open_session
+from vbm.execution.zconfig import free_port, loopback_settings, open_session
 
 INTR = Intrinsics(64, 48, 40.0, 40.0, 31.5, 23.5)
 MS = 1_000_000
@@ -441,3 +441,57 @@ def test_a_camera_server_can_publish_its_preview_in_a_drivers_layout():
     assert all(got.values()), {t: len(v) for t, v in got.items()}
     depth, enc, _ = decode_image(got["depth"][0], "cam0")
     assert enc == "16UC1" and depth[5, 5] == 2000
+
+
+def test_simulated_cameras_stand_in_for_the_realsense_driver(tmp_path):
+    """``vbm-robot --sim --cameras N --layout realsense2_camera``: every frame on the driver's topics (16UC1 depth,
+    the lens in CameraInfo), no view queryable, no token; ``--map cameras`` with that layout averages them."""
+    from vbm.execution.cameras.link import cameras_alive
+    from vbm.execution.cameras.source import live_views
+    from vbm.sim.rig.cameras import serve_rig
+    from vbm.sim.rig.render import RigConfig
+    from vbm.sim.robot.server import SimRobotServer
+    from vbm.sim.world.config import SceneConfig
+    from vbm.sim.world.scene import sample_scene
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    cfg_file = tmp_path / "rig.yaml"
+    cfg_file.write_text(f"zenoh: {{endpoint: '{ep}'}}\ncameras: {{layout: realsense2_camera}}\n")
+    zs = ZenohSettings(endpoint=ep)
+    started: dict = {}
+
+    def robot():  # after the planner side listens
+        rs = open_session(zs.model_copy(update={"mode": "client"}), "robot")
+        server = SimRobotServer(rs, zs.keys)
+        server.load(sample_scene(SceneConfig(), 3))
+        started.update(rs=rs, server=server.start())
+        rig = RigConfig(width=160, height=120, k1=-0.05, k2=0.06)
+        layout = camera_layout("realsense2_camera")
+        started["cams"] = serve_rig(rs, zs.keys, server, 2, rig, driver=True, topics=layout, depth_encoding="16UC1")
+
+    timer = threading.Timer(0.5, robot)
+    timer.start()
+    try:
+        got = live_views(["cam0", "cam1"], 10, config=cfg_file, timeout_s=20, progress=False)
+        assert [(v.camera_id, v.n_frames) for v in got.views] == [("cam0", 10), ("cam1", 10)], got.warnings
+        assert all(v.intrinsics.d[:2] == (-0.05, 0.06) for v in got.views)  # the lens, from CameraInfo
+        ps = open_session(zs, "planner")  # listening again: the cameras reconnect
+        seen: list = []
+        sub = ps.declare_subscriber("camera/cam0/aligned_depth_to_color/image_raw", seen.append)
+        try:
+            deadline = time.monotonic() + 10
+            while not seen and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert seen, "the driver stand-in streams its depth on the realsense2_camera key"
+            assert cameras_alive(ps, zs.keys, 0.5) == set()  # a driver holds no token
+            assert [r for r in ps.get(f"{zs.keys.cam_view('cam0')}?n=2", timeout=1.0) if r.ok is not None] == []
+        finally:
+            sub.undeclare()
+            ps.close()
+    finally:
+        timer.join()
+        for c in started.get("cams", []):
+            c.stop()
+        if "server" in started:
+            started["server"].stop()
+            started["rs"].close()

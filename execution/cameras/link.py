@@ -79,6 +79,9 @@ class CameraServer:
         default_n: frames per view when the query gives no ``n``.
         depth_encoding: ``32FC1`` (metres) or ``16UC1`` (millimetres) for the preview's depth.
         topics: the preview's keys (None: ``NAME/color/image_raw`` ...; a driver's layout to stand in for it).
+        driver: stand in for an official ROS 2 driver: no view queryable and no liveliness token, every frame
+            of the source published on ``topics`` at the source's own rate (``preview_hz`` is not used), depth
+            in ``depth_encoding`` (16UC1 mm as realsense2_camera's aligned depth).
     """
 
     def __init__(
@@ -90,8 +93,10 @@ class CameraServer:
         default_n: int = 50,
         depth_encoding: str = "32FC1",
         topics: CameraTopics | None = None,
+        driver: bool = False,
     ):
-        self.session, self.keys, self.source = session, keys, source
+        self.session, self.keys, self.source, self.driver = session, keys, source, driver
+        preview_hz = 0.0 if driver else preview_hz
         self.name = keys.check_camera(source.id)
         self.preview_hz, self.default_n, self.depth_encoding = preview_hz, default_n, depth_encoding
         self.frame_id = camera_frame(self.name)
@@ -99,7 +104,9 @@ class CameraServer:
         self._q: queue.Queue = queue.Queue()
         self._stop = threading.Event()
         self._threads = [threading.Thread(target=self._serve, name=f"cam-{self.name}", daemon=True)]
-        if preview_hz > 0:
+        if driver:
+            self._threads = [threading.Thread(target=self._stream, name=f"cam-{self.name}-drv", daemon=True)]
+        elif preview_hz > 0:
             self._threads.append(threading.Thread(target=self._preview, name=f"cam-{self.name}-pv", daemon=True))
         self._pubs = {t: session.declare_publisher(keys.cam_topic(self.name, t, topics)) for t in CAMERA_TOPICS}
         self._token = None
@@ -110,8 +117,9 @@ class CameraServer:
     def start(self) -> CameraServer:
         for t in self._threads:
             t.start()
-        self._queryable = self.session.declare_queryable(self.keys.cam_view(self.name), self._q.put)
-        self._token = self.session.liveliness().declare_token(self.keys.cam_alive(self.name))
+        if not self.driver:  # an official driver has neither
+            self._queryable = self.session.declare_queryable(self.keys.cam_view(self.name), self._q.put)
+            self._token = self.session.liveliness().declare_token(self.keys.cam_alive(self.name))
         return self
 
     def stop(self) -> None:
@@ -167,6 +175,33 @@ class CameraServer:
             finally:
                 query.drop()
 
+    # ------------------------------------------------------------------------------ driver stand-in
+    def _stream(self) -> None:
+        """Every frame the source gives, as it gives them (``driver``), until stopped."""
+        while not self._stop.is_set():
+            try:
+                for frame in self.source.frames(30):  # in chunks: a source that re-renders (a new room) is asked again
+                    if self._stop.is_set():
+                        return
+                    self._publish(frame)
+            except (ValueError, CameraError) as exc:  # nothing to see yet (no room loaded): try again shortly
+                log.debug("camera %s: no frame: %s", self.name, exc)
+                self._stop.wait(0.2)
+            except Exception:  # noqa: BLE001 - a bad frame must not end the stream
+                if not self._preview_failed:
+                    log.exception("camera %s: frame failed (logged once)", self.name)
+                self._preview_failed = True
+                self._stop.wait(0.2)
+
+    def _publish(self, frame) -> None:
+        stamp = int(frame.stamp * 1e9)
+        depth = frame.depth
+        if self.depth_encoding == "16UC1":
+            depth = np.round(np.nan_to_num(depth) * 1000.0).clip(0, 65535).astype(np.uint16)
+        self._pubs["color"].put(encode_image(frame.rgb, "rgb8", stamp, self.frame_id))
+        self._pubs["depth"].put(encode_image(depth, self.depth_encoding, stamp, self.frame_id))
+        self._pubs["info"].put(encode_camera_info(self.source.intrinsics, stamp, self.frame_id))
+
     # ------------------------------------------------------------------------------ preview
     def _preview(self) -> None:
         period = 1.0 / self.preview_hz
@@ -174,13 +209,7 @@ class CameraServer:
             try:
                 with self._lock:
                     frame = next(iter(self.source.frames(1)))
-                stamp = int(frame.stamp * 1e9)
-                depth = frame.depth
-                if self.depth_encoding == "16UC1":
-                    depth = np.round(np.nan_to_num(depth) * 1000.0).clip(0, 65535).astype(np.uint16)
-                self._pubs["color"].put(encode_image(frame.rgb, "rgb8", stamp, self.frame_id))
-                self._pubs["depth"].put(encode_image(depth, self.depth_encoding, stamp, self.frame_id))
-                self._pubs["info"].put(encode_camera_info(self.source.intrinsics, stamp, self.frame_id))
+                self._publish(frame)
             except StopIteration:
                 return
             except (ValueError, CameraError) as exc:  # not ready (e.g. nothing to see yet): try again next tick

@@ -49,6 +49,13 @@ def robot(
         str | None,
         typer.Option(help="--cameras: lens distortion of every camera, k1,k2[,p1,p2,k3] (plumb_bob; e.g. -0.05,0.06)"),
     ] = None,
+    layout: Annotated[
+        str,
+        typer.Option(
+            help="--cameras: vbm (our camera processes: view queryable, token) | realsense2_camera | orbbec_camera "
+            "(as the official ROS 2 driver: every frame on its topics, 16UC1 depth, no queryable, no token)"
+        ),
+    ] = "vbm",
     nav2: Annotated[
         bool,
         typer.Option(
@@ -72,6 +79,7 @@ def robot(
     """
     from vbm.common.cli import serve_until
     from vbm.common.config import ConfigError, load_board
+    from vbm.common.keys import camera_layout
     from vbm.execution.zconfig import SessionError, client_mode, open_session
     from vbm.sim.robot.server import SimRobotServer
     from vbm.sim.world.config import scene_of, with_scene_defaults
@@ -92,6 +100,7 @@ def robot(
         settings = sim_settings(cfg)
         pert = _perturb(perturb)  # checked before anything starts
         spec = load_board(board) if board is not None else None
+        topics = camera_layout(layout)  # a bad preset: one line
         distortion = _lens(lens)
         scene = None
         if seed is not None:
@@ -132,7 +141,8 @@ def robot(
         from vbm.sim.rig.render import RigConfig, perturb_pose, rig_poses
 
         rig = RigConfig(n_cameras=max(cameras, RigConfig().n_cameras), **distortion)
-        cams = serve_rig(session, zs.keys, server, cameras, rig, board=spec, preview_hz=preview_hz)
+        drv = {} if layout == "vbm" else {"driver": True, "topics": topics, "depth_encoding": "16UC1"}
+        cams = serve_rig(session, zs.keys, server, cameras, rig, board=spec, preview_hz=preview_hz, **drv)
         true = dict(list(rig_poses(rig).items())[:cameras])
         if calib_out:
             save_calib(calib_out, {c: CameraCalib(rig.intrinsics, T) for c, T in true.items()}, source="truth")
