@@ -180,7 +180,7 @@ class CameraServer:
         """Every frame the source gives, as it gives them (``driver``), until stopped."""
         while not self._stop.is_set():
             try:
-                for frame in self.source.frames(30):  # in chunks: a source that re-renders (a new room) is asked again
+                for frame in self.source.frames(1):  # one at a time: a source that re-renders (a new room) at once
                     if self._stop.is_set():
                         return
                     self._publish(frame)
