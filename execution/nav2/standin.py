@@ -31,6 +31,8 @@ import typer
 
 from vbm.common.cli import ConfigOpt, DumpOpt, effective_config, run_app
 from vbm.common.config import ConfigError
+from vbm.common.frames import BASE_FRAME, ODOM_FRAME
+from vbm.common.geometry import se2_matrix
 from vbm.common.keys import ActionKeys
 from vbm.common.rosmsg import encode_tf
 from vbm.execution.nav2 import wire
@@ -158,12 +160,8 @@ class StandInRobot:
             x, y, yaw = self.pose
             try:
                 self._amcl.put(wire.encode_pose_cov(self.pose, self.map_frame, now))
-                T = np.eye(4)
-                c, s = math.cos(yaw), math.sin(yaw)
-                T[:2, :2] = [[c, -s], [s, c]]
-                T[:2, 3] = (x, y)
-                self._tf.put(encode_tf(self.map_frame, "odom", np.eye(4), now))  # odometry without drift
-                self._tf.put(encode_tf("odom", "base_link", T, now))
+                self._tf.put(encode_tf(self.map_frame, ODOM_FRAME, np.eye(4), now))  # odometry without drift
+                self._tf.put(encode_tf(ODOM_FRAME, BASE_FRAME, se2_matrix((x, y, yaw)), now))
             except Exception:  # noqa: BLE001 - a closing session must not raise here
                 if self._stop.is_set():
                     return

@@ -20,7 +20,8 @@ import time
 
 import numpy as np
 
-from vbm.common.geometry import se2_compose, se2_invert
+from vbm.common.frames import BASE_FRAME, ODOM_FRAME
+from vbm.common.geometry import se2_compose, se2_invert, se2_matrix
 from vbm.common.keys import ActionKeys, Keys
 from vbm.common.rosmsg import encode_tf
 from vbm.execution.messages import ACCEPTED, FAILED, NAVIGATING, REJECTED, SUCCEEDED, Goal, Status, encode_cancel
@@ -52,12 +53,8 @@ class _Front:
         pose = se2_compose(r.map_from_world, p.pose)
         now = time.time_ns()
         self.amcl.put(wire.encode_pose_cov(pose, r.map_frame, now))
-        T = np.eye(4)
-        c, s = math.cos(pose[2]), math.sin(pose[2])
-        T[:2, :2] = [[c, -s], [s, c]]
-        T[:2, 3] = pose[:2]
-        self.tf.put(encode_tf(r.map_frame, "odom", np.eye(4), now))
-        self.tf.put(encode_tf("odom", "base_link", T, now))
+        self.tf.put(encode_tf(r.map_frame, ODOM_FRAME, np.eye(4), now))
+        self.tf.put(encode_tf(ODOM_FRAME, BASE_FRAME, se2_matrix(pose), now))
 
     def close(self) -> None:
         self.action.close()
