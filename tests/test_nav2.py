@@ -278,3 +278,24 @@ def test_three_processes_and_a_server_killed_mid_goal(tmp_path):
         ps.close()
     assert adapter.returncode == 0
     assert "Traceback" not in adapter.stderr.read()
+
+
+def test_vbm_eval_nav2_runs_the_three_processes_on_a_saved_map(tmp_path):
+    """``vbm-eval nav2 --robot standin --map file:...``: planner, vbm-nav2 and the stand-in as processes; every goal
+    a valid NavigateToPose in frame map, statuses in order, the recording replays exactly."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from vbm.sim.studies.cli import app
+
+    js = tmp_path / "nav2.json"
+    args = ["nav2", "--robot", "standin", "--map", "file:tests/data/ortho_seed0.npz", "--rooms", "2"]
+    args += ["--start=-1.7553,-0.6215,0.7809", "--out", str(tmp_path / "out"), "--json", str(js)]
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    d = json.loads(js.read_text())
+    assert d["base_goals_reached"] == 2 and d["nav2_goals_valid_in_map"] == d["nav2_goal_requests"] == 2, d
+    assert d["goals_statuses_in_order"] == "2/2" and d["replay_check_exit"] == 0 and d["tracebacks_in_logs"] == 0
+    bad = CliRunner().invoke(app, ["nav2", "--robot", "standin", "--out", str(tmp_path / "x")])
+    assert bad.exit_code == 2 and "give a saved map" in bad.output
