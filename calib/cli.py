@@ -485,14 +485,10 @@ def calibrate(
 ) -> None:
     """Calibrate the rig's extrinsics; with the simulated rig also report the error against the true poses.
 
-    Examples:
+    Example: vbm-calibrate --source sim --seed 0 --perturb 0.05,3 --init mocap --out out/calib.yaml
 
-      vbm-calibrate --source sim --seed 0 --perturb 0.05,3 --init mocap --out out/calib.yaml
-
-      vbm-calibrate --source cameras --init charuco --board calib/boards/a0_5x7.yaml --calib-init start.yaml
-      --out calib.yaml
-
-      vbm-calibrate --board calib/boards/a0_5x7.yaml --print-board board.png --dpi 150
+    Live cameras and a ChArUco board: vbm-calibrate --source cameras --init charuco --board calib/boards/a0_5x7.yaml
+    --calib-init start.yaml --out calib.yaml; the board to print: vbm-calibrate --board B.yaml --print-board b.png
     """
     flags = {"calib.method": method, "cameras.n_frames": frames, "calib.init.min_frames": min_frames}
     flags |= {"calib.objects.file": calib_objects, "zenoh.endpoint": endpoint}
