@@ -383,3 +383,18 @@ def test_the_sim_camera_driver_takes_a_lens():
     with pytest.raises(CameraError, match="cam0: --option k1=5: Input should be less than or equal to 1") as e:
         RoomCamera("cam0", options={"k1": "5"})
     one_line(e)
+
+
+def test_the_lens_study_command_prints_and_writes_its_table(tmp_path):
+    """``python -m vbm.sim.rig.lens_study``: one small room, true poses; the JSON holds the rows and the median."""
+    import json
+    import subprocess
+    import sys
+
+    js = tmp_path / "lens.json"
+    cmd = [sys.executable, "-m", "vbm.sim.rig.lens_study", "--seeds", "0", "--frames", "2", "--width", "160"]
+    cmd += ["--height", "120", "--extrinsics", "truth", "--json", str(js)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    d = json.loads(js.read_text())
+    assert len(d["rooms"]) >= 1 and d["median"]

@@ -252,3 +252,24 @@ def test_the_planner_runs_without_torch(policies):
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True, capture_output=True, text=True)
     assert json.loads(out.stdout.strip().splitlines()[-1]) == want
+
+
+def test_the_export_command_writes_checked_graphs_beside_a_checkpoint(tmp_path):
+    """``python -m vbm.train.export_onnx --no-stage1 --stage2 CKPT``: the GNN's graphs beside the checkpoint,
+    checked against torch, recording the checkpoint's hash."""
+    import shutil
+    import subprocess
+    import sys
+
+    from vbm.policy.runtime import SHIPPED_STAGE2, export_path, file_sha256
+
+    ckpt = tmp_path / "stage2_gnn.pt"
+    shutil.copy(SHIPPED_STAGE2, ckpt)
+    cmd = [sys.executable, "-m", "vbm.train.export_onnx", "--no-stage1", "--stage2", str(ckpt)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    import onnx
+
+    for part in ("embed", "select"):
+        md = {p.key: p.value for p in onnx.load(export_path(ckpt, part)).metadata_props}
+        assert md["vbm.source_sha256"] == file_sha256(ckpt)

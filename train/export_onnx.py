@@ -281,7 +281,12 @@ def export_stage2(ckpt: Path, command: str, check: int = 32, tol: float = TOL_ST
 
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
-    ap = argparse.ArgumentParser(prog="python -m vbm.train.export_onnx", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m vbm.train.export_onnx",
+        description=__doc__.split("\n\n")[0],
+        epilog="example (after python -m vbm.train.ship): python -m vbm.train.export_onnx; one model: "
+        "python -m vbm.train.export_onnx --no-stage1 --stage2 policy/models/stage2_gnn.pt",
+    )
     ap.add_argument("--stage1", type=Path, default=SHIPPED, help="stage-1 checkpoint (default: the shipped one)")
     ap.add_argument("--stage2", type=Path, default=SHIPPED_STAGE2, help="GNN checkpoint (default: the shipped one)")
     ap.add_argument("--no-stage1", action="store_true", help="do not export stage 1")

@@ -137,7 +137,12 @@ def _header(refined: bool) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m vbm.sim.rig.lens_study",
+        description=__doc__.splitlines()[0],
+        epilog="example: python -m vbm.sim.rig.lens_study --seeds 0 1 2 3 4 --frames 50 --extrinsics refined "
+        "--json out/lens.json",
+    )
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     ap.add_argument("--k1", type=float, default=-0.05)
     ap.add_argument("--k2", type=float, default=0.06)
