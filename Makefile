@@ -20,7 +20,7 @@ $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) (pybullet ships wheels up to CPython 3.11)"; exit 1; }
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e ".[sim,train,realsense,dev]"
+	$(BIN)/pip install -q -e ".[sim,train,cluster,realsense,dev]"
 	# the Orbbec SDK without its declared deps: it pins open3d==0.18 and numpy<2 for its examples only
 	$(BIN)/pip install -q --no-deps pyorbbecsdk2==2.1.2
 	touch $(STAMP)
@@ -41,8 +41,7 @@ bench: $(STAMP)
 	$(BIN)/vbm-eval baselines --scenes 100 --seed 0 --json $(OUT)/baselines.json --plot $(OUT)/baselines.png
 	$(BIN)/vbm-eval oracle --scenes 50 --seed 1000 --json $(OUT)/oracle.json
 	$(BIN)/python -m vbm.sim.bench.cameras --frames 50 --repeats 3 --json $(OUT)/bench_cameras.json
-	$(BIN)/vbm-eval plan --scenes 119 --seed 100000 --methods nbs,vbm,vbm-hybrid --no-astar --json $(OUT)/plan.json
-	$(BIN)/vbm-eval plan --map sim-rig --scenes 60 --seed 500300 --methods nbs,vbm,vbm-hybrid --no-astar --json $(OUT)/plan_camera.json
+	$(BIN)/python -m vbm.sim.bench.table --out $(OUT)/bench   # Table I, the scene families, camera maps, time
 
 clean:
 	rm -rf $(VENV) $(OUT) *.egg-info

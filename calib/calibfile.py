@@ -19,10 +19,13 @@ cameras:
       constrained: true           # false: a direction the scene does not pin (a warning names it)
       inlier_rmse_mm: 3.4         # point-to-plane RMS of its registered pairs
       pairs: 3
+      start_sigma: {translation_cm: 2.887, rotation_deg: 1.732}   # its start's (prior's) largest 1-sigma
       correspondences: 41000
 ```
-A mocap export holds the same keys (residual_m omitted). Rotations are re-orthonormalised on load. Other keys
-of a camera (``quality``) come back in ``CameraCalib.extra``.
+A board session's starts (``vbm-calibrate --init charuco --starts-out``) add per camera ``start_information``
+(6 x 6, :func:`start_information`) and ``start_sigma`` (its largest 1-sigma, cm and deg); as ``--calib-init``
+they are each camera's prior. A mocap export holds the same keys (residual_m omitted). Rotations are
+re-orthonormalised on load. Other keys of a camera (``quality``) come back in ``CameraCalib.extra``.
 """
 
 from __future__ import annotations
@@ -50,6 +53,29 @@ class CameraCalib:
     residual_m: float | None = None
     note: str = ""
     extra: dict = field(default_factory=dict)
+
+
+def start_information(cid: str, cam: CameraCalib, path: str | Path = "") -> np.ndarray | None:
+    """A camera's ``start_information`` (written by ``vbm-calibrate --init charuco --starts-out``): the (6, 6)
+    information of its start pose, in its camera frame, open3d's order [rx, ry, rz, tx, ty, tz] (rad, m); None
+    when the file does not state it.
+
+    Raises:
+        CalibError: not a symmetric, positive definite 6 x 6 matrix of finite numbers (names file and camera).
+    """
+    raw = cam.extra.get("start_information")
+    if raw is None:
+        return None
+    try:
+        info = np.asarray(raw, dtype=np.float64)
+    except (TypeError, ValueError):
+        info = np.zeros(0)
+    ok = info.shape == (6, 6) and np.isfinite(info).all() and np.allclose(info, info.T, rtol=1e-6, atol=1e-9)
+    if not ok or np.linalg.eigvalsh(0.5 * (info + info.T))[0] <= 0:
+        raise CalibError(
+            f"calib file {path}: camera {cid}: start_information must be a symmetric positive definite 6 x 6 matrix"
+        )
+    return 0.5 * (info + info.T)
 
 
 def _orthonormalise(T: np.ndarray) -> np.ndarray:

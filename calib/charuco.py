@@ -3,7 +3,10 @@
 The board (default 5 x 5 squares of 0.4 m, 0.3 m markers, ``DICT_4X4_50``: a 2 m calibration mat) lies
 flat on the floor, centred at ``centre`` with its image x axis along world +x and its image y axis along
 world -y (printed side up). Each camera detects the board corners (``cv2.aruco.CharucoDetector``), solves
-PnP for ``T_camera_board`` and so gets ``T_world_camera = T_world_board @ inv(T_camera_board)``.
+PnP for ``T_camera_board`` and so gets ``T_world_camera = T_world_board @ inv(T_camera_board)``, with the
+information of that pose (:func:`pnp_information`: what its corners pin, a far camera's distance along its view
+least), the camera's own prior in the pose graph. The starts of two placements of the mat are fused per camera
+(:func:`fuse_starts`): one placement is out of some cameras' sight.
 
 In the simulator the board images are rendered by warping the board image onto the floor plane with
 each camera's true homography (2x supersampled, with blur and noise), as a calibration session on the
@@ -14,8 +17,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from vbm.calib.posegraph import _adjoint, _exp_so3, _inv, _lin6
 from vbm.common.camera import Intrinsics
-from vbm.common.config import BoardSpec
+from vbm.common.config import BoardSpec, InitSettings
 from vbm.mapping.undistort import distortion_canvas, rectify_maps, undistort_points
 
 
@@ -131,9 +135,20 @@ def _floor_mask(depth: np.ndarray, intr: Intrinsics, T_world_camera: np.ndarray,
     return ((d <= 0) | (np.abs(z) < tol)).reshape(h, w)  # no depth (a hole): the floor's print shows
 
 
+PX_SIGMA_FLOOR = InitSettings().px_sigma  # px: the least error a corner coordinate is given (calib.init.px_sigma)
+
+
 def locate_camera(spec: BoardSpec, gray: np.ndarray, intr: Intrinsics, min_corners: int = 6):
     """Board pose in one image -> (T_world_camera or None, number of corners, reprojection RMS px). The image may be
     distorted (``intr`` says how): the corners are undistorted before PnP; an undistorted view is on K."""
+    return locate_board(spec, gray, intr, min_corners)[:3]
+
+
+def locate_board(
+    spec: BoardSpec, gray: np.ndarray, intr: Intrinsics, min_corners: int = 6, px_sigma: float = PX_SIGMA_FLOOR
+):
+    """:func:`locate_camera` and the pose's (6, 6) information (:func:`pnp_information`; None without a pose):
+    a corner coordinate's error is its reprojection RMS (degrees of freedom counted), at least ``px_sigma``."""
     import cv2
 
     board = spec.board()
@@ -141,24 +156,57 @@ def locate_camera(spec: BoardSpec, gray: np.ndarray, intr: Intrinsics, min_corne
     corners, ids, _, _ = det.detectBoard(gray)
     n = 0 if ids is None else len(ids)
     if n < min_corners:
-        return None, n, float("nan")
+        return None, n, float("nan"), None
     obj, imgp = board.matchImagePoints(corners, ids)
     if intr.distorted:  # PnP on K: the corners where an ideal lens would have imaged them
         imgp = undistort_points(intr, imgp.reshape(-1, 2)).reshape(-1, 1, 2).astype(np.float32)
     ok, rvec, tvec = cv2.solvePnP(obj, imgp, intr.K, None, flags=cv2.SOLVEPNP_ITERATIVE)
     if not ok:
-        return None, n, float("nan")
+        return None, n, float("nan"), None
     proj, _ = cv2.projectPoints(obj, rvec, tvec, intr.K, None)
-    rms = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - imgp.reshape(-1, 2)) ** 2, axis=1))))
+    sq = np.sum((proj.reshape(-1, 2) - imgp.reshape(-1, 2)) ** 2, axis=1)
+    rms = float(np.sqrt(np.mean(sq)))
     R, _ = cv2.Rodrigues(rvec)
     T_cb = np.eye(4)
     T_cb[:3, :3] = R
     T_cb[:3, 3] = tvec.reshape(3)
-    return spec.T_world_board() @ np.linalg.inv(T_cb), n, rms
+    # the residual's scale per coordinate, degrees of freedom counted (2 n coordinates, 6 parameters)
+    sigma_px = max(float(np.sqrt(np.sum(sq) / max(2 * n - 6, 1))), px_sigma)
+    info = pnp_information(obj.reshape(-1, 3), T_cb, intr.K, sigma_px)
+    return spec.T_world_board() @ np.linalg.inv(T_cb), n, rms, info
 
 
-def charuco_init(images: dict[str, np.ndarray], intrinsics: dict[str, Intrinsics], spec: BoardSpec | None = None):
-    """Initial T_world_camera for every camera that sees the board.
+def pnp_information(obj: np.ndarray, T_camera_board: np.ndarray, K: np.ndarray, sigma_px: float) -> np.ndarray:
+    """(6, 6) information of a camera pose from its board corners: J^T J / sigma_px^2, J the (2 N, 6) Jacobian of
+    the corners' pixels (on ``K``, an ideal lens) by a small motion of the camera ``[rx, ry, rz, tx, ty, tz]``
+    (rad, m) in its own frame (``T_world_camera @ exp(d)``: the order and frame of the pose graph's prior edge).
+
+    ``obj``: (N, 3) corners in the board frame (m); ``T_camera_board``: (4, 4) the PnP pose; ``sigma_px``: one
+    corner coordinate's error (px)."""
+    P = (T_camera_board[:3, :3] @ obj.T).T + T_camera_board[:3, 3]  # (N, 3) in the camera, metres
+    x, y, z = P[:, 0], P[:, 1], P[:, 2]
+    fx, fy = K[0, 0], K[1, 1]
+    # pixel by camera point: d(u, v) / dP
+    du = np.stack([fx / z, np.zeros_like(z), -fx * x / z**2], axis=1)
+    dv = np.stack([np.zeros_like(z), fy / z, -fy * y / z**2], axis=1)
+    # the camera moved by exp(d): the point in the new camera frame is exp(-d) P ~ P - w x P - t
+    J = np.zeros((2 * len(P), 6))
+    for k, dp in enumerate((du, dv)):
+        J[k::2, :3] = np.cross(dp, P)  # dp . (P x w) = w . (dp x P)
+        J[k::2, 3:] = -dp
+    return J.T @ J / sigma_px**2
+
+
+def charuco_init(
+    images: dict[str, np.ndarray],
+    intrinsics: dict[str, Intrinsics],
+    spec: BoardSpec | None = None,
+    information: dict[str, np.ndarray] | None = None,
+    px_sigma: float = PX_SIGMA_FLOOR,
+):
+    """Initial T_world_camera for every camera that sees the board; ``information`` (a dict, if given) gets each
+    located camera's (6, 6) pose information (:func:`pnp_information`, corners known to ``px_sigma`` px at best:
+    the pose graph's prior for it).
 
     Returns:
         poses {camera: T_world_camera}, report {camera: {"corners", "rms_px"}}, warnings (cameras left out).
@@ -168,8 +216,10 @@ def charuco_init(images: dict[str, np.ndarray], intrinsics: dict[str, Intrinsics
     spec = spec or BoardSpec()
     poses, report, msgs = {}, {}, []
     for cid, img in images.items():
-        T, n, rms = locate_camera(spec, img, intrinsics[cid])
+        T, n, rms, info = locate_board(spec, img, intrinsics[cid], px_sigma=px_sigma)
         report[cid] = {"corners": n, "rms_px": rms}
+        if info is not None and information is not None:
+            information[cid] = info
         if T is None:
             msgs.append(f"camera {cid}: ChArUco board not found ({n} corners); no initial pose")
         else:
@@ -177,6 +227,27 @@ def charuco_init(images: dict[str, np.ndarray], intrinsics: dict[str, Intrinsics
     if not poses:
         raise CharucoError(f"no camera located the ChArUco board ({', '.join(images)})")
     return poses, report, msgs
+
+
+def fuse_starts(starts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """One camera's starts from several board placements, ``[(T_world_camera (4, 4), information (6, 6)), ...]``
+    (information in the camera frame, open3d's order [rx, ry, rz, tx, ty, tz]), fused into one: the
+    information-weighted mean of their small motions from the most informative one, and the summed information
+    (each moved into that frame). Returns (T_world_camera, information)."""
+    ref = max(range(len(starts)), key=lambda k: float(np.trace(starts[k][1][3:, 3:])))
+    T0 = starts[ref][0]
+    H, g = np.zeros((6, 6)), np.zeros(6)
+    for T, info in starts:
+        X = _inv(T0) @ T  # T = T0 X: a motion d_k of T's frame is Ad(X) d_k in T0's
+        A = np.linalg.inv(_adjoint(X))
+        I0 = A.T @ info @ A
+        H += I0
+        g += I0 @ _lin6(X)
+    d = np.linalg.solve(H, g)
+    D = np.eye(4)
+    D[:3, :3] = _exp_so3(d[:3])
+    D[:3, 3] = d[3:]
+    return T0 @ D, 0.5 * (H + H.T)
 
 
 def charuco_init_sim(sim, seed: int = 0, spec: BoardSpec | None = None):

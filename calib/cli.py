@@ -9,6 +9,9 @@ Examples::
     vbm-calibrate --source sim --compare --json out/icp_compare.json     # kiss-icp, open3d, posegraph: same views
     vbm-calibrate --source sim --method posegraph --prior-sigma 0.05,3 --out out/calib.yaml   # joint + error bars
     vbm-calibrate --source cameras --calib-init out/mocap.yaml --out out/calib.yaml   # live cameras (zenoh)
+    vbm-calibrate --source cameras --init charuco --board calib/boards/mat_2m_east.yaml --calib-init m.yaml \
+        --starts-out s1.yaml   # a board session; the mat moved: --board ..._west.yaml --calib-init s1.yaml -> s2
+    vbm-calibrate --source cameras --calib-init s2.yaml --out calib.yaml   # the furnished room, the board's priors
     vbm-calibrate --source mcap run.mcap --episode 0 --out out/calib.yaml             # a recording's frames
     vbm-calibrate --config rig.yaml --method open3d --dump-config     # the effective config tree, as YAML
 
@@ -51,15 +54,16 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from vbm.calib.charuco import CharucoError
+from vbm.calib.calibfile import load_calib, start_information
+from vbm.calib.charuco import CharucoError, charuco_init, fuse_starts
 from vbm.calib.objects import CalibObjectError, load_objects
-from vbm.calib.posegraph import CalibrationError
+from vbm.calib.posegraph import CalibrationError, prior_sigma_axes
 from vbm.calib.refine import METHODS, check_method, refine, screen_views
 from vbm.common import registry
 from vbm.common.cli import ConfigOpt, DumpOpt, check_writable, effective_config, friendly, write_json
 from vbm.common.config import CalibConfig, Config, load_board
 from vbm.common.keys import check_chunk
-from vbm.mapping.pipeline import MappingError
+from vbm.mapping.pipeline import MappingError, usable_views
 
 app = typer.Typer(add_completion=False, help=__doc__.split("\n\n")[0])
 
@@ -170,7 +174,6 @@ def check_missing(title: str, missing: dict[str, str], kept: int, job: Job, unkn
 
 def load_truth(path: Path | None) -> dict[str, np.ndarray] | None:
     """``--truth``: the known T_world_camera per camera of a calib file (intrinsics optional); None: no file."""
-    from vbm.calib.calibfile import load_calib
 
     if path is None:
         return None
@@ -194,6 +197,7 @@ class Job:
     plot: Path | None = None
     allow_missing: bool = False  # calibrate what is there when a camera is missing (else refuse)
     undistort: bool = True  # mapping.undistort: undo the lens distortion of the views before ICP / ChArUco
+    priors: dict | None = None  # camera -> its own start information (6 x 6: a board's PnP); others: prior_sigma
 
     @property
     def method(self) -> str:
@@ -212,7 +216,7 @@ class Job:
         c = self.calib
         return refine(
             views, start, c.method, self.rounds, self.prior_sigma, objects=self.objects, progress=True,
-            icp=c.icp, posegraph=c.posegraph,
+            icp=c.icp, posegraph=c.posegraph, priors=self.priors,
         )  # fmt: skip
 
 
@@ -349,7 +353,6 @@ def run_sim_calibration(
     Raises:
         CalibrationError: fewer than two usable cameras, or no trustworthy result.
     """
-    from vbm.calib.calibfile import load_calib
     from vbm.mapping.pipeline import usable_views
 
     times: dict[str, float] = {}
@@ -413,6 +416,13 @@ PrintBoardOpt = Annotated[
     typer.Option(help="write the board (--board, else the tree's calib.init.board) as a PNG to print, and exit"),
 ]
 DpiOpt = Annotated[float, typer.Option(min=10.0, max=1200.0, help="--print-board: pixels per inch")]
+StartsOutOpt = Annotated[
+    Path | None,
+    typer.Option(
+        help="--source cameras --init charuco: write the board's starts (each camera's pose and start_information) "
+        "here and stop; a second placement takes it as --calib-init, the furnished room's run too",
+    ),
+]
 CameraNamesOpt = Annotated[
     str | None,
     typer.Option(
@@ -453,7 +463,8 @@ def calibrate(
         str | None,
         typer.Option(
             help="how good the initial poses are, metres,degrees (RMS error per axis; tape 0.01,1). "
-            "Default: 0.05,3 from --calib-init / mocap, 0.005,0.1 from the board"
+            "Default: 0.05,3 from --calib-init / mocap, 0.005,0.1 from the board (sim); a live camera the board "
+            "locates, or one whose --calib-init states start_information, has its own"
         ),
     ] = None,
     frames: Annotated[int | None, typer.Option(min=1, help="frames averaged per view (default 50)")] = None,
@@ -482,13 +493,14 @@ def calibrate(
     print_board: PrintBoardOpt = None,
     dpi: DpiOpt = 100.0,
     camera_names: CameraNamesOpt = None,
+    starts_out: StartsOutOpt = None,
 ) -> None:
     """Calibrate the rig's extrinsics; with the simulated rig also report the error against the true poses.
 
     Example: vbm-calibrate --source sim --seed 0 --perturb 0.05,3 --init mocap --out out/calib.yaml
 
-    Live cameras and a ChArUco board: vbm-calibrate --source cameras --init charuco --board calib/boards/a0_5x7.yaml
-    --calib-init start.yaml --out calib.yaml; the board to print: vbm-calibrate --board B.yaml --print-board b.png
+    Live cameras, a ChArUco board: vbm-calibrate --source cameras --init charuco --board B.yaml --calib-init m.yaml
+    --out calib.yaml (a board session: --starts-out s.yaml, then --calib-init s.yaml in the room); --print-board b.png
     """
     flags = {"calib.method": method, "cameras.n_frames": frames, "calib.init.min_frames": min_frames}
     flags |= {"calib.objects.file": calib_objects, "zenoh.endpoint": endpoint}
@@ -501,7 +513,7 @@ def calibrate(
         return
     job = replace(job, allow_missing=allow_missing)
     inputs = {"mcap_file": mcap_file, "episode": episode, "config": config, "timeout": timeout, "perturb": perturb}
-    inputs["camera_names"] = _camera_names(camera_names)
+    inputs |= {"camera_names": _camera_names(camera_names), "starts_out": starts_out}
     _by_source(source, cfg, job, init, mocap, truth, seed, compare, inputs)
 
 
@@ -538,13 +550,17 @@ def _camera_names(text: str | None) -> list[str] | None:
 def _by_source(source: str, cfg: Config, job: Job, init, mocap, truth, seed, compare, inputs: dict) -> None:
     """The source's own path: a recording, the cameras on the network, or a registered (simulated) rig."""
     n_frames = cfg.cameras.n_frames
+    if inputs["starts_out"] is not None:
+        if source != "cameras" or init != "charuco":
+            raise ValueError("--starts-out is for a board session: --source cameras --init charuco")
+        check_writable(inputs["starts_out"], "--starts-out")
     if source == "mcap":
         args = (inputs["mcap_file"], init, mocap, n_frames, inputs["episode"], cfg.calib.init.min_frames)
         _calibrate_recording(*args, job, truth)
     elif source == "cameras":
         args = (mocap, n_frames, inputs["config"], cfg.zenoh.endpoint, inputs["timeout"], truth, job)
         if init == "charuco":
-            _calibrate_cameras_charuco(*args, inputs["camera_names"])
+            _calibrate_cameras_charuco(*args, inputs["camera_names"], inputs["starts_out"])
         elif init == "mocap":
             _calibrate_cameras(*args)
         else:
@@ -692,7 +708,6 @@ def _calibrate_recording(path, init, mocap, frames, episode, min_frames, job: Jo
     view, unless ``job.allow_missing``; so must the cameras after the cut of a recording cut inside the episode's
     frames, which only a start file can name (without one such a recording is refused).
     """
-    from vbm.calib.calibfile import load_calib
     from vbm.mapping.pipeline import usable_views
 
     if path is None:
@@ -735,12 +750,12 @@ def _calibrate_recording(path, init, mocap, frames, episode, min_frames, job: Jo
 
 def _calibrate_cameras(calib_init, frames, config, endpoint, timeout, truth_file, job: Job) -> None:
     """``--source cameras``: averaged views of the cameras on the network, the initial poses of
-    ``--calib-init``, ICP; errors against ``--truth`` when given (the simulated rig writes it).
+    ``--calib-init`` (a camera whose entry states ``start_information``, a board session's, keeps it as its prior;
+    the others ``--prior-sigma``), ICP; errors against ``--truth`` when given (the simulated rig writes it).
 
     ``config``: the ``--config`` file (the live views read its zenoh section), ``endpoint``: the tree's
     zenoh.endpoint (``--endpoint`` applied).
     """
-    from vbm.calib.calibfile import load_calib
     from vbm.common import registry
     from vbm.mapping.pipeline import usable_views
 
@@ -750,6 +765,8 @@ def _calibrate_cameras(calib_init, frames, config, endpoint, timeout, truth_file
             "intrinsics optional)"
         )
     init = load_calib(calib_init, need_intrinsics=False)
+    priors = {c: i for c, k in init.items() if (i := start_information(c, k, calib_init)) is not None}
+    job = replace(job, priors=priors or None)  # a board session's starts: each camera's own prior
     truth = load_truth(truth_file)
     capture = registry.factory("live_views", "cameras")
     got = capture(list(init), frames, config=config, endpoint=endpoint, timeout_s=timeout)
@@ -775,19 +792,18 @@ def _calibrate_cameras(calib_init, frames, config, endpoint, timeout, truth_file
     _refine_and_write(views, start, msgs, summary, dict(got.time_s), "cameras", job, truth, list(init), missing)
 
 
-def _calibrate_cameras_charuco(calib_init, frames, config, endpoint, timeout, truth_file, job: Job, names) -> None:
+def _calibrate_cameras_charuco(
+    calib_init, frames, config, endpoint, timeout, truth_file, job: Job, names, starts_out=None
+) -> None:
     """``--source cameras --init charuco``: averaged views of the cameras on the network; each colour view is
-    searched for the board (``calib.init.board``, ``--board``), PnP (lens distortion undone) gives its start; a
-    camera that does not see the board is named and starts from ``--calib-init`` when that file has it (the
-    refinement then takes the looser prior, ``calib.init.prior_sigma.mocap``, for all); then the refinement.
+    searched for the board (``calib.init.board``, ``--board``), PnP (lens distortion undone) gives its start and
+    that start's information (its prior in the pose graph); a camera that does not see the board is named and
+    starts from ``--calib-init`` when that file has it (with the prior the file states, else
+    ``calib.init.prior_sigma.mocap``); then the refinement. ``starts_out``: write the starts (each camera's
+    ``start_information``) there instead and stop: a board session, refined later on the furnished room.
 
     ``names``: the cameras to calibrate (``--cameras``; default: those of ``--calib-init``, else cam0..cam7).
     """
-    from vbm.calib.calibfile import load_calib
-    from vbm.calib.charuco import charuco_init
-    from vbm.common import registry
-    from vbm.mapping.pipeline import usable_views
-
     fallback = load_calib(calib_init, need_intrinsics=False) if calib_init is not None else {}
     cams = names or list(fallback) or [f"cam{i}" for i in range(8)]
     truth = load_truth(truth_file)
@@ -799,22 +815,18 @@ def _calibrate_cameras_charuco(calib_init, frames, config, endpoint, timeout, tr
     missing: dict[str, str] = {}
     left_out(got.views, views, missing)
     gray = {v.camera_id: _gray(v.rgb) for v in views}
-    try:
-        start, board_report, cmsgs = charuco_init(gray, {v.camera_id: v.intrinsics for v in views}, spec)
-    except CharucoError:
-        start, board_report, cmsgs = {}, {}, [f"no camera located the ChArUco board ({', '.join(gray)})"]
-    fell_back = [c for c in sorted(set(gray) - set(start), key=_cam_order) if c in fallback]
-    for c in fell_back:
-        start[c] = fallback[c].T_world_camera
-        cmsgs.append(f"{c}: starts from --calib-init {calib_init} (it does not see the board)")
-    if fell_back:
-        job = replace(job, init="mocap")  # a start that is not the board's: the looser prior for all
+    start, priors, board_report, cmsgs = _board_starts(gray, {v.camera_id: v.intrinsics for v in views}, job,
+                                                       fallback, calib_init)  # fmt: skip
     if not start:
         raise ValueError(
             f"--init charuco: no camera sees the board ({'; '.join(cmsgs)}); check --board (squares, sizes, "
             "dictionary) against the printed one, or give --calib-init for a start"
         )
     msgs += cmsgs
+    if starts_out is not None:
+        _write_starts(starts_out, start, priors, fallback, {v.camera_id: v.intrinsics for v in got.views}, msgs, truth)
+        return
+    job = replace(job, init="mocap", priors=priors)  # the board's cameras: their own prior; the others: mocap's
     summary = {"source": "cameras", "init": "charuco", "board": spec.model_dump(mode="json"), "cameras": cams}
     summary["board_seen"] = {c: {k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()}
                              for c, r in board_report.items()}  # fmt: skip
@@ -824,6 +836,58 @@ def _calibrate_cameras_charuco(calib_init, frames, config, endpoint, timeout, tr
     if truth_file is not None:
         summary["truth"] = str(truth_file)
     _refine_and_write(views, start, msgs, summary, dict(got.time_s), "cameras", job, truth, cams, missing)
+
+
+def _board_starts(gray: dict, intrinsics: dict, job: Job, fallback: dict, calib_init):
+    """The board's start per camera that sees it (PnP, with its information), fused with the start the
+    ``--calib-init`` file states for it (a previous board session's); a camera that does not see it starts from
+    ``fallback`` (``--calib-init``) with the information that file states, if any.
+
+    Returns:
+        (start {camera: T_world_camera}, priors {camera: 6 x 6 information}, board report, messages)
+    """
+    spec, info = job.calib.init.board, {}
+    try:
+        start, report, msgs = charuco_init(gray, intrinsics, spec, info, job.calib.init.px_sigma)
+    except CharucoError:
+        start, report, msgs = {}, {}, [f"no camera located the ChArUco board ({', '.join(gray)})"]
+    for c in sorted(set(gray) & set(fallback), key=_cam_order):
+        before = start_information(c, fallback[c], calib_init)
+        if c in start and before is not None:  # a board seen before too: both placements count
+            start[c], info[c] = fuse_starts([(fallback[c].T_world_camera, before), (start[c], info[c])])
+        elif c not in start:
+            start[c] = fallback[c].T_world_camera
+            if before is not None:
+                info[c] = before
+            msgs.append(f"{c}: starts from --calib-init {calib_init} (it does not see the board)")
+    return start, info, report, msgs
+
+
+def _write_starts(path: Path, start: dict, priors: dict, fallback: dict, intr: dict, msgs: list, truth) -> None:
+    """``--starts-out``: every camera's start (``fallback``'s for the cameras with no view) and, where known, its
+    ``start_information`` and ``start_sigma`` (largest 1-sigma) as a calib file; one line per camera."""
+    from vbm.calib.calibfile import CameraCalib, save_calib
+    from vbm.calib.icp import pose_error
+
+    for w in msgs:
+        typer.echo(f"warning: {w}", err=True)
+    out = {c: replace(k, extra={}) for c, k in fallback.items() if c not in start}
+    for c in sorted(start, key=_cam_order):
+        extra, line = {}, f"{c:8s}"
+        if c in priors:
+            st, sr = prior_sigma_axes(priors[c])
+            extra["start_information"] = [[float(f"{x:.6g}") for x in row] for row in priors[c]]
+            extra["start_sigma"] = {"translation_cm": round(st * 100, 3), "rotation_deg": round(sr, 4)}
+            line += f" 1-sigma {st * 100:5.2f} cm {sr:5.3f} deg"
+        else:
+            line += " (no board: the --calib-init start)"
+        if truth is not None and c in truth:
+            a, b = pose_error(start[c], truth[c])
+            line += f"  error {a * 100:5.2f} cm {b:5.3f} deg"
+        typer.echo(line)
+        out[c] = CameraCalib(intr.get(c), start[c], extra=extra)
+    save_calib(path, out, source="charuco")
+    typer.echo(f"wrote {path}: the board's starts of {len(priors)} camera(s) (--calib-init for the next step)")
 
 
 def _gray(rgb) -> np.ndarray:

@@ -46,7 +46,9 @@ the rotation angle), as a mocap system or a tape measure is specified; per axis 
 The prior ties each camera to its start where the views leave it free, and fixes where the rig as a whole
 sits in x, y and yaw (which no camera-to-camera registration can observe): with 8 cameras that common
 part is about ``sigma / sqrt(3 * 8)`` per axis, and it dominates the stated (world) 1-sigma of a
-well-constrained rig.
+well-constrained rig. A camera may bring its own start information instead (``priors``: a ChArUco board's PnP,
+:func:`vbm.calib.charuco.pnp_information`, anisotropic: a far camera's board pins its distance along the view
+least); the others keep ``prior_sigma``. Each camera's "unconstrained" test and its move bound then use its own.
 """
 
 from __future__ import annotations
@@ -54,7 +56,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -480,6 +482,7 @@ class Graph:
     prior_sigma_axis: tuple[float, float]  # m, deg
     cov_corr: float | None = None  # ... and their noise is this much larger than one point each: the covariance
     objects: np.ndarray | None = None  # the calibration objects' node (T_world_objects), after the cameras
+    prior_axes: dict = field(default_factory=dict)  # camera -> its start's largest 1-sigma (m, deg), if its own
 
     def all_poses(self) -> list[np.ndarray]:
         """Node poses in graph order: the world, the cameras, the objects' node (if any)."""
@@ -531,7 +534,7 @@ def reweight(g: Graph, info_corr: float, params: PoseGraphParams | None = None) 
             e.confidence = 0.0
     poses = {c: out[k + 1] for k, c in enumerate(g.ids)}
     objects = None if g.objects is None else out[len(g.ids) + 1]
-    return Graph(g.ids, edges, poses, info_corr, g.prior_sigma_axis, g.cov_corr, objects)
+    return Graph(g.ids, edges, poses, info_corr, g.prior_sigma_axis, g.cov_corr, objects, dict(g.prior_axes))
 
 
 def _pair_edges(pairs, use, poses, node, schedule, p, desc: str | None = None) -> list[Edge]:
@@ -581,6 +584,7 @@ def refine_posegraph(
     params: PoseGraphParams | None = None,
     objects: tuple[np.ndarray, np.ndarray] | None = None,
     progress: bool = False,
+    priors: dict[str, np.ndarray] | None = None,
 ) -> RefineResult:
     """Refine every camera's T_world_camera jointly (see module doc) and estimate its uncertainty.
 
@@ -594,6 +598,9 @@ def refine_posegraph(
             (:func:`vbm.calib.objects.model_points`): every camera that sees enough of it gets a measured
             camera-to-world edge, which fixes where the rig sits (otherwise only the start poses say).
         progress: a progress bar per pass of pairwise registration (stderr).
+        priors: a camera's own start information, (6, 6) in its frame, open3d's order [rx, ry, rz, tx, ty, tz]
+            (rad, m; a board's PnP, :func:`vbm.calib.charuco.pnp_information`); the other cameras' start is
+            ``params.prior_sigma`` (:func:`sigma_information`).
     Raises:
         CalibrationError: fewer than two cameras with enough points, or no two views that overlap.
     """
@@ -614,14 +621,16 @@ def refine_posegraph(
     poses = _start_poses(views, init, ws, clouds, ids, node, p)
     pair_list = [(a, b) for i, a in enumerate(ids) for b in ids[i + 1 :]]
     first = _first_pairs(pairs, pair_list, ids, poses, p)
+    prior_info = {c: (priors or {}).get(c, sigma_information(p.prior_sigma)) for c in ids}
     poses, T_obj, edges, history = _optimise_passes(
-        pairs, first, pair_list, clouds, init, poses, node, objects is not None, p, progress, warnings
+        pairs, first, pair_list, clouds, init, poses, node, objects is not None, p, progress, warnings, prior_info
     )
     for e in edges:
         if e.kind in MEASURED and e.confidence <= p.edge_prune_threshold:
             e.confidence = 0.0
     sig_t, sig_r = _prior_sigma_axis(p)
     graph = Graph(ids, edges, poses, p.info_corr, (sig_t, math.degrees(sig_r)), p.cov_corr, T_obj)
+    graph.prior_axes = {c: prior_sigma_axes(prior_info[c]) for c in ids}
     quality = _camera_quality(graph, clouds, results, node, objects is not None, p, warnings)
     for msg in warnings:
         log.warning(msg)
@@ -661,6 +670,21 @@ def _usable_cameras(
 def _prior_sigma_axis(p: PoseGraphParams) -> tuple[float, float]:
     """The start uncertainty per axis: (m, rad), the RMS ``prior_sigma`` (m, deg) over sqrt(3)."""
     return p.prior_sigma[0] / math.sqrt(3), math.radians(p.prior_sigma[1]) / math.sqrt(3)
+
+
+def sigma_information(prior_sigma: tuple[float, float]) -> np.ndarray:
+    """(6, 6) information of a start known to ``prior_sigma`` (m, deg; RMS error, the same in every direction, so
+    in any frame), open3d's order [rx, ry, rz, tx, ty, tz] (rad, m)."""
+    s_t, s_r = prior_sigma[0] / math.sqrt(3), math.radians(prior_sigma[1]) / math.sqrt(3)
+    return np.diag([1 / s_r**2] * 3 + [1 / s_t**2] * 3)
+
+
+def prior_sigma_axes(info: np.ndarray) -> tuple[float, float]:
+    """The largest 1-sigma of a start along any direction (the same in any frame): (m, deg), from its (6, 6)
+    information (open3d's order). An isotropic start gives its ``prior_sigma`` / sqrt(3)."""
+    C = np.linalg.inv(info + np.eye(6) * 1e-12)
+    s_t, s_r = (float(np.sqrt(np.linalg.eigvalsh(B)[-1])) for B in (C[3:, 3:], C[:3, :3]))
+    return s_t, float(np.degrees(s_r))
 
 
 def _start_poses(views, init: dict[str, np.ndarray], ws, clouds: dict, ids: list[str], node: dict, p: PoseGraphParams):
@@ -714,8 +738,10 @@ def _optimise_passes(
     p: PoseGraphParams,
     progress: bool,
     warnings: list[str],
+    prior_info: dict[str, np.ndarray],
 ):
-    """``outer`` passes of pairwise ICP + one optimisation of the graph (pairs, object edges, priors, floor).
+    """``outer`` passes of pairwise ICP + one optimisation of the graph (pairs, object edges, priors, floor);
+    ``prior_info``: each camera's start information (6 x 6, its frame).
 
     Returns:
         (poses: camera id -> optimised T_world_camera 4 x 4, T_obj: T_world_objects 4 x 4 or None, the last
@@ -724,8 +750,6 @@ def _optimise_passes(
         CalibrationError: no pair registered in a pass.
     """
     ids = list(node)
-    sig_t, sig_r = _prior_sigma_axis(p)
-    prior_info = np.diag([1 / sig_r**2] * 3 + [1 / sig_t**2] * 3)
     # the calibration objects: one node (where they really are), tied to the world by how well their poses
     # are known; every camera that sees them gets an edge to that node
     T_obj, obj_node = None, len(ids) + 1
@@ -778,17 +802,17 @@ def _prior_edges(
     init: dict[str, np.ndarray],
     poses: dict[str, np.ndarray],
     node: dict[str, int],
-    prior_info: np.ndarray,
+    prior_info: dict[str, np.ndarray],
     it: int,
     p: PoseGraphParams,
     warnings: list[str],
 ) -> list[Edge]:
-    """Per camera: the prior edge to the world (its ``init`` pose, ``prior_info`` 6 x 6) and, with
+    """Per camera: the prior edge to the world (its ``init`` pose, ``prior_info[camera]`` 6 x 6) and, with
     ``use_floor``, the floor edge (its floor points on z = 0 at ``poses``: height, roll, pitch) of pass ``it``."""
     ip = p.icp
     edges = []
     for c in node:
-        edges.append(Edge(node[c], 0, init[c].copy(), prior_info.copy(), False, "prior"))
+        edges.append(Edge(node[c], 0, init[c].copy(), prior_info[c].copy(), False, "prior"))
         if p.use_floor:
             F = _floor_fix({c: clouds[c]}, poses, ip.floor_band if it else ip.floor_start_band)
             if F is not None:
@@ -823,12 +847,14 @@ def _camera_quality(
         "cameras": {},
     }
     for c in ids:
-        q, warns = quality_of(covs[c], rel[c], graph.prior_sigma_axis, p, c)
+        q, warns = quality_of(covs[c], rel[c], graph.prior_axes.get(c, graph.prior_sigma_axis), p, c)
         mine = [e for e in edges if e.kind == "pair" and node[c] in (e.source, e.target) and e.confidence > 0]
         n_corr = [e.n for e in mine]
         rms = float(np.sqrt(np.average([e.rmse**2 for e in mine], weights=n_corr))) if mine else float("nan")
         q["inlier_rmse_mm"] = round(rms * 1000, 2) if mine else None
         q["pairs"] = len(mine)
+        s_t, s_r = graph.prior_axes.get(c, graph.prior_sigma_axis)
+        q["start_sigma"] = {"translation_cm": round(s_t * 100, 3), "rotation_deg": round(s_r, 4)}  # its prior's
         if with_objects:
             obj = [e for e in edges if e.kind == "object" and e.source == node[c] and e.confidence > 0]
             q["object_points"] = int(sum(e.n for e in obj))

@@ -16,7 +16,7 @@ import numpy as np
 
 from vbm.calib.icp import RefineResult, refine_extrinsics
 from vbm.calib.objects import CalibBox, model_points
-from vbm.calib.posegraph import CalibrationError, refine_posegraph
+from vbm.calib.posegraph import CalibrationError, prior_sigma_axes, refine_posegraph
 from vbm.common.config import CalibConfig, ICPParams, InitSettings, PoseGraphParams
 from vbm.common.workspace import Workspace
 
@@ -69,23 +69,31 @@ def pose_move(T0: np.ndarray, T1: np.ndarray) -> tuple[float, float]:
     return dt, float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def check_moves(ext: dict[str, np.ndarray], start: dict[str, np.ndarray], prior_sigma: tuple[float, float]) -> None:
+def check_moves(
+    ext: dict[str, np.ndarray],
+    start: dict[str, np.ndarray],
+    prior_sigma: tuple[float, float],
+    priors: dict[str, np.ndarray] | None = None,
+) -> None:
     """Refuse extrinsics that moved any camera beyond ``MAX_MOVE_SIGMA`` x ``prior_sigma`` from its start.
 
-    ``prior_sigma`` (m, deg): the start's stated error per camera; the bound is on the move's norm.
+    ``prior_sigma`` (m, deg): the start's stated error per camera; the bound is on the move's norm. A camera of
+    ``priors`` (its own start information, 6 x 6) is bounded by its own: its largest 1-sigma times sqrt(3).
 
     Raises:
         CalibrationError: naming each such camera and its move.
     """
-    lim_t = MAX_MOVE_SIGMA * prior_sigma[0]
-    lim_r = MAX_MOVE_SIGMA * prior_sigma[1]
     bad = []
     for c, T in sorted(ext.items()):
         if c not in start:
             continue
+        sig = prior_sigma
+        if priors and c in priors:
+            sig = tuple(v * np.sqrt(3) for v in prior_sigma_axes(priors[c]))
         dt, dr = pose_move(start[c], T)
-        if dt > lim_t or dr > lim_r:
-            bad.append(f"{c} moved {dt * 100:.1f} cm / {dr:.1f} deg")
+        if dt > MAX_MOVE_SIGMA * sig[0] or dr > MAX_MOVE_SIGMA * sig[1]:
+            own = f" (its board start: {sig[0] * 100:.2g} cm / {sig[1]:.2g} deg)" if sig is not prior_sigma else ""
+            bad.append(f"{c} moved {dt * 100:.1f} cm / {dr:.1f} deg{own}")
     if bad:
         raise CalibrationError(
             "no trustworthy calibration: " + ", ".join(bad) + f" from the start, beyond {MAX_MOVE_SIGMA:g} times "
@@ -105,6 +113,7 @@ def refine(
     progress: bool = False,
     icp: ICPParams | None = None,
     posegraph: PoseGraphParams | None = None,
+    priors: dict[str, np.ndarray] | None = None,
 ) -> RefineResult:
     """``views`` (AveragedView list) refined from ``start`` ({camera: 4 x 4 T_world_camera, m}) by ``method``
     -> RefineResult.
@@ -113,7 +122,8 @@ def refine(
     the parameters. ``objects``: known calibration objects (:mod:`vbm.calib.objects`; posegraph only).
     ``progress``: bars on stderr (posegraph). ``icp`` / ``posegraph``: the parameters to start from (the config
     tree's ``calib.icp`` / ``calib.posegraph``; None: the defaults); ``method``, ``rounds`` and ``prior_sigma``
-    are set on top of them.
+    are set on top of them. ``priors``: a camera's own start information (6 x 6, its frame, open3d's order: a
+    board's PnP, :func:`vbm.calib.charuco.pnp_information`; posegraph only); the others' is ``prior_sigma``.
 
     Raises:
         CalibrationError: fewer than two usable cameras, no overlapping pair, fewer than two refined, or a
@@ -127,7 +137,7 @@ def refine(
         update = {"prior_sigma": sigma, **({} if rounds is None else {"init_rounds": rounds})}
         p = (posegraph or PoseGraphParams()).model_copy(update=update)
         model = model_points(objects) if objects else None
-        res = refine_posegraph(views, start, ws, params=p, objects=model, progress=progress)
+        res = refine_posegraph(views, start, ws, params=p, objects=model, progress=progress, priors=priors)
     else:
         update = {"method": method, **({} if rounds is None else {"rounds": rounds})}
         params = (icp or ICPParams()).model_copy(update=update)
@@ -138,5 +148,5 @@ def refine(
                 f"{method} ICP refined {len(refined)} camera(s) ({', '.join(refined) or 'none'}): no trustworthy "
                 "calibration; " + ("; ".join(res.warnings) or "check the initial poses")
             )
-    check_moves(res.extrinsics, start, prior_sigma)
+    check_moves(res.extrinsics, start, prior_sigma, priors if method == "posegraph" else None)
     return res

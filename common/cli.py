@@ -11,6 +11,7 @@ from typing import Annotated
 import typer
 
 from vbm.common.config import ConfigError, dump_config, load_config
+from vbm.common.robot_description import use_robot
 
 
 def fail(msg: str, code: int = 2) -> None:
@@ -133,6 +134,7 @@ def effective_config(path: Path | None, overrides: dict | None = None, dump: boo
         ConfigError: unreadable file, unknown key or bad value (one line naming the key).
     """
     cfg = load_config(path, overrides)
+    use_robot(cfg.robot.description)  # the process plans for the tree's robot (vbm.common.robot_description)
     if dump:
         typer.echo(dump_config(extra(cfg) if extra else cfg), nl=False)
         raise typer.Exit(0)

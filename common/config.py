@@ -2,7 +2,8 @@
 
 ```yaml
 zenoh:      ZenohSettings    the zenoh session (endpoint, mode, namespace, robot name, TLS options)
-robot:      RobotSettings    the robot process's side: planner lost, map frame, the Nav2 adapter (robot.nav2)
+robot:      RobotSettings    the robot description (robot.description), the robot process's side: planner lost,
+                             map frame, the Nav2 adapter (robot.nav2)
 workspace:  Workspace        the mapped area and its grid (vbm.common.workspace)
 cameras:    CamerasSettings  the cameras map source: calib file, frames per view, timeouts, topic layouts, sync
 mapping:                     the camera path (vbm.mapping)
@@ -41,6 +42,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from vbm.common.keys import CAMERA_LAYOUTS, CameraTopics, KeyError_, Keys, camera_layout, check_chunk, check_key
+from vbm.common.robot_description import DEFAULT_ROBOT, RobotDescriptionError, load_description
 from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -295,6 +297,11 @@ class RobotSettings(Section):
     map frame sits in the rig's world frame (REP 105: the robot localises in ``map``; the rig's cameras are
     calibrated in the world frame; the two are related by ``map_from_world``)."""
 
+    description: str = Field(
+        DEFAULT_ROBOT,
+        description="the robot description: a shipped name (robots/NAME.yaml: husky_panda, ...) or a YAML path "
+        "(relative to the config file); every module reads its footprint, arm, IRMs and top view",
+    )
     map_frame: str = Field("map", description="the robot's map frame (REP 105): goals and poses leave in it")
     map_from_world: tuple[float, float, float] = Field(
         (0.0, 0.0, 0.0),
@@ -306,6 +313,15 @@ class RobotSettings(Section):
     @classmethod
     def _map_frame(cls, v: str) -> str:
         return check_chunk(v, "map frame name")
+
+    @field_validator("description")
+    @classmethod
+    def _description(cls, v: str) -> str:
+        try:
+            load_description(v)
+        except RobotDescriptionError as exc:
+            raise ValueError(str(exc)) from None
+        return v
 
     @field_validator("map_from_world")
     @classmethod
@@ -606,6 +622,9 @@ class InitSettings(Section):
     board: BoardSpec = BoardSpec()
     min_frames: int = Field(5, ge=1, description="raw frames a recorded camera's view needs (--source mcap)")
     prior_sigma: PriorSigma = PriorSigma()
+    # a board corner's least error (px): a camera's board start is known to what its corners say, its
+    # reprojection RMS, at least this (fitted on the simulated rig's training rooms, 2026-12-23)
+    px_sigma: float = Field(0.05, gt=0.0, le=10.0, description="px, the least error of a ChArUco corner coordinate")
 
 
 class ICPParams(Section):
@@ -715,6 +734,28 @@ class ObjectsSettings(Section):
     file: Path | None = Field(None, description="YAML of the objects (None: none; vbm-calibrate --calib-objects)")
 
 
+class AlignSettings(Section):
+    """The rig's offset against the robot's frame from the robot the cameras see (``vbm-calibrate --align-robot``,
+    :mod:`vbm.calib.align`)."""
+
+    margin_m: float = Field(0.05, ge=0, le=0.5, description="points within the robot's self box grown by this, m")
+    stride: int = Field(2, ge=1, le=16, description="every stride-th depth pixel in u and v is back-projected")
+    floor_tol: float = Field(0.04, gt=0, description="top-view samples and points above this count as the robot, m")
+    min_seen: float = Field(
+        0.4, gt=0, le=1, description="refuse a pose where fewer of the robot's top-view cells (2 cm) have points"
+    )
+    inlier_m: float = Field(0.02, gt=0, description="a point this close to the model's surface is an inlier, m")
+    loss_scale_m: float = Field(0.01, gt=0, description="the fit's soft-l1 scale, m")
+    min_inliers: float = Field(0.6, gt=0, le=1, description="refuse a fit with fewer of the robot's points inliers")
+    max_rms_m: float = Field(0.012, gt=0, description="refuse a fit whose inliers' RMS is larger, m")
+    max_sigma: tuple[float, float] = Field(
+        (0.01, 0.5), description="refuse a fit whose 1-sigma (largest translation axis m, yaw deg) is larger"
+    )
+    max_offset: tuple[float, float] = Field(
+        (0.12, 4.0), description="refuse an offset beyond this (m, deg): a wrong pose, not a start's error"
+    )
+
+
 class CalibConfig(Section):
     """Calibration: the method, the initial guess, and each method's parameters."""
 
@@ -723,6 +764,7 @@ class CalibConfig(Section):
     icp: ICPParams = ICPParams()
     posegraph: PoseGraphParams = PoseGraphParams()
     objects: ObjectsSettings = ObjectsSettings()
+    align: AlignSettings = AlignSettings()
 
 
 # ---------------------------------------------------------------------------------------------- policy
@@ -738,6 +780,11 @@ class PolicySettings(Section):
         "auto",
         description="what runs stage 1 and the GNN: onnx (the models' ONNX exports on ONNX Runtime, else an error), "
         "torch (the checkpoints), auto (onnx where the exports and ONNX Runtime are there, else torch with a warning)",
+    )
+    allow_other_robot: bool = Field(
+        False,
+        description="plan with models trained for another robot description than robot.description (every "
+        "decision is marked 'model trained for robot X'); off: such a model is refused",
     )
     check_footprint: bool = Field(True, description="keep only poses whose base footprint is clear on the map")
     check_reach: bool = Field(True, description="keep only poses from which the arm reaches the object on the map")
@@ -865,6 +912,11 @@ def load_config(path: Path | str | None = None, overrides: dict[str, Any] | None
             k: str(base / v) if k.endswith(TLS_FILE_KEYS) and isinstance(v, str) and not Path(v).is_absolute() else v
             for k, v in z["options"].items()
         }
+    r = values.get("robot")
+    if path is not None and isinstance(r, dict) and isinstance(r.get("description"), str):
+        desc = Path(r["description"])
+        if desc.suffix in (".yaml", ".yml") and not desc.is_absolute():  # a path beside the file, not a name
+            r["description"] = str(Path(path).resolve().parent / desc)
     return validate(Config, merge(values, overrides))
 
 

@@ -40,6 +40,14 @@ TargetOpt = Annotated[
         "one arrives on <ns>/planner/target (default: that key, else the green cube found by colour)"
     ),
 ]
+RobotDescriptionOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--robot-description",
+        help="robot.description: a shipped robot (husky_panda, box_iiwa) or a YAML path; the planner, the models "
+        "it loads and the simulated robot are that robot's",
+    ),
+]
 ForeverOpt = Annotated[
     bool,
     typer.Option(
@@ -149,6 +157,7 @@ def run(
     forever: ForeverOpt = False,
     quiet: Annotated[bool, typer.Option(help="only the summary")] = False,
     target: TargetOpt = None,
+    robot_description: RobotDescriptionOpt = None,
 ) -> None:
     """Map, plan, send the goal over zenoh, wait for the robot, log; per-stage latency and outcome per decision.
 
@@ -163,6 +172,8 @@ def run(
       vbm-run --robot external --map cameras --calib calib.yaml --planner vbm --episodes 1
 
       vbm-run --config my_rig.yaml --dump-config        # the effective config tree, as YAML
+
+      vbm-run --robot-description robots/box_iiwa.yaml --episodes 3   # another robot, with its own models
     """
     from vbm.common.config import ConfigError
     from vbm.execution.loop import LoopError
@@ -172,6 +183,7 @@ def run(
     episodes = episodes if episodes is not None or forever else 5  # None: no count limit (--forever)
     overrides = {"run.planner": planner, "run.map_source": map_source, "cameras.calib": calib}
     overrides |= {"zenoh.endpoint": endpoint, "run.robot_wait_s": float("inf") if forever else None}
+    overrides["robot.description"] = robot_description
     t_start = time.perf_counter()
     opened: list = []
     stages = None

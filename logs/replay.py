@@ -30,6 +30,7 @@ import numpy as np
 
 from vbm.common import registry
 from vbm.common.config import Config, ConfigError, validate
+from vbm.common.robot_description import use_robot
 from vbm.common.workspace import Workspace
 from vbm.mapping.orthomap import OrthoMap
 from vbm.policy.planner import PlanInputs, PlanningError, Target
@@ -772,6 +773,7 @@ def replay(path: Path | str, planners: dict | None = None) -> dict:
 
     rec = read_recording(path)
     planners = dict(planners or {})
+    use_robot(recorded_tree(rec).robot.description)  # plan for the recorded robot (the preset before it was stored)
     results = [_replay_one(rec, ep, planners) for ep in sorted(rec.decisions)]
     n = len(results)
     matched = sum(r["match"] for r in results)

@@ -43,6 +43,7 @@ from vbm.policy.features import (  # noqa: F401 - the node and image features, r
     image_features,
     node_features,
 )
+from vbm.policy.model_robot import robot_stamp
 
 HIDDEN = 64
 COST_SKIP_GAIN = 3.0  # logits per REL_COST_M of extra path at the start of training (Stage2Net cost_skip)
@@ -223,11 +224,13 @@ CHECKPOINT_KIND = "vbm-stage2-gnn"
 
 
 def save_checkpoint(path, net: Stage2Net, meta: dict) -> None:
-    """Write a stage-2 checkpoint: ``{"kind", "state_dict", "meta"}`` (meta: how it was trained)."""
+    """Write a stage-2 checkpoint: ``{"kind", "state_dict", "meta"}`` (meta: how it was trained, and ``robot``: the
+    description it was trained for, the active one unless meta names it: :mod:`vbm.policy.model_robot`)."""
     from pathlib import Path
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"robot": robot_stamp(), **meta}
     torch.save({"kind": CHECKPOINT_KIND, "state_dict": net.state_dict(), "meta": meta}, path)
 
 

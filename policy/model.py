@@ -1,9 +1,10 @@
 """Stage 1 (pi_bp) on torch: input preparation, checkpoints and the torch model behind the public inference API.
 
-Public entry point: :class:`Stage1Policy` (``Stage1Policy.load()`` reads the shipped checkpoint, no
-network access). ``predict(ortho, robot_pose)`` gives the (K, H, W) feasibility map in [0, 1] on the
-workspace grid, channel k = world yaw ``theta_k = 2*pi*k/K`` (:mod:`policy.nets` explains how the channels
-relate to the robot's heading); ``propose(...)`` gives world poses ``(x, y, yaw)``.
+Public entry point: :class:`Stage1Policy` (``Stage1Policy.load()`` reads the robot's own checkpoint, else the
+shipped one, no network access; a model trained for another robot is refused). ``predict(ortho, robot_pose)``
+gives the (K, H, W) feasibility map in [0, 1] on the workspace grid, channel k = world yaw
+``theta_k = 2*pi*k/K`` (:mod:`policy.nets` explains how the channels relate to the robot's heading);
+``propose(...)`` gives world poses ``(x, y, yaw)``.
 
 Inference uses plain torch only; the training model (e2cnn), its export and checkpoint writing are in
 :mod:`vbm.train.model`. The configuration and the input checks live in :mod:`vbm.policy.stage1_spec` (no
@@ -19,7 +20,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from vbm.common.robot_description import active_robot
 from vbm.common.workspace import Workspace
+from vbm.policy.model_robot import check_models
 from vbm.policy.nets import (
     N_GROUP,
     PlainStage1,
@@ -153,11 +156,20 @@ class Stage1Policy(Stage1Base):
 
     @classmethod
     def load(
-        cls, path: Path | None = None, arch: str | None = None, workspace: Workspace | None = None
+        cls,
+        path: Path | None = None,
+        arch: str | None = None,
+        workspace: Workspace | None = None,
+        robot_check: bool = True,
     ) -> Stage1Policy:
-        """Load a checkpoint (default: the shipped one). ``arch``/``workspace``: what the caller expects."""
-        path = Path(path) if path is not None else SHIPPED
+        """Load a checkpoint (default: the active robot's own, ``models.stage1`` of its description, else the shipped
+        one). ``arch``/``workspace``: what the caller expects. ``robot_check``: refuse a model trained for another
+        robot than the active one (:class:`vbm.policy.model_robot.ModelRobotError`; the planner checks itself, with
+        its override)."""
+        path = Path(path) if path is not None else (active_robot().model_file("stage1") or SHIPPED)
         data = read_checkpoint(path)
+        if robot_check:
+            check_models({f"stage-1 model {path}": data})
         try:
             cfg = Stage1Config(**data["config"])
         except ValueError as exc:
@@ -168,7 +180,7 @@ class Stage1Policy(Stage1Base):
             model.load_state_dict(data["exported"])
         except RuntimeError as exc:
             raise Stage1Error(f"{path}: weights do not fit architecture {cfg.arch!r} {cfg.widths}: {exc}") from None
-        meta = {k: v for k, v in data.items() if k in ("train", "history", "command")}
+        meta = {k: v for k, v in data.items() if k in ("train", "history", "command", "robot")}
         return cls(model, cfg, meta, path)
 
     # ---------------------------------------------------------------- inference

@@ -1,8 +1,8 @@
 """Navigation cost on the workspace grid: occupancy -> inflated costmap -> 8-connected shortest paths.
 
-* Costmap: free cells whose centre is closer than ``INSCRIBED_RADIUS - pixel`` to an occupied cell centre
-  are lethal (the robot's centre cannot be there: its inscribed circle would overlap an obstacle; one pixel
-  of slack absorbs the rasterisation). Cells outside the grid are not traversable.
+* Costmap: free cells whose centre is closer than ``base.inscribed_radius - pixel`` (the robot description)
+  to an occupied cell centre are lethal (the robot's centre cannot be there: its inscribed circle would
+  overlap an obstacle; one pixel of slack absorbs the rasterisation). Cells outside the grid are not traversable.
 * Paths: 8-connected, edge lengths ``pixel`` and ``pixel * sqrt(2)``, a diagonal step only where both
   side cells are free (no corner cutting). Path length in metres, orientation ignored.
 * One Dijkstra pass (scipy.sparse.csgraph) gives the cost from the robot to every cell at once;
@@ -22,15 +22,18 @@ from dataclasses import dataclass
 import numpy as np
 
 from vbm.common.geometry import wrap_angle
+from vbm.common.robot_description import active_robot
 from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
-from vbm.policy.robot import INSCRIBED_RADIUS
 
 
 def costmap_from_occupancy(
-    occ: np.ndarray, ws: Workspace = DEFAULT_WORKSPACE, radius: float = INSCRIBED_RADIUS
+    occ: np.ndarray, ws: Workspace = DEFAULT_WORKSPACE, radius: float | None = None
 ) -> np.ndarray:
-    """(H, W) bool occupancy -> (H, W) bool traversable (free and at least ``radius - pixel`` from obstacles)."""
+    """(H, W) bool occupancy -> (H, W) bool traversable (free and at least ``radius - pixel`` from obstacles;
+    ``radius`` None: the robot's ``base.inscribed_radius``)."""
     from scipy.ndimage import distance_transform_edt
+
+    radius = active_robot().base.inscribed_radius if radius is None else radius
 
     if not occ.any():
         return np.ones_like(occ, dtype=bool)

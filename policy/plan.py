@@ -33,10 +33,12 @@ from pathlib import Path
 import numpy as np
 
 from vbm.common.config import PolicySettings
+from vbm.common.robot_description import active_robot
 from vbm.mapping.orthomap import OrthoMap
 from vbm.policy.candidates import THRESHOLD, WIDEN, refine, select_candidates, widen
 from vbm.policy.features import NODE_DIM_COST, image_features, node_features
 from vbm.policy.hybrid import cost_map_from_ortho, select_hybrid
+from vbm.policy.model_robot import check_models
 from vbm.policy.navigation import rank_by_cost
 from vbm.policy.nbs_map import Located, any_pose_reaches, locate_target, reach_check, reach_irm, unreachable
 from vbm.policy.planner import Plan, PlanningError, Target
@@ -116,6 +118,16 @@ def map_checks(
     return prob, note
 
 
+def _model_metas(stage1, stage2) -> dict[str, dict | None]:
+    """{what: metadata} of the networks loaded from checkpoints (their robot stamps: :mod:`vbm.policy.model_robot`);
+    models built in memory and stand-ins without a file are not checked."""
+    out = {}
+    for what, m in (("stage-1 model", stage1), ("stage-2 GNN", stage2)):
+        if m is not None and getattr(m, "path", None) is not None and isinstance(getattr(m, "meta", None), dict):
+            out[f"{what} {m.path}"] = m.meta
+    return out
+
+
 class Policy:
     """Holds the loaded models; :meth:`plan` is pure given its inputs (deterministic)."""
 
@@ -159,11 +171,14 @@ class Policy:
         self.selector = selector
         self.label = LABELS[selector]
         threads = st.torch_threads
+        own1, own2 = active_robot().model_file("stage1"), active_robot().model_file("stage2")  # the robot's models
         try:
+            if stage1 is None and own1 is not None:
+                stage1 = _torch_stage1(own1)
             self.stage1 = pick_stage1(stage1, st.runtime, threads, _torch_stage1)
             self.stage2 = None
             if selector == "gnn":
-                path = Path(stage2_path) if stage2_path else SHIPPED_STAGE2
+                path = Path(stage2_path) if stage2_path else (own2 or SHIPPED_STAGE2)
                 if not path.exists():
                     raise PlanningError(
                         f"no stage-2 checkpoint at {path}; train one (vbm-train stage2) or use --selector hybrid"
@@ -172,6 +187,7 @@ class Policy:
                 self.stage2_meta = self.stage2.meta
         except RuntimeUnavailable as exc:
             raise PlanningError(str(exc)) from None
+        self.robot_note = check_models(_model_metas(self.stage1, self.stage2), st.allow_other_robot)
         self.runtimes = {"stage1": getattr(self.stage1, "runtime", "none")}  # what ran each network (Plan.extra)
         if self.stage2 is not None:
             self.runtimes["stage2"] = self.stage2.runtime
@@ -274,14 +290,18 @@ class Policy:
             None if stage1_map is None else np.asarray(stage1_map) >= 0.5,
             float(timings["total_s"]),
             reason=reason,
-            note=note,
+            note="; ".join(n for n in (note, self.robot_note) if n) or None,
             timings=timings,
             candidates=cands.poses,
             candidate_scores=cands.scores,
             selection=sel,
             stage1_map=stage1_map,
             target=None if obj is None else obj.target,
-            extra={"runtime": dict(self.runtimes), **({} if obj is None else {"target_source": obj.source})},
+            extra={
+                "runtime": dict(self.runtimes),
+                **({} if obj is None else {"target_source": obj.source}),
+                **({} if self.robot_note is None else {"model_robot": self.robot_note}),
+            },
         )
 
     def _start_map_work(self, ortho: OrthoMap, robot: np.ndarray, ws):
@@ -363,7 +383,7 @@ def _torch_stage1(path: Path):
     """A stage-1 checkpoint on torch (the runtime's fallback, or ``policy.runtime: torch``)."""
     from vbm.policy.model import Stage1Policy
 
-    return Stage1Policy.load(path)
+    return Stage1Policy.load(path, robot_check=False)  # Policy checks the robot itself (policy.allow_other_robot)
 
 
 def _torch_stage2(path: Path):

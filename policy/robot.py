@@ -1,18 +1,15 @@
-"""The robot as the planner knows it: a Clearpath Husky base with a Franka Panda arm, seen from above.
+"""The robot as the planner knows it, seen from above: everything derived on the workspace grid from the active
+robot description (:func:`vbm.common.robot_description.active_robot`; the preset is a Clearpath Husky base with a
+Franka Panda arm, ``robots/husky_panda.yaml``).
 
-The one home of the robot's description and of everything derived from it on the workspace grid: the
-footprint (collision with boxes, inside the workspace, its cells on the grid), the robot's own cells in an
+The footprint (collision with boxes, inside the workspace, its cells on the grid), the robot's own cells in an
 ortho map and its top view as the training maps draw it (:func:`stamp_self`), the grid of candidate poses.
-The simulator (``vbm.sim.world.robot``) builds its pybullet model on these numbers; the planner, the goal
-validation and the baselines use them without a simulator.
+The simulator (``vbm.sim.world.robot``) builds its pybullet model from the same description; the planner, the
+goal validation and the baselines use it without a simulator. No number of the robot is kept here: every one is
+a field of the description (``base.footprint``, ``base.self_box``, ``arm.mount``, ...).
 
 Base frame: origin on the floor under the base centre, x forward, y left, z up; the base pose in the
 world is (x, y, yaw), metres and radians (yaw CCW from +x).
-
-Footprint (top view, from the collision model): chassis box 1.010 x 0.572 m plus the wheels, which span
-0.874 x 0.692 m; modelled as the union of two centred rectangles (``FOOTPRINT_PARTS``).
-Inscribed radius 0.286 m (half the chassis width), circumscribed radius 0.580 m. The Panda is mounted on the
-top plate 0.25 m ahead of the base centre (``ARM_MOUNT``).
 """
 
 from __future__ import annotations
@@ -24,22 +21,34 @@ from pathlib import Path
 import numpy as np
 
 from vbm.common.geometry import points_in_rect, rects_overlap, world_to_body
+from vbm.common.robot_description import RobotDescription, active_robot
 from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.mapping.orthomap import OBSTACLE_HEIGHT
 from vbm.policy.boxes import fit_boxes
 
-FOOTPRINT_PARTS: tuple[tuple[float, float, float, float], ...] = (
-    (0.0, 0.0, 0.505, 0.286),  # chassis: (cx, cy, hx, hy) in the base frame, metres
-    (0.0, 0.0, 0.437, 0.346),  # wheel span
-)
-ARM_REST_PART = (0.391, 0.0, 0.372, 0.134)  # top view of the arm at rest, (cx, cy, hx, hy), base frame
-INSCRIBED_RADIUS = 0.286
-CIRCUMSCRIBED_RADIUS = math.hypot(0.505, 0.286)
-ARM_MOUNT = (0.25, 0.0, 0.405)  # Panda base in the base frame, metres
-# the robot as the ortho map shows it (base, wheels, arm at rest), in its base frame, with 5 cm margin:
-# x in [-0.55, 0.76], y in [-0.39, 0.39] m (measured on rendered maps: x -0.504..0.71, y +-0.344)
-SELF_BOX = (0.105, 0.0, 0.655, 0.39)  # (cx, cy, hx, hy) in the base frame
-SELF_MARGIN = 0.15  # m, margin of the costmap's own cells (:func:`own_cells`)
+# the description's numbers under their former names (read-only views of the active description)
+_LEGACY = {
+    "FOOTPRINT_PARTS": lambda r: r.base.footprint,
+    "ARM_REST_PART": lambda r: r.arm.rest_part,
+    "INSCRIBED_RADIUS": lambda r: r.base.inscribed_radius,
+    "CIRCUMSCRIBED_RADIUS": lambda r: r.circumscribed_radius,
+    "ARM_MOUNT": lambda r: r.arm.mount,
+    "SELF_BOX": lambda r: r.base.self_box,
+    "SELF_MARGIN": lambda r: r.base.self_margin,
+    "CHECK_PAD": lambda r: r.base.check_pad,
+    "ROBOT_TOP": lambda r: top_view_path(r),
+}
+
+
+def __getattr__(name: str):
+    """``FOOTPRINT_PARTS``, ``CIRCUMSCRIBED_RADIUS``, ``ROBOT_TOP``, ...: the active description's values."""
+    if name in _LEGACY:
+        return _LEGACY[name](active_robot())
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def _pad(pad: float | None, robot: RobotDescription) -> float:
+    return robot.base.check_pad if pad is None else float(pad)
 
 
 def _part_rects(poses: np.ndarray, parts, pad: float = 0.0, scalar_trig: bool = False) -> list[np.ndarray]:
@@ -70,7 +79,8 @@ def footprint_collides(poses: np.ndarray, rects: np.ndarray, clearance: float = 
     """
     poses = np.asarray(poses, dtype=np.float64)
     out = np.zeros(poses.shape[:-1], dtype=bool)
-    for part, fr in zip(FOOTPRINT_PARTS, _part_rects(poses, FOOTPRINT_PARTS), strict=True):
+    parts = active_robot().base.footprint
+    for part, fr in zip(parts, _part_rects(poses, parts), strict=True):
         px, py = fr[..., 0], fr[..., 1]
         for rect in rects:
             # cheap bounding-circle prefilter
@@ -87,7 +97,7 @@ def footprint_inside(poses: np.ndarray, ws: Workspace = DEFAULT_WORKSPACE) -> np
     poses = np.asarray(poses, dtype=np.float64)
     c, s = np.abs(np.cos(poses[..., 2])), np.abs(np.sin(poses[..., 2]))
     ok = np.ones(poses.shape[:-1], dtype=bool)
-    for _, _, hx, hy in FOOTPRINT_PARTS:
+    for _, _, hx, hy in active_robot().base.footprint:
         ex = c * hx + s * hy
         ey = s * hx + c * hy
         ok &= (poses[..., 0] - ex >= ws.x_min) & (poses[..., 0] + ex <= ws.x_max)
@@ -100,39 +110,41 @@ def footprint_cells(pose, ws: Workspace) -> np.ndarray:
     p = np.asarray(pose, dtype=np.float64)
     xy = cell_centres(ws)
     inside = np.zeros(ws.shape, dtype=bool)
-    for rect in _part_rects(p, FOOTPRINT_PARTS, scalar_trig=True):
+    for rect in _part_rects(p, active_robot().base.footprint, scalar_trig=True):
         inside |= points_in_rect(xy, rect)
     return inside
 
 
-CHECK_PAD = 0.015  # m: the planner's footprint check grows the base by this (see footprint_kernel)
-
-
-@lru_cache(maxsize=64)
-def footprint_kernel(ws: Workspace, k: int, pad: float = CHECK_PAD) -> np.ndarray:
+def footprint_kernel(ws: Workspace, k: int, pad: float | None = None) -> np.ndarray:
     """(2R+1, 2R+1) float64: 1 at the cell offsets (dv, du) (centre = 0) whose centres lie under the footprint,
-    grown by ``pad`` m, of a base at a cell centre with yaw bin ``k``.
+    grown by ``pad`` m (None: the description's ``base.check_pad``), of a base at a cell centre with yaw bin ``k``.
 
     An occupied cell says only that its centre is covered; the box's edge lies anywhere up to the next cell
     centre. With ``pad`` 0 (:func:`footprint_cells`, the robot's own goal check) a base that overlaps a box by
     less than a cell passes; half a cell (the default) takes the edge at the cell's border."""
+    robot = active_robot()
+    return _footprint_kernel(robot, ws, k, _pad(pad, robot))
+
+
+@lru_cache(maxsize=64)
+def _footprint_kernel(robot: RobotDescription, ws: Workspace, k: int, pad: float) -> np.ndarray:
     yaw = float(ws.bin_to_yaw(k))
-    reach = math.ceil((CIRCUMSCRIBED_RADIUS + pad) / ws.pixel) + 1
+    reach = math.ceil((robot.circumscribed_radius + pad) / ws.pixel) + 1
     dv, du = np.meshgrid(np.arange(-reach, reach + 1), np.arange(-reach, reach + 1), indexing="ij")
     xy = np.stack([du * ws.pixel, -dv * ws.pixel], axis=-1)  # cell offsets in metres (row down = -y)
     inside = np.zeros(dv.shape, dtype=bool)
-    for rect in _part_rects(np.array([0.0, 0.0, yaw]), FOOTPRINT_PARTS, pad=pad, scalar_trig=True):
+    for rect in _part_rects(np.array([0.0, 0.0, yaw]), robot.base.footprint, pad=pad, scalar_trig=True):
         inside |= points_in_rect(xy, rect)
     return inside.astype(np.float64)
 
 
 @lru_cache(maxsize=16)
-def _kernel_spectra(ws: Workspace, pad: float = CHECK_PAD) -> tuple[np.ndarray, tuple[int, int], int]:
+def _kernel_spectra(robot: RobotDescription, ws: Workspace, pad: float) -> tuple[np.ndarray, tuple[int, int], int]:
     """rfft2 of every yaw bin's (flipped) footprint kernel, zero-padded for a full linear correlation with an
     (H, W) map; the padded shape and the kernel radius R (read-only, per workspace)."""
     from scipy import fft
 
-    kern = [footprint_kernel(ws, k, pad)[::-1, ::-1] for k in range(ws.n_rot)]
+    kern = [_footprint_kernel(robot, ws, k, pad)[::-1, ::-1] for k in range(ws.n_rot)]
     r = kern[0].shape[0] // 2
     shape = tuple(fft.next_fast_len(n + 2 * r, real=True) for n in ws.shape)
     spec = np.stack([fft.rfft2(k.astype(np.float32), shape) for k in kern])  # complex64: counts < 2^12 stay exact
@@ -140,22 +152,28 @@ def _kernel_spectra(ws: Workspace, pad: float = CHECK_PAD) -> tuple[np.ndarray, 
     return spec, shape, r
 
 
-def footprint_hits(occ: np.ndarray, ws: Workspace, pad: float = CHECK_PAD) -> np.ndarray:
-    """(H, W) bool occupancy -> (K, H, W) bool: the footprint at (k, v, u), grown by ``pad`` m, covers an
+def footprint_hits(occ: np.ndarray, ws: Workspace, pad: float | None = None) -> np.ndarray:
+    """(H, W) bool occupancy -> (K, H, W) bool: the footprint at (k, v, u), grown by ``pad`` m (None:
+    ``base.check_pad``), covers an
     occupied cell centre (:func:`footprint_kernel`; cells off the grid are free; the workspace bound is
     :func:`footprint_inside`). One FFT of the map, one product and inverse FFT per yaw bin (the kernels'
     spectra are cached per workspace)."""
     from scipy import fft
 
-    spec, shape, r = _kernel_spectra(ws, pad)
+    robot = active_robot()
+    spec, shape, r = _kernel_spectra(robot, ws, _pad(pad, robot))
     H, W = occ.shape
     full = fft.irfft2(fft.rfft2(occ.astype(np.float32), shape)[None] * spec, shape, axes=(-2, -1))
     return full[:, r : r + H, r : r + W] > 0.5  # integer counts: robust threshold
 
 
-@lru_cache(maxsize=8)
 def _inside_grid(ws: Workspace) -> np.ndarray:
-    """(K, H, W) bool :func:`footprint_inside` of every grid pose (read-only, per workspace)."""
+    """(K, H, W) bool :func:`footprint_inside` of every grid pose (read-only, per robot and workspace)."""
+    return _inside_grid_of(active_robot(), ws)
+
+
+@lru_cache(maxsize=8)
+def _inside_grid_of(robot: RobotDescription, ws: Workspace) -> np.ndarray:
     out = footprint_inside(pose_grid(ws), ws)
     out.flags.writeable = False
     return out
@@ -176,22 +194,27 @@ def cell_centres(ws: Workspace) -> np.ndarray:
 
 
 def self_mask(robot_pose, ws: Workspace) -> np.ndarray:
-    """(H, W) bool: cell centres inside the robot's box in the ortho map at ``robot_pose`` (:data:`SELF_BOX`).
+    """(H, W) bool: cell centres inside the robot's box in the ortho map at ``robot_pose`` (``base.self_box``).
 
     Used where a map cell under a goal's footprint must not count as an obstacle just because the robot
     itself stands there now (goal validation, the map-only NBS)."""
     p = np.array([float(v) for v in robot_pose])
-    return points_in_rect(cell_centres(ws), _part_rects(p, (SELF_BOX,), scalar_trig=True)[0])
+    return points_in_rect(cell_centres(ws), _part_rects(p, (active_robot().base.self_box,), scalar_trig=True)[0])
 
 
-def own_cells(robot_pose, ws: Workspace, margin: float = SELF_MARGIN) -> np.ndarray:
-    """(H, W) bool: cells whose square overlaps the footprint or the arm at rest, each grown by ``margin`` m.
+def own_cells(robot_pose, ws: Workspace, margin: float | None = None) -> np.ndarray:
+    """(H, W) bool: cells whose square overlaps the footprint or the arm at rest (``arm.rest_part``), each grown
+    by ``margin`` m (None: ``base.self_margin``).
 
     A more generous outline than :func:`self_mask`, for costmaps: the navigation graph must not see the
     robot as an obstacle around its own start cell."""
+    robot = active_robot()
+    margin = robot.base.self_margin if margin is None else float(margin)
     p = np.array([float(v) for v in robot_pose])
     xy = cell_centres(ws)
-    reach = 0.8 + margin + ws.pixel  # farthest robot part from the base centre
+    parts = (*robot.base.footprint, robot.arm.rest_part)
+    # farthest corner of a grown part from the base centre, plus a cell (the test below is exact: only a bound)
+    reach = max(math.hypot(abs(cx) + hx + margin, abs(cy) + hy + margin) for cx, cy, hx, hy in parts) + ws.pixel
     near = np.hypot(xy[..., 0] - p[0], xy[..., 1] - p[1]) < reach
     own = np.zeros(ws.shape, bool)
     if near.any():
@@ -199,7 +222,7 @@ def own_cells(robot_pose, ws: Workspace, margin: float = SELF_MARGIN) -> np.ndar
             [xy[near], np.zeros((int(near.sum()), 1)), np.full((int(near.sum()), 2), ws.pixel / 2)], axis=-1
         )  # (N, 5) cell squares
         hit = np.zeros(len(cells), bool)
-        for rect in _part_rects(p, (*FOOTPRINT_PARTS, ARM_REST_PART), pad=margin):
+        for rect in _part_rects(p, parts, pad=margin):
             hit |= rects_overlap(cells, rect)
         own[near] = hit
     return own
@@ -236,8 +259,9 @@ def map_occupancy(om, robot_pose, margin_cells: int = 0, own: np.ndarray | None 
     return occ
 
 
-def clear_poses(occ: np.ndarray, ws: Workspace, pad: float = CHECK_PAD) -> np.ndarray:
-    """(H, W) bool occupancy -> (K, H, W) bool: base poses whose footprint (grown by ``pad`` m) covers no
+def clear_poses(occ: np.ndarray, ws: Workspace, pad: float | None = None) -> np.ndarray:
+    """(H, W) bool occupancy -> (K, H, W) bool: base poses whose footprint (grown by ``pad`` m, None:
+    ``base.check_pad``) covers no
     occupied cell centre and stays inside the workspace (the map-side check every proposed pose must pass)."""
     return ~footprint_hits(occ, ws, pad) & _inside_grid(ws)
 
@@ -247,7 +271,7 @@ def clear_poses_fitted(
     ws: Workspace,
     where: np.ndarray | None = None,
     hidden: np.ndarray | None = None,
-    pad: float = CHECK_PAD,
+    pad: float | None = None,
     clearance: float = 0.0,
 ) -> np.ndarray:
     """(H, W) bool occupancy -> (K, H, W) bool, as :func:`clear_poses`, but the components of ``occ`` that
@@ -258,13 +282,15 @@ def clear_poses_fitted(
     ``where``: (K, H, W) bool, the poses to test against the rectangles (False elsewhere in the answer); None:
     all (slower: the exact test costs about 1 us a pose). ``hidden``: (H, W) bool cells the map cannot see
     into (the robot's own: :func:`self_mask`), which a fitted box may cover or not."""
+    robot = active_robot()
+    pad = _pad(pad, robot)
     near = None
     if where is not None:  # only boxes a footprint at one of these poses can reach are worth fitting
         vu = np.flatnonzero(where.any(axis=0))
         if len(vu) == 0:
             return np.zeros(where.shape, dtype=bool)
         v, u = np.divmod(vu, ws.width)
-        r = math.ceil((CIRCUMSCRIBED_RADIUS + pad) / ws.pixel) + 1
+        r = math.ceil((robot.circumscribed_radius + pad) / ws.pixel) + 1
         near = (slice(max(v.min() - r, 0), v.max() + r + 1), slice(max(u.min() - r, 0), u.max() + r + 1))
     rects, explained = fit_boxes(occ, ws, hidden, near=near)
     rest = occ & ~explained
@@ -283,18 +309,25 @@ def clear_poses_fitted(
     return ok
 
 
-ROBOT_TOP = Path(__file__).parent / "data" / "robot_top.npz"  # made by python -m vbm.sim.world.robot_template
+def top_view_path(robot: RobotDescription | None = None) -> Path:
+    """The robot's top view (``look.top_view`` in its data folder; made by python -m vbm.sim.world.robot_template)."""
+    robot = robot or active_robot()
+    return robot.file(robot.look.top_view)
 
 
-@lru_cache(maxsize=1)
 def _robot_top() -> dict[str, np.ndarray]:
-    with np.load(ROBOT_TOP) as d:
+    return _robot_top_of(active_robot())
+
+
+@lru_cache(maxsize=4)
+def _robot_top_of(robot: RobotDescription) -> dict[str, np.ndarray]:
+    with np.load(top_view_path(robot)) as d:
         return {k: d[k] for k in ("height", "rgb", "origin", "step")}
 
 
 def stamp_self(om, robot_pose):
     """The map with the robot drawn at ``robot_pose`` as the analytic ortho map draws it (its collision model
-    from above, :data:`ROBOT_TOP`), over the cells of :func:`self_mask`.
+    from above, :func:`top_view_path`), over the cells of :func:`self_mask`.
 
     Cameras see the robot's visual meshes, which the training maps never showed; on such maps stage 1 fails
     around the robot (BENCHMARKS.md). The planner knows its own body and where it stands, so every map it

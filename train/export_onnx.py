@@ -169,7 +169,7 @@ def export_stage1(ckpt: Path, command: str, check: int = 8, tol: float = TOL_STA
     """Write ``NAME.nets.onnx`` and ``NAME.head.onnx`` of stage-1 checkpoint ``ckpt``; returns the check's record
     (``max_abs``: the largest |p_onnx - p_torch| over ``check`` inputs). Raises ValueError beyond ``tol``."""
     ckpt = Path(ckpt)
-    pol = Stage1Policy.load(ckpt)
+    pol = Stage1Policy.load(ckpt, robot_check=False)  # any robot's model exports
     cfg = pol.cfg
     H, W = cfg.workspace.shape
     scene = torch.zeros(1, 4, H, W)
@@ -192,7 +192,7 @@ def export_stage1(ckpt: Path, command: str, check: int = 8, tol: float = TOL_STA
         ["prob"],
         {"coarse": {0: "B"}, "scene": {0: "B"}, "prob": {0: "B"}},
     )
-    meta = {k: pol.meta[k] for k in ("train", "command") if k in pol.meta}
+    meta = {k: pol.meta[k] for k in ("train", "command", "robot") if k in pol.meta}
     props = {"vbm.config": cfg.model_dump_json(), "vbm.meta": json.dumps(meta, default=str)}
     for part, path in paths.items():
         _stamp(path, {**_common(ckpt, "stage1", part, command), **props})
@@ -265,6 +265,8 @@ def export_stage2(ckpt: Path, command: str, check: int = 32, tol: float = TOL_ST
     dyn = {"cand": {0: "N"}, "logits": {0: "N"}}
     _export(DenseStage2(net), args, paths["select"], ["cand", "robot", "mu"], ["logits"], dyn)
     keep = {"node_dim": net.node_dim, "cost_skip": net.cost_skip, "command": meta.get("command")}
+    if "robot" in meta:  # the robot it was trained for (vbm.policy.model_robot)
+        keep["robot"] = meta["robot"]
     props = {"vbm.meta": json.dumps(keep, default=str)}
     for part, path in paths.items():
         _stamp(path, {**_common(ckpt, "stage2", part, command), **props})

@@ -8,6 +8,7 @@ from pathlib import Path
 import torch
 
 from vbm.policy.model import CKPT_FORMAT, IN_CH, Stage1Config, build_exported
+from vbm.policy.model_robot import robot_stamp
 from vbm.policy.nets import Transporter
 
 
@@ -41,7 +42,9 @@ def export_model(model: torch.nn.Module, cfg: Stage1Config) -> torch.nn.Module:
 
 
 def save_checkpoint(path: Path, cfg: Stage1Config, model: torch.nn.Module, extra: dict | None = None) -> None:
-    """Checkpoint with the config, the training state and the exported (plain torch) inference weights."""
+    """Checkpoint with the config, the training state, the exported (plain torch) inference weights and the robot
+    description it was trained for (``robot``: the active one unless ``extra`` names it,
+    :func:`vbm.policy.model_robot.robot_stamp`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     exported = export_model(model, cfg).cpu()
@@ -49,6 +52,7 @@ def save_checkpoint(path: Path, cfg: Stage1Config, model: torch.nn.Module, extra
         "format": CKPT_FORMAT,
         "config": cfg.model_dump(mode="json"),
         "exported": exported.state_dict(),
+        "robot": robot_stamp(),
         **(extra or {}),
     }
     tmp = path.with_suffix(path.suffix + ".tmp")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,7 @@ from vbm.policy.model import Stage1Config, Stage1Error, forward_full, read_check
 from vbm.policy.nets import n_params
 from vbm.train.augment import corrupt_scenes
 from vbm.train.data import Stage1Data
+from vbm.train.distributed import Dist, any_rank, autocast, check_batch, epoch_share, grad_scaler, no_sync, wrap
 from vbm.train.evaluate import summarise
 from vbm.train.model import build, save_checkpoint
 
@@ -79,6 +81,37 @@ def loss_fn(logits: torch.Tensor, target: torch.Tensor, kind: str, weight: torch
     raise ValueError(f"loss must be one of {LOSSES}, got {kind!r}")
 
 
+class _Full(torch.nn.Module):
+    """The training model with its whole forward (the refinement head included) in one ``forward``, so that
+    DistributedDataParallel sees every parameter used."""
+
+    def __init__(self, model: torch.nn.Module, cfg: Stage1Config, pooled: bool):
+        super().__init__()
+        self.model, self.cfg, self.pooled = model, cfg, pooled
+
+    def forward(self, scene: torch.Tensor, robot: torch.Tensor) -> torch.Tensor:
+        return forward_full(self.model, scene, robot, self.cfg, pooled=self.pooled)
+
+
+def _part_loss(net, cfg, data, *, idx, loss, focus_weight, camera_look, look_share, seed, step, part, device):
+    """The loss of one part of a step's batch: the scenes at ``idx`` (sorted (b,) int64), the camera look drawn
+    from a generator seeded by (``seed``, ``step``) or, when a step has several parts, (``seed``, ``step``,
+    ``part``)."""
+    if camera_look is not None:
+        look_rng = np.random.default_rng([seed, step] if part is None else [seed, step, part])
+        s = corrupt_scenes(data.scene[idx], data.robot[idx], cfg.workspace, camera_look, look_rng, look_share)
+        s = torch.from_numpy(s).to(device)
+    else:
+        s = torch.from_numpy(data.scene[idx]).to(device).float()
+    r = torch.from_numpy(data.robot[idx]).to(device)
+    target = torch.from_numpy(data.targets(idx)).to(device).float()
+    logits = net(s, r)
+    w = None
+    if focus_weight > 0:
+        w = 1.0 + focus_weight * torch.from_numpy(data.focus_maps(idx)).to(device).float()[:, None]
+    return loss_fn(logits.float(), target, loss, w)
+
+
 def counts(prob: np.ndarray, target: np.ndarray, thr: float = 0.5) -> np.ndarray:
     """Per-scene (B, 3) true positives, predicted positives, target positives at ``thr``."""
     pred = prob >= thr
@@ -127,6 +160,9 @@ def train(
     camera_look=None,
     look_share: float = 0.5,
     look_path: str | None = None,
+    dist: Dist | None = None,
+    accum: int = 1,
+    amp: bool = True,
 ) -> dict:
     """Train (or continue training) and write the checkpoint to ``out``. Returns the training record.
 
@@ -134,7 +170,13 @@ def train(
     A_valid nearest the robot, where the pick is made) is 1 + this; 0 weighs every cell alike.
     ``camera_look`` (a :class:`vbm.train.augment.CameraLook`): a share ``look_share`` of each batch is given
     the camera path's look (:func:`vbm.train.augment.corrupt_scenes`; needs full-resolution ``data``), drawn
-    from a generator seeded by (``seed``, step), so a resumed run draws what the uninterrupted one would."""
+    from a generator seeded by (``seed``, step), so a resumed run draws what the uninterrupted one would.
+
+    ``dist`` (:func:`vbm.train.distributed.setup`): under torchrun each process trains on its share of every
+    global batch of ``batch`` scenes (DistributedDataParallel); rank 0 alone validates, logs and writes ``out``.
+    ``accum``: each process's share goes through in this many parts (less memory, batch norm over each part),
+    one optimiser step after the last: one process at ``accum`` N takes the steps N processes take at the same
+    ``batch``. ``amp``: mixed precision on CUDA."""
     from tqdm import tqdm
 
     if loss not in LOSSES:
@@ -142,9 +184,15 @@ def train(
     if camera_look is not None and data.pooled:
         raise ValueError("the camera look is drawn on full-resolution maps: load the data with full_res=True")
     out = Path(out)
+    dist = dist or Dist(device=device)
+    device = dist.device
+    share = check_batch(batch, dist, accum)
+    if not dist.main:
+        log, progress = (lambda *_: None), False
     torch.manual_seed(seed)
     model = build(cfg).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
+    scaler = grad_scaler(dist, amp)
     state = {"epoch": 0, "pos": 0, "step": 0, "seconds": 0.0, "perm": None, "history": []}
     if resume and out.exists():
         ck = read_checkpoint(out)
@@ -168,11 +216,16 @@ def train(
         raise ValueError("no training scenes")
     steps_per_epoch = math.ceil(n / batch)
     log(f"{cfg.arch} {cfg.widths}: {n_params(model)} parameters, {n} scenes, {steps_per_epoch} steps/epoch")
+    if dist.on:
+        log(f"{dist.world} processes, {share} scenes each per step ({torch.get_num_threads()} threads each)")
+    net = wrap(_Full(model, cfg, data.pooled), dist)
     t_start = time.perf_counter()
     seconds0 = state["seconds"]
     rng = np.random.default_rng(seed + 7919 * state["epoch"])
 
     def save(final: bool = False):
+        if not dist.main:
+            return
         state["seconds"] = seconds0 + time.perf_counter() - t_start
         extra = {
             "train_state": train_state(model),
@@ -195,6 +248,9 @@ def train(
                 "parameters": n_params(model),
                 "threads": torch.get_num_threads(),
                 "device": str(device),
+                "processes": dist.world,
+                "accum": accum,
+                "amp": bool(amp and str(device).startswith("cuda")),
             },
             "history": state["history"],
             "command": command,
@@ -215,33 +271,46 @@ def train(
             unit="batch",
             disable=not progress,
         )
+        mine = epoch_share(perm, dist)
+        part_loss = partial(
+            _part_loss,
+            net,
+            cfg,
+            data,
+            loss=loss,
+            focus_weight=focus_weight,
+            camera_look=camera_look,
+            look_share=look_share,
+            seed=seed,
+            device=device,
+        )
         while state["pos"] < n:
-            idx = np.sort(perm[state["pos"] : state["pos"] + batch])
-            if camera_look is not None:
-                look_rng = np.random.default_rng([seed, state["step"]])
-                s = corrupt_scenes(data.scene[idx], data.robot[idx], cfg.workspace, camera_look, look_rng, look_share)
-                s = torch.from_numpy(s).to(device)
+            rows = mine[state["pos"] // dist.world :][:share]
+            parts = [np.sort(p) for p in (rows[a::accum] for a in range(accum)) if len(p)]
+            value = 0.0
+            for a, idx in enumerate(parts):
+                part = None if dist.world * accum == 1 else dist.rank * accum + a
+                with no_sync(net, a == len(parts) - 1):  # the backward inside: DDP syncs the last part only
+                    with autocast(dist, amp):
+                        loss_value = part_loss(idx=idx, step=state["step"], part=part) / len(parts)
+                    (scaler.scale(loss_value) if scaler else loss_value).backward()
+                value += float(loss_value.item())
+            if scaler:
+                scaler.step(opt)
+                scaler.update()
             else:
-                s = torch.from_numpy(data.scene[idx]).to(device).float()
-            r = torch.from_numpy(data.robot[idx]).to(device)
-            target = torch.from_numpy(data.targets(idx)).to(device).float()
-            logits = forward_full(model, s, r, cfg, pooled=data.pooled)
-            w = None
-            if focus_weight > 0:
-                w = 1.0 + focus_weight * torch.from_numpy(data.focus_maps(idx)).to(device).float()[:, None]
-            value = loss_fn(logits, target, loss, w)
+                opt.step()
             opt.zero_grad(set_to_none=True)
-            value.backward()
-            opt.step()
-            state["pos"] += len(idx)
+            state["pos"] += min(batch, n - state["pos"])
             state["step"] += 1
             bar.update(1)
-            bar.set_postfix(loss=f"{value.item():.4f}")
+            bar.set_postfix(loss=f"{value:.4f}")
             if state["step"] % 10 == 0:
-                state["history"].append({"step": state["step"], "loss": float(value.item())})
+                state["history"].append({"step": state["step"], "loss": value})
             if ckpt_every and state["step"] % ckpt_every == 0:
                 save()
-            if max_minutes is not None and time.perf_counter() - t_start > 60 * max_minutes:
+            late = max_minutes is not None and time.perf_counter() - t_start > 60 * max_minutes
+            if any_rank(late, dist):  # every rank stops at the same step
                 stop = True
                 break
             if max_steps is not None and state["step"] >= max_steps:
@@ -252,7 +321,7 @@ def train(
             state["epoch"] += 1
             state["pos"] = 0
             state["perm"] = None
-        if val is not None and len(val):
+        if val is not None and len(val) and dist.main:
             v = validate(model, cfg, val, device=device)
             state["history"].append({"step": state["step"], "val_iou": v["iou"], "val_dice": v["dice"]})
             log(f"epoch {state['epoch']} step {state['step']}: val IoU {v['iou']:.4f} Dice {v['dice']:.4f}")

@@ -72,40 +72,78 @@ def train(
     batch: int = 8,
     progress: bool = True,
     init_state: dict | None = None,
+    dist=None,
 ):
     """REINFORCE over ``interactions`` sampled episodes. Returns (net, curve) with curve a list of per-
-    interaction success flags (1 if the sampled choice would count as a success)."""
+    interaction success flags (1 if the sampled choice would count as a success).
+
+    ``dist`` (:func:`vbm.train.distributed.setup`): under torchrun every rank draws the same episode sequence
+    and takes the interactions ``rank, rank + W, ...`` of each step's ``batch`` (DistributedDataParallel averages
+    the gradients; each of the rank's episodes is one forward and backward, the last one syncs); the action
+    sampling is seeded per rank; the curve is gathered in interaction order on every rank."""
     import torch
     from tqdm import tqdm
 
     from vbm.policy.gnn import Stage2Net
+    from vbm.train.distributed import Dist, check_batch, no_sync, wrap
 
-    torch.manual_seed(seed)
+    dist = dist or Dist()
+    if dist.on:
+        check_batch(batch, dist)
+        if interactions % batch:
+            raise ValueError(
+                f"--interactions {interactions} must be a multiple of --batch {batch} on several processes"
+            )
+    torch.manual_seed(seed + dist.rank)
     rng = np.random.default_rng(seed)
     net = Stage2Net(node_dim=int(episodes[0].cand.shape[1]))
     if init_state:
         net.load_state_dict(init_state)
+    model = wrap(net, dist)
     opt = torch.optim.Adam(net.parameters(), lr=lr)
     curve: list[int] = []
     losses = []
+    progress = progress and dist.main
     bar = tqdm(range(interactions), desc=f"stage2 {advantage_kind} s{seed}", disable=not progress, mininterval=2)
     for step in bar:
-        ep = episodes[int(rng.integers(len(episodes)))]
-        logits = net(torch.from_numpy(ep.cand), torch.from_numpy(ep.robot), torch.from_numpy(ep.image)[None])
-        logp = torch.log_softmax(logits, 0)
-        i = int(torch.multinomial(logp.exp().detach(), 1, generator=None).item())
-        greedy = int(np.argmin(ep.cost))  # the cheapest candidate (inf = unreachable)
-        a = advantage(float(ep.reward[i]), float(ep.reward[greedy]), advantage_kind)
-        losses.append(-a * logp[i])
-        curve.append(int(is_success(bool(ep.valid[i]), float(ep.cost[i]), ep.nbs_cost)))
-        if len(losses) == batch or step == interactions - 1:
+        ep = episodes[int(rng.integers(len(episodes)))]  # every rank draws, to keep the sequence
+        if dist.on and (step % batch) % dist.world != dist.rank:
+            curve.append(-1)  # another rank's interaction
+            continue
+        last = dist.on and (step % batch) + dist.world >= batch  # this rank's last interaction of the step
+        with no_sync(model, not dist.on or last):
+            logits = model(torch.from_numpy(ep.cand), torch.from_numpy(ep.robot), torch.from_numpy(ep.image)[None])
+            logp = torch.log_softmax(logits, 0)
+            i = int(torch.multinomial(logp.exp().detach(), 1, generator=None).item())
+            greedy = int(np.argmin(ep.cost))  # the cheapest candidate (inf = unreachable)
+            a = advantage(float(ep.reward[i]), float(ep.reward[greedy]), advantage_kind)
+            curve.append(int(is_success(bool(ep.valid[i]), float(ep.cost[i]), ep.nbs_cost)))
+            if dist.on:
+                (-a * logp[i] / (batch // dist.world)).backward()
+            else:
+                losses.append(-a * logp[i])
+        if dist.on and last:
+            opt.step()
+            opt.zero_grad()
+        elif not dist.on and (len(losses) == batch or step == interactions - 1):
             opt.zero_grad()
             torch.stack(losses).mean().backward()
             opt.step()
             losses = []
         if progress and step % 100 == 99:
-            bar.set_postfix(success_last100=f"{np.mean(curve[-100:]):.2f}")
-    return net, curve
+            bar.set_postfix(success_last100=f"{np.mean([c for c in curve[-100:] if c >= 0]):.2f}")
+    return net, _gather_curve(curve, dist)
+
+
+def _gather_curve(curve: list[int], dist) -> list[int]:
+    """Every rank's part of the curve (-1 where another rank took the interaction) merged in interaction order."""
+    if not dist.on:
+        return curve
+    import torch.distributed as tdist
+
+    parts: list = [None] * dist.world
+    tdist.all_gather_object(parts, curve)
+    return [max(flags) for flags in zip(*parts, strict=True)]
 
 
 def greedy_choice(net, ep: Episode) -> int:

@@ -120,6 +120,7 @@ def unship(src: Path) -> tuple[dict, float]:
         "history": ck.get("history"),
         "command": ck.get("command"),
         "init": ck.get("init"),
+        "robot": ck.get("robot"),  # the robot it was trained for (vbm.policy.model_robot)
         "unshipped_from": str(src),
     }
     return out, err

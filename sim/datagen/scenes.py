@@ -28,11 +28,13 @@ from __future__ import annotations
 import json
 import os
 import time
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from vbm.common.robot_description import active_robot, use_robot
 from vbm.common.workspace import Workspace
 from vbm.sim.world.config import SceneConfig
 
@@ -58,13 +60,26 @@ class Sample:
 
 
 class _Worker:
+    """A worker process's pybullet world, built for the robot description its jobs name (and rebuilt when a job
+    names another)."""
+
     world = None
 
     @classmethod
     def init(cls) -> None:
-        from vbm.sim.world.bullet import SimWorld
+        cls.world = None  # built by the first job, for that job's robot
 
-        cls.world = SimWorld()
+    @classmethod
+    def world_for(cls, robot: str):
+        """The world with the robot of description ``robot`` (a YAML path or a shipped name), made active."""
+        from vbm.sim.world.bullet import SimWorld  # pybullet: only in the workers
+
+        desc = use_robot(robot)
+        if cls.world is None or cls.world.robot.desc != desc:
+            if cls.world is not None:
+                cls.world.close()
+            cls.world = SimWorld(desc)
+        return cls.world
 
 
 def make_sample(world, cfg: SceneConfig, seed: int) -> dict:
@@ -98,17 +113,42 @@ def make_sample(world, cfg: SceneConfig, seed: int) -> dict:
     }
 
 
-def _shard_job(args: tuple[str, int, list[int], dict]) -> tuple[int, int, float]:
-    path, index, seeds, cfg_dict = args
+ROBOT_FILE = "robot.json"  # the dataset's robot description (name, hash, fields), beside the shards
+
+
+def _record_robot(folder: Path, desc) -> None:
+    """Write the dataset's robot (``robot.json``) once; a folder made for another robot is refused."""
+    f = folder / ROBOT_FILE
+    rec = {"name": desc.name, "hash": desc.hash, "fields": desc.fields()}
+    if f.exists():
+        old = json.loads(f.read_text())
+        if old.get("hash") != desc.hash:
+            raise ValueError(f"{folder} holds data of robot {old.get('name')} ({old.get('hash')}), not {desc.label}")
+        return
+    tmp = f.with_suffix(f".{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(rec, indent=1))
+    os.replace(tmp, f)
+
+
+def _shard_job(args: tuple[str, int, list[int], dict, str]) -> tuple[int, int, float]:
+    """One shard: (path, index, seeds, scene config, robot description: a shipped name or a YAML path) ->
+    (index, scenes, seconds)."""
+    path, index, seeds, cfg_dict, robot = args
     cfg = SceneConfig(**cfg_dict)
     t0 = time.perf_counter()
-    samples = [make_sample(_Worker.world, cfg, s) for s in seeds]
+    world = _Worker.world_for(robot)
+    _record_robot(Path(path).parent, world.robot.desc)
+    samples = [make_sample(world, cfg, s) for s in seeds]
     write_shard(Path(path), samples)
     return index, len(samples), time.perf_counter() - t0
 
 
+SHARD_TIME = (1980, 1, 1, 0, 0, 0)  # every zip entry's time: the same samples give the same shard bytes
+
+
 def write_shard(path: Path, samples: list[dict]) -> None:
-    """Write samples (as from :func:`make_sample`) to one compressed shard, atomically."""
+    """Write samples (as from :func:`make_sample`) to one compressed shard (an ``.npz``), atomically; the bytes
+    depend on the samples only (no write time inside)."""
     counts = [len(s["cand_kvu"]) for s in samples]
     arrays = {
         "rgb": np.stack([s["rgb"] for s in samples]),
@@ -123,8 +163,13 @@ def write_shard(path: Path, samples: list[dict]) -> None:
         "seeds": np.array([s["seed"] for s in samples], dtype=np.int64),
         "scenes": np.array([s["scene"] for s in samples]),
     }
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
+    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name, arr in arrays.items():  # np.savez_compressed's layout, with a fixed entry time
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=SHARD_TIME)
+            info.compress_type = zipfile.ZIP_DEFLATED
+            with zf.open(info, "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(arr), allow_pickle=False)
     os.replace(tmp, path)
 
 
@@ -171,6 +216,17 @@ def load_dataset(folder: Path) -> tuple[dict, list[Path]]:
     return man, [folder / s["file"] for s in man["shards"] if (folder / s["file"]).exists()]
 
 
+def _run_pool(jobs: list[tuple], workers: int, finished) -> None:
+    """The shard jobs on a local process pool; ``finished`` gets each result as it arrives."""
+    from multiprocessing import get_context
+
+    # spawn, not fork: the parent may hold threads (zenoh, numba, tqdm) whose locks a forked child
+    # inherits locked (a test process hung exactly so); a fresh interpreter per worker is safe
+    with get_context("spawn").Pool(workers, initializer=_Worker.init) as pool:
+        for res in pool.imap_unordered(_shard_job, jobs):
+            finished(res)
+
+
 def generate(
     out: Path,
     scenes: int,
@@ -179,10 +235,12 @@ def generate(
     workers: int = 2,
     shard_size: int = 100,
     progress: bool = True,
+    ray: str | None = None,
 ) -> dict:
-    """Generate ``scenes`` samples into ``out`` (resumable). Returns the manifest (also written)."""
-    from multiprocessing import get_context
+    """Generate ``scenes`` samples into ``out`` (resumable). Returns the manifest (also written).
 
+    ``ray``: run the shards as Ray tasks (:mod:`vbm.sim.cluster`: ``local``, ``auto`` or an address) instead
+    of the local process pool; the shards' bytes are the same either way (:func:`write_shard`)."""
     from tqdm import tqdm
 
     if scenes <= 0:
@@ -205,19 +263,24 @@ def generate(
         if path.exists() and _shard_len(path) == len(seeds):
             done.append({"file": path.name, "first_seed": seeds[0], "scenes": len(seeds)})
         else:
-            jobs.append((str(path), i, seeds, cfg_dict))
+            jobs.append((str(path), i, seeds, cfg_dict, active_robot().spec))
     t0 = time.perf_counter()
     skipped = sum(d["scenes"] for d in done)
     bar = tqdm(total=scenes, initial=skipped, desc="datagen", unit="scene", disable=not progress)
     made = []
-    if jobs:
-        # spawn, not fork: the parent may hold threads (zenoh, numba, tqdm) whose locks a forked child
-        # inherits locked (a test process hung exactly so); a fresh interpreter per worker is safe
-        ctx = get_context("spawn")
-        with ctx.Pool(workers, initializer=_Worker.init) as pool:
-            for index, n, _dt in pool.imap_unordered(_shard_job, jobs):
-                made.append({"file": f"shard_{index:05d}.npz", "first_seed": seed + index * shard_size, "scenes": n})
-                bar.update(n)
+
+    def finished(res: tuple[int, int, float]) -> None:
+        index, n, _dt = res
+        made.append({"file": f"shard_{index:05d}.npz", "first_seed": seed + index * shard_size, "scenes": n})
+        bar.update(n)
+
+    if jobs and ray:
+        from vbm.sim import cluster
+
+        with cluster.session(ray, workers):
+            cluster.run(_shard_job, jobs, on_result=finished)
+    elif jobs:
+        _run_pool(jobs, workers, finished)
     bar.close()
     wall = time.perf_counter() - t0
     shards = sorted(done + made, key=lambda s: s["file"])
@@ -233,6 +296,7 @@ def generate(
             "new_scenes": new,
             "wall_s": wall,
             "workers": workers,
+            "ray": ray,
             "scenes_per_s": new / wall if wall > 0 and new else None,
         },
     }

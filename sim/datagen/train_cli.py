@@ -91,6 +91,10 @@ def train_stage1(
     ckpt_every: Annotated[int, typer.Option(min=0, help="save every N steps (0: per epoch only)")] = 50,
     threads: Annotated[int | None, typer.Option(min=1, help="torch CPU threads")] = None,
     device: Annotated[str, typer.Option(help="torch device: cpu, cuda, cuda:1, ...")] = "cpu",
+    accum: Annotated[
+        int, typer.Option(min=1, help="put each process's share of a batch through in this many parts")
+    ] = 1,
+    amp: Annotated[bool, typer.Option(help="mixed precision on CUDA (bfloat16, or float16 with a scaler)")] = True,
     resume: Annotated[bool, typer.Option(help="continue from --out if it exists")] = True,
     config: ConfigOpt = None,
     dump_config: DumpOpt = False,
@@ -102,6 +106,9 @@ def train_stage1(
 
     With camera-looking maps: ... --camera-look train/data/camera_look.json --look-share 0.5
 
+    On N processes (DistributedDataParallel; gloo on CPU, nccl on CUDA; rank 0 writes --out; --batch is the
+    global batch): torchrun --nproc-per-node 4 -m vbm.sim.datagen.train_cli stage1 --device cuda --batch 64 ...
+
     The scenes and their workspace are the --data folder's (its manifest): the tree's scene section is not used.
     """
     effective_config(config, None, dump_config)
@@ -111,9 +118,13 @@ def train_stage1(
     from vbm.sim.studies.stage1_eval import shard_paths
     from vbm.train import data as D
     from vbm.train.augment import CameraLook
+    from vbm.train.distributed import check_batch, setup, teardown
     from vbm.train.stage1 import train
 
     check_writable(out, "--out")  # before the data is loaded and the budget spent
+    dist = setup(device)  # torchrun's process group, or one process
+    check_batch(batch, dist, accum)
+    echo = typer.echo if dist.main else (lambda *_: None)
     if threads:
         torch.set_num_threads(threads)
     w = parse_ints(widths)
@@ -123,8 +134,8 @@ def train_stage1(
     cfg.model_shape()
     look = CameraLook.load(camera_look) if camera_look is not None else None
     t0 = time.perf_counter()
-    ds = D.load(data, shard_paths(data), cfg, limit=limit, progress=not quiet, full_res=look is not None)
-    typer.echo(f"loaded {len(ds)} scenes from {data} in {time.perf_counter() - t0:.1f} s")
+    ds = D.load(data, shard_paths(data), cfg, limit=limit, progress=not quiet and dist.main, full_res=look is not None)
+    echo(f"loaded {len(ds)} scenes from {data} in {time.perf_counter() - t0:.1f} s")
     n_val = min(val, len(ds) // 5)
     if n_val:
         train_set, val_set = ds.subset(slice(0, len(ds) - n_val)), ds.subset(slice(len(ds) - n_val, len(ds)))
@@ -153,8 +164,12 @@ def train_stage1(
         camera_look=look,
         look_share=look_share,
         look_path=None if camera_look is None else str(camera_look),
+        dist=dist,
+        accum=accum,
+        amp=amp,
     )
-    typer.echo(f"wrote {out}: {rec['steps']} steps, {rec['epochs']:.2f} epochs, {rec['seconds'] / 60:.1f} min")
+    teardown(dist)
+    echo(f"wrote {out}: {rec['steps']} steps, {rec['epochs']:.2f} epochs, {rec['seconds'] / 60:.1f} min")
 
 
 @app.command("stage2")
@@ -183,6 +198,9 @@ def train_stage2(
 
     Example: vbm-train stage2 --data data/train15k --out policy/models/stage2_gnn.pt --interactions 20000
 
+    On N processes (each prepares the episodes, takes 1/N of every batch; rank 0 writes --out):
+    torchrun --nproc-per-node 2 -m vbm.sim.datagen.train_cli stage2 --data data/train15k --out O.pt --batch 8
+
     The scenes are the --data folder's (its manifest): the tree's scene section is not used.
     """
     effective_config(config, None, dump_config)
@@ -191,20 +209,25 @@ def train_stage2(
     from vbm.policy.gnn import save_checkpoint
     from vbm.sim.datagen.episodes import folder_episodes
     from vbm.train import stage2 as S
+    from vbm.train.distributed import setup, teardown
 
     if advantage not in S.ADVANTAGES:
         raise ValueError(f"--advantage must be one of {S.ADVANTAGES}, got {advantage!r}")
     check_writable(out, "--out")
     check_writable(json_out, "--json")
+    dist = setup()  # torchrun's process group (gloo), or one process
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    eps = folder_episodes(data, scenes + val, stage1, not quiet, map_cost=map_cost)
+    eps = folder_episodes(data, scenes + val, stage1, not quiet and dist.main, map_cost=map_cost)
     if len(eps) < 2:
         raise ValueError(f"{data}: fewer than 2 usable scenes")
     train_eps, val_eps = eps[: max(1, len(eps) - val)], eps[max(1, len(eps) - val) :] or eps[-1:]
     t1 = time.perf_counter()
-    net, curve = S.train(train_eps, interactions, seed, advantage, lr, batch, progress=not quiet)
+    net, curve = S.train(train_eps, interactions, seed, advantage, lr, batch, progress=not quiet, dist=dist)
     t2 = time.perf_counter()
+    teardown(dist)
+    if not dist.main:
+        return
     report = S.evaluate(net, val_eps)
     meta = {
         "command": "vbm-train " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
@@ -219,6 +242,7 @@ def train_stage2(
         "lr": lr,
         "batch": batch,
         "seed": seed,
+        "processes": dist.world,
         "episode_prep_s": t1 - t0,
         "train_s": t2 - t1,
         "machine": machine(),

@@ -16,7 +16,10 @@ app = typer.Typer(add_completion=False)
 
 @app.command()
 def robot(
-    sim: Annotated[bool, typer.Option("--sim", help="run the simulated robot (pybullet Husky + Panda)")] = False,
+    sim: Annotated[
+        bool,
+        typer.Option("--sim", help="run the simulated robot (pybullet; robot.description: Husky + Panda by default)"),
+    ] = False,
     config: ConfigOpt = None,
     dump_config: DumpOpt = False,
     endpoint: Annotated[
@@ -64,6 +67,10 @@ def robot(
             "them (then run vbm-nav2); navigation only",
         ),
     ] = False,
+    robot_description: Annotated[
+        str | None,
+        typer.Option("--robot-description", help="robot.description: a shipped robot or a YAML path (husky_panda)"),
+    ] = None,
 ) -> None:
     """Serve goals on vbm/<robot>/goal and report status, pose and liveliness; with --cameras, also the
     simulated cameras of the room, on the keys and queryables of real camera processes.
@@ -94,7 +101,10 @@ def robot(
         raise typer.Exit(2)
     try:
         cfg = effective_config(
-            config, {"zenoh.endpoint": endpoint, "zenoh.robot": name}, dump_config, extra=with_scene_defaults
+            config,
+            {"zenoh.endpoint": endpoint, "zenoh.robot": name, "robot.description": robot_description},
+            dump_config,
+            extra=with_scene_defaults,
         )
         zs = cfg.zenoh
         settings = sim_settings(cfg)

@@ -16,6 +16,7 @@ import typer
 from vbm.common.cli import ConfigOpt, DumpOpt, effective_config, fail, friendly, machine, write_json
 from vbm.policy.candidates import WIDEN
 from vbm.policy.plan import REGION_THRESHOLD
+from vbm.sim.cluster import RayOpt
 from vbm.sim.world.config import sim_config
 
 
@@ -75,6 +76,9 @@ def register(app: typer.Typer) -> None:
         ] = "refined",
         json_out: Annotated[Path | None, typer.Option("--json")] = None,
         plot: Annotated[Path | None, typer.Option(help="PNG: six scenes, candidates and choices")] = None,
+        ray: RayOpt = None,
+        workers: Annotated[int, typer.Option(min=1, help="with --ray local: CPUs Ray may use")] = 2,
+        shard_size: Annotated[int, typer.Option(min=1, help="with --ray: scenes per task")] = 10,
         quiet: bool = False,
     ) -> None:
         """The paper's Table I for every method on the same scenes, with executes and optimal rates.
@@ -86,10 +90,13 @@ def register(app: typer.Typer) -> None:
         proposed_failing per visual method).
 
         On camera maps: vbm-eval plan --map sim-rig --scenes 20 --seed 500300 --methods nbs,vbm,vbm-hybrid
+
+        On Ray (shards of --shard-size scenes, merged in seed order): vbm-eval plan --scenes 600 --ray HEAD:6379
         """
         from vbm.sim.studies.plan_eval import (
             MAP_SOURCES,
             evaluate_plan,
+            evaluate_plan_sharded,
             format_plan_table,
             save_plan_plot,
             stage1_from_spec,
@@ -103,17 +110,13 @@ def register(app: typer.Typer) -> None:
         if extrinsics not in ("refined", "charuco", "mocap", "truth"):
             fail(f"--extrinsics must be refined, charuco, mocap or truth, got {extrinsics!r}")
         ms = [m.strip() for m in methods.split(",") if m.strip()]
-        s1 = stage1_from_spec(stage1) if any(m.startswith("vbm") for m in ms) else None
+        visual = any(m.startswith("vbm") for m in ms)
         t0 = time.perf_counter()
-        summary, records, plots = evaluate_plan(
-            scenes,
-            seed,
-            ms,
-            s1,
-            stage2,
-            not no_astar,
+        kw = dict(
+            methods=ms,
+            stage2_path=stage2,
+            astar=not no_astar,
             cfg=cfg,
-            progress=not quiet,
             infeasible=infeasible,
             reach_check=reach_check,
             widen=widen,
@@ -123,6 +126,15 @@ def register(app: typer.Typer) -> None:
             extrinsics=extrinsics,
             runtime=tree.policy.runtime,  # policy.runtime of --config: auto | onnx | torch
         )
+        if ray:
+            spec = stage1 if visual else None
+            summary, records, plots = evaluate_plan_sharded(
+                ray, workers, shard_size, scenes, seed, spec, progress=not quiet, **kw
+            )
+            summary["ray"] = {"address": ray, "shard_size": shard_size}
+        else:
+            s1 = stage1_from_spec(stage1) if visual else None
+            summary, records, plots = evaluate_plan(scenes, seed, stage1=s1, progress=not quiet, **kw)
         summary["runtime"] = tree.policy.runtime
         summary["config"] = cfg.model_dump()
         summary["detail"] = detail

@@ -90,12 +90,9 @@ def evaluate_plan(
     from vbm.policy.plan import Policy
     from vbm.sim.studies.evaluate import (
         METHODS,
-        _stats,
         prepare_scene,
         run_baseline,
         score_pose,
-        table_header,
-        table_row,
     )
     from vbm.sim.world.bullet import SimWorld
     from vbm.sim.world.ortho import render_ortho
@@ -180,13 +177,33 @@ def evaluate_plan(
             records.append(rec)
     if mapper is not None:
         mapper.close()
+    label = map_source if mapper is None else f"sim-rig (8 RGB-D cameras, extrinsics {extrinsics})"
+    return (
+        summarise_plan(records, excluded, infe if infeasible else None, methods, label, oracle, astar),
+        records,
+        plots,
+    )
+
+
+def summarise_plan(
+    records: list[dict],
+    excluded: dict,
+    infe: dict | None,
+    methods: list[str],
+    map_label: str,
+    oracle: bool,
+    astar: bool,
+) -> dict:
+    """Table I's summary from the per-scene records (of one run, or of shards merged in seed order)."""
+    from vbm.sim.studies.evaluate import _stats, table_header, table_row
+
     out: dict = {
-        "map": map_source if mapper is None else f"sim-rig (8 RGB-D cameras, extrinsics {extrinsics})",
+        "map": map_label,
         **table_header(records, excluded),
         "stage1": "oracle A_valid" if oracle else "stage-1 model",
         "success_tolerance": "cost <= max(1.02 * NBS, NBS + 0.0425 m) and valid",
     }
-    if infeasible:
+    if infe is not None:
         out["infeasible"] = infe
     for m in methods:
         rs = [r[m] for r in records]
@@ -214,7 +231,59 @@ def evaluate_plan(
             if m.startswith("vbm"):
                 t_m = np.array([r[m]["planning_time_s"] for r in records])
                 out[m]["speedup_vs_nbs_astar_median"] = float(np.median(t_a / t_m))
-    return out, records, plots
+    return out
+
+
+def _plan_shard(job: tuple) -> tuple[int, dict, list[dict], list]:
+    """One Ray task of :func:`evaluate_plan_sharded`: (index, scenes, first seed, stage-1 spec, robot
+    description, keyword arguments) -> (index, summary, records, plots)."""
+    from vbm.common.robot_description import use_robot
+
+    index, scenes, seed, stage1_spec, robot, kw = job
+    use_robot(robot)
+    s1 = stage1_from_spec(stage1_spec) if stage1_spec is not None else None
+    summary, records, plots = evaluate_plan(scenes, seed, stage1=s1, progress=False, **kw)
+    return index, summary, records, plots
+
+
+def evaluate_plan_sharded(
+    ray: str, workers: int, shard: int, scenes: int, seed: int, stage1_spec: str | None, progress: bool = True, **kw
+) -> tuple[dict, list[dict], list]:
+    """:func:`evaluate_plan` with the scenes cut into shards of ``shard`` seeds, one Ray task each
+    (:mod:`vbm.sim.cluster`); the records are merged in seed order and summarised as one run (the plots come
+    from the first shard). ``stage1_spec``: as ``vbm-eval plan --stage1`` (each task loads it)."""
+    from tqdm import tqdm
+
+    from vbm.common.robot_description import active_robot
+    from vbm.sim import cluster
+
+    keep = kw.pop("keep", 6)
+    jobs = []
+    for i, first in enumerate(range(seed, seed + scenes, shard)):
+        n = min(shard, seed + scenes - first)
+        jobs.append((i, n, first, stage1_spec, active_robot().source, {**kw, "keep": keep if i == 0 else 0}))
+    bar = tqdm(total=scenes, desc="plan (ray)", unit="scene", disable=not progress)
+    with cluster.session(ray, workers):
+        res = cluster.run(_plan_shard, jobs, on_result=lambda r: bar.update(jobs[r[0]][1]))
+    bar.close()
+    res.sort(key=lambda r: r[0])
+    records = [rec for r in res for rec in r[2]]
+    excluded = {k: sum(r[1]["excluded_reasons"][k] for r in res) for k in res[0][1]["excluded_reasons"]}
+    infe = None
+    if kw.get("infeasible"):
+        infe = {
+            m: {k: _merge([r[1]["infeasible"][m][k] for r in res]) for k in v}
+            for m, v in res[0][1]["infeasible"].items()
+        }
+    methods = kw["methods"]
+    oracle = stage1_spec == "oracle"
+    summary = summarise_plan(records, excluded, infe, methods, res[0][1]["map"], oracle, kw.get("astar", True))
+    return summary, records, res[0][3]
+
+
+def _merge(values: list):
+    """Counts add up, seed lists join in shard order."""
+    return [x for v in values for x in v] if isinstance(values[0], list) else sum(values)
 
 
 def _ceilings(p, ws, mask: np.ndarray, dist: np.ndarray, nbs_cost: float) -> dict:

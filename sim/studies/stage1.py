@@ -13,6 +13,7 @@ from typing import Annotated
 import typer
 
 from vbm.common.cli import ConfigOpt, DumpOpt, fail, friendly, machine, write_json
+from vbm.sim.cluster import RayOpt
 from vbm.sim.datagen.train_cli import parse_ints
 from vbm.sim.world.config import sim_config
 
@@ -37,11 +38,16 @@ def stage1_eval(
     threads: Annotated[int | None, typer.Option(min=1, help="torch CPU threads")] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="write the summary here")] = None,
     plot: Annotated[Path | None, typer.Option(help="PNG: ortho image, ground truth and prediction per yaw")] = None,
+    ray: RayOpt = None,
+    workers: Annotated[int, typer.Option(min=1, help="with --ray local: CPUs Ray may use")] = 2,
+    shard_size: Annotated[int, typer.Option(min=1, help="with --ray: fresh scenes per task")] = 10,
     quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
 ) -> None:
     """The paper's Table II for one stage-1 model: IoU, Dice, precision, recall (threshold 0.5) + time.
 
     Example: vbm-eval stage1 --scenes 50 --seed 100000 --json out/stage1.json --plot out/stage1.png
+
+    Fresh scenes on Ray (shards merged in seed order): vbm-eval stage1 --scenes 500 --ray local --workers 2
 
     The planner's region against A_valid too: vbm-eval stage1 --scenes 50 --checks
 
@@ -51,7 +57,14 @@ def stage1_eval(
     import torch
 
     from vbm.policy.model import SHIPPED, Stage1Policy
-    from vbm.sim.studies.stage1_eval import evaluate, folder_samples, format_table, fresh_samples, save_plot
+    from vbm.sim.studies.stage1_eval import (
+        evaluate,
+        evaluate_sharded,
+        folder_samples,
+        format_table,
+        fresh_samples,
+        save_plot,
+    )
 
     if (data is None) == (scenes is None):
         fail("give exactly one of --data DIR or --scenes N (with --seed S)")
@@ -62,11 +75,13 @@ def stage1_eval(
     policy = Stage1Policy.load(ckpt, arch=arch)
     if cfg.workspace != policy.workspace:
         fail(f"--config: its workspace {cfg.workspace} is not the model's {policy.workspace}")
-    if data is not None:
-        samples = folder_samples(data, policy.workspace, limit)
+    if ray and data is not None:
+        fail("--ray shards fresh scenes (--scenes N); a --data folder is read here")
+    if ray:
+        res, first = evaluate_sharded(ray, workers, shard_size, ckpt, scenes, seed, cfg, threshold, checks)
     else:
-        samples = fresh_samples(scenes, seed, cfg, detail=checks)
-    res, first = evaluate(policy, samples, threshold=threshold, progress=not quiet, checks=checks)
+        samples = folder_samples(data, policy.workspace, limit) if data else fresh_samples(scenes, seed, cfg, checks)
+        res, first = evaluate(policy, samples, threshold=threshold, progress=not quiet, checks=checks)
     name = f"{policy.cfg.arch} {policy.cfg.widths}"
     typer.echo(format_table(res, name))
     summary = {

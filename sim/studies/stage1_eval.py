@@ -111,7 +111,46 @@ def evaluate(
         {"seed": int(seed), "tp": int(a), "pred": int(b), "gt": int(c), "time_s": t}
         for seed, (a, b, c), t in zip(seeds, rows, times, strict=True)
     ]
+    for rec, (a, b, _) in zip(out["per_scene"], checked, strict=False):
+        rec["checked_tp"], rec["checked_pred"] = int(a), int(b)
     return out, first
+
+
+def _stage1_shard(job: tuple) -> tuple[int, dict, dict | None]:
+    """One Ray task of :func:`evaluate_sharded`: (index, checkpoint, scenes, first seed, scene config, robot
+    description, threshold, checks) -> (index, :func:`evaluate`'s summary, its first example or None)."""
+    from vbm.common.robot_description import use_robot
+    from vbm.policy.model import Stage1Policy
+
+    index, ckpt, scenes, seed, cfg, robot, threshold, checks = job
+    use_robot(robot)
+    policy = Stage1Policy.load(ckpt)
+    samples = fresh_samples(scenes, seed, cfg, detail=checks)
+    res, first = evaluate(policy, samples, threshold, progress=False, keep_first=index == 0, checks=checks)
+    return index, res, first
+
+
+def evaluate_sharded(
+    ray: str, workers: int, shard: int, ckpt, scenes: int, seed: int, cfg, threshold: float = 0.5, checks=False
+) -> tuple[dict, dict | None]:
+    """:func:`evaluate` on fresh scenes cut into shards of ``shard`` seeds, one Ray task each
+    (:mod:`vbm.sim.cluster`); the per-scene counts are merged in seed order and summarised as one run."""
+    from vbm.common.robot_description import active_robot
+    from vbm.sim import cluster
+
+    jobs = [
+        (i, ckpt, min(shard, seed + scenes - first), first, cfg, active_robot().source, threshold, checks)
+        for i, first in enumerate(range(seed, seed + scenes, shard))
+    ]
+    with cluster.session(ray, workers):
+        res = sorted(cluster.run(_stage1_shard, jobs), key=lambda r: r[0])
+    per = [rec for r in res for rec in r[1]["per_scene"]]
+    out = summarise(np.array([[r["tp"], r["pred"], r["gt"]] for r in per]))
+    out.update(inference_time_s=float(np.median([r["time_s"] for r in per])), scenes=len(per), threshold=threshold)
+    if checks:
+        out["checked"] = summarise(np.array([[r["checked_tp"], r["checked_pred"], r["gt"]] for r in per]))
+    out["per_scene"] = per
+    return out, res[0][2]
 
 
 def format_table(res: dict, name: str) -> str:

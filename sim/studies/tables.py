@@ -10,6 +10,8 @@ from typing import Annotated
 import typer
 
 from vbm.common.cli import ConfigOpt, DumpOpt, check_writable, friendly, machine, write_json
+from vbm.common.robot_description import active_robot
+from vbm.sim.cluster import RayOpt
 from vbm.sim.world.config import SceneConfig, sim_config
 
 eval_app = typer.Typer(
@@ -113,6 +115,7 @@ def datagen_cmd(
     seed: Annotated[int, typer.Option(help="first scene seed")] = 0,
     workers: Annotated[int, typer.Option(min=1, help="worker processes")] = 2,
     shard_size: Annotated[int, typer.Option(min=1, help="scenes per shard file")] = 100,
+    ray: RayOpt = None,
     config: ConfigOpt = None,
     dump_config: DumpOpt = False,
     json_out: Annotated[Path | None, typer.Option("--json", help="write the manifest summary here")] = None,
@@ -121,12 +124,17 @@ def datagen_cmd(
     """Generate training samples (ortho RGB + height, poses, A_valid, costmap, nav costs) in shards.
 
     Example: vbm-datagen --scenes 15000 --seed 0 --out data/train --workers 2
+
+    On Ray (one task per shard, retried; the same bytes as the local pool): --ray local (this machine,
+    --workers CPUs), --ray auto (this node's cluster) or --ray HEAD:6379
     """
     from vbm.sim.datagen.scenes import generate
 
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file; it must be a folder (new, or one to resume)")
-    man = generate(out, scenes, seed, sim_config(config, dump_config)[1], workers, shard_size, progress=not quiet)
+    man = generate(
+        out, scenes, seed, sim_config(config, dump_config)[1], workers, shard_size, progress=not quiet, ray=ray
+    )
     run = man["last_run"]
     rate = run["scenes_per_s"]
     typer.echo(
@@ -146,42 +154,86 @@ def datagen_main() -> None:
 irm_app = typer.Typer(add_completion=False)
 
 
+RobotOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--robot", help="robot description: a shipped name or a YAML path (default: the config's robot.description)"
+    ),
+]
+HeightsOpt = Annotated[
+    str | None,
+    typer.Option("--table-heights", help="comma list of table top heights, m (e.g. 0.5,0.6,0.7); one IRM each"),
+]
+
+
+def parse_heights(text: str) -> list[float]:
+    """'0.5,0.6,0.7' -> [0.5, 0.6, 0.7]; a one-line error naming --table-heights."""
+    try:
+        out = [float(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise ValueError(f"--table-heights: {text!r} is not a comma list of numbers (e.g. 0.5,0.6,0.7)") from None
+    if not out or not all(0.05 <= h <= 1.5 for h in out):
+        raise ValueError(f"--table-heights: {text!r} needs heights in 0.05..1.5 m")
+    return out
+
+
 @irm_app.command()
 @friendly
 def irm_cmd(
+    robot: RobotOpt = None,
+    table_heights: HeightsOpt = None,
     table_height: Annotated[
         float | None, typer.Option(min=0.05, max=1.5, help="scene.table_height: table top height, m (0.6)")
     ] = None,
     cube_size: Annotated[
         float | None, typer.Option(min=0.005, max=0.3, help="scene.cube_size: cube edge, m (0.075)")
     ] = None,
-    res: Annotated[float, typer.Option(min=0.002, help="grid step of the base-frame map, m")] = 0.01,
-    out: Annotated[Path | None, typer.Option(help="file to write (default: the shipped set in policy/data/)")] = None,
+    res: Annotated[
+        float | None, typer.Option(min=0.002, help="grid step, m (default: the description's irm.res)")
+    ] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="file to write, one height only (default: beside the description)")
+    ] = None,
     force: Annotated[bool, typer.Option(help="recompute even if cached")] = False,
     config: ConfigOpt = None,
     dump_config: DumpOpt = False,
     quiet: bool = False,
 ) -> None:
-    """Compute the robot's inverse reachability map for a top-down grasp and add it to the shipped set in policy/data/.
+    """Compute a robot's inverse reachability maps (top-down grasp, pybullet IK on its arm's URDF) into its
+    description's data folder (robots/NAME/irm_h<mm>.npz), where the planner reads them.
 
-    Example: vbm-irm --table-height 0.6 --force
+    Examples:
 
-    The grasp height is the scene's table top plus half its cube (scene.table_height, scene.cube_size: --config
-    with a scene section computes the map for that scene family).
+      vbm-irm --robot robots/box_iiwa.yaml --table-heights 0.5,0.6,0.7
+
+      vbm-irm --table-height 0.6 --force      (the config's robot, the husky_panda preset by default)
+
+    The grasp height is a table top plus half the cube (scene.cube_size); --config with a scene section computes
+    the map for that scene family. The planner takes the map of the measured height, or between two maps the
+    poses both reach.
     """
-    scene = sim_config(config, dump_config, {"scene.table_height": table_height, "scene.cube_size": cube_size})[1]
+    overrides = {"scene.table_height": table_height, "scene.cube_size": cube_size, "robot.description": robot}
+    cfg, scene = sim_config(config, dump_config, overrides)
     from vbm.policy.irm import irm_path
     from vbm.sim.world.irm import compute_irm, save_computed
 
-    h = scene.table_height + scene.cube_size / 2
-    path = out if out is not None else irm_path(h)
-    check_writable(path, "--out")  # before minutes of IK
-    if path.exists() and not force:
-        typer.echo(f"{path} exists (use --force to recompute)")
-        return
-    irm, info = compute_irm(h, res=res, progress=not quiet)
-    save_computed(irm, path, info)
-    typer.echo(f"wrote {path}: {info['reachable']} of {info['points']} points reachable, {info['time_s']:.1f} s")
+    desc = active_robot()
+    tables = parse_heights(table_heights) if table_heights else [scene.table_height]
+    if out is not None and len(tables) > 1:
+        raise ValueError("--out: one file, but --table-heights gives several maps (leave --out out)")
+    for t in tables:
+        h = t + scene.cube_size / 2
+        path = out if out is not None else irm_path(h, desc)
+        check_writable(path, "--out")  # before minutes of IK
+        if path.exists() and not force:
+            typer.echo(f"{path} exists (use --force to recompute)")
+            continue
+        irm, info = compute_irm(h, res=res, progress=not quiet, robot=desc)
+        save_computed(irm, path, info, desc)
+        typer.echo(
+            f"wrote {path}: robot {desc.name}, grasp height {h:.4f} m, {info['reachable']} of {info['points']} "
+            f"points reachable, {info['time_s']:.1f} s"
+        )
 
 
 def irm_main() -> None:

@@ -17,10 +17,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from vbm.common.robot_description import active_robot
 from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.policy.irm import IRM
 from vbm.policy.navigation import NavGraph, rank_by_cost
-from vbm.policy.robot import FOOTPRINT_PARTS
 from vbm.sim.world.navigation import nav_graph
 from vbm.sim.world.oracle import a_valid
 from vbm.sim.world.scene import SceneState
@@ -54,7 +54,7 @@ def fbp_poses(scene: SceneState) -> np.ndarray:
     """(14, 3) fixed poses (x, y, yaw) around the table, each facing the table centre line."""
     t = scene.table
     hx, hy = t.lx / 2, t.ly / 2
-    stand = FOOTPRINT_PARTS[0][2] + FBP_GAP
+    stand = max(cx + hx for cx, _, hx, _ in active_robot().base.footprint) + FBP_GAP  # base front to table edge
     local = []
     for ox in FBP_LONG:
         local.append((ox, hy + stand, -math.pi / 2))  # +y side, facing -y

@@ -10,6 +10,7 @@ import math
 
 import numpy as np
 
+from vbm.common.robot_description import RobotDescription
 from vbm.sim.world import robot as R
 from vbm.sim.world.scene import Box, SceneState
 
@@ -20,27 +21,33 @@ COLOUR_FLOOR = (200, 200, 200)
 
 
 class SimWorld:
-    """pybullet DIRECT world with a Husky + Panda and one scene at a time."""
+    """pybullet DIRECT world with the robot of a description and one scene at a time."""
 
-    def __init__(self):
+    def __init__(self, robot: RobotDescription | None = None):
+        """``robot``: the description to build (None: the active one)."""
         import pybullet as p
 
         self.p = p
         with R.quiet_stdout():
             self.cid = p.connect(p.DIRECT)
-        self.robot = R.SimRobot(self.cid)
+        try:
+            self.robot = R.SimRobot(self.cid, robot)
+        except Exception:
+            p.disconnect(self.cid)
+            raise
         self.scene: SceneState | None = None
         self.table_id = -1
         self.cube_id = -1
         self.obstacle_ids: list[int] = []
         # (body, link) -> RGB for the ortho renderer
         self.colours: dict[tuple[int, int], tuple[int, int, int]] = {}
-        self.colours[(self.robot.base, -1)] = R.COLOUR_BASE
-        self.colours[(self.robot.base, 0)] = R.COLOUR_BASE
-        for link in range(2, 6):
-            self.colours[(self.robot.base, link)] = R.COLOUR_WHEEL
+        look = self.robot.desc.look
+        for link in self.robot.base_links:
+            self.colours[(self.robot.base, link)] = tuple(look.base_colour)
+        for link in self.robot.wheel_links:
+            self.colours[(self.robot.base, link)] = tuple(look.wheel_colour)
         for link in range(-1, self.robot.n_arm_joints):
-            self.colours[(self.robot.arm, link)] = R.COLOUR_ARM
+            self.colours[(self.robot.arm, link)] = tuple(look.arm_colour)
 
     def close(self) -> None:
         if self.cid >= 0:
@@ -81,7 +88,7 @@ class SimWorld:
             [s, s, s], [scene.cube[0], scene.cube[1], scene.table.h + s], scene.cube[2], COLOUR_CUBE
         )
         self.obstacle_ids = [self._floor_box(o, COLOUR_OBSTACLE) for o in scene.obstacles]
-        self.robot.set_arm(R.PANDA_REST)
+        self.robot.set_arm()
         self.robot.set_base(scene.robot)
         self.scene = scene
 
@@ -105,7 +112,7 @@ class SimWorld:
         sc = self.scene
         rb = self.robot
         rb.set_base(pose)
-        rb.set_arm(R.PANDA_REST)
+        rb.set_arm()
         base_hits = [h for h in rb.hits(self.obstacle_bodies) if h[0] == "base"]
         target = np.array([sc.cube[0], sc.cube[1], sc.grasp_height])
         # the cube can be grasped across either pair of faces: try the face-aligned hand yaws nearest
@@ -121,7 +128,7 @@ class SimWorld:
             if rb.arm_hits_base():
                 arm_hits.append(("arm", rb.base))
         hits = base_hits + arm_hits
-        rb.set_arm(R.PANDA_REST)
+        rb.set_arm()
         rb.set_base(sc.robot)
         free = not hits
         return {

@@ -11,9 +11,9 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from vbm.common.geometry import rect_corners, rects_overlap
-from vbm.policy.robot import CIRCUMSCRIBED_RADIUS, footprint_collides
+from vbm.common.robot_description import active_robot
+from vbm.policy.robot import footprint_collides
 from vbm.sim.world.config import SceneConfig
-from vbm.sim.world.robot import START_CLEARANCE
 
 
 class SceneError(ValueError):
@@ -152,13 +152,14 @@ def sample_scene(cfg: SceneConfig, seed: int) -> SceneState:
             )
 
     rects = np.stack([b.rect for b in (table, *obstacles)])
+    robot = active_robot()
     for _ in range(cfg.max_tries):
         rad = cfg.robot_max_dist * math.sqrt(rng.uniform())
         ang = rng.uniform(-math.pi, math.pi)
         pose = np.array([table.cx + rad * math.cos(ang), table.cy + rad * math.sin(ang), rng.uniform(0, 2 * math.pi)])
-        if not ws.contains_xy(pose[:2], margin=CIRCUMSCRIBED_RADIUS):
+        if not ws.contains_xy(pose[:2], margin=robot.circumscribed_radius):
             continue
-        if footprint_collides(pose, rects, clearance=START_CLEARANCE):
+        if footprint_collides(pose, rects, clearance=robot.base.start_clearance):
             continue
         break
     else:

@@ -1,0 +1,26 @@
+"""``python -m vbm.sim.bench.table`` (make bench): every row is the vbm-eval plan command it prints."""
+
+import json
+
+from typer.testing import CliRunner
+
+from vbm.sim.bench.table import ROWS, app
+
+
+def test_two_rows_run_as_their_commands_and_make_one_table(tmp_path):
+    res = CliRunner().invoke(app, ["--rows", "analytic,yaw45", "--scenes", "2", "--out", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    doc = json.loads((tmp_path / "table.json").read_text())
+    assert [r["row"] for r in doc["rows"]] == ["analytic", "yaw45"]
+    for r in doc["rows"]:
+        assert r["command"].startswith("vbm-eval plan --scenes 2 ") and (tmp_path / f"{r['row']}.json").exists()
+        plan = json.loads((tmp_path / f"{r['row']}.json").read_text())
+        assert r["scenes"] == plan["scenes_used"] and 0 <= (r["vbm_success"] or 0) <= 100
+    assert "table_yaw45.yaml" in doc["rows"][1]["command"]
+    assert json.loads((tmp_path / "yaw45.json").read_text())["config"]["table_yaw_deg"] == [45.0, 45.0]
+    assert "| analytic | " in (tmp_path / "table.md").read_text()
+
+
+def test_unknown_rows_are_refused_with_the_choices():
+    res = CliRunner().invoke(app, ["--rows", "analytic,nope"])
+    assert res.exit_code == 2 and "nope" in res.output and ROWS[-1].name in res.output
