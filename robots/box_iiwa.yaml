@@ -44,3 +44,6 @@ look:
   wheel_links: [front_left_wheel, front_right_wheel, rear_left_wheel, rear_right_wheel]
   arm_colour: [250, 140, 20]
   top_view: robot_top.npz
+models:                           # its own models (robots/box_iiwa/; not part of the robot's hash)
+  stage1: stage1_equivariant.pt
+  stage2: stage2_gnn.pt

@@ -176,14 +176,17 @@ def test_the_shipped_models_are_stamped_and_refused_for_the_second_robot(restore
     from vbm.policy.model_robot import ModelRobotError
     from vbm.policy.plan import Policy
     from vbm.policy.runtime import SHIPPED_STAGE2, OnnxStage1, OnnxStage2
+    from vbm.policy.stage1_spec import SHIPPED
 
     husky = load_description("husky_panda")
     assert Stage1Policy.load().meta["robot"]["hash"] == husky.hash
     assert OnnxStage1.load().meta["robot"]["hash"] == husky.hash
     assert OnnxStage2.load(SHIPPED_STAGE2).meta["robot"]["hash"] == husky.hash
     use_robot("box_iiwa")
-    with pytest.raises(ModelRobotError, match="box_iiwa"):  # vbm-eval stage1, vbm-train stage2 --stage1 shipped
-        Stage1Policy.load()
+    with pytest.raises(ModelRobotError, match="box_iiwa"):  # vbm-eval stage1 --ckpt, vbm-train stage2 --stage1 CKPT
+        Stage1Policy.load(SHIPPED)
+    own = Stage1Policy.load()  # no path: the robot's own model (robots/box_iiwa/, models: in its description)
+    assert own.meta["robot"]["hash"] == load_description("box_iiwa").hash
     with pytest.raises(ModelRobotError) as err:
         Policy(stage1=None, stage2_path=SHIPPED_STAGE2, selector="gnn")
     assert "husky_panda" in str(err.value) and "box_iiwa" in str(err.value) and "\n" not in str(err.value)
@@ -312,3 +315,21 @@ def test_a_robot_plans_with_its_own_models(tmp_path, restore_robot):
     pol = Policy(settings=PolicySettings(allow_other_robot=True, runtime="torch"))
     assert pol.stage1.path == tmp_path / "mine" / "s1.pt" and pol.stage2.path == tmp_path / "mine" / "s2.pt"
     assert "model trained for robot husky_panda" in pol.robot_note
+
+
+def test_the_second_robot_runs_the_live_loop_on_its_own_models(tmp_path, restore_robot):
+    """``vbm-run --robot-description box_iiwa``: its shipped models (robots/box_iiwa/, trained for it) plan, no
+    override needed, and the simulated robot grasps."""
+    pytest.importorskip("pybullet")
+    import json
+
+    from typer.testing import CliRunner
+
+    from vbm.execution.run_cli import app as run_app
+
+    out = tmp_path / "run.json"
+    args = ["--robot-description", "box_iiwa", "--planner", "vbm", "--episodes", "2", "--seed", "0", "--json", str(out)]
+    res = CliRunner().invoke(run_app, args)
+    assert res.exit_code == 0, res.output
+    run = json.loads(out.read_text())
+    assert run["success_rate"] == 1.0 and "model trained for robot" not in res.output
