@@ -26,6 +26,24 @@ A board session's starts (``vbm-calibrate --init charuco --starts-out``) add per
 (6 x 6, :func:`start_information`) and ``start_sigma`` (its largest 1-sigma, cm and deg); as ``--calib-init``
 they are each camera's prior. A mocap export holds the same keys (residual_m omitted). Rotations are
 re-orthonormalised on load. Other keys of a camera (``quality``) come back in ``CameraCalib.extra``.
+
+``vbm-calibrate --align-robot`` moves the whole rig onto the robot's frame and says so in a top-level block
+(:meth:`vbm.calib.align.Alignment.to_dict`; the extrinsics above already include it; :func:`load_alignment`):
+
+```yaml
+alignment:
+  reference: robot
+  T_robot_rig: [[...], [...], [...], [0, 0, 0, 1]]    # applied to every camera: G @ T_world_camera
+  offset: {x_cm: 0.21, y_cm: -1.44, z_cm: -0.05, yaw_deg: 0.024}   # yaw about the pivot (x, y m)
+  pivot: [0.52, -1.1]
+  sigma: {x_cm: 0.07, y_cm: 0.02, z_cm: 0.02, yaw_deg: 0.053}     # 1-sigma (jackknife over the cameras)
+  residual_rms_mm: 5.7          # the robot's inlier points to its model
+  inlier_fraction: 0.91
+  poses: [{x: 0.52, y: -1.1, yaw_deg: 35.0}]                       # the robot's reported pose(s)
+  seen_fraction: [0.98]
+  robot_points: [17169]
+  cameras: [cam0, ...]
+```
 """
 
 from __future__ import annotations
@@ -99,10 +117,14 @@ def _plain(v):
     return float(v) if isinstance(v, float) else int(v)
 
 
-def save_calib(path: str | Path, cams: dict[str, CameraCalib], source: str = "") -> None:
+def save_calib(path: str | Path, cams: dict[str, CameraCalib], source: str = "", alignment: dict | None = None) -> None:
+    """Write the calib file; ``alignment``: the rig's offset against the robot's frame that the extrinsics
+    include (``vbm-calibrate --align-robot``, :meth:`vbm.calib.align.Alignment.to_dict`), kept as ``alignment``."""
     import yaml
 
     doc = {"format": FORMAT, "frame": "world", "source": source, "cameras": {}}
+    if alignment is not None:
+        doc["alignment"] = alignment
     for cid, c in cams.items():
         entry = {}
         if c.intrinsics is not None:
@@ -181,3 +203,15 @@ def load_calib(
             intr, _orthonormalise(T), None if res is None else float(res), str(entry.get("note", "")), extra
         )
     return out
+
+
+def load_alignment(path: str | Path) -> dict | None:
+    """The ``alignment`` block of a calib file (:func:`save_calib`), or None when the rig was not aligned."""
+    import yaml
+
+    path = Path(path)
+    doc = yaml.safe_load(path.read_text()) if path.is_file() else None
+    block = doc.get("alignment") if isinstance(doc, dict) else None
+    if block is not None and not isinstance(block, dict):
+        raise CalibError(f"calib file {path}: alignment must be a mapping")
+    return block

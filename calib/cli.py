@@ -13,6 +13,8 @@ Examples::
         --starts-out s1.yaml   # a board session; the mat moved: --board ..._west.yaml --calib-init s1.yaml -> s2
     vbm-calibrate --source cameras --calib-init s2.yaml --out calib.yaml   # the furnished room, the board's priors
     vbm-calibrate --source mcap run.mcap --episode 0 --out out/calib.yaml             # a recording's frames
+    vbm-calibrate --source sim --seed 960000 --align-robot --out out/calib.yaml   # the rig onto the robot's frame
+    vbm-calibrate --source cameras --calib-init m.yaml --align-robot --robot-pose 0.4,-1.1,30 --out calib.yaml
     vbm-calibrate --config rig.yaml --method open3d --dump-config     # the effective config tree, as YAML
 
 ``--source sim`` is the simulated rig. The core does not import the simulator: a rig that ``--source`` can
@@ -34,6 +36,12 @@ too: what was after the cut is unknown). The one-line error names each camera an
 calibrates the others (``missing_cameras`` in the JSON still names them). ``--truth FILE`` (``--source cameras``
 or ``mcap``): report the error against those known poses.
 
+``--align-robot`` then moves the whole rig (one rigid transform: x, y, yaw, and z from the floor) onto the robot's
+frame: the robot's visual geometry, at the pose it reports (``--robot-pose x,y,yaw``, m, m, deg; the simulated
+scene's with ``--source sim``), registered to the cameras' points (:mod:`vbm.calib.align`, ``calib.align``). It
+prints the offset, its 1-sigma and the residual, writes them into the calib file's ``alignment`` block, and
+refuses (one line) when the robot is not seen or the fit is poor.
+
 Every parameter comes from the config tree (:mod:`vbm.common.config`; ``--config FILE``, ``--dump-config``
 prints it); flags given override it: ``--method`` calib.method, ``--frames`` cameras.n_frames, ``--min-frames``
 calib.init.min_frames, ``--calib-objects`` calib.objects.file, ``--endpoint`` zenoh.endpoint, ``--prior-sigma``
@@ -54,6 +62,7 @@ from typing import Annotated
 import numpy as np
 import typer
 
+from vbm.calib.align import Alignment, Capture, align_rig
 from vbm.calib.calibfile import load_calib, start_information
 from vbm.calib.charuco import CharucoError, charuco_init, fuse_starts
 from vbm.calib.objects import CalibObjectError, load_objects
@@ -198,6 +207,8 @@ class Job:
     allow_missing: bool = False  # calibrate what is there when a camera is missing (else refuse)
     undistort: bool = True  # mapping.undistort: undo the lens distortion of the views before ICP / ChArUco
     priors: dict | None = None  # camera -> its own start information (6 x 6: a board's PnP); others: prior_sigma
+    align: bool = False  # --align-robot: move the whole rig onto the robot's frame (vbm.calib.align)
+    robot_poses: tuple = ()  # --robot-pose: the robot's reported pose(s), (x m, y m, yaw rad)
 
     @property
     def method(self) -> str:
@@ -304,6 +315,45 @@ def error_summary(ext: dict[str, np.ndarray], truth: dict[str, np.ndarray]) -> d
         "rotation_error_deg": {"max": float(r.max()), "mean": float(r.mean())},
         "per_camera": {c: {"translation_error_m": v[0], "rotation_error_deg": v[1]} for c, v in per.items()},
     }
+
+
+def parse_robot_pose(text: str) -> tuple[float, float, float]:
+    """``--robot-pose x,y,yaw`` (m, m, degrees) -> (x, y, yaw rad)."""
+    try:
+        x, y, yaw = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(
+            f"--robot-pose must be 'x,y,yaw' (metres, metres, degrees) like 0.5,-1.2,30; got {text!r}"
+        ) from None
+    if not all(np.isfinite([x, y, yaw])):
+        raise ValueError(f"--robot-pose values must be finite, got {text!r}")
+    return x, y, float(np.radians(yaw))
+
+
+def align_result(res, captures: list[Capture], job: Job, summary: dict, truth: dict | None = None) -> Alignment:
+    """``--align-robot``: the rig's offset against the robot's frame from ``captures`` (views with the robot at a
+    pose it reported; :func:`vbm.calib.align.align_rig`), applied to every camera of ``res`` (in place); the
+    alignment block, and with ``truth`` the error before it (``before_alignment``), go into ``summary``.
+
+    Raises:
+        AlignError: the robot not seen, or a poor fit (one line).
+    """
+    before = dict(res.extrinsics)
+    a = align_rig(captures, before, job.calib.align)
+    for r in res.cameras.values():
+        r.T = a.G @ r.T
+    typer.echo(a.line())
+    summary["alignment"] = a.to_dict()
+    known = {c: T for c, T in (truth or {}).items() if c in before}
+    if known:
+        err = error_summary({c: before[c] for c in known}, known)
+        summary["before_alignment"] = {k: v for k, v in err.items() if k != "per_camera"}
+        typer.echo(
+            f"before the alignment: {err['translation_error_m']['max'] * 100:.2f} cm / "
+            f"{err['rotation_error_deg']['max']:.3f} deg max (the rig's common offset "
+            f"{err['common_offset']['translation_m'] * 100:.2f} cm / {err['common_offset']['rotation_deg']:.3f} deg)"
+        )
+    return a
 
 
 def overlay_plot(path: Path, views, before: dict, after: dict, ws, title: str = "") -> None:
@@ -423,6 +473,24 @@ StartsOutOpt = Annotated[
         "here and stop; a second placement takes it as --calib-init, the furnished room's run too",
     ),
 ]
+CompareOpt = Annotated[bool, typer.Option(help="run open3d, kiss and posegraph on the same views and report each")]
+EpisodeOpt = Annotated[
+    int | None, typer.Option(help="--source mcap: the episode whose frames to use (default: the first)")
+]
+AlignRobotOpt = Annotated[
+    bool,
+    typer.Option(
+        help="then move the whole rig onto the robot's frame: register the robot's known geometry (its URDFs' "
+        "visual meshes at rest) to the cameras' points at the pose it reports (vbm.calib.align; calib.align)",
+    ),
+]
+RobotPoseOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        help="--align-robot: the robot's reported pose x,y,yaw (m, m, deg) in its frame; --source cameras / mcap "
+        "need it; --source sim: the scene's pose, and the robot moved to each one given (repeatable)",
+    ),
+]
 CameraNamesOpt = Annotated[
     str | None,
     typer.Option(
@@ -456,9 +524,7 @@ def calibrate(
     method: Annotated[
         str | None, typer.Option(help="posegraph (joint, with 1-sigma) or open3d / kiss (ICP, one camera at a time)")
     ] = None,
-    compare: Annotated[
-        bool, typer.Option(help="run open3d, kiss and posegraph on the same views and report each")
-    ] = False,
+    compare: CompareOpt = False,
     prior_sigma: Annotated[
         str | None,
         typer.Option(
@@ -473,9 +539,7 @@ def calibrate(
     json_out: Annotated[Path | None, typer.Option("--json", help="write the summary here")] = None,
     plot: Annotated[Path | None, typer.Option(help="PNG: every camera's points before and after refinement")] = None,
     mcap_file: Annotated[Path | None, typer.Argument(help="the recording (with --source mcap)")] = None,
-    episode: Annotated[
-        int | None, typer.Option(help="--source mcap: the episode whose frames to use (default: the first)")
-    ] = None,
+    episode: EpisodeOpt = None,
     calib_objects: CalibObjectsOpt = None,
     min_frames: Annotated[
         int | None, typer.Option(min=1, help="--source mcap: raw frames a camera's view needs (else it is left out)")
@@ -494,6 +558,8 @@ def calibrate(
     dpi: DpiOpt = 100.0,
     camera_names: CameraNamesOpt = None,
     starts_out: StartsOutOpt = None,
+    align_robot: AlignRobotOpt = False,
+    robot_pose: RobotPoseOpt = None,
 ) -> None:
     """Calibrate the rig's extrinsics; with the simulated rig also report the error against the true poses.
 
@@ -511,7 +577,8 @@ def calibrate(
     if print_board is not None:
         _print_board(cfg.calib.init.board, print_board, dpi)
         return
-    job = replace(job, allow_missing=allow_missing)
+    poses = tuple(parse_robot_pose(p) for p in robot_pose or ())
+    job = replace(job, allow_missing=allow_missing, align=align_robot, robot_poses=poses)
     inputs = {"mcap_file": mcap_file, "episode": episode, "config": config, "timeout": timeout, "perturb": perturb}
     inputs |= {"camera_names": _camera_names(camera_names), "starts_out": starts_out}
     _by_source(source, cfg, job, init, mocap, truth, seed, compare, inputs)
@@ -554,6 +621,7 @@ def _by_source(source: str, cfg: Config, job: Job, init, mocap, truth, seed, com
         if source != "cameras" or init != "charuco":
             raise ValueError("--starts-out is for a board session: --source cameras --init charuco")
         check_writable(inputs["starts_out"], "--starts-out")
+    _check_align(source, job)
     if source == "mcap":
         args = (inputs["mcap_file"], init, mocap, n_frames, inputs["episode"], cfg.calib.init.min_frames)
         _calibrate_recording(*args, job, truth)
@@ -572,6 +640,22 @@ def _by_source(source: str, cfg: Config, job: Job, init, mocap, truth, seed, com
                 "own true poses"
             )
         _calibrate_sim(source, seed, parse_perturb(inputs["perturb"]), init, mocap, n_frames, compare, job)
+
+
+def _check_align(source: str, job: Job) -> None:
+    """``--robot-pose`` / ``--align-robot`` make sense together, one pose per capture."""
+    if job.robot_poses and not job.align:
+        raise ValueError("--robot-pose is for --align-robot")
+    if not job.align:
+        return
+    if len(job.robot_poses) > 1 and source in ("cameras", "mcap"):
+        raise ValueError(
+            f"--robot-pose: {len(job.robot_poses)} poses for one capture of the rig; give the pose the robot is at"
+        )
+    if source in ("cameras", "mcap") and not job.robot_poses:
+        raise ValueError(
+            f"--align-robot with --source {source} needs the robot's pose: --robot-pose x,y,yaw (m, m, deg)"
+        )
 
 
 def _settings(config, flags: dict, dump: bool, init, rounds, compare, out, json_out, plot) -> tuple[Config, Job]:
@@ -607,12 +691,17 @@ def _calibrate_sim(source: str, seed: int, pert, init: str, mocap, frames: int, 
         init_poses, results[m], reports[m] = _sim_report(sim, seed, pert, init, mocap, job.with_method(m))
     best = methods[0] if not compare else min(methods, key=lambda k: reports[k]["translation_error_m"]["max"])
     rep, res = reports[best], results[best]
+    alignment = None
+    if job.align:
+        alignment = align_result(res, _sim_captures(sim, job, frames), job, rep, sim.rig.true_poses).to_dict()
+        rep.update(error_summary(res.extrinsics, sim.rig.true_poses))
     rep["time_s"]["total"] = time.perf_counter() - t_start
     _print_reports(reports, results, rep, init_poses, sim.rig.true_poses)
     if job.out is not None:
         from vbm.calib.calibfile import save_calib
 
-        save_calib(job.out, calib_cameras(res, sim.rig.intrinsics), source=calib_file_source(rep["method"]))
+        src = calib_file_source(rep["method"])
+        save_calib(job.out, calib_cameras(res, sim.rig.intrinsics), source=src, alignment=alignment)
         typer.echo(f"wrote {job.out}")
     meta = {"seed": seed, "perturb": list(pert), "prior_sigma": list(job.prior_sigma), "init": init, "frames": frames}
     write_json(job.json_out, _sim_summary(rep, reports, best if compare else None, {**meta, "source": source}))
@@ -631,6 +720,18 @@ def _calibrate_sim(source: str, seed: int, pert, init: str, mocap, frames: int, 
             f"{ini['rotation_error_deg']['max']:.1f} deg)",
         )
         typer.echo(f"wrote {job.plot}")
+
+
+def _sim_captures(sim, job: Job, frames: int) -> list[Capture]:
+    """``--align-robot`` on a simulated rig: its views with the robot at the scene's pose, and with each
+    ``--robot-pose`` the robot moved there (the source renders the room again: ``views_at``)."""
+    captures = [Capture(tuple(float(v) for v in sim.scene.robot), usable_views(sim.views, job.undistort)[0])]
+    for pose in job.robot_poses:
+        if not hasattr(sim, "views_at"):
+            raise ValueError("--robot-pose: this rig cannot move the robot; --align-robot uses the scene's pose")
+        views = sim.views_at(pose, frames)
+        captures.append(Capture(tuple(pose), usable_views(views, job.undistort)[0]))
+    return captures
 
 
 def _sim_report(sim, seed: int, pert, init: str, mocap, job: Job):
@@ -946,12 +1047,14 @@ def _refine_and_write(
     msgs += res.warnings
     for w in res.warnings:
         typer.echo(f"warning: {w}", err=True)
+    if job.align:
+        align_result(res, [Capture(job.robot_poses[0], views)], job, summary, truth)
     resid = {c: r.residual_m for c, r in res.cameras.items()}
     for line in camera_table(res, start, truth):
         typer.echo(line)
     intr = {v.camera_id: v.camera_intrinsics or v.intrinsics for v in views}  # the camera's own (with its lens)
     if out is not None:
-        save_calib(out, calib_cameras(res, intr), calib_file_source(method))
+        save_calib(out, calib_cameras(res, intr), calib_file_source(method), alignment=summary.get("alignment"))
         typer.echo(f"wrote {out}")
     times.update({"icp": res.time_s, "refine": time.perf_counter() - t0})
     times["total"] = sum(v for k, v in times.items() if k != "refine")

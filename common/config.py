@@ -746,13 +746,22 @@ class AlignSettings(Section):
     )
     inlier_m: float = Field(0.02, gt=0, description="a point this close to the model's surface is an inlier, m")
     loss_scale_m: float = Field(0.01, gt=0, description="the fit's soft-l1 scale, m")
+    gate_m: tuple[float, ...] = Field(
+        (0.06, 0.025), min_length=1, description="points farther from the model are left out, m: one fit per gate"
+    )
     min_inliers: float = Field(0.6, gt=0, le=1, description="refuse a fit with fewer of the robot's points inliers")
     max_rms_m: float = Field(0.012, gt=0, description="refuse a fit whose inliers' RMS is larger, m")
     max_sigma: tuple[float, float] = Field(
-        (0.01, 0.5), description="refuse a fit whose 1-sigma (largest translation axis m, yaw deg) is larger"
+        (0.006, 0.3), description="refuse a fit whose 1-sigma (largest translation axis m, yaw deg) is larger"
     )
     max_offset: tuple[float, float] = Field(
         (0.12, 4.0), description="refuse an offset beyond this (m, deg): a wrong pose, not a start's error"
+    )
+    # the model's own error beyond what the cameras' spread shows (its mesh against what depth cameras measure at
+    # its edges), added to the 1-sigma in quadrature; measured with true extrinsics on training seeds 0-2 of the
+    # simulated rig: 0.1-0.2 cm in x, y, 0.06-0.09 cm in z, 0.02-0.16 deg in yaw
+    model_sigma: tuple[float, float] = Field(
+        (0.0015, 0.1), description="the model's own error per axis (m, deg), in the stated 1-sigma"
     )
 
 

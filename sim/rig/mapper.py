@@ -13,6 +13,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from vbm.calib.align import Capture, align_rig, apply_alignment
 from vbm.calib.objects import CalibBox
 from vbm.calib.refine import DEFAULT_METHOD, PRIOR_SIGMA, refine
 from vbm.common.config import AverageParams, MappingConfig
@@ -50,6 +51,14 @@ class SimViews:
     views: list[AveragedView]
     truth: OrthoMap | None  # vbm.sim.world.ortho.render_ortho; None in SimRigMapper's calibration views
     time_s: dict[str, float] = field(default_factory=dict)
+
+    def views_at(self, pose, n_frames: int = 50, average: AverageParams | None = None) -> list[AveragedView]:
+        """The same rig's averaged views of the same room with the robot moved to ``pose`` (x, y m, yaw rad;
+        ``vbm-calibrate --source sim --align-robot --robot-pose``: several poses pin the rig's yaw better)."""
+        with SimWorld() as world:
+            world.load(replace(self.scene, robot=tuple(float(v) for v in pose)))
+            rig = SimRig(world, self.rig.cfg, seed=self.rig.seed)
+            return [average_source(cam, n_frames, average) for cam in rig.cameras]
 
 
 def simulate_views(
@@ -107,6 +116,9 @@ def robot_mask(ws, robot_pose, radius: float = 0.8) -> np.ndarray:
     return np.hypot(xy[..., 0] - robot_pose[0], xy[..., 1] - robot_pose[1]) <= radius
 
 
+EXTRINSICS = ("refined", "aligned", "charuco", "mocap", "truth")  # how SimRigMapper calibrates the rig once
+
+
 class SimRigMapper:
     """The camera path as a live map source over a simulated room.
 
@@ -115,7 +127,9 @@ class SimRigMapper:
     capture) and the extrinsics are reused.
 
     Args:
-        extrinsics: ``refined`` (mocap + refinement), ``charuco`` (ChArUco + refinement), ``mocap`` or ``truth``.
+        extrinsics: ``refined`` (mocap + refinement), ``aligned`` (refined, then the whole rig moved onto the robot's
+            frame by the robot the cameras see at the first scene's pose, :mod:`vbm.calib.align`), ``charuco``
+            (ChArUco + refinement), ``mocap`` or ``truth``.
         method: the refinement (:mod:`vbm.calib.refine`; default the joint pose graph).
     """
 
@@ -130,8 +144,8 @@ class SimRigMapper:
         method: str = DEFAULT_METHOD,
         mapping: MappingConfig | None = None,
     ):
-        if extrinsics not in ("refined", "charuco", "mocap", "truth"):
-            raise ValueError(f"extrinsics must be refined, charuco, mocap or truth, got {extrinsics!r}")
+        if extrinsics not in EXTRINSICS:
+            raise ValueError(f"extrinsics must be refined, aligned, charuco, mocap or truth, got {extrinsics!r}")
         self.ws = ws or DEFAULT_WORKSPACE
         self.n_frames = n_frames
         self.mode = extrinsics
@@ -166,6 +180,10 @@ class SimRigMapper:
         prior = PRIOR_SIGMA["charuco" if self.mode == "charuco" else "mocap"]
         res = refine(sim.views, init, self.method, prior_sigma=prior, ws=self.ws)
         self.warnings += res.warnings
+        if self.mode == "aligned":  # the robot stands at the scene's pose, which it reports
+            a = align_rig([Capture(tuple(float(v) for v in self.scene.robot), sim.views)], res.extrinsics)
+            self.warnings.append(a.line())
+            return apply_alignment(res.extrinsics, a)
         return res.extrinsics
 
     def capture(self):

@@ -72,7 +72,11 @@ def register(app: typer.Typer) -> None:
             ),
         ] = "analytic",
         extrinsics: Annotated[
-            str, typer.Option(help="with --map sim-rig: refined (mocap + refinement), charuco, mocap or truth")
+            str,
+            typer.Option(
+                help="with --map sim-rig: refined (mocap + refinement), aligned (refined, then --align-robot), "
+                "charuco, mocap or truth"
+            ),
         ] = "refined",
         json_out: Annotated[Path | None, typer.Option("--json")] = None,
         plot: Annotated[Path | None, typer.Option(help="PNG: six scenes, candidates and choices")] = None,
@@ -107,8 +111,10 @@ def register(app: typer.Typer) -> None:
         reach_check, widen, region = tree.policy.check_reach, tree.policy.widen_cells, tree.policy.region_threshold
         if map_source not in MAP_SOURCES:
             fail(f"--map must be one of {', '.join(MAP_SOURCES)}, got {map_source!r}")
-        if extrinsics not in ("refined", "charuco", "mocap", "truth"):
-            fail(f"--extrinsics must be refined, charuco, mocap or truth, got {extrinsics!r}")
+        from vbm.sim.rig.mapper import EXTRINSICS
+
+        if extrinsics not in EXTRINSICS:
+            fail(f"--extrinsics must be one of {', '.join(EXTRINSICS)}, got {extrinsics!r}")
         ms = [m.strip() for m in methods.split(",") if m.strip()]
         visual = any(m.startswith("vbm") for m in ms)
         t0 = time.perf_counter()
