@@ -78,7 +78,7 @@ def stage1_eval(
     if ray and data is not None:
         fail("--ray shards fresh scenes (--scenes N); a --data folder is read here")
     if ray:
-        res, first = evaluate_sharded(ray, workers, shard_size, ckpt, scenes, seed, cfg, threshold, checks)
+        res, first = evaluate_sharded(ray, workers, shard_size, ckpt, scenes, seed, cfg, threshold, checks, not quiet)
     else:
         samples = folder_samples(data, policy.workspace, limit) if data else fresh_samples(scenes, seed, cfg, checks)
         res, first = evaluate(policy, samples, threshold=threshold, progress=not quiet, checks=checks)

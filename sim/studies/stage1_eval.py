@@ -131,7 +131,16 @@ def _stage1_shard(job: tuple) -> tuple[int, dict, dict | None]:
 
 
 def evaluate_sharded(
-    ray: str, workers: int, shard: int, ckpt, scenes: int, seed: int, cfg, threshold: float = 0.5, checks=False
+    ray: str,
+    workers: int,
+    shard: int,
+    ckpt,
+    scenes: int,
+    seed: int,
+    cfg,
+    threshold: float = 0.5,
+    checks: bool = False,
+    progress: bool = True,
 ) -> tuple[dict, dict | None]:
     """:func:`evaluate` on fresh scenes cut into shards of ``shard`` seeds, one Ray task each
     (:mod:`vbm.sim.cluster`); the per-scene counts are merged in seed order and summarised as one run."""
@@ -142,8 +151,14 @@ def evaluate_sharded(
         (i, ckpt, min(shard, seed + scenes - first), first, cfg, active_robot().source, threshold, checks)
         for i, first in enumerate(range(seed, seed + scenes, shard))
     ]
+    from tqdm import tqdm
+
+    bar = tqdm(total=scenes, desc="stage1 eval (ray)", unit="scene", disable=not progress)
     with cluster.session(ray, workers):
-        res = sorted(cluster.run(_stage1_shard, jobs), key=lambda r: r[0])
+        res = sorted(
+            cluster.run(_stage1_shard, jobs, on_result=lambda r: bar.update(r[1]["scenes"])), key=lambda r: r[0]
+        )
+    bar.close()
     per = [rec for r in res for rec in r[1]["per_scene"]]
     out = summarise(np.array([[r["tp"], r["pred"], r["gt"]] for r in per]))
     out.update(inference_time_s=float(np.median([r["time_s"] for r in per])), scenes=len(per), threshold=threshold)
