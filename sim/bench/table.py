@@ -9,7 +9,8 @@ Every row is a ``vbm-eval plan`` command, run as a user would run it (its own pr
 JSON kept in ``--out``; the table is printed and written as ``table.json`` / ``table.md``. The seeds are fixed
 and were not used in training or in tuning (the test scenes: 100000+ are Table I's, these start at 930000).
 The families are the YAML files beside this module (``sim/bench/families/``), as ``vbm-eval plan --config``
-takes them.
+takes them. With ``--ray``, a camera-map row calibrates the simulated rig once per shard (on the shard's first
+room) instead of once per run, so its figures differ from the same row run locally.
 """
 
 from __future__ import annotations
