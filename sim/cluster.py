@@ -94,3 +94,22 @@ def run(
         if on_result is not None:
             on_result(res)
     return out
+
+
+def seed_shards(seed: int, scenes: int, size: int) -> list[tuple[int, int, int]]:
+    """(index, first seed, scenes) of every shard of the seeds ``seed .. seed + scenes - 1``, ``size`` a shard."""
+    return [(i, first, min(size, seed + scenes - first)) for i, first in enumerate(range(seed, seed + scenes, size))]
+
+
+def run_shards(fn: Callable[[Any], Any], jobs: list[tuple], address: str, cpus: int, desc: str, progress: bool = True):
+    """Evaluation shards on Ray (:func:`session`, :func:`run`) behind one progress bar: each job is a tuple
+    ``(index, scenes, ...)`` and ``fn`` returns a tuple that starts with that index; the results come back sorted
+    by it (seed order)."""
+    from tqdm import tqdm
+
+    scenes = {job[0]: job[1] for job in jobs}
+    bar = tqdm(total=sum(scenes.values()), desc=f"{desc} (ray)", unit="scene", disable=not progress)
+    with session(address, cpus):
+        res = run(fn, jobs, on_result=lambda r: bar.update(scenes[r[0]]))
+    bar.close()
+    return sorted(res, key=lambda r: r[0])

@@ -259,6 +259,18 @@ def train(
         save_checkpoint(out, cfg, model, extra)
 
     stop = max_steps is not None and state["step"] >= max_steps
+    part_loss = partial(
+        _part_loss,
+        net,
+        cfg,
+        data,
+        loss=loss,
+        focus_weight=focus_weight,
+        camera_look=camera_look,
+        look_share=look_share,
+        seed=seed,
+        device=device,
+    )
     model.train()
     while state["epoch"] < epochs and not stop:
         if state["perm"] is None or len(state["perm"]) != n:
@@ -272,18 +284,6 @@ def train(
             disable=not progress,
         )
         mine = epoch_share(perm, dist)
-        part_loss = partial(
-            _part_loss,
-            net,
-            cfg,
-            data,
-            loss=loss,
-            focus_weight=focus_weight,
-            camera_look=camera_look,
-            look_share=look_share,
-            seed=seed,
-            device=device,
-        )
         while state["pos"] < n:
             rows = mine[state["pos"] // dist.world :][:share]
             parts = [np.sort(p) for p in (rows[a::accum] for a in range(accum)) if len(p)]

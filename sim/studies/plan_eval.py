@@ -252,21 +252,15 @@ def evaluate_plan_sharded(
     """:func:`evaluate_plan` with the scenes cut into shards of ``shard`` seeds, one Ray task each
     (:mod:`vbm.sim.cluster`); the records are merged in seed order and summarised as one run (the plots come
     from the first shard). ``stage1_spec``: as ``vbm-eval plan --stage1`` (each task loads it)."""
-    from tqdm import tqdm
-
     from vbm.common.robot_description import active_robot
     from vbm.sim import cluster
 
     keep = kw.pop("keep", 6)
-    jobs = []
-    for i, first in enumerate(range(seed, seed + scenes, shard)):
-        n = min(shard, seed + scenes - first)
-        jobs.append((i, n, first, stage1_spec, active_robot().source, {**kw, "keep": keep if i == 0 else 0}))
-    bar = tqdm(total=scenes, desc="plan (ray)", unit="scene", disable=not progress)
-    with cluster.session(ray, workers):
-        res = cluster.run(_plan_shard, jobs, on_result=lambda r: bar.update(jobs[r[0]][1]))
-    bar.close()
-    res.sort(key=lambda r: r[0])
+    jobs = [
+        (i, n, first, stage1_spec, active_robot().source, {**kw, "keep": keep if i == 0 else 0})
+        for i, first, n in cluster.seed_shards(seed, scenes, shard)
+    ]
+    res = cluster.run_shards(_plan_shard, jobs, ray, workers, "plan", progress)
     records = [rec for r in res for rec in r[2]]
     excluded = {k: sum(r[1]["excluded_reasons"][k] for r in res) for k in res[0][1]["excluded_reasons"]}
     infe = None

@@ -117,12 +117,12 @@ def evaluate(
 
 
 def _stage1_shard(job: tuple) -> tuple[int, dict, dict | None]:
-    """One Ray task of :func:`evaluate_sharded`: (index, checkpoint, scenes, first seed, scene config, robot
+    """One Ray task of :func:`evaluate_sharded`: (index, scenes, checkpoint, first seed, scene config, robot
     description, threshold, checks) -> (index, :func:`evaluate`'s summary, its first example or None)."""
     from vbm.common.robot_description import use_robot
     from vbm.policy.model import Stage1Policy
 
-    index, ckpt, scenes, seed, cfg, robot, threshold, checks = job
+    index, scenes, ckpt, seed, cfg, robot, threshold, checks = job
     use_robot(robot)
     policy = Stage1Policy.load(ckpt)
     samples = fresh_samples(scenes, seed, cfg, detail=checks)
@@ -148,17 +148,10 @@ def evaluate_sharded(
     from vbm.sim import cluster
 
     jobs = [
-        (i, ckpt, min(shard, seed + scenes - first), first, cfg, active_robot().source, threshold, checks)
-        for i, first in enumerate(range(seed, seed + scenes, shard))
+        (i, n, ckpt, first, cfg, active_robot().source, threshold, checks)
+        for i, first, n in cluster.seed_shards(seed, scenes, shard)
     ]
-    from tqdm import tqdm
-
-    bar = tqdm(total=scenes, desc="stage1 eval (ray)", unit="scene", disable=not progress)
-    with cluster.session(ray, workers):
-        res = sorted(
-            cluster.run(_stage1_shard, jobs, on_result=lambda r: bar.update(r[1]["scenes"])), key=lambda r: r[0]
-        )
-    bar.close()
+    res = cluster.run_shards(_stage1_shard, jobs, ray, workers, "stage1 eval", progress)
     per = [rec for r in res for rec in r[1]["per_scene"]]
     out = summarise(np.array([[r["tp"], r["pred"], r["gt"]] for r in per]))
     out.update(inference_time_s=float(np.median([r["time_s"] for r in per])), scenes=len(per), threshold=threshold)
