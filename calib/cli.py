@@ -14,6 +14,7 @@ Examples::
     vbm-calibrate --source cameras --calib-init s2.yaml --out calib.yaml   # the furnished room, the board's priors
     vbm-calibrate --source mcap run.mcap --episode 0 --out out/calib.yaml             # a recording's frames
     vbm-calibrate --source sim --seed 960000 --align-robot --out out/calib.yaml   # the rig onto the robot's frame
+    vbm-calibrate --source cameras --calib-init m.yaml --align-robot --out calib.yaml   # at the pose it reports
     vbm-calibrate --source cameras --calib-init m.yaml --align-robot --robot-pose 0.4,-1.1,30 --out calib.yaml
     vbm-calibrate --config rig.yaml --method open3d --dump-config     # the effective config tree, as YAML
 
@@ -37,8 +38,9 @@ calibrates the others (``missing_cameras`` in the JSON still names them). ``--tr
 or ``mcap``): report the error against those known poses.
 
 ``--align-robot`` then moves the whole rig (one rigid transform: x, y, yaw, and z from the floor) onto the robot's
-frame: the robot's visual geometry, at the pose it reports (``--robot-pose x,y,yaw``, m, m, deg; the simulated
-scene's with ``--source sim``), registered to the cameras' points (:mod:`vbm.calib.align`, ``calib.align``). It
+frame: the robot's visual geometry, at the pose it reports (``--source cameras``: heard on its pose key during the
+capture, or given as ``--robot-pose x,y,yaw``, m, m, deg; the simulated scene's with ``--source sim``), registered
+to the cameras' points (:mod:`vbm.calib.align`, ``calib.align``). It
 prints the offset, its 1-sigma and the residual, writes them into the calib file's ``alignment`` block, and
 refuses (one line) when the robot is not seen or the fit is poor.
 
@@ -53,6 +55,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 import re
 import time
 from dataclasses import dataclass, field, replace
@@ -652,10 +655,21 @@ def _check_align(source: str, job: Job) -> None:
         raise ValueError(
             f"--robot-pose: {len(job.robot_poses)} poses for one capture of the rig; give the pose the robot is at"
         )
-    if source in ("cameras", "mcap") and not job.robot_poses:
-        raise ValueError(
-            f"--align-robot with --source {source} needs the robot's pose: --robot-pose x,y,yaw (m, m, deg)"
-        )
+    if source == "mcap" and not job.robot_poses:
+        raise ValueError("--align-robot with --source mcap needs the robot's pose: --robot-pose x,y,yaw (m, m, deg)")
+
+
+def _live_robot_pose(got, job: Job, msgs: list[str]) -> Job:
+    """``--source cameras --align-robot`` without ``--robot-pose``: the pose the robot reported on its pose key
+    during the capture (``LiveViews.robot_pose``); none is a one-line error saying how to give it."""
+    if not job.align or job.robot_poses:
+        return job
+    if got.robot_pose is None:
+        why = next((w for w in got.warnings if "robot pose" in w), "no robot pose received")
+        raise ValueError(f"--align-robot: {why}; start the robot or give its pose: --robot-pose x,y,yaw (m, m, deg)")
+    x, y, yaw = got.robot_pose
+    msgs.append(f"--align-robot: the robot reports x {x:.3f} y {y:.3f} m, yaw {math.degrees(yaw):.1f} deg")
+    return replace(job, robot_poses=(got.robot_pose,))
 
 
 def _settings(config, flags: dict, dump: bool, init, rounds, compare, out, json_out, plot) -> tuple[Config, Job]:
@@ -870,9 +884,12 @@ def _calibrate_cameras(calib_init, frames, config, endpoint, timeout, truth_file
     job = replace(job, priors=priors or None)  # a board session's starts: each camera's own prior
     truth = load_truth(truth_file)
     capture = registry.factory("live_views", "cameras")
-    got = capture(list(init), frames, config=config, endpoint=endpoint, timeout_s=timeout)
+    live_pose = job.align and not job.robot_poses
+    pose_kw = {"robot_pose": True} if live_pose else {}  # the robot's reported pose, heard during the capture
+    got = capture(list(init), frames, config=config, endpoint=endpoint, timeout_s=timeout, **pose_kw)
     views, msgs = usable_views(got.views, job.undistort)
     msgs = list(got.warnings) + msgs
+    job = _live_robot_pose(got, job, msgs)
     reported = {v.camera_id: v.intrinsics for v in got.views}  # as the camera sent them (distortion included)
     missing: dict[str, str] = {}
     left_out(got.views, views, missing)
@@ -910,9 +927,12 @@ def _calibrate_cameras_charuco(
     truth = load_truth(truth_file)
     spec = job.calib.init.board
     capture = registry.factory("live_views", "cameras")
-    got = capture(cams, frames, config=config, endpoint=endpoint, timeout_s=timeout)
+    live_pose = job.align and not job.robot_poses and starts_out is None
+    pose_kw = {"robot_pose": True} if live_pose else {}  # the robot's reported pose, heard during the capture
+    got = capture(cams, frames, config=config, endpoint=endpoint, timeout_s=timeout, **pose_kw)
     views, msgs = usable_views(got.views, job.undistort)
     msgs = list(got.warnings) + msgs
+    job = _live_robot_pose(got, job, msgs)
     missing: dict[str, str] = {}
     left_out(got.views, views, missing)
     gray = {v.camera_id: _gray(v.rgb) for v in views}

@@ -503,6 +503,10 @@ class ProjectParams(Section):
     carve_tol_abs: float = 0.01  # m
     carve_tol_rel: float = 0.002  # of the depth
     carve_sem_k: float = 1.0
+    # a camera whose calibration states a 1-sigma (calib file quality, mapping.pipeline.build_map's sigma) votes
+    # within max(carve_tol_abs, carve_sigma_k * that sigma). Off: 1.0 on the refined rig (about 2 cm stated) let
+    # edges grow back and took Table I on 20 camera-map rooms from 60 % to 25 % (BENCHMARKS.md, issue 27)
+    carve_sigma_k: float = 0.0
     max_passes: int = 4
 
 
@@ -790,6 +794,12 @@ class PolicySettings(Section):
         description="what runs stage 1 and the GNN: onnx (the models' ONNX exports on ONNX Runtime, else an error), "
         "torch (the checkpoints), auto (onnx where the exports and ONNX Runtime are there, else torch with a warning)",
     )
+    stage1_model: str | None = Field(
+        None,
+        description="the stage-1 model: a checkpoint path, or the name of one shipped in policy/models (e.g. "
+        "stage1_families: fine-tuned on the bench's scene families); its ONNX export beside it runs where it is "
+        "there. None: the robot description's model, else the shipped stage1_equivariant",
+    )
     allow_other_robot: bool = Field(
         False,
         description="plan with models trained for another robot description than robot.description (every "
@@ -802,7 +812,16 @@ class PolicySettings(Section):
     clearance: float | None = Field(
         None, ge=0.0, le=0.5, description="m the footprint check grows the base by (None: by the map)"
     )
-    sensor_clearance: float = Field(0.015, ge=0.0, le=0.5, description="that growth on a map from sensors, m")
+    sensor_clearance: float = Field(
+        0.015, ge=0.0, le=0.5, description="that growth on a map from sensors that states no calibration error, m"
+    )
+    clearance_sigmas: float = Field(
+        0.5,
+        ge=0.0,
+        le=5.0,
+        description="on a map that states its calibration's 1-sigma (the calib file's quality), the growth is this "
+        "many of it instead of sensor_clearance",
+    )
     region_threshold: float = Field(
         0.1, gt=0.0, le=1.0, description="with the reach check made, widened stage-1 poses down to this are checked"
     )

@@ -16,8 +16,10 @@ The groups and what their entries are called with:
   simulator's episodes); see :mod:`vbm.execution.world`
 * ``vbm.calib_sources``: ``factory(seed, frames, **options) -> views`` of a rig to calibrate (options:
   ``calib_objects``, ``progress``; ``vbm-calibrate --source NAME``; the contract is in :mod:`vbm.calib.cli`)
-* ``vbm.live_views``: ``factory(cameras, n_frames, config=, endpoint=, timeout_s=, wait_s=, progress=)
-  -> LiveViews`` (``views``, ``warnings``, ``time_s``): averaged views of cameras on the network
+* ``vbm.live_views``: ``factory(cameras, n_frames, config=, endpoint=, timeout_s=, wait_s=, progress=[,
+  robot_pose=True]) -> LiveViews`` (``views``, ``warnings``, ``time_s``, ``robot_pose``: the pose the robot
+  reported during the capture, asked for by ``--align-robot`` without ``--robot-pose``): averaged views of
+  cameras on the network
   (``vbm-calibrate --source cameras``; the core's: :func:`vbm.execution.cameras.source.live_views`)
 * ``vbm.recorded_views``: ``factory(path, n_frames, episode, expected, min_frames=, missing=, cut=) -> (views,
   recorded T_world_camera per camera, warnings)``: averaged views from a recording (``vbm-calibrate --source

@@ -292,6 +292,8 @@ class McapRecorder:
             self.static_transform(self.world_frame, cam, T, stamp)
             # exact copy for replay (the quaternion of /tf does not round-trip bit for bit)
             extra["T_world_camera"] = T.tolist()
+        if frame.get("sigma_m") is not None:  # the camera's stated 1-sigma (m): the map's tolerances follow it
+            extra["sigma_m"] = float(frame["sigma_m"])
         if "n_frames" in frame:  # the frame is the average of this many raw frames
             extra["n_frames"] = int(frame["n_frames"])
         if extra:
@@ -337,6 +339,7 @@ class McapRecorder:
                 "map_source_name": source_name,
                 "workspace": inputs.ortho.workspace.model_dump(),
                 "detail_workspace": None if inputs.ortho.detail is None else inputs.ortho.detail.workspace.model_dump(),
+                "sigma_m": inputs.ortho.sigma_m,
                 "robot_pose": [float(v) for v in inputs.robot_pose],
                 "scene": _scene_dict(inputs.scene),
                 "target": None if target is None else target.to_dict(),

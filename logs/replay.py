@@ -648,6 +648,11 @@ def _take(rec: Recording, topic: str, data: bytes) -> None:
             if T.shape != (4, 4):
                 raise ValueError(f"T_world_camera must be 4 x 4, got shape {T.shape}")
             f["T_world_camera"] = T
+        if "sigma_m" in d:
+            s = d["sigma_m"]
+            if not isinstance(s, (int, float)) or not 0.0 <= s < 1.0:
+                raise ValueError(f"sigma_m must be a 1-sigma in [0, 1) m, got {s!r}")
+            f["sigma_m"] = float(s)
         if "n_frames" in d:
             if not isinstance(d["n_frames"], int) or d["n_frames"] < 1:
                 raise ValueError(f"n_frames must be a positive integer, got {d['n_frames']!r}")
@@ -688,7 +693,12 @@ def plan_inputs(rec: Recording, episode: int):
     detail = None
     if d.get("detail_workspace"):
         detail = OrthoMap(**layers("/ortho/detail"), workspace=Workspace(**d["detail_workspace"]))
-    om = OrthoMap(**layers("/ortho"), workspace=Workspace(**d["workspace"]), detail=detail)
+    try:
+        om = OrthoMap(
+            **layers("/ortho"), workspace=Workspace(**d["workspace"]), detail=detail, sigma_m=d.get("sigma_m")
+        )
+    except ValueError as exc:  # OrthoMapError: a recorded sigma_m out of range
+        raise ReplayError(f"episode {episode}: recorded ortho map: {str(exc).splitlines()[0]}") from None
     target = d.get("target")
     if target is not None:
         try:

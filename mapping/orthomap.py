@@ -27,6 +27,10 @@ class OrthoMap:
         detail: optional finer crop of the same room around the object (:mod:`vbm.mapping.detail`): an
             OrthoMap on a small workspace of its own (5 mm cells by default) inside this one, or None. The
             planner locates the object on it (a 3 cm cell leaves the object's position 4 mm off, median).
+        sigma_m: optional 1-sigma (m) of where the map puts a surface, from its cameras' calibration (the worst
+            camera's stated error at its range: :mod:`vbm.calib.uncertainty`); None where not stated (the
+            simulator's exact render, a calib file without quality blocks). The planner's footprint clearance
+            follows it (:func:`vbm.policy.plan.clearance_for`).
     """
 
     rgb: np.ndarray
@@ -34,6 +38,7 @@ class OrthoMap:
     known: np.ndarray | None = None
     workspace: Workspace = field(default=DEFAULT_WORKSPACE)
     detail: OrthoMap | None = None
+    sigma_m: float | None = None
 
     def __post_init__(self) -> None:
         shape = self.workspace.shape
@@ -48,6 +53,10 @@ class OrthoMap:
         self.height = self.height.astype(np.float32, copy=False)
         if not np.isfinite(self.height).all():
             raise OrthoMapError("height has NaN or inf values; mark unknown cells with known=False instead")
+        if self.sigma_m is not None:
+            if not (np.isfinite(self.sigma_m) and 0.0 <= self.sigma_m < 1.0):
+                raise OrthoMapError(f"sigma_m must be a finite 1-sigma in [0, 1) m, got {self.sigma_m}")
+            self.sigma_m = float(self.sigma_m)
         if self.detail is not None:
             d = self.detail
             if not isinstance(d, OrthoMap) or d.detail is not None:
@@ -66,6 +75,8 @@ class OrthoMap:
         return bool(np.all(self.known))
 
     def with_layers(self, rgb: np.ndarray, height: np.ndarray, known: np.ndarray) -> OrthoMap:
-        """A new map on the same grid with these layers and the same detail crop (a change near the robot, e.g.
-        its own model drawn in, keeps the crop around the object)."""
-        return OrthoMap(rgb=rgb, height=height, known=known, workspace=self.workspace, detail=self.detail)
+        """A new map on the same grid with these layers, the same detail crop and the same stated error (a change
+        near the robot, e.g. its own model drawn in, keeps the crop around the object)."""
+        return OrthoMap(
+            rgb=rgb, height=height, known=known, workspace=self.workspace, detail=self.detail, sigma_m=self.sigma_m
+        )

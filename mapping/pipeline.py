@@ -79,10 +79,13 @@ def build_map(
     fusion: FusionParams | None = None,
     project: ProjectParams | None = None,
     undistort: bool = True,
+    sigma: dict[str, float] | None = None,
 ) -> MapResult:
     """Averaged views + T_world_camera per camera -> OrthoMap (timed per stage), with its detail crop around the
     object (:mod:`vbm.mapping.detail`) when the map shows one. ``undistort``: ``mapping.undistort``
-    (:func:`usable_views`)."""
+    (:func:`usable_views`). ``sigma``: each camera's stated 1-sigma (m, :mod:`vbm.calib.uncertainty`; None or a
+    camera left out: not stated): its free-space votes loosen by it (:func:`vbm.mapping.project.free_space_votes`)
+    and the map states the worst used camera's (``OrthoMap.sigma_m``, when every used camera has one)."""
     tu = time.perf_counter()
     views, msgs = usable_views(views, undistort)
     t_undistort = time.perf_counter() - tu
@@ -93,10 +96,16 @@ def build_map(
         T = np.asarray(T)
         if T.shape != (4, 4) or not np.isfinite(T).all():
             raise MappingError(f"camera {cid}: extrinsics must be a finite 4 x 4 T_world_camera")
+    for cid, s in (sigma or {}).items():
+        if not (np.isfinite(s) and 0.0 <= s < 1.0):
+            raise MappingError(f"camera {cid}: its stated 1-sigma must be in [0, 1) m, got {s}")
     t0 = time.perf_counter()
     fused = fuse_views(views, extrinsics, ws, fusion)
     t1 = time.perf_counter()
-    om, info = project_fused(fused, project)
+    om, info = project_fused(fused, project, sigma)
+    used = [v.camera_id for v in views]
+    if sigma and all(c in sigma for c in used):
+        om.sigma_m = float(max(sigma[c] for c in used))
     t2 = time.perf_counter()
     win = detail_window(om)
     if win is not None:

@@ -66,15 +66,24 @@ def _neighbour_stack(a: np.ndarray, fill) -> np.ndarray:
 
 
 def free_space_votes(
-    points: np.ndarray, views, extrinsics: dict, tol_abs: float, tol_rel: float, sem_k: float = 0.0
+    points: np.ndarray,
+    views,
+    extrinsics: dict,
+    tol_abs: float,
+    tol_rel: float,
+    sem_k: float = 0.0,
+    sigma: dict[str, float] | None = None,
+    sigma_k: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """For world points (N, 3): how many views see through each point and how many see it.
 
     A view *sees through* a point when its depth at the point's pixel is more than ``tol`` beyond the
     point (the point lies in observed free space); it *sees* the point when the depth agrees within ``tol``
-    (``tol = tol_abs + tol_rel * z + sem_k * std / sqrt(count)``, m: the view's averaged depth is as good as its
-    standard error, so views averaged over few frames vote more loosely). Views that see something in front of
-    the point (occlusion) or have no depth there do not vote.
+    (``tol = max(tol_abs, sigma_k * sigma[camera]) + tol_rel * z + sem_k * std / sqrt(count)``, m: the view's
+    averaged depth is as good as its standard error, so views averaged over few frames vote more loosely; a view
+    whose calibration states a 1-sigma of ``sigma[camera]`` m (:mod:`vbm.calib.uncertainty`) puts its points
+    that far off, so it votes that loosely). Views that see something in front of the point (occlusion) or have
+    no depth there do not vote.
     """
     n = len(points)
     through = np.zeros(n, np.int32)
@@ -92,7 +101,7 @@ def free_space_votes(
         d = np.zeros(n, np.float32)
         d[ins] = v.depth[r[ins], u[ins]]
         ok = ins & (d > 0)
-        tol = tol_abs + tol_rel * z
+        tol = max(tol_abs, sigma_k * (sigma or {}).get(v.camera_id, 0.0)) + tol_rel * z
         if sem_k > 0:
             sem = np.zeros(n, np.float32)
             cnt = np.maximum(v.count[r[ins], u[ins]], 1)
@@ -103,8 +112,26 @@ def free_space_votes(
     return through, seen
 
 
-def project_fused(fused, params: ProjectParams | None = None) -> tuple[OrthoMap, dict]:
-    """Ortho map of a :class:`mapping.fusion.Fused` TSDF.
+def _seen_through(fused, any_: np.ndarray, h: np.ndarray, centres: np.ndarray, p: ProjectParams, sigma) -> np.ndarray:
+    """(H, W) bool: the free-space check. A raised surface (height ``h`` where ``any_``, above ``floor_tol``) that
+    more views see through than see is a fusion artefact (:func:`free_space_votes`; ``centres`` (H, W, 2) the
+    cell centres, m)."""
+    drop = np.zeros(h.shape, bool)
+    vv, uu = np.nonzero(any_ & (h > p.floor_tol))
+    pts = np.column_stack([centres[vv, uu], h[vv, uu]])
+    through, seen = free_space_votes(
+        pts, fused.views, fused.extrinsics, p.carve_tol_abs, p.carve_tol_rel, p.carve_sem_k, sigma, p.carve_sigma_k
+    )
+    bad = through > seen
+    drop[vv[bad], uu[bad]] = True
+    return drop
+
+
+def project_fused(
+    fused, params: ProjectParams | None = None, sigma: dict[str, float] | None = None
+) -> tuple[OrthoMap, dict]:
+    """Ortho map of a :class:`mapping.fusion.Fused` TSDF. ``sigma``: each camera's stated 1-sigma (m), which
+    loosens its free-space votes (``ProjectParams.carve_sigma_k``, :func:`free_space_votes`).
 
     Returns:
         the OrthoMap (unknown cells: known False, height 0, black) and counts of what clutter removal did.
@@ -131,18 +158,8 @@ def project_fused(fused, params: ProjectParams | None = None) -> tuple[OrthoMap,
     k, any_ = _top(cross)
     h, near = surface(k, any_)
     for _ in range(p.max_passes):
-        drop = np.zeros((H, W), bool)
-        # free-space check: a raised surface that more views see through than see is a fusion artefact
-        if fused.views and p.carve:
-            cand = any_ & (h > p.floor_tol)
-            vv, uu = np.nonzero(cand)
-            pts = np.column_stack([centres[vv, uu], h[vv, uu]])
-            through, seen = free_space_votes(
-                pts, fused.views, fused.extrinsics, p.carve_tol_abs, p.carve_tol_rel, p.carve_sem_k
-            )
-            bad = through > seen
-            drop[vv[bad], uu[bad]] = True
-            info["carved"] += int(bad.sum())
+        drop = _seen_through(fused, any_, h, centres, p, sigma) if fused.views and p.carve else np.zeros((H, W), bool)
+        info["carved"] += int(drop.sum())
         # outlier removal: raised specks without neighbour support
         nb = _neighbour_stack(np.where(any_, h, np.nan), np.nan)
         with np.errstate(invalid="ignore"):

@@ -19,6 +19,8 @@ Arrays (H, W: the workspace's shape; h, w: the detail crop's):
 * ``detail_rgb`` (h, w, 3) uint8, ``detail_height`` (h, w) float32, ``detail_known`` (h, w) bool,
   ``detail_workspace`` () unicode JSON, optional (all four or none): the detail crop (:mod:`vbm.mapping.detail`),
   the same layers on its own finer grid inside the map's.
+* ``sigma_m`` () float, optional: the map's stated 1-sigma (m, ``OrthoMap.sigma_m``: its worst camera's, from the
+  calibration), which the planner's footprint clearance follows.
 
 Frames (:mod:`vbm.common.workspace`): the rig's world frame (metres, z up, origin on the floor at the workspace
 centre); row ``v`` = floor((y_max - y) / pixel), column ``u`` = floor((x - x_min) / pixel), so row 0 is the
@@ -70,6 +72,8 @@ def save_ortho(path: Path | str, om: OrthoMap, robot_pose=None) -> Path:
     if om.detail is not None:
         arrays |= _layers(om.detail, "detail_")
         arrays["detail_workspace"] = np.array(json.dumps(om.detail.workspace.model_dump()))
+    if om.sigma_m is not None:
+        arrays["sigma_m"] = np.array(float(om.sigma_m))
     if robot_pose is not None:
         pose = np.asarray([float(v) for v in robot_pose], dtype=np.float64)
         if pose.shape != (3,) or not np.isfinite(pose).all():
@@ -170,6 +174,12 @@ def _workspace(path: Path, arrays: dict, key: str) -> Workspace | None:
 
 def _ortho(path: Path, arrays: dict, prefix: str, ws: Workspace, detail: OrthoMap | None = None) -> OrthoMap:
     layers = {}
+    if not prefix and "sigma_m" in arrays:  # the map's stated 1-sigma (m)
+        if arrays["sigma_m"].shape != () or arrays["sigma_m"].dtype.kind != "f":
+            raise SavedMapError(
+                f"{path}: sigma_m must be one float (m), got {arrays['sigma_m'].dtype} {arrays['sigma_m'].shape}"
+            )
+        layers["sigma_m"] = float(arrays["sigma_m"])
     for name, kinds in (("rgb", "u"), ("height", "f"), ("known", "b")):
         key = prefix + name
         if key not in arrays:

@@ -57,12 +57,18 @@ LABELS = {
 SENSOR_CLEARANCE = PolicySettings().sensor_clearance  # m: on a map from sensors the footprint is grown by this
 
 
-def clearance_for(ortho: OrthoMap, sensor: float = SENSOR_CLEARANCE) -> float:
+CLEARANCE_SIGMAS = PolicySettings().clearance_sigmas  # on a map that states its 1-sigma: the growth, in sigmas
+
+
+def clearance_for(ortho: OrthoMap, sensor: float = SENSOR_CLEARANCE, sigmas: float = CLEARANCE_SIGMAS) -> float:
     """Extra clearance (m) of the footprint check on this map: 0 on a map with every cell known (the simulator's
-    exact render), ``sensor`` (``policy.sensor_clearance``) on a map with unknown cells (a camera map: its
-    extrinsics are good to about 1.5 cm, so its boxes sit where the map puts them, up to a few centimetres from
-    where they are)."""
-    return 0.0 if ortho.fully_known else sensor
+    exact render); on a map with unknown cells (a camera map, whose boxes sit where its calibration puts them)
+    ``sigmas`` (``policy.clearance_sigmas``) times the 1-sigma it states (``OrthoMap.sigma_m``: its worst camera's,
+    from the calib file's quality, :mod:`vbm.calib.uncertainty`), or ``sensor`` (``policy.sensor_clearance``)
+    where it states none."""
+    if ortho.fully_known:
+        return 0.0
+    return sensor if ortho.sigma_m is None else sigmas * ortho.sigma_m
 
 
 REGION_THRESHOLD = PolicySettings().region_threshold  # with the reach check made, widened poses down to this: checked
@@ -162,6 +168,7 @@ class Policy:
         self.widen_cells = st.widen_cells
         self.clearance = st.clearance
         self.sensor_clearance = st.sensor_clearance
+        self.clearance_sigmas = st.clearance_sigmas
         self._executor, self._executor_pid = None, None
         self.check_footprint = st.check_footprint
         self.check_reach = st.check_reach
@@ -172,6 +179,8 @@ class Policy:
         self.label = LABELS[selector]
         threads = st.torch_threads
         own1, own2 = active_robot().model_file("stage1"), active_robot().model_file("stage2")  # the robot's models
+        if st.stage1_model is not None:  # policy.stage1_model: a model chosen in the tree
+            own1 = stage1_model_path(st.stage1_model)
         try:
             if stage1 is None and own1 is not None:
                 stage1 = _torch_stage1(own1)
@@ -329,7 +338,9 @@ class Policy:
             self.check_footprint,
             self.check_reach,
             self.widen_cells,
-            clearance_for(ortho, self.sensor_clearance) if self.clearance is None else self.clearance,
+            clearance_for(ortho, self.sensor_clearance, self.clearance_sigmas)
+            if self.clearance is None
+            else self.clearance,
             self.region_threshold,
             obj,
         )
@@ -377,6 +388,19 @@ class Policy:
         else:  # the cheapest pose of each block already
             ranking = cands.kvu[order].astype(np.int64)
         return ranking[0], sel, ranking
+
+
+def stage1_model_path(spec: str) -> Path:
+    """``policy.stage1_model`` -> the checkpoint: a bare name (no folder, no suffix) is one shipped in
+    ``policy/models`` (``stage1_families`` -> ``policy/models/stage1_families.pt``), anything else a path. A
+    missing file is a :class:`PlanningError` naming it and the shipped ones."""
+    p = Path(spec)
+    if p.parent == Path(".") and not p.suffix:
+        p = SHIPPED_STAGE2.parent / f"{spec}.pt"
+    if not p.is_file():
+        names = sorted(f.stem for f in SHIPPED_STAGE2.parent.glob("stage1_*.pt"))
+        raise PlanningError(f"policy.stage1_model: no checkpoint at {p} (shipped: {', '.join(names)})")
+    return p
 
 
 def _torch_stage1(path: Path):

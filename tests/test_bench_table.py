@@ -24,3 +24,13 @@ def test_two_rows_run_as_their_commands_and_make_one_table(tmp_path):
 def test_unknown_rows_are_refused_with_the_choices():
     res = CliRunner().invoke(app, ["--rows", "analytic,nope"])
     assert res.exit_code == 2 and "nope" in res.output and ROWS[-1].name in res.output
+
+
+def test_the_rows_command_takes_another_stage1_and_fresh_seeds(tmp_path):
+    from vbm.sim.bench.table import command
+
+    row = ROWS[0]
+    cmd = command(row, 3, tmp_path / "a.json", None, 2, stage1="out/s1.pt", seed_shift=40000)
+    assert cmd[cmd.index("--seed") + 1] == str(row.seed + 40000)
+    assert cmd[cmd.index("--stage1") + 1] == "out/s1.pt" and "--ray" not in cmd
+    assert "--stage1" not in command(row, 3, tmp_path / "a.json", "local", 2)

@@ -124,11 +124,12 @@ def test_refuses_a_wrong_pose(shape):
         align_rig([Capture(wrong, views)], truth)
 
 
-def test_cli_needs_a_pose_for_live_cameras(tmp_path):
-    init = tmp_path / "m.yaml"
-    init.write_text(yaml.safe_dump({"cameras": {"cam0": {"T_world_camera": np.eye(4).tolist()}}}))
-    res = CliRunner().invoke(app, ["--source", "cameras", "--calib-init", str(init), "--align-robot"])
-    assert res.exit_code == 2 and "needs the robot's pose: --robot-pose" in res.output
+def test_cli_needs_a_pose_for_a_recording(tmp_path):
+    """A recording has no robot to ask: --robot-pose (live cameras hear it: tests/test_camera_layouts.py)."""
+    rec = tmp_path / "run.mcap"
+    rec.write_bytes(b"")
+    res = CliRunner().invoke(app, ["--source", "mcap", str(rec), "--align-robot"])
+    assert res.exit_code == 2 and "needs the robot's pose: --robot-pose" in res.output, res.output
     res = CliRunner().invoke(app, ["--source", "sim", "--robot-pose", "1,2"])
     assert res.exit_code == 2 and "--robot-pose must be 'x,y,yaw'" in res.output
 

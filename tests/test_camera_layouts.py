@@ -12,6 +12,7 @@ import contextlib
 import re
 import threading
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -495,3 +496,53 @@ def test_simulated_cameras_stand_in_for_the_realsense_driver(tmp_path):
         if "server" in started:
             started["server"].stop()
             started["rs"].close()
+
+
+def test_live_views_hear_the_robots_pose_for_align_robot(tmp_path):
+    """``vbm-calibrate --source cameras --align-robot`` without ``--robot-pose``: the pose the robot publishes
+    during the capture comes back with the views; a malformed one is skipped with a warning; none is a warning."""
+    from vbm.calib.cli import _live_robot_pose
+    from vbm.execution.cameras.source import live_views
+    from vbm.execution.messages import RobotPose
+
+    s = loopback_settings()
+    cfg = tmp_path / "rig.yaml"
+    cfg.write_text(f"zenoh: {{endpoint: '{s.endpoint}'}}\ncameras:\n  layouts:\n    cam1: orbbec_camera\n")
+    stop = threading.Event()
+
+    def robot(session, payloads):
+        while not stop.is_set():
+            for p in payloads:
+                session.put(s.keys.pose, p)
+            time.sleep(0.05)
+
+    good = RobotPose(0.4, -1.1, 0.5, frame_id=s.keys.world_frame).encode()
+    runs = {}
+    for name, payloads in (("good", [b"not a pose", good]), ("none", [])):
+        ds = open_session(s, "robot")
+        t = threading.Thread(target=robot, args=(ds, payloads), daemon=True)
+        stop.clear()
+        t.start()
+        try:
+            with Driver(ds, "cam1", orbbec_keys("cam1"), OB_D):
+                runs[name] = live_views(["cam1"], 4, config=cfg, timeout_s=5.0, wait_s=1.0, progress=False,
+                                        robot_pose=True)  # fmt: skip
+        finally:
+            stop.set()
+            t.join()
+            ds.close()
+    got = runs["good"]
+    assert got.robot_pose == pytest.approx((0.4, -1.1, 0.5)) and len(got.views) == 1
+    assert sum("bad robot pose message skipped" in w for w in got.warnings) == 1
+    assert runs["none"].robot_pose is None and any("no robot pose on" in w for w in runs["none"].warnings)
+
+    @dataclass
+    class Job:
+        align: bool = True
+        robot_poses: tuple = ()
+
+    msgs = []
+    job = _live_robot_pose(got, Job(), msgs)
+    assert job.robot_poses == (got.robot_pose,) and "the robot reports x 0.400 y -1.100 m" in msgs[0]
+    with pytest.raises(ValueError, match="no robot pose on .* give its pose: --robot-pose"):
+        _live_robot_pose(runs["none"], Job(), msgs)

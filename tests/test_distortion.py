@@ -294,7 +294,7 @@ def _wire_views(dist):
     return [replace(v, std=np.zeros_like(v.std)) for v in dist.views]
 
 
-def _record(path, views, poses):
+def _record(path, views, poses, sigma=None):
     from vbm.logs.recorder import McapRecorder
 
     rec = McapRecorder(path, {"tree": {}})
@@ -303,6 +303,7 @@ def _record(path, views, poses):
             "camera": v.camera_id, "rgb": v.rgb, "depth": v.depth, "K": v.intrinsics.K,
             "distortion_model": v.intrinsics.distortion_model, "D": v.intrinsics.D,
             "T_world_camera": poses[v.camera_id], "stamp_ns": 1_000_000_000, "n_frames": int(v.n_frames),
+            **({} if sigma is None else {"sigma_m": sigma[v.camera_id]}),
         }  # fmt: skip
         rec.camera_frame(frame, 1_000_000_000)
     rec.close()
@@ -336,6 +337,14 @@ def test_recordings_keep_d_and_the_replayed_map_is_identical(rigs, tmp_path):
     plain = [replace(v, intrinsics=v.intrinsics.pinhole()) for v in views[:2]]
     _record(tmp_path / "plain.mcap", plain, poses)
     assert all("D" not in f for f in read_recording(tmp_path / "plain.mcap").frames[-1])
+    # each camera's stated 1-sigma is recorded: the replayed map votes and states as the live one did
+    sigma = {v.camera_id: 0.004 + 0.001 * i for i, v in enumerate(views)}
+    _record(tmp_path / "sigma.mcap", views, poses, sigma)
+    frames = read_recording(tmp_path / "sigma.mcap").frames[-1]
+    assert [f["sigma_m"] for f in frames] == [sigma[v.camera_id] for v in views]
+    live = build_map(views, poses, ws, sigma=sigma).ortho
+    again = remap(frames, ws, Config())
+    assert same_map(again, live) and again.sigma_m == live.sigma_m == max(sigma.values())
 
 
 def test_calib_file_keeps_the_lens(tmp_path):

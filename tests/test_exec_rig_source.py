@@ -19,6 +19,8 @@ def test_sim_rig_source_maps_the_room_from_cameras():
         om = frame.ortho
         assert om.rgb.shape == (160, 160, 3) and len(frame.frames) == 8
         assert {"fuse", "project", "robot_stamp"} <= set(frame.timings)
+        # true extrinsics state no error: every camera 0, the map 0 (the planner's clearance 0 on it)
+        assert [f["sigma_m"] for f in frame.frames] == [0.0] * 8 and om.sigma_m == 0.0
         # the table top is seen at its height, the robot (self-stamped) at its own
         v, u = WS.world_to_pix(np.array([sc.table.cx, sc.table.cy]))
         assert om.known[v, u] and abs(om.height[v, u] - sc.table.h) < 0.05

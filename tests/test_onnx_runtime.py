@@ -71,7 +71,13 @@ def policies():
 
 def test_the_shipped_exports_are_current():
     """Every shipped ONNX file was made from the shipped checkpoint as it is now (retrain -> ship -> export)."""
-    for ckpt, parts, kind in ((SHIPPED, STAGE1_PARTS, "stage1"), (SHIPPED_STAGE2, STAGE2_PARTS, "stage2")):
+    families = SHIPPED.with_name("stage1_families.pt")  # policy.stage1_model: stage1_families
+    shipped = (
+        (SHIPPED, STAGE1_PARTS, "stage1"),
+        (families, STAGE1_PARTS, "stage1"),
+        (SHIPPED_STAGE2, STAGE2_PARTS, "stage2"),
+    )
+    for ckpt, parts, kind in shipped:
         sha = file_sha256(ckpt)
         for part in parts:
             path = export_path(ckpt, part)
@@ -273,3 +279,14 @@ def test_the_export_command_writes_checked_graphs_beside_a_checkpoint(tmp_path):
     for part in ("embed", "select"):
         md = {p.key: p.value for p in onnx.load(export_path(ckpt, part)).metadata_props}
         assert md["vbm.source_sha256"] == file_sha256(ckpt)
+
+
+def test_the_tree_picks_the_stage1_model():
+    """``policy.stage1_model``: a shipped name or a path, on its export; a missing one names the shipped ones."""
+    from vbm.policy.planner import PlanningError
+
+    p = Policy(selector="hybrid", settings=PolicySettings(stage1_model="stage1_families"))
+    assert p.stage1.runtime == "onnx" and p.stage1.path == SHIPPED.with_name("stage1_families.pt")
+    assert Policy(selector="hybrid", settings=PolicySettings(stage1_model=str(SHIPPED))).stage1.path == SHIPPED
+    with pytest.raises(PlanningError, match="no checkpoint at .*nope.pt .*stage1_equivariant, stage1_families"):
+        Policy(selector="hybrid", settings=PolicySettings(stage1_model="nope"))

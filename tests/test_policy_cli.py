@@ -74,6 +74,35 @@ def test_train_resume_and_eval(data, tmp_path):
     assert res.exit_code == 2 and "--config" in res.output
 
 
+def test_train_on_a_mix_of_folders(data, tmp_path):
+    from vbm.train.data import concat, split_folders
+
+    other = tmp_path / "small"  # a second scene family in its own folder
+    generate(other, scenes=5, seed=400, cfg=SceneConfig(table_length=1.2, table_width=0.6), workers=1, progress=False)
+    ck = tmp_path / "mix.pt"
+    args = ["--data", str(data), "--data", str(other), "--out", str(ck), "--epochs", "1", *TINY[:-3]]
+    res = _train([*args, "--val", "2", "--quiet"])
+    assert res.exit_code == 0, res.output
+    assert f"5 from {data}" in res.output and f"5 from {other}" in res.output
+    rec = torch.load(ck, weights_only=False)
+    assert rec["train"]["scenes"] == 8  # each folder keeps its last scene for validation
+    seeds = rec["train"]["seeds"]
+    assert seeds[0] == 300 and seeds[1] >= 400
+    # the split, by hand: validation shared by size, at most a fifth of each folder
+    from vbm.policy.model import Stage1Config
+    from vbm.sim.studies.stage1_eval import shard_paths
+    from vbm.train import data as D
+
+    cfg = Stage1Config(widths=[2, 2, 2, 2], dim=2, crop=9)
+    a, b = (D.load(d, shard_paths(d), cfg, progress=False) for d in (data, other))
+    tr, va = split_folders([a, b], 2)
+    assert list(va.seeds) == [304, 404] and len(tr) == 8 and list(tr.seeds[:4]) == [300, 301, 302, 303]
+    tr, va = split_folders([a, b], 0)
+    assert va is None and len(concat([a, b])) == len(tr) == 10
+    with pytest.raises(ValueError, match="grid or resolution"):
+        concat([a, D.load(data, shard_paths(data), cfg, progress=False, full_res=True)])
+
+
 def test_refinement_head_from_a_trained_model(data, tmp_path):
     base, ref = tmp_path / "base.pt", tmp_path / "ref.pt"
     assert _train(["--data", str(data), "--out", str(base), "--epochs", "1", *TINY]).exit_code == 0

@@ -272,7 +272,7 @@ def test_a_datagen_shard_is_made_for_the_robot_its_job_names(tmp_path, restore_r
     ws = SceneConfig().workspace
     cfg = SceneConfig().model_dump(mode="json")
     _Worker.init()
-    index, n, _ = _shard_job((str(tmp_path / "shard_00000.npz"), 0, [0], cfg, "box_iiwa"))
+    index, n, _, skipped = _shard_job((str(tmp_path / "shard_00000.npz"), 0, [0], cfg, "box_iiwa"))
     assert (index, n) == (0, 1) and _Worker.world.robot.desc.name == "box_iiwa"
     rec = yaml.safe_load((tmp_path / "robot.json").read_text())
     assert rec["hash"] == load_description("box_iiwa").hash and rec["fields"]["arm"]["ee_link"] == "lbr_iiwa_link_7"

@@ -56,7 +56,10 @@ def test_save_and_load_round_trip_with_detail_crop(tmp_path, demo):
     )
     back = load_ortho(save_ortho(tmp_path / "plain", small))
     assert (tmp_path / "plain").exists() and same_map(back, small) and back.detail is None
-    assert load_saved(tmp_path / "plain")[1] is None
+    assert load_saved(tmp_path / "plain")[1] is None and back.sigma_m is None
+    # a camera map's stated 1-sigma travels with it (the planner's clearance follows it)
+    small.sigma_m = 0.012
+    assert load_ortho(save_ortho(tmp_path / "sig.npz", small)).sigma_m == 0.012
 
 
 def test_the_seed0_file_loads_on_the_default_grid_and_saves_in_the_same_format(tmp_path):
@@ -89,6 +92,8 @@ def _save_arrays(path, **arrays):
         ("nan", "NaN"),
         ("pickle", "pickles"),
         ("truncated", "not a readable npz archive"),
+        ("sigma_text", "sigma_m must be one float"),
+        ("sigma_negative", "sigma_m must be a finite 1-sigma"),
     ],
 )
 def test_a_bad_file_is_one_line_naming_it(tmp_path, case, needle):
@@ -116,6 +121,10 @@ def test_a_bad_file_is_one_line_naming_it(tmp_path, case, needle):
         _save_arrays(p, **m, extra=np.array([{"a": 1}], dtype=object))
     elif case == "truncated":
         p.write_bytes(SEED0.read_bytes()[:2000])
+    elif case == "sigma_text":
+        _save_arrays(p, **m, sigma_m=np.array("1 cm"))
+    elif case == "sigma_negative":
+        _save_arrays(p, **m, sigma_m=np.array(-0.01))
     with pytest.raises(SavedMapError) as exc:
         load_ortho(p)
     text = str(exc.value)

@@ -58,6 +58,41 @@ class Stage1Data:
         )
 
 
+def split_folders(parts: list[Stage1Data], val: int) -> tuple[Stage1Data, Stage1Data | None]:
+    """(training, validation) scenes of one or more folders' data: each folder keeps the last of its scenes for
+    validation, ``val`` in all shared in proportion to the folders' sizes (at most a fifth of each, rounded up), so
+    a mix of scene families validates on every family. ``val`` 0: no validation set."""
+    if not parts:
+        raise ValueError("no data folders")
+    total = sum(len(p) for p in parts)
+    trains, vals = [], []
+    for p in parts:
+        n = min(-(-val * len(p) // total), len(p) // 5) if val else 0
+        trains.append(p.subset(slice(0, len(p) - n)))
+        if n:
+            vals.append(p.subset(slice(len(p) - n, len(p))))
+    return concat(trains), (concat(vals) if vals else None)
+
+
+def concat(parts: list[Stage1Data]) -> Stage1Data:
+    """One :class:`Stage1Data` of several (same grid and resolution; copies the arrays unless there is one)."""
+    if len(parts) == 1:
+        return parts[0]
+    shapes = {(p.shape, p.pooled, p.scene.shape[1:]) for p in parts}
+    if len(shapes) != 1:
+        raise ValueError(f"the data folders differ in grid or resolution: {sorted(map(str, shapes))}")
+    focus = None if any(p.focus is None for p in parts) else np.concatenate([p.focus for p in parts])
+    return Stage1Data(
+        np.concatenate([p.scene for p in parts]),
+        np.concatenate([p.robot for p in parts]),
+        np.concatenate([p.mask for p in parts]),
+        np.concatenate([p.seeds for p in parts]),
+        parts[0].shape,
+        parts[0].pooled,
+        focus,
+    )
+
+
 def check_grid(folder: Path, ws: Workspace) -> None:
     """Fail if the datagen folder's manifest names another workspace than the model's."""
     man = Path(folder) / "manifest.json"

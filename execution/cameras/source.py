@@ -27,7 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vbm.calib.calibfile import load_calib
+from vbm.calib.calibfile import load_alignment, load_calib
+from vbm.calib.uncertainty import calib_sigmas
 from vbm.common.camera import Intrinsics
 from vbm.common.config import Config, load_config
 from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
@@ -53,6 +54,7 @@ class CamerasSource:
         self.cameras, self.mapping = cfg.cameras, cfg.mapping
         self.label = "cameras (averaged views over zenoh, fused with the calib file's extrinsics)"
         self.session = self.keys = self.calib = None
+        self.sigma: dict[str, float] = {}  # each calibrated camera's stated 1-sigma (m, vbm.calib.uncertainty)
         self.layouts: dict = {}  # camera -> CameraTopics (the keys of its topics)
         self.misses: dict[str, int] = {}  # camera -> decisions missed in a row
         self.warnings: list[str] = []
@@ -65,6 +67,7 @@ class CamerasSource:
         self.calib = load_calib(cams.calib)
         if not self.calib:
             raise ValueError(f"calib file {cams.calib} names no camera")
+        self.sigma = calib_sigmas(self.calib, load_alignment(cams.calib))  # each camera's stated 1-sigma, m
         for cid in self.calib:
             keys.check_camera(cid)
         self.layouts = {cid: cams.topics(cid) for cid in self.calib}
@@ -105,7 +108,8 @@ class CamerasSource:
             raise MapSourceError(f"no camera gave a view ({'; '.join(self.warnings)})")
         extr = {cid: c.T_world_camera for cid, c in self.calib.items()}
         try:
-            res = build_map(views, extr, self.ws, self.mapping.fusion, self.mapping.project, self.mapping.undistort)
+            mp = self.mapping
+            res = build_map(views, extr, self.ws, mp.fusion, mp.project, mp.undistort, self.sigma)
         except MappingError as exc:
             raise MapSourceError(str(exc)) from None
         self.warnings += res.warnings
@@ -118,6 +122,7 @@ class CamerasSource:
                 "distortion_model": v.intrinsics.distortion_model,
                 "D": v.intrinsics.D,  # the views as received: a replay undoes D as build_map did here
                 "T_world_camera": np.asarray(extr[v.camera_id], dtype=np.float64),
+                **({} if v.camera_id not in self.sigma else {"sigma_m": self.sigma[v.camera_id]}),
                 "stamp_ns": int(v.stamp * 1e9),
                 "n_frames": int(v.n_frames),
             }
@@ -133,10 +138,11 @@ class CamerasSource:
 
 def remap(frames: list[dict], ws: Workspace, config: Config | None = None):
     """The ortho map re-made from recorded views (``{"camera", "rgb", "depth", "K", "T_world_camera"}``, and the
-    lens distortion ``"distortion_model"``, ``"D"`` where recorded) with the ``mapping`` section of ``config`` (the
-    recording's tree; None: the defaults): the views are undistorted as the live map's were (``mapping.undistort``)."""
+    lens distortion ``"distortion_model"``, ``"D"`` and the camera's stated 1-sigma ``"sigma_m"`` where recorded)
+    with the ``mapping`` section of ``config`` (the recording's tree; None: the defaults): the views are undistorted
+    as the live map's were (``mapping.undistort``)."""
     mapping = (config if config is not None else Config()).mapping
-    views, extr = [], {}
+    views, extr, sigma = [], {}, {}
     for f in frames:
         h, w = np.asarray(f["depth"]).shape
         intr = Intrinsics.from_matrix(f["K"], w, h, f.get("distortion_model"), f.get("D"))
@@ -144,7 +150,9 @@ def remap(frames: list[dict], ws: Workspace, config: Config | None = None):
         count = (depth > 0).astype(np.int32)
         views.append(AveragedView(f["camera"], intr, depth, np.asarray(f["rgb"]), count, np.zeros_like(depth), 1))
         extr[f["camera"]] = np.asarray(f["T_world_camera"], dtype=np.float64)
-    return build_map(views, extr, ws, mapping.fusion, mapping.project, mapping.undistort).ortho
+        if f.get("sigma_m") is not None:
+            sigma[f["camera"]] = float(f["sigma_m"])
+    return build_map(views, extr, ws, mapping.fusion, mapping.project, mapping.undistort, sigma or None).ortho
 
 
 @dataclass
@@ -154,6 +162,7 @@ class LiveViews:
     views: list[AveragedView]
     warnings: list[str]
     time_s: dict[str, float]
+    robot_pose: tuple[float, float, float] | None = None  # (x m, y m, yaw rad) the robot reported during the capture
 
 
 def wait_for_cameras(session, keys, cameras: list[str], wait_s: float) -> set[str]:
@@ -176,8 +185,14 @@ def live_views(
     timeout_s: float = 10.0,
     wait_s: float = 5.0,
     progress: bool = True,
+    robot_pose: bool = False,
 ) -> LiveViews:
     """One averaged view of ``n_frames`` from every camera in ``cameras``, all in parallel, over zenoh.
+
+    ``robot_pose``: also listen to the robot's pose (``<ns>/<robot>/pose``, in the world frame) while the cameras
+    capture, and return the last one received (``LiveViews.robot_pose``; None with a warning when none came:
+    ``vbm-calibrate --align-robot`` registers the robot's meshes at that pose). A malformed pose message is
+    skipped with a warning.
 
     This process takes the planner's place on the network (it listens on the configured endpoint; camera
     processes connect to it), waits up to ``wait_s`` for every camera's liveliness token, then asks them all
@@ -209,8 +224,11 @@ def live_views(
     except SessionError as exc:
         raise ValueError(str(exc)) from None
     warnings: list[str] = []
+    poses: list = []
     t0 = time.perf_counter()
     try:
+        if robot_pose:
+            session.declare_subscriber(zs.keys.pose, _pose_listener(poses, zs.keys.world_frame, warnings))
         alive = wait_for_cameras(session, zs.keys, ours, wait_s) if ours else set()
         t1 = time.perf_counter()
         absent = [c for c in ours if c not in alive]
@@ -230,6 +248,10 @@ def live_views(
                 layouts=layouts,
                 sync_slop_s=cfg.cameras.sync_slop_s,
             )
+        if robot_pose and not poses:  # the robot publishes every run.pose_period_s: one more period at most
+            deadline = time.perf_counter() + wait_s
+            while not poses and time.perf_counter() < deadline:
+                time.sleep(0.05)
         t2 = time.perf_counter()
     finally:
         session.close()
@@ -237,4 +259,22 @@ def live_views(
     warnings += [f"{r.error}; left out" for r in replies.values() if r.error]
     if not views:
         raise ValueError(f"no camera gave a view: {'; '.join(warnings)}")
-    return LiveViews(views, warnings, {"wait_cameras": t1 - t0, "capture": t2 - t1})
+    if robot_pose and not poses:
+        warnings.append(f"no robot pose on {zs.keys.pose} during the capture (is the robot up on {zs.endpoint}?)")
+    pose = poses[-1] if poses else None
+    return LiveViews(views, warnings, {"wait_cameras": t1 - t0, "capture": t2 - t1}, pose)
+
+
+def _pose_listener(poses: list, world_frame: str, warnings: list[str]):
+    """A zenoh callback keeping every robot pose received (x, y, yaw) in ``poses``; a bad message is one warning
+    (no exception escapes the callback)."""
+    from vbm.execution.messages import RobotPose
+
+    def on_pose(sample) -> None:
+        try:
+            poses.append(RobotPose.decode(sample.payload.to_bytes(), world_frame).pose)
+        except Exception as exc:  # noqa: BLE001 - no exception escapes a zenoh callback
+            if not any(w.startswith("bad robot pose") for w in warnings):
+                warnings.append(f"bad robot pose message skipped: {str(exc).splitlines()[0]}")
+
+    return on_pose

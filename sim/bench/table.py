@@ -77,10 +77,20 @@ ROWS = (
 )
 
 
-def command(row: Row, scenes: int, json_path: Path, ray: str | None, workers: int) -> list[str]:
-    """The row's ``vbm-eval plan`` command line (as a list)."""
-    cmd = ["vbm-eval", "plan", "--scenes", str(scenes), "--seed", str(row.seed), "--methods", METHODS, "--no-astar"]
-    cmd += [*row.args, "--json", str(json_path), "--quiet"]
+def command(
+    row: Row,
+    scenes: int,
+    json_path: Path,
+    ray: str | None,
+    workers: int,
+    stage1: str | None = None,
+    seed_shift: int = 0,
+) -> list[str]:
+    """The row's ``vbm-eval plan`` command line (as a list); ``stage1``: its ``--stage1`` (None: the shipped
+    model), ``seed_shift``: added to the row's first seed (fresh scenes for a new measurement)."""
+    seed = str(row.seed + seed_shift)
+    cmd = ["vbm-eval", "plan", "--scenes", str(scenes), "--seed", seed, "--methods", METHODS, "--no-astar"]
+    cmd += [*row.args, *(("--stage1", stage1) if stage1 else ()), "--json", str(json_path), "--quiet"]
     if ray:
         cmd += ["--ray", ray, "--workers", str(workers)]
     return cmd
@@ -152,10 +162,18 @@ def main(
     ray: Annotated[str | None, typer.Option(help="pass --ray to every row (local, auto or an address)")] = None,
     workers: Annotated[int, typer.Option(min=1, help="with --ray local: CPUs")] = 2,
     json_out: Annotated[Path | None, typer.Option("--json", help="also write the table's JSON here")] = None,
+    stage1: Annotated[
+        str | None, typer.Option(help="every row's vbm-eval plan --stage1 (a checkpoint; default: the shipped one)")
+    ] = None,
+    seed_shift: Annotated[
+        int, typer.Option(min=0, help="added to every row's first seed: the same rows on scenes not used before")
+    ] = 0,
 ) -> None:
     """Run the bench rows and print one table (see module doc).
 
     Example: python -m vbm.sim.bench.table --quick --out out/quick
+
+    Another stage 1 on fresh scenes: python -m vbm.sim.bench.table --stage1 out/s1.pt --seed-shift 40000
     """
     from vbm.common.cli import machine, write_json
 
@@ -172,7 +190,7 @@ def main(
     for i, row in enumerate(picked, 1):
         n = 5 if quick else (scenes or row.scenes)
         path = out / f"{row.name}.json"
-        cmd = command(row, n, path, ray, workers)
+        cmd = command(row, n, path, ray, workers, stage1, seed_shift)
         typer.echo(f"[{i}/{len(picked)}] {shlex.join(cmd)}", err=True)
         t0 = time.perf_counter()
         res = subprocess.run([str(exe / cmd[0]), *cmd[1:]], capture_output=True, text=True)
@@ -181,7 +199,14 @@ def main(
             typer.echo(f"row {row.name} failed (exit {res.returncode}): {tail[0]}", err=True)
             raise typer.Exit(1)
         table.append(summarise(row, json.loads(path.read_text()), cmd, time.perf_counter() - t0))
-    doc = {"rows": table, "machine": machine(), "date": time.strftime("%Y-%m-%d"), "quick": quick}
+    doc = {
+        "rows": table,
+        "machine": machine(),
+        "date": time.strftime("%Y-%m-%d"),
+        "quick": quick,
+        "stage1": stage1 or "shipped",
+        "seed_shift": seed_shift,
+    }
     (out / "table.json").write_text(json.dumps(doc, indent=1))
     (out / "table.md").write_text(markdown(table) + "\n")
     write_json(json_out, doc)

@@ -130,25 +130,38 @@ def _record_robot(folder: Path, desc) -> None:
     os.replace(tmp, f)
 
 
-def _shard_job(args: tuple[str, int, list[int], dict, str]) -> tuple[int, int, float]:
+def _shard_job(args: tuple[str, int, list[int], dict, str]) -> tuple[int, int, float, list[int]]:
     """One shard: (path, index, seeds, scene config, robot description: a shipped name or a YAML path) ->
-    (index, scenes, seconds)."""
+    (index, scenes, seconds, the seeds skipped). A seed whose scene cannot be drawn (a dense family's rejection
+    sampling gives up: :class:`vbm.sim.world.scene.SceneError`) is skipped and recorded in the shard; a shard
+    whose every seed fails raises the first seed's error (the family itself cannot be drawn)."""
+    from vbm.sim.world.scene import SceneError
+
     path, index, seeds, cfg_dict, robot = args
     cfg = SceneConfig(**cfg_dict)
     t0 = time.perf_counter()
     world = _Worker.world_for(robot)
     _record_robot(Path(path).parent, world.robot.desc)
-    samples = [make_sample(world, cfg, s) for s in seeds]
-    write_shard(Path(path), samples)
-    return index, len(samples), time.perf_counter() - t0
+    samples, skipped, first = [], [], None
+    for s in seeds:
+        try:
+            samples.append(make_sample(world, cfg, s))
+        except SceneError as exc:
+            skipped.append(s)
+            first = first or exc
+    if not samples:
+        raise SceneError(f"no scene of seeds {seeds[0]}-{seeds[-1]} can be drawn: {first}")
+    write_shard(Path(path), samples, skipped)
+    return index, len(samples), time.perf_counter() - t0, skipped
 
 
 SHARD_TIME = (1980, 1, 1, 0, 0, 0)  # every zip entry's time: the same samples give the same shard bytes
 
 
-def write_shard(path: Path, samples: list[dict]) -> None:
+def write_shard(path: Path, samples: list[dict], skipped: list[int] = ()) -> None:
     """Write samples (as from :func:`make_sample`) to one compressed shard (an ``.npz``), atomically; the bytes
-    depend on the samples only (no write time inside)."""
+    depend on the samples only (no write time inside). ``skipped``: the shard's seeds whose scene could not be
+    drawn (kept as ``skipped``, so a resumed run knows the shard is whole)."""
     counts = [len(s["cand_kvu"]) for s in samples]
     arrays = {
         "rgb": np.stack([s["rgb"] for s in samples]),
@@ -162,6 +175,7 @@ def write_shard(path: Path, samples: list[dict]) -> None:
         "cand_start": np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
         "seeds": np.array([s["seed"] for s in samples], dtype=np.int64),
         "scenes": np.array([s["scene"] for s in samples]),
+        "skipped": np.array(list(skipped), dtype=np.int64),
     }
     tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
     with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
@@ -198,12 +212,13 @@ def read_shard(path: Path, workspace: Workspace) -> list[Sample]:
     return out
 
 
-def _shard_len(path: Path) -> int:
+def _shard_counts(path: Path) -> tuple[int, list[int]] | None:
+    """(scenes, skipped seeds) of a shard file; None for a torn or foreign file (regenerate it)."""
     try:
         with np.load(path) as d:
-            return len(d["seeds"])
-    except Exception:  # a torn or foreign file: regenerate it
-        return -1
+            return len(d["seeds"]), ([int(x) for x in d["skipped"]] if "skipped" in d.files else [])
+    except Exception:  # noqa: BLE001 - a torn or foreign file: regenerate it
+        return None
 
 
 def load_dataset(folder: Path) -> tuple[dict, list[Path]]:
@@ -260,19 +275,21 @@ def generate(
     for i in range(n_shards):
         seeds = list(range(seed + i * shard_size, seed + min((i + 1) * shard_size, scenes)))
         path = out / f"shard_{i:05d}.npz"
-        if path.exists() and _shard_len(path) == len(seeds):
-            done.append({"file": path.name, "first_seed": seeds[0], "scenes": len(seeds)})
+        counts = _shard_counts(path) if path.exists() else None
+        if counts is not None and counts[0] + len(counts[1]) == len(seeds):
+            done.append({"file": path.name, "first_seed": seeds[0], "scenes": counts[0], "skipped": counts[1]})
         else:
             jobs.append((str(path), i, seeds, cfg_dict, active_robot().spec))
     t0 = time.perf_counter()
-    skipped = sum(d["scenes"] for d in done)
-    bar = tqdm(total=scenes, initial=skipped, desc="datagen", unit="scene", disable=not progress)
+    resumed = sum(d["scenes"] + len(d["skipped"]) for d in done)
+    bar = tqdm(total=scenes, initial=resumed, desc="datagen", unit="scene", disable=not progress)
     made = []
 
-    def finished(res: tuple[int, int, float]) -> None:
-        index, n, _dt = res
-        made.append({"file": f"shard_{index:05d}.npz", "first_seed": seed + index * shard_size, "scenes": n})
-        bar.update(n)
+    def finished(res: tuple[int, int, float, list[int]]) -> None:
+        index, n, _dt, skip = res
+        first = seed + index * shard_size
+        made.append({"file": f"shard_{index:05d}.npz", "first_seed": first, "scenes": n, "skipped": skip})
+        bar.update(n + len(skip))
 
     if jobs and ray:
         from vbm.sim import cluster
@@ -288,6 +305,7 @@ def generate(
     man = {
         "format": FORMAT_VERSION,
         "scenes": sum(s["scenes"] for s in shards),
+        "skipped_seeds": [x for s in shards for x in s["skipped"]],
         "seed": seed,
         "shard_size": shard_size,
         "config": cfg_dict,

@@ -46,7 +46,10 @@ def parse_ints(text: str | None, name: str = "--widths") -> list[int] | None:
 @app.command("stage1")
 @friendly
 def train_stage1(
-    data: Annotated[Path, typer.Option(help="datagen folder (vbm-datagen --out)")],
+    data: Annotated[
+        list[Path],
+        typer.Option(help="datagen folder (vbm-datagen --out); repeat it to train on a mix of folders"),
+    ],
     out: Annotated[Path, typer.Option(help="checkpoint to write (and resume from if it exists)")],
     arch: Annotated[str, typer.Option(help="equivariant (C8 Transporter) or unet (plain ablation)")] = "equivariant",
     epochs: Annotated[int, typer.Option(min=1)] = 10,
@@ -85,8 +88,11 @@ def train_stage1(
         float, typer.Option(min=0.0, max=1.0, help="share of training scenes given the camera look")
     ] = 0.5,
     seed: Annotated[int, typer.Option()] = 0,
-    limit: Annotated[int | None, typer.Option(min=1, help="use only the first N scenes")] = None,
-    val: Annotated[int, typer.Option(min=0, help="hold out the last N scenes for a per-epoch IoU")] = 64,
+    limit: Annotated[int | None, typer.Option(min=1, help="use only the first N scenes of each folder")] = None,
+    val: Annotated[
+        int,
+        typer.Option(min=0, help="hold out the last N scenes for a per-epoch IoU (shared by the folders by size)"),
+    ] = 64,
     max_minutes: Annotated[float | None, typer.Option(help="stop (and save) after this wall time")] = None,
     ckpt_every: Annotated[int, typer.Option(min=0, help="save every N steps (0: per epoch only)")] = 50,
     threads: Annotated[int | None, typer.Option(min=1, help="torch CPU threads")] = None,
@@ -105,6 +111,8 @@ def train_stage1(
     Example: vbm-train stage1 --data data/train15k --arch equivariant --out out/stage1.pt --epochs 3
 
     With camera-looking maps: ... --camera-look train/data/camera_look.json --look-share 0.5
+
+    On a mix of scene families: --data data/mix/default --data data/mix/small_table --data data/mix/clutter_6_8
 
     On N processes (DistributedDataParallel; gloo on CPU, nccl on CUDA; rank 0 writes --out; --batch is the
     global batch): torchrun --nproc-per-node 4 -m vbm.sim.datagen.train_cli stage1 --device cuda --batch 64 ...
@@ -134,13 +142,13 @@ def train_stage1(
     cfg.model_shape()
     look = CameraLook.load(camera_look) if camera_look is not None else None
     t0 = time.perf_counter()
-    ds = D.load(data, shard_paths(data), cfg, limit=limit, progress=not quiet and dist.main, full_res=look is not None)
-    echo(f"loaded {len(ds)} scenes from {data} in {time.perf_counter() - t0:.1f} s")
-    n_val = min(val, len(ds) // 5)
-    if n_val:
-        train_set, val_set = ds.subset(slice(0, len(ds) - n_val)), ds.subset(slice(len(ds) - n_val, len(ds)))
-    else:
-        train_set, val_set = ds, None
+    parts = [
+        D.load(d, shard_paths(d), cfg, limit=limit, progress=not quiet and dist.main, full_res=look is not None)
+        for d in data
+    ]
+    train_set, val_set = D.split_folders(parts, val)
+    where = ", ".join(f"{len(p)} from {d}" for p, d in zip(parts, data, strict=True))
+    echo(f"loaded {sum(map(len, parts))} scenes ({where}) in {time.perf_counter() - t0:.1f} s")
     command = "vbm-train " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     rec = train(
         train_set,

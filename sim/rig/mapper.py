@@ -16,6 +16,7 @@ import numpy as np
 from vbm.calib.align import Capture, align_rig, apply_alignment
 from vbm.calib.objects import CalibBox
 from vbm.calib.refine import DEFAULT_METHOD, PRIOR_SIGMA, refine
+from vbm.calib.uncertainty import rig_sigmas
 from vbm.common.config import AverageParams, MappingConfig
 from vbm.common.workspace import DEFAULT_WORKSPACE
 from vbm.mapping.average import AveragedView, average_source
@@ -157,6 +158,7 @@ class SimRigMapper:
         self.world = SimWorld()
         self.scene = None
         self.extrinsics: dict[str, np.ndarray] | None = None
+        self.sigma: dict[str, float] | None = None  # each camera's stated 1-sigma (m), as a calib file states it
         self.calibration_s = 0.0
         self.n_captures = 0
         self.warnings: list[str] = []
@@ -166,7 +168,10 @@ class SimRigMapper:
         self.scene = scene
 
     def _calibrate(self, sim) -> dict[str, np.ndarray]:
+        """The extrinsics of ``self.mode``, and ``self.sigma`` as its calib file would state them
+        (:mod:`vbm.calib.uncertainty`: 0 for the truth, the start's for mocap, the pose graph's quality)."""
         if self.mode == "truth":
+            self.sigma = {c: 0.0 for c in sim.rig.true_poses}
             return sim.rig.true_poses
         if self.mode == "charuco":
             from vbm.calib.charuco import charuco_init_sim
@@ -175,15 +180,20 @@ class SimRigMapper:
             self.warnings += msgs
         else:
             init = sim.rig.mocap_poses(*self.perturb, seed=self.seed)
-        if self.mode == "mocap":
-            return init
         prior = PRIOR_SIGMA["charuco" if self.mode == "charuco" else "mocap"]
+        if self.mode == "mocap":
+            self.sigma = rig_sigmas(init, start=prior)
+            return init
         res = refine(sim.views, init, self.method, prior_sigma=prior, ws=self.ws)
         self.warnings += res.warnings
+        qualities = (res.quality or {}).get("cameras")
         if self.mode == "aligned":  # the robot stands at the scene's pose, which it reports
             a = align_rig([Capture(tuple(float(v) for v in self.scene.robot), sim.views)], res.extrinsics)
             self.warnings.append(a.line())
-            return apply_alignment(res.extrinsics, a)
+            ext = apply_alignment(res.extrinsics, a)
+            self.sigma = rig_sigmas(ext, qualities, prior, a.to_dict())
+            return ext
+        self.sigma = rig_sigmas(res.extrinsics, qualities, prior)
         return res.extrinsics
 
     def capture(self):
@@ -204,7 +214,7 @@ class SimRigMapper:
             self.calibration_s = time.perf_counter() - tc
             timings["calibrate"] = self.calibration_s
         mp = self.mapping
-        mr = build_map(views, self.extrinsics, self.ws, mp.fusion, mp.project, mp.undistort)
+        mr = build_map(views, self.extrinsics, self.ws, mp.fusion, mp.project, mp.undistort, self.sigma)
         timings.update({k: mr.time_s[k] for k in ("fuse", "project", "detail")})
         self.n_captures += 1
         frames = [
@@ -216,6 +226,7 @@ class SimRigMapper:
                 "distortion_model": v.intrinsics.distortion_model,
                 "D": v.intrinsics.D,  # the views as averaged (distorted): a replay undoes D as the live map did
                 "T_world_camera": self.extrinsics[v.camera_id],
+                **({} if v.camera_id not in (self.sigma or {}) else {"sigma_m": self.sigma[v.camera_id]}),
                 "stamp_ns": int(v.stamp * 1e9),
                 "n_frames": int(v.n_frames),
             }

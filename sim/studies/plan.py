@@ -131,6 +131,8 @@ def register(app: typer.Typer) -> None:
             map_source=map_source,
             extrinsics=extrinsics,
             runtime=tree.policy.runtime,  # policy.runtime of --config: auto | onnx | torch
+            policy=tree.policy,  # the rest of --config's policy section (clearances, selector settings)
+            mapping=tree.mapping,  # and its mapping section (the camera maps' fusion and projection)
         )
         if ray:
             spec = stage1 if visual else None
@@ -142,6 +144,9 @@ def register(app: typer.Typer) -> None:
             s1 = stage1_from_spec(stage1) if visual else None
             summary, records, plots = evaluate_plan(scenes, seed, stage1=s1, progress=not quiet, **kw)
         summary["runtime"] = tree.policy.runtime
+        summary["policy"] = tree.policy.model_dump(mode="json")
+        if map_source == "sim-rig":
+            summary["mapping"] = tree.mapping.model_dump(mode="json")
         summary["config"] = cfg.model_dump()
         summary["detail"] = detail
         summary["region_threshold"] = region

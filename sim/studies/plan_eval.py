@@ -72,13 +72,17 @@ def evaluate_plan(
     map_source: str = "analytic",
     extrinsics: str = "refined",
     runtime: str = "auto",
+    policy: PolicySettings | None = None,
+    mapping=None,
 ) -> tuple[dict, list[dict], list]:
     """Returns (summary, per-scene records, up to ``keep`` scenes' plot data).
 
     ``map_source``: the visual planners plan on the simulator's exact render (``analytic``) or on the map the
     simulated 8-camera rig makes of the same room (``sim-rig``: :class:`vbm.sim.rig.mapper.SimRigMapper`, the
     live loop's ``--map sim-rig``, calibrated once with ``extrinsics``); the scores always use the truth.
-    ``runtime``: ``policy.runtime`` of the learned planners (auto, onnx, torch).
+    ``runtime``: ``policy.runtime`` of the learned planners (auto, onnx, torch). ``policy``: the rest of the tree's
+    ``policy`` section (the arguments above override its fields); ``mapping``: the tree's ``mapping`` section for
+    the camera maps (:class:`vbm.common.config.MappingConfig`; None: the defaults).
 
     ``infeasible``: the scenes without a valid pose are planned on too; the summary's ``infeasible`` holds, per
     visual method, ``scenes``, ``proposed`` (a pose came out) and ``proposed_failing`` (it fails the full
@@ -108,7 +112,7 @@ def evaluate_plan(
     if map_source == "sim-rig":
         from vbm.sim.rig.mapper import SimRigMapper
 
-        mapper = SimRigMapper(ws, extrinsics=extrinsics)
+        mapper = SimRigMapper(ws, extrinsics=extrinsics, mapping=mapping)
 
     def make_map(world, scene):
         if mapper is None:
@@ -120,7 +124,9 @@ def evaluate_plan(
         return om
 
     oracle = isinstance(stage1, OracleStage1)
-    settings = PolicySettings(check_reach=reach_check, widen_cells=widen, region_threshold=region, runtime=runtime)
+    settings = (policy or PolicySettings()).model_copy(
+        update={"check_reach": reach_check, "widen_cells": widen, "region_threshold": region, "runtime": runtime}
+    )
     planners = {}
     if "vbm" in methods:
         planners["vbm"] = Policy(stage1=stage1, stage2_path=stage2_path, selector="gnn", settings=settings)

@@ -141,6 +141,9 @@ def datagen_cmd(
         f"{man['scenes']} scenes in {out} ({len(man['shards'])} shards); this run: {run['new_scenes']} new in "
         f"{run['wall_s']:.1f} s" + (f" = {rate:.1f} scenes/s" if rate else "")
     )
+    if man["skipped_seeds"]:
+        n = len(man["skipped_seeds"])
+        typer.echo(f"{n} seed(s) skipped: their scene could not be drawn (first {man['skipped_seeds'][0]})")
     write_json(json_out, {k: v for k, v in man.items() if k != "shards"} | {"machine": machine()})
 
 

@@ -1,0 +1,99 @@
+"""A calibration's stated 1-sigma as one number per camera (:mod:`vbm.calib.uncertainty`), the map's tolerances that
+follow it (free-space votes, ``OrthoMap.sigma_m``) and the planner's footprint clearance."""
+
+import math
+
+import numpy as np
+import pytest
+
+from vbm.calib.calibfile import CameraCalib, load_alignment, load_calib, save_calib
+from vbm.calib.uncertainty import calib_sigmas, point_sigma_m, pose_sigma, rig_sigmas
+from vbm.common.camera import Intrinsics
+from vbm.mapping.average import AveragedView
+from vbm.mapping.orthomap import OrthoMap, OrthoMapError
+from vbm.mapping.project import free_space_votes
+
+QUALITY = {
+    "sigma_translation_max_cm": 1.5,
+    "sigma_rotation_deg": {"roll": 0.05, "pitch": 0.05, "yaw": 0.2},
+    "relative_sigma_translation_cm": {"x": 0.3, "y": 0.4, "z": 0.2},
+    "relative_sigma_rotation_deg": {"roll": 0.02, "pitch": 0.02, "yaw": 0.1},
+}
+ALIGN = {"sigma": {"x_cm": 0.3, "y_cm": 0.1, "z_cm": 0.05, "yaw_deg": 0.05}}
+
+
+def _cam(x: float) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = [x, 0.0, 4.0]
+    return T
+
+
+def test_pose_sigma_from_quality_alignment_and_start():
+    t, r = pose_sigma(QUALITY)
+    assert t == pytest.approx(0.015) and r == pytest.approx(math.radians(0.2))
+    # aligned: the camera's error relative to the rig with the alignment's (the common offset it fixed)
+    t, r = pose_sigma(QUALITY, alignment=ALIGN)
+    assert t == pytest.approx(math.hypot(0.4, 0.3) / 100) and r == pytest.approx(math.radians(math.hypot(0.1, 0.05)))
+    assert pose_sigma(None, {"translation_cm": 2.0, "rotation_deg": 1.0}) == pytest.approx((0.02, math.radians(1.0)))
+    assert pose_sigma(None, None) is None and pose_sigma({"note": "x"}) is None
+    # at 5 m (3, 0, 4 to the origin): hypot(t, 5 * r)
+    assert point_sigma_m(_cam(3.0), (0.01, 0.002)) == pytest.approx(math.hypot(0.01, 0.01))
+
+
+def test_calib_file_sigmas(tmp_path):
+    cams = {
+        "cam0": CameraCalib(None, _cam(3.0), extra={"quality": QUALITY}),
+        "cam1": CameraCalib(None, _cam(0.0), extra={"start_sigma": {"translation_cm": 0.5, "rotation_deg": 0.1}}),
+        "cam2": CameraCalib(None, _cam(-3.0)),  # states nothing: left out
+    }
+    path = tmp_path / "c.yaml"
+    save_calib(path, cams, "posegraph", alignment=ALIGN)
+    loaded = load_calib(path, need_intrinsics=False)
+    plain = calib_sigmas(loaded)
+    assert set(plain) == {"cam0", "cam1"}
+    assert plain["cam0"] == pytest.approx(math.hypot(0.015, 5.0 * math.radians(0.2)))
+    assert plain["cam1"] == pytest.approx(math.hypot(0.005, 4.0 * math.radians(0.1)))
+    aligned = calib_sigmas(loaded, load_alignment(path))
+    assert aligned["cam0"] < plain["cam0"] and aligned["cam1"] == plain["cam1"]  # a start has no relative error
+    # in memory, as the simulated rig states it: the pose graph's blocks, else the start's (m, deg)
+    mem = rig_sigmas({"cam0": _cam(3.0), "cam1": _cam(0.0)}, {"cam0": QUALITY}, start=(0.05, 3.0))
+    assert mem["cam0"] == pytest.approx(plain["cam0"])
+    assert mem["cam1"] == pytest.approx(math.hypot(0.05, 4.0 * math.radians(3.0)))
+
+
+def test_free_space_votes_loosen_by_a_cameras_stated_sigma():
+    intr = Intrinsics(64, 48, 50.0, 50.0, 31.5, 23.5)
+    depth = np.full(intr.shape, 2.03, np.float32)  # the view's depth 3 cm beyond the point
+    view = AveragedView(
+        "c0",
+        intr,
+        depth,
+        np.zeros((*intr.shape, 3), np.uint8),
+        np.ones(intr.shape, np.int32),
+        np.zeros(intr.shape, np.float32),
+        1,
+    )
+    pts, T = np.array([[0.0, 0.0, 2.0]]), {"c0": np.eye(4)}
+    assert [a.tolist() for a in free_space_votes(pts, [view], T, 0.01, 0.002)] == [[1], [0]]
+    # a camera stated good to 3.5 cm may put the point 3 cm off: it sees it, it does not carve it
+    votes = free_space_votes(pts, [view], T, 0.01, 0.002, sigma={"c0": 0.035}, sigma_k=1.0)
+    assert [a.tolist() for a in votes] == [[0], [1]]
+    votes = free_space_votes(pts, [view], T, 0.01, 0.002, sigma={"other": 0.035}, sigma_k=1.0)
+    assert [a.tolist() for a in votes] == [[1], [0]]
+
+
+def test_the_footprint_clearance_follows_the_maps_stated_sigma():
+    from vbm.common.workspace import DEFAULT_WORKSPACE as ws
+    from vbm.policy.plan import clearance_for
+
+    rgb, h = np.zeros((*ws.shape, 3), np.uint8), np.zeros(ws.shape, np.float32)
+    known = np.ones(ws.shape, bool)
+    assert clearance_for(OrthoMap(rgb, h, known, ws, sigma_m=0.02)) == 0.0  # every cell known: the exact render
+    known[0, 0] = False
+    assert clearance_for(OrthoMap(rgb, h, known, ws), 0.015) == 0.015  # a sensor map that states nothing
+    assert clearance_for(OrthoMap(rgb, h, known, ws, sigma_m=0.004), 0.015, 2.0) == pytest.approx(0.008)
+    om = OrthoMap(rgb, h, known, ws, sigma_m=0.004)
+    assert om.with_layers(rgb, h, known).sigma_m == 0.004
+    for bad in (-0.01, float("nan"), 2.0):
+        with pytest.raises(OrthoMapError, match="sigma_m"):
+            OrthoMap(rgb, h, known, ws, sigma_m=bad)
