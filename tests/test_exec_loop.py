@@ -217,9 +217,10 @@ def test_vbm_run_keeps_its_results_when_the_external_robot_goes_away(tmp_path):
 
     threading.Thread(target=kill_after_first_success, daemon=True).start()
     try:
-        out = tmp_path / "r.json"
+        out, cfg = tmp_path / "r.json", tmp_path / "wait.yaml"
+        cfg.write_text("run:\n  robot_wait_s: 1.0\n")  # the robot does not come back: 1 s, not the default 30 s
         args = ["--robot", "external", "--world", "sim", "--endpoint", s.endpoint, "--episodes", "20"]
-        args += ["--json", str(out)]
+        args += ["--json", str(out), "--config", str(cfg)]
         res = CliRunner().invoke(app, [*args, "--record", str(tmp_path / "r.mcap")])
         assert res.exit_code == 1, res.output
         assert "stopped after" in res.output and "Traceback" not in res.output
