@@ -825,6 +825,18 @@ class PolicySettings(Section):
     region_threshold: float = Field(
         0.1, gt=0.0, le=1.0, description="with the reach check made, widened stage-1 poses down to this are checked"
     )
+    ragged_edges: bool = Field(
+        True,
+        description="on a map from sensors, a box's rectangle may also cover free cells within one cell of its "
+        "border (its edges come out ragged by a cell); off: boxes must match the map's cells exactly",
+    )
+    ragged_max_sigma: float = Field(
+        0.01,
+        ge=0.0,
+        le=0.5,
+        description="ragged_edges only on a map whose stated calibration 1-sigma is at most this, m: beyond it the "
+        "raggedness is the calibration's, and the cells are checked one by one",
+    )
 
 
 # ------------------------------------------------------------------------------------------ run, record

@@ -728,6 +728,7 @@ def recorded_tree(rec: Recording) -> Config:
     policy = tree.setdefault("policy", {})
     if isinstance(policy, dict):
         policy.setdefault("runtime", "torch")  # recorded before ONNX Runtime ran the networks: torch did
+        policy.setdefault("ragged_edges", False)  # recorded before a camera map's ragged boxes were rectangles
     try:
         return validate(Config, tree, "the recording's tree")
     except ConfigError as exc:

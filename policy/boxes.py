@@ -8,8 +8,9 @@ occupied cells, the oriented rectangle that covers exactly its cell centres (tab
 rectangles); each edge is put at the nearest free centres beyond its outermost covered ones, at most 3/4 of a
 cell out: where the edge lies in that gap the map cannot say, and the cheapest pose hugs it (half-way, a table
 at 45 deg to the grid let 6 of 60 chosen poses touch it by 3-6 mm). Components that no rectangle explains
-(merged boxes, clutter, the camera path's ragged edges) stay cells and are checked cell by cell
-(:func:`vbm.policy.robot.clear_poses`).
+(merged boxes, clutter) stay cells and are checked cell by cell (:func:`vbm.policy.robot.clear_poses`). On a
+map from sensors the edges come out ragged by a cell; ``ragged`` lets a rectangle cover free centres within one
+cell of its border there (never deeper), so the table is still one rectangle.
 
 Rectangles are (cx, cy, yaw, hx, hy): world frame, metres and radians (:mod:`vbm.common.geometry`).
 """
@@ -31,9 +32,9 @@ TOL_M = 0.001  # a rectangle may miss its cell centres, or cover free ones, by t
 RING = 1  # free cells this many cells around a component bound its edges
 
 
-def _fit_one(pts: np.ndarray, free: np.ndarray, pixel: float) -> np.ndarray | None:
+def _fit_one(pts: np.ndarray, free: np.ndarray, pixel: float, ragged: bool = False) -> np.ndarray | None:
     """(M, 2) covered and (F, 2) free cell centres (m) -> the (5,) rectangle, or None if no rectangle covers all
-    of ``pts`` and none of ``free``."""
+    of ``pts`` and none of ``free`` (``ragged``: free centres may lie inside it within one cell of its border)."""
 
     def extents(yaw: np.ndarray, slack: float):
         # per yaw: how many free centres lie inside the covered centres' box (shrunk by slack), and its area
@@ -60,6 +61,8 @@ def _fit_one(pts: np.ndarray, free: np.ndarray, pixel: float) -> np.ndarray | No
     start = coarse[np.lexsort((area, bad))[0]]
     fine = start + np.deg2rad(np.arange(-FINE_SPAN_DEG, FINE_SPAN_DEG + 1e-9, FINE_DEG))
     bad, area = extents(fine, TOL_M)
+    if ragged:  # a sensor map's ragged edge: free centres just inside, none deeper than a cell
+        bad, _ = extents(fine, pixel - TOL_M)
     ok = np.flatnonzero(bad == 0)
     if not len(ok):
         return None
@@ -93,6 +96,7 @@ def fit_boxes(
     hidden: np.ndarray | None = None,
     min_cells: int = MIN_CELLS,
     near: tuple[slice, slice] | None = None,
+    ragged: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Fit oriented rectangles to the connected components (8-neighbour) of an occupancy grid.
 
@@ -103,6 +107,9 @@ def fit_boxes(
             past): a rectangle may cover them or not.
         min_cells: components with fewer cells are left as cells.
         near: (rows, columns) window: components without a cell in it are left as cells (not fitted).
+        ragged: on a map from sensors, whose box edges come out ragged by a cell (a surface seen within a voxel of
+            a cell centre raises that cell): a rectangle may also cover free centres within one cell of its border
+            (it is then larger than the map says there: safe), none deeper. False: exact (the simulator's render).
     Returns:
         ((N, 5) float64 rectangles (cx, cy, yaw, hx, hy), world frame, m / rad; (H, W) bool, the cells the
         rectangles stand for). A rectangle is kept only if it covers every cell centre of its component and no
@@ -130,11 +137,13 @@ def fit_boxes(
         vv, uu = np.meshgrid(np.arange(v0, v1), np.arange(u0, u1), indexing="ij")
         xy = ws.pix_to_world(np.stack([vv, uu], axis=-1))
         edge = comp & ~binary_erosion(comp, structure=np.ones((3, 3), bool))  # the extremes lie on the edge
-        rect = _fit_one(xy[edge], xy[ring], ws.pixel)
+        rect = _fit_one(xy[edge], xy[ring], ws.pixel, ragged)
         if rect is None:
             continue
-        # the rectangle must cover exactly the component's centres in the window (no covered free cell)
-        if np.any(comp & ~points_in_rect(xy, rect, TOL_M)) or np.any(free & points_in_rect(xy, rect, -TOL_M)):
+        # the rectangle must cover exactly the component's centres in the window (no covered free cell; ragged:
+        # none deeper than a cell inside)
+        depth = ws.pixel - TOL_M if ragged else TOL_M
+        if np.any(comp & ~points_in_rect(xy, rect, TOL_M)) or np.any(free & points_in_rect(xy, rect, -depth)):
             continue
         rects.append(rect)
         explained[v0:v1, u0:u1] |= comp

@@ -71,6 +71,16 @@ def clearance_for(ortho: OrthoMap, sensor: float = SENSOR_CLEARANCE, sigmas: flo
     return sensor if ortho.sigma_m is None else sigmas * ortho.sigma_m
 
 
+def ragged_boxes(ortho: OrthoMap, max_sigma: float | None) -> bool:
+    """Whether the footprint check fits ragged rectangles on this map (:func:`vbm.policy.boxes.fit_boxes`): on a
+    map from sensors (unknown cells) that states a calibration 1-sigma of at most ``max_sigma`` m
+    (``policy.ragged_max_sigma``; None: ``policy.ragged_edges`` off). There the raggedness is the map's own (a
+    surface within a voxel of a cell centre raises it); with a worse calibration it is the cameras' disagreement."""
+    if max_sigma is None or ortho.fully_known or ortho.sigma_m is None:
+        return False
+    return ortho.sigma_m <= max_sigma
+
+
 REGION_THRESHOLD = PolicySettings().region_threshold  # with the reach check made, widened poses down to this: checked
 
 
@@ -90,6 +100,7 @@ def map_checks(
     clearance: float | None = None,
     threshold: float = REGION_THRESHOLD,
     target: Target | Located | None = None,
+    ragged: float | None = None,
 ) -> tuple[np.ndarray, str | None]:
     """The planner's own checks of a (K, H, W) stage-1 map on the ortho map it was made from.
 
@@ -102,6 +113,9 @@ def map_checks(
     (``footprint``: the boxes fitted to the map tested exactly, other cells cell by cell, the footprint grown by
     ``clearance`` m (None: :func:`clearance_for`), the robot's own cells cleared:
     :func:`vbm.policy.robot.clear_poses_fitted`) are set to 0, and so is every pose outside the region.
+
+    ``ragged``: ``policy.ragged_max_sigma`` (None: off): on a camera map calibrated that well, ragged boxes
+    (:func:`ragged_boxes`).
 
     Returns the map (> 0 exactly on the poses kept, each with its stage-1 value, widened) and a note on a check
     that could not be made (else None)."""
@@ -119,7 +133,8 @@ def map_checks(
         hidden = self_mask(robot_pose, ortho.workspace)
         occ = map_occupancy(ortho, robot_pose, own=hidden)
         clearance = clearance_for(ortho) if clearance is None else clearance
-        ok = clear_poses_fitted(occ, ortho.workspace, where=prob > 0, hidden=hidden, clearance=clearance)
+        rag = ragged_boxes(ortho, ragged)
+        ok = clear_poses_fitted(occ, ortho.workspace, where=prob > 0, hidden=hidden, clearance=clearance, ragged=rag)
         prob = np.where(ok, prob, zero).astype(prob.dtype)
     return prob, note
 
@@ -343,6 +358,7 @@ class Policy:
             else self.clearance,
             self.region_threshold,
             obj,
+            self.settings.ragged_max_sigma if self.settings.ragged_edges else None,
         )
         return prob, proposed, note
 

@@ -273,6 +273,7 @@ def clear_poses_fitted(
     hidden: np.ndarray | None = None,
     pad: float | None = None,
     clearance: float = 0.0,
+    ragged: bool = False,
 ) -> np.ndarray:
     """(H, W) bool occupancy -> (K, H, W) bool, as :func:`clear_poses`, but the components of ``occ`` that
     :func:`vbm.policy.boxes.fit_boxes` explains as rectangles are tested exactly against those rectangles
@@ -281,7 +282,8 @@ def clear_poses_fitted(
 
     ``where``: (K, H, W) bool, the poses to test against the rectangles (False elsewhere in the answer); None:
     all (slower: the exact test costs about 1 us a pose). ``hidden``: (H, W) bool cells the map cannot see
-    into (the robot's own: :func:`self_mask`), which a fitted box may cover or not."""
+    into (the robot's own: :func:`self_mask`), which a fitted box may cover or not. ``ragged``: a map from
+    sensors, whose box edges are ragged by a cell (:func:`vbm.policy.boxes.fit_boxes`)."""
     robot = active_robot()
     pad = _pad(pad, robot)
     near = None
@@ -292,7 +294,7 @@ def clear_poses_fitted(
         v, u = np.divmod(vu, ws.width)
         r = math.ceil((robot.circumscribed_radius + pad) / ws.pixel) + 1
         near = (slice(max(v.min() - r, 0), v.max() + r + 1), slice(max(u.min() - r, 0), u.max() + r + 1))
-    rects, explained = fit_boxes(occ, ws, hidden, near=near)
+    rects, explained = fit_boxes(occ, ws, hidden, near=near, ragged=ragged)
     rest = occ & ~explained
     if near is not None:  # cells beyond the window cannot reach a footprint at a pose of ``where``
         inside = np.zeros_like(rest)

@@ -225,3 +225,24 @@ def test_the_region_goes_down_to_its_threshold_only_where_the_reach_is_checked()
     assert "reach not checked" in note and np.array_equal(plain > 0, prob >= 0.5)
     off, note = map_checks(om, robot, prob, footprint=False, reach=False)
     assert note is None and np.array_equal(off > 0, prob >= 0.5)
+
+
+def test_a_sensor_maps_ragged_edge_is_still_a_box_and_an_l_shape_is_not():
+    """A camera map raises a cell where a surface passes within a voxel of its centre: the table's edge comes out
+    ragged by a cell. ``ragged`` lets its rectangle cover those few free centres just inside (all its own cells
+    covered, nothing deeper); the exact fit leaves the whole table to cell checks. An L is no box either way."""
+    true = [0.2, -0.1, 0.3, 0.8, 0.4]
+    occ = _raster([true])
+    rng = np.random.default_rng(0)
+    border = np.argwhere(_raster([[*true[:3], true[3] + 0.03, true[4] + 0.03]]) & ~occ)
+    for v, u in border[rng.choice(len(border), 40, replace=False)]:  # 40 of the ring's cells raised
+        occ[v, u] = True
+    rects, explained = fit_boxes(occ, WS)
+    assert len(rects) == 0 and not explained.any()
+    rects, explained = fit_boxes(occ, WS, ragged=True)
+    assert len(rects) == 1 and explained.sum() == occ.sum()
+    xy = WS.cell_centres()
+    assert points_in_rect(xy[occ], rects[0], 1e-3).all()  # every raised cell is inside: safe
+    assert rects[0][3] >= true[3] and rects[0][4] >= true[4] and rects[0][3] < true[3] + 0.06
+    ell = _raster([[0.0, 0.0, 0.0, 0.6, 0.15], [0.45, 0.3, 0.0, 0.15, 0.45]])
+    assert len(fit_boxes(ell, WS, ragged=True)[0]) == 0

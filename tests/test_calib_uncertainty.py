@@ -94,6 +94,12 @@ def test_the_footprint_clearance_follows_the_maps_stated_sigma():
     assert clearance_for(OrthoMap(rgb, h, known, ws, sigma_m=0.004), 0.015, 2.0) == pytest.approx(0.008)
     om = OrthoMap(rgb, h, known, ws, sigma_m=0.004)
     assert om.with_layers(rgb, h, known).sigma_m == 0.004
+    # ragged boxes only on a sensor map calibrated to within policy.ragged_max_sigma
+    from vbm.policy.plan import ragged_boxes
+
+    assert ragged_boxes(om, 0.01) and not ragged_boxes(om, 0.003) and not ragged_boxes(om, None)
+    assert not ragged_boxes(OrthoMap(rgb, h, known, ws), 0.01)  # states no calibration
+    assert not ragged_boxes(OrthoMap(rgb, h, np.ones(ws.shape, bool), ws, sigma_m=0.0), 0.01)  # the exact render
     for bad in (-0.01, float("nan"), 2.0):
         with pytest.raises(OrthoMapError, match="sigma_m"):
             OrthoMap(rgb, h, known, ws, sigma_m=bad)

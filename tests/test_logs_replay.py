@@ -395,3 +395,15 @@ def test_a_recording_made_before_the_config_tree_still_replays_exactly():
     assert "5/5 decisions reproduced" in res.output
     dumped = CliRunner().invoke(replay_app, [str(old), "--dump-config"])
     assert dumped.exit_code == 0 and "widen_cells: 2" in dumped.output
+
+
+def test_a_tree_recorded_before_ragged_boxes_replays_without_them():
+    """A recording's tree without ``policy.ragged_edges`` ran on exact boxes: it replays so; a newer one as recorded."""
+    from types import SimpleNamespace
+
+    from vbm.logs.replay import recorded_tree
+
+    old = SimpleNamespace(config={"tree": {"policy": {"widen_cells": 2}}})
+    assert recorded_tree(old).policy.ragged_edges is False
+    new = SimpleNamespace(config={"tree": {"policy": {"ragged_edges": True, "runtime": "onnx"}}})
+    assert recorded_tree(new).policy.ragged_edges is True and recorded_tree(new).policy.runtime == "onnx"

@@ -33,6 +33,7 @@ from vbm.common.camera import Intrinsics
 from vbm.common.config import Config, load_config
 from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.execution.cameras.link import cameras_alive, request_views
+from vbm.execution.messages import RobotPose
 from vbm.execution.zconfig import SessionError, open_session
 from vbm.mapping.average import AveragedView
 from vbm.mapping.pipeline import MappingError, build_map
@@ -189,10 +190,8 @@ def live_views(
 ) -> LiveViews:
     """One averaged view of ``n_frames`` from every camera in ``cameras``, all in parallel, over zenoh.
 
-    ``robot_pose``: also listen to the robot's pose (``<ns>/<robot>/pose``, in the world frame) while the cameras
-    capture, and return the last one received (``LiveViews.robot_pose``; None with a warning when none came:
-    ``vbm-calibrate --align-robot`` registers the robot's meshes at that pose). A malformed pose message is
-    skipped with a warning.
+    ``robot_pose``: also keep the last pose the robot published meanwhile (``LiveViews.robot_pose``, for
+    ``--align-robot``; none, or a malformed one, is a warning).
 
     This process takes the planner's place on the network (it listens on the configured endpoint; camera
     processes connect to it), waits up to ``wait_s`` for every camera's liveliness token, then asks them all
@@ -248,10 +247,8 @@ def live_views(
                 layouts=layouts,
                 sync_slop_s=cfg.cameras.sync_slop_s,
             )
-        if robot_pose and not poses:  # the robot publishes every run.pose_period_s: one more period at most
-            deadline = time.perf_counter() + wait_s
-            while not poses and time.perf_counter() < deadline:
-                time.sleep(0.05)
+        if robot_pose:
+            _wait_for(poses, wait_s)
         t2 = time.perf_counter()
     finally:
         session.close()
@@ -259,16 +256,27 @@ def live_views(
     warnings += [f"{r.error}; left out" for r in replies.values() if r.error]
     if not views:
         raise ValueError(f"no camera gave a view: {'; '.join(warnings)}")
-    if robot_pose and not poses:
-        warnings.append(f"no robot pose on {zs.keys.pose} during the capture (is the robot up on {zs.endpoint}?)")
-    pose = poses[-1] if poses else None
+    pose = _heard(poses, zs, warnings) if robot_pose else None
     return LiveViews(views, warnings, {"wait_cameras": t1 - t0, "capture": t2 - t1}, pose)
+
+
+def _heard(poses: list, zs, warnings: list[str]):
+    """The last robot pose heard (x, y, yaw), or None with a warning naming the key and the endpoint."""
+    if not poses:
+        warnings.append(f"no robot pose on {zs.keys.pose} during the capture (is the robot up on {zs.endpoint}?)")
+    return poses[-1] if poses else None
+
+
+def _wait_for(poses: list, wait_s: float) -> None:
+    """Wait up to ``wait_s`` for a first robot pose (the robot publishes one every ``run.pose_period_s``)."""
+    deadline = time.perf_counter() + wait_s
+    while not poses and time.perf_counter() < deadline:
+        time.sleep(0.05)
 
 
 def _pose_listener(poses: list, world_frame: str, warnings: list[str]):
     """A zenoh callback keeping every robot pose received (x, y, yaw) in ``poses``; a bad message is one warning
     (no exception escapes the callback)."""
-    from vbm.execution.messages import RobotPose
 
     def on_pose(sample) -> None:
         try:
