@@ -659,6 +659,20 @@ def _check_align(source: str, job: Job) -> None:
         raise ValueError("--align-robot with --source mcap needs the robot's pose: --robot-pose x,y,yaw (m, m, deg)")
 
 
+def _live_capture(cams, frames, config, endpoint, timeout, job: Job, pose: bool = True):
+    """The cameras' averaged views over the network (registry kind ``live_views``) -> (what came, the usable
+    views, the messages, the job): with ``--align-robot`` and no ``--robot-pose`` (and ``pose``), the capture also
+    keeps the pose the robot reported meanwhile and the job takes it (:func:`_live_robot_pose`)."""
+    from vbm.mapping.pipeline import usable_views
+
+    capture = registry.factory("live_views", "cameras")
+    ask = {"robot_pose": True} if pose and job.align and not job.robot_poses else {}
+    got = capture(cams, frames, config=config, endpoint=endpoint, timeout_s=timeout, **ask)
+    views, msgs = usable_views(got.views, job.undistort)
+    msgs = list(got.warnings) + msgs
+    return got, views, msgs, (_live_robot_pose(got, job, msgs) if ask else job)
+
+
 def _live_robot_pose(got, job: Job, msgs: list[str]) -> Job:
     """``--source cameras --align-robot`` without ``--robot-pose``: the pose the robot reported on its pose key
     during the capture (``LiveViews.robot_pose``); none is a one-line error saying how to give it."""
@@ -871,8 +885,6 @@ def _calibrate_cameras(calib_init, frames, config, endpoint, timeout, truth_file
     ``config``: the ``--config`` file (the live views read its zenoh section), ``endpoint``: the tree's
     zenoh.endpoint (``--endpoint`` applied).
     """
-    from vbm.common import registry
-    from vbm.mapping.pipeline import usable_views
 
     if calib_init is None:
         raise ValueError(
@@ -883,13 +895,7 @@ def _calibrate_cameras(calib_init, frames, config, endpoint, timeout, truth_file
     priors = {c: i for c, k in init.items() if (i := start_information(c, k, calib_init)) is not None}
     job = replace(job, priors=priors or None)  # a board session's starts: each camera's own prior
     truth = load_truth(truth_file)
-    capture = registry.factory("live_views", "cameras")
-    live_pose = job.align and not job.robot_poses
-    pose_kw = {"robot_pose": True} if live_pose else {}  # the robot's reported pose, heard during the capture
-    got = capture(list(init), frames, config=config, endpoint=endpoint, timeout_s=timeout, **pose_kw)
-    views, msgs = usable_views(got.views, job.undistort)
-    msgs = list(got.warnings) + msgs
-    job = _live_robot_pose(got, job, msgs)
+    got, views, msgs, job = _live_capture(list(init), frames, config, endpoint, timeout, job)
     reported = {v.camera_id: v.intrinsics for v in got.views}  # as the camera sent them (distortion included)
     missing: dict[str, str] = {}
     left_out(got.views, views, missing)
@@ -926,13 +932,7 @@ def _calibrate_cameras_charuco(
     cams = names or list(fallback) or [f"cam{i}" for i in range(8)]
     truth = load_truth(truth_file)
     spec = job.calib.init.board
-    capture = registry.factory("live_views", "cameras")
-    live_pose = job.align and not job.robot_poses and starts_out is None
-    pose_kw = {"robot_pose": True} if live_pose else {}  # the robot's reported pose, heard during the capture
-    got = capture(cams, frames, config=config, endpoint=endpoint, timeout_s=timeout, **pose_kw)
-    views, msgs = usable_views(got.views, job.undistort)
-    msgs = list(got.warnings) + msgs
-    job = _live_robot_pose(got, job, msgs)
+    got, views, msgs, job = _live_capture(cams, frames, config, endpoint, timeout, job, pose=starts_out is None)
     missing: dict[str, str] = {}
     left_out(got.views, views, missing)
     gray = {v.camera_id: _gray(v.rgb) for v in views}

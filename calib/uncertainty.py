@@ -89,9 +89,9 @@ def rig_sigmas(
     pose graph's ``quality["cameras"]``), else the start's stated (translation m, rotation deg) ``start`` (a
     mocap start: ``calib.init.prior_sigma``), with the ``alignment`` block where the rig was aligned."""
     out = {}
+    st = None if start is None else {"translation_cm": start[0] * 100.0, "rotation_deg": start[1]}
     for cid, T in extrinsics.items():
         q = (qualities or {}).get(cid)
-        st = None if start is None else {"translation_cm": start[0] * 100.0, "rotation_deg": start[1]}
         s = pose_sigma(q, None if q else st, alignment)
         if s is not None:
             out[cid] = point_sigma_m(T, s, target)

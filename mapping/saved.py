@@ -127,7 +127,13 @@ def load_saved(path: Path | str, workspace: Workspace | None = None) -> tuple[Or
         )
     if present:
         detail = _ortho(path, arrays, "detail_", _workspace(path, arrays, "detail_workspace"))
-    om = _ortho(path, arrays, "", ws, detail)
+    sigma = None
+    if "sigma_m" in arrays:  # the map's stated 1-sigma (m)
+        s = arrays["sigma_m"]
+        if s.shape != () or s.dtype.kind != "f":
+            raise SavedMapError(f"{path}: sigma_m must be one float (m), got {s.dtype} {s.shape}")
+        sigma = float(s)
+    om = _ortho(path, arrays, "", ws, detail, sigma)
     pose = None
     if "robot_pose" in arrays:
         p = arrays["robot_pose"]
@@ -172,14 +178,10 @@ def _workspace(path: Path, arrays: dict, key: str) -> Workspace | None:
         raise SavedMapError(f"{path}: bad {key}: {why}") from None
 
 
-def _ortho(path: Path, arrays: dict, prefix: str, ws: Workspace, detail: OrthoMap | None = None) -> OrthoMap:
-    layers = {}
-    if not prefix and "sigma_m" in arrays:  # the map's stated 1-sigma (m)
-        if arrays["sigma_m"].shape != () or arrays["sigma_m"].dtype.kind != "f":
-            raise SavedMapError(
-                f"{path}: sigma_m must be one float (m), got {arrays['sigma_m'].dtype} {arrays['sigma_m'].shape}"
-            )
-        layers["sigma_m"] = float(arrays["sigma_m"])
+def _ortho(
+    path: Path, arrays: dict, prefix: str, ws: Workspace, detail: OrthoMap | None = None, sigma_m: float | None = None
+) -> OrthoMap:
+    layers = {} if sigma_m is None else {"sigma_m": sigma_m}
     for name, kinds in (("rgb", "u"), ("height", "f"), ("known", "b")):
         key = prefix + name
         if key not in arrays:

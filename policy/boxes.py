@@ -60,9 +60,8 @@ def _fit_one(pts: np.ndarray, free: np.ndarray, pixel: float, ragged: bool = Fal
     bad, area = extents(coarse, SLACK_M)
     start = coarse[np.lexsort((area, bad))[0]]
     fine = start + np.deg2rad(np.arange(-FINE_SPAN_DEG, FINE_SPAN_DEG + 1e-9, FINE_DEG))
-    bad, area = extents(fine, TOL_M)
-    if ragged:  # a sensor map's ragged edge: free centres just inside, none deeper than a cell
-        bad, _ = extents(fine, pixel - TOL_M)
+    # ragged (a sensor map's edge): free centres just inside are let pass, none deeper than a cell
+    bad, area = extents(fine, pixel - TOL_M if ragged else TOL_M)
     ok = np.flatnonzero(bad == 0)
     if not len(ok):
         return None

@@ -44,6 +44,7 @@ from vbm.policy.nbs_map import Located, any_pose_reaches, locate_target, reach_c
 from vbm.policy.planner import Plan, PlanningError, Target
 from vbm.policy.robot import clear_poses_fitted, map_occupancy, self_mask, stamp_self
 from vbm.policy.runtime import SHIPPED_STAGE2, RuntimeUnavailable, pick_stage1, pick_stage2
+from vbm.policy.stage1_spec import SHIPPED as SHIPPED_STAGE1
 
 SELECTORS = ("gnn", "hybrid")
 
@@ -410,11 +411,11 @@ def stage1_model_path(spec: str) -> Path:
     """``policy.stage1_model`` -> the checkpoint: a bare name (no folder, no suffix) is one shipped in
     ``policy/models`` (``stage1_families`` -> ``policy/models/stage1_families.pt``), anything else a path. A
     missing file is a :class:`PlanningError` naming it and the shipped ones."""
-    p = Path(spec)
+    p, models = Path(spec), SHIPPED_STAGE1.parent
     if p.parent == Path(".") and not p.suffix:
-        p = SHIPPED_STAGE2.parent / f"{spec}.pt"
+        p = models / f"{spec}.pt"
     if not p.is_file():
-        names = sorted(f.stem for f in SHIPPED_STAGE2.parent.glob("stage1_*.pt"))
+        names = sorted(f.stem for f in models.glob("stage1_*.pt"))
         raise PlanningError(f"policy.stage1_model: no checkpoint at {p} (shipped: {', '.join(names)})")
     return p
 
