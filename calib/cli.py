@@ -569,7 +569,8 @@ def calibrate(
     Example: vbm-calibrate --source sim --seed 0 --perturb 0.05,3 --init mocap --out out/calib.yaml
 
     Live cameras, a ChArUco board: vbm-calibrate --source cameras --init charuco --board B.yaml --calib-init m.yaml
-    --out calib.yaml (a board session: --starts-out s.yaml, then --calib-init s.yaml in the room); --print-board b.png
+    --out calib.yaml (a board session: --starts-out s.yaml, then --calib-init s.yaml in the room); --print-board b.png;
+    onto the robot at the pose it reports: vbm-calibrate --source cameras --calib-init m.yaml --align-robot --out c.yaml
     """
     flags = {"calib.method": method, "cameras.n_frames": frames, "calib.init.min_frames": min_frames}
     flags |= {"calib.objects.file": calib_objects, "zenoh.endpoint": endpoint}

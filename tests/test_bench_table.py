@@ -34,3 +34,15 @@ def test_the_rows_command_takes_another_stage1_and_fresh_seeds(tmp_path):
     assert cmd[cmd.index("--seed") + 1] == str(row.seed + 40000)
     assert cmd[cmd.index("--stage1") + 1] == "out/s1.pt" and "--ray" not in cmd
     assert "--stage1" not in command(row, 3, tmp_path / "a.json", "local", 2)
+
+
+def test_a_row_runs_with_another_stage1_on_fresh_seeds(tmp_path):
+    from pathlib import Path
+
+    fam = Path(__file__).parents[1] / "policy" / "models" / "stage1_families.pt"
+    args = ["--rows", "analytic", "--scenes", "1", "--seed-shift", "7", "--stage1", str(fam), "--out", str(tmp_path)]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    doc = json.loads((tmp_path / "table.json").read_text())
+    assert doc["stage1"] == str(fam) and doc["seed_shift"] == 7
+    assert json.loads((tmp_path / "analytic.json").read_text())["seed"] == ROWS[0].seed + 7

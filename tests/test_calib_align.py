@@ -148,3 +148,38 @@ def test_cli_aligns_the_simulated_rig_end_to_end(tmp_path):
     assert after["translation_m"] < 0.5 * before["translation_m"], (before, after)
     G = np.asarray(block["T_robot_rig"])
     assert np.allclose(G[3], [0, 0, 0, 1]) and np.allclose(G[:3, :3] @ G[:3, :3].T, np.eye(3), atol=1e-6)
+
+
+def test_cli_aligns_live_cameras_at_the_pose_the_robot_reports(tmp_path, monkeypatch):
+    """``--source cameras --align-robot`` without ``--robot-pose``: the capture (here the simulated rig's views
+    behind the ``live_views`` registry entry) brings the robot's reported pose, and the rig is aligned at it;
+    a robot that reported nothing is one line saying how to give the pose."""
+    from vbm.calib.calibfile import CameraCalib, save_calib
+    from vbm.common import registry
+    from vbm.execution.cameras.source import LiveViews
+    from vbm.sim.rig.mapper import simulate_views
+
+    sim = simulate_views(960001, n_frames=5)
+    init, truth = tmp_path / "m.yaml", tmp_path / "truth.yaml"
+    save_calib(init, {c: CameraCalib(None, T) for c, T in sim.rig.mocap_poses(0.05, 3.0, seed=0).items()})
+    save_calib(truth, {c: CameraCalib(None, T) for c, T in sim.rig.true_poses.items()})
+    heard = {"pose": tuple(float(v) for v in sim.scene.robot)}
+
+    def live_views(cameras, n_frames, config=None, endpoint=None, timeout_s=10.0, robot_pose=False):
+        assert robot_pose  # asked for, since no --robot-pose was given
+        warn = [] if heard["pose"] else ["no robot pose on vbm/sim/pose during the capture"]
+        return LiveViews([v for v in sim.views if v.camera_id in cameras], warn, {"capture": 0.0}, heard["pose"])
+
+    factory = registry.factory
+    monkeypatch.setattr(registry, "factory", lambda k, n: live_views if k == "live_views" else factory(k, n))
+    out = tmp_path / "c.yaml"
+    args = ["--source", "cameras", "--calib-init", str(init), "--align-robot", "--out", str(out)]
+    res = CliRunner().invoke(app, [*args, "--truth", str(truth)])
+    assert res.exit_code == 0, res.output
+    x, y = heard["pose"][:2]
+    assert f"the robot reports x {x:.3f} y {y:.3f} m" in res.output
+    assert "rig offset against the robot (1 pose(s))" in res.output
+    assert yaml.safe_load(out.read_text())["alignment"]["poses"][0]["x"] == pytest.approx(x, abs=1e-3)
+    heard["pose"] = None
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 2 and "no robot pose on vbm/sim/pose" in res.output and "--robot-pose x,y,yaw" in res.output
