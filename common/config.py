@@ -800,6 +800,12 @@ class PolicySettings(Section):
         "stage1_families: fine-tuned on the bench's scene families); its ONNX export beside it runs where it is "
         "there. None: the robot description's model, else the shipped stage1_equivariant",
     )
+    stage1_window: bool = Field(
+        True,
+        description="with the reach check to make, stage 1's head runs only where the arm can reach the object "
+        "from (its IRM's radius, plus the widening): the same checked map, in less time (an ONNX export whose "
+        "head takes any size); off: on the whole map",
+    )
     allow_other_robot: bool = Field(
         False,
         description="plan with models trained for another robot description than robot.description (every "

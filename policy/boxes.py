@@ -17,6 +17,8 @@ Rectangles are (cx, cy, yaw, hx, hy): world frame, metres and radians (:mod:`vbm
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from vbm.common.geometry import points_in_rect
@@ -89,14 +91,40 @@ def _fit_one(pts: np.ndarray, free: np.ndarray, pixel: float, ragged: bool = Fal
     return np.array([c * ma - s * mb, s * ma + c * mb, yaw, (e_a1 - e_a0) / 2, (e_b1 - e_b0) / 2])
 
 
-def fit_boxes(
+@dataclass(frozen=True)
+class FittedBoxes:
+    """The rectangles :func:`fit_components` fitted and the components they stand for.
+
+    ``rects``: (N, 5) float64 (cx, cy, yaw, hx, hy); ``labels``: (N,) int, each rectangle's component in
+    ``lab``, the (H, W) int32 component labels of the occupancy (0: free)."""
+
+    rects: np.ndarray
+    labels: np.ndarray
+    lab: np.ndarray
+
+    def within(self, near: tuple[slice, slice] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(rects, (H, W) bool cells they stand for) of the components with a cell in window ``near`` (None:
+        all): what :func:`fit_boxes` gives with that window."""
+        keep = np.ones(len(self.labels), bool)
+        if near is not None:
+            keep = np.isin(self.labels, np.unique(self.lab[near]))
+        return self.rects[keep].reshape(-1, 5), np.isin(self.lab, self.labels[keep])
+
+
+def fit_boxes(occ: np.ndarray, ws: Workspace, *args, **kwargs) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`fit_components` (same arguments) as ((N, 5) float64 rectangles, (H, W) bool cells they stand
+    for)."""
+    return fit_components(occ, ws, *args, **kwargs).within()
+
+
+def fit_components(
     occ: np.ndarray,
     ws: Workspace,
     hidden: np.ndarray | None = None,
     min_cells: int = MIN_CELLS,
     near: tuple[slice, slice] | None = None,
     ragged: bool = False,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> FittedBoxes:
     """Fit oriented rectangles to the connected components (8-neighbour) of an occupancy grid.
 
     Args:
@@ -110,9 +138,11 @@ def fit_boxes(
             a cell centre raises that cell): a rectangle may also cover free centres within one cell of its border
             (it is then larger than the map says there: safe), none deeper. False: exact (the simulator's render).
     Returns:
-        ((N, 5) float64 rectangles (cx, cy, yaw, hx, hy), world frame, m / rad; (H, W) bool, the cells the
-        rectangles stand for). A rectangle is kept only if it covers every cell centre of its component and no
-        free (not hidden) one: it explains the map at the map's own resolution.
+        :class:`FittedBoxes`; its ``within()``: ((N, 5) float64 rectangles (cx, cy, yaw, hx, hy), world frame,
+        m / rad; (H, W) bool, the cells the rectangles stand for). A rectangle is kept only if it covers every
+        cell centre of its component and no free (not hidden) one: it explains the map at the map's own
+        resolution. Each rectangle's component is kept: fitted once on a large window, it gives any smaller
+        window's answer (:meth:`FittedBoxes.within`).
     """
     from scipy.ndimage import binary_dilation, binary_erosion, find_objects, label
 
@@ -121,7 +151,7 @@ def fit_boxes(
         raise ValueError(f"occupancy must be {ws.shape}, got {occ.shape}")
     seen = np.ones_like(occ) if hidden is None else ~np.asarray(hidden, dtype=bool)
     lab, n = label(occ, structure=np.ones((3, 3), bool))
-    rects, explained = [], np.zeros_like(occ)
+    rects, labels = [], []
     H, W = occ.shape
     for i, sl in enumerate(find_objects(lab), start=1):
         v0, v1 = max(sl[0].start - RING, 0), min(sl[0].stop + RING, H)
@@ -145,5 +175,5 @@ def fit_boxes(
         if np.any(comp & ~points_in_rect(xy, rect, TOL_M)) or np.any(free & points_in_rect(xy, rect, -depth)):
             continue
         rects.append(rect)
-        explained[v0:v1, u0:u1] |= comp
-    return np.array(rects, dtype=np.float64).reshape(-1, 5), explained
+        labels.append(i)
+    return FittedBoxes(np.array(rects, dtype=np.float64).reshape(-1, 5), np.array(labels, dtype=np.int64), lab)

@@ -14,7 +14,9 @@ map of the nearest shipped height (within a tolerance), or between two shipped h
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +52,16 @@ class IRM:
     @property
     def fraction(self) -> float:
         return float(self.reach.mean())
+
+    @cached_property
+    def radius(self) -> float:
+        """Metres: no object farther than this from a base reaches (:meth:`lookup` takes the nearest cell, so a
+        reachable cell's centre distance plus half its diagonal); 0 when nothing reaches."""
+        i, j = np.nonzero(self.reach)
+        if not len(i):
+            return 0.0
+        d = np.hypot(self.x0 + j * self.res, self.y0 + i * self.res).max()
+        return float(d + self.res * math.sqrt(0.5))
 
     def eroded(self, cells: int) -> IRM:
         """The same map with its reachable region shrunk by ``cells`` in every direction."""

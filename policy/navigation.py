@@ -85,7 +85,9 @@ class NavGraph:
         v, u = start_vu
         if not (0 <= v < H and 0 <= u < W) or not self.free[v, u]:
             return np.full((H, W), np.inf)
-        d = dijkstra(self.matrix, directed=False, indices=v * W + u)
+        # the matrix holds every edge both ways: as a directed graph it is the same graph (the same distances,
+        # each the least over a cell's neighbours), without scipy making the undirected one (1.4 ms of 4.8)
+        d = dijkstra(self.matrix, directed=True, indices=v * W + u)
         return d.reshape(H, W)
 
     def nx_graph(self):

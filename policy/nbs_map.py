@@ -228,6 +228,24 @@ def reach_check(
     return out, None
 
 
+def reach_window(om, target: Located, margin_cells: int = 0) -> tuple[int, int, int, int] | None:
+    """The part of the grid :func:`reach_check` can keep for ``target``: ``(v0, v1, u0, u1)``, rows ``v0:v1`` and
+    columns ``u0:u1`` (ends exclusive) holding every cell whose centre lies within its IRM's
+    :attr:`~vbm.policy.irm.IRM.radius` of the object, grown by ``margin_cells`` and clipped to the grid; None when
+    no IRM is shipped for its height (the check is not made). Outside it every pose fails the check, so stage 1
+    need not be computed there (:meth:`vbm.policy.runtime.OnnxStage1.predict_window`)."""
+    try:
+        irm = _snap(target.target.z, 0.0, given=target.source == "given")
+    except PlanningError:
+        return None
+    ws, r = om.workspace, irm.radius
+    x, y = (float(c) for c in target.target.xy)
+    (v0, u0), (v1, u1) = ws.world_to_pix(np.array([[x - r, y + r], [x + r, y - r]]))
+    h, w = ws.shape
+    m = int(margin_cells)
+    return max(int(v0) - m, 0), min(int(v1) + m + 1, h), max(int(u0) - m, 0), min(int(u1) + m + 1, w)
+
+
 class NbsMapPlanner:
     """NBS from the ortho map alone (see module doc)."""
 

@@ -14,9 +14,11 @@ stage 2 chooses one:
   chosen block is refined to its pose closest to the robot;
 * ``hybrid``: the cheapest candidate on a costmap made from the ortho map itself (:mod:`policy.hybrid`).
 
-The costmap and the GNN's scene embedding depend on the map alone, so they are made on a second thread while
-stage 1 runs. Both networks run on ONNX Runtime from their shipped exports, or on torch (``policy.runtime``,
-:mod:`vbm.policy.runtime`); the planner itself imports no torch when they run on ONNX Runtime.
+The costmap, the footprint check's boxes and the GNN's scene embedding depend on the map alone, so they are
+made on a second thread while stage 1 runs; stage 1's head runs only on the cells from which the arm can reach
+the object (``policy.stage1_window``: the same checked map). Both networks run on ONNX Runtime from their
+shipped exports, or on torch (``policy.runtime``, :mod:`vbm.policy.runtime`); the planner itself imports no
+torch when they run on ONNX Runtime.
 
 A given target (:class:`vbm.policy.planner.Target`) replaces the colour detector in the reach check; one that
 is not on anything raises :class:`~vbm.policy.planner.NoTarget`, one that no pose reaches (no candidate left
@@ -40,9 +42,17 @@ from vbm.policy.features import NODE_DIM_COST, image_features, node_features
 from vbm.policy.hybrid import cost_map_from_ortho, select_hybrid
 from vbm.policy.model_robot import check_models
 from vbm.policy.navigation import rank_by_cost
-from vbm.policy.nbs_map import Located, any_pose_reaches, locate_target, reach_check, reach_irm, unreachable
+from vbm.policy.nbs_map import (
+    Located,
+    any_pose_reaches,
+    locate_target,
+    reach_check,
+    reach_irm,
+    reach_window,
+    unreachable,
+)
 from vbm.policy.planner import Plan, PlanningError, Target
-from vbm.policy.robot import clear_poses_fitted, map_occupancy, self_mask, stamp_self
+from vbm.policy.robot import clear_poses_fitted, fit_ahead, map_occupancy, self_mask, stamp_self
 from vbm.policy.runtime import SHIPPED_STAGE2, RuntimeUnavailable, pick_stage1, pick_stage2
 from vbm.policy.stage1_spec import SHIPPED as SHIPPED_STAGE1
 
@@ -102,6 +112,7 @@ def map_checks(
     threshold: float = REGION_THRESHOLD,
     target: Target | Located | None = None,
     ragged: float | None = None,
+    prepared: tuple | None = None,
 ) -> tuple[np.ndarray, str | None]:
     """The planner's own checks of a (K, H, W) stage-1 map on the ortho map it was made from.
 
@@ -116,7 +127,8 @@ def map_checks(
     :func:`vbm.policy.robot.clear_poses_fitted`) are set to 0, and so is every pose outside the region.
 
     ``ragged``: ``policy.ragged_max_sigma`` (None: off): on a camera map calibrated that well, ragged boxes
-    (:func:`ragged_boxes`).
+    (:func:`ragged_boxes`). ``prepared``: what the footprint check needs of the map alone, made before stage 1
+    ran (:func:`footprint_ahead`; the same answer).
 
     Returns the map (> 0 exactly on the poses kept, each with its stage-1 value, widened) and a note on a check
     that could not be made (else None)."""
@@ -131,13 +143,36 @@ def map_checks(
         region = np.where(prob >= THRESHOLD, prob, zero)
     prob = region.astype(prob.dtype, copy=False)
     if footprint:
-        hidden = self_mask(robot_pose, ortho.workspace)
-        occ = map_occupancy(ortho, robot_pose, own=hidden)
+        hidden, occ, fitted = prepared if prepared is not None else footprint_ahead(ortho, robot_pose, ragged, None)
         clearance = clearance_for(ortho) if clearance is None else clearance
         rag = ragged_boxes(ortho, ragged)
-        ok = clear_poses_fitted(occ, ortho.workspace, where=prob > 0, hidden=hidden, clearance=clearance, ragged=rag)
+        where = prob > 0
+        ok = clear_poses_fitted(occ, ortho.workspace, where, hidden, clearance=clearance, ragged=rag, fitted=fitted)
         prob = np.where(ok, prob, zero).astype(prob.dtype)
     return prob, note
+
+
+def footprint_ahead(ortho: OrthoMap, robot_pose, ragged: float | None, window) -> tuple:
+    """What :func:`map_checks`' footprint check needs of the map alone, for poses inside ``window`` (rows v0:v1,
+    columns u0:u1, :func:`vbm.policy.nbs_map.reach_window`; None: anywhere): ((H, W) the robot's own cells,
+    (H, W) the occupancy, the boxes fitted to it: :func:`vbm.policy.robot.fit_ahead`). ``ragged``: as in
+    :func:`map_checks`. Made on the planner's second thread while stage 1 runs."""
+    hidden = self_mask(robot_pose, ortho.workspace)
+    occ = map_occupancy(ortho, robot_pose, own=hidden)
+    rag = ragged_boxes(ortho, ragged)
+    return hidden, occ, fit_ahead(occ, ortho.workspace, window, hidden, ragged=rag)
+
+
+class _Ahead:
+    """Work handed to the planner's second thread that the caller takes back and runs itself when the thread has
+    not started it by the time the result is needed (the same result either way)."""
+
+    def __init__(self, pool, fn, *args):
+        self.fn, self.args = fn, args
+        self.future = pool.submit(fn, *args)
+
+    def result(self):
+        return self.fn(*self.args) if self.future.cancel() else self.future.result()
 
 
 def _model_metas(stage1, stage2) -> dict[str, dict | None]:
@@ -262,10 +297,11 @@ class Policy:
         if self.stamp_self:
             ortho = stamp_self(ortho, robot)
         obj = self._object(ortho, target)
-        costs, mu = self._start_map_work(ortho, robot, ws)
-        prob = self.stage1.predict(ortho, robot)
+        win = reach_window(ortho, obj, self.widen_cells + 1) if self.check_reach and obj is not None else None
+        costs, mu, ahead = self._start_map_work(ortho, robot, ws, win)
+        prob = self._stage1(ortho, robot, win)
         t1 = time.perf_counter()
-        prob, proposed, note = self._checks(ortho, robot, prob, obj)
+        prob, proposed, note = self._checks(ortho, robot, prob, obj, ahead)
         dist = None if costs is None else costs.result()
         cands = self._candidates(prob, ws, dist)
         t2 = time.perf_counter()
@@ -283,6 +319,16 @@ class Policy:
         timings = _timings(t0, t1, t2, t3)
         chosen = None if kvu is None else ranking
         return self._result(ws, chosen, cands, sel, timings, prob if keep_map else None, reason, note, obj)
+
+    def _stage1(self, ortho: OrthoMap, robot: np.ndarray, window) -> np.ndarray:
+        """Stage 1's (K, H, W) map. A model that runs on a window (``predict_window``: an ONNX export whose head
+        takes any size) with ``policy.stage1_window`` runs its head only on ``window``: the cells the arm reaches
+        the object from, grown by the widening (:func:`vbm.policy.nbs_map.reach_window`; None: all). The reach
+        check zeroes every pose outside them, so the checked map is the same."""
+        on_window = getattr(self.stage1, "predict_window", None)
+        if on_window is None or window is None or not self.settings.stage1_window:
+            return self.stage1.predict(ortho, robot)
+        return on_window(ortho, robot, window)
 
     def _object(self, ortho: OrthoMap, target: Target | None) -> Located | None:
         """The object the plan is for: a given target checked on the map (:class:`NoTarget` if it is not on
@@ -329,23 +375,29 @@ class Policy:
             },
         )
 
-    def _start_map_work(self, ortho: OrthoMap, robot: np.ndarray, ws):
-        """Futures of what depends on the map alone, made on the pool's thread while stage 1 runs: the map-made
-        costmap (for ``hybrid``, or a GNN that sees it; else None) and the GNN's scene embedding (else None)."""
+    def _start_map_work(self, ortho: OrthoMap, robot: np.ndarray, ws, window):
+        """What depends on the map alone, handed to the pool's thread while stage 1 runs (:class:`_Ahead`: what
+        it has not started when needed, this thread runs): the map-made costmap (for ``hybrid``, or a GNN that
+        sees it; else None), what the footprint check needs (:func:`footprint_ahead`, for poses in ``window``;
+        else None) and the GNN's scene embedding (else None)."""
+        pool = self._pool()
         needs_cost = self.selector == "hybrid" or self.stage2.node_dim == NODE_DIM_COST
-        costs = self._pool().submit(cost_map_from_ortho, ortho, robot) if needs_cost else None
-        mu = None
-        if self.selector == "gnn":
-            mu = self._pool().submit(self._embed, ortho, robot, ws)
-        return costs, mu
+        costs = _Ahead(pool, cost_map_from_ortho, ortho, robot) if needs_cost else None
+        ahead = _Ahead(pool, footprint_ahead, ortho, robot, self._ragged(), window) if self.check_footprint else None
+        mu = _Ahead(pool, self._embed, ortho, robot, ws) if self.selector == "gnn" else None
+        return costs, mu, ahead
+
+    def _ragged(self) -> float | None:
+        """``policy.ragged_max_sigma``, or None with ``policy.ragged_edges`` off (:func:`ragged_boxes`)."""
+        return self.settings.ragged_max_sigma if self.settings.ragged_edges else None
 
     def _checks(
-        self, ortho: OrthoMap, robot: np.ndarray, prob: np.ndarray, obj: Located | None = None
+        self, ortho: OrthoMap, robot: np.ndarray, prob: np.ndarray, obj: Located | None = None, ahead=None
     ) -> tuple[np.ndarray, int, str | None]:
         """Stage 1's map cut back by the planner's own checks (:func:`map_checks`): no confident pose into
         obstacles (the map must show the footprint clear) or out of the arm's reach of the object ``obj``
-        (None: found by colour in the check). Returns the map, how many poses stage 1 proposed (>= 0.5) and the
-        note on a check that could not be made."""
+        (None: found by colour in the check; ``ahead``: the future of :func:`footprint_ahead`). Returns the map,
+        how many poses stage 1 proposed (>= 0.5) and the note on a check that could not be made."""
         proposed = int((prob >= 0.5).sum())
         prob, note = map_checks(
             ortho,
@@ -359,7 +411,8 @@ class Policy:
             else self.clearance,
             self.region_threshold,
             obj,
-            self.settings.ragged_max_sigma if self.settings.ragged_edges else None,
+            self._ragged(),
+            None if ahead is None else ahead.result(),
         )
         return prob, proposed, note
 

@@ -24,7 +24,7 @@ from vbm.common.geometry import points_in_rect, rects_overlap, world_to_body
 from vbm.common.robot_description import RobotDescription, active_robot
 from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.mapping.orthomap import OBSTACLE_HEIGHT
-from vbm.policy.boxes import fit_boxes
+from vbm.policy.boxes import FittedBoxes, fit_components
 
 # the description's numbers under their former names (read-only views of the active description)
 _LEGACY = {
@@ -274,6 +274,7 @@ def clear_poses_fitted(
     pad: float | None = None,
     clearance: float = 0.0,
     ragged: bool = False,
+    fitted: FittedBoxes | None = None,
 ) -> np.ndarray:
     """(H, W) bool occupancy -> (K, H, W) bool, as :func:`clear_poses`, but the components of ``occ`` that
     :func:`vbm.policy.boxes.fit_boxes` explains as rectangles are tested exactly against those rectangles
@@ -283,7 +284,9 @@ def clear_poses_fitted(
     ``where``: (K, H, W) bool, the poses to test against the rectangles (False elsewhere in the answer); None:
     all (slower: the exact test costs about 1 us a pose). ``hidden``: (H, W) bool cells the map cannot see
     into (the robot's own: :func:`self_mask`), which a fitted box may cover or not. ``ragged``: a map from
-    sensors, whose box edges are ragged by a cell (:func:`vbm.policy.boxes.fit_boxes`)."""
+    sensors, whose box edges are ragged by a cell (:func:`vbm.policy.boxes.fit_boxes`). ``fitted``: the boxes of
+    ``occ`` already fitted (:func:`vbm.policy.boxes.fit_components`, same ``hidden`` and ``ragged``, on a window
+    holding this one's): the same answer, without fitting them here."""
     robot = active_robot()
     pad = _pad(pad, robot)
     near = None
@@ -292,9 +295,10 @@ def clear_poses_fitted(
         if len(vu) == 0:
             return np.zeros(where.shape, dtype=bool)
         v, u = np.divmod(vu, ws.width)
-        r = math.ceil((robot.circumscribed_radius + pad) / ws.pixel) + 1
-        near = (slice(max(v.min() - r, 0), v.max() + r + 1), slice(max(u.min() - r, 0), u.max() + r + 1))
-    rects, explained = fit_boxes(occ, ws, hidden, near=near, ragged=ragged)
+        near = _reach_of(ws, (v.min(), v.max() + 1, u.min(), u.max() + 1), pad)
+    if fitted is None:
+        fitted = fit_components(occ, ws, hidden, near=near, ragged=ragged)
+    rects, explained = fitted.within(near)
     rest = occ & ~explained
     if near is not None:  # cells beyond the window cannot reach a footprint at a pose of ``where``
         inside = np.zeros_like(rest)
@@ -309,6 +313,29 @@ def clear_poses_fitted(
         hit = footprint_collides(ws.index_to_pose(idx), rects, clearance)
         ok[tuple(idx[hit].T)] = False
     return ok
+
+
+def _reach_of(ws: Workspace, window: tuple[int, int, int, int], pad: float) -> tuple[slice, slice]:
+    """The cells a footprint (grown by ``pad`` m) at a pose in ``window`` (rows v0:v1, columns u0:u1) can reach:
+    the window grown by the robot's circumscribed radius and a cell, as (rows, columns) slices."""
+    r = math.ceil((active_robot().circumscribed_radius + pad) / ws.pixel) + 1
+    v0, v1, u0, u1 = (int(i) for i in window)
+    return slice(max(v0 - r, 0), v1 + r), slice(max(u0 - r, 0), u1 + r)
+
+
+def fit_ahead(
+    occ: np.ndarray,
+    ws: Workspace,
+    window: tuple[int, int, int, int] | None,
+    hidden: np.ndarray | None = None,
+    pad: float | None = None,
+    ragged: bool = False,
+) -> FittedBoxes:
+    """The boxes :func:`clear_poses_fitted` fits for poses inside ``window`` (rows v0:v1, columns u0:u1; None:
+    anywhere), fitted before the poses are known (:func:`vbm.policy.boxes.fit_components` on every component a
+    footprint there can reach): pass them as its ``fitted``, with the same ``hidden`` and ``ragged``."""
+    near = None if window is None else _reach_of(ws, window, _pad(pad, active_robot()))
+    return fit_components(occ, ws, hidden, near=near, ragged=ragged)
 
 
 def top_view_path(robot: RobotDescription | None = None) -> Path:

@@ -8,7 +8,8 @@ graphs (:func:`export_path`):
   already flipped and scaled) and ``NAME.head.onnx`` (the correlation (B, K, h, w) and the scene -> the bias,
   the upsampling, the refinement head and the sigmoid: (B, K, H, W) in [0, 1]). The dense correlation between
   the two is an FFT (:func:`correlate`, scipy), as torch does it (:func:`vbm.policy.nets.correlate`; ONNX has no
-  export of ``torch.fft.rfft2``). A U-Net model's ``nets`` gives its logits directly (``logits``).
+  export of ``torch.fft.rfft2``). A U-Net model's ``nets`` gives its logits directly (``logits``). The head takes
+  any map size: the planner runs it on the cells it needs alone (:meth:`OnnxStage1.predict_window`).
 * stage 2 (:class:`OnnxStage2`): ``NAME.embed.onnx`` ((1, 2, H, W) image features -> the scene embedding mu
   (64,)) and ``NAME.select.onnx`` (candidates (N, D), robot (D,), mu -> (N,) logits; the GAT layers as the dense
   ops of :func:`vbm.policy.gnn.dense_gat`, any N >= 1).
@@ -43,6 +44,7 @@ STAGE1_PARTS = ("nets", "head")
 STAGE2_PARTS = ("embed", "select")
 SHIPPED_STAGE2 = Path(__file__).parent / "models" / "stage2_gnn.pt"
 EXPORT_COMMAND = "python -m vbm.train.export_onnx"
+HEAD_MARGIN = 3  # coarse cells the head's window reaches beyond the cells wanted (6 fine cells >= the 1 + 3 it reads)
 
 
 class RuntimeUnavailable(RuntimeError):
@@ -143,6 +145,8 @@ class OnnxStage1(Stage1Base):
     def __init__(self, sessions: dict, cfg: Stage1Config, meta: dict, path: Path | None):
         self.sessions, self.cfg, self.meta, self.path = sessions, cfg, meta, path
         self._nets_out = [o.name for o in sessions["nets"].get_outputs()]
+        # an export whose head takes any map size (named dims) can run on a window of the map (predict_window)
+        self.crops = all(isinstance(d, str) for d in sessions["head"].get_inputs()[0].shape[2:])
 
     @classmethod
     def load(cls, path: Path | None = None, threads: int | None = 1) -> OnnxStage1:
@@ -156,14 +160,43 @@ class OnnxStage1(Stage1Base):
         meta = json.loads(md.get("vbm.meta", "{}"))
         return cls(sessions, cfg, meta, path)
 
-    def predict_batch(self, rgb: np.ndarray, height: np.ndarray, robot: np.ndarray) -> np.ndarray:
-        """(B, H, W, 3) uint8, (B, H, W) heights, (B, 3) poses -> (B, K, H, W) float32 in [0, 1]."""
+    def predict_batch(
+        self, rgb: np.ndarray, height: np.ndarray, robot: np.ndarray, window: tuple[int, int, int, int] | None = None
+    ) -> np.ndarray:
+        """(B, H, W, 3) uint8, (B, H, W) heights, (B, 3) poses -> (B, K, H, W) float32 in [0, 1].
+
+        ``window``: ``(v0, v1, u0, u1)``, the cells wanted (rows ``v0:v1``, columns ``u0:u1``): on an export that
+        crops (``crops``) the head runs on them and :data:`HEAD_MARGIN` coarse cells more, the same values there
+        (tested), 0 elsewhere; None, or an export of fixed size: every cell."""
         rgb, height, robot = self._checked_batch(rgb, height, robot)
         scene = scene_array(rgb, height, self.workspace)
         out = self.sessions["nets"].run(None, {"scene": scene, "robot": robot.astype(np.float32)})
         parts = dict(zip(self._nets_out, out, strict=True))
         coarse = parts["logits"] if "logits" in parts else correlate(parts["phi"], parts["kern"])
-        return self.sessions["head"].run(None, {"coarse": coarse, "scene": scene})[0]
+        if window is None or not self.crops:
+            return self.sessions["head"].run(None, {"coarse": coarse, "scene": scene})[0]
+        return self._head_window(coarse, scene, window)
+
+    def predict_window(self, ortho, robot_pose, window: tuple[int, int, int, int] | None) -> np.ndarray:
+        """:meth:`predict` on the cells of ``window`` only (:meth:`predict_batch`; None: all); (K, H, W)."""
+        return self.predict_batch(*self._one(ortho, robot_pose), window)[0]
+
+    def _head_window(self, coarse: np.ndarray, scene: np.ndarray, window: tuple[int, int, int, int]) -> np.ndarray:
+        """The head on the coarse cells over ``window`` and :data:`HEAD_MARGIN` around (clipped to the map): its
+        upsampling reads one coarse cell beyond each fine cell, its three 3 x 3 convolutions three fine cells, so
+        the window's values are those of the whole map's; (B, K, H, W), 0 outside the window."""
+        d, (h, w) = self.cfg.downsample, coarse.shape[-2:]
+        v0, v1, u0, u1 = (int(i) for i in window)
+        r0, r1 = max(v0 // d - HEAD_MARGIN, 0), min(-(-v1 // d) + HEAD_MARGIN, h)
+        c0, c1 = max(u0 // d - HEAD_MARGIN, 0), min(-(-u1 // d) + HEAD_MARGIN, w)
+        feed = {
+            "coarse": np.ascontiguousarray(coarse[..., r0:r1, c0:c1]),
+            "scene": np.ascontiguousarray(scene[..., r0 * d : r1 * d, c0 * d : c1 * d]),
+        }
+        sub = self.sessions["head"].run(None, feed)[0]
+        out = np.zeros((*coarse.shape[:2], *scene.shape[-2:]), np.float32)
+        out[..., v0:v1, u0:u1] = sub[..., v0 - r0 * d : v1 - r0 * d, u0 - c0 * d : u1 - c0 * d]
+        return out
 
 
 # ---------------------------------------------------------------------------------------------- stage 2

@@ -168,14 +168,18 @@ class Stage1Base:
         """(B, H, W, 3) uint8, (B, H, W) heights, (B, 3) poses -> (B, K, H, W) float32 in [0, 1]."""
         raise NotImplementedError
 
-    def predict(self, ortho: OrthoMap, robot_pose) -> np.ndarray:
-        """One scene -> (K, H, W) float32 feasibility in [0, 1]; channel k = world yaw 2*pi*k/K."""
+    def _one(self, ortho: OrthoMap, robot_pose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One scene as a batch of one: (1, H, W, 3), (1, H, W), (1, 3), after checking its types."""
         if not isinstance(ortho, OrthoMap):
             raise Stage1Error(f"expected an OrthoMap, got {type(ortho).__name__}")
         robot = np.asarray(robot_pose, dtype=np.float64).reshape(-1)
         if robot.shape != (3,):
             raise Stage1Error(f"robot pose must be (x, y, yaw), got {robot.tolist()}")
-        return self.predict_batch(ortho.rgb[None], ortho.height[None], robot[None])[0]
+        return ortho.rgb[None], ortho.height[None], robot[None]
+
+    def predict(self, ortho: OrthoMap, robot_pose) -> np.ndarray:
+        """One scene -> (K, H, W) float32 feasibility in [0, 1]; channel k = world yaw 2*pi*k/K."""
+        return self.predict_batch(*self._one(ortho, robot_pose))[0]
 
     def propose(self, ortho: OrthoMap, robot_pose, threshold: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
         """Feasible base poses: ((N, 3) world poses (x, y, yaw) at cell centres / bin yaws, (N,) scores),

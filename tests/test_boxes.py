@@ -120,6 +120,37 @@ def test_a_pose_region_gets_the_same_answer_as_the_whole_map():
         assert np.array_equal(clear_poses_fitted(occ, WS, where=where), full & where)
 
 
+def test_boxes_fitted_ahead_give_the_same_answer():
+    """The planner fits the map's boxes on its second thread before stage 1's poses are known, for every pose of
+    the reach window (``fit_ahead``): for any ``where`` inside the window the answer is the one fitted for
+    ``where`` itself, ragged or not, with far boxes a window of ``where`` would not fit."""
+    from vbm.policy.boxes import fit_components
+    from vbm.policy.robot import fit_ahead
+
+    rng = np.random.default_rng(11)
+    for trial in range(4):
+        rects = [[rng.uniform(-2, 2), rng.uniform(-2, 2), rng.uniform(0, 3), 0.3, 0.2] for _ in range(5)]
+        occ = _raster(rects)
+        if trial % 2:
+            occ[40:60, 100:104] = True
+            occ[56:60, 100:120] = True
+        window = (20, 100, 30, 120)
+        ahead = fit_ahead(occ, WS, window, ragged=bool(trial // 2))
+        where = np.zeros((WS.n_rot, *WS.shape), bool)
+        v, u = rng.integers(30, 90), rng.integers(40, 110)
+        where[:, v - 8 : v + 8, u - 8 : u + 8] = rng.random((WS.n_rot, 16, 16)) < 0.5
+        rag = bool(trial // 2)
+        assert np.array_equal(
+            clear_poses_fitted(occ, WS, where=where, ragged=rag, fitted=ahead),
+            clear_poses_fitted(occ, WS, where=where, ragged=rag),
+        )
+        # fitted once on the whole grid, any window's boxes are the ones fitted for it
+        whole = fit_components(occ, WS)
+        near = (slice(10, 70), slice(50, 90))
+        a, b = whole.within(near), fit_boxes(occ, WS, near=near)
+        assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+
+
 def test_widen_is_a_maximum_filter_per_yaw():
     from scipy.ndimage import maximum_filter
 
@@ -206,6 +237,30 @@ def test_the_policy_takes_a_clearance_and_refuses_a_bad_one():
             load_config(None, {"policy.region_threshold": bad})
     with pytest.raises(PlanningError, match="PolicySettings"):
         Policy(selector="hybrid", settings={"clearance": 0.05})
+
+
+def test_no_pose_outside_the_reach_window_passes_the_reach_check():
+    """``reach_window``: the IRM's radius bounds every pose that reaches the object, so stage 1 need not be
+    computed beyond it (the planner's head runs on it alone)."""
+    from vbm.mapping.orthomap import OrthoMap
+    from vbm.policy.irm import snap_irm
+    from vbm.policy.nbs_map import locate_target, reach_check, reach_window
+
+    rgb, height = _table_and_cube()
+    om = OrthoMap(rgb, height)
+    obj = locate_target(om, None)
+    irm = snap_irm(obj.target.z)
+    assert 0.5 < irm.radius < 2.0
+    ones = np.ones((WS.n_rot, *WS.shape), np.float32)
+    kept, note = reach_check(om, ones, 0.5, robust_m=0.0, target=obj)
+    assert note is None and kept.any()
+    v0, v1, u0, u1 = reach_window(om, obj)
+    inside = np.zeros(WS.shape, bool)
+    inside[v0:v1, u0:u1] = True
+    assert not kept[:, ~inside].any()
+    assert inside.sum() < 0.5 * inside.size  # a real saving: the room is larger than the arm's reach
+    g0, g1, h0, h1 = reach_window(om, obj, 3)
+    assert (g0, g1, h0, h1) == (max(v0 - 3, 0), min(v1 + 3, 160), max(u0 - 3, 0), min(u1 + 3, 160))
 
 
 def test_the_region_goes_down_to_its_threshold_only_where_the_reach_is_checked():

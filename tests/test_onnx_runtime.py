@@ -50,6 +50,20 @@ def _test_map():
     return OrthoMap(m["rgb"], m["height"], m["known"]), tuple(float(v) for v in m["robot_pose"])
 
 
+def _sim_maps(world, seeds) -> list:
+    """(ortho map with its detail crop, robot pose) of the simulator's scenes of ``seeds``."""
+    from vbm.sim.world.config import SceneConfig
+    from vbm.sim.world.ortho import render_ortho
+    from vbm.sim.world.scene import sample_scene
+
+    cfg, out = SceneConfig(), []
+    for seed in seeds:
+        sc = sample_scene(cfg, seed)
+        world.load(sc)
+        out.append((render_ortho(world, cfg.workspace, detail=True), sc.robot))
+    return out
+
+
 @pytest.fixture(scope="module")
 def stage1_pair():
     return Stage1Policy.load(), OnnxStage1.load()
@@ -118,6 +132,38 @@ def test_stage1_onnx_matches_torch(stage1_pair):
         o.predict(om, (9.0, 0.0, 0.0))
 
 
+def test_stage1_on_a_window_is_the_whole_maps_there(stage1_pair):
+    """``predict_window``: the head runs on the window and 3 coarse cells around (at the map's border too); the
+    window's values are the whole map's, bit for bit, and 0 outside. An export whose head has a fixed size (made
+    before heads took any) runs on the whole map."""
+    _, o = stage1_pair
+    om, robot = _test_map()
+    full = o.predict(om, robot)
+    assert o.crops
+    for win in ((40, 112, 20, 93), (0, 75, 101, 160), (151, 160, 0, 9), (0, 160, 0, 160)):
+        v0, v1, u0, u1 = win
+        part = o.predict_window(om, robot, win)
+        assert np.array_equal(part[:, v0:v1, u0:u1], full[:, v0:v1, u0:u1])
+        outside = np.ones(full.shape[1:], bool)
+        outside[v0:v1, u0:u1] = False
+        assert not part[:, outside].any()
+    fixed = OnnxStage1(o.sessions, o.cfg, o.meta, o.path)
+    fixed.crops = False
+    assert np.array_equal(fixed.predict_window(om, robot, (40, 112, 20, 93)), full)
+
+
+def test_the_planner_on_a_window_decides_as_on_the_whole_map(world):
+    """``policy.stage1_window`` (the head on the reach window only) leaves the checked map, the candidates and
+    the ranked poses as they are on the whole map."""
+    on, off = Policy(), Policy(settings=PolicySettings(stage1_window=False))
+    maps = [_test_map(), *_sim_maps(world, (900004, 900005))]
+    for om, robot in maps:
+        a, b = on.plan(om, robot, keep_map=True, rank=3), off.plan(om, robot, keep_map=True, rank=3)
+        assert a.chosen is not None and a.decision() == b.decision()
+        assert np.array_equal(a.stage1_map, b.stage1_map) and np.array_equal(a.candidates, b.candidates)
+        assert np.array_equal(a.selection, b.selection)
+
+
 def test_dense_gat_is_torch_geometric_gat():
     """The GAT layers as dense ops (what the ONNX graph holds) give the GATConv network's logits, N = 1 too."""
     net, _ = load_checkpoint(SHIPPED_STAGE2)
@@ -146,10 +192,6 @@ def test_gnn_onnx_matches_torch(stage2_pair):
 def test_planner_on_onnx_plans_as_on_torch(policies, world):
     """Three simulator scenes and the test map: the same choice, candidates and first three ranked poses (the
     live loop's attempts)."""
-    from vbm.sim.world.config import SceneConfig
-    from vbm.sim.world.ortho import render_ortho
-    from vbm.sim.world.scene import sample_scene
-
     pt, po = policies
     assert (pt.stage1.runtime, pt.stage2.runtime, po.stage1.runtime, po.stage2.runtime) == (
         "torch",
@@ -157,12 +199,7 @@ def test_planner_on_onnx_plans_as_on_torch(policies, world):
         "onnx",
         "onnx",
     )
-    maps = [_test_map()]
-    cfg = SceneConfig()
-    for seed in (900001, 900002, 900003):
-        sc = sample_scene(cfg, seed)
-        world.load(sc)
-        maps.append((render_ortho(world, cfg.workspace, detail=True), sc.robot))
+    maps = [_test_map(), *_sim_maps(world, (900001, 900002, 900003))]
     for om, robot in maps:
         a, b = pt.plan(om, robot, keep_map=True, rank=3), po.plan(om, robot, keep_map=True, rank=3)
         assert a.chosen is not None and a.decision() == b.decision()

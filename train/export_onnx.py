@@ -190,8 +190,8 @@ def export_stage1(ckpt: Path, command: str, check: int = 8, tol: float = TOL_STA
         paths["head"],
         ["coarse", "scene"],
         ["prob"],
-        {"coarse": {0: "B"}, "scene": {0: "B"}, "prob": {0: "B"}},
-    )
+        {"coarse": {0: "B", 2: "h", 3: "w"}, "scene": {0: "B", 2: "H", 3: "W"}, "prob": {0: "B", 2: "H", 3: "W"}},
+    )  # any size: the planner runs it on the cells within the arm's reach (OnnxStage1.predict_window)
     meta = {k: pol.meta[k] for k in ("train", "command", "robot") if k in pol.meta}
     props = {"vbm.config": cfg.model_dump_json(), "vbm.meta": json.dumps(meta, default=str)}
     for part, path in paths.items():
@@ -210,13 +210,25 @@ def check_stage1(torch_pol, onnx_pol, n: int, seed: int = 0) -> dict:
     """Both runtimes on ``n`` fixed-seed inputs (:func:`random_stage1_inputs`), one scene at a time: the largest
     |difference| of the maps, and the number of cells on the two sides of 0.5 in one and not the other."""
     rgb, height, robot = random_stage1_inputs(torch_pol.cfg, n, seed)
-    worst, flips = 0.0, 0
+    worst, flips, win_worst = 0.0, 0, 0.0
     for b in range(n):
         a = torch_pol.predict_batch(rgb[b : b + 1], height[b : b + 1], robot[b : b + 1])
         o = onnx_pol.predict_batch(rgb[b : b + 1], height[b : b + 1], robot[b : b + 1])
         worst = max(worst, float(np.abs(a - o).max()))
         flips += int(((a >= 0.5) != (o >= 0.5)).sum())
-    return {"inputs": n, "seed": seed, "max_abs": worst, "flips_at_0.5": flips}
+        v0, v1, u0, u1 = random_window(torch_pol.cfg.workspace.shape, np.random.default_rng(seed + b))
+        w = onnx_pol.predict_batch(rgb[b : b + 1], height[b : b + 1], robot[b : b + 1], (v0, v1, u0, u1))
+        win_worst = max(win_worst, float(np.abs(w[..., v0:v1, u0:u1] - a[..., v0:v1, u0:u1]).max()))
+    worst = max(worst, win_worst)
+    return {"inputs": n, "seed": seed, "max_abs": worst, "max_abs_window": win_worst, "flips_at_0.5": flips}
+
+
+def random_window(shape: tuple[int, int], rng: np.random.Generator) -> tuple[int, int, int, int]:
+    """A window ``(v0, v1, u0, u1)`` of a grid of ``shape`` (H, W) cells, odd ends included (some touch the
+    border): the head's crop must give the whole map's values on it."""
+    h, w = shape
+    v0, u0 = int(rng.integers(0, h // 2)), int(rng.integers(0, w // 2))
+    return v0, int(rng.integers(v0 + 1, h + 1)), u0, int(rng.integers(u0 + 1, w + 1))
 
 
 def random_stage2_inputs(node_dim: int, n: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
