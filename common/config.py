@@ -836,6 +836,14 @@ class PolicySettings(Section):
         description="on a map from sensors, a box's rectangle may also cover free cells within one cell of its "
         "border (its edges come out ragged by a cell); off: boxes must match the map's cells exactly",
     )
+    ragged_bleed: float = Field(
+        0.0075,
+        ge=0.0,
+        le=0.03,
+        description="with ragged boxes, each rectangle is taken this much smaller on every side, m: the fused map "
+        "raises a cell whose centre lies up to half a voxel (1.5 cm voxels) beyond a box's edge (on camera maps "
+        "with the true extrinsics 21-86 cells a room, all one cell out); 0: as fitted",
+    )
     ragged_max_sigma: float = Field(
         0.01,
         ge=0.0,

@@ -729,6 +729,7 @@ def recorded_tree(rec: Recording) -> Config:
     if isinstance(policy, dict):
         policy.setdefault("runtime", "torch")  # recorded before ONNX Runtime ran the networks: torch did
         policy.setdefault("ragged_edges", False)  # recorded before a camera map's ragged boxes were rectangles
+        policy.setdefault("ragged_bleed", 0.0)  # ... and before they were taken smaller by the map's bleed
     try:
         return validate(Config, tree, "the recording's tree")
     except ConfigError as exc:

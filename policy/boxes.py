@@ -124,6 +124,7 @@ def fit_components(
     min_cells: int = MIN_CELLS,
     near: tuple[slice, slice] | None = None,
     ragged: bool = False,
+    bleed: float = 0.0,
 ) -> FittedBoxes:
     """Fit oriented rectangles to the connected components (8-neighbour) of an occupancy grid.
 
@@ -137,6 +138,9 @@ def fit_components(
         ragged: on a map from sensors, whose box edges come out ragged by a cell (a surface seen within a voxel of
             a cell centre raises that cell): a rectangle may also cover free centres within one cell of its border
             (it is then larger than the map says there: safe), none deeper. False: exact (the simulator's render).
+        bleed: with ``ragged``, m each rectangle is taken smaller on every side once it passed the checks (down
+            to half its size): a fused map raises cells whose centre lies up to half a voxel beyond a surface's
+            edge, so its boxes come out that much too large.
     Returns:
         :class:`FittedBoxes`; its ``within()``: ((N, 5) float64 rectangles (cx, cy, yaw, hx, hy), world frame,
         m / rad; (H, W) bool, the cells the rectangles stand for). A rectangle is kept only if it covers every
@@ -174,6 +178,8 @@ def fit_components(
         depth = ws.pixel - TOL_M if ragged else TOL_M
         if np.any(comp & ~points_in_rect(xy, rect, TOL_M)) or np.any(free & points_in_rect(xy, rect, -depth)):
             continue
+        if ragged and bleed > 0:
+            rect = np.concatenate([rect[:3], np.maximum(rect[3:] - bleed, rect[3:] / 2)])
         rects.append(rect)
         labels.append(i)
     return FittedBoxes(np.array(rects, dtype=np.float64).reshape(-1, 5), np.array(labels, dtype=np.int64), lab)

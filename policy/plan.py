@@ -113,6 +113,7 @@ def map_checks(
     target: Target | Located | None = None,
     ragged: float | None = None,
     prepared: tuple | None = None,
+    bleed: float = 0.0,
 ) -> tuple[np.ndarray, str | None]:
     """The planner's own checks of a (K, H, W) stage-1 map on the ortho map it was made from.
 
@@ -127,7 +128,8 @@ def map_checks(
     :func:`vbm.policy.robot.clear_poses_fitted`) are set to 0, and so is every pose outside the region.
 
     ``ragged``: ``policy.ragged_max_sigma`` (None: off): on a camera map calibrated that well, ragged boxes
-    (:func:`ragged_boxes`). ``prepared``: what the footprint check needs of the map alone, made before stage 1
+    (:func:`ragged_boxes`), each taken ``bleed`` m smaller on every side (``policy.ragged_bleed``). ``prepared``:
+    what the footprint check needs of the map alone, made before stage 1
     ran (:func:`footprint_ahead`; the same answer).
 
     Returns the map (> 0 exactly on the poses kept, each with its stage-1 value, widened) and a note on a check
@@ -143,24 +145,27 @@ def map_checks(
         region = np.where(prob >= THRESHOLD, prob, zero)
     prob = region.astype(prob.dtype, copy=False)
     if footprint:
-        hidden, occ, fitted = prepared if prepared is not None else footprint_ahead(ortho, robot_pose, ragged, None)
+        ahead = prepared if prepared is not None else footprint_ahead(ortho, robot_pose, ragged, None, bleed)
+        hidden, occ, fitted = ahead
         clearance = clearance_for(ortho) if clearance is None else clearance
         rag = ragged_boxes(ortho, ragged)
         where = prob > 0
-        ok = clear_poses_fitted(occ, ortho.workspace, where, hidden, clearance=clearance, ragged=rag, fitted=fitted)
+        ok = clear_poses_fitted(
+            occ, ortho.workspace, where, hidden, clearance=clearance, ragged=rag, fitted=fitted, bleed=bleed
+        )
         prob = np.where(ok, prob, zero).astype(prob.dtype)
     return prob, note
 
 
-def footprint_ahead(ortho: OrthoMap, robot_pose, ragged: float | None, window) -> tuple:
+def footprint_ahead(ortho: OrthoMap, robot_pose, ragged: float | None, window, bleed: float = 0.0) -> tuple:
     """What :func:`map_checks`' footprint check needs of the map alone, for poses inside ``window`` (rows v0:v1,
     columns u0:u1, :func:`vbm.policy.nbs_map.reach_window`; None: anywhere): ((H, W) the robot's own cells,
-    (H, W) the occupancy, the boxes fitted to it: :func:`vbm.policy.robot.fit_ahead`). ``ragged``: as in
-    :func:`map_checks`. Made on the planner's second thread while stage 1 runs."""
+    (H, W) the occupancy, the boxes fitted to it: :func:`vbm.policy.robot.fit_ahead`). ``ragged``, ``bleed``: as
+    in :func:`map_checks`. Made on the planner's second thread while stage 1 runs."""
     hidden = self_mask(robot_pose, ortho.workspace)
     occ = map_occupancy(ortho, robot_pose, own=hidden)
     rag = ragged_boxes(ortho, ragged)
-    return hidden, occ, fit_ahead(occ, ortho.workspace, window, hidden, ragged=rag)
+    return hidden, occ, fit_ahead(occ, ortho.workspace, window, hidden, ragged=rag, bleed=bleed)
 
 
 class _Ahead:
@@ -383,7 +388,9 @@ class Policy:
         pool = self._pool()
         needs_cost = self.selector == "hybrid" or self.stage2.node_dim == NODE_DIM_COST
         costs = _Ahead(pool, cost_map_from_ortho, ortho, robot) if needs_cost else None
-        ahead = _Ahead(pool, footprint_ahead, ortho, robot, self._ragged(), window) if self.check_footprint else None
+        ahead = None
+        if self.check_footprint:
+            ahead = _Ahead(pool, footprint_ahead, ortho, robot, self._ragged(), window, self.settings.ragged_bleed)
         mu = _Ahead(pool, self._embed, ortho, robot, ws) if self.selector == "gnn" else None
         return costs, mu, ahead
 
@@ -413,6 +420,7 @@ class Policy:
             obj,
             self._ragged(),
             None if ahead is None else ahead.result(),
+            self.settings.ragged_bleed,
         )
         return prob, proposed, note
 

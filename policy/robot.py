@@ -275,6 +275,7 @@ def clear_poses_fitted(
     clearance: float = 0.0,
     ragged: bool = False,
     fitted: FittedBoxes | None = None,
+    bleed: float = 0.0,
 ) -> np.ndarray:
     """(H, W) bool occupancy -> (K, H, W) bool, as :func:`clear_poses`, but the components of ``occ`` that
     :func:`vbm.policy.boxes.fit_boxes` explains as rectangles are tested exactly against those rectangles
@@ -284,7 +285,8 @@ def clear_poses_fitted(
     ``where``: (K, H, W) bool, the poses to test against the rectangles (False elsewhere in the answer); None:
     all (slower: the exact test costs about 1 us a pose). ``hidden``: (H, W) bool cells the map cannot see
     into (the robot's own: :func:`self_mask`), which a fitted box may cover or not. ``ragged``: a map from
-    sensors, whose box edges are ragged by a cell (:func:`vbm.policy.boxes.fit_boxes`). ``fitted``: the boxes of
+    sensors, whose box edges are ragged by a cell, and its boxes taken ``bleed`` m smaller on every side
+    (:func:`vbm.policy.boxes.fit_components`). ``fitted``: the boxes of
     ``occ`` already fitted (:func:`vbm.policy.boxes.fit_components`, same ``hidden`` and ``ragged``, on a window
     holding this one's): the same answer, without fitting them here."""
     robot = active_robot()
@@ -297,7 +299,7 @@ def clear_poses_fitted(
         v, u = np.divmod(vu, ws.width)
         near = _reach_of(ws, (v.min(), v.max() + 1, u.min(), u.max() + 1), pad)
     if fitted is None:
-        fitted = fit_components(occ, ws, hidden, near=near, ragged=ragged)
+        fitted = fit_components(occ, ws, hidden, near=near, ragged=ragged, bleed=bleed)
     rects, explained = fitted.within(near)
     rest = occ & ~explained
     if near is not None:  # cells beyond the window cannot reach a footprint at a pose of ``where``
@@ -330,12 +332,13 @@ def fit_ahead(
     hidden: np.ndarray | None = None,
     pad: float | None = None,
     ragged: bool = False,
+    bleed: float = 0.0,
 ) -> FittedBoxes:
     """The boxes :func:`clear_poses_fitted` fits for poses inside ``window`` (rows v0:v1, columns u0:u1; None:
     anywhere), fitted before the poses are known (:func:`vbm.policy.boxes.fit_components` on every component a
-    footprint there can reach): pass them as its ``fitted``, with the same ``hidden`` and ``ragged``."""
+    footprint there can reach): pass them as its ``fitted``, with the same ``hidden``, ``ragged`` and ``bleed``."""
     near = None if window is None else _reach_of(ws, window, _pad(pad, active_robot()))
-    return fit_components(occ, ws, hidden, near=near, ragged=ragged)
+    return fit_components(occ, ws, hidden, near=near, ragged=ragged, bleed=bleed)
 
 
 def top_view_path(robot: RobotDescription | None = None) -> Path:

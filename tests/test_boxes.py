@@ -301,3 +301,23 @@ def test_a_sensor_maps_ragged_edge_is_still_a_box_and_an_l_shape_is_not():
     assert rects[0][3] >= true[3] and rects[0][4] >= true[4] and rects[0][3] < true[3] + 0.06
     ell = _raster([[0.0, 0.0, 0.0, 0.6, 0.15], [0.45, 0.3, 0.0, 0.15, 0.45]])
     assert len(fit_boxes(ell, WS, ragged=True)[0]) == 0
+
+
+def test_a_sensor_maps_boxes_are_taken_smaller_by_its_bleed():
+    """``bleed``: a fused map raises cells up to half a voxel beyond a box's edge, so a ragged fit is taken that
+    much smaller on every side (never below half its size); an exact fit (the simulator's render) is not."""
+    true = [0.2, -0.1, 0.3, 0.8, 0.4]
+    occ = _raster([true])
+    (a,), _ = fit_boxes(occ, WS, ragged=True)
+    (b,), _ = fit_boxes(occ, WS, ragged=True, bleed=0.0075)
+    assert np.allclose(b[:3], a[:3]) and np.allclose(b[3:], a[3:] - 0.0075)
+    (c,), _ = fit_boxes(occ, WS, bleed=0.0075)
+    assert np.allclose(c, fit_boxes(occ, WS)[0][0])
+    (d,), _ = fit_boxes(occ, WS, ragged=True, bleed=0.5)
+    assert np.allclose(d[3:], a[3:] / 2)
+    # the footprint check sees the smaller box: a pose just clear of it, not of the fitted one, passes
+    poses = pose_grid(WS)
+    inside = clear_poses_fitted(occ, WS, ragged=True) & ~clear_poses_fitted(occ, WS, ragged=True, bleed=0.0075)
+    assert not inside.any()
+    gained = clear_poses_fitted(occ, WS, ragged=True, bleed=0.0075) & ~clear_poses_fitted(occ, WS, ragged=True)
+    assert gained.any() and not footprint_collides(poses[gained], b[None]).any()

@@ -404,6 +404,8 @@ def test_a_tree_recorded_before_ragged_boxes_replays_without_them():
     from vbm.logs.replay import recorded_tree
 
     old = SimpleNamespace(config={"tree": {"policy": {"widen_cells": 2}}})
-    assert recorded_tree(old).policy.ragged_edges is False
+    assert recorded_tree(old).policy.ragged_edges is False and recorded_tree(old).policy.ragged_bleed == 0.0
     new = SimpleNamespace(config={"tree": {"policy": {"ragged_edges": True, "runtime": "onnx"}}})
     assert recorded_tree(new).policy.ragged_edges is True and recorded_tree(new).policy.runtime == "onnx"
+    bled = SimpleNamespace(config={"tree": {"policy": {"ragged_bleed": 0.005}}})
+    assert recorded_tree(bled).policy.ragged_bleed == 0.005
