@@ -837,12 +837,12 @@ class PolicySettings(Section):
         "border (its edges come out ragged by a cell); off: boxes must match the map's cells exactly",
     )
     ragged_bleed: float = Field(
-        0.0075,
+        0.005,
         ge=0.0,
         le=0.03,
         description="with ragged boxes, each rectangle is taken this much smaller on every side, m: the fused map "
-        "raises a cell whose centre lies up to half a voxel (1.5 cm voxels) beyond a box's edge (on camera maps "
-        "with the true extrinsics 21-86 cells a room, all one cell out); 0: as fitted",
+        "raises a cell whose centre lies up to half a voxel (0.75 cm with 1.5 cm voxels) beyond a box's edge (on "
+        "camera maps with the true extrinsics 21-86 cells a room, all one cell out); 0: as fitted",
     )
     ragged_max_sigma: float = Field(
         0.01,
