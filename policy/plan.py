@@ -129,8 +129,8 @@ def map_checks(
 
     ``ragged``: ``policy.ragged_max_sigma`` (None: off): on a camera map calibrated that well, ragged boxes
     (:func:`ragged_boxes`), each taken ``bleed`` m smaller on every side (``policy.ragged_bleed``). ``prepared``:
-    what the footprint check needs of the map alone, made before stage 1
-    ran (:func:`footprint_ahead`; the same answer).
+    what the footprint check needs of the map alone, made before stage 1 ran (:func:`footprint_ahead`; the same
+    answer).
 
     Returns the map (> 0 exactly on the poses kept, each with its stage-1 value, widened) and a note on a check
     that could not be made (else None)."""
@@ -145,8 +145,7 @@ def map_checks(
         region = np.where(prob >= THRESHOLD, prob, zero)
     prob = region.astype(prob.dtype, copy=False)
     if footprint:
-        ahead = prepared if prepared is not None else footprint_ahead(ortho, robot_pose, ragged, None, bleed)
-        hidden, occ, fitted = ahead
+        hidden, occ, fitted = prepared or footprint_ahead(ortho, robot_pose, ragged, None, bleed)
         clearance = clearance_for(ortho) if clearance is None else clearance
         rag = ragged_boxes(ortho, ragged)
         where = prob > 0

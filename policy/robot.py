@@ -286,9 +286,9 @@ def clear_poses_fitted(
     all (slower: the exact test costs about 1 us a pose). ``hidden``: (H, W) bool cells the map cannot see
     into (the robot's own: :func:`self_mask`), which a fitted box may cover or not. ``ragged``: a map from
     sensors, whose box edges are ragged by a cell, and its boxes taken ``bleed`` m smaller on every side
-    (:func:`vbm.policy.boxes.fit_components`). ``fitted``: the boxes of
-    ``occ`` already fitted (:func:`vbm.policy.boxes.fit_components`, same ``hidden`` and ``ragged``, on a window
-    holding this one's): the same answer, without fitting them here."""
+    (:func:`vbm.policy.boxes.fit_components`). ``fitted``: the boxes of ``occ`` already fitted (:func:`fit_ahead`,
+    same ``hidden``, ``ragged`` and ``bleed``, on a window holding this one's): the same answer, without fitting
+    them here."""
     robot = active_robot()
     pad = _pad(pad, robot)
     near = None
