@@ -7,7 +7,14 @@ import numpy as np
 import pytest
 
 from vbm.calib.calibfile import CameraCalib, load_alignment, load_calib, save_calib
-from vbm.calib.uncertainty import calib_sigmas, point_sigma_m, pose_sigma, rig_sigmas
+from vbm.calib.uncertainty import (
+    alignment_sigma_m,
+    calib_sigmas,
+    camera_sigma_m,
+    point_sigma_m,
+    pose_sigma,
+    rig_sigmas,
+)
 from vbm.common.camera import Intrinsics
 from vbm.mapping.average import AveragedView
 from vbm.mapping.orthomap import OrthoMap, OrthoMapError
@@ -19,7 +26,7 @@ QUALITY = {
     "relative_sigma_translation_cm": {"x": 0.3, "y": 0.4, "z": 0.2},
     "relative_sigma_rotation_deg": {"roll": 0.02, "pitch": 0.02, "yaw": 0.1},
 }
-ALIGN = {"sigma": {"x_cm": 0.3, "y_cm": 0.1, "z_cm": 0.05, "yaw_deg": 0.05}}
+ALIGN = {"sigma": {"x_cm": 0.3, "y_cm": 0.1, "z_cm": 0.05, "yaw_deg": 0.05}, "pivot": [1.2, -1.6]}
 
 
 def _cam(x: float) -> np.ndarray:
@@ -31,13 +38,31 @@ def _cam(x: float) -> np.ndarray:
 def test_pose_sigma_from_quality_alignment_and_start():
     t, r = pose_sigma(QUALITY)
     assert t == pytest.approx(0.015) and r == pytest.approx(math.radians(0.2))
-    # aligned: the camera's error relative to the rig with the alignment's (the common offset it fixed)
-    t, r = pose_sigma(QUALITY, alignment=ALIGN)
-    assert t == pytest.approx(math.hypot(0.4, 0.3) / 100) and r == pytest.approx(math.radians(math.hypot(0.1, 0.05)))
+    t, r = pose_sigma(QUALITY, relative=True)  # relative to the rest of the rig
+    assert t == pytest.approx(0.004) and r == pytest.approx(math.radians(0.1))
     assert pose_sigma(None, {"translation_cm": 2.0, "rotation_deg": 1.0}) == pytest.approx((0.02, math.radians(1.0)))
     assert pose_sigma(None, None) is None and pose_sigma({"note": "x"}) is None
     # at 5 m (3, 0, 4 to the origin): hypot(t, 5 * r)
     assert point_sigma_m(_cam(3.0), (0.01, 0.002)) == pytest.approx(math.hypot(0.01, 0.01))
+
+
+def test_an_alignment_moves_the_whole_rig_about_its_pivot():
+    # its translation's worst axis, and its yaw at the target's distance from the pivot (2 m here), not the
+    # camera's range (5 m)
+    a = alignment_sigma_m(ALIGN)
+    assert a == pytest.approx(math.hypot(0.003, 2.0 * math.radians(0.05)))
+    assert alignment_sigma_m(ALIGN, target=(1.2, -1.6, 0.0)) == pytest.approx(0.003)  # at the pivot: no yaw term
+    assert alignment_sigma_m(None) is None and alignment_sigma_m({"reference": "robot"}) is None
+    # aligned: the camera's error relative to the rig, with the alignment's
+    rel = point_sigma_m(_cam(3.0), (0.004, math.radians(0.1)))
+    assert camera_sigma_m(_cam(3.0), QUALITY, alignment=ALIGN) == pytest.approx(math.hypot(rel, a))
+    assert camera_sigma_m(_cam(3.0), QUALITY) == pytest.approx(point_sigma_m(_cam(3.0), pose_sigma(QUALITY)))
+    # a quality block without the relative error, or a start: the absolute error, alignment or not
+    absolute = {k: QUALITY[k] for k in ("sigma_translation_max_cm", "sigma_rotation_deg")}
+    assert camera_sigma_m(_cam(3.0), absolute, alignment=ALIGN) == camera_sigma_m(_cam(3.0), absolute)
+    start = {"translation_cm": 2.0, "rotation_deg": 1.0}
+    assert camera_sigma_m(_cam(0.0), None, start, ALIGN) == pytest.approx(math.hypot(0.02, 4 * math.radians(1.0)))
+    assert camera_sigma_m(_cam(0.0)) is None
 
 
 def test_calib_file_sigmas(tmp_path):

@@ -67,6 +67,13 @@ ROWS = (
     ),
     Row("rig-refined", "camera maps, mocap start + refinement", 20, 936000, ("--map", "sim-rig")),
     Row(
+        "rig-aligned",
+        "camera maps, mocap start + refinement + the robot as reference (the live loop's)",
+        20,
+        936000,
+        ("--map", "sim-rig", "--extrinsics", "aligned"),
+    ),
+    Row(
         "rig-charuco",
         "camera maps, ChArUco start + refinement",
         20,

@@ -16,6 +16,7 @@ and the rows are the one Table I evaluator's: :func:`vbm.sim.studies.evaluate.sc
 
 from __future__ import annotations
 
+import logging
 import math
 from pathlib import Path
 
@@ -27,6 +28,8 @@ from vbm.policy.plan import REGION_THRESHOLD
 from vbm.sim.world.config import SceneConfig
 from vbm.sim.world.oracle import a_valid
 from vbm.train.stage2 import success_cost_bound
+
+log = logging.getLogger(__name__)
 
 ALL_METHODS = ("fbp", "pbs", "nbs", "vbm", "vbm-hybrid")
 MAP_SOURCES = ("analytic", "sim-rig")  # what the visual planners plan on (the scores use the truth)
@@ -79,7 +82,9 @@ def evaluate_plan(
 
     ``map_source``: the visual planners plan on the simulator's exact render (``analytic``) or on the map the
     simulated 8-camera rig makes of the same room (``sim-rig``: :class:`vbm.sim.rig.mapper.SimRigMapper`, the
-    live loop's ``--map sim-rig``, calibrated once with ``extrinsics``); the scores always use the truth.
+    live loop's ``--map sim-rig``, calibrated once with ``extrinsics``; a room where the rig's alignment on the
+    robot is refused is left out, ``calibration_refused``, and the next calibrates again); the scores always use
+    the truth.
     ``runtime``: ``policy.runtime`` of the learned planners (auto, onnx, torch). ``policy``: the rest of the tree's
     ``policy`` section (the arguments above override its fields); ``mapping``: the tree's ``mapping`` section for
     the camera maps (:class:`vbm.common.config.MappingConfig`; None: the defaults).
@@ -91,6 +96,7 @@ def evaluate_plan(
     """
     from tqdm import tqdm
 
+    from vbm.calib.align import AlignError
     from vbm.policy.plan import Policy
     from vbm.sim.studies.evaluate import (
         METHODS,
@@ -115,10 +121,16 @@ def evaluate_plan(
         mapper = SimRigMapper(ws, extrinsics=extrinsics, mapping=mapping)
 
     def make_map(world, scene):
+        """The room's map; None where the rig's alignment on the robot is refused at this room (the next room
+        calibrates the rig again, as a user would in another arrangement)."""
         if mapper is None:
             return render_ortho(world, ws, detail=detail)
         mapper.load(scene)
-        om = mapper.capture()[0]
+        try:
+            om = mapper.capture()[0]
+        except AlignError as e:
+            log.warning("seed %s: %s; this room is left out, the next one calibrates again", scene.seed, e)
+            return None
         if not detail:
             om.detail = None
         return om
@@ -134,7 +146,7 @@ def evaluate_plan(
         s1 = planners["vbm"].stage1 if stage1 is None and "vbm" in planners else stage1
         planners["vbm-hybrid"] = Policy(stage1=s1, selector="hybrid", settings=settings)
     records, plots = [], []
-    excluded = {"no_valid_pose": 0, "no_reachable_pose": 0}
+    excluded = {"no_valid_pose": 0, "no_reachable_pose": 0, "calibration_refused": 0}
     visual = [m for m in methods if m.startswith("vbm")]
     infe = {m: {"scenes": 0, "proposed": 0, "proposed_failing": 0, "failing_seeds": []} for m in visual}
     with SimWorld() as world:
@@ -142,8 +154,8 @@ def evaluate_plan(
             truth = prepare_scene(world, cfg, s)
             if isinstance(truth, str):
                 excluded[truth] += 1
-                if infeasible and truth == "no_valid_pose":
-                    om = make_map(world, world.scene)
+                om = make_map(world, world.scene) if infeasible and truth == "no_valid_pose" else None
+                if om is not None:
                     if oracle:
                         stage1.set_scene(world.scene, ws)
                     for m in visual:
@@ -157,6 +169,9 @@ def evaluate_plan(
                 continue
             sc, mask, dist, nbs_cost = truth.scene, truth.mask, truth.dist, truth.nbs_cost
             om = make_map(world, sc)
+            if om is None:
+                excluded["calibration_refused"] += 1
+                continue
             if oracle:
                 stage1.set_scene(sc, ws)
             rec: dict = {"seed": s, "nbs_cost_m": nbs_cost}
