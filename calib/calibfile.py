@@ -117,6 +117,12 @@ def _plain(v):
     return float(v) if isinstance(v, float) else int(v)
 
 
+def disagreeing(qualities: dict[str, dict | None]) -> list[str]:
+    """The cameras (of {camera: its ``quality`` block}) whose calibration disagrees with the rest of the rig
+    (``agrees: false``: the pose graph's ``calib.posegraph.min_agreement``); their poses are not to be used."""
+    return sorted(c for c, q in qualities.items() if isinstance(q, dict) and q.get("agrees") is False)
+
+
 def save_calib(path: str | Path, cams: dict[str, CameraCalib], source: str = "", alignment: dict | None = None) -> None:
     """Write the calib file; ``alignment``: the rig's offset against the robot's frame that the extrinsics
     include (``vbm-calibrate --align-robot``, :meth:`vbm.calib.align.Alignment.to_dict`), kept as ``alignment``."""

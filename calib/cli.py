@@ -66,7 +66,7 @@ import numpy as np
 import typer
 
 from vbm.calib.align import Alignment, Capture, align_rig
-from vbm.calib.calibfile import load_calib, start_information
+from vbm.calib.calibfile import disagreeing, load_calib, start_information
 from vbm.calib.charuco import CharucoError, charuco_init, fuse_starts
 from vbm.calib.objects import CalibObjectError, load_objects
 from vbm.calib.posegraph import CalibrationError, prior_sigma_axes
@@ -341,7 +341,8 @@ def align_result(res, captures: list[Capture], job: Job, summary: dict, truth: d
     Raises:
         AlignError: the robot not seen, or a poor fit (one line).
     """
-    before = dict(res.extrinsics)
+    bad = disagreeing({c: r.quality for c, r in res.cameras.items()})
+    before = {c: T for c, T in res.extrinsics.items() if c not in bad}  # a camera that disagrees: not its points
     a = align_rig(captures, before, job.calib.align)
     for r in res.cameras.values():
         r.T = a.G @ r.T

@@ -863,6 +863,7 @@ def _camera_quality(
         r = results[c]
         r.T = poses[c]
         r.fitness, r.residual_m = _fitness(_transform(poses[c], clouds[c]), tgt, p.icp.max_corr[-1])
+        q["agreement"] = round(r.fitness, 4)
         r.cov = covs[c]
         r.sigma_t_m, r.sigma_r_deg = _sigmas(covs[c])
         r.quality = q
@@ -871,7 +872,26 @@ def _camera_quality(
             warns.append(f"{c}: no pair with another camera kept; its pose rests on the initial pose and the floor")
         warnings += warns
         quality["cameras"][c] = q
+    _agreement(quality["cameras"], p, warnings)
     return quality
+
+
+def _agreement(blocks: dict[str, dict], p: PoseGraphParams, warnings: list[str]) -> None:
+    """Flag (``agrees: false``, not constrained, a warning) each camera of the quality ``blocks`` whose points lie
+    on the other cameras' less than ``p.min_agreement`` of the time and that misses ``p.agreement_ratio`` times as
+    often as the rig's median camera (a sparser or noisier rig misses more everywhere)."""
+    med = float(np.median([1.0 - b["agreement"] for b in blocks.values()]))
+    for c, b in blocks.items():
+        miss = 1.0 - b["agreement"]
+        b["agrees"] = bool(b["agreement"] >= p.min_agreement or miss < p.agreement_ratio * med)
+        if not b["agrees"]:
+            b["constrained"] = False
+            warnings.append(
+                f"{c}: only {b['agreement']:.1%} of its points lie on the other cameras' (the rig's median "
+                f"{1 - med:.1%}; calib.posegraph.min_agreement {p.min_agreement:.0%}): its pose may be centimetres "
+                "off, so it is left out of the map and the alignment; recalibrate with more overlap, calibration "
+                "objects (--calib-objects) or the board"
+            )
 
 
 def _rig_quality(quality: dict, edges: list[Edge], pairs_tried: int, with_objects: bool, warnings: list[str]) -> None:

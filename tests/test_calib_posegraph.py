@@ -190,6 +190,27 @@ def test_vbm_calibrate_refuses_a_single_camera(small_sim, tmp_path):
         registry.unregister("calib_source", "one-camera")
 
 
+def test_a_camera_that_disagrees_with_the_rig_is_flagged(small_sim, start, graph_result):
+    """Each camera's quality states how many of its points lie on the other cameras' (``agreement``); under
+    ``calib.posegraph.min_agreement`` it is flagged (``agrees: false``, not constrained, a warning naming it) and
+    :func:`vbm.calib.calibfile.disagreeing` names it, for the map and the alignment to leave out."""
+    from vbm.calib.calibfile import disagreeing
+
+    q = {c: r.quality for c, r in graph_result.cameras.items()}
+    assert all(b["agrees"] for b in q.values()) and disagreeing(q) == []
+    worst = min(q, key=lambda c: q[c]["agreement"])
+    second = sorted(b["agreement"] for b in q.values())[1]
+    strict = PoseGraphParams(min_agreement=(q[worst]["agreement"] + second) / 2, agreement_ratio=1.0)
+    res = refine_posegraph(small_sim.views, start, params=strict)
+    q2 = {c: r.quality for c, r in res.cameras.items()}
+    assert disagreeing(q2) == [worst] and q2[worst]["constrained"] is False
+    (w,) = [w for w in res.warnings if "min_agreement" in w]
+    assert w.startswith(f"{worst}: only ") and "left out of the map and the alignment" in w
+    # the same agreement, missing no more often than 50 times the rig's median camera: not flagged
+    res = refine_posegraph(small_sim.views, start, params=strict.model_copy(update={"agreement_ratio": 50.0}))
+    assert disagreeing({c: r.quality for c, r in res.cameras.items()}) == []
+
+
 def test_the_quality_block_round_trips_through_the_calib_file(tmp_path, small_sim, graph_result):
     path = tmp_path / "calib.yaml"
     save_calib(path, calib_cameras(graph_result, small_sim.rig.intrinsics), source="posegraph")

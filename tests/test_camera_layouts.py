@@ -388,6 +388,24 @@ def test_a_camera_whose_pairs_never_match_is_named_and_the_others_are_used(tmp_p
     assert re.search(r"the nearest 9\d\d\.\d s apart", w) and "left out" in w and "no view queryable" not in w
 
 
+def test_a_camera_whose_calibration_disagrees_with_the_rig_is_left_out(tmp_path):
+    """The calib file marks cam3 as disagreeing with the rest of the rig (the pose graph's min_agreement): the map
+    source leaves it out and says so; a file where every camera disagrees is refused."""
+    from vbm.calib.calibfile import CameraCalib, save_calib
+    from vbm.execution.cameras.source import CamerasSource
+
+    bad = {"quality": {"agrees": False, "agreement": 0.887, "sigma_translation_max_cm": 1.5}}
+    calib = tmp_path / "calib.yaml"
+    save_calib(calib, {"cam0": CameraCalib(INTR, FLOOR_T), "cam3": CameraCalib(INTR, FLOOR_T, extra=bad)})
+    src = CamerasSource(config=Config(cameras={"calib": calib, "layout": "realsense2_camera"}))
+    with planner_and_driver_sessions() as (s, ps, ds):
+        src.attach(ps, s.keys)
+        assert list(src.calib) == ["cam0"] and "cam3 left out (disagree with the rig)" in src.label
+        save_calib(calib, {"cam3": CameraCalib(INTR, FLOOR_T, extra=bad)})
+        with pytest.raises(ValueError, match="every camera disagrees"):
+            CamerasSource(config=Config(cameras={"calib": calib})).attach(ps, s.keys)
+
+
 def test_unpaired_frames_are_counted_and_warned_and_unaligned_depth_is_refused():
     layout = camera_layout("orbbec_camera")
     with planner_and_driver_sessions() as (s, ps, ds):

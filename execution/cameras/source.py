@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vbm.calib.calibfile import load_alignment, load_calib
+from vbm.calib.calibfile import disagreeing, load_alignment, load_calib
 from vbm.calib.uncertainty import calib_sigmas
 from vbm.common.camera import Intrinsics
 from vbm.common.config import Config, load_config
@@ -68,6 +68,13 @@ class CamerasSource:
         self.calib = load_calib(cams.calib)
         if not self.calib:
             raise ValueError(f"calib file {cams.calib} names no camera")
+        bad = disagreeing({c: cam.extra.get("quality") for c, cam in self.calib.items()})
+        for c in bad:
+            log.warning("%s: its calibration disagrees with the rest of the rig (calib file); left out of the map", c)
+        if bad:
+            self.calib = {c: cam for c, cam in self.calib.items() if c not in bad}
+            if not self.calib:
+                raise ValueError(f"calib file {cams.calib}: every camera disagrees with the rig; recalibrate")
         self.sigma = calib_sigmas(self.calib, load_alignment(cams.calib))  # each camera's stated 1-sigma, m
         for cid in self.calib:
             keys.check_camera(cid)
@@ -75,7 +82,10 @@ class CamerasSource:
         self.session, self.keys = session, keys
         drivers = sorted({t.layout for t in self.layouts.values()} - {"vbm"})
         topics = f", topics {'/'.join(drivers)} (sync {cams.sync_slop_s * 1e3:.0f} ms)" if drivers else ""
-        self.label = f"cameras ({len(self.calib)} over zenoh, {cams.n_frames} frames/view, calib {cams.calib}{topics})"
+        out = f", {'/'.join(bad)} left out (disagree with the rig)" if bad else ""
+        self.label = (
+            f"cameras ({len(self.calib)} over zenoh, {cams.n_frames} frames/view, calib {cams.calib}{topics}{out})"
+        )
 
     def capture(self) -> MapFrame:
         if self.session is None:

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from vbm.calib.align import Capture, align_rig, apply_alignment
+from vbm.calib.calibfile import disagreeing
 from vbm.calib.objects import CalibBox
 from vbm.calib.refine import DEFAULT_METHOD, PRIOR_SIGMA, refine
 from vbm.calib.uncertainty import rig_sigmas
@@ -187,14 +188,16 @@ class SimRigMapper:
         res = refine(sim.views, init, self.method, prior_sigma=prior, ws=self.ws)
         self.warnings += res.warnings
         qualities = (res.quality or {}).get("cameras")
+        bad = disagreeing(qualities or {})  # left out of the map and the alignment, as the live loop does
+        ext = {c: T for c, T in res.extrinsics.items() if c not in bad}
         if self.mode == "aligned":  # the robot stands at the scene's pose, which it reports
-            a = align_rig([Capture(tuple(float(v) for v in self.scene.robot), sim.views)], res.extrinsics)
+            a = align_rig([Capture(tuple(float(v) for v in self.scene.robot), sim.views)], ext)
             self.warnings.append(a.line())
-            ext = apply_alignment(res.extrinsics, a)
+            ext = apply_alignment(ext, a)
             self.sigma = rig_sigmas(ext, qualities, prior, a.to_dict())
             return ext
-        self.sigma = rig_sigmas(res.extrinsics, qualities, prior)
-        return res.extrinsics
+        self.sigma = rig_sigmas(ext, qualities, prior)
+        return ext
 
     def capture(self):
         """-> (OrthoMap, timings {render, average, calibrate?, fuse, project}, frames for a recorder)."""
@@ -214,6 +217,7 @@ class SimRigMapper:
             self.calibration_s = time.perf_counter() - tc
             timings["calibrate"] = self.calibration_s
         mp = self.mapping
+        views = [v for v in views if v.camera_id in self.extrinsics]  # a camera that disagrees is left out
         mr = build_map(views, self.extrinsics, self.ws, mp.fusion, mp.project, mp.undistort, self.sigma)
         timings.update({k: mr.time_s[k] for k in ("fuse", "project", "detail")})
         self.n_captures += 1
