@@ -237,12 +237,13 @@ class Job:
 def camera_table(res, start: dict, truth: dict | None = None) -> list[str]:
     """One line per camera: error against the truth before and after (where known), the stated 1-sigma
     (translation x/y/z cm and the largest rotation axis, posegraph only) and the inlier RMSE (posegraph: of
-    its pairs' point-to-plane residuals; ICP: nearest-point RMS against the others)."""
+    its pairs' point-to-plane residuals; ICP: nearest-point RMS against the others) and, posegraph only, its
+    agreement with the other cameras (a camera that disagrees is marked: it is left out of the maps)."""
     from vbm.calib.icp import pose_error
 
     lines = [
         f"{'camera':8s} {'initial error':>16s} {'final error':>16s} {'1-sigma x/y/z cm':>17s} {'1-sig deg':>9s}"
-        f" {'inlier RMSE':>11s}"
+        f" {'inlier RMSE':>11s} {'agrees':>7s}"
     ]
     for c, r in res.cameras.items():
         e0 = e1 = f"{'-':>16s}"
@@ -258,7 +259,11 @@ def camera_table(res, start: dict, truth: dict | None = None) -> list[str]:
             sig, sr = "-", f"{'-':>9s}"
         rm = r.quality.get("inlier_rmse_mm") if r.quality else None
         rmse = f"{rm:8.1f} mm" if rm is not None else f"{r.residual_m * 1000:8.1f} mm"
-        lines.append(f"{c:8s} {e0} {e1} {sig:>17s} {sr} {rmse}{'  ' + r.note if r.note else ''}")
+        ag = (r.quality or {}).get("agreement")
+        agree = f"{'-':>7s}" if ag is None else f"{ag * 100:6.1f}%"
+        if (r.quality or {}).get("agrees") is False:
+            agree += "  DISAGREES with the rig: left out of the maps"
+        lines.append(f"{c:8s} {e0} {e1} {sig:>17s} {sr} {rmse} {agree}{'  ' + r.note if r.note else ''}")
     return lines
 
 

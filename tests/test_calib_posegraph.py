@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from vbm.calib.calibfile import load_calib, save_calib
-from vbm.calib.cli import calib_cameras, error_summary
+from vbm.calib.cli import calib_cameras, camera_table, error_summary
 from vbm.calib.icp import pose_error, refine_extrinsics
 from vbm.calib.posegraph import CalibrationError, axis_errors, refine_posegraph
 from vbm.common.config import ICPParams, PoseGraphParams
@@ -206,6 +206,8 @@ def test_a_camera_that_disagrees_with_the_rig_is_flagged(small_sim, start, graph
     assert disagreeing(q2) == [worst] and q2[worst]["constrained"] is False
     (w,) = [w for w in res.warnings if "min_agreement" in w]
     assert w.startswith(f"{worst}: only ") and "left out of the map and the alignment" in w
+    (line,) = [x for x in camera_table(res, start) if x.startswith(worst)]
+    assert f"{100 * q2[worst]['agreement']:.1f}%  DISAGREES with the rig" in line
     # the same agreement, missing no more often than 50 times the rig's median camera: not flagged
     res = refine_posegraph(small_sim.views, start, params=strict.model_copy(update={"agreement_ratio": 50.0}))
     assert disagreeing({c: r.quality for c, r in res.cameras.items()}) == []
