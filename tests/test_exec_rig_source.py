@@ -35,3 +35,27 @@ def test_unknown_map_source_is_a_clear_error():
 
     with pytest.raises(ValueError, match="sim-rig"):
         registry.make("map_source", "kinect-9000", WS)
+
+
+def test_a_camera_that_disagrees_with_the_rig_is_left_out_of_the_simulated_rigs_maps(monkeypatch):
+    """The refinement flags a camera (``agrees: false``): the simulated rig, as the live loop does, maps the room
+    from the others and states only their 1-sigma."""
+    import vbm.sim.rig.mapper as mapper_mod
+    from vbm.sim.rig.render import RigConfig
+
+    refine = mapper_mod.refine
+
+    def flag_cam3(*args, **kwargs):
+        res = refine(*args, **kwargs)
+        res.quality["cameras"]["cam3"]["agrees"] = False
+        return res
+
+    monkeypatch.setattr(mapper_mod, "refine", flag_cam3)
+    m = mapper_mod.SimRigMapper(WS, n_frames=8, extrinsics="refined", rig_cfg=RigConfig(width=320, height=240))
+    try:
+        m.load(sample_scene(SceneConfig(), 2))
+        om, _, frames = m.capture()
+        assert "cam3" not in m.extrinsics and "cam3" not in m.sigma and len(m.extrinsics) == 7
+        assert sorted(f["camera"] for f in frames) == sorted(m.extrinsics) and om.known.any()
+    finally:
+        m.close()
