@@ -257,11 +257,11 @@ def camera_table(res, start: dict, truth: dict | None = None) -> list[str]:
             sr = f"{max(r.sigma_r_deg):9.2f}"
         else:
             sig, sr = "-", f"{'-':>9s}"
-        rm = r.quality.get("inlier_rmse_mm") if r.quality else None
+        q = r.quality or {}
+        rm, ag = q.get("inlier_rmse_mm"), q.get("agreement")
         rmse = f"{rm:8.1f} mm" if rm is not None else f"{r.residual_m * 1000:8.1f} mm"
-        ag = (r.quality or {}).get("agreement")
         agree = f"{'-':>7s}" if ag is None else f"{ag * 100:6.1f}%"
-        if (r.quality or {}).get("agrees") is False:
+        if q.get("agrees") is False:
             agree += "  DISAGREES with the rig: left out of the maps"
         lines.append(f"{c:8s} {e0} {e1} {sig:>17s} {sr} {rmse} {agree}{'  ' + r.note if r.note else ''}")
     return lines
