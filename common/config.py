@@ -720,7 +720,7 @@ class PoseGraphParams(Section):
     # a camera with fewer of its points on the other cameras' (its final fitness) that also misses agreement_ratio
     # times as often as the rig's median camera disagrees with the rig: its pose may be centimetres off, and it
     # is left out of the map and the alignment (30 calibrations of the simulated rig, 240 cameras: the two 4.95
-    # and 3.28 cm off at 0.887 and 0.950, 6.2 and 5.5 times the median's misses; the rest 0.966-0.997, <= 3.8)
+    # and 3.28 cm off at 0.887 and 0.950, 6.2 and 5.5 times the median's misses; the rest 0.966-0.999, <= 3.8)
     min_agreement: float = Field(0.96, ge=0.0, le=1.0)
     agreement_ratio: float = Field(4.5, ge=1.0)
     min_object_points: int = 200  # correspondences on the calibration objects a camera needs for an object edge
