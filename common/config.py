@@ -521,6 +521,16 @@ class MappingConfig(Section):
     )
     fusion: FusionParams = FusionParams()
     project: ProjectParams = ProjectParams()
+    fine_pixel: float | None = Field(
+        None,
+        gt=0.0,
+        le=0.015,
+        description="the cell (m) of a fine layer (vbm.mapping.fine) rasterised from the averaged views' points, on "
+        "which the footprint check re-tests the poses the map's own cells turn down; it must divide the "
+        "workspace's cell; null (the default): none. At 1 cm (3 % of a room unknown; 5 mm: 29 %, and an unknown "
+        "cell blocks) it kept no pose the map's own check turned down on 20 camera-map rooms with the true "
+        "extrinsics: the ragged boxes are as tight there",
+    )
 
 
 # ----------------------------------------------------------------------------------------------- calib
@@ -856,6 +866,11 @@ class PolicySettings(Section):
         le=0.5,
         description="ragged_edges only on a map whose stated calibration 1-sigma is at most this, m: beyond it the "
         "raggedness is the calibration's, and the cells are checked one by one",
+    )
+    fine_check: bool = Field(
+        True,
+        description="on a map with a fine layer (vbm.mapping.fine: 5 mm occupancy), the poses the footprint check "
+        "turns down on the map's 3 cm cells are tested again on it, grown by one fine cell and the clearance",
     )
 
 

@@ -25,6 +25,7 @@ BASE_FRAME = "base_link"  # REP 105
 ODOM_FRAME = "odom"  # REP 105
 ORTHO_FRAME = "ortho"  # the ortho image: origin at its top-left cell corner, x along columns, z down
 DETAIL_FRAME = "ortho_detail"  # the same for the detail crop
+FINE_FRAME = "ortho_fine"  # the same for the fine layer (vbm.mapping.fine)
 GOAL_FRAME = "vbm_goal"  # the base pose of the goal in flight
 
 

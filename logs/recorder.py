@@ -12,6 +12,7 @@ topic                                   schema                     what
 ``/ortho/known``                        foxglove.RawImage mono8    255 where observed
 ``/ortho/grid``                         foxglove.Grid              the height map in 3D (world frame)
 ``/ortho/detail/rgb|height|known``      foxglove.RawImage          the map's detail crop around the object, if any
+``/ortho/fine/state``                   foxglove.RawImage mono8    the map's fine layer, if any (0 free, 255, 128)
 ``/plan/candidates``                    foxglove.PosesInFrame      ranked candidates (best first)
 ``/plan/chosen``                        foxglove.PoseInFrame       the first candidate
 ``/robot/goal``                         foxglove.PoseInFrame       each goal sent
@@ -44,7 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vbm.common.frames import BASE_FRAME, DETAIL_FRAME, ODOM_FRAME, ORTHO_FRAME, camera_frame
+from vbm.common.frames import BASE_FRAME, DETAIL_FRAME, FINE_FRAME, ODOM_FRAME, ORTHO_FRAME, camera_frame
 from vbm.common.geometry import se2_compose, se2_invert, se2_matrix
 from vbm.common.workspace import WORLD_FRAME
 
@@ -306,13 +307,16 @@ class McapRecorder:
             {"episode": episode, "seed": seed, "scene": _scene_dict(scene)},
         )
 
-    def ortho_images(self, om, prefix: str, frame_id: str, t_ns: int) -> None:
-        """``{prefix}/rgb``, ``/height`` (exact float32), ``/known`` of an ortho map, in an image frame with its
-        origin at the top-left cell corner, x along columns (+x), y along rows (-y), z down, so the image lies
-        on the room seen from above."""
-        ws = om.workspace
+    def image_frame(self, ws, frame_id: str, t_ns: int) -> None:
+        """The frame of an image of workspace ``ws``: origin at its top-left cell corner, x along columns (+x),
+        y along rows (-y), z down, so the image lies on the room seen from above."""
         T = np.array([[1, 0, 0, ws.x_min], [0, -1, 0, ws.y_max], [0, 0, -1, ws.z_max], [0, 0, 0, 1]], np.float64)
         self.static_transform(self.world_frame, frame_id, T, t_ns)
+
+    def ortho_images(self, om, prefix: str, frame_id: str, t_ns: int) -> None:
+        """``{prefix}/rgb``, ``/height`` (exact float32), ``/known`` of an ortho map, in its image frame
+        (:meth:`image_frame`)."""
+        self.image_frame(om.workspace, frame_id, t_ns)
         self.image(f"{prefix}/rgb", om.rgb, "rgb8", frame_id, t_ns)
         self.image(f"{prefix}/height", om.height.astype(np.float32), "32FC1", frame_id, t_ns)
         self.image(f"{prefix}/known", om.known.astype(np.uint8) * 255, "mono8", frame_id, t_ns)
@@ -324,6 +328,9 @@ class McapRecorder:
         self.ortho_images(om, "/ortho", ORTHO_FRAME, t_ns)
         if om.detail is not None:
             self.ortho_images(om.detail, "/ortho/detail", DETAIL_FRAME, t_ns)
+        if om.fine is not None:
+            self.image_frame(om.fine.workspace, FINE_FRAME, t_ns)
+            self.image("/ortho/fine/state", om.fine.state, "mono8", FINE_FRAME, t_ns)
         self.grid(om, t_ns)
 
     def _plan_inputs(
@@ -339,6 +346,7 @@ class McapRecorder:
                 "map_source_name": source_name,
                 "workspace": inputs.ortho.workspace.model_dump(),
                 "detail_workspace": None if inputs.ortho.detail is None else inputs.ortho.detail.workspace.model_dump(),
+                "fine_workspace": None if inputs.ortho.fine is None else inputs.ortho.fine.workspace.model_dump(),
                 "sigma_m": inputs.ortho.sigma_m,
                 "robot_pose": [float(v) for v in inputs.robot_pose],
                 "scene": _scene_dict(inputs.scene),

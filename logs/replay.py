@@ -32,6 +32,7 @@ from vbm.common import registry
 from vbm.common.config import Config, ConfigError, validate
 from vbm.common.robot_description import use_robot
 from vbm.common.workspace import Workspace
+from vbm.mapping.fine import FineLayer
 from vbm.mapping.orthomap import OrthoMap
 from vbm.policy.planner import PlanInputs, PlanningError, Target
 
@@ -540,7 +541,10 @@ def _decode_image(data: bytes) -> tuple[np.ndarray, int]:
     return arr.copy(), m.timestamp.seconds * 1_000_000_000 + m.timestamp.nanos
 
 
-IMAGE_TOPICS = tuple(f"{p}/{n}" for p in ("/ortho", "/ortho/detail") for n in ("rgb", "height", "known"))
+IMAGE_TOPICS = (
+    *(f"{p}/{n}" for p in ("/ortho", "/ortho/detail") for n in ("rgb", "height", "known")),
+    "/ortho/fine/state",
+)
 
 
 def read_recording(path: Path | str) -> Recording:
@@ -694,10 +698,15 @@ def plan_inputs(rec: Recording, episode: int):
     if d.get("detail_workspace"):
         detail = OrthoMap(**layers("/ortho/detail"), workspace=Workspace(**d["detail_workspace"]))
     try:
+        fine = _fine_layer(rec, d, stamp, episode)
         om = OrthoMap(
-            **layers("/ortho"), workspace=Workspace(**d["workspace"]), detail=detail, sigma_m=d.get("sigma_m")
+            **layers("/ortho"),
+            workspace=Workspace(**d["workspace"]),
+            detail=detail,
+            sigma_m=d.get("sigma_m"),
+            fine=fine,
         )
-    except ValueError as exc:  # OrthoMapError: a recorded sigma_m out of range
+    except ValueError as exc:  # OrthoMapError: a recorded sigma_m out of range, a fine layer off its grid
         raise ReplayError(f"episode {episode}: recorded ortho map: {str(exc).splitlines()[0]}") from None
     target = d.get("target")
     if target is not None:
@@ -708,12 +717,27 @@ def plan_inputs(rec: Recording, episode: int):
     return PlanInputs(om, tuple(float(v) for v in d["robot_pose"]), d.get("scene") or None, target)
 
 
+def _fine_layer(rec: Recording, d: dict, stamp: int, episode: int):
+    """The recorded map's fine layer (:mod:`vbm.mapping.fine`), or None where it had none."""
+    if not d.get("fine_workspace"):
+        return None
+    state = rec.images.get(("/ortho/fine/state", stamp))
+    if state is None:
+        raise ReplayError(f"episode {episode}: ortho image /ortho/fine/state at stamp {stamp} is missing")
+    return FineLayer(state, Workspace(**d["fine_workspace"]))
+
+
 MAP_LAYERS = ("rgb", "height", "known")
 
 
 def same_map(a: OrthoMap, b: OrthoMap) -> bool:
-    """Two ortho maps are identical, their detail crops included (layers bit for bit, same workspaces)."""
+    """Two ortho maps are identical, their detail crops and fine layers included (layers bit for bit, same
+    workspaces)."""
     if a.workspace != b.workspace or not all(np.array_equal(getattr(a, n), getattr(b, n)) for n in MAP_LAYERS):
+        return False
+    if (a.fine is None) != (b.fine is None):
+        return False
+    if a.fine is not None and (a.fine.workspace != b.fine.workspace or not np.array_equal(a.fine.state, b.fine.state)):
         return False
     if (a.detail is None) != (b.detail is None):
         return False
@@ -730,6 +754,9 @@ def recorded_tree(rec: Recording) -> Config:
         policy.setdefault("runtime", "torch")  # recorded before ONNX Runtime ran the networks: torch did
         policy.setdefault("ragged_edges", False)  # recorded before a camera map's ragged boxes were rectangles
         policy.setdefault("ragged_bleed", 0.0)  # ... and before they were taken smaller by the map's bleed
+    mapping = tree.setdefault("mapping", {})
+    if isinstance(mapping, dict):
+        mapping.setdefault("fine_pixel", None)  # recorded before camera maps had a fine layer
     try:
         return validate(Config, tree, "the recording's tree")
     except ConfigError as exc:

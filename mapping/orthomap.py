@@ -31,6 +31,8 @@ class OrthoMap:
             camera's stated error at its range: :mod:`vbm.calib.uncertainty`); None where not stated (the
             simulator's exact render, a calib file without quality blocks). The planner's footprint clearance
             follows it (:func:`vbm.policy.plan.clearance_for`).
+        fine: optional occupancy of the same workspace on finer cells (:mod:`vbm.mapping.fine`: 5 mm), or
+            None. The footprint check re-tests on it the poses the map's own cells turn down.
     """
 
     rgb: np.ndarray
@@ -39,6 +41,7 @@ class OrthoMap:
     workspace: Workspace = field(default=DEFAULT_WORKSPACE)
     detail: OrthoMap | None = None
     sigma_m: float | None = None
+    fine: object | None = None  # a vbm.mapping.fine.FineLayer (which imports this module)
 
     def __post_init__(self) -> None:
         shape = self.workspace.shape
@@ -67,6 +70,14 @@ class OrthoMap:
                 raise OrthoMapError("detail's workspace must lie inside the map's workspace")
             if a.pixel > b.pixel:
                 raise OrthoMapError(f"detail's cells ({a.pixel} m) must be finer than the map's ({b.pixel} m)")
+        if self.fine is not None:
+            check = getattr(self.fine, "check_grid", None)
+            if check is None:
+                raise OrthoMapError(f"fine must be a vbm.mapping.fine.FineLayer, not {type(self.fine).__name__}")
+            try:
+                check(self.workspace)
+            except ValueError as exc:  # FineLayerError
+                raise OrthoMapError(str(exc)) from None
 
     @property
     def fully_known(self) -> bool:
@@ -75,8 +86,14 @@ class OrthoMap:
         return bool(np.all(self.known))
 
     def with_layers(self, rgb: np.ndarray, height: np.ndarray, known: np.ndarray) -> OrthoMap:
-        """A new map on the same grid with these layers, the same detail crop and the same stated error (a change
-        near the robot, e.g. its own model drawn in, keeps the crop around the object)."""
+        """A new map on the same grid with these layers, the same detail crop, fine layer and stated error (a
+        change near the robot, e.g. its own model drawn in, keeps the crop around the object)."""
         return OrthoMap(
-            rgb=rgb, height=height, known=known, workspace=self.workspace, detail=self.detail, sigma_m=self.sigma_m
+            rgb=rgb,
+            height=height,
+            known=known,
+            workspace=self.workspace,
+            detail=self.detail,
+            sigma_m=self.sigma_m,
+            fine=self.fine,
         )

@@ -1,4 +1,5 @@
-"""The camera path end to end: sources -> averaged views -> TSDF -> clutter removal -> OrthoMap (+ detail crop).
+"""The camera path end to end: sources -> averaged views -> TSDF -> clutter removal -> OrthoMap (+ detail crop, fine
+layer).
 
 Bad input is handled here, once, for every caller:
 
@@ -26,6 +27,7 @@ from vbm.common.config import FusionParams, ProjectParams
 from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.mapping.average import AveragedView
 from vbm.mapping.detail import detail_from_views, detail_window
+from vbm.mapping.fine import fine_from_views, fine_workspace
 from vbm.mapping.fusion import fuse_views
 from vbm.mapping.orthomap import OrthoMap
 from vbm.mapping.project import project_fused
@@ -80,12 +82,14 @@ def build_map(
     project: ProjectParams | None = None,
     undistort: bool = True,
     sigma: dict[str, float] | None = None,
+    fine: float | None = None,
 ) -> MapResult:
     """Averaged views + T_world_camera per camera -> OrthoMap (timed per stage), with its detail crop around the
     object (:mod:`vbm.mapping.detail`) when the map shows one. ``undistort``: ``mapping.undistort``
     (:func:`usable_views`). ``sigma``: each camera's stated 1-sigma (m, :mod:`vbm.calib.uncertainty`; None or a
     camera left out: not stated): its free-space votes loosen by it (:func:`vbm.mapping.project.free_space_votes`)
-    and the map states the worst used camera's (``OrthoMap.sigma_m``, when every used camera has one)."""
+    and the map states the worst used camera's (``OrthoMap.sigma_m``, when every used camera has one). ``fine``:
+    the cell (m) of the map's fine layer (``mapping.fine_pixel``, :mod:`vbm.mapping.fine`; None: none)."""
     tu = time.perf_counter()
     views, msgs = usable_views(views, undistort)
     t_undistort = time.perf_counter() - tu
@@ -111,6 +115,10 @@ def build_map(
     if win is not None:
         om.detail = detail_from_views(views, extrinsics, win)
     t3 = time.perf_counter()
+    if fine is not None:
+        om.fine = fine_from_views(views, extrinsics, fine_workspace(ws, fine)).with_tables()
+    t4 = time.perf_counter()
     info["cameras_used"] = [v.camera_id for v in views]
-    times = {"fuse": t1 - t0, "project": t2 - t1, "detail": t3 - t2, "map_total": t3 - t0, "undistort": t_undistort}
+    times = {"fuse": t1 - t0, "project": t2 - t1, "detail": t3 - t2, "fine": t4 - t3, "map_total": t4 - t0}
+    times["undistort"] = t_undistort
     return MapResult(om, times, info, msgs, fused)

@@ -19,6 +19,8 @@ Arrays (H, W: the workspace's shape; h, w: the detail crop's):
 * ``detail_rgb`` (h, w, 3) uint8, ``detail_height`` (h, w) float32, ``detail_known`` (h, w) bool,
   ``detail_workspace`` () unicode JSON, optional (all four or none): the detail crop (:mod:`vbm.mapping.detail`),
   the same layers on its own finer grid inside the map's.
+* ``fine_state`` (h', w') uint8, ``fine_workspace`` () unicode JSON, optional (both or none): the fine layer
+  (:mod:`vbm.mapping.fine`: 0 free, 255 occupied, 128 unknown), the map's bounds on finer cells.
 * ``sigma_m`` () float, optional: the map's stated 1-sigma (m, ``OrthoMap.sigma_m``: its worst camera's, from the
   calibration), which the planner's footprint clearance follows.
 
@@ -43,12 +45,14 @@ from pathlib import Path
 import numpy as np
 
 from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.mapping.fine import FineLayer
 from vbm.mapping.orthomap import OrthoMap
 from vbm.mapping.source import MapFrame
 
 FILE_PREFIX = "file:"  # run.map_source: file:PATH
 LAYERS = ("rgb", "height", "known")
 DETAIL_KEYS = tuple(f"detail_{k}" for k in (*LAYERS, "workspace"))
+FINE_KEYS = ("fine_state", "fine_workspace")
 
 
 class SavedMapError(ValueError):
@@ -72,6 +76,9 @@ def save_ortho(path: Path | str, om: OrthoMap, robot_pose=None) -> Path:
     if om.detail is not None:
         arrays |= _layers(om.detail, "detail_")
         arrays["detail_workspace"] = np.array(json.dumps(om.detail.workspace.model_dump()))
+    if om.fine is not None:
+        arrays["fine_state"] = np.ascontiguousarray(om.fine.state, dtype=np.uint8)
+        arrays["fine_workspace"] = np.array(json.dumps(om.fine.workspace.model_dump()))
     if om.sigma_m is not None:
         arrays["sigma_m"] = np.array(float(om.sigma_m))
     if robot_pose is not None:
@@ -133,7 +140,7 @@ def load_saved(path: Path | str, workspace: Workspace | None = None) -> tuple[Or
         if s.shape != () or s.dtype.kind != "f":
             raise SavedMapError(f"{path}: sigma_m must be one float (m), got {s.dtype} {s.shape}")
         sigma = float(s)
-    om = _ortho(path, arrays, "", ws, detail, sigma)
+    om = _ortho(path, arrays, "", ws, detail, sigma, _fine(path, arrays))
     pose = None
     if "robot_pose" in arrays:
         p = arrays["robot_pose"]
@@ -178,10 +185,32 @@ def _workspace(path: Path, arrays: dict, key: str) -> Workspace | None:
         raise SavedMapError(f"{path}: bad {key}: {why}") from None
 
 
+def _fine(path: Path, arrays: dict):
+    """The file's fine layer (:class:`vbm.mapping.fine.FineLayer`), or None where it holds none."""
+    present = [k for k in FINE_KEYS if k in arrays]
+    if not present:
+        return None
+    if len(present) != len(FINE_KEYS):
+        (missing,) = set(FINE_KEYS) - set(present)
+        raise SavedMapError(f"{path}: a fine layer needs both of {', '.join(FINE_KEYS)}; missing {missing}")
+    try:
+        return FineLayer(arrays["fine_state"], _workspace(path, arrays, "fine_workspace"))
+    except ValueError as exc:  # FineLayerError: wrong shape, dtype or states
+        raise SavedMapError(f"{path}: fine layer: {str(exc).splitlines()[0]}") from None
+
+
 def _ortho(
-    path: Path, arrays: dict, prefix: str, ws: Workspace, detail: OrthoMap | None = None, sigma_m: float | None = None
+    path: Path,
+    arrays: dict,
+    prefix: str,
+    ws: Workspace,
+    detail: OrthoMap | None = None,
+    sigma_m: float | None = None,
+    fine=None,
 ) -> OrthoMap:
     layers = {} if sigma_m is None else {"sigma_m": sigma_m}
+    if fine is not None:
+        layers["fine"] = fine
     for name, kinds in (("rgb", "u"), ("height", "f"), ("known", "b")):
         key = prefix + name
         if key not in arrays:

@@ -39,6 +39,7 @@ from vbm.common.robot_description import active_robot
 from vbm.mapping.orthomap import OrthoMap
 from vbm.policy.candidates import THRESHOLD, WIDEN, refine, select_candidates, widen
 from vbm.policy.features import NODE_DIM_COST, image_features, node_features
+from vbm.policy.fine_check import recheck
 from vbm.policy.hybrid import cost_map_from_ortho, select_hybrid
 from vbm.policy.model_robot import check_models
 from vbm.policy.navigation import rank_by_cost
@@ -114,6 +115,7 @@ def map_checks(
     ragged: float | None = None,
     prepared: tuple | None = None,
     bleed: float = 0.0,
+    fine: bool = True,
 ) -> tuple[np.ndarray, str | None]:
     """The planner's own checks of a (K, H, W) stage-1 map on the ortho map it was made from.
 
@@ -130,7 +132,8 @@ def map_checks(
     ``ragged``: ``policy.ragged_max_sigma`` (None: off): on a camera map calibrated that well, ragged boxes
     (:func:`ragged_boxes`), each taken ``bleed`` m smaller on every side (``policy.ragged_bleed``). ``prepared``:
     what the footprint check needs of the map alone, made before stage 1 ran (:func:`footprint_ahead`; the same
-    answer).
+    answer). ``fine`` (``policy.fine_check``): poses the footprint check turns down are tested again on the map's
+    fine layer, where it has one (:func:`vbm.policy.fine_check.recheck`).
 
     Returns the map (> 0 exactly on the poses kept, each with its stage-1 value, widened) and a note on a check
     that could not be made (else None)."""
@@ -150,8 +153,17 @@ def map_checks(
         rag = ragged_boxes(ortho, ragged)
         where = prob > 0
         ok = clear_poses_fitted(
-            occ, ortho.workspace, where, hidden, clearance=clearance, ragged=rag, fitted=fitted, bleed=bleed
+            occ,
+            ortho.workspace,
+            where,
+            hidden,
+            clearance=clearance,
+            ragged=rag,
+            fitted=fitted,
+            bleed=bleed,
         )
+        if fine and ortho.fine is not None:  # what the 3 cm cells turned down, tested again on the fine layer
+            ok = recheck(ok, where, ortho.workspace, ortho.fine, clearance)
         prob = np.where(ok, prob, zero).astype(prob.dtype)
     return prob, note
 
@@ -420,6 +432,7 @@ class Policy:
             self._ragged(),
             None if ahead is None else ahead.result(),
             self.settings.ragged_bleed,
+            self.settings.fine_check,
         )
         return prob, proposed, note
 

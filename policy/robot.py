@@ -297,7 +297,7 @@ def clear_poses_fitted(
         if len(vu) == 0:
             return np.zeros(where.shape, dtype=bool)
         v, u = np.divmod(vu, ws.width)
-        near = _reach_of(ws, (v.min(), v.max() + 1, u.min(), u.max() + 1), pad)
+        near = reach_of(ws, (v.min(), v.max() + 1, u.min(), u.max() + 1), pad)
     if fitted is None:
         fitted = fit_components(occ, ws, hidden, near=near, ragged=ragged, bleed=bleed)
     rects, explained = fitted.within(near)
@@ -317,10 +317,12 @@ def clear_poses_fitted(
     return ok
 
 
-def _reach_of(ws: Workspace, window: tuple[int, int, int, int], pad: float) -> tuple[slice, slice]:
-    """The cells a footprint (grown by ``pad`` m) at a pose in ``window`` (rows v0:v1, columns u0:u1) can reach:
-    the window grown by the robot's circumscribed radius and a cell, as (rows, columns) slices."""
-    r = math.ceil((active_robot().circumscribed_radius + pad) / ws.pixel) + 1
+def reach_of(ws: Workspace, window: tuple[int, int, int, int], pad: float | None = None) -> tuple[slice, slice]:
+    """The cells a footprint (grown by ``pad`` m; None: ``base.check_pad``) at a pose in ``window`` (rows v0:v1,
+    columns u0:u1) can reach: the window grown by the robot's circumscribed radius and a cell, as (rows,
+    columns) slices (the stops may lie past the grid)."""
+    robot = active_robot()
+    r = math.ceil((robot.circumscribed_radius + _pad(pad, robot)) / ws.pixel) + 1
     v0, v1, u0, u1 = (int(i) for i in window)
     return slice(max(v0 - r, 0), v1 + r), slice(max(u0 - r, 0), u1 + r)
 
@@ -337,7 +339,7 @@ def fit_ahead(
     """The boxes :func:`clear_poses_fitted` fits for poses inside ``window`` (rows v0:v1, columns u0:u1; None:
     anywhere), fitted before the poses are known (:func:`vbm.policy.boxes.fit_components` on every component a
     footprint there can reach): pass them as its ``fitted``, with the same ``hidden``, ``ragged`` and ``bleed``."""
-    near = None if window is None else _reach_of(ws, window, _pad(pad, active_robot()))
+    near = None if window is None else reach_of(ws, window, pad)
     return fit_components(occ, ws, hidden, near=near, ragged=ragged, bleed=bleed)
 
 

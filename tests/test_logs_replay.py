@@ -184,7 +184,7 @@ def test_replay_remakes_the_map_from_recorded_camera_frames(tmp_path, monkeypatc
 
         def capture(self):
             om = self.inner.capture().ortho
-            om.detail = None  # the toy camera is the coarse map: it has no detail crop
+            om.detail = om.fine = None  # the toy camera is the coarse map: no detail crop, no fine layer
             frames = [{"camera": "top", "rgb": om.rgb, "depth": om.height, "K": np.eye(3), "T_world_camera": T}]
             return MapFrame(om, {"capture": 0.0}, self.label, frames, t_last_input=time.perf_counter())
 
@@ -338,8 +338,11 @@ def test_repair_makes_a_torn_recording_readable_by_the_mcap_library(recording, t
     from mcap.reader import make_reader
 
     data = recording.read_bytes()
+    with open(recording, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    data_end = max(c.chunk_start_offset + c.chunk_length for c in chunks)
     torn = tmp_path / "torn.mcap"
-    torn.write_bytes(data[: int(len(data) * 0.8)])  # the writer killed: no summary, no footer
+    torn.write_bytes(data[: (data_end + len(data)) // 2])  # the writer killed in its summary: no footer
     with open(torn, "rb") as f, pytest.raises(Exception):  # noqa: B017 - what the library says varies
         list(make_reader(f).iter_messages())
     fixed = tmp_path / "fixed.mcap"

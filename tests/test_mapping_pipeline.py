@@ -164,3 +164,21 @@ def test_box_edges_do_not_grow_past_the_truth(world):
         out = np.minimum(out, np.hypot(np.maximum(np.abs(a) - b.lx / 2, 0), np.maximum(np.abs(q) - b.ly / 2, 0)))
     # the 3 cm / 1 % tolerance used before left 87 such cells here (10 frames), this one 70
     assert len(out) < 78 and np.percentile(out, 90) < 0.02, (len(out), np.percentile(out, 90))
+
+
+def test_a_fine_layer_from_the_views_matches_the_boxes(small_sim):
+    # mapping.fine_pixel: the views' points on 1 cm cells. Inside the simulator's boxes almost every seen cell is
+    # occupied: a few hold only a mixed pixel's point (averaged between a top and the floor, below 0.1 m)
+    from vbm.mapping.fine import FREE, OCCUPIED, fine_from_rects, fine_workspace
+
+    sim = small_sim
+    mr = build_map(sim.views, sim.rig.true_poses, fine=0.01)
+    fine, ws = mr.ortho.fine, fine_workspace(sim.truth.workspace, 0.01)
+    assert fine.workspace == ws and "fine" in mr.time_s
+    sc = sim.scene
+    boxes = [(b.rect, b.h) for b in sc.obstacles] + [(sc.table.rect, sc.table.h)]
+    inside = fine_from_rects(ws, [r for r, _ in boxes], [h for _, h in boxes]).state == OCCUPIED
+    seen = inside & (fine.state != 128)
+    assert ((fine.state == OCCUPIED) & inside).sum() > 0.99 * seen.sum() and seen.sum() > 0.7 * inside.sum()
+    assert ((fine.state == FREE) & inside).sum() < 0.002 * inside.sum()
+    assert build_map(sim.views, sim.rig.true_poses).ortho.fine is None  # off by default (mapping.fine_pixel)

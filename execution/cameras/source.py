@@ -120,7 +120,7 @@ class CamerasSource:
         extr = {cid: c.T_world_camera for cid, c in self.calib.items()}
         try:
             mp = self.mapping
-            res = build_map(views, extr, self.ws, mp.fusion, mp.project, mp.undistort, self.sigma)
+            res = build_map(views, extr, self.ws, mp.fusion, mp.project, mp.undistort, self.sigma, mp.fine_pixel)
         except MappingError as exc:
             raise MapSourceError(str(exc)) from None
         self.warnings += res.warnings
@@ -163,7 +163,8 @@ def remap(frames: list[dict], ws: Workspace, config: Config | None = None):
         extr[f["camera"]] = np.asarray(f["T_world_camera"], dtype=np.float64)
         if f.get("sigma_m") is not None:
             sigma[f["camera"]] = float(f["sigma_m"])
-    return build_map(views, extr, ws, mapping.fusion, mapping.project, mapping.undistort, sigma or None).ortho
+    mp = mapping
+    return build_map(views, extr, ws, mp.fusion, mp.project, mp.undistort, sigma or None, mp.fine_pixel).ortho
 
 
 @dataclass

@@ -93,7 +93,7 @@ def make_sample(world, cfg: SceneConfig, seed: int) -> dict:
     ws = cfg.workspace
     sc = sample_scene(cfg, seed)
     world.load(sc)
-    om = render_ortho(world, ws, detail=False)  # samples keep the 3 cm layers only
+    om = render_ortho(world, ws, detail=False, fine=None)  # samples keep the 3 cm layers only
     mask = a_valid(sc, ws)
     free = costmap_from_occupancy(occupancy(sc, ws), ws)
     dist = cost_to_all(sc, ws, NavGraph.build(free, ws.pixel))

@@ -218,8 +218,8 @@ class SimRigMapper:
             timings["calibrate"] = self.calibration_s
         mp = self.mapping
         views = [v for v in views if v.camera_id in self.extrinsics]  # a camera that disagrees is left out
-        mr = build_map(views, self.extrinsics, self.ws, mp.fusion, mp.project, mp.undistort, self.sigma)
-        timings.update({k: mr.time_s[k] for k in ("fuse", "project", "detail")})
+        mr = build_map(views, self.extrinsics, self.ws, mp.fusion, mp.project, mp.undistort, self.sigma, mp.fine_pixel)
+        timings.update({k: mr.time_s[k] for k in ("fuse", "project", "detail", "fine")})
         self.n_captures += 1
         frames = [
             {

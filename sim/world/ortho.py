@@ -14,6 +14,7 @@ import numpy as np
 from vbm.common.geometry import points_in_rect
 from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.mapping.detail import detail_window
+from vbm.mapping.fine import FINE_PIXEL, fine_from_rects, fine_workspace
 from vbm.mapping.orthomap import OrthoMap
 from vbm.sim.world.bullet import COLOUR_CUBE, COLOUR_FLOOR, COLOUR_OBSTACLE, COLOUR_TABLE, SimWorld
 
@@ -47,13 +48,19 @@ def cast_rays(world: SimWorld, xy: np.ndarray, z_top: float) -> tuple[np.ndarray
 
 
 def render_ortho(
-    world: SimWorld, workspace: Workspace = DEFAULT_WORKSPACE, method: str = "fast", detail: bool = True
+    world: SimWorld,
+    workspace: Workspace = DEFAULT_WORKSPACE,
+    method: str = "fast",
+    detail: bool = True,
+    fine: float | None = FINE_PIXEL,
 ) -> OrthoMap:
     """Render the loaded scene (robot included) top-down.
 
     Args:
         detail: also render the detail crop around the object (:mod:`vbm.mapping.detail`: 5 mm cells, placed
             from this map's object cells as a camera-path source places it) as ``OrthoMap.detail``.
+        fine: the cell (m) of the fine layer (:mod:`vbm.mapping.fine`): the boxes rasterised exactly, the robot
+            left out (the planner clears its own cells); None: no fine layer.
     Returns:
         OrthoMap: rgb (H, W, 3) uint8, height (H, W) float32 metres above the floor (0 on bare floor),
         known all True (the simulator knows everything); ``detail`` the crop, or None (``detail=False``, or no
@@ -88,5 +95,10 @@ def render_ortho(
     om = OrthoMap(rgb=rgb.reshape(H, W, 3), height=height.reshape(H, W), workspace=workspace)
     win = detail_window(om) if detail else None
     if win is not None:
-        om.detail = render_ortho(world, win, method, detail=False)
+        om.detail = render_ortho(world, win, method, detail=False, fine=None)
+    if fine is not None:
+        sc = world.scene
+        boxes = [(b.rect, b.h) for b in sc.obstacles] + [(sc.table.rect, sc.table.h)]
+        layer = fine_from_rects(fine_workspace(workspace, fine), [r for r, _ in boxes], [h for _, h in boxes])
+        om.fine = layer.with_tables()
     return om

@@ -1,0 +1,128 @@
+"""The footprint on the fine layer: is a base pose clear of every blocked fine cell (:mod:`vbm.mapping.fine`)?
+
+A pose is clear when its footprint, each part grown by ``FINE_GROWTH`` fine cells (a blocked centre's surface may
+reach up to the next centre) and the map's clearance, covers no blocked (occupied or unknown) fine cell centre,
+and lies inside the workspace. The planner asks it of the poses its 3 cm check turned down (hundreds a plan), so
+the count of blocked centres under a part is read off summed-area tables, O(1) a part:
+
+* yaw a multiple of 90 deg: the part is a rectangle along the grid, a range of rows and columns;
+* yaw an odd multiple of 45 deg: a range of the cell diagonals ``u - v`` and ``u + v``, on two tables of the
+  layer indexed by them (one per parity);
+* any other yaw (a grid of other than 4 or 8 yaw bins): the blocked region's border centres near the part
+  are tested one by one (a part with none inside lies all in one region: its centre decides).
+
+Frames: world (x, y) in m, yaw in rad; fine cells (v, u) as on every :class:`~vbm.common.workspace.Workspace`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from vbm.common.robot_description import active_robot
+from vbm.common.workspace import Workspace
+from vbm.mapping.fine import count, count_diagonal
+from vbm.policy.robot import _part_rects, footprint_inside
+
+FINE_GROWTH = 1.0  # fine cells the footprint grows by: a blocked centre's surface may reach up to the next centre
+
+
+def _window(fws: Workspace, poses: np.ndarray, reach: float) -> tuple[slice, slice]:
+    """The fine rows and columns within ``reach`` m of any of the (N, 3) poses, clipped to the layer."""
+    lo, hi = poses[:, :2].min(axis=0) - reach, poses[:, :2].max(axis=0) + reach
+    (v0, u0), (v1, u1) = fws.world_to_pix(np.array([[lo[0], hi[1]], [hi[0], lo[1]]]))
+    return slice(max(int(v0), 0), min(int(v1) + 1, fws.height)), slice(max(int(u0), 0), min(int(u1) + 1, fws.width))
+
+
+def _blocked_under(rects: np.ndarray, quarter: np.ndarray, fine) -> np.ndarray:
+    """(N,) int: blocked centres of the layer ``fine`` under each (N, 5) grown part (cx, cy, yaw, hx, hy) whose
+    yaw is a multiple of 45 deg; ``quarter`` (N,) int, the yaw in 45 deg steps."""
+    fws, tables = fine.workspace, fine.tables
+    px = fws.pixel
+    uc = (rects[:, 0] - fws.x_min) / px - 0.5  # the part's centre in cell units
+    vc = (fws.y_max - rects[:, 1]) / px - 0.5
+    out = np.zeros(len(rects), np.int64)
+    square = quarter % 2 == 0
+    if square.any():  # along the grid: hx along x at 0 and 180 deg, along y at 90 and 270
+        swap = (quarter[square] // 2) % 2 == 1
+        ex = np.where(swap, rects[square, 4], rects[square, 3]) / px
+        ey = np.where(swap, rects[square, 3], rects[square, 4]) / px
+        out[square] = count(tables.square, vc[square] - ey, vc[square] + ey, uc[square] - ex, uc[square] + ex)
+    diag = ~square
+    if diag.any():  # |dx + dy| / sqrt 2 = px |P - Pc| / sqrt 2 with P = u - v; |dy - dx| likewise with Q = u + v
+        swap = (quarter[diag] // 2) % 2 == 1  # 45 (and 225) deg: hx along (1, 1); 135 and 315: along (-1, 1)
+        e1 = np.where(swap, rects[diag, 4], rects[diag, 3]) * math.sqrt(2.0) / px
+        e2 = np.where(swap, rects[diag, 3], rects[diag, 4]) * math.sqrt(2.0) / px
+        h = fws.height
+        p, q = uc[diag] - vc[diag] + h - 1, uc[diag] + vc[diag]
+        out[diag] = count_diagonal(tables.diagonal, h, p - e1, p + e1, q - e2, q + e2)
+    return out
+
+
+def _border_hits(rects: np.ndarray, parts_r: float, blocked: np.ndarray, fws: Workspace, win) -> np.ndarray:
+    """(N,) bool: a blocked centre under each (N, 5) grown part of any yaw (the border test of the module doc);
+    ``parts_r``: the part's half diagonal, grown."""
+    from scipy.ndimage import binary_erosion
+    from scipy.spatial import cKDTree
+
+    border = blocked & ~binary_erosion(blocked, border_value=1)
+    pts = fws.pix_to_world(np.argwhere(border) + np.array([win[0].start, win[1].start]))
+    vu = fws.world_to_pix(rects[:, :2]) - np.array([win[0].start, win[1].start])
+    inside = (vu >= 0).all(axis=1) & (vu < np.array(blocked.shape)).all(axis=1)
+    hit = ~inside
+    hit[inside] = blocked[vu[inside, 0], vu[inside, 1]]  # the part's centre on a blocked cell
+    if not len(pts):
+        return hit
+    tree = cKDTree(pts)
+    for i in np.flatnonzero(~hit):
+        near = pts[tree.query_ball_point(rects[i, :2], parts_r)]
+        if len(near):
+            c, s = math.cos(rects[i, 2]), math.sin(rects[i, 2])
+            dx, dy = near[:, 0] - rects[i, 0], near[:, 1] - rects[i, 1]
+            hit[i] = bool(((np.abs(c * dx + s * dy) <= rects[i, 3]) & (np.abs(c * dy - s * dx) <= rects[i, 4])).any())
+    return hit
+
+
+def fine_clear(
+    poses: np.ndarray, ws: Workspace, fine, clearance: float = 0.0, growth: float = FINE_GROWTH
+) -> np.ndarray:
+    """Is the footprint at each pose clear on the fine layer (see the module doc)?
+
+    Args:
+        poses: (N, 3) float64 world poses (x, y, yaw), m / rad.
+        ws: the map's workspace (``fine``, a :class:`vbm.mapping.fine.FineLayer`, covers it on finer cells).
+        clearance: m the footprint grows by besides ``growth`` fine cells.
+    Returns:
+        (N,) bool. The robot's own cells are not cleared: a fine layer from sensors shows the robot, and a pose
+        it covers stays as the map's own cells decided.
+    """
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+    ok = footprint_inside(poses, ws)
+    if not ok.any():
+        return ok
+    fws, robot = fine.workspace, active_robot()
+    g = growth * fws.pixel + clearance
+    steps = poses[:, 2] / (math.pi / 4)
+    quarter = np.round(steps).astype(np.int64) % 8
+    on_grid = np.abs(steps - np.round(steps)) < 1e-9
+    win = None
+    for (_, _, hx, hy), rect in zip(robot.base.footprint, _part_rects(poses, robot.base.footprint, g), strict=True):
+        fast = ok & on_grid
+        if fast.any():
+            ok[fast] &= _blocked_under(rect[fast], quarter[fast], fine) == 0
+        slow = ok & ~on_grid
+        if slow.any():
+            win = win or _window(fws, poses[slow], robot.circumscribed_radius + g + fws.pixel)
+            ok[slow] &= ~_border_hits(rect[slow], math.hypot(hx, hy) + g, fine.blocked[win], fws, win)
+    return ok
+
+
+def recheck(ok: np.ndarray, where: np.ndarray, ws: Workspace, fine, clearance: float = 0.0) -> np.ndarray:
+    """(K, H, W) bool ``ok`` of the footprint check on the map's own cells, with the poses of ``where`` it turned
+    down tested again on the fine layer (:func:`fine_clear`) and kept where clear there (a new array)."""
+    idx = np.argwhere(where & ~ok)
+    out = ok.copy()
+    if len(idx):
+        out[tuple(idx[fine_clear(ws.index_to_pose(idx), ws, fine, clearance)].T)] = True
+    return out

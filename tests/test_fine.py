@@ -1,0 +1,148 @@
+"""The fine layer (``vbm.mapping.fine``) and the footprint check on it (``vbm.policy.fine_check``): states from boxes
+and from points, the summed-area counts, the check against a brute-force test, a pose hugging a table edge square
+to the grid, and the layer through saved maps."""
+
+import math
+
+import numpy as np
+import pytest
+
+from vbm.common.geometry import points_in_rect
+from vbm.common.robot_description import active_robot
+from vbm.common.workspace import Workspace
+from vbm.mapping.fine import (
+    FREE,
+    OCCUPIED,
+    UNKNOWN,
+    FineLayer,
+    FineLayerError,
+    count,
+    count_diagonal,
+    diagonal_tables,
+    fine_from_points,
+    fine_from_rects,
+    fine_workspace,
+    sat,
+)
+from vbm.mapping.orthomap import OrthoMap, OrthoMapError
+from vbm.mapping.saved import SavedMapError, load_ortho, save_ortho
+from vbm.policy.fine_check import FINE_GROWTH, fine_clear, recheck
+from vbm.policy.robot import _part_rects, clear_poses_fitted, footprint_collides, footprint_inside, map_occupancy
+
+WS = Workspace(x_min=-1.2, x_max=1.2, y_min=-1.2, y_max=1.2)  # 80 x 80 cells of 3 cm
+FWS = fine_workspace(WS)  # 480 x 480 of 5 mm
+
+
+def _flat(state: np.ndarray, ws: Workspace = WS) -> OrthoMap:
+    """An empty room's map on ``ws`` with this fine layer."""
+    return OrthoMap(
+        np.zeros((*ws.shape, 3), np.uint8), np.zeros(ws.shape, np.float32), workspace=ws, fine=FineLayer(state, FWS)
+    )
+
+
+def test_states_from_boxes_and_from_points():
+    layer = fine_from_rects(FWS, np.array([[0.0, 0.0, 0.0, 0.1, 0.05], [0.5, 0.5, 0.3, 0.1, 0.1]]), [0.7, 0.05])
+    centres = FWS.cell_centres()
+    assert (layer.state[points_in_rect(centres, np.array([0.0, 0.0, 0.0, 0.1, 0.05]))] == OCCUPIED).all()
+    assert (layer.state == OCCUPIED).sum() == 40 * 20  # 20 x 10 cm on 5 mm cells; the 5 cm box stays free
+    assert not (layer.state == UNKNOWN).any()
+    pts = np.array([[0.0025, 0.0025, 0.5], [0.0025, 0.0025, 0.0], [0.5025, 0.5025, 0.02], [np.nan, 0, 1], [9, 9, 1]])
+    got = fine_from_points(pts, FWS)
+    (v, u), (v2, u2) = FWS.world_to_pix(pts[:2, :2])[0], FWS.world_to_pix(pts[2, :2])
+    assert got.state[v, u] == OCCUPIED and got.state[v2, u2] == FREE
+    assert (got.state == UNKNOWN).sum() == FWS.height * FWS.width - 2
+
+
+def test_bad_layers_are_refused():
+    with pytest.raises(FineLayerError, match="uint8"):
+        FineLayer(np.zeros(FWS.shape, np.int32), FWS)
+    with pytest.raises(FineLayerError, match="not 0, 255 or 128"):
+        FineLayer(np.full(FWS.shape, 7, np.uint8), FWS)
+    with pytest.raises(FineLayerError, match="divide"):
+        fine_workspace(WS, 0.007)
+    other = fine_workspace(Workspace(x_min=-1.5, x_max=1.5, y_min=-1.2, y_max=1.2))
+    with pytest.raises(OrthoMapError, match="cover the map's workspace"):
+        OrthoMap(
+            np.zeros((*WS.shape, 3), np.uint8),
+            np.zeros(WS.shape),
+            workspace=WS,
+            fine=FineLayer(np.zeros(other.shape, np.uint8), other),
+        )
+
+
+def test_summed_area_counts_match_brute_force():
+    rng = np.random.default_rng(3)
+    b = rng.random((37, 23)) < 0.3
+    s, d = sat(b), diagonal_tables(b)
+    v, u = np.nonzero(b)
+    p, q = u - v + b.shape[0] - 1, u + v
+    for _ in range(200):
+        lo, hi = np.sort(rng.uniform(-3, 45, 2)), np.sort(rng.uniform(-3, 30, 2))
+        want = ((v >= lo[0] - 1e-9) & (v <= lo[1] + 1e-9) & (u >= hi[0] - 1e-9) & (u <= hi[1] + 1e-9)).sum()
+        assert int(count(s, *[np.array([x]) for x in (lo[0], lo[1], hi[0], hi[1])])[0]) == want
+        a, c = np.sort(rng.uniform(-3, 62, 2)), np.sort(rng.uniform(-3, 62, 2))
+        want = ((p >= a[0]) & (p <= a[1]) & (q >= c[0]) & (q <= c[1])).sum()
+        got = count_diagonal(d, b.shape[0], *[np.array([x]) for x in (a[0], a[1], c[0], c[1])])
+        assert int(got[0]) == want
+
+
+def test_the_check_matches_a_brute_force_test_at_every_yaw():
+    rng = np.random.default_rng(0)
+    rects = np.c_[rng.uniform(-1, 1, (4, 2)), rng.uniform(0, math.pi, 4), rng.uniform(0.05, 0.2, (4, 2))]
+    state = fine_from_rects(FWS, rects, np.full(4, 0.5)).state
+    state[rng.random(state.shape) < 2e-5] = UNKNOWN
+    layer = FineLayer(state, FWS)
+    yaws = np.r_[rng.integers(0, 8, 240) * math.pi / 4, rng.uniform(0, 2 * math.pi, 40)]
+    poses = np.c_[rng.uniform(-1.2, 1.2, (len(yaws), 2)), yaws]
+    blocked = FWS.cell_centres()[layer.blocked]
+    for clearance in (0.0, 0.012):
+        got = fine_clear(poses, WS, layer, clearance)
+        want = footprint_inside(poses, WS)
+        for i in np.flatnonzero(want):
+            parts = _part_rects(poses[i], active_robot().base.footprint, FINE_GROWTH * FWS.pixel + clearance)
+            want[i] = not any(points_in_rect(blocked, r).any() for r in parts)
+        assert got.any() and (~got).any() and np.array_equal(got, want)
+
+
+def test_the_fine_layer_keeps_poses_hugging_an_edge_square_to_the_grid_and_never_one_touching_it():
+    # a table square to the grid, its edge moved across a cell in 1 mm steps: the 3 cm check keeps 3/4 of a cell
+    # beyond the last covered centre, the fine layer one 5 mm cell beyond its own
+    robot, kept_more, k = (1.0, -1.0, 0.0), 0, 2  # yaw 90 deg: the base's long side along y
+    where = np.zeros((WS.n_rot, *WS.shape), bool)
+    where[k, 30:50, 38:42] = True
+    poses = WS.index_to_pose(np.argwhere(where))
+    for shift in np.arange(0.0, 0.03, 0.001):
+        table = np.array([0.0, 0.6 + shift, 0.0, 0.6, 0.2])
+        height = np.where(points_in_rect(WS.cell_centres(), table), 0.7, 0.0).astype(np.float32)
+        om = OrthoMap(
+            np.zeros((*WS.shape, 3), np.uint8), height, workspace=WS, fine=fine_from_rects(FWS, table[None], [0.7])
+        )
+        occ = map_occupancy(om, robot)
+        coarse = clear_poses_fitted(occ, WS, where)[where]
+        fine = recheck(clear_poses_fitted(occ, WS, where), where, WS, om.fine)[where]
+        touches = footprint_collides(poses, table[None])
+        assert not (fine & touches).any() and (fine >= coarse).all()
+        kept_more += int((fine & ~coarse).sum())
+        assert (~fine & touches).any()
+    assert kept_more >= 8  # 12: about one pose in ten shifts, per column
+
+
+def test_unknown_fine_cells_block():
+    state = np.zeros(FWS.shape, np.uint8)
+    pose = np.array([[0.0, 0.0, 0.0]])
+    assert fine_clear(pose, WS, FineLayer(state, FWS))[0]
+    v, u = FWS.world_to_pix(np.array([0.1, 0.0]))
+    state[v, u] = UNKNOWN
+    assert not fine_clear(pose, WS, FineLayer(state, FWS))[0]
+
+
+def test_a_saved_map_keeps_its_fine_layer_and_a_half_one_is_refused(tmp_path):
+    state = fine_from_rects(FWS, np.array([[0.3, 0.2, 0.4, 0.2, 0.1]]), [0.6]).state
+    om = _flat(state)
+    got = load_ortho(save_ortho(tmp_path / "m.npz", om))
+    assert got.fine.workspace == FWS and np.array_equal(got.fine.state, state)
+    arrays = dict(np.load(tmp_path / "m.npz"))
+    del arrays["fine_workspace"]
+    np.savez(tmp_path / "half.npz", **arrays)
+    with pytest.raises(SavedMapError, match="missing fine_workspace"):
+        load_ortho(tmp_path / "half.npz")
