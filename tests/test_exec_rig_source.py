@@ -21,9 +21,13 @@ def test_sim_rig_source_maps_the_room_from_cameras():
         assert {"fuse", "project", "robot_stamp"} <= set(frame.timings)
         # true extrinsics state no error: every camera 0, the map 0 (the planner's clearance 0 on it)
         assert [f["sigma_m"] for f in frame.frames] == [0.0] * 8 and om.sigma_m == 0.0
-        # the table top is seen at its height, the robot (self-stamped) at its own
-        v, u = WS.world_to_pix(np.array([sc.table.cx, sc.table.cy]))
-        assert om.known[v, u] and abs(om.height[v, u] - sc.table.h) < 0.05
+        # the table top is seen at its height (the tiny rig sees 41-50 % of its cells, by the noise draw), the robot
+        # (self-stamped) at its own
+        from vbm.common.geometry import points_in_rect
+
+        top = points_in_rect(WS.cell_centres(), np.asarray(sc.table.rect), pad=-0.05)
+        seen = top & om.known
+        assert seen.sum() > 0.3 * top.sum() and abs(np.median(om.height[seen]) - sc.table.h) < 0.02
         rv, ru = WS.world_to_pix(np.array(sc.robot[:2]))
         assert om.height[rv, ru] > 0.3
     finally:

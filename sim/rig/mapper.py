@@ -162,6 +162,7 @@ class SimRigMapper:
         self.sigma: dict[str, float] | None = None  # each camera's stated 1-sigma (m), as a calib file states it
         self.calibration_s = 0.0
         self.n_captures = 0
+        self.captures: dict[int, int] = {}  # captures made of each room (its scene seed): they seed its noise
         self.warnings: list[str] = []
 
     def load(self, scene) -> None:
@@ -199,23 +200,52 @@ class SimRigMapper:
         self.sigma = rig_sigmas(ext, qualities, prior)
         return ext
 
+    def _rig(self) -> SimRig:
+        """The rig over the loaded room, its noise seeded by the mapper's seed, the room's scene seed and how many
+        captures of that room came before (a room's maps do not depend on the rooms mapped before it)."""
+        room = int(self.scene.seed) + 1  # a scene built by hand has seed -1
+        k = self.captures.get(room, 0)
+        self.captures[room] = k + 1
+        seed = (int(self.seed) << 40) + (room << 16) + k % (1 << 16)
+        return SimRig(self.world, self.rig_cfg or RigConfig(), seed=seed)
+
+    def _views(self, rig: SimRig) -> list[AveragedView]:
+        return [average_source(c, self.n_frames, self.mapping.average) for c in rig.cameras]
+
+    def _calibrate_now(self, rig: SimRig, views: list[AveragedView]) -> float:
+        """Calibrate on these views of the loaded room (the refinement sees what the map sees: the views
+        undistorted when mapping.undistort is on); returns the time it took (s)."""
+        sim = SimViews(self.scene, rig, undistort_views(views, self.mapping.undistort), None)
+        tc = time.perf_counter()
+        self.extrinsics = self._calibrate(sim)
+        self.calibration_s = time.perf_counter() - tc
+        return self.calibration_s
+
+    def calibrate_on(self, scene) -> None:
+        """Calibrate the rig on ``scene`` now, from a capture of its own (``vbm-eval plan --map sim-rig``: every
+        shard of a run calibrates on the run's first room, so a room's map does not depend on the sharding).
+
+        Raises:
+            vbm.calib.align.AlignError: the alignment on the robot is refused there (the rig stays uncalibrated:
+                the next :meth:`capture` calibrates on its own room).
+        """
+        self.load(scene)
+        rig = self._rig()
+        self._calibrate_now(rig, self._views(rig))
+
     def capture(self):
-        """-> (OrthoMap, timings {render, average, calibrate?, fuse, project}, frames for a recorder)."""
+        """-> (OrthoMap, timings {render, average, calibrate?, fuse, project}, frames for a recorder). An
+        uncalibrated rig calibrates on this capture's views first."""
         if self.scene is None:
             raise RuntimeError("sim-rig: load a scene first")
         t0 = time.perf_counter()
-        rig = SimRig(self.world, self.rig_cfg or RigConfig(), seed=self.seed * 1000 + self.n_captures)
+        rig = self._rig()
         t1 = time.perf_counter()
-        views = [average_source(c, self.n_frames, self.mapping.average) for c in rig.cameras]
+        views = self._views(rig)
         t2 = time.perf_counter()
         timings = {"render": t1 - t0, "capture_average": t2 - t1}
         if self.extrinsics is None:
-            # the refinement sees what the map sees: the views undistorted when mapping.undistort is on
-            sim = SimViews(self.scene, rig, undistort_views(views, self.mapping.undistort), None)
-            tc = time.perf_counter()
-            self.extrinsics = self._calibrate(sim)
-            self.calibration_s = time.perf_counter() - tc
-            timings["calibrate"] = self.calibration_s
+            timings["calibrate"] = self._calibrate_now(rig, views)
         mp = self.mapping
         views = [v for v in views if v.camera_id in self.extrinsics]  # a camera that disagrees is left out
         mr = build_map(views, self.extrinsics, self.ws, mp.fusion, mp.project, mp.undistort, self.sigma, mp.fine_pixel)

@@ -77,14 +77,16 @@ def evaluate_plan(
     runtime: str = "auto",
     policy: PolicySettings | None = None,
     mapping=None,
+    calib_seed: int | None = None,
 ) -> tuple[dict, list[dict], list]:
     """Returns (summary, per-scene records, up to ``keep`` scenes' plot data).
 
     ``map_source``: the visual planners plan on the simulator's exact render (``analytic``) or on the map the
     simulated 8-camera rig makes of the same room (``sim-rig``: :class:`vbm.sim.rig.mapper.SimRigMapper`, the
-    live loop's ``--map sim-rig``, calibrated once with ``extrinsics``; a room where the rig's alignment on the
-    robot is refused is left out, ``calibration_refused``, and the next calibrates again); the scores always use
-    the truth.
+    live loop's ``--map sim-rig``, calibrated once with ``extrinsics`` on room ``calib_seed``, None: ``seed``, from
+    a capture of its own, so a shard of a run maps each room as the whole run does; where the rig's alignment on
+    the robot is refused, the first room mapped calibrates again, and a room refused there is left out,
+    ``calibration_refused``); the scores always use the truth.
     ``runtime``: ``policy.runtime`` of the learned planners (auto, onnx, torch). ``policy``: the rest of the tree's
     ``policy`` section (the arguments above override its fields); ``mapping``: the tree's ``mapping`` section for
     the camera maps (:class:`vbm.common.config.MappingConfig`; None: the defaults).
@@ -119,6 +121,7 @@ def evaluate_plan(
         from vbm.sim.rig.mapper import SimRigMapper
 
         mapper = SimRigMapper(ws, extrinsics=extrinsics, mapping=mapping)
+        _calibrate_first(mapper, cfg, seed if calib_seed is None else calib_seed)
 
     def make_map(world, scene):
         """The room's map; None where the rig's alignment on the robot is refused at this room (the next room
@@ -267,6 +270,24 @@ def _plan_shard(job: tuple) -> tuple[int, dict, list[dict], list]:
     return index, summary, records, plots
 
 
+def _calibrate_first(mapper, cfg: SceneConfig, seed: int) -> None:
+    """Calibrate the simulated rig on room ``seed`` (the next drawable one within 10), as a user calibrates once
+    before mapping rooms; a refused alignment leaves the first room mapped to calibrate (logged)."""
+    from vbm.calib.align import AlignError
+    from vbm.sim.world.scene import SceneError, sample_scene
+
+    for s in range(seed, seed + 10):
+        try:
+            scene = sample_scene(cfg, s)
+        except SceneError:
+            continue
+        try:
+            mapper.calibrate_on(scene)
+        except AlignError as e:
+            log.warning("calibration room %s: %s; the first room mapped calibrates instead", s, e)
+        return
+
+
 def evaluate_plan_sharded(
     ray: str, workers: int, shard: int, scenes: int, seed: int, stage1_spec: str | None, progress: bool = True, **kw
 ) -> tuple[dict, list[dict], list]:
@@ -277,6 +298,7 @@ def evaluate_plan_sharded(
     from vbm.sim import cluster
 
     keep = kw.pop("keep", 6)
+    kw.setdefault("calib_seed", seed)  # every shard's rig calibrates on the run's first room
     jobs = [
         (i, n, first, stage1_spec, active_robot().source, {**kw, "keep": keep if i == 0 else 0})
         for i, first, n in cluster.seed_shards(seed, scenes, shard)
