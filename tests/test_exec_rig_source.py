@@ -63,3 +63,31 @@ def test_a_camera_that_disagrees_with_the_rig_is_left_out_of_the_simulated_rigs_
         assert sorted(f["camera"] for f in frames) == sorted(m.extrinsics) and om.known.any()
     finally:
         m.close()
+
+
+def test_a_rooms_map_does_not_depend_on_the_rooms_mapped_before_it():
+    # vbm-eval plan --map sim-rig shards: each shard calibrates on the run's first room, then maps its own rooms
+    from vbm.logs.replay import same_map
+    from vbm.sim.rig.mapper import SimRigMapper
+    from vbm.sim.rig.render import RigConfig
+
+    a, b = sample_scene(SceneConfig(), 2), sample_scene(SceneConfig(), 3)
+    maps = []
+    for rooms in ((a, b), (b,)):
+        m = SimRigMapper(WS, n_frames=2, extrinsics="mocap", rig_cfg=RigConfig(width=160, height=120))
+        try:
+            m.calibrate_on(a)
+            for sc in rooms:
+                m.load(sc)
+                om = m.capture()[0]
+            maps.append(om)
+        finally:
+            m.close()
+    assert same_map(*maps)
+    m = SimRigMapper(WS, n_frames=2, extrinsics="mocap", rig_cfg=RigConfig(width=160, height=120))
+    try:
+        m.load(b)
+        first, again = m.capture()[0], m.capture()[0]
+    finally:
+        m.close()
+    assert not same_map(first, again)  # a room captured again gets new noise
