@@ -811,10 +811,12 @@ class PolicySettings(Section):
         "torch (the checkpoints), auto (onnx where the exports and ONNX Runtime are there, else torch with a warning)",
     )
     stage1_model: str | None = Field(
-        None,
-        description="the stage-1 model: a checkpoint path, or the name of one shipped in policy/models (e.g. "
-        "stage1_families: fine-tuned on the bench's scene families); its ONNX export beside it runs where it is "
-        "there. None: the robot description's model, else the shipped stage1_equivariant",
+        "auto",
+        description="the stage-1 model: a checkpoint path, or the name of one shipped in policy/models "
+        "(stage1_equivariant: trained on the default distribution; stage1_families: it fine-tuned on the bench's "
+        "scene families too); its ONNX export beside it runs where it is there. auto: the robot description's "
+        "model, else stage1_families; null: the robot description's model, else stage1_equivariant (the default "
+        "before 2026-12-24, which recordings made before then replay with)",
     )
     stage1_window: bool = Field(
         True,

@@ -724,7 +724,7 @@ def _fine_layer(rec: Recording, d: dict, stamp: int, episode: int):
     state = rec.images.get(("/ortho/fine/state", stamp))
     if state is None:
         raise ReplayError(f"episode {episode}: ortho image /ortho/fine/state at stamp {stamp} is missing")
-    return FineLayer(state, Workspace(**d["fine_workspace"]))
+    return FineLayer(state, Workspace(**d["fine_workspace"])).with_tables()
 
 
 MAP_LAYERS = ("rgb", "height", "known")
@@ -746,7 +746,8 @@ def same_map(a: OrthoMap, b: OrthoMap) -> bool:
 
 def recorded_tree(rec: Recording) -> Config:
     """The config tree the recording was made with (its ``tree``; a recording from before the tree was stored
-    ran on the defaults of every section it does not name)."""
+    ran on the defaults of every section it does not name, as they were then: the keys added since are set to
+    what ran before them)."""
     meta = rec.config or {}
     tree = copy.deepcopy(meta.get("tree") or {"workspace": meta.get("workspace") or {}})
     policy = tree.setdefault("policy", {})
@@ -754,6 +755,8 @@ def recorded_tree(rec: Recording) -> Config:
         policy.setdefault("runtime", "torch")  # recorded before ONNX Runtime ran the networks: torch did
         policy.setdefault("ragged_edges", False)  # recorded before a camera map's ragged boxes were rectangles
         policy.setdefault("ragged_bleed", 0.0)  # ... and before they were taken smaller by the map's bleed
+        if rec.config is not None:  # a config without the key: made before stage1_families was the default
+            policy.setdefault("stage1_model", None)  # (an unreadable config: the defaults, those of today)
     mapping = tree.setdefault("mapping", {})
     if isinstance(mapping, dict):
         mapping.setdefault("fine_pixel", None)  # recorded before camera maps had a fine layer

@@ -53,7 +53,8 @@ def count(s: np.ndarray, i_lo: np.ndarray, i_hi: np.ndarray, j_lo: np.ndarray, j
 
 def diagonal_tables(blocked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(h, w) bool -> the layer on its diagonals ``p = u - v + h - 1`` and ``q = u + v``, one :func:`sat` per
-    parity ``c`` of ``q`` (``p`` then has the parity of ``c + h - 1``), indexed ``[p // 2, q // 2]``."""
+    parity ``c`` of ``q`` (``p`` then has the parity of ``c + h - 1``), indexed ``[p // 2, q // 2]``: two
+    (n + 1, n + 1) int32 tables, n = (h + w) // 2 + 1."""
     h, w = blocked.shape
     n = (h + w) // 2 + 1
     out = []
@@ -67,8 +68,8 @@ def diagonal_tables(blocked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return out[0], out[1]
 
 
-def count_diagonal(tables, h: int, p_lo, p_hi, q_lo, q_hi) -> np.ndarray:
-    """Counts of blocked centres with ``p`` in [p_lo, p_hi] and ``q`` in [q_lo, q_hi] (float bounds, ends
+def count_diagonal(tables: tuple[np.ndarray, np.ndarray], h: int, p_lo, p_hi, q_lo, q_hi) -> np.ndarray:
+    """Counts of blocked centres with ``p`` in [p_lo, p_hi] and ``q`` in [q_lo, q_hi] ((N,) float bounds, ends
     included) on :func:`diagonal_tables` of a layer ``h`` rows high: (N,) int."""
     out = 0
     for c, s in enumerate(tables):
@@ -107,10 +108,11 @@ class FineLayer:
         s = np.asarray(self.state)
         if s.shape != self.workspace.shape or s.dtype != np.uint8:
             raise FineLayerError(f"state must be {self.workspace.shape} uint8, got {s.shape} {s.dtype}")
-        bad = ~np.isin(s, (FREE, OCCUPIED, UNKNOWN))
+        bad = (s != FREE) & (s != OCCUPIED) & (s != UNKNOWN)
         if bad.any():
             raise FineLayerError(f"state holds {int(bad.sum())} cells that are not {FREE}, {OCCUPIED} or {UNKNOWN}")
-        self.state = s
+        self.state = s.copy()
+        self.state.flags.writeable = False  # the tables are made from it once
 
     @property
     def blocked(self) -> np.ndarray:
@@ -119,8 +121,8 @@ class FineLayer:
 
     @cached_property
     def tables(self) -> FineTables:
-        """The :class:`FineTables` of :attr:`blocked`, made on first use and kept (about 20 ms for a 4.8 m room
-        on 5 mm cells: map sources make them with the layer, so a plan does not wait for them)."""
+        """The :class:`FineTables` of :attr:`blocked`, made on first use and kept (20-35 ms for a 4.8 m room on
+        5 mm cells: map sources, saved maps and replays make them with the layer, so a plan does not wait)."""
         b = self.blocked
         return FineTables(sat(b), diagonal_tables(b))
 

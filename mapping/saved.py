@@ -194,7 +194,7 @@ def _fine(path: Path, arrays: dict):
         (missing,) = set(FINE_KEYS) - set(present)
         raise SavedMapError(f"{path}: a fine layer needs both of {', '.join(FINE_KEYS)}; missing {missing}")
     try:
-        return FineLayer(arrays["fine_state"], _workspace(path, arrays, "fine_workspace"))
+        return FineLayer(arrays["fine_state"], _workspace(path, arrays, "fine_workspace")).with_tables()
     except ValueError as exc:  # FineLayerError: wrong shape, dtype or states
         raise SavedMapError(f"{path}: fine layer: {str(exc).splitlines()[0]}") from None
 

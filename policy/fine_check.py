@@ -1,8 +1,12 @@
 """The footprint on the fine layer: is a base pose clear of every blocked fine cell (:mod:`vbm.mapping.fine`)?
 
-A pose is clear when its footprint, each part grown by ``FINE_GROWTH`` fine cells (a blocked centre's surface may
-reach up to the next centre) and the map's clearance, covers no blocked (occupied or unknown) fine cell centre,
-and lies inside the workspace. The planner asks it of the poses its 3 cm check turned down (hundreds a plan), so
+A pose is clear when its footprint, each part grown by ``FINE_GROWTH`` fine cells and the map's clearance, covers
+no blocked (occupied or unknown) fine cell centre, and lies inside the workspace. Along an edge the true surface
+lies before the next free centre (one cell); behind a box's corner turned against the footprint the nearest
+covered centre can lie 1.5 cells deep (a footprint along the grid, a corner at 45 deg; 1.41 for a footprint at
+45 deg and a corner along the grid). With one cell of growth a corner went up to 0.74 mm into the shipped
+robot's footprint (1.64 mm into the second robot's); with 1.5, none (1,500 corners each at random, grid and
+diagonal yaws, both robots). The planner asks it of the poses its 3 cm check turned down (hundreds a plan), so
 the count of blocked centres under a part is read off summed-area tables, O(1) a part:
 
 * yaw a multiple of 90 deg: the part is a rectangle along the grid, a range of rows and columns;
@@ -20,12 +24,13 @@ import math
 
 import numpy as np
 
+from vbm.common.geometry import points_in_rect
 from vbm.common.robot_description import active_robot
 from vbm.common.workspace import Workspace
 from vbm.mapping.fine import count, count_diagonal
 from vbm.policy.robot import _part_rects, footprint_inside
 
-FINE_GROWTH = 1.0  # fine cells the footprint grows by: a blocked centre's surface may reach up to the next centre
+FINE_GROWTH = 1.5  # fine cells the footprint grows by (module doc)
 
 
 def _window(fws: Workspace, poses: np.ndarray, reach: float) -> tuple[slice, slice]:
@@ -60,9 +65,10 @@ def _blocked_under(rects: np.ndarray, quarter: np.ndarray, fine) -> np.ndarray:
     return out
 
 
-def _border_hits(rects: np.ndarray, parts_r: float, blocked: np.ndarray, fws: Workspace, win) -> np.ndarray:
-    """(N,) bool: a blocked centre under each (N, 5) grown part of any yaw (the border test of the module doc);
-    ``parts_r``: the part's half diagonal, grown."""
+def _border_hits(rects: np.ndarray, blocked: np.ndarray, fws: Workspace, win: tuple[slice, slice]) -> np.ndarray:
+    """(N,) bool: a blocked centre under each (N, 5) grown part (cx, cy, yaw, hx, hy; world frame, m / rad) of any
+    yaw (the border test of the module doc). ``blocked``: the layer's (h, w) bool blocked cells in ``win`` (its
+    fine rows and columns, holding every part)."""
     from scipy.ndimage import binary_erosion
     from scipy.spatial import cKDTree
 
@@ -76,11 +82,8 @@ def _border_hits(rects: np.ndarray, parts_r: float, blocked: np.ndarray, fws: Wo
         return hit
     tree = cKDTree(pts)
     for i in np.flatnonzero(~hit):
-        near = pts[tree.query_ball_point(rects[i, :2], parts_r)]
-        if len(near):
-            c, s = math.cos(rects[i, 2]), math.sin(rects[i, 2])
-            dx, dy = near[:, 0] - rects[i, 0], near[:, 1] - rects[i, 1]
-            hit[i] = bool(((np.abs(c * dx + s * dy) <= rects[i, 3]) & (np.abs(c * dy - s * dx) <= rects[i, 4])).any())
+        near = pts[tree.query_ball_point(rects[i, :2], math.hypot(rects[i, 3], rects[i, 4]))]  # its half diagonal
+        hit[i] = bool(len(near)) and bool(points_in_rect(near, rects[i]).any())
     return hit
 
 
@@ -91,8 +94,10 @@ def fine_clear(
 
     Args:
         poses: (N, 3) float64 world poses (x, y, yaw), m / rad.
-        ws: the map's workspace (``fine``, a :class:`vbm.mapping.fine.FineLayer`, covers it on finer cells).
-        clearance: m the footprint grows by besides ``growth`` fine cells.
+        ws: the map's workspace.
+        fine: the map's :class:`vbm.mapping.fine.FineLayer` (``ws``'s bounds on finer cells).
+        clearance: m the footprint grows by besides ``growth``.
+        growth: fine cells each footprint part grows by (``FINE_GROWTH``).
     Returns:
         (N,) bool. The robot's own cells are not cleared: a fine layer from sensors shows the robot, and a pose
         it covers stays as the map's own cells decided.
@@ -107,14 +112,15 @@ def fine_clear(
     quarter = np.round(steps).astype(np.int64) % 8
     on_grid = np.abs(steps - np.round(steps)) < 1e-9
     win = None
-    for (_, _, hx, hy), rect in zip(robot.base.footprint, _part_rects(poses, robot.base.footprint, g), strict=True):
+    for rect in _part_rects(poses, robot.base.footprint, g):
         fast = ok & on_grid
         if fast.any():
             ok[fast] &= _blocked_under(rect[fast], quarter[fast], fine) == 0
         slow = ok & ~on_grid
         if slow.any():
-            win = win or _window(fws, poses[slow], robot.circumscribed_radius + g + fws.pixel)
-            ok[slow] &= ~_border_hits(rect[slow], math.hypot(hx, hy) + g, fine.blocked[win], fws, win)
+            # every grown part within the circumscribed radius grown by g along both of its axes
+            win = win or _window(fws, poses[slow], robot.circumscribed_radius + math.sqrt(2.0) * g + fws.pixel)
+            ok[slow] &= ~_border_hits(rect[slow], fine.blocked[win], fws, win)
     return ok
 
 

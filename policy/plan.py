@@ -58,6 +58,7 @@ from vbm.policy.runtime import SHIPPED_STAGE2, RuntimeUnavailable, pick_stage1, 
 from vbm.policy.stage1_spec import SHIPPED as SHIPPED_STAGE1
 
 SELECTORS = ("gnn", "hybrid")
+DEFAULT_STAGE1_MODEL = "stage1_families"  # policy.stage1_model: auto, for a robot without a model of its own
 
 
 LABELS = {
@@ -246,11 +247,13 @@ class Policy:
         self.label = LABELS[selector]
         threads = st.torch_threads
         own1, own2 = active_robot().model_file("stage1"), active_robot().model_file("stage2")  # the robot's models
-        if st.stage1_model is not None:  # policy.stage1_model: a model chosen in the tree
+        if st.stage1_model == "auto":  # the robot's own, else the shipped model for more scene families
+            own1 = own1 or stage1_model_path(DEFAULT_STAGE1_MODEL)
+        elif st.stage1_model is not None:  # policy.stage1_model: a model chosen in the tree
             own1 = stage1_model_path(st.stage1_model)
         try:
             if stage1 is None and own1 is not None:
-                stage1 = _torch_stage1(own1)
+                stage1 = own1  # its export, or torch's checkpoint (policy.runtime)
             self.stage1 = pick_stage1(stage1, st.runtime, threads, _torch_stage1)
             self.stage2 = None
             if selector == "gnn":

@@ -241,16 +241,20 @@ def _fallback(runtime: str, what: str, exc: Exception) -> None:
 
 
 def pick_stage1(stage1, runtime: str, threads: int | None, load_torch):
-    """The stage-1 model the planner runs. ``stage1``: None (the shipped checkpoint), a model loaded from a
-    checkpoint (its ``path``; on torch it is swapped for that checkpoint's export unless ``runtime`` is
-    ``torch``), one built in memory on torch (kept, no warning: it has no export; ``onnx`` refuses it) or any
-    other stand-in with ``predict`` (kept).
+    """The stage-1 model the planner runs. ``stage1``: None (the shipped checkpoint), a checkpoint's path (its
+    export, torch only where ``runtime`` is ``torch`` or as the fallback), a model loaded from a checkpoint (its
+    ``path``; on torch it is swapped for that checkpoint's export unless ``runtime`` is ``torch``), one built in
+    memory on torch (kept, no warning: it has no export; ``onnx`` refuses it) or any other stand-in with
+    ``predict`` (kept).
     ``load_torch(path)`` loads a checkpoint on torch (the fallback)."""
     if runtime not in RUNTIMES:
         raise RuntimeUnavailable(f"policy.runtime must be one of {RUNTIMES}, got {runtime!r}")
-    if stage1 is not None and getattr(stage1, "runtime", None) != "torch":
+    if isinstance(stage1, (str, Path)):
+        stage1, path = None, Path(stage1)
+    elif stage1 is not None and getattr(stage1, "runtime", None) != "torch":
         return stage1  # already on ONNX Runtime, or not a network (e.g. the oracle's A_valid)
-    path = SHIPPED if stage1 is None else getattr(stage1, "path", None)
+    else:
+        path = SHIPPED if stage1 is None else getattr(stage1, "path", None)
     if path is None:  # a torch model built in memory has no export: it runs as given
         if runtime == "onnx":
             raise RuntimeUnavailable("policy.runtime is onnx but the stage-1 model was built in memory (no export)")

@@ -89,7 +89,7 @@ def test_summed_area_counts_match_brute_force():
 def test_the_check_matches_a_brute_force_test_at_every_yaw():
     rng = np.random.default_rng(0)
     rects = np.c_[rng.uniform(-1, 1, (4, 2)), rng.uniform(0, math.pi, 4), rng.uniform(0.05, 0.2, (4, 2))]
-    state = fine_from_rects(FWS, rects, np.full(4, 0.5)).state
+    state = fine_from_rects(FWS, rects, np.full(4, 0.5)).state.copy()
     state[rng.random(state.shape) < 2e-5] = UNKNOWN
     layer = FineLayer(state, FWS)
     yaws = np.r_[rng.integers(0, 8, 240) * math.pi / 4, rng.uniform(0, 2 * math.pi, 40)]
@@ -105,13 +105,13 @@ def test_the_check_matches_a_brute_force_test_at_every_yaw():
 
 
 def test_the_fine_layer_keeps_poses_hugging_an_edge_square_to_the_grid_and_never_one_touching_it():
-    # a table square to the grid, its edge moved across a cell in 1 mm steps: the 3 cm check keeps 3/4 of a cell
-    # beyond the last covered centre, the fine layer one 5 mm cell beyond its own
-    robot, kept_more, k = (1.0, -1.0, 0.0), 0, 2  # yaw 90 deg: the base's long side along y
+    # a table square to the grid, its edge moved across a cell in 0.5 mm steps: the 3 cm check keeps 3/4 of a cell
+    # beyond the last covered centre, the fine layer 1.5 of its 5 mm cells beyond its own
+    robot, kept_more = (1.0, -1.0, 0.0), 0
     where = np.zeros((WS.n_rot, *WS.shape), bool)
-    where[k, 30:50, 38:42] = True
+    where[0:3:2, 30:50, 38:42] = True  # yaw 0 and 90 deg
     poses = WS.index_to_pose(np.argwhere(where))
-    for shift in np.arange(0.0, 0.03, 0.001):
+    for shift in np.arange(0.0, 0.03, 0.0005):
         table = np.array([0.0, 0.6 + shift, 0.0, 0.6, 0.2])
         height = np.where(points_in_rect(WS.cell_centres(), table), 0.7, 0.0).astype(np.float32)
         om = OrthoMap(
@@ -124,7 +124,7 @@ def test_the_fine_layer_keeps_poses_hugging_an_edge_square_to_the_grid_and_never
         assert not (fine & touches).any() and (fine >= coarse).all()
         kept_more += int((fine & ~coarse).sum())
         assert (~fine & touches).any()
-    assert kept_more >= 8  # 12: about one pose in ten shifts, per column
+    assert kept_more > 0
 
 
 def test_unknown_fine_cells_block():
@@ -146,3 +146,27 @@ def test_a_saved_map_keeps_its_fine_layer_and_a_half_one_is_refused(tmp_path):
     np.savez(tmp_path / "half.npz", **arrays)
     with pytest.raises(SavedMapError, match="missing fine_workspace"):
         load_ortho(tmp_path / "half.npz")
+
+
+def test_the_check_never_keeps_a_pose_into_a_box_at_any_box_or_footprint_yaw():
+    # the true edge lies before the next free centre, up to a cell's diagonal from a covered one at a corner:
+    # one cell plus half its diagonal of growth keeps every pose off every box, turned any way
+    rng = np.random.default_rng(11)
+    rects = np.c_[rng.uniform(-0.6, 0.6, (40, 2)), rng.uniform(0, math.pi, 40), rng.uniform(0.1, 0.4, (40, 2))]
+    rects[:10, 2] = 0.0  # square to the grid
+    rects[10:20, 2] = math.pi / 4
+    k = rng.integers(0, 8, 4000)
+    poses = np.c_[np.round(rng.uniform(-1.0, 1.0, (4000, 2)) / 0.03) * 0.03 + 0.015, 2 * math.pi * k / 8]
+    kept_into = 0
+    for i in range(0, 40, 4):
+        layer = fine_from_rects(FWS, rects[i : i + 4], np.full(4, 0.5))
+        kept_into += int((fine_clear(poses, WS, layer) & footprint_collides(poses, rects[i : i + 4])).sum())
+    assert kept_into == 0
+
+
+def test_a_pose_into_a_turned_box_corner_is_refused():
+    # found on review: with one cell of growth this pose, 0.88 mm into a box turned 135 deg, was kept
+    box = np.array([[-0.363824, 0.631076, 3 * math.pi / 4, 0.204875, 0.220739]])
+    pose = np.array([[0.015, -0.015, math.pi]])
+    assert footprint_collides(pose, box)[0]
+    assert not fine_clear(pose, WS, fine_from_rects(FWS, box, [0.7]))[0]

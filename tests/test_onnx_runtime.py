@@ -77,7 +77,10 @@ def stage2_pair():
 
 @pytest.fixture(scope="module")
 def policies():
-    return Policy(settings=PolicySettings(runtime="torch")), Policy(settings=PolicySettings(runtime="onnx"))
+    """The planner on torch and on ONNX Runtime, stage 1 the shipped stage1_equivariant (exact to the bit on
+    these maps; the default stage1_families: the same decisions, :func:`test_the_default_model_decides_alike`)."""
+    eq = {"stage1_model": "stage1_equivariant"}
+    return Policy(settings=PolicySettings(runtime="torch", **eq)), Policy(settings=PolicySettings(runtime="onnx", **eq))
 
 
 # ------------------------------------------------------------------------------------------ the exports
@@ -206,6 +209,15 @@ def test_planner_on_onnx_plans_as_on_torch(policies, world):
         assert b.extra["runtime"] == {"stage1": "onnx", "stage2": "onnx"} and a.extra["runtime"]["stage1"] == "torch"
         assert np.array_equal(a.candidates, b.candidates)
         assert np.abs(a.selection - b.selection).max() < PROB_TOL
+
+
+def test_the_default_model_decides_alike(world):
+    """The default stage 1 (``policy.stage1_model: auto``: stage1_families) on torch and on ONNX Runtime: the same
+    choice and ranked poses (a candidate may differ where two poses of a block tie within the export's 2e-6)."""
+    pt, po = Policy(settings=PolicySettings(runtime="torch")), Policy(settings=PolicySettings(runtime="onnx"))
+    assert pt.stage1.path.name == po.stage1.path.name == "stage1_families.pt"
+    for om, robot in [_test_map(), *_sim_maps(world, (900001, 900002, 900003))]:
+        assert pt.plan(om, robot, rank=3).decision() == po.plan(om, robot, rank=3).decision()
 
 
 # --------------------------------------------------------------------------------- choice and fallbacks

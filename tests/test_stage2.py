@@ -244,28 +244,29 @@ def test_plan_eval_on_a_scene_family_with_infeasible_scenes(tmp_path):
 
 def test_plan_eval_on_camera_maps(tmp_path, monkeypatch):
     """``vbm-eval plan --map sim-rig``: the visual planners plan on the map the simulated camera rig makes of
-    each room (as in the live loop), scored against the same truth; a room where the rig's alignment is refused
-    is left out and the next calibrates again; a bad map source or extrinsics refused."""
+    each room (as in the live loop), scored against the same truth; the rig calibrates on the run's first room,
+    where the alignment is refused there the first room mapped calibrates, a room refused then is left out and the
+    next calibrates again; a bad map source or extrinsics refused."""
     from vbm.calib.align import AlignError
     from vbm.sim.rig.mapper import SimRigMapper
     from vbm.sim.studies.cli import app as eval_app
 
     calibrate, calls = SimRigMapper._calibrate, []
 
-    def refused_once(self, sim):
+    def refused_twice(self, sim):
         calls.append(sim.scene.seed)
-        if len(calls) == 1:
+        if len(calls) <= 2:
             raise AlignError("--align-robot: poor fit (a test's)")
         return calibrate(self, sim)
 
-    monkeypatch.setattr(SimRigMapper, "_calibrate", refused_once)
+    monkeypatch.setattr(SimRigMapper, "_calibrate", refused_twice)
     out = tmp_path / "cam.json"
     args = ["plan", "--scenes", "2", "--seed", "500300", "--methods", "nbs,vbm-hybrid", "--no-astar", "--quiet"]
     res = CliRunner().invoke(eval_app, [*args, "--map", "sim-rig", "--extrinsics", "truth", "--json", str(out)])
     assert res.exit_code == 0, res.output
     d = json.loads(out.read_text())
     assert d["map"] == "sim-rig (8 RGB-D cameras, extrinsics truth)" and "visual planners on: sim-rig" in res.output
-    assert calls == [500300, 500301] and d["excluded_reasons"]["calibration_refused"] == 1
+    assert calls == [500300, 500300, 500301] and d["excluded_reasons"]["calibration_refused"] == 1
     assert d["scenes_used"] == 1 and d["per_scene"][0]["seed"] == 500301
     rec = d["per_scene"][0]["vbm-hybrid"]
     assert rec["pose"] is not None and d["nbs"]["success_rate"] == 1.0
