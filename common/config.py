@@ -871,7 +871,7 @@ class PolicySettings(Section):
     )
     fine_check: bool = Field(
         True,
-        description="on a map with a fine layer (vbm.mapping.fine: 5 mm occupancy), the poses the footprint check "
+        description="on a map with a fine layer (vbm.mapping.fine: 2.5 mm occupancy), the poses the footprint check "
         "turns down on the map's 3 cm cells are tested again on it, grown by one fine cell and the clearance",
     )
 

@@ -25,7 +25,7 @@ from vbm.common.workspace import Workspace
 from vbm.mapping.fusion import backproject
 from vbm.mapping.orthomap import OBSTACLE_HEIGHT
 
-FINE_PIXEL = 0.005  # m: the layer's cell edge (a whole number of them in the map's cell)
+FINE_PIXEL = 0.0025  # m: the layer's cell edge (a whole number of them in the map's cell)
 FREE, OCCUPIED, UNKNOWN = 0, 255, 128  # the layer's cell states (as a mono8 image: free black, occupied white)
 EPS = 1e-9  # a centre on a query's edge is inside it (as vbm.common.geometry.points_in_rect has it)
 
@@ -121,8 +121,9 @@ class FineLayer:
 
     @cached_property
     def tables(self) -> FineTables:
-        """The :class:`FineTables` of :attr:`blocked`, made on first use and kept (20-35 ms for a 4.8 m room on
-        5 mm cells: map sources, saved maps and replays make them with the layer, so a plan does not wait)."""
+        """The :class:`FineTables` of :attr:`blocked`, made on first use and kept (about 0.15 s for a 4.8 m room on
+        2.5 mm cells, 44 MB: map sources, saved maps and replays make them with the layer, so a plan does not
+        wait)."""
         b = self.blocked
         return FineTables(sat(b), diagonal_tables(b))
 

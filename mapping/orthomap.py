@@ -31,7 +31,7 @@ class OrthoMap:
             camera's stated error at its range: :mod:`vbm.calib.uncertainty`); None where not stated (the
             simulator's exact render, a calib file without quality blocks). The planner's footprint clearance
             follows it (:func:`vbm.policy.plan.clearance_for`).
-        fine: optional occupancy of the same workspace on finer cells (:mod:`vbm.mapping.fine`: 5 mm), or
+        fine: optional occupancy of the same workspace on finer cells (:mod:`vbm.mapping.fine`: 2.5 mm), or
             None. The footprint check re-tests on it the poses the map's own cells turn down.
     """
 

@@ -5,9 +5,10 @@ no blocked (occupied or unknown) fine cell centre, and lies inside the workspace
 lies before the next free centre (one cell); behind a box's corner turned against the footprint the nearest
 covered centre can lie 1.5 cells deep (a footprint along the grid, a corner at 45 deg; 1.41 for a footprint at
 45 deg and a corner along the grid). With one cell of growth a corner went up to 0.74 mm into the shipped
-robot's footprint (1.64 mm into the second robot's); with 1.5, none (1,500 corners each at random, grid and
-diagonal yaws, both robots). The planner asks it of the poses its 3 cm check turned down (hundreds a plan), so
-the count of blocked centres under a part is read off summed-area tables, O(1) a part:
+robot's footprint (1.64 mm into the second robot's); with 1.5, none (5 mm cells: 1,500 corners each at random,
+grid and diagonal yaws, both robots; 2.5 mm cells, the default: 600 each at random and diagonal yaws). The
+planner asks it of the poses its 3 cm check turned down (hundreds a plan), so the count of blocked centres under
+a part is read off summed-area tables, O(1) a part:
 
 * yaw a multiple of 90 deg: the part is a rectangle along the grid, a range of rows and columns;
 * yaw an odd multiple of 45 deg: a range of the cell diagonals ``u - v`` and ``u + v``, on two tables of the

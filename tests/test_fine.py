@@ -30,7 +30,7 @@ from vbm.policy.fine_check import FINE_GROWTH, fine_clear, recheck
 from vbm.policy.robot import _part_rects, clear_poses_fitted, footprint_collides, footprint_inside, map_occupancy
 
 WS = Workspace(x_min=-1.2, x_max=1.2, y_min=-1.2, y_max=1.2)  # 80 x 80 cells of 3 cm
-FWS = fine_workspace(WS)  # 480 x 480 of 5 mm
+FWS = fine_workspace(WS)  # the default fine cell (2.5 mm): 960 x 960
 
 
 def _flat(state: np.ndarray, ws: Workspace = WS) -> OrthoMap:
@@ -44,7 +44,8 @@ def test_states_from_boxes_and_from_points():
     layer = fine_from_rects(FWS, np.array([[0.0, 0.0, 0.0, 0.1, 0.05], [0.5, 0.5, 0.3, 0.1, 0.1]]), [0.7, 0.05])
     centres = FWS.cell_centres()
     assert (layer.state[points_in_rect(centres, np.array([0.0, 0.0, 0.0, 0.1, 0.05]))] == OCCUPIED).all()
-    assert (layer.state == OCCUPIED).sum() == 40 * 20  # 20 x 10 cm on 5 mm cells; the 5 cm box stays free
+    n = round(0.2 / FWS.pixel) * round(0.1 / FWS.pixel)  # 20 x 10 cm of cells; the 5 cm high box stays free
+    assert (layer.state == OCCUPIED).sum() == n
     assert not (layer.state == UNKNOWN).any()
     pts = np.array([[0.0025, 0.0025, 0.5], [0.0025, 0.0025, 0.0], [0.5025, 0.5025, 0.02], [np.nan, 0, 1], [9, 9, 1]])
     got = fine_from_points(pts, FWS)
@@ -90,7 +91,7 @@ def test_the_check_matches_a_brute_force_test_at_every_yaw():
     rng = np.random.default_rng(0)
     rects = np.c_[rng.uniform(-1, 1, (4, 2)), rng.uniform(0, math.pi, 4), rng.uniform(0.05, 0.2, (4, 2))]
     state = fine_from_rects(FWS, rects, np.full(4, 0.5)).state.copy()
-    state[rng.random(state.shape) < 2e-5] = UNKNOWN
+    state.flat[rng.choice(state.size, 10, replace=False)] = UNKNOWN
     layer = FineLayer(state, FWS)
     yaws = np.r_[rng.integers(0, 8, 240) * math.pi / 4, rng.uniform(0, 2 * math.pi, 40)]
     poses = np.c_[rng.uniform(-1.2, 1.2, (len(yaws), 2)), yaws]
@@ -106,7 +107,7 @@ def test_the_check_matches_a_brute_force_test_at_every_yaw():
 
 def test_the_fine_layer_keeps_poses_hugging_an_edge_square_to_the_grid_and_never_one_touching_it():
     # a table square to the grid, its edge moved across a cell in 0.5 mm steps: the 3 cm check keeps 3/4 of a cell
-    # beyond the last covered centre, the fine layer 1.5 of its 5 mm cells beyond its own
+    # beyond the last covered centre, the fine layer 1.5 of its cells beyond its own
     robot, kept_more = (1.0, -1.0, 0.0), 0
     where = np.zeros((WS.n_rot, *WS.shape), bool)
     where[0:3:2, 30:50, 38:42] = True  # yaw 0 and 90 deg
