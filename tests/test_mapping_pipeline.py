@@ -176,8 +176,7 @@ def test_a_fine_layer_from_the_views_matches_the_boxes(small_sim):
     fine, ws = mr.ortho.fine, fine_workspace(sim.truth.workspace, 0.01)
     assert fine.workspace == ws and "fine" in mr.time_s
     sc = sim.scene
-    boxes = [(b.rect, b.h) for b in sc.obstacles] + [(sc.table.rect, sc.table.h)]
-    inside = fine_from_rects(ws, [r for r, _ in boxes], [h for _, h in boxes]).state == OCCUPIED
+    inside = fine_from_rects(ws, sc.box_rects, [b.h for b in sc.boxes]).state == OCCUPIED
     seen = inside & (fine.state != 128)
     assert ((fine.state == OCCUPIED) & inside).sum() > 0.99 * seen.sum() and seen.sum() > 0.7 * inside.sum()
     assert ((fine.state == FREE) & inside).sum() < 0.002 * inside.sum()

@@ -98,7 +98,6 @@ def render_ortho(
         om.detail = render_ortho(world, win, method, detail=False, fine=None)
     if fine is not None:
         sc = world.scene
-        boxes = [(b.rect, b.h) for b in sc.obstacles] + [(sc.table.rect, sc.table.h)]
-        layer = fine_from_rects(fine_workspace(workspace, fine), [r for r, _ in boxes], [h for _, h in boxes])
+        layer = fine_from_rects(fine_workspace(workspace, fine), sc.box_rects, [b.h for b in sc.boxes])
         om.fine = layer.with_tables()
     return om
