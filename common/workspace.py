@@ -148,3 +148,28 @@ class Workspace(BaseModel):
 
 
 DEFAULT_WORKSPACE = Workspace()
+
+
+def true_box(plane: np.ndarray) -> tuple[int, int, int, int] | None:
+    """The rows ``v0:v1`` and columns ``u0:u1`` (ends exclusive) holding every True cell of an (H, W) bool
+    array, as ``(v0, v1, u0, u1)``; None when there is none."""
+    rows = np.flatnonzero(plane.any(axis=1))
+    if not len(rows):
+        return None
+    cols = np.flatnonzero(plane.any(axis=0))
+    return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+
+
+def mask_to_kvu(mask: np.ndarray) -> np.ndarray:
+    """``np.argwhere`` of a (K, H, W) bool pose mask: (N, 3) int64 ``(k, v, u)``, the same rows in the same order,
+    read off the window of the grid that holds its poses (the planner's masks fill a small part of the grid:
+    3-4x faster there)."""
+    mask = np.asarray(mask, dtype=bool)
+    box = true_box(mask.any(axis=0))
+    if box is None:
+        return np.zeros((0, 3), np.int64)
+    v0, v1, u0, u1 = box
+    flat = np.flatnonzero(mask[:, v0:v1, u0:u1])
+    k, rest = np.divmod(flat, (v1 - v0) * (u1 - u0))
+    v, u = np.divmod(rest, u1 - u0)
+    return np.stack([k, v + v0, u + u0], axis=1).astype(np.int64, copy=False)

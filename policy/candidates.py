@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vbm.common.config import PolicySettings
-from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace, mask_to_kvu, true_box
 
 THRESHOLD = 0.5
 WIDEN = PolicySettings().widen_cells  # cells: stage 1's poses are widened by this before the map checks draw the border
@@ -54,7 +54,20 @@ def widen(prob: np.ndarray, cells: int = WIDEN) -> np.ndarray:
     first and the checks cut it back."""
     if cells <= 0:
         return prob
-    out = np.asarray(prob)
+    prob = np.asarray(prob)
+    box = true_box((prob != 0).any(axis=0))
+    out = np.zeros_like(prob)  # a pose farther than ``cells`` from every non-zero one stays 0
+    if box is None:
+        return out
+    H, W = prob.shape[1:]
+    v0, v1, u0, u1 = max(box[0] - cells, 0), min(box[1] + cells, H), max(box[2] - cells, 0), min(box[3] + cells, W)
+    out[:, v0:v1, u0:u1] = _max_filter(prob[:, v0:v1, u0:u1], cells)  # the same values: only zeros lie beyond
+    return out
+
+
+def _max_filter(prob: np.ndarray, cells: int) -> np.ndarray:
+    """(K, h, w) -> the (2 cells + 1)^2 maximum of each yaw bin's plane (nothing outside it), a new array."""
+    out = prob
     for ax in (1, 2):  # separable: rows, then columns (shifted maxima: 7x faster than scipy's filter here)
         src, out = out, out.copy()
         for d in range(1, cells + 1):
@@ -84,11 +97,11 @@ def select_candidates(
         raise ValueError(f"stage-1 map must be {(ws.n_rot, *ws.shape)}, got {prob.shape}")
     score = prob.astype(np.float32)
     mask = score >= threshold
-    kvu = np.argwhere(mask)
+    kvu = mask_to_kvu(mask)
     if len(kvu) == 0:
         e = np.zeros((0, 3), np.int64)
         return Candidates(e, np.zeros((0, 3)), np.zeros(0, np.float32), np.zeros((0, 2), np.int64), mask)
-    s = score[mask]
+    s = score[kvu[:, 0], kvu[:, 1], kvu[:, 2]]
     blk = kvu[:, 1:] // block
     # best per block: sort by (block, -score) and take the first of every block
     key = blk[:, 0] * (ws.width // block + 1) + blk[:, 1]

@@ -27,7 +27,7 @@ import numpy as np
 
 from vbm.common.geometry import points_in_rect
 from vbm.common.robot_description import active_robot
-from vbm.common.workspace import Workspace
+from vbm.common.workspace import Workspace, mask_to_kvu
 from vbm.mapping.fine import count, count_diagonal
 from vbm.policy.robot import _part_rects, footprint_inside
 
@@ -128,7 +128,7 @@ def fine_clear(
 def recheck(ok: np.ndarray, where: np.ndarray, ws: Workspace, fine, clearance: float = 0.0) -> np.ndarray:
     """(K, H, W) bool ``ok`` of the footprint check on the map's own cells, with the poses of ``where`` it turned
     down tested again on the fine layer (:func:`fine_clear`) and kept where clear there (a new array)."""
-    idx = np.argwhere(where & ~ok)
+    idx = mask_to_kvu(where & ~ok)
     out = ok.copy()
     if len(idx):
         out[tuple(idx[fine_clear(ws.index_to_pose(idx), ws, fine, clearance)].T)] = True

@@ -118,7 +118,7 @@ def load_irm(grasp_height: float, robot: RobotDescription | None = None) -> IRM:
         IRMError: none shipped for that height (``vbm-irm --robot ROBOT.yaml --table-heights H`` computes one).
     """
     robot = robot or active_robot()
-    key = (robot.hash, str(robot.data_dir), round(grasp_height, 3))
+    key = (robot, str(robot.data_dir), round(grasp_height, 3))  # frozen: hashable, found by identity
     if key in _CACHE:
         return _CACHE[key]
     path = irm_path(grasp_height, robot)
@@ -167,14 +167,14 @@ def snap_irm(
                 f"no IRM of robot {robot.name} within {tol} m of grasp height {grasp_height:.3f} m (have {heights})"
             )
         tag = (lo[-1], hi[0])
-        key = (robot.hash, str(robot.data_dir), tag)
+        key = (robot, str(robot.data_dir), tag)
         if key not in _SHRUNK:
             _SHRUNK[key] = _between(load_irm(lo[-1], robot), load_irm(hi[0], robot), grasp_height)
         irm = _SHRUNK[key]
     cells = int(round(margin_m / irm.res))
     if cells <= 0:
         return irm
-    key = (robot.hash, str(robot.data_dir), tag, cells)
+    key = (robot, str(robot.data_dir), tag, cells)
     if key not in _SHRUNK:
         _SHRUNK[key] = irm.eroded(cells)
     return _SHRUNK[key]

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -44,6 +45,19 @@ def costmap_from_occupancy(
 _NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
 
 
+@lru_cache(maxsize=8)
+def _grid_slots(H: int, W: int, pixel: float) -> tuple[np.ndarray, np.ndarray]:
+    """((H*W, 8) int64 column, (H*W, 8) float64 length in m) of every cell's 8 neighbour slots on an (H, W)
+    grid, in row-major order of :data:`_NEIGHBOURS` (= increasing column); read-only, made once per grid."""
+    idx = np.arange(H * W).reshape(H, W)
+    cols = np.stack([(idx + dv * W + du).ravel() for dv, du in _NEIGHBOURS], axis=1)
+    step = np.array([pixel * (math.sqrt(2.0) if dv and du else 1.0) for dv, du in _NEIGHBOURS])
+    lengths = np.ascontiguousarray(np.broadcast_to(step, cols.shape))
+    for a in (cols, lengths):
+        a.flags.writeable = False
+    return cols, lengths
+
+
 @dataclass
 class NavGraph:
     """8-connected grid graph of the traversable cells."""
@@ -55,26 +69,25 @@ class NavGraph:
     @staticmethod
     def build(free: np.ndarray, pixel: float) -> NavGraph:
         """The graph of an (H, W) bool traversable grid (edges as in the module doc), as a CSR matrix built
-        directly: every cell's 8 neighbour slots in increasing column order, the missing edges dropped."""
+        directly: every cell's 8 neighbour slots in increasing column order, the missing edges dropped (the
+        slots' columns and lengths are the grid's alone: :func:`_grid_slots`)."""
         from scipy.sparse import csr_matrix
 
         H, W = free.shape
         pad = np.zeros((H + 2, W + 2), dtype=bool)
         pad[1:-1, 1:-1] = free
-        idx = np.arange(H * W).reshape(H, W)
-        oks, cols, wts = [], [], []
-        for dv, du in _NEIGHBOURS:  # row-major order of the offsets = increasing column index
-            ok = free & pad[1 + dv : 1 + dv + H, 1 + du : 1 + du + W]
+        ok = np.empty((len(_NEIGHBOURS), H, W), dtype=bool)  # one contiguous plane per offset
+        for plane, (dv, du) in zip(ok, _NEIGHBOURS, strict=True):
+            np.logical_and(free, pad[1 + dv : 1 + dv + H, 1 + du : 1 + du + W], out=plane)
             if dv and du:  # diagonal: both side cells must be free
-                ok = ok & pad[1 + dv : 1 + dv + H, 1 : 1 + W] & pad[1 : 1 + H, 1 + du : 1 + du + W]
-            oks.append(ok.ravel())
-            cols.append((idx + dv * W + du).ravel())
-            wts.append(pixel * (math.sqrt(2.0) if dv and du else 1.0))
-        ok = np.stack(oks, axis=1)  # (H*W, 8)
-        col = np.stack(cols, axis=1)[ok]
-        data = np.broadcast_to(np.array(wts), ok.shape)[ok]
-        indptr = np.concatenate([[0], np.cumsum(ok.sum(axis=1))])
-        m = csr_matrix((data, col, indptr), shape=(H * W, H * W))
+                plane &= pad[1 + dv : 1 + dv + H, 1 : 1 + W]
+                plane &= pad[1 : 1 + H, 1 + du : 1 + du + W]
+        planes = ok.reshape(len(_NEIGHBOURS), H * W)
+        indptr = np.zeros(H * W + 1, dtype=np.int64)
+        np.cumsum(planes.sum(axis=0, dtype=np.int64), out=indptr[1:])
+        ok = np.ascontiguousarray(planes.T)  # (H*W, 8): a cell's slots in row-major order of the offsets
+        cols, lengths = _grid_slots(H, W, float(pixel))
+        m = csr_matrix((lengths[ok], cols[ok], indptr), shape=(H * W, H * W))
         return NavGraph(free=free, pixel=pixel, matrix=m)
 
     def dijkstra(self, start_vu: tuple[int, int]) -> np.ndarray:

@@ -28,7 +28,7 @@ from typing import NamedTuple
 import numpy as np
 
 from vbm.common.geometry import world_to_body
-from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace, mask_to_kvu
 from vbm.mapping.detail import object_cells
 from vbm.mapping.orthomap import OBSTACLE_HEIGHT
 from vbm.policy.irm import IRMError, snap_irm
@@ -214,7 +214,7 @@ def reach_check(
     if robust_m is None:  # a map from sensors (unknown cells) is off by its calibration's error, detail or not
         fine = pixel < om.workspace.pixel and om.fully_known
         robust_m = REACH_ROBUST_DETAIL_M if fine else REACH_ROBUST_M
-    kvu = np.argwhere(prob >= threshold)
+    kvu = mask_to_kvu(prob >= threshold)
     if not len(kvu):
         return prob, None
     poses = om.workspace.index_to_pose(kvu)

@@ -22,7 +22,7 @@ import numpy as np
 
 from vbm.common.geometry import points_in_rect, rects_overlap, world_to_body
 from vbm.common.robot_description import RobotDescription, active_robot
-from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
+from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace, mask_to_kvu, true_box
 from vbm.mapping.orthomap import OBSTACLE_HEIGHT
 from vbm.policy.boxes import FittedBoxes, fit_components
 
@@ -293,11 +293,10 @@ def clear_poses_fitted(
     pad = _pad(pad, robot)
     near = None
     if where is not None:  # only boxes a footprint at one of these poses can reach are worth fitting
-        vu = np.flatnonzero(where.any(axis=0))
-        if len(vu) == 0:
+        box = true_box(where.any(axis=0))
+        if box is None:
             return np.zeros(where.shape, dtype=bool)
-        v, u = np.divmod(vu, ws.width)
-        near = reach_of(ws, (v.min(), v.max() + 1, u.min(), u.max() + 1), pad)
+        near = reach_of(ws, box, pad)
     if fitted is None:
         fitted = fit_components(occ, ws, hidden, near=near, ragged=ragged, bleed=bleed)
     rects, explained = fitted.within(near)
@@ -311,7 +310,7 @@ def clear_poses_fitted(
     if where is not None:
         ok &= where
     if len(rects):
-        idx = np.argwhere(ok)
+        idx = mask_to_kvu(ok)
         hit = footprint_collides(ws.index_to_pose(idx), rects, clearance)
         ok[tuple(idx[hit].T)] = False
     return ok

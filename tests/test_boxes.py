@@ -160,6 +160,14 @@ def test_widen_is_a_maximum_filter_per_yaw():
     for c in (1, 2, 3):
         assert np.array_equal(widen(p, c), maximum_filter(p, size=(1, 2 * c + 1, 2 * c + 1), mode="constant"))
     assert widen(p, 0) is p
+    # a map that is 0 outside a window (the planner's: stage 1 on the arm's reach), at the grid's edges too
+    for box in ((slice(3, 9), slice(5, 12)), (slice(0, 4), slice(35, 40)), (slice(29, 30), slice(0, 1))):
+        s = np.zeros_like(p)
+        s[:, box[0], box[1]] = p[:, box[0], box[1]] - 0.5  # negative values as well
+        for c in (1, 2):
+            want = maximum_filter(s, size=(1, 2 * c + 1, 2 * c + 1), mode="constant")
+            assert np.array_equal(widen(s, c), want) and widen(s, c).dtype == s.dtype
+    assert not widen(np.zeros_like(p), 2).any()
 
 
 def test_candidates_ranked_by_cost_are_each_blocks_cheapest_pose():

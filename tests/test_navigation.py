@@ -31,6 +31,25 @@ def test_no_corner_cutting_and_walls():
     assert np.isinf(NavGraph.build(f2, 1.0).dijkstra((0, 0))[1, 1])
 
 
+def test_graph_holds_exactly_the_module_docs_edges():
+    free = np.random.default_rng(3).random((9, 11)) < 0.7
+    m = NavGraph.build(free, 0.03).matrix
+    H, W = free.shape
+    want = {}
+    for v, u in np.argwhere(free):
+        for dv in (-1, 0, 1):
+            for du in (-1, 0, 1):
+                a, b = v + dv, u + du
+                if (dv or du) and 0 <= a < H and 0 <= b < W and free[a, b]:
+                    if dv and du and not (free[a, u] and free[v, b]):
+                        continue  # no corner cutting
+                    want[(v * W + u, a * W + b)] = 0.03 * (math.sqrt(2.0) if dv and du else 1.0)
+    coo = m.tocoo()
+    got = dict(zip(zip(coo.row.tolist(), coo.col.tolist()), coo.data.tolist(), strict=True))
+    assert got == want
+    assert m.has_sorted_indices and m.nnz == len(want)
+
+
 def test_astar_equals_dijkstra():
     sc = sample_scene(SceneConfig(), 7)
     g = nav_graph(sc)

@@ -50,3 +50,17 @@ def test_bad_workspace():
         Workspace(x_max=2.41)
     with pytest.raises(ValidationError):
         Workspace(pixel=-1)
+
+
+def test_mask_to_kvu_is_argwhere():
+    from vbm.common.workspace import mask_to_kvu, true_box
+
+    rng = np.random.default_rng(4)
+    for density, box in ((0.3, (slice(None), slice(None))), (0.2, (slice(40, 60), slice(7, 9))), (0.0, (0, 0))):
+        m = np.zeros((8, 160, 160), bool)
+        m[:, box[0], box[1]] = rng.random(m[:, box[0], box[1]].shape) < density
+        got = mask_to_kvu(m)
+        assert got.dtype == np.int64 and np.array_equal(got, np.argwhere(m).reshape(-1, 3))
+    m = np.zeros((2, 5, 6), bool)
+    m[1, 4, 5] = m[0, 1, 2] = True
+    assert true_box(m.any(axis=0)) == (1, 5, 2, 6) and true_box(np.zeros((3, 3), bool)) is None
