@@ -872,7 +872,13 @@ class PolicySettings(Section):
     fine_check: bool = Field(
         True,
         description="on a map with a fine layer (vbm.mapping.fine: 2.5 mm occupancy), the poses the footprint check "
-        "turns down on the map's 3 cm cells are tested again on it, grown by one fine cell and the clearance",
+        "turns down on the map's 3 cm cells are tested again on it, grown by 1.5 fine cells and the clearance",
+    )
+    fine_veto: bool = Field(
+        True,
+        description="on a map with a fine layer, the poses the footprint check keeps on the map's 3 cm cells are "
+        "turned down where the footprint itself (not grown) covers a blocked fine cell centre: a box edge the 3 cm "
+        "cells put up to 3/4 of a cell short (poses near the robot's own box are left to the 3 cm cells)",
     )
 
 

@@ -755,6 +755,7 @@ def recorded_tree(rec: Recording) -> Config:
         policy.setdefault("runtime", "torch")  # recorded before ONNX Runtime ran the networks: torch did
         policy.setdefault("ragged_edges", False)  # recorded before a camera map's ragged boxes were rectangles
         policy.setdefault("ragged_bleed", 0.0)  # ... and before they were taken smaller by the map's bleed
+        policy.setdefault("fine_veto", False)  # recorded before the fine layer turned down the poses it kept
         if rec.config is not None:  # a config without the key: made before stage1_families was the default
             policy.setdefault("stage1_model", None)  # (an unreadable config: the defaults, those of today)
     mapping = tree.setdefault("mapping", {})

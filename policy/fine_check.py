@@ -29,7 +29,7 @@ from vbm.common.geometry import points_in_rect
 from vbm.common.robot_description import active_robot
 from vbm.common.workspace import Workspace, mask_to_kvu
 from vbm.mapping.fine import count, count_diagonal
-from vbm.policy.robot import _part_rects, footprint_inside
+from vbm.policy.robot import _part_rects, footprint_collides, footprint_inside
 
 FINE_GROWTH = 1.5  # fine cells the footprint grows by (module doc)
 
@@ -123,6 +123,34 @@ def fine_clear(
             win = win or _window(fws, poses[slow], robot.circumscribed_radius + math.sqrt(2.0) * g + fws.pixel)
             ok[slow] &= ~_border_hits(rect[slow], fine.blocked[win], fws, win)
     return ok
+
+
+VETO_SHRINK_M = 1e-6  # the veto's footprint is this much smaller: a centre on its border touches, not overlaps
+
+
+def veto(ok: np.ndarray, ws: Workspace, fine, robot_pose, sensors: bool = True) -> np.ndarray:
+    """(K, H, W) bool ``ok`` of the footprint check on the map's own cells, with the poses it keeps turned down
+    where the footprint itself (not grown; :data:`VETO_SHRINK_M` smaller) covers a blocked fine cell centre (a new
+    array). The 3 cm cells put a box's edge up to 3/4 of a cell past its last covered centre
+    (:mod:`vbm.policy.boxes`), so a true edge up to 7.5 mm beyond that passes them; on the fine layer a footprint
+    that deep in a box covers its centres. On a layer of true boxes (the simulator's) a blocked centre under
+    the footprint is a box under it: no clear pose is turned down. A layer from sensors (``sensors``: the map's
+    own cells are not all known) shows the robot, and its unknown cells block: there, poses whose footprint
+    overlaps the robot's own box at ``robot_pose`` (``base.self_box``) are left as the map's cells decided."""
+    idx = mask_to_kvu(ok)
+    if not len(idx):
+        return ok.copy()
+    poses = ws.index_to_pose(idx)
+    test = np.ones(len(idx), bool)
+    if sensors:
+        robot = active_robot()
+        own = _part_rects(np.asarray(robot_pose, dtype=np.float64), (robot.base.self_box,), scalar_trig=True)[0]
+        test = ~footprint_collides(poses, own[None])
+    out = ok.copy()
+    if test.any():
+        bad = ~fine_clear(poses[test], ws, fine, clearance=-VETO_SHRINK_M, growth=0.0)
+        out[tuple(idx[test][bad].T)] = False
+    return out
 
 
 def recheck(ok: np.ndarray, where: np.ndarray, ws: Workspace, fine, clearance: float = 0.0) -> np.ndarray:

@@ -40,6 +40,7 @@ from vbm.mapping.orthomap import OrthoMap
 from vbm.policy.candidates import THRESHOLD, WIDEN, refine, select_candidates, widen
 from vbm.policy.features import NODE_DIM_COST, image_features, node_features
 from vbm.policy.fine_check import recheck
+from vbm.policy.fine_check import veto as fine_veto
 from vbm.policy.hybrid import cost_map_from_ortho, select_hybrid
 from vbm.policy.model_robot import check_models
 from vbm.policy.navigation import rank_by_cost
@@ -117,6 +118,7 @@ def map_checks(
     prepared: tuple | None = None,
     bleed: float = 0.0,
     fine: bool = True,
+    veto: bool = True,
 ) -> tuple[np.ndarray, str | None]:
     """The planner's own checks of a (K, H, W) stage-1 map on the ortho map it was made from.
 
@@ -134,7 +136,9 @@ def map_checks(
     (:func:`ragged_boxes`), each taken ``bleed`` m smaller on every side (``policy.ragged_bleed``). ``prepared``:
     what the footprint check needs of the map alone, made before stage 1 ran (:func:`footprint_ahead`; the same
     answer). ``fine`` (``policy.fine_check``): poses the footprint check turns down are tested again on the map's
-    fine layer, where it has one (:func:`vbm.policy.fine_check.recheck`).
+    fine layer, where it has one (:func:`vbm.policy.fine_check.recheck`); ``veto`` (``policy.fine_veto``): the
+    poses it keeps are turned down where their footprint covers a blocked fine centre
+    (:func:`vbm.policy.fine_check.veto`).
 
     Returns the map (> 0 exactly on the poses kept, each with its stage-1 value, widened) and a note on a check
     that could not be made (else None)."""
@@ -165,6 +169,8 @@ def map_checks(
         )
         if fine and ortho.fine is not None:  # what the 3 cm cells turned down, tested again on the fine layer
             ok = recheck(ok, where, ortho.workspace, ortho.fine, clearance)
+        if veto and ortho.fine is not None:  # what they kept, turned down where the fine layer shows a box under it
+            ok = fine_veto(ok, ortho.workspace, ortho.fine, robot_pose, sensors=not ortho.fully_known)
         prob = np.where(ok, prob, zero).astype(prob.dtype)
     return prob, note
 
@@ -436,6 +442,7 @@ class Policy:
             None if ahead is None else ahead.result(),
             self.settings.ragged_bleed,
             self.settings.fine_check,
+            self.settings.fine_veto,
         )
         return prob, proposed, note
 

@@ -26,7 +26,7 @@ from vbm.mapping.fine import (
 )
 from vbm.mapping.orthomap import OrthoMap, OrthoMapError
 from vbm.mapping.saved import SavedMapError, load_ortho, save_ortho
-from vbm.policy.fine_check import FINE_GROWTH, fine_clear, recheck
+from vbm.policy.fine_check import FINE_GROWTH, fine_clear, recheck, veto
 from vbm.policy.robot import _part_rects, clear_poses_fitted, footprint_collides, footprint_inside, map_occupancy
 
 WS = Workspace(x_min=-1.2, x_max=1.2, y_min=-1.2, y_max=1.2)  # 80 x 80 cells of 3 cm
@@ -171,3 +171,41 @@ def test_a_pose_into_a_turned_box_corner_is_refused():
     pose = np.array([[0.015, -0.015, math.pi]])
     assert footprint_collides(pose, box)[0]
     assert not fine_clear(pose, WS, fine_from_rects(FWS, box, [0.7]))[0]
+
+
+def test_the_veto_turns_down_poses_into_boxes_and_no_clear_one():
+    # a layer of true boxes: a pose the veto turns down has a box under it; one deeper than 7.5 mm in is turned down
+    rng = np.random.default_rng(12)
+    rects = np.c_[rng.uniform(-0.6, 0.6, (24, 2)), rng.uniform(0, math.pi, 24), rng.uniform(0.1, 0.3, (24, 2))]
+    rects[:6, 2] = 0.0
+    robot = np.array([5.0, 5.0, 0.0])  # far off the grid: no pose near its own box
+    ok = np.zeros((WS.n_rot, *WS.shape), bool)
+    ok[:, 10:70:3, 10:70:3] = True
+    kvu = np.argwhere(ok)
+    poses = WS.index_to_pose(kvu)
+    inside = footprint_inside(poses, WS)  # what the footprint check keeps stays inside the workspace
+    ok[tuple(kvu[~inside].T)] = False
+    kvu, poses = kvu[inside], poses[inside]
+    turned, deep = 0, 0
+    for i in range(0, 24, 4):
+        box = rects[i : i + 4]
+        got = veto(ok, WS, fine_from_rects(FWS, box, np.full(4, 0.5)), robot, sensors=False)[tuple(kvu.T)]
+        into = footprint_collides(poses, box)
+        assert not (~got & ~into).any()  # nothing clear is turned down
+        far_in = footprint_collides(poses, box, clearance=-0.0075)
+        assert not (got & far_in).any()
+        turned, deep = turned + int((~got).sum()), deep + int(far_in.sum())
+    assert turned >= deep > 0
+
+
+def test_the_veto_leaves_poses_over_the_robot_to_the_map_on_a_sensor_layer():
+    robot = np.array([0.0, 0.0, 0.0])
+    rb = active_robot().base.self_box
+    state = fine_from_rects(FWS, np.array([[rb[0], rb[1], 0.0, rb[2], rb[3]]]), [0.5]).state  # the robot, seen
+    ok = np.zeros((WS.n_rot, *WS.shape), bool)
+    v, u = WS.world_to_pix(np.array([0.1, 0.0]))
+    ok[0, v, u] = True  # a pose over the robot's own box
+    layer = FineLayer(state, FWS)
+    assert veto(ok, WS, layer, robot, sensors=True)[0, v, u]
+    assert not veto(ok, WS, layer, robot, sensors=False)[0, v, u]
+    assert not veto(np.zeros_like(ok), WS, layer, robot).any()

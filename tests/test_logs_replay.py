@@ -412,3 +412,5 @@ def test_a_tree_recorded_before_ragged_boxes_replays_without_them():
     assert recorded_tree(new).policy.ragged_edges is True and recorded_tree(new).policy.runtime == "onnx"
     bled = SimpleNamespace(config={"tree": {"policy": {"ragged_bleed": 0.005}}})
     assert recorded_tree(bled).policy.ragged_bleed == 0.005
+    assert recorded_tree(old).policy.fine_veto is False  # recorded before the fine layer's veto
+    assert recorded_tree(SimpleNamespace(config={"tree": {"policy": {"fine_veto": True}}})).policy.fine_veto is True

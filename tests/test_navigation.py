@@ -45,7 +45,7 @@ def test_graph_holds_exactly_the_module_docs_edges():
                         continue  # no corner cutting
                     want[(v * W + u, a * W + b)] = 0.03 * (math.sqrt(2.0) if dv and du else 1.0)
     coo = m.tocoo()
-    got = dict(zip(zip(coo.row.tolist(), coo.col.tolist()), coo.data.tolist(), strict=True))
+    got = dict(zip(zip(coo.row.tolist(), coo.col.tolist(), strict=True), coo.data.tolist(), strict=True))
     assert got == want
     assert m.has_sorted_indices and m.nnz == len(want)
 

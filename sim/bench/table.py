@@ -93,8 +93,9 @@ def command(
     stage1: str | None = None,
     seed_shift: int = 0,
 ) -> list[str]:
-    """The row's ``vbm-eval plan`` command line (as a list); ``stage1``: its ``--stage1`` (None: the shipped
-    model), ``seed_shift``: added to the row's first seed (fresh scenes for a new measurement)."""
+    """The row's ``vbm-eval plan`` command line (as a list); ``stage1``: its ``--stage1`` (None: the planner's
+    own, ``policy.stage1_model``), ``seed_shift``: added to the row's first seed (fresh scenes for a new
+    measurement)."""
     seed = str(row.seed + seed_shift)
     cmd = ["vbm-eval", "plan", "--scenes", str(scenes), "--seed", seed, "--methods", METHODS, "--no-astar"]
     cmd += [*row.args, *(("--stage1", stage1) if stage1 else ()), "--json", str(json_path), "--quiet"]
@@ -170,7 +171,11 @@ def main(
     workers: Annotated[int, typer.Option(min=1, help="with --ray local: CPUs")] = 2,
     json_out: Annotated[Path | None, typer.Option("--json", help="also write the table's JSON here")] = None,
     stage1: Annotated[
-        str | None, typer.Option(help="every row's vbm-eval plan --stage1 (a checkpoint; default: the shipped one)")
+        str | None,
+        typer.Option(
+            help="every row's vbm-eval plan --stage1 (a checkpoint, or shipped: stage1_equivariant; default: the "
+            "planner's own, policy.stage1_model)"
+        ),
     ] = None,
     seed_shift: Annotated[
         int, typer.Option(min=0, help="added to every row's first seed: the same rows on scenes not used before")
@@ -211,7 +216,7 @@ def main(
         "machine": machine(),
         "date": time.strftime("%Y-%m-%d"),
         "quick": quick,
-        "stage1": stage1 or "shipped",
+        "stage1": stage1 or "policy",
         "seed_shift": seed_shift,
     }
     (out / "table.json").write_text(json.dumps(doc, indent=1))

@@ -31,7 +31,13 @@ def register(app: typer.Typer) -> None:
         methods: Annotated[
             str, typer.Option(help="comma list of fbp,pbs,nbs,vbm,vbm-hybrid")
         ] = "fbp,pbs,nbs,vbm,vbm-hybrid",
-        stage1: Annotated[str, typer.Option(help="shipped | oracle (true A_valid: stage 2 alone) | CKPT")] = "shipped",
+        stage1: Annotated[
+            str,
+            typer.Option(
+                help="policy (the planner's own: policy.stage1_model, by default stage1_families) | shipped "
+                "(stage1_equivariant) | oracle (true A_valid: stage 2 alone) | CKPT"
+            ),
+        ] = "policy",
         stage2: Annotated[Path | None, typer.Option(help="stage-2 checkpoint (default: the shipped one)")] = None,
         no_astar: Annotated[bool, typer.Option("--no-astar", help="skip timing NBS with A* per candidate")] = False,
         config: ConfigOpt = None,

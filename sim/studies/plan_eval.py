@@ -49,7 +49,11 @@ class OracleStage1:
 
 
 def stage1_from_spec(spec: str):
-    """'oracle' -> OracleStage1 (true A_valid); 'shipped' -> the shipped model; else a checkpoint path."""
+    """'policy' -> None (the planner's own: ``policy.stage1_model``, by default the robot's model, else
+    ``stage1_families``); 'oracle' -> OracleStage1 (true A_valid); 'shipped' -> ``stage1_equivariant`` (the
+    default before ``policy.stage1_model``); else a checkpoint path."""
+    if spec == "policy":
+        return None
     if spec == "oracle":
         return OracleStage1()
     from vbm.policy.model import Stage1Policy
@@ -202,11 +206,20 @@ def evaluate_plan(
     if mapper is not None:
         mapper.close()
     label = map_source if mapper is None else f"sim-rig (8 RGB-D cameras, extrinsics {extrinsics})"
-    return (
-        summarise_plan(records, excluded, infe if infeasible else None, methods, label, oracle, astar),
-        records,
-        plots,
-    )
+    summary = summarise_plan(records, excluded, infe if infeasible else None, methods, label, oracle, astar)
+    summary["stage1"] = stage1_label(planners, oracle)
+    return summary, records, plots
+
+
+def stage1_label(planners: dict, oracle: bool) -> str:
+    """What ran as stage 1: the oracle, or the checkpoint file of the planners' model and its runtime."""
+    if oracle:
+        return "oracle A_valid"
+    for pol in planners.values():
+        path = getattr(pol.stage1, "path", None)
+        if path is not None:
+            return f"{Path(path).name} ({getattr(pol.stage1, 'runtime', '?')})"
+    return "stage-1 model"
 
 
 def summarise_plan(
@@ -315,6 +328,7 @@ def evaluate_plan_sharded(
     methods = kw["methods"]
     oracle = stage1_spec == "oracle"
     summary = summarise_plan(records, excluded, infe, methods, res[0][1]["map"], oracle, kw.get("astar", True))
+    summary["stage1"] = res[0][1].get("stage1", summary["stage1"])
     return summary, records, res[0][3]
 
 
