@@ -142,6 +142,13 @@ def test_refinement_head_from_a_trained_model(data, tmp_path):
     bad = ["--data", str(data), "--out", str(tmp_path / "u.pt"), "--arch", "unet", "--init", str(base), *TINY]
     res = _train(bad)
     assert res.exit_code == 2 and "equivariant" in res.output and "unet" in res.output
+    # ... but the nets may run on coarser cells with a smaller crop (a faster model from a trained one)
+    coarse = ["--data", str(data), "--out", str(tmp_path / "c.pt"), "--epochs", "1", "--init", str(base)]
+    res = _train([*coarse, *TINY[:4], "--crop", "5", "--downsample", "4", *TINY[6:]])
+    assert res.exit_code == 0 and "initialised from" in res.output, res.output
+    assert torch.load(tmp_path / "c.pt", weights_only=False)["config"]["downsample"] == 4
+    res = _train([*coarse, "--widths", "2,2,2,4", *TINY[2:]])
+    assert res.exit_code == 2 and "asks for" in res.output
 
 
 def test_unet_ablation_and_fresh_scenes(data, tmp_path):

@@ -45,18 +45,27 @@ def load_train_state(model, state: dict, new_ok: bool = False) -> list[str]:
     return sorted({k.split(".")[0] for k in missing})
 
 
+RESCALABLE = ("refine", "downsample", "crop")  # what --init may change: the nets' weights do not depend on them
+
+
 def init_from(model, cfg: Stage1Config, path: Path, log=print) -> dict:
-    """Start from another training checkpoint's weights: same architecture, modules it lacks (a new refinement
-    head) keep their initial values. Returns that checkpoint's training record (kept in the new checkpoint's
-    ``init`` field, so a shipped model lists every phase that made it)."""
+    """Start from another training checkpoint's weights: same architecture (widths, dim); a new refinement head
+    keeps its initial values, and another ``downsample`` or ``crop`` (the nets on coarser cells: a faster
+    model) takes the convolutions as they are, the buffers whose shape follows the crop made anew. Returns
+    that checkpoint's training record (kept in the new checkpoint's ``init`` field, so a shipped model lists
+    every phase that made it)."""
     ck = read_checkpoint(path)
     if "train_state" not in ck:
         raise Stage1Error(f"{path} has no training weights (a shipped checkpoint?); give a vbm-train checkpoint")
     old = Stage1Config(**ck["config"])
-    if old.model_copy(update={"refine": cfg.refine}) != cfg:
+    if old.model_copy(update={k: getattr(cfg, k) for k in RESCALABLE}) != cfg:
         raise Stage1Error(f"{path} holds a {old.describe()} but the command asks for a {cfg.describe()}")
-    missing = load_train_state(model, ck["train_state"], new_ok=True)
-    log(f"initialised from {path} (new modules: {', '.join(missing) or 'none'})")
+    own = model.state_dict()
+    state = {k: v for k, v in ck["train_state"].items() if k not in own or own[k].shape == v.shape}
+    remade = sorted(set(ck["train_state"]) - set(state))
+    missing = load_train_state(model, state, new_ok=True)
+    new, anew = ", ".join(missing) or "none", ", ".join(remade) or "none"
+    log(f"initialised from {path} (new modules: {new}; made anew: {anew})")
     return {"checkpoint": str(path), "command": ck.get("command"), "train": ck.get("train"), "init": ck.get("init")}
 
 
