@@ -840,11 +840,12 @@ class PolicySettings(Section):
         0.015, ge=0.0, le=0.5, description="that growth on a map from sensors that states no calibration error, m"
     )
     clearance_sigmas: float = Field(
-        0.25,
+        0.5,
         ge=0.0,
         le=5.0,
         description="on a map that states its calibration's 1-sigma (the calib file's quality), the growth is this "
-        "many of it instead of sensor_clearance (0.25: on 99 camera-map rooms 0.5 lost 6 more and executed no more)",
+        "many of it instead of sensor_clearance (0.25 gained 4 of 99 camera-map rooms but let a pose 4.8 mm into a "
+        "box on a rig stating 2.1 cm)",
     )
     region_threshold: float = Field(
         0.1, gt=0.0, le=1.0, description="with the reach check made, widened stage-1 poses down to this are checked"

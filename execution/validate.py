@@ -5,7 +5,7 @@ of :data:`execution.messages.REASONS`.
 
 * :func:`check_basic`: finite coordinates and the whole base footprint inside the workspace.
 * :func:`check_on_map`: no map cell under the footprint is taller than ``obstacle_height`` (cells the
-  robot itself covers at its current pose, :func:`vbm.policy.robot.self_mask`, are ignored: the ortho map
+  robot itself can explain at its current pose, :func:`vbm.policy.robot.robot_cells`, are ignored: the ortho map
   shows the robot too). Cells are judged at their centres, the same convention as the ground-truth A_valid
   mask.
 
@@ -20,7 +20,7 @@ import numpy as np
 
 from vbm.common.workspace import Workspace
 from vbm.mapping.orthomap import OBSTACLE_HEIGHT, OrthoMap
-from vbm.policy.robot import footprint_cells, footprint_inside, self_mask
+from vbm.policy.robot import footprint_cells, footprint_inside, robot_cells
 
 
 def check_basic(pose, ws: Workspace) -> str | None:
@@ -72,7 +72,7 @@ def check_on_map(
     p = np.array([float(v) for v in pose])
     under = footprint_cells(p, ws)
     if robot_pose is not None:
-        under &= ~self_mask(robot_pose, ws)
+        under &= ~robot_cells(om, robot_pose)
     blocked = under & (om.height > obstacle_height)
     if unknown_is_obstacle:
         blocked |= under & ~om.known

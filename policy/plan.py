@@ -54,7 +54,7 @@ from vbm.policy.nbs_map import (
     unreachable,
 )
 from vbm.policy.planner import Plan, PlanningError, Target
-from vbm.policy.robot import clear_poses_fitted, fit_ahead, map_occupancy, self_mask, stamp_self
+from vbm.policy.robot import clear_poses_fitted, fit_ahead, map_occupancy, robot_cells, stamp_self
 from vbm.policy.runtime import SHIPPED_STAGE2, RuntimeUnavailable, pick_stage1, pick_stage2
 from vbm.policy.stage1_spec import SHIPPED as SHIPPED_STAGE1
 
@@ -180,7 +180,7 @@ def footprint_ahead(ortho: OrthoMap, robot_pose, ragged: float | None, window, b
     columns u0:u1, :func:`vbm.policy.nbs_map.reach_window`; None: anywhere): ((H, W) the robot's own cells,
     (H, W) the occupancy, the boxes fitted to it: :func:`vbm.policy.robot.fit_ahead`). ``ragged``, ``bleed``: as
     in :func:`map_checks`. Made on the planner's second thread while stage 1 runs."""
-    hidden = self_mask(robot_pose, ortho.workspace)
+    hidden = robot_cells(ortho, robot_pose)
     occ = map_occupancy(ortho, robot_pose, own=hidden)
     rag = ragged_boxes(ortho, ragged)
     return hidden, occ, fit_ahead(occ, ortho.workspace, window, hidden, ragged=rag, bleed=bleed)

@@ -202,6 +202,43 @@ def self_mask(robot_pose, ws: Workspace) -> np.ndarray:
     return points_in_rect(cell_centres(ws), _part_rects(p, (active_robot().base.self_box,), scalar_trig=True)[0])
 
 
+BODY_MARGIN_M = 0.06  # m: a tall cell this close to the robot's model may be its meshes (cameras see them)
+
+
+def _model_lookup(robot_pose, ws: Workspace, m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The robot's top view (:func:`top_view_path`) at the centres of the cells ``m``: (N,) int rows, columns."""
+    t = _robot_top()
+    body = world_to_body(np.asarray([float(v) for v in robot_pose]), cell_centres(ws)[m])
+    step = float(t["step"])
+    ny, nx = t["height"].shape
+    i = np.clip(np.rint((body[:, 0] - t["origin"][0]) / step).astype(int), 0, nx - 1)
+    j = np.clip(np.rint((body[:, 1] - t["origin"][1]) / step).astype(int), 0, ny - 1)
+    return j, i
+
+
+def robot_cells(om, robot_pose) -> np.ndarray:
+    """(H, W) bool: the cells of the robot's box at ``robot_pose`` (:func:`self_mask`) that its own body can
+    explain on the map ``om``: within ``BODY_MARGIN_M`` of its model's tall cells (its top view; cameras see its
+    meshes, which stray from the model), or not tall and known. A tall, known cell of the box farther from the
+    model is something else, the table beside the arm at rest, and stays an obstacle: the box reaches 0.26 m
+    ahead of the bumper for the arm, and a goal whose base swept into a table there went unseen (camera maps,
+    room 1030017, 8.7 cm into it)."""
+    from scipy.ndimage import binary_dilation
+
+    ws = om.workspace
+    m = self_mask(robot_pose, ws)
+    if not m.any():
+        return m
+    j, i = _model_lookup(robot_pose, ws, m)
+    model = np.zeros(ws.shape, bool)
+    model[m] = _robot_top()["height"][j, i] > OBSTACLE_HEIGHT
+    r = int(math.ceil(BODY_MARGIN_M / ws.pixel))
+    dv, du = np.mgrid[-r : r + 1, -r : r + 1]
+    near = binary_dilation(model, structure=np.hypot(dv, du) * ws.pixel <= BODY_MARGIN_M)
+    other = om.known & (om.height > OBSTACLE_HEIGHT) & ~near
+    return m & ~other
+
+
 def own_cells(robot_pose, ws: Workspace, margin: float | None = None) -> np.ndarray:
     """(H, W) bool: cells whose square overlaps the footprint or the arm at rest (``arm.rest_part``), each grown
     by ``margin`` m (None: ``base.self_margin``).
@@ -247,13 +284,13 @@ def pose_grid(ws: Workspace = DEFAULT_WORKSPACE) -> np.ndarray:
 def map_occupancy(om, robot_pose, margin_cells: int = 0, own: np.ndarray | None = None) -> np.ndarray:
     """(H, W) bool: cells of an :class:`~vbm.mapping.orthomap.OrthoMap` a base footprint must not cover:
     taller than ``OBSTACLE_HEIGHT`` (0.10 m) or unknown, minus the robot itself at ``robot_pose``
-    (:func:`self_mask`; ``own``: that mask if already made, or another outline of the robot, such as
+    (:func:`robot_cells`; ``own``: that mask if already made, or another outline of the robot, such as
     :func:`own_cells` for a costmap), dilated by ``margin_cells`` (3 x 3) for safety. The one occupancy made
     from a map: the footprint checks, ``nbs-map`` and the ``hybrid`` costmap (:mod:`vbm.policy.hybrid`)."""
     from scipy.ndimage import binary_dilation
 
     occ = (om.height > OBSTACLE_HEIGHT) | ~om.known
-    occ &= ~(self_mask(robot_pose, om.workspace) if own is None else own)
+    occ &= ~(robot_cells(om, robot_pose) if own is None else own)
     if margin_cells > 0:
         occ = binary_dilation(occ, structure=np.ones((3, 3), bool), iterations=margin_cells)
     return occ
@@ -360,7 +397,8 @@ def _robot_top_of(robot: RobotDescription) -> dict[str, np.ndarray]:
 
 def stamp_self(om, robot_pose):
     """The map with the robot drawn at ``robot_pose`` as the analytic ortho map draws it (its collision model
-    from above, :func:`top_view_path`), over the cells of :func:`self_mask`.
+    from above, :func:`top_view_path`), over the cells of its box its body can explain (:func:`robot_cells`:
+    a tall cell of the box away from its model, such as a table beside the arm, is left as the map shows it).
 
     Cameras see the robot's visual meshes, which the training maps never showed; on such maps stage 1 fails
     around the robot (BENCHMARKS.md). The planner knows its own body and where it stands, so every map it
@@ -375,14 +413,10 @@ def stamp_self(om, robot_pose):
     """
     t = _robot_top()
     ws = om.workspace
-    m = self_mask(robot_pose, ws)
+    m = robot_cells(om, robot_pose)
     if not m.any():
         return om
-    body = world_to_body(np.asarray([float(v) for v in robot_pose]), cell_centres(ws)[m])
-    step = float(t["step"])
-    ny, nx = t["height"].shape
-    i = np.clip(np.rint((body[:, 0] - t["origin"][0]) / step).astype(int), 0, nx - 1)
-    j = np.clip(np.rint((body[:, 1] - t["origin"][1]) / step).astype(int), 0, ny - 1)
+    j, i = _model_lookup(robot_pose, ws, m)
     rgb, height, known = om.rgb.copy(), om.height.copy(), om.known.copy()
     height[m] = np.minimum(t["height"][j, i], ws.z_max)
     rgb[m] = t["rgb"][j, i]

@@ -151,3 +151,27 @@ def test_footprint_hits_counts_the_cells_under_every_footprint():
     for k in range(K):
         over, centre = footprint_kernel(ws, k).astype(bool), footprint_kernel(ws, k, 0.0).astype(bool)
         assert (centre <= over).all() and 0 < over.sum() - centre.sum() < 0.5 * centre.sum()
+
+
+def test_a_table_beside_the_arm_stays_an_obstacle():
+    """The robot's box reaches ahead of the bumper for the arm: a tall cell there away from the robot's model is
+    not the robot (camera maps, room 1030017: a goal swept 8.7 cm into a table there)."""
+    from vbm.common.workspace import DEFAULT_WORKSPACE as WS
+    from vbm.mapping.orthomap import OrthoMap
+    from vbm.policy.robot import cell_centres, map_occupancy, robot_cells
+
+    robot = np.array([0.0, 0.0, 0.0])
+    box = self_mask(robot, WS)
+    xy = cell_centres(WS)
+    table = (xy[..., 0] > 0.62) & (np.abs(xy[..., 1] - 0.3) < 0.06)  # ahead of the bumper, beside the arm
+    assert (box & table).any()
+    height = np.where(table, 0.6, 0.0).astype(np.float32)
+    om = OrthoMap(np.zeros((*WS.shape, 3), np.uint8), height, workspace=WS)
+    own = robot_cells(om, robot)
+    assert np.array_equal(own, box & ~table)
+    assert map_occupancy(om, robot)[box & table].all()  # an obstacle for the footprint check
+    st = stamp_self(om, robot)
+    assert np.array_equal(st.height[box & table], height[box & table])  # the stamp leaves it
+    empty = OrthoMap(np.zeros((*WS.shape, 3), np.uint8), np.zeros(WS.shape, np.float32), workspace=WS)
+    robot_drawn = stamp_self(empty, robot)
+    assert robot_cells(robot_drawn, robot).sum() == box.sum()  # the robot's own model: all its own
