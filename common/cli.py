@@ -88,8 +88,8 @@ def check_writable(path: Path | None, what: str = "output") -> None:
         existed = path.exists()
         with open(path, "ab"):
             pass
-        if not existed:
-            path.unlink()
+        if not existed:  # another process checking the same path at once (the ranks of a DDP run) may have
+            path.unlink(missing_ok=True)  # removed it already
     except OSError as exc:
         raise ValueError(f"cannot write {what} {path}: {exc.strerror or exc}") from None
 
