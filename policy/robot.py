@@ -233,9 +233,12 @@ def robot_cells(om, robot_pose) -> np.ndarray:
     model = np.zeros(ws.shape, bool)
     model[m] = _robot_top()["height"][j, i] > OBSTACLE_HEIGHT
     r = int(math.ceil(BODY_MARGIN_M / ws.pixel))
+    v0, v1, u0, u1 = true_box(m)  # the model lies in the box: only the box's window is dilated
+    win = slice(max(v0 - r, 0), v1 + r), slice(max(u0 - r, 0), u1 + r)
     dv, du = np.mgrid[-r : r + 1, -r : r + 1]
-    near = binary_dilation(model, structure=np.hypot(dv, du) * ws.pixel <= BODY_MARGIN_M)
-    other = om.known & (om.height > OBSTACLE_HEIGHT) & ~near
+    near = binary_dilation(model[win], structure=np.hypot(dv, du) * ws.pixel <= BODY_MARGIN_M)
+    other = np.zeros(ws.shape, bool)
+    other[win] = om.known[win] & (om.height[win] > OBSTACLE_HEIGHT) & ~near
     return m & ~other
 
 
