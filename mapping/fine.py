@@ -127,9 +127,23 @@ class FineLayer:
         b = self.blocked
         return FineTables(sat(b), diagonal_tables(b))
 
+    @property
+    def occupied(self) -> np.ndarray:
+        """(h, w) bool: occupied cells only (a surface seen above ``OBSTACLE_HEIGHT``)."""
+        return self.state == OCCUPIED
+
+    @cached_property
+    def occupied_tables(self) -> FineTables:
+        """The :class:`FineTables` of :attr:`occupied` (the veto's: a pose the map's own cells kept is turned down
+        only for what was seen there); :attr:`tables` themselves on a layer with no unknown cell."""
+        if not (self.state == UNKNOWN).any():
+            return self.tables
+        o = self.occupied
+        return FineTables(sat(o), diagonal_tables(o))
+
     def with_tables(self) -> FineLayer:
-        """This layer, its :attr:`tables` made now (a map source's last step)."""
-        _ = self.tables
+        """This layer, its :attr:`tables` and :attr:`occupied_tables` made now (a map source's last step)."""
+        _ = self.tables, self.occupied_tables
         return self
 
     def check_grid(self, ws: Workspace) -> None:

@@ -41,10 +41,10 @@ def _window(fws: Workspace, poses: np.ndarray, reach: float) -> tuple[slice, sli
     return slice(max(int(v0), 0), min(int(v1) + 1, fws.height)), slice(max(int(u0), 0), min(int(u1) + 1, fws.width))
 
 
-def _blocked_under(rects: np.ndarray, quarter: np.ndarray, fine) -> np.ndarray:
-    """(N,) int: blocked centres of the layer ``fine`` under each (N, 5) grown part (cx, cy, yaw, hx, hy) whose
-    yaw is a multiple of 45 deg; ``quarter`` (N,) int, the yaw in 45 deg steps."""
-    fws, tables = fine.workspace, fine.tables
+def _blocked_under(rects: np.ndarray, quarter: np.ndarray, fws: Workspace, tables) -> np.ndarray:
+    """(N,) int: blocked centres under each (N, 5) grown part (cx, cy, yaw, hx, hy) whose yaw is a multiple of 45
+    deg, counted on a fine layer's ``tables`` (:class:`vbm.mapping.fine.FineTables`, on its workspace ``fws``);
+    ``quarter`` (N,) int, the yaw in 45 deg steps."""
     px = fws.pixel
     uc = (rects[:, 0] - fws.x_min) / px - 0.5  # the part's centre in cell units
     vc = (fws.y_max - rects[:, 1]) / px - 0.5
@@ -89,7 +89,12 @@ def _border_hits(rects: np.ndarray, blocked: np.ndarray, fws: Workspace, win: tu
 
 
 def fine_clear(
-    poses: np.ndarray, ws: Workspace, fine, clearance: float = 0.0, growth: float = FINE_GROWTH
+    poses: np.ndarray,
+    ws: Workspace,
+    fine,
+    clearance: float = 0.0,
+    growth: float = FINE_GROWTH,
+    unknown_blocks: bool = True,
 ) -> np.ndarray:
     """Is the footprint at each pose clear on the fine layer (see the module doc)?
 
@@ -99,6 +104,8 @@ def fine_clear(
         fine: the map's :class:`vbm.mapping.fine.FineLayer` (``ws``'s bounds on finer cells).
         clearance: m the footprint grows by besides ``growth``.
         growth: fine cells each footprint part grows by (``FINE_GROWTH``).
+        unknown_blocks: unknown cells count as blocked (the default: nothing seen is no proof of free space);
+            False: only occupied ones (the veto's, :func:`veto`).
     Returns:
         (N,) bool. The robot's own cells are not cleared: a fine layer from sensors shows the robot, and a pose
         it covers stays as the map's own cells decided.
@@ -108,6 +115,7 @@ def fine_clear(
     if not ok.any():
         return ok
     fws, robot = fine.workspace, active_robot()
+    tables = fine.tables if unknown_blocks else fine.occupied_tables
     g = growth * fws.pixel + clearance
     steps = poses[:, 2] / (math.pi / 4)
     quarter = np.round(steps).astype(np.int64) % 8
@@ -116,12 +124,13 @@ def fine_clear(
     for rect in _part_rects(poses, robot.base.footprint, g):
         fast = ok & on_grid
         if fast.any():
-            ok[fast] &= _blocked_under(rect[fast], quarter[fast], fine) == 0
+            ok[fast] &= _blocked_under(rect[fast], quarter[fast], fws, tables) == 0
         slow = ok & ~on_grid
         if slow.any():
             # every grown part within the circumscribed radius grown by g along both of its axes
             win = win or _window(fws, poses[slow], robot.circumscribed_radius + math.sqrt(2.0) * g + fws.pixel)
-            ok[slow] &= ~_border_hits(rect[slow], fine.blocked[win], fws, win)
+            blocked = fine.blocked if unknown_blocks else fine.occupied
+            ok[slow] &= ~_border_hits(rect[slow], blocked[win], fws, win)
     return ok
 
 
@@ -130,13 +139,16 @@ VETO_SHRINK_M = 1e-6  # the veto's footprint is this much smaller: a centre on i
 
 def veto(ok: np.ndarray, ws: Workspace, fine, robot_pose, sensors: bool = True) -> np.ndarray:
     """(K, H, W) bool ``ok`` of the footprint check on the map's own cells, with the poses it keeps turned down
-    where the footprint itself (not grown; :data:`VETO_SHRINK_M` smaller) covers a blocked fine cell centre (a new
-    array). The 3 cm cells put a box's edge up to 3/4 of a cell past its last covered centre
+    where the footprint itself (not grown; :data:`VETO_SHRINK_M` smaller) covers an occupied fine cell centre (a
+    new array). The 3 cm cells put a box's edge up to 3/4 of a cell past its last covered centre
     (:mod:`vbm.policy.boxes`), so a true edge up to 7.5 mm beyond that passes them; on the fine layer a footprint
-    that deep in a box covers its centres. On a layer of true boxes (the simulator's) a blocked centre under
-    the footprint is a box under it: no clear pose is turned down. A layer from sensors (``sensors``: the map's
-    own cells are not all known) shows the robot, and its unknown cells block: there, poses whose footprint
-    overlaps the robot's own box at ``robot_pose`` (``base.self_box``) are left as the map's cells decided."""
+    that deep in a box covers its centres. On a layer of true boxes (the simulator's) an occupied centre under
+    the footprint is a box under it: no clear pose is turned down. Unknown fine cells do not veto: the map's own
+    cells have decided about what was not seen (a layer from the cameras' points leaves most of its cells
+    unseen, 74 % at 2.5 mm and 3 % at 1 cm; counted as blocked, they turned down every pose of some rooms). A
+    layer from sensors (``sensors``: the map's own cells are not all known) shows the robot: there, poses whose
+    footprint overlaps the robot's own box at ``robot_pose`` (``base.self_box``) are left as the map's cells
+    decided."""
     idx = mask_to_kvu(ok)
     if not len(idx):
         return ok.copy()
@@ -148,7 +160,7 @@ def veto(ok: np.ndarray, ws: Workspace, fine, robot_pose, sensors: bool = True) 
         test = ~footprint_collides(poses, own[None])
     out = ok.copy()
     if test.any():
-        bad = ~fine_clear(poses[test], ws, fine, clearance=-VETO_SHRINK_M, growth=0.0)
+        bad = ~fine_clear(poses[test], ws, fine, clearance=-VETO_SHRINK_M, growth=0.0, unknown_blocks=False)
         out[tuple(idx[test][bad].T)] = False
     return out
 

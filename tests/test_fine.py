@@ -209,3 +209,21 @@ def test_the_veto_leaves_poses_over_the_robot_to_the_map_on_a_sensor_layer():
     assert veto(ok, WS, layer, robot, sensors=True)[0, v, u]
     assert not veto(ok, WS, layer, robot, sensors=False)[0, v, u]
     assert not veto(np.zeros_like(ok), WS, layer, robot).any()
+
+
+def test_the_veto_ignores_unknown_fine_cells_and_keeps_turning_down_occupied_ones():
+    # a layer from points leaves most fine cells unseen: the veto must not turn a pose down for them (it did, every
+    # pose of some camera-map rooms), but still for a seen surface; the rescue (fine_clear) keeps blocking them
+    robot = np.array([5.0, 5.0, 0.0])
+    ok = np.zeros((WS.n_rot, *WS.shape), bool)
+    v, u = WS.world_to_pix(np.array([0.0, 0.0]))
+    ok[0, v, u] = True
+    state = np.where(np.random.default_rng(3).random(FWS.shape) < 0.7, UNKNOWN, FREE).astype(np.uint8)
+    layer = FineLayer(state, FWS).with_tables()
+    assert veto(ok, WS, layer, robot, sensors=True)[0, v, u]
+    assert not fine_clear(WS.index_to_pose(np.array([[0, v, u]])), WS, layer)[0]
+    fv, fu = FWS.world_to_pix(np.array([0.05, 0.0]))
+    state[fv, fu] = OCCUPIED  # a surface seen under the footprint
+    assert not veto(ok, WS, FineLayer(state, FWS), robot, sensors=True)[0, v, u]
+    exact = fine_from_rects(FWS, np.zeros((0, 5)), np.zeros(0))
+    assert exact.occupied_tables is exact.tables  # no unknown cell: one set of tables
