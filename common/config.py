@@ -529,7 +529,8 @@ class MappingConfig(Section):
         "which the footprint check re-tests the poses the map's own cells turn down; it must divide the "
         "workspace's cell; null (the default): none. At 1 cm (3 % of a room unknown; 5 mm: 29 %, and an unknown "
         "cell blocks) it kept no pose the map's own check turned down on 20 camera-map rooms with the true "
-        "extrinsics: the ragged boxes are as tight there",
+        "extrinsics: the ragged boxes are as tight there; at 2.5 mm the veto on its occupied cells cost 2 of 40 rooms "
+        "(the points reach 2-9 mm past the true edges)",
     )
 
 
