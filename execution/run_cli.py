@@ -312,10 +312,22 @@ def _live_tf(cfg, session, link):
     ).start()
 
 
+def _auto_stage1(planner) -> str | None:
+    """The name of the shipped stage-1 model ``policy.stage1_model: auto`` fell back to (the robot has none of its
+    own), or None: a recording names it, so that it replays with the same model after the default moves on."""
+    from vbm.policy.plan import DEFAULT_STAGE1_MODEL, stage1_model_path
+
+    path = getattr(getattr(getattr(planner, "policy", None), "stage1", None), "path", None)
+    if path is None:
+        return None
+    return DEFAULT_STAGE1_MODEL if Path(path).resolve() == stage1_model_path(DEFAULT_STAGE1_MODEL).resolve() else None
+
+
 def _recorder(cfg, path: Path, world_name: str, episodes: int, seed: int, robot: str, planner, source: str):
     """The MCAP recorder; the recording keeps the whole tree (``tree``) and the run's own facts. The tree's
     ``policy.runtime`` is the one that ran (``auto`` resolved, where both networks ran on one), so that a replay
-    on another machine runs the networks as the run did."""
+    on another machine runs the networks as the run did, and its ``policy.stage1_model`` names the shipped model
+    ``auto`` fell back to (:func:`_auto_stage1`)."""
     from vbm.common.config import config_dict
     from vbm.logs.recorder import McapRecorder
 
@@ -324,6 +336,9 @@ def _recorder(cfg, path: Path, world_name: str, episodes: int, seed: int, robot:
     ran = set((getattr(getattr(planner, "policy", None), "runtimes", None) or {}).values()) - {"none"}
     if len(ran) == 1 and tree.get("policy", {}).get("runtime") == "auto":
         tree["policy"]["runtime"] = ran.pop()
+    named = _auto_stage1(planner)
+    if named is not None and tree.get("policy", {}).get("stage1_model") == "auto":
+        tree["policy"]["stage1_model"] = named
     meta = {
         "zenoh": zs.model_dump(mode="json"),
         "run": rs.model_dump(mode="json"),

@@ -30,10 +30,11 @@ import numpy as np
 
 from vbm.common import registry
 from vbm.common.config import Config, ConfigError, validate
-from vbm.common.robot_description import use_robot
+from vbm.common.robot_description import RobotDescriptionError, load_description, use_robot
 from vbm.common.workspace import Workspace
 from vbm.mapping.fine import FineLayer
 from vbm.mapping.orthomap import OrthoMap
+from vbm.policy.plan import AUTO_BEFORE
 from vbm.policy.planner import PlanInputs, PlanningError, Target
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -747,8 +748,10 @@ def same_map(a: OrthoMap, b: OrthoMap) -> bool:
 def recorded_tree(rec: Recording) -> Config:
     """The config tree the recording was made with (its ``tree``; a recording from before the tree was stored
     ran on the defaults of every section it does not name, as they were then: the keys added since are set to
-    what ran before them)."""
-    meta = rec.config or {}
+    what ran before them; an unreadable config: the defaults of today)."""
+    if rec.config is None:
+        return validate(Config, {}, "the defaults")
+    meta = rec.config
     tree = copy.deepcopy(meta.get("tree") or {"workspace": meta.get("workspace") or {}})
     policy = tree.setdefault("policy", {})
     if isinstance(policy, dict):
@@ -756,15 +759,29 @@ def recorded_tree(rec: Recording) -> Config:
         policy.setdefault("ragged_edges", False)  # recorded before a camera map's ragged boxes were rectangles
         policy.setdefault("ragged_bleed", 0.0)  # ... and before they were taken smaller by the map's bleed
         policy.setdefault("fine_veto", False)  # recorded before the fine layer turned down the poses it kept
-        if rec.config is not None:  # a config without the key: made before stage1_families was the default
-            policy.setdefault("stage1_model", None)  # (an unreadable config: the defaults, those of today)
+        policy.setdefault("stage1_model", None)  # recorded before stage1_families was the default
+    auto = isinstance(policy, dict) and policy.get("stage1_model") == "auto"  # recorded as auto (not the default)
     mapping = tree.setdefault("mapping", {})
     if isinstance(mapping, dict):
         mapping.setdefault("fine_pixel", None)  # recorded before camera maps had a fine layer
     try:
-        return validate(Config, tree, "the recording's tree")
+        cfg = validate(Config, tree, "the recording's tree")
     except ConfigError as exc:
         raise ReplayError(str(exc)) from None
+    return _auto_as_recorded(cfg) if auto else cfg
+
+
+def _auto_as_recorded(cfg: Config) -> Config:
+    """A tree that recorded ``policy.stage1_model: auto`` for a robot without a model of its own was recorded
+    before recordings named the model auto ran, when auto fell back to ``AUTO_BEFORE`` (stage1_families): it
+    replays with that one, not with today's default."""
+    try:
+        own = load_description(cfg.robot.description).model_file("stage1")
+    except RobotDescriptionError:
+        return cfg  # the robot's own check names the problem where the replay loads it
+    if own is not None:
+        return cfg
+    return cfg.model_copy(update={"policy": cfg.policy.model_copy(update={"stage1_model": AUTO_BEFORE})})
 
 
 def _remake_map(rec: Recording, episode: int, d: dict):

@@ -380,6 +380,7 @@ def test_a_recording_keeps_the_config_tree_and_replay_plans_with_it(tmp_path):
     assert dumped.exit_code == 0, dumped.output
     tree = yaml.safe_load(dumped.output)
     assert tree["policy"]["widen_cells"] == 0 and tree["run"]["planner"] == "vbm-hybrid"
+    assert tree["policy"]["stage1_model"] == "stage1_fast"  # the model auto ran, named: it replays with it
     from vbm.logs.replay import recorded_tree
 
     assert recorded_tree(read_recording(path)).policy.widen_cells == 0
@@ -414,3 +415,19 @@ def test_a_tree_recorded_before_ragged_boxes_replays_without_them():
     assert recorded_tree(bled).policy.ragged_bleed == 0.005
     assert recorded_tree(old).policy.fine_veto is False  # recorded before the fine layer's veto
     assert recorded_tree(SimpleNamespace(config={"tree": {"policy": {"fine_veto": True}}})).policy.fine_veto is True
+
+
+def test_a_tree_recorded_with_auto_replays_with_the_model_auto_ran_then():
+    """Before recordings named the model ``policy.stage1_model: auto`` ran, auto fell back to stage1_families: such
+    a tree replays with it; a named model as named; a robot with a model of its own keeps auto (its own)."""
+    from types import SimpleNamespace
+
+    from vbm.logs.replay import recorded_tree
+
+    def tree(policy, robot=None):
+        t = {"policy": policy, **({} if robot is None else {"robot": {"description": robot}})}
+        return recorded_tree(SimpleNamespace(config={"tree": t})).policy.stage1_model
+
+    assert tree({"stage1_model": "auto"}) == "stage1_families"
+    assert tree({"stage1_model": "stage1_fast"}) == "stage1_fast"
+    assert tree({"stage1_model": "auto"}, robot="box_iiwa") == "auto"

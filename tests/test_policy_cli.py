@@ -151,6 +151,45 @@ def test_refinement_head_from_a_trained_model(data, tmp_path):
     assert res.exit_code == 2 and "asks for" in res.output
 
 
+def test_a_pruned_model_stays_equivariant_and_fine_tunes(data, tmp_path, capsys):
+    from vbm.policy.model import Stage1Policy
+    from vbm.train.prune import FIELD, cut_widths, prune
+    from vbm.train.prune import main as prune_main
+    from vbm.train.ship import main as ship_main
+    from vbm.train.unship import unship
+
+    base, slim, cut = tmp_path / "base.pt", tmp_path / "slim.pt", tmp_path / "cut.pt"
+    wide = ["--widths", "2,2,4,4", *TINY[2:]]
+    assert _train(["--data", str(data), "--out", str(base), "--epochs", "1", *wide]).exit_code == 0
+    ship_main([str(base), str(slim)])
+    assert cut_widths([2, 2, 4, 4], 0.5) == [1, 1, 2, 2] and cut_widths([1, 3], 0.1) == [1, 1]
+    prune_main([str(slim), str(cut), "--keep", "0.5", "--json"])
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["cut_widths"] == [1, 1, 2, 2] and res["exported_weights"] < res["exported_weights_before"]
+    ck = torch.load(cut, weights_only=False)
+    old = torch.load(slim, weights_only=False)["exported"]
+    # the kept field of enc.0's first conv is the one its batch norm scales most, with all its channels
+    g = old["key.enc.0.1.weight"].abs().reshape(-1, FIELD).mean(1)
+    f = int(g.argmax())
+    assert torch.equal(ck["exported"]["key.enc.0.0.weight"], old["key.enc.0.0.weight"][FIELD * f : FIELD * f + FIELD])
+    # the cut filters are blocks of the equivariant ones: e2cnn coefficients reproduce them exactly
+    rec, err = unship(cut)
+    assert err < 1e-5 and rec["config"]["widths"] == [1, 1, 2, 2]
+    pol = Stage1Policy.load(cut)
+    rgb = np.random.default_rng(0).integers(0, 255, (*pol.workspace.shape, 3), dtype=np.uint8)
+    out = pol.predict_batch(rgb[None], np.zeros((1, *pol.workspace.shape), np.float32), np.zeros((1, 3)))
+    assert out.shape == (1, pol.workspace.n_rot, *pol.workspace.shape) and np.isfinite(out).all()
+    back = tmp_path / "back.pt"
+    torch.save(rec, back)
+    tuned = ["--data", str(data), "--out", str(tmp_path / "t.pt"), "--epochs", "1", "--init", str(back)]
+    res = _train([*tuned, "--widths", "1,1,2,2", *TINY[2:]])
+    assert res.exit_code == 0 and "initialised from" in res.output, res.output
+    with pytest.raises(Exception, match="keep"):
+        prune(slim, 0.0)
+    with pytest.raises(SystemExit):
+        prune_main([str(tmp_path / "missing.pt"), str(cut)])
+
+
 def test_unet_ablation_and_fresh_scenes(data, tmp_path):
     ck = tmp_path / "unet.pt"
     args = ["--data", str(data), "--out", str(ck), "--arch", "unet", "--epochs", "1", "--loss", "bce+dice"]
