@@ -15,7 +15,8 @@ Each case returns a :class:`Case`: what should happen, what did, and whether tha
 * ``planner_lost``: ``vbm-run`` killed (SIGKILL) while its goal drives: the robot, watching the planner's
   liveliness token, stops within 0.5 s and the goal fails ``planner_lost``;
 * ``robot_restarted``: the robot killed after its first goal of four, a new robot process up 2 s later: the
-  run waits for it and makes all its decisions;
+  run waits for it and makes all its decisions (the goal the robot died under may end ``robot_offline``, or
+  succeeded when it died just after it: a CI run met the first);
 * ``bad_messages``: robot poses in another frame, with a malformed stamp, or far outside the workspace are
   ``bad_pose`` decisions; 200 malformed status and pose messages are counted, logged at most once per key per
   second, and raise nothing;
@@ -369,9 +370,13 @@ def robot_restarted() -> Case:
         for ss in sessions[1:]:
             ss.close()
     d = json.loads(out.read_text()) if out.exists() else {}
-    ok_eps = sum(r["outcome"] == "succeeded" for r in d.get("episodes", []))
+    outcomes = [r["outcome"] for r in d.get("episodes", [])]
+    # the goal the robot died under may end robot_offline (killed mid-goal) or succeeded (killed just after it);
+    # every other decision is made as without the fault (one of these rooms has no pose for nbs-map: no_candidate)
+    lost = [o for o in outcomes if o not in ("succeeded", "no_candidate")]
     waited = "waiting up to 60 s for it to come back" in log.read_text()
-    ok = code == 0 and d.get("n_episodes") == 4 and d.get("stopped") is None and ok_eps >= 3 and waited
+    ok = code == 0 and d.get("n_episodes") == 4 and d.get("stopped") is None and lost in ([], ["robot_offline"])
+    ok = ok and outcomes.count("succeeded") >= 2 and waited
     return Case(
         "robot_restarted",
         "the robot killed after its first goal, a new one up 2 s later: the run makes all 4 decisions",
