@@ -120,17 +120,17 @@ def fine_clear(
     steps = poses[:, 2] / (math.pi / 4)
     quarter = np.round(steps).astype(np.int64) % 8
     on_grid = np.abs(steps - np.round(steps)) < 1e-9
-    win = None
+    win, blocked = None, None
     for rect in _part_rects(poses, robot.base.footprint, g):
         fast = ok & on_grid
         if fast.any():
             ok[fast] &= _blocked_under(rect[fast], quarter[fast], fws, tables) == 0
         slow = ok & ~on_grid
         if slow.any():
-            # every grown part within the circumscribed radius grown by g along both of its axes
-            win = win or _window(fws, poses[slow], robot.circumscribed_radius + math.sqrt(2.0) * g + fws.pixel)
-            blocked = fine.blocked if unknown_blocks else fine.occupied
-            ok[slow] &= ~_border_hits(rect[slow], blocked[win], fws, win)
+            if win is None:  # every grown part within the circumscribed radius grown by g along both axes
+                win = _window(fws, poses[slow], robot.circumscribed_radius + math.sqrt(2.0) * g + fws.pixel)
+                blocked = (fine.blocked if unknown_blocks else fine.occupied)[win]
+            ok[slow] &= ~_border_hits(rect[slow], blocked, fws, win)
     return ok
 
 

@@ -98,10 +98,11 @@ def prune(src: Path, keep: float, dst: Path | None = None) -> dict:
     out = dict(ck)
     out["exported"] = prune_state(ck["exported"], cfg.widths, new)
     out["config"] = cfg.model_copy(update={"widths": new}).model_dump(mode="json")
-    out["pruned_from"] = {"checkpoint": str(src), "widths": cfg.widths, "keep": keep}
+    n_old = sum(v.numel() for v in ck["exported"].values())
+    out["pruned_from"] = {"checkpoint": str(src), "widths": cfg.widths, "keep": keep, "exported_weights": n_old}
     out["command"] = f"python -m vbm.train.prune {src} {dst or 'OUT.pt'} --keep {keep}"
     out["train"], out["history"] = None, None  # nothing trained this state: its training is the source's (init)
-    out["init"] = {k: ck.get(k) for k in ("checkpoint", "command", "train", "init")} | {"checkpoint": str(src)}
+    out["init"] = {"checkpoint": str(src), **{k: ck.get(k) for k in ("command", "train", "init")}}
     return out
 
 
@@ -123,7 +124,7 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(2) from None
     a.dst.parent.mkdir(parents=True, exist_ok=True)
     torch.save(data, a.dst)
-    n_old = sum(v.numel() for v in read_checkpoint(a.src)["exported"].values())
+    n_old = data["pruned_from"]["exported_weights"]
     n_new = sum(v.numel() for v in data["exported"].values())
     res = {"out": str(a.dst), **data["pruned_from"], "cut_widths": data["config"]["widths"]}
     res.update(exported_weights=n_new, exported_weights_before=n_old)
