@@ -188,6 +188,9 @@ def test_a_pruned_model_stays_equivariant_and_fine_tunes(data, tmp_path, capsys)
         prune(slim, 0.0)
     with pytest.raises(SystemExit):
         prune_main([str(tmp_path / "missing.pt"), str(cut)])
+    with pytest.raises(SystemExit) as ex:
+        prune_main(["--help"])
+    assert ex.value.code == 0 and "example: python -m vbm.train.prune" in capsys.readouterr().out
 
 
 def test_unet_ablation_and_fresh_scenes(data, tmp_path):
