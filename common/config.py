@@ -878,6 +878,15 @@ class PolicySettings(Section):
         description="on a map with a fine layer (vbm.mapping.fine: 2.5 mm occupancy), the poses the footprint check "
         "turns down on the map's 3 cm cells are tested again on it, grown by 1.5 fine cells and the clearance",
     )
+    shadow_cells: int = Field(
+        1,
+        ge=0,
+        le=3,
+        description="unknown map cells this many cells around the robot's box are the floor its body hides from the "
+        "cameras, not obstacles (camera maps, 40 rooms from 1010000: one such cell had blocked every grasping pose of "
+        "a room; the goal check before sending uses vbm.policy.robot.SHADOW_CELLS, the same); 0: unknown cells there "
+        "block, as before 2026-12-24's sixth stop (recordings from before replay with 0)",
+    )
     fine_veto: bool = Field(
         True,
         description="on a map with a fine layer, the poses the footprint check keeps on the map's 3 cm cells are "

@@ -760,6 +760,7 @@ def recorded_tree(rec: Recording) -> Config:
         policy.setdefault("ragged_bleed", 0.0)  # ... and before they were taken smaller by the map's bleed
         policy.setdefault("fine_veto", False)  # recorded before the fine layer turned down the poses it kept
         policy.setdefault("stage1_model", None)  # recorded before stage1_families was the default
+        policy.setdefault("shadow_cells", 0)  # recorded before the floor beside the robot's box was its shadow
     auto = isinstance(policy, dict) and policy.get("stage1_model") == "auto"  # recorded as auto (not the default)
     mapping = tree.setdefault("mapping", {})
     if isinstance(mapping, dict):

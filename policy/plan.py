@@ -54,7 +54,7 @@ from vbm.policy.nbs_map import (
     unreachable,
 )
 from vbm.policy.planner import Plan, PlanningError, Target
-from vbm.policy.robot import clear_poses_fitted, fit_ahead, map_occupancy, robot_cells, stamp_self
+from vbm.policy.robot import SHADOW_CELLS, clear_poses_fitted, fit_ahead, map_occupancy, robot_cells, stamp_self
 from vbm.policy.runtime import SHIPPED_STAGE2, RuntimeUnavailable, pick_stage1, pick_stage2
 from vbm.policy.stage1_spec import SHIPPED as SHIPPED_STAGE1
 
@@ -120,6 +120,7 @@ def map_checks(
     bleed: float = 0.0,
     fine: bool = True,
     veto: bool = True,
+    shadow: int = SHADOW_CELLS,
 ) -> tuple[np.ndarray, str | None]:
     """The planner's own checks of a (K, H, W) stage-1 map on the ortho map it was made from.
 
@@ -139,7 +140,8 @@ def map_checks(
     answer). ``fine`` (``policy.fine_check``): poses the footprint check turns down are tested again on the map's
     fine layer, where it has one (:func:`vbm.policy.fine_check.recheck`); ``veto`` (``policy.fine_veto``): the
     poses it keeps are turned down where their footprint covers a blocked fine centre
-    (:func:`vbm.policy.fine_check.veto`).
+    (:func:`vbm.policy.fine_check.veto`). ``shadow`` (``policy.shadow_cells``): the unknown cells this many
+    cells around the robot's box are the floor it hides, not obstacles (:func:`vbm.policy.robot.robot_cells`).
 
     Returns the map (> 0 exactly on the poses kept, each with its stage-1 value, widened) and a note on a check
     that could not be made (else None)."""
@@ -154,7 +156,7 @@ def map_checks(
         region = np.where(prob >= THRESHOLD, prob, zero)
     prob = region.astype(prob.dtype, copy=False)
     if footprint:
-        hidden, occ, fitted = prepared or footprint_ahead(ortho, robot_pose, ragged, None, bleed)
+        hidden, occ, fitted = prepared or footprint_ahead(ortho, robot_pose, ragged, None, bleed, shadow)
         clearance = clearance_for(ortho) if clearance is None else clearance
         rag = ragged_boxes(ortho, ragged)
         where = prob > 0
@@ -176,12 +178,14 @@ def map_checks(
     return prob, note
 
 
-def footprint_ahead(ortho: OrthoMap, robot_pose, ragged: float | None, window, bleed: float = 0.0) -> tuple:
+def footprint_ahead(
+    ortho: OrthoMap, robot_pose, ragged: float | None, window, bleed: float = 0.0, shadow: int = SHADOW_CELLS
+) -> tuple:
     """What :func:`map_checks`' footprint check needs of the map alone, for poses inside ``window`` (rows v0:v1,
     columns u0:u1, :func:`vbm.policy.nbs_map.reach_window`; None: anywhere): ((H, W) the robot's own cells,
-    (H, W) the occupancy, the boxes fitted to it: :func:`vbm.policy.robot.fit_ahead`). ``ragged``, ``bleed``: as
-    in :func:`map_checks`. Made on the planner's second thread while stage 1 runs."""
-    hidden = robot_cells(ortho, robot_pose)
+    (H, W) the occupancy, the boxes fitted to it: :func:`vbm.policy.robot.fit_ahead`). ``ragged``, ``bleed``,
+    ``shadow``: as in :func:`map_checks`. Made on the planner's second thread while stage 1 runs."""
+    hidden = robot_cells(ortho, robot_pose, shadow)
     occ = map_occupancy(ortho, robot_pose, own=hidden)
     rag = ragged_boxes(ortho, ragged)
     return hidden, occ, fit_ahead(occ, ortho.workspace, window, hidden, ragged=rag, bleed=bleed)
@@ -248,6 +252,7 @@ class Policy:
         self.check_footprint = st.check_footprint
         self.check_reach = st.check_reach
         self.stamp_self = st.stamp_self
+        self.shadow = int(st.shadow_cells)
         if selector not in SELECTORS:
             raise PlanningError(f"selector must be one of {SELECTORS}, got {selector!r}")
         self.selector = selector
@@ -321,7 +326,7 @@ class Policy:
         ws = ortho.workspace
         t0 = time.perf_counter()
         if self.stamp_self:
-            ortho = stamp_self(ortho, robot)
+            ortho = stamp_self(ortho, robot, self.shadow)
         obj = self._object(ortho, target)
         win = reach_window(ortho, obj, self.widen_cells + 1) if self.check_reach and obj is not None else None
         costs, mu, ahead = self._start_map_work(ortho, robot, ws, win)
@@ -411,7 +416,9 @@ class Policy:
         costs = _Ahead(pool, cost_map_from_ortho, ortho, robot) if needs_cost else None
         ahead = None
         if self.check_footprint:
-            ahead = _Ahead(pool, footprint_ahead, ortho, robot, self._ragged(), window, self.settings.ragged_bleed)
+            ahead = _Ahead(
+                pool, footprint_ahead, ortho, robot, self._ragged(), window, self.settings.ragged_bleed, self.shadow
+            )
         mu = _Ahead(pool, self._embed, ortho, robot, ws) if self.selector == "gnn" else None
         return costs, mu, ahead
 
@@ -444,6 +451,7 @@ class Policy:
             self.settings.ragged_bleed,
             self.settings.fine_check,
             self.settings.fine_veto,
+            self.shadow,
         )
         return prob, proposed, note
 

@@ -203,6 +203,7 @@ def self_mask(robot_pose, ws: Workspace) -> np.ndarray:
 
 
 BODY_MARGIN_M = 0.06  # m: a tall cell this close to the robot's model may be its meshes (cameras see them)
+SHADOW_CELLS = 1  # unknown cells this many cells around the robot's box: the floor its body hides from the cameras
 
 
 def _model_lookup(robot_pose, ws: Workspace, m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -216,13 +217,18 @@ def _model_lookup(robot_pose, ws: Workspace, m: np.ndarray) -> tuple[np.ndarray,
     return j, i
 
 
-def robot_cells(om, robot_pose) -> np.ndarray:
+def robot_cells(om, robot_pose, shadow: int = SHADOW_CELLS) -> np.ndarray:
     """(H, W) bool: the cells of the robot's box at ``robot_pose`` (:func:`self_mask`) that its own body can
     explain on the map ``om``: within ``BODY_MARGIN_M`` of its model's tall cells (its top view; cameras see its
     meshes, which stray from the model), or not tall and known. A tall, known cell of the box farther from the
     model is something else, the table beside the arm at rest, and stays an obstacle: the box reaches 0.26 m
     ahead of the bumper for the arm, and a goal whose base swept into a table there went unseen (camera maps,
-    room 1030017, 8.7 cm into it)."""
+    room 1030017, 8.7 cm into it).
+
+    With them the unknown cells within ``shadow`` cells (8-neighbour) around the box: the floor beside the robot
+    that its body hides from every camera. They are no obstacle the map has seen (a box standing there shows its
+    top to the cameras above the robot's side), and counted as unknown they blocked every grasping pose of a
+    room (camera maps, room 1010026: one such cell). Cells farther out stay unknown, and unknown cells block."""
     from scipy.ndimage import binary_dilation
 
     ws = om.workspace
@@ -233,13 +239,18 @@ def robot_cells(om, robot_pose) -> np.ndarray:
     model = np.zeros(ws.shape, bool)
     model[m] = _robot_top()["height"][j, i] > OBSTACLE_HEIGHT
     r = int(math.ceil(BODY_MARGIN_M / ws.pixel))
+    g = max(r, int(shadow))
     v0, v1, u0, u1 = true_box(m)  # the model lies in the box: only the box's window is dilated
-    win = slice(max(v0 - r, 0), v1 + r), slice(max(u0 - r, 0), u1 + r)
+    win = slice(max(v0 - g, 0), v1 + g), slice(max(u0 - g, 0), u1 + g)
     dv, du = np.mgrid[-r : r + 1, -r : r + 1]
     near = binary_dilation(model[win], structure=np.hypot(dv, du) * ws.pixel <= BODY_MARGIN_M)
     other = np.zeros(ws.shape, bool)
     other[win] = om.known[win] & (om.height[win] > OBSTACLE_HEIGHT) & ~near
-    return m & ~other
+    cells = m & ~other
+    if shadow > 0:
+        hid = binary_dilation(m[win], structure=np.ones((3, 3), bool), iterations=int(shadow)) & ~om.known[win]
+        cells[win] |= hid
+    return cells
 
 
 def own_cells(robot_pose, ws: Workspace, margin: float | None = None) -> np.ndarray:
@@ -284,16 +295,19 @@ def pose_grid(ws: Workspace = DEFAULT_WORKSPACE) -> np.ndarray:
     return out
 
 
-def map_occupancy(om, robot_pose, margin_cells: int = 0, own: np.ndarray | None = None) -> np.ndarray:
+def map_occupancy(
+    om, robot_pose, margin_cells: int = 0, own: np.ndarray | None = None, shadow: int = SHADOW_CELLS
+) -> np.ndarray:
     """(H, W) bool: cells of an :class:`~vbm.mapping.orthomap.OrthoMap` a base footprint must not cover:
     taller than ``OBSTACLE_HEIGHT`` (0.10 m) or unknown, minus the robot itself at ``robot_pose``
-    (:func:`robot_cells`; ``own``: that mask if already made, or another outline of the robot, such as
-    :func:`own_cells` for a costmap), dilated by ``margin_cells`` (3 x 3) for safety. The one occupancy made
-    from a map: the footprint checks, ``nbs-map`` and the ``hybrid`` costmap (:mod:`vbm.policy.hybrid`)."""
+    (:func:`robot_cells` with its ``shadow``; ``own``: that mask if already made, or another outline of the
+    robot, such as :func:`own_cells` for a costmap), dilated by ``margin_cells`` (3 x 3) for safety. The one
+    occupancy made from a map: the footprint checks, ``nbs-map`` and the ``hybrid`` costmap
+    (:mod:`vbm.policy.hybrid`)."""
     from scipy.ndimage import binary_dilation
 
     occ = (om.height > OBSTACLE_HEIGHT) | ~om.known
-    occ &= ~(robot_cells(om, robot_pose) if own is None else own)
+    occ &= ~(robot_cells(om, robot_pose, shadow) if own is None else own)
     if margin_cells > 0:
         occ = binary_dilation(occ, structure=np.ones((3, 3), bool), iterations=margin_cells)
     return occ
@@ -398,7 +412,7 @@ def _robot_top_of(robot: RobotDescription) -> dict[str, np.ndarray]:
         return {k: d[k] for k in ("height", "rgb", "origin", "step")}
 
 
-def stamp_self(om, robot_pose):
+def stamp_self(om, robot_pose, shadow: int = SHADOW_CELLS):
     """The map with the robot drawn at ``robot_pose`` as the analytic ortho map draws it (its collision model
     from above, :func:`top_view_path`), over the cells of its box its body can explain (:func:`robot_cells`:
     a tall cell of the box away from its model, such as a table beside the arm, is left as the map shows it).
@@ -406,22 +420,25 @@ def stamp_self(om, robot_pose):
     Cameras see the robot's visual meshes, which the training maps never showed; on such maps stage 1 fails
     around the robot (BENCHMARKS.md). The planner knows its own body and where it stands, so every map it
     plans on shows the robot the way training did. Cells of the robot's box that its model leaves free get the
-    floor (height 0, floor colour) and count as known.
+    floor (height 0, floor colour) and count as known, as do the unknown cells within ``shadow`` cells around it
+    (the floor its body hides: :func:`robot_cells`).
 
     Args:
         om: OrthoMap (rgb (H, W, 3) uint8, height (H, W) float32 m, known (H, W) bool), world frame.
         robot_pose: (x, y, yaw) of the base, m / rad.
+        shadow: cells around the robot's box whose unknown cells are its shadow (0: none).
     Returns:
         a new OrthoMap (the input is not changed).
     """
     t = _robot_top()
     ws = om.workspace
-    m = robot_cells(om, robot_pose)
+    m = robot_cells(om, robot_pose, shadow)
     if not m.any():
         return om
     j, i = _model_lookup(robot_pose, ws, m)
     rgb, height, known = om.rgb.copy(), om.height.copy(), om.known.copy()
-    height[m] = np.minimum(t["height"][j, i], ws.z_max)
+    # the floor the robot hides beside its box is floor (the top view's colour at its nearest edge)
+    height[m] = np.where(self_mask(robot_pose, ws)[m], np.minimum(t["height"][j, i], ws.z_max), 0.0)
     rgb[m] = t["rgb"][j, i]
     known[m] = True
     return om.with_layers(rgb, height, known)

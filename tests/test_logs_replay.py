@@ -415,6 +415,8 @@ def test_a_tree_recorded_before_ragged_boxes_replays_without_them():
     assert recorded_tree(bled).policy.ragged_bleed == 0.005
     assert recorded_tree(old).policy.fine_veto is False  # recorded before the fine layer's veto
     assert recorded_tree(SimpleNamespace(config={"tree": {"policy": {"fine_veto": True}}})).policy.fine_veto is True
+    assert recorded_tree(old).policy.shadow_cells == 0  # recorded before the floor beside the robot was its shadow
+    assert recorded_tree(SimpleNamespace(config={"tree": {"policy": {"shadow_cells": 1}}})).policy.shadow_cells == 1
 
 
 def test_a_tree_recorded_with_auto_replays_with_the_model_auto_ran_then():

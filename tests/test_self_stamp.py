@@ -175,3 +175,40 @@ def test_a_table_beside_the_arm_stays_an_obstacle():
     empty = OrthoMap(np.zeros((*WS.shape, 3), np.uint8), np.zeros(WS.shape, np.float32), workspace=WS)
     robot_drawn = stamp_self(empty, robot)
     assert robot_cells(robot_drawn, robot).sum() == box.sum()  # the robot's own model: all its own
+
+
+def test_the_floor_the_robot_hides_beside_its_box_is_its_shadow():
+    """Unknown cells one cell around the robot's box are the floor its body hides from the cameras: the robot's,
+    stamped as floor; unknown cells farther out, and known tall cells beside it, still block (camera maps, room
+    1010026: one such cell blocked every grasping pose)."""
+    from scipy.ndimage import binary_dilation
+
+    from vbm.common.config import PolicySettings
+    from vbm.common.workspace import DEFAULT_WORKSPACE as WS
+    from vbm.mapping.orthomap import OrthoMap
+    from vbm.policy.robot import SHADOW_CELLS, map_occupancy, robot_cells
+
+    assert SHADOW_CELLS == PolicySettings().shadow_cells == 1  # the planner's and the goal check's agree
+    robot = np.array([0.3, -0.2, 0.4])
+    box = self_mask(robot, WS)
+    ring1 = binary_dilation(box, np.ones((3, 3), bool)) & ~box
+    ring2 = binary_dilation(box, np.ones((3, 3), bool), iterations=2) & ~box & ~ring1
+    known = np.ones(WS.shape, bool)
+    v1, v2 = np.argwhere(ring1)[[0, len(np.argwhere(ring1)) // 2]], np.argwhere(ring2)[0]
+    known[tuple(v1.T)] = False  # two shadow cells
+    known[tuple(v2)] = False  # one cell farther out
+    height = np.zeros(WS.shape, np.float32)
+    tall = np.argwhere(ring1)[-1]
+    height[tuple(tall)] = 0.5  # a box right beside the robot, seen
+    om = OrthoMap(np.zeros((*WS.shape, 3), np.uint8), height, known, workspace=WS)
+    own = robot_cells(om, robot)
+    assert own[tuple(v1.T)].all() and not own[tuple(v2)] and not own[tuple(tall)]
+    assert np.array_equal(own & ~box, ~known & ring1)
+    occ = map_occupancy(om, robot)
+    assert not occ[tuple(v1.T)].any() and occ[tuple(v2)] and occ[tuple(tall)]
+    st = stamp_self(om, robot)
+    assert st.known[tuple(v1.T)].all() and (st.height[tuple(v1.T)] == 0).all() and not st.known[tuple(v2)]
+    # 0: as before, the shadow blocks
+    assert np.array_equal(robot_cells(om, robot, 0), robot_cells(om, robot, 0) & box)
+    assert map_occupancy(om, robot, shadow=0)[tuple(v1.T)].all()
+    assert not stamp_self(om, robot, 0).known[tuple(v1.T)].any()
