@@ -54,7 +54,14 @@ from vbm.policy.nbs_map import (
     unreachable,
 )
 from vbm.policy.planner import Plan, PlanningError, Target
-from vbm.policy.robot import SHADOW_CELLS, clear_poses_fitted, fit_ahead, map_occupancy, robot_cells, stamp_self
+from vbm.policy.robot import (
+    SHADOW_CELLS,
+    clear_poses_fitted,
+    fit_ahead,
+    map_occupancy,
+    robot_cells,
+    stamp_self_cells,
+)
 from vbm.policy.runtime import SHIPPED_STAGE2, RuntimeUnavailable, pick_stage1, pick_stage2
 from vbm.policy.stage1_spec import SHIPPED as SHIPPED_STAGE1
 
@@ -179,13 +186,21 @@ def map_checks(
 
 
 def footprint_ahead(
-    ortho: OrthoMap, robot_pose, ragged: float | None, window, bleed: float = 0.0, shadow: int = SHADOW_CELLS
+    ortho: OrthoMap,
+    robot_pose,
+    ragged: float | None,
+    window,
+    bleed: float = 0.0,
+    shadow: int = SHADOW_CELLS,
+    own: np.ndarray | None = None,
 ) -> tuple:
     """What :func:`map_checks`' footprint check needs of the map alone, for poses inside ``window`` (rows v0:v1,
     columns u0:u1, :func:`vbm.policy.nbs_map.reach_window`; None: anywhere): ((H, W) the robot's own cells,
     (H, W) the occupancy, the boxes fitted to it: :func:`vbm.policy.robot.fit_ahead`). ``ragged``, ``bleed``,
-    ``shadow``: as in :func:`map_checks`. Made on the planner's second thread while stage 1 runs."""
-    hidden = robot_cells(ortho, robot_pose, shadow)
+    ``shadow``: as in :func:`map_checks`; ``own``: the robot's cells if already made
+    (:func:`vbm.policy.robot.stamp_self_cells` gives them with the stamp: on the stamped map the same cells but
+    for its shadow, whose cells stay hidden). Made on the planner's second thread while stage 1 runs."""
+    hidden = robot_cells(ortho, robot_pose, shadow) if own is None else own
     occ = map_occupancy(ortho, robot_pose, own=hidden)
     rag = ragged_boxes(ortho, ragged)
     return hidden, occ, fit_ahead(occ, ortho.workspace, window, hidden, ragged=rag, bleed=bleed)
@@ -325,11 +340,12 @@ class Policy:
         robot = _check_inputs(ortho, robot_pose)
         ws = ortho.workspace
         t0 = time.perf_counter()
+        own = None
         if self.stamp_self:
-            ortho = stamp_self(ortho, robot, self.shadow)
+            ortho, own = stamp_self_cells(ortho, robot, self.shadow)
         obj = self._object(ortho, target)
         win = reach_window(ortho, obj, self.widen_cells + 1) if self.check_reach and obj is not None else None
-        costs, mu, ahead = self._start_map_work(ortho, robot, ws, win)
+        costs, mu, ahead = self._start_map_work(ortho, robot, ws, win, own)
         prob = self._stage1(ortho, robot, win)
         t1 = time.perf_counter()
         prob, proposed, note = self._checks(ortho, robot, prob, obj, ahead)
@@ -406,7 +422,7 @@ class Policy:
             },
         )
 
-    def _start_map_work(self, ortho: OrthoMap, robot: np.ndarray, ws, window):
+    def _start_map_work(self, ortho: OrthoMap, robot: np.ndarray, ws, window, own=None):
         """What depends on the map alone, handed to the pool's thread while stage 1 runs (:class:`_Ahead`: what
         it has not started when needed, this thread runs): the map-made costmap (for ``hybrid``, or a GNN that
         sees it; else None), what the footprint check needs (:func:`footprint_ahead`, for poses in ``window``;
@@ -417,7 +433,15 @@ class Policy:
         ahead = None
         if self.check_footprint:
             ahead = _Ahead(
-                pool, footprint_ahead, ortho, robot, self._ragged(), window, self.settings.ragged_bleed, self.shadow
+                pool,
+                footprint_ahead,
+                ortho,
+                robot,
+                self._ragged(),
+                window,
+                self.settings.ragged_bleed,
+                self.shadow,
+                own,
             )
         mu = _Ahead(pool, self._embed, ortho, robot, ws) if self.selector == "gnn" else None
         return costs, mu, ahead

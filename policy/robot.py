@@ -193,28 +193,77 @@ def cell_centres(ws: Workspace) -> np.ndarray:
     return out
 
 
+def _self_rect(robot_pose) -> np.ndarray:
+    """(5,) the robot's box (``base.self_box``) at ``robot_pose`` as a world rectangle (cx, cy, yaw, hx, hy)."""
+    p = np.array([float(v) for v in robot_pose])
+    return _part_rects(p, (active_robot().base.self_box,), scalar_trig=True)[0]
+
+
+def _window_of(rect: np.ndarray, ws: Workspace, grow: int = 0) -> tuple[slice, slice]:
+    """(rows, columns) slices of the grid ``ws`` holding every cell centre inside the (5,) world rectangle
+    ``rect``, grown by ``grow`` cells and a cell more (clipped to the grid; empty where it lies off the grid)."""
+    c, s = abs(math.cos(rect[2])), abs(math.sin(rect[2]))
+    ex, ey = c * rect[3] + s * rect[4], s * rect[3] + c * rect[4]
+    (va, ua), (vb, ub) = ws.world_to_pix(np.array([[rect[0] - ex, rect[1] + ey], [rect[0] + ex, rect[1] - ey]]))
+    g = int(grow) + 1
+    H, W = ws.shape
+    return (
+        slice(min(max(int(va) - g, 0), H), min(max(int(vb) + 1 + g, 0), H)),
+        slice(min(max(int(ua) - g, 0), W), min(max(int(ub) + 1 + g, 0), W)),
+    )
+
+
 def self_mask(robot_pose, ws: Workspace) -> np.ndarray:
     """(H, W) bool: cell centres inside the robot's box in the ortho map at ``robot_pose`` (``base.self_box``).
 
     Used where a map cell under a goal's footprint must not count as an obstacle just because the robot
-    itself stands there now (goal validation, the map-only NBS)."""
-    p = np.array([float(v) for v in robot_pose])
-    return points_in_rect(cell_centres(ws), _part_rects(p, (active_robot().base.self_box,), scalar_trig=True)[0])
+    itself stands there now (goal validation, the map-only NBS). Only the box's window of the grid is tested."""
+    rect = _self_rect(robot_pose)
+    win = _window_of(rect, ws)
+    out = np.zeros(ws.shape, dtype=bool)
+    out[win] = points_in_rect(cell_centres(ws)[win], rect)
+    return out
 
 
 BODY_MARGIN_M = 0.06  # m: a tall cell this close to the robot's model may be its meshes (cameras see them)
 SHADOW_CELLS = 1  # unknown cells this many cells around the robot's box: the floor its body hides from the cameras
 
 
-def _model_lookup(robot_pose, ws: Workspace, m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The robot's top view (:func:`top_view_path`) at the centres of the cells ``m``: (N,) int rows, columns."""
+def _model_at(robot_pose, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The robot's top view (:func:`top_view_path`) at (..., 2) world points ``xy``: (...) int rows, columns of
+    its grid (clipped to it: a point beyond it takes its nearest edge, the floor)."""
     t = _robot_top()
-    body = world_to_body(np.asarray([float(v) for v in robot_pose]), cell_centres(ws)[m])
+    body = world_to_body(np.asarray([float(v) for v in robot_pose]), xy)
     step = float(t["step"])
     ny, nx = t["height"].shape
-    i = np.clip(np.rint((body[:, 0] - t["origin"][0]) / step).astype(int), 0, nx - 1)
-    j = np.clip(np.rint((body[:, 1] - t["origin"][1]) / step).astype(int), 0, ny - 1)
+    i = np.clip(np.rint((body[..., 0] - t["origin"][0]) / step).astype(int), 0, nx - 1)
+    j = np.clip(np.rint((body[..., 1] - t["origin"][1]) / step).astype(int), 0, ny - 1)
     return j, i
+
+
+def _own_window(om, robot_pose, shadow: int):
+    """The robot's cells (:func:`robot_cells`) on the window of the grid that holds them: ((rows, columns) slices,
+    (h, w) bool the box's cells, (h, w) bool the robot's cells, (h, w) int rows and columns of the top view at
+    each cell centre); None where the box holds no cell centre."""
+    from scipy.ndimage import binary_dilation
+
+    ws = om.workspace
+    rect = _self_rect(robot_pose)
+    r = int(math.ceil(BODY_MARGIN_M / ws.pixel))
+    win = _window_of(rect, ws, max(r, int(shadow)))
+    xy = cell_centres(ws)[win]
+    box = points_in_rect(xy, rect)
+    if not box.any():
+        return None
+    j, i = _model_at(robot_pose, xy)
+    model = box & (_robot_top()["height"][j, i] > OBSTACLE_HEIGHT)
+    dv, du = np.mgrid[-r : r + 1, -r : r + 1]
+    near = binary_dilation(model, structure=np.hypot(dv, du) * ws.pixel <= BODY_MARGIN_M)
+    known = om.known[win]
+    cells = box & ~(known & (om.height[win] > OBSTACLE_HEIGHT) & ~near)
+    if shadow > 0:
+        cells |= binary_dilation(box, structure=np.ones((3, 3), bool), iterations=int(shadow)) & ~known
+    return win, box, cells, (j, i)
 
 
 def robot_cells(om, robot_pose, shadow: int = SHADOW_CELLS) -> np.ndarray:
@@ -229,28 +278,11 @@ def robot_cells(om, robot_pose, shadow: int = SHADOW_CELLS) -> np.ndarray:
     that its body hides from every camera. They are no obstacle the map has seen (a box standing there shows its
     top to the cameras above the robot's side), and counted as unknown they blocked every grasping pose of a
     room (camera maps, room 1010026: one such cell). Cells farther out stay unknown, and unknown cells block."""
-    from scipy.ndimage import binary_dilation
-
-    ws = om.workspace
-    m = self_mask(robot_pose, ws)
-    if not m.any():
-        return m
-    j, i = _model_lookup(robot_pose, ws, m)
-    model = np.zeros(ws.shape, bool)
-    model[m] = _robot_top()["height"][j, i] > OBSTACLE_HEIGHT
-    r = int(math.ceil(BODY_MARGIN_M / ws.pixel))
-    g = max(r, int(shadow))
-    v0, v1, u0, u1 = true_box(m)  # the model lies in the box: only the box's window is dilated
-    win = slice(max(v0 - g, 0), v1 + g), slice(max(u0 - g, 0), u1 + g)
-    dv, du = np.mgrid[-r : r + 1, -r : r + 1]
-    near = binary_dilation(model[win], structure=np.hypot(dv, du) * ws.pixel <= BODY_MARGIN_M)
-    other = np.zeros(ws.shape, bool)
-    other[win] = om.known[win] & (om.height[win] > OBSTACLE_HEIGHT) & ~near
-    cells = m & ~other
-    if shadow > 0:
-        hid = binary_dilation(m[win], structure=np.ones((3, 3), bool), iterations=int(shadow)) & ~om.known[win]
-        cells[win] |= hid
-    return cells
+    out = np.zeros(om.workspace.shape, dtype=bool)
+    own = _own_window(om, robot_pose, shadow)
+    if own is not None:
+        out[own[0]] = own[2]
+    return out
 
 
 def own_cells(robot_pose, ws: Workspace, margin: float | None = None) -> np.ndarray:
@@ -430,15 +462,23 @@ def stamp_self(om, robot_pose, shadow: int = SHADOW_CELLS):
     Returns:
         a new OrthoMap (the input is not changed).
     """
+    return stamp_self_cells(om, robot_pose, shadow)[0]
+
+
+def stamp_self_cells(om, robot_pose, shadow: int = SHADOW_CELLS):
+    """:func:`stamp_self` and the cells it drew the robot over: (OrthoMap, (H, W) bool :func:`robot_cells`) (the
+    planner's footprint check needs both, and they are made once)."""
     t = _robot_top()
     ws = om.workspace
-    m = robot_cells(om, robot_pose, shadow)
-    if not m.any():
-        return om
-    j, i = _model_lookup(robot_pose, ws, m)
+    cells = np.zeros(ws.shape, dtype=bool)
+    own = _own_window(om, robot_pose, shadow)
+    if own is None or not own[2].any():
+        return om, cells
+    win, box, m, (j, i) = own
+    cells[win] = m
     rgb, height, known = om.rgb.copy(), om.height.copy(), om.known.copy()
     # the floor the robot hides beside its box is floor (the top view's colour at its nearest edge)
-    height[m] = np.where(self_mask(robot_pose, ws)[m], np.minimum(t["height"][j, i], ws.z_max), 0.0)
-    rgb[m] = t["rgb"][j, i]
-    known[m] = True
-    return om.with_layers(rgb, height, known)
+    height[win][m] = np.where(box[m], np.minimum(t["height"][j[m], i[m]], ws.z_max), 0.0)
+    rgb[win][m] = t["rgb"][j[m], i[m]]
+    known[win][m] = True
+    return om.with_layers(rgb, height, known), cells
