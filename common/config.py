@@ -850,6 +850,15 @@ class PolicySettings(Section):
         "many of it instead of sensor_clearance (0.25 gained 4 of 99 camera-map rooms but let a pose 4.8 mm into a "
         "box on a rig stating 2.1 cm)",
     )
+    ragged_clearance_sigmas: float | None = Field(
+        0.25,
+        ge=0.0,
+        le=5.0,
+        description="on a map whose boxes are fitted ragged (it states a 1-sigma of at most ragged_max_sigma), the "
+        "growth is this many of its 1-sigma instead of clearance_sigmas: the ragged fit already puts the boxes' edges "
+        "past the true ones (median +5.7 mm a side with the true extrinsics); None: clearance_sigmas (recordings "
+        "from before 2026-12-24's sixth stop replay so)",
+    )
     region_threshold: float = Field(
         0.1, gt=0.0, le=1.0, description="with the reach check made, widened stage-1 poses down to this are checked"
     )
@@ -879,12 +888,12 @@ class PolicySettings(Section):
         "turns down on the map's 3 cm cells are tested again on it, grown by 1.5 fine cells and the clearance",
     )
     shadow_cells: int = Field(
-        1,
+        3,
         ge=0,
-        le=3,
+        le=5,
         description="unknown map cells this many cells around the robot's box are the floor its body hides from the "
-        "cameras, not obstacles (camera maps, 40 rooms from 1010000: one such cell had blocked every grasping pose of "
-        "a room; the goal check before sending uses vbm.policy.robot.SHADOW_CELLS, the same); 0: unknown cells there "
+        "cameras, not obstacles (camera maps, 40 rooms from 1060000: 72.5 % aligned with 0, 82.5 % with 1, 85.0 % "
+        "with 3; the goal check before sending uses vbm.policy.robot.SHADOW_CELLS, the same); 0: unknown cells there "
         "block, as before 2026-12-24's sixth stop (recordings from before replay with 0)",
     )
     fine_veto: bool = Field(

@@ -761,6 +761,7 @@ def recorded_tree(rec: Recording) -> Config:
         policy.setdefault("fine_veto", False)  # recorded before the fine layer turned down the poses it kept
         policy.setdefault("stage1_model", None)  # recorded before stage1_families was the default
         policy.setdefault("shadow_cells", 0)  # recorded before the floor beside the robot's box was its shadow
+        policy.setdefault("ragged_clearance_sigmas", None)  # ... and before ragged maps had their own clearance
     auto = isinstance(policy, dict) and policy.get("stage1_model") == "auto"  # recorded as auto (not the default)
     mapping = tree.setdefault("mapping", {})
     if isinstance(mapping, dict):

@@ -82,15 +82,27 @@ SENSOR_CLEARANCE = PolicySettings().sensor_clearance  # m: on a map from sensors
 CLEARANCE_SIGMAS = PolicySettings().clearance_sigmas  # on a map that states its 1-sigma: the growth, in sigmas
 
 
-def clearance_for(ortho: OrthoMap, sensor: float = SENSOR_CLEARANCE, sigmas: float = CLEARANCE_SIGMAS) -> float:
+def clearance_for(
+    ortho: OrthoMap,
+    sensor: float = SENSOR_CLEARANCE,
+    sigmas: float = CLEARANCE_SIGMAS,
+    ragged_sigmas: float | None = None,
+    max_sigma: float | None = None,
+) -> float:
     """Extra clearance (m) of the footprint check on this map: 0 on a map with every cell known (the simulator's
     exact render); on a map with unknown cells (a camera map, whose boxes sit where its calibration puts them)
     ``sigmas`` (``policy.clearance_sigmas``) times the 1-sigma it states (``OrthoMap.sigma_m``: its worst camera's,
     from the calib file's quality, :mod:`vbm.calib.uncertainty`), or ``sensor`` (``policy.sensor_clearance``)
-    where it states none."""
+    where it states none. ``ragged_sigmas`` (``policy.ragged_clearance_sigmas``; None: ``sigmas``): the growth in
+    sigmas instead on a map whose boxes are fitted ragged (:func:`ragged_boxes` with ``max_sigma``), whose fit
+    already puts their edges past the true ones."""
     if ortho.fully_known:
         return 0.0
-    return sensor if ortho.sigma_m is None else sigmas * ortho.sigma_m
+    if ortho.sigma_m is None:
+        return sensor
+    if ragged_sigmas is not None and ragged_boxes(ortho, max_sigma):
+        return ragged_sigmas * ortho.sigma_m
+    return sigmas * ortho.sigma_m
 
 
 def ragged_boxes(ortho: OrthoMap, max_sigma: float | None) -> bool:
@@ -465,7 +477,13 @@ class Policy:
             self.check_footprint,
             self.check_reach,
             self.widen_cells,
-            clearance_for(ortho, self.sensor_clearance, self.clearance_sigmas)
+            clearance_for(
+                ortho,
+                self.sensor_clearance,
+                self.clearance_sigmas,
+                self.settings.ragged_clearance_sigmas,
+                self._ragged(),
+            )
             if self.clearance is None
             else self.clearance,
             self.region_threshold,

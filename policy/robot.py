@@ -226,7 +226,7 @@ def self_mask(robot_pose, ws: Workspace) -> np.ndarray:
 
 
 BODY_MARGIN_M = 0.06  # m: a tall cell this close to the robot's model may be its meshes (cameras see them)
-SHADOW_CELLS = 1  # unknown cells this many cells around the robot's box: the floor its body hides from the cameras
+SHADOW_CELLS = 3  # unknown cells this many cells around the robot's box: the floor its body hides from the cameras
 
 
 def _model_at(robot_pose, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -277,7 +277,8 @@ def robot_cells(om, robot_pose, shadow: int = SHADOW_CELLS) -> np.ndarray:
     With them the unknown cells within ``shadow`` cells (8-neighbour) around the box: the floor beside the robot
     that its body hides from every camera. They are no obstacle the map has seen (a box standing there shows its
     top to the cameras above the robot's side), and counted as unknown they blocked every grasping pose of a
-    room (camera maps, room 1010026: one such cell). Cells farther out stay unknown, and unknown cells block."""
+    room (camera maps, room 1010026: one such cell; in 1060034 a strip 2-3 cells out, between the box and the
+    robot's arm's shadow). Cells farther out stay unknown, and unknown cells block."""
     out = np.zeros(om.workspace.shape, dtype=bool)
     own = _own_window(om, robot_pose, shadow)
     if own is not None:

@@ -128,3 +128,9 @@ def test_the_footprint_clearance_follows_the_maps_stated_sigma():
     for bad in (-0.01, float("nan"), 2.0):
         with pytest.raises(OrthoMapError, match="sigma_m"):
             OrthoMap(rgb, h, known, ws, sigma_m=bad)
+    # on a map whose boxes are fitted ragged the growth is policy.ragged_clearance_sigmas of the sigma
+    assert clearance_for(om, 0.015, 0.5, 0.25, 0.01) == pytest.approx(0.001)
+    assert clearance_for(om, 0.015, 0.5, 0.25, 0.003) == pytest.approx(0.002)  # not ragged: clearance_sigmas
+    assert clearance_for(om, 0.015, 0.5, None, 0.01) == pytest.approx(0.002)  # None: clearance_sigmas
+    worse = OrthoMap(rgb, h, known, ws, sigma_m=0.021)
+    assert clearance_for(worse, 0.015, 0.5, 0.25, 0.01) == pytest.approx(0.0105)  # the 2.1 cm rig: 0.5 sigma

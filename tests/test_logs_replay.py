@@ -416,6 +416,7 @@ def test_a_tree_recorded_before_ragged_boxes_replays_without_them():
     assert recorded_tree(old).policy.fine_veto is False  # recorded before the fine layer's veto
     assert recorded_tree(SimpleNamespace(config={"tree": {"policy": {"fine_veto": True}}})).policy.fine_veto is True
     assert recorded_tree(old).policy.shadow_cells == 0  # recorded before the floor beside the robot was its shadow
+    assert recorded_tree(old).policy.ragged_clearance_sigmas is None  # ... and before ragged maps' own clearance
     assert recorded_tree(SimpleNamespace(config={"tree": {"policy": {"shadow_cells": 1}}})).policy.shadow_cells == 1
 
 

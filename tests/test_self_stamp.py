@@ -178,9 +178,9 @@ def test_a_table_beside_the_arm_stays_an_obstacle():
 
 
 def test_the_floor_the_robot_hides_beside_its_box_is_its_shadow():
-    """Unknown cells one cell around the robot's box are the floor its body hides from the cameras: the robot's,
-    stamped as floor; unknown cells farther out, and known tall cells beside it, still block (camera maps, room
-    1010026: one such cell blocked every grasping pose)."""
+    """Unknown cells a few cells around the robot's box are the floor its body hides from the cameras: the
+    robot's, stamped as floor; unknown cells farther out, and known tall cells beside it, still block (camera maps,
+    room 1010026: one such cell blocked every grasping pose)."""
     from scipy.ndimage import binary_dilation
 
     from vbm.common.config import PolicySettings
@@ -188,7 +188,7 @@ def test_the_floor_the_robot_hides_beside_its_box_is_its_shadow():
     from vbm.mapping.orthomap import OrthoMap
     from vbm.policy.robot import SHADOW_CELLS, map_occupancy, robot_cells
 
-    assert SHADOW_CELLS == PolicySettings().shadow_cells == 1  # the planner's and the goal check's agree
+    assert SHADOW_CELLS == PolicySettings().shadow_cells == 3  # the planner's and the goal check's agree
     robot = np.array([0.3, -0.2, 0.4])
     box = self_mask(robot, WS)
     ring1 = binary_dilation(box, np.ones((3, 3), bool)) & ~box
@@ -201,13 +201,19 @@ def test_the_floor_the_robot_hides_beside_its_box_is_its_shadow():
     tall = np.argwhere(ring1)[-1]
     height[tuple(tall)] = 0.5  # a box right beside the robot, seen
     om = OrthoMap(np.zeros((*WS.shape, 3), np.uint8), height, known, workspace=WS)
-    own = robot_cells(om, robot)
+    own = robot_cells(om, robot, 1)
     assert own[tuple(v1.T)].all() and not own[tuple(v2)] and not own[tuple(tall)]
     assert np.array_equal(own & ~box, ~known & ring1)
-    occ = map_occupancy(om, robot)
+    assert robot_cells(om, robot)[tuple(v2)] and robot_cells(om, robot, 2)[tuple(v2)]  # 3 (the default), 2 reach it
+    occ = map_occupancy(om, robot, shadow=1)
     assert not occ[tuple(v1.T)].any() and occ[tuple(v2)] and occ[tuple(tall)]
-    st = stamp_self(om, robot)
+    st = stamp_self(om, robot, 1)
     assert st.known[tuple(v1.T)].all() and (st.height[tuple(v1.T)] == 0).all() and not st.known[tuple(v2)]
+    far = np.ones(WS.shape, bool)
+    ring4 = binary_dilation(box, np.ones((3, 3), bool), iterations=4) & ~box
+    far[tuple(np.argwhere(ring4 & ~binary_dilation(box, np.ones((3, 3), bool), iterations=3))[0])] = False
+    beyond = OrthoMap(om.rgb, height, far, workspace=WS)
+    assert not (robot_cells(beyond, robot) & ~box).any() and map_occupancy(beyond, robot)[~far].all()  # 4 out: blocks
     # 0: as before, the shadow blocks
     assert np.array_equal(robot_cells(om, robot, 0), robot_cells(om, robot, 0) & box)
     assert map_occupancy(om, robot, shadow=0)[tuple(v1.T)].all()
