@@ -816,9 +816,10 @@ class PolicySettings(Section):
         description="the stage-1 model: a checkpoint path, or the name of one shipped in policy/models "
         "(stage1_equivariant: trained on the default distribution; stage1_families: it fine-tuned on the bench's "
         "scene families too; stage1_fast: stage1_families cut to half its fields and fine-tuned, its nets a quarter "
-        "of the work); its ONNX export beside it runs where it is there. auto: the robot description's model, else "
-        "stage1_fast (stage1_families before 2026-12-24's fifth stop: a recording of auto from then replays with it; "
-        "a recording names the model auto ran); null: the robot description's model, else stage1_equivariant (the "
+        "of the work; stage1_faster: stage1_fast cut to half again, widths 1,1,2,4); its ONNX export beside it runs "
+        "where it is there. auto: the robot description's model, else stage1_faster (stage1_fast from 2026-12-24's "
+        "fifth stop, stage1_families before it: a recording of auto from then replays with it; a recording names the "
+        "model auto ran since); null: the robot description's model, else stage1_equivariant (the "
         "default before 2026-12-24, which recordings made before then replay with)",
     )
     stage1_window: bool = Field(

@@ -66,7 +66,7 @@ from vbm.policy.runtime import SHIPPED_STAGE2, RuntimeUnavailable, pick_stage1, 
 from vbm.policy.stage1_spec import SHIPPED as SHIPPED_STAGE1
 
 SELECTORS = ("gnn", "hybrid")
-DEFAULT_STAGE1_MODEL = "stage1_fast"  # policy.stage1_model: auto, for a robot without a model of its own
+DEFAULT_STAGE1_MODEL = "stage1_faster"  # policy.stage1_model: auto, for a robot without a model of its own
 AUTO_BEFORE = "stage1_families"  # what auto ran before stage1_fast (a recording of auto from then replays with it)
 
 

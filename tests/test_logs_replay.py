@@ -380,7 +380,7 @@ def test_a_recording_keeps_the_config_tree_and_replay_plans_with_it(tmp_path):
     assert dumped.exit_code == 0, dumped.output
     tree = yaml.safe_load(dumped.output)
     assert tree["policy"]["widen_cells"] == 0 and tree["run"]["planner"] == "vbm-hybrid"
-    assert tree["policy"]["stage1_model"] == "stage1_fast"  # the model auto ran, named: it replays with it
+    assert tree["policy"]["stage1_model"] == "stage1_faster"  # the model auto ran, named: it replays with it
     from vbm.logs.replay import recorded_tree
 
     assert recorded_tree(read_recording(path)).policy.widen_cells == 0

@@ -78,7 +78,7 @@ def stage2_pair():
 @pytest.fixture(scope="module")
 def policies():
     """The planner on torch and on ONNX Runtime, stage 1 the shipped stage1_equivariant (exact to the bit on
-    these maps; the default stage1_fast: the same decisions, :func:`test_the_default_model_decides_alike`)."""
+    these maps; the default stage1_faster: the same decisions, :func:`test_the_default_model_decides_alike`)."""
     eq = {"stage1_model": "stage1_equivariant"}
     return Policy(settings=PolicySettings(runtime="torch", **eq)), Policy(settings=PolicySettings(runtime="onnx", **eq))
 
@@ -91,7 +91,8 @@ def test_the_shipped_exports_are_current():
     shipped = (
         (SHIPPED, STAGE1_PARTS, "stage1"),
         (SHIPPED.with_name("stage1_families.pt"), STAGE1_PARTS, "stage1"),  # policy.stage1_model: stage1_families
-        (SHIPPED.with_name("stage1_fast.pt"), STAGE1_PARTS, "stage1"),  # ... and auto's
+        (SHIPPED.with_name("stage1_fast.pt"), STAGE1_PARTS, "stage1"),  # ... stage1_fast
+        (SHIPPED.with_name("stage1_faster.pt"), STAGE1_PARTS, "stage1"),  # ... and auto's
         (SHIPPED_STAGE2, STAGE2_PARTS, "stage2"),
     )
     for ckpt, parts, kind in shipped:
@@ -212,10 +213,10 @@ def test_planner_on_onnx_plans_as_on_torch(policies, world):
 
 
 def test_the_default_model_decides_alike(world):
-    """The default stage 1 (``policy.stage1_model: auto``: stage1_fast) on torch and on ONNX Runtime: the same
+    """The default stage 1 (``policy.stage1_model: auto``: stage1_faster) on torch and on ONNX Runtime: the same
     choice and ranked poses (a candidate may differ where two poses of a block tie within the export's 2e-6)."""
     pt, po = Policy(settings=PolicySettings(runtime="torch")), Policy(settings=PolicySettings(runtime="onnx"))
-    assert pt.stage1.path.name == po.stage1.path.name == "stage1_fast.pt"
+    assert pt.stage1.path.name == po.stage1.path.name == "stage1_faster.pt"
     for om, robot in [_test_map(), *_sim_maps(world, (900001, 900002, 900003))]:
         assert pt.plan(om, robot, rank=3).decision() == po.plan(om, robot, rank=3).decision()
 
@@ -337,6 +338,6 @@ def test_the_tree_picks_the_stage1_model():
     p = Policy(selector="hybrid", settings=PolicySettings(stage1_model="stage1_families"))
     assert p.stage1.runtime == "onnx" and p.stage1.path == SHIPPED.with_name("stage1_families.pt")
     assert Policy(selector="hybrid", settings=PolicySettings(stage1_model=str(SHIPPED))).stage1.path == SHIPPED
-    shipped = "stage1_equivariant, stage1_families, stage1_fast"
+    shipped = "stage1_equivariant, stage1_families, stage1_fast, stage1_faster"
     with pytest.raises(PlanningError, match=f"no checkpoint at .*nope.pt .*{shipped}"):
         Policy(selector="hybrid", settings=PolicySettings(stage1_model="nope"))

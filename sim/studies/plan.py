@@ -34,7 +34,7 @@ def register(app: typer.Typer) -> None:
         stage1: Annotated[
             str,
             typer.Option(
-                help="policy (the planner's own: policy.stage1_model, by default stage1_fast) | shipped "
+                help="policy (the planner's own: policy.stage1_model, by default stage1_faster) | shipped "
                 "(stage1_equivariant) | oracle (true A_valid: stage 2 alone) | CKPT"
             ),
         ] = "policy",

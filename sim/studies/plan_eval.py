@@ -50,7 +50,7 @@ class OracleStage1:
 
 def stage1_from_spec(spec: str):
     """'policy' -> None (the planner's own: ``policy.stage1_model``, by default the robot's model, else
-    ``stage1_fast``); 'oracle' -> OracleStage1 (true A_valid); 'shipped' -> ``stage1_equivariant`` (the
+    ``stage1_faster``); 'oracle' -> OracleStage1 (true A_valid); 'shipped' -> ``stage1_equivariant`` (the
     default before ``policy.stage1_model``); else a checkpoint path."""
     if spec == "policy":
         return None
