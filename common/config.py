@@ -521,6 +521,14 @@ class MappingConfig(Section):
     )
     fusion: FusionParams = FusionParams()
     project: ProjectParams = ProjectParams()
+    outlier_sigma_ratio: float | None = Field(
+        3.0,
+        gt=1.0,
+        description="a camera whose calibration states more than this many times the rig's median 1-sigma is left "
+        "out of the map, with a warning (room 1070000: one camera stating 4.5 cm against 0.9-1.2 cm was 2.5 cm and "
+        "2.1 deg off, and the map stated its error); null: every calibrated camera is used (recordings from before "
+        "2026-12-24's sixth stop re-make their maps so)",
+    )
     fine_pixel: float | None = Field(
         None,
         gt=0.0,

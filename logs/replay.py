@@ -766,6 +766,7 @@ def recorded_tree(rec: Recording) -> Config:
     mapping = tree.setdefault("mapping", {})
     if isinstance(mapping, dict):
         mapping.setdefault("fine_pixel", None)  # recorded before camera maps had a fine layer
+        mapping.setdefault("outlier_sigma_ratio", None)  # ... and before a camera stating an outlying error left them
     try:
         cfg = validate(Config, tree, "the recording's tree")
     except ConfigError as exc:

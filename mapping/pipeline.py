@@ -74,6 +74,22 @@ def usable_views(views: list[AveragedView], undistort: bool = True) -> tuple[lis
     return undistort_views(keep, undistort), msgs
 
 
+def outlying_cameras(sigma: dict[str, float] | None, ratio: float | None) -> dict[str, str]:
+    """{camera: why} for each camera whose stated 1-sigma (m, of ``sigma``) is over ``ratio`` times the median of
+    the stated ones: a camera the calibration pinned down much worse than the rest of the rig (room 1070000: one
+    camera stating 4.5 cm, the others 0.9-1.2 cm, was 2.5 cm and 2.1 deg off), whose surfaces would land where
+    none is and whose error the whole map would state. None: none (``ratio`` None, or fewer than 3 stated)."""
+    if not sigma or ratio is None or len(sigma) < 3:
+        return {}
+    med = float(np.median(list(sigma.values())))
+    return {
+        c: f"camera {c}: its calibration states {s * 100:.1f} cm 1-sigma, over {ratio:g} times the rig's median "
+        f"({med * 100:.1f} cm, mapping.outlier_sigma_ratio); left out of the map"
+        for c, s in sorted(sigma.items())
+        if s > ratio * med
+    }
+
+
 def build_map(
     views: list[AveragedView],
     extrinsics: dict[str, np.ndarray],
@@ -83,16 +99,27 @@ def build_map(
     undistort: bool = True,
     sigma: dict[str, float] | None = None,
     fine: float | None = None,
+    outlier_ratio: float | None = None,
 ) -> MapResult:
     """Averaged views + T_world_camera per camera -> OrthoMap (timed per stage), with its detail crop around the
     object (:mod:`vbm.mapping.detail`) when the map shows one. ``undistort``: ``mapping.undistort``
     (:func:`usable_views`). ``sigma``: each camera's stated 1-sigma (m, :mod:`vbm.calib.uncertainty`; None or a
     camera left out: not stated): its free-space votes loosen by it (:func:`vbm.mapping.project.free_space_votes`)
     and the map states the worst used camera's (``OrthoMap.sigma_m``, when every used camera has one). ``fine``:
-    the cell (m) of the map's fine layer (``mapping.fine_pixel``, :mod:`vbm.mapping.fine`; None: none)."""
+    the cell (m) of the map's fine layer (``mapping.fine_pixel``, :mod:`vbm.mapping.fine`; None: none).
+    ``outlier_ratio`` (``mapping.outlier_sigma_ratio``): a camera stating more than this many times the rig's median
+    1-sigma is left out, with a warning (:func:`outlying_cameras`; None: none is)."""
     tu = time.perf_counter()
     views, msgs = usable_views(views, undistort)
     t_undistort = time.perf_counter() - tu
+    out = outlying_cameras(
+        {v.camera_id: sigma[v.camera_id] for v in views if v.camera_id in (sigma or {})}, outlier_ratio
+    )
+    if out and len(out) < len(views):
+        views = [v for v in views if v.camera_id not in out]
+        for why in out.values():
+            log.warning(why)
+        msgs = [*msgs, *out.values()]
     missing = [v.camera_id for v in views if v.camera_id not in extrinsics]
     if missing:
         raise MappingError(f"no extrinsics for camera(s) {', '.join(missing)}; calibrate them or leave them out")

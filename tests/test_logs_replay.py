@@ -417,6 +417,7 @@ def test_a_tree_recorded_before_ragged_boxes_replays_without_them():
     assert recorded_tree(SimpleNamespace(config={"tree": {"policy": {"fine_veto": True}}})).policy.fine_veto is True
     assert recorded_tree(old).policy.shadow_cells == 0  # recorded before the floor beside the robot was its shadow
     assert recorded_tree(old).policy.ragged_clearance_sigmas is None  # ... and before ragged maps' own clearance
+    assert recorded_tree(old).mapping.outlier_sigma_ratio is None  # ... and before an outlying camera was left out
     assert recorded_tree(SimpleNamespace(config={"tree": {"policy": {"shadow_cells": 1}}})).policy.shadow_cells == 1
 
 

@@ -181,3 +181,25 @@ def test_a_fine_layer_from_the_views_matches_the_boxes(small_sim):
     assert ((fine.state == OCCUPIED) & inside).sum() > 0.99 * seen.sum() and seen.sum() > 0.7 * inside.sum()
     assert ((fine.state == FREE) & inside).sum() < 0.002 * inside.sum()
     assert build_map(sim.views, sim.rig.true_poses).ortho.fine is None  # off by default (mapping.fine_pixel)
+
+
+def test_a_camera_stating_an_outlying_error_is_left_out_of_the_map(small_sim, caplog):
+    """``mapping.outlier_sigma_ratio``: a camera stating more than that many times the rig's median 1-sigma is left
+    out (room 1070000: 4.5 cm against 0.9-1.2 cm, the camera 2.5 cm and 2.1 deg off); the map states the rest's."""
+    from vbm.common.config import MappingConfig
+    from vbm.mapping.pipeline import outlying_cameras
+
+    assert MappingConfig().outlier_sigma_ratio == 3.0
+    rig = {"cam0": 0.0106, "cam1": 0.0446, "cam2": 0.0118, "cam3": 0.0108}
+    assert list(outlying_cameras(rig, 3.0)) == ["cam1"] and "4.5 cm" in outlying_cameras(rig, 3.0)["cam1"]
+    assert outlying_cameras(rig, 5.0) == {} and outlying_cameras(rig, None) == {}
+    assert outlying_cameras({"a": 0.01, "b": 0.05}, 3.0) == {}  # fewer than 3 stated: no median to trust
+    assert outlying_cameras({c: 0.02 for c in rig}, 3.0) == {}  # a rig stating alike everywhere keeps them all
+    sim = small_sim
+    ids = [v.camera_id for v in sim.views]
+    sigma = {c: 0.01 for c in ids} | {ids[1]: 0.05}
+    with caplog.at_level(logging.WARNING):
+        mr = build_map(sim.views, sim.rig.true_poses, sigma=sigma, outlier_ratio=3.0)
+    assert mr.info["cameras_used"] == [c for c in ids if c != ids[1]] and mr.ortho.sigma_m == 0.01
+    assert any(ids[1] in m and "left out of the map" in m for m in mr.warnings) and ids[1] in caplog.text
+    assert build_map(sim.views, sim.rig.true_poses, sigma=sigma).ortho.sigma_m == 0.05  # None: every camera

@@ -120,7 +120,17 @@ class CamerasSource:
         extr = {cid: c.T_world_camera for cid, c in self.calib.items()}
         try:
             mp = self.mapping
-            res = build_map(views, extr, self.ws, mp.fusion, mp.project, mp.undistort, self.sigma, mp.fine_pixel)
+            res = build_map(
+                views,
+                extr,
+                self.ws,
+                mp.fusion,
+                mp.project,
+                mp.undistort,
+                self.sigma,
+                mp.fine_pixel,
+                mp.outlier_sigma_ratio,
+            )
         except MappingError as exc:
             raise MapSourceError(str(exc)) from None
         self.warnings += res.warnings
@@ -164,7 +174,9 @@ def remap(frames: list[dict], ws: Workspace, config: Config | None = None):
         if f.get("sigma_m") is not None:
             sigma[f["camera"]] = float(f["sigma_m"])
     mp = mapping
-    return build_map(views, extr, ws, mp.fusion, mp.project, mp.undistort, sigma or None, mp.fine_pixel).ortho
+    return build_map(
+        views, extr, ws, mp.fusion, mp.project, mp.undistort, sigma or None, mp.fine_pixel, mp.outlier_sigma_ratio
+    ).ortho
 
 
 @dataclass

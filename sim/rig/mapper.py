@@ -248,7 +248,17 @@ class SimRigMapper:
             timings["calibrate"] = self._calibrate_now(rig, views)
         mp = self.mapping
         views = [v for v in views if v.camera_id in self.extrinsics]  # a camera that disagrees is left out
-        mr = build_map(views, self.extrinsics, self.ws, mp.fusion, mp.project, mp.undistort, self.sigma, mp.fine_pixel)
+        mr = build_map(
+            views,
+            self.extrinsics,
+            self.ws,
+            mp.fusion,
+            mp.project,
+            mp.undistort,
+            self.sigma,
+            mp.fine_pixel,
+            mp.outlier_sigma_ratio,
+        )
         timings.update({k: mr.time_s[k] for k in ("fuse", "project", "detail", "fine")})
         self.n_captures += 1
         frames = [
