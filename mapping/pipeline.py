@@ -90,6 +90,14 @@ def outlying_cameras(sigma: dict[str, float] | None, ratio: float | None) -> dic
     }
 
 
+def build_map_with(views: list[AveragedView], extrinsics: dict, ws: Workspace, mapping, sigma=None) -> MapResult:
+    """:func:`build_map` with the settings of a ``mapping`` section (:class:`vbm.common.config.MappingConfig`)."""
+    m = mapping
+    return build_map(
+        views, extrinsics, ws, m.fusion, m.project, m.undistort, sigma, m.fine_pixel, m.outlier_sigma_ratio
+    )
+
+
 def build_map(
     views: list[AveragedView],
     extrinsics: dict[str, np.ndarray],

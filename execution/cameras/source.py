@@ -36,7 +36,7 @@ from vbm.execution.cameras.link import cameras_alive, request_views
 from vbm.execution.messages import RobotPose
 from vbm.execution.zconfig import SessionError, open_session
 from vbm.mapping.average import AveragedView
-from vbm.mapping.pipeline import MappingError, build_map
+from vbm.mapping.pipeline import MappingError, build_map_with
 from vbm.mapping.source import MapFrame, MapSourceError
 
 log = logging.getLogger(__name__)
@@ -119,18 +119,7 @@ class CamerasSource:
             raise MapSourceError(f"no camera gave a view ({'; '.join(self.warnings)})")
         extr = {cid: c.T_world_camera for cid, c in self.calib.items()}
         try:
-            mp = self.mapping
-            res = build_map(
-                views,
-                extr,
-                self.ws,
-                mp.fusion,
-                mp.project,
-                mp.undistort,
-                self.sigma,
-                mp.fine_pixel,
-                mp.outlier_sigma_ratio,
-            )
+            res = build_map_with(views, extr, self.ws, self.mapping, self.sigma)
         except MappingError as exc:
             raise MapSourceError(str(exc)) from None
         self.warnings += res.warnings
@@ -173,10 +162,7 @@ def remap(frames: list[dict], ws: Workspace, config: Config | None = None):
         extr[f["camera"]] = np.asarray(f["T_world_camera"], dtype=np.float64)
         if f.get("sigma_m") is not None:
             sigma[f["camera"]] = float(f["sigma_m"])
-    mp = mapping
-    return build_map(
-        views, extr, ws, mp.fusion, mp.project, mp.undistort, sigma or None, mp.fine_pixel, mp.outlier_sigma_ratio
-    ).ortho
+    return build_map_with(views, extr, ws, mapping, sigma or None).ortho
 
 
 @dataclass

@@ -22,7 +22,7 @@ from vbm.common.config import AverageParams, MappingConfig
 from vbm.common.workspace import DEFAULT_WORKSPACE
 from vbm.mapping.average import AveragedView, average_source
 from vbm.mapping.orthomap import OrthoMap
-from vbm.mapping.pipeline import build_map
+from vbm.mapping.pipeline import build_map_with
 from vbm.mapping.undistort import undistort_views
 from vbm.sim.rig.render import RigConfig, SimRig
 from vbm.sim.world.bullet import SimWorld
@@ -246,19 +246,8 @@ class SimRigMapper:
         timings = {"render": t1 - t0, "capture_average": t2 - t1}
         if self.extrinsics is None:
             timings["calibrate"] = self._calibrate_now(rig, views)
-        mp = self.mapping
         views = [v for v in views if v.camera_id in self.extrinsics]  # a camera that disagrees is left out
-        mr = build_map(
-            views,
-            self.extrinsics,
-            self.ws,
-            mp.fusion,
-            mp.project,
-            mp.undistort,
-            self.sigma,
-            mp.fine_pixel,
-            mp.outlier_sigma_ratio,
-        )
+        mr = build_map_with(views, self.extrinsics, self.ws, self.mapping, self.sigma)
         timings.update({k: mr.time_s[k] for k in ("fuse", "project", "detail", "fine")})
         self.n_captures += 1
         frames = [
