@@ -277,8 +277,8 @@ def robot_cells(om, robot_pose, shadow: int = SHADOW_CELLS) -> np.ndarray:
     With them the unknown cells within ``shadow`` cells (8-neighbour) around the box: the floor beside the robot
     that its body hides from every camera. They are no obstacle the map has seen (a box standing there shows its
     top to the cameras above the robot's side), and counted as unknown they blocked every grasping pose of a
-    room (camera maps, room 1010026: one such cell; in 1060034 a strip 2-3 cells out, between the box and the
-    robot's arm's shadow). Cells farther out stay unknown, and unknown cells block."""
+    room (camera maps, room 1010026: one such cell; 1060034: a strip 2-3 cells out from the box, under all 24
+    grasping poses). Cells farther out stay unknown, and unknown cells block."""
     out = np.zeros(om.workspace.shape, dtype=bool)
     own = _own_window(om, robot_pose, shadow)
     if own is not None:
