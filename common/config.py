@@ -902,8 +902,8 @@ class PolicySettings(Section):
         le=3,
         description="unknown map cells this many cells around the robot's box are the floor its body hides from the "
         "cameras, not obstacles (camera maps, 40 rooms from 1060000: 72.5 % aligned with 0, 82.5 % with 1, 85.0 % "
-        "with 3; the goal check before sending uses vbm.policy.robot.SHADOW_CELLS, the same, so no more than it); 0: "
-        "unknown cells there block, as before 2026-12-24's sixth stop (recordings from before replay with 0)",
+        "with 3; the goal check before sending uses this default, vbm.policy.robot.SHADOW_CELLS, so no more than "
+        "it); 0: unknown cells there block, as before 2026-12-24's sixth stop (recordings from before replay with 0)",
     )
     fine_veto: bool = Field(
         True,

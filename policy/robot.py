@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vbm.common.config import PolicySettings
 from vbm.common.geometry import points_in_rect, rects_overlap, world_to_body
 from vbm.common.robot_description import RobotDescription, active_robot
 from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace, mask_to_kvu, true_box
@@ -226,7 +227,7 @@ def self_mask(robot_pose, ws: Workspace) -> np.ndarray:
 
 
 BODY_MARGIN_M = 0.06  # m: a tall cell this close to the robot's model may be its meshes (cameras see them)
-SHADOW_CELLS = 3  # unknown cells this many cells around the robot's box: the floor its body hides from the cameras
+SHADOW_CELLS = PolicySettings().shadow_cells  # unknown cells this far around the robot's box: the floor it hides
 
 
 def _model_at(robot_pose, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -261,7 +262,7 @@ def _own_window(om, robot_pose, shadow: int):
     near = binary_dilation(model, structure=np.hypot(dv, du) * ws.pixel <= BODY_MARGIN_M)
     known = om.known[win]
     cells = box & ~(known & (om.height[win] > OBSTACLE_HEIGHT) & ~near)
-    if shadow > 0:
+    if shadow > 0 and not known.all():  # an exact map has no unknown cell to take
         cells |= binary_dilation(box, structure=np.ones((3, 3), bool), iterations=int(shadow)) & ~known
     return win, box, cells, (j, i)
 
