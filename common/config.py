@@ -911,6 +911,13 @@ class PolicySettings(Section):
         "turned down where the footprint itself (not grown) covers a blocked fine cell centre: a box edge the 3 cm "
         "cells put up to 3/4 of a cell short (poses near the robot's own box are left to the 3 cm cells)",
     )
+    map_fallback: bool = Field(
+        True,
+        description="where no pose of stage 1's region passes the planner's checks (stage 1 proposes none there), "
+        "the checks run on every pose the arm reaches the object from and the cheapest on the map-made costmap is "
+        "chosen (the decision says so); off: no pose, as before 2026-12-24's seventh stop (recordings from before "
+        "replay so)",
+    )
 
 
 # ------------------------------------------------------------------------------------------ run, record

@@ -762,6 +762,7 @@ def recorded_tree(rec: Recording) -> Config:
         policy.setdefault("stage1_model", None)  # recorded before stage1_families was the default
         policy.setdefault("shadow_cells", 0)  # recorded before the floor beside the robot's box was its shadow
         policy.setdefault("ragged_clearance_sigmas", None)  # ... and before ragged maps had their own clearance
+        policy.setdefault("map_fallback", False)  # ... and before an empty region fell back on the map's checks
     auto = isinstance(policy, dict) and policy.get("stage1_model") == "auto"  # recorded as auto (not the default)
     mapping = tree.setdefault("mapping", {})
     if isinstance(mapping, dict):

@@ -14,6 +14,10 @@ stage 2 chooses one:
   chosen block is refined to its pose closest to the robot;
 * ``hybrid``: the cheapest candidate on a costmap made from the ortho map itself (:mod:`policy.hybrid`).
 
+Where no pose of stage 1's region passes the checks (stage 1 proposes none the arm reaches the object from with
+its footprint clear), the same checks run on every pose of the grid and the costmap picks
+(``policy.map_fallback``; the decision's ``extra["fallback"]`` is "map" and its note says so).
+
 The costmap, the footprint check's boxes and the GNN's scene embedding depend on the map alone, so they are
 made on a second thread while stage 1 runs; stage 1's head runs only on the cells from which the arm can reach
 the object (``policy.stage1_window``: the same checked map). Both networks run on ONNX Runtime from their
@@ -66,6 +70,7 @@ from vbm.policy.runtime import SHIPPED_STAGE2, RuntimeUnavailable, pick_stage1, 
 from vbm.policy.stage1_spec import SHIPPED as SHIPPED_STAGE1
 
 SELECTORS = ("gnn", "hybrid")
+FALLBACK_NOTE = "stage 1 proposed no pose that passes the checks: the cheapest pose the map's own checks keep"
 DEFAULT_STAGE1_MODEL = "stage1_faster"  # policy.stage1_model: auto, for a robot without a model of its own
 AUTO_BEFORE = "stage1_families"  # what auto ran before stage1_fast (a recording of auto from then replays with it)
 
@@ -342,8 +347,10 @@ class Policy:
 
         Steps: check the inputs (:func:`_check_inputs`), draw the robot in, the object (:meth:`_object`), start
         the map-only work on the second thread (:meth:`_start_map_work`), stage 1, the planner's checks
-        (:meth:`_checks`), the thinned candidates (:meth:`_candidates`), then stage 2 (:meth:`_select_hybrid` or
-        :meth:`_select_gnn`), or the reason there is nothing to choose from (:meth:`_no_candidate`).
+        (:meth:`_checks`), the thinned candidates (:meth:`_candidates`; none: the map's checks alone,
+        :meth:`_fallback`, with ``policy.map_fallback``), then stage 2 (:meth:`_select_hybrid` or
+        :meth:`_select_gnn`; the costmap after the fallback), or the reason there is nothing to choose from
+        (:meth:`_no_candidate`).
 
         Raises:
             NoTarget: a given target is not on anything (:func:`vbm.policy.nbs_map.check_target`).
@@ -363,13 +370,16 @@ class Policy:
         prob, proposed, note = self._checks(ortho, robot, prob, obj, ahead)
         dist = None if costs is None else costs.result()
         cands = self._candidates(prob, ws, dist)
+        fallback = len(cands) == 0 and self._falls_back(obj, note)
+        if fallback:  # no pose of stage 1's region passes the checks: the map's checks on every pose in reach
+            prob, cands, dist = self._fallback(ortho, robot, prob, obj, ahead, dist)
         t2 = time.perf_counter()
         if len(cands) == 0:
             if target is not None and not any_pose_reaches(ortho, robot, target):
                 raise unreachable(target)
             timings = _timings(t0, t1, t2, t2)
             return self._no_candidate(cands, proposed, note, timings, prob if keep_map else None, obj)
-        if self.selector == "hybrid":
+        if self.selector == "hybrid" or fallback:
             kvu, sel, ranking, reason = self._select_hybrid(cands, ortho, robot, dist, rank)
         else:
             kvu, sel, ranking = self._select_gnn(cands, robot, ws, dist, mu, rank)
@@ -377,7 +387,29 @@ class Policy:
         t3 = time.perf_counter()
         timings = _timings(t0, t1, t2, t3)
         chosen = None if kvu is None else ranking
-        return self._result(ws, chosen, cands, sel, timings, prob if keep_map else None, reason, note, obj)
+        if fallback:
+            note = "; ".join(n for n in (note, FALLBACK_NOTE) if n)
+        return self._result(
+            ws, chosen, cands, sel, timings, prob if keep_map else None, reason, note, obj, "map" if fallback else None
+        )
+
+    def _falls_back(self, obj: Located | None, note: str | None) -> bool:
+        """Whether an empty checked region falls back on the map's checks (:meth:`_fallback`): with
+        ``policy.map_fallback`` and both checks made (an object to reach, found or given: ``note`` None)."""
+        return bool(self.settings.map_fallback and self.check_reach and self.check_footprint) and (
+            obj is not None and note is None
+        )
+
+    def _fallback(self, ortho: OrthoMap, robot: np.ndarray, prob: np.ndarray, obj: Located, ahead, dist):
+        """The decision's poses where stage 1's checked region is empty (``policy.map_fallback``): the planner's
+        own checks (:func:`map_checks`, the same reach and footprint checks) on every pose of the grid, each
+        given the value 1; the map-made costmap then picks (:meth:`_select_hybrid`). Returns (the (K, H, W)
+        checked map, its candidates, the (H, W) costmap)."""
+        checked, _, _ = self._checks(ortho, robot, np.ones_like(prob), obj, ahead)
+        if dist is None:
+            dist = cost_map_from_ortho(ortho, robot)
+        th = candidate_threshold(self.region_threshold)
+        return checked, select_candidates(checked, ortho.workspace, threshold=th), dist
 
     def _stage1(self, ortho: OrthoMap, robot: np.ndarray, window) -> np.ndarray:
         """Stage 1's (K, H, W) map. A model that runs on a window (``predict_window``: an ONNX export whose head
@@ -403,8 +435,11 @@ class Policy:
             reach_irm(target)
         return obj
 
-    def _result(self, ws, ranking, cands, sel, timings: dict, stage1_map, reason, note, obj=None) -> Plan:
-        """The :class:`Plan`: the ranked poses (best first, as their grid indices give them), or none."""
+    def _result(
+        self, ws, ranking, cands, sel, timings: dict, stage1_map, reason, note, obj=None, fallback=None
+    ) -> Plan:
+        """The :class:`Plan`: the ranked poses (best first, as their grid indices give them), or none;
+        ``fallback``: "map" where they come from the map's checks alone (:meth:`_fallback`), in its ``extra``."""
         if ranking is None or not len(ranking):
             poses, kvus, n_valid = np.zeros((0, 3)), np.zeros((0, 3), np.int64), 0
         else:
@@ -430,6 +465,7 @@ class Policy:
             extra={
                 "runtime": dict(self.runtimes),
                 **({} if obj is None else {"target_source": obj.source}),
+                **({} if fallback is None else {"fallback": fallback}),
                 **({} if self.robot_note is None else {"model_robot": self.robot_note}),
             },
         )
