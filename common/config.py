@@ -911,6 +911,14 @@ class PolicySettings(Section):
         "turned down where the footprint itself (not grown) covers a blocked fine cell centre: a box edge the 3 cm "
         "cells put up to 3/4 of a cell short (poses near the robot's own box are left to the 3 cm cells)",
     )
+    costmap_fine: bool = Field(
+        True,
+        description="on a map with a fine layer, the map-made costmap (the GNN's and the hybrid's path costs) counts "
+        "every cell an occupied fine cell lies in, not only those whose centre is covered: the conservative raster "
+        "of navigation costmaps (exact maps, 6 families from 1120000: 6-8 obstacles 88.9 -> 96.3 %, a gap open "
+        "at the cells' centres had let the costmap drive through it); off: centres only, as before 2026-12-24's "
+        "seventh stop (recordings from before replay so)",
+    )
     map_fallback: bool = Field(
         True,
         description="where no pose of stage 1's region passes the planner's checks (stage 1 proposes none there), "

@@ -157,6 +157,18 @@ class FineLayer:
             raise FineLayerError(f"the fine layer's cells ({f.pixel} m) must divide the map's ({ws.pixel} m)")
 
 
+def occupied_cells(layer: FineLayer, ws: Workspace) -> np.ndarray:
+    """(H, W) bool: the cells of the map's grid ``ws`` whose square holds an occupied cell of ``layer`` (a layer
+    of the same bounds on cells that divide ``ws``'s: :meth:`FineLayer.check_grid`), counted on its
+    :attr:`FineLayer.occupied_tables`. The grid's cells that any seen surface above ``OBSTACLE_HEIGHT`` reaches
+    into, not only those whose centre it covers: the conservative raster a navigation costmap takes (the
+    simulator's true occupancy is the cells a box's footprint overlaps)."""
+    layer.check_grid(ws)
+    r = int(round(ws.pixel / layer.workspace.pixel))
+    s = layer.occupied_tables.square[::r, ::r]  # (H + 1, W + 1): the table at every map cell's corner
+    return (s[1:, 1:] - s[:-1, 1:] - s[1:, :-1] + s[:-1, :-1]) > 0
+
+
 def fine_workspace(ws: Workspace, pixel: float = FINE_PIXEL) -> Workspace:
     """``ws``'s bounds on ``pixel`` m cells (``pixel`` must divide ``ws.pixel``)."""
     ratio = ws.pixel / pixel

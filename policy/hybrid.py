@@ -4,6 +4,8 @@ No learning and no object state: the costmap comes from the ortho height image a
 
 * Occupied: known cells higher than ``OBSTACLE_HEIGHT`` (0.10 m), and unknown cells (conservative): the
   planner's one occupancy, :func:`vbm.policy.robot.map_occupancy`.
+* On a map with a fine layer, also the cells an occupied fine cell lies in (``policy.costmap_fine``): the
+  conservative raster (a box reaching into a cell blocks it), as the simulator's true occupancy has it.
 * The robot sees itself in the map: cells under its own footprint at the current pose and under its arm
   at rest (which overhangs the front bumper by 0.26 m), grown by ``SELF_MARGIN`` (0.15 m), are cleared
   (:func:`vbm.policy.robot.own_cells`).
@@ -16,17 +18,24 @@ from __future__ import annotations
 
 import numpy as np
 
+from vbm.mapping.fine import occupied_cells
 from vbm.mapping.orthomap import OrthoMap
 from vbm.policy.navigation import NavGraph, costmap_from_occupancy, rank_by_cost
 from vbm.policy.robot import map_occupancy, own_cells
 
 
-def cost_map_from_ortho(om: OrthoMap, robot_pose) -> np.ndarray:
+def cost_map_from_ortho(om: OrthoMap, robot_pose, fine: bool = True) -> np.ndarray:
     """(H, W) float64 path length (m) from the robot to every cell on the map-made costmap (inf: unreachable):
     the map's occupancy (:func:`vbm.policy.robot.map_occupancy`) with the robot's own cells
-    (:func:`vbm.policy.robot.own_cells`, more generous than the footprint check's) cleared."""
+    (:func:`vbm.policy.robot.own_cells`, more generous than the footprint check's) cleared. ``fine``
+    (``policy.costmap_fine``): on a map with a fine layer, also every cell an occupied fine cell lies in
+    (:func:`vbm.mapping.fine.occupied_cells`: a box reaching into a cell blocks it, as the simulator's true
+    occupancy has it; the map's cells say only whether their centre is covered)."""
     ws = om.workspace
-    occ = map_occupancy(om, robot_pose, own=own_cells(robot_pose, ws))
+    own = own_cells(robot_pose, ws)
+    occ = map_occupancy(om, robot_pose, own=own)
+    if fine and om.fine is not None:  # every cell an obstacle reaches into, not only those whose centre it covers
+        occ |= occupied_cells(om.fine, ws) & ~own
     free = costmap_from_occupancy(occ, ws)
     v, u = (int(i) for i in ws.world_to_pix(np.asarray(robot_pose[:2], float)))
     free[v, u] = True  # the robot stands where it stands

@@ -407,7 +407,7 @@ class Policy:
         checked map, its candidates, the (H, W) costmap)."""
         checked, _, _ = self._checks(ortho, robot, np.ones_like(prob), obj, ahead)
         if dist is None:
-            dist = cost_map_from_ortho(ortho, robot)
+            dist = cost_map_from_ortho(ortho, robot, self.settings.costmap_fine)
         th = candidate_threshold(self.region_threshold)
         return checked, select_candidates(checked, ortho.workspace, threshold=th), dist
 
@@ -476,10 +476,8 @@ class Policy:
         sees it; else None), what the footprint check needs (:func:`footprint_ahead`, for poses in ``window``;
         else None) and the GNN's scene embedding (else None)."""
         pool = self._pool()
-        needs_cost = self.selector == "hybrid" or self.stage2.node_dim == NODE_DIM_COST
-        costs = _Ahead(pool, cost_map_from_ortho, ortho, robot) if needs_cost else None
         ahead = None
-        if self.check_footprint:
+        if self.check_footprint:  # first: the checks right after stage 1 need it; the costmap comes after them
             ahead = _Ahead(
                 pool,
                 footprint_ahead,
@@ -491,6 +489,8 @@ class Policy:
                 self.shadow,
                 own,
             )
+        needs_cost = self.selector == "hybrid" or self.stage2.node_dim == NODE_DIM_COST
+        costs = _Ahead(pool, cost_map_from_ortho, ortho, robot, self.settings.costmap_fine) if needs_cost else None
         mu = _Ahead(pool, self._embed, ortho, robot, ws) if self.selector == "gnn" else None
         return costs, mu, ahead
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from vbm.common.geometry import points_in_rect
+from vbm.common.geometry import points_in_rect, rects_overlap
 from vbm.common.robot_description import active_robot
 from vbm.common.workspace import Workspace
 from vbm.mapping.fine import (
@@ -22,6 +22,7 @@ from vbm.mapping.fine import (
     fine_from_points,
     fine_from_rects,
     fine_workspace,
+    occupied_cells,
     sat,
 )
 from vbm.mapping.orthomap import OrthoMap, OrthoMapError
@@ -227,3 +228,61 @@ def test_the_veto_ignores_unknown_fine_cells_and_keeps_turning_down_occupied_one
     assert not veto(ok, WS, FineLayer(state, FWS), robot, sensors=True)[0, v, u]
     exact = fine_from_rects(FWS, np.zeros((0, 5)), np.zeros(0))
     assert exact.occupied_tables is exact.tables  # no unknown cell: one set of tables
+
+
+def test_occupied_cells_are_the_cells_a_box_reaches_into():
+    """``occupied_cells``: a map cell holding an occupied fine cell, counted on the tables, is one a brute-force
+    count finds; every such cell's square overlaps a box (the simulator's true occupancy), and every cell a box
+    overlaps by more than a fine cell is among them. Unknown fine cells do not count."""
+    rng = np.random.default_rng(11)
+    rects = np.column_stack(
+        [rng.uniform(-1, 1, (6, 2)), rng.uniform(-math.pi, math.pi, 6), rng.uniform(0.02, 0.2, (6, 2))]
+    )
+    layer = fine_from_rects(FWS, rects, np.full(6, 0.5))
+    got = occupied_cells(layer, WS)
+    r = round(WS.pixel / FWS.pixel)
+    brute = (layer.state == OCCUPIED).reshape(WS.height, r, WS.width, r).any(axis=(1, 3))
+    assert got.shape == WS.shape and np.array_equal(got, brute)
+    cells = np.concatenate([WS.cell_centres(), np.zeros((*WS.shape, 1)), np.full((*WS.shape, 2), WS.pixel / 2)], -1)
+    overlap = np.zeros(WS.shape, bool)
+    deep = np.zeros(WS.shape, bool)
+    for rect in rects:
+        overlap |= rects_overlap(cells, rect)
+        deep |= rects_overlap(cells, rect, clearance=-FWS.pixel)  # the box's overlap is over a fine cell deep
+    assert not (got & ~overlap).any() and not (deep & ~got).any()
+    assert got.sum() > (rects_overlap(cells, rects[0]) & ~got).sum()  # more than slivers
+    unknown = layer.state.copy()
+    unknown[layer.state == OCCUPIED] = UNKNOWN
+    assert not occupied_cells(FineLayer(unknown, FWS), WS).any()
+
+
+def test_the_costmap_counts_cells_a_box_reaches_into_on_a_map_with_a_fine_layer():
+    """A gap between two boxes that the 3 cm cells show open at their centres, but narrower than the robot fits
+    through once the cells the boxes reach into are counted: the costmap drives through it without the fine
+    layer's cells (``policy.costmap_fine`` off, or a map without the layer) and around it with them."""
+    from vbm.policy.hybrid import cost_map_from_ortho
+
+    # the costmap keeps a centre free at >= radius - pixel from every occupied centre; the centres in the gap lie
+    # at x = +-1.5 cm, +-4.5 cm, ..., the first occupied one beyond it at x_c, the first far enough from +-1.5 cm.
+    # Each box's edge lies 3/4 of a cell before x_c: in the cell before it, whose centre is too close
+    p, radius = WS.pixel, active_robot().base.inscribed_radius
+    x_c = p / 2 + p * math.ceil((radius - p) / p)
+    edge = x_c - 0.75 * p
+    wall = [[-edge - 0.3, 0.3, 0.0, 0.3, 0.03], [edge + 0.3, 0.3, 0.0, 0.3, 0.03]]  # a wall across x, a gap at 0
+    rects = np.array(wall)
+    layer = fine_from_rects(FWS, rects, np.full(2, 0.5))
+    height = np.zeros(WS.shape, np.float32)
+    inside = np.zeros(WS.shape, bool)
+    for rect in rects:
+        inside |= points_in_rect(WS.cell_centres(), rect)
+    height[inside] = 0.5
+    om = OrthoMap(np.zeros((*WS.shape, 3), np.uint8), height, workspace=WS, fine=layer)
+    robot = (0.0, -0.9, math.pi / 2)
+    v, u = (int(i) for i in WS.world_to_pix(np.array([0.0, 0.9])))
+    coarse = cost_map_from_ortho(om, robot, fine=False)
+    fine = cost_map_from_ortho(om, robot)
+    bare = OrthoMap(om.rgb, om.height, workspace=WS)
+    assert np.array_equal(cost_map_from_ortho(bare, robot), coarse)
+    assert coarse[v, u] == pytest.approx(1.8, abs=0.01)  # straight through the gap
+    assert fine[v, u] > coarse[v, u] + 0.3  # around the wall
+    assert (fine >= coarse - 1e-9).all()  # more obstacles: no path gets shorter

@@ -208,8 +208,20 @@ def test_planner_on_onnx_plans_as_on_torch(policies, world):
         a, b = pt.plan(om, robot, keep_map=True, rank=3), po.plan(om, robot, keep_map=True, rank=3)
         assert a.chosen is not None and a.decision() == b.decision()
         assert b.extra["runtime"] == {"stage1": "onnx", "stage2": "onnx"} and a.extra["runtime"]["stage1"] == "torch"
-        assert np.array_equal(a.candidates, b.candidates)
+        _same_candidates(a, b, om.workspace)
         assert np.abs(a.selection - b.selection).max() < PROB_TOL
+
+
+def _same_candidates(a, b, ws) -> None:
+    """Two plans' candidates are the same poses, but where a block's two poses of one cell tie on the map-made
+    cost and within ``PROB_TOL`` on stage 1 (1.0 on torch, 0.99999994 on ONNX Runtime: which one stands for the
+    block then is the last float bit's, and it varies with the CPU's kernels)."""
+    ka, kb = ({(v, u): k for k, v, u in ws.pose_to_index(p.candidates).tolist()} for p in (a, b))
+    assert len(ka) == len(a.candidates) and ka.keys() == kb.keys()  # the same cells, so the same costs
+    for (v, u), k1 in ka.items():
+        if k1 != kb[(v, u)]:
+            for m in (a.stage1_map, b.stage1_map):
+                assert abs(float(m[k1, v, u]) - float(m[kb[(v, u)], v, u])) < PROB_TOL
 
 
 def test_the_default_model_decides_alike(world):
