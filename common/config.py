@@ -919,6 +919,13 @@ class PolicySettings(Section):
         "at the cells' centres had let the costmap drive through it); off: centres only, as before 2026-12-24's "
         "seventh stop (recordings from before replay so)",
     )
+    check_cheaper: bool = Field(
+        True,
+        description="the poses stage 1 left out that are cheaper on the map-made costmap than its region's cheapest "
+        "get the same checks, and those that pass join the region: the cheapest pose the checks keep is always a "
+        "candidate; off: stage 1's region alone, as before 2026-12-24's seventh stop (recordings from before replay "
+        "so)",
+    )
     map_fallback: bool = Field(
         True,
         description="where no pose of stage 1's region passes the planner's checks (stage 1 proposes none there), "

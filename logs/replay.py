@@ -764,6 +764,7 @@ def recorded_tree(rec: Recording) -> Config:
         policy.setdefault("ragged_clearance_sigmas", None)  # ... and before ragged maps had their own clearance
         policy.setdefault("map_fallback", False)  # ... and before an empty region fell back on the map's checks
         policy.setdefault("costmap_fine", False)  # ... and before the costmap took the fine layer's cells
+        policy.setdefault("check_cheaper", False)  # ... and before the cheaper poses stage 1 left out were checked
     auto = isinstance(policy, dict) and policy.get("stage1_model") == "auto"  # recorded as auto (not the default)
     mapping = tree.setdefault("mapping", {})
     if isinstance(mapping, dict):

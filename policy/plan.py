@@ -369,6 +369,9 @@ class Policy:
         t1 = time.perf_counter()
         prob, proposed, note = self._checks(ortho, robot, prob, obj, ahead)
         dist = None if costs is None else costs.result()
+        joined = 0
+        if self.settings.check_cheaper and dist is not None and self._falls_back(obj, note) and (prob > 0).any():
+            prob, joined = self._cheaper(ortho, robot, prob, obj, ahead, dist)
         cands = self._candidates(prob, ws, dist)
         fallback = len(cands) == 0 and self._falls_back(obj, note)
         if fallback:  # no pose of stage 1's region passes the checks: the map's checks on every pose in reach
@@ -389,9 +392,51 @@ class Policy:
         chosen = None if kvu is None else ranking
         if fallback:
             note = "; ".join(n for n in (note, FALLBACK_NOTE) if n)
-        return self._result(
-            ws, chosen, cands, sel, timings, prob if keep_map else None, reason, note, obj, "map" if fallback else None
+        fb = "map" if fallback else None
+        return self._result(ws, chosen, cands, sel, timings, prob if keep_map else None, reason, note, obj, fb, joined)
+
+    def _cheaper(self, ortho: OrthoMap, robot: np.ndarray, prob: np.ndarray, obj: Located, ahead, dist: np.ndarray):
+        """Stage 1's checked region with the poses it left out that are cheaper on the map-made costmap ``dist``
+        than its own cheapest, where they pass the same checks (``policy.check_cheaper``): each given the value
+        1. Stage 1 can propose one side of a table and miss a cheaper pose on another; after this the cheapest pose
+        the planner's checks keep anywhere in the arm's reach is always a candidate. The cells within the arm's
+        reach (:func:`vbm.policy.nbs_map.reach_window`) cheaper than the region's cheapest are taken down to the
+        poses the arm reaches the object from (one IRM lookup, :func:`vbm.policy.nbs_map.reach_check` without its
+        shifts), and those get :func:`map_checks` (the reach check robust again, the footprint).
+        Returns (the map, how many poses joined)."""
+        best = float(dist[(prob > 0).any(axis=0)].min())
+        cells = np.zeros(dist.shape, bool)
+        box = reach_window(ortho, obj)
+        if box is None:
+            return prob, 0
+        v0, v1, u0, u1 = box
+        cells[v0:v1, u0:u1] = dist[v0:v1, u0:u1] < best  # finite by construction: inf is never below best
+        zero = np.float32(0.0)
+        out = np.where(cells[None] & (prob == 0), np.float32(1.0), zero)
+        if not out.any():
+            return prob, 0
+        out, _ = reach_check(ortho, out, 0.5, robust_m=0.0, target=obj)
+        if not out.any():
+            return prob, 0
+        out, _ = map_checks(
+            ortho,
+            robot,
+            out,
+            self.check_footprint,
+            True,
+            0,
+            self._clearance(ortho),
+            0.5,
+            obj,
+            self._ragged(),
+            None if ahead is None else ahead.result(),
+            self.settings.ragged_bleed,
+            self.settings.fine_check,
+            self.settings.fine_veto,
+            self.shadow,
         )
+        joined = out > 0
+        return np.where(joined, np.float32(1.0), prob).astype(prob.dtype, copy=False), int(joined.sum())
 
     def _falls_back(self, obj: Located | None, note: str | None) -> bool:
         """Whether an empty checked region falls back on the map's checks (:meth:`_fallback`): with
@@ -436,10 +481,12 @@ class Policy:
         return obj
 
     def _result(
-        self, ws, ranking, cands, sel, timings: dict, stage1_map, reason, note, obj=None, fallback=None
+        self, ws, ranking, cands, sel, timings: dict, stage1_map, reason, note, obj=None, fallback=None, joined=0
     ) -> Plan:
         """The :class:`Plan`: the ranked poses (best first, as their grid indices give them), or none;
-        ``fallback``: "map" where they come from the map's checks alone (:meth:`_fallback`), in its ``extra``."""
+        ``fallback``: "map" where they come from the map's checks alone (:meth:`_fallback`), in its ``extra``, as
+        ``joined`` (``extra["cheaper"]``), the cheaper poses stage 1 left out that joined its region
+        (:meth:`_cheaper`)."""
         if ranking is None or not len(ranking):
             poses, kvus, n_valid = np.zeros((0, 3)), np.zeros((0, 3), np.int64), 0
         else:
@@ -466,6 +513,7 @@ class Policy:
                 "runtime": dict(self.runtimes),
                 **({} if obj is None else {"target_source": obj.source}),
                 **({} if fallback is None else {"fallback": fallback}),
+                **({"cheaper": int(joined)} if joined else {}),
                 **({} if self.robot_note is None else {"model_robot": self.robot_note}),
             },
         )
@@ -513,15 +561,7 @@ class Policy:
             self.check_footprint,
             self.check_reach,
             self.widen_cells,
-            clearance_for(
-                ortho,
-                self.sensor_clearance,
-                self.clearance_sigmas,
-                self.settings.ragged_clearance_sigmas,
-                self._ragged(),
-            )
-            if self.clearance is None
-            else self.clearance,
+            self._clearance(ortho),
             self.region_threshold,
             obj,
             self._ragged(),
@@ -532,6 +572,15 @@ class Policy:
             self.shadow,
         )
         return prob, proposed, note
+
+    def _clearance(self, ortho: OrthoMap) -> float:
+        """The footprint check's clearance on this map: ``policy.clearance``, else :func:`clearance_for` with the
+        tree's settings."""
+        if self.clearance is not None:
+            return self.clearance
+        return clearance_for(
+            ortho, self.sensor_clearance, self.clearance_sigmas, self.settings.ragged_clearance_sigmas, self._ragged()
+        )
 
     def _candidates(self, prob: np.ndarray, ws, dist: np.ndarray | None):
         """The thinned candidates (:func:`vbm.policy.candidates.select_candidates`); a GNN that sees each

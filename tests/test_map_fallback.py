@@ -59,3 +59,46 @@ def test_a_stage1_region_with_poses_is_decided_as_without_the_fallback(world):
     on, off = Policy().plan(om, robot, rank=3), off.plan(om, robot, rank=3)
     assert on.chosen is not None and "fallback" not in on.extra
     assert np.array_equal(on.chosen_kvu, off.chosen_kvu) and np.array_equal(on.poses, off.poses)
+
+
+def test_cheaper_poses_stage1_left_out_join_its_region(world):
+    """A stage 1 that proposes only the most expensive pose the checks keep: the cheaper poses it left out get the
+    same checks and join (``policy.check_cheaper``), so the hybrid picks the cheapest pose the checks keep anywhere,
+    as with no stage 1 at all; off, it drives to the one pose proposed."""
+    from vbm.policy.hybrid import cost_map_from_ortho
+    from vbm.sim.world.config import SceneConfig
+    from vbm.sim.world.ortho import render_ortho
+    from vbm.sim.world.scene import sample_scene
+
+    ws = DEFAULT_WORKSPACE
+    scene = sample_scene(SceneConfig(), 3)
+    world.load(scene)
+    om, robot = render_ortho(world, ws), np.array(scene.robot)
+    stamped = stamp_self_cells(om, robot)[0]
+    region = map_checks(stamped, robot, np.ones((ws.n_rot, *ws.shape), np.float32))[0] > 0
+    dist = cost_map_from_ortho(stamped, robot)
+    kvu = np.argwhere(region)
+    far = tuple(kvu[np.argmax(dist[kvu[:, 1], kvu[:, 2]])])
+
+    class FarOnly:
+        def predict(self, ortho, robot):
+            out = np.zeros((ws.n_rot, *ws.shape), np.float32)
+            out[far] = 1.0
+            return out
+
+    p = Policy(stage1=FarOnly(), selector="hybrid").plan(om, robot, keep_map=True)
+    k, v, u = p.chosen_kvu
+    p_cost = dist[v, u]
+    assert p.extra["cheaper"] > 0 and "fallback" not in p.extra and world.check_pose(p.chosen)["ok"]
+    assert dist[v, u] == dist[region.any(axis=0)].min() < dist[far[1], far[2]]
+    kept = p.stage1_map > 0  # the checked poses around the one proposed (widened by 2 cells) and every cheaper one
+    k0, v0, u0 = far
+    patch = np.zeros_like(region)
+    patch[k0, max(v0 - 2, 0) : v0 + 3, max(u0 - 2, 0) : u0 + 3] = True
+    best = dist[(region & patch).any(axis=0)].min()
+    assert not (kept & ~region).any() and not (region & (dist < best)[None] & ~kept).any()
+    blind = Policy(stage1=Blind(), selector="hybrid").plan(om, robot)  # the same pose as the map's checks alone
+    assert np.array_equal(blind.chosen_kvu, p.chosen_kvu)
+    off = Policy(stage1=FarOnly(), selector="hybrid", settings=PolicySettings(check_cheaper=False)).plan(om, robot)
+    k, v, u = off.chosen_kvu
+    assert patch[k, v, u] and dist[v, u] == best > p_cost and "cheaper" not in off.extra  # the proposed one's patch
