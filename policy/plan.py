@@ -418,23 +418,7 @@ class Policy:
         out, _ = reach_check(ortho, out, 0.5, robust_m=0.0, target=obj)
         if not out.any():
             return prob, 0
-        out, _ = map_checks(
-            ortho,
-            robot,
-            out,
-            self.check_footprint,
-            True,
-            0,
-            self._clearance(ortho),
-            0.5,
-            obj,
-            self._ragged(),
-            None if ahead is None else ahead.result(),
-            self.settings.ragged_bleed,
-            self.settings.fine_check,
-            self.settings.fine_veto,
-            self.shadow,
-        )
+        out, _ = self._map_checks(ortho, robot, out, obj, ahead, widen_cells=0, threshold=0.5)
         joined = out > 0
         return np.where(joined, np.float32(1.0), prob).astype(prob.dtype, copy=False), int(joined.sum())
 
@@ -554,15 +538,20 @@ class Policy:
         (None: found by colour in the check; ``ahead``: the future of :func:`footprint_ahead`). Returns the map,
         how many poses stage 1 proposed (>= 0.5) and the note on a check that could not be made."""
         proposed = int((prob >= 0.5).sum())
-        prob, note = map_checks(
+        prob, note = self._map_checks(ortho, robot, prob, obj, ahead, self.widen_cells, self.region_threshold)
+        return prob, proposed, note
+
+    def _map_checks(self, ortho: OrthoMap, robot: np.ndarray, prob: np.ndarray, obj, ahead, widen_cells, threshold):
+        """:func:`map_checks` with this planner's settings (``widen_cells``, ``threshold``: the region's)."""
+        return map_checks(
             ortho,
             robot,
             prob,
             self.check_footprint,
             self.check_reach,
-            self.widen_cells,
+            widen_cells,
             self._clearance(ortho),
-            self.region_threshold,
+            threshold,
             obj,
             self._ragged(),
             None if ahead is None else ahead.result(),
@@ -571,7 +560,6 @@ class Policy:
             self.settings.fine_veto,
             self.shadow,
         )
-        return prob, proposed, note
 
     def _clearance(self, ortho: OrthoMap) -> float:
         """The footprint check's clearance on this map: ``policy.clearance``, else :func:`clearance_for` with the
