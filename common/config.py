@@ -884,6 +884,14 @@ class PolicySettings(Section):
         "raises a cell whose centre lies up to half a voxel (0.75 cm with 1.5 cm voxels) beyond a box's edge (on "
         "camera maps with the true extrinsics 21-86 cells a room, all one cell out); 0: as fitted",
     )
+    ragged_corners: bool = Field(
+        True,
+        description="with ragged_edges, a free cell beside a box's outermost row of cells is taken for the raggedness "
+        "(a box turned a few degrees, fitted square: its corner reaches past that row), not for its edge: the edge "
+        "goes out to the free cells beyond (camera maps, 7 sets of 40 rooms: executes 100 % on the ragged ones, a "
+        "footprint had gone 17 mm into such a corner); off: the edge on that row, as before 2026-12-24's seventh "
+        "stop (recordings from before replay so)",
+    )
     ragged_max_sigma: float = Field(
         0.01,
         ge=0.0,

@@ -34,9 +34,13 @@ TOL_M = 0.001  # a rectangle may miss its cell centres, or cover free ones, by t
 RING = 1  # free cells this many cells around a component bound its edges
 
 
-def _fit_one(pts: np.ndarray, free: np.ndarray, pixel: float, ragged: bool = False) -> np.ndarray | None:
+def _fit_one(
+    pts: np.ndarray, free: np.ndarray, pixel: float, ragged: bool = False, beside: bool = True
+) -> np.ndarray | None:
     """(M, 2) covered and (F, 2) free cell centres (m) -> the (5,) rectangle, or None if no rectangle covers all
-    of ``pts`` and none of ``free`` (``ragged``: free centres may lie inside it within one cell of its border)."""
+    of ``pts`` and none of ``free`` (``ragged``: free centres may lie inside it within one cell of its border).
+    ``beside``: a free centre beside the outermost covered ones (within ``TOL_M`` of their row) bounds the edge
+    there; off, only free centres beyond that row do (the edge then lies up to 3/4 of a cell out)."""
 
     def extents(yaw: np.ndarray, slack: float):
         # per yaw: how many free centres lie inside the covered centres' box (shrunk by slack), and its area
@@ -83,10 +87,11 @@ def _fit_one(pts: np.ndarray, free: np.ndarray, pixel: float, ragged: bool = Fal
 
     span_b = (fb >= lo_b - TOL_M) & (fb <= hi_b + TOL_M)
     span_a = (fa >= lo_a - TOL_M) & (fa <= hi_a + TOL_M)
-    e_a1 = edge(hi_a, fa[span_b & (fa > hi_a - TOL_M)], 1.0)
-    e_a0 = edge(lo_a, fa[span_b & (fa < lo_a + TOL_M)], -1.0)
-    e_b1 = edge(hi_b, fb[span_a & (fb > hi_b - TOL_M)], 1.0)
-    e_b0 = edge(lo_b, fb[span_a & (fb < lo_b + TOL_M)], -1.0)
+    row = TOL_M if beside else -TOL_M
+    e_a1 = edge(hi_a, fa[span_b & (fa > hi_a - row)], 1.0)
+    e_a0 = edge(lo_a, fa[span_b & (fa < lo_a + row)], -1.0)
+    e_b1 = edge(hi_b, fb[span_a & (fb > hi_b - row)], 1.0)
+    e_b0 = edge(lo_b, fb[span_a & (fb < lo_b + row)], -1.0)
     ma, mb = (e_a0 + e_a1) / 2, (e_b0 + e_b1) / 2
     return np.array([c * ma - s * mb, s * ma + c * mb, yaw, (e_a1 - e_a0) / 2, (e_b1 - e_b0) / 2])
 
@@ -125,6 +130,7 @@ def fit_components(
     near: tuple[slice, slice] | None = None,
     ragged: bool = False,
     bleed: float = 0.0,
+    corners: bool = True,
 ) -> FittedBoxes:
     """Fit oriented rectangles to the connected components (8-neighbour) of an occupancy grid.
 
@@ -141,6 +147,9 @@ def fit_components(
         bleed: with ``ragged``, m each rectangle is taken smaller on every side once it passed the checks (down
             to half its size): a fused map raises cells whose centre lies up to half a voxel beyond a surface's
             edge, so its boxes come out that much too large.
+        corners: with ``ragged``, a free centre beside a component's outermost covered ones is first taken for
+            the raggedness, not for the edge (``policy.ragged_corners``; off: it bounds the edge, as on an exact
+            map, and as before 2026-12-24's seventh stop).
     Returns:
         :class:`FittedBoxes`; its ``within()``: ((N, 5) float64 rectangles (cx, cy, yaw, hx, hy), world frame,
         m / rad; (H, W) bool, the cells the rectangles stand for). A rectangle is kept only if it covers every
@@ -170,13 +179,21 @@ def fit_components(
         vv, uu = np.meshgrid(np.arange(v0, v1), np.arange(u0, u1), indexing="ij")
         xy = ws.pix_to_world(np.stack([vv, uu], axis=-1))
         edge = comp & ~binary_erosion(comp, structure=np.ones((3, 3), bool))  # the extremes lie on the edge
-        rect = _fit_one(xy[edge], xy[ring], ws.pixel, ragged)
-        if rect is None:
-            continue
-        # the rectangle must cover exactly the component's centres in the window (no covered free cell; ragged:
-        # none deeper than a cell inside)
         depth = ws.pixel - TOL_M if ragged else TOL_M
-        if np.any(comp & ~points_in_rect(xy, rect, TOL_M)) or np.any(free & points_in_rect(xy, rect, -depth)):
+        # ragged: a free centre beside the outermost covered ones is first taken for the raggedness (a box turned
+        # a few degrees, fitted square, whose corner reaches past that row: room 1160009's, 17 mm into a chosen
+        # footprint), the edge put out to the free centres beyond; where that rectangle covers free centres deeper
+        # than a cell, they bound it as on an exact map
+        for beside in (False, True) if ragged and corners else (True,):
+            rect = _fit_one(xy[edge], xy[ring], ws.pixel, ragged, beside)
+            # the rectangle must cover exactly the component's centres in the window (no covered free cell;
+            # ragged: none deeper than a cell inside)
+            if rect is not None and not (
+                np.any(comp & ~points_in_rect(xy, rect, TOL_M)) or np.any(free & points_in_rect(xy, rect, -depth))
+            ):
+                break
+            rect = None
+        if rect is None:
             continue
         if ragged and bleed > 0:
             rect = np.concatenate([rect[:3], np.maximum(rect[3:] - bleed, rect[3:] / 2)])

@@ -145,6 +145,7 @@ def map_checks(
     fine: bool = True,
     veto: bool = True,
     shadow: int = SHADOW_CELLS,
+    corners: bool = True,
 ) -> tuple[np.ndarray, str | None]:
     """The planner's own checks of a (K, H, W) stage-1 map on the ortho map it was made from.
 
@@ -166,6 +167,8 @@ def map_checks(
     poses it keeps are turned down where their footprint covers a blocked fine centre
     (:func:`vbm.policy.fine_check.veto`). ``shadow`` (``policy.shadow_cells``): the unknown cells this many
     cells around the robot's box are the floor it hides, not obstacles (:func:`vbm.policy.robot.robot_cells`).
+    ``corners`` (``policy.ragged_corners``): a ragged box's edge is not pulled onto a row of cells by a free centre
+    at its end (:func:`vbm.policy.boxes.fit_components`).
 
     Returns the map (> 0 exactly on the poses kept, each with its stage-1 value, widened) and a note on a check
     that could not be made (else None)."""
@@ -180,7 +183,7 @@ def map_checks(
         region = np.where(prob >= THRESHOLD, prob, zero)
     prob = region.astype(prob.dtype, copy=False)
     if footprint:
-        hidden, occ, fitted = prepared or footprint_ahead(ortho, robot_pose, ragged, None, bleed, shadow)
+        hidden, occ, fitted = prepared or footprint_ahead(ortho, robot_pose, ragged, None, bleed, shadow, None, corners)
         clearance = clearance_for(ortho) if clearance is None else clearance
         rag = ragged_boxes(ortho, ragged)
         where = prob > 0
@@ -193,6 +196,7 @@ def map_checks(
             ragged=rag,
             fitted=fitted,
             bleed=bleed,
+            corners=corners,
         )
         if fine and ortho.fine is not None:  # what the 3 cm cells turned down, tested again on the fine layer
             ok = recheck(ok, where, ortho.workspace, ortho.fine, clearance)
@@ -210,17 +214,18 @@ def footprint_ahead(
     bleed: float = 0.0,
     shadow: int = SHADOW_CELLS,
     own: np.ndarray | None = None,
+    corners: bool = True,
 ) -> tuple:
     """What :func:`map_checks`' footprint check needs of the map alone, for poses inside ``window`` (rows v0:v1,
     columns u0:u1, :func:`vbm.policy.nbs_map.reach_window`; None: anywhere): ((H, W) the robot's own cells,
     (H, W) the occupancy, the boxes fitted to it: :func:`vbm.policy.robot.fit_ahead`). ``ragged``, ``bleed``,
-    ``shadow``: as in :func:`map_checks`; ``own``: the robot's cells if already made
+    ``shadow``, ``corners``: as in :func:`map_checks`; ``own``: the robot's cells if already made
     (:func:`vbm.policy.robot.stamp_self_cells` gives them with the stamp: on the stamped map the same cells but
     for its shadow, whose cells stay hidden). Made on the planner's second thread while stage 1 runs."""
     hidden = robot_cells(ortho, robot_pose, shadow) if own is None else own
     occ = map_occupancy(ortho, robot_pose, own=hidden)
     rag = ragged_boxes(ortho, ragged)
-    return hidden, occ, fit_ahead(occ, ortho.workspace, window, hidden, ragged=rag, bleed=bleed)
+    return hidden, occ, fit_ahead(occ, ortho.workspace, window, hidden, ragged=rag, bleed=bleed, corners=corners)
 
 
 class _Ahead:
@@ -520,6 +525,7 @@ class Policy:
                 self.settings.ragged_bleed,
                 self.shadow,
                 own,
+                self.settings.ragged_corners,
             )
         needs_cost = self.selector == "hybrid" or self.stage2.node_dim == NODE_DIM_COST
         costs = _Ahead(pool, cost_map_from_ortho, ortho, robot, self.settings.costmap_fine) if needs_cost else None
@@ -559,6 +565,7 @@ class Policy:
             self.settings.fine_check,
             self.settings.fine_veto,
             self.shadow,
+            self.settings.ragged_corners,
         )
 
     def _clearance(self, ortho: OrthoMap) -> float:

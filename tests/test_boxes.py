@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from vbm.common.config import ConfigError, PolicySettings, load_config
-from vbm.common.geometry import points_in_rect
+from vbm.common.geometry import points_in_rect, rect_corners
 from vbm.common.workspace import DEFAULT_WORKSPACE
 from vbm.policy.boxes import fit_boxes
 from vbm.policy.robot import clear_poses, clear_poses_fitted, footprint_collides, pose_grid
@@ -329,3 +329,19 @@ def test_a_sensor_maps_boxes_are_taken_smaller_by_its_bleed():
     assert not inside.any()
     gained = clear_poses_fitted(occ, WS, ragged=True, bleed=0.0075) & ~clear_poses_fitted(occ, WS, ragged=True)
     assert gained.any() and not footprint_collides(poses[gained], b[None]).any()
+
+
+def test_a_ragged_corner_does_not_pull_the_edge_onto_its_row():
+    """A box turned a few degrees and fitted square on a sensor map shows its outermost row of cells with a free
+    centre at its end (room 1160009: the box's corner reached 2 cm past that row, and a footprint went 17 mm into
+    it). On a ragged fit that free centre is the raggedness: the edge goes out to the free centres beyond, 3/4 of a
+    cell past the row (it had sat on the row's centres, as the exact fit's still does)."""
+    occ = np.zeros(WS.shape, bool)
+    occ[60:70, 50:58] = True
+    occ[69, 57] = False  # the outermost row's last centre free: the corner of a turned box
+    row_y = WS.cell_centres()[69, 50, 1]  # the outermost row's centres (rows grow downwards, y falls)
+    (exact,), _ = fit_boxes(occ, WS)
+    assert rect_corners(exact)[:, 1].min() == pytest.approx(row_y, abs=1e-6)
+    (rect,), explained = fit_boxes(occ, WS, ragged=True)
+    assert explained.sum() == occ.sum()
+    assert rect_corners(rect)[:, 1].min() == pytest.approx(row_y - 0.75 * WS.pixel, abs=1e-6)
