@@ -14,9 +14,11 @@ stage 2 chooses one:
   chosen block is refined to its pose closest to the robot;
 * ``hybrid``: the cheapest candidate on a costmap made from the ortho map itself (:mod:`policy.hybrid`).
 
-Where no pose of stage 1's region passes the checks (stage 1 proposes none the arm reaches the object from with
-its footprint clear), the same checks run on every pose of the grid and the costmap picks
-(``policy.map_fallback``; the decision's ``extra["fallback"]`` is "map" and its note says so).
+The poses stage 1 left out that are cheaper on the costmap than its region's cheapest get the same checks and
+join the region where they pass (``policy.check_cheaper``; ``extra["cheaper"]`` counts them). Where no pose of
+stage 1's region passes the checks (stage 1 proposes none the arm reaches the object from with its footprint
+clear), the same checks run on every pose of the grid and the costmap picks (``policy.map_fallback``; the
+decision's ``extra["fallback"]`` is "map" and its note says so).
 
 The costmap, the footprint check's boxes and the GNN's scene embedding depend on the map alone, so they are
 made on a second thread while stage 1 runs; stage 1's head runs only on the cells from which the arm can reach
@@ -352,7 +354,8 @@ class Policy:
 
         Steps: check the inputs (:func:`_check_inputs`), draw the robot in, the object (:meth:`_object`), start
         the map-only work on the second thread (:meth:`_start_map_work`), stage 1, the planner's checks
-        (:meth:`_checks`), the thinned candidates (:meth:`_candidates`; none: the map's checks alone,
+        (:meth:`_checks`; then the cheaper poses stage 1 left out, :meth:`_cheaper`, with
+        ``policy.check_cheaper``), the thinned candidates (:meth:`_candidates`; none: the map's checks alone,
         :meth:`_fallback`, with ``policy.map_fallback``), then stage 2 (:meth:`_select_hybrid` or
         :meth:`_select_gnn`; the costmap after the fallback), or the reason there is nothing to choose from
         (:meth:`_no_candidate`).
