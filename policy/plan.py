@@ -232,14 +232,20 @@ def footprint_ahead(
 
 class _Ahead:
     """Work handed to the planner's second thread that the caller takes back and runs itself when the thread has
-    not started it by the time the result is needed (the same result either way)."""
+    not started it by the time the result is needed (the same result either way, made once: the cheaper poses'
+    checks and the fallback ask for it again)."""
+
+    _UNSET = object()
 
     def __init__(self, pool, fn, *args):
         self.fn, self.args = fn, args
         self.future = pool.submit(fn, *args)
+        self._value = self._UNSET
 
     def result(self):
-        return self.fn(*self.args) if self.future.cancel() else self.future.result()
+        if self._value is self._UNSET:
+            self._value = self.fn(*self.args) if self.future.cancel() else self.future.result()
+        return self._value
 
 
 def _model_metas(stage1, stage2) -> dict[str, dict | None]:
@@ -418,11 +424,11 @@ class Policy:
         if box is None:
             return prob, 0
         v0, v1, u0, u1 = box
-        cells[v0:v1, u0:u1] = dist[v0:v1, u0:u1] < best  # finite by construction: inf is never below best
-        zero = np.float32(0.0)
-        out = np.where(cells[None] & (prob == 0), np.float32(1.0), zero)
-        if not out.any():
+        # finite by construction (inf is never below best), and outside the region: its poses cost best or more
+        cells[v0:v1, u0:u1] = dist[v0:v1, u0:u1] < best
+        if not cells.any():
             return prob, 0
+        out = np.broadcast_to(cells, prob.shape).astype(np.float32)
         out, _ = reach_check(ortho, out, 0.5, robust_m=0.0, target=obj)
         if not out.any():
             return prob, 0
