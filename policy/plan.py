@@ -384,10 +384,11 @@ class Policy:
         prob, proposed, note = self._checks(ortho, robot, prob, obj, ahead)
         dist = None if costs is None else costs.result()
         joined = 0
-        if self.settings.check_cheaper and dist is not None and self._falls_back(obj, note) and (prob > 0).any():
+        checked = self._checks_made(obj, note)
+        if self.settings.check_cheaper and checked and dist is not None and (prob > 0).any():
             prob, joined = self._cheaper(ortho, robot, prob, obj, ahead, dist)
         cands = self._candidates(prob, ws, dist)
-        fallback = len(cands) == 0 and self._falls_back(obj, note)
+        fallback = len(cands) == 0 and self.settings.map_fallback and checked
         if fallback:  # no pose of stage 1's region passes the checks: the map's checks on every pose in reach
             prob, cands, dist = self._fallback(ortho, robot, prob, obj, ahead, dist)
         t2 = time.perf_counter()
@@ -436,12 +437,10 @@ class Policy:
         joined = out > 0
         return np.where(joined, np.float32(1.0), prob).astype(prob.dtype, copy=False), int(joined.sum())
 
-    def _falls_back(self, obj: Located | None, note: str | None) -> bool:
-        """Whether an empty checked region falls back on the map's checks (:meth:`_fallback`): with
-        ``policy.map_fallback`` and both checks made (an object to reach, found or given: ``note`` None)."""
-        return bool(self.settings.map_fallback and self.check_reach and self.check_footprint) and (
-            obj is not None and note is None
-        )
+    def _checks_made(self, obj: Located | None, note: str | None) -> bool:
+        """Whether the region was cut by both checks (an object to reach, found or given: ``note`` None): then the
+        same checks can stand for stage 1 elsewhere (:meth:`_cheaper`, :meth:`_fallback`)."""
+        return bool(self.check_reach and self.check_footprint) and obj is not None and note is None
 
     def _fallback(self, ortho: OrthoMap, robot: np.ndarray, prob: np.ndarray, obj: Located, ahead, dist):
         """The decision's poses where stage 1's checked region is empty (``policy.map_fallback``): the planner's

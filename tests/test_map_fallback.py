@@ -97,6 +97,10 @@ def test_cheaper_poses_stage1_left_out_join_its_region(world):
     patch[k0, max(v0 - 2, 0) : v0 + 3, max(u0 - 2, 0) : u0 + 3] = True
     best = dist[(region & patch).any(axis=0)].min()
     assert not (kept & ~region).any() and not (region & (dist < best)[None] & ~kept).any()
+    alone = PolicySettings(map_fallback=False)  # the cheaper poses do not hang on the fallback
+    assert np.array_equal(
+        Policy(stage1=FarOnly(), selector="hybrid", settings=alone).plan(om, robot).chosen_kvu, p.chosen_kvu
+    )
     blind = Policy(stage1=Blind(), selector="hybrid").plan(om, robot)  # the same pose as the map's checks alone
     assert np.array_equal(blind.chosen_kvu, p.chosen_kvu)
     off = Policy(stage1=FarOnly(), selector="hybrid", settings=PolicySettings(check_cheaper=False)).plan(om, robot)
