@@ -934,6 +934,12 @@ class PolicySettings(Section):
         "candidate; off: stage 1's region alone, as before 2026-12-24's seventh stop (recordings from before replay "
         "so)",
     )
+    costmap_process: bool = Field(
+        True,
+        description="the map-made costmap's distance transform and Dijkstra run in a child process of their own "
+        "(vbm.policy.path_worker; the same numbers): scipy holds the GIL through them, which stalled stage 1 on the "
+        "planner's other thread; off, or until the child is up, or after it fails: on the planner's second thread",
+    )
     map_fallback: bool = Field(
         True,
         description="where no pose of stage 1's region passes the planner's checks (stage 1 proposes none there), "

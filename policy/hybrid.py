@@ -18,28 +18,36 @@ from __future__ import annotations
 
 import numpy as np
 
+from vbm.common.robot_description import active_robot
 from vbm.mapping.fine import occupied_cells
 from vbm.mapping.orthomap import OrthoMap
-from vbm.policy.navigation import NavGraph, costmap_from_occupancy, rank_by_cost
+from vbm.policy.navigation import rank_by_cost
+from vbm.policy.path_worker import PathAnswer, request
 from vbm.policy.robot import map_occupancy, own_cells
 
 
-def cost_map_from_ortho(om: OrthoMap, robot_pose, fine: bool = True) -> np.ndarray:
+def cost_map_from_ortho(om: OrthoMap, robot_pose, fine: bool = True, worker=None) -> np.ndarray:
     """(H, W) float64 path length (m) from the robot to every cell on the map-made costmap (inf: unreachable):
     the map's occupancy (:func:`vbm.policy.robot.map_occupancy`) with the robot's own cells
     (:func:`vbm.policy.robot.own_cells`, more generous than the footprint check's) cleared. ``fine``
     (``policy.costmap_fine``): on a map with a fine layer, also every cell an occupied fine cell lies in
     (:func:`vbm.mapping.fine.occupied_cells`: a box reaching into a cell blocks it, as the simulator's true
-    occupancy has it; the map's cells say only whether their centre is covered)."""
+    occupancy has it; the map's cells say only whether their centre is covered). The costmap and its paths:
+    :func:`vbm.policy.navigation.path_costs`, run by ``worker``'s process if given
+    (:class:`vbm.policy.path_worker.PathWorker`)."""
+    return cost_map_request(om, robot_pose, fine, worker).result()
+
+
+def cost_map_request(om: OrthoMap, robot_pose, fine: bool = True, worker=None) -> PathAnswer:
+    """:func:`cost_map_from_ortho` as an answer to wait for (``result()``): the occupancy made here, the search
+    handed to ``worker``'s process (``policy.costmap_process``: it holds the GIL), or made here (None)."""
     ws = om.workspace
     own = own_cells(robot_pose, ws)
     occ = map_occupancy(om, robot_pose, own=own)
     if fine and om.fine is not None:  # every cell an obstacle reaches into, not only those whose centre it covers
         occ |= occupied_cells(om.fine, ws) & ~own
-    free = costmap_from_occupancy(occ, ws)
-    v, u = (int(i) for i in ws.world_to_pix(np.asarray(robot_pose[:2], float)))
-    free[v, u] = True  # the robot stands where it stands
-    return NavGraph.build(free, ws.pixel).dijkstra((v, u))
+    vu = tuple(int(i) for i in ws.world_to_pix(np.asarray(robot_pose[:2], float)))
+    return request(occ, ws.pixel, active_robot().base.inscribed_radius, vu, worker)
 
 
 def select_hybrid(

@@ -32,14 +32,29 @@ def costmap_from_occupancy(
 ) -> np.ndarray:
     """(H, W) bool occupancy -> (H, W) bool traversable (free and at least ``radius - pixel`` from obstacles;
     ``radius`` None: the robot's ``base.inscribed_radius``)."""
-    from scipy.ndimage import distance_transform_edt
-
     radius = active_robot().base.inscribed_radius if radius is None else radius
+    return _traversable(occ, ws.pixel, radius)
+
+
+def _traversable(occ: np.ndarray, pixel: float, radius: float) -> np.ndarray:
+    from scipy.ndimage import distance_transform_edt
 
     if not occ.any():
         return np.ones_like(occ, dtype=bool)
-    dist = distance_transform_edt(~occ, sampling=ws.pixel)
-    return dist >= radius - ws.pixel
+    return distance_transform_edt(~occ, sampling=pixel) >= radius - pixel
+
+
+def path_costs(occ: np.ndarray, pixel: float, radius: float, start_vu: tuple[int, int]) -> np.ndarray:
+    """(H, W) float64 path length in m from the cell ``start_vu`` (row, column) to every cell of the (H, W) bool
+    occupancy ``occ`` (cell edge ``pixel`` m): its costmap for an inscribed ``radius`` m (as
+    :func:`costmap_from_occupancy`), the start cell traversable whatever the costmap says (the robot stands where
+    it stands), one Dijkstra pass (inf: unreachable, or a start off the grid). The one function the map-made
+    costmap runs, in the planner's thread or in :mod:`vbm.policy.path_worker`'s process."""
+    free = _traversable(occ, pixel, radius)
+    v, u = (int(i) for i in start_vu)
+    if 0 <= v < free.shape[0] and 0 <= u < free.shape[1]:
+        free[v, u] = True
+    return NavGraph.build(free, pixel).dijkstra((v, u))
 
 
 _NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))

@@ -47,7 +47,7 @@ from vbm.policy.candidates import THRESHOLD, WIDEN, refine, select_candidates, w
 from vbm.policy.features import NODE_DIM_COST, image_features, node_features
 from vbm.policy.fine_check import recheck
 from vbm.policy.fine_check import veto as fine_veto
-from vbm.policy.hybrid import cost_map_from_ortho, select_hybrid
+from vbm.policy.hybrid import cost_map_from_ortho, cost_map_request, select_hybrid
 from vbm.policy.model_robot import check_models
 from vbm.policy.navigation import rank_by_cost
 from vbm.policy.nbs_map import (
@@ -59,6 +59,7 @@ from vbm.policy.nbs_map import (
     reach_window,
     unreachable,
 )
+from vbm.policy.path_worker import shared_worker
 from vbm.policy.planner import Plan, PlanningError, Target
 from vbm.policy.robot import (
     SHADOW_CELLS,
@@ -382,7 +383,7 @@ class Policy:
         prob = self._stage1(ortho, robot, win)
         t1 = time.perf_counter()
         prob, proposed, note = self._checks(ortho, robot, prob, obj, ahead)
-        dist = None if costs is None else costs.result()
+        dist = None if costs is None else costs.result().result()
         joined = 0
         checked = self._checks_made(obj, note)
         if self.settings.check_cheaper and checked and dist is not None and (prob > 0).any():
@@ -521,8 +522,12 @@ class Policy:
         sees it; else None), what the footprint check needs (:func:`footprint_ahead`, for poses in ``window``;
         else None) and the GNN's scene embedding (else None)."""
         pool = self._pool()
-        ahead = None
-        if self.check_footprint:  # first: the checks right after stage 1 need it; the costmap comes after them
+        needs_cost = self.selector == "hybrid" or self.stage2.node_dim == NODE_DIM_COST
+        worker = shared_worker() if self.settings.costmap_process and needs_cost else None
+        fine, costs, ahead = self.settings.costmap_fine, None, None
+        if worker is not None:  # first: the occupancy is quick, and the child's search needs the head start
+            costs = _Ahead(pool, cost_map_request, ortho, robot, fine, worker)
+        if self.check_footprint:  # the checks right after stage 1 need it; else the costmap before it
             ahead = _Ahead(
                 pool,
                 footprint_ahead,
@@ -535,8 +540,8 @@ class Policy:
                 own,
                 self.settings.ragged_corners,
             )
-        needs_cost = self.selector == "hybrid" or self.stage2.node_dim == NODE_DIM_COST
-        costs = _Ahead(pool, cost_map_from_ortho, ortho, robot, self.settings.costmap_fine) if needs_cost else None
+        if needs_cost and costs is None:
+            costs = _Ahead(pool, cost_map_request, ortho, robot, fine, None)
         mu = _Ahead(pool, self._embed, ortho, robot, ws) if self.selector == "gnn" else None
         return costs, mu, ahead
 
