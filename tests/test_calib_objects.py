@@ -1,6 +1,7 @@
 """Calibration objects: the file, the model, and the pose graph anchored on them."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -110,3 +111,46 @@ def test_bench_calib_runs_end_to_end(tmp_path):
     d = json.loads(js.read_text())
     assert d["calib_objects"] and len(d["seeds"]) == 1 and "goals" in d["summary"]
     assert d["seeds"][0]["posegraph"]["max_cm"] < 2.0 and "goals:" in r.output
+
+
+def test_calibration_boxes_stand_only_where_they_fit(tmp_path):
+    """The boxes may not stand on the room's table or obstacles, nor by the robot (its alignment sees it alone);
+    the evaluation's rig calibrates on the next room from its seed where they fit, the robot CLI names them."""
+    from vbm.sim.rig.mapper import CalibObjectsDoNotFit, check_calib_objects_fit, with_calib_objects
+    from vbm.sim.studies.plan_eval import _calibrate_first
+    from vbm.sim.world.config import SceneConfig
+    from vbm.sim.world.scene import sample_scene
+
+    cfg = SceneConfig()
+    scene = sample_scene(cfg, 1140000)  # its robot starts beside box_nw's place
+    with pytest.raises(CalibObjectsDoNotFit, match="box_nw .*robot"):
+        check_calib_objects_fit(scene, SIM_CALIB_OBJECTS)
+    on_table = [CalibBox(name="on_table", size=(0.3, 0.3, 0.3), pose=(scene.table.cx, scene.table.cy, 0.0))]
+    with pytest.raises(CalibObjectsDoNotFit, match="on_table overlaps the table"):
+        check_calib_objects_fit(scene, on_table)
+    placed = with_calib_objects(scene, SIM_CALIB_OBJECTS)
+    assert len(placed.obstacles) == len(scene.obstacles) + 4 and placed.robot == scene.robot
+
+    class Mapper:  # calibrate_on as SimRigMapper's with boxes: refused where they do not fit
+        def calibrate_on(self, sc):
+            check_calib_objects_fit(sc, SIM_CALIB_OBJECTS)
+            self.room = sc.seed
+
+    m = Mapper()
+    room = _calibrate_first(m, cfg, 1140000)
+    assert room == m.room and 1140000 < room < 1140010
+    check_calib_objects_fit(sample_scene(cfg, room), SIM_CALIB_OBJECTS)
+
+    from vbm.sim.robot.cli import app
+
+    res = CliRunner().invoke(app, ["--sim", "--seed", "1140000", "--calib-objects-out", "o.yaml"])
+    assert res.exit_code == 2 and "needs --cameras" in res.output
+    res = CliRunner().invoke(app, ["--sim", "--cameras", "1", "--seed", "1140000", "--calib-objects-out", "o.yaml"])
+    assert res.exit_code == 2 and "box_nw" in res.output and f"they fit in rooms {room}" in res.output
+    from vbm.execution.zconfig import free_port
+
+    out = Path(tmp_path) / "objects.yaml"
+    args = ["--sim", "--cameras", "1", "--seed", str(room), "--calib-objects-out", str(out), "--duration", "0.3"]
+    res = CliRunner().invoke(app, [*args, "--endpoint", f"tcp/127.0.0.1:{free_port()}"])
+    assert res.exit_code == 0, res.output
+    assert load_objects(out) == list(SIM_CALIB_OBJECTS)  # the file vbm-calibrate --calib-objects reads

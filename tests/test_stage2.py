@@ -253,11 +253,11 @@ def test_plan_eval_on_camera_maps(tmp_path, monkeypatch):
 
     calibrate, calls = SimRigMapper._calibrate, []
 
-    def refused_twice(self, sim):
+    def refused_twice(self, sim, objects=None):
         calls.append(sim.scene.seed)
         if len(calls) <= 2:
             raise AlignError("--align-robot: poor fit (a test's)")
-        return calibrate(self, sim)
+        return calibrate(self, sim, objects)
 
     monkeypatch.setattr(SimRigMapper, "_calibrate", refused_twice)
     out = tmp_path / "cam.json"
@@ -268,9 +268,15 @@ def test_plan_eval_on_camera_maps(tmp_path, monkeypatch):
     assert d["map"] == "sim-rig (8 RGB-D cameras, extrinsics truth)" and "visual planners on: sim-rig" in res.output
     assert calls == [500300, 500300, 500301] and d["excluded_reasons"]["calibration_refused"] == 1
     assert d["scenes_used"] == 1 and d["per_scene"][0]["seed"] == 500301
+    assert d["calibration"] == {"room": None, "calib_objects": False, "stated_sigma_m": 0.0, "warnings": []}
     rec = d["per_scene"][0]["vbm-hybrid"]
     assert rec["pose"] is not None and d["nbs"]["success_rate"] == 1.0
     assert d["vbm-hybrid"]["ceiling"]["region"] >= d["vbm-hybrid"]["success_rate"]
-    for bad, says in ((["--map", "lidar"], "--map must be one of"), (["--extrinsics", "guess"], "--extrinsics must")):
+    bads = (
+        (["--map", "lidar"], "--map must be one of"),
+        (["--extrinsics", "guess"], "--extrinsics must"),
+        (["--calib-objects"], "needs --map sim-rig"),
+    )
+    for bad, says in bads:
         res = CliRunner().invoke(eval_app, [*args, *bad])
         assert res.exit_code == 2 and says in res.output, res.output

@@ -19,11 +19,13 @@ from vbm.calib.objects import CalibBox
 from vbm.calib.refine import DEFAULT_METHOD, PRIOR_SIGMA, refine
 from vbm.calib.uncertainty import rig_sigmas
 from vbm.common.config import AverageParams, MappingConfig
+from vbm.common.geometry import rects_overlap
 from vbm.common.workspace import DEFAULT_WORKSPACE
 from vbm.mapping.average import AveragedView, average_source
 from vbm.mapping.orthomap import OrthoMap
 from vbm.mapping.pipeline import build_map_with
 from vbm.mapping.undistort import undistort_views
+from vbm.policy.robot import footprint_collides
 from vbm.sim.rig.render import RigConfig, SimRig
 from vbm.sim.world.bullet import SimWorld
 from vbm.sim.world.config import SceneConfig
@@ -42,8 +44,35 @@ SIM_CALIB_OBJECTS = (
 
 def with_calib_objects(scene, objects):
     """The scene with the calibration boxes standing in it as extra obstacles."""
-    boxes = tuple(Box(o.pose[0], o.pose[1], math.radians(o.pose[2]), *o.size) for o in objects)
-    return replace(scene, obstacles=tuple(scene.obstacles) + boxes)
+    return replace(scene, obstacles=tuple(scene.obstacles) + _calib_boxes(objects))
+
+
+def _calib_boxes(objects) -> tuple[Box, ...]:
+    return tuple(Box(o.pose[0], o.pose[1], math.radians(o.pose[2]), *o.size) for o in objects)
+
+
+CALIB_BOX_CLEARANCE = 0.05  # m: a calibration box this far from the room's boxes at least, as obstacles are drawn
+CALIB_ROBOT_CLEARANCE = 0.25  # m: and this far from the robot's footprint (the alignment on it sees the robot alone)
+
+
+class CalibObjectsDoNotFit(ValueError):
+    """The calibration boxes cannot stand in this room (one line: which box, and what it overlaps)."""
+
+
+def check_calib_objects_fit(scene, objects) -> None:
+    """Raise :class:`CalibObjectsDoNotFit` where a calibration box (:class:`vbm.calib.objects.CalibBox`) of
+    ``objects`` comes within ``CALIB_BOX_CLEARANCE`` of the room's table or obstacles, or within
+    ``CALIB_ROBOT_CLEARANCE`` of the robot's footprint at its start pose."""
+    rects = scene.box_rects
+    for o, box in zip(objects, _calib_boxes(objects), strict=True):
+        hit = np.flatnonzero(rects_overlap(box.rect, rects, clearance=CALIB_BOX_CLEARANCE))
+        if len(hit):
+            what = "the table" if hit[0] == 0 else f"obstacle {int(hit[0])}"
+            raise CalibObjectsDoNotFit(f"calibration box {o.name} overlaps {what} of room {scene.seed}")
+        if footprint_collides(np.asarray(scene.robot, float), box.rect[None], CALIB_ROBOT_CLEARANCE):
+            raise CalibObjectsDoNotFit(
+                f"calibration box {o.name} stands within {CALIB_ROBOT_CLEARANCE} m of the robot in room {scene.seed}"
+            )
 
 
 @dataclass
@@ -133,6 +162,9 @@ class SimRigMapper:
             frame by the robot the cameras see at the first scene's pose, :mod:`vbm.calib.align`), ``charuco``
             (ChArUco + refinement), ``mocap`` or ``truth``.
         method: the refinement (:mod:`vbm.calib.refine`; default the joint pose graph).
+        calib_objects: calibration boxes (:class:`vbm.calib.objects.CalibBox`; e.g. :data:`SIM_CALIB_OBJECTS`) that
+            stand in the room the rig calibrates on, and only there (a user places them, calibrates and takes them
+            away), the refinement anchored on them; None: the room alone.
     """
 
     def __init__(
@@ -145,6 +177,7 @@ class SimRigMapper:
         perturb: tuple[float, float] = (0.05, 3.0),
         method: str = DEFAULT_METHOD,
         mapping: MappingConfig | None = None,
+        calib_objects: list[CalibBox] | tuple[CalibBox, ...] | None = None,
     ):
         if extrinsics not in EXTRINSICS:
             raise ValueError(f"extrinsics must be refined, aligned, charuco, mocap or truth, got {extrinsics!r}")
@@ -156,6 +189,7 @@ class SimRigMapper:
         self.perturb = perturb
         self.method = method
         self.mapping = mapping or MappingConfig()
+        self.calib_objects = list(calib_objects) if calib_objects else None
         self.world = SimWorld()
         self.scene = None
         self.extrinsics: dict[str, np.ndarray] | None = None
@@ -169,7 +203,7 @@ class SimRigMapper:
         self.world.load(scene)
         self.scene = scene
 
-    def _calibrate(self, sim) -> dict[str, np.ndarray]:
+    def _calibrate(self, sim, objects=None) -> dict[str, np.ndarray]:
         """The extrinsics of ``self.mode``, and ``self.sigma`` as its calib file would state them
         (:mod:`vbm.calib.uncertainty`: 0 for the truth, the start's for mocap, the pose graph's quality)."""
         if self.mode == "truth":
@@ -186,7 +220,7 @@ class SimRigMapper:
         if self.mode == "mocap":
             self.sigma = rig_sigmas(init, start=prior)
             return init
-        res = refine(sim.views, init, self.method, prior_sigma=prior, ws=self.ws)
+        res = refine(sim.views, init, self.method, prior_sigma=prior, ws=self.ws, objects=objects)
         self.warnings += res.warnings
         qualities = (res.quality or {}).get("cameras")
         bad = disagreeing(qualities or {})  # left out of the map and the alignment, as the live loop does
@@ -212,26 +246,48 @@ class SimRigMapper:
     def _views(self, rig: SimRig) -> list[AveragedView]:
         return [average_source(c, self.n_frames, self.mapping.average) for c in rig.cameras]
 
-    def _calibrate_now(self, rig: SimRig, views: list[AveragedView]) -> float:
+    def _calibrate_now(self, rig: SimRig, views: list[AveragedView], objects=None) -> float:
         """Calibrate on these views of the loaded room (the refinement sees what the map sees: the views
-        undistorted when mapping.undistort is on); returns the time it took (s)."""
+        undistorted when mapping.undistort is on; ``objects``: the calibration boxes standing in it); returns the
+        time it took (s)."""
         sim = SimViews(self.scene, rig, undistort_views(views, self.mapping.undistort), None)
         tc = time.perf_counter()
-        self.extrinsics = self._calibrate(sim)
+        self.extrinsics = self._calibrate(sim, objects)
         self.calibration_s = time.perf_counter() - tc
         return self.calibration_s
 
     def calibrate_on(self, scene) -> None:
         """Calibrate the rig on ``scene`` now, from a capture of its own (``vbm-eval plan --map sim-rig``: every
-        shard of a run calibrates on the run's first room, so a room's map does not depend on the sharding).
+        shard of a run calibrates on the run's first room, so a room's map does not depend on the sharding),
+        with the calibration boxes standing in it (``calib_objects``; the room is loaded again without them).
 
         Raises:
             vbm.calib.align.AlignError: the alignment on the robot is refused there (the rig stays uncalibrated:
                 the next :meth:`capture` calibrates on its own room).
+            CalibObjectsDoNotFit: the calibration boxes cannot stand in this room (the rig stays uncalibrated).
         """
-        self.load(scene)
-        rig = self._rig()
-        self._calibrate_now(rig, self._views(rig))
+        if self.calib_objects:
+            check_calib_objects_fit(scene, self.calib_objects)
+            self.load(with_calib_objects(scene, self.calib_objects))
+        else:
+            self.load(scene)
+        try:
+            rig = self._rig()
+            self._calibrate_now(rig, self._views(rig), self.calib_objects)
+        finally:
+            if self.calib_objects:
+                self.load(scene)
+
+    def _calibrate_here(self, rig: SimRig, views: list[AveragedView]) -> float:
+        """Calibrate on the loaded room: with the calibration boxes standing in it where they fit (a capture of its
+        own, :meth:`calibrate_on`), else on these views of it alone (a warning says so); the time it took (s)."""
+        if self.calib_objects:
+            try:
+                self.calibrate_on(self.scene)
+                return self.calibration_s
+            except CalibObjectsDoNotFit as exc:
+                self.warnings.append(f"{exc}: calibrated on the room alone")
+        return self._calibrate_now(rig, views)
 
     def capture(self):
         """-> (OrthoMap, timings {render, average, calibrate?, fuse, project}, frames for a recorder). An
@@ -245,7 +301,7 @@ class SimRigMapper:
         t2 = time.perf_counter()
         timings = {"render": t1 - t0, "capture_average": t2 - t1}
         if self.extrinsics is None:
-            timings["calibrate"] = self._calibrate_now(rig, views)
+            timings["calibrate"] = self._calibrate_here(rig, views)
         views = [v for v in views if v.camera_id in self.extrinsics]  # a camera that disagrees is left out
         mr = build_map_with(views, self.extrinsics, self.ws, self.mapping, self.sigma)
         timings.update({k: mr.time_s[k] for k in ("fuse", "project", "detail", "fine")})

@@ -36,6 +36,14 @@ def robot(
         Path | None, typer.Option(help="write the cameras' perturbed 'mocap' poses here (a calib file)")
     ] = None,
     calib_out: Annotated[Path | None, typer.Option(help="write the cameras' true poses here (a calib file)")] = None,
+    calib_objects_out: Annotated[
+        Path | None,
+        typer.Option(
+            help="--cameras --seed: four calibration boxes stand in the room loaded at start (the one vbm-calibrate "
+            "calibrates on; the rooms vbm-run loads later come without them, as a user takes them away), and their "
+            "file is written here for vbm-calibrate --calib-objects"
+        ),
+    ] = None,
     perturb: Annotated[str, typer.Option(help="mocap error: metres,degrees per camera")] = "0.05,3",
     seed: Annotated[
         int | None,
@@ -82,6 +90,9 @@ def robot(
       vbm-robot --sim --cameras 8 --seed 0 --mocap-out m.yaml   (then: vbm-calibrate --source cameras
       --calib-init m.yaml --out c.yaml; vbm-run --robot external --world sim --map cameras --calib c.yaml)
 
+      vbm-robot --sim --cameras 8 --seed 0 --mocap-out m.yaml --calib-objects-out objects.yaml   (then:
+      vbm-calibrate --source cameras --calib-init m.yaml --calib-objects objects.yaml --align-robot --out c.yaml)
+
       vbm-robot --sim --nav2   (a simulated Nav2 robot; then: vbm-nav2, and vbm-run --robot external --world sim)
     """
     from vbm.common.cli import serve_until
@@ -117,6 +128,8 @@ def robot(
             from vbm.sim.world.scene import sample_scene
 
             scene = sample_scene(scene_of(cfg), seed)
+        if calib_objects_out is not None:
+            scene = _with_calib_objects(scene, cameras, cfg)
         session = open_session(client_mode(zs) if nav2 else zs, "robot")  # the planner routes it to vbm-nav2
     except (ConfigError, SessionError, ValueError) as exc:
         typer.echo(f"error: {str(exc).splitlines()[0]}", err=True)
@@ -154,6 +167,11 @@ def robot(
         drv = {} if layout == "vbm" else {"driver": True, "topics": topics, "depth_encoding": "16UC1"}
         cams = serve_rig(session, zs.keys, server, cameras, rig, board=spec, preview_hz=preview_hz, **drv)
         true = dict(list(rig_poses(rig).items())[:cameras])
+        if calib_objects_out:
+            from vbm.calib.objects import save_objects
+            from vbm.sim.rig.mapper import SIM_CALIB_OBJECTS
+
+            save_objects(calib_objects_out, list(SIM_CALIB_OBJECTS))
         if calib_out:
             save_calib(calib_out, {c: CameraCalib(rig.intrinsics, T) for c, T in true.items()}, source="truth")
         if mocap_out:
@@ -172,6 +190,31 @@ def robot(
         server.stop()
         session.close()
     typer.echo(f"sim robot '{zs.robot}' stopped after {server.handled} goals", err=True)
+
+
+def _with_calib_objects(scene, cameras: int, cfg):
+    """The start room with the simulator's calibration boxes standing in it (ValueError, one line, where there
+    are no cameras, no room, or the boxes do not fit: it names the next seeds where they do)."""
+    from vbm.sim.rig.mapper import SIM_CALIB_OBJECTS, CalibObjectsDoNotFit, check_calib_objects_fit, with_calib_objects
+    from vbm.sim.world.config import scene_of
+    from vbm.sim.world.scene import SceneError, sample_scene
+
+    if not cameras or scene is None:
+        raise ValueError("--calib-objects-out needs --cameras and --seed (the room the rig calibrates on)")
+    try:
+        check_calib_objects_fit(scene, SIM_CALIB_OBJECTS)
+    except CalibObjectsDoNotFit as exc:
+        fits = []
+        for s in range(scene.seed + 1, scene.seed + 200):
+            try:
+                check_calib_objects_fit(sample_scene(scene_of(cfg), s), SIM_CALIB_OBJECTS)
+                fits.append(str(s))
+            except (CalibObjectsDoNotFit, SceneError):
+                continue
+            if len(fits) == 3:
+                break
+        raise ValueError(f"--calib-objects-out: {exc}; they fit in rooms {', '.join(fits) or 'none near'}") from None
+    return with_calib_objects(scene, SIM_CALIB_OBJECTS)
 
 
 def _lens(text: str | None) -> dict[str, float]:

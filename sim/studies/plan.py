@@ -84,6 +84,14 @@ def register(app: typer.Typer) -> None:
                 "charuco, mocap or truth"
             ),
         ] = "refined",
+        calib_objects: Annotated[
+            bool,
+            typer.Option(
+                "--calib-objects",
+                help="with --map sim-rig: the simulator's four calibration boxes stand in the room the rig calibrates "
+                "on (the next from --seed where they fit), as vbm-robot --sim --calib-objects-out places them",
+            ),
+        ] = False,
         json_out: Annotated[Path | None, typer.Option("--json")] = None,
         plot: Annotated[Path | None, typer.Option(help="PNG: six scenes, candidates and choices")] = None,
         ray: RayOpt = None,
@@ -121,6 +129,8 @@ def register(app: typer.Typer) -> None:
 
         if extrinsics not in EXTRINSICS:
             fail(f"--extrinsics must be one of {', '.join(EXTRINSICS)}, got {extrinsics!r}")
+        if calib_objects and map_source != "sim-rig":
+            fail("--calib-objects places calibration boxes for the rig's calibration: it needs --map sim-rig")
         ms = [m.strip() for m in methods.split(",") if m.strip()]
         visual = any(m.startswith("vbm") for m in ms)
         t0 = time.perf_counter()
@@ -136,6 +146,7 @@ def register(app: typer.Typer) -> None:
             region=region,
             map_source=map_source,
             extrinsics=extrinsics,
+            calib_objects=calib_objects,
             runtime=tree.policy.runtime,  # policy.runtime of --config: auto | onnx | torch
             policy=tree.policy,  # the rest of --config's policy section (clearances, selector settings)
             mapping=tree.mapping,  # and its mapping section (the camera maps' fusion and projection)
@@ -160,6 +171,11 @@ def register(app: typer.Typer) -> None:
         summary["widen_cells"] = widen
         summary.update({"seed": seed, "wall_s": time.perf_counter() - t0, "machine": machine(), "methods": ms})
         typer.echo(format_plan_table(summary, ms))
+        cal = summary.get("calibration")
+        if cal:
+            sig = "none" if cal["stated_sigma_m"] is None else f"{100 * cal['stated_sigma_m']:.2f} cm"
+            boxes = " with the 4 calibration boxes" if cal["calib_objects"] else ""
+            typer.echo(f"rig calibrated on room {cal['room']}{boxes} ({extrinsics}); stated worst 1-sigma {sig}")
         write_json(json_out, {**summary, "per_scene": records})
         if plot is not None and plots:
             plot.parent.mkdir(parents=True, exist_ok=True)

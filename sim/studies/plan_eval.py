@@ -82,6 +82,7 @@ def evaluate_plan(
     policy: PolicySettings | None = None,
     mapping=None,
     calib_seed: int | None = None,
+    calib_objects: bool = False,
 ) -> tuple[dict, list[dict], list]:
     """Returns (summary, per-scene records, up to ``keep`` scenes' plot data).
 
@@ -90,7 +91,9 @@ def evaluate_plan(
     live loop's ``--map sim-rig``, calibrated once with ``extrinsics`` on room ``calib_seed``, None: ``seed``, from
     a capture of its own, so a shard of a run maps each room as the whole run does; where the rig's alignment on
     the robot is refused, the first room mapped calibrates again, and a room refused there is left out,
-    ``calibration_refused``); the scores always use the truth.
+    ``calibration_refused``; ``calib_objects``: the simulator's four calibration boxes,
+    :data:`vbm.sim.rig.mapper.SIM_CALIB_OBJECTS`, stand in the calibration room, the next room from ``calib_seed``
+    where they fit); the scores always use the truth.
     ``runtime``: ``policy.runtime`` of the learned planners (auto, onnx, torch). ``policy``: the rest of the tree's
     ``policy`` section (the arguments above override its fields); ``mapping``: the tree's ``mapping`` section for
     the camera maps (:class:`vbm.common.config.MappingConfig`; None: the defaults).
@@ -122,10 +125,11 @@ def evaluate_plan(
     ws = cfg.workspace
     mapper = None
     if map_source == "sim-rig":
-        from vbm.sim.rig.mapper import SimRigMapper
+        from vbm.sim.rig.mapper import SIM_CALIB_OBJECTS, SimRigMapper
 
-        mapper = SimRigMapper(ws, extrinsics=extrinsics, mapping=mapping)
-        _calibrate_first(mapper, cfg, seed if calib_seed is None else calib_seed)
+        objects = SIM_CALIB_OBJECTS if calib_objects else None
+        mapper = SimRigMapper(ws, extrinsics=extrinsics, mapping=mapping, calib_objects=objects)
+        calib_room = _calibrate_first(mapper, cfg, seed if calib_seed is None else calib_seed)
 
     def make_map(world, scene):
         """The room's map; None where the rig's alignment on the robot is refused at this room (the next room
@@ -205,8 +209,16 @@ def evaluate_plan(
             records.append(rec)
     if mapper is not None:
         mapper.close()
-    label = map_source if mapper is None else f"sim-rig (8 RGB-D cameras, extrinsics {extrinsics})"
+    boxes = ", 4 calibration boxes" if calib_objects else ""
+    label = map_source if mapper is None else f"sim-rig (8 RGB-D cameras, extrinsics {extrinsics}{boxes})"
     summary = summarise_plan(records, excluded, infe if infeasible else None, methods, label, oracle, astar)
+    if mapper is not None:  # how the rig was calibrated, as its calib file states it
+        summary["calibration"] = {
+            "room": calib_room,
+            "calib_objects": bool(calib_objects),
+            "stated_sigma_m": None if not mapper.sigma else max(mapper.sigma.values()),
+            "warnings": list(mapper.warnings),
+        }
     summary["stage1"] = stage1_label(planners, oracle)
     return summary, records, plots
 
@@ -283,10 +295,12 @@ def _plan_shard(job: tuple) -> tuple[int, dict, list[dict], list]:
     return index, summary, records, plots
 
 
-def _calibrate_first(mapper, cfg: SceneConfig, seed: int) -> None:
-    """Calibrate the simulated rig on room ``seed`` (the next drawable one within 10), as a user calibrates once
-    before mapping rooms; a refused alignment leaves the first room mapped to calibrate (logged)."""
+def _calibrate_first(mapper, cfg: SceneConfig, seed: int) -> int | None:
+    """Calibrate the simulated rig on room ``seed`` (the next drawable one within 10, and with the mapper's
+    calibration boxes, the next where they fit), as a user calibrates once before mapping rooms; a refused
+    alignment leaves the first room mapped to calibrate (logged). Returns the room's seed (None: none)."""
     from vbm.calib.align import AlignError
+    from vbm.sim.rig.mapper import CalibObjectsDoNotFit
     from vbm.sim.world.scene import SceneError, sample_scene
 
     for s in range(seed, seed + 10):
@@ -296,9 +310,15 @@ def _calibrate_first(mapper, cfg: SceneConfig, seed: int) -> None:
             continue
         try:
             mapper.calibrate_on(scene)
+        except CalibObjectsDoNotFit as e:
+            log.info("calibration room %s: %s; the next room", s, e)
+            continue
         except AlignError as e:
             log.warning("calibration room %s: %s; the first room mapped calibrates instead", s, e)
-        return
+            return None
+        return s
+    log.warning("no calibration room within 10 of %s; the first room mapped calibrates", seed)
+    return None
 
 
 def evaluate_plan_sharded(
@@ -329,6 +349,8 @@ def evaluate_plan_sharded(
     oracle = stage1_spec == "oracle"
     summary = summarise_plan(records, excluded, infe, methods, res[0][1]["map"], oracle, kw.get("astar", True))
     summary["stage1"] = res[0][1].get("stage1", summary["stage1"])
+    if "calibration" in res[0][1]:  # every shard calibrated on the same room
+        summary["calibration"] = res[0][1]["calibration"]
     return summary, records, res[0][3]
 
 
