@@ -74,6 +74,13 @@ ROWS = (
         ("--map", "sim-rig", "--extrinsics", "aligned"),
     ),
     Row(
+        "rig-boxes",
+        "camera maps, mocap start + 4 calibration boxes + refinement + the robot as reference",
+        20,
+        936000,
+        ("--map", "sim-rig", "--extrinsics", "aligned", "--calib-objects"),
+    ),
+    Row(
         "rig-charuco",
         "camera maps, ChArUco start + refinement",
         20,
