@@ -68,13 +68,14 @@ import typer
 from vbm.calib.align import Alignment, Capture, align_rig
 from vbm.calib.calibfile import disagreeing, load_calib, start_information
 from vbm.calib.charuco import CharucoError, charuco_init, fuse_starts
-from vbm.calib.objects import CalibObjectError, load_objects
+from vbm.calib.objects import ROBOT_CLEARANCE_M, CalibObjectError, load_objects, objects_near
 from vbm.calib.posegraph import CalibrationError, prior_sigma_axes
 from vbm.calib.refine import METHODS, check_method, refine, screen_views
 from vbm.common import registry
 from vbm.common.cli import ConfigOpt, DumpOpt, check_writable, effective_config, friendly, write_json
 from vbm.common.config import CalibConfig, Config, load_board
 from vbm.common.keys import check_chunk
+from vbm.common.robot_description import active_robot
 from vbm.mapping.pipeline import MappingError, usable_views
 
 app = typer.Typer(add_completion=False, help=__doc__.split("\n\n")[0])
@@ -348,6 +349,15 @@ def align_result(res, captures: list[Capture], job: Job, summary: dict, truth: d
     """
     bad = disagreeing({c: r.quality for c, r in res.cameras.items()})
     before = {c: T for c, T in res.extrinsics.items() if c not in bad}  # a camera that disagrees: not its points
+    if job.objects:  # a box by the robot: its points fall inside the robot's box and count against the fit
+        radius = active_robot().circumscribed_radius + ROBOT_CLEARANCE_M
+        near = objects_near(job.objects, [c.pose for c in captures], radius)
+        if near:
+            typer.echo(
+                f"warning: calibration box(es) {', '.join(near)} within {ROBOT_CLEARANCE_M} m of the robot's footprint "
+                "at its pose: --align-robot must see the robot alone (move them, or the robot, if it is refused)",
+                err=True,
+            )
     a = align_rig(captures, before, job.calib.align)
     for r in res.cameras.values():
         r.T = a.G @ r.T

@@ -78,6 +78,24 @@ def load_objects(path: Path | str) -> list[CalibBox]:
         raise CalibObjectError(f"--calib-objects: {path}: {where}: {e['msg']}") from None
 
 
+ROBOT_CLEARANCE_M = 0.25  # m: keep a box this far from the robot's footprint when it is the reference too
+
+
+def objects_near(objects: list[CalibBox], poses, radius: float) -> list[str]:
+    """Names of the boxes whose footprint comes within ``radius`` m of the centre of any of ``poses`` ((N, >=2)
+    x, y in m, world frame): boxes that stand by the robot, where ``--align-robot`` must see the robot alone."""
+    near = []
+    xy = np.asarray(poses, dtype=np.float64).reshape(-1, np.shape(poses)[-1])[:, :2]
+    for o in objects:
+        t = math.radians(o.pose[2])
+        d = xy - np.array(o.pose[:2])
+        a = np.abs(d[:, 0] * math.cos(t) + d[:, 1] * math.sin(t)) - o.size[0] / 2
+        b = np.abs(-d[:, 0] * math.sin(t) + d[:, 1] * math.cos(t)) - o.size[1] / 2
+        if (np.hypot(np.maximum(a, 0.0), np.maximum(b, 0.0)) < radius).any():
+            near.append(o.name)
+    return near
+
+
 def save_objects(path: Path | str, objects: list[CalibBox]) -> None:
     import yaml
 

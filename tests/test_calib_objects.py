@@ -128,6 +128,10 @@ def test_calibration_boxes_stand_only_where_they_fit(tmp_path):
     on_table = [CalibBox(name="on_table", size=(0.3, 0.3, 0.3), pose=(scene.table.cx, scene.table.cy, 0.0))]
     with pytest.raises(CalibObjectsDoNotFit, match="on_table overlaps the table"):
         check_calib_objects_fit(scene, on_table)
+    from vbm.calib.objects import objects_near
+
+    assert objects_near(list(SIM_CALIB_OBJECTS), [scene.robot], 0.6) == ["box_nw"]  # what vbm-calibrate warns of
+    assert objects_near(list(SIM_CALIB_OBJECTS), [(0.0, 0.0, 0.0), (0.2, 0.1, 1.0)], 0.6) == []
     placed = with_calib_objects(scene, SIM_CALIB_OBJECTS)
     assert len(placed.obstacles) == len(scene.obstacles) + 4 and placed.robot == scene.robot
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from vbm.calib.align import Capture, align_rig, apply_alignment
 from vbm.calib.calibfile import disagreeing
-from vbm.calib.objects import CalibBox
+from vbm.calib.objects import ROBOT_CLEARANCE_M, CalibBox
 from vbm.calib.refine import DEFAULT_METHOD, PRIOR_SIGMA, refine
 from vbm.calib.uncertainty import rig_sigmas
 from vbm.common.config import AverageParams, MappingConfig
@@ -52,7 +52,6 @@ def _calib_boxes(objects) -> tuple[Box, ...]:
 
 
 CALIB_BOX_CLEARANCE = 0.05  # m: a calibration box this far from the room's boxes at least, as obstacles are drawn
-CALIB_ROBOT_CLEARANCE = 0.25  # m: and this far from the robot's footprint (the alignment on it sees the robot alone)
 
 
 class CalibObjectsDoNotFit(ValueError):
@@ -62,16 +61,17 @@ class CalibObjectsDoNotFit(ValueError):
 def check_calib_objects_fit(scene, objects) -> None:
     """Raise :class:`CalibObjectsDoNotFit` where a calibration box (:class:`vbm.calib.objects.CalibBox`) of
     ``objects`` comes within ``CALIB_BOX_CLEARANCE`` of the room's table or obstacles, or within
-    ``CALIB_ROBOT_CLEARANCE`` of the robot's footprint at its start pose."""
+    :data:`vbm.calib.objects.ROBOT_CLEARANCE_M` of the robot's footprint at its start pose (the alignment on the
+    robot must see it alone)."""
     rects = scene.box_rects
     for o, box in zip(objects, _calib_boxes(objects), strict=True):
         hit = np.flatnonzero(rects_overlap(box.rect, rects, clearance=CALIB_BOX_CLEARANCE))
         if len(hit):
             what = "the table" if hit[0] == 0 else f"obstacle {int(hit[0])}"
             raise CalibObjectsDoNotFit(f"calibration box {o.name} overlaps {what} of room {scene.seed}")
-        if footprint_collides(np.asarray(scene.robot, float), box.rect[None], CALIB_ROBOT_CLEARANCE):
+        if footprint_collides(np.asarray(scene.robot, float), box.rect[None], ROBOT_CLEARANCE_M):
             raise CalibObjectsDoNotFit(
-                f"calibration box {o.name} stands within {CALIB_ROBOT_CLEARANCE} m of the robot in room {scene.seed}"
+                f"calibration box {o.name} stands within {ROBOT_CLEARANCE_M} m of the robot in room {scene.seed}"
             )
 
 
