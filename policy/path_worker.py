@@ -6,8 +6,9 @@ a child process they take the machine's other core instead, and the planner's th
 
 * The child is ``python -m vbm.policy.path_worker``, started once per process (:func:`shared_worker`) on the first
   plan that asks; it reads requests on its stdin, answers on its stdout, and ends when its stdin closes (its
-  parent gone, killed or not). It runs :func:`vbm.policy.navigation.path_costs`: the same function the thread
-  runs, the same numbers.
+  parent gone, killed or not; Ctrl-C is the parent's, the child ignores it). A forked process starts a child of its
+  own (the parent's pipe is left alone). It runs :func:`vbm.policy.navigation.path_costs`: the same function the
+  thread runs, the same numbers.
 * A request: a header (:data:`_HEADER`: H, W, the cell's row and column to start from, the pixel and the robot's
   inscribed radius in m) and the (H, W) occupancy, one byte a cell. The answer: (H, W) float64 path lengths in m.
 * Until the child says it is ready (its imports take a few hundred ms), and for good once it fails (dies, answers
@@ -88,6 +89,7 @@ class PathWorker:
         self._failed: str | None = None
         self._waiting: object | None = None  # the request whose answer is on its way
         self._started = time.monotonic()
+        self.pid = os.getpid()  # the process that started the child: a forked copy of this object leaves it alone
         try:
             self._proc = subprocess.Popen(
                 [sys.executable, "-m", "vbm.policy.path_worker"],
@@ -102,7 +104,7 @@ class PathWorker:
     @property
     def alive(self) -> bool:
         """Whether requests still go to the child (it started and has not failed)."""
-        return self._proc is not None and self._failed is None
+        return self._proc is not None and self._failed is None and self.pid == os.getpid()
 
     def submit(self, occ: np.ndarray, pixel: float, radius: float, start_vu: tuple[int, int]) -> PathAnswer:
         """:func:`vbm.policy.navigation.path_costs` of these arguments: sent to the child when it is up (an answer
@@ -176,7 +178,7 @@ class PathWorker:
     def close(self) -> None:
         """End the child (its stdin closed; killed if it does not end within a second)."""
         proc, self._proc = self._proc, None
-        if proc is None:
+        if proc is None or self.pid != os.getpid():  # a fork's copy: the child is its parent's
             return
         try:
             proc.stdin.close()
@@ -224,10 +226,11 @@ _SHARED_LOCK = threading.Lock()
 
 
 def shared_worker() -> PathWorker:
-    """This process's one :class:`PathWorker` (started on the first call; ended with the interpreter)."""
+    """This process's one :class:`PathWorker` (started on the first call, and again in a forked process; ended
+    with the interpreter)."""
     global _SHARED
     with _SHARED_LOCK:
-        if _SHARED is None:
+        if _SHARED is None or _SHARED.pid != os.getpid():
             import atexit
 
             _SHARED = PathWorker()
@@ -236,4 +239,7 @@ def shared_worker() -> PathWorker:
 
 
 if __name__ == "__main__":
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: the child ends with its stdin
     serve()

@@ -54,6 +54,19 @@ def test_answers_made_here_when_the_child_cannot(worker):
     np.testing.assert_array_equal(worker.submit(occ, 0.03, 0.2, (5, 5)).result(), want)
 
 
+def test_ctrl_c_is_the_parents(worker):
+    """SIGINT (a terminal's Ctrl-C reaches the whole process group) leaves the child serving."""
+    import os
+    import signal
+    import time
+
+    os.kill(worker._proc.pid, signal.SIGINT)
+    time.sleep(0.3)
+    occ = _occ(2)
+    np.testing.assert_array_equal(worker.submit(occ, 0.03, 0.09, (4, 4)).result(), path_costs(occ, 0.03, 0.09, (4, 4)))
+    assert worker.alive and worker._proc.poll() is None
+
+
 def test_child_killed_with_an_answer_on_its_way(worker):
     occ = _occ(3, (120, 120))
     want = path_costs(occ, 0.03, 0.2, (60, 60))
@@ -87,3 +100,34 @@ def test_planner_decides_the_same_with_and_without_the_child(world):
         assert a.chosen is not None and np.array_equal(a.kvu, b.kvu)
         np.testing.assert_array_equal(a.candidates, b.candidates)
     assert shared_worker().alive
+
+
+def test_a_forked_process_gets_its_own_child():
+    """A process forked after the first plan does not share its parent's pipe (nor end its child)."""
+    import multiprocessing as mp
+
+    from vbm.policy.path_worker import shared_worker
+
+    parent = shared_worker()
+    assert parent.wait_ready(60.0)
+    occ = _occ(5)
+    want = path_costs(occ, 0.03, 0.09, (1, 1))
+
+    ctx = mp.get_context("fork")
+    q = ctx.Queue()
+    p = ctx.Process(target=_in_fork, args=(q, occ))
+    p.start()
+    got, child_pid = q.get(timeout=60)
+    p.join(30)
+    np.testing.assert_array_equal(got, want)
+    assert child_pid != parent._proc.pid and p.exitcode == 0
+    assert parent.alive  # the fork's exit closed nothing of the parent's
+    np.testing.assert_array_equal(parent.submit(occ, 0.03, 0.09, (1, 1)).result(), want)
+
+
+def _in_fork(q, occ):
+    from vbm.policy.path_worker import shared_worker
+
+    w = shared_worker()
+    w.wait_ready(60.0)
+    q.put((w.submit(occ, 0.03, 0.09, (1, 1)).result(), w._proc.pid))
