@@ -34,13 +34,11 @@ TOL_M = 0.001  # a rectangle may miss its cell centres, or cover free ones, by t
 RING = 1  # free cells this many cells around a component bound its edges
 
 
-def _fit_one(
-    pts: np.ndarray, free: np.ndarray, pixel: float, ragged: bool = False, beside: bool = True
-) -> np.ndarray | None:
-    """(M, 2) covered and (F, 2) free cell centres (m) -> the (5,) rectangle, or None if no rectangle covers all
-    of ``pts`` and none of ``free`` (``ragged``: free centres may lie inside it within one cell of its border).
-    ``beside``: a free centre beside the outermost covered ones (within ``TOL_M`` of their row) bounds the edge
-    there; off, only free centres beyond that row do (the edge then lies up to 3/4 of a cell out)."""
+def _fit_yaw(pts: np.ndarray, free: np.ndarray, pixel: float, ragged: bool = False) -> tuple[float, np.ndarray] | None:
+    """(M, 2) covered and (F, 2) free cell centres (m) -> the yaw (rad) of the least rectangle that covers all of
+    ``pts`` and none of ``free`` (``ragged``: free centres may lie inside it within one cell of its border), with
+    the covered centres that bound it (their convex hull); None where no yaw does. :func:`_fit_edges` then puts its
+    edges."""
 
     def extents(yaw: np.ndarray, slack: float):
         # per yaw: how many free centres lie inside the covered centres' box (shrunk by slack), and its area
@@ -73,7 +71,14 @@ def _fit_one(
         return None
     amin = area[ok].min()
     # the middle of the yaws that reach (about) the least area
-    yaw = float(np.median(fine[ok[area[ok] <= amin * (1 + 1e-6)]]))
+    return float(np.median(fine[ok[area[ok] <= amin * (1 + 1e-6)]])), pts
+
+
+def _fit_edges(yaw: float, pts: np.ndarray, free: np.ndarray, pixel: float, beside: bool = True) -> np.ndarray:
+    """The (5,) rectangle at ``yaw`` around the covered centres ``pts``, each edge put out towards the (F, 2) free
+    centres ``free`` beyond it. ``beside``: a free centre beside the outermost covered ones (within ``TOL_M`` of
+    their row) bounds the edge there; off, only free centres beyond that row do (the edge then lies up to 3/4 of a
+    cell out)."""
     c, s = np.cos(yaw), np.sin(yaw)
     a, b = pts @ np.array([c, s]), pts @ np.array([-s, c])
     fa, fb = free @ np.array([c, s]), free @ np.array([-s, c])
@@ -184,8 +189,9 @@ def fit_components(
         # a few degrees, fitted square, whose corner reaches past that row: room 1160009's, 17 mm into a chosen
         # footprint), the edge put out to the free centres beyond; where that rectangle covers free centres deeper
         # than a cell, they bound it as on an exact map
-        for beside in (False, True) if ragged and corners else (True,):
-            rect = _fit_one(xy[edge], xy[ring], ws.pixel, ragged, beside)
+        fit = _fit_yaw(xy[edge], xy[ring], ws.pixel, ragged)  # the yaw is the same whichever bounds the edges
+        for beside in (False, True) if ragged and corners and fit is not None else (True,):
+            rect = None if fit is None else _fit_edges(fit[0], fit[1], xy[ring], ws.pixel, beside)
             # the rectangle must cover exactly the component's centres in the window (no covered free cell;
             # ragged: none deeper than a cell inside)
             if rect is not None and not (

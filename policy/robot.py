@@ -139,33 +139,56 @@ def _footprint_kernel(robot: RobotDescription, ws: Workspace, k: int, pad: float
     return inside.astype(np.float64)
 
 
-@lru_cache(maxsize=16)
-def _kernel_spectra(robot: RobotDescription, ws: Workspace, pad: float) -> tuple[np.ndarray, tuple[int, int], int]:
+@lru_cache(maxsize=64)
+def _kernel_spectra(
+    robot: RobotDescription, ws: Workspace, pad: float, hw: tuple[int, int] | None = None
+) -> tuple[np.ndarray, tuple[int, int], int]:
     """rfft2 of every yaw bin's (flipped) footprint kernel, zero-padded for a full linear correlation with an
-    (H, W) map; the padded shape and the kernel radius R (read-only, per workspace)."""
+    (h, w) map (``hw``; None: the workspace's); the padded shape and the kernel radius R (read-only, per
+    workspace and map size)."""
     from scipy import fft
 
     kern = [_footprint_kernel(robot, ws, k, pad)[::-1, ::-1] for k in range(ws.n_rot)]
     r = kern[0].shape[0] // 2
-    shape = tuple(fft.next_fast_len(n + 2 * r, real=True) for n in ws.shape)
+    shape = tuple(fft.next_fast_len(n + 2 * r, real=True) for n in (hw or ws.shape))
     spec = np.stack([fft.rfft2(k.astype(np.float32), shape) for k in kern])  # complex64: counts < 2^12 stay exact
     spec.flags.writeable = False
     return spec, shape, r
 
 
-def footprint_hits(occ: np.ndarray, ws: Workspace, pad: float | None = None) -> np.ndarray:
+CROP_STEP = 16  # cells: a window's crop is rounded up to this, so a few spectra serve every window
+
+
+def footprint_hits(
+    occ: np.ndarray, ws: Workspace, pad: float | None = None, window: tuple[int, int, int, int] | None = None
+) -> np.ndarray:
     """(H, W) bool occupancy -> (K, H, W) bool: the footprint at (k, v, u), grown by ``pad`` m (None:
     ``base.check_pad``), covers an
     occupied cell centre (:func:`footprint_kernel`; cells off the grid are free; the workspace bound is
     :func:`footprint_inside`). One FFT of the map, one product and inverse FFT per yaw bin (the kernels'
-    spectra are cached per workspace)."""
+    spectra are cached per workspace). ``window``: (v0, v1, u0, u1), rows ``v0:v1`` and columns ``u0:u1``: only the
+    poses there are computed (the same answer there: the transforms run on the map cropped to the window grown by
+    the kernel, a fifth of the grid for the arm's reach), every pose outside it comes out hit."""
     from scipy import fft
 
     robot = active_robot()
-    spec, shape, r = _kernel_spectra(robot, ws, _pad(pad, robot))
     H, W = occ.shape
-    full = fft.irfft2(fft.rfft2(occ.astype(np.float32), shape)[None] * spec, shape, axes=(-2, -1))
-    return full[:, r : r + H, r : r + W] > 0.5  # integer counts: robust threshold
+    if window is None:
+        spec, shape, r = _kernel_spectra(robot, ws, _pad(pad, robot))
+        full = fft.irfft2(fft.rfft2(occ.astype(np.float32), shape)[None] * spec, shape, axes=(-2, -1))
+        return full[:, r : r + H, r : r + W] > 0.5  # integer counts: robust threshold
+    v0, v1, u0, u1 = (int(i) for i in window)
+    r = _kernel_spectra(robot, ws, _pad(pad, robot))[2]
+    c0, c1, d0, d1 = max(v0 - r, 0), min(v1 + r, H), max(u0 - r, 0), min(u1 + r, W)  # what reaches the window
+    hw = tuple(-(-n // CROP_STEP) * CROP_STEP for n in (c1 - c0, d1 - d0))
+    spec, shape, r = _kernel_spectra(robot, ws, _pad(pad, robot), hw)
+    crop = np.zeros(hw, np.float32)
+    crop[: c1 - c0, : d1 - d0] = occ[c0:c1, d0:d1]
+    full = fft.irfft2(fft.rfft2(crop, shape)[None] * spec, shape, axes=(-2, -1))
+    out = np.ones((ws.n_rot, H, W), dtype=bool)
+    a, b = r + v0 - c0, r + u0 - d0
+    out[:, v0:v1, u0:u1] = full[:, a : a + v1 - v0, b : b + u1 - u0] > 0.5
+    return out
 
 
 def _inside_grid(ws: Workspace) -> np.ndarray:
@@ -347,11 +370,14 @@ def map_occupancy(
     return occ
 
 
-def clear_poses(occ: np.ndarray, ws: Workspace, pad: float | None = None) -> np.ndarray:
+def clear_poses(
+    occ: np.ndarray, ws: Workspace, pad: float | None = None, window: tuple[int, int, int, int] | None = None
+) -> np.ndarray:
     """(H, W) bool occupancy -> (K, H, W) bool: base poses whose footprint (grown by ``pad`` m, None:
     ``base.check_pad``) covers no
-    occupied cell centre and stays inside the workspace (the map-side check every proposed pose must pass)."""
-    return ~footprint_hits(occ, ws, pad) & _inside_grid(ws)
+    occupied cell centre and stays inside the workspace (the map-side check every proposed pose must pass).
+    ``window``: only the poses in these rows and columns are tested (:func:`footprint_hits`; False elsewhere)."""
+    return ~footprint_hits(occ, ws, pad, window) & _inside_grid(ws)
 
 
 def clear_poses_fitted(
@@ -380,7 +406,7 @@ def clear_poses_fitted(
     same answer, without fitting them here."""
     robot = active_robot()
     pad = _pad(pad, robot)
-    near = None
+    near = box = None
     if where is not None:  # only boxes a footprint at one of these poses can reach are worth fitting
         box = true_box(where.any(axis=0))
         if box is None:
@@ -395,7 +421,7 @@ def clear_poses_fitted(
         inside[near] = True
         rest &= inside
     # every cell near the poses explained by rectangles (the usual case on an exact map): no FFT needed
-    ok = clear_poses(rest, ws, pad + clearance) if rest.any() else _inside_grid(ws).copy()
+    ok = clear_poses(rest, ws, pad + clearance, box) if rest.any() else _inside_grid(ws).copy()
     if where is not None:
         ok &= where
     if len(rects):

@@ -345,3 +345,26 @@ def test_a_ragged_corner_does_not_pull_the_edge_onto_its_row():
     (rect,), explained = fit_boxes(occ, WS, ragged=True)
     assert explained.sum() == occ.sum()
     assert rect_corners(rect)[:, 1].min() == pytest.approx(row_y - 0.75 * WS.pixel, abs=1e-6)
+
+
+def test_footprint_hits_on_a_window_are_the_whole_grids_there():
+    """The footprint check's transforms on the map cropped to a window (grown by the kernel) give the whole grid's
+    answer at every pose of the window, at the grid's edges too; every pose outside it comes out hit."""
+    from vbm.policy.robot import footprint_hits
+
+    rng = np.random.default_rng(4)
+    for trial in range(6):
+        occ = rng.random(WS.shape) < 0.02
+        v0, u0 = (int(i) for i in rng.integers(0, 140, 2))
+        win = (v0, min(v0 + int(rng.integers(1, 70)), WS.shape[0]), u0, min(u0 + int(rng.integers(1, 70)), WS.shape[1]))
+        if trial == 0:
+            win = (0, 25, 130, 160)  # a corner of the grid
+        full, part = footprint_hits(occ, WS), footprint_hits(occ, WS, window=win)
+        v0, v1, u0, u1 = win
+        assert np.array_equal(part[:, v0:v1, u0:u1], full[:, v0:v1, u0:u1])
+        outside = np.ones(part.shape, bool)
+        outside[:, v0:v1, u0:u1] = False
+        assert part[outside].all()
+        assert np.array_equal(
+            clear_poses(occ, WS, 0.02, win)[:, v0:v1, u0:u1], clear_poses(occ, WS, 0.02)[:, v0:v1, u0:u1]
+        )
