@@ -368,3 +368,31 @@ def test_footprint_hits_on_a_window_are_the_whole_grids_there():
         assert np.array_equal(
             clear_poses(occ, WS, 0.02, win)[:, v0:v1, u0:u1], clear_poses(occ, WS, 0.02)[:, v0:v1, u0:u1]
         )
+
+
+def test_own_cells_read_only_the_cells_within_reach():
+    """The robot's own cells (the costmap clears them) are those a whole-grid test finds, at the grid's edges and
+    off it too."""
+    import math
+
+    from vbm.common.geometry import rects_overlap
+    from vbm.common.robot_description import active_robot
+    from vbm.policy.robot import _part_rects, own_cells
+
+    robot = active_robot()
+    parts = (*robot.base.footprint, robot.arm.rest_part)
+    m = robot.base.self_margin
+    xy = WS.cell_centres().reshape(-1, 2)
+    cells = np.concatenate([xy, np.zeros((len(xy), 1)), np.full((len(xy), 2), WS.pixel / 2)], axis=-1)
+    rng = np.random.default_rng(9)
+    poses = [
+        (-2.4, 2.4, 0.3),
+        (2.39, -2.39, 1.0),
+        (3.0, 0.0, 0.0),
+        *zip(rng.uniform(-2.6, 2.6, 8), rng.uniform(-2.6, 2.6, 8), rng.uniform(-math.pi, math.pi, 8), strict=True),
+    ]
+    for p in poses:
+        want = np.zeros(len(cells), bool)
+        for rect in _part_rects(np.array(p, float), parts, pad=m):
+            want |= rects_overlap(cells, rect)
+        assert np.array_equal(own_cells(p, WS), want.reshape(WS.shape)), p
