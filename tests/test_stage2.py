@@ -268,7 +268,7 @@ def test_plan_eval_on_camera_maps(tmp_path, monkeypatch):
     assert d["map"] == "sim-rig (8 RGB-D cameras, extrinsics truth)" and "visual planners on: sim-rig" in res.output
     assert calls == [500300, 500300, 500301] and d["excluded_reasons"]["calibration_refused"] == 1
     assert d["scenes_used"] == 1 and d["per_scene"][0]["seed"] == 500301
-    assert d["calibration"] == {"room": None, "calib_objects": False, "stated_sigma_m": 0.0, "warnings": []}
+    assert d["calibration"] == {"room": 500301, "calib_objects": False, "stated_sigma_m": 0.0, "warnings": []}
     rec = d["per_scene"][0]["vbm-hybrid"]
     assert rec["pose"] is not None and d["nbs"]["success_rate"] == 1.0
     assert d["vbm-hybrid"]["ceiling"]["region"] >= d["vbm-hybrid"]["success_rate"]

@@ -195,6 +195,7 @@ class SimRigMapper:
         self.extrinsics: dict[str, np.ndarray] | None = None
         self.sigma: dict[str, float] | None = None  # each camera's stated 1-sigma (m), as a calib file states it
         self.calibration_s = 0.0
+        self.calibrated_on: dict | None = None  # {"room": its scene seed, "calib_objects": the boxes stood in it}
         self.n_captures = 0
         self.captures: dict[int, int] = {}  # captures made of each room (its scene seed): they seed its noise
         self.warnings: list[str] = []
@@ -254,6 +255,7 @@ class SimRigMapper:
         tc = time.perf_counter()
         self.extrinsics = self._calibrate(sim, objects)
         self.calibration_s = time.perf_counter() - tc
+        self.calibrated_on = {"room": int(self.scene.seed), "calib_objects": bool(objects)}
         return self.calibration_s
 
     def calibrate_on(self, scene) -> None:

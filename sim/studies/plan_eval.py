@@ -212,10 +212,11 @@ def evaluate_plan(
     boxes = ", 4 calibration boxes" if calib_objects else ""
     label = map_source if mapper is None else f"sim-rig (8 RGB-D cameras, extrinsics {extrinsics}{boxes})"
     summary = summarise_plan(records, excluded, infe if infeasible else None, methods, label, oracle, astar)
-    if mapper is not None:  # how the rig was calibrated, as its calib file states it
+    if mapper is not None:  # how the rig was calibrated (on the room asked for, or the first mapped), as stated
+        on = mapper.calibrated_on or {"room": calib_room, "calib_objects": False}
         summary["calibration"] = {
-            "room": calib_room,
-            "calib_objects": bool(calib_objects),
+            "room": on["room"],
+            "calib_objects": on["calib_objects"],
             "stated_sigma_m": None if not mapper.sigma else max(mapper.sigma.values()),
             "warnings": list(mapper.warnings),
         }
@@ -295,15 +296,20 @@ def _plan_shard(job: tuple) -> tuple[int, dict, list[dict], list]:
     return index, summary, records, plots
 
 
+OBJECT_ROOMS = 100  # rooms drawn from the calibration seed in search of one the calibration boxes fit in
+
+
 def _calibrate_first(mapper, cfg: SceneConfig, seed: int) -> int | None:
     """Calibrate the simulated rig on room ``seed`` (the next drawable one within 10, and with the mapper's
-    calibration boxes, the next where they fit), as a user calibrates once before mapping rooms; a refused
-    alignment leaves the first room mapped to calibrate (logged). Returns the room's seed (None: none)."""
+    calibration boxes, the next where they fit within ``OBJECT_ROOMS``: 0-12 rooms on, from 30 seeds tried),
+    as a user calibrates once before mapping rooms; a refused alignment leaves the first room mapped to calibrate
+    (logged). Returns the room's seed (None: none)."""
     from vbm.calib.align import AlignError
     from vbm.sim.rig.mapper import CalibObjectsDoNotFit
     from vbm.sim.world.scene import SceneError, sample_scene
 
-    for s in range(seed, seed + 10):
+    tries = OBJECT_ROOMS if getattr(mapper, "calib_objects", None) else 10
+    for s in range(seed, seed + tries):
         try:
             scene = sample_scene(cfg, s)
         except SceneError:
@@ -317,7 +323,7 @@ def _calibrate_first(mapper, cfg: SceneConfig, seed: int) -> int | None:
             log.warning("calibration room %s: %s; the first room mapped calibrates instead", s, e)
             return None
         return s
-    log.warning("no calibration room within 10 of %s; the first room mapped calibrates", seed)
+    log.warning("no calibration room within %d of %s; the first room mapped calibrates", tries, seed)
     return None
 
 
