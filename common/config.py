@@ -868,6 +868,16 @@ class PolicySettings(Section):
         "past the true ones (median +5.7 mm a side with the true extrinsics); None: clearance_sigmas (recordings "
         "from before 2026-12-24's sixth stop replay so)",
     )
+    clearance_floor: float = Field(
+        0.0005,
+        ge=0.0,
+        le=0.05,
+        description="the least growth of the footprint on any map from sensors, m, whatever the calibration states: "
+        "the fitted boxes' own error (camera maps with the true extrinsics, which state 0: a pose chose 2-5 mm into a "
+        "table, room 1240029, that half a millimetre moves off; 3 other sets of 40 rooms: 80.0, 95.0, 85.0 % against "
+        "80.0, 97.5, 85.0 %; no effect on a rig stating 2 mm or more); 0: none, as before 2026-12-24's eighth stop "
+        "(recordings from before replay so)",
+    )
     region_threshold: float = Field(
         0.1, gt=0.0, le=1.0, description="with the reach check made, widened stage-1 poses down to this are checked"
     )

@@ -766,6 +766,7 @@ def recorded_tree(rec: Recording) -> Config:
         policy.setdefault("costmap_fine", False)  # ... and before the costmap took the fine layer's cells
         policy.setdefault("check_cheaper", False)  # ... and before the cheaper poses stage 1 left out were checked
         policy.setdefault("ragged_corners", False)  # ... and before a ragged box's corner stopped pulling its edge in
+        policy.setdefault("clearance_floor", 0.0)  # ... and before the clearance had a floor on every sensor map
     auto = isinstance(policy, dict) and policy.get("stage1_model") == "auto"  # recorded as auto (not the default)
     mapping = tree.setdefault("mapping", {})
     if isinstance(mapping, dict):

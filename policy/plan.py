@@ -88,6 +88,7 @@ SENSOR_CLEARANCE = PolicySettings().sensor_clearance  # m: on a map from sensors
 
 
 CLEARANCE_SIGMAS = PolicySettings().clearance_sigmas  # on a map that states its 1-sigma: the growth, in sigmas
+CLEARANCE_FLOOR = PolicySettings().clearance_floor  # on any map from sensors: the least growth, m
 
 
 def clearance_for(
@@ -96,6 +97,7 @@ def clearance_for(
     sigmas: float = CLEARANCE_SIGMAS,
     ragged_sigmas: float | None = None,
     max_sigma: float | None = None,
+    floor: float = CLEARANCE_FLOOR,
 ) -> float:
     """Extra clearance (m) of the footprint check on this map: 0 on a map with every cell known (the simulator's
     exact render); on a map with unknown cells (a camera map, whose boxes sit where its calibration puts them)
@@ -103,14 +105,15 @@ def clearance_for(
     from the calib file's quality, :mod:`vbm.calib.uncertainty`), or ``sensor`` (``policy.sensor_clearance``)
     where it states none. ``ragged_sigmas`` (``policy.ragged_clearance_sigmas``; None: ``sigmas``): the growth in
     sigmas instead on a map whose boxes are fitted ragged (:func:`ragged_boxes` with ``max_sigma``), whose fit
-    already puts their edges past the true ones."""
+    already puts their edges past the true ones. ``floor`` (``policy.clearance_floor``): never less than this on a
+    map from sensors (the fitted boxes' own error, which no calibration states)."""
     if ortho.fully_known:
         return 0.0
     if ortho.sigma_m is None:
-        return sensor
+        return max(sensor, floor)
     if ragged_sigmas is not None and ragged_boxes(ortho, max_sigma):
-        return ragged_sigmas * ortho.sigma_m
-    return sigmas * ortho.sigma_m
+        return max(ragged_sigmas * ortho.sigma_m, floor)
+    return max(sigmas * ortho.sigma_m, floor)
 
 
 def ragged_boxes(ortho: OrthoMap, max_sigma: float | None) -> bool:
@@ -586,8 +589,14 @@ class Policy:
         tree's settings."""
         if self.clearance is not None:
             return self.clearance
+        st = self.settings
         return clearance_for(
-            ortho, self.sensor_clearance, self.clearance_sigmas, self.settings.ragged_clearance_sigmas, self._ragged()
+            ortho,
+            self.sensor_clearance,
+            self.clearance_sigmas,
+            st.ragged_clearance_sigmas,
+            self._ragged(),
+            st.clearance_floor,
         )
 
     def _candidates(self, prob: np.ndarray, ws, dist: np.ndarray | None):

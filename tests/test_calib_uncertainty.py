@@ -134,3 +134,22 @@ def test_the_footprint_clearance_follows_the_maps_stated_sigma():
     assert clearance_for(om, 0.015, 0.5, None, 0.01) == pytest.approx(0.002)  # None: clearance_sigmas
     worse = OrthoMap(rgb, h, known, ws, sigma_m=0.021)
     assert clearance_for(worse, 0.015, 0.5, 0.25, 0.01) == pytest.approx(0.0105)  # the 2.1 cm rig: 0.5 sigma
+
+
+def test_the_clearance_has_a_floor_on_every_sensor_map():
+    """policy.clearance_floor: a map from sensors stating 0 (the true extrinsics) or very little still grows the
+    footprint by the floor; the exact render (every cell known) does not; 0 turns it off (recordings from before)."""
+    from vbm.common.config import PolicySettings
+    from vbm.common.workspace import DEFAULT_WORKSPACE as ws
+    from vbm.policy.plan import clearance_for
+
+    rgb, h = np.zeros((*ws.shape, 3), np.uint8), np.zeros(ws.shape, np.float32)
+    known = np.ones(ws.shape, bool)
+    known[0, 0] = False
+    floor = PolicySettings().clearance_floor
+    assert floor == 0.0005
+    assert clearance_for(OrthoMap(rgb, h, known, ws, sigma_m=0.0), 0.015, 0.5, 0.25, 0.01) == floor
+    assert clearance_for(OrthoMap(rgb, h, known, ws, sigma_m=0.001), 0.015, 0.5, 0.25, 0.01) == floor  # 0.25 mm
+    assert clearance_for(OrthoMap(rgb, h, known, ws, sigma_m=0.004), 0.015, 0.5, 0.25, 0.01) == pytest.approx(0.001)
+    assert clearance_for(OrthoMap(rgb, h, known, ws, sigma_m=0.0), 0.015, 0.5, 0.25, 0.01, 0.0) == 0.0
+    assert clearance_for(OrthoMap(rgb, h, np.ones(ws.shape, bool), ws, sigma_m=0.0)) == 0.0
