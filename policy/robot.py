@@ -172,16 +172,17 @@ def footprint_hits(
     from scipy import fft
 
     robot = active_robot()
+    pad = _pad(pad, robot)
     H, W = occ.shape
     if window is None:
-        spec, shape, r = _kernel_spectra(robot, ws, _pad(pad, robot))
+        spec, shape, r = _kernel_spectra(robot, ws, pad)
         full = fft.irfft2(fft.rfft2(occ.astype(np.float32), shape)[None] * spec, shape, axes=(-2, -1))
         return full[:, r : r + H, r : r + W] > 0.5  # integer counts: robust threshold
     v0, v1, u0, u1 = (int(i) for i in window)
-    r = _kernel_spectra(robot, ws, _pad(pad, robot))[2]
+    r = _footprint_kernel(robot, ws, 0, pad).shape[0] // 2  # the kernel's radius, every yaw bin's
     c0, c1, d0, d1 = max(v0 - r, 0), min(v1 + r, H), max(u0 - r, 0), min(u1 + r, W)  # what reaches the window
     hw = tuple(-(-n // CROP_STEP) * CROP_STEP for n in (c1 - c0, d1 - d0))
-    spec, shape, r = _kernel_spectra(robot, ws, _pad(pad, robot), hw)
+    spec, shape, r = _kernel_spectra(robot, ws, pad, hw)
     crop = np.zeros(hw, np.float32)
     crop[: c1 - c0, : d1 - d0] = occ[c0:c1, d0:d1]
     full = fft.irfft2(fft.rfft2(crop, shape)[None] * spec, shape, axes=(-2, -1))

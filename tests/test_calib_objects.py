@@ -158,3 +158,22 @@ def test_calibration_boxes_stand_only_where_they_fit(tmp_path):
     res = CliRunner().invoke(app, [*args, "--endpoint", f"tcp/127.0.0.1:{free_port()}"])
     assert res.exit_code == 0, res.output
     assert load_objects(out) == list(SIM_CALIB_OBJECTS)  # the file vbm-calibrate --calib-objects reads
+
+
+def test_plan_eval_calibrates_with_the_boxes_where_they_fit(tmp_path):
+    """``vbm-eval plan --map sim-rig --calib-objects``: the rig calibrates on the first room from --seed where the
+    boxes fit (1140000's robot stands by one, 1140001 has room), the rooms mapped come without them, and the
+    summary and the printed line say so."""
+    from vbm.sim.studies.cli import app as eval_app
+
+    out = tmp_path / "boxes.json"
+    args = ["plan", "--scenes", "1", "--seed", "1140000", "--methods", "nbs,vbm", "--no-astar", "--quiet"]
+    res = CliRunner().invoke(
+        eval_app, [*args, "--map", "sim-rig", "--extrinsics", "truth", "--calib-objects", "--json", str(out)]
+    )
+    assert res.exit_code == 0, res.output
+    d = json.loads(out.read_text())
+    assert d["calibration"]["room"] == 1140001 and d["calibration"]["calib_objects"] is True
+    assert d["map"] == "sim-rig (8 RGB-D cameras, extrinsics truth, 4 calibration boxes)"
+    assert "rig calibrated on room 1140001 with the 4 calibration boxes" in res.output
+    assert d["scenes_used"] == 1 and d["per_scene"][0]["seed"] == 1140000

@@ -109,6 +109,9 @@ def register(app: typer.Typer) -> None:
 
         On camera maps: vbm-eval plan --map sim-rig --scenes 20 --seed 500300 --methods nbs,vbm,vbm-hybrid
 
+        The rig calibrated with the calibration boxes, then on the robot: vbm-eval plan --map sim-rig --extrinsics
+        aligned --calib-objects --scenes 40 --seed 1140000 --methods nbs,vbm --no-astar
+
         On Ray (shards of --shard-size scenes, merged in seed order): vbm-eval plan --scenes 600 --ray HEAD:6379
         """
         from vbm.sim.studies.plan_eval import (
