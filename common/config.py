@@ -529,6 +529,14 @@ class MappingConfig(Section):
         "2.1 deg off, and the map stated its error); null: every calibrated camera is used (recordings from before "
         "2026-12-24's sixth stop re-make their maps so)",
     )
+    edge_points: bool = Field(
+        True,
+        description="the map keeps the averaged views' points by the borders of its raised cells "
+        "(vbm.mapping.edges), where the planner puts its fitted boxes' edges (policy.edge_refine): rectangles fitted "
+        "to the cells put them 7 mm out at the median and 15 mm at the 90th percentile, the points' edges 2 mm "
+        "(camera maps, issue 27); off: none, as before 2026-12-24's ninth stop (recordings from before re-make their "
+        "maps so)",
+    )
     fine_pixel: float | None = Field(
         None,
         gt=0.0,
@@ -901,6 +909,13 @@ class PolicySettings(Section):
         "goes out to the free cells beyond (camera maps, 7 sets of 40 rooms: executes 100 % on the ragged ones, a "
         "footprint had gone 17 mm into such a corner); off: the edge on that row, as before 2026-12-24's seventh "
         "stop (recordings from before replay so)",
+    )
+    edge_refine: bool = Field(
+        True,
+        description="with ragged_edges, on a map with edge points (mapping.edge_points, vbm.mapping.edges), each "
+        "fitted box's sides go where the views' points of its top end (vbm.policy.boxes.refine_edges), not taken in "
+        "by ragged_bleed; off: where the map's cells put them, as before 2026-12-24's ninth stop (recordings from "
+        "before replay so)",
     )
     ragged_max_sigma: float = Field(
         0.01,

@@ -13,6 +13,7 @@ topic                                   schema                     what
 ``/ortho/grid``                         foxglove.Grid              the height map in 3D (world frame)
 ``/ortho/detail/rgb|height|known``      foxglove.RawImage          the map's detail crop around the object, if any
 ``/ortho/fine/state``                   foxglove.RawImage mono8    the map's fine layer, if any (0 free, 255, 128)
+``/ortho/edge_points``                  foxglove.PointCloud        the map's edge points, if any (world frame, x y z)
 ``/plan/candidates``                    foxglove.PosesInFrame      ranked candidates (best first)
 ``/plan/chosen``                        foxglove.PoseInFrame       the first candidate
 ``/robot/goal``                         foxglove.PoseInFrame       each goal sent
@@ -193,6 +194,20 @@ class McapRecorder:
         msg.data = img.astype(img.dtype.newbyteorder("<"), copy=False).tobytes()
         self.proto(topic, msg, t_ns)
 
+    def points(self, topic: str, pts: np.ndarray, frame_id: str, t_ns: int) -> None:
+        """(N, 3) points (m) as a foxglove.PointCloud of float32 x, y, z in ``frame_id`` (exact float32)."""
+        from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
+        from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+
+        pts = np.ascontiguousarray(pts, dtype="<f4").reshape(-1, 3)
+        msg = PointCloud(frame_id=frame_id, point_stride=12)
+        _ts(t_ns, msg.timestamp)
+        msg.pose.orientation.w = 1.0
+        for i, name in enumerate("xyz"):
+            msg.fields.add(name=name, offset=4 * i, type=PackedElementField.FLOAT32)
+        msg.data = pts.tobytes()
+        self.proto(topic, msg, t_ns)
+
     def pose(self, topic: str, pose, t_ns: int, frame_id: str | None = None) -> None:
         from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 
@@ -331,6 +346,8 @@ class McapRecorder:
         if om.fine is not None:
             self.image_frame(om.fine.workspace, FINE_FRAME, t_ns)
             self.image("/ortho/fine/state", om.fine.state, "mono8", FINE_FRAME, t_ns)
+        if om.edge_points is not None:
+            self.points("/ortho/edge_points", om.edge_points, self.world_frame, t_ns)
         self.grid(om, t_ns)
 
     def _plan_inputs(
@@ -348,6 +365,7 @@ class McapRecorder:
                 "detail_workspace": None if inputs.ortho.detail is None else inputs.ortho.detail.workspace.model_dump(),
                 "fine_workspace": None if inputs.ortho.fine is None else inputs.ortho.fine.workspace.model_dump(),
                 "sigma_m": inputs.ortho.sigma_m,
+                "edge_points": inputs.ortho.edge_points is not None,
                 "robot_pose": [float(v) for v in inputs.robot_pose],
                 "scene": _scene_dict(inputs.scene),
                 "target": None if target is None else target.to_dict(),

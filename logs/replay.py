@@ -542,6 +542,19 @@ def _decode_image(data: bytes) -> tuple[np.ndarray, int]:
     return arr.copy(), m.timestamp.seconds * 1_000_000_000 + m.timestamp.nanos
 
 
+def _decode_points(data: bytes) -> tuple[np.ndarray, int]:
+    """A foxglove.PointCloud of float32 x, y, z (as :meth:`vbm.logs.recorder.McapRecorder.points` writes it) ->
+    ((N, 3) float32, its stamp in ns)."""
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+
+    m = PointCloud.FromString(data)
+    layout = [(f.name, f.offset, f.type) for f in m.fields]
+    if m.point_stride != 12 or layout != [("x", 0, 7), ("y", 4, 7), ("z", 8, 7)] or len(m.data) % 12:
+        raise ValueError(f"a point cloud of float32 x, y, z was expected, got stride {m.point_stride}, {layout}")
+    arr = np.frombuffer(m.data, dtype="<f4").reshape(-1, 3).astype(np.float32)
+    return arr, m.timestamp.seconds * 1_000_000_000 + m.timestamp.nanos
+
+
 IMAGE_TOPICS = (
     *(f"{p}/{n}" for p in ("/ortho", "/ortho/detail") for n in ("rgb", "height", "known")),
     "/ortho/fine/state",
@@ -668,6 +681,9 @@ def _take(rec: Recording, topic: str, data: bytes) -> None:
     elif topic in IMAGE_TOPICS:
         arr, stamp = _decode_image(data)
         rec.images[(topic, stamp)] = arr
+    elif topic == "/ortho/edge_points":
+        arr, stamp = _decode_points(data)
+        rec.images[(topic, stamp)] = arr
     elif topic == "/vbm/plan_inputs":
         d = json.loads(data)
         rec.inputs[int(d["episode"])] = d
@@ -706,6 +722,7 @@ def plan_inputs(rec: Recording, episode: int):
             detail=detail,
             sigma_m=d.get("sigma_m"),
             fine=fine,
+            edge_points=_edge_points(rec, d, stamp, episode),
         )
     except ValueError as exc:  # OrthoMapError: a recorded sigma_m out of range, a fine layer off its grid
         raise ReplayError(f"episode {episode}: recorded ortho map: {str(exc).splitlines()[0]}") from None
@@ -728,15 +745,27 @@ def _fine_layer(rec: Recording, d: dict, stamp: int, episode: int):
     return FineLayer(state, Workspace(**d["fine_workspace"])).with_tables()
 
 
+def _edge_points(rec: Recording, d: dict, stamp: int, episode: int):
+    """The recorded map's edge points (:mod:`vbm.mapping.edges`), or None where it had none."""
+    if not d.get("edge_points"):
+        return None
+    pts = rec.images.get(("/ortho/edge_points", stamp))
+    if pts is None:
+        raise ReplayError(f"episode {episode}: the map's /ortho/edge_points at stamp {stamp} is missing")
+    return pts
+
+
 MAP_LAYERS = ("rgb", "height", "known")
 
 
 def same_map(a: OrthoMap, b: OrthoMap) -> bool:
-    """Two ortho maps are identical, their detail crops and fine layers included (layers bit for bit, same
-    workspaces)."""
+    """Two ortho maps are identical, their detail crops, fine layers and edge points included (layers bit for bit,
+    same workspaces)."""
     if a.workspace != b.workspace or not all(np.array_equal(getattr(a, n), getattr(b, n)) for n in MAP_LAYERS):
         return False
-    if (a.fine is None) != (b.fine is None):
+    if (a.fine is None) != (b.fine is None) or (a.edge_points is None) != (b.edge_points is None):
+        return False
+    if a.edge_points is not None and not np.array_equal(a.edge_points, b.edge_points):
         return False
     if a.fine is not None and (a.fine.workspace != b.fine.workspace or not np.array_equal(a.fine.state, b.fine.state)):
         return False
@@ -767,11 +796,13 @@ def recorded_tree(rec: Recording) -> Config:
         policy.setdefault("check_cheaper", False)  # ... and before the cheaper poses stage 1 left out were checked
         policy.setdefault("ragged_corners", False)  # ... and before a ragged box's corner stopped pulling its edge in
         policy.setdefault("clearance_floor", 0.0)  # ... and before the clearance had a floor on every sensor map
+        policy.setdefault("edge_refine", False)  # ... and before a ragged box's sides went where the points end
     auto = isinstance(policy, dict) and policy.get("stage1_model") == "auto"  # recorded as auto (not the default)
     mapping = tree.setdefault("mapping", {})
     if isinstance(mapping, dict):
         mapping.setdefault("fine_pixel", None)  # recorded before camera maps had a fine layer
         mapping.setdefault("outlier_sigma_ratio", None)  # ... and before a camera stating an outlying error left them
+        mapping.setdefault("edge_points", False)  # ... and before maps kept the points by their boxes' edges
     try:
         cfg = validate(Config, tree, "the recording's tree")
     except ConfigError as exc:

@@ -33,6 +33,9 @@ class OrthoMap:
             follows it (:func:`vbm.policy.plan.clearance_for`).
         fine: optional occupancy of the same workspace on finer cells (:mod:`vbm.mapping.fine`: 2.5 mm), or
             None. The footprint check re-tests on it the poses the map's own cells turn down.
+        edge_points: optional (N, 3) float32 world points (m) of the views by the borders of the raised cells
+            (:mod:`vbm.mapping.edges`), or None. The planner puts the fitted boxes' edges where they say
+            (:func:`vbm.policy.boxes.refine_edges`).
     """
 
     rgb: np.ndarray
@@ -42,6 +45,7 @@ class OrthoMap:
     detail: OrthoMap | None = None
     sigma_m: float | None = None
     fine: object | None = None  # a vbm.mapping.fine.FineLayer (which imports this module)
+    edge_points: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         shape = self.workspace.shape
@@ -70,6 +74,11 @@ class OrthoMap:
                 raise OrthoMapError("detail's workspace must lie inside the map's workspace")
             if a.pixel > b.pixel:
                 raise OrthoMapError(f"detail's cells ({a.pixel} m) must be finer than the map's ({b.pixel} m)")
+        if self.edge_points is not None:
+            e = np.asarray(self.edge_points)
+            if e.ndim != 2 or e.shape[1] != 3 or e.dtype != np.float32 or not np.isfinite(e).all():
+                raise OrthoMapError(f"edge_points must be (N, 3) finite float32, got {e.shape} {e.dtype}")
+            self.edge_points = e
         if self.fine is not None:
             check = getattr(self.fine, "check_grid", None)
             if check is None:
@@ -96,4 +105,5 @@ class OrthoMap:
             detail=self.detail,
             sigma_m=self.sigma_m,
             fine=self.fine,
+            edge_points=self.edge_points,
         )

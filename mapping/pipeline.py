@@ -27,6 +27,7 @@ from vbm.common.config import FusionParams, ProjectParams
 from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.mapping.average import AveragedView
 from vbm.mapping.detail import detail_from_views, detail_window
+from vbm.mapping.edges import edge_points
 from vbm.mapping.fine import fine_from_views, fine_workspace
 from vbm.mapping.fusion import fuse_views
 from vbm.mapping.orthomap import OrthoMap
@@ -94,7 +95,16 @@ def build_map_with(views: list[AveragedView], extrinsics: dict, ws: Workspace, m
     """:func:`build_map` with the settings of a ``mapping`` section (:class:`vbm.common.config.MappingConfig`)."""
     m = mapping
     return build_map(
-        views, extrinsics, ws, m.fusion, m.project, m.undistort, sigma, m.fine_pixel, m.outlier_sigma_ratio
+        views,
+        extrinsics,
+        ws,
+        m.fusion,
+        m.project,
+        m.undistort,
+        sigma,
+        m.fine_pixel,
+        m.outlier_sigma_ratio,
+        m.edge_points,
     )
 
 
@@ -108,6 +118,7 @@ def build_map(
     sigma: dict[str, float] | None = None,
     fine: float | None = None,
     outlier_ratio: float | None = None,
+    edges: bool = False,
 ) -> MapResult:
     """Averaged views + T_world_camera per camera -> OrthoMap (timed per stage), with its detail crop around the
     object (:mod:`vbm.mapping.detail`) when the map shows one. ``undistort``: ``mapping.undistort``
@@ -116,7 +127,9 @@ def build_map(
     and the map states the worst used camera's (``OrthoMap.sigma_m``, when every used camera has one). ``fine``:
     the cell (m) of the map's fine layer (``mapping.fine_pixel``, :mod:`vbm.mapping.fine`; None: none).
     ``outlier_ratio`` (``mapping.outlier_sigma_ratio``): a camera stating more than this many times the rig's median
-    1-sigma is left out, with a warning (:func:`outlying_cameras`; None: none is)."""
+    1-sigma is left out, with a warning (:func:`outlying_cameras`; None: none is). ``edges``
+    (``mapping.edge_points``): the map keeps the views' points by its raised cells' borders
+    (:mod:`vbm.mapping.edges`)."""
     tu = time.perf_counter()
     views, msgs = usable_views(views, undistort)
     t_undistort = time.perf_counter() - tu
@@ -153,7 +166,17 @@ def build_map(
     if fine is not None:
         om.fine = fine_from_views(views, extrinsics, fine_workspace(ws, fine)).with_tables()
     t4 = time.perf_counter()
+    if edges:
+        om.edge_points = edge_points(views, extrinsics, om)
+    t5 = time.perf_counter()
     info["cameras_used"] = [v.camera_id for v in views]
-    times = {"fuse": t1 - t0, "project": t2 - t1, "detail": t3 - t2, "fine": t4 - t3, "map_total": t4 - t0}
+    times = {
+        "fuse": t1 - t0,
+        "project": t2 - t1,
+        "detail": t3 - t2,
+        "fine": t4 - t3,
+        "edges": t5 - t4,
+        "map_total": t5 - t0,
+    }
     times["undistort"] = t_undistort
     return MapResult(om, times, info, msgs, fused)

@@ -21,6 +21,8 @@ Arrays (H, W: the workspace's shape; h, w: the detail crop's):
   the same layers on its own finer grid inside the map's.
 * ``fine_state`` (h', w') uint8, ``fine_workspace`` () unicode JSON, optional (both or none): the fine layer
   (:mod:`vbm.mapping.fine`: 0 free, 255 occupied, 128 unknown), the map's bounds on finer cells.
+* ``edge_points`` (N, 3) float32, optional: the views' points by the map's box edges (:mod:`vbm.mapping.edges`;
+  world frame, m), where the planner puts its fitted boxes' sides.
 * ``sigma_m`` () float, optional: the map's stated 1-sigma (m, ``OrthoMap.sigma_m``: its worst camera's, from the
   calibration), which the planner's footprint clearance follows.
 
@@ -79,6 +81,8 @@ def save_ortho(path: Path | str, om: OrthoMap, robot_pose=None) -> Path:
     if om.fine is not None:
         arrays["fine_state"] = np.ascontiguousarray(om.fine.state, dtype=np.uint8)
         arrays["fine_workspace"] = np.array(json.dumps(om.fine.workspace.model_dump()))
+    if om.edge_points is not None:
+        arrays["edge_points"] = np.ascontiguousarray(om.edge_points, dtype=np.float32)
     if om.sigma_m is not None:
         arrays["sigma_m"] = np.array(float(om.sigma_m))
     if robot_pose is not None:
@@ -140,7 +144,7 @@ def load_saved(path: Path | str, workspace: Workspace | None = None) -> tuple[Or
         if s.shape != () or s.dtype.kind != "f":
             raise SavedMapError(f"{path}: sigma_m must be one float (m), got {s.dtype} {s.shape}")
         sigma = float(s)
-    om = _ortho(path, arrays, "", ws, detail, sigma, _fine(path, arrays))
+    om = _ortho(path, arrays, "", ws, detail, sigma, _fine(path, arrays), arrays.get("edge_points"))
     pose = None
     if "robot_pose" in arrays:
         p = arrays["robot_pose"]
@@ -207,10 +211,13 @@ def _ortho(
     detail: OrthoMap | None = None,
     sigma_m: float | None = None,
     fine=None,
+    edge_points: np.ndarray | None = None,
 ) -> OrthoMap:
     layers = {} if sigma_m is None else {"sigma_m": sigma_m}
     if fine is not None:
         layers["fine"] = fine
+    if edge_points is not None:
+        layers["edge_points"] = edge_points
     for name, kinds in (("rgb", "u"), ("height", "f"), ("known", "b")):
         key = prefix + name
         if key not in arrays:

@@ -101,6 +101,103 @@ def _fit_edges(yaw: float, pts: np.ndarray, free: np.ndarray, pixel: float, besi
     return np.array([c * ma - s * mb, s * ma + c * mb, yaw, (e_a1 - e_a0) / 2, (e_b1 - e_b0) / 2])
 
 
+# edges from the views' points (:mod:`vbm.mapping.edges`): a side's interior reference, its blur, its corners
+EDGE_REF = (-0.05, -0.025)  # m past the fitted edge: where the top's point density is taken (well inside)
+EDGE_NEAR = (-0.025, -0.01)  # m: the density just inside the edge must be at least EDGE_NEAR_SHARE of it
+EDGE_NEAR_SHARE = 0.6  # (less: a shadow on the top by the edge, and the points would pull the edge in)
+EDGE_OUT = 0.04  # m: points up to this far past the fitted edge count (the blur reaches 2 cm out)
+EDGE_CORNER = 0.04  # m: each side's points this near its ends are left out (the corners' blur is two sides')
+EDGE_TOP_BAND = 0.003  # m: a top's points lie within this of its median height (not its sides, nor what stands on
+# it): 6 mm took in the side's rim, the edges 1.5-2 mm further out (40 camera-map rooms from 1210000: 80.0 % with 6 mm,
+# 82.5 % with 3; 1140000: 85.0 % each; executes as without the points)
+EDGE_MIN_POINTS = 30  # a side with fewer points in its reference keeps its fitted edge
+EDGE_MAX_IN = 0.02  # m: a side moves in by at most this (the fit's edges lie 3-15 mm out, p10-p90)
+EDGE_MARGIN = 0.001  # m: each refined edge is put this far beyond the points' estimate (its spread: +-2 mm)
+
+
+def refine_edges(rect: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Put the four edges of a fitted rectangle where the views' points of the box's top end.
+
+    The top's points (within ``EDGE_TOP_BAND`` of their median height inside the rectangle) across each side lie
+    uniformly up to the true edge, blurred by depth noise and edge pixels; with their density ``rho`` (points per
+    m across the side) taken in ``EDGE_REF``, the edge is the reference's outer end plus the count of points beyond
+    it over ``rho``: the middle of the blur, whatever its width (:mod:`vbm.mapping.edges`). A side keeps its fitted
+    edge where its reference holds fewer than ``EDGE_MIN_POINTS`` points, where the density just inside the edge
+    falls under ``EDGE_NEAR_SHARE`` of it (a shadow on the top), or where it is shorter than its two corner
+    strips; a side moves in by at most ``EDGE_MAX_IN`` and is put ``EDGE_MARGIN`` beyond the estimate.
+
+    Args:
+        rect: (5,) float (cx, cy, yaw, hx, hy), world frame, m / rad.
+        points: (N, 3) float world points near it (m; :attr:`vbm.mapping.orthomap.OrthoMap.edge_points`).
+    Returns:
+        ((5,) float64 the rectangle with its refined edges, (4,) bool which sides moved: +a, -a, +b, -b, a along
+        ``yaw``).
+    """
+    cx, cy, yaw, hx, hy = (float(v) for v in rect)
+    c, s = np.cos(yaw), np.sin(yaw)
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    dx, dy = p[:, 0] - cx, p[:, 1] - cy
+    a, b = dx * c + dy * s, -dx * s + dy * c
+    edges = np.array([hx, hx, hy, hy])  # each side's distance from the centre: +a, -a, +b, -b
+    moved = np.zeros(4, bool)
+    near = (np.abs(a) < hx + EDGE_OUT) & (np.abs(b) < hy + EDGE_OUT)
+    inner = near & (np.abs(a) < hx + EDGE_REF[1]) & (np.abs(b) < hy + EDGE_REF[1])
+    if inner.sum() < EDGE_MIN_POINTS:
+        return np.asarray(rect, dtype=np.float64).copy(), moved
+    top = near & (np.abs(p[:, 2] - np.median(p[inner, 2])) < EDGE_TOP_BAND)
+    a, b = a[top], b[top]
+    width = EDGE_REF[1] - EDGE_REF[0]
+    sides = ((a, b, hx, hy), (-a, b, hx, hy), (b, a, hy, hx), (-b, a, hy, hx))
+    for k, (along, across, half, other) in enumerate(sides):
+        if other <= EDGE_CORNER + 0.01 or half + EDGE_REF[0] <= 0:
+            continue
+        x = along - half  # past the fitted edge (every top point lies within EDGE_OUT of it)
+        xs = x[(np.abs(across) < other - EDGE_CORNER) & (x >= EDGE_REF[0])]
+        n_ref = int(((xs >= EDGE_REF[0]) & (xs < EDGE_REF[1])).sum())
+        if n_ref < EDGE_MIN_POINTS:
+            continue
+        rho = n_ref / width
+        n_near = int(((xs >= EDGE_NEAR[0]) & (xs < EDGE_NEAR[1])).sum())
+        if n_near < EDGE_NEAR_SHARE * rho * (EDGE_NEAR[1] - EDGE_NEAR[0]):
+            continue
+        est = EDGE_REF[1] + (xs >= EDGE_REF[1]).sum() / rho + EDGE_MARGIN
+        edges[k] = half + max(est, -EDGE_MAX_IN)
+        moved[k] = True
+    return _rect_from_edges(cx, cy, yaw, edges), moved
+
+
+def _rect_from_edges(cx: float, cy: float, yaw: float, e: np.ndarray) -> np.ndarray:
+    """The (5,) rectangle at ``yaw`` whose sides lie ``e`` ((4,) m: +a, -a, +b, -b) from (cx, cy)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    ma, mb = (e[0] - e[1]) / 2, (e[2] - e[3]) / 2
+    return np.array([cx + c * ma - s * mb, cy + s * ma + c * mb, yaw, (e[0] + e[1]) / 2, (e[2] + e[3]) / 2])
+
+
+def _bleed_sides(rect: np.ndarray, bleed: float, keep: np.ndarray) -> np.ndarray:
+    """``rect`` (5,) taken ``bleed`` m in on each side not in ``keep`` ((4,) bool: +a, -a, +b, -b), by at most a
+    quarter of its size across that side."""
+    cx, cy, yaw, hx, hy = (float(v) for v in rect)
+    d = np.array([min(bleed, hx / 2), min(bleed, hx / 2), min(bleed, hy / 2), min(bleed, hy / 2)]) * ~keep
+    return _rect_from_edges(cx, cy, yaw, np.array([hx, hx, hy, hy]) - d)
+
+
+class _PointRows:
+    """Points sorted by y from the +y edge down (the map's rows; a map's edge points come so, others are
+    sorted here), for the points near a rectangle in O(log N) (:func:`fit_components`)."""
+
+    def __init__(self, points: np.ndarray):
+        p = np.asarray(points).reshape(-1, 3)
+        if np.any(np.diff(p[:, 1]) > 0):
+            p = p[np.argsort(-p[:, 1], kind="stable")]
+        self.p, self.y = p, -p[:, 1]
+
+    def near(self, rect: np.ndarray, reach: float) -> np.ndarray:
+        r = float(np.hypot(rect[3], rect[4])) + reach
+        lo, hi = np.searchsorted(self.y, [-(rect[1] + r), -(rect[1] - r)])
+        q = self.p[lo:hi]
+        return q[np.abs(q[:, 0] - rect[0]) < r].astype(np.float64)
+
+
 @dataclass(frozen=True)
 class FittedBoxes:
     """The rectangles :func:`fit_components` fitted and the components they stand for.
@@ -121,6 +218,33 @@ class FittedBoxes:
         return self.rects[keep].reshape(-1, 5), np.isin(self.lab, self.labels[keep])
 
 
+def _fit_component(
+    comp: np.ndarray, free: np.ndarray, ring: np.ndarray, xy: np.ndarray, pixel: float, ragged: bool, corners: bool
+) -> np.ndarray | None:
+    """The (5,) rectangle that explains one component (``comp``: (h, w) bool, its cells in a window; ``free``: the
+    window's free, seen cells; ``ring``: those around it; ``xy``: (h, w, 2) their centres, m) at the map's
+    resolution, or None (:func:`fit_components`)."""
+    from scipy.ndimage import binary_erosion
+
+    edge = comp & ~binary_erosion(comp, structure=np.ones((3, 3), bool))  # the extremes lie on the edge
+    depth = pixel - TOL_M if ragged else TOL_M
+    # ragged: a free centre beside the outermost covered ones is first taken for the raggedness (a box turned
+    # a few degrees, fitted square, whose corner reaches past that row: room 1160009's, 17 mm into a chosen
+    # footprint), the edge put out to the free centres beyond; where that rectangle covers free centres deeper
+    # than a cell, they bound it as on an exact map
+    fit = _fit_yaw(xy[edge], xy[ring], pixel, ragged)  # the yaw is the same whichever bounds the edges
+    for beside in (False, True) if ragged and corners and fit is not None else (True,):
+        rect = None if fit is None else _fit_edges(fit[0], fit[1], xy[ring], pixel, beside)
+        # the rectangle must cover exactly the component's centres in the window (no covered free cell;
+        # ragged: none deeper than a cell inside)
+        if rect is not None and not (
+            np.any(comp & ~points_in_rect(xy, rect, TOL_M)) or np.any(free & points_in_rect(xy, rect, -depth))
+        ):
+            break
+        rect = None
+    return rect
+
+
 def fit_boxes(occ: np.ndarray, ws: Workspace, *args, **kwargs) -> tuple[np.ndarray, np.ndarray]:
     """:func:`fit_components` (same arguments) as ((N, 5) float64 rectangles, (H, W) bool cells they stand
     for)."""
@@ -136,6 +260,7 @@ def fit_components(
     ragged: bool = False,
     bleed: float = 0.0,
     corners: bool = True,
+    points: np.ndarray | None = None,
 ) -> FittedBoxes:
     """Fit oriented rectangles to the connected components (8-neighbour) of an occupancy grid.
 
@@ -155,6 +280,9 @@ def fit_components(
         corners: with ``ragged``, a free centre beside a component's outermost covered ones is first taken for
             the raggedness, not for the edge (``policy.ragged_corners``; off: it bounds the edge, as on an exact
             map, and as before 2026-12-24's seventh stop).
+        points: with ``ragged``, (N, 3) float world points by the boxes' edges (the map's ``edge_points``,
+            :mod:`vbm.mapping.edges`): each rectangle's sides go where they say (:func:`refine_edges`), and a side
+            they moved is not taken in by ``bleed``. None: the cells alone.
     Returns:
         :class:`FittedBoxes`; its ``within()``: ((N, 5) float64 rectangles (cx, cy, yaw, hx, hy), world frame,
         m / rad; (H, W) bool, the cells the rectangles stand for). A rectangle is kept only if it covers every
@@ -162,7 +290,7 @@ def fit_components(
         resolution. Each rectangle's component is kept: fitted once on a large window, it gives any smaller
         window's answer (:meth:`FittedBoxes.within`).
     """
-    from scipy.ndimage import binary_dilation, binary_erosion, find_objects, label
+    from scipy.ndimage import binary_dilation, find_objects, label
 
     occ = np.asarray(occ, dtype=bool)
     if occ.shape != ws.shape:
@@ -170,6 +298,7 @@ def fit_components(
     seen = np.ones_like(occ) if hidden is None else ~np.asarray(hidden, dtype=bool)
     lab, n = label(occ, structure=np.ones((3, 3), bool))
     rects, labels = [], []
+    rows = _PointRows(points) if ragged and points is not None and len(points) else None
     H, W = occ.shape
     for i, sl in enumerate(find_objects(lab), start=1):
         v0, v1 = max(sl[0].start - RING, 0), min(sl[0].stop + RING, H)
@@ -183,26 +312,14 @@ def fit_components(
         ring = binary_dilation(comp, structure=np.ones((3, 3), bool), iterations=RING) & free
         vv, uu = np.meshgrid(np.arange(v0, v1), np.arange(u0, u1), indexing="ij")
         xy = ws.pix_to_world(np.stack([vv, uu], axis=-1))
-        edge = comp & ~binary_erosion(comp, structure=np.ones((3, 3), bool))  # the extremes lie on the edge
-        depth = ws.pixel - TOL_M if ragged else TOL_M
-        # ragged: a free centre beside the outermost covered ones is first taken for the raggedness (a box turned
-        # a few degrees, fitted square, whose corner reaches past that row: room 1160009's, 17 mm into a chosen
-        # footprint), the edge put out to the free centres beyond; where that rectangle covers free centres deeper
-        # than a cell, they bound it as on an exact map
-        fit = _fit_yaw(xy[edge], xy[ring], ws.pixel, ragged)  # the yaw is the same whichever bounds the edges
-        for beside in (False, True) if ragged and corners and fit is not None else (True,):
-            rect = None if fit is None else _fit_edges(fit[0], fit[1], xy[ring], ws.pixel, beside)
-            # the rectangle must cover exactly the component's centres in the window (no covered free cell;
-            # ragged: none deeper than a cell inside)
-            if rect is not None and not (
-                np.any(comp & ~points_in_rect(xy, rect, TOL_M)) or np.any(free & points_in_rect(xy, rect, -depth))
-            ):
-                break
-            rect = None
+        rect = _fit_component(comp, free, ring, xy, ws.pixel, ragged, corners)
         if rect is None:
             continue
+        moved = np.zeros(4, bool)
+        if rows is not None:
+            rect, moved = refine_edges(rect, rows.near(rect, EDGE_OUT))
         if ragged and bleed > 0:
-            rect = np.concatenate([rect[:3], np.maximum(rect[3:] - bleed, rect[3:] / 2)])
+            rect = _bleed_sides(rect, bleed, moved)
         rects.append(rect)
         labels.append(i)
     return FittedBoxes(np.array(rects, dtype=np.float64).reshape(-1, 5), np.array(labels, dtype=np.int64), lab)

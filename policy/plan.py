@@ -152,6 +152,7 @@ def map_checks(
     veto: bool = True,
     shadow: int = SHADOW_CELLS,
     corners: bool = True,
+    edges: bool = True,
 ) -> tuple[np.ndarray, str | None]:
     """The planner's own checks of a (K, H, W) stage-1 map on the ortho map it was made from.
 
@@ -174,7 +175,8 @@ def map_checks(
     (:func:`vbm.policy.fine_check.veto`). ``shadow`` (``policy.shadow_cells``): the unknown cells this many
     cells around the robot's box are the floor it hides, not obstacles (:func:`vbm.policy.robot.robot_cells`).
     ``corners`` (``policy.ragged_corners``): a ragged box's edge is not pulled onto a row of cells by a free centre
-    at its end (:func:`vbm.policy.boxes.fit_components`).
+    at its end (:func:`vbm.policy.boxes.fit_components`). ``edges`` (``policy.edge_refine``): a ragged box's sides
+    go where the map's edge points say (:func:`vbm.policy.boxes.refine_edges`).
 
     Returns the map (> 0 exactly on the poses kept, each with its stage-1 value, widened) and a note on a check
     that could not be made (else None)."""
@@ -189,7 +191,9 @@ def map_checks(
         region = np.where(prob >= THRESHOLD, prob, zero)
     prob = region.astype(prob.dtype, copy=False)
     if footprint:
-        hidden, occ, fitted = prepared or footprint_ahead(ortho, robot_pose, ragged, None, bleed, shadow, None, corners)
+        hidden, occ, fitted = prepared or footprint_ahead(
+            ortho, robot_pose, ragged, None, bleed, shadow, None, corners, edges
+        )
         clearance = clearance_for(ortho) if clearance is None else clearance
         rag = ragged_boxes(ortho, ragged)
         where = prob > 0
@@ -203,6 +207,7 @@ def map_checks(
             fitted=fitted,
             bleed=bleed,
             corners=corners,
+            points=ortho.edge_points if edges else None,
         )
         if fine and ortho.fine is not None:  # what the 3 cm cells turned down, tested again on the fine layer
             ok = recheck(ok, where, ortho.workspace, ortho.fine, clearance)
@@ -221,17 +226,23 @@ def footprint_ahead(
     shadow: int = SHADOW_CELLS,
     own: np.ndarray | None = None,
     corners: bool = True,
+    edges: bool = True,
 ) -> tuple:
     """What :func:`map_checks`' footprint check needs of the map alone, for poses inside ``window`` (rows v0:v1,
     columns u0:u1, :func:`vbm.policy.nbs_map.reach_window`; None: anywhere): ((H, W) the robot's own cells,
     (H, W) the occupancy, the boxes fitted to it: :func:`vbm.policy.robot.fit_ahead`). ``ragged``, ``bleed``,
-    ``shadow``, ``corners``: as in :func:`map_checks`; ``own``: the robot's cells if already made
+    ``shadow``, ``corners``, ``edges``: as in :func:`map_checks`; ``own``: the robot's cells if already made
     (:func:`vbm.policy.robot.stamp_self_cells` gives them with the stamp: on the stamped map the same cells but
     for its shadow, whose cells stay hidden). Made on the planner's second thread while stage 1 runs."""
     hidden = robot_cells(ortho, robot_pose, shadow) if own is None else own
     occ = map_occupancy(ortho, robot_pose, own=hidden)
     rag = ragged_boxes(ortho, ragged)
-    return hidden, occ, fit_ahead(occ, ortho.workspace, window, hidden, ragged=rag, bleed=bleed, corners=corners)
+    points = ortho.edge_points if edges else None
+    return (
+        hidden,
+        occ,
+        fit_ahead(occ, ortho.workspace, window, hidden, ragged=rag, bleed=bleed, corners=corners, points=points),
+    )
 
 
 class _Ahead:
@@ -542,6 +553,7 @@ class Policy:
                 self.shadow,
                 own,
                 self.settings.ragged_corners,
+                self.settings.edge_refine,
             )
         if needs_cost and costs is None:
             costs = _Ahead(pool, cost_map_request, ortho, robot, fine, None)
@@ -582,6 +594,7 @@ class Policy:
             self.settings.fine_veto,
             self.shadow,
             self.settings.ragged_corners,
+            self.settings.edge_refine,
         )
 
     def _clearance(self, ortho: OrthoMap) -> float:

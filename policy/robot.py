@@ -396,6 +396,7 @@ def clear_poses_fitted(
     fitted: FittedBoxes | None = None,
     bleed: float = 0.0,
     corners: bool = True,
+    points: np.ndarray | None = None,
 ) -> np.ndarray:
     """(H, W) bool occupancy -> (K, H, W) bool, as :func:`clear_poses`, but the components of ``occ`` that
     :func:`vbm.policy.boxes.fit_boxes` explains as rectangles are tested exactly against those rectangles
@@ -406,9 +407,10 @@ def clear_poses_fitted(
     all (slower: the exact test costs about 1 us a pose). ``hidden``: (H, W) bool cells the map cannot see
     into (the robot's own: :func:`self_mask`), which a fitted box may cover or not. ``ragged``: a map from
     sensors, whose box edges are ragged by a cell, and its boxes taken ``bleed`` m smaller on every side
-    (:func:`vbm.policy.boxes.fit_components`, with its ``corners``). ``fitted``: the boxes of ``occ`` already fitted
-    (:func:`fit_ahead`, same ``hidden``, ``ragged``, ``bleed`` and ``corners``, on a window holding this one's): the
-    same answer, without fitting them here."""
+    (:func:`vbm.policy.boxes.fit_components`, with its ``corners`` and its edges put where the views' ``points``
+    say). ``fitted``: the boxes of ``occ`` already fitted (:func:`fit_ahead`, same ``hidden``, ``ragged``,
+    ``bleed``, ``corners`` and ``points``, on a window holding this one's): the same answer, without fitting them
+    here."""
     robot = active_robot()
     pad = _pad(pad, robot)
     near = box = None
@@ -418,7 +420,7 @@ def clear_poses_fitted(
             return np.zeros(where.shape, dtype=bool)
         near = reach_of(ws, box, pad)
     if fitted is None:
-        fitted = fit_components(occ, ws, hidden, near=near, ragged=ragged, bleed=bleed, corners=corners)
+        fitted = fit_components(occ, ws, hidden, near=near, ragged=ragged, bleed=bleed, corners=corners, points=points)
     rects, explained = fitted.within(near)
     rest = occ & ~explained
     if near is not None:  # cells beyond the window cannot reach a footprint at a pose of ``where``
@@ -455,13 +457,14 @@ def fit_ahead(
     ragged: bool = False,
     bleed: float = 0.0,
     corners: bool = True,
+    points: np.ndarray | None = None,
 ) -> FittedBoxes:
     """The boxes :func:`clear_poses_fitted` fits for poses inside ``window`` (rows v0:v1, columns u0:u1; None:
     anywhere), fitted before the poses are known (:func:`vbm.policy.boxes.fit_components` on every component a
-    footprint there can reach): pass them as its ``fitted``, with the same ``hidden``, ``ragged``, ``bleed`` and
-    ``corners``."""
+    footprint there can reach): pass them as its ``fitted``, with the same ``hidden``, ``ragged``, ``bleed``,
+    ``corners`` and ``points``."""
     near = None if window is None else reach_of(ws, window, pad)
-    return fit_components(occ, ws, hidden, near=near, ragged=ragged, bleed=bleed, corners=corners)
+    return fit_components(occ, ws, hidden, near=near, ragged=ragged, bleed=bleed, corners=corners, points=points)
 
 
 def top_view_path(robot: RobotDescription | None = None) -> Path:
