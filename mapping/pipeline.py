@@ -118,7 +118,7 @@ def build_map(
     sigma: dict[str, float] | None = None,
     fine: float | None = None,
     outlier_ratio: float | None = None,
-    edges: bool = False,
+    edges: bool = True,
 ) -> MapResult:
     """Averaged views + T_world_camera per camera -> OrthoMap (timed per stage), with its detail crop around the
     object (:mod:`vbm.mapping.detail`) when the map shows one. ``undistort``: ``mapping.undistort``
@@ -127,7 +127,7 @@ def build_map(
     and the map states the worst used camera's (``OrthoMap.sigma_m``, when every used camera has one). ``fine``:
     the cell (m) of the map's fine layer (``mapping.fine_pixel``, :mod:`vbm.mapping.fine`; None: none).
     ``outlier_ratio`` (``mapping.outlier_sigma_ratio``): a camera stating more than this many times the rig's median
-    1-sigma is left out, with a warning (:func:`outlying_cameras`; None: none is). ``edges``
+    1-sigma is left out, with a warning (:func:`outlying_cameras`; None: none is). ``edges`` (on, as the tree)
     (``mapping.edge_points``): the map keeps the views' points by its raised cells' borders
     (:mod:`vbm.mapping.edges`)."""
     tu = time.perf_counter()
