@@ -739,9 +739,7 @@ def _fine_layer(rec: Recording, d: dict, stamp: int, episode: int):
     """The recorded map's fine layer (:mod:`vbm.mapping.fine`), or None where it had none."""
     if not d.get("fine_workspace"):
         return None
-    state = rec.images.get(("/ortho/fine/state", stamp))
-    if state is None:
-        raise ReplayError(f"episode {episode}: ortho image /ortho/fine/state at stamp {stamp} is missing")
+    state = _recorded(rec, "/ortho/fine/state", stamp, episode)
     return FineLayer(state, Workspace(**d["fine_workspace"])).with_tables()
 
 
@@ -749,10 +747,16 @@ def _edge_points(rec: Recording, d: dict, stamp: int, episode: int):
     """The recorded map's edge points (:mod:`vbm.mapping.edges`), or None where it had none."""
     if not d.get("edge_points"):
         return None
-    pts = rec.images.get(("/ortho/edge_points", stamp))
-    if pts is None:
-        raise ReplayError(f"episode {episode}: the map's /ortho/edge_points at stamp {stamp} is missing")
-    return pts
+    return _recorded(rec, "/ortho/edge_points", stamp, episode, "the map's")
+
+
+def _recorded(rec: Recording, topic: str, stamp: int, episode: int, what: str = "ortho image") -> np.ndarray:
+    """The array recorded on ``topic`` at ``stamp``; :class:`ReplayError` naming it (``what topic``) where it is
+    missing."""
+    arr = rec.images.get((topic, stamp))
+    if arr is None:
+        raise ReplayError(f"episode {episode}: {what} {topic} at stamp {stamp} is missing")
+    return arr
 
 
 MAP_LAYERS = ("rgb", "height", "known")

@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from vbm.common.workspace import Workspace
-from vbm.mapping.fusion import backproject
+from vbm.mapping.fusion import views_points
 from vbm.mapping.orthomap import OBSTACLE_HEIGHT, OrthoMap
 
 EDGE_STRIDE = 2  # every 2nd pixel in u and v (a quarter of the points: 50-70k a room; the estimate's own spread
@@ -61,11 +61,6 @@ def edge_points(
     views, extrinsics: dict[str, np.ndarray], om: OrthoMap, band: int = EDGE_BAND, stride: int = EDGE_STRIDE
 ) -> np.ndarray:
     """The edge points of averaged views (:class:`vbm.mapping.average.AveragedView`, undistorted) on the map they
-    made: every ``stride``-th valid depth pixel (in u and v) back-projected with its camera's T_world_camera (views
-    without one are left out), then :func:`edge_points_from`. (M, 3) float32, world, m."""
-    pts = [np.zeros((0, 3))]
-    for v in views:
-        T = extrinsics.get(v.camera_id)
-        if T is not None:
-            pts.append(backproject(v.depth, v.intrinsics, np.asarray(T, dtype=np.float64), stride)[0])
-    return edge_points_from(np.concatenate(pts), om, band)
+    made: every ``stride``-th valid depth pixel (in u and v) back-projected
+    (:func:`vbm.mapping.fusion.views_points`), then :func:`edge_points_from`. (M, 3) float32, world, m."""
+    return edge_points_from(views_points(views, extrinsics, stride), om, band)

@@ -22,7 +22,7 @@ import numpy as np
 
 from vbm.common.geometry import points_in_rect
 from vbm.common.workspace import Workspace
-from vbm.mapping.fusion import backproject
+from vbm.mapping.fusion import views_points
 from vbm.mapping.orthomap import OBSTACLE_HEIGHT
 
 FINE_PIXEL = 0.0025  # m: the layer's cell edge (a whole number of them in the map's cell)
@@ -224,9 +224,4 @@ def fine_from_views(views, extrinsics: dict[str, np.ndarray], ws: Workspace) -> 
     """The layer from averaged camera views (:class:`vbm.mapping.average.AveragedView`): every valid depth pixel
     back-projected with its camera's T_world_camera (views without one are left out), then
     :func:`fine_from_points`."""
-    pts = [np.zeros((0, 3))]
-    for v in views:
-        T = extrinsics.get(v.camera_id)
-        if T is not None:
-            pts.append(backproject(v.depth, v.intrinsics, np.asarray(T, dtype=np.float64))[0])
-    return fine_from_points(np.concatenate(pts), ws)
+    return fine_from_points(views_points(views, extrinsics), ws)

@@ -49,6 +49,18 @@ def backproject(
     return pts, flat
 
 
+def views_points(views, extrinsics: dict[str, np.ndarray], stride: int = 1) -> np.ndarray:
+    """Averaged views (:class:`vbm.mapping.average.AveragedView`) -> (N, 3) float64 world points (m): every
+    ``stride``-th valid depth pixel (in u and v) of each view back-projected with its camera's T_world_camera, in
+    the views' order; views without one are left out."""
+    pts = [np.zeros((0, 3))]
+    for v in views:
+        T = extrinsics.get(v.camera_id)
+        if T is not None:
+            pts.append(backproject(v.depth, v.intrinsics, np.asarray(T, dtype=np.float64), stride)[0])
+    return np.concatenate(pts)
+
+
 class Fused:
     """The fused TSDF: the open3d grid plus the frame shift that aligns it with the workspace grid."""
 
