@@ -6,9 +6,9 @@ a box's edge, so rectangles fitted to the raised cells put their edges 7 mm out 
 top is a plane of points up to its edge, blurred by the depth noise (about 3 mm across on the averaged views)
 and by the renderer's or sensor's edge pixels. The extreme point of that blur lies 7-9 mm out, but the blur's
 middle is the edge: with the interior's point density known, the points beyond a line well inside the top put
-the edge at its middle (:func:`vbm.policy.boxes.refine_edges`; on 4 camera-map rooms 2 mm out at the median, the
-1 mm margin included, -2.3 to +5.6 mm over 56 sides). Every map source from sensors may attach these points
-(``OrthoMap.edge_points``): the camera path keeps every second pixel's point (in u and v) above
+the edge at its middle (:func:`vbm.policy.boxes.refine_edges`; on 4 camera-map rooms 2.1 mm out at the
+median, the 1 mm margin included, -2.3 to +4.9 mm over the 42 of 52 sides moved). Every map source from sensors
+may attach these points (``OrthoMap.edge_points``): the camera path keeps every second pixel's point (u and v) above
 ``OBSTACLE_HEIGHT`` in the cells within ``band`` cells of a border between raised and other cells
 (:func:`edge_points`).
 
@@ -23,8 +23,7 @@ from vbm.common.workspace import Workspace
 from vbm.mapping.fusion import views_points
 from vbm.mapping.orthomap import OBSTACLE_HEIGHT, OrthoMap
 
-EDGE_STRIDE = 2  # every 2nd pixel in u and v (a quarter of the points: 50-70k a room; the estimate's own spread
-# on a side stays under 1 mm)
+EDGE_STRIDE = 2  # every 2nd pixel in u and v (a quarter of the points: 35-66k a room, 4 rooms measured)
 EDGE_BAND = 3  # cells either side of a raised cell's border whose points are kept (a side's interior reference
 # lies 2.5-5 cm inside its fitted edge, the blur reaches 2 cm out)
 
