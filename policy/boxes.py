@@ -17,6 +17,7 @@ Rectangles are (cx, cy, yaw, hx, hy): world frame, metres and radians (:mod:`vbm
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -113,9 +114,139 @@ EDGE_TOP_BAND = 0.003  # m: a top's points lie within this of its median height 
 EDGE_MIN_POINTS = 30  # a side with fewer points in its reference keeps its fitted edge
 EDGE_MAX_IN = 0.02  # m: a side moves in by at most this (the fit's edges lie 3-15 mm out, p10-p90)
 EDGE_MARGIN = 0.001  # m: each refined edge is put this far beyond the points' estimate (its spread: +-2 mm)
+# the box's side face (its points below the top): where the top thins out before an edge the fit put 1-3 cm out, the
+# face stands in for that edge (a top whose last centimetres are hidden still fails the check from there)
+EDGE_FACE_BELOW = 0.01  # m: a face's points lie this far or more below the top's median height
+EDGE_FACE_POINTS = 100  # a side with fewer face points between its corner strips has no face
+EDGE_FACE_MAX_IN = 0.04  # m: a side placed from its face moves in by at most this (EDGE_OUT: the face's reach)
+# the yaw from the same points: each side's edge in bins along it, a line through them
+EDGE_BIN = 0.1  # m along a side
+EDGE_BIN_POINTS = 12  # a bin with fewer points in its reference gives no edge
+EDGE_YAW_BINS = 3  # a side gives the yaw with at least this many bins (two bins of a short side: 1 deg astray)
+EDGE_YAW_MIN = math.radians(0.1)  # a smaller turn is left alone (1.4 mm at a 1.6 m table's corner)
+EDGE_YAW_MAX = math.radians(1.5)  # a larger one is not believed (the fit's yaw: 0.2-1.4 deg off on 4 rooms' boxes)
+EDGE_YAW_PASSES = 2  # the turn is measured again on the turned sides (the first, on sides 1-3 cm out at one end,
+# falls 10-20 % short or over)
+_YAW_SIGN = (-1.0, 1.0, 1.0, -1.0)  # a turn d of the rectangle moves side k's edge at t along it by sign * t * d
 
 
-def refine_edges(rect: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _top_frame(rect: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, ...] | None:
+    """The (a, b) coordinates (m, along ``rect``'s yaw and across it, from its centre) of the points ``p`` ((N, 3)
+    float64, world) on the box's top within ``EDGE_OUT`` of ``rect`` ((5,) cx, cy, yaw, hx, hy): within
+    ``EDGE_TOP_BAND`` of the median height of those inside it; then those of its side faces (``EDGE_FACE_BELOW``
+    or more below it, within ``EDGE_OUT``); None with fewer than ``EDGE_MIN_POINTS`` inside."""
+    cx, cy, yaw, hx, hy = (float(v) for v in rect)
+    c, s = math.cos(yaw), math.sin(yaw)
+    dx, dy = p[:, 0] - cx, p[:, 1] - cy
+    a, b = dx * c + dy * s, -dx * s + dy * c
+    near = (np.abs(a) < hx + EDGE_OUT) & (np.abs(b) < hy + EDGE_OUT)
+    inner = near & (np.abs(a) < hx + EDGE_REF[1]) & (np.abs(b) < hy + EDGE_REF[1])
+    if inner.sum() < EDGE_MIN_POINTS:
+        return None
+    level = np.median(p[inner, 2])
+    top = near & (np.abs(p[:, 2] - level) < EDGE_TOP_BAND)
+    face = near & (p[:, 2] <= level - EDGE_FACE_BELOW)
+    return a[top], b[top], a[face], b[face]
+
+
+def _sides(a: np.ndarray, b: np.ndarray, hx: float, hy: float, fa=None, fb=None):
+    """Each side +a, -a, +b, -b longer than its two corner strips as (k, its top points' distance past its edge (m),
+    their place along it from its middle (m), the half length they span, its face points' distances within
+    ``EDGE_OUT`` of it), the points between the strips (``fa``, ``fb``: the face points' (a, b); None: none)."""
+    fa = np.zeros(0) if fa is None else fa
+    fb = np.zeros(0) if fb is None else fb
+    sides = ((a, b, fa, fb, hx, hy), (-a, b, -fa, fb, hx, hy), (b, a, fb, fa, hy, hx), (-b, a, -fb, fa, hy, hx))
+    for k, (along, across, f_along, f_across, half, other) in enumerate(sides):
+        if other <= EDGE_CORNER + 0.01 or half + EDGE_REF[0] <= 0:
+            continue
+        x = along - half
+        keep = (np.abs(across) < other - EDGE_CORNER) & (
+            x >= EDGE_REF[0] - EDGE_OUT
+        )  # (from a face: up to EDGE_OUT in)
+        xf = f_along - half
+        xf = xf[(np.abs(f_across) < other - EDGE_CORNER) & (np.abs(xf) < EDGE_OUT)]
+        yield k, x[keep], across[keep], other - EDGE_CORNER, xf
+
+
+def _edge_past(x: np.ndarray, min_points: int, face: np.ndarray | None = None) -> tuple[float, int, bool] | None:
+    """The edge (m past the fitted one) of a top whose points lie ``x`` (m) past it: the reference's outer end
+    plus the points beyond it over the reference's density, the reference's count and whether the side's face
+    placed it; None with fewer than
+    ``min_points`` there, or a shadow just inside (:func:`refine_edges`). ``face``: the side face's points'
+    distances past the fitted edge (None: not asked): where the top thins out before the fitted edge and the face
+    holds ``EDGE_FACE_POINTS`` or more, its median stands in for the fitted edge and the estimate is made again from
+    there, its shadow check included (the further out of it and the face)."""
+    n_ref = int(((x >= EDGE_REF[0]) & (x < EDGE_REF[1])).sum())
+    if n_ref < min_points:
+        return None
+    rho = n_ref / (EDGE_REF[1] - EDGE_REF[0])
+    n_near = int(((x >= EDGE_NEAR[0]) & (x < EDGE_NEAR[1])).sum())
+    if n_near >= EDGE_NEAR_SHARE * rho * (EDGE_NEAR[1] - EDGE_NEAR[0]):
+        return EDGE_REF[1] + (x >= EDGE_REF[1]).sum() / rho, n_ref, False
+    if face is None or len(face) < EDGE_FACE_POINTS:
+        return None
+    wall = float(np.median(face))
+    if wall >= 0:  # the face gives no edge further in than the fitted one
+        return None
+    again = _edge_past(x - wall, min_points)
+    return None if again is None else (wall + max(again[0], 0.0), again[1], True)
+
+
+def _yaw_turn(a: np.ndarray, b: np.ndarray, hx: float, hy: float) -> float | None:
+    """The turn (rad, counter-clockwise) that lines a rectangle (half sizes ``hx``, ``hy``) up with its top's
+    points ((a, b), :func:`_top_frame`): each side's edge in ``EDGE_BIN`` bins along it (:func:`_edge_past`), a
+    line through them (weighted by the bins' points), the sides' slopes weighted by their spread along the side;
+    0 for a turn under ``EDGE_YAW_MIN``; None with no side of ``EDGE_YAW_BINS`` bins (the yaw not known)."""
+    turns, weights = [], []
+    for k, x, t, span, _ in _sides(a, b, hx, hy):
+        n_bins = int(2 * span // EDGE_BIN)
+        if n_bins < EDGE_YAW_BINS:
+            continue
+        at = np.minimum(((t + span) / (2 * span) * n_bins).astype(np.int64), n_bins - 1)
+        fits = [(i, _edge_past(x[at == i], EDGE_BIN_POINTS)) for i in range(n_bins)]
+        fits = [(i, f) for i, f in fits if f is not None]
+        if len(fits) < EDGE_YAW_BINS:
+            continue
+        tc = np.array([(i + 0.5) / n_bins * 2 * span - span for i, _ in fits])
+        e = np.array([f[0] for _, f in fits])
+        w = np.array([f[1] for _, f in fits], dtype=np.float64)
+        t0 = np.average(tc, weights=w)
+        spread = float(np.sum(w * (tc - t0) ** 2))
+        slope = float(np.sum(w * (tc - t0) * (e - np.average(e, weights=w)))) / spread
+        turns.append(_YAW_SIGN[k] * slope)
+        weights.append(spread)
+    if not turns:
+        return None
+    turn = float(np.average(turns, weights=weights))
+    return turn if EDGE_YAW_MIN <= abs(turn) else 0.0
+
+
+def _turned(rect: np.ndarray, p: np.ndarray, top: tuple) -> tuple | None:
+    """``rect`` (5,) turned onto its top's points (``top``: :func:`_top_frame` of the points ``p``) in up to
+    ``EDGE_YAW_PASSES`` passes of :func:`_yaw_turn`, each side taken in by the turn times its half length (the
+    sides as fitted held the box's corners: turned, they lie out by that): (the rectangle, its ``top``, (4,) how far
+    each side was taken in, whether the points gave the yaw at all); None where they would turn it by more than
+    ``EDGE_YAW_MAX``."""
+    turn, take, known = 0.0, np.zeros(4), False
+    for _ in range(EDGE_YAW_PASSES):
+        step = _yaw_turn(*top[:2], rect[3], rect[4])
+        if step is None:
+            break
+        known = True
+        if abs(turn + step) > EDGE_YAW_MAX:
+            return None
+        if not step:
+            break
+        took = abs(step) * rect[[4, 4, 3, 3]]
+        turned = np.array([*rect[:2], rect[2] + step, rect[3] - took[0], rect[4] - took[2]])
+        top_turned = _top_frame(turned, p)
+        if top_turned is None:
+            break
+        rect, top, turn, take = turned, top_turned, turn + step, take + took
+    return rect, top, take, known
+
+
+def refine_edges(rect: np.ndarray, points: np.ndarray, yaw_faces: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Put the four edges of a fitted rectangle where the views' points of the box's top end.
 
     The top's points (within ``EDGE_TOP_BAND`` of their median height inside the rectangle) across each side lie
@@ -126,44 +257,43 @@ def refine_edges(rect: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.n
     falls under ``EDGE_NEAR_SHARE`` of it (a shadow on the top), or where it is shorter than its two corner
     strips; a side moves in by at most ``EDGE_MAX_IN`` and is put ``EDGE_MARGIN`` beyond the estimate.
 
+    ``yaw_faces`` (``policy.edge_yaw_faces``): first the rectangle is turned about its centre onto the points'
+    sides (:func:`_yaw_turn`: the cells' fit leaves a box's yaw 0.2-1.4 deg off, 7 mm at a table's corner); its
+    sides, which held the box's corners at the fitted yaw, are first taken in by the turn times their half length
+    (where they lie at the turned yaw), and a side the points then do not place is put out by as much, so that it
+    still holds the side as fitted; no side moves in by more than ``EDGE_MAX_IN`` from where it lay, turned. Where
+    the points turn it by more than ``EDGE_YAW_MAX`` the rectangle stays as fitted (its yaw is off by more than its
+    sides can be placed for). On a box whose yaw the points gave (:func:`_turned`), a side whose top thins out
+    before its fitted edge is placed from its face (:func:`_edge_past`), by at most ``EDGE_FACE_MAX_IN``.
+
     Args:
         rect: (5,) float (cx, cy, yaw, hx, hy), world frame, m / rad.
         points: (N, 3) float world points near it (m; :attr:`vbm.mapping.orthomap.OrthoMap.edge_points`).
     Returns:
-        ((5,) float64 the rectangle with its refined edges, (4,) bool which sides moved: +a, -a, +b, -b, a along
-        ``yaw``).
+        ((5,) float64 the rectangle with its refined edges (and yaw), (4,) bool which sides the points placed: +a,
+        -a, +b, -b, a along its yaw).
     """
-    cx, cy, yaw, hx, hy = (float(v) for v in rect)
-    c, s = np.cos(yaw), np.sin(yaw)
+    rect = np.asarray(rect, dtype=np.float64).copy()
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    dx, dy = p[:, 0] - cx, p[:, 1] - cy
-    a, b = dx * c + dy * s, -dx * s + dy * c
-    edges = np.array([hx, hx, hy, hy])  # each side's distance from the centre: +a, -a, +b, -b
     moved = np.zeros(4, bool)
-    near = (np.abs(a) < hx + EDGE_OUT) & (np.abs(b) < hy + EDGE_OUT)
-    inner = near & (np.abs(a) < hx + EDGE_REF[1]) & (np.abs(b) < hy + EDGE_REF[1])
-    if inner.sum() < EDGE_MIN_POINTS:
-        return np.asarray(rect, dtype=np.float64).copy(), moved
-    top = near & (np.abs(p[:, 2] - np.median(p[inner, 2])) < EDGE_TOP_BAND)
-    a, b = a[top], b[top]
-    width = EDGE_REF[1] - EDGE_REF[0]
-    sides = ((a, b, hx, hy), (-a, b, hx, hy), (b, a, hy, hx), (-b, a, hy, hx))
-    for k, (along, across, half, other) in enumerate(sides):
-        if other <= EDGE_CORNER + 0.01 or half + EDGE_REF[0] <= 0:
-            continue
-        x = along - half  # past the fitted edge (every top point lies within EDGE_OUT of it)
-        xs = x[(np.abs(across) < other - EDGE_CORNER) & (x >= EDGE_REF[0])]
-        n_ref = int(((xs >= EDGE_REF[0]) & (xs < EDGE_REF[1])).sum())
-        if n_ref < EDGE_MIN_POINTS:
-            continue
-        rho = n_ref / width
-        n_near = int(((xs >= EDGE_NEAR[0]) & (xs < EDGE_NEAR[1])).sum())
-        if n_near < EDGE_NEAR_SHARE * rho * (EDGE_NEAR[1] - EDGE_NEAR[0]):
-            continue
-        est = EDGE_REF[1] + (xs >= EDGE_REF[1]).sum() / rho + EDGE_MARGIN
-        edges[k] = half + max(est, -EDGE_MAX_IN)
-        moved[k] = True
-    return _rect_from_edges(cx, cy, yaw, edges), moved
+    top = _top_frame(rect, p)
+    if top is None:
+        return rect, moved
+    take, known = np.zeros(4), False
+    if yaw_faces:
+        turned = _turned(rect, p, top)
+        if turned is None:  # the points and the fit disagree on the yaw: as fitted
+            return rect, moved
+        rect, top, take, known = turned
+    cx, cy, yaw_, hx, hy = (float(v) for v in rect)
+    half = np.array([hx, hx, hy, hy])  # each side's distance from the centre: +a, -a, +b, -b
+    edges = half + 2 * take  # a side left unplaced still holds its fitted self, turned
+    for k, x, _, _, face in _sides(*top[:2], hx, hy, *top[2:]):
+        est = _edge_past(x, EDGE_MIN_POINTS, face if known else None)
+        if est is not None:
+            edges[k] = half[k] + max(est[0] + EDGE_MARGIN, take[k] - (EDGE_FACE_MAX_IN if est[2] else EDGE_MAX_IN))
+            moved[k] = True
+    return _rect_from_edges(cx, cy, yaw_, edges), moved
 
 
 def _rect_from_edges(cx: float, cy: float, yaw: float, e: np.ndarray) -> np.ndarray:
@@ -261,6 +391,7 @@ def fit_components(
     bleed: float = 0.0,
     corners: bool = True,
     points: np.ndarray | None = None,
+    edge_yaw_faces: bool = True,
 ) -> FittedBoxes:
     """Fit oriented rectangles to the connected components (8-neighbour) of an occupancy grid.
 
@@ -283,6 +414,8 @@ def fit_components(
         points: with ``ragged``, (N, 3) float world points by the boxes' edges (the map's ``edge_points``,
             :mod:`vbm.mapping.edges`): each rectangle's sides go where they say (:func:`refine_edges`), and a side
             they moved is not taken in by ``bleed``. None: the cells alone.
+        edge_yaw_faces: with ``points``, each rectangle is first turned onto them and a side its top leaves in doubt
+            placed from its face (``policy.edge_yaw_faces``; the ``yaw_faces`` of :func:`refine_edges`).
     Returns:
         :class:`FittedBoxes`; its ``within()``: ((N, 5) float64 rectangles (cx, cy, yaw, hx, hy), world frame,
         m / rad; (H, W) bool, the cells the rectangles stand for). A rectangle is kept only if it covers every
@@ -317,7 +450,7 @@ def fit_components(
             continue
         moved = np.zeros(4, bool)
         if rows is not None:
-            rect, moved = refine_edges(rect, rows.near(rect, EDGE_OUT))
+            rect, moved = refine_edges(rect, rows.near(rect, EDGE_OUT), edge_yaw_faces)
         if ragged and bleed > 0:
             rect = _bleed_sides(rect, bleed, moved)
         rects.append(rect)

@@ -153,6 +153,7 @@ def map_checks(
     shadow: int = SHADOW_CELLS,
     corners: bool = True,
     edges: bool = True,
+    edge_yaw_faces: bool = True,
 ) -> tuple[np.ndarray, str | None]:
     """The planner's own checks of a (K, H, W) stage-1 map on the ortho map it was made from.
 
@@ -176,23 +177,16 @@ def map_checks(
     cells around the robot's box are the floor it hides, not obstacles (:func:`vbm.policy.robot.robot_cells`).
     ``corners`` (``policy.ragged_corners``): a ragged box's edge is not pulled onto a row of cells by a free centre
     at its end (:func:`vbm.policy.boxes.fit_components`). ``edges`` (``policy.edge_refine``): a ragged box's sides
-    go where the map's edge points say (:func:`vbm.policy.boxes.refine_edges`).
+    go where the map's edge points say (:func:`vbm.policy.boxes.refine_edges`), each turned onto them first with
+    ``edge_yaw_faces`` (``policy.edge_yaw_faces``).
 
     Returns the map (> 0 exactly on the poses kept, each with its stage-1 value, widened) and a note on a check
     that could not be made (else None)."""
     zero = np.float32(0.0)
-    note, region = None, None
-    if reach:
-        wide = widen(prob, widen_cells)
-        checked, note = reach_check(ortho, wide, threshold, target=target)
-        if note is None:  # the reach check was made: it draws the border
-            region = np.where(wide >= threshold, checked, zero)
-    if region is None:  # stage 1's own border
-        region = np.where(prob >= THRESHOLD, prob, zero)
-    prob = region.astype(prob.dtype, copy=False)
+    prob, note = _region(ortho, prob, reach, widen_cells, threshold, target)
     if footprint:
         hidden, occ, fitted = prepared or footprint_ahead(
-            ortho, robot_pose, ragged, None, bleed, shadow, None, corners, edges
+            ortho, robot_pose, ragged, None, bleed, shadow, None, corners, edges, edge_yaw_faces
         )
         clearance = clearance_for(ortho) if clearance is None else clearance
         rag = ragged_boxes(ortho, ragged)
@@ -208,6 +202,7 @@ def map_checks(
             bleed=bleed,
             corners=corners,
             points=ortho.edge_points if edges else None,
+            edge_yaw_faces=edge_yaw_faces,
         )
         if fine and ortho.fine is not None:  # what the 3 cm cells turned down, tested again on the fine layer
             ok = recheck(ok, where, ortho.workspace, ortho.fine, clearance)
@@ -215,6 +210,21 @@ def map_checks(
             ok = fine_veto(ok, ortho.workspace, ortho.fine, robot_pose, sensors=not ortho.fully_known)
         prob = np.where(ok, prob, zero).astype(prob.dtype)
     return prob, note
+
+
+def _region(ortho: OrthoMap, prob: np.ndarray, reach: bool, widen_cells: int, threshold: float, target):
+    """:func:`map_checks`' region: stage 1's (K, H, W) map widened and cut by the reach check (which then draws the
+    border), or stage 1's own >= ``THRESHOLD`` without it; and the note on a reach check that could not be made."""
+    zero = np.float32(0.0)
+    note, region = None, None
+    if reach:
+        wide = widen(prob, widen_cells)
+        checked, note = reach_check(ortho, wide, threshold, target=target)
+        if note is None:  # the reach check was made: it draws the border
+            region = np.where(wide >= threshold, checked, zero)
+    if region is None:  # stage 1's own border
+        region = np.where(prob >= THRESHOLD, prob, zero)
+    return region.astype(prob.dtype, copy=False), note
 
 
 def footprint_ahead(
@@ -227,6 +237,7 @@ def footprint_ahead(
     own: np.ndarray | None = None,
     corners: bool = True,
     edges: bool = True,
+    edge_yaw_faces: bool = True,
 ) -> tuple:
     """What :func:`map_checks`' footprint check needs of the map alone, for poses inside ``window`` (rows v0:v1,
     columns u0:u1, :func:`vbm.policy.nbs_map.reach_window`; None: anywhere): ((H, W) the robot's own cells,
@@ -241,7 +252,17 @@ def footprint_ahead(
     return (
         hidden,
         occ,
-        fit_ahead(occ, ortho.workspace, window, hidden, ragged=rag, bleed=bleed, corners=corners, points=points),
+        fit_ahead(
+            occ,
+            ortho.workspace,
+            window,
+            hidden,
+            ragged=rag,
+            bleed=bleed,
+            corners=corners,
+            points=points,
+            edge_yaw_faces=edge_yaw_faces,
+        ),
     )
 
 
@@ -554,6 +575,7 @@ class Policy:
                 own,
                 self.settings.ragged_corners,
                 self.settings.edge_refine,
+                self.settings.edge_yaw_faces,
             )
         if needs_cost and costs is None:
             costs = _Ahead(pool, cost_map_request, ortho, robot, fine, None)
@@ -595,6 +617,7 @@ class Policy:
             self.shadow,
             self.settings.ragged_corners,
             self.settings.edge_refine,
+            self.settings.edge_yaw_faces,
         )
 
     def _clearance(self, ortho: OrthoMap) -> float:

@@ -397,6 +397,7 @@ def clear_poses_fitted(
     bleed: float = 0.0,
     corners: bool = True,
     points: np.ndarray | None = None,
+    edge_yaw_faces: bool = True,
 ) -> np.ndarray:
     """(H, W) bool occupancy -> (K, H, W) bool, as :func:`clear_poses`, but the components of ``occ`` that
     :func:`vbm.policy.boxes.fit_boxes` explains as rectangles are tested exactly against those rectangles
@@ -408,9 +409,9 @@ def clear_poses_fitted(
     into (the robot's own: :func:`self_mask`), which a fitted box may cover or not. ``ragged``: a map from
     sensors, whose box edges are ragged by a cell, and its boxes taken ``bleed`` m smaller on every side
     (:func:`vbm.policy.boxes.fit_components`, with its ``corners`` and its edges put where the views' ``points``
-    say). ``fitted``: the boxes of ``occ`` already fitted (:func:`fit_ahead`, same ``hidden``, ``ragged``,
-    ``bleed``, ``corners`` and ``points``, on a window holding this one's): the same answer, without fitting them
-    here."""
+    say, each box turned onto them first with ``edge_yaw_faces``). ``fitted``: the boxes of ``occ`` already fitted
+    (:func:`fit_ahead`, same ``hidden``, ``ragged``, ``bleed``, ``corners``, ``points`` and ``edge_yaw_faces``, on a
+    window holding this one's): the same answer, without fitting them here."""
     robot = active_robot()
     pad = _pad(pad, robot)
     near = box = None
@@ -419,8 +420,8 @@ def clear_poses_fitted(
         if box is None:
             return np.zeros(where.shape, dtype=bool)
         near = reach_of(ws, box, pad)
-    if fitted is None:
-        fitted = fit_components(occ, ws, hidden, near=near, ragged=ragged, bleed=bleed, corners=corners, points=points)
+    if fitted is None:  # the same fit as made ahead for this window (None: anywhere)
+        fitted = fit_ahead(occ, ws, box, hidden, pad, ragged, bleed, corners, points, edge_yaw_faces)
     rects, explained = fitted.within(near)
     rest = occ & ~explained
     if near is not None:  # cells beyond the window cannot reach a footprint at a pose of ``where``
@@ -458,13 +459,24 @@ def fit_ahead(
     bleed: float = 0.0,
     corners: bool = True,
     points: np.ndarray | None = None,
+    edge_yaw_faces: bool = True,
 ) -> FittedBoxes:
     """The boxes :func:`clear_poses_fitted` fits for poses inside ``window`` (rows v0:v1, columns u0:u1; None:
     anywhere), fitted before the poses are known (:func:`vbm.policy.boxes.fit_components` on every component a
     footprint there can reach): pass them as its ``fitted``, with the same ``hidden``, ``ragged``, ``bleed``,
-    ``corners`` and ``points``."""
+    ``corners``, ``points`` and ``edge_yaw_faces``."""
     near = None if window is None else reach_of(ws, window, pad)
-    return fit_components(occ, ws, hidden, near=near, ragged=ragged, bleed=bleed, corners=corners, points=points)
+    return fit_components(
+        occ,
+        ws,
+        hidden,
+        near=near,
+        ragged=ragged,
+        bleed=bleed,
+        corners=corners,
+        points=points,
+        edge_yaw_faces=edge_yaw_faces,
+    )
 
 
 def top_view_path(robot: RobotDescription | None = None) -> Path:

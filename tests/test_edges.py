@@ -12,7 +12,7 @@ from vbm.logs.replay import _decode_points, read_recording, same_map
 from vbm.mapping.edges import border_band, edge_points_from
 from vbm.mapping.orthomap import OrthoMap, OrthoMapError
 from vbm.mapping.saved import load_ortho, save_ortho
-from vbm.policy.boxes import EDGE_MARGIN, fit_components, refine_edges
+from vbm.policy.boxes import EDGE_MARGIN, EDGE_YAW_MAX, EDGE_YAW_MIN, fit_components, refine_edges
 
 TRUE = np.array([0.1, -0.2, 0.3, 0.40, 0.25])  # (cx, cy, yaw, hx, hy)
 TOP = 0.7
@@ -64,15 +64,116 @@ def test_refined_edges_land_on_the_blurred_tops_edge_and_a_shadow_keeps_its_side
     # a wider blur moves the extreme points out, not the estimate
     out, _ = refine_edges(fitted, _top_points(rng, blur=0.006))
     np.testing.assert_allclose(_edges(out) - _edges(TRUE), EDGE_MARGIN, atol=0.002)
-    # a shadow on the top by the +a edge (the last 2 cm unseen): that side keeps its fitted edge
+    # a shadow on the top by the +a edge (the last 2 cm unseen): that side keeps its fitted edge (put out by at most
+    # what a turn of the rectangle takes in at its corners)
     out, moved = refine_edges(fitted, _top_points(rng, drop=lambda a, b: a > TRUE[3] - 0.02))
     assert moved.tolist() == [False, True, True, True]
-    assert _edges(out)[0] == pytest.approx(_edges(fitted)[0])
+    turn = abs(out[2] - fitted[2])
+    assert turn <= EDGE_YAW_MAX
+    assert 0 <= _edges(out)[0] - _edges(fitted)[0] <= turn * fitted[4] + 1e-9
     # points of what stands on the top (a cube 5 cm higher) are not the top's
     cube = _top_points(rng, 4000, rect=np.array([*TRUE[:2] + 0.3, 0.0, 0.03, 0.03]))
     cube[:, 2] += 0.05
     out2, _ = refine_edges(fitted, np.concatenate([_top_points(rng), cube]))
     np.testing.assert_allclose(_edges(out2) - _edges(TRUE), EDGE_MARGIN, atol=0.0015)
+
+
+def _corners(rect):
+    """(4, 2) corners of a (5,) rectangle, m."""
+    c, s = np.cos(rect[2]), np.sin(rect[2])
+    a = np.array([1, 1, -1, -1]) * rect[3]
+    b = np.array([1, -1, -1, 1]) * rect[4]
+    return rect[:2] + np.stack([a * c - b * s, a * s + b * c], axis=1)
+
+
+def _pixel_top(rng, rect, step=0.006, blur=0.003, turn=0.3):
+    """Points on ``rect``'s top as a camera's pixels fall on it: a grid of ``step`` m turned ``turn`` rad against
+    the box (a room's edge points: every second pixel, 6-9 mm apart), each blurred by ``blur`` m (1-sigma)."""
+    r = rect[3] + rect[4]
+    u, v = (g.ravel() + rng.uniform(0, step) for g in np.meshgrid(*[np.arange(-r, r, step)] * 2))
+    a, b = u * np.cos(turn) - v * np.sin(turn), u * np.sin(turn) + v * np.cos(turn)
+    keep = (np.abs(a) < rect[3]) & (np.abs(b) < rect[4])
+    a, b = a[keep], b[keep]
+    c, s = np.cos(rect[2]), np.sin(rect[2])
+    x = rect[0] + a * c - b * s + rng.normal(0, blur, len(a))
+    y = rect[1] + a * s + b * c + rng.normal(0, blur, len(a))
+    return np.stack([x, y, TOP + rng.normal(0, 0.001, len(a))], axis=1).astype(np.float32)
+
+
+def test_a_box_fitted_turned_is_turned_onto_its_tops_sides():
+    rng = np.random.default_rng(4)
+    table = np.array([0.1, -0.2, 0.3, 0.80, 0.40])  # a 1.6 x 0.8 m table
+    for off_deg in (0.7, -0.5, 1.2, -1.0):
+        fitted = _grown(table, np.array([0.006, 0.009, 0.007, 0.005]))
+        fitted[2] += np.radians(off_deg)  # the cells' fit: its yaw off, 10-17 mm at the corners
+        fitted[3:] += np.radians(abs(off_deg)) * table[[4, 3]]  # and wide enough to hold the box
+        assert points_in_rect(_corners(table), fitted, 1e-9).all()
+        pts = _pixel_top(rng, table)
+        out, moved = refine_edges(fitted, pts)
+        assert moved.all()
+        assert abs(np.degrees(out[2] - table[2])) < 0.1
+        # every corner within 4.5 mm of the true one (the margin: 1 mm out; a side's spread: +-2 mm)
+        assert np.linalg.norm(_corners(out) - _corners(table), axis=1).max() < 0.0045
+        # without the turn (policy.edge_yaw_faces off) the corners stay out by the fit's yaw
+        flat, _ = refine_edges(fitted, pts, yaw_faces=False)
+        assert flat[2] == fitted[2]
+        assert np.linalg.norm(_corners(flat) - _corners(table), axis=1).max() > 0.006
+    # a turn too small to matter is left alone; where the points would turn the box further than they are believed
+    # to, its sides cannot be placed for its yaw either: it stays as fitted
+    fitted = _grown(table, np.full(4, 0.006))
+    fitted[2] += np.radians(EDGE_YAW_MIN) / 3
+    out, moved = refine_edges(fitted, _pixel_top(rng, table))
+    assert out[2] == fitted[2] and moved.all()
+    fitted = _grown(table, np.full(4, 0.006))
+    fitted[2] += np.radians(2.5)
+    fitted[3:] += np.radians(2.5) * table[[4, 3]]
+    out, moved = refine_edges(fitted, _pixel_top(rng, table))
+    assert np.array_equal(out, fitted) and not moved.any()
+    # turned, a side the points do not place (a shadow by it) still holds the side as fitted
+    fitted = _grown(table, np.array([0.006, 0.009, 0.007, 0.005]))
+    fitted[2] += np.radians(0.7)
+    fitted[3:] += np.radians(0.7) * table[[4, 3]]
+    shadowed = _pixel_top(rng, table)
+    c, s = np.cos(table[2]), np.sin(table[2])
+    along = (shadowed[:, 0] - table[0]) * c + (shadowed[:, 1] - table[1]) * s
+    out, moved = refine_edges(fitted, shadowed[along < table[3] - 0.02])
+    assert out[2] != fitted[2] and moved.tolist() == [False, True, True, True]
+    side = _corners(fitted)[:2]  # the +a side's two corners as fitted: the turned side lies beyond both
+    c, s = np.cos(out[2]), np.sin(out[2])
+    assert ((side - out[:2]) @ [c, s] <= out[3] + 1e-9).all()
+
+
+def _face_points(rng, rect, side_a, n=600, low=0.2):
+    """Points on the +a side face of ``rect`` (its vertical side at a = ``side_a`` m from its centre, from ``low``
+    m up to just under the top), blurred by 2 mm across."""
+    b = rng.uniform(-rect[4], rect[4], n)
+    a = side_a + rng.normal(0, 0.002, n)
+    c, s = np.cos(rect[2]), np.sin(rect[2])
+    z = rng.uniform(low, TOP - 0.02, n)
+    return np.stack([rect[0] + a * c - b * s, rect[1] + a * s + b * c, z], axis=1).astype(np.float32)
+
+
+def test_a_side_fitted_far_out_is_placed_from_its_face_and_a_shadow_is_not():
+    rng = np.random.default_rng(5)
+    fitted = _grown(TRUE, np.array([0.021, 0.006, 0.006, 0.006]))  # the +a side 21 mm out: the top thins out
+    top = _pixel_top(rng, TRUE, blur=0.001)  # a clean edge
+    out, moved = refine_edges(fitted, top, yaw_faces=False)
+    assert not moved[0]  # the top alone: its points end where a shadow would
+    out, moved = refine_edges(fitted, np.concatenate([top, _face_points(rng, TRUE, TRUE[3])]))
+    assert moved.all()
+    assert 0 <= _edges(out)[0] - _edges(TRUE)[0] <= 0.003
+    # the top's last 2 cm hidden (a shadow), its face at the true edge: the side never goes inside the face
+    hidden = _pixel_top(rng, TRUE, blur=0.001)
+    c, s = np.cos(TRUE[2]), np.sin(TRUE[2])
+    along = (hidden[:, 0] - TRUE[0]) * c + (hidden[:, 1] - TRUE[1]) * s
+    for out_m in (0.006, 0.021):
+        for depth in (0.01, 0.02, 0.03):
+            shadowed = np.concatenate([hidden[along < TRUE[3] - depth], _face_points(rng, TRUE, TRUE[3])])
+            out, _ = refine_edges(_grown(TRUE, np.array([out_m, 0.006, 0.006, 0.006])), shadowed)
+            assert _edges(TRUE)[0] - 0.0015 <= _edges(out)[0] <= _edges(TRUE)[0] + out_m + 1e-9
+    # without its face the top alone cannot tell: the side stays as fitted
+    out, moved = refine_edges(_grown(TRUE, np.full(4, 0.006)), hidden[along < TRUE[3] - 0.02])
+    assert not moved[0] and _edges(out)[0] == pytest.approx(_edges(TRUE)[0] + 0.006)
 
 
 def test_too_few_points_or_none_near_leave_the_rectangle_as_fitted():
