@@ -111,6 +111,10 @@ EDGE_CORNER = 0.04  # m: each side's points this near its ends are left out (the
 EDGE_TOP_BAND = 0.003  # m: a top's points lie within this of its median height (not its sides, nor what stands on
 # it): 6 mm took in the side's rim, the edges 1.5-2 mm further out (40 camera-map rooms from 1210000: 80.0 % with 6 mm,
 # 82.5 % with 3; 1140000: 85.0 % each; executes as without the points)
+EDGE_TOP_PERCENTILE = 90  # the top's height: the median of the points inside within EDGE_TOP_NEAR of this percentile
+EDGE_TOP_NEAR = (
+    0.01  # m (the plain median fell on the faces of a box fitted 2 cm out, whose points outnumber its top's)
+)
 EDGE_MIN_POINTS = 30  # a side with fewer points in its reference keeps its fitted edge
 EDGE_MAX_IN = 0.02  # m: a side moves in by at most this (the fit's edges lie 3-15 mm out, p10-p90)
 EDGE_MARGIN = 0.001  # m: each refined edge is put this far beyond the points' estimate (its spread: +-2 mm)
@@ -127,14 +131,24 @@ EDGE_YAW_MIN = math.radians(0.1)  # a smaller turn is left alone (1.4 mm at a 1.
 EDGE_YAW_MAX = math.radians(1.5)  # a larger one is not believed (the fit's yaw: 0.2-1.4 deg off on 4 rooms' boxes)
 EDGE_YAW_PASSES = 2  # the turn is measured again on the turned sides (the first, on sides 1-3 cm out at one end,
 # falls 10-20 % short or over)
+# a box too small for the bins (no side of EDGE_YAW_BINS): the turn that makes its top's points' extents smallest
+EDGE_AREA_Q = 0.998  # the extents between these quantiles of the points along each axis (0.995: twice the error)
+EDGE_AREA_POINTS = 300  # a top with fewer points gives no yaw
+EDGE_AREA_MAX_POINTS = 3000  # a top's points are taken one in k down to about this many
+EDGE_AREA_SPAN = math.radians(4.0)  # turns searched, 1, 0.25 then 0.05 deg apart; one at the search's end is not
+# believed (52 boxes of 21 rooms: the fit's yaw 0.41 deg off at the median, p90 1.53, worst 3.05; the smallest extents'
+# 0.11, 0.46, 0.69, boxes under EDGE_AREA_POINTS as fitted)
+EDGE_AREA_STEPS_DEG = (1.0, 0.25, 0.05)
+EDGE_AREA_BAND = 0.04  # m: each extent's end from the points this near its side (4 deg turns a point 1.2 cm at most)
 _YAW_SIGN = (-1.0, 1.0, 1.0, -1.0)  # a turn d of the rectangle moves side k's edge at t along it by sign * t * d
 
 
-def _top_frame(rect: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, ...] | None:
+def _top_frame(rect: np.ndarray, p: np.ndarray, high: bool = True) -> tuple[np.ndarray, ...] | None:
     """The (a, b) coordinates (m, along ``rect``'s yaw and across it, from its centre) of the points ``p`` ((N, 3)
     float64, world) on the box's top within ``EDGE_OUT`` of ``rect`` ((5,) cx, cy, yaw, hx, hy): within
-    ``EDGE_TOP_BAND`` of the median height of those inside it; then those of its side faces (``EDGE_FACE_BELOW``
-    or more below it, within ``EDGE_OUT``); None with fewer than ``EDGE_MIN_POINTS`` inside."""
+    ``EDGE_TOP_BAND`` of its height among those inside it (``high``: by ``EDGE_TOP_PERCENTILE``; else their
+    median); then those of its side faces (``EDGE_FACE_BELOW`` or more below it, within ``EDGE_OUT``); None with
+    fewer than ``EDGE_MIN_POINTS`` inside."""
     cx, cy, yaw, hx, hy = (float(v) for v in rect)
     c, s = math.cos(yaw), math.sin(yaw)
     dx, dy = p[:, 0] - cx, p[:, 1] - cy
@@ -143,7 +157,11 @@ def _top_frame(rect: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, ...] | None
     inner = near & (np.abs(a) < hx + EDGE_REF[1]) & (np.abs(b) < hy + EDGE_REF[1])
     if inner.sum() < EDGE_MIN_POINTS:
         return None
-    level = np.median(p[inner, 2])
+    z = p[inner, 2]
+    level = np.median(z)  # ``high`` off: as before 2026-12-25 (policy.edge_yaw_faces off)
+    if high:  # on the top, even where its faces crowd into a rectangle fitted 2 cm out: the top's own height
+        z90 = np.percentile(z, EDGE_TOP_PERCENTILE)
+        level = np.median(z[np.abs(z - z90) < EDGE_TOP_NEAR])
     top = near & (np.abs(p[:, 2] - level) < EDGE_TOP_BAND)
     face = near & (p[:, 2] <= level - EDGE_FACE_BELOW)
     return a[top], b[top], a[face], b[face]
@@ -221,19 +239,56 @@ def _yaw_turn(a: np.ndarray, b: np.ndarray, hx: float, hy: float) -> float | Non
     return turn if EDGE_YAW_MIN <= abs(turn) else 0.0
 
 
+def _area_turn(a: np.ndarray, b: np.ndarray, hx: float, hy: float) -> float | None:
+    """The turn (rad, counter-clockwise) of a frame whose axes make the ``EDGE_AREA_Q`` extents of a top's points
+    ((a, b), m, :func:`_top_frame`, of a rectangle of half sizes ``hx``, ``hy``) the smallest rectangle, within
+    ``EDGE_AREA_SPAN`` (coarse to fine: the area falls to its one low at the box's own axes); None with fewer than
+    ``EDGE_AREA_POINTS`` points, or at the search's end. Each extent's end is read from the points within
+    ``EDGE_AREA_BAND`` of that side alone (every point further in lies further in, turned)."""
+    if len(a) < EDGE_AREA_POINTS:
+        return None
+    every = -(-len(a) // EDGE_AREA_MAX_POINTS)  # at most EDGE_AREA_MAX_POINTS of them, spread over the top
+    a, b = a[::every], b[::every]
+    k = int(round((1.0 - EDGE_AREA_Q) * (len(a) - 1)))  # the k-th point from either end
+    sides = [
+        (a, b, a < EDGE_AREA_BAND - hx, a > hx - EDGE_AREA_BAND),
+        (b, -a, b < EDGE_AREA_BAND - hy, b > hy - EDGE_AREA_BAND),
+    ]
+    if any(min(lo.sum(), hi.sum()) <= k for _, _, lo, hi in sides):
+        return None
+
+    def extents(turns: np.ndarray) -> np.ndarray:  # (T,) -> (T,) the area between the quantiles at each turn
+        c, s = np.cos(turns)[:, None], np.sin(turns)[:, None]
+        area = np.ones(len(turns))
+        for u, v, lo, hi in sides:
+            low = np.partition(u[lo] * c + v[lo] * s, k, axis=1)[:, k]
+            high = -np.partition(-(u[hi] * c + v[hi] * s), k, axis=1)[:, k]
+            area *= high - low
+        return area
+
+    best, lo_t, hi_t = 0.0, -EDGE_AREA_SPAN, EDGE_AREA_SPAN
+    for step in np.radians(EDGE_AREA_STEPS_DEG):
+        turns = np.arange(lo_t, hi_t + step / 2, step)
+        best = float(turns[np.argmin(extents(turns))])
+        lo_t, hi_t = best - step, best + step
+    return None if abs(best) > EDGE_AREA_SPAN - math.radians(EDGE_AREA_STEPS_DEG[0]) / 2 else best
+
+
 def _turned(rect: np.ndarray, p: np.ndarray, top: tuple) -> tuple | None:
     """``rect`` (5,) turned onto its top's points (``top``: :func:`_top_frame` of the points ``p``) in up to
-    ``EDGE_YAW_PASSES`` passes of :func:`_yaw_turn`, each side taken in by the turn times its half length (the
-    sides as fitted held the box's corners: turned, they lie out by that): (the rectangle, its ``top``, (4,) how far
-    each side was taken in, whether the points gave the yaw at all); None where they would turn it by more than
-    ``EDGE_YAW_MAX``."""
-    turn, take, known = 0.0, np.zeros(4), False
-    for _ in range(EDGE_YAW_PASSES):
+    ``EDGE_YAW_PASSES`` passes of :func:`_yaw_turn` (a box too small for its bins: once by :func:`_area_turn`), each
+    side taken in by the turn times its half length (the sides as fitted held the box's corners: turned, they lie
+    out by that): (the rectangle, its ``top``, (4,) how far each side was taken in, whether the points gave the yaw
+    at all); None where the bins would turn it by more than ``EDGE_YAW_MAX``."""
+    turn, take, known, limit = 0.0, np.zeros(4), False, EDGE_YAW_MAX
+    for i in range(EDGE_YAW_PASSES):
         step = _yaw_turn(*top[:2], rect[3], rect[4])
+        if step is None and i == 0:  # too small for the bins: its points' smallest extents, once
+            step, limit = _area_turn(*top[:2], rect[3], rect[4]), EDGE_AREA_SPAN
         if step is None:
             break
         known = True
-        if abs(turn + step) > EDGE_YAW_MAX:
+        if abs(turn + step) > limit:
             return None
         if not step:
             break
@@ -261,10 +316,11 @@ def refine_edges(rect: np.ndarray, points: np.ndarray, yaw_faces: bool = True) -
     sides (:func:`_yaw_turn`: the cells' fit leaves a box's yaw 0.2-1.4 deg off, 7 mm at a table's corner); its
     sides, which held the box's corners at the fitted yaw, are first taken in by the turn times their half length
     (where they lie at the turned yaw), and a side the points then do not place is put out by as much, so that it
-    still holds the side as fitted; no side moves in by more than ``EDGE_MAX_IN`` from where it lay, turned. Where
-    the points turn it by more than ``EDGE_YAW_MAX`` the rectangle stays as fitted (its yaw is off by more than its
-    sides can be placed for). On a box whose yaw the points gave (:func:`_turned`), a side whose top thins out
-    before its fitted edge is placed from its face (:func:`_edge_past`), by at most ``EDGE_FACE_MAX_IN``.
+    still holds the side as fitted; no side moves in by more than ``EDGE_MAX_IN`` from where it lay, turned. A box
+    too small for the bins is turned by its top's smallest extents (:func:`_area_turn`). Where the points cannot
+    give the yaw, or the bins would turn the box by more than ``EDGE_YAW_MAX``, the rectangle stays as fitted: sides
+    placed at a yaw 2-3 deg off lay up to 8 mm inside the box at its corners. A side whose top thins out before its
+    fitted edge is placed from its face (:func:`_edge_past`), by at most ``EDGE_FACE_MAX_IN``.
 
     Args:
         rect: (5,) float (cx, cy, yaw, hx, hy), world frame, m / rad.
@@ -276,20 +332,20 @@ def refine_edges(rect: np.ndarray, points: np.ndarray, yaw_faces: bool = True) -
     rect = np.asarray(rect, dtype=np.float64).copy()
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     moved = np.zeros(4, bool)
-    top = _top_frame(rect, p)
+    top = _top_frame(rect, p, yaw_faces)
     if top is None:
         return rect, moved
-    take, known = np.zeros(4), False
+    take = np.zeros(4)
     if yaw_faces:
         turned = _turned(rect, p, top)
-        if turned is None:  # the points and the fit disagree on the yaw: as fitted
-            return rect, moved
-        rect, top, take, known = turned
+        if turned is None or not turned[3]:  # the points and the fit disagree on the yaw, or it is not known: as
+            return rect, moved  # fitted (sides placed at a yaw 3 deg off went 8 mm inside the box at its corners)
+        rect, top, take, _ = turned
     cx, cy, yaw_, hx, hy = (float(v) for v in rect)
     half = np.array([hx, hx, hy, hy])  # each side's distance from the centre: +a, -a, +b, -b
     edges = half + 2 * take  # a side left unplaced still holds its fitted self, turned
     for k, x, _, _, face in _sides(*top[:2], hx, hy, *top[2:]):
-        est = _edge_past(x, EDGE_MIN_POINTS, face if known else None)
+        est = _edge_past(x, EDGE_MIN_POINTS, face if yaw_faces else None)
         if est is not None:
             edges[k] = half[k] + max(est[0] + EDGE_MARGIN, take[k] - (EDGE_FACE_MAX_IN if est[2] else EDGE_MAX_IN))
             moved[k] = True

@@ -143,6 +143,28 @@ def test_a_box_fitted_turned_is_turned_onto_its_tops_sides():
     assert ((side - out[:2]) @ [c, s] <= out[3] + 1e-9).all()
 
 
+def test_a_small_box_is_turned_by_its_tops_smallest_extents():
+    rng = np.random.default_rng(6)
+    small = np.array([-0.3, 0.4, -0.4, 0.17, 0.14])  # 0.34 x 0.28 m: too short for the bins
+    for off_deg in (2.5, -1.5, 3.0):
+        fitted = _grown(small, np.full(4, 0.005))
+        fitted[2] += np.radians(off_deg)
+        fitted[3:] += np.radians(abs(off_deg)) * small[[4, 3]]
+        two_views = np.concatenate([_pixel_top(rng, small, step=0.008, turn=t) for t in (0.3, 1.1)])
+        out, moved = refine_edges(fitted, two_views)
+        assert abs(np.degrees(out[2] - small[2])) < 0.75 and moved.all()  # (21 rooms' small boxes: 0.69 deg at worst)
+        # every true corner held within 2 mm, none of the fitted ones' 5-12 mm left
+        assert points_in_rect(_corners(small), out, 0.002).all()
+        assert np.linalg.norm(_corners(out) - _corners(small), axis=1).max() < 0.005
+        assert np.linalg.norm(_corners(fitted) - _corners(small), axis=1).max() > 0.008
+    # a top with too few points gives no yaw: the box stays as fitted (its sides placed at a wrong yaw would cut
+    # into it at the corners)
+    fitted = _grown(small, np.full(4, 0.005))
+    fitted[2] += np.radians(2.0)
+    out, moved = refine_edges(fitted, _pixel_top(rng, small, step=0.03))
+    assert np.array_equal(out, fitted) and not moved.any()
+
+
 def _face_points(rng, rect, side_a, n=600, low=0.2):
     """Points on the +a side face of ``rect`` (its vertical side at a = ``side_a`` m from its centre, from ``low``
     m up to just under the top), blurred by 2 mm across."""
