@@ -139,16 +139,19 @@ EDGE_AREA_SPAN = math.radians(4.0)  # turns searched, 1, 0.25 then 0.05 deg apar
 # believed (52 boxes of 21 rooms: the fit's yaw 0.41 deg off at the median, p90 1.53, worst 3.05; the smallest extents'
 # 0.11, 0.46, 0.69, boxes under EDGE_AREA_POINTS as fitted)
 EDGE_AREA_STEPS_DEG = (1.0, 0.25, 0.05)
+EDGE_TURN_REACH = 0.03  # m: a turned rectangle's points lie within EDGE_OUT and this of it as fitted
 EDGE_AREA_BAND = 0.04  # m: each extent's end from the points this near its side (4 deg turns a point 1.2 cm at most)
 _YAW_SIGN = (-1.0, 1.0, 1.0, -1.0)  # a turn d of the rectangle moves side k's edge at t along it by sign * t * d
 
 
-def _top_frame(rect: np.ndarray, p: np.ndarray, high: bool = True) -> tuple[np.ndarray, ...] | None:
+def _top_frame(
+    rect: np.ndarray, p: np.ndarray, high: bool = True, level: float | None = None
+) -> tuple[np.ndarray, ...] | None:
     """The (a, b) coordinates (m, along ``rect``'s yaw and across it, from its centre) of the points ``p`` ((N, 3)
     float64, world) on the box's top within ``EDGE_OUT`` of ``rect`` ((5,) cx, cy, yaw, hx, hy): within
     ``EDGE_TOP_BAND`` of its height among those inside it (``high``: by ``EDGE_TOP_PERCENTILE``; else their
-    median); then those of its side faces (``EDGE_FACE_BELOW`` or more below it, within ``EDGE_OUT``); None with
-    fewer than ``EDGE_MIN_POINTS`` inside."""
+    median; ``level``: that height, m, as found before); then those of its side faces (``EDGE_FACE_BELOW`` or more
+    below it, within ``EDGE_OUT``); and the height. None with fewer than ``EDGE_MIN_POINTS`` inside."""
     cx, cy, yaw, hx, hy = (float(v) for v in rect)
     c, s = math.cos(yaw), math.sin(yaw)
     dx, dy = p[:, 0] - cx, p[:, 1] - cy
@@ -157,14 +160,15 @@ def _top_frame(rect: np.ndarray, p: np.ndarray, high: bool = True) -> tuple[np.n
     inner = near & (np.abs(a) < hx + EDGE_REF[1]) & (np.abs(b) < hy + EDGE_REF[1])
     if inner.sum() < EDGE_MIN_POINTS:
         return None
-    z = p[inner, 2]
-    level = np.median(z)  # ``high`` off: as before 2026-12-25 (policy.edge_yaw_faces off)
-    if high:  # on the top, even where its faces crowd into a rectangle fitted 2 cm out: the top's own height
-        z90 = np.percentile(z, EDGE_TOP_PERCENTILE)
-        level = np.median(z[np.abs(z - z90) < EDGE_TOP_NEAR])
+    if level is None:
+        z = p[inner, 2]
+        level = float(np.median(z))  # ``high`` off: as before 2026-12-25 (policy.edge_yaw_faces off)
+        if high:  # on the top, even where its faces crowd into a rectangle fitted 2 cm out: the top's own height
+            z90 = np.percentile(z, EDGE_TOP_PERCENTILE)
+            level = float(np.median(z[np.abs(z - z90) < EDGE_TOP_NEAR]))
     top = near & (np.abs(p[:, 2] - level) < EDGE_TOP_BAND)
     face = near & (p[:, 2] <= level - EDGE_FACE_BELOW)
-    return a[top], b[top], a[face], b[face]
+    return a[top], b[top], a[face], b[face], level
 
 
 def _sides(a: np.ndarray, b: np.ndarray, hx: float, hy: float, fa=None, fb=None):
@@ -210,9 +214,22 @@ def _edge_past(x: np.ndarray, min_points: int, face: np.ndarray | None = None) -
     return None if again is None else (wall + max(again[0], 0.0), again[1], True)
 
 
+def _bin_edges(x: np.ndarray, at: np.ndarray, n_bins: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_edge_past` (``EDGE_BIN_POINTS``, no face) in each of ``n_bins`` bins along a side at once: ``x`` the
+    top's points' distances past the fitted edge (m), ``at`` their bins. Returns the bins that gave an edge, their
+    edges (m past the fitted one) and their reference counts (float64)."""
+    n_ref = np.bincount(at[(x >= EDGE_REF[0]) & (x < EDGE_REF[1])], minlength=n_bins)
+    n_near = np.bincount(at[(x >= EDGE_NEAR[0]) & (x < EDGE_NEAR[1])], minlength=n_bins)
+    n_beyond = np.bincount(at[x >= EDGE_REF[1]], minlength=n_bins)
+    rho = n_ref / (EDGE_REF[1] - EDGE_REF[0])
+    ok = (n_ref >= EDGE_BIN_POINTS) & (n_near >= EDGE_NEAR_SHARE * rho * (EDGE_NEAR[1] - EDGE_NEAR[0]))
+    i = np.flatnonzero(ok)
+    return i, EDGE_REF[1] + n_beyond[i] / rho[i], n_ref[i].astype(np.float64)
+
+
 def _yaw_turn(a: np.ndarray, b: np.ndarray, hx: float, hy: float) -> float | None:
     """The turn (rad, counter-clockwise) that lines a rectangle (half sizes ``hx``, ``hy``) up with its top's
-    points ((a, b), :func:`_top_frame`): each side's edge in ``EDGE_BIN`` bins along it (:func:`_edge_past`), a
+    points ((a, b), :func:`_top_frame`): each side's edge in ``EDGE_BIN`` bins along it (:func:`_bin_edges`), a
     line through them (weighted by the bins' points), the sides' slopes weighted by their spread along the side;
     0 for a turn under ``EDGE_YAW_MIN``; None with no side of ``EDGE_YAW_BINS`` bins (the yaw not known)."""
     turns, weights = [], []
@@ -221,13 +238,10 @@ def _yaw_turn(a: np.ndarray, b: np.ndarray, hx: float, hy: float) -> float | Non
         if n_bins < EDGE_YAW_BINS:
             continue
         at = np.minimum(((t + span) / (2 * span) * n_bins).astype(np.int64), n_bins - 1)
-        fits = [(i, _edge_past(x[at == i], EDGE_BIN_POINTS)) for i in range(n_bins)]
-        fits = [(i, f) for i, f in fits if f is not None]
-        if len(fits) < EDGE_YAW_BINS:
+        i, e, w = _bin_edges(x, at, n_bins)
+        if len(i) < EDGE_YAW_BINS:
             continue
-        tc = np.array([(i + 0.5) / n_bins * 2 * span - span for i, _ in fits])
-        e = np.array([f[0] for _, f in fits])
-        w = np.array([f[1] for _, f in fits], dtype=np.float64)
+        tc = (i + 0.5) / n_bins * 2 * span - span
         t0 = np.average(tc, weights=w)
         spread = float(np.sum(w * (tc - t0) ** 2))
         slope = float(np.sum(w * (tc - t0) * (e - np.average(e, weights=w)))) / spread
@@ -294,7 +308,7 @@ def _turned(rect: np.ndarray, p: np.ndarray, top: tuple) -> tuple | None:
             break
         took = abs(step) * rect[[4, 4, 3, 3]]
         turned = np.array([*rect[:2], rect[2] + step, rect[3] - took[0], rect[4] - took[2]])
-        top_turned = _top_frame(turned, p)
+        top_turned = _top_frame(turned, p, level=top[4])
         if top_turned is None:
             break
         rect, top, turn, take = turned, top_turned, turn + step, take + took
@@ -332,6 +346,11 @@ def refine_edges(rect: np.ndarray, points: np.ndarray, yaw_faces: bool = True) -
     rect = np.asarray(rect, dtype=np.float64).copy()
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     moved = np.zeros(4, bool)
+    if yaw_faces:  # the points a turned rectangle can reach (1.5 deg at a table's corner: 2.4 cm; 4 at a box's: 2.8)
+        c, s = math.cos(rect[2]), math.sin(rect[2])
+        dx, dy = p[:, 0] - rect[0], p[:, 1] - rect[1]
+        reach = EDGE_OUT + EDGE_TURN_REACH
+        p = p[(np.abs(dx * c + dy * s) < rect[3] + reach) & (np.abs(dy * c - dx * s) < rect[4] + reach)]
     top = _top_frame(rect, p, yaw_faces)
     if top is None:
         return rect, moved
@@ -344,7 +363,7 @@ def refine_edges(rect: np.ndarray, points: np.ndarray, yaw_faces: bool = True) -
     cx, cy, yaw_, hx, hy = (float(v) for v in rect)
     half = np.array([hx, hx, hy, hy])  # each side's distance from the centre: +a, -a, +b, -b
     edges = half + 2 * take  # a side left unplaced still holds its fitted self, turned
-    for k, x, _, _, face in _sides(*top[:2], hx, hy, *top[2:]):
+    for k, x, _, _, face in _sides(*top[:2], hx, hy, *top[2:4]):
         est = _edge_past(x, EDGE_MIN_POINTS, face if yaw_faces else None)
         if est is not None:
             edges[k] = half[k] + max(est[0] + EDGE_MARGIN, take[k] - (EDGE_FACE_MAX_IN if est[2] else EDGE_MAX_IN))
