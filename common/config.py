@@ -920,8 +920,9 @@ class PolicySettings(Section):
     edge_yaw_faces: bool = Field(
         True,
         description="with edge_refine, each fitted box is first turned onto its top's points (its sides' edges in "
-        "10 cm bins, a line through them; turns of 0.1-1.5 deg, a box the points would turn further stays as "
-        "fitted): the cells leave a box's yaw 0.2-1.4 deg off, 7 mm at a 1.6 m table's corner; and a side whose top "
+        "10 cm bins, a line through them; turns of 0.1-1.5 deg; a box too small for the bins by its top's smallest "
+        "extents; a box whose yaw the points cannot give, or would turn further, stays as fitted): the cells leave a "
+        "box's yaw 0.5 deg off at the median, 3 deg at worst, 7 mm at a 1.6 m table's corner; and a side whose top "
         "thins out before the fitted edge (one fitted 1-4 cm out) is placed from the points of its face; off: as "
         "before 2026-12-25's first stop (recordings from before replay so)",
     )
