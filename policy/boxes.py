@@ -318,7 +318,7 @@ def _turned(rect: np.ndarray, p: np.ndarray, top: tuple) -> tuple | None:
 def refine_edges(rect: np.ndarray, points: np.ndarray, yaw_faces: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Put the four edges of a fitted rectangle where the views' points of the box's top end.
 
-    The top's points (within ``EDGE_TOP_BAND`` of their median height inside the rectangle) across each side lie
+    The top's points (within ``EDGE_TOP_BAND`` of the top's height, :func:`_top_frame`) across each side lie
     uniformly up to the true edge, blurred by depth noise and edge pixels; with their density ``rho`` (points per
     m across the side) taken in ``EDGE_REF``, the edge is the reference's outer end plus the count of points beyond
     it over ``rho``: the middle of the blur, whatever its width (:mod:`vbm.mapping.edges`). A side keeps its fitted
@@ -327,14 +327,15 @@ def refine_edges(rect: np.ndarray, points: np.ndarray, yaw_faces: bool = True) -
     strips; a side moves in by at most ``EDGE_MAX_IN`` and is put ``EDGE_MARGIN`` beyond the estimate.
 
     ``yaw_faces`` (``policy.edge_yaw_faces``): first the rectangle is turned about its centre onto the points'
-    sides (:func:`_yaw_turn`: the cells' fit leaves a box's yaw 0.2-1.4 deg off, 7 mm at a table's corner); its
-    sides, which held the box's corners at the fitted yaw, are first taken in by the turn times their half length
-    (where they lie at the turned yaw), and a side the points then do not place is put out by as much, so that it
-    still holds the side as fitted; no side moves in by more than ``EDGE_MAX_IN`` from where it lay, turned. A box
-    too small for the bins is turned by its top's smallest extents (:func:`_area_turn`). Where the points cannot
-    give the yaw, or the bins would turn the box by more than ``EDGE_YAW_MAX``, the rectangle stays as fitted: sides
-    placed at a yaw 2-3 deg off lay up to 8 mm inside the box at its corners. A side whose top thins out before its
-    fitted edge is placed from its face (:func:`_edge_past`), by at most ``EDGE_FACE_MAX_IN``.
+    sides (:func:`_yaw_turn`: the cells' fit leaves a box's yaw 0.5 deg off at the median, 7 mm at a table's
+    corner, and up to 3 deg); its sides, which held the box's corners at the fitted yaw, are first taken in by the
+    turn times their half length (where they lie at the turned yaw), and a side the points then do not place is put
+    out by as much, so that it still holds the side as fitted; no side moves in by more than ``EDGE_MAX_IN`` from
+    where it lay, turned. A box too small for the bins is turned by its top's smallest extents
+    (:func:`_area_turn`). Where the points cannot give the yaw, or the bins would turn the box by more than
+    ``EDGE_YAW_MAX``, the rectangle stays as fitted: sides placed at a yaw 2-3 deg off lay up to 8 mm inside the box
+    at its corners. A side whose top thins out before its fitted edge is placed from its face (:func:`_edge_past`),
+    by at most ``EDGE_FACE_MAX_IN``.
 
     Args:
         rect: (5,) float (cx, cy, yaw, hx, hy), world frame, m / rad.
