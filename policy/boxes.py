@@ -111,10 +111,10 @@ EDGE_CORNER = 0.04  # m: each side's points this near its ends are left out (the
 EDGE_TOP_BAND = 0.003  # m: a top's points lie within this of its median height (not its sides, nor what stands on
 # it): 6 mm took in the side's rim, the edges 1.5-2 mm further out (40 camera-map rooms from 1210000: 80.0 % with 6 mm,
 # 82.5 % with 3; 1140000: 85.0 % each; executes as without the points)
-EDGE_TOP_PERCENTILE = 90  # the top's height: the median of the points inside within EDGE_TOP_NEAR of this percentile
-EDGE_TOP_NEAR = (
-    0.01  # m (the plain median fell on the faces of a box fitted 2 cm out, whose points outnumber its top's)
-)
+# the top's height: the median of the points inside within EDGE_TOP_NEAR of their EDGE_TOP_PERCENTILE (the plain
+# median fell on the faces of a box fitted 2 cm out, whose points outnumber its top's)
+EDGE_TOP_PERCENTILE = 90
+EDGE_TOP_NEAR = 0.01  # m
 EDGE_MIN_POINTS = 30  # a side with fewer points in its reference keeps its fitted edge
 EDGE_MAX_IN = 0.02  # m: a side moves in by at most this (the fit's edges lie 3-15 mm out, p10-p90)
 EDGE_MARGIN = 0.001  # m: each refined edge is put this far beyond the points' estimate (its spread: +-2 mm)
@@ -139,8 +139,8 @@ EDGE_AREA_SPAN = math.radians(4.0)  # turns searched, 1, 0.25 then 0.05 deg apar
 # believed (52 boxes of 21 rooms: the fit's yaw 0.41 deg off at the median, p90 1.53, worst 3.05; the smallest extents'
 # 0.11, 0.46, 0.69, boxes under EDGE_AREA_POINTS as fitted)
 EDGE_AREA_STEPS_DEG = (1.0, 0.25, 0.05)
-EDGE_TURN_REACH = 0.03  # m: a turned rectangle's points lie within EDGE_OUT and this of it as fitted
 EDGE_AREA_BAND = 0.04  # m: each extent's end from the points this near its side (4 deg turns a point 1.2 cm at most)
+EDGE_TURN_REACH = 0.03  # m: a turned rectangle's points lie within EDGE_OUT and this of it as fitted
 _YAW_SIGN = (-1.0, 1.0, 1.0, -1.0)  # a turn d of the rectangle moves side k's edge at t along it by sign * t * d
 
 
@@ -182,49 +182,47 @@ def _sides(a: np.ndarray, b: np.ndarray, hx: float, hy: float, fa=None, fb=None)
         if other <= EDGE_CORNER + 0.01 or half + EDGE_REF[0] <= 0:
             continue
         x = along - half
-        keep = (np.abs(across) < other - EDGE_CORNER) & (
-            x >= EDGE_REF[0] - EDGE_OUT
-        )  # (from a face: up to EDGE_OUT in)
+        # the points from EDGE_OUT inside the reference on (an estimate made again from a face starts there)
+        keep = (np.abs(across) < other - EDGE_CORNER) & (x >= EDGE_REF[0] - EDGE_OUT)
         xf = f_along - half
         xf = xf[(np.abs(f_across) < other - EDGE_CORNER) & (np.abs(xf) < EDGE_OUT)]
         yield k, x[keep], across[keep], other - EDGE_CORNER, xf
 
 
+def _bin_edges(
+    x: np.ndarray, at: np.ndarray, n_bins: int, min_points: int = EDGE_BIN_POINTS
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The edge of a top whose points lie ``x`` (m) past a fitted edge, in each of ``n_bins`` bins along the side at
+    once (``at``: each point's bin): the reference's outer end plus the points beyond it over the reference's
+    density. Returns the bins that gave an edge (``min_points`` or more in their reference, and no shadow just
+    inside: :func:`refine_edges`), their edges (m past the fitted one) and their reference counts (float64)."""
+    n_ref = np.bincount(at[(x >= EDGE_REF[0]) & (x < EDGE_REF[1])], minlength=n_bins)
+    n_near = np.bincount(at[(x >= EDGE_NEAR[0]) & (x < EDGE_NEAR[1])], minlength=n_bins)
+    n_beyond = np.bincount(at[x >= EDGE_REF[1]], minlength=n_bins)
+    rho = n_ref / (EDGE_REF[1] - EDGE_REF[0])
+    ok = (n_ref >= min_points) & (n_near >= EDGE_NEAR_SHARE * rho * (EDGE_NEAR[1] - EDGE_NEAR[0]))
+    i = np.flatnonzero(ok)
+    return i, EDGE_REF[1] + n_beyond[i] / rho[i], n_ref[i].astype(np.float64)
+
+
 def _edge_past(x: np.ndarray, min_points: int, face: np.ndarray | None = None) -> tuple[float, int, bool] | None:
-    """The edge (m past the fitted one) of a top whose points lie ``x`` (m) past it: the reference's outer end
-    plus the points beyond it over the reference's density, the reference's count and whether the side's face
-    placed it; None with fewer than
-    ``min_points`` there, or a shadow just inside (:func:`refine_edges`). ``face``: the side face's points'
-    distances past the fitted edge (None: not asked): where the top thins out before the fitted edge and the face
+    """:func:`_bin_edges` over the whole side: (its edge, m past the fitted one; its reference's count; whether the
+    side's face placed it), or None. ``face``: the side face's points' distances past the fitted edge (None: not
+    asked): where the top thins out before the fitted edge (its reference full, a shadow just inside) and the face
     holds ``EDGE_FACE_POINTS`` or more, its median stands in for the fitted edge and the estimate is made again from
     there, its shadow check included (the further out of it and the face)."""
-    n_ref = int(((x >= EDGE_REF[0]) & (x < EDGE_REF[1])).sum())
-    if n_ref < min_points:
-        return None
-    rho = n_ref / (EDGE_REF[1] - EDGE_REF[0])
-    n_near = int(((x >= EDGE_NEAR[0]) & (x < EDGE_NEAR[1])).sum())
-    if n_near >= EDGE_NEAR_SHARE * rho * (EDGE_NEAR[1] - EDGE_NEAR[0]):
-        return EDGE_REF[1] + (x >= EDGE_REF[1]).sum() / rho, n_ref, False
+    i, edge, n_ref = _bin_edges(x, np.zeros(len(x), np.int64), 1, min_points)
+    if len(i):
+        return float(edge[0]), int(n_ref[0]), False
     if face is None or len(face) < EDGE_FACE_POINTS:
+        return None
+    if ((x >= EDGE_REF[0]) & (x < EDGE_REF[1])).sum() < min_points:
         return None
     wall = float(np.median(face))
     if wall >= 0:  # the face gives no edge further in than the fitted one
         return None
     again = _edge_past(x - wall, min_points)
     return None if again is None else (wall + max(again[0], 0.0), again[1], True)
-
-
-def _bin_edges(x: np.ndarray, at: np.ndarray, n_bins: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`_edge_past` (``EDGE_BIN_POINTS``, no face) in each of ``n_bins`` bins along a side at once: ``x`` the
-    top's points' distances past the fitted edge (m), ``at`` their bins. Returns the bins that gave an edge, their
-    edges (m past the fitted one) and their reference counts (float64)."""
-    n_ref = np.bincount(at[(x >= EDGE_REF[0]) & (x < EDGE_REF[1])], minlength=n_bins)
-    n_near = np.bincount(at[(x >= EDGE_NEAR[0]) & (x < EDGE_NEAR[1])], minlength=n_bins)
-    n_beyond = np.bincount(at[x >= EDGE_REF[1]], minlength=n_bins)
-    rho = n_ref / (EDGE_REF[1] - EDGE_REF[0])
-    ok = (n_ref >= EDGE_BIN_POINTS) & (n_near >= EDGE_NEAR_SHARE * rho * (EDGE_NEAR[1] - EDGE_NEAR[0]))
-    i = np.flatnonzero(ok)
-    return i, EDGE_REF[1] + n_beyond[i] / rho[i], n_ref[i].astype(np.float64)
 
 
 def _yaw_turn(a: np.ndarray, b: np.ndarray, hx: float, hy: float) -> float | None:
@@ -271,7 +269,7 @@ def _area_turn(a: np.ndarray, b: np.ndarray, hx: float, hy: float) -> float | No
     if any(min(lo.sum(), hi.sum()) <= k for _, _, lo, hi in sides):
         return None
 
-    def extents(turns: np.ndarray) -> np.ndarray:  # (T,) -> (T,) the area between the quantiles at each turn
+    def area(turns: np.ndarray) -> np.ndarray:  # (T,) -> (T,) the area between the quantiles at each turn
         c, s = np.cos(turns)[:, None], np.sin(turns)[:, None]
         area = np.ones(len(turns))
         for u, v, lo, hi in sides:
@@ -283,7 +281,7 @@ def _area_turn(a: np.ndarray, b: np.ndarray, hx: float, hy: float) -> float | No
     best, lo_t, hi_t = 0.0, -EDGE_AREA_SPAN, EDGE_AREA_SPAN
     for step in np.radians(EDGE_AREA_STEPS_DEG):
         turns = np.arange(lo_t, hi_t + step / 2, step)
-        best = float(turns[np.argmin(extents(turns))])
+        best = float(turns[np.argmin(area(turns))])
         lo_t, hi_t = best - step, best + step
     return None if abs(best) > EDGE_AREA_SPAN - math.radians(EDGE_AREA_STEPS_DEG[0]) / 2 else best
 
@@ -292,16 +290,15 @@ def _turned(rect: np.ndarray, p: np.ndarray, top: tuple) -> tuple | None:
     """``rect`` (5,) turned onto its top's points (``top``: :func:`_top_frame` of the points ``p``) in up to
     ``EDGE_YAW_PASSES`` passes of :func:`_yaw_turn` (a box too small for its bins: once by :func:`_area_turn`), each
     side taken in by the turn times its half length (the sides as fitted held the box's corners: turned, they lie
-    out by that): (the rectangle, its ``top``, (4,) how far each side was taken in, whether the points gave the yaw
-    at all); None where the bins would turn it by more than ``EDGE_YAW_MAX``."""
-    turn, take, known, limit = 0.0, np.zeros(4), False, EDGE_YAW_MAX
+    out by that): (the rectangle, its ``top``, (4,) how far each side was taken in); None where the points give no
+    yaw, or the bins would turn it by more than ``EDGE_YAW_MAX``."""
+    turn, take, limit = 0.0, np.zeros(4), EDGE_YAW_MAX
     for i in range(EDGE_YAW_PASSES):
         step = _yaw_turn(*top[:2], rect[3], rect[4])
         if step is None and i == 0:  # too small for the bins: its points' smallest extents, once
             step, limit = _area_turn(*top[:2], rect[3], rect[4]), EDGE_AREA_SPAN
         if step is None:
-            break
-        known = True
+            return None if i == 0 else (rect, top, take)
         if abs(turn + step) > limit:
             return None
         if not step:
@@ -312,7 +309,7 @@ def _turned(rect: np.ndarray, p: np.ndarray, top: tuple) -> tuple | None:
         if top_turned is None:
             break
         rect, top, turn, take = turned, top_turned, turn + step, take + took
-    return rect, top, take, known
+    return rect, top, take
 
 
 def refine_edges(rect: np.ndarray, points: np.ndarray, yaw_faces: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -358,9 +355,9 @@ def refine_edges(rect: np.ndarray, points: np.ndarray, yaw_faces: bool = True) -
     take = np.zeros(4)
     if yaw_faces:
         turned = _turned(rect, p, top)
-        if turned is None or not turned[3]:  # the points and the fit disagree on the yaw, or it is not known: as
-            return rect, moved  # fitted (sides placed at a yaw 3 deg off went 8 mm inside the box at its corners)
-        rect, top, take, _ = turned
+        if turned is None:  # the yaw not known, or the points and the fit disagree on it: as fitted (sides placed
+            return rect, moved  # at a yaw 3 deg off went 8 mm inside the box at its corners)
+        rect, top, take = turned
     cx, cy, yaw_, hx, hy = (float(v) for v in rect)
     half = np.array([hx, hx, hy, hy])  # each side's distance from the centre: +a, -a, +b, -b
     edges = half + 2 * take  # a side left unplaced still holds its fitted self, turned

@@ -26,6 +26,25 @@ def _edges(rect):
     return np.array([a + rect[3], rect[3] - a, b + rect[4], rect[4] - b])
 
 
+def _world(rect, a, b):
+    """Box-frame coordinates (a along ``rect``'s yaw, b across, m from its centre) -> world (x, y), m."""
+    c, s = np.cos(rect[2]), np.sin(rect[2])
+    return rect[0] + a * c - b * s, rect[1] + a * s + b * c
+
+
+def _along(points, rect):
+    """(N, 3) world points -> (N,) their distance along ``rect``'s yaw from its centre, m."""
+    return (points[:, 0] - rect[0]) * np.cos(rect[2]) + (points[:, 1] - rect[1]) * np.sin(rect[2])
+
+
+def _on_top(rng, rect, a, b, blur):
+    """Box-frame points (a, b) on ``rect``'s top as (N, 3) float32 world points, blurred by ``blur`` m (1-sigma)
+    across and 1 mm in height."""
+    x, y = _world(rect, a, b)
+    x, y = x + rng.normal(0, blur, len(a)), y + rng.normal(0, blur, len(a))
+    return np.stack([x, y, TOP + rng.normal(0, 0.001, len(a))], axis=1).astype(np.float32)
+
+
 def _top_points(rng, n=60000, blur=0.003, rect=TRUE, drop=None):
     """Points uniform on ``rect``'s top, blurred across by ``blur`` m (1-sigma), 1 mm in height; ``drop``: a
     function of the box-frame (a, b) that leaves points out."""
@@ -33,10 +52,7 @@ def _top_points(rng, n=60000, blur=0.003, rect=TRUE, drop=None):
     b = rng.uniform(-rect[4], rect[4], n)
     keep = np.ones(n, bool) if drop is None else ~drop(a, b)
     a, b = a[keep], b[keep]
-    c, s = np.cos(rect[2]), np.sin(rect[2])
-    x = rect[0] + a * c - b * s + rng.normal(0, blur, len(a))
-    y = rect[1] + a * s + b * c + rng.normal(0, blur, len(a))
-    return np.stack([x, y, TOP + rng.normal(0, 0.001, len(a))], axis=1).astype(np.float32)
+    return _on_top(rng, rect, a, b, blur)
 
 
 def _grown(rect, d):
@@ -94,10 +110,7 @@ def _pixel_top(rng, rect, step=0.006, blur=0.003, turn=0.3):
     a, b = u * np.cos(turn) - v * np.sin(turn), u * np.sin(turn) + v * np.cos(turn)
     keep = (np.abs(a) < rect[3]) & (np.abs(b) < rect[4])
     a, b = a[keep], b[keep]
-    c, s = np.cos(rect[2]), np.sin(rect[2])
-    x = rect[0] + a * c - b * s + rng.normal(0, blur, len(a))
-    y = rect[1] + a * s + b * c + rng.normal(0, blur, len(a))
-    return np.stack([x, y, TOP + rng.normal(0, 0.001, len(a))], axis=1).astype(np.float32)
+    return _on_top(rng, rect, a, b, blur)
 
 
 def test_a_box_fitted_turned_is_turned_onto_its_tops_sides():
@@ -134,9 +147,7 @@ def test_a_box_fitted_turned_is_turned_onto_its_tops_sides():
     fitted[2] += np.radians(0.7)
     fitted[3:] += np.radians(0.7) * table[[4, 3]]
     shadowed = _pixel_top(rng, table)
-    c, s = np.cos(table[2]), np.sin(table[2])
-    along = (shadowed[:, 0] - table[0]) * c + (shadowed[:, 1] - table[1]) * s
-    out, moved = refine_edges(fitted, shadowed[along < table[3] - 0.02])
+    out, moved = refine_edges(fitted, shadowed[_along(shadowed, table) < table[3] - 0.02])
     assert out[2] != fitted[2] and moved.tolist() == [False, True, True, True]
     side = _corners(fitted)[:2]  # the +a side's two corners as fitted: the turned side lies beyond both
     c, s = np.cos(out[2]), np.sin(out[2])
@@ -170,9 +181,8 @@ def _face_points(rng, rect, side_a, n=600, low=0.2):
     m up to just under the top), blurred by 2 mm across."""
     b = rng.uniform(-rect[4], rect[4], n)
     a = side_a + rng.normal(0, 0.002, n)
-    c, s = np.cos(rect[2]), np.sin(rect[2])
     z = rng.uniform(low, TOP - 0.02, n)
-    return np.stack([rect[0] + a * c - b * s, rect[1] + a * s + b * c, z], axis=1).astype(np.float32)
+    return np.stack([*_world(rect, a, b), z], axis=1).astype(np.float32)
 
 
 def test_a_side_fitted_far_out_is_placed_from_its_face_and_a_shadow_is_not():
@@ -186,8 +196,7 @@ def test_a_side_fitted_far_out_is_placed_from_its_face_and_a_shadow_is_not():
     assert 0 <= _edges(out)[0] - _edges(TRUE)[0] <= 0.003
     # the top's last 2 cm hidden (a shadow), its face at the true edge: the side never goes inside the face
     hidden = _pixel_top(rng, TRUE, blur=0.001)
-    c, s = np.cos(TRUE[2]), np.sin(TRUE[2])
-    along = (hidden[:, 0] - TRUE[0]) * c + (hidden[:, 1] - TRUE[1]) * s
+    along = _along(hidden, TRUE)
     for out_m in (0.006, 0.021):
         for depth in (0.01, 0.02, 0.03):
             shadowed = np.concatenate([hidden[along < TRUE[3] - depth], _face_points(rng, TRUE, TRUE[3])])
