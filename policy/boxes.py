@@ -17,6 +17,7 @@ Rectangles are (cx, cy, yaw, hx, hy): world frame, metres and radians (:mod:`vbm
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -129,6 +130,8 @@ EDGE_BIN_POINTS = 12  # a bin with fewer points in its reference gives no edge
 EDGE_YAW_BINS = 3  # a side gives the yaw with at least this many bins (two bins of a short side: 1 deg astray)
 EDGE_YAW_MIN = math.radians(0.1)  # a smaller turn is left alone (1.4 mm at a 1.6 m table's corner)
 EDGE_YAW_MAX = math.radians(1.5)  # a larger one is not believed (the fit's yaw: 0.2-1.4 deg off on 4 rooms' boxes)
+EDGE_YAW_AGREE = math.radians(1.0)  # ... unless the top's smallest extents turn it as far (within this): up to
+# EDGE_AREA_SPAN (a box of 1210028 fitted 2.9 deg off: bins -2.8, extents -2.6 deg)
 EDGE_YAW_PASSES = 2  # the turn is measured again on the turned sides (the first, on sides 1-3 cm out at one end,
 # falls 10-20 % short or over)
 # a box too small for the bins (no side of EDGE_YAW_BINS): the turn that makes its top's points' extents smallest
@@ -291,14 +294,18 @@ def _turned(rect: np.ndarray, p: np.ndarray, top: tuple) -> tuple | None:
     ``EDGE_YAW_PASSES`` passes of :func:`_yaw_turn` (a box too small for its bins: once by :func:`_area_turn`), each
     side taken in by the turn times its half length (the sides as fitted held the box's corners: turned, they lie
     out by that): (the rectangle, its ``top``, (4,) how far each side was taken in); None where the points give no
-    yaw, or the bins would turn it by more than ``EDGE_YAW_MAX``."""
+    yaw, or the bins would turn it by more than ``EDGE_YAW_MAX`` and its smallest extents do not turn it as far
+    (within ``EDGE_YAW_AGREE``)."""
     turn, take, limit = 0.0, np.zeros(4), EDGE_YAW_MAX
+    extents = functools.cache(functools.partial(_area_turn, *top[:2], rect[3], rect[4]))  # as fitted, found once
     for i in range(EDGE_YAW_PASSES):
         step = _yaw_turn(*top[:2], rect[3], rect[4])
         if step is None and i == 0:  # too small for the bins: its points' smallest extents, once
-            step, limit = _area_turn(*top[:2], rect[3], rect[4]), EDGE_AREA_SPAN
+            step, limit = extents(), EDGE_AREA_SPAN
         if step is None:
             return None if i == 0 else (rect, top, take)
+        if abs(turn + step) > limit and limit < EDGE_AREA_SPAN:  # a larger turn where two estimates agree on it
+            limit = EDGE_AREA_SPAN if (e := extents()) is not None and abs(e - turn - step) <= EDGE_YAW_AGREE else limit
         if abs(turn + step) > limit:
             return None
         if not step:

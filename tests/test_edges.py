@@ -168,6 +168,16 @@ def test_a_small_box_is_turned_by_its_tops_smallest_extents():
         assert points_in_rect(_corners(small), out, 0.002).all()
         assert np.linalg.norm(_corners(out) - _corners(small), axis=1).max() < 0.005
         assert np.linalg.norm(_corners(fitted) - _corners(small), axis=1).max() > 0.008
+    # a box long enough for the bins on two sides, fitted 2 deg off: the bins' two passes turn it further than they
+    # are believed to alone, its smallest extents as far: turned (1210028's box, fitted 2.9 deg off)
+    longer = np.array([-0.3, 0.4, -0.4, 0.17, 0.28])
+    for off_deg in (2.0, -2.2):
+        fitted = _grown(longer, np.full(4, 0.004))
+        fitted[2] += np.radians(off_deg)
+        fitted[3:] += np.radians(abs(off_deg)) * longer[[4, 3]]
+        out, moved = refine_edges(fitted, _pixel_top(rng, longer))
+        assert abs(np.degrees(out[2] - longer[2])) < 0.25 and moved.all()
+        assert points_in_rect(_corners(longer), out, 0.002).all()
     # a top with too few points gives no yaw: the box stays as fitted (its sides placed at a wrong yaw would cut
     # into it at the corners)
     fitted = _grown(small, np.full(4, 0.005))

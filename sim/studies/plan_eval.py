@@ -33,6 +33,9 @@ log = logging.getLogger(__name__)
 
 ALL_METHODS = ("fbp", "pbs", "nbs", "vbm", "vbm-hybrid")
 MAP_SOURCES = ("analytic", "sim-rig")  # what the visual planners plan on (the scores use the truth)
+CLEARANCE_LEVELS_MM = (0.5, 1.0, 2.0, 3.0, 5.0, 10.0)  # how far a room's successful poses clear its boxes
+TIGHT_MM = 3.0  # a room whose successful poses clear its boxes by less: a map's sides lie 1.5 mm out at the median,
+# 4.7 mm at p95 (BENCHMARKS, issue 27 part 13), so a map can win it only where its sides happen to lie in
 
 
 class OracleStage1:
@@ -185,7 +188,10 @@ def evaluate_plan(
                 continue
             if oracle:
                 stage1.set_scene(sc, ws)
+            ok = mask & (dist <= success_cost_bound(nbs_cost))[None]
+            rects = np.array([[b.cx, b.cy, b.yaw, b.lx / 2, b.ly / 2] for b in sc.boxes]).reshape(-1, 5)
             rec: dict = {"seed": s, "nbs_cost_m": nbs_cost}
+            rec["success_clearance_mm"] = success_clearance_mm(ws.index_to_pose(np.argwhere(ok)), rects)
             for m in methods:
                 own = None  # the path length scored: the truth's, but FBP's own (the whole drive from pose to pose)
                 if m in METHODS:
@@ -196,7 +202,7 @@ def evaluate_plan(
                     p = planners[m].plan(om, sc.robot, keep_map=True)
                     pose, t, kvu = p.chosen, p.timings["total_s"], p.chosen_kvu
                     extra = {"timings": p.timings, "candidates": int(len(p.candidates)), "reason": p.reason}
-                    extra.update(_ceilings(p, ws, mask, dist, nbs_cost))
+                    extra.update(_ceilings(p, ws, ok))
                     if len(plots) < keep:
                         rec.setdefault("_plan", {})[m] = p
                 score = score_pose(world, truth, ws, pose, kvu, own, checked=m == "fbp")  # FBP ran the full check
@@ -274,6 +280,14 @@ def summarise_plan(
                 "region": float(np.mean([r["success_in_region"] for r in rs])),
                 "candidates": float(np.mean([r["success_in_candidates"] for r in rs])),
             }
+    clear = np.array([r["success_clearance_mm"] for r in records if r.get("success_clearance_mm") is not None])
+    if len(clear):  # how tight the rooms' successful poses are (the truth's boxes)
+        out["success_clearance"] = {
+            "median_mm": float(np.median(clear)),
+            "tight_mm": TIGHT_MM,
+            "tight_rooms": int(np.sum(clear < TIGHT_MM)),
+            "tight_share": float(np.mean(clear < TIGHT_MM)),
+        }
     if astar and "nbs" in methods and records:
         t_a = np.array([r["nbs_astar_time_s"] for r in records])
         out["nbs_astar"] = {"planning_time_s": _stats(list(t_a))}
@@ -365,17 +379,35 @@ def _merge(values: list):
     return [x for v in values for x in v] if isinstance(values[0], list) else sum(values)
 
 
-def _ceilings(p, ws, mask: np.ndarray, dist: np.ndarray, nbs_cost: float) -> dict:
+def _ceilings(p, ws, ok: np.ndarray) -> dict:
     """Whether any selector could have succeeded on this decision's poses: some pose of the checked region
     (``success_in_region``: what the costmap rule picks from) or of the thinned candidates
-    (``success_in_candidates``: what the GNN picks from) is valid and within the success tolerance of NBS's
-    cost (the truth's costs, :func:`vbm.train.stage2.success_cost_bound`)."""
-    ok = mask & (dist <= success_cost_bound(nbs_cost))[None]
+    (``success_in_candidates``: what the GNN picks from) is among ``ok`` ((K, H, W) bool: valid and within the
+    success tolerance of NBS's cost, the truth's, :func:`vbm.train.stage2.success_cost_bound`)."""
     region = p.stage1_map is not None and bool((ok & (p.stage1_map > 0)).any())
     kvu = ws.pose_to_index(np.asarray(p.candidates, dtype=np.float64).reshape(-1, 3)).reshape(-1, 3)
     kvu = kvu[ws.inside(kvu[:, 1:])]
     cands = bool(ok[kvu[:, 0], kvu[:, 1], kvu[:, 2]].any()) if len(kvu) else False
     return {"success_in_region": region, "success_in_candidates": cands}
+
+
+def success_clearance_mm(poses: np.ndarray, rects: np.ndarray) -> float | None:
+    """The largest of ``CLEARANCE_LEVELS_MM`` by which some pose of ``poses`` ((N, 3) x, y, yaw; world, m / rad:
+    a room's successful poses) clears every rectangle of ``rects`` ((M, 5) cx, cy, yaw, hx, hy: its true boxes)
+    with the robot's footprint (:func:`vbm.policy.robot.footprint_collides`); 0.0 where none clears them by the
+    first; None with no pose."""
+    from vbm.policy.robot import footprint_collides
+
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+    if not len(poses):
+        return None
+    cleared = 0.0
+    for level in CLEARANCE_LEVELS_MM:
+        poses = poses[~footprint_collides(poses, rects, level / 1000.0)]
+        if not len(poses):
+            break
+        cleared = level
+    return cleared
 
 
 def format_plan_table(summary: dict, methods: list[str]) -> str:
@@ -418,6 +450,13 @@ def format_plan_table(summary: dict, methods: list[str]) -> str:
                 f"{m}: a successful pose was in its checked region in {100 * c['region']:.1f} % of scenes, among "
                 f"its candidates in {100 * c['candidates']:.1f} % (the best any selector could do)"
             )
+    sc = summary.get("success_clearance")
+    if sc is not None:
+        lines.append(
+            f"rooms whose successful poses all come within {sc['tight_mm']:g} mm of a box (truth): "
+            f"{sc['tight_rooms']} of {summary['scenes_used']} ({100 * sc['tight_share']:.1f} %); a camera map's sides "
+            "lie 1-5 mm out, so those are won only where its sides happen to lie close"
+        )
     for m in methods:
         d = summary[m]
         if "speedup_vs_nbs_astar_median" in d:
