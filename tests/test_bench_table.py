@@ -16,6 +16,7 @@ def test_two_rows_run_as_their_commands_and_make_one_table(tmp_path):
         assert r["command"].startswith("vbm-eval plan --scenes 2 ") and (tmp_path / f"{r['row']}.json").exists()
         plan = json.loads((tmp_path / f"{r['row']}.json").read_text())
         assert r["scenes"] == plan["scenes_used"] and 0 <= (r["vbm_success"] or 0) <= 100
+        assert r["tight_share"] == round(100 * plan["success_margin"]["tight_share"], 1)
     assert "table_yaw45.yaml" in doc["rows"][1]["command"]
     assert json.loads((tmp_path / "yaw45.json").read_text())["config"]["table_yaw_deg"] == [45.0, 45.0]
     assert "| analytic | " in (tmp_path / "table.md").read_text()

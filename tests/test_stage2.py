@@ -7,7 +7,7 @@ from typer.testing import CliRunner
 
 from vbm.common.workspace import DEFAULT_WORKSPACE as WS
 from vbm.policy.candidates import BLOCK, refine, select_candidates
-from vbm.sim.studies.plan_eval import CLEARANCE_LEVELS_MM, success_clearance_mm
+from vbm.sim.studies.plan_eval import MARGIN_LEVELS_MM, success_margin_mm
 from vbm.sim.world.config import SceneConfig
 from vbm.sim.world.oracle import a_valid
 from vbm.sim.world.scene import sample_scene
@@ -243,17 +243,32 @@ def test_plan_eval_on_a_scene_family_with_infeasible_scenes(tmp_path):
     assert res.exit_code == 2 and "n_obstacles" in res.output and "Traceback" not in res.output
 
 
-def test_success_clearance_is_how_far_the_best_successful_pose_clears_the_boxes():
-    """The truth's successful poses against its boxes: the largest clearance level some pose keeps."""
+class _ReachAhead:
+    """An IRM stand-in: the arm reaches an object up to ``x_max`` m ahead of the base (its frame's +x)."""
+
+    def __init__(self, x_max: float):
+        self.x_max = x_max
+
+    def lookup(self, rel: np.ndarray) -> np.ndarray:
+        return rel[..., 0] <= self.x_max
+
+
+def test_success_margin_is_how_far_a_map_may_be_off_with_a_successful_pose_still_so():
+    """The truth's successful poses: the largest margin level some pose keeps against the boxes and the reach."""
     from vbm.common.robot_description import active_robot
 
     front = max(cx + hx for cx, _, hx, _ in active_robot().base.footprint)  # the footprint's +x end at yaw 0, m
     box = np.array([[front + 0.0025 + 0.1, 0.0, 0.0, 0.1, 1.0]])  # 2.5 mm in front of a pose at the origin
-    assert success_clearance_mm(np.zeros((1, 3)), box) == 2.0
-    assert success_clearance_mm(np.array([[0.0, 0.0, 0.0], [-1.0, 0.0, 0.0]]), box) == CLEARANCE_LEVELS_MM[-1]
+    origin = np.zeros((1, 3))
+    assert success_margin_mm(origin, box) == 2.0
+    assert success_margin_mm(np.array([[0.0, 0.0, 0.0], [-1.0, 0.0, 0.0]]), box) == MARGIN_LEVELS_MM[-1]
+    # the object 1.5 mm inside the arm's reach: the reach holds it to 1 mm; the tighter of the two counts
+    assert success_margin_mm(origin, box, _ReachAhead(0.7), (0.6985, 0.0)) == 1.0
+    assert success_margin_mm(origin, box, _ReachAhead(0.7), (0.5, 0.0)) == 2.0
+    assert success_margin_mm(origin, box, _ReachAhead(0.7), (0.71, 0.0)) == 0.0
     box[0, 0] -= 0.003  # 0.5 mm into it
-    assert success_clearance_mm(np.zeros((1, 3)), box) == 0.0
-    assert success_clearance_mm(np.zeros((0, 3)), box) is None
+    assert success_margin_mm(origin, box) == 0.0
+    assert success_margin_mm(np.zeros((0, 3)), box) is None
 
 
 def test_plan_eval_on_camera_maps(tmp_path, monkeypatch):
@@ -286,9 +301,9 @@ def test_plan_eval_on_camera_maps(tmp_path, monkeypatch):
     rec = d["per_scene"][0]["vbm-hybrid"]
     assert rec["pose"] is not None and d["nbs"]["success_rate"] == 1.0
     assert d["vbm-hybrid"]["ceiling"]["region"] >= d["vbm-hybrid"]["success_rate"]
-    assert d["per_scene"][0]["success_clearance_mm"] in (0.0, *CLEARANCE_LEVELS_MM)
-    assert d["success_clearance"]["tight_rooms"] == int(d["per_scene"][0]["success_clearance_mm"] < 3.0)
-    assert "successful poses all come within 3 mm of a box" in res.output
+    assert d["per_scene"][0]["success_margin_mm"] in (0.0, *MARGIN_LEVELS_MM)
+    assert d["success_margin"]["tight_rooms"] == int(d["per_scene"][0]["success_margin_mm"] < 3.0)
+    assert "tight rooms: " in res.output
     bads = (
         (["--map", "lidar"], "--map must be one of"),
         (["--extrinsics", "guess"], "--extrinsics must"),

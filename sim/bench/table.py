@@ -133,9 +133,7 @@ def summarise(row: Row, res: dict, cmd: list[str], wall_s: float) -> dict:
         "vbm_ms": ms("vbm"),
         "nbs_ms": ms("nbs"),
         "vbm_over_nbs_time": (round(ms("vbm") / ms("nbs"), 2) if ms("vbm") and ms("nbs") else None),
-        "tight_share": (
-            None if "success_clearance" not in res else round(100 * res["success_clearance"]["tight_share"], 1)
-        ),
+        "tight_share": (None if "success_margin" not in res else round(100 * res["success_margin"]["tight_share"], 1)),
         "wall_s": round(wall_s, 1),
         "command": shlex.join(cmd),
     }
@@ -150,7 +148,7 @@ COLUMNS = (
     ("vbm_ms", "vbm ms"),
     ("nbs_ms", "NBS ms"),
     ("vbm_over_nbs_time", "vbm/NBS time"),
-    ("tight_share", "tight rooms %"),  # successful poses all within 3 mm of a box (vbm-eval plan's line)
+    ("tight_share", "tight rooms %"),  # no successful pose 3 mm clear of the boxes and the reach's edge
 )
 
 

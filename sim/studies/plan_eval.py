@@ -33,9 +33,10 @@ log = logging.getLogger(__name__)
 
 ALL_METHODS = ("fbp", "pbs", "nbs", "vbm", "vbm-hybrid")
 MAP_SOURCES = ("analytic", "sim-rig")  # what the visual planners plan on (the scores use the truth)
-CLEARANCE_LEVELS_MM = (0.5, 1.0, 2.0, 3.0, 5.0, 10.0)  # how far a room's successful poses clear its boxes
-TIGHT_MM = 3.0  # a room whose successful poses clear its boxes by less: a map's sides lie 1.5 mm out at the median,
-# 4.7 mm at p95 (BENCHMARKS, issue 27 part 13), so a map can win it only where its sides happen to lie in
+MARGIN_LEVELS_MM = (0.5, 1.0, 2.0, 3.0, 5.0, 10.0)  # how far a map may be off with a room's successful poses so
+TIGHT_MM = 3.0  # a room whose successful poses are all tighter: a camera map's sides lie 1.5 mm out at the median and
+# 4.7 mm at p95 (BENCHMARKS, issue 27 part 13), its object is found 2-4 mm off with true extrinsics, and the reach
+# check asks 3 mm of the object's place (vbm.policy.nbs_map.REACH_ROBUST_M): such a room is won by chance alone
 
 
 class OracleStage1:
@@ -189,9 +190,9 @@ def evaluate_plan(
             if oracle:
                 stage1.set_scene(sc, ws)
             ok = mask & (dist <= success_cost_bound(nbs_cost))[None]
-            rects = np.array([[b.cx, b.cy, b.yaw, b.lx / 2, b.ly / 2] for b in sc.boxes]).reshape(-1, 5)
             rec: dict = {"seed": s, "nbs_cost_m": nbs_cost}
-            rec["success_clearance_mm"] = success_clearance_mm(ws.index_to_pose(np.argwhere(ok)), rects)
+            poses = ws.index_to_pose(np.argwhere(ok))
+            rec["success_margin_mm"] = success_margin_mm(poses, sc.box_rects, truth.irm, sc.cube[:2])
             for m in methods:
                 own = None  # the path length scored: the truth's, but FBP's own (the whole drive from pose to pose)
                 if m in METHODS:
@@ -280,13 +281,13 @@ def summarise_plan(
                 "region": float(np.mean([r["success_in_region"] for r in rs])),
                 "candidates": float(np.mean([r["success_in_candidates"] for r in rs])),
             }
-    clear = np.array([r["success_clearance_mm"] for r in records if r.get("success_clearance_mm") is not None])
-    if len(clear):  # how tight the rooms' successful poses are (the truth's boxes)
-        out["success_clearance"] = {
-            "median_mm": float(np.median(clear)),
+    margin = np.array([r["success_margin_mm"] for r in records if r.get("success_margin_mm") is not None])
+    if len(margin):  # how tight the rooms' successful poses are (the truth's boxes and object)
+        out["success_margin"] = {
+            "median_mm": float(np.median(margin)),
             "tight_mm": TIGHT_MM,
-            "tight_rooms": int(np.sum(clear < TIGHT_MM)),
-            "tight_share": float(np.mean(clear < TIGHT_MM)),
+            "tight_rooms": int(np.sum(margin < TIGHT_MM)),
+            "tight_share": float(np.mean(margin < TIGHT_MM)),
         }
     if astar and "nbs" in methods and records:
         t_a = np.array([r["nbs_astar_time_s"] for r in records])
@@ -391,23 +392,31 @@ def _ceilings(p, ws, ok: np.ndarray) -> dict:
     return {"success_in_region": region, "success_in_candidates": cands}
 
 
-def success_clearance_mm(poses: np.ndarray, rects: np.ndarray) -> float | None:
-    """The largest of ``CLEARANCE_LEVELS_MM`` by which some pose of ``poses`` ((N, 3) x, y, yaw; world, m / rad:
-    a room's successful poses) clears every rectangle of ``rects`` ((M, 5) cx, cy, yaw, hx, hy: its true boxes)
-    with the robot's footprint (:func:`vbm.policy.robot.footprint_collides`); 0.0 where none clears them by the
-    first; None with no pose."""
+def success_margin_mm(poses: np.ndarray, rects: np.ndarray, irm=None, object_xy=None) -> float | None:
+    """The largest of ``MARGIN_LEVELS_MM`` by which a map may be off with some pose of ``poses`` ((N, 3) x, y,
+    yaw; world, m / rad: a room's successful poses) still successful: the robot's footprint clears every rectangle
+    of ``rects`` ((M, 5) cx, cy, yaw, hx, hy: the true boxes) by that much
+    (:func:`vbm.policy.robot.footprint_collides`), and (with ``irm``, its ``lookup`` of the object in the pose's
+    frame) the arm reaches the object at ``object_xy`` ((2,) m) moved that far along +-x and +-y, as the planner's
+    reach check asks it to (:func:`vbm.policy.nbs_map.reach_check`). 0.0 where no pose keeps the first level;
+    None with no pose."""
+    from vbm.common.geometry import world_to_body
     from vbm.policy.robot import footprint_collides
 
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
     if not len(poses):
         return None
-    cleared = 0.0
-    for level in CLEARANCE_LEVELS_MM:
-        poses = poses[~footprint_collides(poses, rects, level / 1000.0)]
+    kept = 0.0
+    for level in MARGIN_LEVELS_MM:
+        m = level / 1000.0
+        ok = ~footprint_collides(poses, rects, m)
+        for d in ((m, 0.0), (-m, 0.0), (0.0, m), (0.0, -m)) if irm is not None else ():
+            ok &= irm.lookup(world_to_body(poses, np.asarray(object_xy, dtype=np.float64) + d))
+        poses = poses[ok]
         if not len(poses):
             break
-        cleared = level
-    return cleared
+        kept = level
+    return kept
 
 
 def format_plan_table(summary: dict, methods: list[str]) -> str:
@@ -450,12 +459,12 @@ def format_plan_table(summary: dict, methods: list[str]) -> str:
                 f"{m}: a successful pose was in its checked region in {100 * c['region']:.1f} % of scenes, among "
                 f"its candidates in {100 * c['candidates']:.1f} % (the best any selector could do)"
             )
-    sc = summary.get("success_clearance")
-    if sc is not None:
+    tight = summary.get("success_margin")
+    if tight is not None:
         lines.append(
-            f"rooms whose successful poses all come within {sc['tight_mm']:g} mm of a box (truth): "
-            f"{sc['tight_rooms']} of {summary['scenes_used']} ({100 * sc['tight_share']:.1f} %); a camera map's sides "
-            "lie 1-5 mm out, so those are won only where its sides happen to lie close"
+            f"tight rooms: {tight['tight_rooms']} of {summary['scenes_used']} ({100 * tight['tight_share']:.1f} %) "
+            f"have no successful pose that stays so with the boxes or the object {tight['tight_mm']:g} mm off (the "
+            "truth's); a camera map's sides lie 1-5 mm out and its object 2-4 mm, so those are won by chance alone"
         )
     for m in methods:
         d = summary[m]
