@@ -304,8 +304,10 @@ def _turned(rect: np.ndarray, p: np.ndarray, top: tuple) -> tuple | None:
             step, limit = extents(), EDGE_AREA_SPAN
         if step is None:
             return None if i == 0 else (rect, top, take)
-        if abs(turn + step) > limit and limit < EDGE_AREA_SPAN:  # a larger turn where two estimates agree on it
-            limit = EDGE_AREA_SPAN if (e := extents()) is not None and abs(e - turn - step) <= EDGE_YAW_AGREE else limit
+        if abs(turn + step) > limit and limit < EDGE_AREA_SPAN:  # a larger turn, believed where the extents agree
+            whole = extents()
+            if whole is not None and abs(whole - (turn + step)) <= EDGE_YAW_AGREE:
+                limit = EDGE_AREA_SPAN
         if abs(turn + step) > limit:
             return None
         if not step:
