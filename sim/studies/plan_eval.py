@@ -33,7 +33,7 @@ log = logging.getLogger(__name__)
 
 ALL_METHODS = ("fbp", "pbs", "nbs", "vbm", "vbm-hybrid")
 MAP_SOURCES = ("analytic", "sim-rig")  # what the visual planners plan on (the scores use the truth)
-MARGIN_LEVELS_MM = (0.5, 1.0, 2.0, 3.0, 5.0, 10.0)  # how far a map may be off with a room's successful poses so
+MARGIN_LEVELS_MM = (0.5, 1.0, 2.0, 3.0, 5.0, 10.0)  # how far a map may be off, its successful poses still so
 TIGHT_MM = 3.0  # a room whose successful poses are all tighter: a camera map's sides lie 1.5 mm out at the median and
 # 4.7 mm at p95 (BENCHMARKS, issue 27 part 13), its object is found 2-4 mm off with true extrinsics, and the reach
 # check asks 3 mm of the object's place (vbm.policy.nbs_map.REACH_ROBUST_M): such a room is won by chance alone
