@@ -926,6 +926,15 @@ class PolicySettings(Section):
         "thins out before the fitted edge (one fitted 1-4 cm out) is placed from the points of its face; off: as "
         "before 2026-12-25's first stop (recordings from before replay so)",
     )
+    object_top_sigmas: float = Field(
+        2.0,
+        ge=0.0,
+        description="the green object's top on the detail crop: its cells no more than this many robust sigmas of "
+        "their heights below their median (3 mm to 2 cm; vbm.policy.nbs_map._top_cells): on a camera map the side "
+        "faces' cells within 2 cm under the top pulled its centroid 1.7 mm along x and y (2.9 mm off at the median "
+        "with true extrinsics, 1.2 with 2 sigmas); 0: within 2 cm of its highest, as before 2026-12-25's second stop "
+        "(recordings from before replay so)",
+    )
     ragged_max_sigma: float = Field(
         0.01,
         ge=0.0,

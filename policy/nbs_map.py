@@ -49,17 +49,34 @@ def _snap(grasp_height: float, margin_m: float, given: bool = False):
 
 
 TOP_BAND_M = 0.02  # m: on the detail crop, the object's top is its cells within this of its highest (sides out)
+TOP_BAND_MIN_M = 0.003  # m: ... and with ``top_sigmas``, within that many of its heights' spread, but at least this
 
 
-def _locate(om, min_height: float, use_detail: bool) -> tuple[np.ndarray, float, int, float]:
-    """(x, y), top height, cell count and the cell size (m) of the map the object was found on."""
+def _top_cells(d, cells: np.ndarray, top_sigmas: float) -> np.ndarray:
+    """The object's top among its ``cells`` ((H, W) bool) of the detail crop ``d``: those within ``TOP_BAND_M`` of
+    its highest (their 95th percentile); with ``top_sigmas`` > 0, then those no more than ``top_sigmas`` robust
+    sigmas (1.4826 x the median absolute deviation of those cells' heights, m) below their median, the band
+    between ``TOP_BAND_MIN_M`` and ``TOP_BAND_M``: on a camera map the side faces' cells within 2 cm under the
+    top, seen where the cameras see the faces, pulled the centroid 1.7 mm along x and y (12 rooms, true
+    extrinsics; 2 sigmas: 0.5 and 0.3 mm)."""
+    top = cells & (d.height >= np.percentile(d.height[cells], 95) - TOP_BAND_M)
+    if top_sigmas > 0:
+        z = d.height[top]
+        level = float(np.median(z))
+        sigma = 1.4826 * float(np.median(np.abs(z - level)))
+        top = cells & (d.height >= level - min(max(top_sigmas * sigma, TOP_BAND_MIN_M), TOP_BAND_M))
+    return top
+
+
+def _locate(om, min_height: float, use_detail: bool, top_sigmas: float = 0.0) -> tuple[np.ndarray, float, int, float]:
+    """(x, y), top height, cell count and the cell size (m) of the map the object was found on (``top_sigmas``:
+    :func:`_top_cells`)."""
     d = om.detail if use_detail else None
     if d is not None:
         cells = object_cells(d, min_height)
         cut = cells[0].any() or cells[-1].any() or cells[:, 0].any() or cells[:, -1].any()
         if cells.any() and not cut:  # an object the crop cuts (too big, or two of them) is found on the map
-            h = d.height[cells]
-            cells &= d.height >= np.percentile(h, 95) - TOP_BAND_M
+            cells = _top_cells(d, cells, top_sigmas)
             vu = np.argwhere(cells)
             xy = d.workspace.pix_to_world(vu).mean(axis=0)
             return xy, float(np.median(d.height[cells])), int(len(vu)), float(d.workspace.pixel)
@@ -71,18 +88,21 @@ def _locate(om, min_height: float, use_detail: bool) -> tuple[np.ndarray, float,
     return xy, float(np.median(om.height[cells])), int(len(vu)), float(om.workspace.pixel)
 
 
-def find_cube(om, min_height: float = 0.2, use_detail: bool = True) -> tuple[np.ndarray, float, int]:
+def find_cube(
+    om, min_height: float = 0.2, use_detail: bool = True, top_sigmas: float = 0.0
+) -> tuple[np.ndarray, float, int]:
     """(x, y) centroid of the green cube's cells (m, world frame), its top height (median, m), and the cell count.
 
     With ``use_detail`` and a detail crop on the map that shows the cube (``OrthoMap.detail``,
     :mod:`vbm.mapping.detail`), the cube is found there: its top cells (within ``TOP_BAND_M`` of its highest,
-    so side faces seen by cameras do not pull the centroid), else (no crop, no object on it, or an object that
-    reaches the crop's edge) on the map's own cells.
+    so side faces seen by cameras do not pull the centroid; ``top_sigmas``: then within that many of their heights'
+    spread, :func:`_top_cells`), else (no crop, no object on it, or an object that reaches the crop's edge) on the
+    map's own cells.
 
     Raises:
         PlanningError: no green object above ``min_height`` on either.
     """
-    xy, top, n, _ = _locate(om, min_height, use_detail)
+    xy, top, n, _ = _locate(om, min_height, use_detail, top_sigmas)
     return xy, top, n
 
 
@@ -127,10 +147,14 @@ class Located(NamedTuple):
 
 
 def locate_target(
-    om, target: Target | None = None, cube_size: float = DEFAULT_TARGET_SIZE, use_detail: bool = True
+    om,
+    target: Target | None = None,
+    cube_size: float = DEFAULT_TARGET_SIZE,
+    use_detail: bool = True,
+    top_sigmas: float = 0.0,
 ) -> Located:
     """The object to plan for: a given ``target`` checked on the map (:func:`check_target`), else the green cube
-    found by colour (:func:`find_cube`; its centre: its top minus half ``cube_size``).
+    found by colour (:func:`find_cube` with ``top_sigmas``; its centre: its top minus half ``cube_size``).
 
     Raises:
         NoTarget: a given target is not on anything.
@@ -139,7 +163,7 @@ def locate_target(
     if target is not None:
         check_target(om, target)
         return Located(target, float(om.workspace.pixel), "given")
-    xy, top, _, pixel = _locate(om, 0.2, use_detail)
+    xy, top, _, pixel = _locate(om, 0.2, use_detail, top_sigmas)
     return Located(Target(float(xy[0]), float(xy[1]), top - cube_size / 2, cube_size), pixel, "colour")
 
 

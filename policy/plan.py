@@ -505,7 +505,7 @@ class Policy:
         1 runs), else the green cube found by colour, or None (no green object: the reach check says so)."""
         if target is None:
             try:
-                return locate_target(ortho, None)
+                return locate_target(ortho, None, top_sigmas=self.settings.object_top_sigmas)
             except PlanningError:
                 return None
         obj = locate_target(ortho, target)

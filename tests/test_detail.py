@@ -97,6 +97,29 @@ def test_the_cube_is_found_on_the_detail_to_a_millimetre():
     assert np.allclose(find_cube(om)[0], find_cube(om, use_detail=False)[0])
 
 
+def test_the_cubes_top_follows_its_heights_spread_and_the_side_faces_seen_do_not_pull_it():
+    """A camera map's crop: the top's heights spread by 2 mm, and the cells by two of its sides hold its green
+    faces 0.5-1.5 cm under the top (where the cameras see them): within 2 cm of the highest they pull the
+    centroid out by 3-4 mm; within two sigmas of the top's heights they do not. An exact top: the same cells."""
+    rng = np.random.default_rng(8)
+    cube = (0.413, -0.271, 0.0)
+    om = _with_detail(cube)
+    d = om.detail
+    exact = [find_cube(om, top_sigmas=k) for k in (0.0, 2.0)]
+    assert np.array_equal(exact[0][0], exact[1][0]) and exact[0][1:] == exact[1][1:]
+    xy = d.workspace.cell_centres()
+    dx, dy = xy[..., 0] - cube[0], xy[..., 1] - cube[1]
+    top = d.height > 0.67
+    d.height[top] += rng.normal(0, 0.002, top.sum()).astype(np.float32)
+    faces = ~top & (((dx > 0.0375) & (dx < 0.0475)) | ((dy > 0.0375) & (dy < 0.0475))) & (np.abs(dx) < 0.0475)
+    faces &= np.abs(dy) < 0.0475
+    d.rgb[faces], d.height[faces] = GREEN, (0.675 - rng.uniform(0.005, 0.015, faces.sum())).astype(np.float32)
+    pulled = find_cube(om)[0] - cube[:2]
+    kept = find_cube(om, top_sigmas=2.0)[0] - cube[:2]
+    assert (pulled > 0.0015).all() and np.hypot(*kept) < 0.001
+    assert find_cube(om, top_sigmas=2.0)[1] == pytest.approx(0.675, abs=0.001)
+
+
 def test_reach_is_made_robust_by_where_the_cube_was_found():
     om = _with_detail()
     ws = om.workspace

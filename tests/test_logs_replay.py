@@ -419,6 +419,9 @@ def test_a_tree_recorded_before_ragged_boxes_replays_without_them():
     assert recorded_tree(old).policy.ragged_clearance_sigmas is None  # ... and before ragged maps' own clearance
     assert recorded_tree(old).mapping.outlier_sigma_ratio is None  # ... and before an outlying camera was left out
     assert recorded_tree(SimpleNamespace(config={"tree": {"policy": {"shadow_cells": 1}}})).policy.shadow_cells == 1
+    assert recorded_tree(old).policy.object_top_sigmas == 0.0  # ... and before the object's top followed its spread
+    top = SimpleNamespace(config={"tree": {"policy": {"object_top_sigmas": 2.0}}})
+    assert recorded_tree(top).policy.object_top_sigmas == 2.0
 
 
 def test_a_tree_recorded_with_auto_replays_with_the_model_auto_ran_then():

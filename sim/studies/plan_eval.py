@@ -35,7 +35,7 @@ ALL_METHODS = ("fbp", "pbs", "nbs", "vbm", "vbm-hybrid")
 MAP_SOURCES = ("analytic", "sim-rig")  # what the visual planners plan on (the scores use the truth)
 MARGIN_LEVELS_MM = (0.5, 1.0, 2.0, 3.0, 5.0, 10.0)  # how far a map may be off, its successful poses still so
 TIGHT_MM = 3.0  # a room whose successful poses are all tighter: a camera map's sides lie 1.5 mm out at the median and
-# 4.7 mm at p95 (BENCHMARKS, issue 27 part 13), its object is found 2-4 mm off with true extrinsics, and the reach
+# 4.7 mm at p95 (BENCHMARKS, issue 27 part 13), its object 1-3 mm off with true extrinsics (part 14), and the reach
 # check asks 3 mm of the object's place (vbm.policy.nbs_map.REACH_ROBUST_M): such a room is won by chance alone
 
 
@@ -464,7 +464,7 @@ def format_plan_table(summary: dict, methods: list[str]) -> str:
         lines.append(
             f"tight rooms: {tight['tight_rooms']} of {summary['scenes_used']} ({100 * tight['tight_share']:.1f} %) "
             f"have no successful pose that stays so with the boxes or the object {tight['tight_mm']:g} mm off (the "
-            "truth's); a camera map's sides lie 1-5 mm out and its object 2-4 mm, so those are won by chance alone"
+            "truth's); a camera map's sides lie 1-5 mm out and its object 1-3 mm, so those are won by chance alone"
         )
     for m in methods:
         d = summary[m]
