@@ -85,6 +85,8 @@ def _score_live(tmp_path, run):
     for r in s["per_episode"]:
         assert r["cost_m"] >= r["nbs_cost_m"] - 0.05 or not r["valid"], r  # NBS is the cheapest valid pose
     assert "success (as Table I)" in res.output
+    assert s["tight_episodes"] == sum(r["success_margin_mm"] < 3.0 for r in s["per_episode"])
+    assert "tight rooms (" in res.output
     # a first goal moved out of the room is invalid and no success
     data = json.loads(run.read_text())
     data["episodes"][0]["attempts"][0]["pose"] = [9.0, 9.0, 0.0]

@@ -7,7 +7,7 @@ from typer.testing import CliRunner
 
 from vbm.common.workspace import DEFAULT_WORKSPACE as WS
 from vbm.policy.candidates import BLOCK, refine, select_candidates
-from vbm.sim.studies.plan_eval import MARGIN_LEVELS_MM, success_margin_mm
+from vbm.sim.studies.evaluate import MARGIN_LEVELS_MM, success_margin_mm
 from vbm.sim.world.config import SceneConfig
 from vbm.sim.world.oracle import a_valid
 from vbm.sim.world.scene import sample_scene

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vbm.sim.world.config import SceneConfig
-from vbm.train.stage2 import is_success
+from vbm.train.stage2 import is_success, success_cost_bound
 
 METHODS = ("fbp", "pbs", "nbs")
 
@@ -25,6 +25,12 @@ def _stats(values: list[float]) -> dict:
     if len(a) == 0:
         return {"mean": None, "std": None, "median": None, "n": 0}
     return {"mean": float(a.mean()), "std": float(a.std()), "median": float(np.median(a)), "n": int(len(a))}
+
+
+MARGIN_LEVELS_MM = (0.5, 1.0, 2.0, 3.0, 5.0, 10.0)  # how far a map may be off, its successful poses still so
+TIGHT_MM = 3.0  # a room whose successful poses are all tighter: a camera map's sides lie 1.5 mm out at the median and
+# 4.7 mm at p95 (BENCHMARKS, issue 27 part 13), its object 1-3 mm off with true extrinsics (part 14), and the reach
+# check asks 3 mm of the object's place (vbm.policy.nbs_map.REACH_ROBUST_M): such a room is won by chance alone
 
 
 @dataclass
@@ -44,6 +50,44 @@ class Truth:
         if not bool(ws.inside(np.array([v, u]))):
             return False, math.inf
         return bool(self.mask[k, v, u]), float(self.dist[v, u])
+
+    def successful(self) -> np.ndarray:
+        """(K, H, W) bool: the poses Table I counts a success: in A_valid and within the tolerance of NBS's cost
+        (:func:`vbm.train.stage2.success_cost_bound`)."""
+        return self.mask & (self.dist <= success_cost_bound(self.nbs_cost))[None]
+
+    def margin_mm(self, ws, ok: np.ndarray | None = None) -> float | None:
+        """How tight the room is: :func:`success_margin_mm` of its successful poses (``ok``: :meth:`successful`,
+        as computed) against its boxes and its object."""
+        ok = self.successful() if ok is None else ok
+        return success_margin_mm(ws.index_to_pose(np.argwhere(ok)), self.scene.box_rects, self.irm, self.scene.cube[:2])
+
+
+def success_margin_mm(poses: np.ndarray, rects: np.ndarray, irm=None, object_xy=None) -> float | None:
+    """The largest of ``MARGIN_LEVELS_MM`` by which a map may be off with some pose of ``poses`` ((N, 3) x, y,
+    yaw; world, m / rad: a room's successful poses) still successful: the robot's footprint clears every rectangle
+    of ``rects`` ((M, 5) cx, cy, yaw, hx, hy: the true boxes) by that much
+    (:func:`vbm.policy.robot.footprint_collides`), and (with ``irm``, its ``lookup`` of the object in the pose's
+    frame) the arm reaches the object at ``object_xy`` ((2,) m) moved that far along +-x and +-y, as the planner's
+    reach check asks it to (:func:`vbm.policy.nbs_map.reach_check`). 0.0 where no pose keeps the first level;
+    None with no pose."""
+    from vbm.common.geometry import world_to_body
+    from vbm.policy.robot import footprint_collides
+
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+    if not len(poses):
+        return None
+    kept = 0.0
+    for level in MARGIN_LEVELS_MM:
+        m = level / 1000.0
+        ok = ~footprint_collides(poses, rects, m)
+        for d in ((m, 0.0), (-m, 0.0), (0.0, m), (0.0, -m)) if irm is not None else ():
+            ok &= irm.lookup(world_to_body(poses, np.asarray(object_xy, dtype=np.float64) + d))
+        poses = poses[ok]
+        if not len(poses):
+            break
+        kept = level
+    return kept
 
 
 def prepare_scene(world, cfg: SceneConfig, seed: int) -> Truth | str:

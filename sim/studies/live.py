@@ -31,7 +31,7 @@ def score_run(run: dict, cfg=None, progress: bool = False) -> dict:
     :func:`vbm.train.stage2.is_success`); summary rates and the path ratios."""
     from tqdm import tqdm
 
-    from vbm.sim.studies.evaluate import prepare_scene
+    from vbm.sim.studies.evaluate import TIGHT_MM, prepare_scene
     from vbm.sim.world.bullet import SimWorld
     from vbm.sim.world.config import SceneConfig
     from vbm.train.stage2 import is_success
@@ -54,6 +54,7 @@ def score_run(run: dict, cfg=None, progress: bool = False) -> dict:
                 rows.append({**row, "excluded": truth})
                 continue
             row["nbs_cost_m"] = truth.nbs_cost
+            row["success_margin_mm"] = truth.margin_mm(ws)  # how tight the room is (vbm-eval plan's)
             if pose is None:
                 rows.append({**row, "valid": False, "cost_m": math.inf, "optimal": False})
                 continue
@@ -70,6 +71,8 @@ def score_run(run: dict, cfg=None, progress: bool = False) -> dict:
         "path_ratio_to_nbs_median": float(np.median(ratios)) if ratios else None,
         "path_ratio_to_nbs_mean": float(np.mean(ratios)) if ratios else None,
         "success_tolerance": "first goal valid, cost <= max(1.02 * NBS, NBS + 0.0425 m), and grasped",
+        "tight_mm": TIGHT_MM,
+        "tight_episodes": sum(r["success_margin_mm"] < TIGHT_MM for r in used),
         "per_episode": rows,
     }
 
@@ -77,7 +80,7 @@ def score_run(run: dict, cfg=None, progress: bool = False) -> dict:
 def format_live(s: dict) -> str:
     pct = lambda v: "-" if v is None else f"{100 * v:.1f} %"  # noqa: E731
     num = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
-    lines = [f"{'seed':>8} {'NBS m':>7} {'cost m':>7} {'ratio':>6} {'valid':>5} {'ok':>3} {'goals':>5}"]
+    lines = [f"{'seed':>8} {'NBS m':>7} {'cost m':>7} {'ratio':>6} {'valid':>5} {'ok':>3} {'goals':>5} {'margin':>6}"]
     for r in s["per_episode"]:
         if "excluded" in r:
             lines.append(f"{r['seed']:>8} excluded: {r['excluded']}")
@@ -85,12 +88,16 @@ def format_live(s: dict) -> str:
         ratio = r["cost_m"] / r["nbs_cost_m"] if math.isfinite(r["cost_m"]) and r["nbs_cost_m"] > 0 else math.inf
         lines.append(
             f"{r['seed']:>8} {r['nbs_cost_m']:7.3f} {r['cost_m']:7.3f} {ratio:6.3f} {'yes' if r['valid'] else 'no':>5} "
-            f"{'yes' if r['optimal'] and r['grasped'] else 'no':>3} {r['goals']:>5}"
+            f"{'yes' if r['optimal'] and r['grasped'] else 'no':>3} {r['goals']:>5} {r['success_margin_mm']:>4g} mm"
         )
     lines.append(
         f"{s['episodes_used']} of {s['episodes']} episodes: success (as Table I) {pct(s['success_rate'])}, first goal "
         f"valid {pct(s['first_goal_valid_rate'])}, grasped {pct(s['grasp_rate'])}, cost / NBS median "
         f"{num(s['path_ratio_to_nbs_median'])}, mean {num(s['path_ratio_to_nbs_mean'])}"
+    )
+    lines.append(
+        f"tight rooms (no successful pose that stays so with the boxes or the object {s['tight_mm']:g} mm off; the "
+        f"margin column): {s['tight_episodes']} of {s['episodes_used']}"
     )
     return "\n".join(lines)
 

@@ -27,16 +27,11 @@ from vbm.policy.candidates import WIDEN
 from vbm.policy.plan import REGION_THRESHOLD
 from vbm.sim.world.config import SceneConfig
 from vbm.sim.world.oracle import a_valid
-from vbm.train.stage2 import success_cost_bound
 
 log = logging.getLogger(__name__)
 
 ALL_METHODS = ("fbp", "pbs", "nbs", "vbm", "vbm-hybrid")
 MAP_SOURCES = ("analytic", "sim-rig")  # what the visual planners plan on (the scores use the truth)
-MARGIN_LEVELS_MM = (0.5, 1.0, 2.0, 3.0, 5.0, 10.0)  # how far a map may be off, its successful poses still so
-TIGHT_MM = 3.0  # a room whose successful poses are all tighter: a camera map's sides lie 1.5 mm out at the median and
-# 4.7 mm at p95 (BENCHMARKS, issue 27 part 13), its object 1-3 mm off with true extrinsics (part 14), and the reach
-# check asks 3 mm of the object's place (vbm.policy.nbs_map.REACH_ROBUST_M): such a room is won by chance alone
 
 
 class OracleStage1:
@@ -182,17 +177,15 @@ def evaluate_plan(
                                 infe[m]["proposed_failing"] += 1
                                 infe[m]["failing_seeds"].append(s)
                 continue
-            sc, mask, dist, nbs_cost = truth.scene, truth.mask, truth.dist, truth.nbs_cost
+            sc, mask, nbs_cost = truth.scene, truth.mask, truth.nbs_cost
             om = make_map(world, sc)
             if om is None:
                 excluded["calibration_refused"] += 1
                 continue
             if oracle:
                 stage1.set_scene(sc, ws)
-            ok = mask & (dist <= success_cost_bound(nbs_cost))[None]
-            rec: dict = {"seed": s, "nbs_cost_m": nbs_cost}
-            poses = ws.index_to_pose(np.argwhere(ok))
-            rec["success_margin_mm"] = success_margin_mm(poses, sc.box_rects, truth.irm, sc.cube[:2])
+            ok = truth.successful()
+            rec: dict = {"seed": s, "nbs_cost_m": nbs_cost, "success_margin_mm": truth.margin_mm(ws, ok)}
             for m in methods:
                 own = None  # the path length scored: the truth's, but FBP's own (the whole drive from pose to pose)
                 if m in METHODS:
@@ -252,7 +245,7 @@ def summarise_plan(
     astar: bool,
 ) -> dict:
     """Table I's summary from the per-scene records (of one run, or of shards merged in seed order)."""
-    from vbm.sim.studies.evaluate import _stats, table_header, table_row
+    from vbm.sim.studies.evaluate import TIGHT_MM, _stats, table_header, table_row
 
     out: dict = {
         "map": map_label,
@@ -390,33 +383,6 @@ def _ceilings(p, ws, ok: np.ndarray) -> dict:
     kvu = kvu[ws.inside(kvu[:, 1:])]
     cands = bool(ok[kvu[:, 0], kvu[:, 1], kvu[:, 2]].any()) if len(kvu) else False
     return {"success_in_region": region, "success_in_candidates": cands}
-
-
-def success_margin_mm(poses: np.ndarray, rects: np.ndarray, irm=None, object_xy=None) -> float | None:
-    """The largest of ``MARGIN_LEVELS_MM`` by which a map may be off with some pose of ``poses`` ((N, 3) x, y,
-    yaw; world, m / rad: a room's successful poses) still successful: the robot's footprint clears every rectangle
-    of ``rects`` ((M, 5) cx, cy, yaw, hx, hy: the true boxes) by that much
-    (:func:`vbm.policy.robot.footprint_collides`), and (with ``irm``, its ``lookup`` of the object in the pose's
-    frame) the arm reaches the object at ``object_xy`` ((2,) m) moved that far along +-x and +-y, as the planner's
-    reach check asks it to (:func:`vbm.policy.nbs_map.reach_check`). 0.0 where no pose keeps the first level;
-    None with no pose."""
-    from vbm.common.geometry import world_to_body
-    from vbm.policy.robot import footprint_collides
-
-    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
-    if not len(poses):
-        return None
-    kept = 0.0
-    for level in MARGIN_LEVELS_MM:
-        m = level / 1000.0
-        ok = ~footprint_collides(poses, rects, m)
-        for d in ((m, 0.0), (-m, 0.0), (0.0, m), (0.0, -m)) if irm is not None else ():
-            ok &= irm.lookup(world_to_body(poses, np.asarray(object_xy, dtype=np.float64) + d))
-        poses = poses[ok]
-        if not len(poses):
-            break
-        kept = level
-    return kept
 
 
 def format_plan_table(summary: dict, methods: list[str]) -> str:
