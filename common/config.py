@@ -970,6 +970,15 @@ class PolicySettings(Section):
         "at the cells' centres had let the costmap drive through it); off: centres only, as before 2026-12-24's "
         "seventh stop (recordings from before replay so)",
     )
+    costmap_boxes: bool = Field(
+        True,
+        description="on a map from sensors (ragged boxes), the map-made costmap also blocks every cell a fitted box "
+        "reaches into (the footprint check's rectangles, then fitted to every box of the map, not only those by the "
+        "object): a camera map's cells are raised by what is seen within a voxel of their centre, so a box reaching "
+        "a few millimetres into a cell left free a cell the truth's occupancy blocks, and a gap the robot cannot "
+        "pass looked open (room 1210021: 672 cells 10 cm or more cheaper than the truth, 0 with the boxes, 17 "
+        "rooms); off: as before 2026-12-25's second stop (recordings from before replay so)",
+    )
     check_cheaper: bool = Field(
         True,
         description="the poses stage 1 left out that are cheaper on the map-made costmap than its region's cheapest "

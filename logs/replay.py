@@ -803,6 +803,7 @@ def recorded_tree(rec: Recording) -> Config:
         policy.setdefault("edge_refine", False)  # ... and before a ragged box's sides went where the points end
         policy.setdefault("edge_yaw_faces", False)  # ... and before the points turned a ragged box too
         policy.setdefault("object_top_sigmas", 0.0)  # ... and before the object's top followed its heights' spread
+        policy.setdefault("costmap_boxes", False)  # ... and before the costmap blocked the cells fitted boxes reach
     auto = isinstance(policy, dict) and policy.get("stage1_model") == "auto"  # recorded as auto (not the default)
     mapping = tree.setdefault("mapping", {})
     if isinstance(mapping, dict):

@@ -23,7 +23,7 @@ from vbm.mapping.fine import occupied_cells
 from vbm.mapping.orthomap import OrthoMap
 from vbm.policy.navigation import rank_by_cost
 from vbm.policy.path_worker import PathAnswer, request
-from vbm.policy.robot import map_occupancy, own_cells
+from vbm.policy.robot import cells_overlapped, map_occupancy, own_cells
 
 
 def cost_map_from_ortho(om: OrthoMap, robot_pose, fine: bool = True, worker=None) -> np.ndarray:
@@ -38,14 +38,19 @@ def cost_map_from_ortho(om: OrthoMap, robot_pose, fine: bool = True, worker=None
     return cost_map_request(om, robot_pose, fine, worker).result()
 
 
-def cost_map_request(om: OrthoMap, robot_pose, fine: bool = True, worker=None) -> PathAnswer:
+def cost_map_request(om: OrthoMap, robot_pose, fine: bool = True, worker=None, boxes=None) -> PathAnswer:
     """:func:`cost_map_from_ortho` as an answer to wait for (``result()``): the occupancy made here, the search
-    handed to ``worker``'s process (``policy.costmap_process``: it holds the GIL), or made here (None)."""
+    handed to ``worker``'s process (``policy.costmap_process``: it holds the GIL), or made here (None).
+    ``boxes``: (N, 5) rectangles fitted to the map's boxes (``policy.costmap_boxes``): every cell they reach into
+    is blocked too (:func:`vbm.policy.robot.cells_overlapped`: a camera map's cells are raised by what is seen
+    within a voxel of their centre, and a box reaching a few millimetres into a cell left it free)."""
     ws = om.workspace
     own = own_cells(robot_pose, ws)
     occ = map_occupancy(om, robot_pose, own=own)
     if fine and om.fine is not None:  # every cell an obstacle reaches into, not only those whose centre it covers
         occ |= occupied_cells(om.fine, ws) & ~own
+    if boxes is not None and len(boxes):
+        occ |= cells_overlapped(boxes, ws) & ~own
     vu = tuple(int(i) for i in ws.world_to_pix(np.asarray(robot_pose[:2], float)))
     return request(occ, ws.pixel, active_robot().base.inscribed_radius, vu, worker)
 

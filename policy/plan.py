@@ -266,6 +266,13 @@ def footprint_ahead(
     )
 
 
+def _cost_map_with_boxes(ortho: OrthoMap, robot: np.ndarray, fine: bool, worker, ahead: _Ahead):
+    """:func:`vbm.policy.hybrid.cost_map_request` with the boxes the footprint check fitted to the whole map
+    (``ahead``: its :func:`footprint_ahead`, fitted everywhere): every cell a box reaches into is blocked, as the
+    truth's occupancy has it (``policy.costmap_boxes``)."""
+    return cost_map_request(ortho, robot, fine, worker, ahead.result()[2].rects)
+
+
 class _Ahead:
     """Work handed to the planner's second thread that the caller takes back and runs itself when the thread has
     not started it by the time the result is needed (the same result either way, made once: the cheaper poses'
@@ -560,7 +567,9 @@ class Policy:
         needs_cost = self.selector == "hybrid" or self.stage2.node_dim == NODE_DIM_COST
         worker = shared_worker() if self.settings.costmap_process and needs_cost else None
         fine, costs, ahead = self.settings.costmap_fine, None, None
-        if worker is not None:  # first: the occupancy is quick, and the child's search needs the head start
+        # the costmap with the fitted boxes (a map from sensors): after the fit, of every box of the map
+        boxes = needs_cost and self.check_footprint and self.settings.costmap_boxes and self._ragged_map(ortho)
+        if worker is not None and not boxes:  # first: the occupancy is quick, the child's search needs the head start
             costs = _Ahead(pool, cost_map_request, ortho, robot, fine, worker)
         if self.check_footprint:  # the checks right after stage 1 need it; else the costmap before it
             ahead = _Ahead(
@@ -569,7 +578,7 @@ class Policy:
                 ortho,
                 robot,
                 self._ragged(),
-                window,
+                None if boxes else window,
                 self.settings.ragged_bleed,
                 self.shadow,
                 own,
@@ -577,10 +586,17 @@ class Policy:
                 self.settings.edge_refine,
                 self.settings.edge_yaw_faces,
             )
-        if needs_cost and costs is None:
+        if boxes:
+            costs = _Ahead(pool, _cost_map_with_boxes, ortho, robot, fine, worker, ahead)
+        elif needs_cost and costs is None:
             costs = _Ahead(pool, cost_map_request, ortho, robot, fine, None)
         mu = _Ahead(pool, self._embed, ortho, robot, ws) if self.selector == "gnn" else None
         return costs, mu, ahead
+
+    def _ragged_map(self, ortho: OrthoMap) -> bool:
+        """Whether the footprint check takes ``ortho``'s boxes as ragged (a map from sensors,
+        :func:`vbm.policy.robot.ragged_boxes`)."""
+        return bool(ragged_boxes(ortho, self._ragged()))
 
     def _ragged(self) -> float | None:
         """``policy.ragged_max_sigma``, or None with ``policy.ragged_edges`` off (:func:`ragged_boxes`)."""

@@ -311,6 +311,24 @@ def robot_cells(om, robot_pose, shadow: int = SHADOW_CELLS) -> np.ndarray:
     return out
 
 
+def cells_overlapped(rects: np.ndarray, ws: Workspace) -> np.ndarray:
+    """(H, W) bool: the cells of ``ws`` whose square overlaps any of ``rects`` ((N, 5) cx, cy, yaw, hx, hy; world
+    frame, m / rad): a box blocks every cell it reaches into, the raster of navigation costmaps (and of the
+    simulator's true occupancy)."""
+    occ = np.zeros(ws.shape, bool)
+    for rect in np.asarray(rects, dtype=np.float64).reshape(-1, 5):
+        r = math.hypot(rect[3], rect[4]) + ws.pixel  # the cells the box can reach (a bound)
+        lo = ws.world_to_pix(rect[:2] + np.array([-r, r]))
+        hi = ws.world_to_pix(rect[:2] + np.array([r, -r]))
+        win = tuple(slice(max(int(a), 0), max(int(b) + 1, 0)) for a, b in zip(lo, hi, strict=True))
+        xy = cell_centres(ws)[win]
+        if not xy.size:
+            continue
+        cells = np.concatenate([xy, np.zeros((*xy.shape[:2], 1)), np.full((*xy.shape[:2], 2), ws.pixel / 2)], axis=-1)
+        occ[win] |= rects_overlap(cells, rect)
+    return occ
+
+
 def own_cells(robot_pose, ws: Workspace, margin: float | None = None) -> np.ndarray:
     """(H, W) bool: cells whose square overlaps the footprint or the arm at rest (``arm.rest_part``), each grown
     by ``margin`` m (None: ``base.self_margin``).

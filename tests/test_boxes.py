@@ -247,6 +247,34 @@ def test_the_policy_takes_a_clearance_and_refuses_a_bad_one():
         Policy(selector="hybrid", settings={"clearance": 0.05})
 
 
+def test_on_a_map_from_sensors_the_costmap_takes_the_fitted_boxes(monkeypatch):
+    """``policy.costmap_boxes``: on a ragged map (from sensors) the map-made costmap gets the rectangles the footprint
+    check fitted to every box of the map; off, or on the simulator's exact map, it gets none."""
+    from vbm.mapping.orthomap import OrthoMap
+    from vbm.policy import plan as plan_mod
+
+    seen_boxes, real = [], plan_mod.cost_map_request
+
+    def spy(om, robot, fine=True, worker=None, boxes=None):
+        seen_boxes.append(boxes)
+        return real(om, robot, fine, worker, boxes)
+
+    monkeypatch.setattr(plan_mod, "cost_map_request", spy)
+    rgb, height = _table_and_cube()
+    known = np.ones(WS.shape, bool)
+    known[0, 0] = False  # one cell no camera saw
+    sensors = OrthoMap(rgb, height, known, sigma_m=0.004)
+    robot = (-1.5, -1.2, 0.3)
+    for om, on, given in ((sensors, True, True), (sensors, False, False), (OrthoMap(rgb, height), True, False)):
+        seen_boxes.clear()
+        pol = plan_mod.Policy(selector="hybrid", settings=PolicySettings(costmap_boxes=on))
+        assert pol.plan(om, robot).chosen is not None
+        assert len(seen_boxes) == 1 and (seen_boxes[0] is not None) == given
+        if given:  # the table's rectangle, fitted to its ragged cells
+            (table,) = [b for b in seen_boxes[0] if b[3] > 0.5]
+            assert np.hypot(*(table[:2] - [0.0, 0.0])) < 0.03 and abs(table[3] - 0.8) < 0.04
+
+
 def test_no_pose_outside_the_reach_window_passes_the_reach_check():
     """``reach_window``: the IRM's radius bounds every pose that reaches the object, so stage 1 need not be
     computed beyond it (the planner's head runs on it alone)."""

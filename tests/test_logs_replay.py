@@ -422,6 +422,7 @@ def test_a_tree_recorded_before_ragged_boxes_replays_without_them():
     assert recorded_tree(old).policy.object_top_sigmas == 0.0  # ... and before the object's top followed its spread
     top = SimpleNamespace(config={"tree": {"policy": {"object_top_sigmas": 2.0}}})
     assert recorded_tree(top).policy.object_top_sigmas == 2.0
+    assert recorded_tree(old).policy.costmap_boxes is False  # ... and before the costmap took the fitted boxes
 
 
 def test_a_tree_recorded_with_auto_replays_with_the_model_auto_ran_then():

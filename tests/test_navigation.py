@@ -72,3 +72,27 @@ def test_costmap_inflation():
     assert not (free & occ).any() and free.sum() < (~occ).sum()
     rv, ru = WS.world_to_pix(np.array(sc.robot[:2]))
     assert free[rv, ru]  # the start is always traversable
+
+
+def test_the_costmap_with_fitted_boxes_blocks_the_cells_they_reach_into():
+    """A map's cells say whether their centre is covered: a gap between two walls 52 cm wide stays open on them for
+    a robot of 46 cm, but the walls reach into the cells at its sides, which the truth's occupancy blocks; with the
+    boxes (``policy.costmap_boxes``) it is closed. A gap 56 cm wide stays open either way. (The robot's inscribed
+    radius: the preset's 0.23 m.)"""
+    from vbm.common.geometry import points_in_rect
+    from vbm.mapping.orthomap import OrthoMap
+    from vbm.policy.hybrid import cost_map_request
+    from vbm.policy.robot import cells_overlapped
+
+    ws = WS
+    robot, goal = np.array([0.0, -1.5, 0.0]), ws.world_to_pix(np.array([0.0, 1.5]))
+    for half, closed in ((0.26, True), (0.28, False)):
+        walls = np.array([[-1.3 - half, 0.0, 0.0, 1.3, 0.1], [1.3 + half, 0.0, 0.0, 1.3, 0.1]])
+        height = np.zeros(ws.shape, np.float32)
+        for w in walls:
+            height[points_in_rect(ws.cell_centres().reshape(-1, 2), w).reshape(ws.shape)] = 0.5
+        om = OrthoMap(np.full((*ws.shape, 3), 100, np.uint8), height, np.ones(ws.shape, bool), ws)
+        cells = cost_map_request(om, robot, fine=False).result()[tuple(goal)]
+        boxes = cost_map_request(om, robot, fine=False, boxes=walls).result()[tuple(goal)]
+        assert cells == pytest.approx(3.0) and (np.isinf(boxes) if closed else boxes == pytest.approx(3.0))
+        assert (cells_overlapped(walls, ws) >= (height > 0)).all()  # every covered centre, and the cells reached

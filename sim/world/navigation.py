@@ -8,22 +8,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from vbm.common.geometry import rects_overlap
 from vbm.common.workspace import DEFAULT_WORKSPACE, Workspace
 from vbm.policy.navigation import NavGraph, costmap_from_occupancy
+from vbm.policy.robot import cells_overlapped
 from vbm.sim.world.scene import SceneState
 
 
 def occupancy(scene: SceneState, ws: Workspace = DEFAULT_WORKSPACE) -> np.ndarray:
     """(H, W) bool: cells overlapped by the table or an obstacle (the cube is on the table)."""
-    xy = ws.cell_centres()
-    cells = np.concatenate(
-        [xy, np.zeros((*ws.shape, 1)), np.full((*ws.shape, 2), ws.pixel / 2)], axis=-1
-    )  # (H, W, 5) axis-aligned cell squares
-    occ = np.zeros(ws.shape, dtype=bool)
-    for rect in scene.box_rects:
-        occ |= rects_overlap(cells, rect)
-    return occ
+    return cells_overlapped(scene.box_rects, ws)
 
 
 def nav_graph(scene: SceneState, ws: Workspace = DEFAULT_WORKSPACE) -> NavGraph:
