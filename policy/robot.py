@@ -339,24 +339,7 @@ def own_cells(robot_pose, ws: Workspace, margin: float | None = None) -> np.ndar
     margin = robot.base.self_margin if margin is None else float(margin)
     p = np.array([float(v) for v in robot_pose])
     parts = (*robot.base.footprint, robot.arm.rest_part)
-    # farthest corner of a grown part from the base centre, plus a cell (the test below is exact: only a bound)
-    reach = max(math.hypot(abs(cx) + hx + margin, abs(cy) + hy + margin) for cx, cy, hx, hy in parts) + ws.pixel
-    own = np.zeros(ws.shape, bool)
-    lo = ws.world_to_pix(p[:2] + np.array([-reach, reach]))  # the rows and columns within reach (a bound)
-    hi = ws.world_to_pix(p[:2] + np.array([reach, -reach]))
-    win = tuple(slice(max(int(a), 0), max(int(b) + 1, 0)) for a, b in zip(lo, hi, strict=True))
-    xy = cell_centres(ws)[win]
-    near = np.hypot(xy[..., 0] - p[0], xy[..., 1] - p[1]) < reach
-    if near.any():
-        cells = np.concatenate(
-            [xy[near], np.zeros((int(near.sum()), 1)), np.full((int(near.sum()), 2), ws.pixel / 2)], axis=-1
-        )  # (N, 5) cell squares
-        hit = np.zeros(len(cells), bool)
-        for rect in _part_rects(p, parts, pad=margin):
-            hit |= rects_overlap(cells, rect)
-        sub = own[win]
-        sub[near] = hit
-    return own
+    return cells_overlapped(np.stack(_part_rects(p, parts, pad=margin)), ws)
 
 
 _GRIDS: dict[Workspace, np.ndarray] = {}
